@@ -1,0 +1,39 @@
+"""Dense ground truth: true correspondences between two views from their GT depth maps."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import geometry as geo
+
+
+def true_correspondences(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray,
+                         depth_i: np.ndarray, depth_j: np.ndarray, *, uv_i: np.ndarray | None = None,
+                         rel_tol: float = 0.02) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where pixels of image i land in image j, using i's depth and j's depth for visibility.
+
+    uv_i: (N, 2) query pixels (rounded to read the depth); every valid pixel of i when None.
+    Returns (uv_i (N, 2), uv_j (N, 2), visible (N,)): visible is True where the point has GT
+    depth in i, projects inside j in front of it, and agrees with j's depth within rel_tol
+    (so it is not occluded in j).
+    """
+    H, W = depth_i.shape
+    if uv_i is None:
+        v, u = np.nonzero(depth_i > 0)
+        uv_i = np.stack([u, v], 1).astype(np.float64)
+    uv_i = np.asarray(uv_i, dtype=np.float64)
+    ui = np.clip(np.round(uv_i[:, 0]).astype(int), 0, W - 1)
+    vi = np.clip(np.round(uv_i[:, 1]).astype(int), 0, H - 1)
+    z_i = depth_i[vi, ui].astype(np.float64)
+    X_j = geo.transform_points(cam_j_from_cam_i, geo.backproject(K_i, uv_i, z_i))
+    uv_j, z_j = geo.project(K_j, X_j)
+    Hj, Wj = depth_j.shape
+    inside = (z_i > 0) & (z_j > 0) & np.all(np.isfinite(uv_j), axis=1)
+    inside &= (uv_j[:, 0] > -0.5) & (uv_j[:, 0] < Wj - 0.5) & (uv_j[:, 1] > -0.5) & (uv_j[:, 1] < Hj - 0.5)
+    visible = np.zeros(len(uv_i), dtype=bool)
+    idx = np.flatnonzero(inside)
+    uj = np.clip(np.round(uv_j[idx, 0]).astype(int), 0, Wj - 1)
+    vj = np.clip(np.round(uv_j[idx, 1]).astype(int), 0, Hj - 1)
+    d_j = depth_j[vj, uj]
+    visible[idx] = (d_j > 0) & (np.abs(d_j - z_j[idx]) <= rel_tol * z_j[idx])
+    return uv_i, uv_j, visible

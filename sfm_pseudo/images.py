@@ -1,0 +1,88 @@
+"""Image files: header-only size probing and reading with clear errors."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import InputError
+
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of a PNG or JPEG from its header, without decoding the pixels.
+
+    Other formats (and headers this parser does not understand) fall back to decoding with
+    OpenCV. Raises InputError for an empty or unreadable file.
+    """
+    with open(path, "rb") as f:
+        head = f.read(64 * 1024)
+    if not head:
+        raise InputError(path, "", "empty image file")
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24 and head[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", head[16:24])
+        return int(w), int(h)
+    if head[:2] == b"\xff\xd8":
+        size = _jpeg_size(path)
+        if size is not None:
+            return size
+    img = read_image(path, grayscale=True)
+    return img.shape[1], img.shape[0]
+
+
+def _jpeg_size(path: Path) -> tuple[int, int] | None:
+    """Walk the JPEG markers up to the first start-of-frame segment."""
+    with open(path, "rb") as f:
+        f.read(2)
+        while True:
+            byte = f.read(1)
+            while byte and byte != b"\xff":
+                byte = f.read(1)
+            while byte == b"\xff":
+                byte = f.read(1)
+            if not byte:
+                return None
+            marker = byte[0]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                continue
+            raw = f.read(2)
+            if len(raw) < 2:
+                return None
+            length = struct.unpack(">H", raw)[0]
+            if marker in _JPEG_SOF:
+                seg = f.read(5)
+                if len(seg) < 5:
+                    return None
+                h, w = struct.unpack(">HH", seg[1:5])
+                return int(w), int(h)
+            f.seek(length - 2, 1)
+
+
+def read_image(path: Path, *, grayscale: bool = False) -> np.ndarray:
+    """Decode an image: (H, W) uint8 when grayscale, else (H, W, 3) uint8 RGB.
+
+    Raises InputError naming the file when it is missing, empty or not decodable
+    (OpenCV returns None for truncated files it cannot make sense of).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "", "image file not found")
+    if path.stat().st_size == 0:
+        raise InputError(path, "", "empty image file")
+    flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+    img = cv2.imread(str(path), flag)
+    if img is None:
+        raise InputError(path, "", "image cannot be decoded (corrupt or truncated)")
+    return img if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_mask(path: Path, *, size: tuple[int, int]) -> np.ndarray:
+    """Occlusion mask as (H, W) bool, True = valid; checks it has the camera's (width, height)."""
+    mask = read_image(path, grayscale=True)
+    if (mask.shape[1], mask.shape[0]) != tuple(size):
+        raise InputError(path, "", f"mask is {mask.shape[1]}x{mask.shape[0]}, camera is {size[0]}x{size[1]}")
+    return mask > 127

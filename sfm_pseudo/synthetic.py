@@ -1,0 +1,345 @@
+"""Deterministic synthetic surround scenes with exact metric ground truth.
+
+A textured street (ground plane, building facades, parked and moving-lane cars, poles, end
+walls) is ray-cast analytically for each camera of a moving rig. Every surface carries a
+multi-octave procedural texture fixed to the 3D surface, so that a point looks the same from
+every camera (SIFT can match it) and the dense depth is exact. Octaves finer than the pixel
+footprint fade out (a cheap mip-map) to avoid aliasing that would differ between views.
+
+Output layout under OUT:
+    manifest.json                 sfm-pseudo/manifest@1
+    rgb/<camera>/<frame>.png      images
+    depth/<camera>/<frame>.npy    float32 metres, z in the camera frame, 0 = invalid (sky, ego)
+    masks/<camera>.png            255 = valid, 0 = the ego vehicle
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .atomic import atomic_path, write_json
+from .manifest import manifest_dict
+
+# ---------------------------------------------------------------------------------------
+# Rigs
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    name: str
+    yaw_deg: float  # rotation about the rig's z (up) axis; 0 = forward, +90 = left
+    hfov_deg: float
+    position: tuple[float, float, float]  # rig frame (x fwd, y left, z up), metres
+    pitch_deg: float = 0.0  # positive looks down
+
+
+# Cameras sit 1.55 m above the ground, just above an ego body whose top is at 1.2 m.
+PAIR = (
+    CameraSpec("CAM_FRONT", 0.0, 66.0, (2.0, 0.0, 1.55)),
+    CameraSpec("CAM_FRONT_LEFT", 60.0, 80.0, (0.9, 0.7, 1.55)),
+)
+SURROUND = (
+    CameraSpec("CAM_FRONT", 0.0, 66.0, (2.0, 0.0, 1.55)),
+    CameraSpec("CAM_FRONT_LEFT", 60.0, 80.0, (0.9, 0.7, 1.55)),
+    CameraSpec("CAM_BACK_LEFT", 120.0, 80.0, (0.0, 0.75, 1.55)),
+    CameraSpec("CAM_BACK", 180.0, 70.0, (-1.2, 0.0, 1.55), pitch_deg=3.0),
+    CameraSpec("CAM_BACK_RIGHT", -120.0, 80.0, (0.0, -0.75, 1.55)),
+    CameraSpec("CAM_FRONT_RIGHT", -60.0, 80.0, (0.9, -0.7, 1.55)),
+)
+EGO_BODY = (np.array([-2.3, -0.95, 0.25]), np.array([2.3, 0.95, 1.2]))  # rig frame box
+
+
+def ring_rig(n: int) -> tuple[CameraSpec, ...]:
+    """The preset for `n` cameras: 2 = a front/front-left pair, 6 = DDAD/nuScenes-like,
+    otherwise n evenly spaced cameras with 15 degrees of overlap between neighbours."""
+    if n == 2:
+        return PAIR
+    if n == 6:
+        return SURROUND
+    if n < 2:
+        raise ValueError("a rig needs at least 2 cameras")
+    step = 360.0 / n
+    hfov = min(step + 15.0, 120.0)
+    return tuple(
+        CameraSpec(f"CAM_{k:02d}", k * step, hfov,
+                   (1.5 * np.cos(np.radians(k * step)), 0.8 * np.sin(np.radians(k * step)), 1.55))
+        for k in range(n))
+
+
+def intrinsics(spec: CameraSpec, width: int, height: int) -> np.ndarray:
+    """Pinhole K with square pixels and the principal point at the image centre."""
+    f = (width / 2) / np.tan(np.radians(spec.hfov_deg) / 2)
+    return np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
+
+
+def rig_from_cam(spec: CameraSpec) -> np.ndarray:
+    """T_rig_from_cam: the optical axis points along the yaw (and pitch) direction."""
+    yaw, pitch = np.radians(spec.yaw_deg), np.radians(spec.pitch_deg)
+    fwd = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)])
+    right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+    down = np.cross(fwd, right)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([right, down, fwd], axis=1)
+    T[:3, 3] = spec.position
+    return T
+
+
+def world_from_rig(t: int, *, speed: float = 1.0) -> np.ndarray:
+    """Rig trajectory: forward along the street, a gentle weave and yaw (metres per frame)."""
+    yaw = 0.03 * np.sin(0.5 * t)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]
+    T[:3, 3] = [speed * t, 0.2 * np.sin(0.3 * t), 0.0]
+    return T
+
+
+# ---------------------------------------------------------------------------------------
+# World
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    lo: np.ndarray  # (B, 3) box corners, world frame
+    hi: np.ndarray  # (B, 3)
+    color: np.ndarray  # (B, 3) RGB in [0, 1]
+    tex_offset: np.ndarray  # (B, 2) metres, decorrelates the texture of different boxes
+    tile: np.ndarray  # (T + 4, T + 4) float32 noise tile, wrap-padded by 2
+
+
+TEXEL_M = (0.012, 0.036, 0.11, 0.33, 1.0)  # texel size of each texture octave, metres
+OCTAVE_GAIN = (1.0, 1.0, 1.0, 0.9, 0.7)
+TILE = 512
+
+
+def make_world(seed: int) -> World:
+    """A street along the world x axis, seeded."""
+    rng = np.random.default_rng(seed)
+    boxes: list[tuple] = [((-600, -600, -1), (600, 600, 0), (0.42, 0.42, 0.44))]  # ground
+    for side in (1, -1):
+        x = -95.0
+        while x < 95:  # facades
+            w, depth, h = rng.uniform(6, 14), rng.uniform(5, 12), rng.uniform(5, 18)
+            y0 = 8.0 + rng.uniform(-1.0, 1.5)
+            boxes.append(_side_box(x, x + w, y0, y0 + depth, h, side, rng.uniform(0.45, 0.9, 3)))
+            x += w + rng.uniform(0.0, 2.5)
+        x = -60.0 + rng.uniform(0, 6)
+        while x < 60:  # parked cars and vans
+            length, width, h = rng.uniform(3.8, 5.2), rng.uniform(1.7, 2.0), rng.uniform(1.4, 2.2)
+            y0 = 4.2 + rng.uniform(0, 0.6)
+            boxes.append(_side_box(x, x + length, y0, y0 + width, h, side, rng.uniform(0.2, 0.95, 3),
+                                   z0=0.25))
+            x += length + rng.uniform(1.5, 8.0)
+        for x in np.arange(-60, 60, 9.0) + rng.uniform(0, 3):  # poles on the sidewalk
+            boxes.append(_side_box(x, x + 0.3, 6.6, 6.9, 4.0, side, rng.uniform(0.3, 0.7, 3)))
+    for x0 in (rng.uniform(14, 22), rng.uniform(30, 45), -rng.uniform(16, 24) - 4.6):  # lane cars
+        y0 = rng.choice([-2.8, 1.0])
+        boxes.append(((x0, y0, 0.25), (x0 + 4.6, y0 + 1.8, 1.6), tuple(rng.uniform(0.2, 0.9, 3))))
+    for x0 in (100.0, -110.0):  # end walls close the street
+        boxes.append(((x0, -40, 0), (x0 + 10, 40, 14), tuple(rng.uniform(0.5, 0.8, 3))))
+    lo = np.array([b[0] for b in boxes], dtype=np.float64)
+    hi = np.array([b[1] for b in boxes], dtype=np.float64)
+    color = np.array([b[2] for b in boxes], dtype=np.float64)
+    raw = np.pad(rng.standard_normal((TILE, TILE)).astype(np.float32), 8, mode="wrap")
+    noise = cv2.GaussianBlur(raw, (0, 0), 1.0)[8:-8, 8:-8]  # blurred with periodic borders
+    noise /= noise.std()
+    return World(lo, hi, color, rng.uniform(0, 1000, (len(boxes), 2)), np.pad(noise, 2, mode="wrap"))
+
+
+def _side_box(x0, x1, y0, y1, h, side, color, z0=0.0):
+    ys = sorted((side * y0, side * y1))
+    return (x0, ys[0], z0), (x1, ys[1], h), tuple(color)
+
+
+# ---------------------------------------------------------------------------------------
+# Rendering
+# ---------------------------------------------------------------------------------------
+
+
+def _intersect(origin: np.ndarray, rays: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               cam_from_frame: np.ndarray | None = None, K: np.ndarray | None = None):
+    """Nearest ray/box hits (slab method) for a grid of rays (H, W, 3), z_cam = 1 so t = depth.
+
+    When the camera (cam_from_frame, K) is given, each box is only tested against the pixels
+    inside the bounding rectangle of its projected corners, which is what keeps the renderer
+    fast. Returns t (H, W) (inf where nothing is hit), box index (H, W) and hit axis (H, W).
+    """
+    H, W = rays.shape[:2]
+    inv = 1.0 / np.where(np.abs(rays) < 1e-12, 1e-12, rays)
+    best_t = np.full((H, W), np.inf)
+    best_box = np.full((H, W), -1)
+    best_axis = np.zeros((H, W), dtype=np.int64)
+    for b in range(len(lo)):
+        win = _window(lo[b], hi[b], cam_from_frame, K, W, H)
+        if win is None:
+            continue
+        t1 = (lo[b] - origin) * inv[win]
+        t2 = (hi[b] - origin) * inv[win]
+        tmin = np.minimum(t1, t2)
+        near = tmin.max(axis=-1)
+        far = np.maximum(t1, t2).min(axis=-1)
+        hit = (near <= far) & (near > 1e-6) & (near < best_t[win])
+        if hit.any():
+            best_t[win][hit] = near[hit]
+            best_box[win][hit] = b
+            best_axis[win][hit] = tmin[hit].argmax(axis=-1)
+    return best_t, best_box, best_axis
+
+
+def _window(lo, hi, cam_from_frame, K, W, H):
+    """Slice of the pixels a box can cover; None when it is behind the camera or off-image."""
+    full = (slice(0, H), slice(0, W))
+    if cam_from_frame is None:
+        return full
+    corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T
+    X = corners @ cam_from_frame[:3, :3].T + cam_from_frame[:3, 3]
+    if np.all(X[:, 2] <= 0):
+        return None
+    if np.any(X[:, 2] < 0.05):
+        return full
+    uv = (X / X[:, 2:]) @ K.T
+    u0, v0 = np.floor(uv[:, :2].min(0)).astype(int) - 1
+    u1, v1 = np.ceil(uv[:, :2].max(0)).astype(int) + 2
+    if u1 <= 0 or v1 <= 0 or u0 >= W or v0 >= H:
+        return None
+    return slice(max(v0, 0), min(v1, H)), slice(max(u0, 0), min(u1, W))
+
+
+_OTHER_AXES = np.array([[1, 2], [0, 2], [0, 1]])
+_FACE_SHADE = np.array([[0.78, 0.9], [0.68, 0.86], [1.0, 0.55]])  # [axis][facing +/-]
+
+
+def _texture(world: World, points: np.ndarray, axis: np.ndarray, box: np.ndarray,
+             footprint: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Procedural intensity (P,) of surface points: octaves sampled from the noise tile."""
+    other = _OTHER_AXES[axis]
+    st = np.take_along_axis(points, other, axis=1) + world.tex_offset[box]
+    value = np.zeros(len(points), dtype=np.float32)
+    for k, (texel, gain) in enumerate(zip(TEXEL_M, OCTAVE_GAIN)):
+        c, s = np.cos(0.7 * k), np.sin(0.7 * k)
+        uv = (st @ np.array([[c, -s], [s, c]])) / texel
+        uv = np.mod(uv, TILE) + 2.0
+        sample = cv2.remap(world.tile, uv[:, 0].astype(np.float32).reshape(shape),
+                           uv[:, 1].astype(np.float32).reshape(shape), cv2.INTER_LINEAR).ravel()
+        weight = np.clip((texel / footprint - 0.35) / 0.35, 0.0, 1.0).astype(np.float32)
+        value += gain * weight * sample
+    return value
+
+
+def render(world: World, K: np.ndarray, world_from_cam: np.ndarray, width: int, height: int,
+           *, world_from_rig: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ray-cast one image.
+
+    Returns rgb (H, W, 3) uint8, depth (H, W) float32 (z, metres, 0 where nothing or the ego
+    body is hit) and ego (H, W) bool (pixels that see the ego body, when world_from_rig is given).
+    """
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    rays_cam = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    R, origin = world_from_cam[:3, :3], world_from_cam[:3, 3]
+    grid = rays_cam @ R.T
+    t, box, axis = _intersect(origin, grid, world.lo, world.hi, np.linalg.inv(world_from_cam), K)
+    t, box, axis = t.ravel(), box.ravel(), axis.ravel()
+    rays = grid.reshape(-1, 3)
+    ego = np.zeros(len(rays), dtype=bool)
+    if world_from_rig is not None:  # the ego body, an axis-aligned box in the rig frame
+        rig_from_world = np.linalg.inv(world_from_rig)
+        o_r = rig_from_world[:3, :3] @ origin + rig_from_world[:3, 3]
+        t_e, _, _ = _intersect(o_r, grid @ rig_from_world[:3, :3].T, EGO_BODY[0][None], EGO_BODY[1][None])
+        ego = t_e.ravel() < t
+    hit = np.isfinite(t) & ~ego
+    shape = (height, width)
+    rgb = _sky(rays, R)
+    idx = np.flatnonzero(hit)
+    if len(idx):
+        p = origin + rays[idx] * t[idx, None]
+        a, b = axis[idx], box[idx]
+        d = rays[idx]
+        ray_len = np.linalg.norm(d, axis=1)
+        cos_inc = np.abs(d[np.arange(len(idx)), a]) / ray_len
+        footprint = t[idx] * ray_len / K[0, 0] / np.maximum(cos_inc, 0.05)
+        full = np.zeros((len(rays), 3))
+        full[idx] = p
+        ax_full = np.zeros(len(rays), dtype=np.int64)
+        ax_full[idx] = a
+        box_full = np.zeros(len(rays), dtype=np.int64)
+        box_full[idx] = b
+        fp_full = np.ones(len(rays))
+        fp_full[idx] = footprint
+        tex = _texture(world, full, ax_full, box_full, fp_full, shape)[idx]
+        shade = _FACE_SHADE[a, (d[np.arange(len(idx)), a] > 0).astype(int)]
+        rgb[idx] = world.color[b] * (shade * np.clip(0.6 + 0.14 * tex, 0.05, 1.2))[:, None]
+    rgb[ego] = (0.12, 0.12, 0.13)
+    img = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8).reshape(height, width, 3)
+    depth = np.where(hit, t, 0.0).astype(np.float32).reshape(shape)
+    return img, depth, ego.reshape(shape)
+
+
+def _sky(rays: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """A smooth sky gradient by elevation: featureless, so nothing is matched there."""
+    elev = rays[:, 2] / np.linalg.norm(rays, axis=1)
+    k = np.clip(elev, 0, 1)[:, None]
+    return (1 - k) * np.array([0.75, 0.82, 0.9]) + k * np.array([0.45, 0.6, 0.85])
+
+
+# ---------------------------------------------------------------------------------------
+# Scene writer
+# ---------------------------------------------------------------------------------------
+
+
+def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: tuple[int, int] = (640, 384),
+                   seed: int = 0, masks: bool = True, scene: str | None = None) -> Path:
+    """Render a scene into `out` and return the path of its manifest."""
+    out = Path(out)
+    width, height = size
+    specs = ring_rig(cameras)
+    world = make_world(seed)
+    Ks = {s.name: intrinsics(s, width, height) for s in specs}
+    rigs = {s.name: rig_from_cam(s) for s in specs}
+    cams_doc, frames_doc, ego_masks = {}, [], {}
+    for t in range(frames):
+        fid = f"{t:06d}"
+        wr = world_from_rig(t)
+        images, depths = {}, {}
+        for s in specs:
+            img, depth, ego = render(world, Ks[s.name], wr @ rigs[s.name], width, height, world_from_rig=wr)
+            images[s.name] = _write_png(out / "rgb" / s.name / f"{fid}.png", img[..., ::-1])
+            depths[s.name] = _write_npy(out / "depth" / s.name / f"{fid}.npy", depth)
+            ego_masks.setdefault(s.name, ego)
+        frames_doc.append({"id": fid, "timestamp": 0.1 * t, "images": _rel(images, out),
+                           "T_world_from_rig": wr, "depth": _rel(depths, out)})
+    for s in specs:
+        cams_doc[s.name] = {"width": width, "height": height, "K": Ks[s.name], "distortion": None,
+                            "T_rig_from_cam": rigs[s.name]}
+        if masks:
+            path = _write_png(out / "masks" / f"{s.name}.png", np.where(ego_masks[s.name], 0, 255).astype(np.uint8))
+            cams_doc[s.name]["mask"] = path.relative_to(out).as_posix()
+    doc = manifest_dict(dataset="synthetic", scene=scene or f"synthetic_{cameras}cam_seed{seed}",
+                        cameras=cams_doc, ring=[s.name for s in specs], frames=frames_doc,
+                        ring_closed=cameras > 2)
+    doc["synthetic"] = {"seed": seed, "cameras": cameras, "frames": frames, "size": [width, height]}
+    return write_json(out / "manifest.json", doc)
+
+
+def _rel(paths: dict[str, Path], root: Path) -> dict[str, str]:
+    return {k: p.relative_to(root).as_posix() for k, p in paths.items()}
+
+
+def _write_png(path: Path, img: np.ndarray) -> Path:
+    with atomic_path(path) as tmp:
+        ok, buf = cv2.imencode(".png", img)
+        if not ok:
+            raise OSError(f"cannot encode {path}")
+        tmp.write_bytes(buf.tobytes())
+    return path
+
+
+def _write_npy(path: Path, arr: np.ndarray) -> Path:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.save(f, arr)
+    return path

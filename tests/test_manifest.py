@@ -1,0 +1,155 @@
+"""Manifest loader: typed objects for good input; file + JSON path + reason for bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from sfm_pseudo.errors import ManifestError
+from sfm_pseudo.manifest import load_manifest
+
+from conftest import write_variant
+
+
+def test_loads_typed_objects(pair_scene):
+    m = load_manifest(pair_scene)
+    assert m.ring == ("CAM_FRONT", "CAM_FRONT_LEFT")
+    assert m.pairs() == [("CAM_FRONT", "CAM_FRONT_LEFT")]
+    cam = m.cameras["CAM_FRONT"]
+    assert cam.K.shape == (3, 3) and cam.K.dtype == np.float64
+    assert cam.rig_from_cam.shape == (4, 4)
+    assert cam.mask is not None and cam.mask.is_file()
+    assert len(m.frames) == 2 and all(p.is_file() for p in m.frames[0].images.values())
+    assert len(m.sha256) == 64
+
+
+def test_surround_pairs_close_the_ring(surround_scene):
+    m = load_manifest(surround_scene)
+    pairs = m.pairs()
+    assert len(pairs) == 6 and pairs[-1] == (m.ring[-1], m.ring[0])
+
+
+def test_open_ring_has_no_closing_pair(surround_scene, tmp_path):
+    path = write_variant(surround_scene, tmp_path, lambda d: d.update(ring_closed=False))
+    assert len(load_manifest(path).pairs()) == 5
+
+
+def test_cam_from_cam_prefers_world_poses(pair_scene, tmp_path):
+    m = load_manifest(pair_scene)
+    fr = m.frames[1]
+    static = m.cam_from_cam(fr, src="CAM_FRONT", dst="CAM_FRONT_LEFT", use_world_poses=False)
+    # Same rig pose for both cameras: world poses give the static calibration back.
+    np.testing.assert_allclose(m.cam_from_cam(fr, src="CAM_FRONT", dst="CAM_FRONT_LEFT"), static, atol=1e-12)
+
+    def shift(doc):  # a per-camera pose taken 40 ms later, 0.4 m further along
+        f = doc["frames"][1]
+        wr = np.array(f["T_world_from_rig"])
+        cam = np.array(doc["cameras"]["CAM_FRONT_LEFT"]["T_rig_from_cam"])
+        later = wr @ cam
+        later[0, 3] += 0.4
+        f["T_world_from_cam"] = {"CAM_FRONT_LEFT": later.tolist()}
+
+    m2 = load_manifest(write_variant(pair_scene, tmp_path, shift))
+    moved = m2.cam_from_cam(m2.frames[1], src="CAM_FRONT", dst="CAM_FRONT_LEFT")
+    wr = m2.frames[1].world_from_rig
+    expected_shift = -(np.linalg.inv(wr @ m2.cameras["CAM_FRONT_LEFT"].rig_from_cam)[:3, :3] @ [0.4, 0, 0])
+    np.testing.assert_allclose(moved[:3, 3] - static[:3, 3], expected_shift, atol=1e-9)
+
+
+def _set(path, value):
+    def edit(doc):
+        obj = doc
+        for key in path[:-1]:
+            obj = obj[key]
+        if value is _DELETE:
+            del obj[path[-1]]
+        else:
+            obj[path[-1]] = value(obj[path[-1]]) if callable(value) else value
+    return edit
+
+
+_DELETE = object()
+_NAN = float("nan")
+
+
+def _rot_scaled(T):
+    T = np.array(T)
+    T[:3, :3] *= 1.01
+    return T.tolist()
+
+
+def _reflected(T):
+    T = np.array(T)
+    T[:3, 0] *= -1
+    return T.tolist()
+
+
+BAD = [
+    ("missing field", _set(["cameras", "CAM_FRONT", "K"], _DELETE), "cameras.CAM_FRONT.K", "missing field"),
+    ("K lower", _set(["cameras", "CAM_FRONT", "K"], [[500, 0, 320], [3, 500, 190], [0, 0, 1]]),
+     "cameras.CAM_FRONT.K", "not upper triangular"),
+    ("focal", _set(["cameras", "CAM_FRONT", "K"], [[-500, 0, 320], [0, 500, 190], [0, 0, 1]]),
+     "cameras.CAM_FRONT.K", "focal lengths must be positive"),
+    ("not orthonormal", _set(["cameras", "CAM_FRONT_LEFT", "T_rig_from_cam"], _rot_scaled),
+     "cameras.CAM_FRONT_LEFT.T_rig_from_cam", "not orthonormal"),
+    ("reflection", _set(["cameras", "CAM_FRONT_LEFT", "T_rig_from_cam"], _reflected),
+     "cameras.CAM_FRONT_LEFT.T_rig_from_cam", "determinant -1"),
+    ("nan", _set(["frames", 1, "T_world_from_rig"], lambda T: [[_NAN] + r[1:] for r in T]),
+     "frames[1].T_world_from_rig", "NaN"),
+    ("nan timestamp", _set(["frames", 0, "timestamp"], _NAN), "frames[0].timestamp", "not a finite number"),
+    ("unknown ring camera", _set(["ring"], ["CAM_FRONT", "CAM_NOPE"]), "ring[1]", "unknown camera 'CAM_NOPE'"),
+    ("short ring", _set(["ring"], ["CAM_FRONT"]), "ring", "at least 2 cameras"),
+    ("duplicate frame", _set(["frames", 1, "id"], "000000"), "frames[1].id", "duplicate frame id"),
+    ("missing image", _set(["frames", 1, "images", "CAM_FRONT"], "rgb/CAM_FRONT/nope.png"),
+     "frames[1].images.CAM_FRONT", "file not found"),
+    ("wrong size", _set(["cameras", "CAM_FRONT", "width"], 641), "frames[0].images.CAM_FRONT",
+     "image is 640x384, camera CAM_FRONT declares 641x384"),
+    ("format", _set(["format"], "sfm-pseudo/manifest@0"), "format", "expected 'sfm-pseudo/manifest@1'"),
+    ("type", _set(["frames"], {}), "frames", "expected a list"),
+    ("lidar format", _set(["frames", 0, "lidar"], {"path": "x.bin", "format": "las"}), "frames[0].lidar.format",
+     "unknown LiDAR format"),
+]
+
+
+@pytest.mark.parametrize("name,edit,field,reason", BAD, ids=[b[0] for b in BAD])
+def test_refuses_bad_manifest(pair_scene, tmp_path, name, edit, field, reason):
+    path = write_variant(pair_scene, tmp_path, edit)
+    with pytest.raises(ManifestError) as info:
+        load_manifest(path)
+    err = info.value
+    assert err.field == field and reason in err.reason
+    assert str(err).startswith(str(path)) and "\n" not in str(err)
+
+
+def test_invalid_json(tmp_path):
+    path = tmp_path / "broken.json"
+    path.write_text('{"format": "sfm-pseudo/manifest@1", ')
+    with pytest.raises(ManifestError, match="invalid JSON"):
+        load_manifest(path)
+
+
+def test_strict_paths_refuse_escape(pair_scene, tmp_path):
+    outside = tmp_path / "outside.png"
+    shutil.copy(pair_scene.parent / "rgb" / "CAM_FRONT" / "000000.png", outside)
+    rel = os.path.relpath(outside, pair_scene.parent)
+    assert rel.startswith("..")
+    path = write_variant(pair_scene, tmp_path, _set(["frames", 0, "images", "CAM_FRONT"], rel))
+    assert load_manifest(path).frames[0].images["CAM_FRONT"] == outside.resolve()
+    with pytest.raises(ManifestError, match="leaves image_root") as info:
+        load_manifest(path, strict_paths=True)
+    assert info.value.field == "frames[0].images.CAM_FRONT"
+
+
+def test_schema_accepts_generated_and_rejects_bad(pair_scene):
+    jsonschema = pytest.importorskip("jsonschema")
+    from conftest import REPO
+    schema = json.loads((REPO / "data_manifests" / "manifest.schema.json").read_text())
+    doc = json.loads(pair_scene.read_text())
+    jsonschema.validate(doc, schema)
+    for bad in ({**doc, "format": "other"}, {k: v for k, v in doc.items() if k != "ring"}):
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate(bad, schema)
