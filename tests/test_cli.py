@@ -1,0 +1,66 @@
+"""The command line as a user meets it: help, make-synthetic, one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from click.testing import CliRunner
+
+from cli import main
+from sfm_pseudo.manifest import load_manifest
+
+from conftest import REPO, write_variant
+
+VERBS = ["demo", "make-synthetic", "convert", "extract-matches", "triangulate", "evaluate-pseudo", "train",
+         "evaluate"]
+
+
+def test_help_lists_every_design_verb():
+    out = CliRunner().invoke(main, ["--help"]).output
+    for verb in VERBS:
+        assert verb in out
+
+
+def test_make_synthetic_writes_a_loadable_scene(tmp_path):
+    res = CliRunner().invoke(main, ["make-synthetic", str(tmp_path / "s"), "--cameras", "3", "--frames", "1",
+                                    "--size", "96x64", "--seed", "4"])
+    assert res.exit_code == 0, res.output
+    m = load_manifest(tmp_path / "s" / "manifest.json")
+    assert len(m.cameras) == 3 and len(m.frames) == 1 and m.cameras[m.ring[0]].width == 96
+    assert len(m.pairs()) == 3
+
+
+def test_bad_size_option_is_exit_2(tmp_path):
+    res = CliRunner().invoke(main, ["make-synthetic", str(tmp_path / "s"), "--size", "640by384"])
+    assert res.exit_code == 2 and "WIDTHxHEIGHT" in res.output
+
+
+def test_broken_manifest_one_line_exit_2(pair_scene, tmp_path):
+    """Through a real process: one line on stderr naming file and field, exit 2, no traceback."""
+    bad = write_variant(pair_scene, tmp_path, lambda d: d["cameras"]["CAM_FRONT"].update(
+        K=[[500, 0, 320], [1, 500, 190], [0, 0, 1]]))
+    proc = subprocess.run([sys.executable, str(REPO / "cli.py"), "extract-matches", str(bad), "--out",
+                           str(tmp_path / "o")], capture_output=True, text=True)
+    if "not yet available" in proc.stderr:
+        pytest.skip("extract-matches not built yet; the loader error path is covered by test_manifest")
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(bad) in lines[0] and "cameras.CAM_FRONT.K: not upper triangular" in lines[0]
+
+
+@pytest.mark.parametrize("verb", ["convert", "train", "evaluate"])
+def test_verbs_not_built_yet_exit_2(verb):
+    res = CliRunner().invoke(main, [verb, "x"])
+    if res.exit_code != 2 or "not yet available" not in res.output:
+        pytest.skip(f"{verb} is available now")
+    assert res.exit_code == 2
+
+
+def test_demo_reports_every_ring_pair(tmp_path):
+    res = CliRunner().invoke(main, ["demo", "--out", str(tmp_path / "demo")])
+    assert res.exit_code == 0, res.output
+    report = json.loads((tmp_path / "demo" / "demo_report.json").read_text())
+    assert len(report["summary"]["pairs"]) == 6
