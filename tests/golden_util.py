@@ -24,8 +24,16 @@ def check_golden(name: str, summary: dict, tolerances: dict[str, float]) -> None
     for key, want in golden.items():
         got = summary[key]
         tol = tolerances.get(key, 0.0)
-        if isinstance(want, (list, float, int)) and not isinstance(want, bool):
+        if _numeric(want):
             np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), atol=tol, rtol=0,
                                        err_msg=f"{path}: {key}")
         else:
             assert got == want, f"{path}: {key}: {got!r} != {want!r}"
+
+
+def _numeric(x) -> bool:
+    if isinstance(x, bool):
+        return False
+    if isinstance(x, (int, float)):
+        return True
+    return isinstance(x, list) and len(x) > 0 and all(_numeric(v) for v in x)

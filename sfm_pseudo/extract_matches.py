@@ -1,0 +1,176 @@
+"""Stage `extract-matches`: region-masked SIFT, mutual ratio matching and the calibrated
+epipolar filter for every ring pair of every frame, into OUT/<scene>/matches.h5.
+
+Cache layout (`sfm-pseudo/matches@1`; root attributes as in sfm_pseudo.cache):
+
+    /<frame_id>/<camera>/            attrs: width, height
+        keypoints      (N, 2) float32   original-image pixels, OpenCV convention
+        scales         (N,)   float32   keypoint size, original pixels
+        orientations   (N,)   float32   degrees
+    /<frame_id>/pairs/<k>/           attrs: src, dst (camera names), F (3x3, x_dst^T F x_src = 0),
+                                            cam_dst_from_cam_src (4x4), candidates (keypoints
+                                            in the two regions)
+        matches        (M, 2) int32     keypoint indices in src and dst (mutual + ratio test)
+        ratio          (M,)   float32   Lowe ratio, the worse of the two directions
+        epipolar       (M, 2) float32   distance to the epipolar line in dst and in src, pixels
+                                        of the original image
+        inlier         (M,)   bool      both distances <= gamma / working scale
+
+`k` is the index of the pair in `Manifest.pairs()`. Every ratio-test match is stored with its
+distances, so later stages can re-threshold gamma without matching again.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .cache import MATCHES_FORMAT, is_current, write_cache
+from .features import SiftConfig, detect
+from .images import read_image, read_mask
+from .manifest import Manifest, load_manifest
+from .matching import MatchConfig, epipolar_filter, match_descriptors
+from .regions import RegionConfig, pair_regions
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    sift: SiftConfig = field(default_factory=SiftConfig)
+    region: RegionConfig = field(default_factory=RegionConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    use_world_poses: bool = True  # per-frame world poses for F when the manifest has them
+
+    def to_dict(self) -> dict:
+        return {"sift": self.sift.to_dict(), "region": self.region.to_dict(), "match": self.match.to_dict(),
+                "use_world_poses": self.use_world_poses}
+
+
+PRESETS = {
+    # SurroundDepth's recipe: fixed thirds, gamma 1 px, full resolution.
+    "paper": ExtractConfig(region=RegionConfig(rule="paper", fraction=0.33)),
+    # Calibrated overlap regions (default).
+    "overlap": ExtractConfig(),
+}
+
+
+def matches_path(out_dir: Path, scene: str) -> Path:
+    return Path(out_dir) / scene / "matches.h5"
+
+
+def extract_matches(manifest_path: Path, out_dir: Path, cfg: ExtractConfig = ExtractConfig(), *,
+                    overwrite: bool = False) -> tuple[str, Path, dict]:
+    """Match one scene. Returns (status 'done' | 'skipped', path of matches.h5, stats)."""
+    m = load_manifest(manifest_path, check_images=False)
+    path = matches_path(out_dir, m.scene)
+    config = cfg.to_dict()
+    if not overwrite and is_current(path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256):
+        return "skipped", path, {}
+    stats = {"frames": 0, "images": 0, "keypoints": 0, "matches": 0, "inliers": 0,
+             "seconds": {"io": 0.0, "sift": 0.0, "matching": 0.0, "filtering": 0.0}}
+
+    def fill(f):
+        regions = scene_regions(m, cfg.region)
+        for frame in m.frames:
+            _match_frame(f, m, frame, regions, cfg, stats)
+        return stats
+
+    t0 = time.perf_counter()
+    write_cache(path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256, scene=m.scene, fill=fill)
+    stats["seconds"]["total"] = time.perf_counter() - t0
+    return "done", path, stats
+
+
+def scene_regions(m: Manifest, cfg: RegionConfig) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
+    """Region masks of every ring pair from the static calibration: {(src, dst): (mask_src, mask_dst)}."""
+    out = {}
+    for src, dst in m.pairs():
+        a, b = m.cameras[src], m.cameras[dst]
+        T = np.linalg.inv(b.rig_from_cam) @ a.rig_from_cam
+        out[(src, dst)] = pair_regions(a.K, (a.width, a.height), b.K, (b.width, b.height), T, cfg)
+    return out
+
+
+def _match_frame(f, m: Manifest, frame, regions, cfg: ExtractConfig, stats: dict) -> None:
+    sec = stats["seconds"]
+    feats = {}
+    for name in m.ring:
+        if name not in frame.images:
+            continue
+        cam = m.cameras[name]
+        t = time.perf_counter()
+        gray = read_image(frame.images[name], grayscale=True)
+        if gray.shape != (cam.height, cam.width):
+            raise ValueError(f"{frame.images[name]}: image is {gray.shape[1]}x{gray.shape[0]}, "
+                             f"camera {name} declares {cam.width}x{cam.height}")
+        union = np.zeros(gray.shape, bool)
+        for (src, dst), (ms, md) in regions.items():
+            union |= ms if src == name else md if dst == name else False
+        if cam.mask is not None:
+            union &= read_mask(cam.mask, size=(cam.width, cam.height))
+        sec["io"] += time.perf_counter() - t
+        t = time.perf_counter()
+        feats[name] = detect(gray, union, cfg.sift)  # once per image, over all the regions it needs
+        sec["sift"] += time.perf_counter() - t
+        g = f.create_group(f"{frame.id}/{name}")
+        g.attrs.update(width=cam.width, height=cam.height)
+        g.create_dataset("keypoints", data=feats[name].uv)
+        g.create_dataset("scales", data=feats[name].scale)
+        g.create_dataset("orientations", data=feats[name].orientation)
+        stats["images"] += 1
+        stats["keypoints"] += len(feats[name])
+    for k, (src, dst) in enumerate(m.pairs()):
+        if src not in feats or dst not in feats:
+            continue
+        _match_pair(f.create_group(f"{frame.id}/pairs/{k}"), m, frame, src, dst, feats, regions[(src, dst)],
+                    cfg, stats)
+    stats["frames"] += 1
+
+
+def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfig, stats) -> None:
+    sec = stats["seconds"]
+    a, b = feats[src], feats[dst]
+    t = time.perf_counter()
+    ia = np.flatnonzero(_inside(masks[0], a.uv))
+    ib = np.flatnonzero(_inside(masks[1], b.uv))
+    local, ratio = match_descriptors(a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib])
+    matches = np.stack([ia[local[:, 0]], ib[local[:, 1]]], 1) if len(local) else np.zeros((0, 2), np.int64)
+    sec["matching"] += time.perf_counter() - t
+    t = time.perf_counter()
+    T = m.cam_from_cam(frame, src=src, dst=dst, use_world_poses=cfg.use_world_poses)
+    F, epi = epipolar_filter(m.cameras[src].K, m.cameras[dst].K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
+    inlier = np.all(epi <= cfg.match.gamma / cfg.sift.scale, axis=1)
+    sec["filtering"] += time.perf_counter() - t
+    g.attrs.update(src=src, dst=dst, F=F, cam_dst_from_cam_src=T, candidates=[len(ia), len(ib)])
+    g.create_dataset("matches", data=matches.astype(np.int32))
+    g.create_dataset("ratio", data=ratio.astype(np.float32))
+    g.create_dataset("epipolar", data=epi)
+    g.create_dataset("inlier", data=inlier)
+    stats["matches"] += len(matches)
+    stats["inliers"] += int(inlier.sum())
+
+
+def _inside(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    h, w = mask.shape
+    iu = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
+    iv = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
+    return mask[iv, iu]
+
+
+def read_pair_matches(f, frame_id: str, k: int, *, gamma_px: float | None = None) -> dict:
+    """One pair's matches from an open matches.h5: uv_src, uv_dst (M, 2), ratio, epipolar, names.
+
+    gamma_px re-thresholds the stored epipolar distances (original pixels); None keeps the
+    cache's own inlier flags.
+    """
+    g = f[f"{frame_id}/pairs/{k}"]
+    src, dst = g.attrs["src"], g.attrs["dst"]
+    idx = g["matches"][()]
+    epi = g["epipolar"][()]
+    keep = g["inlier"][()] if gamma_px is None else np.all(epi <= gamma_px, axis=1)
+    return {"src": src, "dst": dst, "T": g.attrs["cam_dst_from_cam_src"],
+            "uv_src": f[f"{frame_id}/{src}/keypoints"][()][idx[keep, 0]],
+            "uv_dst": f[f"{frame_id}/{dst}/keypoints"][()][idx[keep, 1]],
+            "ratio": g["ratio"][()][keep], "epipolar": epi[keep]}

@@ -1,0 +1,104 @@
+"""SIFT keypoints and descriptors of one image, restricted to a mask, at a working resolution.
+
+Backends: OpenCV's SIFT (default) and pycolmap's SIFT. Keypoints are always returned in the
+original image's pixels with OpenCV's convention ((0, 0) is the centre of the top-left pixel):
+COLMAP's keypoints are +0.5 from that and are converted here, at the boundary.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SiftConfig:
+    backend: str = "opencv"  # opencv | colmap
+    contrast_threshold: float = 0.01  # OpenCV's contrastThreshold (COLMAP: peak_threshold = this / 3)
+    edge_threshold: float = 8.0
+    max_features: int = 8000  # 0 = no cap
+    precise_upscale: bool = True  # OpenCV's enable_precise_upscale (exact 2x upsampling of octave -1)
+    scale: float = 1.0  # working resolution as a fraction of the original image (0 < scale <= 1)
+
+    def __post_init__(self):
+        if self.backend not in ("opencv", "colmap"):
+            raise ValueError(f"unknown SIFT backend '{self.backend}' (opencv or colmap)")
+        if not 0 < self.scale <= 1:
+            raise ValueError("scale must be in (0, 1]")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True, eq=False)
+class Features:
+    uv: np.ndarray  # (N, 2) float32, original image pixels, OpenCV convention
+    scale: np.ndarray  # (N,) float32, keypoint size in original pixels (sigma-like)
+    orientation: np.ndarray  # (N,) float32, degrees
+    descriptors: np.ndarray  # (N, 128) float32, unit L2 norm
+
+    def __len__(self) -> int:
+        return len(self.uv)
+
+    def subset(self, keep: np.ndarray) -> "Features":
+        return Features(self.uv[keep], self.scale[keep], self.orientation[keep], self.descriptors[keep])
+
+
+def detect(gray: np.ndarray, mask: np.ndarray | None, cfg: SiftConfig) -> Features:
+    """SIFT on a (H, W) uint8 image where mask (H, W, bool) is True (None = everywhere)."""
+    if cfg.scale != 1.0:
+        h, w = gray.shape
+        size = (max(1, round(w * cfg.scale)), max(1, round(h * cfg.scale)))
+        work = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+        work_mask = None if mask is None else cv2.resize(mask.astype(np.uint8), size,
+                                                         interpolation=cv2.INTER_NEAREST).astype(bool)
+        sx, sy = size[0] / w, size[1] / h
+    else:
+        work, work_mask, sx, sy = gray, mask, 1.0, 1.0
+    uv, size_px, ori, desc = (_opencv if cfg.backend == "opencv" else _colmap)(work, work_mask, cfg)
+    # Back to the original image, pixel-centre convention: u = (u_w + 0.5) / sx - 0.5.
+    uv = np.stack([(uv[:, 0] + 0.5) / sx - 0.5, (uv[:, 1] + 0.5) / sy - 0.5], 1) if len(uv) else uv
+    norm = np.linalg.norm(desc, axis=1, keepdims=True)
+    desc = desc / np.maximum(norm, 1e-12)
+    return Features(uv.astype(np.float32).reshape(-1, 2), (size_px / np.sqrt(sx * sy)).astype(np.float32),
+                    ori.astype(np.float32), desc.astype(np.float32).reshape(-1, 128))
+
+
+def _opencv(img, mask, cfg: SiftConfig):
+    sift = cv2.SIFT_create(nfeatures=cfg.max_features, contrastThreshold=cfg.contrast_threshold,
+                           edgeThreshold=cfg.edge_threshold, enable_precise_upscale=cfg.precise_upscale)
+    kps, desc = sift.detectAndCompute(img, None if mask is None else mask.astype(np.uint8) * 255)
+    if desc is None or not kps:
+        return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128))
+    uv = cv2.KeyPoint_convert(kps)  # (N, 2) without a Python loop over the keypoints
+    # OpenCV exposes size and angle only per KeyPoint object: ~1 us each, <1% of detection.
+    size = np.array([k.size for k in kps], dtype=np.float32)
+    ori = np.array([k.angle for k in kps], dtype=np.float32)
+    return uv, size, ori, desc
+
+
+def _colmap(img, mask, cfg: SiftConfig):
+    import pycolmap
+
+    opts = pycolmap.FeatureExtractionOptions()
+    opts.use_gpu = False
+    opts.num_threads = 1
+    opts.sift.peak_threshold = cfg.contrast_threshold / 3  # OpenCV divides by the 3 layers
+    opts.sift.edge_threshold = cfg.edge_threshold
+    opts.sift.max_num_features = cfg.max_features or 1_000_000
+    opts.max_image_size = max(img.shape) * 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        sift = pycolmap.Sift(options=opts, device=pycolmap.Device.cpu)
+    kp, desc = sift.extract(np.ascontiguousarray(img))
+    uv = kp[:, :2] - 0.5  # COLMAP: (0.5, 0.5) is the centre of the top-left pixel
+    if mask is not None and len(uv):
+        h, w = mask.shape
+        iu = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
+        iv = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
+        keep = mask[iv, iu]
+        kp, desc, uv = kp[keep], desc[keep], uv[keep]
+    return uv, kp[:, 2], np.degrees(kp[:, 3]), desc

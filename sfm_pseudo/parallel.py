@@ -1,0 +1,84 @@
+"""One scene per task, in parallel through joblib, with a progress bar and a run report.
+
+A task receives paths (never open handles), runs in its own worker process and returns a
+SceneResult; an exception fails only its own scene. OpenCV's own thread pool is limited to
+one thread inside workers so that -j N uses N cores, not N x cores.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import joblib
+from tqdm import tqdm
+
+from .atomic import write_json
+
+
+@dataclass
+class SceneResult:
+    manifest: str
+    status: str  # done | skipped | failed
+    seconds: float = 0.0
+    output: str | None = None
+    error: str | None = None
+    stats: dict = field(default_factory=dict)
+
+
+def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, single_thread: bool) -> SceneResult:
+    if single_thread:
+        import cv2
+
+        cv2.setNumThreads(1)
+    t0 = time.perf_counter()
+    try:
+        status, output, stats = task(manifest)
+        return SceneResult(str(manifest), status, time.perf_counter() - t0, str(output), None, stats)
+    except Exception as exc:  # a failing scene must not take the others down
+        msg = f"{type(exc).__name__}: {exc}"
+        if not isinstance(exc, (OSError, ValueError)) and os.environ.get("SFM_PSEUDO_DEBUG"):
+            msg += "\n" + traceback.format_exc()
+        return SceneResult(str(manifest), "failed", time.perf_counter() - t0, None, msg)
+
+
+def default_jobs() -> int:
+    return os.cpu_count() or 1
+
+
+def run_scenes(task: Callable[[Path], tuple[str, Path, dict]], manifests: list[Path], *, jobs: int | None = None,
+               desc: str = "scenes", backend: str = "loky", progress: bool | None = None) -> list[SceneResult]:
+    """Run `task(manifest) -> (status, output path, stats)` over the manifests.
+
+    progress: None shows a bar only on a terminal (tqdm's rule), True/False force it.
+    """
+    jobs = jobs or default_jobs()
+    n = min(jobs, len(manifests)) or 1
+    results = []
+    with joblib.parallel_config(backend=backend, n_jobs=n):
+        gen = joblib.Parallel(return_as="generator_unordered")(
+            joblib.delayed(_run_one)(task, Path(m), n > 1) for m in manifests)
+        for res in tqdm(gen, total=len(manifests), desc=desc, unit="scene", disable=None if progress is None else not progress):
+            results.append(res)
+    return sorted(results, key=lambda r: r.manifest)
+
+
+def write_report(path: Path, *, stage: str, config: dict, results: list[SceneResult], seconds: float) -> Path:
+    counts = {s: sum(r.status == s for r in results) for s in ("done", "skipped", "failed")}
+    report = {"stage": stage, "seconds": round(seconds, 3), "counts": counts, "config": config,
+              "scenes": [asdict(r) for r in results]}
+    return write_json(path, report)
+
+
+def summary_line(stage: str, results: list[SceneResult], seconds: float, report: Path) -> str:
+    done = sum(r.status == "done" for r in results)
+    skipped = sum(r.status == "skipped" for r in results)
+    failed = [Path(r.manifest).name for r in results if r.status == "failed"]
+    line = f"{stage}: {done} done, {skipped} skipped, {len(failed)} failed in {seconds:.1f}s; report {report}"
+    if failed:
+        line += f" (failed: {', '.join(failed[:5])}{' ...' if len(failed) > 5 else ''})"
+    return line

@@ -1,0 +1,80 @@
+"""Where two neighbouring cameras can see the same points: the region masks for matching.
+
+Two rules:
+- `paper`: SurroundDepth's fixed split, the left fraction of camera i and the right fraction
+  of camera i+1 (for a ring that runs right-to-left, as DDAD's 01 -> 05 does).
+- `overlap` (default): derived from the calibration. Camera j's viewing frustum between
+  `near` and `far` metres is sampled, projected into camera i and filled (convex hull), then
+  dilated by `margin` pixels; likewise the other way round. It works for any ring direction,
+  layout and focal length without tuning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+
+
+@dataclass(frozen=True)
+class RegionConfig:
+    rule: str = "overlap"  # overlap | paper | full
+    fraction: float = 0.33  # paper rule: width fraction of each image
+    near: float = 2.0  # overlap rule: depth range of the frustum, metres
+    far: float = 80.0
+    margin: float = 0.03  # overlap rule: dilation as a fraction of the image width
+
+    def __post_init__(self):
+        if self.rule not in ("overlap", "paper", "full"):
+            raise ValueError(f"unknown region rule '{self.rule}' (overlap, paper or full)")
+        if not 0 < self.fraction <= 1:
+            raise ValueError("region fraction must be in (0, 1]")
+        if not 0 < self.near < self.far:
+            raise ValueError("need 0 < near < far")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def pair_regions(K_i: np.ndarray, size_i: tuple[int, int], K_j: np.ndarray, size_j: tuple[int, int],
+                 cam_j_from_cam_i: np.ndarray, cfg: RegionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Masks (H_i, W_i) and (H_j, W_j), bool, of the parts of images i and j to match."""
+    if cfg.rule == "full":
+        return np.ones(size_i[::-1], bool), np.ones(size_j[::-1], bool)
+    if cfg.rule == "paper":
+        mi, mj = np.zeros(size_i[::-1], bool), np.zeros(size_j[::-1], bool)
+        mi[:, : int(round(cfg.fraction * size_i[0]))] = True
+        mj[:, size_j[0] - int(round(cfg.fraction * size_j[0])):] = True
+        return mi, mj
+    mi = frustum_projection(K_j, size_j, K_i, size_i, geo.invert_pose(cam_j_from_cam_i), cfg)
+    mj = frustum_projection(K_i, size_i, K_j, size_j, cam_j_from_cam_i, cfg)
+    return mi, mj
+
+
+def frustum_projection(K_src: np.ndarray, size_src: tuple[int, int], K_dst: np.ndarray, size_dst: tuple[int, int],
+                       dst_from_src: np.ndarray, cfg: RegionConfig, samples: int = 24) -> np.ndarray:
+    """Mask (H_dst, W_dst) of where camera src's frustum [near, far] appears in camera dst."""
+    w, h = size_src
+    t = np.linspace(0, 1, samples)
+    border = np.concatenate([np.c_[t * (w - 1), np.zeros_like(t)], np.c_[t * (w - 1), np.full_like(t, h - 1)],
+                             np.c_[np.zeros_like(t), t * (h - 1)], np.c_[np.full_like(t, w - 1), t * (h - 1)]])
+    depths = np.geomspace(cfg.near, cfg.far, samples)
+    X = geo.backproject(K_src, np.repeat(border, len(depths), 0), np.tile(depths, len(border)))
+    X_dst = geo.transform_points(dst_from_src, X)
+    W, H = size_dst
+    mask = np.zeros((H, W), np.uint8)
+    front = X_dst[:, 2] > 1e-3
+    if front.sum() < 3:
+        return mask.astype(bool)
+    uv, _ = geo.project(K_dst, X_dst[front])
+    lim = 4.0 * max(W, H)  # far-off projections only need to pull the hull past the border
+    uv = np.clip(uv, -lim, lim)
+    hull = cv2.convexHull(np.round(uv).astype(np.int32))
+    cv2.fillConvexPoly(mask, hull, 1)
+    r = int(round(cfg.margin * W))
+    if r > 0:
+        mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    return mask.astype(bool)
