@@ -55,7 +55,7 @@ def main():
 @main.command("make-synthetic")
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--cameras", default=6, show_default=True, type=click.IntRange(2, 12),
-              help="Rig size: 2 = front/front-left pair (golden tests), 6 = DDAD/nuScenes-like "
+              help="Rig size: 2 = a left-side pair of the surround rig (golden tests), 6 = DDAD-like "
                    "surround rig, other = evenly spaced ring.")
 @click.option("--frames", default=3, show_default=True, type=click.IntRange(1, 10000),
               help="Number of time steps; the rig moves 1 m forward per frame.")

@@ -39,23 +39,23 @@ class CameraSpec:
 
 
 # Cameras sit 1.55 m above the ground, just above an ego body whose top is at 1.2 m.
-PAIR = (
-    CameraSpec("CAM_FRONT", 0.0, 66.0, (2.0, 0.0, 1.55)),
-    CameraSpec("CAM_FRONT_LEFT", 60.0, 80.0, (0.9, 0.7, 1.55)),
+PAIR = (  # the left side of the surround rig: 20 degrees of overlap, 0.9 m apart
+    CameraSpec("CAM_FRONT_LEFT", 60.0, 82.0, (0.9, 0.7, 1.55)),
+    CameraSpec("CAM_BACK_LEFT", 120.0, 82.0, (0.0, 0.75, 1.55)),
 )
 SURROUND = (
     CameraSpec("CAM_FRONT", 0.0, 66.0, (2.0, 0.0, 1.55)),
-    CameraSpec("CAM_FRONT_LEFT", 60.0, 80.0, (0.9, 0.7, 1.55)),
-    CameraSpec("CAM_BACK_LEFT", 120.0, 80.0, (0.0, 0.75, 1.55)),
+    CameraSpec("CAM_FRONT_LEFT", 60.0, 82.0, (0.9, 0.7, 1.55)),
+    CameraSpec("CAM_BACK_LEFT", 120.0, 82.0, (0.0, 0.75, 1.55)),
     CameraSpec("CAM_BACK", 180.0, 70.0, (-1.2, 0.0, 1.55), pitch_deg=3.0),
-    CameraSpec("CAM_BACK_RIGHT", -120.0, 80.0, (0.0, -0.75, 1.55)),
-    CameraSpec("CAM_FRONT_RIGHT", -60.0, 80.0, (0.9, -0.7, 1.55)),
+    CameraSpec("CAM_BACK_RIGHT", -120.0, 82.0, (0.0, -0.75, 1.55)),
+    CameraSpec("CAM_FRONT_RIGHT", -60.0, 82.0, (0.9, -0.7, 1.55)),
 )
 EGO_BODY = (np.array([-2.3, -0.95, 0.25]), np.array([2.3, 0.95, 1.2]))  # rig frame box
 
 
 def ring_rig(n: int) -> tuple[CameraSpec, ...]:
-    """The preset for `n` cameras: 2 = a front/front-left pair, 6 = DDAD/nuScenes-like,
+    """The preset for `n` cameras: 2 = the left pair of the surround rig, 6 = DDAD-like,
     otherwise n evenly spaced cameras with 15 degrees of overlap between neighbours."""
     if n == 2:
         return PAIR
@@ -112,8 +112,8 @@ class World:
     tile: np.ndarray  # (T + 4, T + 4) float32 noise tile, wrap-padded by 2
 
 
-TEXEL_M = (0.012, 0.036, 0.11, 0.33, 1.0)  # texel size of each texture octave, metres
-OCTAVE_GAIN = (1.0, 1.0, 1.0, 0.9, 0.7)
+TEXEL_M = (0.01, 0.02, 0.04, 0.08, 0.16, 0.32, 0.64, 1.28)  # texel size of each texture octave, metres
+OCTAVE_GAIN = (1.0, 1.0, 1.0, 1.0, 0.9, 0.8, 0.7, 0.6)
 TILE = 512
 
 
@@ -272,7 +272,7 @@ def render(world: World, K: np.ndarray, world_from_cam: np.ndarray, width: int, 
         fp_full[idx] = footprint
         tex = _texture(world, full, ax_full, box_full, fp_full, shape)[idx]
         shade = _FACE_SHADE[a, (d[np.arange(len(idx)), a] > 0).astype(int)]
-        rgb[idx] = world.color[b] * (shade * np.clip(0.6 + 0.14 * tex, 0.05, 1.2))[:, None]
+        rgb[idx] = world.color[b] * (shade * np.clip(0.6 + 0.12 * tex, 0.05, 1.2))[:, None]
     rgb[ego] = (0.12, 0.12, 0.13)
     img = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8).reshape(height, width, 3)
     depth = np.where(hit, t, 0.0).astype(np.float32).reshape(shape)

@@ -40,7 +40,7 @@ def test_bad_size_option_is_exit_2(tmp_path):
 
 def test_broken_manifest_one_line_exit_2(pair_scene, tmp_path):
     """Through a real process: one line on stderr naming file and field, exit 2, no traceback."""
-    bad = write_variant(pair_scene, tmp_path, lambda d: d["cameras"]["CAM_FRONT"].update(
+    bad = write_variant(pair_scene, tmp_path, lambda d: d["cameras"]["CAM_FRONT_LEFT"].update(
         K=[[500, 0, 320], [1, 500, 190], [0, 0, 1]]))
     proc = subprocess.run([sys.executable, str(REPO / "cli.py"), "extract-matches", str(bad), "--out",
                            str(tmp_path / "o")], capture_output=True, text=True)
@@ -48,7 +48,7 @@ def test_broken_manifest_one_line_exit_2(pair_scene, tmp_path):
         pytest.skip("extract-matches not built yet; the loader error path is covered by test_manifest")
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and str(bad) in lines[0] and "cameras.CAM_FRONT.K: not upper triangular" in lines[0]
+    assert len(lines) == 1 and str(bad) in lines[0] and "cameras.CAM_FRONT_LEFT.K: not upper triangular" in lines[0]
 
 
 @pytest.mark.parametrize("verb", ["convert", "train", "evaluate"])

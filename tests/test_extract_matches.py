@@ -59,7 +59,7 @@ def test_cache_layout_and_golden_counts(pair_scene, pair_matches):
             f"{name}:{obj.dtype}:{obj.shape[1:]}" if isinstance(obj, h5py.Dataset) else name))
         g = f[f"{m.frames[0].id}/pairs/0"]
         assert g["matches"].dtype == np.int32 and g["epipolar"].shape[1] == 2
-        assert f[f"{m.frames[0].id}/CAM_FRONT/keypoints"].dtype == np.float32
+        assert f[f"{m.frames[0].id}/CAM_FRONT_LEFT/keypoints"].dtype == np.float32
         per_pair = [[int(len(f[f"{fr.id}/pairs/0/matches"])), int(f[f"{fr.id}/pairs/0/inlier"][()].sum())]
                     for fr in m.frames]
     inlier_ratio = stats["inliers"] / stats["matches"]
@@ -100,7 +100,7 @@ def test_corrupt_image_fails_only_its_scene(pair_scene, tmp_path):
     doc = json.loads((bad_dir / "manifest.json").read_text())
     doc["scene"] = "corrupt"
     (bad_dir / "manifest.json").write_text(json.dumps(doc))
-    img = bad_dir / doc["frames"][1]["images"]["CAM_FRONT"]
+    img = bad_dir / doc["frames"][1]["images"]["CAM_FRONT_LEFT"]
     img.write_bytes(img.read_bytes()[:2000])  # truncated PNG: header intact, pixels gone
     out = tmp_path / "out"
     res = CliRunner().invoke(main, ["extract-matches", str(good), str(bad_dir / "manifest.json"), "--out", str(out),

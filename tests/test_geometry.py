@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -30,6 +30,7 @@ def rigs(draw):
     T[:3, 3] = _unit(rng) * rng.uniform(0.2, 3.0)
     X = rng.uniform([-10, -10, 2], [10, 10, 60], (64, 3))
     keep = geo.in_front(X, T, min_depth=0.5)
+    assume(keep.sum() >= 4)
     return K(), K(), T, X[keep]
 
 

@@ -17,9 +17,9 @@ from conftest import write_variant
 
 def test_loads_typed_objects(pair_scene):
     m = load_manifest(pair_scene)
-    assert m.ring == ("CAM_FRONT", "CAM_FRONT_LEFT")
-    assert m.pairs() == [("CAM_FRONT", "CAM_FRONT_LEFT")]
-    cam = m.cameras["CAM_FRONT"]
+    assert m.ring == ("CAM_FRONT_LEFT", "CAM_BACK_LEFT")
+    assert m.pairs() == [("CAM_FRONT_LEFT", "CAM_BACK_LEFT")]
+    cam = m.cameras["CAM_FRONT_LEFT"]
     assert cam.K.shape == (3, 3) and cam.K.dtype == np.float64
     assert cam.rig_from_cam.shape == (4, 4)
     assert cam.mask is not None and cam.mask.is_file()
@@ -41,22 +41,22 @@ def test_open_ring_has_no_closing_pair(surround_scene, tmp_path):
 def test_cam_from_cam_prefers_world_poses(pair_scene, tmp_path):
     m = load_manifest(pair_scene)
     fr = m.frames[1]
-    static = m.cam_from_cam(fr, src="CAM_FRONT", dst="CAM_FRONT_LEFT", use_world_poses=False)
+    static = m.cam_from_cam(fr, src="CAM_FRONT_LEFT", dst="CAM_BACK_LEFT", use_world_poses=False)
     # Same rig pose for both cameras: world poses give the static calibration back.
-    np.testing.assert_allclose(m.cam_from_cam(fr, src="CAM_FRONT", dst="CAM_FRONT_LEFT"), static, atol=1e-12)
+    np.testing.assert_allclose(m.cam_from_cam(fr, src="CAM_FRONT_LEFT", dst="CAM_BACK_LEFT"), static, atol=1e-12)
 
     def shift(doc):  # a per-camera pose taken 40 ms later, 0.4 m further along
         f = doc["frames"][1]
         wr = np.array(f["T_world_from_rig"])
-        cam = np.array(doc["cameras"]["CAM_FRONT_LEFT"]["T_rig_from_cam"])
+        cam = np.array(doc["cameras"]["CAM_BACK_LEFT"]["T_rig_from_cam"])
         later = wr @ cam
         later[0, 3] += 0.4
-        f["T_world_from_cam"] = {"CAM_FRONT_LEFT": later.tolist()}
+        f["T_world_from_cam"] = {"CAM_BACK_LEFT": later.tolist()}
 
     m2 = load_manifest(write_variant(pair_scene, tmp_path, shift))
-    moved = m2.cam_from_cam(m2.frames[1], src="CAM_FRONT", dst="CAM_FRONT_LEFT")
+    moved = m2.cam_from_cam(m2.frames[1], src="CAM_FRONT_LEFT", dst="CAM_BACK_LEFT")
     wr = m2.frames[1].world_from_rig
-    expected_shift = -(np.linalg.inv(wr @ m2.cameras["CAM_FRONT_LEFT"].rig_from_cam)[:3, :3] @ [0.4, 0, 0])
+    expected_shift = -(np.linalg.inv(wr @ m2.cameras["CAM_BACK_LEFT"].rig_from_cam)[:3, :3] @ [0.4, 0, 0])
     np.testing.assert_allclose(moved[:3, 3] - static[:3, 3], expected_shift, atol=1e-9)
 
 
@@ -89,25 +89,25 @@ def _reflected(T):
 
 
 BAD = [
-    ("missing field", _set(["cameras", "CAM_FRONT", "K"], _DELETE), "cameras.CAM_FRONT.K", "missing field"),
-    ("K lower", _set(["cameras", "CAM_FRONT", "K"], [[500, 0, 320], [3, 500, 190], [0, 0, 1]]),
-     "cameras.CAM_FRONT.K", "not upper triangular"),
-    ("focal", _set(["cameras", "CAM_FRONT", "K"], [[-500, 0, 320], [0, 500, 190], [0, 0, 1]]),
-     "cameras.CAM_FRONT.K", "focal lengths must be positive"),
-    ("not orthonormal", _set(["cameras", "CAM_FRONT_LEFT", "T_rig_from_cam"], _rot_scaled),
-     "cameras.CAM_FRONT_LEFT.T_rig_from_cam", "not orthonormal"),
-    ("reflection", _set(["cameras", "CAM_FRONT_LEFT", "T_rig_from_cam"], _reflected),
-     "cameras.CAM_FRONT_LEFT.T_rig_from_cam", "determinant -1"),
+    ("missing field", _set(["cameras", "CAM_FRONT_LEFT", "K"], _DELETE), "cameras.CAM_FRONT_LEFT.K", "missing field"),
+    ("K lower", _set(["cameras", "CAM_FRONT_LEFT", "K"], [[500, 0, 320], [3, 500, 190], [0, 0, 1]]),
+     "cameras.CAM_FRONT_LEFT.K", "not upper triangular"),
+    ("focal", _set(["cameras", "CAM_FRONT_LEFT", "K"], [[-500, 0, 320], [0, 500, 190], [0, 0, 1]]),
+     "cameras.CAM_FRONT_LEFT.K", "focal lengths must be positive"),
+    ("not orthonormal", _set(["cameras", "CAM_BACK_LEFT", "T_rig_from_cam"], _rot_scaled),
+     "cameras.CAM_BACK_LEFT.T_rig_from_cam", "not orthonormal"),
+    ("reflection", _set(["cameras", "CAM_BACK_LEFT", "T_rig_from_cam"], _reflected),
+     "cameras.CAM_BACK_LEFT.T_rig_from_cam", "determinant -1"),
     ("nan", _set(["frames", 1, "T_world_from_rig"], lambda T: [[_NAN] + r[1:] for r in T]),
      "frames[1].T_world_from_rig", "NaN"),
     ("nan timestamp", _set(["frames", 0, "timestamp"], _NAN), "frames[0].timestamp", "not a finite number"),
-    ("unknown ring camera", _set(["ring"], ["CAM_FRONT", "CAM_NOPE"]), "ring[1]", "unknown camera 'CAM_NOPE'"),
-    ("short ring", _set(["ring"], ["CAM_FRONT"]), "ring", "at least 2 cameras"),
+    ("unknown ring camera", _set(["ring"], ["CAM_FRONT_LEFT", "CAM_NOPE"]), "ring[1]", "unknown camera 'CAM_NOPE'"),
+    ("short ring", _set(["ring"], ["CAM_FRONT_LEFT"]), "ring", "at least 2 cameras"),
     ("duplicate frame", _set(["frames", 1, "id"], "000000"), "frames[1].id", "duplicate frame id"),
-    ("missing image", _set(["frames", 1, "images", "CAM_FRONT"], "rgb/CAM_FRONT/nope.png"),
-     "frames[1].images.CAM_FRONT", "file not found"),
-    ("wrong size", _set(["cameras", "CAM_FRONT", "width"], 641), "frames[0].images.CAM_FRONT",
-     "image is 640x384, camera CAM_FRONT declares 641x384"),
+    ("missing image", _set(["frames", 1, "images", "CAM_FRONT_LEFT"], "rgb/CAM_FRONT_LEFT/nope.png"),
+     "frames[1].images.CAM_FRONT_LEFT", "file not found"),
+    ("wrong size", _set(["cameras", "CAM_FRONT_LEFT", "width"], 641), "frames[0].images.CAM_FRONT_LEFT",
+     "image is 640x384, camera CAM_FRONT_LEFT declares 641x384"),
     ("format", _set(["format"], "sfm-pseudo/manifest@0"), "format", "expected 'sfm-pseudo/manifest@1'"),
     ("type", _set(["frames"], {}), "frames", "expected a list"),
     ("lidar format", _set(["frames", 0, "lidar"], {"path": "x.bin", "format": "las"}), "frames[0].lidar.format",
@@ -134,14 +134,14 @@ def test_invalid_json(tmp_path):
 
 def test_strict_paths_refuse_escape(pair_scene, tmp_path):
     outside = tmp_path / "outside.png"
-    shutil.copy(pair_scene.parent / "rgb" / "CAM_FRONT" / "000000.png", outside)
+    shutil.copy(pair_scene.parent / "rgb" / "CAM_FRONT_LEFT" / "000000.png", outside)
     rel = os.path.relpath(outside, pair_scene.parent)
     assert rel.startswith("..")
-    path = write_variant(pair_scene, tmp_path, _set(["frames", 0, "images", "CAM_FRONT"], rel))
-    assert load_manifest(path).frames[0].images["CAM_FRONT"] == outside.resolve()
+    path = write_variant(pair_scene, tmp_path, _set(["frames", 0, "images", "CAM_FRONT_LEFT"], rel))
+    assert load_manifest(path).frames[0].images["CAM_FRONT_LEFT"] == outside.resolve()
     with pytest.raises(ManifestError, match="leaves image_root") as info:
         load_manifest(path, strict_paths=True)
-    assert info.value.field == "frames[0].images.CAM_FRONT"
+    assert info.value.field == "frames[0].images.CAM_FRONT_LEFT"
 
 
 def test_schema_accepts_generated_and_rejects_bad(pair_scene):

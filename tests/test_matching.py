@@ -69,7 +69,7 @@ def test_config_validation():
 def test_colmap_and_opencv_keypoints_share_the_pixel_convention(pair_scene):
     """pycolmap reports (0.5, 0.5) for the top-left pixel centre; ours must not be offset."""
     m = load_manifest(pair_scene)
-    gray = read_image(m.frames[0].images["CAM_FRONT"], grayscale=True)
+    gray = read_image(m.frames[0].images["CAM_FRONT_LEFT"], grayscale=True)
     cv = detect(gray, None, SiftConfig(max_features=3000))
     cm = detect(gray, None, SiftConfig(backend="colmap", max_features=3000))
     d = np.linalg.norm(cv.uv[None, :200] - cm.uv[:, None], axis=2)  # (colmap, opencv subset)
@@ -81,18 +81,23 @@ def test_colmap_and_opencv_keypoints_share_the_pixel_convention(pair_scene):
 
 
 def test_downscaled_keypoints_are_in_original_pixels(pair_scene):
+    """Detecting at scale 0.5 equals detecting on the half-size image, with each keypoint
+    mapped back by u = (u_half + 0.5) * 2 - 0.5 (pixel-centre convention)."""
+    import cv2
+
     m = load_manifest(pair_scene)
-    gray = read_image(m.frames[0].images["CAM_FRONT"], grayscale=True)
-    full = detect(gray, None, SiftConfig(max_features=2000))
-    half = detect(gray, None, SiftConfig(max_features=2000, scale=0.5))
-    d = np.linalg.norm(half.uv[:, None] - full.uv[None], axis=2).min(1)
-    assert np.median(d) < 1.0  # same structures, same coordinates
-    assert half.uv[:, 0].max() > 0.9 * gray.shape[1]
+    gray = read_image(m.frames[0].images["CAM_FRONT_LEFT"], grayscale=True)
+    half_img = cv2.resize(gray, (gray.shape[1] // 2, gray.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    ref = detect(half_img, None, SiftConfig(max_features=0))
+    got = detect(gray, None, SiftConfig(max_features=0, scale=0.5))
+    assert len(got) == len(ref) > 100
+    np.testing.assert_allclose(got.uv, (ref.uv + 0.5) * 2 - 0.5, atol=1e-4)
+    np.testing.assert_allclose(got.scale, ref.scale * 2, rtol=1e-5)
 
 
 def test_mask_restricts_keypoints(pair_scene):
     m = load_manifest(pair_scene)
-    gray = read_image(m.frames[0].images["CAM_FRONT"], grayscale=True)
+    gray = read_image(m.frames[0].images["CAM_FRONT_LEFT"], grayscale=True)
     mask = np.zeros(gray.shape, bool)
     mask[:, :200] = True
     f = detect(gray, mask, SiftConfig())
