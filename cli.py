@@ -6,7 +6,6 @@ Exit codes: 0 success, 1 some scenes failed (the others are kept), 2 bad argumen
 from __future__ import annotations
 
 import functools
-import json
 import sys
 from pathlib import Path
 
@@ -81,7 +80,10 @@ def demo(out):
     from sfm_pseudo.demo import run_demo
 
     report = run_demo(out)
-    click.echo(json.dumps(report["summary"], indent=2))
+    click.echo(report["table"])
+    m = report["summary"]
+    click.echo(f"demo: {m['points']} pseudo-depth points ({m['points_per_image']} per image), median abs rel "
+               f"{m['median_abs_rel']:.4f} against GT; report {out / 'demo_report.json'}")
 
 
 # ---------------------------------------------------------------------------------------
@@ -206,6 +208,76 @@ def extract_matches_cmd(manifests, out, jobs, backend, overwrite, strict_paths, 
     _run_stage("extract-matches", task, manifests, out, jobs, backend)
 
 
+@main.command("triangulate")
+@_common
+@click.option("--preset", type=click.Choice(["default", "paper"]), default="default", show_default=True,
+              help="'default' = cheirality, reprojection, angle and 0.5-200 m depth checks; 'paper' = "
+                   "SurroundDepth's 0 < z < 200 m only. Options below override it.")
+@click.option("--method", type=click.Choice(["midpoint", "dlt"]), default=None,
+              help="Two-view triangulation [midpoint].")
+@click.option("--gamma", type=click.FloatRange(0, min_open=True), default=None,
+              help="Re-threshold the stored epipolar distances (pixels of the original image) "
+                   "[the matches cache's gamma].")
+@click.option("--depth-range", nargs=2, type=float, default=None, metavar="MIN MAX",
+              help="Keep points with depth in [MIN, MAX] metres in both images [0.5 200].")
+@click.option("--max-reproj", type=click.FloatRange(0, min_open=True), default=None,
+              help="Largest reprojection error in either view, pixels [2].")
+@click.option("--min-angle", type=click.FloatRange(0), default=None,
+              help="Smallest triangulation angle, degrees [0.25].")
+@click.option("--pixel-sigma", type=click.FloatRange(0, min_open=True), default=None,
+              help="Matching noise (px) behind the stored 1-sigma depth uncertainty [0.5].")
+@click.option("--max-rel-sigma", type=click.FloatRange(0, min_open=True), default=None,
+              help="Reject points whose predicted sigma exceeds this fraction of their depth [off].")
+@click.option("--refine/--no-refine", default=None,
+              help="Re-fit each pair's relative orientation to its matches, keeping the "
+                   "calibrated baseline length [off].")
+@handles_input_errors
+def triangulate_cmd(manifests, out, jobs, backend, overwrite, strict_paths, preset, method, gamma, depth_range,
+                    max_reproj, min_angle, pixel_sigma, max_rel_sigma, refine):
+    """Metric sparse pseudo depths from OUT/<scene>/matches.h5 -> OUT/<scene>/pseudo_depth.h5."""
+    from functools import partial
+
+    from sfm_pseudo.triangulate import PRESETS, triangulate
+
+    lo, hi = depth_range or (None, None)
+    try:
+        cfg = _override(PRESETS[preset], method=method, gamma=gamma, min_depth=lo, max_depth=hi,
+                        max_reproj=max_reproj, min_angle=min_angle, pixel_sigma=pixel_sigma,
+                        max_rel_sigma=max_rel_sigma, refine=refine)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    _load_all(manifests, strict_paths)
+    _run_stage("triangulate", partial(triangulate, out_dir=out, cfg=cfg, overwrite=overwrite), manifests, out,
+               jobs, backend)
+
+
+@main.command("evaluate-pseudo")
+@click.argument("manifests", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="The folder that triangulate wrote (OUT/<scene>/pseudo_depth.h5).")
+@click.option("-j", "--jobs", type=click.IntRange(1), default=None, help="Scenes in parallel (default: all cores).")
+@click.option("--window-radius", type=click.IntRange(0), default=2, show_default=True,
+              help="LiDAR: score against the median of valid returns in the (2r+1)^2 window.")
+@click.option("--max-depth", type=click.FloatRange(0, min_open=True), default=200.0, show_default=True,
+              help="Ground truth beyond this depth (m) is not scored.")
+@click.option("--no-pictures", is_flag=True, help="Skip the PNG pictures (they need the viz extra).")
+@handles_input_errors
+def evaluate_pseudo_cmd(manifests, out, jobs, window_radius, max_depth, no_pictures):
+    """Score pseudo depths against LiDAR or dense GT -> OUT/<scene>/pseudo_eval.json (+ PNGs)."""
+    from functools import partial
+
+    from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo, format_table
+
+    cfg = EvalConfig(window_radius=window_radius, max_depth=max_depth, pictures=not no_pictures)
+    _load_all(manifests, strict_paths=False)
+    task = partial(evaluate_pseudo, out_dir=out, cfg=cfg)
+    try:
+        _run_stage("evaluate-pseudo", task, manifests, out, jobs, "loky")
+    finally:
+        for m in manifests:
+            click.echo(format_table(out, m))
+
+
 def _not_yet(name: str, issue: str):
     @main.command(name, context_settings={"ignore_unknown_options": True, "allow_extra_args": True},
                   help=f"(not yet available: {issue})", add_help_option=True)
@@ -217,7 +289,6 @@ def _not_yet(name: str, issue: str):
 
 
 for _name, _issue in [("convert", "dataset adapters"),
-                      ("triangulate", "triangulation stage"), ("evaluate-pseudo", "pseudo-depth scoring"),
                       ("train", "depth_train training"), ("evaluate", "depth_train evaluation")]:
     _not_yet(_name, _issue)
 

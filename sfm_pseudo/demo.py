@@ -1,35 +1,40 @@
-"""`sfm-pseudo demo`: a synthetic surround scene end to end, with a report."""
+"""`sfm-pseudo demo`: a synthetic six-camera scene through every pipeline stage, with a report."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
-import numpy as np
-
 from .atomic import write_json
-from .gt import true_correspondences
-from .manifest import load_manifest
+from .evaluate_pseudo import evaluate_pseudo, format_table
+from .extract_matches import extract_matches
 from .synthetic import make_synthetic
+from .triangulate import triangulate
 
 
-def run_demo(out: str | Path) -> dict:
-    """Render a six-camera scene into out/scene, run the available stages, write out/demo_report.json.
+def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 384)) -> dict:
+    """make-synthetic -> extract-matches -> triangulate -> evaluate-pseudo under `out`.
 
-    Returns the report. Stages that do not exist yet are listed as pending.
+    Returns the report (also written to out/demo_report.json); report["table"] is the text
+    table of evaluate-pseudo.
     """
     out = Path(out)
-    manifest = load_manifest(make_synthetic(out / "scene", cameras=6, frames=3))
-    frame = manifest.frames[0]
-    pairs = []
-    for src, dst in manifest.pairs():
-        a, b = manifest.cameras[src], manifest.cameras[dst]
-        _, _, vis = true_correspondences(a.K, b.K, manifest.cam_from_cam(frame, src=src, dst=dst),
-                                         np.load(frame.depth[src]), np.load(frame.depth[dst]))
-        pairs.append({"pair": f"{src}-{dst}", "overlap_fraction_of_src": round(float(vis.mean()), 4)})
-    report = {
-        "manifest": str(manifest.file),
-        "summary": {"scene": manifest.scene, "cameras": len(manifest.cameras), "frames": len(manifest.frames),
-                    "pairs": pairs, "pending_stages": ["extract-matches", "triangulate", "evaluate-pseudo"]},
-    }
+    timings = {}
+    t = time.perf_counter()
+    manifest = make_synthetic(out / "scene", cameras=6, frames=frames, size=size)
+    timings["make-synthetic"] = time.perf_counter() - t
+    stages = {}
+    for name, fn in (("extract-matches", extract_matches), ("triangulate", triangulate),
+                     ("evaluate-pseudo", evaluate_pseudo)):
+        t = time.perf_counter()
+        status, path, stats = fn(manifest, out / "pipeline")
+        timings[name] = time.perf_counter() - t
+        stages[name] = {"status": status, "output": str(path)}
+    metrics = evaluate_pseudo(manifest, out / "pipeline")[2]
+    report = {"manifest": str(manifest), "stages": stages,
+              "seconds": {k: round(v, 2) for k, v in timings.items()},
+              "summary": {k: metrics.get(k) for k in ("points", "scored", "points_per_image", "median_abs_rel",
+                                                      "p95_abs_rel", "frac_abs_rel_gt_0_1")},
+              "table": format_table(out / "pipeline", manifest)}
     write_json(out / "demo_report.json", report)
     return report

@@ -59,8 +59,10 @@ def test_verbs_not_built_yet_exit_2(verb):
     assert res.exit_code == 2
 
 
-def test_demo_reports_every_ring_pair(tmp_path):
+def test_demo_runs_every_stage(tmp_path):
     res = CliRunner().invoke(main, ["demo", "--out", str(tmp_path / "demo")])
     assert res.exit_code == 0, res.output
     report = json.loads((tmp_path / "demo" / "demo_report.json").read_text())
-    assert len(report["summary"]["pairs"]) == 6
+    assert set(report["stages"]) == {"extract-matches", "triangulate", "evaluate-pseudo"}
+    assert report["summary"]["median_abs_rel"] < 0.01 and report["summary"]["points_per_image"] > 100
+    assert res.output.count("CAM_") >= 6 and "demo:" in res.output

@@ -1,0 +1,176 @@
+"""Stage `evaluate-pseudo`: score pseudo depths against LiDAR or dense ground truth.
+
+Protocol (DESIGN.md): LiDAR is rasterised into each camera with a z-buffer; a point at (u, v)
+is scored against the median of the valid LiDAR depths in the (2r+1)^2 window around
+(round(u), round(v)), r = 2, and left unscored when there are none. Dense GT is read at
+(round(u), round(v)). Writes OUT/<scene>/pseudo_eval.json and, with matplotlib, PNG pictures.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import write_json
+from .cache import PSEUDO_DEPTH_FORMAT, open_cache
+from .errors import CacheError
+from .lidar import lidar_depth_image
+from .manifest import load_manifest
+from .triangulate import pseudo_depth_path, read_pseudo_depth
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    window_radius: int = 2
+    max_depth: float = 200.0  # GT beyond this is not scored
+    pictures: bool = True
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def gt_at(gt: np.ndarray, uv: np.ndarray, radius: int) -> np.ndarray:
+    """GT depth (N,) for points uv (N, 2): window median of valid values (radius > 0) or the
+    pixel value (radius 0); NaN where there is none."""
+    H, W = gt.shape
+    u = np.round(uv[:, 0]).astype(np.int64)
+    v = np.round(uv[:, 1]).astype(np.int64)
+    off = np.arange(-radius, radius + 1)
+    du, dv = np.meshgrid(off, off)
+    uu = u[:, None] + du.ravel()[None]
+    vv = v[:, None] + dv.ravel()[None]
+    inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+    vals = np.where(inside, gt[np.clip(vv, 0, H - 1), np.clip(uu, 0, W - 1)], 0.0).astype(np.float64)
+    vals[vals <= 0] = np.nan
+    out = np.full(len(uv), np.nan)
+    has = ~np.all(np.isnan(vals), axis=1)
+    out[has] = np.nanmedian(vals[has], axis=1)
+    return out
+
+
+def metrics(pred: np.ndarray, gt: np.ndarray, *, images: int = 0) -> dict:
+    """Point-wise errors of pred against gt (NaN = unscored)."""
+    scored = np.isfinite(gt) & (gt > 0)
+    p, g = pred[scored], gt[scored]
+    out = {"points": int(len(pred)), "scored": int(scored.sum())}
+    if images:
+        out["points_per_image"] = round(len(pred) / images, 1)
+    if len(p) == 0:
+        return out
+    rel = np.abs(p - g) / g
+    out.update(median_abs_rel=float(np.median(rel)), mean_abs_rel=float(rel.mean()),
+               p95_abs_rel=float(np.percentile(rel, 95)), rmse=float(np.sqrt(np.mean((p - g) ** 2))),
+               delta_1_25=float(np.mean(np.maximum(p / g, g / p) < 1.25)), frac_abs_rel_gt_0_1=float(np.mean(rel > 0.1)))
+    return out
+
+
+def evaluate_pseudo(manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalConfig()) -> tuple[str, Path, dict]:
+    """Score one scene's pseudo_depth.h5; returns (status, path of pseudo_eval.json, report)."""
+    m = load_manifest(manifest_path, check_images=False)
+    src = pseudo_depth_path(out_dir, m.scene)
+    pairs = m.pairs()
+    pair_of = {frozenset(p): f"{p[0]}-{p[1]}" for p in pairs}
+    rows = []  # (pair key, camera, depth, gt, sigma)
+    source = None
+    with open_cache(src, PSEUDO_DEPTH_FORMAT) as f:
+        if f.attrs["manifest_sha256"] != m.sha256:
+            raise CacheError(src, "manifest_sha256", "made from another version of the manifest; rerun triangulate")
+        images = 0
+        samples = []
+        for frame in m.frames:
+            for name in m.ring:
+                if f"{frame.id}/{name}" not in f:
+                    continue
+                pts = read_pseudo_depth(f, frame.id, name)
+                gt_img, kind = _gt_image(frame, m.cameras[name])
+                source = source or kind
+                images += 1
+                if gt_img is None:
+                    continue
+                gt_img = np.where(gt_img <= cfg.max_depth, gt_img, 0)
+                gt = gt_at(gt_img, pts["uv"], cfg.window_radius if kind == "lidar" else 0)
+                keys = [pair_of.get(frozenset((name, m.ring[p])), "?") for p in pts["partner"]]
+                rows.append((np.array(keys, dtype=object), name, pts["depth"], gt, pts["sigma"]))
+                if len(samples) < len(m.ring):
+                    samples.append((frame, name, pts, gt))
+    report = _report(m, rows, images, source, cfg)
+    out = Path(out_dir) / m.scene / "pseudo_eval.json"
+    write_json(out, report)
+    if cfg.pictures:
+        report["pictures"] = _pictures(out.parent, samples)
+        write_json(out, report)
+    return "done", out, report["scene_metrics"]
+
+
+def _gt_image(frame, camera):
+    if camera.name in frame.depth:
+        return np.load(frame.depth[camera.name]), "dense"
+    if frame.lidar is not None:
+        return lidar_depth_image(frame, camera), "lidar"
+    return None, None
+
+
+def _report(m, rows, images, source, cfg) -> dict:
+    if not rows:
+        return {"scene": m.scene, "source": source, "config": cfg.to_dict(), "scene_metrics": {"points": 0},
+                "pairs": {}, "cameras": {}, "sigma_quartiles": []}
+    keys = np.concatenate([r[0] for r in rows])
+    cams = np.concatenate([np.full(len(r[2]), r[1], dtype=object) for r in rows])
+    depth = np.concatenate([r[2] for r in rows]).astype(np.float64)
+    gt = np.concatenate([r[3] for r in rows])
+    sigma = np.concatenate([r[4] for r in rows]).astype(np.float64)
+    per_image = images / max(len(m.frames), 1)
+    pairs = {f"{a}-{b}": metrics(depth[keys == f"{a}-{b}"], gt[keys == f"{a}-{b}"], images=2 * len(m.frames))
+             for a, b in m.pairs()}
+    cameras = {c: metrics(depth[cams == c], gt[cams == c], images=len(m.frames)) for c in m.ring}
+    return {"scene": m.scene, "source": source, "config": cfg.to_dict(),
+            "scene_metrics": metrics(depth, gt, images=images), "images": images, "cameras_per_frame": per_image,
+            "pairs": pairs, "cameras": cameras, "sigma_quartiles": sigma_quartiles(depth, gt, sigma)}
+
+
+def sigma_quartiles(depth: np.ndarray, gt: np.ndarray, sigma: np.ndarray) -> list[dict]:
+    """Median abs rel of the scored points in each quartile of relative sigma (sigma / depth)."""
+    ok = np.isfinite(gt) & (gt > 0)
+    if ok.sum() < 8:
+        return []
+    rel_sigma = sigma[ok] / depth[ok]
+    rel = np.abs(depth[ok] - gt[ok]) / gt[ok]
+    edges = np.quantile(rel_sigma, [0, 0.25, 0.5, 0.75, 1.0])
+    out = []
+    for q in range(4):
+        sel = (rel_sigma >= edges[q]) & ((rel_sigma < edges[q + 1]) if q < 3 else (rel_sigma <= edges[q + 1]))
+        out.append({"quartile": q + 1, "rel_sigma_range": [float(edges[q]), float(edges[q + 1])],
+                    "points": int(sel.sum()), "median_abs_rel": float(np.median(rel[sel])) if sel.any() else None,
+                    "median_predicted_rel_sigma": float(np.median(rel_sigma[sel])) if sel.any() else None})
+    return out
+
+
+def _pictures(folder: Path, samples) -> list[str]:
+    try:
+        from .plots import save_pictures
+    except ImportError:  # matplotlib is the optional `viz` extra
+        return []
+    return save_pictures(folder, samples)
+
+
+COLUMNS = [("points", "points", "{:d}"), ("scored", "scored", "{:d}"), ("median_abs_rel", "med absrel", "{:.4f}"),
+           ("mean_abs_rel", "mean absrel", "{:.4f}"), ("rmse", "rmse m", "{:.3f}"), ("delta_1_25", "d<1.25", "{:.4f}"),
+           ("frac_abs_rel_gt_0_1", ">10%", "{:.4f}"), ("points_per_image", "pts/img", "{:.1f}")]
+
+
+def format_table(out_dir: Path, manifest_path: Path) -> str:
+    """A text table of one scene's pseudo_eval.json: one row per pair and one for the scene."""
+    m = load_manifest(manifest_path, check_images=False)
+    path = Path(out_dir) / m.scene / "pseudo_eval.json"
+    if not path.is_file():
+        return f"{m.scene}: no evaluation"
+    report = json.loads(path.read_text())
+    head = f"{'pair':<34}" + "".join(f"{title:>12}" for _, title, _ in COLUMNS)
+    lines = [f"{m.scene} (ground truth: {report['source']})", head]
+    for name, row in list(report["pairs"].items()) + [("scene", report["scene_metrics"])]:
+        cells = [fmt.format(row[key]) if row.get(key) is not None else "-" for key, _, fmt in COLUMNS]
+        lines.append(f"{name:<34}" + "".join(f"{c:>12}" for c in cells))
+    return "\n".join(lines)

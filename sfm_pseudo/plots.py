@@ -1,0 +1,76 @@
+"""Pictures of pseudo depth for people: points over the image by depth and by error, and
+error against depth. Needs matplotlib (the `viz` extra)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .atomic import atomic_path  # noqa: E402
+from .images import read_image  # noqa: E402
+
+
+def save_pictures(folder: Path, samples) -> list[str]:
+    """samples: [(frame, camera, points dict, gt (N,))], one per camera of one frame."""
+    if not samples:
+        return []
+    paths = [_overlay(folder / "pseudo_depth_points.png", samples, "depth"),
+             _overlay(folder / "pseudo_depth_error.png", samples, "error"),
+             _error_vs_depth(folder / "pseudo_depth_error_vs_depth.png", samples)]
+    return [str(p) for p in paths]
+
+
+def _grid(n):
+    cols = min(3, n)
+    return (n + cols - 1) // cols, cols
+
+
+def _overlay(path: Path, samples, what: str) -> Path:
+    rows, cols = _grid(len(samples))
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 3.6 * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, (frame, cam, pts, gt) in zip(axes.ravel(), samples):
+        ax.imshow(read_image(frame.images[cam]))
+        uv = pts["uv"]
+        if what == "depth":
+            sc = ax.scatter(uv[:, 0], uv[:, 1], c=pts["depth"], s=4, cmap="turbo", vmin=0,
+                            vmax=max(float(np.percentile(pts["depth"], 95)) if len(uv) else 1.0, 1.0))
+            label = "depth (m)"
+        else:
+            ok = np.isfinite(gt)
+            rel = np.abs(pts["depth"][ok] - gt[ok]) / gt[ok]
+            ax.scatter(uv[~ok, 0], uv[~ok, 1], c="white", s=2, alpha=0.5)
+            sc = ax.scatter(uv[ok, 0], uv[ok, 1], c=rel, s=4, cmap="RdYlGn_r", vmin=0, vmax=0.2)
+            label = "abs rel error (white: no GT)"
+        ax.set_title(f"{cam} frame {frame.id}: {len(uv)} points", fontsize=9)
+        fig.colorbar(sc, ax=ax, fraction=0.03, label=label)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _error_vs_depth(path: Path, samples) -> Path:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for frame, cam, pts, gt in samples:
+        ok = np.isfinite(gt)
+        ax.scatter(gt[ok], np.abs(pts["depth"][ok] - gt[ok]) / gt[ok], s=3, alpha=0.6, label=cam)
+    ax.set_xlabel("ground-truth depth (m)")
+    ax.set_ylabel("abs rel error")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, markerscale=3)
+    ax.set_title("pseudo-depth error against depth")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+    return path

@@ -1,0 +1,164 @@
+"""triangulate + evaluate-pseudo: accuracy targets on synthetic scenes, cache layout, scoring."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cli import main
+from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT
+from sfm_pseudo.evaluate_pseudo import evaluate_pseudo, gt_at, metrics
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.triangulate import FIELDS, TriangulateConfig, triangulate
+
+from conftest import write_variant
+
+
+@pytest.fixture(scope="module")
+def pair_pseudo(pair_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pair_pseudo")
+    extract_matches(pair_scene, out)
+    status, path, _ = triangulate(pair_scene, out)
+    assert status == "done"
+    return out, path
+
+
+@pytest.fixture(scope="module")
+def surround_pseudo(surround_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("surround_pseudo")
+    extract_matches(surround_scene, out)
+    triangulate(surround_scene, out)
+    return out
+
+
+def _assert_accuracy(report):
+    s = report["scene_metrics"]
+    assert s["median_abs_rel"] <= 0.005
+    assert s["p95_abs_rel"] <= 0.03
+    assert s["frac_abs_rel_gt_0_1"] <= 0.005
+    assert s["scored"] >= 0.98 * s["points"]
+
+
+def test_pair_scene_targets(pair_scene, pair_pseudo):
+    out, path = pair_pseudo
+    _, report_path, _ = evaluate_pseudo(pair_scene, out)
+    report = json.loads(report_path.read_text())
+    _assert_accuracy(report)
+    m = load_manifest(pair_scene)
+    with h5py.File(path) as f:
+        for fr in m.frames:
+            for cam in m.ring:
+                assert len(f[f"{fr.id}/{cam}/depth"]) >= 300, (fr.id, cam)
+
+
+def test_surround_every_camera_gets_both_neighbours(surround_scene, surround_pseudo):
+    m = load_manifest(surround_scene)
+    _, report_path, _ = evaluate_pseudo(surround_scene, surround_pseudo)
+    _assert_accuracy(json.loads(report_path.read_text()))
+    with h5py.File(surround_pseudo / m.scene / "pseudo_depth.h5") as f:
+        for fr in m.frames:
+            for i, cam in enumerate(m.ring):
+                partners = set(f[f"{fr.id}/{cam}/partner"][()].tolist())
+                assert partners == {(i - 1) % 6, (i + 1) % 6}, (fr.id, cam, partners)
+
+
+def test_pseudo_depth_layout_is_the_design_contract(pair_scene, pair_pseudo):
+    _, path = pair_pseudo
+    m = load_manifest(pair_scene)
+    with h5py.File(path) as f:
+        assert f.attrs["format"] == PSEUDO_DEPTH_FORMAT
+        for key in ("version", "manifest_sha256", "config", "scene", "created"):
+            assert key in f.attrs
+        g = f[f"{m.frames[0].id}/{m.ring[0]}"]
+        assert set(g) == set(FIELDS)
+        assert (g.attrs["width"], g.attrs["height"]) == (640, 384)
+        assert g["uv"].dtype == np.float32 and g["uv"].shape[1] == 2
+        assert g["partner"].dtype == np.int16
+        for name in ("depth", "sigma", "angle", "reproj"):
+            assert g[name].dtype == np.float32 and g[name].shape == (len(g["uv"]),)
+        assert np.all(g["depth"][()] >= 0.5) and np.all(g["reproj"][()] <= 2.0)
+
+
+def test_empty_image_keeps_its_group(pair_scene, tmp_path):
+    extract_matches(pair_scene, tmp_path)
+    status, path, stats = triangulate(pair_scene, tmp_path, TriangulateConfig(min_depth=500, max_depth=600))
+    with h5py.File(path) as f:
+        g = f[f"{load_manifest(pair_scene).frames[0].id}/CAM_FRONT_LEFT"]
+        assert len(g["depth"]) == 0 and g["uv"].shape == (0, 2)
+
+
+def test_sigma_orders_the_error(surround_scene, surround_pseudo):
+    _, report_path, _ = evaluate_pseudo(surround_scene, surround_pseudo)
+    q = json.loads(report_path.read_text())["sigma_quartiles"]
+    assert len(q) == 4
+    assert q[3]["median_abs_rel"] > 2 * q[0]["median_abs_rel"]
+
+
+def _rotate_camera(deg):
+    def edit(doc):
+        from scipy.spatial.transform import Rotation
+
+        T = np.array(doc["cameras"]["CAM_BACK_LEFT"]["T_rig_from_cam"])
+        T[:3, :3] = T[:3, :3] @ Rotation.from_euler("y", deg, degrees=True).as_matrix()
+        doc["cameras"]["CAM_BACK_LEFT"]["T_rig_from_cam"] = T.tolist()
+        doc["frames"] = doc["frames"][:1]
+    return edit
+
+
+def test_refinement_repairs_a_small_calibration_error(pair_scene, tmp_path):
+    """The images stay; the calibration is off by 0.4 degrees of yaw. Refinement recovers the
+    depths (independent truth: the dense GT), while the baseline length keeps the scale."""
+    bad = write_variant(pair_scene, tmp_path, _rotate_camera(0.4))
+    wide = tmp_path / "wide"
+    from sfm_pseudo.extract_matches import ExtractConfig
+    from sfm_pseudo.matching import MatchConfig
+
+    extract_matches(bad, wide, ExtractConfig(match=MatchConfig(gamma=8.0)))
+    errs = {}
+    for refine in (False, True):
+        triangulate(bad, wide, TriangulateConfig(refine=refine, gamma=8.0 if not refine else 1.5, max_reproj=8.0),
+                    overwrite=True)
+        errs[refine] = evaluate_pseudo(bad, wide)[2]["median_abs_rel"]
+    assert errs[True] < 0.5 * errs[False]
+    assert errs[True] < 0.01
+
+
+def test_gt_window_median_reference():
+    gt = np.zeros((10, 10), np.float32)
+    gt[4, 4], gt[4, 5], gt[6, 6] = 10.0, 12.0, 30.0
+    got = gt_at(gt, np.array([[4.4, 4.2], [0.0, 0.0], [6.0, 6.0]]), radius=2)
+    np.testing.assert_allclose(got[[0, 2]], [12.0, 12.0])  # median of 10, 12, 30 (all in window)
+    assert np.isnan(got[1])
+    np.testing.assert_allclose(gt_at(gt, np.array([[4.4, 4.2]]), radius=0), [10.0])
+
+
+def test_metrics_reference():
+    pred, gt = np.array([10.0, 11.0, 8.0, 5.0]), np.array([10.0, 10.0, 10.0, np.nan])
+    m = metrics(pred, gt, images=2)
+    assert m["points"] == 4 and m["scored"] == 3 and m["points_per_image"] == 2.0
+    np.testing.assert_allclose(m["median_abs_rel"], 0.1)
+    np.testing.assert_allclose(m["mean_abs_rel"], 0.1)
+    np.testing.assert_allclose(m["rmse"], np.sqrt(5 / 3))
+    np.testing.assert_allclose(m["delta_1_25"], 2 / 3)  # 10 / 8 = 1.25 is not < 1.25
+    np.testing.assert_allclose(m["frac_abs_rel_gt_0_1"], 1 / 3)  # 0.2 only; 0.1 is not > 0.1
+
+
+def test_cli_chain_and_table(pair_scene, tmp_path):
+    r = CliRunner()
+    for verb in ("extract-matches", "triangulate", "evaluate-pseudo"):
+        res = r.invoke(main, [verb, str(pair_scene), "--out", str(tmp_path), "-j", "1"])
+        assert res.exit_code == 0, res.output
+    assert "CAM_FRONT_LEFT-CAM_BACK_LEFT" in res.output and "scene" in res.output
+    assert (tmp_path / load_manifest(pair_scene).scene / "pseudo_depth_points.png").stat().st_size > 10_000
+
+
+def test_triangulate_without_matches_fails_the_scene(pair_scene, tmp_path):
+    res = CliRunner().invoke(main, ["triangulate", str(pair_scene), "--out", str(tmp_path)])
+    assert res.exit_code == 1
+    report = json.loads((tmp_path / "triangulate_report.json").read_text())
+    assert "cache not found" in report["scenes"][0]["error"]
