@@ -278,6 +278,43 @@ def evaluate_pseudo_cmd(manifests, out, jobs, window_radius, max_depth, no_pictu
             click.echo(format_table(out, m))
 
 
+@main.command("convert")
+@click.argument("dataset", type=click.Choice(["ddad", "nuscenes"]))
+@click.argument("src", type=click.Path(exists=True, path_type=Path))
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default=None,
+              help="DDAD: scenes of this split of the dataset JSON (default: every listed scene). "
+                   "nuScenes: scenes of this official split (default: every scene).")
+@click.option("--masks", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="DDAD: folder of ego-vehicle masks per camera (CAMERA_01.png or 01.png, 255 = valid).")
+@click.option("--root-var", default=None, metavar="NAME[=DIR]",
+              help="Write image_root as ${NAME:-DIR}/<scene> so the environment variable NAME can "
+                   "relocate the data (DIR defaults to the dataset root).")
+@click.option("--version", "nusc_version", default="v1.0-trainval", show_default=True,
+              help="nuScenes: the table folder under SRC (v1.0-mini, v1.0-trainval, ...).")
+@click.option("--min-translation", type=click.FloatRange(0), default=0.0, show_default=True,
+              help="nuScenes: drop frames whose ego moved less than this (m) since the last kept one.")
+@handles_input_errors
+def convert_cmd(dataset, src, out, split, masks, root_var, nusc_version, min_translation):
+    """Write one manifest per scene of a dataset into OUT.
+
+    \b
+    SRC for ddad: a DGP scene dataset JSON (scene_dataset_v1.0.json), the folder holding it,
+                  or one scene folder (scene_<hash>.json with calibration/).
+    SRC for nuscenes: the dataset root holding samples/, sweeps/ and the VERSION table folder.
+    """
+    if dataset == "ddad":
+        from sfm_pseudo.adapters.ddad import convert_ddad
+
+        paths = convert_ddad(src, out, split=split, masks=masks, root_var=root_var)
+    else:
+        from sfm_pseudo.adapters.nuscenes import convert_nuscenes
+
+        paths = convert_nuscenes(src, out, version=nusc_version, split=split, root_var=root_var,
+                                 min_translation=min_translation)
+    click.echo(f"convert {dataset}: wrote {len(paths)} manifests to {out}")
+
+
 def _not_yet(name: str, issue: str):
     @main.command(name, context_settings={"ignore_unknown_options": True, "allow_extra_args": True},
                   help=f"(not yet available: {issue})", add_help_option=True)
@@ -288,7 +325,7 @@ def _not_yet(name: str, issue: str):
     return cmd
 
 
-for _name, _issue in [("convert", "dataset adapters"),
+for _name, _issue in [
                       ("train", "depth_train training"), ("evaluate", "depth_train evaluation")]:
     _not_yet(_name, _issue)
 

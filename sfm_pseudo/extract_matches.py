@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .cache import MATCHES_FORMAT, is_current, write_cache
+from .errors import InputError
 from .features import SiftConfig, detect
 from .images import read_image, read_mask
 from .manifest import Manifest, load_manifest
@@ -64,6 +65,10 @@ def extract_matches(manifest_path: Path, out_dir: Path, cfg: ExtractConfig = Ext
                     overwrite: bool = False) -> tuple[str, Path, dict]:
     """Match one scene. Returns (status 'done' | 'skipped', path of matches.h5, stats)."""
     m = load_manifest(manifest_path, check_images=False)
+    for name in m.ring:
+        if m.cameras[name].distortion is not None:
+            raise InputError(m.file, f"cameras.{name}.distortion",
+                             "lens distortion is not supported yet: undistort the images to pinhole first")
     path = matches_path(out_dir, m.scene)
     config = cfg.to_dict()
     if not overwrite and is_current(path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256):

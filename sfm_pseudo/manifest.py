@@ -14,6 +14,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -209,7 +211,7 @@ class _Reader:
         fmt = self.get(doc, "format", "", str)
         if fmt != FORMAT:
             self.fail("format", f"expected '{FORMAT}', got '{fmt}'")
-        root = self.get(doc, "image_root", "", str, required=False) or "."
+        root = expand_root(self.get(doc, "image_root", "", str, required=False) or ".", self.fail)
         self.root = (self.file.parent / root).resolve()
         cams_doc = self.get(doc, "cameras", "", dict)
         if not cams_doc:
@@ -325,6 +327,29 @@ class _Reader:
                 c = m.cameras[cam]
                 if (w, h) != (c.width, c.height):
                     self.fail(where, f"image is {w}x{h}, camera {cam} declares {c.width}x{c.height}")
+
+
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+
+
+def expand_root(root: str, fail=None) -> str:
+    """Expand ${NAME} and ${NAME:-default} in image_root from the environment.
+
+    This lets a shipped manifest point at a dataset wherever a user keeps it, e.g.
+    "${SFM_PSEUDO_REALDATA:-../../../shared/realdata}/ddad_dgp_testscene/scene_02"; a relative
+    result is relative to the manifest file, like any image_root.
+    """
+    def sub(match):
+        value = os.environ.get(match.group(1))
+        if value is None:
+            if match.group(2) is None:
+                if fail is not None:
+                    fail("image_root", f"environment variable {match.group(1)} is not set")
+                raise KeyError(match.group(1))
+            value = match.group(2)
+        return value
+
+    return _VAR.sub(sub, root)
 
 
 def _as_tuple(types) -> tuple:

@@ -1,0 +1,63 @@
+"""Helpers shared by the dataset adapters."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def pose_matrix(qw: float, qx: float, qy: float, qz: float, t) -> np.ndarray:
+    """4x4 from a scalar-first Hamilton quaternion and a translation (normalising the quaternion)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()  # scipy is scalar-last
+    T[:3, 3] = t
+    return T
+
+
+def ring_chain(order: list[str], present: set[str]) -> tuple[list[str], bool]:
+    """The ring of the cameras a rig has, in the dataset's cyclic order.
+
+    With every camera present the ring is closed. Otherwise the cameras are split where one is
+    missing (two cameras either side of a gap do not overlap) and the longest chain that
+    follows the cyclic order is returned, not closed: DDAD's 01, 05, 06 becomes 06 -> 01 -> 05.
+    """
+    have = [c for c in order if c in present]
+    if len(have) == len(order):
+        return have, True
+    n = len(order)
+    start = next((i for i in range(n) if order[i] in present and order[i - 1] not in present), None)
+    if start is None:
+        return have, False
+    chains, cur = [], []
+    for k in range(n):
+        cam = order[(start + k) % n]
+        if cam in present:
+            cur.append(cam)
+        elif cur:
+            chains.append(cur)
+            cur = []
+    if cur:
+        chains.append(cur)
+    return max(chains, key=len), False
+
+
+def image_root_for(scene_dir: Path, out_dir: Path, *, dataset_root: Path, root_var: str | None) -> str:
+    """image_root of a manifest written to out_dir for a scene in scene_dir.
+
+    Relative to the manifest folder; with root_var "NAME" (or "NAME=DIR"),
+    "${NAME:-<DIR relative to out_dir>}/<scene relative to DIR>" so that the environment
+    variable NAME can move the data without rewriting the manifests. DIR defaults to the
+    dataset root and must contain the scene.
+    """
+    rel_scene = os.path.relpath(scene_dir, out_dir)
+    if not root_var:
+        return Path(rel_scene).as_posix()
+    if "=" in root_var:
+        root_var, var_dir = root_var.split("=", 1)
+        dataset_root = Path(var_dir).resolve()
+    default = Path(os.path.relpath(dataset_root, Path(out_dir).resolve())).as_posix()
+    inside = Path(os.path.relpath(scene_dir, dataset_root)).as_posix()
+    return f"${{{root_var}:-{default}}}/{inside}"

@@ -1,0 +1,160 @@
+"""DDAD (TRI's DGP format) to sfm-pseudo manifests, with the standard library and numpy only.
+
+SRC is one of:
+- a DGP scene dataset JSON (e.g. scene_dataset_v1.0.json, listing scene JSON files per split),
+- a folder that holds one,
+- a single scene folder (holding scene_<hash>.json and calibration/).
+
+DGP conventions: calibration extrinsics are T_vehicle_from_sensor (quaternion qw, qx, qy, qz +
+translation); intrinsics fx, fy, cx, cy, skew; each datum's `pose` is T_world_from_sensor at
+that datum's own time; LiDAR points are in the LiDAR frame. The rig frame of the manifest is
+DGP's vehicle frame.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..atomic import write_json
+from ..errors import InputError
+from ..manifest import load_manifest, manifest_dict
+from .common import image_root_for, pose_matrix, ring_chain
+
+RING = ["CAMERA_01", "CAMERA_05", "CAMERA_07", "CAMERA_09", "CAMERA_08", "CAMERA_06"]
+SPLITS = {"train": "0", "val": "1", "test": "2"}
+
+
+def convert_ddad(src: Path, out: Path, *, split: str | None = None, masks: Path | None = None,
+                 root_var: str | None = None) -> list[Path]:
+    """Write OUT/<scene>.json for every scene of SRC (of `split`, when given); returns the paths."""
+    src, out = Path(src), Path(out)
+    scene_files, dataset_root = _scene_files(src, split)
+    paths = []
+    for scene_file in scene_files:
+        doc = _scene_manifest(scene_file, out, dataset_root=dataset_root, masks=masks, root_var=root_var)
+        path = write_json(out / f"{doc['scene']}.json", doc)
+        load_manifest(path)  # what we write must pass our own loader
+        paths.append(path)
+    return paths
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InputError(path, "", "file not found") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(path, "", f"invalid JSON ({exc})") from None
+
+
+def _scene_files(src: Path, split: str | None) -> tuple[list[Path], Path]:
+    if src.is_dir():
+        datasets = sorted(src.glob("scene_dataset*.json"))
+        if not datasets:
+            scenes = sorted(src.glob("scene_*.json"))
+            if not scenes:
+                raise InputError(src, "", "neither a DGP dataset (scene_dataset*.json) nor a scene folder "
+                                          "(scene_<hash>.json)")
+            return scenes[-1:], src.parent
+        src = datasets[0]
+    doc = _read_json(src)
+    splits = doc.get("scene_splits")
+    if not isinstance(splits, dict):
+        raise InputError(src, "scene_splits", "missing: not a DGP scene dataset JSON")
+    keys = [SPLITS[split]] if split else sorted(splits)
+    files: list[Path] = []
+    for key in keys:
+        if key not in splits:
+            raise InputError(src, f"scene_splits.{key}", f"no '{split}' split in this dataset")
+        for name in splits[key].get("filenames", []):
+            path = (src.parent / name).resolve()
+            if path not in files:
+                files.append(path)
+    return files, src.parent.resolve()
+
+
+def _scene_manifest(scene_file: Path, out: Path, *, dataset_root: Path, masks: Path | None,
+                    root_var: str | None) -> dict:
+    scene_dir = scene_file.parent
+    scene = _read_json(scene_file)
+    data = {d["key"]: d for d in scene.get("data", [])}
+    samples = scene.get("samples", [])
+    if not samples:
+        raise InputError(scene_file, "samples", "no samples")
+    calib_path = scene_dir / "calibration" / f"{samples[0]['calibration_key']}.json"
+    calib = _read_json(calib_path)
+    extr = {n: _pose(e) for n, e in zip(calib["names"], calib["extrinsics"])}
+    intr = dict(zip(calib["names"], calib["intrinsics"]))
+    frames, sizes = [], {}
+    for i, sample in enumerate(samples):
+        if sample.get("calibration_key") != samples[0]["calibration_key"]:
+            raise InputError(scene_file, f"samples[{i}].calibration_key", "calibration changes within a scene")
+        frames.append(_frame(sample, data, extr, sizes, scene_file, i))
+    frames.sort(key=lambda f: f["id"])
+    cams = sorted(sizes)
+    ring, closed = ring_chain(RING, set(cams))
+    cameras = {}
+    for name in cams:
+        c = intr[name]
+        cameras[name] = {
+            "width": sizes[name][0], "height": sizes[name][1],
+            "K": [[c["fx"], c.get("skew", 0.0), c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]],
+            "distortion": _distortion(c), "T_rig_from_cam": extr[name]}
+        mask = _mask_for(masks, name)
+        if mask is not None:
+            cameras[name]["mask"] = Path(os.path.relpath(mask, scene_dir)).as_posix()
+    return manifest_dict(
+        dataset="ddad", scene=scene_dir.name, cameras=cameras, ring=ring, frames=frames, ring_closed=closed,
+        image_root=image_root_for(scene_dir, out, dataset_root=dataset_root, root_var=root_var))
+
+
+def _pose(p: dict) -> np.ndarray:
+    r, t = p["rotation"], p["translation"]
+    return pose_matrix(r["qw"], r["qx"], r["qy"], r["qz"], [t["x"], t["y"], t["z"]])
+
+
+def _frame(sample: dict, data: dict, extr: dict, sizes: dict, scene_file: Path, i: int) -> dict:
+    images, world_from_cam, lidar = {}, {}, None
+    for key in sample["datum_keys"]:
+        if key not in data:
+            raise InputError(scene_file, f"samples[{i}].datum_keys", f"unknown datum '{key}'")
+        d = data[key]
+        name = d["id"]["name"]
+        if "image" in d["datum"]:
+            img = d["datum"]["image"]
+            images[name] = img["filename"]
+            world_from_cam[name] = _pose(img["pose"])
+            sizes.setdefault(name, (int(img["width"]), int(img["height"])))
+        elif "point_cloud" in d["datum"]:
+            pc = d["datum"]["point_cloud"]
+            lidar = {"path": pc["filename"], "format": "dgp-npz", "T_world_from_lidar": _pose(pc["pose"]),
+                     "T_rig_from_lidar": extr.get(name, np.eye(4))}
+    if not images:
+        raise InputError(scene_file, f"samples[{i}]", "no camera datum")
+    ref = images["CAMERA_01"] if "CAMERA_01" in images else images[sorted(images)[0]]
+    fid = Path(ref).stem  # the image timestamp, 100 ns units: stable across runs
+    frame = {"id": fid, "timestamp": int(fid) * 1e-7 if fid.isdigit() else None, "images": images,
+             "T_world_from_cam": world_from_cam}
+    if lidar is not None:
+        frame["lidar"] = lidar
+        frame["T_world_from_rig"] = lidar["T_world_from_lidar"] @ np.linalg.inv(lidar["T_rig_from_lidar"])
+    return frame
+
+
+def _distortion(c: dict):
+    """OpenCV-order coefficients (k1, k2, p1, p2, k3) when the calibration gives any; else pinhole."""
+    coeffs = [float(c.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3")]
+    return {"model": "OPENCV", "coeffs": coeffs} if any(coeffs) else None
+
+
+def _mask_for(masks: Path | None, camera: str) -> Path | None:
+    if masks is None:
+        return None
+    for name in (f"{camera}.png", f"{camera.split('_')[-1]}.png"):  # vidar names them 01.png ...
+        if (Path(masks) / name).is_file():
+            return (Path(masks) / name).resolve()
+    return None

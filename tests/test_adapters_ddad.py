@@ -1,0 +1,87 @@
+"""DDAD (DGP) adapter on the real sample: matrices, ring, LiDAR against the camviz GT depth."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sfm_pseudo.adapters.common import ring_chain
+from sfm_pseudo.adapters.ddad import convert_ddad
+from sfm_pseudo.lidar import lidar_depth_image, load_points, cam_from_lidar
+from sfm_pseudo import geometry as geo
+from sfm_pseudo.manifest import load_manifest
+
+from conftest import REPO
+
+pytestmark = pytest.mark.realdata
+
+
+@pytest.fixture(scope="module")
+def converted(realdata, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ddad")
+    paths = convert_ddad(realdata, out, masks=realdata / "extras" / "vidar_masks")
+    return {p.stem: load_manifest(p) for p in paths}
+
+
+def test_scenes_rings_and_frames(converted):
+    s1, s2 = converted["scene_01"], converted["scene_02"]
+    assert s2.ring == ("CAMERA_01", "CAMERA_05", "CAMERA_07", "CAMERA_09", "CAMERA_08", "CAMERA_06")
+    assert s2.ring_closed and len(s2.pairs()) == 6
+    assert s1.ring == ("CAMERA_06", "CAMERA_01", "CAMERA_05") and not s1.ring_closed
+    assert s1.pairs() == [("CAMERA_06", "CAMERA_01"), ("CAMERA_01", "CAMERA_05")]
+    assert [f.id for f in s2.frames] == ["15616458249936530", "15616458250936520", "15616458251936472"]
+    assert all(f.lidar is not None and len(f.world_from_cam) == 6 for f in s2.frames)
+
+
+def test_matrices_match_the_calibration_summary(converted, realdata):
+    """calib_summary.json was derived from the same upstream files independently of our code:
+    every K, T_vehicle_from_cam, per-image T_world_from_cam and LiDAR pose must agree."""
+    summary = json.loads((realdata / "calib_summary.json").read_text())
+    for scene, m in converted.items():
+        sensors = summary[scene]["sensors"]
+        for name, cam in m.cameras.items():
+            np.testing.assert_allclose(cam.K, sensors[name]["K"], atol=1e-9)
+            np.testing.assert_allclose(cam.rig_from_cam, sensors[name]["T_vehicle_from_sensor"], atol=1e-9)
+        for sample in summary[scene]["samples"]:
+            frame = next(f for f in m.frames if str(f.images["CAMERA_01"]).endswith(sample["CAMERA_01"]["file"]))
+            for name in m.cameras:
+                np.testing.assert_allclose(frame.world_from_cam[name], sample[name]["T_world_from_sensor"], atol=1e-9)
+            np.testing.assert_allclose(frame.lidar.world_from_lidar, sample["LIDAR"]["T_world_from_sensor"], atol=1e-9)
+            assert str(frame.lidar.path).endswith(sample["LIDAR"]["file"])
+
+
+def test_lidar_lands_in_images_and_matches_camviz_gt(converted, realdata):
+    m = converted["scene_02"]
+    frame = next(f for f in m.frames if f.id == "15616458250936520")
+    cam = m.cameras["CAMERA_01"]
+    depth = lidar_depth_image(frame, cam)
+    gt = np.load(realdata / "extras" / "camviz_ddad_eval.npz")["gt_depth"]
+    both = (depth > 0) & (gt > 0)
+    assert both.sum() > 5000
+    assert np.mean(np.abs(depth[both] - gt[both]) <= 0.05) >= 0.99
+    for f in m.frames:  # every camera of every frame sees LiDAR points inside its image
+        for name, c in m.cameras.items():
+            X = geo.transform_points(cam_from_lidar(f, c), load_points(f.lidar.path, f.lidar.format))
+            uv, z = geo.project(c.K, X[X[:, 2] > 0.1])
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
+            assert inside.sum() > 1000, (f.id, name)
+
+
+def test_shipped_sample_manifests_are_current(converted, realdata, tmp_path):
+    """data_manifests/ddad_sample is a conversion of the sample: it must load and agree."""
+    for name, fresh in converted.items():
+        shipped = load_manifest(REPO / "data_manifests" / "ddad_sample" / f"{name}.json")
+        assert shipped.ring == fresh.ring and [f.id for f in shipped.frames] == [f.id for f in fresh.frames]
+        for c in fresh.cameras:
+            np.testing.assert_array_equal(shipped.cameras[c].K, fresh.cameras[c].K)
+            np.testing.assert_array_equal(shipped.cameras[c].rig_from_cam, fresh.cameras[c].rig_from_cam)
+        assert shipped.frames[0].images == fresh.frames[0].images
+
+
+def test_ring_chain_rules():
+    order = ["A", "B", "C", "D", "E", "F"]
+    assert ring_chain(order, set(order)) == (order, True)
+    assert ring_chain(order, {"A", "B", "F"}) == (["F", "A", "B"], False)
+    assert ring_chain(order, {"B", "C", "E"}) == (["B", "C"], False)
