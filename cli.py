@@ -160,7 +160,7 @@ def _override(cfg, **values):
               help="SIFT contrast threshold (OpenCV scale; COLMAP peak threshold = this / 3) [0.01].")
 @click.option("--edge-threshold", type=float, default=None, help="SIFT edge threshold [8].")
 @click.option("--max-features", type=click.IntRange(0), default=None,
-              help="Cap on keypoints per image, 0 = none [8000].")
+              help="Cap on keypoints per image, 0 = none [0].")
 @click.option("--precise-upscale/--no-precise-upscale", default=None,
               help="OpenCV's exact 2x upsampling for the first octave [on].")
 @click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=None,

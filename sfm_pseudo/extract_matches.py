@@ -50,8 +50,10 @@ class ExtractConfig:
 
 
 PRESETS = {
-    # SurroundDepth's recipe: fixed thirds, gamma 1 px, full resolution.
-    "paper": ExtractConfig(region=RegionConfig(rule="paper", fraction=0.33)),
+    # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8) at full resolution, fixed thirds,
+    # one-way ratio test 0.75, gamma 1 px in both images.
+    "paper": ExtractConfig(sift=SiftConfig(precise_upscale=False), region=RegionConfig(rule="paper", fraction=0.33),
+                           match=MatchConfig(mutual=False)),
     # Calibrated overlap regions (default).
     "overlap": ExtractConfig(),
 }

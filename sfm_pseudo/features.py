@@ -19,7 +19,7 @@ class SiftConfig:
     backend: str = "opencv"  # opencv | colmap
     contrast_threshold: float = 0.01  # OpenCV's contrastThreshold (COLMAP: peak_threshold = this / 3)
     edge_threshold: float = 8.0
-    max_features: int = 8000  # 0 = no cap
+    max_features: int = 0  # cap on keypoints per image, 0 = none (a cap starves the regions)
     precise_upscale: bool = True  # OpenCV's enable_precise_upscale (exact 2x upsampling of octave -1)
     scale: float = 1.0  # working resolution as a fraction of the original image (0 < scale <= 1)
 

@@ -44,19 +44,15 @@ def test_broken_manifest_one_line_exit_2(pair_scene, tmp_path):
         K=[[500, 0, 320], [1, 500, 190], [0, 0, 1]]))
     proc = subprocess.run([sys.executable, str(REPO / "cli.py"), "extract-matches", str(bad), "--out",
                            str(tmp_path / "o")], capture_output=True, text=True)
-    if "not yet available" in proc.stderr:
-        pytest.skip("extract-matches not built yet; the loader error path is covered by test_manifest")
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and str(bad) in lines[0] and "cameras.CAM_FRONT_LEFT.K: not upper triangular" in lines[0]
 
 
-@pytest.mark.parametrize("verb", ["convert", "train", "evaluate"])
+@pytest.mark.parametrize("verb", ["train", "evaluate"])
 def test_verbs_not_built_yet_exit_2(verb):
     res = CliRunner().invoke(main, [verb, "x"])
-    if res.exit_code != 2 or "not yet available" not in res.output:
-        pytest.skip(f"{verb} is available now")
-    assert res.exit_code == 2
+    assert res.exit_code == 2 and "not yet available" in res.output
 
 
 def test_demo_runs_every_stage(tmp_path):
