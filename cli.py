@@ -284,18 +284,20 @@ def evaluate_pseudo_cmd(manifests, out, jobs, window_radius, max_depth, no_pictu
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default=None,
               help="DDAD: scenes of this split of the dataset JSON (default: every listed scene). "
-                   "nuScenes: scenes of this official split (default: every scene).")
+                   "(nuScenes keeps its splits in the devkit's code: use --scenes.)")
 @click.option("--masks", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="DDAD: folder of ego-vehicle masks per camera (CAMERA_01.png or 01.png, 255 = valid).")
 @click.option("--root-var", default=None, metavar="NAME[=DIR]",
               help="Write image_root as ${NAME:-DIR}/<scene> so the environment variable NAME can "
                    "relocate the data (DIR defaults to the dataset root).")
+@click.option("--scenes", default=None, metavar="NAME,...",
+              help="nuScenes: convert only these scenes (comma-separated names, e.g. scene-0061).")
 @click.option("--version", "nusc_version", default="v1.0-trainval", show_default=True,
               help="nuScenes: the table folder under SRC (v1.0-mini, v1.0-trainval, ...).")
 @click.option("--min-translation", type=click.FloatRange(0), default=0.0, show_default=True,
               help="nuScenes: drop frames whose ego moved less than this (m) since the last kept one.")
 @handles_input_errors
-def convert_cmd(dataset, src, out, split, masks, root_var, nusc_version, min_translation):
+def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version, min_translation):
     """Write one manifest per scene of a dataset into OUT.
 
     \b
@@ -311,7 +313,7 @@ def convert_cmd(dataset, src, out, split, masks, root_var, nusc_version, min_tra
         from sfm_pseudo.adapters.nuscenes import convert_nuscenes
 
         paths = convert_nuscenes(src, out, version=nusc_version, split=split, root_var=root_var,
-                                 min_translation=min_translation)
+                                 scenes=scenes.split(",") if scenes else None, min_translation=min_translation)
     click.echo(f"convert {dataset}: wrote {len(paths)} manifests to {out}")
 
 

@@ -85,3 +85,18 @@ def test_ring_chain_rules():
     assert ring_chain(order, set(order)) == (order, True)
     assert ring_chain(order, {"A", "B", "F"}) == (["F", "A", "B"], False)
     assert ring_chain(order, {"B", "C", "E"}) == (["B", "C"], False)
+
+
+def test_cli_convert_ddad_single_scene_folder(realdata, tmp_path):
+    from click.testing import CliRunner
+
+    from cli import main
+
+    res = CliRunner().invoke(main, ["convert", "ddad", str(realdata / "scene_01"), str(tmp_path),
+                                    "--root-var", "MY_DDAD"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "scene_01.json").read_text())
+    assert doc["image_root"].startswith("${MY_DDAD:-") and doc["ring_closed"] is False
+    assert len(load_manifest(tmp_path / "scene_01.json").frames) == 3
+    help_text = CliRunner().invoke(main, ["convert", "--help"]).output
+    assert "scene_dataset_v1.0.json" in help_text and "samples/" in help_text
