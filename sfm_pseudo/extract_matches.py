@@ -30,7 +30,7 @@ import numpy as np
 
 from .cache import MATCHES_FORMAT, is_current, write_cache
 from .errors import InputError
-from .features import SiftConfig, detect
+from .features import SiftConfig, decode_reduction, detect
 from .images import read_image, read_mask
 from .manifest import Manifest, load_manifest
 from .matching import MatchConfig, epipolar_filter, match_descriptors
@@ -79,9 +79,12 @@ def extract_matches(manifest_path: Path, out_dir: Path, cfg: ExtractConfig = Ext
              "seconds": {"io": 0.0, "sift": 0.0, "matching": 0.0, "filtering": 0.0}}
 
     def fill(f):
+        t = time.perf_counter()
         regions = scene_regions(m, cfg.region)
+        masks = detection_masks(m, regions)
+        stats["seconds"]["io"] += time.perf_counter() - t
         for frame in m.frames:
-            _match_frame(f, m, frame, regions, cfg, stats)
+            _match_frame(f, m, frame, regions, masks, cfg, stats)
         return stats
 
     t0 = time.perf_counter()
@@ -100,7 +103,21 @@ def scene_regions(m: Manifest, cfg: RegionConfig) -> dict[tuple[str, str], tuple
     return out
 
 
-def _match_frame(f, m: Manifest, frame, regions, cfg: ExtractConfig, stats: dict) -> None:
+def detection_masks(m: Manifest, regions: dict) -> dict[str, np.ndarray]:
+    """Per camera: the union of the regions of its pairs, within its occlusion mask (static)."""
+    out = {}
+    for name in m.ring:
+        cam = m.cameras[name]
+        union = np.zeros((cam.height, cam.width), bool)
+        for (src, dst), (ms, md) in regions.items():
+            union |= ms if src == name else md if dst == name else False
+        if cam.mask is not None:
+            union &= read_mask(cam.mask, size=(cam.width, cam.height))
+        out[name] = union
+    return out
+
+
+def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stats: dict) -> None:
     sec = stats["seconds"]
     feats = {}
     for name in m.ring:
@@ -108,18 +125,16 @@ def _match_frame(f, m: Manifest, frame, regions, cfg: ExtractConfig, stats: dict
             continue
         cam = m.cameras[name]
         t = time.perf_counter()
-        gray = read_image(frame.images[name], grayscale=True)
-        if gray.shape != (cam.height, cam.width):
-            raise ValueError(f"{frame.images[name]}: image is {gray.shape[1]}x{gray.shape[0]}, "
+        reduce = decode_reduction(cfg.sift.scale)
+        gray = read_image(frame.images[name], grayscale=True, reduce=reduce)
+        # JPEG rounds a reduced size up, other formats may round it down.
+        sizes = {(-(-cam.height // reduce), -(-cam.width // reduce)), (cam.height // reduce, cam.width // reduce)}
+        if gray.shape not in sizes:
+            raise ValueError(f"{frame.images[name]}: image is {gray.shape[1] * reduce}x{gray.shape[0] * reduce}, "
                              f"camera {name} declares {cam.width}x{cam.height}")
-        union = np.zeros(gray.shape, bool)
-        for (src, dst), (ms, md) in regions.items():
-            union |= ms if src == name else md if dst == name else False
-        if cam.mask is not None:
-            union &= read_mask(cam.mask, size=(cam.width, cam.height))
         sec["io"] += time.perf_counter() - t
         t = time.perf_counter()
-        feats[name] = detect(gray, union, cfg.sift)  # once per image, over all the regions it needs
+        feats[name] = detect(gray, masks[name], cfg.sift, full_size=(cam.width, cam.height))  # once, all regions
         sec["sift"] += time.perf_counter() - t
         g = f.create_group(f"{frame.id}/{name}")
         g.attrs.update(width=cam.width, height=cam.height)

@@ -47,17 +47,27 @@ class Features:
         return Features(self.uv[keep], self.scale[keep], self.orientation[keep], self.descriptors[keep])
 
 
-def detect(gray: np.ndarray, mask: np.ndarray | None, cfg: SiftConfig) -> Features:
-    """SIFT on a (H, W) uint8 image where mask (H, W, bool) is True (None = everywhere)."""
-    if cfg.scale != 1.0:
-        h, w = gray.shape
-        size = (max(1, round(w * cfg.scale)), max(1, round(h * cfg.scale)))
+def decode_reduction(scale: float) -> int:
+    """The largest JPEG decode reduction (1, 2, 4, 8) that stays at or above the working scale."""
+    return max(r for r in (1, 2, 4, 8) if 1.0 / r >= scale - 1e-9)
+
+
+def detect(gray: np.ndarray, mask: np.ndarray | None, cfg: SiftConfig, *,
+           full_size: tuple[int, int] | None = None) -> Features:
+    """SIFT where mask (H, W, bool, full resolution) is True (None = everywhere).
+
+    gray: (h, w) uint8, the image at full resolution or already reduced at decoding (then give
+    full_size = (W, H) of the original). Keypoints come back in original pixels.
+    """
+    w, h = full_size or (gray.shape[1], gray.shape[0])
+    size = (max(1, round(w * cfg.scale)), max(1, round(h * cfg.scale)))
+    if size != (gray.shape[1], gray.shape[0]):
         work = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
         work_mask = None if mask is None else cv2.resize(mask.astype(np.uint8), size,
                                                          interpolation=cv2.INTER_NEAREST).astype(bool)
-        sx, sy = size[0] / w, size[1] / h
     else:
-        work, work_mask, sx, sy = gray, mask, 1.0, 1.0
+        work, work_mask = gray, mask
+    sx, sy = size[0] / w, size[1] / h
     uv, size_px, ori, desc = (_opencv if cfg.backend == "opencv" else _colmap)(work, work_mask, cfg)
     # Back to the original image, pixel-centre convention: u = (u_w + 0.5) / sx - 0.5.
     uv = np.stack([(uv[:, 0] + 0.5) / sx - 0.5, (uv[:, 1] + 0.5) / sy - 0.5], 1) if len(uv) else uv

@@ -62,18 +62,23 @@ def _jpeg_size(path: Path) -> tuple[int, int] | None:
             f.seek(length - 2, 1)
 
 
-def read_image(path: Path, *, grayscale: bool = False) -> np.ndarray:
+_REDUCED_GRAY = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+                 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+
+
+def read_image(path: Path, *, grayscale: bool = False, reduce: int = 1) -> np.ndarray:
     """Decode an image: (H, W) uint8 when grayscale, else (H, W, 3) uint8 RGB.
 
-    Raises InputError naming the file when it is missing, empty or not decodable
-    (OpenCV returns None for truncated files it cannot make sense of).
+    reduce (grayscale only): 2, 4 or 8 decodes at that fraction of the size (JPEG scales in the
+    DCT domain, much faster than decoding in full and resizing). Raises InputError naming the
+    file when it is missing, empty or not decodable (OpenCV returns None for truncated files).
     """
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "", "image file not found")
     if path.stat().st_size == 0:
         raise InputError(path, "", "empty image file")
-    flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+    flag = _REDUCED_GRAY[reduce] if grayscale else cv2.IMREAD_COLOR
     img = cv2.imread(str(path), flag)
     if img is None:
         raise InputError(path, "", "image cannot be decoded (corrupt or truncated)")

@@ -1,8 +1,8 @@
 """Descriptor matching (mutual nearest neighbours with Lowe's ratio test) and the epipolar filter.
 
-Brute force is exact and, in blocks of BLAS matrix products, fast up to tens of thousands of
-descriptors; FLANN (OpenCV's kd-trees, approximate) takes over above `flann_above` candidate
-pairs. Both return plain arrays, never lists of DMatch objects.
+Brute force is exact and, as blocks of torch matrix products with one pass serving both
+directions, fast up to tens of thousands of descriptors; FLANN (OpenCV's kd-trees, approximate)
+takes over above `flann_above` candidate pairs. Both return plain arrays, never DMatch lists.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ class MatchConfig:
     ratio: float = 0.75  # Lowe's ratio: nearest / second nearest distance
     mutual: bool = True
     matcher: str = "auto"  # auto | brute | flann
-    flann_above: int = 40_000_000  # auto: FLANN when n_a * n_b exceeds this
+    flann_above: int = 400_000_000  # auto: FLANN when n_a * n_b exceeds this (20k x 20k)
     gamma: float = 1.0  # epipolar threshold, pixels at the working resolution, in both images
 
     def __post_init__(self):
@@ -38,24 +38,45 @@ class MatchConfig:
 def two_nearest(query: np.ndarray, train: np.ndarray, *, method: str = "brute",
                 block: int = 4096) -> tuple[np.ndarray, np.ndarray]:
     """Indices (Q, 2) and Euclidean distances (Q, 2) of the two nearest train descriptors."""
+    if method == "flann":
+        return _flann_two_nearest(query, train)
+    return _brute_two_nearest(query, train, block=block)[0]
+
+
+def _flann_two_nearest(query, train):
     if len(train) < 2 or len(query) == 0:
         return np.zeros((len(query), 2), np.int64), np.full((len(query), 2), np.inf, np.float32)
-    if method == "flann":
-        index = cv2.flann_Index(np.ascontiguousarray(train, np.float32), {"algorithm": 1, "trees": 4})
-        idx, d2 = index.knnSearch(np.ascontiguousarray(query, np.float32), 2, params={"checks": 64})
-        return idx.astype(np.int64), np.sqrt(np.maximum(d2, 0)).astype(np.float32)
-    t_sq = np.sum(train * train, 1)
-    idx = np.empty((len(query), 2), np.int64)
-    dist = np.empty((len(query), 2), np.float32)
-    for s in range(0, len(query), block):
-        q = query[s:s + block]
-        d2 = np.sum(q * q, 1)[:, None] + t_sq[None] - 2.0 * (q @ train.T)
-        part = np.argpartition(d2, 1, axis=1)[:, :2]
-        pd = np.take_along_axis(d2, part, 1)
-        order = np.argsort(pd, axis=1)
-        idx[s:s + block] = np.take_along_axis(part, order, 1)
-        dist[s:s + block] = np.sqrt(np.maximum(np.take_along_axis(pd, order, 1), 0))
-    return idx, dist
+    index = cv2.flann_Index(np.ascontiguousarray(train, np.float32), {"algorithm": 1, "trees": 4})
+    idx, d2 = index.knnSearch(np.ascontiguousarray(query, np.float32), 2, params={"checks": 64})
+    return idx.astype(np.int64), np.sqrt(np.maximum(d2, 0)).astype(np.float32)
+
+
+def _brute_two_nearest(a: np.ndarray, b: np.ndarray, *, block: int = 2048):
+    """Exact two nearest neighbours in both directions, for unit-norm descriptors.
+
+    For unit vectors |x - y|^2 = 2 - 2 x.y, so the nearest neighbours are the largest dot
+    products: one torch matrix product per block of rows (multi-threaded BLAS, float32), once
+    a -> b and once b -> a, each with a contiguous top-2. Memory is one block x the other set.
+    Returns ((idx_ab, d_ab), (idx_ba, d_ba)), indices (N, 2) and Euclidean distances (N, 2).
+    """
+    import torch
+
+    ta = torch.from_numpy(np.ascontiguousarray(a, np.float32))
+    tb = torch.from_numpy(np.ascontiguousarray(b, np.float32))
+
+    def one_way(q_all, t_all):
+        if len(t_all) < 2:
+            return np.zeros((len(q_all), 2), np.int64), np.full((len(q_all), 2), np.inf, np.float32)
+        idx, dist = [], []
+        for s in range(0, len(q_all), block):
+            sim, i = torch.topk(q_all[s:s + block] @ t_all.T, 2, dim=1)
+            idx.append(i)
+            dist.append((2.0 - 2.0 * sim).clamp_min_(0).sqrt_())
+        if not idx:
+            return np.zeros((0, 2), np.int64), np.zeros((0, 2), np.float32)
+        return torch.cat(idx).numpy(), torch.cat(dist).numpy()
+
+    return one_way(ta, tb), one_way(tb, ta)
 
 
 def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, cfg: MatchConfig,
@@ -69,13 +90,16 @@ def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, cfg: MatchConfig,
     method = cfg.matcher
     if method == "auto":
         method = "flann" if len(desc_a) * len(desc_b) > cfg.flann_above else "brute"
-    nn_ab, d_ab = two_nearest(desc_a, desc_b, method=method)
+    if method == "brute":
+        (nn_ab, d_ab), (nn_ba, d_ba) = _brute_two_nearest(desc_a, desc_b)
+    else:
+        nn_ab, d_ab = _flann_two_nearest(desc_a, desc_b)
+        nn_ba, d_ba = _flann_two_nearest(desc_b, desc_a) if cfg.mutual else (None, None)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio_ab = d_ab[:, 0] / d_ab[:, 1]
     keep = ratio_ab < cfg.ratio
     ratio = ratio_ab
-    if cfg.mutual:
-        nn_ba, d_ba = two_nearest(desc_b, desc_a, method=method)
+    if cfg.mutual and len(desc_a) and len(desc_b):
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio_ba = d_ba[:, 0] / d_ba[:, 1]
         back = nn_ba[nn_ab[:, 0], 0]

@@ -1,8 +1,8 @@
 """One scene per task, in parallel through joblib, with a progress bar and a run report.
 
 A task receives paths (never open handles), runs in its own worker process and returns a
-SceneResult; an exception fails only its own scene. OpenCV's own thread pool is limited to
-one thread inside workers so that -j N uses N cores, not N x cores.
+SceneResult; an exception fails only its own scene. OpenCV's and torch's own thread pools are
+limited to one thread inside workers so that -j N uses N cores, not N x cores.
 """
 
 from __future__ import annotations
@@ -30,14 +30,16 @@ class SceneResult:
     stats: dict = field(default_factory=dict)
 
 
-def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, single_thread: bool) -> SceneResult:
-    if single_thread:
-        import cv2
+def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int) -> SceneResult:
+    import cv2
+    import torch
 
-        cv2.setNumThreads(1)
+    cv2.setNumThreads(threads)  # N workers share the cores: no oversubscribed nested pools
+    torch.set_num_threads(threads)
     t0 = time.perf_counter()
     try:
         status, output, stats = task(manifest)
+        stats = {**stats, "worker_peak_rss_mb": round(_peak_rss_mb(), 1)}
         return SceneResult(str(manifest), status, time.perf_counter() - t0, str(output), None, stats)
     except Exception as exc:  # a failing scene must not take the others down
         msg = f"{type(exc).__name__}: {exc}"
@@ -46,22 +48,34 @@ def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, sin
         return SceneResult(str(manifest), "failed", time.perf_counter() - t0, None, msg)
 
 
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this worker process so far (Linux reports kB, macOS bytes)."""
+    import resource
+    import sys
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024 * 1024) if sys.platform == "darwin" else peak / 1024
+
+
 def default_jobs() -> int:
     return os.cpu_count() or 1
 
 
 def run_scenes(task: Callable[[Path], tuple[str, Path, dict]], manifests: list[Path], *, jobs: int | None = None,
-               desc: str = "scenes", backend: str = "loky", progress: bool | None = None) -> list[SceneResult]:
+               desc: str = "scenes", backend: str = "loky", progress: bool | None = None,
+               threads: int | None = None) -> list[SceneResult]:
     """Run `task(manifest) -> (status, output path, stats)` over the manifests.
 
-    progress: None shows a bar only on a terminal (tqdm's rule), True/False force it.
+    threads: OpenCV and torch threads inside each job (default: the cores divided by the jobs,
+    so -j 1 still uses every core). progress: None shows a bar only on a terminal.
     """
     jobs = jobs or default_jobs()
     n = min(jobs, len(manifests)) or 1
+    threads = threads or max(1, default_jobs() // n)
     results = []
     with joblib.parallel_config(backend=backend, n_jobs=n):
         gen = joblib.Parallel(return_as="generator_unordered")(
-            joblib.delayed(_run_one)(task, Path(m), n > 1) for m in manifests)
+            joblib.delayed(_run_one)(task, Path(m), threads) for m in manifests)
         for res in tqdm(gen, total=len(manifests), desc=desc, unit="scene", disable=None if progress is None else not progress):
             results.append(res)
     return sorted(results, key=lambda r: r.manifest)

@@ -72,9 +72,12 @@ def frustum_projection(K_src: np.ndarray, size_src: tuple[int, int], K_dst: np.n
     uv, _ = geo.project(K_dst, X_dst[front])
     lim = 4.0 * max(W, H)  # far-off projections only need to pull the hull past the border
     uv = np.clip(uv, -lim, lim)
-    hull = cv2.convexHull(np.round(uv).astype(np.int32))
-    cv2.fillConvexPoly(mask, hull, 1)
-    r = int(round(cfg.margin * W))
-    if r > 0:
-        mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    # Dilating a convex polygon by a disc = the hull of its vertices shifted around the disc;
+    # exact up to the 32-gon, and far cheaper than a morphological dilation of the mask.
+    r = cfg.margin * W
+    ring = r * np.stack([np.cos(np.linspace(0, 2 * np.pi, 32, endpoint=False)),
+                         np.sin(np.linspace(0, 2 * np.pi, 32, endpoint=False))], 1)
+    hull = cv2.convexHull(uv.astype(np.float32))[:, 0]
+    grown = (hull[:, None] + ring[None]).reshape(-1, 2) if r > 0 else hull
+    cv2.fillConvexPoly(mask, cv2.convexHull(np.round(grown).astype(np.int32)), 1)
     return mask.astype(bool)

@@ -102,3 +102,17 @@ def test_mask_restricts_keypoints(pair_scene):
     mask[:, :200] = True
     f = detect(gray, mask, SiftConfig())
     assert len(f) > 100 and f.uv[:, 0].max() < 200
+
+
+@pytest.mark.parametrize("na,nb,block", [(300, 500, 4096), (1000, 700, 128), (5, 3, 2)])
+def test_one_pass_brute_force_is_exact_both_ways(na, nb, block):
+    from sfm_pseudo.matching import _brute_two_nearest
+
+    rng = np.random.default_rng(na)
+    a, b = _unit(rng.normal(size=(na, 128))).astype(np.float32), _unit(rng.normal(size=(nb, 128))).astype(np.float32)
+    (i_ab, d_ab), (i_ba, d_ba) = _brute_two_nearest(a, b, block=block)
+    D = np.linalg.norm(a[:, None].astype(np.float64) - b[None], axis=2)
+    np.testing.assert_array_equal(i_ab, np.argsort(D, 1)[:, :2])
+    np.testing.assert_array_equal(i_ba, np.argsort(D.T, 1)[:, :2])
+    np.testing.assert_allclose(d_ab, np.sort(D, 1)[:, :2], atol=1e-3)
+    np.testing.assert_allclose(d_ba, np.sort(D.T, 1)[:, :2], atol=1e-3)

@@ -1,0 +1,91 @@
+"""extract-matches on the real DDAD sample: time per six-camera sample by stage, -j scaling,
+peak memory per worker.
+
+    .venv/bin/python benchmarks/bench_extract.py [--copies 4] [--realdata ../shared/realdata]
+
+The sample (scene_02: 3 frames x 6 cameras at 1936x1216) is matched at full resolution and at
+640x384 (working scale 1/3.025). For the -j comparison the scene is listed `--copies` times under
+different scene names, so that the scheduler has several scenes to spread.
+Targets (issue 3): everything but SIFT under 25% of the total; -j 2 at least 1.7x faster than
+-j 1 on 4 or more scenes; peak memory per worker under 1.5 GB at full resolution.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from functools import partial
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from sfm_pseudo.extract_matches import ExtractConfig, extract_matches  # noqa: E402
+from sfm_pseudo.features import SiftConfig  # noqa: E402
+from sfm_pseudo.manifest import expand_root  # noqa: E402
+from sfm_pseudo.parallel import run_scenes  # noqa: E402
+
+
+def copies(manifest: Path, n: int, folder: Path) -> list[Path]:
+    doc = json.loads(manifest.read_text())
+    doc["image_root"] = str((manifest.parent / expand_root(doc["image_root"])).resolve())
+    out = []
+    for k in range(n):
+        doc["scene"] = f"scene_02_copy{k}"
+        path = folder / f"copy{k}.json"
+        path.write_text(json.dumps(doc))
+        out.append(path)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--copies", type=int, default=4)
+    ap.add_argument("--realdata", type=Path, default=None)
+    args = ap.parse_args()
+    if args.realdata:
+        os.environ["SFM_PSEUDO_REALDATA"] = str(args.realdata.resolve())
+    manifest = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        scenes = copies(manifest, args.copies, tmp)
+        print("\nper six-camera sample (3 samples, -j 1, one scene)")
+        print(f"{'resolution':>20} | {'total s':>7} | {'SIFT':>6} | {'matching':>8} | {'filtering':>9} | {'I/O':>6} | "
+              f"{'non-SIFT %':>10} | {'matches':>7} | {'peak MB':>7}")
+        for label, scale, cap in (("1936x1216", 1.0, 0), ("1936x1216", 1.0, 8000), ("640x384", 640 / 1936, 0)):
+            cfg = ExtractConfig(sift=SiftConfig(scale=scale, max_features=cap))
+            label = f"{label}{' cap ' + str(cap) if cap else ''}"
+            [res] = run_scenes(partial(extract_matches, out_dir=tmp / f"one_{scale}", cfg=cfg), scenes[:1], jobs=1,
+                               progress=False)
+            st = res.stats
+            sec = st["seconds"]
+            per = {k: sec[k] / st["frames"] for k in ("total", "sift", "matching", "filtering", "io")}
+            non_sift = 100 * (1 - per["sift"] / per["total"])
+            print(f"{label:>20} | {per['total']:7.2f} | {per['sift']:6.2f} | {per['matching']:8.2f} | "
+                  f"{per['filtering']:9.3f} | {per['io']:6.2f} | {non_sift:10.1f} | {st['matches']:7d} | "
+                  f"{st['worker_peak_rss_mb']:7.0f}")
+        print(f"\nscaling over {args.copies} scenes at full resolution (loky)")
+        print(f"{'jobs':>4} | {'threads/job':>11} | {'wall s':>7} | {'images/s':>8} | {'speed-up':>8} | "
+              f"{'peak MB/worker':>14}")
+        base = None
+        for jobs, threads in ((1, 1), (1, None), (2, None)):
+            t0 = time.perf_counter()
+            res = run_scenes(partial(extract_matches, out_dir=tmp / f"j{jobs}_{threads}", cfg=ExtractConfig()), scenes,
+                             jobs=jobs, progress=False, threads=threads)
+            wall = time.perf_counter() - t0
+            assert all(r.status == "done" for r in res), [r.error for r in res]
+            base = base or wall
+            images = sum(r.stats["images"] for r in res)
+            peak = max(r.stats["worker_peak_rss_mb"] for r in res)
+            used = threads or max(1, (os.cpu_count() or 1) // jobs)
+            print(f"{jobs:>4} | {used:>11} | {wall:7.1f} | {images / wall:8.2f} | {base / wall:7.2f}x | {peak:14.0f}")
+
+
+if __name__ == "__main__":
+    main()
