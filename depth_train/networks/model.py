@@ -1,0 +1,96 @@
+"""The surround depth model of one config: shared encoder, a CVT per level, shared decoder."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from .cvt import CrossViewTransformer
+from .decoder import DepthDecoder, disp_to_depth
+from .pose import PoseNetwork
+from .resnet import CHANNELS, ResNetEncoder
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    num_views: int = 6
+    height: int = 384
+    width: int = 640
+    encoder_depth: int = 18  # 18 or 34
+    cvt: bool = True
+    cvt_levels: tuple[int, ...] = (0, 1, 2, 3, 4)
+    cvt_depth: int = 8  # Z, transformer blocks per level (the paper's 8)
+    cvt_heads: int = 8
+    cvt_grid: tuple[int, int] | None = None  # default: the 1/32 grid of the input
+    min_depth: float = 0.1
+    max_depth: float = 200.0
+    focal_scale: float | None = None  # if set: depth *= fx / focal_scale (the seed code's option)
+    joint_pose: bool = True
+    pose_encoder_depth: int = 18
+    scales: tuple[int, ...] = field(default=(0, 1, 2, 3))
+
+    def __post_init__(self):
+        if self.height % 32 or self.width % 32:
+            raise ValueError(f"image size {self.width}x{self.height} must be a multiple of 32")
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self.cvt_grid or (self.height // 32, self.width // 32)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        d = dict(d)
+        for k in ("cvt_levels", "scales", "cvt_grid"):
+            if d.get(k) is not None:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+class SurroundDepthModel(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = ResNetEncoder(cfg.encoder_depth)
+        self.cvts = nn.ModuleDict()
+        if cfg.cvt:
+            for k in cfg.cvt_levels:
+                size = (cfg.height // 2 ** (k + 1), cfg.width // 2 ** (k + 1))
+                self.cvts[str(k)] = CrossViewTransformer(CHANNELS[k], cfg.num_views, size, cfg.grid,
+                                                         depth=cfg.cvt_depth, heads=cfg.cvt_heads)
+        self.decoder = DepthDecoder(CHANNELS, cfg.scales)
+        self.pose_net = PoseNetwork(cfg.pose_encoder_depth, joint=cfg.joint_pose)
+
+    def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
+        """images (B, N, 3, H, W) in [0, 1] -> {scale: disparity (B, N, 1, H / 2^s, W / 2^s)}."""
+        B, N = images.shape[:2]
+        feats = self.encoder(images.flatten(0, 1))
+        feats = [self.cvts[str(k)](f) if str(k) in self.cvts else f for k, f in enumerate(feats)]
+        return {s: d.view(B, N, *d.shape[1:]) for s, d in self.decoder(feats).items()}
+
+    def depth(self, disp: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
+        """Disparity (B, N, 1, h, w) -> metric depth; with focal_scale, scaled by fx / focal_scale."""
+        depth = disp_to_depth(disp, self.cfg.min_depth, self.cfg.max_depth)
+        if self.cfg.focal_scale is not None:
+            if K is None:
+                raise ValueError("focal_scale needs the intrinsics K (B, N, 3, 3)")
+            depth = depth * (K[..., 0, 0] / self.cfg.focal_scale)[..., None, None, None]
+        return depth
+
+    def pose(self, target: torch.Tensor, source: torch.Tensor, rig_from_cam: torch.Tensor) -> torch.Tensor:
+        """Per-camera source_from_target (B, N, 4, 4), see PoseNetwork."""
+        return self.pose_net(target, source, rig_from_cam)
+
+    def num_parameters(self) -> dict[str, int]:
+        count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+        return {"encoder": count(self.encoder), "cvt": count(self.cvts), "decoder": count(self.decoder),
+                "pose": count(self.pose_net), "total": count(self)}
+
+    def extra_repr(self) -> str:
+        n = self.num_parameters()
+        return f"config={json.dumps(self.cfg.to_dict())}, parameters={n['total'] / 1e6:.2f}M ({n})"
