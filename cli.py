@@ -180,10 +180,13 @@ def _override(cfg, **values):
               help="Nearest-neighbour search: exact brute force, FLANN, or by size [auto].")
 @click.option("--static-calibration", is_flag=True,
               help="Build F from T_rig_from_cam only, ignoring per-frame world poses.")
+@click.option("--temporal/--no-temporal", default=None,
+              help="Also match each camera with itself in the next frame, for triangulate's "
+                   "calibration correction (needs world poses) [on; off in the paper preset].")
 @handles_input_errors
 def extract_matches_cmd(manifests, out, jobs, backend, overwrite, strict_paths, preset, backend_features,
                         contrast_threshold, edge_threshold, max_features, precise_upscale, scale, region,
-                        region_fraction, overlap_depth, ratio, gamma, matcher, static_calibration):
+                        region_fraction, overlap_depth, ratio, gamma, matcher, static_calibration, temporal):
     """Region-masked SIFT matches with the calibrated epipolar filter -> OUT/<scene>/matches.h5."""
     import dataclasses
     from functools import partial
@@ -200,7 +203,7 @@ def extract_matches_cmd(manifests, out, jobs, backend, overwrite, strict_paths, 
                            precise_upscale=precise_upscale, scale=scale),
             region=_override(base.region, rule=region, fraction=region_fraction, near=near, far=far),
             match=_override(base.match, ratio=ratio, gamma=gamma, matcher=matcher),
-            use_world_poses=not static_calibration)
+            use_world_poses=not static_calibration, temporal=base.temporal if temporal is None else temporal)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     _load_all(manifests, strict_paths)
@@ -211,13 +214,14 @@ def extract_matches_cmd(manifests, out, jobs, backend, overwrite, strict_paths, 
 @main.command("triangulate")
 @_common
 @click.option("--preset", type=click.Choice(["default", "paper"]), default="default", show_default=True,
-              help="'default' = cheirality, reprojection, angle and 0.5-200 m depth checks; 'paper' = "
-                   "SurroundDepth's 0 < z < 200 m only. Options below override it.")
+              help="'default' = gamma 3 px, temporal calibration correction, cheirality, reprojection, "
+                   "angle and 0.5-200 m depth checks; 'paper' = SurroundDepth's 0 < z < 200 m only. "
+                   "Options below override it.")
 @click.option("--method", type=click.Choice(["midpoint", "dlt"]), default=None,
               help="Two-view triangulation [midpoint].")
 @click.option("--gamma", type=click.FloatRange(0, min_open=True), default=None,
               help="Re-threshold the stored epipolar distances (pixels of the original image) "
-                   "[the matches cache's gamma].")
+                   "[3; paper preset: the matches cache's gamma].")
 @click.option("--depth-range", nargs=2, type=float, default=None, metavar="MIN MAX",
               help="Keep points with depth in [MIN, MAX] metres in both images [0.5 200].")
 @click.option("--max-reproj", type=click.FloatRange(0, min_open=True), default=None,
@@ -228,12 +232,16 @@ def extract_matches_cmd(manifests, out, jobs, backend, overwrite, strict_paths, 
               help="Matching noise (px) behind the stored 1-sigma depth uncertainty [0.5].")
 @click.option("--max-rel-sigma", type=click.FloatRange(0, min_open=True), default=None,
               help="Reject points whose predicted sigma exceeds this fraction of their depth [off].")
+@click.option("--temporal-refine/--no-temporal-refine", default=None,
+              help="Correct each pair's relative orientation (a fraction of a degree) so that its "
+                   "depths agree with each camera's own temporal stereo through the world poses; "
+                   "keeps the metric baseline [on; off in the paper preset].")
 @click.option("--refine/--no-refine", default=None,
-              help="Re-fit each pair's relative orientation to its matches, keeping the "
-                   "calibrated baseline length [off].")
+              help="Re-fit each pair's orientation to the epipolar residual alone (for comparison: "
+                   "worse on real data) [off].")
 @handles_input_errors
 def triangulate_cmd(manifests, out, jobs, backend, overwrite, strict_paths, preset, method, gamma, depth_range,
-                    max_reproj, min_angle, pixel_sigma, max_rel_sigma, refine):
+                    max_reproj, min_angle, pixel_sigma, max_rel_sigma, temporal_refine, refine):
     """Metric sparse pseudo depths from OUT/<scene>/matches.h5 -> OUT/<scene>/pseudo_depth.h5."""
     from functools import partial
 
@@ -243,7 +251,7 @@ def triangulate_cmd(manifests, out, jobs, backend, overwrite, strict_paths, pres
     try:
         cfg = _override(PRESETS[preset], method=method, gamma=gamma, min_depth=lo, max_depth=hi,
                         max_reproj=max_reproj, min_angle=min_angle, pixel_sigma=pixel_sigma,
-                        max_rel_sigma=max_rel_sigma, refine=refine)
+                        max_rel_sigma=max_rel_sigma, temporal_refine=temporal_refine, refine=refine)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     _load_all(manifests, strict_paths)

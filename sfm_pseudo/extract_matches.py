@@ -17,7 +17,10 @@ Cache layout (`sfm-pseudo/matches@1`; root attributes as in sfm_pseudo.cache):
         inlier         (M,)   bool      both distances <= gamma / working scale
 
 `k` is the index of the pair in `Manifest.pairs()`. Every ratio-test match is stored with its
-distances, so later stages can re-threshold gamma without matching again.
+distances, so later stages can re-threshold gamma without matching again. With `temporal`
+(default, when the manifest has world poses) each camera is also matched with itself in the
+next frame, under /<frame_id>/temporal/<camera>/ (same datasets; attrs camera, next,
+F, cam_next_from_cam): triangulate uses these to correct the calibration.
 """
 
 from __future__ import annotations
@@ -43,18 +46,19 @@ class ExtractConfig:
     region: RegionConfig = field(default_factory=RegionConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     use_world_poses: bool = True  # per-frame world poses for F when the manifest has them
+    temporal: bool = True  # also match each camera with itself in the next frame (needs world poses)
 
     def to_dict(self) -> dict:
         return {"sift": self.sift.to_dict(), "region": self.region.to_dict(), "match": self.match.to_dict(),
-                "use_world_poses": self.use_world_poses}
+                "use_world_poses": self.use_world_poses, "temporal": self.temporal}
 
 
 PRESETS = {
     # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8) at full resolution, fixed thirds,
     # one-way ratio test 0.75, gamma 1 px in both images.
     "paper": ExtractConfig(sift=SiftConfig(precise_upscale=False), region=RegionConfig(rule="paper", fraction=0.33),
-                           match=MatchConfig(mutual=False)),
-    # Calibrated overlap regions (default).
+                           match=MatchConfig(mutual=False), temporal=False),
+    # Calibrated overlap regions, mutual check, temporal matches for triangulate's re-orientation.
     "overlap": ExtractConfig(),
 }
 
@@ -83,8 +87,12 @@ def extract_matches(manifest_path: Path, out_dir: Path, cfg: ExtractConfig = Ext
         regions = scene_regions(m, cfg.region)
         masks = detection_masks(m, regions)
         stats["seconds"]["io"] += time.perf_counter() - t
+        prev = None
         for frame in m.frames:
-            _match_frame(f, m, frame, regions, masks, cfg, stats)
+            feats = _match_frame(f, m, frame, regions, masks, cfg, stats)
+            if cfg.temporal and prev is not None:
+                _match_temporal(f, m, prev, (frame, feats), masks, cfg, stats)
+            prev = (frame, feats)
         return stats
 
     t0 = time.perf_counter()
@@ -117,7 +125,7 @@ def detection_masks(m: Manifest, regions: dict) -> dict[str, np.ndarray]:
     return out
 
 
-def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stats: dict) -> None:
+def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stats: dict) -> dict:
     sec = stats["seconds"]
     feats = {}
     for name in m.ring:
@@ -149,6 +157,32 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
         _match_pair(f.create_group(f"{frame.id}/pairs/{k}"), m, frame, src, dst, feats, regions[(src, dst)],
                     cfg, stats)
     stats["frames"] += 1
+    return feats
+
+
+def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats: dict) -> None:
+    """Each camera at frame t against itself at t+1: /<t>/temporal/<camera> (same datasets as a
+    pair, attrs next = the next frame id and cam_next_from_cam). Needs world poses."""
+    (f0, feats0), (f1, feats1) = prev, cur
+    sec = stats["seconds"]
+    for name in m.ring:
+        cam = m.cameras[name]
+        w0, w1 = f0.world_from_camera(cam), f1.world_from_camera(cam)
+        if w0 is None or w1 is None or name not in feats0 or name not in feats1:
+            continue
+        a, b = feats0[name], feats1[name]
+        t = time.perf_counter()
+        matches, ratio = match_descriptors(a.descriptors, b.descriptors, cfg.match, a.uv, b.uv)
+        sec["matching"] += time.perf_counter() - t
+        T = np.linalg.inv(w1) @ w0
+        F, epi = epipolar_filter(cam.K, cam.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
+        g = f.create_group(f"{f0.id}/temporal/{name}")
+        g.attrs.update(camera=name, next=f1.id, F=F, cam_next_from_cam=T)
+        g.create_dataset("matches", data=matches.astype(np.int32))
+        g.create_dataset("ratio", data=ratio.astype(np.float32))
+        g.create_dataset("epipolar", data=epi)
+        g.create_dataset("inlier", data=np.all(epi <= cfg.match.gamma / cfg.sift.scale, axis=1))
+        stats["temporal_matches"] = stats.get("temporal_matches", 0) + len(matches)
 
 
 def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfig, stats) -> None:

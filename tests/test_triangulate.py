@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from cli import main
 from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT
-from sfm_pseudo.evaluate_pseudo import evaluate_pseudo, gt_at, metrics
+from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo, gt_at, metrics
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import load_manifest
 from sfm_pseudo.triangulate import FIELDS, TriangulateConfig, triangulate
@@ -121,11 +121,38 @@ def test_refinement_repairs_a_small_calibration_error(pair_scene, tmp_path):
     extract_matches(bad, wide, ExtractConfig(match=MatchConfig(gamma=8.0)))
     errs = {}
     for refine in (False, True):
-        triangulate(bad, wide, TriangulateConfig(refine=refine, gamma=8.0 if not refine else 1.5, max_reproj=8.0),
-                    overwrite=True)
+        triangulate(bad, wide, TriangulateConfig(refine=refine, gamma=8.0 if not refine else 1.5, max_reproj=8.0,
+                                                 temporal_refine=False), overwrite=True)
         errs[refine] = evaluate_pseudo(bad, wide)[2]["median_abs_rel"]
     assert errs[True] < 0.5 * errs[False]
     assert errs[True] < 0.01
+
+
+def _yaw_dst_camera(deg):
+    def edit(doc):
+        from scipy.spatial.transform import Rotation
+
+        T = np.array(doc["cameras"]["CAM_BACK_LEFT"]["T_rig_from_cam"])
+        T[:3, :3] = T[:3, :3] @ Rotation.from_euler("y", deg, degrees=True).as_matrix()  # about the camera's down axis
+        doc["cameras"]["CAM_BACK_LEFT"]["T_rig_from_cam"] = T.tolist()
+    return edit
+
+
+def test_temporal_refine_recovers_a_yaw_error(pair_scene, tmp_path):
+    """Calibration off by 0.4 degrees of yaw: points slide along the (near-horizontal) epipolar
+    lines, so the epipolar filter keeps them and the depths are biased. The temporal stereo of
+    each camera through the rig poses sees the bias; the correction must remove most of it and
+    recover the rotation (truth: the perturbation the test made)."""
+    bad = write_variant(pair_scene, tmp_path, _yaw_dst_camera(0.4))
+    extract_matches(bad, tmp_path)
+    err, corr = {}, None
+    for on in (False, True):
+        _, _, stats = triangulate(bad, tmp_path, TriangulateConfig(temporal_refine=on), overwrite=True)
+        err[on] = evaluate_pseudo(bad, tmp_path, EvalConfig(pictures=False))[2]["median_abs_rel"]
+        corr = stats["corrections_deg"]
+    assert err[False] > 0.01  # the error is real
+    assert err[True] < 0.25 * err[False] and err[True] < 0.005
+    assert corr["0"] == pytest.approx(0.4, abs=0.08)
 
 
 def test_gt_window_median_reference():
