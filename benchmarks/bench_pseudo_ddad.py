@@ -1,0 +1,84 @@
+"""Pseudo-depth accuracy on the real DDAD sample against LiDAR: the paper's recipe side by side
+with ours, and how well sigma predicts the error.
+
+    .venv/bin/python benchmarks/bench_pseudo_ddad.py [--realdata ../shared/realdata]
+
+Scene_02: 3 frames x 6 cameras at 1936x1216 (a correspondence counts once in each of its two
+images). Targets (issue 4): at least 2x the points of the paper recipe at gamma 1 px with a
+median abs rel <= 0.08; a sigma that predicts the error (median abs rel of the lowest and the
+highest sigma quartile).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo  # noqa: E402
+from sfm_pseudo.extract_matches import PRESETS as EXTRACT  # noqa: E402
+from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
+from sfm_pseudo.triangulate import PRESETS as TRIANGULATE  # noqa: E402
+from sfm_pseudo.triangulate import triangulate  # noqa: E402
+
+ROWS = [
+    ("paper recipe, gamma 1 px", "paper", TRIANGULATE["paper"]),
+    ("paper recipe, gamma 3 px", "paper", dataclasses.replace(TRIANGULATE["paper"], gamma=3.0)),
+    ("ours, epipolar-only refit", "overlap", dataclasses.replace(TRIANGULATE["default"], temporal_refine=False,
+                                                                 refine=True)),
+    ("ours, no correction", "overlap", dataclasses.replace(TRIANGULATE["default"], temporal_refine=False)),
+    ("ours (default)", "overlap", TRIANGULATE["default"]),
+    ("ours + sigma/z <= 0.05", "overlap", dataclasses.replace(TRIANGULATE["default"], max_rel_sigma=0.05)),
+]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--realdata", type=Path, default=None)
+    args = ap.parse_args()
+    if args.realdata:
+        os.environ["SFM_PSEUDO_REALDATA"] = str(args.realdata.resolve())
+    manifest = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores; DDAD scene_02, 18 images, LiDAR r = 2 window")
+    with tempfile.TemporaryDirectory() as tmp:
+        outs = {}
+        for preset in ("paper", "overlap"):
+            t0 = time.perf_counter()
+            outs[preset] = Path(tmp) / preset
+            extract_matches(manifest, outs[preset], EXTRACT[preset])
+            print(f"extract-matches --preset {preset}: {time.perf_counter() - t0:.1f} s")
+        head = (f"{'recipe':<28} | {'points':>6} | {'scored':>6} | {'med absrel':>10} | {'mean absrel':>11} | "
+                f"{'d<1.25':>6} | {'>10%':>6} | {'x points':>8}")
+        print("\n" + head + "\n" + "-" * len(head))
+        base = None
+        quartiles = {}
+        for name, preset, cfg in ROWS:
+            _, _, stats = triangulate(manifest, outs[preset], cfg, overwrite=True)
+            _, path, s = evaluate_pseudo(manifest, outs[preset], EvalConfig(pictures=False))
+            base = base or s["points"]
+            import json
+
+            quartiles[name] = json.loads(path.read_text())["sigma_quartiles"]
+            print(f"{name:<28} | {s['points']:6d} | {s['scored']:6d} | {s['median_abs_rel']:10.3f} | "
+                  f"{s['mean_abs_rel']:11.3f} | {s['delta_1_25']:6.3f} | {s['frac_abs_rel_gt_0_1']:6.3f} | "
+                  f"{s['points'] / base:7.2f}x")
+            if stats.get("corrections_deg"):
+                corr = ", ".join(f"pair {k}: {v:.2f}" for k, v in stats["corrections_deg"].items())
+                print(f"{'':<28}   (orientation corrections, degrees: {corr})")
+        print("\nsigma quartiles of 'ours (default)' (sigma / depth predicted; median abs rel measured)")
+        print(f"{'quartile':>8} | {'points':>6} | {'pred. sigma/z':>13} | {'med absrel':>10}")
+        for q in quartiles["ours (default)"]:
+            print(f"{q['quartile']:>8} | {q['points']:6d} | {q['median_predicted_rel_sigma']:13.4f} | "
+                  f"{q['median_abs_rel']:10.3f}")
+
+
+if __name__ == "__main__":
+    main()
