@@ -153,3 +153,15 @@ def test_geometry_matches_sfm_pseudo():
     uv_ref, z_ref = geo.project(K, geo.transform_points(T, ref))
     np.testing.assert_allclose(uv[0].numpy().T, uv_ref, atol=1e-9)
     np.testing.assert_allclose(z[0, 0].numpy(), z_ref, atol=1e-9)
+
+
+def test_patch_expand_equals_depthwise_transposed_conv():
+    from depth_train.networks.cvt import DepthwisePatchExpand
+
+    layer = DepthwisePatchExpand(8, (4, 5))
+    ref = torch.nn.ConvTranspose2d(8, 8, (4, 5), (4, 5), groups=8)
+    with torch.no_grad():
+        ref.weight.copy_(layer.weight[:, None])
+        ref.bias.copy_(layer.bias)
+    y = torch.rand(3, 8, 6, 7)
+    torch.testing.assert_close(layer(y), ref(y), atol=1e-6, rtol=1e-5)

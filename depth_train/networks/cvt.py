@@ -40,6 +40,28 @@ class Block(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
+class DepthwisePatchExpand(nn.Module):
+    """Depthwise transposed convolution with kernel = stride, written as a broadcast product.
+
+    Each token becomes an (sh, sw) patch scaled by its channel's kernel: exactly what
+    nn.ConvTranspose2d(C, C, (sh, sw), (sh, sw), groups=C) computes, several times faster on
+    the CPU, where PyTorch has no fast path for grouped transposed convolutions.
+    """
+
+    def __init__(self, channels: int, stride: tuple[int, int]):
+        super().__init__()
+        self.stride = stride
+        ref = nn.ConvTranspose2d(channels, channels, stride, stride, groups=channels)  # its initialisation
+        self.weight = nn.Parameter(ref.weight.detach()[:, 0].clone())  # (C, sh, sw)
+        self.bias = nn.Parameter(ref.bias.detach().clone())
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:  # (B, C, h, w) -> (B, C, h*sh, w*sw)
+        B, C, h, w = y.shape
+        sh, sw = self.stride
+        out = y[:, :, :, None, :, None] * self.weight[None, :, None, :, None, :]
+        return out.reshape(B, C, h * sh, w * sw) + self.bias[None, :, None, None]
+
+
 class CrossViewTransformer(nn.Module):
     """(B*N, C, H, W) -> (B*N, C, H, W), mixing information across the N views."""
 
@@ -61,8 +83,7 @@ class CrossViewTransformer(nn.Module):
             nn.init.trunc_normal_(p, std=0.02)
         self.blocks = nn.Sequential(*[Block(channels, heads, mlp_ratio) for _ in range(depth)])
         self.norm = nn.LayerNorm(channels)
-        self.up = nn.Sequential(nn.Conv2d(channels, channels, 1),
-                                nn.ConvTranspose2d(channels, channels, (sh, sw), (sh, sw), groups=channels))
+        self.up = nn.Sequential(nn.Conv2d(channels, channels, 1), DepthwisePatchExpand(channels, (sh, sw)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         BN, C, H, W = x.shape

@@ -23,7 +23,7 @@ class ModelConfig:
     cvt: bool = True
     cvt_levels: tuple[int, ...] = (0, 1, 2, 3, 4)
     cvt_depth: int = 8  # Z, transformer blocks per level (the paper's 8)
-    cvt_heads: int = 8
+    cvt_head_dim: int = 64  # attention heads per level = channels / head_dim (ViT's 64)
     cvt_grid: tuple[int, int] | None = None  # default: the 1/32 grid of the input
     min_depth: float = 0.1
     max_depth: float = 200.0
@@ -62,7 +62,8 @@ class SurroundDepthModel(nn.Module):
             for k in cfg.cvt_levels:
                 size = (cfg.height // 2 ** (k + 1), cfg.width // 2 ** (k + 1))
                 self.cvts[str(k)] = CrossViewTransformer(CHANNELS[k], cfg.num_views, size, cfg.grid,
-                                                         depth=cfg.cvt_depth, heads=cfg.cvt_heads)
+                                                         depth=cfg.cvt_depth,
+                                                         heads=max(1, CHANNELS[k] // cfg.cvt_head_dim))
         self.decoder = DepthDecoder(CHANNELS, cfg.scales)
         self.pose_net = PoseNetwork(cfg.pose_encoder_depth, joint=cfg.joint_pose)
 
