@@ -108,10 +108,12 @@ def _load_all(manifests, strict_paths: bool):
 def _run_stage(stage: str, task, manifests, out: Path, jobs, backend) -> None:
     import time
 
+    from sfm_pseudo.lock import output_lock
     from sfm_pseudo.parallel import run_scenes, summary_line, write_report
 
     t0 = time.perf_counter()
-    results = run_scenes(task, list(manifests), jobs=jobs, desc=stage, backend=backend)
+    with output_lock(out, stage):
+        results = run_scenes(task, list(manifests), jobs=jobs, desc=stage, backend=backend)
     seconds = time.perf_counter() - t0
     config = task.keywords["cfg"].to_dict() if hasattr(task, "keywords") else {}
     report = write_report(out / f"{stage.replace('-', '_')}_report.json", stage=stage, config=config,

@@ -56,18 +56,20 @@ def main() -> None:
         tmp = Path(tmp)
         scenes = copies(manifest, args.copies, tmp)
         print("\nper six-camera sample (3 samples, -j 1, one scene)")
-        print(f"{'resolution':>20} | {'total s':>7} | {'SIFT':>6} | {'matching':>8} | {'filtering':>9} | {'I/O':>6} | "
+        print(f"{'resolution':>30} | {'total s':>7} | {'SIFT':>6} | {'matching':>8} | {'filtering':>9} | {'I/O':>6} | "
               f"{'non-SIFT %':>10} | {'matches':>7} | {'peak MB':>7}")
-        for label, scale, cap in (("1936x1216", 1.0, 0), ("1936x1216", 1.0, 8000), ("640x384", 640 / 1936, 0)):
-            cfg = ExtractConfig(sift=SiftConfig(scale=scale, max_features=cap))
-            label = f"{label}{' cap ' + str(cap) if cap else ''}"
+        rows = (("1936x1216", 1.0, 0, True), ("1936x1216", 1.0, 0, False), ("1936x1216", 1.0, 8000, False),
+                ("640x384", 640 / 1936, 0, True), ("640x384", 640 / 1936, 0, False))
+        for label, scale, cap, temporal in rows:
+            cfg = ExtractConfig(sift=SiftConfig(scale=scale, max_features=cap), temporal=temporal)
+            label = f"{label}{' cap ' + str(cap) if cap else ''}{' +temporal' if temporal else ''}"
             [res] = run_scenes(partial(extract_matches, out_dir=tmp / f"one_{scale}", cfg=cfg), scenes[:1], jobs=1,
                                progress=False)
             st = res.stats
             sec = st["seconds"]
             per = {k: sec[k] / st["frames"] for k in ("total", "sift", "matching", "filtering", "io")}
             non_sift = 100 * (1 - per["sift"] / per["total"])
-            print(f"{label:>20} | {per['total']:7.2f} | {per['sift']:6.2f} | {per['matching']:8.2f} | "
+            print(f"{label:>30} | {per['total']:7.2f} | {per['sift']:6.2f} | {per['matching']:8.2f} | "
                   f"{per['filtering']:9.3f} | {per['io']:6.2f} | {non_sift:10.1f} | {st['matches']:7d} | "
                   f"{st['worker_peak_rss_mb']:7.0f}")
         print(f"\nscaling over {args.copies} scenes at full resolution (loky)")

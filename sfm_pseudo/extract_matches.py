@@ -36,7 +36,7 @@ from .errors import InputError
 from .features import SiftConfig, decode_reduction, detect
 from .images import read_image, read_mask
 from .manifest import Manifest, load_manifest
-from .matching import MatchConfig, epipolar_filter, match_descriptors
+from .matching import MatchConfig, epipolar_filter, match_descriptors, match_queries
 from .regions import RegionConfig, pair_regions
 
 
@@ -52,6 +52,8 @@ class ExtractConfig:
         return {"sift": self.sift.to_dict(), "region": self.region.to_dict(), "match": self.match.to_dict(),
                 "use_world_poses": self.use_world_poses, "temporal": self.temporal}
 
+
+TEMPORAL_QUERY_PX = 8.0  # spatial matches this close to their epipolar line are checked over time
 
 PRESETS = {
     # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8) at full resolution, fixed thirds,
@@ -89,7 +91,7 @@ def extract_matches(manifest_path: Path, out_dir: Path, cfg: ExtractConfig = Ext
         stats["seconds"]["io"] += time.perf_counter() - t
         prev = None
         for frame in m.frames:
-            feats = _match_frame(f, m, frame, regions, masks, cfg, stats)
+            feats = _match_frame(f, m, frame, regions, masks, cfg, stats)  # camera -> (features, matched kps)
             if cfg.temporal and prev is not None:
                 _match_temporal(f, m, prev, (frame, feats), masks, cfg, stats)
             prev = (frame, feats)
@@ -151,18 +153,27 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
         g.create_dataset("orientations", data=feats[name].orientation)
         stats["images"] += 1
         stats["keypoints"] += len(feats[name])
+    matched: dict[str, list[np.ndarray]] = {name: [] for name in feats}
     for k, (src, dst) in enumerate(m.pairs()):
         if src not in feats or dst not in feats:
             continue
-        _match_pair(f.create_group(f"{frame.id}/pairs/{k}"), m, frame, src, dst, feats, regions[(src, dst)],
-                    cfg, stats)
+        a, b = _match_pair(f.create_group(f"{frame.id}/pairs/{k}"), m, frame, src, dst, feats, regions[(src, dst)],
+                           cfg, stats)
+        matched[src].append(a)
+        matched[dst].append(b)
     stats["frames"] += 1
-    return feats
+    return {name: (feats[name], np.unique(np.concatenate(matched[name])) if matched[name] else
+                   np.zeros(0, np.int64)) for name in feats}
 
 
 def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats: dict) -> None:
     """Each camera at frame t against itself at t+1: /<t>/temporal/<camera> (same datasets as a
-    pair, attrs next = the next frame id and cam_next_from_cam). Needs world poses."""
+    pair, attrs next = the next frame id and cam_next_from_cam). Needs world poses.
+
+    Only keypoints that found a spatial partner (within TEMPORAL_QUERY_PX of its epipolar line)
+    are queried, from t into all of t+1 and from t+1 into all of t: those are the points whose
+    depths the temporal stereo must check, at a fraction of the cost of matching everything.
+    """
     (f0, feats0), (f1, feats1) = prev, cur
     sec = stats["seconds"]
     for name in m.ring:
@@ -170,9 +181,13 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         w0, w1 = f0.world_from_camera(cam), f1.world_from_camera(cam)
         if w0 is None or w1 is None or name not in feats0 or name not in feats1:
             continue
-        a, b = feats0[name], feats1[name]
+        (a, qa), (b, qb) = feats0[name], feats1[name]
         t = time.perf_counter()
-        matches, ratio = match_descriptors(a.descriptors, b.descriptors, cfg.match, a.uv, b.uv)
+        fwd, r_fwd = match_queries(a.descriptors, b.descriptors, qa, cfg.match)
+        bwd, r_bwd = match_queries(b.descriptors, a.descriptors, qb, cfg.match)
+        both = np.concatenate([fwd, bwd[:, ::-1]])
+        matches, first = np.unique(both, axis=0, return_index=True)
+        ratio = np.concatenate([r_fwd, r_bwd])[first]
         sec["matching"] += time.perf_counter() - t
         T = np.linalg.inv(w1) @ w0
         F, epi = epipolar_filter(cam.K, cam.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
@@ -185,7 +200,7 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         stats["temporal_matches"] = stats.get("temporal_matches", 0) + len(matches)
 
 
-def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfig, stats) -> None:
+def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfig, stats) -> tuple:
     sec = stats["seconds"]
     a, b = feats[src], feats[dst]
     t = time.perf_counter()
@@ -206,6 +221,8 @@ def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfi
     g.create_dataset("inlier", data=inlier)
     stats["matches"] += len(matches)
     stats["inliers"] += int(inlier.sum())
+    loose = np.all(epi <= TEMPORAL_QUERY_PX / cfg.sift.scale, axis=1)
+    return matches[loose, 0], matches[loose, 1]
 
 
 def _inside(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -52,31 +52,51 @@ def _flann_two_nearest(query, train):
 
 
 def _brute_two_nearest(a: np.ndarray, b: np.ndarray, *, block: int = 2048):
-    """Exact two nearest neighbours in both directions, for unit-norm descriptors.
+    """Exact two nearest neighbours in both directions: ((idx_ab, d_ab), (idx_ba, d_ba))."""
+    return nearest_two(a, b, block=block), nearest_two(b, a, block=block)
+
+
+def nearest_two(query: np.ndarray, train: np.ndarray, *, block: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """Exact two nearest train descriptors of each query, for unit-norm descriptors.
 
     For unit vectors |x - y|^2 = 2 - 2 x.y, so the nearest neighbours are the largest dot
-    products: one torch matrix product per block of rows (multi-threaded BLAS, float32), once
-    a -> b and once b -> a, each with a contiguous top-2. Memory is one block x the other set.
-    Returns ((idx_ab, d_ab), (idx_ba, d_ba)), indices (N, 2) and Euclidean distances (N, 2).
+    products: one torch matrix product per block of queries (multi-threaded BLAS, float32) with
+    a contiguous top-2. Memory is one block x the train set. Returns indices (Q, 2) and
+    Euclidean distances (Q, 2).
     """
     import torch
 
-    ta = torch.from_numpy(np.ascontiguousarray(a, np.float32))
-    tb = torch.from_numpy(np.ascontiguousarray(b, np.float32))
+    if len(train) < 2 or len(query) == 0:
+        return np.zeros((len(query), 2), np.int64), np.full((len(query), 2), np.inf, np.float32)
+    q_all = torch.from_numpy(np.ascontiguousarray(query, np.float32))
+    t_all = torch.from_numpy(np.ascontiguousarray(train, np.float32))
+    idx, dist = [], []
+    for s in range(0, len(q_all), block):
+        sim, i = torch.topk(q_all[s:s + block] @ t_all.T, 2, dim=1)
+        idx.append(i)
+        dist.append((2.0 - 2.0 * sim).clamp_min_(0).sqrt_())
+    return torch.cat(idx).numpy(), torch.cat(dist).numpy()
 
-    def one_way(q_all, t_all):
-        if len(t_all) < 2:
-            return np.zeros((len(q_all), 2), np.int64), np.full((len(q_all), 2), np.inf, np.float32)
-        idx, dist = [], []
-        for s in range(0, len(q_all), block):
-            sim, i = torch.topk(q_all[s:s + block] @ t_all.T, 2, dim=1)
-            idx.append(i)
-            dist.append((2.0 - 2.0 * sim).clamp_min_(0).sqrt_())
-        if not idx:
-            return np.zeros((0, 2), np.int64), np.zeros((0, 2), np.float32)
-        return torch.cat(idx).numpy(), torch.cat(dist).numpy()
 
-    return one_way(ta, tb), one_way(tb, ta)
+def match_queries(desc_a: np.ndarray, desc_b: np.ndarray, queries: np.ndarray, cfg: MatchConfig
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Ratio-test matches of a subset of a (indices `queries`) against all of b, with the mutual
+    check against all of a: the same answer as full matching for those keypoints, at a
+    fraction of the cost. Returns matches (M, 2) into a and b, and the ratio (M,)."""
+    nn_ab, d_ab = nearest_two(desc_a[queries], desc_b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = d_ab[:, 0] / d_ab[:, 1]
+    keep = ratio < cfg.ratio
+    if cfg.mutual and keep.any():
+        cand = np.flatnonzero(keep)
+        nn_ba, d_ba = nearest_two(desc_b[nn_ab[cand, 0]], desc_a)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio_ba = d_ba[:, 0] / d_ba[:, 1]
+        ok = (nn_ba[:, 0] == queries[cand]) & (ratio_ba < cfg.ratio)
+        keep[cand[~ok]] = False
+        ratio[cand] = np.maximum(ratio[cand], ratio_ba)
+    sel = np.flatnonzero(keep)
+    return np.stack([queries[sel], nn_ab[sel, 0]], 1), ratio[sel].astype(np.float32)
 
 
 def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, cfg: MatchConfig,

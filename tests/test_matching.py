@@ -116,3 +116,18 @@ def test_one_pass_brute_force_is_exact_both_ways(na, nb, block):
     np.testing.assert_array_equal(i_ba, np.argsort(D.T, 1)[:, :2])
     np.testing.assert_allclose(d_ab, np.sort(D, 1)[:, :2], atol=1e-3)
     np.testing.assert_allclose(d_ba, np.sort(D.T, 1)[:, :2], atol=1e-3)
+
+
+def test_query_subset_matching_equals_full_matching_on_the_subset():
+    from sfm_pseudo.matching import match_queries
+
+    rng = np.random.default_rng(7)
+    a = _unit(rng.normal(size=(400, 128))).astype(np.float32)
+    b = _unit(np.concatenate([a[:300] + rng.normal(scale=0.05, size=(300, 128)),
+                              rng.normal(size=(200, 128))])).astype(np.float32)
+    full, _ = match_descriptors(a, b, MatchConfig())
+    queries = np.arange(0, 400, 3)
+    sub, _ = match_queries(a, b, queries, MatchConfig())
+    expected = full[np.isin(full[:, 0], queries)]
+    np.testing.assert_array_equal(sub, expected)
+    assert len(sub) > 80
