@@ -105,7 +105,7 @@ def _load_all(manifests, strict_paths: bool):
     return loaded
 
 
-def _run_stage(stage: str, task, manifests, out: Path, jobs, backend) -> None:
+def _run_stage(stage: str, task, manifests, out: Path, jobs, backend, scheduler=None) -> None:
     import time
 
     from sfm_pseudo.lock import output_lock
@@ -113,7 +113,9 @@ def _run_stage(stage: str, task, manifests, out: Path, jobs, backend) -> None:
 
     t0 = time.perf_counter()
     with output_lock(out, stage):
-        results = run_scenes(task, list(manifests), jobs=jobs, desc=stage, backend=backend)
+        for stale in out.glob("*/.*.tmp"):  # left by a run that was killed; we hold the lock now
+            stale.unlink(missing_ok=True)
+        results = run_scenes(task, list(manifests), jobs=jobs, desc=stage, backend=backend, scheduler=scheduler)
     seconds = time.perf_counter() - t0
     config = task.keywords["cfg"].to_dict() if hasattr(task, "keywords") else {}
     report = write_report(out / f"{stage.replace('-', '_')}_report.json", stage=stage, config=config,
@@ -132,8 +134,12 @@ def _common(fn):
                       help="Refuse manifests whose paths resolve outside their image_root.")(fn)
     fn = click.option("--overwrite", is_flag=True,
                       help="Redo scenes whose cache exists with the same config and manifest.")(fn)
-    fn = click.option("--backend", type=click.Choice(["loky"]), default="loky", show_default=True,
-                      help="joblib backend: loky = local worker processes.")(fn)
+    fn = click.option("--scheduler", default=None, metavar="ADDR",
+                      help="dask: tcp://HOST:PORT of a running scheduler (default: a local cluster on "
+                           "127.0.0.1 with -j workers); ray: the cluster address.")(fn)
+    fn = click.option("--backend", type=click.Choice(["loky", "dask", "ray"]), default="loky", show_default=True,
+                      help="Where scenes run: loky = local worker processes; dask or ray = a cluster "
+                           "(extras 'dask' / 'ray').")(fn)
     fn = click.option("-j", "--jobs", type=click.IntRange(1), default=None,
                       help="Scenes processed in parallel (default: all cores).")(fn)
     fn = click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
@@ -186,8 +192,8 @@ def _override(cfg, **values):
               help="Also match each camera with itself in the next frame, for triangulate's "
                    "calibration correction (needs world poses) [on; off in the paper preset].")
 @handles_input_errors
-def extract_matches_cmd(manifests, out, jobs, backend, overwrite, strict_paths, preset, backend_features,
-                        contrast_threshold, edge_threshold, max_features, precise_upscale, scale, region,
+def extract_matches_cmd(manifests, out, jobs, backend, scheduler, overwrite, strict_paths, preset,
+                        backend_features, contrast_threshold, edge_threshold, max_features, precise_upscale, scale, region,
                         region_fraction, overlap_depth, ratio, gamma, matcher, static_calibration, temporal):
     """Region-masked SIFT matches with the calibrated epipolar filter -> OUT/<scene>/matches.h5."""
     import dataclasses
@@ -210,7 +216,7 @@ def extract_matches_cmd(manifests, out, jobs, backend, overwrite, strict_paths, 
         raise click.UsageError(str(exc)) from None
     _load_all(manifests, strict_paths)
     task = partial(extract_matches, out_dir=out, cfg=cfg, overwrite=overwrite)
-    _run_stage("extract-matches", task, manifests, out, jobs, backend)
+    _run_stage("extract-matches", task, manifests, out, jobs, backend, scheduler)
 
 
 @main.command("triangulate")
@@ -242,8 +248,8 @@ def extract_matches_cmd(manifests, out, jobs, backend, overwrite, strict_paths, 
               help="Re-fit each pair's orientation to the epipolar residual alone (for comparison: "
                    "worse on real data) [off].")
 @handles_input_errors
-def triangulate_cmd(manifests, out, jobs, backend, overwrite, strict_paths, preset, method, gamma, depth_range,
-                    max_reproj, min_angle, pixel_sigma, max_rel_sigma, temporal_refine, refine):
+def triangulate_cmd(manifests, out, jobs, backend, scheduler, overwrite, strict_paths, preset, method, gamma,
+                    depth_range, max_reproj, min_angle, pixel_sigma, max_rel_sigma, temporal_refine, refine):
     """Metric sparse pseudo depths from OUT/<scene>/matches.h5 -> OUT/<scene>/pseudo_depth.h5."""
     from functools import partial
 
@@ -258,7 +264,7 @@ def triangulate_cmd(manifests, out, jobs, backend, overwrite, strict_paths, pres
         raise click.UsageError(str(exc)) from None
     _load_all(manifests, strict_paths)
     _run_stage("triangulate", partial(triangulate, out_dir=out, cfg=cfg, overwrite=overwrite), manifests, out,
-               jobs, backend)
+               jobs, backend, scheduler)
 
 
 @main.command("evaluate-pseudo")

@@ -7,17 +7,19 @@ limited to one thread inside workers so that -j N uses N cores, not N x cores.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import joblib
 from tqdm import tqdm
 
 from .atomic import write_json
+from .errors import InputError
 
 
 @dataclass
@@ -61,19 +63,59 @@ def default_jobs() -> int:
     return os.cpu_count() or 1
 
 
+@contextlib.contextmanager
+def _backend(backend: str, scheduler: str | None, jobs: int) -> Iterator[None]:
+    """joblib's parallel_config for loky (local processes), dask or ray."""
+    if backend == "loky":
+        with joblib.parallel_config(backend="loky", n_jobs=jobs):
+            yield
+    elif backend == "dask":
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError:
+            raise InputError("--backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'") from None
+        if scheduler:
+            client, cluster = Client(scheduler), None
+        else:  # a private cluster on the loopback interface
+            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, host="127.0.0.1", dashboard_address=None,
+                                   processes=True)
+            client = Client(cluster)
+        try:
+            with joblib.parallel_config(backend="dask", n_jobs=-1):
+                yield
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    elif backend == "ray":
+        try:
+            import ray
+            from ray.util.joblib import register_ray
+        except ImportError:
+            raise InputError("--backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'") from None
+        register_ray()
+        ray.init(address=scheduler or None, ignore_reinit_error=True)
+        with joblib.parallel_config(backend="ray", n_jobs=-1):
+            yield
+    else:
+        raise InputError("--backend", backend, "unknown backend (loky, dask or ray)")
+
+
 def run_scenes(task: Callable[[Path], tuple[str, Path, dict]], manifests: list[Path], *, jobs: int | None = None,
                desc: str = "scenes", backend: str = "loky", progress: bool | None = None,
-               threads: int | None = None) -> list[SceneResult]:
+               threads: int | None = None, scheduler: str | None = None) -> list[SceneResult]:
     """Run `task(manifest) -> (status, output path, stats)` over the manifests.
 
     threads: OpenCV and torch threads inside each job (default: the cores divided by the jobs,
     so -j 1 still uses every core). progress: None shows a bar only on a terminal.
+    backend: loky (local processes), dask (scheduler = tcp://HOST:PORT of an existing cluster,
+    else a LocalCluster of `jobs` workers on 127.0.0.1) or ray (scheduler = ray address).
     """
     jobs = jobs or default_jobs()
     n = min(jobs, len(manifests)) or 1
     threads = threads or max(1, default_jobs() // n)
     results = []
-    with joblib.parallel_config(backend=backend, n_jobs=n):
+    with _backend(backend, scheduler, n):
         gen = joblib.Parallel(return_as="generator_unordered")(
             joblib.delayed(_run_one)(task, Path(m), threads) for m in manifests)
         for res in tqdm(gen, total=len(manifests), desc=desc, unit="scene", disable=None if progress is None else not progress):

@@ -1,0 +1,88 @@
+"""Scale out and hold up: kill -9 mid-run resumes to identical caches; dask gives loky's caches."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from sfm_pseudo.synthetic import make_synthetic
+
+from conftest import REPO
+
+
+@pytest.fixture(scope="module")
+def small_scenes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("small")
+    return [make_synthetic(root / f"s{k}", cameras=2, frames=2, size=(320, 192), seed=k, scene=f"small_{k}")
+            for k in range(4)]
+
+
+def _cli(*args, **kw):
+    return subprocess.Popen([sys.executable, str(REPO / "cli.py"), *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _contents(path):
+    """Every dataset and attribute of an HDF5 file, except the creation time."""
+    out = {}
+    with h5py.File(path) as f:
+        out["/"] = {k: v for k, v in f.attrs.items() if k not in ("created", "stats")}
+        f.visititems(lambda name, obj: out.__setitem__(name, (obj[()] if isinstance(obj, h5py.Dataset) else None,
+                                                              dict(obj.attrs))))
+    return out
+
+
+def _assert_same(a, b):
+    ca, cb = _contents(a), _contents(b)
+    assert ca.keys() == cb.keys()
+    for key in ca:
+        if key == "/":
+            assert ca[key] == cb[key]
+            continue
+        (da, aa), (db, ab) = ca[key], cb[key]
+        assert (da is None) == (db is None) and (da is None or np.array_equal(da, db)), key
+        assert aa.keys() == ab.keys() and all(np.array_equal(aa[k], ab[k]) for k in aa), key
+
+
+def test_kill_9_mid_run_resumes_to_identical_caches(small_scenes, tmp_path):
+    ref = _cli("extract-matches", *small_scenes, "--out", tmp_path / "ref", "-j", "1")
+    assert ref.wait() == 0, ref.stderr.read()
+    out = tmp_path / "killed"
+    proc = _cli("extract-matches", *small_scenes, "--out", out, "-j", "1", start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(out.glob("*/matches.h5"))) < 1:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # the process group: the CLI and its workers
+    proc.wait()
+    done_before = {p.parent.name for p in out.glob("*/matches.h5")}
+    assert 1 <= len(done_before) < 4, "the kill should land mid-run"
+    for p in out.glob("*/matches.h5"):  # what looks complete is complete
+        h5py.File(p).close()
+    rerun = _cli("extract-matches", *small_scenes, "--out", out, "-j", "1")  # takes over the stale lock
+    assert rerun.wait() == 0, rerun.stderr.read()
+    assert f"{len(done_before)} skipped" in rerun.stdout.read()
+    assert not list(out.glob("*/.*.tmp")) and not (out / ".sfm-pseudo.lock").exists()
+    for k in range(4):
+        _assert_same(tmp_path / "ref" / f"small_{k}" / "matches.h5", out / f"small_{k}" / "matches.h5")
+
+
+def test_dask_local_cluster_matches_loky(small_scenes, tmp_path):
+    pytest.importorskip("dask.distributed")
+    from functools import partial
+
+    from sfm_pseudo.extract_matches import extract_matches
+    from sfm_pseudo.parallel import run_scenes
+
+    loky = run_scenes(partial(extract_matches, out_dir=tmp_path / "loky"), small_scenes[:2], jobs=2, progress=False)
+    dask = run_scenes(partial(extract_matches, out_dir=tmp_path / "dask"), small_scenes[:2], jobs=2, progress=False,
+                      backend="dask")
+    assert [r.status for r in loky] == [r.status for r in dask] == ["done", "done"]
+    for k in range(2):
+        _assert_same(tmp_path / "loky" / f"small_{k}" / "matches.h5", tmp_path / "dask" / f"small_{k}" / "matches.h5")
