@@ -118,8 +118,12 @@ def _run_stage(stage: str, task, manifests, out: Path, jobs, backend, scheduler=
         results = run_scenes(task, list(manifests), jobs=jobs, desc=stage, backend=backend, scheduler=scheduler)
     seconds = time.perf_counter() - t0
     config = task.keywords["cfg"].to_dict() if hasattr(task, "keywords") else {}
-    report = write_report(out / f"{stage.replace('-', '_')}_report.json", stage=stage, config=config,
-                          results=results, seconds=seconds)
+    try:
+        report = write_report(out / f"{stage.replace('-', '_')}_report.json", stage=stage, config=config,
+                              results=results, seconds=seconds)
+    except OSError as exc:
+        click.echo(f"error: {out}: cannot write the run report ({exc.strerror or exc})", err=True)
+        sys.exit(1)
     click.echo(summary_line(stage, results, seconds, report))
     for r in results:
         if r.status == "failed":

@@ -78,11 +78,25 @@ def read_image(path: Path, *, grayscale: bool = False, reduce: int = 1) -> np.nd
         raise InputError(path, "", "image file not found")
     if path.stat().st_size == 0:
         raise InputError(path, "", "empty image file")
+    _check_complete(path)
     flag = _REDUCED_GRAY[reduce] if grayscale else cv2.IMREAD_COLOR
     img = cv2.imread(str(path), flag)
     if img is None:
         raise InputError(path, "", "image cannot be decoded (corrupt or truncated)")
     return img if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _check_complete(path: Path) -> None:
+    """Refuse PNG/JPEG files cut short: libjpeg decodes a truncated JPEG into a partly grey
+    image with only a warning, which would silently become wrong matches."""
+    with open(path, "rb") as f:
+        head = f.read(8)
+        f.seek(max(0, path.stat().st_size - 64))
+        tail = f.read()
+    if head[:2] == b"\xff\xd8" and b"\xff\xd9" not in tail:
+        raise InputError(path, "", "truncated JPEG (no end-of-image marker)")
+    if head == b"\x89PNG\r\n\x1a\n" and b"IEND" not in tail:
+        raise InputError(path, "", "truncated PNG (no IEND chunk)")
 
 
 def read_mask(path: Path, *, size: tuple[int, int]) -> np.ndarray:

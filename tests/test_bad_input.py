@@ -1,0 +1,163 @@
+"""Bad input through the CLI: a one-line error naming file and field, the right exit code, and
+nothing computed before is lost or corrupted."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cli import main
+from sfm_pseudo.errors import ManifestError
+from sfm_pseudo.manifest import load_manifest
+
+from conftest import write_variant
+from test_manifest import BAD
+
+
+def _run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+@pytest.mark.parametrize("name,edit,field,reason", BAD, ids=[b[0] for b in BAD])
+def test_every_manifest_fault_through_the_cli(pair_scene, tmp_path, name, edit, field, reason):
+    bad = write_variant(pair_scene, tmp_path, edit)
+    out = tmp_path / "out"
+    res = _run("extract-matches", bad, "--out", out)
+    assert res.exit_code == 2
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and f"{field}: " in lines[0] and reason in lines[0] and str(bad) in lines[0]
+    assert not out.exists()  # nothing written
+
+
+def _copy_scene(pair_scene, tmp_path, name):
+    dst = tmp_path / name
+    shutil.copytree(pair_scene.parent, dst)
+    doc = json.loads((dst / "manifest.json").read_text())
+    doc["scene"] = name
+    (dst / "manifest.json").write_text(json.dumps(doc))
+    return dst / "manifest.json", doc
+
+
+def test_zero_byte_image_is_refused_up_front(pair_scene, tmp_path):
+    manifest, doc = _copy_scene(pair_scene, tmp_path, "empty")
+    (manifest.parent / doc["frames"][0]["images"]["CAM_BACK_LEFT"]).write_bytes(b"")
+    res = _run("extract-matches", manifest, "--out", tmp_path / "out")
+    assert res.exit_code == 2 and "frames[0].images.CAM_BACK_LEFT: empty image file" in res.output
+
+
+def test_truncated_jpeg_fails_its_scene_only(pair_scene, tmp_path):
+    manifest, doc = _copy_scene(pair_scene, tmp_path, "jpeg")
+    rel = doc["frames"][1]["images"]["CAM_FRONT_LEFT"]
+    img = cv2.imread(str(manifest.parent / rel))
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    (manifest.parent / "cut.jpg").write_bytes(jpg[: len(jpg) // 2])  # header intact, the rest gone
+    doc["frames"][1]["images"]["CAM_FRONT_LEFT"] = "cut.jpg"
+    manifest.write_text(json.dumps(doc))
+    load_manifest(manifest)  # the header is fine: only decoding can tell
+    out = tmp_path / "out"
+    res = _run("extract-matches", pair_scene, manifest, "--out", out, "-j", "1")
+    assert res.exit_code == 1
+    report = json.loads((out / "extract_matches_report.json").read_text())
+    failed = [r for r in report["scenes"] if r["status"] == "failed"]
+    assert len(failed) == 1 and "truncated JPEG" in failed[0]["error"]
+    assert (out / load_manifest(pair_scene).scene / "matches.h5").is_file()
+
+
+def test_strict_paths_through_the_cli(pair_scene, tmp_path):
+    outside = tmp_path / "elsewhere.png"
+    shutil.copy(pair_scene.parent / "rgb" / "CAM_FRONT_LEFT" / "000000.png", outside)
+
+    bad = write_variant(pair_scene, tmp_path, lambda d: d["frames"][0]["images"].update(
+        CAM_FRONT_LEFT=os.path.relpath(outside, pair_scene.parent)))
+    res = _run("extract-matches", bad, "--out", tmp_path / "out", "--strict-paths")
+    assert res.exit_code == 2 and "leaves image_root" in res.output
+
+
+def test_cache_of_another_format_is_redone_or_refused(pair_scene, tmp_path):
+    out = tmp_path / "out"
+    scene = load_manifest(pair_scene).scene
+    cache = out / scene / "matches.h5"
+    cache.parent.mkdir(parents=True)
+    with h5py.File(cache, "w") as f:  # an older format with the same name
+        f.attrs["format"] = "sfm-pseudo/matches@0"
+    res = _run("triangulate", pair_scene, "--out", out)
+    assert res.exit_code == 1
+    report = json.loads((out / "triangulate_report.json").read_text())
+    assert "expected 'sfm-pseudo/matches@1', found 'sfm-pseudo/matches@0'" in report["scenes"][0]["error"]
+    assert _run("extract-matches", pair_scene, "--out", out).exit_code == 0  # not current: redone
+    with h5py.File(cache) as f:
+        assert f.attrs["format"] == "sfm-pseudo/matches@1"
+    # A matches cache of another version of the manifest is refused, not silently mixed.
+    changed = write_variant(pair_scene, tmp_path, lambda d: d.update(dataset="synthetic-edited"))
+    doc = json.loads(changed.read_text())
+    doc["scene"] = scene
+    changed.write_text(json.dumps(doc))
+    assert _run("triangulate", changed, "--out", out).exit_code == 1
+    report = json.loads((out / "triangulate_report.json").read_text())
+    assert "another version of the manifest" in report["scenes"][0]["error"]
+
+
+def test_full_disk_fails_the_scene_and_keeps_earlier_caches(pair_scene, tmp_path, monkeypatch):
+    second, _ = _copy_scene(pair_scene, tmp_path, "second")
+    out = tmp_path / "out"
+    assert _run("extract-matches", pair_scene, "--out", out, "-j", "1").exit_code == 0
+    first_cache = out / load_manifest(pair_scene).scene / "matches.h5"
+    before = first_cache.read_bytes()
+    import sfm_pseudo.atomic as atomic
+
+    real_fsync = atomic.os.fsync
+
+    def full_disk(fd):  # the disk fills up while a cache is written (reports still fit)
+        if "matches.h5" in os.readlink(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_fsync(fd)
+
+    monkeypatch.setattr(atomic.os, "fsync", full_disk)
+    res = _run("extract-matches", pair_scene, second, "--out", out, "-j", "1", "--overwrite")
+    monkeypatch.setattr(atomic.os, "fsync", real_fsync)
+    assert res.exit_code == 1
+    report = json.loads((out / "extract_matches_report.json").read_text())
+    assert all(r["status"] == "failed" and "No space left" in r["error"] for r in report["scenes"])
+    assert first_cache.read_bytes() == before  # the old cache is untouched
+    assert not (out / "second" / "matches.h5").exists() and not list(out.rglob("*.tmp"))
+
+
+_JSON = st.recursive(st.none() | st.booleans() | st.integers(-5, 5) | st.floats(allow_nan=True) | st.text(max_size=5),
+                     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=5), inner, max_size=4),
+                     max_leaves=8)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(path=st.lists(st.sampled_from(["cameras", "CAM_FRONT_LEFT", "K", "frames", 0, 1, "images", "ring",
+                                      "T_rig_from_cam", "T_world_from_rig", "lidar", "depth", "id", "width",
+                                      "mask", "format", "image_root"]), min_size=1, max_size=4), value=_JSON)
+def test_fuzzed_manifests_load_or_raise_manifest_error(pair_scene, tmp_path_factory, path, value):
+    doc = json.loads(pair_scene.read_text())
+    doc["image_root"] = str(pair_scene.parent)
+    obj = doc
+    for key in path[:-1]:
+        try:
+            obj = obj[key]
+        except (KeyError, IndexError, TypeError):
+            break
+    else:
+        try:
+            obj[path[-1]] = value
+        except (IndexError, TypeError):
+            pass
+    out = tmp_path_factory.mktemp("fuzz") / "m.json"
+    out.write_text(json.dumps(doc))
+    try:
+        load_manifest(out)
+    except ManifestError as exc:
+        assert "\n" not in str(exc)
