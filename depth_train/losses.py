@@ -1,0 +1,99 @@
+"""Training losses of the SurroundDepth recipe, for batches of images (B, 3, H, W) in [0, 1].
+
+- photometric error: 0.85 (1 - SSIM) / 2 + 0.15 L1 (Monodepth2);
+- warping a source image into the target view with a depth map and a relative pose;
+- temporal loss: per-pixel minimum reprojection over the sources, with auto-masking;
+- spatial loss: photometric error into a ring neighbour with the known extrinsics, masked by
+  validity (in the neighbour's image, in front of it) and by the occlusion mask;
+- edge-aware smoothness of the mean-normalised disparity;
+- sparse pseudo-depth loss: L1 in metres at the pseudo points, sampled bilinearly.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from .geometry import backproject, project, to_grid_sample
+
+
+def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(1 - SSIM) / 2 per pixel over 3x3 windows (reflection padded), (B, C, H, W)."""
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x ** 2
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y ** 2
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)
+    den = (mu_x ** 2 + mu_y ** 2 + c1) * (sigma_x + sigma_y + c2)
+    return torch.clamp((1 - num / den) / 2, 0, 1)
+
+
+def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
+    """alpha SSIM + (1 - alpha) L1, averaged over channels: (B, 1, H, W)."""
+    l1 = (pred - target).abs().mean(1, keepdim=True)
+    return alpha * ssim_dissimilarity(pred, target).mean(1, keepdim=True) + (1 - alpha) * l1
+
+
+def warp(source: torch.Tensor, depth: torch.Tensor, K_target: torch.Tensor, K_source: torch.Tensor,
+         source_from_target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Resample `source` (B, 3, H, W) into the target view: target depth (B, 1, H, W), intrinsics
+    (B, 3, 3), pose (B, 4, 4). Returns (warped (B, 3, H, W), valid (B, 1, H, W) bool): valid
+    where the point lands inside the source image and in front of it."""
+    B, _, H, W = depth.shape
+    pts = backproject(depth, torch.linalg.inv(K_target))
+    uv, z = project(pts, K_source, source_from_target)
+    Hs, Ws = source.shape[-2:]
+    grid = to_grid_sample(uv, H, W) if (Hs, Ws) == (H, W) else _grid_for(uv, H, W, Hs, Ws)
+    warped = F.grid_sample(source, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= Ws - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= Hs - 1) & (z[:, 0] > 1e-3)
+    return warped, inside.view(B, 1, H, W)
+
+
+def _grid_for(uv, H, W, Hs, Ws):
+    g = uv.reshape(uv.shape[0], 2, H, W).permute(0, 2, 3, 1)
+    return torch.stack([2 * g[..., 0] / (Ws - 1) - 1, 2 * g[..., 1] / (Hs - 1) - 1], -1)
+
+
+def temporal_loss(target: torch.Tensor, warped: list[torch.Tensor], sources: list[torch.Tensor],
+                  mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-pixel minimum reprojection over the warped sources (t-1, t+1), auto-masked: a pixel
+    counts only where some warped source beats every unwarped one (static scenes and objects
+    moving with the camera otherwise teach infinite depth)."""
+    reproj = torch.cat([photometric_error(w, target) for w in warped], 1)
+    identity = torch.cat([photometric_error(s, target) for s in sources], 1)
+    identity = identity + 1e-5 * torch.linspace(0, 1, identity.shape[1], device=identity.device).view(1, -1, 1, 1)
+    best, _ = reproj.min(1, keepdim=True)
+    keep = best < identity.min(1, keepdim=True)[0]
+    if mask is not None:
+        keep = keep & mask
+    return (best * keep).sum() / keep.sum().clamp_min(1)
+
+
+def spatial_loss(target: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor,
+                 mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Photometric error into a ring neighbour, averaged where the warp is valid (and unmasked)."""
+    keep = valid if mask is None else valid & mask
+    return (photometric_error(warped, target) * keep).sum() / keep.sum().clamp_min(1)
+
+
+def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, scale: int = 0) -> torch.Tensor:
+    """Edge-aware smoothness of the mean-normalised disparity, weighted 1e-3 / 2^scale."""
+    d = disp / disp.mean((2, 3), keepdim=True).clamp_min(1e-7)
+    dx, dy = (d[..., :, 1:] - d[..., :, :-1]).abs(), (d[..., 1:, :] - d[..., :-1, :]).abs()
+    ix = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
+    iy = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
+    return 1e-3 / 2 ** scale * ((dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean())
+
+
+def sparse_depth_loss(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tensor,
+                      weight: torch.Tensor | None = None) -> torch.Tensor:
+    """L1 in metres between `depth` (B, 1, H, W) sampled bilinearly at uv (B, P, 2, pixels of this
+    resolution) and the pseudo depths target (B, P). weight (B, P): 0 drops a point (padding),
+    1/sigma weights by confidence."""
+    B, _, H, W = depth.shape
+    grid = torch.stack([2 * uv[..., 0] / (W - 1) - 1, 2 * uv[..., 1] / (H - 1) - 1], -1)[:, None]  # (B, 1, P, 2)
+    pred = F.grid_sample(depth, grid, mode="bilinear", align_corners=True)[:, 0, 0]  # (B, P)
+    w = torch.ones_like(target) if weight is None else weight
+    return ((pred - target).abs() * w).sum() / w.sum().clamp_min(1e-7)

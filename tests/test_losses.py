@@ -1,0 +1,105 @@
+"""Losses on a synthetic surround sample: minimal for the true depth and pose, larger under a
+wrong scale; the spatial warp with GT depth reproduces the neighbour image in the overlap."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from depth_train.losses import (photometric_error, smoothness_loss, sparse_depth_loss, spatial_loss,
+                                temporal_loss, warp)
+from sfm_pseudo.gt import true_correspondences
+from sfm_pseudo.images import read_image
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.synthetic import make_synthetic
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory):
+    return load_manifest(make_synthetic(tmp_path_factory.mktemp("loss"), cameras=6, frames=3, size=(320, 192),
+                                        seed=2))
+
+
+def _img(frame, cam):
+    return torch.from_numpy(read_image(frame.images[cam]).astype(np.float32) / 255).permute(2, 0, 1)[None]
+
+
+def _depth(frame, cam):
+    return torch.from_numpy(np.load(frame.depth[cam]))[None, None]
+
+
+def _t(x):
+    return torch.from_numpy(np.asarray(x, np.float32))[None]
+
+
+def test_spatial_warp_with_gt_depth_reproduces_the_neighbour(sample):
+    m, fr = sample, sample.frames[0]
+    for src, dst in m.pairs():  # warp dst into src's view
+        depth = _depth(fr, src)
+        T = _t(m.cam_from_cam(fr, src=src, dst=dst))
+        warped, valid = warp(_img(fr, dst), depth, _t(m.cameras[src].K), _t(m.cameras[dst].K), T)
+        uv_i, _, vis = true_correspondences(m.cameras[src].K, m.cameras[dst].K, T[0].double().numpy(),
+                                            depth[0, 0].numpy(), np.load(fr.depth[dst]))
+        seen = torch.zeros_like(valid)  # visible in both views (not occluded in dst)
+        seen[0, 0, uv_i[vis, 1].astype(int), uv_i[vis, 0].astype(int)] = True
+        err = photometric_error(warped, _img(fr, src))
+        shifted = photometric_error(torch.roll(warped, 7, dims=-1), _img(fr, src))
+        assert (valid & seen).float().mean() > 0.03, (src, dst)
+        assert err[valid & seen].median() < 0.5 * shifted[valid & seen].median(), (src, dst)
+        losses = [spatial_loss(_img(fr, src), *warp(_img(fr, dst), depth * s, _t(m.cameras[src].K),
+                                                     _t(m.cameras[dst].K), T), mask=depth > 0) for s in (1.0, 1.5, 0.6)]
+        assert losses[0] < losses[1] and losses[0] < losses[2], (src, dst, losses)
+
+
+def test_temporal_loss_is_lowest_at_the_true_scale(sample):
+    m = sample
+    prev, cur, nxt = m.frames
+    for cam in ("CAM_FRONT_LEFT", "CAM_BACK_RIGHT"):
+        c = m.cameras[cam]
+        K = _t(c.K)
+        depth = _depth(cur, cam)
+        poses = [_t(np.linalg.inv(f.world_from_camera(c)) @ cur.world_from_camera(c)) for f in (prev, nxt)]
+        sources = [_img(f, cam) for f in (prev, nxt)]
+
+        def loss(scale):
+            warped = [warp(s, depth * scale, K, K, T)[0] for s, T in zip(sources, poses)]
+            return temporal_loss(_img(cur, cam), warped, sources, mask=depth > 0)
+
+        l_true, l_big, l_small = loss(1.0), loss(1.4), loss(0.7)
+        assert l_true < l_big and l_true < l_small, (cam, l_true, l_big, l_small)
+
+
+def test_sparse_depth_loss_is_zero_at_gt_and_grows_with_scale(sample):
+    fr = sample.frames[0]
+    depth = _depth(fr, "CAM_FRONT")
+    rng = np.random.default_rng(0)
+    v, u = np.nonzero(depth[0, 0].numpy() > 0)
+    pick = rng.choice(len(u), 200, replace=False)
+    uv = torch.tensor(np.stack([u[pick], v[pick]], 1), dtype=torch.float32)[None]
+    target = depth[0, 0][v[pick], u[pick]][None]
+    assert sparse_depth_loss(depth, uv, target) < 1e-5
+    l2 = sparse_depth_loss(depth * 1.2, uv, target)
+    np.testing.assert_allclose(l2.item(), 0.2 * target.mean().item(), rtol=1e-4)
+    weight = torch.zeros_like(target)
+    weight[0, :10] = 1
+    np.testing.assert_allclose(sparse_depth_loss(depth * 1.2, uv, target, weight).item(),
+                               0.2 * target[0, :10].mean().item(), rtol=1e-4)
+
+
+def test_smoothness_is_zero_for_flat_disparity_and_edge_aware():
+    img = torch.zeros(1, 3, 16, 16)
+    assert smoothness_loss(torch.full((1, 1, 16, 16), 0.3), img) == 0
+    step = torch.zeros(1, 1, 16, 16)
+    step[..., 8:] = 1.0
+    step += 0.1
+    edge = torch.zeros(1, 3, 16, 16)
+    edge[..., 8:] = 1.0  # an image edge where the disparity jumps
+    assert smoothness_loss(step, edge) < smoothness_loss(step, img)
+    assert smoothness_loss(step, img, scale=1) == pytest.approx(smoothness_loss(step, img).item() / 2)
+
+
+def test_automask_ignores_pixels_a_static_source_explains():
+    target = torch.rand(1, 3, 8, 8)
+    static = target.clone()  # the source did not move: the unwarped image already fits
+    assert temporal_loss(target, [torch.rand(1, 3, 8, 8)], [static]) == 0
