@@ -1,0 +1,132 @@
+"""SurroundDataset: manifests + pseudo_depth.h5 caches -> training samples of all N cameras.
+
+A sample is frame t of one scene: the N images resized to the training size (intrinsics scaled
+with the pixel-centre convention), the same cameras at t-1 and t+1 (frames without both are
+not targets), occlusion masks, the extrinsics and the spatial relative poses to the two ring
+neighbours, and the sparse pseudo depths of every image with uv rescaled, padded to a fixed
+count with weight 0. HDF5 files are opened lazily, one handle per worker process, so the
+dataset is safe with DataLoader workers. Colour augmentation is drawn once per sample and
+applied identically to every view and time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import torch
+
+from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, open_cache
+from sfm_pseudo.geometry import scale_intrinsics
+from sfm_pseudo.images import read_image, read_mask
+from sfm_pseudo.manifest import Manifest, load_manifest
+from sfm_pseudo.triangulate import pseudo_depth_path
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    height: int = 192
+    width: int = 320
+    max_points: int = 2000  # pseudo points per image (a deterministic subsample when more)
+    augment: bool = False
+    min_angle: float = 0.0  # drop pseudo points below this triangulation angle (degrees)
+    max_reproj: float | None = None  # ... or above this reprojection error (px)
+
+
+class SurroundDataset(torch.utils.data.Dataset):
+    def __init__(self, manifests: list[str | Path], *, pseudo_dir: str | Path | None = None,
+                 cfg: DataConfig = DataConfig(), seed: int = 0):
+        self.cfg, self.seed = cfg, seed
+        self.scenes: list[Manifest] = [load_manifest(p, check_images=False) for p in manifests]
+        self.pseudo = [None if pseudo_dir is None else pseudo_depth_path(pseudo_dir, m.scene) for m in self.scenes]
+        for path in self.pseudo:
+            if path is not None:
+                open_cache(path, PSEUDO_DEPTH_FORMAT).close()  # fail early, with the file named
+        # Targets: frames with a previous and a next frame.
+        self.index = [(s, t) for s, m in enumerate(self.scenes) for t in range(1, len(m.frames) - 1)]
+        self._handles: dict[int, h5py.File] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getstate__(self):  # DataLoader workers open their own HDF5 handles
+        state = self.__dict__.copy()
+        state["_handles"] = {}
+        return state
+
+    def _h5(self, s: int) -> h5py.File | None:
+        if self.pseudo[s] is None:
+            return None
+        if s not in self._handles:
+            self._handles[s] = h5py.File(self.pseudo[s], "r")
+        return self._handles[s]
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        s, t = self.index[i]
+        m = self.scenes[s]
+        cams = [m.cameras[c] for c in m.ring]
+        H, W = self.cfg.height, self.cfg.width
+        jitter = self._jitter(i)
+        frames = {"images": m.frames[t], "prev": m.frames[t - 1], "next": m.frames[t + 1]}
+        sample = {k: torch.stack([self._image(fr.images[c.name], jitter) for c in cams]) for k, fr in frames.items()}
+        sample["K"] = torch.tensor(np.stack([scale_intrinsics(c.K, W / c.width, H / c.height) for c in cams]),
+                                   dtype=torch.float32)
+        sample["rig_from_cam"] = torch.tensor(np.stack([c.rig_from_cam for c in cams]), dtype=torch.float32)
+        n = len(cams)
+        nbrs = np.array([[(k - 1) % n, (k + 1) % n] for k in range(n)])
+        frame = m.frames[t]
+        sample["neighbours"] = torch.tensor(nbrs)
+        sample["nbr_from_cam"] = torch.tensor(np.stack([[m.cam_from_cam(frame, src=m.ring[k], dst=m.ring[j])
+                                                         for j in nbrs[k]] for k in range(n)]), dtype=torch.float32)
+        sample["masks"] = torch.stack([self._mask(c) for c in cams])
+        if self.pseudo[s] is not None:
+            sample.update(self._points(self._h5(s), frame.id, cams))
+        return sample
+
+    def _jitter(self, i: int) -> np.ndarray | None:
+        if not self.cfg.augment:
+            return None
+        rng = np.random.default_rng((self.seed, i))
+        return rng.uniform([0.8, 0.8, -0.05], [1.2, 1.2, 0.05])  # brightness, contrast, colour shift
+
+    def _image(self, path: Path, jitter) -> torch.Tensor:
+        img = cv2.resize(read_image(path), (self.cfg.width, self.cfg.height), interpolation=cv2.INTER_AREA)
+        x = torch.from_numpy(img.astype(np.float32) / 255.0).permute(2, 0, 1)
+        if jitter is not None:
+            b, c, shift = jitter
+            mean = x.mean()
+            x = ((x - mean) * c + mean) * b + shift
+        return x.clamp(0, 1)
+
+    def _mask(self, cam) -> torch.Tensor:
+        if cam.mask is None:
+            return torch.ones(1, self.cfg.height, self.cfg.width, dtype=torch.bool)
+        mask = read_mask(cam.mask, size=(cam.width, cam.height)).astype(np.uint8)
+        small = cv2.resize(mask, (self.cfg.width, self.cfg.height), interpolation=cv2.INTER_NEAREST)
+        return torch.from_numpy(small > 0)[None]
+
+    def _points(self, f: h5py.File, frame_id: str, cams) -> dict[str, torch.Tensor]:
+        P = self.cfg.max_points
+        uv = np.zeros((len(cams), P, 2), np.float32)
+        depth = np.zeros((len(cams), P), np.float32)
+        sigma = np.ones((len(cams), P), np.float32)
+        weight = np.zeros((len(cams), P), np.float32)
+        for k, cam in enumerate(cams):
+            g = f[f"{frame_id}/{cam.name}"]
+            keep = g["angle"][()] >= self.cfg.min_angle
+            if self.cfg.max_reproj is not None:
+                keep &= g["reproj"][()] <= self.cfg.max_reproj
+            idx = np.flatnonzero(keep)
+            if len(idx) > P:  # deterministic subsample
+                idx = np.sort(np.random.default_rng((self.seed, k, len(idx))).choice(idx, P, replace=False))
+            sx, sy = self.cfg.width / cam.width, self.cfg.height / cam.height
+            pts = g["uv"][()][idx]
+            uv[k, :len(idx)] = np.stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5], 1)
+            depth[k, :len(idx)] = g["depth"][()][idx]
+            sigma[k, :len(idx)] = g["sigma"][()][idx]
+            weight[k, :len(idx)] = 1.0
+        return {"pseudo_uv": torch.from_numpy(uv), "pseudo_depth": torch.from_numpy(depth),
+                "pseudo_sigma": torch.from_numpy(sigma), "pseudo_weight": torch.from_numpy(weight)}
