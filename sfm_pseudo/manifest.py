@@ -260,6 +260,8 @@ class _Reader:
         if len(ring) < 2:
             self.fail("ring", f"needs at least 2 cameras, got {len(ring)}")
         for i, name in enumerate(ring):
+            if not isinstance(name, str):
+                self.fail(f"ring[{i}]", f"expected a camera name, got {type(name).__name__}")
             if name not in cameras:
                 self.fail(f"ring[{i}]", f"unknown camera '{name}'")
         if len(set(ring)) != len(ring):

@@ -112,4 +112,4 @@ def test_corrupt_image_fails_only_its_scene(pair_scene, tmp_path):
     assert (out / load_manifest(good).scene / "matches.h5").is_file()
     assert not (out / "corrupt" / "matches.h5").exists()
     failed = [r for r in report["scenes"] if r["status"] == "failed"][0]
-    assert "cannot be decoded" in failed["error"]
+    assert "truncated PNG" in failed["error"]
