@@ -6,6 +6,7 @@ Exit codes: 0 success, 1 some scenes failed (the others are kept), 2 bad argumen
 from __future__ import annotations
 
 import functools
+import json
 import sys
 from pathlib import Path
 
@@ -337,19 +338,89 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
     click.echo(f"convert {dataset}: wrote {len(paths)} manifests to {out}")
 
 
-def _not_yet(name: str, issue: str):
-    @main.command(name, context_settings={"ignore_unknown_options": True, "allow_extra_args": True},
-                  help=f"(not yet available: {issue})", add_help_option=True)
-    def cmd():
-        click.echo(f"error: '{name}' is not yet available ({issue})", err=True)
-        sys.exit(2)
+@main.command("train")
+@click.option("--stage", type=click.Choice(["pretrain", "finetune"]), required=True,
+              help="pretrain = pseudo-depth + temporal photometric (learns the scale); finetune = "
+                   "spatial + temporal photometric, from --init.")
+@click.option("--manifests", multiple=True, required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Scene manifests to train on (repeat the option).")
+@click.option("--pseudo", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Folder that triangulate wrote (DIR/<scene>/pseudo_depth.h5); needed to pretrain.")
+@click.option("--run", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Run folder: config.json and checkpoints/; rerunning resumes from checkpoints/last.pt.")
+@click.option("--init", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Checkpoint to start from (the pretrained one, to finetune).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="JSON file of TrainConfig fields (as in a run's config.json); options given here override it.")
+@click.option("--epochs", type=click.IntRange(1), default=None, help="Epochs [20].")
+@click.option("--batch-size", type=click.IntRange(1), default=None, help="Samples (all cameras of a frame) per step [1].")
+@click.option("--lr", type=click.FloatRange(0, min_open=True), default=None, help="Adam learning rate [1e-4].")
+@click.option("--lr-step", type=click.IntRange(1), default=None, help="Epochs between x0.1 decays [15].")
+@click.option("--size", default=None, callback=_size, help="Training size WIDTHxHEIGHT, multiples of 32 [320x192].")
+@click.option("--cvt/--no-cvt", default=None, help="Cross-view transformer on or off [on].")
+@click.option("--cvt-depth", type=click.IntRange(1), default=None, help="Transformer blocks per CVT level [8].")
+@click.option("--device", default=None, help="torch device, e.g. cpu or cuda [cpu].")
+@click.option("--seed", type=int, default=None, help="Seed; runs on the CPU are deterministic [0].")
+@click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes [0].")
+@handles_input_errors
+def train_cmd(stage, manifests, pseudo, run, init, config_file, epochs, batch_size, lr, lr_step, size, cvt,
+              cvt_depth, device, seed, workers):
+    """Pretrain or finetune the surround depth network; checkpoints go to RUN/checkpoints/."""
+    from sfm_pseudo.errors import InputError
 
-    return cmd
+    from depth_train.train import Trainer, TrainConfig
+
+    try:
+        cfg = TrainConfig.from_dict(json.loads(config_file.read_text())) if config_file else TrainConfig()
+    except (OSError, ValueError, TypeError, KeyError) as exc:
+        raise InputError(config_file, "", f"not a train config ({exc})") from None
+    w, h = size or (None, None)
+    try:
+        cfg = _override(cfg, stage=stage, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, device=device,
+                        seed=seed, num_workers=workers)
+        cfg = _override(cfg, model=_override(cfg.model, height=h, width=w, cvt=cvt, cvt_depth=cvt_depth))
+        trainer = Trainer(cfg, list(manifests), pseudo_dir=pseudo, run=run, init=init)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    history = trainer.train()
+    last = history[-1] if history else {"epoch": trainer.epoch}
+    click.echo(f"train {stage}: {trainer.epoch} epochs; last epoch " +
+               ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k != "epoch") + f"; checkpoints in {run / 'checkpoints'}")
 
 
-for _name, _issue in [
-                      ("train", "depth_train training"), ("evaluate", "depth_train evaluation")]:
-    _not_yet(_name, _issue)
+@main.command("evaluate")
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="A checkpoint written by train.")
+@click.option("--manifests", multiple=True, required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Scenes to evaluate on (dense GT or LiDAR from the manifest).")
+@click.option("--median-scaling", is_flag=True, help="Scale each prediction by median(GT) / median(pred) first.")
+@click.option("--max-depth", type=click.FloatRange(0, min_open=True), default=200.0, show_default=True,
+              help="Depth cap of the ground truth (200 m for DDAD, 80 m for nuScenes).")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="JSON report path [beside the checkpoint: <name>_eval.json].")
+@handles_input_errors
+def evaluate_cmd(checkpoint, manifests, median_scaling, max_depth, out):
+    """Depth metrics of a checkpoint, scale-aware or median-scaled, per camera and averaged."""
+    from depth_train.evaluate import METRICS, evaluate
+    from depth_train.train import model_from_checkpoint
+    from sfm_pseudo.atomic import write_json
+
+    for m in manifests:
+        from sfm_pseudo.manifest import load_manifest
+
+        load_manifest(m)
+    report = evaluate(model_from_checkpoint(checkpoint), list(manifests), median_scaling=median_scaling,
+                      max_depth=max_depth)
+    out = out or checkpoint.with_name(checkpoint.stem + "_eval.json")
+    write_json(out, report)
+    click.echo(f"{'camera':<20}" + "".join(f"{k:>10}" for k in METRICS))
+    for name, row in list(report["cameras"].items()) + [("mean", report["mean"])]:
+        click.echo(f"{name:<20}" + "".join(f"{row[k]:>10.4f}" for k in METRICS))
+    click.echo(f"evaluate: {report['images']} images, median scale ratio pred/GT {report['scale_ratio_median']:.3f}; "
+               f"report {out}")
+
+
+
 
 
 if __name__ == "__main__":

@@ -49,12 +49,6 @@ def test_broken_manifest_one_line_exit_2(pair_scene, tmp_path):
     assert len(lines) == 1 and str(bad) in lines[0] and "cameras.CAM_FRONT_LEFT.K: not upper triangular" in lines[0]
 
 
-@pytest.mark.parametrize("verb", ["train", "evaluate"])
-def test_verbs_not_built_yet_exit_2(verb):
-    res = CliRunner().invoke(main, [verb, "x"])
-    assert res.exit_code == 2 and "not yet available" in res.output
-
-
 def test_demo_runs_every_stage(tmp_path):
     res = CliRunner().invoke(main, ["demo", "--out", str(tmp_path / "demo")])
     assert res.exit_code == 0, res.output

@@ -37,6 +37,16 @@ class DepthDecoder(nn.Module):
         self.disp = nn.ModuleDict({str(s): nn.Conv2d(DECODER_CHANNELS[s], 1, 3, padding=1, padding_mode="reflect")
                                    for s in self.scales})
 
+    def init_depth(self, depth: float, min_depth: float, max_depth: float) -> None:
+        """Start from a plausible depth instead of disparity 0.5 (= about 2 min_depth): with a
+        sigmoid output, climbing from 0.2 m to street depths would take thousands of steps."""
+        min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
+        d = min(max((1.0 / depth - min_disp) / (max_disp - min_disp), 1e-4), 1 - 1e-4)
+        with torch.no_grad():
+            for conv in self.disp.values():
+                conv.bias.fill_(float(torch.logit(torch.tensor(d))))
+                conv.weight.mul_(0.1)
+
     def forward(self, features: list[torch.Tensor]) -> dict[int, torch.Tensor]:
         out = {}
         x = features[-1]

@@ -28,6 +28,7 @@ class ModelConfig:
     min_depth: float = 0.1
     max_depth: float = 200.0
     focal_scale: float | None = None  # if set: depth *= fx / focal_scale (the seed code's option)
+    init_depth: float = 10.0  # the untrained network predicts this depth everywhere (disparity bias)
     joint_pose: bool = True
     pose_encoder_depth: int = 18
     scales: tuple[int, ...] = field(default=(0, 1, 2, 3))
@@ -65,6 +66,7 @@ class SurroundDepthModel(nn.Module):
                                                          depth=cfg.cvt_depth,
                                                          heads=max(1, CHANNELS[k] // cfg.cvt_head_dim))
         self.decoder = DepthDecoder(CHANNELS, cfg.scales)
+        self.decoder.init_depth(cfg.init_depth, cfg.min_depth, cfg.max_depth)
         self.pose_net = PoseNetwork(cfg.pose_encoder_depth, joint=cfg.joint_pose)
 
     def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:

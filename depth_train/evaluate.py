@@ -1,0 +1,74 @@
+"""Depth evaluation: abs rel, sq rel, RMSE, RMSE log, delta < 1.25^k per camera and averaged
+over cameras, scale-aware (metric) or with per-image median scaling, against dense GT or LiDAR."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from sfm_pseudo.images import read_image
+from sfm_pseudo.lidar import lidar_depth_image
+from sfm_pseudo.manifest import load_manifest
+
+METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+
+
+def depth_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """Standard metrics (Eigen et al.) over matching 1-D arrays of positive depths."""
+    thresh = np.maximum(gt / pred, pred / gt)
+    return {"abs_rel": float(np.mean(np.abs(gt - pred) / gt)), "sq_rel": float(np.mean((gt - pred) ** 2 / gt)),
+            "rmse": float(np.sqrt(np.mean((gt - pred) ** 2))),
+            "rmse_log": float(np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2))),
+            "a1": float(np.mean(thresh < 1.25)), "a2": float(np.mean(thresh < 1.25 ** 2)),
+            "a3": float(np.mean(thresh < 1.25 ** 3))}
+
+
+def predict(model, manifest, frame) -> np.ndarray:
+    """Metric depth (N, H, W) of every ring camera of one frame, at the original image size."""
+    cfg = model.cfg
+    cams = [manifest.cameras[c] for c in manifest.ring]
+    imgs = [cv2.resize(read_image(frame.images[c.name]), (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
+            for c in cams]
+    x = torch.from_numpy(np.stack(imgs).astype(np.float32) / 255).permute(0, 3, 1, 2)[None]
+    from sfm_pseudo.geometry import scale_intrinsics
+
+    K = torch.tensor(np.stack([scale_intrinsics(c.K, cfg.width / c.width, cfg.height / c.height) for c in cams]),
+                     dtype=torch.float32)[None]
+    with torch.no_grad():
+        depth = model.depth(model(x)[0], K)[0, :, 0].numpy()
+    return np.stack([cv2.resize(d, (c.width, c.height), interpolation=cv2.INTER_LINEAR) for d, c in zip(depth, cams)])
+
+
+def evaluate(model, manifests: list[Path], *, median_scaling: bool = False, min_depth: float = 0.1,
+             max_depth: float = 200.0) -> dict:
+    """Per-camera and mean metrics over every frame of the manifests, plus the median scale
+    ratio pred / GT (1.0 means the network has the real-world scale)."""
+    per_cam: dict[str, list[dict]] = {}
+    ratios = []
+    for path in manifests:
+        m = load_manifest(path, check_images=False)
+        for frame in m.frames:
+            depth = predict(model, m, frame)
+            for name, pred in zip(m.ring, depth):
+                cam = m.cameras[name]
+                gt = np.load(frame.depth[name]) if name in frame.depth else (
+                    lidar_depth_image(frame, cam) if frame.lidar is not None else None)
+                if gt is None:
+                    continue
+                ok = (gt > min_depth) & (gt < max_depth)
+                if ok.sum() == 0:
+                    continue
+                p, g = pred[ok], gt[ok].astype(np.float64)
+                ratio = float(np.median(p) / np.median(g))
+                ratios.append(ratio)
+                if median_scaling:
+                    p = p / ratio
+                p = np.clip(p, min_depth, max_depth)
+                per_cam.setdefault(name, []).append(depth_metrics(p, g))
+    cameras = {c: {k: float(np.mean([r[k] for r in rows])) for k in METRICS} for c, rows in per_cam.items()}
+    mean = {k: float(np.mean([c[k] for c in cameras.values()])) for k in METRICS} if cameras else {}
+    return {"median_scaling": median_scaling, "max_depth": max_depth, "cameras": cameras, "mean": mean,
+            "scale_ratio_median": float(np.median(ratios)) if ratios else None, "images": len(ratios)}

@@ -1,0 +1,221 @@
+"""Training stages: SfM pretraining and photometric finetuning (SurroundDepth's recipe).
+
+- pretrain: sparse pseudo-depth loss (metric, from sfm-pseudo's caches) + temporal photometric
+  loss with the joint pose network; this is where the network learns real-world scale;
+- finetune: spatial (ring neighbours, known extrinsics) + temporal photometric, from a
+  pretrained checkpoint (`init`). The seed paper found this better than training both at once.
+
+The run folder holds config.json (every option, written before training) and
+checkpoints/epoch_NNN.pt + last.pt (model, optimiser, scheduler, epoch). A rerun with the
+same config resumes from last.pt.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from sfm_pseudo.atomic import atomic_path, write_json
+
+from .data import DataConfig, SurroundDataset
+from .losses import smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss, warp
+from .networks import ModelConfig, SurroundDepthModel
+
+STAGES = ("pretrain", "finetune")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    stage: str = "pretrain"
+    epochs: int = 20
+    batch_size: int = 1
+    lr: float = 1e-4
+    lr_step: int = 15  # epochs between learning-rate decays
+    lr_gamma: float = 0.1
+    seed: int = 0
+    device: str = "cpu"
+    num_workers: int = 0
+    pseudo_weight: float = 1.0
+    sigma_weighting: bool = False  # weight pseudo points by 1 / sigma
+    spatial_weight: float = 1.0
+    temporal_weight: float = 1.0
+    save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
+    model: ModelConfig = field(default_factory=lambda: ModelConfig(height=192, width=320))
+
+    def __post_init__(self):
+        if self.stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got '{self.stage}'")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        d["model"] = ModelConfig.from_dict(d["model"])
+        return cls(**d)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+
+
+class Trainer:
+    """Methods named after the steps: process_batch -> compute_losses -> train_epoch -> save."""
+
+    def __init__(self, cfg: TrainConfig, manifests: list[Path], *, pseudo_dir: Path | None, run: Path,
+                 init: Path | None = None):
+        if cfg.stage == "pretrain" and pseudo_dir is None:
+            raise ValueError("pretraining needs the pseudo-depth caches (--pseudo DIR)")
+        seed_everything(cfg.seed)
+        self.cfg, self.run = cfg, Path(run)
+        self.device = torch.device(cfg.device)
+        mc = cfg.model
+        self.data = SurroundDataset(manifests, pseudo_dir=pseudo_dir if cfg.stage == "pretrain" else None,
+                                    cfg=DataConfig(height=mc.height, width=mc.width, augment=True), seed=cfg.seed)
+        self.model = SurroundDepthModel(mc).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, cfg.lr_step, cfg.lr_gamma)
+        self.epoch = 0
+        if not self._resume() and init is not None:
+            self.model.load_state_dict(load_checkpoint(init)["model"])
+
+    # -- steps ---------------------------------------------------------------------------
+
+    def process_batch(self, batch: dict) -> dict:
+        """Depth of every view at every scale (upsampled to full size) and the temporal poses."""
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        disp = self.model(batch["images"])
+        H, W = batch["images"].shape[-2:]
+        depth = {s: self.model.depth(F.interpolate(d.flatten(0, 1), (H, W), mode="bilinear", align_corners=False)
+                                     .view(*d.shape[:2], 1, H, W), batch["K"]) for s, d in disp.items()}
+        poses = {k: self.model.pose(batch["images"], batch[k], batch["rig_from_cam"]) for k in ("prev", "next")}
+        return {"batch": batch, "disp": disp, "depth": depth, "poses": poses}
+
+    def compute_losses(self, out: dict) -> dict[str, torch.Tensor]:
+        b, cfg = out["batch"], self.cfg
+        B, N = b["images"].shape[:2]
+        flat = lambda x: x.flatten(0, 1)  # noqa: E731  (B, N, ...) -> (B*N, ...)
+        target, K, masks = flat(b["images"]), flat(b["K"]), flat(b["masks"])
+        losses = {"temporal": 0.0, "smooth": 0.0}
+        for s, depth in out["depth"].items():
+            d = flat(depth)
+            warped = [warp(flat(b[k]), d, K, K, flat(out["poses"][k]))[0] for k in ("prev", "next")]
+            losses["temporal"] = losses["temporal"] + temporal_loss(target, warped, [flat(b["prev"]), flat(b["next"])],
+                                                                    mask=masks)
+            disp = flat(out["disp"][s])
+            img = F.interpolate(target, disp.shape[-2:], mode="area")
+            losses["smooth"] = losses["smooth"] + smoothness_loss(disp, img, s)
+        n_scales = len(out["depth"])
+        losses = {k: v / n_scales for k, v in losses.items()}
+        total = cfg.temporal_weight * losses["temporal"] + losses["smooth"]
+        if cfg.stage == "pretrain":
+            weight = flat(b["pseudo_weight"])
+            if cfg.sigma_weighting:
+                weight = weight / flat(b["pseudo_sigma"]).clamp_min(1e-3)
+            losses["pseudo"] = sparse_depth_loss(flat(out["depth"][0]), flat(b["pseudo_uv"]), flat(b["pseudo_depth"]),
+                                                 weight)
+            total = total + cfg.pseudo_weight * losses["pseudo"]
+        else:
+            losses["spatial"] = self._spatial(out)
+            total = total + cfg.spatial_weight * losses["spatial"]
+        losses["total"] = total
+        return losses
+
+    def _spatial(self, out: dict) -> torch.Tensor:
+        """Each view against its two ring neighbours at the same time, with the extrinsics."""
+        b = out["batch"]
+        B, N = b["images"].shape[:2]
+        depth = out["depth"][0]
+        terms = []
+        for side in range(2):
+            nbr = b["neighbours"][:, :, side]  # (B, N)
+            src = torch.stack([b["images"][i, nbr[i]] for i in range(B)])
+            K_src = torch.stack([b["K"][i, nbr[i]] for i in range(B)])
+            warped, valid = warp(src.flatten(0, 1), depth.flatten(0, 1), b["K"].flatten(0, 1), K_src.flatten(0, 1),
+                                 b["nbr_from_cam"][:, :, side].flatten(0, 1))
+            terms.append(spatial_loss(b["images"].flatten(0, 1), warped, valid, b["masks"].flatten(0, 1)))
+        return sum(terms) / len(terms)
+
+    def train_epoch(self, progress: bool | None = None) -> dict[str, float]:
+        self.model.train()
+        g = torch.Generator().manual_seed(self.cfg.seed + self.epoch)
+        loader = torch.utils.data.DataLoader(self.data, batch_size=self.cfg.batch_size, shuffle=True, generator=g,
+                                             num_workers=self.cfg.num_workers, drop_last=False)
+        sums: dict[str, float] = {}
+        bar = tqdm(loader, desc=f"{self.cfg.stage} epoch {self.epoch + 1}/{self.cfg.epochs}",
+                   disable=None if progress is None else not progress, leave=False)
+        for batch in bar:
+            losses = self.compute_losses(self.process_batch(batch))
+            self.optimizer.zero_grad()
+            losses["total"].backward()
+            self.optimizer.step()
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach() if torch.is_tensor(v) else v)
+            bar.set_postfix(loss=f"{float(losses['total'].detach()):.4f}")
+        self.scheduler.step()
+        self.epoch += 1
+        return {k: v / max(len(loader), 1) for k, v in sums.items()}
+
+    def train(self, progress: bool | None = None) -> list[dict]:
+        self.run.mkdir(parents=True, exist_ok=True)
+        write_json(self.run / "config.json", self.cfg.to_dict())
+        history = []
+        while self.epoch < self.cfg.epochs:
+            history.append({"epoch": self.epoch + 1, **self.train_epoch(progress)})
+            if self.epoch % self.cfg.save_every == 0 or self.epoch == self.cfg.epochs:
+                self.save()
+        return history
+
+    # -- checkpoints ---------------------------------------------------------------------
+
+    def save(self) -> Path:
+        state = {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                 "scheduler": self.scheduler.state_dict(), "epoch": self.epoch, "config": self.cfg.to_dict()}
+        folder = self.run / "checkpoints"
+        path = folder / f"epoch_{self.epoch:03d}.pt"
+        for target in (path, folder / "last.pt"):
+            with atomic_path(target) as tmp:
+                torch.save(state, tmp)
+        write_json(folder / f"epoch_{self.epoch:03d}.json", self.cfg.to_dict())  # options beside the weights
+        return path
+
+    def _resume(self) -> bool:
+        last = self.run / "checkpoints" / "last.pt"
+        if not last.is_file():
+            return False
+        state = load_checkpoint(last)
+        if state["config"] != json.loads(json.dumps(self.cfg.to_dict())):
+            raise ValueError(f"{last}: made with another config; use a new --run folder")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.epoch = state["epoch"]
+        return True
+
+
+def load_checkpoint(path: Path) -> dict:
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    state["config"] = json.loads(json.dumps(state["config"]))  # tuples -> lists, as in config.json
+    return state
+
+
+def model_from_checkpoint(path: Path) -> SurroundDepthModel:
+    state = load_checkpoint(path)
+    model = SurroundDepthModel(TrainConfig.from_dict(state["config"]).model)
+    model.load_state_dict(state["model"])
+    return model.eval()
+
+
+def with_model(cfg: TrainConfig, **changes) -> TrainConfig:
+    return replace(cfg, model=replace(cfg.model, **changes))

@@ -1,0 +1,107 @@
+"""Training and evaluation: SfM pretraining learns the metric scale on one synthetic sample,
+checkpoints round-trip and resume, finetuning runs, metrics match hand-computed values."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from cli import main
+from depth_train.evaluate import depth_metrics, evaluate
+from depth_train.networks import ModelConfig
+from depth_train.train import Trainer, TrainConfig, load_checkpoint, model_from_checkpoint
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.triangulate import triangulate
+
+SMALL = ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100)
+
+
+@pytest.fixture(scope="module")
+def pseudo(surround_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("train_pseudo")
+    extract_matches(surround_scene, out)
+    triangulate(surround_scene, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def pretrained(surround_scene, pseudo, tmp_path_factory):
+    """100 steps of pretraining on the one target frame of the synthetic scene."""
+    run = tmp_path_factory.mktemp("run")
+    cfg = TrainConfig(stage="pretrain", epochs=100, lr=2e-4, lr_step=1000, save_every=50, model=SMALL)
+    trainer = Trainer(cfg, [surround_scene], pseudo_dir=pseudo, run=run)
+    history = trainer.train(progress=False)
+    return run, history
+
+
+def test_pretraining_learns_the_metric_scale(surround_scene, pretrained):
+    run, history = pretrained
+    assert history[-1]["pseudo"] < 0.2 * history[0]["pseudo"]
+    report = evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)
+    assert abs(report["scale_ratio_median"] - 1) < 0.1  # without median scaling: the scale is learned
+    from depth_train.networks import SurroundDepthModel
+
+    torch.manual_seed(0)
+    untrained = evaluate(SurroundDepthModel(SMALL).eval(), [surround_scene], max_depth=80)
+    assert report["mean"]["abs_rel"] < 0.8 * untrained["mean"]["abs_rel"]
+
+
+def test_checkpoint_round_trip_and_resume(surround_scene, pseudo, pretrained, tmp_path):
+    run, _ = pretrained
+    state = load_checkpoint(run / "checkpoints" / "last.pt")
+    assert state["epoch"] == 100 and (run / "config.json").is_file()
+    assert sorted(p.name for p in (run / "checkpoints").glob("epoch_*.pt")) == ["epoch_050.pt", "epoch_100.pt"]
+    assert json.loads((run / "checkpoints" / "epoch_100.json").read_text()) == state["config"]
+    model = model_from_checkpoint(run / "checkpoints" / "last.pt")
+    again = model_from_checkpoint(run / "checkpoints" / "epoch_100.pt")
+    x = torch.rand(1, 6, 3, 64, 96)
+    with torch.no_grad():
+        torch.testing.assert_close(model(x)[0], again(x)[0])
+    cfg = TrainConfig.from_dict(state["config"])
+    resumed = Trainer(cfg, [surround_scene], pseudo_dir=pseudo, run=run)
+    assert resumed.epoch == 100 and resumed.train(progress=False) == []  # nothing left to do
+    with pytest.raises(ValueError, match="another config"):
+        Trainer(TrainConfig(stage="pretrain", epochs=3, model=SMALL), [surround_scene], pseudo_dir=pseudo, run=run)
+
+
+def test_training_is_deterministic_on_cpu(surround_scene, pseudo, tmp_path):
+    cfg = TrainConfig(stage="pretrain", epochs=2, model=SMALL)
+    a = Trainer(cfg, [surround_scene], pseudo_dir=pseudo, run=tmp_path / "a").train(progress=False)
+    b = Trainer(cfg, [surround_scene], pseudo_dir=pseudo, run=tmp_path / "b").train(progress=False)
+    assert a == b
+
+
+def test_finetune_from_pretrained_through_the_cli(surround_scene, pretrained, tmp_path):
+    run, _ = pretrained
+    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
+                                    str(tmp_path / "ft"), "--init", str(run / "checkpoints" / "last.pt"),
+                                    "--epochs", "2", "--size", "96x64", "--cvt-depth", "1"])
+    assert res.exit_code == 0, res.output
+    assert "spatial" in res.output
+    res = CliRunner().invoke(main, ["evaluate", "--checkpoint", str(tmp_path / "ft" / "checkpoints" / "last.pt"),
+                                    "--manifests", str(surround_scene), "--median-scaling"])
+    assert res.exit_code == 0, res.output
+    report = json.loads((tmp_path / "ft" / "checkpoints" / "last_eval.json").read_text())
+    assert report["median_scaling"] and set(report["cameras"]) == {"CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK_LEFT",
+                                                                   "CAM_BACK", "CAM_BACK_RIGHT", "CAM_FRONT_RIGHT"}
+
+
+def test_pretrain_without_pseudo_depth_is_a_usage_error(surround_scene, tmp_path):
+    res = CliRunner().invoke(main, ["train", "--stage", "pretrain", "--manifests", str(surround_scene), "--run",
+                                    str(tmp_path / "r")])
+    assert res.exit_code == 2 and "--pseudo" in res.output
+
+
+def test_depth_metrics_reference():
+    gt, pred = np.array([10.0, 20.0]), np.array([12.0, 20.0])
+    m = depth_metrics(pred, gt)
+    np.testing.assert_allclose(m["abs_rel"], 0.1)
+    np.testing.assert_allclose(m["sq_rel"], (4 / 10) / 2)
+    np.testing.assert_allclose(m["rmse"], np.sqrt(2))
+    np.testing.assert_allclose(m["rmse_log"], np.sqrt(np.log(1.2) ** 2 / 2))
+    assert m["a1"] == 1.0 and m["a2"] == 1.0
+    assert depth_metrics(np.array([13.0]), np.array([10.0]))["a1"] == 0.0  # 1.3 >= 1.25
