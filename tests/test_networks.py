@@ -49,15 +49,16 @@ def test_view_permutation_equivariance():
             cvt.pe_view.zero_()
         x = torch.rand(2, 6, 3, 64, 96)
         perm = torch.tensor([3, 0, 5, 1, 4, 2])
-        a, b = model(x), model(x[:, perm])
+        # Compared before the sigmoid: the head starts near disparity 0, where outputs differ little.
+        a, b = ({s: torch.logit(d.double()) for s, d in model(v).items()} for v in (x, x[:, perm]))
     for s in a:
-        torch.testing.assert_close(b[s], a[s][:, perm], atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(b[s], a[s][:, perm], atol=1e-5, rtol=0)
     # ... and with the view encoding the views are told apart (the test can fail).
     with torch.no_grad():
         for cvt in model.cvts.values():
             torch.nn.init.normal_(cvt.pe_view, std=1.0)
-        a, b = model(x), model(x[:, perm])
-    assert not torch.allclose(b[0], a[0][:, perm], atol=1e-4)
+        a, b = ({s: torch.logit(d.double()) for s, d in model(v).items()} for v in (x, x[:, perm]))
+    assert (b[0] - a[0][:, perm]).abs().max() > 1e-4  # 100x the equivariance tolerance
 
 
 def test_cvt_mixes_views():
