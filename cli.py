@@ -75,16 +75,23 @@ def make_synthetic_cmd(out, cameras, frames, size, seed, no_masks):
 @main.command()
 @click.option("--out", default="sfm_pseudo_demo", show_default=True, type=click.Path(file_okay=False, path_type=Path),
               help="Folder for the synthetic scene and every output.")
+@click.option("--train", "train_too", is_flag=True,
+              help="Also pretrain the depth network on the pseudo depths for 100 steps at 96x64 "
+                   "(a couple of minutes on a CPU) and report the learned scale.")
 @handles_input_errors
-def demo(out):
+def demo(out, train_too):
     """Run the pipeline end to end on a synthetic six-camera scene and print the report."""
     from sfm_pseudo.demo import run_demo
 
-    report = run_demo(out)
+    report = run_demo(out, train=train_too)
     click.echo(report["table"])
     m = report["summary"]
     click.echo(f"demo: {m['points']} pseudo-depth points ({m['points_per_image']} per image), median abs rel "
                f"{m['median_abs_rel']:.4f} against GT; report {out / 'demo_report.json'}")
+    if "train" in report["stages"]:
+        t = report["stages"]["train"]
+        click.echo(f"demo train: pseudo-depth loss {t['first_pseudo_loss_m']} -> {t['last_pseudo_loss_m']} m, "
+                   f"median scale pred/GT {t['scale_ratio_median']} without median scaling, abs rel {t['abs_rel']}")
 
 
 # ---------------------------------------------------------------------------------------

@@ -12,7 +12,8 @@ from .synthetic import make_synthetic
 from .triangulate import triangulate
 
 
-def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 384)) -> dict:
+def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 384), train: bool = False,
+             train_steps: int = 100) -> dict:
     """make-synthetic -> extract-matches -> triangulate -> evaluate-pseudo under `out`.
 
     Returns the report (also written to out/demo_report.json); report["table"] is the text
@@ -31,6 +32,8 @@ def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 
         timings[name] = time.perf_counter() - t
         stages[name] = {"status": status, "output": str(path)}
     metrics = evaluate_pseudo(manifest, out / "pipeline")[2]
+    if train:
+        stages["train"] = _train(manifest, out, train_steps)
     report = {"manifest": str(manifest), "stages": stages,
               "seconds": {k: round(v, 2) for k, v in timings.items()},
               "summary": {k: metrics.get(k) for k in ("points", "scored", "points_per_image", "median_abs_rel",
@@ -38,3 +41,21 @@ def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 
               "table": format_table(out / "pipeline", manifest)}
     write_json(out / "demo_report.json", report)
     return report
+
+
+def _train(manifest: Path, out: Path, steps: int) -> dict:
+    """A short SfM pretraining run at 96x64 (a few minutes on a laptop CPU): enough to show the
+    network taking the metric scale from the pseudo depths."""
+    from depth_train.evaluate import evaluate
+    from depth_train.networks import ModelConfig
+    from depth_train.train import Trainer, TrainConfig, model_from_checkpoint
+
+    cfg = TrainConfig(stage="pretrain", epochs=steps, lr=2e-4, lr_step=10 * steps, save_every=steps,
+                      model=ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100))
+    run = out / "run"
+    history = Trainer(cfg, [manifest], pseudo_dir=out / "pipeline", run=run).train()
+    report = evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [manifest], max_depth=80)
+    return {"run": str(run), "first_pseudo_loss_m": round(history[0]["pseudo"], 3) if history else None,
+            "last_pseudo_loss_m": round(history[-1]["pseudo"], 3) if history else None,
+            "scale_ratio_median": round(report["scale_ratio_median"], 3),
+            "abs_rel": round(report["mean"]["abs_rel"], 3)}
