@@ -40,6 +40,18 @@ def surround_scene(tmp_path_factory) -> Path:
     return make_synthetic(tmp_path_factory.mktemp("surround"), cameras=6, frames=3, size=(640, 384), seed=0)
 
 
+@pytest.fixture(scope="session")
+def surround_pseudo(surround_scene, tmp_path_factory) -> Path:
+    """extract-matches + triangulate (defaults) of the surround scene: the output folder."""
+    from sfm_pseudo.extract_matches import extract_matches
+    from sfm_pseudo.triangulate import triangulate
+
+    out = tmp_path_factory.mktemp("surround_pseudo")
+    extract_matches(surround_scene, out)
+    triangulate(surround_scene, out)
+    return out
+
+
 def write_variant(manifest: Path, tmp: Path, edit, name: str = "variant.json") -> Path:
     """Copy a manifest with `edit(doc)` applied; image_root points back at the original scene."""
     doc = json.loads(manifest.read_text())

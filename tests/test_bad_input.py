@@ -10,7 +10,6 @@ import shutil
 
 import cv2
 import h5py
-import numpy as np
 import pytest
 from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings

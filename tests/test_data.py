@@ -8,21 +8,11 @@ import torch
 
 from depth_train.data import DataConfig, SurroundDataset
 from depth_train.losses import sparse_depth_loss
-from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.triangulate import triangulate
 
 
-@pytest.fixture(scope="module")
-def pseudo(surround_scene, tmp_path_factory):
-    out = tmp_path_factory.mktemp("data_pseudo")
-    extract_matches(surround_scene, out)
-    triangulate(surround_scene, out)
-    return out
-
-
-def test_sample_contents(surround_scene, pseudo):
-    ds = SurroundDataset([surround_scene], pseudo_dir=pseudo, cfg=DataConfig(height=96, width=160))
+def test_sample_contents(surround_scene, surround_pseudo):
+    ds = SurroundDataset([surround_scene], pseudo_dir=surround_pseudo, cfg=DataConfig(height=96, width=160))
     assert len(ds) == 1  # three frames: only the middle one has both temporal neighbours
     s = ds[0]
     assert s["images"].shape == s["prev"].shape == s["next"].shape == (6, 3, 96, 160)
@@ -35,11 +25,11 @@ def test_sample_contents(surround_scene, pseudo):
     assert s["pseudo_weight"].sum(1).min() > 50
 
 
-def test_rescaled_pseudo_points_match_the_gt_depth_at_training_size(surround_scene, pseudo):
+def test_rescaled_pseudo_points_match_the_gt_depth_at_training_size(surround_scene, surround_pseudo):
     """uv rescaled to 160x96 still lands where the dense GT (resized alike) has that depth."""
     import cv2
 
-    ds = SurroundDataset([surround_scene], pseudo_dir=pseudo, cfg=DataConfig(height=96, width=160))
+    ds = SurroundDataset([surround_scene], pseudo_dir=surround_pseudo, cfg=DataConfig(height=96, width=160))
     s = ds[0]
     m = load_manifest(surround_scene)
     for k, cam in enumerate(m.ring):
@@ -51,13 +41,13 @@ def test_rescaled_pseudo_points_match_the_gt_depth_at_training_size(surround_sce
         assert err / (s["pseudo_depth"][k][w[0] > 0].mean()) < 0.1, cam
 
 
-def test_workers_and_augmentation(surround_scene, pseudo):
-    ds = SurroundDataset([surround_scene], pseudo_dir=pseudo, cfg=DataConfig(height=64, width=96, augment=True))
+def test_workers_and_augmentation(surround_scene, surround_pseudo):
+    ds = SurroundDataset([surround_scene], pseudo_dir=surround_pseudo, cfg=DataConfig(height=64, width=96, augment=True))
     loader = torch.utils.data.DataLoader(ds, batch_size=1, num_workers=2)
     a = next(iter(loader))
     b = ds[0]
     torch.testing.assert_close(a["images"][0], b["images"])  # deterministic per sample, in any process
-    plain = SurroundDataset([surround_scene], pseudo_dir=pseudo, cfg=DataConfig(height=64, width=96))[0]
+    plain = SurroundDataset([surround_scene], pseudo_dir=surround_pseudo, cfg=DataConfig(height=64, width=96))[0]
     ratio = (b["images"] + 1e-3) / (plain["images"] + 1e-3)
     assert not torch.allclose(b["images"], plain["images"])
     # The same colour change for every view: per-view mean ratios agree.

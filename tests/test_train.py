@@ -14,26 +14,16 @@ from cli import main
 from depth_train.evaluate import depth_metrics, evaluate
 from depth_train.networks import ModelConfig
 from depth_train.train import Trainer, TrainConfig, load_checkpoint, model_from_checkpoint
-from sfm_pseudo.extract_matches import extract_matches
-from sfm_pseudo.triangulate import triangulate
 
 SMALL = ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100)
 
 
 @pytest.fixture(scope="module")
-def pseudo(surround_scene, tmp_path_factory):
-    out = tmp_path_factory.mktemp("train_pseudo")
-    extract_matches(surround_scene, out)
-    triangulate(surround_scene, out)
-    return out
-
-
-@pytest.fixture(scope="module")
-def pretrained(surround_scene, pseudo, tmp_path_factory):
+def pretrained(surround_scene, surround_pseudo, tmp_path_factory):
     """100 steps of pretraining on the one target frame of the synthetic scene."""
     run = tmp_path_factory.mktemp("run")
     cfg = TrainConfig(stage="pretrain", epochs=100, lr=2e-4, lr_step=1000, save_every=50, model=SMALL)
-    trainer = Trainer(cfg, [surround_scene], pseudo_dir=pseudo, run=run)
+    trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
     history = trainer.train(progress=False)
     return run, history
 
@@ -50,7 +40,7 @@ def test_pretraining_learns_the_metric_scale(surround_scene, pretrained):
     assert report["mean"]["abs_rel"] < 0.8 * untrained["mean"]["abs_rel"]
 
 
-def test_checkpoint_round_trip_and_resume(surround_scene, pseudo, pretrained, tmp_path):
+def test_checkpoint_round_trip_and_resume(surround_scene, surround_pseudo, pretrained, tmp_path):
     run, _ = pretrained
     state = load_checkpoint(run / "checkpoints" / "last.pt")
     assert state["epoch"] == 100 and (run / "config.json").is_file()
@@ -62,16 +52,16 @@ def test_checkpoint_round_trip_and_resume(surround_scene, pseudo, pretrained, tm
     with torch.no_grad():
         torch.testing.assert_close(model(x)[0], again(x)[0])
     cfg = TrainConfig.from_dict(state["config"])
-    resumed = Trainer(cfg, [surround_scene], pseudo_dir=pseudo, run=run)
+    resumed = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
     assert resumed.epoch == 100 and resumed.train(progress=False) == []  # nothing left to do
     with pytest.raises(ValueError, match="another config"):
-        Trainer(TrainConfig(stage="pretrain", epochs=3, model=SMALL), [surround_scene], pseudo_dir=pseudo, run=run)
+        Trainer(TrainConfig(stage="pretrain", epochs=3, model=SMALL), [surround_scene], pseudo_dir=surround_pseudo, run=run)
 
 
-def test_training_is_deterministic_on_cpu(surround_scene, pseudo, tmp_path):
+def test_training_is_deterministic_on_cpu(surround_scene, surround_pseudo, tmp_path):
     cfg = TrainConfig(stage="pretrain", epochs=2, model=SMALL)
-    a = Trainer(cfg, [surround_scene], pseudo_dir=pseudo, run=tmp_path / "a").train(progress=False)
-    b = Trainer(cfg, [surround_scene], pseudo_dir=pseudo, run=tmp_path / "b").train(progress=False)
+    a = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "a").train(progress=False)
+    b = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "b").train(progress=False)
     assert a == b
 
 

@@ -28,14 +28,6 @@ def pair_pseudo(pair_scene, tmp_path_factory):
     return out, path
 
 
-@pytest.fixture(scope="module")
-def surround_pseudo(surround_scene, tmp_path_factory):
-    out = tmp_path_factory.mktemp("surround_pseudo")
-    extract_matches(surround_scene, out)
-    triangulate(surround_scene, out)
-    return out
-
-
 def _assert_accuracy(report):
     s = report["scene_metrics"]
     assert s["median_abs_rel"] <= 0.005
