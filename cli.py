@@ -408,7 +408,7 @@ def train_cmd(stage, manifests, pseudo, run, init, config_file, epochs, batch_si
 @handles_input_errors
 def evaluate_cmd(checkpoint, manifests, median_scaling, max_depth, out):
     """Depth metrics of a checkpoint, scale-aware or median-scaled, per camera and averaged."""
-    from depth_train.evaluate import METRICS, evaluate
+    from depth_train.evaluate import METRICS, evaluate, save_depth_strip
     from depth_train.train import model_from_checkpoint
     from sfm_pseudo.atomic import write_json
 
@@ -416,9 +416,11 @@ def evaluate_cmd(checkpoint, manifests, median_scaling, max_depth, out):
         from sfm_pseudo.manifest import load_manifest
 
         load_manifest(m)
-    report = evaluate(model_from_checkpoint(checkpoint), list(manifests), median_scaling=median_scaling,
-                      max_depth=max_depth)
+    model = model_from_checkpoint(checkpoint)
+    report = evaluate(model, list(manifests), median_scaling=median_scaling, max_depth=max_depth)
     out = out or checkpoint.with_name(checkpoint.stem + "_eval.json")
+    strip = save_depth_strip(model, manifests[0], out.with_name(out.stem + "_depth.png"), max_depth=min(max_depth, 80))
+    report["depth_strip"] = str(strip) if strip else None
     write_json(out, report)
     click.echo(f"{'camera':<20}" + "".join(f"{k:>10}" for k in METRICS))
     for name, row in list(report["cameras"].items()) + [("mean", report["mean"])]:

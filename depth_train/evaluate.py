@@ -72,3 +72,34 @@ def evaluate(model, manifests: list[Path], *, median_scaling: bool = False, min_
     mean = {k: float(np.mean([c[k] for c in cameras.values()])) for k in METRICS} if cameras else {}
     return {"median_scaling": median_scaling, "max_depth": max_depth, "cameras": cameras, "mean": mean,
             "scale_ratio_median": float(np.median(ratios)) if ratios else None, "images": len(ratios)}
+
+
+def save_depth_strip(model, manifest_path: Path, path: Path, *, frame_index: int = 0,
+                     max_depth: float = 80.0) -> Path | None:
+    """The N predicted depth maps of one frame under their images, as one PNG (needs the `viz`
+    extra; returns None without matplotlib)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    from sfm_pseudo.atomic import atomic_path
+
+    m = load_manifest(manifest_path, check_images=False)
+    frame = m.frames[frame_index]
+    depth = predict(model, m, frame)
+    n = len(m.ring)
+    fig, axes = plt.subplots(2, n, figsize=(3.2 * n, 4.2), squeeze=False)
+    for k, name in enumerate(m.ring):
+        axes[0, k].imshow(read_image(frame.images[name]))
+        axes[0, k].set_title(name, fontsize=8)
+        im = axes[1, k].imshow(np.clip(depth[k], 0, max_depth), cmap="turbo_r", vmin=0, vmax=max_depth)
+        for ax in axes[:, k]:
+            ax.axis("off")
+    fig.colorbar(im, ax=axes[1].tolist(), fraction=0.01, label="depth (m)")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=80, format="png")
+    plt.close(fig)
+    return path

@@ -76,6 +76,8 @@ def test_finetune_from_pretrained_through_the_cli(surround_scene, pretrained, tm
                                     "--manifests", str(surround_scene), "--median-scaling"])
     assert res.exit_code == 0, res.output
     report = json.loads((tmp_path / "ft" / "checkpoints" / "last_eval.json").read_text())
+    strip = tmp_path / "ft" / "checkpoints" / "last_eval_depth.png"
+    assert report["depth_strip"] == str(strip) and strip.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert report["median_scaling"] and set(report["cameras"]) == {"CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK_LEFT",
                                                                    "CAM_BACK", "CAM_BACK_RIGHT", "CAM_FRONT_RIGHT"}
 
