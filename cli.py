@@ -412,10 +412,10 @@ def evaluate_cmd(checkpoint, manifests, median_scaling, max_depth, out):
     from depth_train.train import model_from_checkpoint
     from sfm_pseudo.atomic import write_json
 
-    for m in manifests:
-        from sfm_pseudo.manifest import load_manifest
+    from sfm_pseudo.manifest import load_manifest
 
-        load_manifest(m)
+    for m in manifests:
+        load_manifest(m)  # bad input exits 2 before any work
     model = model_from_checkpoint(checkpoint)
     report = evaluate(model, list(manifests), median_scaling=median_scaling, max_depth=max_depth)
     out = out or checkpoint.with_name(checkpoint.stem + "_eval.json")

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import random
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -216,6 +216,3 @@ def model_from_checkpoint(path: Path) -> SurroundDepthModel:
     model.load_state_dict(state["model"])
     return model.eval()
 
-
-def with_model(cfg: TrainConfig, **changes) -> TrainConfig:
-    return replace(cfg, model=replace(cfg.model, **changes))

@@ -67,7 +67,3 @@ def open_cache(path: Path, fmt: str) -> h5py.File:
         raise CacheError(path, "format", f"expected '{fmt}', found '{got}'")
     return f
 
-
-def read_stats(path: Path) -> dict:
-    with h5py.File(path, "r") as f:
-        return json.loads(f.attrs.get("stats", "{}"))

@@ -31,7 +31,7 @@ def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 
         status, path, stats = fn(manifest, out / "pipeline")
         timings[name] = time.perf_counter() - t
         stages[name] = {"status": status, "output": str(path)}
-    metrics = evaluate_pseudo(manifest, out / "pipeline")[2]
+    metrics = stats  # evaluate-pseudo, the last stage, returns the scene metrics
     if train:
         stages["train"] = _train(manifest, out, train_steps)
     report = {"manifest": str(manifest), "stages": stages,

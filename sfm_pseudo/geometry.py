@@ -251,8 +251,3 @@ def depth_sigma(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray, 
             var_j += ((ends[0][1] - ends[1][1]) / (2 * step)) ** 2
     return pixel_sigma * np.sqrt(var_i), pixel_sigma * np.sqrt(var_j)
 
-
-def is_rotation(R: np.ndarray, tol: float = 1e-4) -> bool:
-    """True for an orthonormal (3, 3) matrix with determinant +1 (within tol)."""
-    R = np.asarray(R, dtype=np.float64)
-    return bool(np.abs(R.T @ R - np.eye(3)).max() <= tol and np.linalg.det(R) > 0)

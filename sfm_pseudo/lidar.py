@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from . import geometry as geo
@@ -9,8 +11,10 @@ from .errors import InputError
 from .manifest import Camera, Frame
 
 
+@functools.lru_cache(maxsize=4)
 def load_points(path, fmt: str) -> np.ndarray:
-    """(N, 3) float64 points in the LiDAR frame, metres."""
+    """(N, 3) float64 points in the LiDAR frame, metres (read-only; the last sweeps are cached,
+    since every camera of a frame projects the same sweep)."""
     try:
         if fmt == "dgp-npz":
             with np.load(path) as z:
@@ -23,7 +27,9 @@ def load_points(path, fmt: str) -> np.ndarray:
             raise InputError(path, "lidar.format", f"unknown LiDAR format '{fmt}'")
     except (OSError, KeyError, ValueError) as exc:
         raise InputError(path, "lidar", f"cannot read {fmt} point cloud ({exc})") from None
-    return np.asarray(pts, dtype=np.float64)
+    pts = np.array(pts, dtype=np.float64)
+    pts.flags.writeable = False
+    return pts
 
 
 def cam_from_lidar(frame: Frame, camera: Camera) -> np.ndarray:
