@@ -197,7 +197,13 @@ def _override(cfg, **values):
 @click.option("--gamma", type=click.FloatRange(0, min_open=True), default=None,
               help="Epipolar threshold in pixels at the working resolution, in both images [1.0].")
 @click.option("--matcher", type=click.Choice(["auto", "brute", "flann"]), default=None,
-              help="Nearest-neighbour search: exact brute force, FLANN, or by size [auto].")
+              help="Nearest-neighbour search of unguided matching: exact brute force, FLANN, or by "
+                   "size [auto].")
+@click.option("--guided-band", type=click.FloatRange(0), default=None, metavar="PX",
+              help="Guided matching: compare only keypoints within PX (working resolution) of each "
+                   "other's epipolar line, and apply the ratio test among those; 0 = compare with "
+                   "the whole region (the paper) [16; 0 in the paper preset]. Must be >= --gamma "
+                   "and above any gamma triangulate will use.")
 @click.option("--static-calibration", is_flag=True,
               help="Build F from T_rig_from_cam only, ignoring per-frame world poses.")
 @click.option("--temporal/--no-temporal", default=None,
@@ -206,7 +212,7 @@ def _override(cfg, **values):
 @handles_input_errors
 def extract_matches_cmd(manifests, out, jobs, backend, scheduler, overwrite, strict_paths, preset,
                         backend_features, contrast_threshold, edge_threshold, max_features, precise_upscale, scale, region,
-                        region_fraction, overlap_depth, ratio, gamma, matcher, static_calibration, temporal):
+                        region_fraction, overlap_depth, ratio, gamma, matcher, guided_band, static_calibration, temporal):
     """Region-masked SIFT matches with the calibrated epipolar filter -> OUT/<scene>/matches.h5."""
     import dataclasses
     from functools import partial
@@ -222,7 +228,7 @@ def extract_matches_cmd(manifests, out, jobs, backend, scheduler, overwrite, str
                            edge_threshold=edge_threshold, max_features=max_features,
                            precise_upscale=precise_upscale, scale=scale),
             region=_override(base.region, rule=region, fraction=region_fraction, near=near, far=far),
-            match=_override(base.match, ratio=ratio, gamma=gamma, matcher=matcher),
+            match=_override(base.match, ratio=ratio, gamma=gamma, matcher=matcher, guided_band=guided_band),
             use_world_poses=not static_calibration, temporal=base.temporal if temporal is None else temporal)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None

@@ -27,6 +27,7 @@ sys.path.insert(0, str(REPO))
 
 from sfm_pseudo.extract_matches import ExtractConfig, extract_matches  # noqa: E402
 from sfm_pseudo.features import SiftConfig  # noqa: E402
+from sfm_pseudo.matching import MatchConfig  # noqa: E402
 from sfm_pseudo.manifest import expand_root  # noqa: E402
 from sfm_pseudo.parallel import run_scenes  # noqa: E402
 
@@ -47,6 +48,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--copies", type=int, default=4)
     ap.add_argument("--realdata", type=Path, default=None)
+    ap.add_argument("--no-scaling", action="store_true", help="only the per-sample table")
     args = ap.parse_args()
     if args.realdata:
         os.environ["SFM_PSEUDO_REALDATA"] = str(args.realdata.resolve())
@@ -56,22 +58,27 @@ def main() -> None:
         tmp = Path(tmp)
         scenes = copies(manifest, args.copies, tmp)
         print("\nper six-camera sample (3 samples, -j 1, one scene)")
-        print(f"{'resolution':>30} | {'total s':>7} | {'SIFT':>6} | {'matching':>8} | {'filtering':>9} | {'I/O':>6} | "
+        print(f"{'resolution':>38} | {'total s':>7} | {'SIFT':>6} | {'matching':>8} | {'filtering':>9} | {'I/O':>6} | "
               f"{'non-SIFT %':>10} | {'matches':>7} | {'peak MB':>7}")
-        rows = (("1936x1216", 1.0, 0, True), ("1936x1216", 1.0, 0, False), ("1936x1216", 1.0, 8000, False),
-                ("640x384", 640 / 1936, 0, True), ("640x384", 640 / 1936, 0, False))
-        for label, scale, cap, temporal in rows:
-            cfg = ExtractConfig(sift=SiftConfig(scale=scale, max_features=cap), temporal=temporal)
-            label = f"{label}{' cap ' + str(cap) if cap else ''}{' +temporal' if temporal else ''}"
-            [res] = run_scenes(partial(extract_matches, out_dir=tmp / f"one_{scale}", cfg=cfg), scenes[:1], jobs=1,
-                               progress=False)
+        rows = (("1936x1216", 1.0, 0, True, 16.0), ("1936x1216", 1.0, 0, False, 16.0),
+                ("1936x1216", 1.0, 0, True, 0.0), ("1936x1216", 1.0, 8000, True, 16.0),
+                ("640x384", 640 / 1936, 0, True, 16.0), ("640x384", 640 / 1936, 0, True, 0.0))
+        for label, scale, cap, temporal, band in rows:
+            cfg = ExtractConfig(sift=SiftConfig(scale=scale, max_features=cap), temporal=temporal,
+                                match=MatchConfig(guided_band=band))
+            label = (f"{label}{' cap ' + str(cap) if cap else ''}{' +temporal' if temporal else ''}"
+                     f"{' unguided' if not band else ''}")
+            [res] = run_scenes(partial(extract_matches, out_dir=tmp / "one", cfg=cfg, overwrite=True), scenes[:1],
+                               jobs=1, progress=False)
             st = res.stats
             sec = st["seconds"]
             per = {k: sec[k] / st["frames"] for k in ("total", "sift", "matching", "filtering", "io")}
             non_sift = 100 * (1 - per["sift"] / per["total"])
-            print(f"{label:>30} | {per['total']:7.2f} | {per['sift']:6.2f} | {per['matching']:8.2f} | "
+            print(f"{label:>38} | {per['total']:7.2f} | {per['sift']:6.2f} | {per['matching']:8.2f} | "
                   f"{per['filtering']:9.3f} | {per['io']:6.2f} | {non_sift:10.1f} | {st['matches']:7d} | "
                   f"{st['worker_peak_rss_mb']:7.0f}")
+        if args.no_scaling:
+            return
         print(f"\nscaling over {args.copies} scenes at full resolution (loky)")
         print(f"{'jobs':>4} | {'threads/job':>11} | {'wall s':>7} | {'images/s':>8} | {'speed-up':>8} | "
               f"{'peak MB/worker':>14}")

@@ -17,7 +17,8 @@ Cache layout (`sfm-pseudo/matches@1`; root attributes as in sfm_pseudo.cache):
         inlier         (M,)   bool      both distances <= gamma / working scale
 
 `k` is the index of the pair in `Manifest.pairs()`. Every ratio-test match is stored with its
-distances, so later stages can re-threshold gamma without matching again. With `temporal`
+distances, so later stages can re-threshold gamma without matching again (up to the guided
+band, 16 px by default, when matching is guided). With `temporal`
 (default, when the manifest has world poses) each camera is also matched with itself in the
 next frame, under /<frame_id>/temporal/<camera>/ (same datasets; attrs camera, next,
 F, cam_next_from_cam): triangulate uses these to correct the calibration.
@@ -36,6 +37,7 @@ from .errors import InputError
 from .features import SiftConfig, decode_reduction, detect
 from .images import read_image, read_mask
 from .manifest import Manifest, load_manifest
+from .geometry import fundamental_matrix
 from .matching import MatchConfig, epipolar_filter, match_descriptors, match_queries
 from .regions import RegionConfig, pair_regions
 
@@ -57,10 +59,11 @@ TEMPORAL_QUERY_PX = 8.0  # spatial matches this close to their epipolar line are
 
 PRESETS = {
     # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8) at full resolution, fixed thirds,
-    # one-way ratio test 0.75, gamma 1 px in both images.
+    # one-way ratio test 0.75 over the whole region, gamma 1 px in both images.
     "paper": ExtractConfig(sift=SiftConfig(precise_upscale=False), region=RegionConfig(rule="paper", fraction=0.33),
-                           match=MatchConfig(mutual=False), temporal=False),
-    # Calibrated overlap regions, mutual check, temporal matches for triangulate's re-orientation.
+                           match=MatchConfig(mutual=False, guided_band=0.0), temporal=False),
+    # Calibrated overlap regions, guided mutual matching, temporal matches for triangulate's
+    # re-orientation.
     "overlap": ExtractConfig(),
 }
 
@@ -120,7 +123,8 @@ def detection_masks(m: Manifest, regions: dict) -> dict[str, np.ndarray]:
         cam = m.cameras[name]
         union = np.zeros((cam.height, cam.width), bool)
         for (src, dst), (ms, md) in regions.items():
-            union |= ms if src == name else md if dst == name else False
+            if name in (src, dst):
+                union |= ms if src == name else md
         if cam.mask is not None:
             union &= read_mask(cam.mask, size=(cam.width, cam.height))
         out[name] = union
@@ -183,13 +187,16 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
             continue
         (a, qa), (b, qb) = feats0[name], feats1[name]
         t = time.perf_counter()
-        fwd, r_fwd = match_queries(a.descriptors, b.descriptors, qa, cfg.match)
-        bwd, r_bwd = match_queries(b.descriptors, a.descriptors, qb, cfg.match)
+        T = np.linalg.inv(w1) @ w0
+        F = fundamental_matrix(cam.K, cam.K, T)
+        fwd, r_fwd = match_queries(a.descriptors, b.descriptors, qa, cfg.match, uv_a=a.uv, uv_b=b.uv,
+                                   **_guidance(F, cfg))
+        bwd, r_bwd = match_queries(b.descriptors, a.descriptors, qb, cfg.match, uv_a=b.uv, uv_b=a.uv,
+                                   **_guidance(F.T, cfg))
         both = np.concatenate([fwd, bwd[:, ::-1]])
         matches, first = np.unique(both, axis=0, return_index=True)
         ratio = np.concatenate([r_fwd, r_bwd])[first]
         sec["matching"] += time.perf_counter() - t
-        T = np.linalg.inv(w1) @ w0
         F, epi = epipolar_filter(cam.K, cam.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
         g = f.create_group(f"{f0.id}/temporal/{name}")
         g.attrs.update(camera=name, next=f1.id, F=F, cam_next_from_cam=T)
@@ -204,13 +211,15 @@ def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfi
     sec = stats["seconds"]
     a, b = feats[src], feats[dst]
     t = time.perf_counter()
+    T = m.cam_from_cam(frame, src=src, dst=dst, use_world_poses=cfg.use_world_poses)
+    F = fundamental_matrix(m.cameras[src].K, m.cameras[dst].K, T)
     ia = np.flatnonzero(_inside(masks[0], a.uv))
     ib = np.flatnonzero(_inside(masks[1], b.uv))
-    local, ratio = match_descriptors(a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib])
+    local, ratio = match_descriptors(a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib],
+                                     **_guidance(F, cfg))
     matches = np.stack([ia[local[:, 0]], ib[local[:, 1]]], 1) if len(local) else np.zeros((0, 2), np.int64)
     sec["matching"] += time.perf_counter() - t
     t = time.perf_counter()
-    T = m.cam_from_cam(frame, src=src, dst=dst, use_world_poses=cfg.use_world_poses)
     F, epi = epipolar_filter(m.cameras[src].K, m.cameras[dst].K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
     inlier = np.all(epi <= cfg.match.gamma / cfg.sift.scale, axis=1)
     sec["filtering"] += time.perf_counter() - t
@@ -223,6 +232,13 @@ def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfi
     stats["inliers"] += int(inlier.sum())
     loose = np.all(epi <= TEMPORAL_QUERY_PX / cfg.sift.scale, axis=1)
     return matches[loose, 0], matches[loose, 1]
+
+
+def _guidance(F: np.ndarray, cfg: ExtractConfig) -> dict:
+    """Guided-matching arguments in original pixels (none when cfg.match.guided_band is 0)."""
+    if cfg.match.guided_band <= 0:
+        return {}
+    return {"F": F, "band": cfg.match.guided_band / cfg.sift.scale}
 
 
 def _inside(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:

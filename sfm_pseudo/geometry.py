@@ -117,7 +117,7 @@ def fundamental_matrix(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.nd
     return np.swapaxes(Kj_inv, -1, -2) @ essential_matrix(cam_j_from_cam_i) @ np.linalg.inv(K_i)
 
 
-def _homogeneous(uv: np.ndarray) -> np.ndarray:
+def homogeneous(uv: np.ndarray) -> np.ndarray:
     uv = np.asarray(uv, dtype=np.float64)
     return np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], -1)
 
@@ -128,7 +128,7 @@ def epipolar_distances(F: np.ndarray, uv_i: np.ndarray, uv_j: np.ndarray) -> tup
     Returns (d_j, d_i): d_j is the distance of uv_j to the line F x_i in image j, d_i the
     distance of uv_i to the line F^T x_j in image i.
     """
-    xi, xj = _homogeneous(uv_i), _homogeneous(uv_j)
+    xi, xj = homogeneous(uv_i), homogeneous(uv_j)
     Ft = np.swapaxes(F, -1, -2)
     lj = xi @ Ft  # lines in image j: (F x_i)^T
     li = xj @ np.asarray(F, dtype=np.float64)  # lines in image i: (F^T x_j)^T
@@ -141,7 +141,7 @@ def epipolar_distances(F: np.ndarray, uv_i: np.ndarray, uv_j: np.ndarray) -> tup
 
 def sampson_distance(F: np.ndarray, uv_i: np.ndarray, uv_j: np.ndarray) -> np.ndarray:
     """First-order geometric error (pixels, not squared) of correspondences, (*, N)."""
-    xi, xj = _homogeneous(uv_i), _homogeneous(uv_j)
+    xi, xj = homogeneous(uv_i), homogeneous(uv_j)
     lj = xi @ np.swapaxes(F, -1, -2)
     li = xj @ np.asarray(F, dtype=np.float64)
     num = np.sum(xj * lj, -1)

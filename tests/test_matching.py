@@ -131,3 +131,110 @@ def test_query_subset_matching_equals_full_matching_on_the_subset():
     expected = full[np.isin(full[:, 0], queries)]
     np.testing.assert_array_equal(sub, expected)
     assert len(sub) > 80
+
+
+BASELINES = {"side pair": ([0.05, 0.6, 0.02], [-1.0, 0.1, 0.3]),  # epipoles outside the images
+             "forward motion": ([0.01, 0.02, 0.0], [0.05, 0.02, -1.0]),  # epipoles inside
+             "parallel": ([0.0, 0.0, 0.0], [-1.0, 0.0, 0.0])}  # epipoles at infinity
+
+
+def _guided_problem(seed=3, n_a=700, n_b=900, motion="side pair"):
+    """Random keypoints and descriptors in two calibrated views (F from a real relative pose)."""
+    from sfm_pseudo import geometry as geo
+
+    rng = np.random.default_rng(seed)
+    K = np.array([[400.0, 0, 320], [0, 400.0, 240], [0, 0, 1]])
+    T = np.eye(4)
+    w, t = BASELINES[motion]
+    T[:3, :3] = cv2_rodrigues(w)
+    T[:3, 3] = t
+    F = geo.fundamental_matrix(K, K, T)
+    uv_a = rng.uniform([0, 0], [640, 480], size=(n_a, 2))
+    uv_b = rng.uniform([0, 0], [640, 480], size=(n_b, 2))
+    desc_a = _unit(rng.normal(size=(n_a, 128))).astype(np.float32)
+    desc_b = _unit(rng.normal(size=(n_b, 128))).astype(np.float32)
+    return uv_a, desc_a, uv_b, desc_b, F
+
+
+def cv2_rodrigues(w):
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(w, np.float64))[0]
+
+
+def _reference_two_nearest(uv_a, desc_a, uv_b, desc_b, F, band):
+    """Full distance matrix with the pairs outside the band (in either image) set to inf."""
+    from sfm_pseudo import geometry as geo
+
+    d_b, d_a = geo.epipolar_distances(F, uv_a[:, None, :], uv_b[None, :, :])
+    D = np.linalg.norm(desc_a[:, None, :] - desc_b[None, :, :], axis=2)
+    D[(d_a > band) | (d_b > band)] = np.inf
+    return D
+
+
+@pytest.mark.parametrize("motion", sorted(BASELINES))
+@pytest.mark.parametrize("block", [1, 64, 100_000])
+def test_guided_two_nearest_equals_masked_brute_force(motion, block):
+    from sfm_pseudo.matching import guided_nearest_two
+
+    uv_a, desc_a, uv_b, desc_b, F = _guided_problem(motion=motion)
+    band = {"side pair": 12.0, "forward motion": 1.0, "parallel": 0.5}[motion]
+    D = _reference_two_nearest(uv_a, desc_a, uv_b, desc_b, F, band)
+    (i_ab, d_ab), (i_ba, d_ba) = guided_nearest_two(desc_a, uv_a, desc_b, uv_b, F, band, block=block)
+    for D_, idx, dist in ((D, i_ab, d_ab), (D.T, i_ba, d_ba)):
+        want = np.sort(D_, 1)[:, :2]
+        np.testing.assert_allclose(dist, want, atol=1e-3)
+        has = np.isfinite(want)
+        rows = np.nonzero(has)[0]
+        # The indices name neighbours at those distances (near-ties may come in either order).
+        np.testing.assert_allclose(D_[rows, idx[has]], want[has], atol=1e-3)
+        assert np.all(idx[~has] == -1)
+    counts = np.isfinite(D).sum(1)
+    assert counts.min() < 2 < counts.max()  # the problem has both crowded and lonely keypoints
+
+
+def test_guided_matching_keeps_every_unguided_match_inside_the_band():
+    """Removing off-line candidates can only lower the ratio and keep the mutual nearest pair;
+    the one exception is a keypoint left with a single candidate (no ratio: rejected)."""
+    from sfm_pseudo import geometry as geo
+
+    rng = np.random.default_rng(5)
+    uv_a, desc_a, uv_b, desc_b, F = _guided_problem(seed=5, n_a=600, n_b=600)
+    # Put a noisy copy of each a descriptor at a b keypoint near a's epipolar line.
+    lines = geo.homogeneous(uv_a) @ F.T
+    foot = uv_b.copy()
+    n = np.hypot(lines[:, 0], lines[:, 1])
+    foot[:400] = uv_a[:400] + rng.normal(scale=30, size=(400, 2))
+    s = (np.sum(lines[:400, :2] * foot[:400], 1) + lines[:400, 2]) / n[:400]
+    uv_b[:400] = foot[:400] - (s / n[:400])[:, None] * lines[:400, :2] + rng.normal(scale=1.0, size=(400, 2))
+    desc_b[:400] = _unit(desc_a[:400] + rng.normal(scale=0.04, size=(400, 128)))
+    band = 8.0
+    free, _ = match_descriptors(desc_a, desc_b, MatchConfig())
+    guided, ratio = match_descriptors(desc_a, desc_b, MatchConfig(), uv_a, uv_b, F=F, band=band)
+    d_b, d_a = geo.epipolar_distances(F, uv_a[free[:, 0]], uv_b[free[:, 1]])
+    crowded = np.isfinite(_reference_two_nearest(uv_a, desc_a, uv_b, desc_b, F, band))
+    two = (crowded.sum(1)[free[:, 0]] >= 2) & (crowded.sum(0)[free[:, 1]] >= 2)
+    inside = {tuple(p) for p in free[(d_a <= band) & (d_b <= band) & two]}
+    got = {tuple(p) for p in guided}
+    assert len(inside) > 300 and inside <= got
+    d_b, d_a = geo.epipolar_distances(F, uv_a[guided[:, 0]], uv_b[guided[:, 1]])
+    assert np.all((d_a <= band + 1e-6) & (d_b <= band + 1e-6)) and np.all(ratio < 0.75)
+
+
+def test_guided_query_matching_equals_guided_full_matching_on_the_subset():
+    from sfm_pseudo.matching import match_queries
+
+    uv_a, desc_a, uv_b, desc_b, F = _guided_problem(seed=9)
+    desc_b[:500] = _unit(desc_a[:500] + 0.3 * _unit(np.random.default_rng(1).normal(size=(500, 128))))
+    uv_b[:500] = uv_a[:500]  # on its epipolar line only by chance: some survive the band
+    guide = {"F": F, "band": 40.0}
+    full, _ = match_descriptors(desc_a, desc_b, MatchConfig(), uv_a, uv_b, **guide)
+    queries = np.arange(0, len(desc_a), 2)
+    sub, _ = match_queries(desc_a, desc_b, queries, MatchConfig(), uv_a=uv_a, uv_b=uv_b, **guide)
+    np.testing.assert_array_equal(sub, full[np.isin(full[:, 0], queries)])
+    assert len(sub) > 10
+
+
+def test_guided_band_below_gamma_is_refused():
+    with pytest.raises(ValueError, match="guided_band"):
+        MatchConfig(gamma=4.0, guided_band=2.0)

@@ -110,7 +110,9 @@ def test_refinement_repairs_a_small_calibration_error(pair_scene, tmp_path):
     from sfm_pseudo.extract_matches import ExtractConfig
     from sfm_pseudo.matching import MatchConfig
 
-    extract_matches(bad, wide, ExtractConfig(match=MatchConfig(gamma=8.0)))
+    # Unguided: guided matching trusts the calibration that is in doubt here (it keeps 12% more
+    # matches, but draws them toward the wrong epipolar lines, and the refit follows: 0.011).
+    extract_matches(bad, wide, ExtractConfig(match=MatchConfig(gamma=8.0, guided_band=0.0)))
     errs = {}
     for refine in (False, True):
         triangulate(bad, wide, TriangulateConfig(refine=refine, gamma=8.0 if not refine else 1.5, max_reproj=8.0,
