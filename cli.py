@@ -366,7 +366,8 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="JSON file of TrainConfig fields (as in a run's config.json); options given here override it.")
 @click.option("--epochs", type=click.IntRange(1), default=None, help="Epochs [20].")
-@click.option("--batch-size", type=click.IntRange(1), default=None, help="Samples (all cameras of a frame) per step [1].")
+@click.option("--batch-size", type=click.IntRange(1), default=None,
+              help="Samples (all cameras of a frame) per step, over all processes under torchrun [1].")
 @click.option("--lr", type=click.FloatRange(0, min_open=True), default=None, help="Adam learning rate [1e-4].")
 @click.option("--lr-step", type=click.IntRange(1), default=None, help="Epochs between x0.1 decays [15].")
 @click.option("--size", default=None, callback=_size, help="Training size WIDTHxHEIGHT, multiples of 32 [320x192].")
@@ -375,10 +376,17 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
 @click.option("--device", default=None, help="torch device, e.g. cpu or cuda [cpu].")
 @click.option("--seed", type=int, default=None, help="Seed; runs on the CPU are deterministic [0].")
 @click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes [0].")
+@click.option("--sync-bn/--no-sync-bn", default=None,
+              help="Under torchrun: batch-norm statistics over the global batch (CUDA only) [off].")
 @handles_input_errors
 def train_cmd(stage, manifests, pseudo, run, init, config_file, epochs, batch_size, lr, lr_step, size, cvt,
-              cvt_depth, device, seed, workers):
-    """Pretrain or finetune the surround depth network; checkpoints go to RUN/checkpoints/."""
+              cvt_depth, device, seed, workers, sync_bn):
+    """Pretrain or finetune the surround depth network; checkpoints go to RUN/checkpoints/.
+
+    More than one GPU or machine: start it with torchrun, e.g. `torchrun --nproc_per_node 8 --
+    .venv/bin/sfm-pseudo train ...` (the `--` keeps torchrun off train's --run; gloo on the
+    CPU, NCCL with --device cuda); --batch-size is the global batch, rank 0 writes RUN.
+    """
     from sfm_pseudo.errors import InputError
 
     from depth_train.train import Trainer, TrainConfig
@@ -390,12 +398,14 @@ def train_cmd(stage, manifests, pseudo, run, init, config_file, epochs, batch_si
     w, h = size or (None, None)
     try:
         cfg = _override(cfg, stage=stage, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, device=device,
-                        seed=seed, num_workers=workers)
+                        seed=seed, num_workers=workers, sync_bn=sync_bn)
         cfg = _override(cfg, model=_override(cfg.model, height=h, width=w, cvt=cvt, cvt_depth=cvt_depth))
         trainer = Trainer(cfg, list(manifests), pseudo_dir=pseudo, run=run, init=init)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     history = trainer.train()
+    if not trainer.dist.is_main:
+        return
     last = history[-1] if history else {"epoch": trainer.epoch}
     click.echo(f"train {stage}: {trainer.epoch} epochs; last epoch " +
                ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k != "epoch") + f"; checkpoints in {run / 'checkpoints'}")
@@ -431,8 +441,9 @@ def evaluate_cmd(checkpoint, manifests, median_scaling, max_depth, out):
     click.echo(f"{'camera':<20}" + "".join(f"{k:>10}" for k in METRICS))
     for name, row in list(report["cameras"].items()) + [("mean", report["mean"])]:
         click.echo(f"{name:<20}" + "".join(f"{row[k]:>10.4f}" for k in METRICS))
-    click.echo(f"evaluate: {report['images']} images, median scale ratio pred/GT {report['scale_ratio_median']:.3f}; "
-               f"report {out}")
+    cons = report["consistency"]["mean"]
+    click.echo(f"evaluate: {report['images']} images, median scale ratio pred/GT {report['scale_ratio_median']:.3f}, "
+               f"multi-view consistency abs rel {cons.get('abs_rel', float('nan')):.4f}; report {out}")
 
 
 

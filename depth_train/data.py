@@ -40,6 +40,7 @@ class SurroundDataset(torch.utils.data.Dataset):
     def __init__(self, manifests: list[str | Path], *, pseudo_dir: str | Path | None = None,
                  cfg: DataConfig = DataConfig(), seed: int = 0):
         self.cfg, self.seed = cfg, seed
+        self.epoch = 0  # set by the trainer: augmentation is drawn per (seed, epoch, sample)
         self.scenes: list[Manifest] = [load_manifest(p, check_images=False) for p in manifests]
         self.pseudo = [None if pseudo_dir is None else pseudo_depth_path(pseudo_dir, m.scene) for m in self.scenes]
         for path in self.pseudo:
@@ -89,7 +90,7 @@ class SurroundDataset(torch.utils.data.Dataset):
     def _jitter(self, i: int) -> np.ndarray | None:
         if not self.cfg.augment:
             return None
-        rng = np.random.default_rng((self.seed, i))
+        rng = np.random.default_rng((self.seed, self.epoch, i))  # new colours every epoch, same on every rank
         return rng.uniform([0.8, 0.8, -0.05], [1.2, 1.2, 0.05])  # brightness, contrast, colour shift
 
     def _image(self, path: Path, jitter) -> torch.Tensor:

@@ -5,9 +5,14 @@
 - finetune: spatial (ring neighbours, known extrinsics) + temporal photometric, from a
   pretrained checkpoint (`init`). The seed paper found this better than training both at once.
 
-The run folder holds config.json (every option, written before training) and
-checkpoints/epoch_NNN.pt + last.pt (model, optimiser, scheduler, epoch). A rerun with the
-same config resumes from last.pt.
+The run folder holds config.json (every option, written before training), history.json (the
+mean losses of every epoch) and checkpoints/epoch_NNN.pt + last.pt (model, optimiser,
+scheduler, epoch). A rerun with the same config resumes from last.pt.
+
+Under torchrun the same code trains data-parallel (DistributedDataParallel): `batch_size` is
+the global batch, split evenly over the processes by a DistributedSampler (the one sampler
+of single-process runs too, so both see the same global batches in the same order); rank 0
+alone writes the run folder.
 """
 
 from __future__ import annotations
@@ -20,11 +25,13 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 from tqdm import tqdm
 
 from sfm_pseudo.atomic import atomic_path, write_json
 
 from .data import DataConfig, SurroundDataset
+from .distributed import init_distributed
 from .losses import smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss, warp
 from .networks import ModelConfig, SurroundDepthModel
 
@@ -47,6 +54,7 @@ class TrainConfig:
     spatial_weight: float = 1.0
     temporal_weight: float = 1.0
     save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
+    sync_bn: bool = False  # under torchrun: batch-norm statistics over the global batch (CUDA only)
     model: ModelConfig = field(default_factory=lambda: ModelConfig(height=192, width=320))
 
     def __post_init__(self):
@@ -77,29 +85,40 @@ class Trainer:
                  init: Path | None = None):
         if cfg.stage == "pretrain" and pseudo_dir is None:
             raise ValueError("pretraining needs the pseudo-depth caches (--pseudo DIR)")
+        self.dist = init_distributed(cfg.device)
+        if cfg.batch_size % self.dist.world_size:
+            raise ValueError(f"batch size {cfg.batch_size} (global) does not split over {self.dist.world_size} "
+                             "processes")
         seed_everything(cfg.seed)
         self.cfg, self.run = cfg, Path(run)
-        self.device = torch.device(cfg.device)
+        self.device = self.dist.device(cfg.device)
         mc = cfg.model
         self.data = SurroundDataset(manifests, pseudo_dir=pseudo_dir if cfg.stage == "pretrain" else None,
                                     cfg=DataConfig(height=mc.height, width=mc.width, augment=True), seed=cfg.seed)
         self.model = SurroundDepthModel(mc).to(self.device)
+        if cfg.sync_bn:
+            if self.device.type != "cuda":
+                raise ValueError("sync_bn needs CUDA devices (torch's SyncBatchNorm has no CPU implementation)")
+            self.model = nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, cfg.lr_step, cfg.lr_gamma)
         self.epoch = 0
         if not self._resume() and init is not None:
             self.model.load_state_dict(load_checkpoint(init)["model"])
+        self.forward = _Forward(self.model)
+        if self.dist.enabled:  # after loading: DDP starts every rank from rank 0's weights
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.forward = nn.parallel.DistributedDataParallel(self.forward, device_ids=ids)
 
     # -- steps ---------------------------------------------------------------------------
 
     def process_batch(self, batch: dict) -> dict:
         """Depth of every view at every scale (upsampled to full size) and the temporal poses."""
         batch = {k: v.to(self.device) for k, v in batch.items()}
-        disp = self.model(batch["images"])
+        disp, poses = self.forward(batch["images"], batch["prev"], batch["next"], batch["rig_from_cam"])
         H, W = batch["images"].shape[-2:]
         depth = {s: self.model.depth(F.interpolate(d.flatten(0, 1), (H, W), mode="bilinear", align_corners=False)
                                      .view(*d.shape[:2], 1, H, W), batch["K"]) for s, d in disp.items()}
-        poses = {k: self.model.pose(batch["images"], batch[k], batch["rig_from_cam"]) for k in ("prev", "next")}
         return {"batch": batch, "disp": disp, "depth": depth, "poses": poses}
 
     def compute_losses(self, out: dict) -> dict[str, torch.Tensor]:
@@ -149,32 +168,44 @@ class Trainer:
 
     def train_epoch(self, progress: bool | None = None) -> dict[str, float]:
         self.model.train()
-        g = torch.Generator().manual_seed(self.cfg.seed + self.epoch)
-        loader = torch.utils.data.DataLoader(self.data, batch_size=self.cfg.batch_size, shuffle=True, generator=g,
-                                             num_workers=self.cfg.num_workers, drop_last=False)
+        self.data.epoch = self.epoch
+        sampler = torch.utils.data.DistributedSampler(self.data, num_replicas=self.dist.world_size,
+                                                      rank=self.dist.rank, shuffle=True, seed=self.cfg.seed)
+        sampler.set_epoch(self.epoch)
+        loader = torch.utils.data.DataLoader(self.data, batch_size=self.cfg.batch_size // self.dist.world_size,
+                                             sampler=sampler, num_workers=self.cfg.num_workers)
         sums: dict[str, float] = {}
-        bar = tqdm(loader, desc=f"{self.cfg.stage} epoch {self.epoch + 1}/{self.cfg.epochs}",
-                   disable=None if progress is None else not progress, leave=False)
+        # Rank 0 only; None = on when writing to a terminal.
+        disable = True if not self.dist.is_main else None if progress is None else not progress
+        bar = tqdm(loader, desc=f"{self.cfg.stage} epoch {self.epoch + 1}/{self.cfg.epochs}", disable=disable,
+                   leave=False)
         for batch in bar:
             losses = self.compute_losses(self.process_batch(batch))
             self.optimizer.zero_grad()
-            losses["total"].backward()
+            losses["total"].backward()  # under DDP: gradients averaged over the processes here
             self.optimizer.step()
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach() if torch.is_tensor(v) else v)
             bar.set_postfix(loss=f"{float(losses['total'].detach()):.4f}")
         self.scheduler.step()
         self.epoch += 1
-        return {k: v / max(len(loader), 1) for k, v in sums.items()}
+        return self.dist.mean({k: v / max(len(loader), 1) for k, v in sums.items()})
 
     def train(self, progress: bool | None = None) -> list[dict]:
-        self.run.mkdir(parents=True, exist_ok=True)
-        write_json(self.run / "config.json", self.cfg.to_dict())
+        """Train to cfg.epochs; returns this call's epochs (loss means), also kept in history.json."""
+        log = self.run / "history.json"
+        if self.dist.is_main:
+            self.run.mkdir(parents=True, exist_ok=True)
+            write_json(self.run / "config.json", self.cfg.to_dict())
+        past = [r for r in json.loads(log.read_text()) if r["epoch"] <= self.epoch] if log.is_file() else []
         history = []
         while self.epoch < self.cfg.epochs:
             history.append({"epoch": self.epoch + 1, **self.train_epoch(progress)})
-            if self.epoch % self.cfg.save_every == 0 or self.epoch == self.cfg.epochs:
-                self.save()
+            if self.dist.is_main:
+                if self.epoch % self.cfg.save_every == 0 or self.epoch == self.cfg.epochs:
+                    self.save()
+                write_json(log, past + history)
+        self.dist.barrier()  # the last checkpoint is on disk before any process returns
         return history
 
     # -- checkpoints ---------------------------------------------------------------------
@@ -202,6 +233,19 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.epoch = state["epoch"]
         return True
+
+
+class _Forward(nn.Module):
+    """One forward pass of a training step (what DDP wraps): the disparities of every view at
+    every scale and the temporal poses {prev, next} (B, N, 4, 4)."""
+
+    def __init__(self, model: SurroundDepthModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images, prev, next_, rig_from_cam):
+        poses = {k: self.model.pose(images, src, rig_from_cam) for k, src in (("prev", prev), ("next", next_))}
+        return self.model(images), poses
 
 
 def load_checkpoint(path: Path) -> dict:

@@ -80,6 +80,8 @@ def test_finetune_from_pretrained_through_the_cli(surround_scene, pretrained, tm
     assert report["depth_strip"] == str(strip) and strip.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert report["median_scaling"] and set(report["cameras"]) == {"CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK_LEFT",
                                                                    "CAM_BACK", "CAM_BACK_RIGHT", "CAM_FRONT_RIGHT"}
+    assert len(report["consistency"]["pairs"]) == 12 and 0 <= report["consistency"]["mean"]["abs_rel"] < 1
+    assert "multi-view consistency abs rel" in res.output
 
 
 def test_pretrain_without_pseudo_depth_is_a_usage_error(surround_scene, tmp_path):
@@ -97,3 +99,39 @@ def test_depth_metrics_reference():
     np.testing.assert_allclose(m["rmse_log"], np.sqrt(np.log(1.2) ** 2 / 2))
     assert m["a1"] == 1.0 and m["a2"] == 1.0
     assert depth_metrics(np.array([13.0]), np.array([10.0]))["a1"] == 0.0  # 1.3 >= 1.25
+
+
+def test_depth_consistency_reference():
+    """Two cameras 1 m apart along x, a fronto-parallel wall at 10 m seen by both."""
+    from depth_train.evaluate import depth_consistency
+
+    K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+    T = np.eye(4)
+    T[0, 3] = -1.0  # camera j sits 1 m to the right of i: x_j = x_i - 1
+    wall = np.full((48, 64), 10.0)
+    same = depth_consistency(wall, wall, K, K, T, stride=4)
+    assert same["abs_rel"] == pytest.approx(0, abs=1e-12) and same["a1"] == 1.0
+    # The wall shifts 10 px (f b / z) to the left in j: 13 of the 16 sampled columns land inside.
+    assert same["pixels"] == 12 * 13
+    off = depth_consistency(wall, np.full((48, 64), 12.0), K, K, T, stride=4)
+    assert off["abs_rel"] == pytest.approx(2 / 12) and off["sq_rel"] == pytest.approx(4 / 12) and off["a1"] == 1.0
+    T_far = np.eye(4)
+    T_far[0, 3] = -100.0
+    assert depth_consistency(wall, wall, K, K, T_far) is None  # no overlap
+
+
+def test_consistency_of_true_depths_and_of_a_wrong_scale(surround_scene):
+    """The true depth maps agree across views up to occlusions; a global scale error breaks
+    the agreement, since the extrinsics are metric."""
+    from depth_train.evaluate import frame_consistency
+    from sfm_pseudo.manifest import load_manifest
+
+    m = load_manifest(surround_scene)
+    frame = m.frames[1]
+    gt = np.stack([np.load(frame.depth[c]) for c in m.ring])
+    true = frame_consistency(gt, m, frame, max_depth=80)
+    assert len(true) == 2 * len(m.pairs()) and all(r["pixels"] > 100 for r in true.values())
+    mean = lambda rows: np.mean([r["abs_rel"] for r in rows.values()])  # noqa: E731
+    assert mean(true) < 0.04  # what remains: occlusions between the views, nearest-pixel lookup
+    for scale in (0.5, 2.0):
+        assert mean(frame_consistency(scale * gt, m, frame, max_depth=80)) > 2.5 * mean(true)
