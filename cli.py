@@ -373,6 +373,9 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
 @click.option("--size", default=None, callback=_size, help="Training size WIDTHxHEIGHT, multiples of 32 [320x192].")
 @click.option("--cvt/--no-cvt", default=None, help="Cross-view transformer on or off [on].")
 @click.option("--cvt-depth", type=click.IntRange(1), default=None, help="Transformer blocks per CVT level [8].")
+@click.option("--precision", type=click.Choice(["fp32", "bf16"]), default=None,
+              help="bf16: autocast the convolutions and attention (fast on AMX/AVX512-BF16 CPUs and "
+                   "Ampere+ GPUs; disparity heads and pose algebra stay fp32) [fp32].")
 @click.option("--device", default=None, help="torch device, e.g. cpu or cuda [cpu].")
 @click.option("--seed", type=int, default=None, help="Seed; runs on the CPU are deterministic [0].")
 @click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes [0].")
@@ -380,7 +383,7 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
               help="Under torchrun: batch-norm statistics over the global batch (CUDA only) [off].")
 @handles_input_errors
 def train_cmd(stage, manifests, pseudo, run, init, config_file, epochs, batch_size, lr, lr_step, size, cvt,
-              cvt_depth, device, seed, workers, sync_bn):
+              cvt_depth, precision, device, seed, workers, sync_bn):
     """Pretrain or finetune the surround depth network; checkpoints go to RUN/checkpoints/.
 
     More than one GPU or machine: start it with torchrun, e.g. `torchrun --nproc_per_node 8 --
@@ -399,7 +402,8 @@ def train_cmd(stage, manifests, pseudo, run, init, config_file, epochs, batch_si
     try:
         cfg = _override(cfg, stage=stage, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, device=device,
                         seed=seed, num_workers=workers, sync_bn=sync_bn)
-        cfg = _override(cfg, model=_override(cfg.model, height=h, width=w, cvt=cvt, cvt_depth=cvt_depth))
+        cfg = _override(cfg, model=_override(cfg.model, height=h, width=w, cvt=cvt, cvt_depth=cvt_depth,
+                                             precision=precision))
         trainer = Trainer(cfg, list(manifests), pseudo_dir=pseudo, run=run, init=init)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None

@@ -1,8 +1,10 @@
 """Forward time and peak memory of the depth network on the CPU: CVT against the Monodepth2-
 style baseline (same encoder and decoder, no CVT), 6 views, side by side in one run.
 
-    .venv/bin/python benchmarks/bench_networks.py [--repeat 3] [--threads 2]
+    .venv/bin/python benchmarks/bench_networks.py [--repeat 4] [--threads 2]
 
+Every model of a size is timed in turn, round after round (best of --repeat rounds each), so
+that a change of load on the machine hits all of them alike; ratios are within one precision.
 The seed paper reports 0.088 s vs 0.028 s (3.1x) on a GPU at 640x384. Target (issue 5): a CVT
 overhead under 1.5x the baseline at 384x640 on this CPU.
 """
@@ -22,38 +24,46 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from depth_train.networks import ModelConfig, SurroundDepthModel  # noqa: E402
 
+VARIANTS = (("baseline (no CVT)", {"cvt": False}), ("CVT Z=8, all levels", {}),
+            ("CVT Z=8, levels 2-4", {"cvt_levels": (2, 3, 4)}), ("CVT Z=2, all levels", {"cvt_depth": 2}))
 
-def forward_seconds(cfg: ModelConfig, repeat: int) -> tuple[float, float]:
-    model = SurroundDepthModel(cfg).eval()
-    x = torch.rand(1, cfg.num_views, 3, cfg.height, cfg.width)
+
+def depth_params(model) -> float:
+    return sum(p.numel() for n, p in model.named_parameters() if not n.startswith("pose_net")) / 1e6
+
+
+def interleaved(models: dict, x: torch.Tensor, repeat: int) -> dict[str, float]:
+    best = {k: float("inf") for k in models}
     with torch.inference_mode():
-        model(x)  # warm-up
-        best = float("inf")
+        for m in models.values():
+            m(x)  # warm-up
         for _ in range(repeat):
-            t0 = time.perf_counter()
-            model(x)
-            best = min(best, time.perf_counter() - t0)
-    depth_params = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("pose_net"))
-    return best, depth_params / 1e6
+            for k, m in models.items():
+                t0 = time.perf_counter()
+                m(x)
+                best[k] = min(best[k], time.perf_counter() - t0)
+    return best
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=4)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores ({args.threads} torch threads), "
-          f"torch {torch.__version__}, 6 views, batch 1, best of {args.repeat}")
-    print(f"{'size':>8} | {'model':<22} | {'forward s':>9} | {'x baseline':>10} | {'depth params M':>14}")
+          f"torch {torch.__version__}, 6 views, batch 1, best of {args.repeat} interleaved rounds")
+    print(f"{'size':>8} | {'precision':>9} | {'model':<22} | {'forward s':>9} | {'x baseline':>10} | "
+          f"{'depth params M':>14}")
     for H, W in ((192, 320), (384, 640)):
-        base, p0 = forward_seconds(ModelConfig(height=H, width=W, cvt=False), args.repeat)
-        print(f"{W}x{H:<4} | {'baseline (no CVT)':<22} | {base:9.3f} | {1.0:10.2f} | {p0:14.1f}")
-        for z, levels in ((8, (0, 1, 2, 3, 4)), (2, (0, 1, 2, 3, 4)), (8, (2, 3, 4)), (1, (0, 1, 2, 3, 4))):
-            cfg = ModelConfig(height=H, width=W, cvt_depth=z, cvt_levels=levels)
-            t, p = forward_seconds(cfg, args.repeat)
-            name = f"CVT Z={z} levels {''.join(map(str, levels))}"
-            print(f"{W}x{H:<4} | {name:<22} | {t:9.3f} | {t / base:10.2f} | {p:14.1f}")
+        for precision in ("fp32", "bf16"):
+            models = {name: SurroundDepthModel(ModelConfig(height=H, width=W, precision=precision, **kw)).eval()
+                      for name, kw in VARIANTS}
+            times = interleaved(models, torch.rand(1, 6, 3, H, W), args.repeat)
+            base = times[VARIANTS[0][0]]
+            for name, t in times.items():
+                print(f"{W}x{H:<4} | {precision:>9} | {name:<22} | {t:9.3f} | {t / base:10.2f} | "
+                      f"{depth_params(models[name]):14.1f}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory of the run: {peak:.0f} MB")
 

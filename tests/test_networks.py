@@ -166,3 +166,37 @@ def test_patch_expand_equals_depthwise_transposed_conv():
         ref.bias.copy_(layer.bias)
     y = torch.rand(3, 8, 6, 7)
     torch.testing.assert_close(layer(y), ref(y), atol=1e-6, rtol=1e-5)
+    skip = torch.rand(3, 8, 24, 35, requires_grad=True)
+    y.requires_grad_(True)
+    fused = layer(y, residual=skip)  # the CVT's skip connection, fused
+    torch.testing.assert_close(fused, ref(y) + skip, atol=1e-6, rtol=1e-5)
+    grads = torch.autograd.grad(fused.square().sum(), (y, skip, layer.weight))
+    want = torch.autograd.grad((ref(y) + skip).square().sum(), (y, skip, ref.weight))
+    for g, r in zip(grads, want):
+        torch.testing.assert_close(g, r.reshape(g.shape), atol=1e-4, rtol=1e-4)
+
+
+def test_bf16_autocast_agrees_with_fp32_and_keeps_float32_outputs():
+    """Same weights, bf16 convolutions and attention: float32 disparities within a few percent
+    of the fp32 ones; the heads and the pose algebra stay float32 (joint pose exact)."""
+    cfg = ModelConfig(height=64, width=96, cvt_depth=2)
+    fp32 = SurroundDepthModel(cfg).eval()
+    bf16 = SurroundDepthModel(ModelConfig(**{**cfg.to_dict(), "precision": "bf16"})).eval()
+    bf16.load_state_dict(fp32.state_dict())
+    x, T = torch.rand(1, 6, 3, 64, 96), _rigs()
+    with torch.no_grad():
+        a, b = fp32(x), bf16(x)
+        for s in a:
+            assert b[s].dtype == torch.float32
+            rel = ((fp32.depth(b[s]) - fp32.depth(a[s])).abs() / fp32.depth(a[s])).median()
+            assert 0 < float(rel) < 0.03
+        P_i = bf16.pose(x, torch.rand_like(x), T)
+    assert P_i.dtype == torch.float32
+    rig = T @ P_i @ torch.linalg.inv(T)
+    torch.testing.assert_close(rig, rig[:, :1].expand_as(rig), atol=1e-5, rtol=0)
+    bf16.train()
+    sum(d.mean() for d in bf16(x).values()).backward()  # trains: float32 gradients, all finite
+    grads = [p.grad for p in bf16.parameters() if p.grad is not None]
+    assert grads and all(g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
+    with pytest.raises(ValueError, match="precision"):
+        ModelConfig(precision="fp16")

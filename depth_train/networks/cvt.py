@@ -55,11 +55,18 @@ class DepthwisePatchExpand(nn.Module):
         self.weight = nn.Parameter(ref.weight.detach()[:, 0].clone())  # (C, sh, sw)
         self.bias = nn.Parameter(ref.bias.detach().clone())
 
-    def forward(self, y: torch.Tensor) -> torch.Tensor:  # (B, C, h, w) -> (B, C, h*sh, w*sw)
+    def forward(self, y: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, C, h, w) -> (B, C, h*sh, w*sw); plus `residual` (same output shape) if given,
+        fused into the one pass over the full-resolution map (it is the CVT's memory cost)."""
         B, C, h, w = y.shape
         sh, sw = self.stride
-        out = y[:, :, :, None, :, None] * self.weight[None, :, None, :, None, :]
-        return out.reshape(B, C, h * sh, w * sw) + self.bias[None, :, None, None]
+        patches = y[:, :, :, None, :, None]
+        kernel = self.weight[None, :, None, :, None, :]
+        bias = self.bias[None, :, None, None, None, None]
+        if residual is None:
+            return (patches * kernel + bias).reshape(B, C, h * sh, w * sw)
+        out = residual.view(B, C, h, sh, w, sw) + bias
+        return out.addcmul_(patches, kernel).view(B, C, h * sh, w * sw)
 
 
 class CrossViewTransformer(nn.Module):
@@ -96,4 +103,5 @@ class CrossViewTransformer(nn.Module):
         tokens = tokens + self.pe_view[None, :, None, None] + self.pe_row[None, None, :, None] + self.pe_col[None, None, None]
         tokens = self.norm(self.blocks(tokens.reshape(B, N * h * w, C)))
         y = tokens.view(B, N, h, w, C).permute(0, 1, 4, 2, 3).reshape(BN, C, h, w)
-        return x + self.up(y)
+        pointwise, expand = self.up
+        return expand(pointwise(y), residual=x)  # D_k = X_k + up(y)

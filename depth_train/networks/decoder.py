@@ -56,7 +56,10 @@ class DepthDecoder(nn.Module):
                 x = torch.cat([x, features[i - 1]], 1)
             x = self.up1[step](x)
             if i in self.scales:
-                out[i] = torch.sigmoid(self.disp[str(i)](x))
+                # The disparity head in float32 even under bf16 autocast: the sigmoid's input
+                # sits near -4.6 (10 m), where bf16 steps would quantise depth by ~1.5%.
+                with torch.autocast(x.device.type, enabled=False):
+                    out[i] = torch.sigmoid(self.disp[str(i)](x.float()))
         return out
 
 

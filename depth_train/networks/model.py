@@ -11,6 +11,7 @@ from torch import nn
 from .cvt import CrossViewTransformer
 from .decoder import DepthDecoder, disp_to_depth
 from .pose import PoseNetwork
+from .precision import PRECISIONS, autocast
 from .resnet import CHANNELS, ResNetEncoder
 
 
@@ -29,6 +30,7 @@ class ModelConfig:
     max_depth: float = 200.0
     focal_scale: float | None = None  # if set: depth *= fx / focal_scale (the seed code's option)
     init_depth: float = 10.0  # the untrained network predicts this depth everywhere (disparity bias)
+    precision: str = "fp32"  # fp32 | bf16 (autocast of the convolutions and attention; heads in fp32)
     joint_pose: bool = True
     pose_encoder_depth: int = 18
     scales: tuple[int, ...] = field(default=(0, 1, 2, 3))
@@ -36,6 +38,8 @@ class ModelConfig:
     def __post_init__(self):
         if self.height % 32 or self.width % 32:
             raise ValueError(f"image size {self.width}x{self.height} must be a multiple of 32")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got '{self.precision}'")
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -67,14 +71,16 @@ class SurroundDepthModel(nn.Module):
                                                          heads=max(1, CHANNELS[k] // cfg.cvt_head_dim))
         self.decoder = DepthDecoder(CHANNELS, cfg.scales)
         self.decoder.init_depth(cfg.init_depth, cfg.min_depth, cfg.max_depth)
-        self.pose_net = PoseNetwork(cfg.pose_encoder_depth, joint=cfg.joint_pose)
+        self.pose_net = PoseNetwork(cfg.pose_encoder_depth, joint=cfg.joint_pose, precision=cfg.precision)
 
     def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
         """images (B, N, 3, H, W) in [0, 1] -> {scale: disparity (B, N, 1, H / 2^s, W / 2^s)}."""
         B, N = images.shape[:2]
-        feats = self.encoder(images.flatten(0, 1))
-        feats = [self.cvts[str(k)](f) if str(k) in self.cvts else f for k, f in enumerate(feats)]
-        return {s: d.view(B, N, *d.shape[1:]) for s, d in self.decoder(feats).items()}
+        with autocast(images, self.cfg.precision):
+            feats = self.encoder(images.flatten(0, 1))
+            feats = [self.cvts[str(k)](f) if str(k) in self.cvts else f for k, f in enumerate(feats)]
+            disp = self.decoder(feats)  # float32 (the heads leave autocast)
+        return {s: d.view(B, N, *d.shape[1:]) for s, d in disp.items()}
 
     def depth(self, disp: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
         """Disparity (B, N, 1, h, w) -> metric depth; with focal_scale, scaled by fx / focal_scale."""

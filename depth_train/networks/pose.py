@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from ..geometry import pose_from_vector
+from .precision import autocast
 from .resnet import ResNetEncoder
 
 
@@ -31,9 +32,9 @@ class PoseDecoder(nn.Module):
 
 
 class PoseNetwork(nn.Module):
-    def __init__(self, encoder_depth: int = 18, joint: bool = True):
+    def __init__(self, encoder_depth: int = 18, joint: bool = True, precision: str = "fp32"):
         super().__init__()
-        self.joint = joint
+        self.joint, self.precision = joint, precision
         self.encoder = ResNetEncoder(encoder_depth, num_input_images=2)
         self.decoder = PoseDecoder()
 
@@ -45,11 +46,15 @@ class PoseNetwork(nn.Module):
         """
         B, N = target.shape[:2]
         pair = torch.cat([target, source], 2).flatten(0, 1)  # (B*N, 6, H, W)
-        feat = self.encoder(pair)[-1]
+        with autocast(pair, self.precision):
+            feat = self.encoder(pair)[-1]
+            if not self.joint:
+                aa, t = self.decoder(feat)
+            else:
+                aa, t = self.decoder(feat.view(B, N, *feat.shape[1:]).mean(1))
+        aa, t = aa.float(), t.float()  # the pose algebra in float32
         if not self.joint:
-            aa, t = self.decoder(feat)
             return pose_from_vector(aa, t).view(B, N, 4, 4)
-        aa, t = self.decoder(feat.view(B, N, *feat.shape[1:]).mean(1))
         rig_motion = pose_from_vector(aa, t)  # (B, 4, 4): rig(source) from rig(target)
         return transfer_rig_motion(rig_motion, rig_from_cam)
 

@@ -1,0 +1,12 @@
+"""Mixed precision: bf16 autocast of the convolutions and attention, float32 everywhere else."""
+
+from __future__ import annotations
+
+import torch
+
+PRECISIONS = ("fp32", "bf16")
+
+
+def autocast(x: torch.Tensor, precision: str):
+    """bf16 autocast on x's device (AMX / AVX512-BF16 CPUs, Ampere+ GPUs), or nothing for fp32."""
+    return torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
