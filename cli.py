@@ -113,7 +113,7 @@ def _load_all(manifests, strict_paths: bool):
     return loaded
 
 
-def _run_stage(stage: str, task, manifests, out: Path, jobs, backend, scheduler=None) -> None:
+def _run_stage(stage: str, task, manifests, out: Path, jobs, backend, scheduler=None, timeout=None) -> None:
     import time
 
     from sfm_pseudo.lock import output_lock
@@ -123,7 +123,8 @@ def _run_stage(stage: str, task, manifests, out: Path, jobs, backend, scheduler=
     with output_lock(out, stage):
         for stale in out.glob("*/.*.tmp"):  # left by a run that was killed; we hold the lock now
             stale.unlink(missing_ok=True)
-        results = run_scenes(task, list(manifests), jobs=jobs, desc=stage, backend=backend, scheduler=scheduler)
+        results = run_scenes(task, list(manifests), jobs=jobs, desc=stage, backend=backend, scheduler=scheduler,
+                             timeout=timeout)
     seconds = time.perf_counter() - t0
     config = task.keywords["cfg"].to_dict() if hasattr(task, "keywords") else {}
     try:
@@ -146,6 +147,9 @@ def _common(fn):
                       help="Refuse manifests whose paths resolve outside their image_root.")(fn)
     fn = click.option("--overwrite", is_flag=True,
                       help="Redo scenes whose cache exists with the same config and manifest.")(fn)
+    fn = click.option("--timeout", type=click.FloatRange(0, min_open=True), default=None, metavar="SECONDS",
+                      help="Fail a scene (and kill its process) that takes longer than this; the other "
+                           "scenes go on [no limit].")(fn)
     fn = click.option("--scheduler", default=None, metavar="ADDR",
                       help="dask: tcp://HOST:PORT of a running scheduler (default: a local cluster on "
                            "127.0.0.1 with -j workers); ray: the cluster address.")(fn)
@@ -210,7 +214,7 @@ def _override(cfg, **values):
               help="Also match each camera with itself in the next frame, for triangulate's "
                    "calibration correction (needs world poses) [on; off in the paper preset].")
 @handles_input_errors
-def extract_matches_cmd(manifests, out, jobs, backend, scheduler, overwrite, strict_paths, preset,
+def extract_matches_cmd(manifests, out, jobs, backend, scheduler, timeout, overwrite, strict_paths, preset,
                         backend_features, contrast_threshold, edge_threshold, max_features, precise_upscale, scale, region,
                         region_fraction, overlap_depth, ratio, gamma, matcher, guided_band, static_calibration, temporal):
     """Region-masked SIFT matches with the calibrated epipolar filter -> OUT/<scene>/matches.h5."""
@@ -234,7 +238,7 @@ def extract_matches_cmd(manifests, out, jobs, backend, scheduler, overwrite, str
         raise click.UsageError(str(exc)) from None
     _load_all(manifests, strict_paths)
     task = partial(extract_matches, out_dir=out, cfg=cfg, overwrite=overwrite)
-    _run_stage("extract-matches", task, manifests, out, jobs, backend, scheduler)
+    _run_stage("extract-matches", task, manifests, out, jobs, backend, scheduler, timeout)
 
 
 @main.command("triangulate")
@@ -266,7 +270,7 @@ def extract_matches_cmd(manifests, out, jobs, backend, scheduler, overwrite, str
               help="Re-fit each pair's orientation to the epipolar residual alone (for comparison: "
                    "worse on real data) [off].")
 @handles_input_errors
-def triangulate_cmd(manifests, out, jobs, backend, scheduler, overwrite, strict_paths, preset, method, gamma,
+def triangulate_cmd(manifests, out, jobs, backend, scheduler, timeout, overwrite, strict_paths, preset, method, gamma,
                     depth_range, max_reproj, min_angle, pixel_sigma, max_rel_sigma, temporal_refine, refine):
     """Metric sparse pseudo depths from OUT/<scene>/matches.h5 -> OUT/<scene>/pseudo_depth.h5."""
     from functools import partial
@@ -282,7 +286,7 @@ def triangulate_cmd(manifests, out, jobs, backend, scheduler, overwrite, strict_
         raise click.UsageError(str(exc)) from None
     _load_all(manifests, strict_paths)
     _run_stage("triangulate", partial(triangulate, out_dir=out, cfg=cfg, overwrite=overwrite), manifests, out,
-               jobs, backend, scheduler)
+               jobs, backend, scheduler, timeout)
 
 
 @main.command("evaluate-pseudo")

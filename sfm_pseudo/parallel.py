@@ -1,14 +1,21 @@
 """One scene per task, in parallel through joblib, with a progress bar and a run report.
 
-A task receives paths (never open handles), runs in its own worker process and returns a
-SceneResult; an exception fails only its own scene. OpenCV's and torch's own thread pools are
-limited to one thread inside workers so that -j N uses N cores, not N x cores.
+A task receives paths (never open handles) and returns a SceneResult. Inside the backend's
+worker, each scene runs in a child process of its own (forked from a forkserver that has the
+stages imported, ~10 ms a scene): an exception, a crash, an out-of-memory kill or a timeout
+then fails that scene only, and the worker goes on with the next. (A daemonic worker cannot
+have children, as dask's are by default: there the scene runs in the worker itself, without
+crash isolation or timeout; start dask workers with distributed.worker.daemon = False, as the
+LocalCluster here does.) OpenCV's and torch's thread pools are sized so that -j N uses the
+cores once, not N x cores.
 """
 
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
+import signal
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -32,7 +39,55 @@ class SceneResult:
     stats: dict = field(default_factory=dict)
 
 
-def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int) -> SceneResult:
+def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int,
+             timeout: float | None = None) -> SceneResult:
+    """Run one scene in a child process (isolated), or here when this process is daemonic or
+    SFM_PSEUDO_IN_PROCESS=1 asks for it (debuggers, profilers; then without a timeout)."""
+    if multiprocessing.current_process().daemon or os.environ.get("SFM_PSEUDO_IN_PROCESS") == "1":
+        return _run_here(task, manifest, threads)
+    if multiprocessing.get_start_method(allow_none=True) not in multiprocessing.get_all_start_methods():
+        # A loky worker names its own start method, which a forkserver child cannot restore.
+        multiprocessing.set_start_method("forkserver", force=True)
+    # A forkserver, not fork: the server is a fresh interpreter without thread pools (OpenCV's
+    # and OpenMP's do not survive a fork), forked once per scene with the stages imported.
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["sfm_pseudo.extract_matches", "sfm_pseudo.triangulate",
+                                "sfm_pseudo.evaluate_pseudo"])
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(task, manifest, threads, send))
+    t0 = time.perf_counter()
+    proc.start()
+    send.close()
+    try:
+        if not recv.poll(timeout):
+            proc.kill()
+            proc.join()
+            return SceneResult(str(manifest), "failed", time.perf_counter() - t0, None,
+                               f"TimeoutError: no result after {timeout:g} s; the scene's process was killed")
+        try:
+            return recv.recv()
+        except EOFError:  # the child died before it could answer
+            proc.join()
+            return SceneResult(str(manifest), "failed", time.perf_counter() - t0, None, _death(proc.exitcode))
+    finally:
+        recv.close()
+        proc.join()
+
+
+def _child(task, manifest: Path, threads: int, conn) -> None:
+    conn.send(_run_here(task, manifest, threads))
+    conn.close()
+
+
+def _death(exitcode: int | None) -> str:
+    if exitcode is not None and exitcode < 0:
+        name = signal.Signals(-exitcode).name
+        hint = " (out of memory?)" if name == "SIGKILL" else ""
+        return f"WorkerDied: the scene's process was killed by {name}{hint}"
+    return f"WorkerDied: the scene's process exited with code {exitcode} without a result"
+
+
+def _run_here(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int) -> SceneResult:
     import cv2
     import torch
 
@@ -76,9 +131,12 @@ def _backend(backend: str, scheduler: str | None, jobs: int) -> Iterator[None]:
             raise InputError("--backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'") from None
         if scheduler:
             client, cluster = Client(scheduler), None
-        else:  # a private cluster on the loopback interface
-            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, host="127.0.0.1", dashboard_address=None,
-                                   processes=True)
+        else:  # a private cluster on the loopback interface, with workers that may have children
+            import dask
+
+            with dask.config.set({"distributed.worker.daemon": False}):
+                cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, host="127.0.0.1", dashboard_address=None,
+                                       processes=True)
             client = Client(cluster)
         try:
             with joblib.parallel_config(backend="dask", n_jobs=-1):
@@ -103,13 +161,15 @@ def _backend(backend: str, scheduler: str | None, jobs: int) -> Iterator[None]:
 
 def run_scenes(task: Callable[[Path], tuple[str, Path, dict]], manifests: list[Path], *, jobs: int | None = None,
                desc: str = "scenes", backend: str = "loky", progress: bool | None = None,
-               threads: int | None = None, scheduler: str | None = None) -> list[SceneResult]:
+               threads: int | None = None, scheduler: str | None = None,
+               timeout: float | None = None) -> list[SceneResult]:
     """Run `task(manifest) -> (status, output path, stats)` over the manifests.
 
     threads: OpenCV and torch threads inside each job (default: the cores divided by the jobs,
     so -j 1 still uses every core). progress: None shows a bar only on a terminal.
     backend: loky (local processes), dask (scheduler = tcp://HOST:PORT of an existing cluster,
     else a LocalCluster of `jobs` workers on 127.0.0.1) or ray (scheduler = ray address).
+    timeout: seconds a scene may take before its process is killed and the scene failed.
     """
     jobs = jobs or default_jobs()
     n = min(jobs, len(manifests)) or 1
@@ -117,7 +177,7 @@ def run_scenes(task: Callable[[Path], tuple[str, Path, dict]], manifests: list[P
     results = []
     with _backend(backend, scheduler, n):
         gen = joblib.Parallel(return_as="generator_unordered")(
-            joblib.delayed(_run_one)(task, Path(m), threads) for m in manifests)
+            joblib.delayed(_run_one)(task, Path(m), threads, timeout) for m in manifests)
         for res in tqdm(gen, total=len(manifests), desc=desc, unit="scene", disable=None if progress is None else not progress):
             results.append(res)
     return sorted(results, key=lambda r: r.manifest)

@@ -122,6 +122,7 @@ def test_full_disk_fails_the_scene_and_keeps_earlier_caches(pair_scene, tmp_path
         real_fsync(fd)
 
     monkeypatch.setattr(atomic.os, "fsync", full_disk)
+    monkeypatch.setenv("SFM_PSEUDO_IN_PROCESS", "1")  # so that the patched fsync is the one that runs
     res = _run("extract-matches", pair_scene, second, "--out", out, "-j", "1", "--overwrite")
     monkeypatch.setattr(atomic.os, "fsync", real_fsync)
     assert res.exit_code == 1

@@ -86,3 +86,34 @@ def test_dask_local_cluster_matches_loky(small_scenes, tmp_path):
     assert [r.status for r in loky] == [r.status for r in dask] == ["done", "done"]
     for k in range(2):
         _assert_same(tmp_path / "loky" / f"small_{k}" / "matches.h5", tmp_path / "dask" / f"small_{k}" / "matches.h5")
+
+
+def _crash_or_hang(manifest):
+    """A stand-in stage: scene 'crash' dies of SIGKILL (as the OOM killer does), 'hang' never ends."""
+    from pathlib import Path
+
+    name = Path(manifest).stem
+    if name == "crash":
+        os.kill(os.getpid(), signal.SIGKILL)
+    if name == "hang":
+        time.sleep(120)
+    return "done", Path(manifest), {}
+
+
+@pytest.mark.parametrize("backend", ["loky", "dask"])
+def test_a_dead_or_hung_scene_fails_alone(backend, tmp_path):
+    if backend == "dask":
+        pytest.importorskip("dask.distributed")
+    from sfm_pseudo.parallel import run_scenes
+
+    scenes = []
+    for name in ("a", "crash", "hang", "b", "c"):
+        scenes.append(tmp_path / f"{name}.json")
+        scenes[-1].write_text("{}")
+    t0 = time.perf_counter()
+    results = run_scenes(_crash_or_hang, scenes, jobs=2, progress=False, timeout=4, backend=backend)
+    assert time.perf_counter() - t0 < 60
+    by_name = {os.path.basename(r.manifest): r for r in results}
+    assert [by_name[n].status for n in ("a.json", "b.json", "c.json")] == ["done"] * 3
+    assert by_name["crash.json"].status == "failed" and "SIGKILL" in by_name["crash.json"].error
+    assert by_name["hang.json"].status == "failed" and "TimeoutError" in by_name["hang.json"].error
