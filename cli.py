@@ -113,18 +113,22 @@ def _load_all(manifests, strict_paths: bool):
     return loaded
 
 
-def _run_stage(stage: str, task, manifests, out: Path, jobs, backend, scheduler=None, timeout=None) -> None:
+def _run_stage(stage: str, task, manifests, out: Path, jobs, backend, scheduler=None, timeout=None, *,
+               units=None, merge=None) -> None:
+    """Run a per-scene stage under the output lock; units + merge: scenes split into chunks."""
     import time
 
     from sfm_pseudo.lock import output_lock
-    from sfm_pseudo.parallel import run_scenes, summary_line, write_report
+    from sfm_pseudo.parallel import Unit, join_chunks, run_units, summary_line, write_report
 
     t0 = time.perf_counter()
     with output_lock(out, stage):
-        for stale in out.glob("*/.*.tmp"):  # left by a run that was killed; we hold the lock now
+        for stale in [*out.glob("*/.*.tmp"), *out.glob("*/*.chunks/.*.tmp")]:  # from a killed run; the lock is ours
             stale.unlink(missing_ok=True)
-        results = run_scenes(task, list(manifests), jobs=jobs, desc=stage, backend=backend, scheduler=scheduler,
-                             timeout=timeout)
+        units = units or [Unit(Path(m), task) for m in manifests]
+        results = run_units(units, jobs=jobs, desc=stage, backend=backend, scheduler=scheduler, timeout=timeout)
+        if merge is not None:
+            results = join_chunks(results, merge)
     seconds = time.perf_counter() - t0
     config = task.keywords["cfg"].to_dict() if hasattr(task, "keywords") else {}
     try:
@@ -139,6 +143,21 @@ def _run_stage(stage: str, task, manifests, out: Path, jobs, backend, scheduler=
             click.echo(f"  failed {r.manifest}: {r.error.splitlines()[0]}", err=True)
     if any(r.status == "failed" for r in results):
         sys.exit(1)
+
+
+def _chunk_units(manifests, loaded, task, n: int) -> list:
+    """One unit per scene, or one per chunk of n frames for the longer scenes."""
+    from functools import partial
+
+    from sfm_pseudo.parallel import Unit
+
+    units = []
+    for path, m in zip(manifests, loaded):
+        if len(m.frames) <= n:
+            units.append(Unit(Path(path), task))
+        else:
+            units += [Unit(Path(path), partial(task, chunk=(k, n)), k) for k in range(-(-len(m.frames) // n))]
+    return units
 
 
 def _common(fn):
@@ -210,13 +229,17 @@ def _override(cfg, **values):
                    "and above any gamma triangulate will use.")
 @click.option("--static-calibration", is_flag=True,
               help="Build F from T_rig_from_cam only, ignoring per-frame world poses.")
+@click.option("--chunk-frames", type=click.IntRange(1), default=None, metavar="N",
+              help="Split scenes longer than N frames into chunks of N frames, run as separate tasks "
+                   "and merged into the scene's matches.h5 (the same file as unsplit) [no split].")
 @click.option("--temporal/--no-temporal", default=None,
               help="Also match each camera with itself in the next frame, for triangulate's "
                    "calibration correction (needs world poses) [on; off in the paper preset].")
 @handles_input_errors
 def extract_matches_cmd(manifests, out, jobs, backend, scheduler, timeout, overwrite, strict_paths, preset,
                         backend_features, contrast_threshold, edge_threshold, max_features, precise_upscale, scale, region,
-                        region_fraction, overlap_depth, ratio, gamma, matcher, guided_band, static_calibration, temporal):
+                        region_fraction, overlap_depth, ratio, gamma, matcher, guided_band, static_calibration, chunk_frames,
+                        temporal):
     """Region-masked SIFT matches with the calibrated epipolar filter -> OUT/<scene>/matches.h5."""
     import dataclasses
     from functools import partial
@@ -236,9 +259,15 @@ def extract_matches_cmd(manifests, out, jobs, backend, scheduler, timeout, overw
             use_world_poses=not static_calibration, temporal=base.temporal if temporal is None else temporal)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
-    _load_all(manifests, strict_paths)
+    loaded = _load_all(manifests, strict_paths)
     task = partial(extract_matches, out_dir=out, cfg=cfg, overwrite=overwrite)
-    _run_stage("extract-matches", task, manifests, out, jobs, backend, scheduler, timeout)
+    units, merge = None, None
+    if chunk_frames:
+        from sfm_pseudo.extract_matches import merge_chunks
+
+        units = _chunk_units(manifests, loaded, task, chunk_frames)
+        merge = partial(merge_chunks, out_dir=out, cfg=cfg, chunk_frames=chunk_frames)
+    _run_stage("extract-matches", task, manifests, out, jobs, backend, scheduler, timeout, units=units, merge=merge)
 
 
 @main.command("triangulate")

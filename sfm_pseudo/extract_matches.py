@@ -26,14 +26,17 @@ F, cam_next_from_cam): triangulate uses these to correct the calibration.
 
 from __future__ import annotations
 
+import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from .cache import MATCHES_FORMAT, is_current, write_cache
-from .errors import InputError
+from .errors import CacheError, InputError
 from .features import SiftConfig, decode_reduction, detect
 from .images import read_image, read_mask
 from .manifest import Manifest, load_manifest
@@ -72,9 +75,17 @@ def matches_path(out_dir: Path, scene: str) -> Path:
     return Path(out_dir) / scene / "matches.h5"
 
 
+def chunk_path(out_dir: Path, scene: str, k: int) -> Path:
+    return Path(out_dir) / scene / "matches.chunks" / f"{k:04d}.h5"
+
+
 def extract_matches(manifest_path: Path, out_dir: Path, cfg: ExtractConfig = ExtractConfig(), *,
-                    overwrite: bool = False) -> tuple[str, Path, dict]:
-    """Match one scene. Returns (status 'done' | 'skipped', path of matches.h5, stats)."""
+                    overwrite: bool = False, chunk: tuple[int, int] | None = None) -> tuple[str, Path, dict]:
+    """Match one scene. Returns (status 'done' | 'skipped', path of matches.h5, stats).
+
+    chunk = (k, n): only frames [k n, (k + 1) n), into OUT/<scene>/matches.chunks/<k>.h5, for
+    merge_chunks to join (the temporal matches of the chunk's last frame look one frame ahead).
+    """
     m = load_manifest(manifest_path, check_images=False)
     for name in m.ring:
         if m.cameras[name].distortion is not None:
@@ -84,26 +95,72 @@ def extract_matches(manifest_path: Path, out_dir: Path, cfg: ExtractConfig = Ext
     config = cfg.to_dict()
     if not overwrite and is_current(path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256):
         return "skipped", path, {}
-    stats = {"frames": 0, "images": 0, "keypoints": 0, "matches": 0, "inliers": 0,
+    start, stop = (0, len(m.frames)) if chunk is None else (chunk[0] * chunk[1], (chunk[0] + 1) * chunk[1])
+    if chunk is not None:
+        path, config = chunk_path(out_dir, m.scene, chunk[0]), {**config, "frames": [start, stop]}
+        if not overwrite and is_current(path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256):
+            return "skipped", path, {}
+    stats = {"frames": 0, "images": 0, "keypoints": 0, "matches": 0, "inliers": 0, "temporal_matches": 0,
              "seconds": {"io": 0.0, "sift": 0.0, "matching": 0.0, "filtering": 0.0}}
-
-    def fill(f):
-        t = time.perf_counter()
-        regions = scene_regions(m, cfg.region)
-        masks = detection_masks(m, regions)
-        stats["seconds"]["io"] += time.perf_counter() - t
-        prev = None
-        for frame in m.frames:
-            feats = _match_frame(f, m, frame, regions, masks, cfg, stats)  # camera -> (features, matched kps)
-            if cfg.temporal and prev is not None:
-                _match_temporal(f, m, prev, (frame, feats), masks, cfg, stats)
-            prev = (frame, feats)
-        return stats
-
     t0 = time.perf_counter()
-    write_cache(path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256, scene=m.scene, fill=fill)
+    write_cache(path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256, scene=m.scene,
+                fill=lambda f: _fill(f, m, cfg, start, stop, stats))
     stats["seconds"]["total"] = time.perf_counter() - t0
     return "done", path, stats
+
+
+def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict) -> dict:
+    """Frames [start, stop) of the scene into f, with the temporal matches of each into the next."""
+    t = time.perf_counter()
+    regions = scene_regions(m, cfg.region)
+    masks = detection_masks(m, regions)
+    stats["seconds"]["io"] += time.perf_counter() - t
+    prev = None
+    last = min(stop + 1 if cfg.temporal else stop, len(m.frames))
+    for i in range(start, last):
+        frame = m.frames[i]
+        if i < stop:
+            feats = _match_frame(f, m, frame, regions, masks, cfg, stats)  # camera -> (features, matched kps)
+        else:  # the next chunk's first frame, matched here only as the temporal partner of the last
+            aside = {**stats, "seconds": stats["seconds"]}  # its time counts, its counts do not
+            with h5py.File(f"aside-{id(aside)}", "w", driver="core", backing_store=False) as scratch:
+                feats = _match_frame(scratch, m, frame, regions, masks, cfg, aside)
+        if cfg.temporal and prev is not None:
+            _match_temporal(f, m, prev, (frame, feats), masks, cfg, stats)
+        prev = (frame, feats)
+    return stats
+
+
+def merge_chunks(manifest_path: Path, out_dir: Path, cfg: ExtractConfig, chunk_frames: int) -> tuple[str, Path, dict]:
+    """Join a scene's chunk files into OUT/<scene>/matches.h5 (atomically; the same cache as an
+    unchunked run) and remove them. Returns (status, path, summed stats)."""
+    m = load_manifest(manifest_path, check_images=False)
+    path = matches_path(out_dir, m.scene)
+    parts = [chunk_path(out_dir, m.scene, k) for k in range(-(-len(m.frames) // chunk_frames))]
+    stats: dict = {}
+    for k, part in enumerate(parts):
+        config = {**cfg.to_dict(), "frames": [k * chunk_frames, (k + 1) * chunk_frames]}
+        if not is_current(part, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256):
+            raise CacheError(part, "config", "chunk missing or made with another config; rerun extract-matches")
+        with h5py.File(part, "r") as src:
+            stats = _add(stats, json.loads(src.attrs["stats"]))
+
+    def fill(f):
+        for part in parts:
+            with h5py.File(part, "r") as src:
+                for name in src:
+                    src.copy(src[name], f, name=name)
+        return stats
+
+    write_cache(path, fmt=MATCHES_FORMAT, config=cfg.to_dict(), manifest_sha256=m.sha256, scene=m.scene, fill=fill)
+    shutil.rmtree(parts[0].parent)
+    return "done", path, stats
+
+
+def _add(a: dict, b: dict) -> dict:
+    """Sum of two stats dicts (numbers added, nested dicts recursively)."""
+    return {k: _add(a.get(k, {}), b[k]) if isinstance(b.get(k), dict) else a.get(k, 0) + b.get(k, 0)
+            for k in set(a) | set(b)}
 
 
 def scene_regions(m: Manifest, cfg: RegionConfig) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
@@ -204,7 +261,7 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         g.create_dataset("ratio", data=ratio.astype(np.float32))
         g.create_dataset("epipolar", data=epi)
         g.create_dataset("inlier", data=np.all(epi <= cfg.match.gamma / cfg.sift.scale, axis=1))
-        stats["temporal_matches"] = stats.get("temporal_matches", 0) + len(matches)
+        stats["temporal_matches"] += len(matches)
 
 
 def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfig, stats) -> tuple:

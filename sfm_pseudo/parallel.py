@@ -37,6 +37,7 @@ class SceneResult:
     output: str | None = None
     error: str | None = None
     stats: dict = field(default_factory=dict)
+    chunk: int | None = None  # the chunk of the scene's frames, for units finer than a scene
 
 
 def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int,
@@ -159,28 +160,76 @@ def _backend(backend: str, scheduler: str | None, jobs: int) -> Iterator[None]:
         raise InputError("--backend", backend, "unknown backend (loky, dask or ray)")
 
 
-def run_scenes(task: Callable[[Path], tuple[str, Path, dict]], manifests: list[Path], *, jobs: int | None = None,
-               desc: str = "scenes", backend: str = "loky", progress: bool | None = None,
-               threads: int | None = None, scheduler: str | None = None,
-               timeout: float | None = None) -> list[SceneResult]:
-    """Run `task(manifest) -> (status, output path, stats)` over the manifests.
+def run_scenes(task: Callable[[Path], tuple[str, Path, dict]], manifests: list[Path], **kw) -> list[SceneResult]:
+    """Run `task(manifest) -> (status, output path, stats)` over the manifests (see run_units)."""
+    return run_units([Unit(Path(m), task) for m in manifests], **kw)
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One task: a scene, or one chunk of a scene's frames (then joined by join_chunks)."""
+
+    manifest: Path
+    task: Callable[[Path], tuple[str, Path, dict]]
+    chunk: int | None = None
+
+
+def run_units(units: list[Unit], *, jobs: int | None = None, desc: str = "scenes", backend: str = "loky",
+              progress: bool | None = None, threads: int | None = None, scheduler: str | None = None,
+              timeout: float | None = None) -> list[SceneResult]:
+    """Run every unit's `task(manifest)`, in parallel, results sorted by scene and chunk.
 
     threads: OpenCV and torch threads inside each job (default: the cores divided by the jobs,
     so -j 1 still uses every core). progress: None shows a bar only on a terminal.
     backend: loky (local processes), dask (scheduler = tcp://HOST:PORT of an existing cluster,
     else a LocalCluster of `jobs` workers on 127.0.0.1) or ray (scheduler = ray address).
-    timeout: seconds a scene may take before its process is killed and the scene failed.
+    timeout: seconds a unit may take before its process is killed and the unit failed.
     """
     jobs = jobs or default_jobs()
-    n = min(jobs, len(manifests)) or 1
+    n = min(jobs, len(units)) or 1
     threads = threads or max(1, default_jobs() // n)
     results = []
     with _backend(backend, scheduler, n):
         gen = joblib.Parallel(return_as="generator_unordered")(
-            joblib.delayed(_run_one)(task, Path(m), threads, timeout) for m in manifests)
-        for res in tqdm(gen, total=len(manifests), desc=desc, unit="scene", disable=None if progress is None else not progress):
-            results.append(res)
-    return sorted(results, key=lambda r: r.manifest)
+            joblib.delayed(_run_unit)(u, threads, timeout) for u in units)
+        bar = tqdm(gen, total=len(units), desc=desc, unit="scene" if all(u.chunk is None for u in units) else "task",
+                   disable=None if progress is None else not progress)
+        results.extend(bar)
+    return sorted(results, key=lambda r: (r.manifest, r.chunk if r.chunk is not None else -1))
+
+
+def _run_unit(unit: Unit, threads: int, timeout: float | None) -> SceneResult:
+    result = _run_one(unit.task, unit.manifest, threads, timeout)
+    result.chunk = unit.chunk
+    return result
+
+
+def join_chunks(results: list[SceneResult], merge: Callable[[Path], tuple[str, Path, dict]]) -> list[SceneResult]:
+    """One result per scene from its chunks' results: `merge(manifest)` (here, in this process)
+    once every chunk is done (or skipped as already in its chunk file), skipped when every chunk
+    named the scene's finished file, else failed with the chunks' errors.
+    Results without a chunk pass through."""
+    by_scene: dict[str, list[SceneResult]] = {}
+    for r in results:
+        by_scene.setdefault(r.manifest, []).append(r)
+    out = []
+    for manifest, parts in by_scene.items():
+        if parts[0].chunk is None:
+            out.extend(parts)
+            continue
+        seconds = sum(p.seconds for p in parts)
+        failed = [p for p in parts if p.status == "failed"]
+        if failed:
+            errors = "; ".join(f"chunk {p.chunk}: {p.error.splitlines()[0]}" for p in failed)
+            out.append(SceneResult(manifest, "failed", seconds, None, errors))
+        elif all(p.status == "skipped" for p in parts) and len({p.output for p in parts}) == 1:
+            out.append(SceneResult(manifest, "skipped", seconds, parts[0].output, None, {}))  # the scene's file
+        else:
+            merged = _run_here(merge, Path(manifest), threads=1)
+            merged.seconds += seconds
+            merged.stats = {**merged.stats, "chunks": len(parts)}
+            out.append(merged)
+    return out
 
 
 def write_report(path: Path, *, stage: str, config: dict, results: list[SceneResult], seconds: float) -> Path:

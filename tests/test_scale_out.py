@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -117,3 +118,34 @@ def test_a_dead_or_hung_scene_fails_alone(backend, tmp_path):
     assert [by_name[n].status for n in ("a.json", "b.json", "c.json")] == ["done"] * 3
     assert by_name["crash.json"].status == "failed" and "SIGKILL" in by_name["crash.json"].error
     assert by_name["hang.json"].status == "failed" and "TimeoutError" in by_name["hang.json"].error
+
+
+def test_frame_chunks_merge_into_the_unchunked_cache(tmp_path):
+    """A 5-frame scene in chunks of 2 (3 tasks, one chunk killed and redone) gives the cache of
+    one unchunked run, with the temporal matches across the chunk borders."""
+    scene = make_synthetic(tmp_path / "long", cameras=2, frames=5, size=(320, 192), seed=3, scene="long")
+    ref = _cli("extract-matches", scene, "--out", tmp_path / "ref", "-j", "1")
+    assert ref.wait() == 0, ref.stderr.read()
+    out = tmp_path / "chunked"
+    # -j 1 as the reference: BLAS rounds the ratios differently with another thread count.
+    run = _cli("extract-matches", scene, "--out", out, "-j", "1", "--chunk-frames", "2")
+    assert run.wait() == 0, run.stderr.read()
+    assert "1 done" in run.stdout.read()
+    _assert_same(tmp_path / "ref" / "long" / "matches.h5", out / "long" / "matches.h5")
+    assert not (out / "long" / "matches.chunks").exists()
+    report = json.loads((out / "extract_matches_report.json").read_text())
+    assert [(r["status"], r["stats"]["chunks"], r["stats"]["frames"]) for r in report["scenes"]] == [("done", 3, 5)]
+    with h5py.File(out / "long" / "matches.h5") as f:
+        assert all(f"{fr}/temporal" in f for fr in list(f)[:4])  # frames 0-3 look one ahead, 1->2 and 3->4 too
+    # A chunk left over from an interrupted run is reused, a missing one redone, then merged.
+    again = tmp_path / "again"
+    assert _cli("extract-matches", scene, "--out", again, "-j", "1", "--chunk-frames", "2").wait() == 0
+    (again / "long" / "matches.h5").unlink()
+    from sfm_pseudo.extract_matches import ExtractConfig, chunk_path, extract_matches
+
+    for k in (0, 2):
+        extract_matches(scene, again, ExtractConfig(), chunk=(k, 2))
+    rerun = _cli("extract-matches", scene, "--out", again, "-j", "1", "--chunk-frames", "2")
+    assert rerun.wait() == 0, rerun.stderr.read()
+    _assert_same(tmp_path / "ref" / "long" / "matches.h5", again / "long" / "matches.h5")
+    assert not chunk_path(again, "long", 0).exists()
