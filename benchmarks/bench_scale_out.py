@@ -1,0 +1,111 @@
+"""Pipeline throughput (extract-matches + triangulate) by backend and job count, the fixed
+overhead of each backend, and how the time grows with the number of scenes; then an estimate
+for the full DDAD and nuScenes training sets.
+
+    .venv/bin/python benchmarks/bench_scale_out.py [--full-res-scenes 2] [--skip-full-res]
+
+Synthetic six-camera scenes (3 frames at 640x384, 2 frames at 1936x1216), each rendered once
+and listed under several scene names, so that every scene is the same work. Targets (issue 7):
+time linear in the number of scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from functools import partial
+from pathlib import Path
+
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.parallel import run_scenes
+from sfm_pseudo.synthetic import make_synthetic
+from sfm_pseudo.triangulate import triangulate
+
+DATASETS = {  # training images, and pixels per image relative to 1936x1216
+    "DDAD (train, 1936x1216)": (12_650 * 6, 1.0),
+    "nuScenes (trainval keyframes, 1600x900)": (28_130 * 6, 1600 * 900 / (1936 * 1216)),
+}
+
+
+def copies(manifest: Path, n: int, folder: Path, tag: str) -> list[Path]:
+    doc = json.loads(manifest.read_text())
+    doc["image_root"] = str(manifest.parent.resolve())
+    out = []
+    for k in range(n):
+        doc["scene"] = f"{tag}_{k:02d}"
+        out.append(folder / f"{tag}_{k:02d}.json")
+        out[-1].write_text(json.dumps(doc))
+    return out
+
+
+def pipeline(scenes: list[Path], out: Path, **kw) -> tuple[float, float, int]:
+    """Wall seconds of extract-matches then triangulate, the scenes' own seconds, images."""
+    t0 = time.perf_counter()
+    res = run_scenes(partial(extract_matches, out_dir=out), scenes, progress=False, **kw)
+    res2 = run_scenes(partial(triangulate, out_dir=out), scenes, progress=False, **kw)
+    wall = time.perf_counter() - t0
+    bad = [r.error for r in res + res2 if r.status != "done"]
+    assert not bad, bad
+    return wall, sum(r.seconds for r in res + res2), sum(r.stats["images"] for r in res)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--full-res-scenes", type=int, default=2)
+    ap.add_argument("--skip-full-res", action="store_true")
+    args = ap.parse_args()
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        small = make_synthetic(tmp / "small", cameras=6, frames=3, size=(640, 384), seed=0)
+        tiny = make_synthetic(tmp / "tiny", cameras=2, frames=1, size=(160, 96), seed=0)
+        configs = [("loky -j 1", {"jobs": 1}), ("loky -j 2", {"jobs": 2}),
+                   ("dask LocalCluster, 2 workers", {"jobs": 2, "backend": "dask"})]
+        sizes = [("640x384", small, 4)]
+        if not args.skip_full_res:
+            sizes.append(("1936x1216", make_synthetic(tmp / "full", cameras=6, frames=2, size=(1936, 1216), seed=0),
+                          args.full_res_scenes))
+        print("\nthroughput, extract-matches + triangulate (defaults)")
+        print(f"{'size':>9} | {'scenes':>6} | {'backend':<28} | {'wall s':>7} | {'images/s':>8} | {'x -j 1':>6} | "
+              f"{'core-s/image':>12}")
+        per_image = {}
+        for label, manifest, n in sizes:
+            scenes = copies(manifest, n, tmp, f"t{label}")
+            base = None
+            for name, kw in configs:
+                wall, _, images = pipeline(scenes, tmp / f"out_{label}_{name.split()[0]}{kw['jobs']}", **kw)
+                base = base or wall
+                core_s = wall * (os.cpu_count() or 1) / images  # every core was in use
+                per_image.setdefault(label, core_s)
+                per_image[label] = min(per_image[label], core_s)
+                print(f"{label:>9} | {n:6d} | {name:<28} | {wall:7.1f} | {images / wall:8.2f} | {base / wall:5.2f}x | "
+                      f"{core_s:12.2f}")
+        print("\nfixed overhead per run: one 2-camera 160x96 frame (wall minus the scene's own time)")
+        print(f"{'backend':<28} | {'wall s':>7} | {'scene s':>7} | {'overhead s':>10}")
+        for name, kw in configs:
+            wall, own, _ = pipeline(copies(tiny, 1, tmp, f"o{name.split()[0]}{kw['jobs']}"),
+                                    tmp / f"over_{name.split()[0]}{kw['jobs']}", **kw)
+            print(f"{name:<28} | {wall:7.2f} | {own:7.2f} | {wall - own:10.2f}")
+        print("\nscaling with the number of scenes (640x384, loky -j 2)")
+        print(f"{'scenes':>6} | {'wall s':>7} | {'s/scene':>7} | {'vs 1 scene':>10}")
+        first = None
+        for n in (1, 4, 16):
+            wall, _, _ = pipeline(copies(small, n, tmp, f"s{n}"), tmp / f"scale{n}", jobs=2)
+            first = first or wall
+            print(f"{n:6d} | {wall:7.1f} | {wall / n:7.2f} | {wall / n / first:9.2f}x")
+        full = per_image.get("1936x1216")
+        if full:
+            print("\nestimate for a full training set, from the 1936x1216 core-seconds per image "
+                  f"({full:.2f}, this CPU, best backend)")
+            print(f"{'dataset':<40} | {'images':>7} | {'core-hours':>10} | {'64 cores':>8} | {'256 cores':>9}")
+            for name, (images, pixels) in DATASETS.items():
+                hours = images * full * pixels / 3600
+                print(f"{name:<40} | {images:7d} | {hours:10.0f} | {hours / 64:7.1f}h | {hours / 256:8.1f}h")
+
+
+if __name__ == "__main__":
+    main()
