@@ -234,6 +234,7 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
     Only keypoints that found a spatial partner (within TEMPORAL_QUERY_PX of its epipolar line)
     are queried, from t into all of t+1 and from t+1 into all of t: those are the points whose
     depths the temporal stereo must check, at a fraction of the cost of matching everything.
+    Guided, as the spatial pairs are, by the F of the world poses.
     """
     (f0, feats0), (f1, feats1) = prev, cur
     sec = stats["seconds"]
