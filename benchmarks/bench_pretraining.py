@@ -57,7 +57,7 @@ def main() -> None:
             r = evaluate(model_from_checkpoint(tmp / run / "checkpoints" / "last.pt"), [manifest], max_depth=80)
             m = r["mean"]
             print(f"{name:<28} | {m['abs_rel']:7.3f} | {m['sq_rel']:7.3f} | {m['rmse']:6.2f} | {m['a1']:6.3f} | "
-                  f"{r['scale_ratio_median']:13.3f} | {"-" if secs is None else str(round(secs)):>7}")
+                  f"{r['scale_ratio_median']:13.3f} | {'-' if secs is None else str(round(secs)):>7}")
 
 
 if __name__ == "__main__":
