@@ -94,6 +94,11 @@ def _run_here(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, th
 
     cv2.setNumThreads(threads)  # N workers share the cores: no oversubscribed nested pools
     torch.set_num_threads(threads)
+    return _capture(task, manifest)
+
+
+def _capture(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path) -> SceneResult:
+    """The task's outcome as a SceneResult; an exception fails the scene, it does not propagate."""
     t0 = time.perf_counter()
     try:
         status, output, stats = task(manifest)
@@ -225,7 +230,7 @@ def join_chunks(results: list[SceneResult], merge: Callable[[Path], tuple[str, P
         elif all(p.status == "skipped" for p in parts) and len({p.output for p in parts}) == 1:
             out.append(SceneResult(manifest, "skipped", seconds, parts[0].output, None, {}))  # the scene's file
         else:
-            merged = _run_here(merge, Path(manifest), threads=1)
+            merged = _capture(merge, Path(manifest))
             merged.seconds += seconds
             merged.stats = {**merged.stats, "chunks": len(parts)}
             out.append(merged)

@@ -92,7 +92,13 @@ def triangulate(manifest_path: Path, out_dir: Path, cfg: TriangulateConfig = Tri
         config = {"triangulate": cfg.to_dict(), "matches_config": match_cfg}
         if not overwrite and is_current(path, fmt=PSEUDO_DEPTH_FORMAT, config=config, manifest_sha256=m.sha256):
             return "skipped", path, {}
-        gamma = cfg.gamma if cfg.gamma is not None else match_cfg["match"]["gamma"] / match_cfg["sift"]["scale"]
+        scale = match_cfg["sift"]["scale"]
+        gamma = cfg.gamma if cfg.gamma is not None else match_cfg["match"]["gamma"] / scale
+        band = match_cfg["match"].get("guided_band", 0.0) / scale
+        if band and gamma > band:
+            raise CacheError(src_path, "config.match.guided_band",
+                             f"holds only matches within {band:g} px of their epipolar lines, below gamma "
+                             f"{gamma:g} px; rerun extract-matches with --guided-band >= {gamma * scale:g}")
         stats = {"points": 0, "correspondences": 0, "kept": 0, "images": 0}
         corrections = temporal_corrections(mf, m, cfg, gamma) if cfg.temporal_refine else {}
         stats["corrections_deg"] = {str(k): float(np.degrees(np.linalg.norm(Rotation.from_matrix(R).as_rotvec())))

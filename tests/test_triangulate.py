@@ -183,3 +183,16 @@ def test_triangulate_without_matches_fails_the_scene(pair_scene, tmp_path):
     assert res.exit_code == 1
     report = json.loads((tmp_path / "triangulate_report.json").read_text())
     assert "cache not found" in report["scenes"][0]["error"]
+
+
+def test_gamma_above_the_guided_band_of_the_matches_is_refused(pair_scene, tmp_path):
+    """The cache holds only matches within the band: a wider gamma cannot be honoured."""
+    r = CliRunner()
+    res = r.invoke(main, ["extract-matches", str(pair_scene), "--out", str(tmp_path), "-j", "1", "--guided-band", "4"])
+    assert res.exit_code == 0, res.output
+    res = r.invoke(main, ["triangulate", str(pair_scene), "--out", str(tmp_path), "-j", "1", "--gamma", "6"])
+    assert res.exit_code == 1
+    error = json.loads((tmp_path / "triangulate_report.json").read_text())["scenes"][0]["error"]
+    assert "config.match.guided_band" in error and "--guided-band >= 6" in error
+    res = r.invoke(main, ["triangulate", str(pair_scene), "--out", str(tmp_path), "-j", "1", "--gamma", "3"])
+    assert res.exit_code == 0, res.output
