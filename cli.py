@@ -412,11 +412,14 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
 @click.option("--device", default=None, help="torch device, e.g. cpu or cuda [cpu].")
 @click.option("--seed", type=int, default=None, help="Seed; runs on the CPU are deterministic [0].")
 @click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes [0].")
+@click.option("--velocity-weight", type=click.FloatRange(0), default=None,
+              help="Weight of a loss between the predicted camera travel and the one of the manifest's "
+                   "world poses (PackNet-SfM's velocity supervision; not in SurroundDepth) [0 = off].")
 @click.option("--sync-bn/--no-sync-bn", default=None,
               help="Under torchrun: batch-norm statistics over the global batch (CUDA only) [off].")
 @handles_input_errors
 def train_cmd(stage, manifests, pseudo, run, init, config_file, epochs, batch_size, lr, lr_step, size, cvt,
-              cvt_depth, precision, device, seed, workers, sync_bn):
+              cvt_depth, precision, device, seed, workers, velocity_weight, sync_bn):
     """Pretrain or finetune the surround depth network; checkpoints go to RUN/checkpoints/.
 
     More than one GPU or machine: start it with torchrun, e.g. `torchrun --nproc_per_node 8 --
@@ -434,7 +437,7 @@ def train_cmd(stage, manifests, pseudo, run, init, config_file, epochs, batch_si
     w, h = size or (None, None)
     try:
         cfg = _override(cfg, stage=stage, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, device=device,
-                        seed=seed, num_workers=workers, sync_bn=sync_bn)
+                        seed=seed, num_workers=workers, velocity_weight=velocity_weight, sync_bn=sync_bn)
         cfg = _override(cfg, model=_override(cfg.model, height=h, width=w, cvt=cvt, cvt_depth=cvt_depth,
                                              precision=precision))
         trainer = Trainer(cfg, list(manifests), pseudo_dir=pseudo, run=run, init=init)

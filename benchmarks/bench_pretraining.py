@@ -4,7 +4,9 @@ from scratch with the same number of steps, on a synthetic six-camera sequence a
     .venv/bin/python benchmarks/bench_pretraining.py [--epochs 30] [--frames 5]
 
 Prints scale-aware abs rel and the median scale ratio pred / GT of both (the seed paper: without
-SfM pretraining the scale is not learned). Takes several minutes on a 2-core CPU.
+SfM pretraining the scale is not learned), of the pretrained model alone, and of both
+finetunings with PackNet-SfM's velocity supervision added (the travel of the world poses).
+Takes about 15 minutes on a 2-core CPU.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--epochs", type=int, default=30, help="epochs per stage (scratch gets twice as many)")
     ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--velocity-weight", type=float, default=0.05,
+                    help="of the two extra rows with PackNet-SfM's velocity supervision in the finetuning")
     args = ap.parse_args()
     model = ModelConfig(height=96, width=160, cvt_depth=1, max_depth=100)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores; synthetic 6 cameras x {args.frames} frames, "
@@ -50,10 +54,19 @@ def main() -> None:
         Trainer(TrainConfig(stage="finetune", epochs=2 * args.epochs, **common), [manifest], pseudo_dir=None,
                 run=tmp / "scratch").train(progress=False)
         t2 = time.perf_counter()
+        velocity = dict(common, velocity_weight=args.velocity_weight)
+        Trainer(TrainConfig(stage="finetune", epochs=args.epochs, **velocity), [manifest], pseudo_dir=None,
+                run=tmp / "ft_v", init=tmp / "pre" / "checkpoints" / "last.pt").train(progress=False)
+        t3 = time.perf_counter()
+        Trainer(TrainConfig(stage="finetune", epochs=2 * args.epochs, **velocity), [manifest], pseudo_dir=None,
+                run=tmp / "scratch_v").train(progress=False)
+        t4 = time.perf_counter()
         print(f"{'recipe':<28} | {'abs rel':>7} | {'sq rel':>7} | {'rmse':>6} | {'d<1.25':>6} | {'scale pred/GT':>13} | "
               f"{'train s':>7}")
-        for name, run, secs in (("pretrain + finetune", "ft", t1 - t0), ("finetune from scratch", "scratch", t2 - t1),
-                                ("pretrain only", "pre", None)):
+        rows = (("pretrain + finetune", "ft", t1 - t0), ("finetune from scratch", "scratch", t2 - t1),
+                ("pretrain only", "pre", None), ("pretrain + finetune + vel.", "ft_v", None),
+                ("from scratch + velocity", "scratch_v", t4 - t3))
+        for name, run, secs in rows:
             r = evaluate(model_from_checkpoint(tmp / run / "checkpoints" / "last.pt"), [manifest], max_depth=80)
             m = r["mean"]
             print(f"{name:<28} | {m['abs_rel']:7.3f} | {m['sq_rel']:7.3f} | {m['rmse']:6.2f} | {m['a1']:6.3f} | "

@@ -3,8 +3,9 @@
 A sample is frame t of one scene: the N images resized to the training size (intrinsics scaled
 with the pixel-centre convention), the same cameras at t-1 and t+1 (frames without both are
 not targets), occlusion masks, the extrinsics and the spatial relative poses to the two ring
-neighbours, and the sparse pseudo depths of every image with uv rescaled, padded to a fixed
-count with weight 0. HDF5 files are opened lazily, one handle per worker process, so the
+neighbours, how far each camera travelled to t-1 and t+1 (`travel` (2, N), metres, from the
+world poses; NaN without them), and the sparse pseudo depths of every image with uv rescaled,
+padded to a fixed count with weight 0. HDF5 files are opened lazily, one handle per worker process, so the
 dataset is safe with DataLoader workers. Colour augmentation is drawn once per sample and
 applied identically to every view and time.
 """
@@ -83,9 +84,17 @@ class SurroundDataset(torch.utils.data.Dataset):
         sample["nbr_from_cam"] = torch.tensor(np.stack([[m.cam_from_cam(frame, src=m.ring[k], dst=m.ring[j])
                                                          for j in nbrs[k]] for k in range(n)]), dtype=torch.float32)
         sample["masks"] = torch.stack([self._mask(c) for c in cams])
+        sample["travel"] = torch.tensor([[self._travel(frame, frames[k], c) for c in cams] for k in ("prev", "next")],
+                                        dtype=torch.float32)
         if self.pseudo[s] is not None:
             sample.update(self._points(self._h5(s), frame.id, cams))
         return sample
+
+    @staticmethod
+    def _travel(frame, other, cam) -> float:
+        """How far the camera moved between the two frames (m, from the world poses; NaN without)."""
+        a, b = frame.world_from_camera(cam), other.world_from_camera(cam)
+        return float("nan") if a is None or b is None else float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
 
     def _jitter(self, i: int) -> np.ndarray | None:
         if not self.cfg.augment:

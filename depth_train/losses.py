@@ -97,3 +97,13 @@ def sparse_depth_loss(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tenso
     pred = F.grid_sample(depth, grid, mode="bilinear", align_corners=True)[:, 0, 0]  # (B, P)
     w = torch.ones_like(target) if weight is None else weight
     return ((pred - target).abs() * w).sum() / w.sum().clamp_min(1e-7)
+
+
+def velocity_loss(poses: torch.Tensor, travel: torch.Tensor) -> torch.Tensor:
+    """PackNet-SfM's velocity supervision: |(|t_pred|) - travel| in metres, mean over the cameras
+    with a known travel. poses (*, 4, 4) source_from_target; travel (*) metres, NaN = unknown."""
+    known = torch.isfinite(travel)
+    if not known.any():
+        return poses.new_zeros(())
+    speed = torch.linalg.vector_norm(poses[..., :3, 3], dim=-1)
+    return (speed[known] - travel[known]).abs().mean()

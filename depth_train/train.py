@@ -32,7 +32,7 @@ from sfm_pseudo.atomic import atomic_path, write_json
 
 from .data import DataConfig, SurroundDataset
 from .distributed import init_distributed
-from .losses import smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss, warp
+from .losses import smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss, velocity_loss, warp
 from .networks import ModelConfig, SurroundDepthModel
 
 STAGES = ("pretrain", "finetune")
@@ -53,6 +53,8 @@ class TrainConfig:
     sigma_weighting: bool = False  # weight pseudo points by 1 / sigma
     spatial_weight: float = 1.0
     temporal_weight: float = 1.0
+    velocity_weight: float = 0.0  # > 0: supervise the predicted camera travel with the world poses
+    # (PackNet-SfM's velocity loss; not in SurroundDepth's recipe, off by default)
     save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
     sync_bn: bool = False  # under torchrun: batch-norm statistics over the global batch (CUDA only)
     model: ModelConfig = field(default_factory=lambda: ModelConfig(height=192, width=320))
@@ -138,6 +140,10 @@ class Trainer:
         n_scales = len(out["depth"])
         losses = {k: v / n_scales for k, v in losses.items()}
         total = cfg.temporal_weight * losses["temporal"] + losses["smooth"]
+        if cfg.velocity_weight > 0:
+            losses["velocity"] = velocity_loss(torch.stack([out["poses"]["prev"], out["poses"]["next"]], 1),
+                                               b["travel"])  # (B, 2, N, 4, 4) against (B, 2, N)
+            total = total + cfg.velocity_weight * losses["velocity"]
         if cfg.stage == "pretrain":
             weight = flat(b["pseudo_weight"])
             if cfg.sigma_weighting:

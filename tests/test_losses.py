@@ -103,3 +103,24 @@ def test_automask_ignores_pixels_a_static_source_explains():
     target = torch.rand(1, 3, 8, 8)
     static = target.clone()  # the source did not move: the unwarped image already fits
     assert temporal_loss(target, [torch.rand(1, 3, 8, 8)], [static]) == 0
+
+
+def test_velocity_loss_reference_and_the_datasets_travel(sample, tmp_path):
+    from depth_train.data import DataConfig, SurroundDataset
+    from depth_train.losses import velocity_loss
+
+    poses = torch.eye(4).repeat(2, 4, 1, 1)
+    poses[:, :, :3, 3] = torch.tensor([3.0, 4.0, 0.0])  # 5 m
+    travel = torch.tensor([[5.0, 4.0, 7.0, float("nan")], [5.0, 5.0, 5.0, 5.0]])
+    assert float(velocity_loss(poses, travel)) == pytest.approx((0 + 1 + 2 + 0 + 0 + 0 + 0) / 7)
+    assert float(velocity_loss(poses, torch.full((2, 4), float("nan")))) == 0.0
+    # The dataset's travel is the distance between the camera centres in the world poses, and
+    # the true relative pose (source_from_target) has exactly that translation norm.
+    ds = SurroundDataset([sample.file], cfg=DataConfig(height=64, width=96))
+    item = ds[0]
+    for k, other in enumerate((sample.frames[0], sample.frames[2])):
+        for n, name in enumerate(sample.ring):
+            cam = sample.cameras[name]
+            rel = np.linalg.inv(other.world_from_camera(cam)) @ sample.frames[1].world_from_camera(cam)
+            assert float(item["travel"][k, n]) == pytest.approx(np.linalg.norm(rel[:3, 3]), rel=1e-5)
+    assert float(item["travel"].min()) > 0.1
