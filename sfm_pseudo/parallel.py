@@ -2,8 +2,10 @@
 
 A task receives paths (never open handles) and returns a SceneResult. Inside the backend's
 worker, each scene runs in a child process of its own (forked from a forkserver that has the
-stages imported, ~10 ms a scene): an exception, a crash, an out-of-memory kill or a timeout
-then fails that scene only, and the worker goes on with the next. (A daemonic worker cannot
+stages imported: ~0.15 s a scene): an exception, a crash, an out-of-memory kill or a timeout
+then fails that scene only, and the worker goes on with the next. Like any start method but
+fork, this re-imports the main module in the child: scripts that call run_scenes need the
+`if __name__ == "__main__":` guard. (A daemonic worker cannot
 have children, as dask's are by default: there the scene runs in the worker itself, without
 crash isolation or timeout; start dask workers with distributed.worker.daemon = False, as the
 LocalCluster here does.) OpenCV's and torch's thread pools are sized so that -j N uses the
@@ -40,6 +42,12 @@ class SceneResult:
     chunk: int | None = None  # the chunk of the scene's frames, for units finer than a scene
 
 
+# Imported once by the forkserver, so that a scene's process starts with them (torch alone
+# would cost a second a scene: the stages import it lazily).
+PRELOAD = ["torch", "cv2", "h5py", "scipy.optimize", "sfm_pseudo.extract_matches", "sfm_pseudo.triangulate",
+           "sfm_pseudo.evaluate_pseudo"]
+
+
 def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int,
              timeout: float | None = None) -> SceneResult:
     """Run one scene in a child process (isolated), or here when this process is daemonic or
@@ -52,8 +60,7 @@ def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, thr
     # A forkserver, not fork: the server is a fresh interpreter without thread pools (OpenCV's
     # and OpenMP's do not survive a fork), forked once per scene with the stages imported.
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["sfm_pseudo.extract_matches", "sfm_pseudo.triangulate",
-                                "sfm_pseudo.evaluate_pseudo"])
+    ctx.set_forkserver_preload(PRELOAD)
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(task, manifest, threads, send))
     t0 = time.perf_counter()
