@@ -45,28 +45,27 @@ def main() -> None:
         extract_matches(manifest, tmp / "pseudo")
         triangulate(manifest, tmp / "pseudo")
         common = dict(lr=2e-4, lr_step=10 * args.epochs, save_every=10 ** 6, model=model)
-        t0 = time.perf_counter()
-        Trainer(TrainConfig(stage="pretrain", epochs=args.epochs, **common), [manifest], pseudo_dir=tmp / "pseudo",
-                run=tmp / "pre").train(progress=False)
-        Trainer(TrainConfig(stage="finetune", epochs=args.epochs, **common), [manifest], pseudo_dir=None,
-                run=tmp / "ft", init=tmp / "pre" / "checkpoints" / "last.pt").train(progress=False)
-        t1 = time.perf_counter()
-        Trainer(TrainConfig(stage="finetune", epochs=2 * args.epochs, **common), [manifest], pseudo_dir=None,
-                run=tmp / "scratch").train(progress=False)
-        t2 = time.perf_counter()
-        velocity = dict(common, velocity_weight=args.velocity_weight)
-        Trainer(TrainConfig(stage="finetune", epochs=args.epochs, **velocity), [manifest], pseudo_dir=None,
-                run=tmp / "ft_v", init=tmp / "pre" / "checkpoints" / "last.pt").train(progress=False)
-        t3 = time.perf_counter()
-        Trainer(TrainConfig(stage="finetune", epochs=2 * args.epochs, **velocity), [manifest], pseudo_dir=None,
-                run=tmp / "scratch_v").train(progress=False)
-        t4 = time.perf_counter()
+        pre = tmp / "pre" / "checkpoints" / "last.pt"
+
+        def train(run: str, stage: str, epochs: int, init=None, **extra) -> float:
+            """Train one run folder; returns its seconds."""
+            t0 = time.perf_counter()
+            Trainer(TrainConfig(stage=stage, epochs=epochs, **common, **extra), [manifest],
+                    pseudo_dir=tmp / "pseudo" if stage == "pretrain" else None, run=tmp / run,
+                    init=init).train(progress=False)
+            return time.perf_counter() - t0
+
+        vel = {"velocity_weight": args.velocity_weight}
+        seconds = {"ft": train("pre", "pretrain", args.epochs) + train("ft", "finetune", args.epochs, init=pre),
+                   "scratch": train("scratch", "finetune", 2 * args.epochs),
+                   "ft_v": train("ft_v", "finetune", args.epochs, init=pre, **vel),
+                   "scratch_v": train("scratch_v", "finetune", 2 * args.epochs, **vel)}
         print(f"{'recipe':<28} | {'abs rel':>7} | {'sq rel':>7} | {'rmse':>6} | {'d<1.25':>6} | {'scale pred/GT':>13} | "
               f"{'train s':>7}")
-        rows = (("pretrain + finetune", "ft", t1 - t0), ("finetune from scratch", "scratch", t2 - t1),
-                ("pretrain only", "pre", None), ("pretrain + finetune + vel.", "ft_v", None),
-                ("from scratch + velocity", "scratch_v", t4 - t3))
-        for name, run, secs in rows:
+        rows = (("pretrain + finetune", "ft"), ("finetune from scratch", "scratch"), ("pretrain only", "pre"),
+                ("pretrain + finetune + vel.", "ft_v"), ("from scratch + velocity", "scratch_v"))
+        for name, run in rows:
+            secs = seconds.get(run)
             r = evaluate(model_from_checkpoint(tmp / run / "checkpoints" / "last.pt"), [manifest], max_depth=80)
             m = r["mean"]
             print(f"{name:<28} | {m['abs_rel']:7.3f} | {m['sq_rel']:7.3f} | {m['rmse']:6.2f} | {m['a1']:6.3f} | "

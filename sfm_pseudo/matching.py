@@ -2,7 +2,8 @@
 
 Guided matching (default when the calibration is known) compares each keypoint only with the
 keypoints of the other image that lie within `guided_band` px of its epipolar line, in both
-images: the matrix products shrink to the band (5-10x less work on DDAD pairs), and the ratio
+images: the matrix products shrink to the band (spatial matching of a DDAD sample: 6.6 s ->
+0.57 s on one thread, benchmarks/bench_extract.py shows the stage split), and the ratio
 test weighs a match against the other candidates on its epipolar line, not against look-alikes
 anywhere in the image (repeated windows, lane marks), so it keeps more true matches. Matches
 beyond the band would fail any epipolar threshold a later stage applies, as long as that
@@ -215,6 +216,14 @@ class _Top2:
         return idx.numpy(), dist.numpy()
 
 
+def _is_guided(F, band: float, uv_a, uv_b) -> bool:
+    if F is None or band <= 0:
+        return False
+    if uv_a is None or uv_b is None:
+        raise ValueError("guided matching needs the keypoint locations uv_a and uv_b")
+    return True
+
+
 def _ratio(dist: np.ndarray) -> np.ndarray:
     """Nearest / second nearest distance; 1 (rejected) when there is no second candidate."""
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -229,7 +238,7 @@ def match_queries(desc_a: np.ndarray, desc_b: np.ndarray, queries: np.ndarray, c
     check against all of a: the same answer as full matching for those keypoints, at a
     fraction of the cost. Guided by F (x_b^T F x_a = 0) within `band` px when both are given.
     Returns matches (M, 2) into a and b, and the ratio (M,)."""
-    guided = F is not None and band > 0
+    guided = _is_guided(F, band, uv_a, uv_b)
     if guided:
         (nn_ab, d_ab), _ = guided_nearest_two(desc_a[queries], uv_a[queries], desc_b, uv_b, F, band, block=block,
                                                 reverse=False)
@@ -264,9 +273,7 @@ def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, cfg: MatchConfig,
     matched at most once (the best ratio wins). F (x_b^T F x_a = 0) and band > 0 (pixels):
     guided matching (module doc), which needs the locations.
     """
-    if F is not None and band > 0:
-        if uv_a is None or uv_b is None:
-            raise ValueError("guided matching needs the keypoint locations uv_a and uv_b")
+    if _is_guided(F, band, uv_a, uv_b):
         (nn_ab, d_ab), (nn_ba, d_ba) = guided_nearest_two(desc_a, uv_a, desc_b, uv_b, F, band, block=block)
     else:
         method = cfg.matcher
