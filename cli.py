@@ -63,13 +63,32 @@ def main():
               help="Image size WIDTHxHEIGHT in pixels.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the world layout and textures.")
 @click.option("--no-masks", is_flag=True, help="Do not write ego-vehicle occlusion masks.")
+@click.option("--miscalib", type=click.FloatRange(0, 10), default=0.0, show_default=True, metavar="DEG",
+              help="Write a calibration that is off: every camera but the first rotated by DEG about "
+                   "an unknown random axis (the images keep the true rig; OUT/truth.json has it).")
+@click.option("--pixel-noise", type=click.FloatRange(0, 50), default=0.0, show_default=True, metavar="LEVELS",
+              help="Std of Gaussian image noise, grey levels.")
+@click.option("--gain", type=click.FloatRange(0, 1, max_open=True), default=0.0, show_default=True,
+              help="Per-camera exposure gains drawn from [1 - GAIN, 1 + GAIN].")
+@click.option("--trigger-ms", type=click.FloatRange(0, 100), default=0.0, show_default=True,
+              help="Cameras fire up to this many ms off the frame's timestamp (the manifest keeps one "
+                   "rig pose per frame).")
+@click.option("--miscalib-seed", type=click.IntRange(0), default=0, show_default=True,
+              help="Seed of the drawn errors (axes, gains, offsets, noise).")
 @handles_input_errors
-def make_synthetic_cmd(out, cameras, frames, size, seed, no_masks):
+def make_synthetic_cmd(out, cameras, frames, size, seed, no_masks, miscalib, pixel_noise, gain, trigger_ms,
+                       miscalib_seed):
     """Render a synthetic street scene with exact GT depth into OUT (writes OUT/manifest.json)."""
-    from sfm_pseudo.synthetic import make_synthetic
+    from sfm_pseudo.synthetic import Miscalibration, make_synthetic
 
-    path = make_synthetic(out, cameras=cameras, frames=frames, size=size, seed=seed, masks=not no_masks)
-    click.echo(f"wrote {path} ({cameras} cameras x {frames} frames at {size[0]}x{size[1]})")
+    errors = None
+    if miscalib or pixel_noise or gain or trigger_ms:
+        errors = Miscalibration(rotation_deg=miscalib, noise=pixel_noise, gain=gain, trigger_ms=trigger_ms,
+                                seed=miscalib_seed)
+    path = make_synthetic(out, cameras=cameras, frames=frames, size=size, seed=seed, masks=not no_masks,
+                          miscalib=errors)
+    click.echo(f"wrote {path} ({cameras} cameras x {frames} frames at {size[0]}x{size[1]})"
+               + ("; calibration and capture errors in truth.json" if errors else ""))
 
 
 @main.command()
@@ -270,37 +289,89 @@ def extract_matches_cmd(manifests, out, jobs, backend, scheduler, timeout, overw
     _run_stage("extract-matches", task, manifests, out, jobs, backend, scheduler, timeout, units=units, merge=merge)
 
 
+def _calibrate_options(fn):
+    """Options of the calibration, shared by `calibrate` and `triangulate`."""
+    fn = click.option("--calib-max-rotation", type=click.FloatRange(0, 30, min_open=True), default=None,
+                      metavar="DEG", help="Largest correction of a camera, degrees; a fit that reaches it "
+                                          "is refused [3].")(fn)
+    fn = click.option("--calib-prior", type=click.FloatRange(0, 30, min_open=True), default=None, metavar="DEG",
+                      help="1-sigma prior on each correction: decides only what the scene cannot observe "
+                           "(the whole rig's rotation with one frame) [1].")(fn)
+    fn = click.option("--calib-holdout", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=None,
+                      help="Fraction of tracks held out of the fit; the correction is applied only if it "
+                           "lowers their residual [0.2].")(fn)
+    return fn
+
+
+def _calibrate_config(max_rotation, prior, holdout):
+    from sfm_pseudo.calibrate import CalibrateConfig
+
+    return _override(CalibrateConfig(), max_rotation_deg=max_rotation, prior_deg=prior, holdout=holdout)
+
+
+@main.command("calibrate")
+@_common
+@_calibrate_options
+@handles_input_errors
+def calibrate_cmd(manifests, out, jobs, backend, scheduler, timeout, overwrite, strict_paths, calib_max_rotation,
+                  calib_prior, calib_holdout):
+    """Correct each camera's rotation from the scene's own matches -> OUT/<scene>/calibration.json.
+
+    A robust bundle adjustment over all spatial and temporal tracks of the scene: world poses
+    and camera centres fixed (they carry the metric scale), 3D points free. triangulate runs
+    this itself when the file is missing or stale; run it alone to inspect the rig.
+    """
+    from functools import partial
+
+    from sfm_pseudo.calibrate import calibrate
+
+    try:
+        cfg = _calibrate_config(calib_max_rotation, calib_prior, calib_holdout)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    _load_all(manifests, strict_paths)
+    _run_stage("calibrate", partial(calibrate, out_dir=out, cfg=cfg, overwrite=overwrite), manifests, out, jobs,
+               backend, scheduler, timeout)
+
+
 @main.command("triangulate")
 @_common
 @click.option("--preset", type=click.Choice(["default", "paper"]), default="default", show_default=True,
-              help="'default' = gamma 3 px, temporal calibration correction, cheirality, reprojection, "
-                   "angle and 0.5-200 m depth checks; 'paper' = SurroundDepth's 0 < z < 200 m only. "
-                   "Options below override it.")
+              help="'default' = scene calibration, adaptive gates, multi-view tracks, cheirality, "
+                   "angle and 0.5-200 m depth checks; 'paper' = SurroundDepth: the given "
+                   "calibration, gamma 1 px, pairs on their own, 0 < z < 200 m. Options below override it.")
+@click.option("--calibrate/--no-calibrate", "calibrate", default=None,
+              help="Correct the rig's rotations from the scene first (the calibrate stage, "
+                   "OUT/<scene>/calibration.json) [on; off in the paper preset].")
+@click.option("--tracks/--no-tracks", default=None,
+              help="Join matches over pairs and frames into multi-view tracks, each triangulated from "
+                   "all its views; --no-tracks triangulates each pair on its own [on; off in paper].")
 @click.option("--method", type=click.Choice(["midpoint", "dlt"]), default=None,
-              help="Two-view triangulation [midpoint].")
+              help="Two-view triangulation with --no-tracks [midpoint].")
 @click.option("--gamma", type=click.FloatRange(0, min_open=True), default=None,
-              help="Re-threshold the stored epipolar distances (pixels of the original image) "
-                   "[3; paper preset: the matches cache's gamma].")
-@click.option("--depth-range", nargs=2, type=float, default=None, metavar="MIN MAX",
-              help="Keep points with depth in [MIN, MAX] metres in both images [0.5 200].")
+              help="Fixed epipolar gate in both images, pixels of the original image, instead of the "
+                   "adaptive one [adaptive; paper preset: 1].")
 @click.option("--max-reproj", type=click.FloatRange(0, min_open=True), default=None,
-              help="Largest reprojection error in either view, pixels [2].")
+              help="Fixed reprojection gate in every view, pixels, instead of the adaptive one "
+                   "[adaptive; paper preset: none].")
+@click.option("--gate-sigmas", type=click.FloatRange(0, min_open=True), default=None,
+              help="Adaptive gates: this many robust sigmas of each pair's residuals after "
+                   "calibration [3].")
+@click.option("--gate-floor", type=click.FloatRange(0, min_open=True), default=None, metavar="PX",
+              help="Adaptive gates are at least this wide, pixels [1].")
+@click.option("--depth-range", nargs=2, type=float, default=None, metavar="MIN MAX",
+              help="Keep points with depth in [MIN, MAX] metres in every view [0.5 200].")
 @click.option("--min-angle", type=click.FloatRange(0), default=None,
-              help="Smallest triangulation angle, degrees [0.25].")
+              help="Smallest triangulation angle (widest pair of rays), degrees [0.25].")
 @click.option("--pixel-sigma", type=click.FloatRange(0, min_open=True), default=None,
               help="Matching noise (px) behind the stored 1-sigma depth uncertainty [0.5].")
 @click.option("--max-rel-sigma", type=click.FloatRange(0, min_open=True), default=None,
               help="Reject points whose predicted sigma exceeds this fraction of their depth [off].")
-@click.option("--temporal-refine/--no-temporal-refine", default=None,
-              help="Correct each pair's relative orientation (a fraction of a degree) so that its "
-                   "depths agree with each camera's own temporal stereo through the world poses; "
-                   "keeps the metric baseline [on; off in the paper preset].")
-@click.option("--refine/--no-refine", default=None,
-              help="Re-fit each pair's orientation to the epipolar residual alone (for comparison: "
-                   "worse on real data) [off].")
+@_calibrate_options
 @handles_input_errors
-def triangulate_cmd(manifests, out, jobs, backend, scheduler, timeout, overwrite, strict_paths, preset, method, gamma,
-                    depth_range, max_reproj, min_angle, pixel_sigma, max_rel_sigma, temporal_refine, refine):
+def triangulate_cmd(manifests, out, jobs, backend, scheduler, timeout, overwrite, strict_paths, preset, calibrate,
+                    tracks, method, gamma, max_reproj, gate_sigmas, gate_floor, depth_range, min_angle, pixel_sigma,
+                    max_rel_sigma, calib_max_rotation, calib_prior, calib_holdout):
     """Metric sparse pseudo depths from OUT/<scene>/matches.h5 -> OUT/<scene>/pseudo_depth.h5."""
     from functools import partial
 
@@ -308,14 +379,35 @@ def triangulate_cmd(manifests, out, jobs, backend, scheduler, timeout, overwrite
 
     lo, hi = depth_range or (None, None)
     try:
-        cfg = _override(PRESETS[preset], method=method, gamma=gamma, min_depth=lo, max_depth=hi,
-                        max_reproj=max_reproj, min_angle=min_angle, pixel_sigma=pixel_sigma,
-                        max_rel_sigma=max_rel_sigma, temporal_refine=temporal_refine, refine=refine)
+        cfg = _override(PRESETS[preset], calibrate=calibrate, tracks=tracks, method=method, gamma=gamma,
+                        max_reproj=max_reproj, gate_sigmas=gate_sigmas, gate_floor=gate_floor, min_depth=lo,
+                        max_depth=hi, min_angle=min_angle, pixel_sigma=pixel_sigma, max_rel_sigma=max_rel_sigma)
+        calibration = _calibrate_config(calib_max_rotation, calib_prior, calib_holdout)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     _load_all(manifests, strict_paths)
-    _run_stage("triangulate", partial(triangulate, out_dir=out, cfg=cfg, overwrite=overwrite), manifests, out,
-               jobs, backend, scheduler, timeout)
+    _run_stage("triangulate", partial(triangulate, out_dir=out, cfg=cfg, overwrite=overwrite, calibration=calibration),
+               manifests, out, jobs, backend, scheduler, timeout)
+
+
+@main.command("export-colmap")
+@click.argument("manifests", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="The folder that triangulate wrote; the model goes to OUT/<scene>/colmap/.")
+@handles_input_errors
+def export_colmap_cmd(manifests, out):
+    """The refined rig, frames, images and pseudo-depth tracks as a COLMAP model (pycolmap).
+
+    Open OUT/<scene>/colmap/ in COLMAP's GUI (File > Import model; images under the manifest's
+    image_root) or read it with pycolmap.Reconstruction.
+    """
+    from sfm_pseudo.export_colmap import export_colmap
+
+    _load_all(manifests, strict_paths=False)
+    for path in manifests:
+        _, model, stats = export_colmap(path, out)
+        click.echo(f"export-colmap: {model} ({stats['frames']} frames, {stats['images']} images, "
+                   f"{stats['points']} points, {stats['observations']} observations)")
 
 
 @main.command("evaluate-pseudo")

@@ -92,17 +92,38 @@ def evaluate_pseudo(manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalCo
                     continue
                 gt_img = np.where(gt_img <= cfg.max_depth, gt_img, 0)
                 gt = gt_at(gt_img, pts["uv"], cfg.window_radius if kind == "lidar" else 0)
-                keys = [pair_of.get(frozenset((name, m.ring[p])), "?") for p in pts["partner"]]
+                keys = [pair_of.get(frozenset((name, m.ring[p])), "?") if p >= 0 else MULTI_VIEW for p in pts["partner"]]
                 rows.append((np.array(keys, dtype=object), name, pts["depth"], gt, pts["sigma"]))
                 if len(samples) < len(m.ring):
                     samples.append((frame, name, pts, gt))
     report = _report(m, rows, images, source, cfg)
+    report["calibration"] = calibration_health(out_dir, m.scene)
     out = Path(out_dir) / m.scene / "pseudo_eval.json"
     write_json(out, report)
     if cfg.pictures:
-        report["pictures"] = _pictures(out.parent, samples)
+        report["pictures"] = _pictures(out.parent, samples, report["calibration"])
         write_json(out, report)
     return "done", out, report["scene_metrics"]
+
+
+MULTI_VIEW = "multi-view"  # points of tracks with more than two views (partner -1)
+
+
+def calibration_health(out_dir: Path, scene: str) -> dict | None:
+    """The calibration beside the caches, condensed: applied, degrees per camera, per pair the
+    residual median before/after and the matches, warnings. None when there is none."""
+    from .calibrate import calibration_path
+
+    path = calibration_path(out_dir, scene)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return {"applied": doc.get("applied"), "cameras_deg": {n: c["degrees"] for n, c in doc.get("cameras", {}).items()},
+            "pairs": {v["pair"][0] + "-" + v["pair"][1]: {k: v.get(k) for k in ("matches", "median_before_px",
+                                                                                  "median_after_px")}
+                      for key, v in doc.get("pairs", {}).items() if key != "temporal"},
+            "held_out": doc.get("held_out"), "warnings": doc.get("warnings", [])}
 
 
 def _gt_image(frame, camera):
@@ -125,6 +146,8 @@ def _report(m, rows, images, source, cfg) -> dict:
     per_image = images / max(len(m.frames), 1)
     pairs = {f"{a}-{b}": metrics(depth[keys == f"{a}-{b}"], gt[keys == f"{a}-{b}"], images=2 * len(m.frames))
              for a, b in m.pairs()}
+    if np.any(keys == MULTI_VIEW):
+        pairs[MULTI_VIEW] = metrics(depth[keys == MULTI_VIEW], gt[keys == MULTI_VIEW], images=images)
     cameras = {c: metrics(depth[cams == c], gt[cams == c], images=len(m.frames)) for c in m.ring}
     return {"scene": m.scene, "source": source, "config": cfg.to_dict(),
             "scene_metrics": metrics(depth, gt, images=images), "images": images, "cameras_per_frame": per_image,
@@ -148,12 +171,12 @@ def sigma_quartiles(depth: np.ndarray, gt: np.ndarray, sigma: np.ndarray) -> lis
     return out
 
 
-def _pictures(folder: Path, samples) -> list[str]:
+def _pictures(folder: Path, samples, calibration: dict | None) -> list[str]:
     try:
-        from .plots import save_pictures
+        from .plots import save_calibration_picture, save_pictures
     except ImportError:  # matplotlib is the optional `viz` extra
         return []
-    return save_pictures(folder, samples)
+    return save_pictures(folder, samples) + ([save_calibration_picture(folder, calibration)] if calibration else [])
 
 
 COLUMNS = [("points", "points", "{:d}"), ("scored", "scored", "{:d}"), ("median_abs_rel", "med absrel", "{:.4f}"),
@@ -173,4 +196,13 @@ def format_table(out_dir: Path, manifest_path: Path) -> str:
     for name, row in list(report["pairs"].items()) + [("scene", report["scene_metrics"])]:
         cells = [fmt.format(row[key]) if row.get(key) is not None else "-" for key, _, fmt in COLUMNS]
         lines.append(f"{name:<34}" + "".join(f"{c:>12}" for c in cells))
+    cal = report.get("calibration")
+    if cal:
+        degs = ", ".join(f"{n} {d:.3f}" for n, d in cal["cameras_deg"].items())
+        lines.append(f"calibration {'applied' if cal['applied'] else 'not applied'}: correction (deg) {degs}")
+        for pair, row in cal["pairs"].items():
+            before, after = row["median_before_px"], row["median_after_px"]
+            lines.append(f"  {pair:<32} matches {row['matches']:>6}  epipolar median "
+                         f"{'-' if before is None else f'{before:.2f}'} -> {'-' if after is None else f'{after:.2f}'} px")
+        lines += [f"  warning: {w}" for w in cal["warnings"]]
     return "\n".join(lines)

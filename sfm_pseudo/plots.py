@@ -74,3 +74,30 @@ def _save(fig, path: Path) -> Path:
         fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
     return path
+
+
+def save_calibration_picture(folder: Path, calibration: dict) -> str:
+    """Calibration health: per camera the applied correction (degrees), per pair the median
+    epipolar residual before and after it (px, log scale) with the number of matches."""
+    fig, (ax_c, ax_p) = plt.subplots(1, 2, figsize=(12, 4))
+    names = list(calibration["cameras_deg"])
+    ax_c.bar(range(len(names)), [calibration["cameras_deg"][n] for n in names],
+             color="tab:blue" if calibration["applied"] else "tab:gray")
+    ax_c.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
+    ax_c.set_ylabel("rotation correction, degrees")
+    ax_c.set_title("per camera" + ("" if calibration["applied"] else " (refused: not applied)"))
+    pairs = list(calibration["pairs"])
+    x = np.arange(len(pairs))
+    before = [calibration["pairs"][p]["median_before_px"] or np.nan for p in pairs]
+    after = [calibration["pairs"][p]["median_after_px"] or np.nan for p in pairs]
+    ax_p.bar(x - 0.2, before, 0.4, label="given calibration", color="tab:red")
+    ax_p.bar(x + 0.2, after, 0.4, label="scene calibration", color="tab:green")
+    for k, p in enumerate(pairs):
+        ax_p.annotate(str(calibration["pairs"][p]["matches"]), (k, np.nanmax([before[k], after[k], 1e-3])),
+                      ha="center", va="bottom", fontsize=7)
+    ax_p.set_yscale("log")
+    ax_p.set_xticks(x, pairs, rotation=30, ha="right", fontsize=7)
+    ax_p.set_ylabel("median epipolar residual, px")
+    ax_p.set_title("per pair (numbers: matches)")
+    ax_p.legend(fontsize=8)
+    return str(_save(fig, folder / "calibration.png"))

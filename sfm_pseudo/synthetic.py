@@ -6,8 +6,15 @@ multi-octave procedural texture fixed to the 3D surface, so that a point looks t
 every camera (SIFT can match it) and the dense depth is exact. Octaves finer than the pixel
 footprint fade out (a cheap mip-map) to avoid aliasing that would differ between views.
 
+A scene can be written with a calibration that is off (`Miscalibration`): the images are
+rendered with the true rig, the manifest carries each camera's extrinsics rotated by a small
+unknown rotation, the images get pixel noise and per-camera exposure gains, and cameras can
+fire at offsets from the frame's timestamp while the manifest keeps one rig pose per frame.
+The truth is written beside the manifest (`truth.json`), never into it.
+
 Output layout under OUT:
     manifest.json                 sfm-pseudo/manifest@1
+    truth.json                    true T_rig_from_cam per camera, the applied errors
     rgb/<camera>/<frame>.png      images
     depth/<camera>/<frame>.npy    float32 metres, z in the camera frame, 0 = invalid (sky, ego)
     masks/<camera>.png            255 = valid, 0 = the ego vehicle
@@ -15,6 +22,8 @@ Output layout under OUT:
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -287,34 +296,102 @@ def _sky(rays: np.ndarray, R: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------
+# Miscalibration
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Miscalibration:
+    """Errors of a synthetic rig's calibration and capture, drawn from `seed`.
+
+    rotation_deg: every camera but the first (the reference) gets its T_rig_from_cam rotated
+    about its own centre by this angle about a random axis, in the manifest only.
+    noise: std of additive Gaussian pixel noise, grey levels (0-255).
+    gain: per-camera exposure gains drawn uniformly from [1 - gain, 1 + gain].
+    trigger_ms: each camera fires at a uniform random offset in [-trigger_ms, trigger_ms] ms
+    from the frame's timestamp (the rig keeps moving); the manifest has one rig pose per frame.
+    """
+
+    rotation_deg: float = 0.0
+    noise: float = 0.0
+    gain: float = 0.0
+    trigger_ms: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("rotation_deg", "noise", "gain", "trigger_ms"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value < 0:
+                raise ValueError(f"miscalibration {name} must be a finite value >= 0, got {value}")
+        if self.gain >= 1:
+            raise ValueError(f"miscalibration gain must be < 1, got {self.gain}")
+
+    def draw(self, names: list[str]) -> dict[str, dict]:
+        """Per camera: rotvec (3,) radians (cam frame), gain, trigger offset in seconds."""
+        rng = np.random.default_rng(10_000 + self.seed)
+        out = {}
+        for k, name in enumerate(names):
+            axis = rng.standard_normal(3)
+            axis /= np.linalg.norm(axis)
+            angle = 0.0 if k == 0 else np.radians(self.rotation_deg)
+            out[name] = {"rotvec": axis * angle, "gain": float(rng.uniform(1 - self.gain, 1 + self.gain)),
+                         "trigger_s": float(rng.uniform(-1, 1) * self.trigger_ms / 1000.0)}
+        return out
+
+
+FRAME_DT = 0.1  # seconds between frames (the rig moves `speed` metres per frame)
+
+
+def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula, (3,) radians -> (3, 3)."""
+    return cv2.Rodrigues(np.asarray(rotvec, np.float64).reshape(3, 1))[0]
+
+
+def _degrade(img: np.ndarray, gain: float, noise: float, rng: np.random.Generator) -> np.ndarray:
+    if gain == 1.0 and noise == 0.0:
+        return img
+    out = img.astype(np.float32) * gain
+    if noise > 0:
+        out += rng.normal(0.0, noise, img.shape).astype(np.float32)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------------
 # Scene writer
 # ---------------------------------------------------------------------------------------
 
 
 def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: tuple[int, int] = (640, 384),
-                   seed: int = 0, masks: bool = True, scene: str | None = None) -> Path:
-    """Render a scene into `out` and return the path of its manifest."""
+                   seed: int = 0, masks: bool = True, scene: str | None = None,
+                   miscalib: Miscalibration | None = None) -> Path:
+    """Render a scene into `out` and return the path of its manifest (and OUT/truth.json)."""
     out = Path(out)
     width, height = size
     specs = ring_rig(cameras)
     world = make_world(seed)
     Ks = {s.name: intrinsics(s, width, height) for s in specs}
     rigs = {s.name: rig_from_cam(s) for s in specs}
+    errors = (miscalib or Miscalibration()).draw([s.name for s in specs])
+    rng = np.random.default_rng(20_000 + (miscalib.seed if miscalib else 0))
     cams_doc, frames_doc, ego_masks = {}, [], {}
     for t in range(frames):
         fid = f"{t:06d}"
         wr = world_from_rig(t)
         images, depths = {}, {}
         for s in specs:
-            img, depth, ego = render(world, Ks[s.name], wr @ rigs[s.name], width, height, world_from_rig=wr)
+            wr_c = world_from_rig(t + errors[s.name]["trigger_s"] / FRAME_DT)  # the rig when this camera fired
+            img, depth, ego = render(world, Ks[s.name], wr_c @ rigs[s.name], width, height, world_from_rig=wr_c)
+            img = _degrade(img, errors[s.name]["gain"], miscalib.noise if miscalib else 0.0, rng)
             images[s.name] = _write_png(out / "rgb" / s.name / f"{fid}.png", img[..., ::-1])
             depths[s.name] = _write_npy(out / "depth" / s.name / f"{fid}.npy", depth)
             ego_masks.setdefault(s.name, ego)
         frames_doc.append({"id": fid, "timestamp": 0.1 * t, "images": _rel(images, out),
                            "T_world_from_rig": wr, "depth": _rel(depths, out)})
     for s in specs:
+        stated = rigs[s.name].copy()  # what the manifest claims: rotated about the camera centre
+        stated[:3, :3] = stated[:3, :3] @ rotation_matrix(errors[s.name]["rotvec"])
         cams_doc[s.name] = {"width": width, "height": height, "K": Ks[s.name], "distortion": None,
-                            "T_rig_from_cam": rigs[s.name]}
+                            "T_rig_from_cam": stated}
         if masks:
             path = _write_png(out / "masks" / f"{s.name}.png", np.where(ego_masks[s.name], 0, 255).astype(np.uint8))
             cams_doc[s.name]["mask"] = path.relative_to(out).as_posix()
@@ -322,7 +399,19 @@ def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: 
                         cameras=cams_doc, ring=[s.name for s in specs], frames=frames_doc,
                         ring_closed=cameras > 2)
     doc["synthetic"] = {"seed": seed, "cameras": cameras, "frames": frames, "size": [width, height]}
+    truth = {"T_rig_from_cam": {s.name: rigs[s.name].tolist() for s in specs},
+             "miscalibration": None if miscalib is None else {
+                 "config": dataclasses.asdict(miscalib),
+                 "cameras": {k: {**v, "rotvec": list(map(float, v["rotvec"]))} for k, v in errors.items()}}}
+    write_json(out / "truth.json", truth)
     return write_json(out / "manifest.json", doc)
+
+
+def read_truth(manifest_path: str | Path) -> dict:
+    """The truth.json beside a synthetic manifest: {camera: true T_rig_from_cam (4, 4)} and errors."""
+    doc = json.loads((Path(manifest_path).parent / "truth.json").read_text())
+    doc["T_rig_from_cam"] = {k: np.array(v) for k, v in doc["T_rig_from_cam"].items()}
+    return doc
 
 
 def _rel(paths: dict[str, Path], root: Path) -> dict[str, str]:

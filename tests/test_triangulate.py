@@ -91,37 +91,6 @@ def test_sigma_orders_the_error(surround_scene, surround_pseudo):
     assert q[3]["median_abs_rel"] > 2 * q[0]["median_abs_rel"]
 
 
-def _rotate_camera(deg):
-    def edit(doc):
-        from scipy.spatial.transform import Rotation
-
-        T = np.array(doc["cameras"]["CAM_BACK_LEFT"]["T_rig_from_cam"])
-        T[:3, :3] = T[:3, :3] @ Rotation.from_euler("y", deg, degrees=True).as_matrix()
-        doc["cameras"]["CAM_BACK_LEFT"]["T_rig_from_cam"] = T.tolist()
-        doc["frames"] = doc["frames"][:1]
-    return edit
-
-
-def test_refinement_repairs_a_small_calibration_error(pair_scene, tmp_path):
-    """The images stay; the calibration is off by 0.4 degrees of yaw. Refinement recovers the
-    depths (independent truth: the dense GT), while the baseline length keeps the scale."""
-    bad = write_variant(pair_scene, tmp_path, _rotate_camera(0.4))
-    wide = tmp_path / "wide"
-    from sfm_pseudo.extract_matches import ExtractConfig
-    from sfm_pseudo.matching import MatchConfig
-
-    # Unguided: guided matching trusts the calibration that is in doubt here (it keeps 12% more
-    # matches, but draws them toward the wrong epipolar lines, and the refit follows: 0.011).
-    extract_matches(bad, wide, ExtractConfig(match=MatchConfig(gamma=8.0, guided_band=0.0)))
-    errs = {}
-    for refine in (False, True):
-        triangulate(bad, wide, TriangulateConfig(refine=refine, gamma=8.0 if not refine else 1.5, max_reproj=8.0,
-                                                 temporal_refine=False), overwrite=True)
-        errs[refine] = evaluate_pseudo(bad, wide)[2]["median_abs_rel"]
-    assert errs[True] < 0.5 * errs[False]
-    assert errs[True] < 0.01
-
-
 def _yaw_dst_camera(deg):
     def edit(doc):
         from scipy.spatial.transform import Rotation
@@ -132,21 +101,34 @@ def _yaw_dst_camera(deg):
     return edit
 
 
-def test_temporal_refine_recovers_a_yaw_error(pair_scene, tmp_path):
+def test_scene_calibration_recovers_a_yaw_error(pair_scene, tmp_path):
     """Calibration off by 0.4 degrees of yaw: points slide along the (near-horizontal) epipolar
-    lines, so the epipolar filter keeps them and the depths are biased. The temporal stereo of
-    each camera through the rig poses sees the bias; the correction must remove most of it and
-    recover the rotation (truth: the perturbation the test made)."""
+    lines, so the epipolar filter keeps them and the depths are biased. The calibrate stage
+    (spatial and temporal tracks through the rig poses) must remove most of the bias and
+    recover the relative rotation (truth: the original manifest)."""
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    from sfm_pseudo.calibrate import calibration_path
+    from sfm_pseudo.manifest import load_manifest
+
     bad = write_variant(pair_scene, tmp_path, _yaw_dst_camera(0.4))
     extract_matches(bad, tmp_path)
-    err, corr = {}, None
+    err = {}
     for on in (False, True):
-        _, _, stats = triangulate(bad, tmp_path, TriangulateConfig(temporal_refine=on), overwrite=True)
+        triangulate(bad, tmp_path, TriangulateConfig(calibrate=on), overwrite=True)
         err[on] = evaluate_pseudo(bad, tmp_path, EvalConfig(pictures=False))[2]["median_abs_rel"]
-        corr = stats["corrections_deg"]
     assert err[False] > 0.01  # the error is real
     assert err[True] < 0.25 * err[False] and err[True] < 0.005
-    assert corr["0"] == pytest.approx(0.4, abs=0.08)
+    m = load_manifest(pair_scene, check_images=False)
+    doc = json.loads(calibration_path(tmp_path, m.scene).read_text())
+    assert doc["applied"]
+    est = {n: np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring}
+    true = {n: m.cameras[n].rig_from_cam[:3, :3] for n in m.ring}
+    a, b = m.ring
+    rel_err = Rotation.from_matrix((true[a].T @ true[b]).T @ (est[a].T @ est[b])).magnitude()
+    assert np.degrees(rel_err) < 0.08
 
 
 def test_gt_window_median_reference():

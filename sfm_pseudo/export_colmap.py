@@ -1,0 +1,123 @@
+"""Stage `export-colmap`: the scene's refined rig, frames, images and pseudo-depth points as a
+COLMAP model (cameras, rigs, frames, images, points3D .bin), for COLMAP's GUI or any tool that
+reads COLMAP models.
+
+COLMAP's rig frame is its reference sensor: the first ring camera. Each camera's
+sensor_from_rig is cam_c_from_cam_ref of the (refined) calibration and each frame's
+rig_from_world the reference camera's world pose. Points are the tracks of pseudo_depth.h5
+(one 3D point per track id, from its first observation's depth); keypoints are shifted by
++0.5 px into COLMAP's pixel convention here, at the boundary (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .cache import PSEUDO_DEPTH_FORMAT, open_cache
+from .calibrate import calibration_path, load_rotations
+from .manifest import Manifest, load_manifest
+from .triangulate import pseudo_depth_path, read_pseudo_depth
+
+
+def colmap_path(out_dir: Path, scene: str) -> Path:
+    return Path(out_dir) / scene / "colmap"
+
+
+def export_colmap(manifest_path: Path, out_dir: Path) -> tuple[str, Path, dict]:
+    """Write OUT/<scene>/colmap/ (atomically: the folder appears complete or not at all)."""
+    import pycolmap
+
+    m = load_manifest(manifest_path, check_images=False)
+    cal = calibration_path(out_dir, m.scene)
+    rotations = load_rotations(cal, m) if cal.is_file() else np.repeat(np.eye(3)[None], len(m.ring), 0)
+    rig_from_cam = {}
+    for c, name in enumerate(m.ring):
+        T = m.cameras[name].rig_from_cam.copy()
+        T[:3, :3] = T[:3, :3] @ rotations[c]
+        rig_from_cam[name] = T
+    rec = pycolmap.Reconstruction()
+    ids = {name: c + 1 for c, name in enumerate(m.ring)}
+    for name, cid in ids.items():
+        cam = m.cameras[name]
+        K = cam.K
+        rec.add_camera(pycolmap.Camera(model="PINHOLE", width=cam.width, height=cam.height, camera_id=cid,
+                                       params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]))
+    ref = m.ring[0]
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(_sensor(pycolmap, ids[ref]))
+    for name in m.ring[1:]:
+        rig.add_sensor(_sensor(pycolmap, ids[name]), _rigid(pycolmap, np.linalg.inv(rig_from_cam[name]) @ rig_from_cam[ref]))
+    rec.add_rig(rig)
+    stats = {"frames": 0, "images": 0, "points": 0, "observations": 0}
+    src = pseudo_depth_path(out_dir, m.scene)
+    with open_cache(src, PSEUDO_DEPTH_FORMAT) as f:
+        _add_frames(pycolmap, rec, m, f, ids, rig_from_cam, stats)
+    path = colmap_path(out_dir, m.scene)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".colmap.", suffix=".tmp", dir=path.parent))
+    try:
+        rec.write(str(tmp))
+        if path.exists():  # the old model goes only once the new one is complete
+            shutil.rmtree(path)
+        tmp.rename(path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return "done", path, stats
+
+
+def _sensor(pycolmap, camera_id: int):
+    return pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=camera_id)
+
+
+def _rigid(pycolmap, T: np.ndarray):
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(np.ascontiguousarray(T[:3, :3])), np.ascontiguousarray(T[:3, 3]))
+
+
+def _world_from_cam(m: Manifest, frame, name: str, rig_from_cam: dict) -> np.ndarray:
+    """The refined camera's world pose; without world poses the frame's rig is the world."""
+    world_from_rig = frame.world_from_rig if frame.world_from_rig is not None else np.eye(4)
+    return world_from_rig @ rig_from_cam[name]
+
+
+def _add_frames(pycolmap, rec, m: Manifest, f: h5py.File, ids: dict, rig_from_cam: dict, stats: dict) -> None:
+    point_of_track: dict[int, int] = {}
+    image_id = 0
+    for t, frame in enumerate(m.frames):
+        names = [n for n in m.ring if n in frame.images and f"{frame.id}/{n}" in f]
+        if not names:
+            continue
+        ref_pose = _world_from_cam(m, frame, m.ring[0], rig_from_cam)
+        fr = pycolmap.Frame(frame_id=t + 1, rig_id=1, rig_from_world=_rigid(pycolmap, np.linalg.inv(ref_pose)))
+        pending = []
+        for name in names:
+            image_id += 1
+            pts = read_pseudo_depth(f, frame.id, name)
+            fr.add_data_id(pycolmap.data_t(sensor_id=_sensor(pycolmap, ids[name]), id=image_id))
+            points2D = pycolmap.Point2DList([pycolmap.Point2D(np.asarray(uv, np.float64) + 0.5) for uv in pts["uv"]])
+            try:
+                rel = frame.images[name].resolve().relative_to(m.image_root.resolve()).as_posix()
+            except ValueError:
+                rel = frame.images[name].name
+            image = pycolmap.Image(name=rel, points2D=points2D, camera_id=ids[name], image_id=image_id)
+            image.frame_id = t + 1
+            pending.append((image, pts, _world_from_cam(m, frame, name, rig_from_cam), m.cameras[name].K))
+        rec.add_frame(fr)
+        stats["frames"] += 1
+        for image, pts, pose, K in pending:
+            rec.add_image(image)
+            stats["images"] += 1
+            track = pts.get("track", np.full(len(pts["uv"]), -1))
+            for k in np.flatnonzero(track >= 0):  # one point per track, observed in every image of it
+                tid = int(track[k])
+                if tid not in point_of_track:
+                    ray = np.linalg.solve(K, [pts["uv"][k][0], pts["uv"][k][1], 1.0]) * pts["depth"][k]
+                    xyz = pose[:3, :3] @ ray + pose[:3, 3]
+                    point_of_track[tid] = rec.add_point3D(xyz, pycolmap.Track(), np.zeros(3, np.uint8))
+                    stats["points"] += 1
+                rec.add_observation(point_of_track[tid], pycolmap.TrackElement(image.image_id, int(k)))
+                stats["observations"] += 1

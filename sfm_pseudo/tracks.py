@@ -1,0 +1,296 @@
+"""The correspondences of a scene as one graph, its tracks, and N-view triangulation.
+
+A node is one keypoint of one image (frame t, camera c); an edge is a spatial match (ring
+pair k at frame t) or a temporal match (camera c between t and t+1) from matches.h5. A
+track is a connected component of the edges that pass the gate: a point seen by camera i
+and its neighbour at t and again at t+1 is one track, triangulated from all its views.
+Components that hold two keypoints of the same image are contradictions (two different
+points chained by a wrong match) and are dropped.
+
+Everything is vectorised over nodes, edges and tracks; world poses are (I, 4, 4) per image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import h5py
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from .manifest import Manifest
+
+SPATIAL, TEMPORAL = 0, 1
+
+
+@dataclass(frozen=True, eq=False)
+class SceneGraph:
+    """Keypoints and matches of a scene, indexed globally.
+
+    Images: frame (I,) frame index, camera (I,) ring index, K (I, 3, 3), world_from_cam
+    (I, 4, 4) as the manifest states it (per-frame world poses where it has them, else the
+    static rig calibration with the rig as the world of that frame).
+    Nodes: image (M,), uv (M, 2) float64 original pixels. Edges: nodes (E, 2), kind (E,)
+    SPATIAL | TEMPORAL, group (E,) ring pair index for spatial edges, ring index of the
+    camera for temporal ones, ratio (E,) Lowe ratio.
+    """
+
+    frame: np.ndarray
+    camera: np.ndarray
+    K: np.ndarray
+    world_from_cam: np.ndarray
+    image: np.ndarray
+    uv: np.ndarray
+    edges: np.ndarray
+    kind: np.ndarray
+    group: np.ndarray
+    ratio: np.ndarray
+    frame_ids: tuple[str, ...]
+    ring: tuple[str, ...]
+
+    @property
+    def n_images(self) -> int:
+        return len(self.frame)
+
+    def image_index(self, t: int, camera: int) -> int:
+        hit = np.flatnonzero((self.frame == t) & (self.camera == camera))
+        return int(hit[0]) if len(hit) else -1
+
+
+def load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> SceneGraph:
+    """Read every keypoint and match of an open matches.h5 into a SceneGraph."""
+    ring_index = {name: i for i, name in enumerate(m.ring)}
+    frame_ids = [fr.id for fr in m.frames]
+    frames, cams, Ks, poses, offsets, uvs = [], [], [], [], {}, []
+    n = 0
+    for t, fr in enumerate(m.frames):
+        for name in m.ring:
+            key = f"{fr.id}/{name}/keypoints"
+            if key not in mf:
+                continue
+            cam = m.cameras[name]
+            if use_world_poses:
+                pose = fr.world_from_camera(cam)
+            else:  # the static rig, placed by the frame's rig pose when there is one
+                pose = None if fr.world_from_rig is None else fr.world_from_rig @ cam.rig_from_cam
+            pose = cam.rig_from_cam if pose is None else pose
+            uv = mf[key][()].astype(np.float64)
+            offsets[(t, name)] = n
+            n += len(uv)
+            frames.append(t)
+            cams.append(ring_index[name])
+            Ks.append(cam.K)
+            poses.append(pose)
+            uvs.append(uv)
+    image = np.concatenate([np.full(len(u), i) for i, u in enumerate(uvs)]) if uvs else np.zeros(0, np.int64)
+    edges, kind, group, ratio = [], [], [], []
+    for t, fid in enumerate(frame_ids):
+        for k, (src, dst) in enumerate(m.pairs()):
+            key = f"{fid}/pairs/{k}"
+            if key in mf and (t, src) in offsets and (t, dst) in offsets:
+                idx = mf[key]["matches"][()].astype(np.int64)
+                edges.append(np.stack([idx[:, 0] + offsets[(t, src)], idx[:, 1] + offsets[(t, dst)]], 1))
+                kind.append(np.full(len(idx), SPATIAL))
+                group.append(np.full(len(idx), k))
+                ratio.append(mf[key]["ratio"][()])
+        for name in m.ring:
+            key = f"{fid}/temporal/{name}"
+            if key not in mf:
+                continue
+            t1 = frame_ids.index(str(mf[key].attrs["next"]))
+            if (t, name) not in offsets or (t1, name) not in offsets:
+                continue
+            idx = mf[key]["matches"][()].astype(np.int64)
+            edges.append(np.stack([idx[:, 0] + offsets[(t, name)], idx[:, 1] + offsets[(t1, name)]], 1))
+            kind.append(np.full(len(idx), TEMPORAL))
+            group.append(np.full(len(idx), ring_index[name]))
+            ratio.append(mf[key]["ratio"][()])
+    cat = (lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt))
+    return SceneGraph(
+        frame=np.asarray(frames, np.int64), camera=np.asarray(cams, np.int64),
+        K=np.asarray(Ks, np.float64).reshape(-1, 3, 3), world_from_cam=np.asarray(poses, np.float64).reshape(-1, 4, 4),
+        image=image.astype(np.int64), uv=cat(uvs, (0, 2), np.float64),
+        edges=cat(edges, (0, 2), np.int64), kind=cat(kind, (0,), np.int64), group=cat(group, (0,), np.int64),
+        ratio=cat(ratio, (0,), np.float32), frame_ids=tuple(frame_ids), ring=tuple(m.ring))
+
+
+def rotate_cameras(world_from_cam: np.ndarray, camera: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """world_from_cam (I, 4, 4) with each image's camera re-oriented about its own centre:
+    W' = W [R_c | 0], R_c = rotations[camera] (C, 3, 3). The centres (and so the metric
+    baselines) stay where the calibration put them."""
+    out = world_from_cam.copy()
+    out[:, :3, :3] = world_from_cam[:, :3, :3] @ rotations[camera]
+    return out
+
+
+def epipolar_residuals(g: SceneGraph, world_from_cam: np.ndarray) -> np.ndarray:
+    """Distances (E, 2) of each edge's keypoints to their epipolar lines (px, in image a and b)
+    under the given poses: F = K_b^-T [t]x R K_a^-1 with [R|t] = cam_b_from_cam_a per edge."""
+    F = _fundamental(g, world_from_cam, g.image[g.edges[:, 0]], g.image[g.edges[:, 1]])
+    xa = np.concatenate([g.uv[g.edges[:, 0]], np.ones((len(g.edges), 1))], 1)
+    xb = np.concatenate([g.uv[g.edges[:, 1]], np.ones((len(g.edges), 1))], 1)
+    lb = np.einsum("eij,ej->ei", F, xa)  # line in image b
+    la = np.einsum("eji,ej->ei", F, xb)  # line in image a
+    num = np.abs(np.sum(xb * lb, 1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.stack([num / np.hypot(la[:, 0], la[:, 1]), num / np.hypot(lb[:, 0], lb[:, 1])], 1)
+
+
+def sampson_residuals(g: SceneGraph, world_from_cam: np.ndarray, edges: np.ndarray | None = None) -> np.ndarray:
+    """Signed first-order geometric (Sampson) error (E,) px of edges under the given poses:
+    the distance of a correspondence to the nearest one that satisfies its epipolar
+    constraint, smooth in the poses (no point, no cheirality flips)."""
+    e = g.edges if edges is None else edges
+    ia, ib = g.image[e[:, 0]], g.image[e[:, 1]]
+    F = _fundamental(g, world_from_cam, ia, ib)
+    xa = np.concatenate([g.uv[e[:, 0]], np.ones((len(e), 1))], 1)
+    xb = np.concatenate([g.uv[e[:, 1]], np.ones((len(e), 1))], 1)
+    lb = np.einsum("eij,ej->ei", F, xa)
+    la = np.einsum("eji,ej->ei", F, xb)
+    den = np.sqrt(lb[:, 0] ** 2 + lb[:, 1] ** 2 + la[:, 0] ** 2 + la[:, 1] ** 2)
+    return np.sum(xb * lb, 1) / np.maximum(den, 1e-12)
+
+
+def _fundamental(g: SceneGraph, world_from_cam: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
+    """F (E, 3, 3) of image pairs (ia, ib): x_b^T F x_a = 0."""
+    b_from_a = np.linalg.inv(world_from_cam)[ib] @ world_from_cam[ia]
+    R, t = b_from_a[:, :3, :3], b_from_a[:, :3, 3]
+    tx = np.zeros_like(R)
+    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    Kinv = np.linalg.inv(g.K)
+    return np.swapaxes(Kinv[ib], 1, 2) @ tx @ R @ Kinv[ia]
+
+
+def connected_tracks(g: SceneGraph, keep: np.ndarray) -> np.ndarray:
+    """Track id per node (M,), -1 for nodes in no track, from the edges where keep (E,) is True.
+
+    Tracks are renumbered 0..T-1; a component with two keypoints of one image is dropped.
+    """
+    M = len(g.uv)
+    e = g.edges[keep]
+    adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(M, M))
+    _, label = connected_components(adj, directed=False)
+    in_edge = np.zeros(M, bool)
+    in_edge[e.ravel()] = True
+    label = np.where(in_edge, label, -1)
+    nodes = np.flatnonzero(label >= 0)
+    pair = label[nodes].astype(np.int64) * g.n_images + g.image[nodes]
+    uniq, counts = np.unique(pair, return_counts=True)
+    bad = np.unique(uniq[counts > 1] // g.n_images)
+    label[nodes[np.isin(label[nodes], bad)]] = -1
+    valid = label >= 0
+    _, label[valid] = np.unique(label[valid], return_inverse=True)
+    return label
+
+
+@dataclass(frozen=True, eq=False)
+class TrackPoints:
+    """N-view triangulation of tracks. Per track (T,): X (T, 3) world, angle (degrees, the
+    widest pair of rays), views, cameras (distinct). Per observation (O,): node, track, depth
+    (z in its camera), sigma (1-sigma depth, metres), error (reprojection, px), residual
+    (O, 2) projection minus observation."""
+
+    X: np.ndarray
+    angle: np.ndarray
+    views: np.ndarray
+    cameras: np.ndarray
+    node: np.ndarray
+    track: np.ndarray
+    depth: np.ndarray
+    sigma: np.ndarray
+    error: np.ndarray
+    residual: np.ndarray
+
+
+def triangulate_tracks(g: SceneGraph, track_of_node: np.ndarray, world_from_cam: np.ndarray, *,
+                       pixel_sigma: float = 0.5) -> TrackPoints:
+    """Triangulate every track from all its views.
+
+    The point minimises the sum of squared distances to its viewing rays, each weighted by
+    (f / r)^2 (r: distance along the ray), i.e. in pixel units: one unweighted pass gives r,
+    a weighted pass the point. The same normal matrix, A = sum (f/r)^2 (I - d d^T), is the
+    point's information for 1 px of isotropic image noise, so sigma_z = pixel_sigma
+    sqrt(a^T A^-1 a) with a the camera's optical axis: the depth uncertainty from all views.
+    """
+    node = np.flatnonzero(track_of_node >= 0)
+    order = np.argsort(track_of_node[node], kind="stable")
+    node = node[order]
+    track = track_of_node[node]
+    T = int(track.max()) + 1 if len(track) else 0
+    img = g.image[node]
+    R = world_from_cam[img, :3, :3]
+    c = world_from_cam[img, :3, 3]
+    rays = np.einsum("oij,oj->oi", np.linalg.inv(g.K)[img], np.concatenate([g.uv[node], np.ones((len(node), 1))], 1))
+    d = np.einsum("oij,oj->oi", R, rays)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    P = np.eye(3) - d[:, :, None] * d[:, None, :]
+    f = g.K[img, 0, 0]
+    starts = np.searchsorted(track, np.arange(T))
+    w = np.ones(len(node))
+    for _ in range(2):
+        A = np.add.reduceat(P * w[:, None, None], starts, axis=0) if T else np.zeros((0, 3, 3))
+        b = np.add.reduceat(np.einsum("oij,oj->oi", P, c) * w[:, None], starts, axis=0) if T else np.zeros((0, 3))
+        X = solve_normal(A, b)
+        r = np.maximum(np.linalg.norm(X[track] - c, axis=1), 1e-3)
+        w = (f / r) ** 2
+    Xc = np.einsum("oji,oj->oi", R, X[track] - c)  # R^T (X - c)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = np.einsum("oij,oj->oi", g.K[img], Xc / Xc[:, 2:3])[:, :2]
+    residual = proj - g.uv[node]
+    cov = np.linalg.inv(_regularised(A))
+    axis = R[:, :, 2]
+    sigma = pixel_sigma * np.sqrt(np.maximum(np.einsum("oi,oij,oj->o", axis, cov[track], axis), 0))
+    u = X[track] - c
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    mean = np.add.reduceat(u, starts, axis=0) if T else np.zeros((0, 3))
+    mean /= np.linalg.norm(mean, axis=1, keepdims=True)
+    half = np.degrees(np.arccos(np.clip(np.sum(u * mean[track], 1), -1, 1)))
+    angle = 2 * np.maximum.reduceat(half, starts) if T else np.zeros(0)
+    views = np.diff(np.append(starts, len(node)))
+    cam_pair = np.unique(track * 64 + g.camera[img])
+    cameras = np.bincount(cam_pair // 64, minlength=T)
+    return TrackPoints(X=X, angle=angle, views=views, cameras=cameras, node=node, track=track, depth=Xc[:, 2],
+                       sigma=sigma, error=np.linalg.norm(residual, axis=1), residual=residual)
+
+
+def robust_spread(d: np.ndarray, *, sigmas: float = 3.0, iterations: int = 8) -> float:
+    """Scale of the inliers among non-negative residuals d (px): the sigma of a half-normal
+    fitted to the values below `sigmas` times the current estimate, iterated from the median.
+
+    Outliers spread over the whole band inflate a plain median; trimming converges to the
+    inliers' spread when they are the majority near zero. NaN when d is empty."""
+    d = np.asarray(d, np.float64)
+    d = d[np.isfinite(d)]
+    if len(d) == 0:
+        return float("nan")
+    s = np.median(d) / 0.6745
+    for _ in range(iterations):
+        inside = d[d <= sigmas * s]
+        if len(inside) < 5:
+            break
+        # The median of a half-normal truncated at k sigma, over sigma (0.6745 untruncated).
+        s_new = np.median(inside) / _truncated_median_factor(sigmas)
+        if abs(s_new - s) < 1e-6 * max(s, 1e-12):
+            break
+        s = s_new
+    return float(max(s, 1e-9))
+
+
+def _truncated_median_factor(k: float) -> float:
+    from scipy.stats import norm
+
+    # |x| with x ~ N(0, 1) truncated to |x| <= k: its median m solves 2 Phi(m) - 1 = (2 Phi(k) - 1) / 2.
+    return float(norm.ppf(0.5 + (2 * norm.cdf(k) - 1) / 4))
+
+
+def _regularised(A: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) normal matrices nudged by 1e-12 of their trace: parallel rays (rank 2) give a
+    finite, far point that the angle test removes, instead of a singular solve."""
+    return A + (1e-12 * np.trace(A, axis1=1, axis2=2) + 1e-30)[:, None, None] * np.eye(3)
+
+
+def solve_normal(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched solve of (T, 3, 3) x = (T, 3)."""
+    return np.linalg.solve(_regularised(A), b[:, :, None])[:, :, 0]

@@ -1,0 +1,146 @@
+"""Calibration and tracks on geometric truth: known rotations, exact points, known outliers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from calib_util import aligned_errors_deg, rig_scene
+
+from sfm_pseudo.calibrate import CalibrateConfig, solve
+from sfm_pseudo.tracks import SPATIAL, SceneGraph, connected_tracks, robust_spread, triangulate_tracks
+
+
+def _refined(doc: dict) -> dict:
+    return {n: np.array(c["T_rig_from_cam"]) for n, c in doc["cameras"].items()}
+
+
+def _errors(magnitude: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    axes = rng.standard_normal((6, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    out = axes * magnitude
+    out[0] = 0.0  # the reference camera is right; the solver does not know which one it is
+    return out
+
+
+def test_robust_spread_finds_the_inliers_among_band_outliers():
+    rng = np.random.default_rng(0)
+    inliers = np.abs(rng.normal(0, 0.5, 7000))
+    outliers = rng.uniform(0, 16, 3000)
+    assert robust_spread(np.concatenate([inliers, outliers])) == pytest.approx(0.5, rel=0.1)
+    assert np.median(np.concatenate([inliers, outliers])) / 0.6745 > 0.75  # a plain median is fooled
+    assert np.isnan(robust_spread(np.zeros(0)))
+
+
+def test_tracks_join_views_and_triangulate_the_true_points():
+    g, m, truth = rig_scene(None, frames=2, noise_px=0.0, outliers=0.0, n_points=1500)
+    track = connected_tracks(g, np.ones(len(g.edges), bool))
+    pts = triangulate_tracks(g, track, g.world_from_cam)
+    point = truth["point_of_node"][pts.node]
+    # A track is one world point: every node of it observes the same point.
+    first = np.full(len(pts.X), -1)
+    first[pts.track] = point
+    assert np.all(first[pts.track] == point)
+    wide = pts.angle[pts.track] >= 0.25  # what triangulate keeps; nearly parallel rays are ill-posed
+    np.testing.assert_allclose(pts.X[pts.track][wide], truth["X"][point][wide], rtol=1e-6, atol=1e-6)
+    assert pts.error[wide].max() < 1e-5
+    assert (pts.views > 2).mean() > 0.2  # spatial and temporal matches make multi-view tracks
+    # Depth in each observing camera: z of the true point in that camera.
+    img = g.image[pts.node]
+    cam_from_world = np.linalg.inv(g.world_from_cam[img])
+    z = np.einsum("oj,oj->o", cam_from_world[:, 2, :3], truth["X"][point]) + cam_from_world[:, 2, 3]
+    np.testing.assert_allclose(pts.depth[wide], z[wide], rtol=1e-6)
+    assert np.all(pts.sigma > 0) and np.all(np.isfinite(pts.sigma))
+
+
+def test_track_sigma_shrinks_with_views_and_grows_with_distance():
+    g, m, truth = rig_scene(None, frames=3, noise_px=0.0, outliers=0.0, n_points=1500)
+    pts = triangulate_tracks(g, connected_tracks(g, np.ones(len(g.edges), bool)), g.world_from_cam)
+    rel = pts.sigma / pts.depth
+    near, far = pts.depth < np.percentile(pts.depth, 25), pts.depth > np.percentile(pts.depth, 75)
+    assert np.median(pts.sigma[far]) > 3 * np.median(pts.sigma[near])
+    two, many = pts.views[pts.track] == 2, pts.views[pts.track] >= 4
+    assert np.median(rel[many]) < np.median(rel[two])
+
+
+def test_connected_tracks_drops_a_track_with_two_keypoints_in_one_image():
+    # Image 0 holds nodes 0, 1; image 1 holds node 2; image 2 holds nodes 3, 4.
+    g = SceneGraph(frame=np.zeros(3, int), camera=np.arange(3), K=np.repeat(np.eye(3)[None], 3, 0),
+                   world_from_cam=np.repeat(np.eye(4)[None], 3, 0), image=np.array([0, 0, 1, 2, 2]),
+                   uv=np.zeros((5, 2)), edges=np.array([[0, 2], [2, 1], [3, 4]]), kind=np.full(3, SPATIAL),
+                   group=np.zeros(3, int), ratio=np.zeros(3, np.float32), frame_ids=("0",), ring=("a", "b", "c"))
+    # 0-2-1 chains two keypoints of image 0 into one point: a contradiction, dropped.
+    np.testing.assert_array_equal(connected_tracks(g, np.array([True, True, False])), [-1, -1, -1, -1, -1])
+    np.testing.assert_array_equal(connected_tracks(g, np.array([True, False, False])), [0, -1, 0, -1, -1])
+
+
+@pytest.mark.parametrize("magnitude,seed", [(0.3, 1), (1.0, 2), (2.0, 3)])
+def test_calibration_recovers_a_known_miscalibration_over_four_frames(magnitude, seed):
+    g, m, truth = rig_scene(_errors(magnitude, seed), frames=4, seed=seed)
+    before = aligned_errors_deg({n: m.cameras[n].rig_from_cam for n in m.ring}, truth["T_rig_from_cam"])
+    doc = solve(g, m, CalibrateConfig())
+    after = aligned_errors_deg(_refined(doc), truth["T_rig_from_cam"])
+    assert doc["applied"]
+    assert before.max() > 0.5 * magnitude
+    assert after.max() < 0.03
+    assert doc["held_out"]["spread_after_px"] < doc["held_out"]["spread_before_px"]
+
+
+@pytest.mark.parametrize("magnitude,seed", [(0.3, 4), (1.0, 5)])
+def test_one_frame_corrects_what_the_ring_observes(magnitude, seed):
+    g, m, truth = rig_scene(_errors(magnitude, seed), frames=1, seed=seed)
+    before = aligned_errors_deg({n: m.cameras[n].rig_from_cam for n in m.ring}, truth["T_rig_from_cam"])
+    doc = solve(g, m, CalibrateConfig())
+    after = aligned_errors_deg(_refined(doc), truth["T_rig_from_cam"])
+    assert doc["applied"]
+    # The residuals fall to the matching noise (0.3 px of noise per coordinate)...
+    assert doc["held_out"]["spread_after_px"] < 0.5
+    assert doc["held_out"]["spread_before_px"] > 2 * doc["held_out"]["spread_after_px"]
+    # ...the rotations come closer, and what one frame cannot see is left alone.
+    assert np.mean(after) < 0.6 * np.mean(before)
+    assert doc["fit"]["unobserved_directions"] > 0
+
+
+def test_a_correction_that_does_not_generalise_is_refused():
+    g, m, truth = rig_scene(None, frames=4, seed=6)  # the calibration is right: nothing to gain
+    doc = solve(g, m, CalibrateConfig())
+    assert not doc["applied"]
+    assert any("refused" in w for w in doc["warnings"])
+    for name in m.ring:  # refused: the refined rig is the given one
+        np.testing.assert_array_equal(doc["cameras"][name]["T_rig_from_cam"], m.cameras[name].rig_from_cam)
+
+
+def test_too_few_matches_keep_the_calibration():
+    g, m, truth = rig_scene(_errors(0.5, 7), frames=1, seed=7, n_points=60)
+    doc = solve(g, m, CalibrateConfig(min_edges=500))
+    assert not doc["applied"] and "not corrected" in doc["warnings"][0]
+
+
+def test_calibrate_config_refuses_bad_values():
+    for bad in ({"max_rotation_deg": float("nan")}, {"holdout": 1.0}, {"prior_deg": -1.0}, {"loss_scales": ()}):
+        with pytest.raises(ValueError):
+            CalibrateConfig(**bad)
+
+
+def test_export_colmap_reads_back_with_pycolmap(surround_pseudo, surround_scene):
+    import h5py
+    import pycolmap
+
+    from sfm_pseudo.export_colmap import export_colmap
+    from sfm_pseudo.manifest import load_manifest
+    from sfm_pseudo.triangulate import pseudo_depth_path
+
+    _, path, stats = export_colmap(surround_scene, surround_pseudo)
+    rec = pycolmap.Reconstruction(str(path))
+    m = load_manifest(surround_scene, check_images=False)
+    assert rec.num_rigs() == 1 and rec.num_frames() == len(m.frames) and rec.num_images() == 18
+    with h5py.File(pseudo_depth_path(surround_pseudo, m.scene)) as f:
+        tracks = {int(t) for fr in m.frames for n in m.ring for t in f[f"{fr.id}/{n}/track"][()]}
+    assert rec.num_points3D() == stats["points"] == len(tracks) > 1000
+    # The model is consistent: the points reproject onto their keypoints (COLMAP +0.5 px).
+    assert rec.compute_mean_reprojection_error() < 1.0
+    # Each image's pose is the refined world pose of its camera at its frame.
+    image = next(im for im in rec.images.values() if im.camera_id == 3)
+    frame = m.frames[image.frame_id - 1]
+    cam_from_world = np.linalg.inv(frame.world_from_rig @ m.cameras[m.ring[2]].rig_from_cam)
+    np.testing.assert_allclose(image.cam_from_world().matrix(), cam_from_world[:3], atol=5e-3)
