@@ -8,16 +8,19 @@ small rotation, in a robust bundle adjustment in which
 
 - the manifest's world poses (metric: they carry the scale) stay fixed,
 - the camera centres stay at their calibrated positions (the baselines are the scale),
-- the 3D points are free: each evaluation triangulates every track from all its views
-  (the points are eliminated in closed form, so the solver sees only 3 unknowns a camera),
-- a weak prior (`prior_deg`) on each correction fixes what the data cannot observe (the
-  common rotation of the whole rig when there is a single frame, roll about the direction
-  of travel on a straight drive) at the smallest correction.
+- the 3D points are free and eliminated: first a robust least squares of the Sampson errors
+  of every spatial and temporal match of a consistent track (smooth in the poses), then the
+  reprojection bundle adjustment of the multi-view tracks, each re-triangulated in closed form
+  at every step (3 unknowns a camera for the solver),
+- a weak prior (`prior_deg`) on each correction fixes what the data cannot observe, and only
+  the directions the scene measures to `observable_deg` (1-sigma) are corrected: with one
+  frame, a camera turning so that its points slide along their nearly parallel epipolar lines
+  is not, and fitted freely it follows the noise and biases depth.
 
 Why not pycolmap's bundle adjuster: `refine_sensor_from_rig` refines rotation and translation
-together (a translation prior is not expressible there), and it needs an initial 3D point
-per track from a given calibration. benchmarks/bench_calibration.py runs both on the same
-tracks and prints the comparison.
+together (a fixed metric baseline is not expressible there), and its explicit points flip
+through infinity for far matches while the cameras turn. A side-by-side measurement of the
+two is not built yet.
 
 The correction is checked on tracks held out of the fit: it is applied only when it lowers
 their residual spread; otherwise the scene keeps the given calibration and the file says so.

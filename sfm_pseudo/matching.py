@@ -8,7 +8,7 @@ test weighs a match against the other candidates on its epipolar line, not again
 anywhere in the image (repeated windows, lane marks), so it keeps more true matches. Matches
 beyond the band would fail any epipolar threshold a later stage applies, as long as that
 threshold stays below the band. It trusts the calibration to within the band: to re-fit a
-calibration from the matches alone (`triangulate --refine`), match unguided, since guided
+calibration from the matches alone (`calibrate`, with errors beyond the band), match unguided, since guided
 candidates lean toward the epipolar lines of the calibration in doubt.
 
 Without a calibration (or `guided_band` 0): brute force is exact and, as blocks of torch matrix
