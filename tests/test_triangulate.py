@@ -14,7 +14,7 @@ from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT
 from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo, gt_at, metrics
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.triangulate import FIELDS, TriangulateConfig, triangulate
+from sfm_pseudo.triangulate import FIELDS, TRACK_FIELDS, TriangulateConfig, triangulate
 
 from conftest import write_variant
 
@@ -55,8 +55,11 @@ def test_surround_every_camera_gets_both_neighbours(surround_scene, surround_pse
     with h5py.File(surround_pseudo / m.scene / "pseudo_depth.h5") as f:
         for fr in m.frames:
             for i, cam in enumerate(m.ring):
-                partners = set(f[f"{fr.id}/{cam}/partner"][()].tolist())
-                assert partners == {(i - 1) % 6, (i + 1) % 6}, (fr.id, cam, partners)
+                g = f[f"{fr.id}/{cam}"]
+                partners = set(g["partner"][()].tolist())
+                assert partners - {-1} == {(i - 1) % 6, (i + 1) % 6}, (fr.id, cam, partners)
+                # partner -1 marks the points of tracks with more than two views, and only those.
+                np.testing.assert_array_equal(g["partner"][()] == -1, g["views"][()] > 2)
 
 
 def test_pseudo_depth_layout_is_the_design_contract(pair_scene, pair_pseudo):
@@ -67,13 +70,15 @@ def test_pseudo_depth_layout_is_the_design_contract(pair_scene, pair_pseudo):
         for key in ("version", "manifest_sha256", "config", "scene", "created"):
             assert key in f.attrs
         g = f[f"{m.frames[0].id}/{m.ring[0]}"]
-        assert set(g) == set(FIELDS)
+        assert set(g) == set(FIELDS) | set(TRACK_FIELDS)
+        assert g["track"].dtype == np.int32 and g["views"].dtype == np.uint8
         assert (g.attrs["width"], g.attrs["height"]) == (640, 384)
         assert g["uv"].dtype == np.float32 and g["uv"].shape[1] == 2
         assert g["partner"].dtype == np.int16
         for name in ("depth", "sigma", "angle", "reproj"):
             assert g[name].dtype == np.float32 and g[name].shape == (len(g["uv"]),)
-        assert np.all(g["depth"][()] >= 0.5) and np.all(g["reproj"][()] <= 2.0)
+        gate = json.loads(f.attrs["stats"])["reproj_gate_px"]
+        assert np.all(g["depth"][()] >= 0.5) and np.all(g["reproj"][()] <= gate) and 1.0 <= gate < 3.0
 
 
 def test_empty_image_keeps_its_group(pair_scene, tmp_path):
