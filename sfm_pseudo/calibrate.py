@@ -49,7 +49,7 @@ from .errors import CacheError
 from .extract_matches import matches_path
 from .manifest import Manifest, load_manifest
 from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph,
-                     robust_spread, rotate_cameras, sampson_residuals, solve_normal,
+                     robust_spread, rotate_cameras, SampsonResiduals, solve_normal,
                      triangulate_tracks)
 
 CALIBRATION_FORMAT = "sfm-pseudo/calibration@1"
@@ -200,7 +200,7 @@ def _poses(g: SceneGraph, rotvec: np.ndarray) -> np.ndarray:
 
 def _spread(g: SceneGraph, edges: np.ndarray, rotvec: np.ndarray) -> float:
     """Robust spread (px) of the Sampson errors of `edges` under a correction."""
-    return robust_spread(np.abs(sampson_residuals(g, _poses(g, rotvec), edges))) if len(edges) else float("nan")
+    return robust_spread(np.abs(SampsonResiduals(g, edges)(_poses(g, rotvec)))) if len(edges) else float("nan")
 
 
 def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.ndarray, dict]:
@@ -215,10 +215,11 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     lim = np.radians(cfg.max_rotation_deg)
     x = np.zeros(3 * C)
     rounds = []
+    sampson = SampsonResiduals(g, edges)
     for scale in cfg.loss_scales:
         def fun(p, scale=scale):
             # The prior is in units of the loss scale, so it weighs like one inlier residual per axis.
-            return np.concatenate([sampson_residuals(g, _poses(g, p.reshape(C, 3)), edges), scale * prior * p])
+            return np.concatenate([sampson(_poses(g, p.reshape(C, 3))), scale * prior * p])
 
         sol = least_squares(fun, x, loss="cauchy", f_scale=scale, bounds=(-lim, lim), x_scale=1e-3,
                             diff_step=1e-5, max_nfev=50, ftol=1e-8, xtol=1e-8)

@@ -12,6 +12,7 @@ Everything is vectorised over nodes, edges and tracks; world poses are (I, 4, 4)
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import h5py
@@ -137,19 +138,37 @@ def epipolar_residuals(g: SceneGraph, world_from_cam: np.ndarray) -> np.ndarray:
         return np.stack([num / np.hypot(la[:, 0], la[:, 1]), num / np.hypot(lb[:, 0], lb[:, 1])], 1)
 
 
-def sampson_residuals(g: SceneGraph, world_from_cam: np.ndarray, edges: np.ndarray | None = None) -> np.ndarray:
-    """Signed first-order geometric (Sampson) error (E,) px of edges under the given poses:
-    the distance of a correspondence to the nearest one that satisfies its epipolar
-    constraint, smooth in the poses (no point, no cheirality flips)."""
-    e = g.edges if edges is None else edges
-    ia, ib = g.image[e[:, 0]], g.image[e[:, 1]]
-    F = _fundamental(g, world_from_cam, ia, ib)
-    xa = np.concatenate([g.uv[e[:, 0]], np.ones((len(e), 1))], 1)
-    xb = np.concatenate([g.uv[e[:, 1]], np.ones((len(e), 1))], 1)
-    lb = np.einsum("eij,ej->ei", F, xa)
-    la = np.einsum("eji,ej->ei", F, xb)
-    den = np.sqrt(lb[:, 0] ** 2 + lb[:, 1] ** 2 + la[:, 0] ** 2 + la[:, 1] ** 2)
-    return np.sum(xb * lb, 1) / np.maximum(den, 1e-12)
+class SampsonResiduals:
+    """Signed first-order geometric (Sampson) errors (E,) px of a fixed set of edges as a
+    function of the poses: the distance of each correspondence to the nearest one that
+    satisfies its epipolar constraint, smooth in the poses (no point, no cheirality flips).
+
+    Edges are grouped by image pair once, so that a call builds one F per pair (a scene has
+    tens) and two matrix products per group, not a 3x3 matrix per edge."""
+
+    def __init__(self, g: SceneGraph, edges: np.ndarray):
+        self.g = g
+        key = g.image[edges[:, 0]] * g.n_images + g.image[edges[:, 1]]
+        self.order = np.argsort(key, kind="stable")
+        pairs, starts = np.unique(key[self.order], return_index=True)
+        self.ia, self.ib = pairs // g.n_images, pairs % g.n_images
+        self.bounds = np.append(starts, len(key))
+        e = edges[self.order]
+        self.xa = np.concatenate([g.uv[e[:, 0]], np.ones((len(e), 1))], 1)
+        self.xb = np.concatenate([g.uv[e[:, 1]], np.ones((len(e), 1))], 1)
+
+    def __call__(self, world_from_cam: np.ndarray) -> np.ndarray:
+        F = _fundamental(self.g, world_from_cam, self.ia, self.ib)
+        lb = np.empty_like(self.xa)
+        la = np.empty_like(self.xb)
+        for p in range(len(F)):
+            s = slice(self.bounds[p], self.bounds[p + 1])
+            lb[s] = self.xa[s] @ F[p].T
+            la[s] = self.xb[s] @ F[p]
+        den = np.sqrt(lb[:, 0] ** 2 + lb[:, 1] ** 2 + la[:, 0] ** 2 + la[:, 1] ** 2)
+        out = np.empty(len(den))
+        out[self.order] = np.sum(self.xb * lb, 1) / np.maximum(den, 1e-12)
+        return out
 
 
 def _fundamental(g: SceneGraph, world_from_cam: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
@@ -278,11 +297,12 @@ def robust_spread(d: np.ndarray, *, sigmas: float = 3.0, iterations: int = 8) ->
     return float(max(s, 1e-9))
 
 
+@functools.lru_cache(maxsize=None)
 def _truncated_median_factor(k: float) -> float:
-    from scipy.stats import norm
+    from scipy.special import ndtr, ndtri  # scipy.stats' norm costs 20 ms a call
 
     # |x| with x ~ N(0, 1) truncated to |x| <= k: its median m solves 2 Phi(m) - 1 = (2 Phi(k) - 1) / 2.
-    return float(norm.ppf(0.5 + (2 * norm.cdf(k) - 1) / 4))
+    return float(ndtri(0.5 + (2 * ndtr(k) - 1) / 4))
 
 
 def _regularised(A: np.ndarray) -> np.ndarray:
