@@ -17,10 +17,13 @@ small rotation, in a robust bundle adjustment in which
   frame, a camera turning so that its points slide along their nearly parallel epipolar lines
   is not, and fitted freely it follows the noise and biases depth.
 
-Why not pycolmap's bundle adjuster: `refine_sensor_from_rig` refines rotation and translation
-together (a fixed metric baseline is not expressible there), and its explicit points flip
-through infinity for far matches while the cameras turn. A side-by-side measurement of the
-two is not built yet.
+Why not pycolmap's bundle adjuster (measured side by side on the same correspondences,
+benchmarks/bench_calibration_ba.py): `refine_sensor_from_rig` refines rotation and translation
+together, and a fixed metric baseline is not expressible there. Over 4 frames it recovers the
+rotations as well as this solver (0.012-0.015 against 0.008-0.014 degrees) in half the time,
+but moves the camera centres by 2-6 mm, a 0.2-0.6% error of a 1 m baseline, i.e. of the
+metric scale; with one frame the translations are unconstrained (its linear solver fails and
+the centres move by metres).
 
 The correction is checked on tracks held out of the fit: it is applied only when it lowers
 their residual spread; otherwise the scene keeps the given calibration and the file says so.

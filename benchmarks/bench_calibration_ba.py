@@ -1,0 +1,127 @@
+"""Rig self-calibration: our solver (calibrate.solve) against pycolmap's bundle adjuster with
+`refine_sensor_from_rig`, on the same correspondences of a rig built from geometry alone.
+
+    .venv/bin/python benchmarks/bench_calibration_ba.py 2>/dev/null   (pycolmap logs to stderr)
+
+Scene: the six-camera surround rig (tests/calib_util.py), 6000 street points, 0.3 px of
+matching noise, 10% wrong matches; every camera but the first rotated by the given angle about
+a random axis. Both start from the stated calibration and the same tracks (the connected
+components of the matches; pycolmap's points triangulated from all views first). pycolmap:
+rig_from_world constant (the metric world poses), sensor_from_rig refined (rotation and
+translation: it has no rotation-only mode), points refined, intrinsics constant, Cauchy loss
+1 px. Printed: the rotation error after the best common rotation (the gauge a scene cannot
+fix), how far the solver moved the camera centres (the metric baseline), and the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))
+
+from calib_util import aligned_errors_deg, rig_scene  # noqa: E402
+
+from sfm_pseudo.calibrate import CalibrateConfig, solve  # noqa: E402
+from sfm_pseudo.tracks import connected_tracks, triangulate_tracks  # noqa: E402
+
+
+def pycolmap_calibrate(g, m) -> tuple[dict, float]:
+    """Refined T_rig_from_cam per camera from pycolmap's bundle adjustment, and seconds."""
+    import pycolmap
+
+    ring = list(m.ring)
+    ref = ring[0]
+    stated = {n: m.cameras[n].rig_from_cam for n in ring}
+    track = connected_tracks(g, np.ones(len(g.edges), bool))
+    pts = triangulate_tracks(g, track, g.world_from_cam)
+    rigid = lambda T: pycolmap.Rigid3d(pycolmap.Rotation3d(np.ascontiguousarray(T[:3, :3])),  # noqa: E731
+                                       np.ascontiguousarray(T[:3, 3]))
+    sensor = lambda c: pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=c + 1)  # noqa: E731
+    rec = pycolmap.Reconstruction()
+    for c, n in enumerate(ring):
+        K = m.cameras[n].K
+        rec.add_camera(pycolmap.Camera(model="PINHOLE", width=m.cameras[n].width, height=m.cameras[n].height,
+                                       camera_id=c + 1, params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]))
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(sensor(0))
+    for c, n in enumerate(ring[1:], start=1):
+        rig.add_sensor(sensor(c), rigid(np.linalg.inv(stated[n]) @ stated[ref]))
+    rec.add_rig(rig)
+    nodes_of_image = [np.flatnonzero(g.image == i) for i in range(g.n_images)]
+    for t in range(len(g.frame_ids)):
+        ref_img = g.image_index(t, 0)
+        fr = pycolmap.Frame(frame_id=t + 1, rig_id=1, rig_from_world=rigid(np.linalg.inv(g.world_from_cam[ref_img])))
+        images = [i for i in range(g.n_images) if g.frame[i] == t]
+        for i in images:
+            fr.add_data_id(pycolmap.data_t(sensor_id=sensor(int(g.camera[i])), id=i + 1))
+        rec.add_frame(fr)
+        for i in images:
+            p2d = pycolmap.Point2DList([pycolmap.Point2D(uv + 0.5) for uv in g.uv[nodes_of_image[i]]])
+            im = pycolmap.Image(name=f"{t}_{g.camera[i]}", points2D=p2d, camera_id=int(g.camera[i]) + 1, image_id=i + 1)
+            im.frame_id = t + 1
+            rec.add_image(im)
+    local = np.zeros(len(g.uv), np.int64)
+    for nodes in nodes_of_image:
+        local[nodes] = np.arange(len(nodes))
+    ok = (pts.cameras >= 2) & (pts.angle >= 0.25)
+    np.logical_and.at(ok, pts.track, pts.depth > 0)  # in front of every camera that sees it
+    pid = {}
+    for k in np.flatnonzero(ok[pts.track]):
+        tr = int(pts.track[k])
+        if tr not in pid:
+            pid[tr] = rec.add_point3D(pts.X[tr], pycolmap.Track(), np.zeros(3, np.uint8))
+        rec.add_observation(pid[tr], pycolmap.TrackElement(int(g.image[pts.node[k]]) + 1, int(local[pts.node[k]])))
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_rig_from_world = False
+    opts.refine_sensor_from_rig = True
+    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
+    opts.print_summary = False
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    opts.ceres.loss_function_scale = 1.0
+    t0 = time.perf_counter()
+    pycolmap.bundle_adjustment(rec, opts)
+    seconds = time.perf_counter() - t0
+    out = {ref: stated[ref]}
+    for c, n in enumerate(ring[1:], start=1):
+        cam_from_ref = rec.rig(1).sensor_from_rig(sensor(c)).matrix()
+        T = np.vstack([cam_from_ref, [0, 0, 0, 1]])
+        out[n] = stated[ref] @ np.linalg.inv(T)
+    return out, seconds
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.parse_args()
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores; geometric surround rig, 6 cameras")
+    head = (f"{'frames':>6} | {'error deg':>9} | {'solver':<22} | {'rot. err max':>12} | {'mean':>6} | "
+            f"{'centre moved cm':>15} | {'seconds':>7}")
+    print(head + "\n" + "-" * len(head))
+    rng = np.random.default_rng(0)
+    for frames in (4, 1):
+        for magnitude in (0.3, 1.0):
+            axes = rng.standard_normal((6, 3))
+            errors = axes / np.linalg.norm(axes, axis=1, keepdims=True) * magnitude
+            errors[0] = 0
+            g, m, truth = rig_scene(errors, frames=frames, seed=int(10 * magnitude) + frames)
+            t0 = time.perf_counter()
+            doc = solve(g, m, CalibrateConfig())
+            ours = (time.perf_counter() - t0, {n: np.array(c["T_rig_from_cam"]) for n, c in doc["cameras"].items()})
+            theirs_T, theirs_s = pycolmap_calibrate(g, m)
+            for name, (seconds, refined) in (("ours (rotations, SfM)", ours), ("pycolmap BA", (theirs_s, theirs_T))):
+                err = aligned_errors_deg(refined, truth["T_rig_from_cam"])
+                moved = max(np.linalg.norm(refined[n][:3, 3] - m.cameras[n].rig_from_cam[:3, 3]) for n in m.ring)
+                print(f"{frames:6d} | {magnitude:9.1f} | {name:<22} | {err.max():12.4f} | {err.mean():6.4f} | "
+                      f"{100 * moved:15.2f} | {seconds:7.2f}")
+
+
+if __name__ == "__main__":
+    main()
