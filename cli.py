@@ -227,6 +227,10 @@ def _override(cfg, **values):
               help="OpenCV's exact 2x upsampling for the first octave [on].")
 @click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=None,
               help="Working resolution as a fraction of the image size [1.0].")
+@click.option("--crops/--no-crops", default=None,
+              help="Run SIFT on aligned crops of each camera's matching regions instead of the whole "
+                   "image (the same keypoints away from the crop border, 1.25x faster on DDAD); "
+                   "off with --max-features [on; off in the paper preset].")
 @click.option("--region", type=click.Choice(["overlap", "paper", "full"]), default=None,
               help="Where to look for matches: calibrated frustum overlap, the paper's thirds, or "
                    "the whole image [from preset].")
@@ -256,7 +260,8 @@ def _override(cfg, **values):
                    "calibration correction (needs world poses) [on; off in the paper preset].")
 @handles_input_errors
 def extract_matches_cmd(manifests, out, jobs, backend, scheduler, timeout, overwrite, strict_paths, preset,
-                        backend_features, contrast_threshold, edge_threshold, max_features, precise_upscale, scale, region,
+                        backend_features, contrast_threshold, edge_threshold, max_features, precise_upscale, scale, crops,
+                        region,
                         region_fraction, overlap_depth, ratio, gamma, matcher, guided_band, static_calibration, chunk_frames,
                         temporal):
     """Region-masked SIFT matches with the calibrated epipolar filter -> OUT/<scene>/matches.h5."""
@@ -272,7 +277,7 @@ def extract_matches_cmd(manifests, out, jobs, backend, scheduler, timeout, overw
             base,
             sift=_override(base.sift, backend=backend_features, contrast_threshold=contrast_threshold,
                            edge_threshold=edge_threshold, max_features=max_features,
-                           precise_upscale=precise_upscale, scale=scale),
+                           precise_upscale=precise_upscale, scale=scale, crops=crops),
             region=_override(base.region, rule=region, fraction=region_fraction, near=near, far=far),
             match=_override(base.match, ratio=ratio, gamma=gamma, matcher=matcher, guided_band=guided_band),
             use_world_poses=not static_calibration, temporal=base.temporal if temporal is None else temporal)

@@ -63,7 +63,8 @@ TEMPORAL_QUERY_PX = 8.0  # spatial matches this close to their epipolar line are
 PRESETS = {
     # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8) at full resolution, fixed thirds,
     # one-way ratio test 0.75 over the whole region, gamma 1 px in both images.
-    "paper": ExtractConfig(sift=SiftConfig(precise_upscale=False), region=RegionConfig(rule="paper", fraction=0.33),
+    "paper": ExtractConfig(sift=SiftConfig(precise_upscale=False, crops=False),
+                           region=RegionConfig(rule="paper", fraction=0.33),
                            match=MatchConfig(mutual=False, guided_band=0.0), temporal=False),
     # Calibrated overlap regions, guided mutual matching, temporal matches for triangulate's
     # re-orientation.

@@ -22,6 +22,7 @@ class SiftConfig:
     max_features: int = 0  # cap on keypoints per image, 0 = none (a cap starves the regions)
     precise_upscale: bool = True  # OpenCV's enable_precise_upscale (exact 2x upsampling of octave -1)
     scale: float = 1.0  # working resolution as a fraction of the original image (0 < scale <= 1)
+    crops: bool = True  # detect on crops of the mask's parts instead of the whole image (see mask_crops)
 
     def __post_init__(self):
         if self.backend not in ("opencv", "colmap"):
@@ -68,13 +69,64 @@ def detect(gray: np.ndarray, mask: np.ndarray | None, cfg: SiftConfig, *,
     else:
         work, work_mask = gray, mask
     sx, sy = size[0] / w, size[1] / h
-    uv, size_px, ori, desc = (_opencv if cfg.backend == "opencv" else _colmap)(work, work_mask, cfg)
+    uv, size_px, ori, desc = _detect_crops(work, work_mask, cfg)
     # Back to the original image, pixel-centre convention: u = (u_w + 0.5) / sx - 0.5.
     uv = np.stack([(uv[:, 0] + 0.5) / sx - 0.5, (uv[:, 1] + 0.5) / sy - 0.5], 1) if len(uv) else uv
     norm = np.linalg.norm(desc, axis=1, keepdims=True)
     desc = desc / np.maximum(norm, 1e-12)
     return Features(uv.astype(np.float32).reshape(-1, 2), (size_px / np.sqrt(sx * sy)).astype(np.float32),
                     ori.astype(np.float32), desc.astype(np.float32).reshape(-1, 128))
+
+
+CROP_ALIGN = 64  # working px: crop origins on the sampling grid of every octave up to 2^6
+CROP_MARGIN = 64  # working px around the mask: blur, border and descriptor support
+
+
+def mask_crops(mask: np.ndarray, *, margin: int = CROP_MARGIN, align: int = CROP_ALIGN,
+               max_cover: float = 0.8) -> list[tuple[slice, slice]]:
+    """Boxes (rows, cols) that cover `mask` (H, W, bool), one per connected part of the mask
+    dilated by `margin`, with origins on a multiple of `align`; the whole image when they would
+    cover more than `max_cover` of it.
+
+    OpenCV's SIFT builds its whole pyramid however little of the mask is set (one DDAD image,
+    1 thread: 1.52 s full, 1.15 s masked to two thirds, 0.39 s for a third as a crop). On an
+    aligned crop the octaves sample the same pixels as on the full image, so keypoints and
+    descriptors away from the crop border are the same; only octaves coarser than the crop
+    allows (blobs of ~100 px and more) are lost (tests/test_features.py).
+    """
+    H, W = mask.shape
+    full = [(slice(0, H), slice(0, W))]
+    if not mask.any():
+        return []
+    k = 2 * margin + 1
+    grown = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
+    _, _, stats, _ = cv2.connectedComponentsWithStats(grown)
+    boxes = []
+    for x, y, bw, bh, _ in stats[1:]:
+        x0, y0 = (x // align) * align, (y // align) * align
+        boxes.append((slice(y0, min(H, y + bh)), slice(x0, min(W, x + bw))))
+    area = sum((b[0].stop - b[0].start) * (b[1].stop - b[1].start) for b in boxes)
+    return full if area > max_cover * H * W else boxes
+
+
+def _detect_crops(img: np.ndarray, mask: np.ndarray | None, cfg: SiftConfig):
+    """SIFT over the mask's crops (or the whole image); each masked pixel belongs to one crop."""
+    backend = _opencv if cfg.backend == "opencv" else _colmap
+    # A keypoint cap per crop is not the cap over the image: caps run on the whole image.
+    if mask is None or not cfg.crops or cfg.max_features:
+        return backend(img, mask, cfg)
+    taken = np.zeros_like(mask)
+    parts = []
+    for rows, cols in mask_crops(mask):
+        sub = mask[rows, cols] & ~taken[rows, cols]
+        if not sub.any():
+            continue
+        uv, size, ori, desc = backend(np.ascontiguousarray(img[rows, cols]), sub, cfg)
+        parts.append((uv + np.array([cols.start, rows.start], np.float32), size, ori, desc))
+        taken[rows, cols] |= mask[rows, cols]
+    if not parts:
+        return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128))
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
 
 
 def _opencv(img, mask, cfg: SiftConfig):
