@@ -488,7 +488,8 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
 @click.option("--manifests", multiple=True, required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Scene manifests to train on (repeat the option).")
 @click.option("--pseudo", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Folder that triangulate wrote (DIR/<scene>/pseudo_depth.h5); needed to pretrain.")
+              help="Folder that triangulate wrote (DIR/<scene>/pseudo_depth.h5); needed to pretrain. Its "
+                   "calibration.json (the scene calibration) refines the extrinsics in both stages.")
 @click.option("--run", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Run folder: config.json and checkpoints/; rerunning resumes from checkpoints/last.pt.")
 @click.option("--init", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -540,6 +541,9 @@ def train_cmd(stage, manifests, pseudo, run, init, config_file, epochs, batch_si
         trainer = Trainer(cfg, list(manifests), pseudo_dir=pseudo, run=run, init=init)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
+    if stage == "finetune" and init is None and trainer.epoch == 0:
+        click.echo("warning: finetuning without --init starts from random weights (the recipe finetunes a "
+                   "pretrained checkpoint: --init RUN/checkpoints/last.pt)", err=True)
     history = trainer.train()
     if not trainer.dist.is_main:
         return

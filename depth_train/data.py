@@ -2,10 +2,14 @@
 
 A sample is frame t of one scene: the N images resized to the training size (intrinsics scaled
 with the pixel-centre convention), the same cameras at t-1 and t+1 (frames without both are
-not targets), occlusion masks, the extrinsics and the spatial relative poses to the two ring
-neighbours, how far each camera travelled to t-1 and t+1 (`travel` (2, N), metres, from the
+not targets), occlusion masks, the extrinsics and the spatial relative poses to the ring
+neighbours of the manifest's pairs (`neighbours` (N, 2), `nbr_valid` (N, 2): an end camera of
+an open chain has one neighbour, its other side points at itself and is not valid), how far each camera travelled to t-1 and t+1 (`travel` (2, N), metres, from the
 world poses; NaN without them), and the sparse pseudo depths of every image with uv rescaled,
-padded to a fixed count with weight 0. HDF5 files are opened lazily, one handle per worker process, so the
+padded to a fixed count with weight 0. Where the pseudo-depth folder holds the scene's
+calibration.json (the calibrate stage) and its correction was applied, the refined camera
+rotations are used for the extrinsics, the spatial poses and the joint pose network, as they
+were for the pseudo depths. HDF5 files are opened lazily, one handle per worker process, so the
 dataset is safe with DataLoader workers. Colour augmentation is drawn once per sample and
 applied identically to every view and time.
 """
@@ -21,6 +25,7 @@ import numpy as np
 import torch
 
 from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, open_cache
+from sfm_pseudo.errors import CacheError
 from sfm_pseudo.geometry import scale_intrinsics
 from sfm_pseudo.images import read_image, read_mask
 from sfm_pseudo.manifest import Manifest, load_manifest
@@ -39,14 +44,19 @@ class DataConfig:
 
 class SurroundDataset(torch.utils.data.Dataset):
     def __init__(self, manifests: list[str | Path], *, pseudo_dir: str | Path | None = None,
-                 cfg: DataConfig = DataConfig(), seed: int = 0):
+                 cfg: DataConfig = DataConfig(), seed: int = 0, calibration_dir: str | Path | None = None):
         self.cfg, self.seed = cfg, seed
         self.epoch = 0  # set by the trainer: augmentation is drawn per (seed, epoch, sample)
         self.scenes: list[Manifest] = [load_manifest(p, check_images=False) for p in manifests]
         self.pseudo = [None if pseudo_dir is None else pseudo_depth_path(pseudo_dir, m.scene) for m in self.scenes]
-        for path in self.pseudo:
+        for m, path in zip(self.scenes, self.pseudo):
             if path is not None:
-                open_cache(path, PSEUDO_DEPTH_FORMAT).close()  # fail early, with the file named
+                with open_cache(path, PSEUDO_DEPTH_FORMAT) as f:  # fail early, with the file named
+                    if f.attrs.get("manifest_sha256") != m.sha256:
+                        raise CacheError(path, "manifest_sha256", f"made from another version of {m.file}; "
+                                         "rerun extract-matches and triangulate")
+        cal_dir = calibration_dir if calibration_dir is not None else pseudo_dir
+        self.rotations = [_scene_rotations(m, cal_dir) for m in self.scenes]  # (N, 3, 3) per scene, ring order
         # Targets: frames with a previous and a next frame.
         self.index = [(s, t) for s, m in enumerate(self.scenes) for t in range(1, len(m.frames) - 1)]
         self._handles: dict[int, h5py.File] = {}
@@ -76,13 +86,17 @@ class SurroundDataset(torch.utils.data.Dataset):
         sample = {k: torch.stack([self._image(fr.images[c.name], jitter) for c in cams]) for k, fr in frames.items()}
         sample["K"] = torch.tensor(np.stack([scale_intrinsics(c.K, W / c.width, H / c.height) for c in cams]),
                                    dtype=torch.float32)
-        sample["rig_from_cam"] = torch.tensor(np.stack([c.rig_from_cam for c in cams]), dtype=torch.float32)
-        n = len(cams)
-        nbrs = np.array([[(k - 1) % n, (k + 1) % n] for k in range(n)])
+        R = self.rotations[s]
+        rig_from_cam = np.stack([_rotated(c.rig_from_cam, R[k]) for k, c in enumerate(cams)])
+        sample["rig_from_cam"] = torch.tensor(rig_from_cam, dtype=torch.float32)
+        nbrs, valid = ring_neighbours(m)
         frame = m.frames[t]
+        world = [_rotated(frame.world_from_camera(c), R[k]) if frame.world_from_camera(c) is not None
+                 else rig_from_cam[k] for k, c in enumerate(cams)]
         sample["neighbours"] = torch.tensor(nbrs)
-        sample["nbr_from_cam"] = torch.tensor(np.stack([[m.cam_from_cam(frame, src=m.ring[k], dst=m.ring[j])
-                                                         for j in nbrs[k]] for k in range(n)]), dtype=torch.float32)
+        sample["nbr_valid"] = torch.tensor(valid)
+        sample["nbr_from_cam"] = torch.tensor(np.stack([[np.linalg.inv(world[j]) @ world[k] for j in nbrs[k]]
+                                                        for k in range(len(cams))]), dtype=torch.float32)
         sample["masks"] = torch.stack([self._mask(c) for c in cams])
         sample["travel"] = torch.tensor([[self._travel(frame, frames[k], c) for c in cams] for k in ("prev", "next")],
                                         dtype=torch.float32)
@@ -91,7 +105,7 @@ class SurroundDataset(torch.utils.data.Dataset):
         return sample
 
     @staticmethod
-    def _travel(frame, other, cam) -> float:
+    def _travel(frame, other, cam) -> float:  # the centres: the calibration's rotation leaves them
         """How far the camera moved between the two frames (m, from the world poses; NaN without)."""
         a, b = frame.world_from_camera(cam), other.world_from_camera(cam)
         return float("nan") if a is None or b is None else float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
@@ -140,3 +154,34 @@ class SurroundDataset(torch.utils.data.Dataset):
             weight[k, :len(idx)] = 1.0
         return {"pseudo_uv": torch.from_numpy(uv), "pseudo_depth": torch.from_numpy(depth),
                 "pseudo_sigma": torch.from_numpy(sigma), "pseudo_weight": torch.from_numpy(weight)}
+
+
+def ring_neighbours(m: Manifest) -> tuple[np.ndarray, np.ndarray]:
+    """Per ring camera its two spatial neighbours (N, 2) from the manifest's pairs (previous,
+    next) and which of them exist (N, 2) bool: an open chain's end cameras have one (the
+    missing side points at the camera itself)."""
+    n = len(m.ring)
+    index = {name: k for k, name in enumerate(m.ring)}
+    nbrs = np.tile(np.arange(n)[:, None], (1, 2))
+    valid = np.zeros((n, 2), bool)
+    for src, dst in m.pairs():
+        a, b = index[src], index[dst]
+        nbrs[a, 1], valid[a, 1] = b, True
+        nbrs[b, 0], valid[b, 0] = a, True
+    return nbrs, valid
+
+
+def _scene_rotations(m: Manifest, cal_dir: str | Path | None) -> np.ndarray:
+    """The applied calibration's rotations (N, 3, 3) in ring order, identity without one."""
+    from sfm_pseudo.calibrate import calibration_path, load_rotations
+
+    if cal_dir is not None and calibration_path(cal_dir, m.scene).is_file():
+        return load_rotations(calibration_path(cal_dir, m.scene), m)
+    return np.repeat(np.eye(3)[None], len(m.ring), 0)
+
+
+def _rotated(T: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """T [R | 0]: the camera re-oriented about its own centre."""
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = out[:3, :3] @ R
+    return out

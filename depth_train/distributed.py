@@ -20,6 +20,7 @@ class Distributed:
     rank: int = 0
     world_size: int = 1
     local_rank: int = 0
+    backend: str = "gloo"  # nccl (CUDA) or gloo (CPU)
 
     @property
     def enabled(self) -> bool:
@@ -36,6 +37,12 @@ class Distributed:
             return torch.device("cuda", self.local_rank)
         return torch.device(name)
 
+    @property
+    def collective_device(self) -> torch.device:
+        """Where tensors of a collective must live: NCCL reduces only CUDA tensors (this
+        process's GPU), gloo CPU tensors."""
+        return torch.device("cuda", self.local_rank) if self.backend == "nccl" else torch.device("cpu")
+
     def barrier(self) -> None:
         if self.enabled:
             dist.barrier()
@@ -45,7 +52,7 @@ class Distributed:
         if not self.enabled or not values:
             return values
         keys = sorted(values)
-        t = torch.tensor([values[k] for k in keys], dtype=torch.float64)
+        t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=self.collective_device)
         dist.all_reduce(t)
         return {k: float(v) / self.world_size for k, v in zip(keys, t)}
 
@@ -55,6 +62,10 @@ def init_distributed(device: str) -> Distributed:
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     if world_size <= 1:
         return Distributed()
+    backend = "nccl" if device.startswith("cuda") else "gloo"
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if backend == "nccl":
+        torch.cuda.set_device(local_rank)  # NCCL's collectives run on the current device
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
-    return Distributed(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+        dist.init_process_group(backend)
+    return Distributed(dist.get_rank(), dist.get_world_size(), local_rank, backend)

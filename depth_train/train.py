@@ -17,6 +17,7 @@ alone writes the run folder.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import random
 from dataclasses import asdict, dataclass, field
@@ -29,6 +30,7 @@ from torch import nn
 from tqdm import tqdm
 
 from sfm_pseudo.atomic import atomic_path, write_json
+from sfm_pseudo.lock import output_lock
 
 from .data import DataConfig, SurroundDataset
 from .distributed import init_distributed
@@ -96,7 +98,11 @@ class Trainer:
         self.device = self.dist.device(cfg.device)
         mc = cfg.model
         self.data = SurroundDataset(manifests, pseudo_dir=pseudo_dir if cfg.stage == "pretrain" else None,
+                                    calibration_dir=pseudo_dir,
                                     cfg=DataConfig(height=mc.height, width=mc.width, augment=True), seed=cfg.seed)
+        if len(self.data) == 0:
+            raise ValueError("no training samples: a target frame needs a previous and a next frame, so every "
+                             "scene needs at least 3 frames")
         self.model = SurroundDepthModel(mc).to(self.device)
         if cfg.sync_bn:
             if self.device.type != "cuda":
@@ -169,6 +175,7 @@ class Trainer:
             K_src = torch.stack([b["K"][i, nbr[i]] for i in range(B)])
             warped, valid = warp(src.flatten(0, 1), depth.flatten(0, 1), b["K"].flatten(0, 1), K_src.flatten(0, 1),
                                  b["nbr_from_cam"][:, :, side].flatten(0, 1))
+            valid = valid & b["nbr_valid"][:, :, side].flatten(0, 1).view(-1, 1, 1, 1)  # an open chain's ends
             terms.append(spatial_loss(b["images"].flatten(0, 1), warped, valid, b["masks"].flatten(0, 1)))
         return sum(terms) / len(terms)
 
@@ -200,18 +207,19 @@ class Trainer:
     def train(self, progress: bool | None = None) -> list[dict]:
         """Train to cfg.epochs; returns this call's epochs (loss means), also kept in history.json."""
         log = self.run / "history.json"
-        if self.dist.is_main:
-            self.run.mkdir(parents=True, exist_ok=True)
-            write_json(self.run / "config.json", self.cfg.to_dict())
-        past = [r for r in json.loads(log.read_text()) if r["epoch"] <= self.epoch] if log.is_file() else []
-        history = []
-        while self.epoch < self.cfg.epochs:
-            history.append({"epoch": self.epoch + 1, **self.train_epoch(progress)})
+        # One run per folder (a second one would rewrite config.json and the checkpoints).
+        with output_lock(self.run, "train") if self.dist.is_main else contextlib.nullcontext():
             if self.dist.is_main:
-                if self.epoch % self.cfg.save_every == 0 or self.epoch == self.cfg.epochs:
-                    self.save()
-                write_json(log, past + history)
-        self.dist.barrier()  # the last checkpoint is on disk before any process returns
+                write_json(self.run / "config.json", self.cfg.to_dict())
+            past = [r for r in json.loads(log.read_text()) if r["epoch"] <= self.epoch] if log.is_file() else []
+            history = []
+            while self.epoch < self.cfg.epochs:
+                history.append({"epoch": self.epoch + 1, **self.train_epoch(progress)})
+                if self.dist.is_main:
+                    if self.epoch % self.cfg.save_every == 0 or self.epoch == self.cfg.epochs:
+                        self.save()
+                    write_json(log, past + history)
+            self.dist.barrier()  # the last checkpoint is on disk before any process returns
         return history
 
     # -- checkpoints ---------------------------------------------------------------------
@@ -232,13 +240,24 @@ class Trainer:
         if not last.is_file():
             return False
         state = load_checkpoint(last)
-        if state["config"] != json.loads(json.dumps(self.cfg.to_dict())):
-            raise ValueError(f"{last}: made with another config; use a new --run folder")
+        mine, theirs = _defining(self.cfg.to_dict()), _defining(state["config"])
+        if mine != theirs:
+            changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+            raise ValueError(f"{last}: made with another config ({', '.join(changed)} differ); use a new --run folder")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.epoch = state["epoch"]
         return True
+
+
+RUNTIME_FIELDS = ("epochs", "device", "num_workers", "save_every")  # may change when a run resumes
+
+
+def _defining(config: dict) -> dict:
+    """The fields of a TrainConfig that define a run (what a resume must keep): all but the
+    runtime settings, so a run can be extended (more epochs) or moved to another device."""
+    return {k: v for k, v in json.loads(json.dumps(config)).items() if k not in RUNTIME_FIELDS}
 
 
 class _Forward(nn.Module):

@@ -224,8 +224,13 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
             # The prior is in units of the loss scale, so it weighs like one inlier residual per axis.
             return np.concatenate([sampson(_poses(g, p.reshape(C, 3))), scale * prior * p])
 
-        sol = least_squares(fun, x, loss="cauchy", f_scale=scale, bounds=(-lim, lim), x_scale=1e-3,
-                            diff_step=1e-5, max_nfev=50, ftol=1e-8, xtol=1e-8)
+        def jac(p, scale=scale):
+            # d/d delta of the re-orientation; at these angles (<= a few degrees) the rotation
+            # vector's own Jacobian is the identity to 1%, and it leaves the optimum unchanged.
+            return np.vstack([sampson.jacobian(_poses(g, p.reshape(C, 3)), C), scale * prior * np.eye(3 * C)])
+
+        sol = least_squares(fun, x, jac=jac, loss="cauchy", f_scale=scale, bounds=(-lim, lim), x_scale=1e-3,
+                            max_nfev=100, ftol=1e-8, xtol=1e-8)
         x = sol.x
         r = sol.fun[:-3 * C]
         rounds.append({"loss_scale_px": scale, "evaluations": int(sol.nfev),
@@ -239,8 +244,8 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     observed = std_deg <= cfg.observable_deg
     if not observed.all():
         B = basis[:, observed]
-        sol = least_squares(lambda y: fun(B @ y), B.T @ x, loss="cauchy", f_scale=cfg.loss_scales[-1], x_scale=1e-3,
-                            diff_step=1e-5, max_nfev=50, ftol=1e-8, xtol=1e-8)
+        sol = least_squares(lambda y: fun(B @ y), B.T @ x, jac=lambda y: jac(B @ y) @ B, loss="cauchy",
+                            f_scale=cfg.loss_scales[-1], x_scale=1e-3, max_nfev=100, ftol=1e-8, xtol=1e-8)
         x = np.clip(B @ sol.x, -lim, lim)
     return x.reshape(C, 3), {"rounds": rounds, "matches": int(len(edges)),
                              "direction_sigma_deg": sorted(float(v) for v in std_deg),

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .geometry import skew
 from .manifest import Manifest
 
 SPATIAL, TEMPORAL = 0, 1
@@ -143,8 +144,10 @@ class SampsonResiduals:
     function of the poses: the distance of each correspondence to the nearest one that
     satisfies its epipolar constraint, smooth in the poses (no point, no cheirality flips).
 
-    Edges are grouped by image pair once, so that a call builds one F per pair (a scene has
-    tens) and two matrix products per group, not a 3x3 matrix per edge."""
+    With F = K_b^-T E K_a^-1 and normalised rays x^ = K^-1 x, the error is
+    x^_b^T E x^_a / sqrt(|(E x^_a)_12 / f_b|^2 + |(E^T x^_b)_12 / f_a|^2). Edges are grouped by
+    image pair once, so a call builds one E per pair (a scene has tens) and a few products per
+    group. `jacobian` gives its exact derivative by each camera's rotation."""
 
     def __init__(self, g: SceneGraph, edges: np.ndarray):
         self.g = g
@@ -154,21 +157,69 @@ class SampsonResiduals:
         self.ia, self.ib = pairs // g.n_images, pairs % g.n_images
         self.bounds = np.append(starts, len(key))
         e = edges[self.order]
-        self.xa = np.concatenate([g.uv[e[:, 0]], np.ones((len(e), 1))], 1)
-        self.xb = np.concatenate([g.uv[e[:, 1]], np.ones((len(e), 1))], 1)
+        Kinv = np.linalg.inv(g.K)
+        ones = np.ones((len(e), 1))
+        self.xa = np.einsum("eij,ej->ei", Kinv[g.image[e[:, 0]]], np.concatenate([g.uv[e[:, 0]], ones], 1))
+        self.xb = np.einsum("eij,ej->ei", Kinv[g.image[e[:, 1]]], np.concatenate([g.uv[e[:, 1]], ones], 1))
+        f = g.K[:, [0, 1], [0, 1]]  # (I, 2) focal lengths in x and y
+        self.fa, self.fb = f[g.image[e[:, 0]]], f[g.image[e[:, 1]]]
+
+    def _essential(self, world_from_cam: np.ndarray) -> np.ndarray:
+        b_from_a = np.linalg.inv(world_from_cam)[self.ib] @ world_from_cam[self.ia]
+        return skew(b_from_a[:, :3, 3]) @ b_from_a[:, :3, :3]
+
+    def _lines(self, E: np.ndarray):
+        la, lb = np.empty_like(self.xa), np.empty_like(self.xb)
+        for p in range(len(E)):
+            s = slice(self.bounds[p], self.bounds[p + 1])
+            la[s] = self.xa[s] @ E[p].T  # E x^_a
+            lb[s] = self.xb[s] @ E[p]  # E^T x^_b
+        num = np.sum(self.xb * la, 1)
+        den = np.sqrt(np.sum((la[:, :2] / self.fb) ** 2, 1) + np.sum((lb[:, :2] / self.fa) ** 2, 1))
+        return la, lb, num, np.maximum(den, 1e-15)
 
     def __call__(self, world_from_cam: np.ndarray) -> np.ndarray:
-        F = _fundamental(self.g, world_from_cam, self.ia, self.ib)
-        lb = np.empty_like(self.xa)
-        la = np.empty_like(self.xb)
-        for p in range(len(F)):
-            s = slice(self.bounds[p], self.bounds[p + 1])
-            lb[s] = self.xa[s] @ F[p].T
-            la[s] = self.xb[s] @ F[p]
-        den = np.sqrt(lb[:, 0] ** 2 + lb[:, 1] ** 2 + la[:, 0] ** 2 + la[:, 1] ** 2)
-        out = np.empty(len(den))
-        out[self.order] = np.sum(self.xb * lb, 1) / np.maximum(den, 1e-12)
+        _, _, num, den = self._lines(self._essential(world_from_cam))
+        out = np.empty(len(num))
+        out[self.order] = num / den
         return out
+
+    def jacobian(self, world_from_cam: np.ndarray, cameras: int) -> np.ndarray:
+        """d error / d delta (E, 3 cameras): delta re-orients a camera as W' = W [I + [delta]x | 0],
+        in its own frame (rotate_cameras' convention). A temporal edge's two views share a camera
+        and both terms land in its columns."""
+        E = self._essential(world_from_cam)
+        la, lb, num, den = self._lines(E)
+        J = np.zeros((len(num), 3 * cameras))
+        cam = self.g.camera
+        w = np.concatenate([la[:, :2] / self.fb ** 2, lb[:, :2] / self.fa ** 2], 1)  # d den2 / d (la, lb)_12 / 2
+        for p in range(len(E)):
+            s = slice(self.bounds[p], self.bounds[p + 1])
+            xa, xb, e, la_s, lb_s = self.xa[s], self.xb[s], E[p], la[s], lb[s]
+            # dE = E [da]x (camera a) and dE = -[db]x E (camera b); la = E xa, lb = E^T xb, so
+            # d num = (xa x lb) . da + (xb x la) . db, and the rows of d la, d lb follow alike.
+            for side, c in ((0, cam[self.ia[p]]), (1, cam[self.ib[p]])):
+                if side == 0:
+                    d_num = np.cross(xa, lb_s)
+                    d_la = (np.cross(xa, e[0]), np.cross(xa, e[1]))
+                    d_lb = (_skew_row(lb_s, 0), _skew_row(lb_s, 1))
+                else:
+                    d_num = np.cross(xb, la_s)
+                    d_la = (_skew_row(la_s, 0), _skew_row(la_s, 1))
+                    d_lb = (np.cross(xb, e[:, 0]), np.cross(xb, e[:, 1]))
+                ws = w[s]
+                d_den2 = 2 * (ws[:, :1] * d_la[0] + ws[:, 1:2] * d_la[1] + ws[:, 2:3] * d_lb[0] + ws[:, 3:4] * d_lb[1])
+                J[s, 3 * c:3 * c + 3] += d_num / den[s, None] - (num[s] / (2 * den[s] ** 3))[:, None] * d_den2
+        out = np.empty_like(J)
+        out[self.order] = J
+        return out
+
+
+def _skew_row(v: np.ndarray, i: int) -> np.ndarray:
+    """Row i of [v]x for each row of v (n, 3), as (n, 3)."""
+    z = np.zeros(len(v))
+    rows = ((z, -v[:, 2], v[:, 1]), (v[:, 2], z, -v[:, 0]), (-v[:, 1], v[:, 0], z))
+    return np.stack(rows[i], 1)
 
 
 def _fundamental(g: SceneGraph, world_from_cam: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:

@@ -144,3 +144,33 @@ def test_export_colmap_reads_back_with_pycolmap(surround_pseudo, surround_scene)
     frame = m.frames[image.frame_id - 1]
     cam_from_world = np.linalg.inv(frame.world_from_rig @ m.cameras[m.ring[2]].rig_from_cam)
     np.testing.assert_allclose(image.cam_from_world().matrix(), cam_from_world[:3], atol=5e-3)
+
+
+def test_sampson_jacobian_matches_finite_differences():
+    from scipy.spatial.transform import Rotation
+
+    from sfm_pseudo.tracks import SampsonResiduals, rotate_cameras
+
+    g, m, truth = rig_scene(_errors(0.5, 8), frames=2, seed=8, n_points=800)
+    sampson = SampsonResiduals(g, g.edges)
+    poses = rotate_cameras(g.world_from_cam, g.camera, Rotation.from_rotvec(np.full((6, 3), 0.01)).as_matrix())
+    J = sampson.jacobian(poses, 6)
+    h = 1e-7
+    for col in range(18):
+        d = np.zeros((6, 3))
+        d.flat[col] = h
+        plus = rotate_cameras(poses, g.camera, Rotation.from_rotvec(d).as_matrix())
+        minus = rotate_cameras(poses, g.camera, Rotation.from_rotvec(-d).as_matrix())
+        numeric = (sampson(plus) - sampson(minus)) / (2 * h)
+        np.testing.assert_allclose(J[:, col], numeric, atol=1e-5 * np.abs(numeric).max() + 1e-6)
+    # The residual itself: the Sampson error of the pixel-space F (geometry.sampson_distance).
+    from sfm_pseudo import geometry as geo
+
+    e = g.edges[g.kind == 0][:50]
+    ia, ib = g.image[e[0, 0]], g.image[e[0, 1]]
+    same = (g.image[e[:, 0]] == ia) & (g.image[e[:, 1]] == ib)
+    T = np.linalg.inv(poses[ib]) @ poses[ia]
+    F = geo.fundamental_matrix(g.K[ia], g.K[ib], T)
+    want = geo.sampson_distance(F, g.uv[e[same, 0]], g.uv[e[same, 1]])
+    got = SampsonResiduals(g, e[same])(poses)
+    np.testing.assert_allclose(np.abs(got), want, rtol=1e-9)

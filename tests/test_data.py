@@ -18,9 +18,12 @@ def test_sample_contents(surround_scene, surround_pseudo):
     assert s["images"].shape == s["prev"].shape == s["next"].shape == (6, 3, 96, 160)
     m = load_manifest(surround_scene)
     np.testing.assert_allclose(s["K"][0, 0, 0].item(), m.cameras[m.ring[0]].K[0, 0] / 4, rtol=1e-6)
-    assert s["neighbours"][0].tolist() == [5, 1]
-    np.testing.assert_allclose(s["nbr_from_cam"][0, 1].numpy(), m.cam_from_cam(m.frames[1], src=m.ring[0],
-                                                                              dst=m.ring[1]), atol=1e-6)
+    assert s["neighbours"][0].tolist() == [5, 1] and s["nbr_valid"].all()
+    R = ds.rotations[0]  # the scene calibration's rotations (identity where it was refused)
+    world = [m.frames[1].world_from_camera(m.cameras[c]) for c in m.ring]
+    for k in (0, 1):
+        world[k][:3, :3] = world[k][:3, :3] @ R[k]
+    np.testing.assert_allclose(s["nbr_from_cam"][0, 1].numpy(), np.linalg.inv(world[1]) @ world[0], atol=1e-6)
     assert s["masks"].shape == (6, 1, 96, 160) and not s["masks"][3].all() and s["masks"][0].all()
     assert s["pseudo_weight"].sum(1).min() > 50
 
@@ -60,3 +63,65 @@ def test_missing_cache_is_named(surround_scene, tmp_path):
 
     with pytest.raises(CacheError, match="pseudo_depth.h5"):
         SurroundDataset([surround_scene], pseudo_dir=tmp_path)
+
+
+def test_open_chain_neighbours_come_from_the_manifest_pairs(surround_scene, tmp_path):
+    from conftest import write_variant
+
+    from depth_train.data import ring_neighbours
+
+    closed = load_manifest(surround_scene)
+    nbrs, valid = ring_neighbours(closed)
+    assert nbrs.tolist() == [[(k - 1) % 6, (k + 1) % 6] for k in range(6)] and valid.all()
+
+    def open_chain(doc):
+        doc["ring_closed"] = False
+
+    m = load_manifest(write_variant(surround_scene, tmp_path, open_chain), check_images=False)
+    nbrs, valid = ring_neighbours(m)
+    # 0 - 1 - 2 - 3 - 4 - 5 without the closing pair 5 - 0: the ends have one neighbour each.
+    assert valid[0].tolist() == [False, True] and valid[5].tolist() == [True, False] and valid[1:5].all()
+    assert nbrs[0].tolist() == [0, 1] and nbrs[5].tolist() == [4, 5]
+
+
+def test_the_scene_calibration_refines_the_extrinsics(surround_scene, surround_pseudo, tmp_path):
+    import json
+    import shutil
+
+    from scipy.spatial.transform import Rotation
+
+    from sfm_pseudo.calibrate import calibration_path
+
+    m = load_manifest(surround_scene)
+    cal = tmp_path / m.scene / "calibration.json"
+    cal.parent.mkdir(parents=True)
+    shutil.copy(calibration_path(surround_pseudo, m.scene), cal)
+    doc = json.loads(cal.read_text())
+    doc["applied"] = True
+    rotvec = np.radians([0.0, 0.5, 0.0])
+    for name in m.ring:
+        doc["cameras"][name]["rotvec"] = rotvec.tolist() if name == m.ring[2] else [0.0, 0.0, 0.0]
+    cal.write_text(json.dumps(doc))
+    ds = SurroundDataset([surround_scene], pseudo_dir=surround_pseudo, calibration_dir=tmp_path,
+                         cfg=DataConfig(height=64, width=96))
+    s = ds[0]
+    want = m.cameras[m.ring[2]].rig_from_cam.copy()
+    want[:3, :3] = want[:3, :3] @ Rotation.from_rotvec(rotvec).as_matrix()
+    np.testing.assert_allclose(s["rig_from_cam"][2].numpy(), want, atol=1e-6)
+    np.testing.assert_allclose(s["rig_from_cam"][1].numpy(), m.cameras[m.ring[1]].rig_from_cam, atol=1e-6)
+    # The spatial pose into the re-oriented neighbour turns by the same 0.5 degrees.
+    turned = Rotation.from_matrix(s["nbr_from_cam"][1, 1, :3, :3].double().numpy() @
+                                  m.cam_from_cam(m.frames[1], src=m.ring[1], dst=m.ring[2])[:3, :3].T).magnitude()
+    assert np.degrees(turned) == pytest.approx(0.5, abs=1e-3)
+
+
+def test_pseudo_depth_of_another_manifest_is_refused(surround_scene, surround_pseudo, tmp_path):
+    from conftest import write_variant
+
+    from sfm_pseudo.errors import CacheError
+
+    def edit(doc):
+        doc["frames"][0]["timestamp"] = 123.0  # same scene name, another manifest
+
+    with pytest.raises(CacheError, match="manifest_sha256"):
+        SurroundDataset([write_variant(surround_scene, tmp_path, edit)], pseudo_dir=surround_pseudo)

@@ -135,3 +135,50 @@ def test_consistency_of_true_depths_and_of_a_wrong_scale(surround_scene):
     assert mean(true) < 0.04  # what remains: occlusions between the views, nearest-pixel lookup
     for scale in (0.5, 2.0):
         assert mean(frame_consistency(scale * gt, m, frame, max_depth=80)) > 2.5 * mean(true)
+
+
+def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surround_pseudo, tmp_path):
+    import dataclasses
+
+    cfg = TrainConfig(stage="pretrain", epochs=1, model=SMALL)
+    Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r").train(progress=False)
+    longer = dataclasses.replace(cfg, epochs=2, num_workers=0, save_every=2)
+    resumed = Trainer(longer, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
+    assert resumed.epoch == 1
+    assert [h["epoch"] for h in resumed.train(progress=False)] == [2]
+    assert load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")["epoch"] == 2
+    with pytest.raises(ValueError, match="lr differ"):
+        Trainer(dataclasses.replace(longer, lr=1e-3), [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
+
+
+def test_train_refuses_a_locked_run_folder_and_scenes_without_targets(surround_scene, surround_pseudo, tmp_path):
+    import os
+    import socket
+
+    from conftest import write_variant
+
+    run = tmp_path / "locked"
+    run.mkdir()
+    (run / ".sfm-pseudo.lock").write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                                                       "stage": "train"}))
+    args = ["train", "--stage", "pretrain", "--manifests", str(surround_scene), "--pseudo", str(surround_pseudo),
+            "--epochs", "1", "--size", "96x64", "--cvt-depth", "1"]
+    res = CliRunner().invoke(main, args + ["--run", str(run)])
+    assert res.exit_code == 2 and "another sfm-pseudo run holds" in res.output
+    assert not (run / "config.json").exists()
+
+    def two_frames(doc):
+        doc["frames"] = doc["frames"][:2]
+
+    short = write_variant(surround_scene, tmp_path, two_frames)
+    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(short), "--run",
+                                    str(tmp_path / "none"), "--epochs", "1"])
+    assert res.exit_code == 2 and "no training samples" in res.output
+    assert not (tmp_path / "none" / "checkpoints").exists()
+
+
+def test_collectives_use_the_device_of_their_backend():
+    from depth_train.distributed import Distributed
+
+    assert Distributed(rank=1, world_size=2, local_rank=1, backend="nccl").collective_device == torch.device("cuda", 1)
+    assert Distributed(rank=1, world_size=2, local_rank=1, backend="gloo").collective_device == torch.device("cpu")
