@@ -67,7 +67,7 @@ class CalibrateConfig:
     holdout: float = 0.2  # fraction of tracks kept out of the fit to verify it
     max_edges: int = 20000  # matches in the fit (a random subset beyond that)
     min_edges: int = 50  # fewer: no correction
-    max_tracks: int = 1500  # multi-view tracks in the reprojection refinement
+    max_tracks: int = 1000  # multi-view tracks in the reprojection refinement
     observable_deg: float = 0.05  # correct only directions the scene measures to this 1-sigma
     min_pair_matches: int = 15  # fewer matches on a pair: warned as barely overlapping
     seed: int = 0
@@ -230,7 +230,7 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
             return np.vstack([sampson.jacobian(_poses(g, p.reshape(C, 3)), C), scale * prior * np.eye(3 * C)])
 
         sol = least_squares(fun, x, jac=jac, loss="cauchy", f_scale=scale, bounds=(-lim, lim), x_scale=1e-3,
-                            max_nfev=100, ftol=1e-8, xtol=1e-8)
+                            max_nfev=100, ftol=1e-6, xtol=1e-6)
         x = sol.x
         r = sol.fun[:-3 * C]
         rounds.append({"loss_scale_px": scale, "evaluations": int(sol.nfev),
@@ -245,7 +245,7 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     if not observed.all():
         B = basis[:, observed]
         sol = least_squares(lambda y: fun(B @ y), B.T @ x, jac=lambda y: jac(B @ y) @ B, loss="cauchy",
-                            f_scale=cfg.loss_scales[-1], x_scale=1e-3, max_nfev=100, ftol=1e-8, xtol=1e-8)
+                            f_scale=cfg.loss_scales[-1], x_scale=1e-3, max_nfev=100, ftol=1e-6, xtol=1e-6)
         x = np.clip(B @ sol.x, -lim, lim)
     return x.reshape(C, 3), {"rounds": rounds, "matches": int(len(edges)),
                              "direction_sigma_deg": sorted(float(v) for v in std_deg),

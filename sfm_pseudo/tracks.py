@@ -191,25 +191,21 @@ class SampsonResiduals:
         E = self._essential(world_from_cam)
         la, lb, num, den = self._lines(E)
         J = np.zeros((len(num), 3 * cameras))
-        cam = self.g.camera
         w = np.concatenate([la[:, :2] / self.fb ** 2, lb[:, :2] / self.fa ** 2], 1)  # d den2 / d (la, lb)_12 / 2
-        for p in range(len(E)):
-            s = slice(self.bounds[p], self.bounds[p + 1])
-            xa, xb, e, la_s, lb_s = self.xa[s], self.xb[s], E[p], la[s], lb[s]
-            # dE = E [da]x (camera a) and dE = -[db]x E (camera b); la = E xa, lb = E^T xb, so
-            # d num = (xa x lb) . da + (xb x la) . db, and the rows of d la, d lb follow alike.
-            for side, c in ((0, cam[self.ia[p]]), (1, cam[self.ib[p]])):
-                if side == 0:
-                    d_num = np.cross(xa, lb_s)
-                    d_la = (np.cross(xa, e[0]), np.cross(xa, e[1]))
-                    d_lb = (_skew_row(lb_s, 0), _skew_row(lb_s, 1))
-                else:
-                    d_num = np.cross(xb, la_s)
-                    d_la = (_skew_row(la_s, 0), _skew_row(la_s, 1))
-                    d_lb = (np.cross(xb, e[:, 0]), np.cross(xb, e[:, 1]))
-                ws = w[s]
-                d_den2 = 2 * (ws[:, :1] * d_la[0] + ws[:, 1:2] * d_la[1] + ws[:, 2:3] * d_lb[0] + ws[:, 3:4] * d_lb[1])
-                J[s, 3 * c:3 * c + 3] += d_num / den[s, None] - (num[s] / (2 * den[s] ** 3))[:, None] * d_den2
+        group = np.repeat(np.arange(len(E)), np.diff(self.bounds))
+        Ee = E[group]  # (n, 3, 3), the edge's pair
+        cam_a, cam_b = self.g.camera[self.ia][group], self.g.camera[self.ib][group]
+        xa, xb = self.xa, self.xb
+        # dE = E [da]x (camera a) and dE = -[db]x E (camera b); la = E xa, lb = E^T xb, so
+        # d num = (xa x lb) . da + (xb x la) . db, and the rows of d la, d lb follow alike.
+        sides = ((cam_a, np.cross(xa, lb), (np.cross(xa, Ee[:, 0]), np.cross(xa, Ee[:, 1])),
+                  (_skew_row(lb, 0), _skew_row(lb, 1))),
+                 (cam_b, np.cross(xb, la), (_skew_row(la, 0), _skew_row(la, 1)),
+                  (np.cross(xb, Ee[:, :, 0]), np.cross(xb, Ee[:, :, 1]))))
+        rows = np.arange(len(num))[:, None]
+        for c, d_num, d_la, d_lb in sides:
+            d_den2 = 2 * (w[:, :1] * d_la[0] + w[:, 1:2] * d_la[1] + w[:, 2:3] * d_lb[0] + w[:, 3:4] * d_lb[1])
+            J[rows, 3 * c[:, None] + np.arange(3)] += d_num / den[:, None] - (num / (2 * den ** 3))[:, None] * d_den2
         out = np.empty_like(J)
         out[self.order] = J
         return out
