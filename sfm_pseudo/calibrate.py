@@ -13,9 +13,10 @@ small rotation, in a robust bundle adjustment in which
   reprojection bundle adjustment of the multi-view tracks, each re-triangulated in closed form
   at every step (3 unknowns a camera for the solver),
 - a weak prior (`prior_deg`) on each correction fixes what the data cannot observe, and only
-  the directions the scene measures to `observable_deg` (1-sigma) are corrected: with one
-  frame, a camera turning so that its points slide along their nearly parallel epipolar lines
-  is not, and fitted freely it follows the noise and biases depth.
+  the directions along which the fitted change is significant (`significance` sigma) are
+  corrected: with one frame, a camera turning so that its points slide along their nearly
+  parallel epipolar lines is barely observed, and fitted freely it follows the noise and
+  biases depth.
 
 Why not pycolmap's bundle adjuster (measured side by side on the same correspondences,
 benchmarks/bench_calibration_ba.py): `refine_sensor_from_rig` refines rotation and translation
@@ -68,13 +69,14 @@ class CalibrateConfig:
     max_edges: int = 20000  # matches in the fit (a random subset beyond that)
     min_edges: int = 50  # fewer: no correction
     max_tracks: int = 1000  # multi-view tracks in the reprojection refinement
-    observable_deg: float = 0.05  # correct only directions the scene measures to this 1-sigma
+    observable_deg: float = 0.05  # correct the directions the scene measures to this 1-sigma...
+    significance: float = 3.0  # ...and, with one frame, the others whose fitted change exceeds this many sigma
     min_pair_matches: int = 15  # fewer matches on a pair: warned as barely overlapping
     seed: int = 0
 
     def __post_init__(self):
         checks = {"max_rotation_deg": self.max_rotation_deg > 0, "prior_deg": self.prior_deg > 0,
-                  "observable_deg": self.observable_deg > 0,
+                  "observable_deg": self.observable_deg > 0, "significance": self.significance >= 0,
                   "holdout": 0 < self.holdout < 1, "max_edges": self.max_edges >= self.min_edges > 0,
                   "loss_scales": len(self.loss_scales) > 0 and all(s > 0 for s in self.loss_scales)}
         for name, ok in checks.items():
@@ -235,13 +237,21 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
         r = sol.fun[:-3 * C]
         rounds.append({"loss_scale_px": scale, "evaluations": int(sol.nfev),
                        "median_abs_residual_px": float(np.median(np.abs(r)))})
-    # Correct only what the scene measures: directions of the 3C corrections whose 1-sigma
-    # (residual spread / sqrt(information)) exceeds observable_deg stay at the given
-    # calibration, and the rest is fitted again.
+    # Correct only what the scene measures: along each principal direction of the 3C
+    # corrections, the 1-sigma (residual spread / sqrt(information)) must be at most
+    # observable_deg; the other directions stay at the given calibration and the rest is
+    # fitted again. With several frames the weak directions are the rig's common rotation
+    # about the direction of travel, which no depth depends on. With one frame they are the
+    # turns that slide a camera's points along their nearly parallel epipolar lines, which do
+    # bias depth: fitted freely they follow the noise (twice the depth error of a 0.3-degree
+    # miscalibration), so they move only when the fitted change exceeds `significance` sigma
+    # (a large error, such as a 1.5-degree one).
     J = sol.jac[:-3 * C]
     info, basis = np.linalg.eigh(J.T @ J)
     std_deg = np.degrees(robust_spread(np.abs(r)) / np.sqrt(np.maximum(info, 1e-30)))
     observed = std_deg <= cfg.observable_deg
+    if len(set(g.frame[g.image[edges[:, 0]]].tolist())) == 1:
+        observed |= np.abs(np.degrees(basis.T @ x)) >= cfg.significance * std_deg
     if not observed.all():
         B = basis[:, observed]
         sol = least_squares(lambda y: fun(B @ y), B.T @ x, jac=lambda y: jac(B @ y) @ B, loss="cauchy",
