@@ -27,9 +27,22 @@ def _alive(pid: int) -> bool:
 
 def _read(path: Path) -> dict:
     try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):  # a folder, garbage, not JSON: unreadable, so stale
         return {}
+    return doc if isinstance(doc, dict) else {}
+
+
+def _create_with(path: Path, content: dict) -> None:
+    """Create `path` holding `content`, atomically: the lock appears complete or not at all, so
+    a second run never reads a just-created, still empty lock as a stale one. FileExistsError
+    when it exists (a hard link does not replace its target)."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{socket.gethostname()}.tmp")
+    tmp.write_text(json.dumps(content))
+    try:
+        os.link(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager
@@ -46,20 +59,21 @@ def output_lock(out_dir: Path, stage: str) -> Iterator[Path]:
           "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
     while True:
         try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            _create_with(path, me)
         except FileExistsError:
             owner = _read(path)
-            if owner.get("host") not in (None, me["host"]) or (owner.get("pid") and _alive(int(owner["pid"]))):
+            pid = owner.get("pid")
+            if owner.get("host") not in (None, me["host"]) or (isinstance(pid, int) and pid > 0 and _alive(pid)):
                 raise InputError(out_dir, "", f"another sfm-pseudo run holds this output folder (pid "
                                  f"{owner.get('pid')} on {owner.get('host')}, {owner.get('stage')} since "
                                  f"{owner.get('started')}); wait for it or remove {path} if it is gone") from None
+            if path.is_dir():
+                raise InputError(out_dir, LOCK_NAME, f"{path} is a folder, not a lock file: remove it") from None
             path.unlink(missing_ok=True)  # stale: its owner died without cleaning up
             continue
-        with os.fdopen(fd, "w") as f:
-            json.dump(me, f)
         break
     try:
         yield path
     finally:
-        if _read(path).get("pid") == me["pid"]:
+        if _read(path).get("pid") == me["pid"] and _read(path).get("host") == me["host"]:
             path.unlink(missing_ok=True)

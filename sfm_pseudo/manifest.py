@@ -228,8 +228,14 @@ class _Reader:
             seen[fr.id] = i
         return Manifest(
             file=self.file.resolve(), dataset=self.get(doc, "dataset", "", str),
-            scene=self.get(doc, "scene", "", str), image_root=self.root, cameras=cameras,
+            scene=self.scene(self.get(doc, "scene", "", str)), image_root=self.root, cameras=cameras,
             ring=ring, frames=frames, sha256=sha256, ring_closed=True if closed is None else closed)
+
+    def scene(self, name: str) -> str:
+        problem = scene_name_problem(name)
+        if problem:
+            self.fail("scene", problem)
+        return name
 
     def camera(self, name: str, c: Any) -> Camera:
         w = f"cameras.{name}"
@@ -332,6 +338,19 @@ class _Reader:
 
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+
+
+SCENE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]{0,199}")
+
+
+def scene_name_problem(name: str) -> str | None:
+    """Why `name` cannot be a scene name, or None. The scene names its output folder
+    (OUT/<scene>/), so it must be one plain folder name: letters, digits, '_', '.', '+', '-',
+    not starting with '.' or '-', at most 200 characters (no '/', '..', '' or absolute paths)."""
+    if not SCENE_NAME.fullmatch(name):
+        return (f"'{name}' is not a plain folder name (letters, digits, '_', '.', '+', '-'; not starting "
+                "with '.' or '-'; 1-200 characters): it names the scene's output folder")
+    return None
 
 
 def expand_root(root: str, fail=None) -> str:

@@ -117,3 +117,14 @@ def test_cli_and_errors(tiny, tmp_path):
     assert res.exit_code == 2 and "table not found" in res.output
     with pytest.raises(InputError, match="no scene named"):
         convert_nuscenes(root, tmp_path / "o", version="v1.0-mini", scenes=["scene-9999"])
+
+
+def test_a_scene_name_that_is_not_a_folder_name_is_refused(tiny, tmp_path):
+    root, _ = tiny
+    tables = root / "v1.0-mini" / "scene.json"
+    rows = json.loads(tables.read_text())
+    rows[0]["name"] = "../outside"
+    tables.write_text(json.dumps(rows))
+    with pytest.raises(InputError, match="plain folder name"):
+        convert_nuscenes(root, tmp_path / "out", version="v1.0-mini")
+    assert not (tmp_path / "outside.json").exists()

@@ -52,3 +52,62 @@ def test_lock_of_another_host_is_respected(tmp_path):
     with pytest.raises(InputError, match="some-other-node"):
         with output_lock(tmp_path, "triangulate"):
             pass
+
+
+def test_the_lock_appears_with_its_content(tmp_path):
+    """Created by a hard link of a complete file: a second run can never read it empty (which
+    it would take for stale, and remove) and creating it again fails."""
+    from sfm_pseudo.lock import _create_with
+
+    path = tmp_path / LOCK_NAME
+    _create_with(path, {"pid": 1, "host": "h"})
+    assert json.loads(path.read_text()) == {"pid": 1, "host": "h"}
+    with pytest.raises(FileExistsError):
+        _create_with(path, {"pid": 2, "host": "h"})
+    assert json.loads(path.read_text())["pid"] == 1 and list(tmp_path.iterdir()) == [path]
+
+
+def _hold(folder, ready, results):
+    import time
+
+    ready.wait()
+    try:
+        with output_lock(folder, "triangulate"):
+            start = time.monotonic()
+            time.sleep(0.3)
+            results.put((os.getpid(), start, time.monotonic()))
+    except InputError:
+        results.put((os.getpid(), None, None))
+
+
+def test_concurrent_runs_never_hold_the_lock_together(tmp_path):
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    ready, results = ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=_hold, args=(tmp_path, ready, results)) for _ in range(6)]
+    for p in procs:
+        p.start()
+    ready.set()
+    got = [results.get(timeout=60) for _ in procs]
+    for p in procs:
+        p.join(30)
+    held = sorted((start, end) for _, start, end in got if start is not None)
+    assert len(held) >= 1
+    for (_, end), (start, _) in zip(held, held[1:]):
+        assert start >= end  # one holder at a time
+    assert not (tmp_path / LOCK_NAME).exists()
+
+
+@pytest.mark.parametrize("content", ['{"pid": "abc"}', "[1, 2]", "garbage", "", '{"pid": -5}'])
+def test_a_lock_holding_garbage_is_stale(tmp_path, content):
+    (tmp_path / LOCK_NAME).write_text(content)
+    with output_lock(tmp_path, "triangulate") as path:
+        assert json.loads(path.read_text())["pid"] == os.getpid()
+    assert not (tmp_path / LOCK_NAME).exists()
+
+
+def test_a_lock_that_is_a_folder_is_a_clear_error(pair_scene, tmp_path):
+    (tmp_path / LOCK_NAME).mkdir()
+    res = CliRunner().invoke(main, ["triangulate", str(pair_scene), "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "is a folder, not a lock file" in res.output and "Traceback" not in res.output

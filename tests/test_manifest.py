@@ -153,3 +153,32 @@ def test_schema_accepts_generated_and_rejects_bad(pair_scene):
     for bad in ({**doc, "format": "other"}, {k: v for k, v in doc.items() if k != "ring"}):
         with pytest.raises(jsonschema.ValidationError):
             jsonschema.validate(bad, schema)
+
+
+@pytest.mark.parametrize("name", ["../../x", "/tmp/abs", "", "a/b", "./name", ".hidden", "-rf", "a\\b", "x" * 201,
+                                  "name\n"])
+def test_a_scene_name_must_be_one_plain_folder_name(pair_scene, tmp_path, name):
+    """The scene names OUT/<scene>/: anything else would write outside --out or into another
+    scene's folder."""
+    path = write_variant(pair_scene, tmp_path, _set(["scene"], name))
+    with pytest.raises(ManifestError) as info:
+        load_manifest(path)
+    assert info.value.field == "scene" and "plain folder name" in info.value.reason
+
+
+def test_cli_refuses_an_escaping_scene_name_and_writes_nothing(pair_scene, tmp_path):
+    from click.testing import CliRunner
+
+    from cli import main
+
+    path = write_variant(pair_scene, tmp_path, _set(["scene"], "../escaped"))
+    out = tmp_path / "out" / "inner"
+    res = CliRunner().invoke(main, ["extract-matches", str(path), "--out", str(out)])
+    assert res.exit_code == 2 and "scene" in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "out" / "escaped").exists() and not list((tmp_path / "out").rglob("*.h5"))
+
+
+@pytest.mark.parametrize("name", ["scene-0061", "000150", "scene_02", "host-a101-lidar0-1241893239199111666",
+                                  "synthetic_6cam_seed0", "v1.0+fix"])
+def test_real_scene_names_are_accepted(pair_scene, tmp_path, name):
+    assert load_manifest(write_variant(pair_scene, tmp_path, _set(["scene"], name))).scene == name

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..atomic import write_json
 from ..errors import InputError
-from ..manifest import load_manifest, manifest_dict
+from ..manifest import load_manifest, manifest_dict, scene_name_problem
 from .common import image_root_for, pose_matrix, ring_chain
 
 RING = ["CAMERA_01", "CAMERA_05", "CAMERA_07", "CAMERA_09", "CAMERA_08", "CAMERA_06"]
@@ -36,6 +36,8 @@ def convert_ddad(src: Path, out: Path, *, split: str | None = None, masks: Path 
     paths = []
     for scene_file in scene_files:
         doc = _scene_manifest(scene_file, out, dataset_root=dataset_root, masks=masks, root_var=root_var)
+        if scene_name_problem(doc['scene']):
+            raise InputError(src, "scene", scene_name_problem(doc['scene']))
         path = write_json(out / f"{doc['scene']}.json", doc)
         load_manifest(path)  # what we write must pass our own loader
         paths.append(path)

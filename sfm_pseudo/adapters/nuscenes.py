@@ -19,7 +19,7 @@ import numpy as np
 
 from ..atomic import write_json
 from ..errors import InputError
-from ..manifest import load_manifest, manifest_dict
+from ..manifest import load_manifest, manifest_dict, scene_name_problem
 from .common import image_root_for, pose_matrix
 
 RING = ["CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT", "CAM_FRONT_RIGHT"]
@@ -43,6 +43,8 @@ def convert_nuscenes(src: Path, out: Path, *, version: str = "v1.0-trainval", sc
     paths = []
     for scene in wanted:
         doc = _scene_manifest(t, scene, src, out, root_var=root_var, min_translation=min_translation)
+        if scene_name_problem(scene['name']):
+            raise InputError(src, "scene", scene_name_problem(scene['name']))
         path = write_json(out / f"{scene['name']}.json", doc)
         load_manifest(path)  # what we write must pass our own loader
         paths.append(path)
