@@ -6,6 +6,7 @@ Exit codes: 0 success, 1 some scenes failed (the others are kept), 2 bad argumen
 from __future__ import annotations
 
 import functools
+import math
 import json
 import sys
 from pathlib import Path
@@ -14,6 +15,18 @@ import click
 
 from sfm_pseudo import __version__
 from sfm_pseudo.errors import InputError
+
+
+class FiniteRange(click.FloatRange):
+    """click.FloatRange that also refuses NaN and infinities (NaN passes every range check)."""
+
+    name = "finite float range"
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number
 
 
 def _size(ctx, param, value):
@@ -63,14 +76,14 @@ def main():
               help="Image size WIDTHxHEIGHT in pixels.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the world layout and textures.")
 @click.option("--no-masks", is_flag=True, help="Do not write ego-vehicle occlusion masks.")
-@click.option("--miscalib", type=click.FloatRange(0, 10), default=0.0, show_default=True, metavar="DEG",
+@click.option("--miscalib", type=FiniteRange(0, 10), default=0.0, show_default=True, metavar="DEG",
               help="Write a calibration that is off: every camera but the first rotated by DEG about "
                    "an unknown random axis (the images keep the true rig; OUT/truth.json has it).")
-@click.option("--pixel-noise", type=click.FloatRange(0, 50), default=0.0, show_default=True, metavar="LEVELS",
+@click.option("--pixel-noise", type=FiniteRange(0, 50), default=0.0, show_default=True, metavar="LEVELS",
               help="Std of Gaussian image noise, grey levels.")
-@click.option("--gain", type=click.FloatRange(0, 1, max_open=True), default=0.0, show_default=True,
+@click.option("--gain", type=FiniteRange(0, 1, max_open=True), default=0.0, show_default=True,
               help="Per-camera exposure gains drawn from [1 - GAIN, 1 + GAIN].")
-@click.option("--trigger-ms", type=click.FloatRange(0, 100), default=0.0, show_default=True,
+@click.option("--trigger-ms", type=FiniteRange(0, 100), default=0.0, show_default=True,
               help="Cameras fire up to this many ms off the frame's timestamp (the manifest keeps one "
                    "rig pose per frame).")
 @click.option("--miscalib-seed", type=click.IntRange(0), default=0, show_default=True,
@@ -185,7 +198,7 @@ def _common(fn):
                       help="Refuse manifests whose paths resolve outside their image_root.")(fn)
     fn = click.option("--overwrite", is_flag=True,
                       help="Redo scenes whose cache exists with the same config and manifest.")(fn)
-    fn = click.option("--timeout", type=click.FloatRange(0, min_open=True), default=None, metavar="SECONDS",
+    fn = click.option("--timeout", type=FiniteRange(0, min_open=True), default=None, metavar="SECONDS",
                       help="Fail a scene (and kill its process) that takes longer than this; the other "
                            "scenes go on [no limit].")(fn)
     fn = click.option("--scheduler", default=None, metavar="ADDR",
@@ -218,14 +231,14 @@ def _override(cfg, **values):
                    "SurroundDepth's left/right thirds. Options below override it.")
 @click.option("--features", "backend_features", type=click.Choice(["opencv", "colmap"]), default=None,
               help="SIFT implementation [opencv].")
-@click.option("--contrast-threshold", type=float, default=None,
+@click.option("--contrast-threshold", type=FiniteRange(), default=None,
               help="SIFT contrast threshold (OpenCV scale; COLMAP peak threshold = this / 3) [0.01].")
-@click.option("--edge-threshold", type=float, default=None, help="SIFT edge threshold [8].")
+@click.option("--edge-threshold", type=FiniteRange(), default=None, help="SIFT edge threshold [8].")
 @click.option("--max-features", type=click.IntRange(0), default=None,
               help="Cap on keypoints per image, 0 = none [0].")
 @click.option("--precise-upscale/--no-precise-upscale", default=None,
               help="OpenCV's exact 2x upsampling for the first octave [on].")
-@click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=None,
+@click.option("--scale", type=FiniteRange(0, 1, min_open=True), default=None,
               help="Working resolution as a fraction of the image size [1.0].")
 @click.option("--crops/--no-crops", default=None,
               help="Run SIFT on aligned crops of each camera's matching regions instead of the whole "
@@ -234,18 +247,18 @@ def _override(cfg, **values):
 @click.option("--region", type=click.Choice(["overlap", "paper", "full"]), default=None,
               help="Where to look for matches: calibrated frustum overlap, the paper's thirds, or "
                    "the whole image [from preset].")
-@click.option("--region-fraction", type=click.FloatRange(0, 1, min_open=True), default=None,
+@click.option("--region-fraction", type=FiniteRange(0, 1, min_open=True), default=None,
               help="Paper rule: width fraction of each image [0.33].")
-@click.option("--overlap-depth", nargs=2, type=float, default=None, metavar="NEAR FAR",
+@click.option("--overlap-depth", nargs=2, type=FiniteRange(), default=None, metavar="NEAR FAR",
               help="Overlap rule: depth range of the projected frustum, metres [2 80].")
-@click.option("--ratio", type=click.FloatRange(0, 1, min_open=True), default=None,
+@click.option("--ratio", type=FiniteRange(0, 1, min_open=True), default=None,
               help="Lowe ratio test threshold [0.75].")
-@click.option("--gamma", type=click.FloatRange(0, min_open=True), default=None,
+@click.option("--gamma", type=FiniteRange(0, min_open=True), default=None,
               help="Epipolar threshold in pixels at the working resolution, in both images [1.0].")
 @click.option("--matcher", type=click.Choice(["auto", "brute", "flann"]), default=None,
               help="Nearest-neighbour search of unguided matching: exact brute force, FLANN, or by "
                    "size [auto].")
-@click.option("--guided-band", type=click.FloatRange(0), default=None, metavar="PX",
+@click.option("--guided-band", type=FiniteRange(0), default=None, metavar="PX",
               help="Guided matching: compare only keypoints within PX (working resolution) of each "
                    "other's epipolar line, and apply the ratio test among those; 0 = compare with "
                    "the whole region (the paper) [16; 0 in the paper preset]. Must be >= --gamma "
@@ -296,13 +309,13 @@ def extract_matches_cmd(manifests, out, jobs, backend, scheduler, timeout, overw
 
 def _calibrate_options(fn):
     """Options of the calibration, shared by `calibrate` and `triangulate`."""
-    fn = click.option("--calib-max-rotation", type=click.FloatRange(0, 30, min_open=True), default=None,
+    fn = click.option("--calib-max-rotation", type=FiniteRange(0, 30, min_open=True), default=None,
                       metavar="DEG", help="Largest correction of a camera, degrees; a fit that reaches it "
                                           "is refused [3].")(fn)
-    fn = click.option("--calib-prior", type=click.FloatRange(0, 30, min_open=True), default=None, metavar="DEG",
+    fn = click.option("--calib-prior", type=FiniteRange(0, 30, min_open=True), default=None, metavar="DEG",
                       help="1-sigma prior on each correction: decides only what the scene cannot observe "
                            "(the whole rig's rotation with one frame) [1].")(fn)
-    fn = click.option("--calib-holdout", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=None,
+    fn = click.option("--calib-holdout", type=FiniteRange(0, 1, min_open=True, max_open=True), default=None,
                       help="Fraction of tracks held out of the fit; the correction is applied only if it "
                            "lowers their residual [0.2].")(fn)
     return fn
@@ -353,24 +366,24 @@ def calibrate_cmd(manifests, out, jobs, backend, scheduler, timeout, overwrite, 
                    "all its views; --no-tracks triangulates each pair on its own [on; off in paper].")
 @click.option("--method", type=click.Choice(["midpoint", "dlt"]), default=None,
               help="Two-view triangulation with --no-tracks [midpoint].")
-@click.option("--gamma", type=click.FloatRange(0, min_open=True), default=None,
+@click.option("--gamma", type=FiniteRange(0, min_open=True), default=None,
               help="Fixed epipolar gate in both images, pixels of the original image, instead of the "
                    "adaptive one [adaptive; paper preset: 1].")
-@click.option("--max-reproj", type=click.FloatRange(0, min_open=True), default=None,
+@click.option("--max-reproj", type=FiniteRange(0, min_open=True), default=None,
               help="Fixed reprojection gate in every view, pixels, instead of the adaptive one "
                    "[adaptive; paper preset: none].")
-@click.option("--gate-sigmas", type=click.FloatRange(0, min_open=True), default=None,
+@click.option("--gate-sigmas", type=FiniteRange(0, min_open=True), default=None,
               help="Adaptive gates: this many robust sigmas of each pair's residuals after "
                    "calibration [3].")
-@click.option("--gate-floor", type=click.FloatRange(0, min_open=True), default=None, metavar="PX",
+@click.option("--gate-floor", type=FiniteRange(0, min_open=True), default=None, metavar="PX",
               help="Adaptive gates are at least this wide, pixels [1].")
-@click.option("--depth-range", nargs=2, type=float, default=None, metavar="MIN MAX",
+@click.option("--depth-range", nargs=2, type=FiniteRange(), default=None, metavar="MIN MAX",
               help="Keep points with depth in [MIN, MAX] metres in every view [0.5 200].")
-@click.option("--min-angle", type=click.FloatRange(0), default=None,
+@click.option("--min-angle", type=FiniteRange(0), default=None,
               help="Smallest triangulation angle (widest pair of rays), degrees [0.25].")
-@click.option("--pixel-sigma", type=click.FloatRange(0, min_open=True), default=None,
+@click.option("--pixel-sigma", type=FiniteRange(0, min_open=True), default=None,
               help="Matching noise (px) behind the stored 1-sigma depth uncertainty [0.5].")
-@click.option("--max-rel-sigma", type=click.FloatRange(0, min_open=True), default=None,
+@click.option("--max-rel-sigma", type=FiniteRange(0, min_open=True), default=None,
               help="Reject points whose predicted sigma exceeds this fraction of their depth [off].")
 @_calibrate_options
 @handles_input_errors
@@ -422,7 +435,7 @@ def export_colmap_cmd(manifests, out):
 @click.option("-j", "--jobs", type=click.IntRange(1), default=None, help="Scenes in parallel (default: all cores).")
 @click.option("--window-radius", type=click.IntRange(0), default=2, show_default=True,
               help="LiDAR: score against the median of valid returns in the (2r+1)^2 window.")
-@click.option("--max-depth", type=click.FloatRange(0, min_open=True), default=200.0, show_default=True,
+@click.option("--max-depth", type=FiniteRange(0, min_open=True), default=200.0, show_default=True,
               help="Ground truth beyond this depth (m) is not scored.")
 @click.option("--no-pictures", is_flag=True, help="Skip the PNG pictures (they need the viz extra).")
 @handles_input_errors
@@ -458,7 +471,7 @@ def evaluate_pseudo_cmd(manifests, out, jobs, window_radius, max_depth, no_pictu
               help="nuScenes: convert only these scenes (comma-separated names, e.g. scene-0061).")
 @click.option("--version", "nusc_version", default="v1.0-trainval", show_default=True,
               help="nuScenes: the table folder under SRC (v1.0-mini, v1.0-trainval, ...).")
-@click.option("--min-translation", type=click.FloatRange(0), default=0.0, show_default=True,
+@click.option("--min-translation", type=FiniteRange(0), default=0.0, show_default=True,
               help="nuScenes: drop frames whose ego moved less than this (m) since the last kept one.")
 @handles_input_errors
 def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version, min_translation):
@@ -499,7 +512,7 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
 @click.option("--epochs", type=click.IntRange(1), default=None, help="Epochs [20].")
 @click.option("--batch-size", type=click.IntRange(1), default=None,
               help="Samples (all cameras of a frame) per step, over all processes under torchrun [1].")
-@click.option("--lr", type=click.FloatRange(0, min_open=True), default=None, help="Adam learning rate [1e-4].")
+@click.option("--lr", type=FiniteRange(0, min_open=True), default=None, help="Adam learning rate [1e-4].")
 @click.option("--lr-step", type=click.IntRange(1), default=None, help="Epochs between x0.1 decays [15].")
 @click.option("--size", default=None, callback=_size, help="Training size WIDTHxHEIGHT, multiples of 32 [320x192].")
 @click.option("--cvt/--no-cvt", default=None, help="Cross-view transformer on or off [on].")
@@ -510,7 +523,7 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
 @click.option("--device", default=None, help="torch device, e.g. cpu or cuda [cpu].")
 @click.option("--seed", type=int, default=None, help="Seed; runs on the CPU are deterministic [0].")
 @click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes [0].")
-@click.option("--velocity-weight", type=click.FloatRange(0), default=None,
+@click.option("--velocity-weight", type=FiniteRange(0), default=None,
               help="Weight of a loss between the predicted camera travel and the one of the manifest's "
                    "world poses (PackNet-SfM's velocity supervision; not in SurroundDepth) [0 = off].")
 @click.option("--sync-bn/--no-sync-bn", default=None,
@@ -558,7 +571,7 @@ def train_cmd(stage, manifests, pseudo, run, init, config_file, epochs, batch_si
 @click.option("--manifests", multiple=True, required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Scenes to evaluate on (dense GT or LiDAR from the manifest).")
 @click.option("--median-scaling", is_flag=True, help="Scale each prediction by median(GT) / median(pred) first.")
-@click.option("--max-depth", type=click.FloatRange(0, min_open=True), default=200.0, show_default=True,
+@click.option("--max-depth", type=FiniteRange(0, min_open=True), default=200.0, show_default=True,
               help="Depth cap of the ground truth (200 m for DDAD, 80 m for nuScenes).")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="JSON report path [beside the checkpoint: <name>_eval.json].")

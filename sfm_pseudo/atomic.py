@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -33,10 +34,21 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def write_json(path: str | Path, obj, *, indent: int = 2) -> Path:
-    """Write JSON atomically and return the path."""
+    """Write strict JSON atomically and return the path: NaN and infinities become null (bare
+    NaN is not JSON, and other readers refuse it)."""
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=indent) + "\n")
+        tmp.write_text(json.dumps(_strict(obj), indent=indent, allow_nan=False) + "\n")
     return Path(path)
+
+
+def _strict(obj):
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    return obj
 
 
 def _umask() -> int:

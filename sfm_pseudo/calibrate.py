@@ -52,7 +52,7 @@ from .cache import MATCHES_FORMAT, canonical, open_cache
 from .errors import CacheError
 from .extract_matches import matches_path
 from .manifest import Manifest, load_manifest
-from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph,
+from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph, matches_config,
                      robust_spread, rotate_cameras, SampsonResiduals, solve_normal,
                      triangulate_tracks)
 
@@ -101,7 +101,7 @@ def calibrate(manifest_path: Path, out_dir: Path, cfg: CalibrateConfig = Calibra
     with open_cache(src, MATCHES_FORMAT) as mf:
         if mf.attrs["manifest_sha256"] != m.sha256:
             raise CacheError(src, "manifest_sha256", "made from another version of the manifest; rerun extract-matches")
-        match_cfg = json.loads(mf.attrs["config"])
+        match_cfg = matches_config(mf)
         config = {"calibrate": cfg.to_dict(), "matches_config": match_cfg}
         if not overwrite and is_current(path, config=config, manifest_sha256=m.sha256):
             return "skipped", path, json.loads(path.read_text())["summary"]

@@ -29,6 +29,10 @@ class SiftConfig:
             raise ValueError(f"unknown SIFT backend '{self.backend}' (opencv or colmap)")
         if not 0 < self.scale <= 1:
             raise ValueError("scale must be in (0, 1]")
+        if not (np.isfinite(self.contrast_threshold) and self.contrast_threshold >= 0):
+            raise ValueError(f"contrast_threshold must be a finite number >= 0, got {self.contrast_threshold}")
+        if not (np.isfinite(self.edge_threshold) and self.edge_threshold > 0):
+            raise ValueError(f"edge_threshold must be a finite number > 0, got {self.edge_threshold}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -42,9 +42,9 @@ class MatchConfig:
             raise ValueError(f"unknown matcher '{self.matcher}' (auto, brute or flann)")
         if not 0 < self.ratio <= 1:
             raise ValueError("ratio must be in (0, 1]")
-        if self.gamma <= 0:
-            raise ValueError("gamma must be positive")
-        if self.guided_band < 0:
+        if not (np.isfinite(self.gamma) and self.gamma > 0):
+            raise ValueError("gamma must be a finite number > 0")
+        if not (np.isfinite(self.guided_band) and self.guided_band >= 0):
             raise ValueError("guided_band must be >= 0 (0 = unguided)")
         if 0 < self.guided_band < self.gamma:
             raise ValueError(f"guided_band ({self.guided_band}) must not be below gamma ({self.gamma}): "

@@ -13,6 +13,7 @@ Everything is vectorised over nodes, edges and tracks; world poses are (I, 4, 4)
 from __future__ import annotations
 
 import functools
+import json
 from dataclasses import dataclass
 
 import h5py
@@ -20,6 +21,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .errors import CacheError
 from .geometry import skew
 from .manifest import Manifest
 
@@ -60,11 +62,35 @@ class SceneGraph:
         return int(hit[0]) if len(hit) else -1
 
 
+def matches_config(mf: h5py.File) -> dict:
+    """The config attribute of an open matches.h5, checked for what the later stages read
+    (sift.scale, match.guided_band); CacheError naming the file and the field otherwise."""
+    try:
+        cfg = json.loads(mf.attrs["config"])
+        scale, band = float(cfg["sift"]["scale"]), float(cfg["match"].get("guided_band", 0.0))
+    except KeyError as exc:
+        raise CacheError(mf.filename, f"config.{exc.args[0]}", "missing: not a matches cache of this version") from None
+    except (ValueError, TypeError, AttributeError) as exc:
+        raise CacheError(mf.filename, "config", f"not a valid config ({exc})") from None
+    if not (np.isfinite(scale) and 0 < scale <= 1 and np.isfinite(band) and band >= 0):
+        raise CacheError(mf.filename, "config.sift.scale", f"out of range (scale {scale}, band {band})")
+    return cfg
+
+
 def load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> SceneGraph:
-    """Read every keypoint and match of an open matches.h5 into a SceneGraph."""
+    """Read every keypoint and match of an open matches.h5 into a SceneGraph; a broken layout is
+    a CacheError naming the file and the group."""
+    try:
+        return _load_graph(mf, m, use_world_poses=use_world_poses)
+    except (KeyError, ValueError, IndexError, TypeError) as exc:
+        raise CacheError(mf.filename, "", f"broken matches layout ({type(exc).__name__}: {exc}); rerun "
+                         "extract-matches with --overwrite") from None
+
+
+def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> SceneGraph:
     ring_index = {name: i for i, name in enumerate(m.ring)}
     frame_ids = [fr.id for fr in m.frames]
-    frames, cams, Ks, poses, offsets, uvs = [], [], [], [], {}, []
+    frames, cams, Ks, poses, offsets, counts, uvs = [], [], [], [], {}, {}, []
     n = 0
     for t, fr in enumerate(m.frames):
         for name in m.ring:
@@ -79,6 +105,7 @@ def load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> S
             pose = cam.rig_from_cam if pose is None else pose
             uv = mf[key][()].astype(np.float64)
             offsets[(t, name)] = n
+            counts[(t, name)] = len(uv)
             n += len(uv)
             frames.append(t)
             cams.append(ring_index[name])
@@ -91,7 +118,7 @@ def load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> S
         for k, (src, dst) in enumerate(m.pairs()):
             key = f"{fid}/pairs/{k}"
             if key in mf and (t, src) in offsets and (t, dst) in offsets:
-                idx = mf[key]["matches"][()].astype(np.int64)
+                idx = _indices(mf, key, counts[(t, src)], counts[(t, dst)])
                 edges.append(np.stack([idx[:, 0] + offsets[(t, src)], idx[:, 1] + offsets[(t, dst)]], 1))
                 kind.append(np.full(len(idx), SPATIAL))
                 group.append(np.full(len(idx), k))
@@ -103,7 +130,7 @@ def load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> S
             t1 = frame_ids.index(str(mf[key].attrs["next"]))
             if (t, name) not in offsets or (t1, name) not in offsets:
                 continue
-            idx = mf[key]["matches"][()].astype(np.int64)
+            idx = _indices(mf, key, counts[(t, name)], counts[(t1, name)])
             edges.append(np.stack([idx[:, 0] + offsets[(t, name)], idx[:, 1] + offsets[(t1, name)]], 1))
             kind.append(np.full(len(idx), TEMPORAL))
             group.append(np.full(len(idx), ring_index[name]))
@@ -115,6 +142,15 @@ def load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> S
         image=image.astype(np.int64), uv=cat(uvs, (0, 2), np.float64),
         edges=cat(edges, (0, 2), np.int64), kind=cat(kind, (0,), np.int64), group=cat(group, (0,), np.int64),
         ratio=cat(ratio, (0,), np.float32), frame_ids=tuple(frame_ids), ring=tuple(m.ring))
+
+
+def _indices(mf: h5py.File, key: str, n_a: int, n_b: int) -> np.ndarray:
+    """The (M, 2) keypoint indices of a match group, checked against the keypoints they index."""
+    idx = mf[key]["matches"][()].astype(np.int64).reshape(-1, 2)
+    if len(idx) and (idx.min() < 0 or idx[:, 0].max() >= n_a or idx[:, 1].max() >= n_b):
+        raise CacheError(mf.filename, f"{key}/matches", f"indexes keypoints that do not exist ({n_a} and {n_b} "
+                         "keypoints); rerun extract-matches with --overwrite")
+    return idx
 
 
 def rotate_cameras(world_from_cam: np.ndarray, camera: np.ndarray, rotations: np.ndarray) -> np.ndarray:

@@ -33,7 +33,6 @@ Output `OUT/<scene>/pseudo_depth.h5`, format `sfm-pseudo/pseudo-depth@1` (DESIGN
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -46,8 +45,8 @@ from .calibrate import CalibrateConfig, calibrate as run_calibration, load_rotat
 from .errors import CacheError
 from .extract_matches import matches_path
 from .manifest import Manifest, load_manifest
-from .tracks import SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph, robust_spread, \
-    rotate_cameras, triangulate_tracks
+from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph,
+                     matches_config, robust_spread, rotate_cameras, triangulate_tracks)
 
 FIELDS = ("uv", "depth", "sigma", "angle", "reproj", "partner")
 TRACK_FIELDS = ("track", "views")
@@ -110,7 +109,7 @@ def triangulate(manifest_path: Path, out_dir: Path, cfg: TriangulateConfig = Tri
         if mf.attrs["manifest_sha256"] != m.sha256:
             raise CacheError(src_path, "manifest_sha256", "made from another version of the manifest; "
                              "rerun extract-matches")
-        match_cfg = json.loads(mf.attrs["config"])
+        match_cfg = matches_config(mf)
     stats: dict = {}
     rotations = np.repeat(np.eye(3)[None], len(m.ring), 0)
     config = {"triangulate": cfg.to_dict(), "matches_config": match_cfg}

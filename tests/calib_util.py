@@ -34,7 +34,6 @@ def rig_scene(errors_deg: np.ndarray | None, *, frames: int, noise_px: float = 0
     rng = np.random.default_rng(seed)
     specs = SURROUND
     names = [s.name for s in specs]
-    K = intrinsics(specs[0], *SIZE)
     Ks = {s.name: intrinsics(s, *SIZE) for s in specs}
     true = {s.name: rig_from_cam(s) for s in specs}
     errors = np.zeros((6, 3)) if errors_deg is None else np.radians(np.asarray(errors_deg, float))

@@ -161,3 +161,53 @@ def test_fuzzed_manifests_load_or_raise_manifest_error(pair_scene, tmp_path_fact
         load_manifest(out)
     except ManifestError as exc:
         assert "\n" not in str(exc)
+
+
+NON_FINITE = [
+    ("triangulate", "--gamma", "nan"), ("triangulate", "--min-angle", "nan"), ("triangulate", "--max-reproj", "inf"),
+    ("triangulate", "--depth-range", "nan 10"), ("triangulate", "--gate-sigmas", "nan"),
+    ("extract-matches", "--contrast-threshold", "nan"), ("extract-matches", "--contrast-threshold", "-0.01"),
+    ("extract-matches", "--edge-threshold", "-1"), ("extract-matches", "--timeout", "nan"),
+    ("calibrate", "--calib-prior", "nan"),
+]
+
+
+@pytest.mark.parametrize("verb,option,value", NON_FINITE, ids=[f"{v} {o} {x}" for v, o, x in NON_FINITE])
+def test_non_finite_and_negative_options_are_refused(pair_scene, tmp_path, verb, option, value):
+    out = tmp_path / "out"
+    res = _run(verb, pair_scene, "--out", out, option, *value.split())
+    assert res.exit_code == 2, res.output
+    assert option in res.output or "must be" in res.output or "finite" in res.output
+    assert "Traceback" not in res.output and not out.exists()
+
+
+def test_reports_are_strict_json(tmp_path):
+    from sfm_pseudo.atomic import write_json
+
+    path = write_json(tmp_path / "r.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": -float("inf")}})
+    assert json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}")) == \
+        {"a": None, "b": [1.0, None], "c": {"d": None}}
+
+
+@pytest.mark.parametrize("damage", ["config", "keypoints", "pairs"])
+def test_a_structurally_broken_matches_cache_is_named(pair_scene, tmp_path, damage):
+    from sfm_pseudo.extract_matches import extract_matches, matches_path
+
+    extract_matches(pair_scene, tmp_path)
+    m = load_manifest(pair_scene)
+    path = matches_path(tmp_path, m.scene)
+    with h5py.File(path, "a") as f:
+        if damage == "config":
+            f.attrs["config"] = json.dumps({"match": {}})
+        elif damage == "keypoints":
+            del f[f"{m.frames[0].id}/{m.ring[0]}/keypoints"]
+            f[f"{m.frames[0].id}/{m.ring[0]}/keypoints"] = [[1.0, 2.0]]  # fewer than the matches index
+        else:
+            del f[f"{m.frames[0].id}/pairs/0/matches"]
+    for verb in ("calibrate", "triangulate"):
+        res = _run(verb, pair_scene, "--out", tmp_path)
+        assert res.exit_code in (1, 2), res.output
+        report = tmp_path / f"{verb}_report.json"
+        text = res.output + (report.read_text() if report.exists() else "")
+        assert "matches.h5" in text and "Traceback" not in res.output
+        assert "KeyError: 'sift'" not in text
