@@ -29,6 +29,9 @@ class FiniteRange(click.FloatRange):
         return number
 
 
+MAX_SIDE = 8192  # px: larger sizes are a typo (and a renderer or network would not fit in memory)
+
+
 def _size(ctx, param, value):
     if value is None:
         return None
@@ -36,8 +39,8 @@ def _size(ctx, param, value):
         w, h = (int(x) for x in value.lower().split("x"))
     except ValueError:
         raise click.BadParameter("expected WIDTHxHEIGHT, e.g. 640x384") from None
-    if w <= 0 or h <= 0:
-        raise click.BadParameter("width and height must be positive")
+    if not (0 < w <= MAX_SIDE and 0 < h <= MAX_SIDE):
+        raise click.BadParameter(f"width and height must be in 1..{MAX_SIDE}")
     return w, h
 
 
@@ -74,7 +77,8 @@ def main():
               help="Number of time steps; the rig moves 1 m forward per frame.")
 @click.option("--size", default="640x384", show_default=True, callback=_size,
               help="Image size WIDTHxHEIGHT in pixels.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the world layout and textures.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0, 2**32 - 1),
+              help="Seed of the world layout and textures.")
 @click.option("--no-masks", is_flag=True, help="Do not write ego-vehicle occlusion masks.")
 @click.option("--miscalib", type=FiniteRange(0, 10), default=0.0, show_default=True, metavar="DEG",
               help="Write a calibration that is off: every camera but the first rotated by DEG about "
@@ -445,8 +449,11 @@ def evaluate_pseudo_cmd(manifests, out, jobs, window_radius, max_depth, no_pictu
 
     from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo, format_table
 
+    from sfm_pseudo.gt import require_ground_truth
+
     cfg = EvalConfig(window_radius=window_radius, max_depth=max_depth, pictures=not no_pictures)
-    _load_all(manifests, strict_paths=False)
+    for m in _load_all(manifests, strict_paths=False):
+        require_ground_truth(m)  # a scene without GT would give an empty table and exit 0
     task = partial(evaluate_pseudo, out_dir=out, cfg=cfg)
     try:
         _run_stage("evaluate-pseudo", task, manifests, out, jobs, "loky")
@@ -584,8 +591,10 @@ def evaluate_cmd(checkpoint, manifests, median_scaling, max_depth, out):
 
     from sfm_pseudo.manifest import load_manifest
 
+    from sfm_pseudo.gt import require_ground_truth
+
     for m in manifests:
-        load_manifest(m)  # bad input exits 2 before any work
+        require_ground_truth(load_manifest(m))  # bad input exits 2 before any work
     model = model_from_checkpoint(checkpoint)
     report = evaluate(model, list(manifests), median_scaling=median_scaling, max_depth=max_depth)
     out = out or checkpoint.with_name(checkpoint.stem + "_eval.json")

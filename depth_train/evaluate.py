@@ -12,7 +12,7 @@ import torch
 
 from sfm_pseudo import geometry as geo
 from sfm_pseudo.images import read_image
-from sfm_pseudo.lidar import lidar_depth_image
+from sfm_pseudo.gt import gt_depth_image
 from sfm_pseudo.manifest import load_manifest
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -109,8 +109,7 @@ def evaluate(model, manifests: list[Path], *, median_scaling: bool = False, min_
                 per_pair.setdefault(pair, []).append(r)
             for name, pred in zip(m.ring, depth):
                 cam = m.cameras[name]
-                gt = np.load(frame.depth[name]) if name in frame.depth else (
-                    lidar_depth_image(frame, cam) if frame.lidar is not None else None)
+                gt, _ = gt_depth_image(frame, cam)
                 if gt is None:
                     continue
                 ok = (gt > min_depth) & (gt < max_depth)

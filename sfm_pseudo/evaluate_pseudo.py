@@ -17,7 +17,7 @@ import numpy as np
 from .atomic import write_json
 from .cache import PSEUDO_DEPTH_FORMAT, open_cache
 from .errors import CacheError
-from .lidar import lidar_depth_image
+from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
 from .triangulate import pseudo_depth_path, read_pseudo_depth
 
@@ -70,6 +70,7 @@ def metrics(pred: np.ndarray, gt: np.ndarray, *, images: int = 0) -> dict:
 def evaluate_pseudo(manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalConfig()) -> tuple[str, Path, dict]:
     """Score one scene's pseudo_depth.h5; returns (status, path of pseudo_eval.json, report)."""
     m = load_manifest(manifest_path, check_images=False)
+    require_ground_truth(m)
     src = pseudo_depth_path(out_dir, m.scene)
     pairs = m.pairs()
     pair_of = {frozenset(p): f"{p[0]}-{p[1]}" for p in pairs}
@@ -85,7 +86,7 @@ def evaluate_pseudo(manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalCo
                 if f"{frame.id}/{name}" not in f:
                     continue
                 pts = read_pseudo_depth(f, frame.id, name)
-                gt_img, kind = _gt_image(frame, m.cameras[name])
+                gt_img, kind = gt_depth_image(frame, m.cameras[name])
                 source = source or kind
                 images += 1
                 if gt_img is None:
@@ -126,12 +127,6 @@ def calibration_health(out_dir: Path, scene: str) -> dict | None:
             "held_out": doc.get("held_out"), "warnings": doc.get("warnings", [])}
 
 
-def _gt_image(frame, camera):
-    if camera.name in frame.depth:
-        return np.load(frame.depth[camera.name]), "dense"
-    if frame.lidar is not None:
-        return lidar_depth_image(frame, camera), "lidar"
-    return None, None
 
 
 def _report(m, rows, images, source, cfg) -> dict:

@@ -1,10 +1,40 @@
-"""Dense ground truth: true correspondences between two views from their GT depth maps."""
+"""Ground truth: the depth image of a camera at a frame (dense GT or rasterised LiDAR), and
+true correspondences between two views from their GT depth maps."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from . import geometry as geo
+from .errors import InputError
+
+
+def require_ground_truth(m) -> None:
+    """InputError naming the manifest when no frame has dense GT or LiDAR: nothing to score."""
+    if not any(fr.depth or fr.lidar is not None for fr in m.frames):
+        raise InputError(m.file, "frames", "no ground truth (dense `depth` or `lidar`) in any frame: nothing to "
+                         "score against")
+
+
+def gt_depth_image(frame, camera) -> tuple[np.ndarray | None, str | None]:
+    """(depth (H, W) metres with 0 = none, "dense" | "lidar") of a camera at a frame: the dense
+    GT file when the manifest names one, else its LiDAR rasterised into the camera, else (None,
+    None). A dense file that is not an (H, W) array of the camera's size is an InputError."""
+    if camera.name in frame.depth:
+        path = frame.depth[camera.name]
+        try:
+            depth = np.load(path)
+        except (OSError, ValueError) as exc:
+            raise InputError(path, "", f"not a readable .npy depth map ({exc})") from None
+        if depth.shape != (camera.height, camera.width):
+            raise InputError(path, "shape", f"depth map is {depth.shape}, camera {camera.name} is "
+                             f"{camera.height}x{camera.width} (H x W)")
+        return depth, "dense"
+    if frame.lidar is not None:
+        from .lidar import lidar_depth_image
+
+        return lidar_depth_image(frame, camera), "lidar"
+    return None, None
 
 
 def true_correspondences(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray,

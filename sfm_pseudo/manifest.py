@@ -120,14 +120,32 @@ def load_manifest(path: str | Path, *, check_images: bool = True, strict_paths: 
     except OSError as exc:
         raise ManifestError(path, "", f"cannot read manifest ({exc.strerror})") from None
     try:
-        doc = json.loads(raw)
+        doc = json.loads(raw, object_pairs_hook=_unique_keys)
+    except _DuplicateKey as exc:
+        raise ManifestError(path, "", f"key '{exc.args[0]}' appears twice in one object (JSON keeps only the "
+                            "last: a camera or frame would silently vanish)") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ManifestError(path, "", f"invalid JSON ({exc})") from None
+    except RecursionError:
+        raise ManifestError(path, "", "invalid JSON (nested too deeply)") from None
     reader = _Reader(path, strict_paths=strict_paths)
     manifest = reader.manifest(doc, hashlib.sha256(raw).hexdigest())
     if check_images:
         reader.check_images(manifest)
     return manifest
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
 
 
 class _Reader:
@@ -326,6 +344,8 @@ class _Reader:
         for i, fr in enumerate(m.frames):
             for cam, p in fr.images.items():
                 where = f"frames[{i}].images.{cam}"
+                if p.is_dir():
+                    self.fail(where, f"a folder, not an image ({p})")
                 if not p.is_file():
                     self.fail(where, f"file not found ({p})")
                 try:

@@ -211,3 +211,52 @@ def test_a_structurally_broken_matches_cache_is_named(pair_scene, tmp_path, dama
         text = res.output + (report.read_text() if report.exists() else "")
         assert "matches.h5" in text and "Traceback" not in res.output
         assert "KeyError: 'sift'" not in text
+
+
+def test_duplicate_keys_and_folders_as_images_are_named(pair_scene, tmp_path):
+    raw = pair_scene.read_text()
+    doc = json.loads(raw)
+    cam = next(iter(doc["cameras"]))
+    dup = raw.replace('"cameras": {', '"cameras": {"%s": {}, ' % cam, 1)
+    path = tmp_path / "dup.json"
+    path.write_text(dup)
+    with pytest.raises(ManifestError, match=f"key '{cam}' appears twice"):
+        load_manifest(path)
+
+    def folder_image(d):
+        d["frames"][0]["images"][cam] = "."
+
+    with pytest.raises(ManifestError, match="a folder, not an image"):
+        load_manifest(write_variant(pair_scene, tmp_path, folder_image))
+
+
+def test_evaluation_needs_ground_truth_and_a_depth_map_of_the_image_size(pair_scene, tmp_path):
+    import numpy as np
+
+    from sfm_pseudo.errors import InputError
+    from sfm_pseudo.gt import gt_depth_image
+
+    def no_gt(d):
+        for fr in d["frames"]:
+            fr.pop("depth", None)
+            fr.pop("lidar", None)
+
+    bare = write_variant(pair_scene, tmp_path, no_gt, "bare.json")
+    for verb in ("evaluate-pseudo",):
+        res = _run(verb, bare, "--out", tmp_path / "out")
+        assert res.exit_code == 2 and "no ground truth" in res.output and not (tmp_path / "out").exists()
+    res = _run("evaluate", "--checkpoint", pair_scene, "--manifests", bare)
+    assert res.exit_code == 2 and "no ground truth" in res.output
+    m = load_manifest(pair_scene)
+    small = tmp_path / "small.npy"
+    np.save(small, np.zeros((10, 10), np.float32))
+    frame = m.frames[0]
+    frame.depth[m.ring[0]] = small
+    with pytest.raises(InputError, match="depth map is"):
+        gt_depth_image(frame, m.cameras[m.ring[0]])
+
+
+@pytest.mark.parametrize("args", [["--seed", "-1"], ["--size", "100000x100"], ["--size", "0x10"]])
+def test_make_synthetic_refuses_absurd_values(tmp_path, args):
+    res = _run("make-synthetic", tmp_path / "s", *args)
+    assert res.exit_code == 2 and "Traceback" not in res.output and not (tmp_path / "s").exists()
