@@ -87,16 +87,38 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, scale: int = 0) -> 
     return 1e-3 / 2 ** scale * ((dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean())
 
 
+def sample_depth(depth: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """`depth` (B, 1, H, W) sampled bilinearly at uv (B, P, 2, pixels of this resolution): (B, P)."""
+    B, _, H, W = depth.shape
+    grid = torch.stack([2 * uv[..., 0] / (W - 1) - 1, 2 * uv[..., 1] / (H - 1) - 1], -1)[:, None]  # (B, 1, P, 2)
+    return F.grid_sample(depth, grid, mode="bilinear", align_corners=True)[:, 0, 0]
+
+
 def sparse_depth_loss(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tensor,
                       weight: torch.Tensor | None = None) -> torch.Tensor:
     """L1 in metres between `depth` (B, 1, H, W) sampled bilinearly at uv (B, P, 2, pixels of this
     resolution) and the pseudo depths target (B, P). weight (B, P): 0 drops a point (padding),
     1/sigma weights by confidence."""
-    B, _, H, W = depth.shape
-    grid = torch.stack([2 * uv[..., 0] / (W - 1) - 1, 2 * uv[..., 1] / (H - 1) - 1], -1)[:, None]  # (B, 1, P, 2)
-    pred = F.grid_sample(depth, grid, mode="bilinear", align_corners=True)[:, 0, 0]  # (B, P)
+    pred = sample_depth(depth, uv)
     w = torch.ones_like(target) if weight is None else weight
     return ((pred - target).abs() * w).sum() / w.sum().clamp_min(1e-7)
+
+
+def scale_ratio(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Median predicted / pseudo depth over the points with weight > 0 (NaN without any): how far
+    the network's scale is from the metric one of the pseudo depths. Shapes as sparse_depth_loss."""
+    pred = sample_depth(depth, uv)
+    keep = (weight > 0) & (target > 0)
+    return (pred[keep] / target[keep]).median() if keep.any() else depth.new_tensor(float("nan"))
+
+
+def translation_ratio(poses: torch.Tensor, travel: torch.Tensor) -> torch.Tensor:
+    """Median predicted / true camera travel (NaN without a known travel): the pose network's
+    scale. poses (*, 4, 4) source_from_target; travel (*) metres, NaN = unknown."""
+    known = torch.isfinite(travel) & (travel > 1e-3)
+    if not known.any():
+        return poses.new_tensor(float("nan"))
+    return (torch.linalg.vector_norm(poses[..., :3, 3], dim=-1)[known] / travel[known]).median()
 
 
 def velocity_loss(poses: torch.Tensor, travel: torch.Tensor) -> torch.Tensor:

@@ -34,7 +34,8 @@ from sfm_pseudo.lock import output_lock
 
 from .data import DataConfig, SurroundDataset
 from .distributed import init_distributed
-from .losses import smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss, velocity_loss, warp
+from .losses import (scale_ratio, smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss,
+                     translation_ratio, velocity_loss, warp)
 from .networks import ModelConfig, SurroundDepthModel
 
 STAGES = ("pretrain", "finetune")
@@ -97,8 +98,8 @@ class Trainer:
         self.cfg, self.run = cfg, Path(run)
         self.device = self.dist.device(cfg.device)
         mc = cfg.model
-        self.data = SurroundDataset(manifests, pseudo_dir=pseudo_dir if cfg.stage == "pretrain" else None,
-                                    calibration_dir=pseudo_dir,
+        # Finetuning with --pseudo reads the pseudo depths too: not as a loss, as a scale diagnostic.
+        self.data = SurroundDataset(manifests, pseudo_dir=pseudo_dir, calibration_dir=pseudo_dir,
                                     cfg=DataConfig(height=mc.height, width=mc.width, augment=True), seed=cfg.seed)
         if len(self.data) == 0:
             raise ValueError("no training samples: a target frame needs a previous and a next frame, so every "
@@ -163,6 +164,21 @@ class Trainer:
         losses["total"] = total
         return losses
 
+    @torch.no_grad()
+    def diagnostics(self, out: dict, losses: dict) -> dict[str, float]:
+        """What makes the scale visible while training (NaN where the data cannot say):
+        scale_pseudo = median predicted / pseudo depth, translation_ratio = median predicted /
+        true camera travel (world poses), spatial = the spatial photometric loss (also while
+        pretraining, where it is no loss term)."""
+        b = out["batch"]
+        flat = lambda x: x.flatten(0, 1)  # noqa: E731
+        diag = {"translation_ratio": float(translation_ratio(torch.stack([out["poses"]["prev"], out["poses"]["next"]], 1),
+                                                             b["travel"]))}
+        diag["scale_pseudo"] = float(scale_ratio(flat(out["depth"][0]), flat(b["pseudo_uv"]), flat(b["pseudo_depth"]),
+                                                 flat(b["pseudo_weight"]))) if "pseudo_uv" in b else float("nan")
+        diag["spatial"] = float(losses["spatial"]) if "spatial" in losses else float(self._spatial(out))
+        return diag
+
     def _spatial(self, out: dict) -> torch.Tensor:
         """Each view against its two ring neighbours at the same time, with the extrinsics."""
         b = out["batch"]
@@ -192,17 +208,26 @@ class Trainer:
         disable = True if not self.dist.is_main else None if progress is None else not progress
         bar = tqdm(loader, desc=f"{self.cfg.stage} epoch {self.epoch + 1}/{self.cfg.epochs}", disable=disable,
                    leave=False)
+        diags: dict[str, list[float]] = {}
         for batch in bar:
-            losses = self.compute_losses(self.process_batch(batch))
+            out = self.process_batch(batch)
+            losses = self.compute_losses(out)
             self.optimizer.zero_grad()
             losses["total"].backward()  # under DDP: gradients averaged over the processes here
             self.optimizer.step()
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach() if torch.is_tensor(v) else v)
-            bar.set_postfix(loss=f"{float(losses['total'].detach()):.4f}")
+            for k, v in self.diagnostics(out, losses).items():
+                diags.setdefault(k, []).append(v)
+            bar.set_postfix(loss=f"{float(losses['total'].detach()):.4f}",
+                            scale=f"{diags['scale_pseudo'][-1]:.3f}", trans=f"{diags['translation_ratio'][-1]:.3f}")
         self.scheduler.step()
         self.epoch += 1
-        return self.dist.mean({k: v / max(len(loader), 1) for k, v in sums.items()})
+        means = {k: v / max(len(loader), 1) for k, v in sums.items()}
+        # Ratios are medians over the epoch's steps (NaN when no step could measure them).
+        means.update({k: float(np.nanmedian(v)) if np.isfinite(v).any() else float("nan") for k, v in diags.items()
+                      if k != "spatial" or k not in means})
+        return self.dist.mean(means)
 
     def train(self, progress: bool | None = None) -> list[dict]:
         """Train to cfg.epochs; returns this call's epochs (loss means), also kept in history.json."""

@@ -124,3 +124,19 @@ def test_velocity_loss_reference_and_the_datasets_travel(sample, tmp_path):
             rel = np.linalg.inv(other.world_from_camera(cam)) @ sample.frames[1].world_from_camera(cam)
             assert float(item["travel"][k, n]) == pytest.approx(np.linalg.norm(rel[:3, 3]), rel=1e-5)
     assert float(item["travel"].min()) > 0.1
+
+
+def test_scale_and_translation_ratios_reference():
+    from depth_train.losses import scale_ratio, translation_ratio
+
+    depth = torch.full((1, 1, 8, 8), 20.0)
+    uv = torch.tensor([[[1.0, 1.0], [5.0, 3.0], [2.0, 6.0], [0.0, 0.0]]])
+    target = torch.tensor([[10.0, 10.0, 5.0, 0.0]])
+    weight = torch.tensor([[1.0, 1.0, 1.0, 0.0]])  # the last is padding
+    assert scale_ratio(depth, uv, target, weight).item() == pytest.approx(2.0)  # median of 2, 2, 4
+    assert torch.isnan(scale_ratio(depth, uv, target, torch.zeros_like(weight)))
+    poses = torch.eye(4).repeat(3, 1, 1)
+    poses[:, 0, 3] = torch.tensor([0.5, 1.0, 3.0])
+    travel = torch.tensor([1.0, 2.0, float("nan")])
+    assert translation_ratio(poses, travel).item() == pytest.approx(0.5)
+    assert torch.isnan(translation_ratio(poses, torch.full((3,), float("nan"))))

@@ -31,6 +31,10 @@ def pretrained(surround_scene, surround_pseudo, tmp_path_factory):
 def test_pretraining_learns_the_metric_scale(surround_scene, pretrained):
     run, history = pretrained
     assert history[-1]["pseudo"] < 0.2 * history[0]["pseudo"]
+    # The diagnostics see it: the scale against the pseudo depths comes to 1, and they are saved.
+    assert abs(history[-1]["scale_pseudo"] - 1) < 0.1 < abs(history[0]["scale_pseudo"] - 1)
+    assert all(np.isfinite(h["translation_ratio"]) and np.isfinite(h["spatial"]) for h in history)
+    assert json.loads((run / "history.json").read_text())[-1]["scale_pseudo"] == pytest.approx(history[-1]["scale_pseudo"])
     report = evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)
     assert abs(report["scale_ratio_median"] - 1) < 0.1  # without median scaling: the scale is learned
     from depth_train.networks import SurroundDepthModel
