@@ -129,8 +129,9 @@ def load_rotations(path: Path, m: Manifest) -> np.ndarray:
     the correction was refused)."""
     try:
         doc = json.loads(Path(path).read_text())
-        if doc.get("format") != CALIBRATION_FORMAT:
-            raise CacheError(path, "format", f"expected '{CALIBRATION_FORMAT}', found '{doc.get('format')}'")
+        if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
+            found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+            raise CacheError(path, "format", f"expected '{CALIBRATION_FORMAT}', found '{found}'")
         rotvec = np.array([doc["cameras"][name]["rotvec"] if doc["applied"] else [0.0, 0.0, 0.0] for name in m.ring],
                           np.float64)
     except (OSError, ValueError) as exc:
