@@ -27,7 +27,8 @@ metric scale; with one frame the translations are unconstrained (its linear solv
 the centres move by metres).
 
 The correction is checked on tracks held out of the fit: it is applied only when it lowers
-their residual spread; otherwise the scene keeps the given calibration and the file says so.
+their residual spread by `min_gain` (10%); otherwise the scene keeps the given calibration and
+the file says so.
 
 Output OUT/<scene>/calibration.json (`sfm-pseudo/calibration@1`): per camera the rotation
 (rotvec, radians, camera frame: T_rig_from_cam' = T_rig_from_cam [R | 0]) and its angle in
@@ -66,6 +67,7 @@ class CalibrateConfig:
     prior_deg: float = 1.0  # 1-sigma prior on each correction (weak: fixes only unobserved components)
     loss_scales: tuple[float, ...] = (3.0, 1.0)  # px, Cauchy scale of each round (coarse to fine)
     holdout: float = 0.2  # fraction of tracks kept out of the fit to verify it
+    min_gain: float = 0.1  # applied only if it lowers the held-out residual spread by this fraction
     max_edges: int = 20000  # matches in the fit (a random subset beyond that)
     min_edges: int = 50  # fewer: no correction
     max_tracks: int = 1000  # multi-view tracks in the reprojection refinement
@@ -77,7 +79,7 @@ class CalibrateConfig:
     def __post_init__(self):
         checks = {"max_rotation_deg": self.max_rotation_deg > 0, "prior_deg": self.prior_deg > 0,
                   "observable_deg": self.observable_deg > 0, "significance": self.significance >= 0,
-                  "holdout": 0 < self.holdout < 1, "max_edges": self.max_edges >= self.min_edges > 0,
+                  "holdout": 0 < self.holdout < 1, "min_gain": 0 <= self.min_gain < 1, "max_edges": self.max_edges >= self.min_edges > 0,
                   "loss_scales": len(self.loss_scales) > 0 and all(s > 0 for s in self.loss_scales)}
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -160,7 +162,8 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     fit = np.flatnonzero((edge_track >= 0) & ~held)
     if len(fit) > cfg.max_edges:
         fit = np.sort(rng.choice(fit, cfg.max_edges, replace=False))
-    test = np.flatnonzero((edge_track >= 0) & held)
+    # The guard looks at the spatial matches: the ones the depths come from.
+    test = np.flatnonzero((edge_track >= 0) & held & (g.kind == SPATIAL))
     identity = np.zeros((C, 3))
     warnings = []
     rotvec, fit_info = identity, {"rounds": []}
@@ -173,10 +176,12 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     before = _spread(g, g.edges[test], identity)
     after = _spread(g, g.edges[test], rotvec)
     bound = np.degrees(np.linalg.norm(rotvec, axis=1)).max(initial=0) >= 0.999 * cfg.max_rotation_deg
-    applied = bool(len(fit) >= cfg.min_edges and np.isfinite(after) and after < before and not bound)
+    # Noise alone moves the held-out spread by a few percent (pure mismatches: up to 7%).
+    gained = np.isfinite(after) and after <= (1 - cfg.min_gain) * before
+    applied = bool(len(fit) >= cfg.min_edges and gained and not bound)
     if len(fit) >= cfg.min_edges and not applied:
         why = (f"it reached the bound of {cfg.max_rotation_deg} degrees" if bound else
-               f"held-out residual spread {after:.3f} px is not below {before:.3f} px")
+               f"held-out residual spread {after:.3f} px is not {cfg.min_gain:.0%} below {before:.3f} px")
         warnings.append(f"correction refused: {why}; the given calibration is kept")
     used = rotvec if applied else identity
     pairs = _pair_health(g, m, used, band, cfg, warnings)

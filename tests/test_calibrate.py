@@ -174,3 +174,14 @@ def test_sampson_jacobian_matches_finite_differences():
     want = geo.sampson_distance(F, g.uv[e[same, 0]], g.uv[e[same, 1]])
     got = SampsonResiduals(g, e[same])(poses)
     np.testing.assert_allclose(np.abs(got), want, rtol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 4])
+def test_a_fit_to_pure_mismatches_is_refused_by_the_held_out_matches(seed):
+    """Every match wrong: with nothing left out of the fit (observable_deg huge), the fit
+    chases the mismatches and even lowers the held-out spread a little by chance (6-7% for
+    these seeds); the guard needs a real gain."""
+    g, m, truth = rig_scene(None, frames=1, seed=seed, outliers=1.0, n_points=3000)
+    doc = solve(g, m, CalibrateConfig(observable_deg=100.0))
+    assert doc["summary"]["max_correction_deg"] > 0.5  # it did move
+    assert not doc["applied"] and any("10% below" in w for w in doc["warnings"])
