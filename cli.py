@@ -492,12 +492,17 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
     if dataset == "ddad":
         from sfm_pseudo.adapters.ddad import convert_ddad
 
-        paths = convert_ddad(src, out, split=split, masks=masks, root_var=root_var)
+        notes: list[str] = []
+        paths = convert_ddad(src, out, split=split, masks=masks, root_var=root_var, notes=notes)
     else:
         from sfm_pseudo.adapters.nuscenes import convert_nuscenes
 
+        notes = []
         paths = convert_nuscenes(src, out, version=nusc_version, split=split, root_var=root_var,
-                                 scenes=scenes.split(",") if scenes else None, min_translation=min_translation)
+                                 scenes=scenes.split(",") if scenes else None, min_translation=min_translation,
+                                 notes=notes)
+    for note in notes:
+        click.echo(f"note: {note}", err=True)
     click.echo(f"convert {dataset}: wrote {len(paths)} manifests to {out}")
 
 

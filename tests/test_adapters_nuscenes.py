@@ -128,3 +128,41 @@ def test_a_scene_name_that_is_not_a_folder_name_is_refused(tiny, tmp_path):
     with pytest.raises(InputError, match="plain folder name"):
         convert_nuscenes(root, tmp_path / "out", version="v1.0-mini")
     assert not (tmp_path / "outside.json").exists()
+
+
+def test_convert_writes_all_or_nothing(tiny, tmp_path):
+    root, _ = tiny
+    rows = json.loads((root / "v1.0-mini" / "scene.json").read_text())
+    rows.append({**rows[0], "token": "scn_missing", "name": "scene-0002"})  # no sample of it in the tables
+    (root / "v1.0-mini" / "scene.json").write_text(json.dumps(rows))
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["convert", "nuscenes", str(root), str(out), "--version", "v1.0-mini"])
+    assert res.exit_code == 2 and "no sample of scene 'scene-0002'" in res.output
+    assert not out.exists() or not list(out.iterdir())  # not even the good scene-0001
+    res = CliRunner().invoke(main, ["convert", "nuscenes", str(root), str(out), "--version", "v1.0-mini",
+                                    "--scenes", "scene-0001", "--root-var", "1BAD"])
+    assert res.exit_code == 2 and "--root-var" in res.output and not (out / "scene-0001.json").exists()
+
+
+def test_real_trimmed_lyft_tables(tmp_path):
+    """mmdetection3d's Lyft L5 sample: samples listed that are not in the tables, seven cameras,
+    three LiDARs, no image files. One manifest with the six ring cameras and LIDAR_TOP, and notes."""
+    from conftest import realdata_root
+
+    src = realdata_root() / "lyft_tables_mmdet3d"
+    if not src.is_dir():
+        pytest.skip(f"Lyft tables not found at {src} (set SFM_PSEUDO_REALDATA to the folder holding them)")
+    res = CliRunner().invoke(main, ["convert", "nuscenes", str(src), str(tmp_path), "--version", "v1.01-train"])
+    assert res.exit_code == 0, res.output
+    assert "CAM_FRONT_ZOOMED is not one of the six ring cameras" in res.output
+    assert "6 of 6 image files are absent" in res.output
+    (path,) = tmp_path.glob("*.json")
+    m = load_manifest(path, check_images=False)
+    assert m.scene == "host-a101-lidar0-1240710366399037786-1240710391298976894"
+    assert set(m.ring) == set(RING) and m.ring_closed and len(m.frames) == 1
+    assert (m.cameras["CAM_FRONT"].width, m.cameras["CAM_FRONT"].height) == (1920, 1080)
+    fr = m.frames[0]
+    assert fr.lidar is not None and fr.lidar.format == "nuscenes-bin"  # LIDAR_TOP, not the two side LiDARs
+    assert set(fr.world_from_cam) == set(RING)
+    # The extrinsics are a rig: every camera above the ground, about 1.5-2 m up.
+    assert all(1.0 < m.cameras[c].rig_from_cam[2, 3] < 2.5 for c in RING)

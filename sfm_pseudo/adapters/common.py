@@ -3,10 +3,53 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from ..atomic import write_json
+from ..errors import InputError, ManifestError
+from ..manifest import load_manifest, scene_name_problem
+
+
+def write_manifests(out: Path, docs: list[dict], source: Path) -> tuple[list[Path], list[str]]:
+    """Write OUT/<scene>.json for every manifest document, all or nothing.
+
+    Each is written to a hidden file beside its final name (so that its relative image_root
+    resolves as it will) and read back with the loader; only when every one passes are they
+    renamed into place. A bad one leaves OUT as it was. Returns (paths, notes): a note names a
+    scene whose image files are absent (tables copied without the images)."""
+    names = [d.get("scene", "") for d in docs]
+    for name in names:
+        if scene_name_problem(name):
+            raise InputError(source, "scene", scene_name_problem(name))
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise InputError(source, "scene", f"scene names used twice: {', '.join(dup)}")
+    out.mkdir(parents=True, exist_ok=True)
+    staged, notes = [], []
+    try:
+        for doc in docs:
+            final = out / f"{doc['scene']}.json"
+            tmp = write_json(out / f".{doc['scene']}.json.convert.tmp", doc)
+            staged.append((tmp, final))
+            try:
+                m = load_manifest(tmp, check_images=False)  # what we write must pass our own loader
+            except ManifestError as exc:
+                raise ManifestError(final, exc.field, exc.reason) from None
+            images = [p for fr in m.frames for p in fr.images.values()]
+            absent = sum(not p.is_file() for p in images)
+            if absent:
+                notes.append(f"{final.name}: {absent} of {len(images)} image files are absent under {m.image_root} "
+                             "(extract-matches needs them)")
+        for tmp, final in staged:
+            os.replace(tmp, final)
+    finally:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+    return [final for _, final in staged], notes
 
 
 def pose_matrix(qw: float, qx: float, qy: float, qz: float, t) -> np.ndarray:
@@ -58,6 +101,9 @@ def image_root_for(scene_dir: Path, out_dir: Path, *, dataset_root: Path, root_v
     if "=" in root_var:
         root_var, var_dir = root_var.split("=", 1)
         dataset_root = Path(var_dir).resolve()
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", root_var):
+        raise InputError(root_var, "--root-var", "not an environment variable name (letters, digits, '_'; not "
+                         "starting with a digit)")
     default = Path(os.path.relpath(dataset_root, Path(out_dir).resolve())).as_posix()
     inside = Path(os.path.relpath(scene_dir, dataset_root)).as_posix()
     return f"${{{root_var}:-{default}}}/{inside}"

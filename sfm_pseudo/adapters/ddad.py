@@ -19,28 +19,24 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import write_json
 from ..errors import InputError
-from ..manifest import load_manifest, manifest_dict, scene_name_problem
-from .common import image_root_for, pose_matrix, ring_chain
+from ..manifest import manifest_dict
+from .common import image_root_for, pose_matrix, ring_chain, write_manifests
 
 RING = ["CAMERA_01", "CAMERA_05", "CAMERA_07", "CAMERA_09", "CAMERA_08", "CAMERA_06"]
 SPLITS = {"train": "0", "val": "1", "test": "2"}
 
 
 def convert_ddad(src: Path, out: Path, *, split: str | None = None, masks: Path | None = None,
-                 root_var: str | None = None) -> list[Path]:
-    """Write OUT/<scene>.json for every scene of SRC (of `split`, when given); returns the paths."""
+                 root_var: str | None = None, notes: list[str] | None = None) -> list[Path]:
+    """Write OUT/<scene>.json for every scene of SRC (of `split`, when given), all or nothing;
+    returns the paths. `notes` (when given) receives the scenes whose image files are absent."""
     src, out = Path(src), Path(out)
     scene_files, dataset_root = _scene_files(src, split)
-    paths = []
-    for scene_file in scene_files:
-        doc = _scene_manifest(scene_file, out, dataset_root=dataset_root, masks=masks, root_var=root_var)
-        if scene_name_problem(doc['scene']):
-            raise InputError(src, "scene", scene_name_problem(doc['scene']))
-        path = write_json(out / f"{doc['scene']}.json", doc)
-        load_manifest(path)  # what we write must pass our own loader
-        paths.append(path)
+    docs = [_scene_manifest(f, out, dataset_root=dataset_root, masks=masks, root_var=root_var) for f in scene_files]
+    paths, absent = write_manifests(out, docs, src)
+    if notes is not None:
+        notes += absent
     return paths
 
 

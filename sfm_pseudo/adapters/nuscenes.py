@@ -17,10 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import write_json
 from ..errors import InputError
-from ..manifest import load_manifest, manifest_dict, scene_name_problem
-from .common import image_root_for, pose_matrix
+from ..manifest import manifest_dict
+from .common import image_root_for, pose_matrix, write_manifests
 
 RING = ["CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT", "CAM_FRONT_RIGHT"]
 LIDAR = "LIDAR_TOP"
@@ -28,8 +27,14 @@ TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "se
 
 
 def convert_nuscenes(src: Path, out: Path, *, version: str = "v1.0-trainval", scenes: list[str] | None = None,
-                     split: str | None = None, root_var: str | None = None, min_translation: float = 0.0) -> list[Path]:
-    """Write OUT/<scene name>.json for every scene (or the named ones); returns the paths.
+                     split: str | None = None, root_var: str | None = None, min_translation: float = 0.0,
+                     notes: list[str] | None = None) -> list[Path]:
+    """Write OUT/<scene name>.json for every scene (or the named ones), all or nothing; returns
+    the paths. `notes` (when given) receives what a user should know: cameras left out of the
+    ring, image files that are absent.
+
+    Real trimmed exports (Lyft's nuScenes-format tables) list first/last/prev/next samples that
+    are not in sample.json: a scene's frames are the samples present, in time order.
 
     min_translation: drop a keyframe whose ego position moved less than this many metres since
     the last kept one (static frames teach a depth network nothing, as the seed paper notes).
@@ -40,14 +45,12 @@ def convert_nuscenes(src: Path, out: Path, *, version: str = "v1.0-trainval", sc
     src, out = Path(src), Path(out)
     t = _Tables(src / version)
     wanted = t.scene.values() if not scenes else [_by_name(t, n, src / version) for n in scenes]
-    paths = []
-    for scene in wanted:
-        doc = _scene_manifest(t, scene, src, out, root_var=root_var, min_translation=min_translation)
-        if scene_name_problem(scene['name']):
-            raise InputError(src, "scene", scene_name_problem(scene['name']))
-        path = write_json(out / f"{scene['name']}.json", doc)
-        load_manifest(path)  # what we write must pass our own loader
-        paths.append(path)
+    found: list[str] = []
+    docs = [_scene_manifest(t, scene, src, out, root_var=root_var, min_translation=min_translation, notes=found)
+            for scene in wanted]
+    paths, absent = write_manifests(out, docs, src / version / "scene.json")
+    if notes is not None:
+        notes += found + absent
     return paths
 
 
@@ -55,6 +58,7 @@ class _Tables:
     """The JSON tables, indexed by token."""
 
     def __init__(self, folder: Path):
+        self.folder = folder
         for name in TABLES:
             path = folder / f"{name}.json"
             try:
@@ -74,6 +78,9 @@ class _Tables:
     def channel_of(self, sd: dict) -> str:
         return self.channel[self.calibrated_sensor[sd["calibrated_sensor_token"]]["sensor_token"]]
 
+    def modality_of(self, sd: dict) -> str:
+        return self.sensor[self.calibrated_sensor[sd["calibrated_sensor_token"]]["sensor_token"]].get("modality", "")
+
 
 def _by_name(t: _Tables, name: str, folder: Path) -> dict:
     for s in t.scene.values():
@@ -87,25 +94,29 @@ def _pose(row: dict) -> np.ndarray:
     return pose_matrix(w, x, y, z, row["translation"])
 
 
-def _scene_manifest(t: _Tables, scene: dict, src: Path, out: Path, *, root_var, min_translation) -> dict:
+def _scene_manifest(t: _Tables, scene: dict, src: Path, out: Path, *, root_var, min_translation,
+                    notes: list[str]) -> dict:
     cameras: dict[str, dict] = {}
     frames, last = [], None
-    token = scene["first_sample_token"]
-    while token:
-        sample = t.sample[token]
-        frame = _frame(t, sample, cameras)
+    samples = sorted((s for s in t.sample.values() if s.get("scene_token") == scene["token"]),
+                     key=lambda s: float(s["timestamp"]))
+    if not samples:
+        raise InputError(t.folder / "sample.json", "scene_token", f"no sample of scene '{scene['name']}'")
+    others: set[str] = set()
+    for sample in samples:
+        frame = _frame(t, sample, cameras, others)
         pos = frame["T_world_from_rig"][:3, 3] if "T_world_from_rig" in frame else None
         if last is None or pos is None or np.linalg.norm(pos - last) >= min_translation:
             frames.append(frame)
             last = pos if pos is not None else last
-        token = sample.get("next", "")
+    notes += [f"{scene['name']}: camera {c} is not one of the six ring cameras: left out" for c in sorted(others)]
     ring = [c for c in RING if c in cameras]
     return manifest_dict(dataset="nuscenes", scene=scene["name"], cameras=cameras, ring=ring, frames=frames,
                          ring_closed=len(ring) == len(RING),
                          image_root=image_root_for(src, out, dataset_root=src, root_var=root_var))
 
 
-def _frame(t: _Tables, sample: dict, cameras: dict) -> dict:
+def _frame(t: _Tables, sample: dict, cameras: dict, others: set[str]) -> dict:
     images, world_from_cam, lidar, world_from_rig = {}, {}, None, None
     for sd in t.by_sample.get(sample["token"], []):
         channel = t.channel_of(sd)
@@ -120,6 +131,8 @@ def _frame(t: _Tables, sample: dict, cameras: dict) -> dict:
             cameras.setdefault(channel, cam)
             images[channel] = sd["filename"]
             world_from_cam[channel] = ego @ cam["T_rig_from_cam"]
+        elif t.modality_of(sd) == "camera":
+            others.add(channel)
         elif channel == LIDAR:
             lidar = {"path": sd["filename"], "format": "nuscenes-bin", "T_world_from_lidar": ego @ _pose(calib),
                      "T_rig_from_lidar": _pose(calib)}
