@@ -158,23 +158,26 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     T = int(track.max()) + 1 if track.size and track.max() >= 0 else 0
     edge_track = np.where(keep, track[g.edges[:, 0]], -1)  # both ends share it (or it is -1)
     rng = np.random.default_rng(cfg.seed)
-    held = np.append(rng.random(T) < cfg.holdout, False)[edge_track]  # -1 -> the appended False
+    held_of_track = rng.random(T) < cfg.holdout
+    held = np.append(held_of_track, False)[edge_track]  # -1 -> the appended False
     fit = np.flatnonzero((edge_track >= 0) & ~held)
     if len(fit) > cfg.max_edges:
         fit = np.sort(rng.choice(fit, cfg.max_edges, replace=False))
-    # The guard looks at the spatial matches: the ones the depths come from.
     test = np.flatnonzero((edge_track >= 0) & held & (g.kind == SPATIAL))
     identity = np.zeros((C, 3))
     warnings = []
     rotvec, fit_info = identity, {"rounds": []}
     if len(fit) >= cfg.min_edges:
         rotvec, fit_info = _fit(g, g.edges[fit], cfg)
-        fit_tracks = np.where(track >= 0, np.append(~held, False)[np.where(track >= 0, track, T)], False)
+        fit_tracks = np.where(track >= 0, np.append(~held_of_track, False)[np.where(track >= 0, track, T)], False)
         rotvec, fit_info["tracks"] = _refine_tracks(g, np.where(fit_tracks, track, -1), rotvec, cfg, rng)
     else:
         warnings.append(f"only {len(fit)} consistent matches: calibration not corrected")
-    before = _spread(g, g.edges[test], identity)
-    after = _spread(g, g.edges[test], rotvec)
+    # The check: held-out multi-view tracks (several frames), whose reprojection sees a turn
+    # that slides points along their epipolar lines; else the held-out spatial matches.
+    held_tracks = np.where(track >= 0, np.append(held_of_track, False)[np.where(track >= 0, track, T)], False)
+    check = _HeldOut(g, np.where(held_tracks, track, -1), g.edges[test], cfg.min_edges)
+    before, after = check.spread(identity), check.spread(rotvec)
     bound = np.degrees(np.linalg.norm(rotvec, axis=1)).max(initial=0) >= 0.999 * cfg.max_rotation_deg
     # Noise alone moves the held-out spread by a few percent (pure mismatches: up to 7%).
     gained = np.isfinite(after) and after <= (1 - cfg.min_gain) * before
@@ -197,7 +200,8 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
                "max_correction_deg": float(max((c["degrees"] for c in cameras.values()), default=0.0)),
                "warnings": len(warnings)}
     return {"applied": applied, "cameras": cameras, "pairs": pairs, "held_out": {
-        "matches": int(len(test)), "spread_before_px": _num(before), "spread_after_px": _num(after)},
+        "matches": int(len(test)), "measured_on": check.kind, "spread_before_px": _num(before),
+        "spread_after_px": _num(after)},
         "fit": fit_info, "warnings": warnings, "summary": summary}
 
 
@@ -209,9 +213,30 @@ def _poses(g: SceneGraph, rotvec: np.ndarray) -> np.ndarray:
     return rotate_cameras(g.world_from_cam, g.camera, Rotation.from_rotvec(rotvec).as_matrix())
 
 
-def _spread(g: SceneGraph, edges: np.ndarray, rotvec: np.ndarray) -> float:
-    """Robust spread (px) of the Sampson errors of `edges` under a correction."""
-    return robust_spread(np.abs(SampsonResiduals(g, edges)(_poses(g, rotvec)))) if len(edges) else float("nan")
+class _HeldOut:
+    """The residual spread (px) of what was held out of the fit, under a correction: the
+    reprojection errors of the held-out tracks of 3+ views when there are min_tracks of them,
+    else the Sampson errors of the held-out spatial matches."""
+
+    def __init__(self, g: SceneGraph, track: np.ndarray, spatial: np.ndarray, min_tracks: int):
+        self.g, self.spatial = g, spatial
+        pts = triangulate_tracks(g, track, g.world_from_cam)
+        multi = np.flatnonzero((pts.views >= 3) & (pts.cameras >= 2))
+        self.track = None
+        if len(multi) >= min_tracks:
+            lut = np.full(len(pts.X) + 1, -1)
+            lut[multi] = np.arange(len(multi))
+            self.track = np.where(track >= 0, lut[np.where(track >= 0, track, len(pts.X))], -1)
+        self.kind = "multi-view tracks" if self.track is not None else "spatial matches"
+
+    def spread(self, rotvec: np.ndarray) -> float:
+        poses = _poses(self.g, rotvec)
+        if self.track is not None:
+            pts = triangulate_tracks(self.g, self.track, poses)
+            return robust_spread(np.where(pts.depth > 0, pts.error, np.inf))
+        if not len(self.spatial):
+            return float("nan")
+        return robust_spread(np.abs(SampsonResiduals(self.g, self.spatial)(poses)))
 
 
 def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.ndarray, dict]:
