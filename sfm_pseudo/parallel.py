@@ -18,6 +18,7 @@ import contextlib
 import multiprocessing
 import os
 import signal
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -49,7 +50,7 @@ PRELOAD = ["torch", "cv2", "h5py", "scipy.optimize", "sfm_pseudo.extract_matches
 
 
 def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int,
-             timeout: float | None = None) -> SceneResult:
+             timeout: float | None = None, owner: int | None = None) -> SceneResult:
     """Run one scene in a child process (isolated), or here when this process is daemonic or
     SFM_PSEUDO_IN_PROCESS=1 asks for it (debuggers, profilers; then without a timeout)."""
     if multiprocessing.current_process().daemon or os.environ.get("SFM_PSEUDO_IN_PROCESS") == "1":
@@ -62,7 +63,7 @@ def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, thr
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(PRELOAD)
     recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(task, manifest, threads, send))
+    proc = ctx.Process(target=_child, args=(task, manifest, threads, send, owner))
     t0 = time.perf_counter()
     proc.start()
     send.close()
@@ -82,9 +83,26 @@ def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, thr
         proc.join()
 
 
-def _child(task, manifest: Path, threads: int, conn) -> None:
+def _child(task, manifest: Path, threads: int, conn, owner: int | None = None) -> None:
+    if owner is not None:
+        threading.Thread(target=_exit_with, args=(owner,), daemon=True).start()
     conn.send(_run_here(task, manifest, threads))
     conn.close()
+
+
+def _exit_with(owner: int, every: float = 0.5) -> None:
+    """End this scene's process once the run's own process (pid `owner`, this host) is gone: a
+    `kill -9` of the command must not leave scenes running that would install their caches
+    later, during the rerun. What they were writing stays a temporary file that the rerun
+    removes."""
+    while True:
+        time.sleep(every)
+        try:
+            os.kill(owner, 0)
+        except ProcessLookupError:
+            os._exit(70)
+        except PermissionError:
+            pass  # alive, another user's: not ours to judge
 
 
 def _death(exitcode: int | None) -> str:
@@ -198,20 +216,22 @@ def run_units(units: list[Unit], *, jobs: int | None = None, desc: str = "scenes
     timeout: seconds a unit may take before its process is killed and the unit failed.
     """
     jobs = jobs or default_jobs()
+    # Scenes on this machine watch this process and end with it; on a remote cluster they cannot.
+    owner = os.getpid() if backend == "loky" or (backend == "dask" and scheduler is None) else None
     n = min(jobs, len(units)) or 1
     threads = threads or max(1, default_jobs() // n)
     results = []
     with _backend(backend, scheduler, n):
         gen = joblib.Parallel(return_as="generator_unordered")(
-            joblib.delayed(_run_unit)(u, threads, timeout) for u in units)
+            joblib.delayed(_run_unit)(u, threads, timeout, owner) for u in units)
         bar = tqdm(gen, total=len(units), desc=desc, unit="scene" if all(u.chunk is None for u in units) else "task",
                    disable=None if progress is None else not progress)
         results.extend(bar)
     return sorted(results, key=lambda r: (r.manifest, r.chunk if r.chunk is not None else -1))
 
 
-def _run_unit(unit: Unit, threads: int, timeout: float | None) -> SceneResult:
-    result = _run_one(unit.task, unit.manifest, threads, timeout)
+def _run_unit(unit: Unit, threads: int, timeout: float | None, owner: int | None = None) -> SceneResult:
+    result = _run_one(unit.task, unit.manifest, threads, timeout, owner)
     result.chunk = unit.chunk
     return result
 

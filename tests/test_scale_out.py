@@ -149,3 +149,40 @@ def test_frame_chunks_merge_into_the_unchunked_cache(tmp_path):
     assert rerun.wait() == 0, rerun.stderr.read()
     _assert_same(tmp_path / "ref" / "long" / "matches.h5", again / "long" / "matches.h5")
     assert not chunk_path(again, "long", 0).exists()
+
+
+def _sleeper(manifest):
+    """A stand-in stage that writes its pid beside the manifest, then takes a minute."""
+    from pathlib import Path
+
+    Path(str(manifest) + ".pid").write_text(str(os.getpid()))
+    time.sleep(60)
+    return "done", Path(manifest), {}
+
+
+def test_a_killed_run_takes_its_scenes_with_it(tmp_path):
+    """kill -9 of the command alone (not its process group): the scene's process must end too,
+    not finish later and install its cache during the rerun."""
+    scene = tmp_path / "slow.json"
+    scene.write_text("{}")
+    code = (f"import sys; sys.path[:0] = [{str(REPO)!r}, {str(REPO / 'tests')!r}]\n"
+            "from test_scale_out import _sleeper\nfrom sfm_pseudo.parallel import run_scenes\n"
+            f"run_scenes(_sleeper, [{str(scene)!r}], jobs=1, progress=False)\n")
+    run = subprocess.Popen([sys.executable, "-c", code])
+    pid_file = tmp_path / "slow.json.pid"
+    deadline = time.time() + 60
+    while time.time() < deadline and not pid_file.exists():
+        time.sleep(0.1)
+    child = int(pid_file.read_text())
+    os.kill(run.pid, signal.SIGKILL)
+    run.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        os.kill(child, signal.SIGKILL)
+        pytest.fail("the scene's process outlived the killed run")
