@@ -273,8 +273,8 @@ def _override(cfg, **values):
               help="Split scenes longer than N frames into chunks of N frames, run as separate tasks "
                    "and merged into the scene's matches.h5 (the same file as unsplit) [no split].")
 @click.option("--temporal/--no-temporal", default=None,
-              help="Also match each camera with itself in the next frame, for triangulate's "
-                   "calibration correction (needs world poses) [on; off in the paper preset].")
+              help="Also match each camera with itself in the next frame, for the scene "
+                   "calibration and multi-view tracks (needs world poses) [on; off in the paper preset].")
 @handles_input_errors
 def extract_matches_cmd(manifests, out, jobs, backend, scheduler, timeout, overwrite, strict_paths, preset,
                         backend_features, contrast_threshold, edge_threshold, max_features, precise_upscale, scale, crops,

@@ -66,8 +66,8 @@ PRESETS = {
     "paper": ExtractConfig(sift=SiftConfig(precise_upscale=False, crops=False),
                            region=RegionConfig(rule="paper", fraction=0.33),
                            match=MatchConfig(mutual=False, guided_band=0.0), temporal=False),
-    # Calibrated overlap regions, guided mutual matching, temporal matches for triangulate's
-    # re-orientation.
+    # Calibrated overlap regions, guided mutual matching, SIFT on crops, temporal matches for the
+    # scene calibration and the multi-view tracks.
     "overlap": ExtractConfig(),
 }
 
