@@ -30,6 +30,7 @@ from torch import nn
 from tqdm import tqdm
 
 from sfm_pseudo.atomic import atomic_path, write_json
+from sfm_pseudo.errors import InputError
 from sfm_pseudo.lock import output_lock
 
 from .data import DataConfig, SurroundDataset
@@ -71,9 +72,39 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        d = dict(d)
-        d["model"] = ModelConfig.from_dict(d["model"])
-        return cls(**d)
+        """From a run's config.json (or any subset of its fields): ValueError naming the field
+        that is unknown or of the wrong type."""
+        out = _typed_fields(cls, d, "")
+        if "model" in out:
+            out["model"] = ModelConfig.from_dict({**asdict(ModelConfig(height=192, width=320)),
+                                                  **_typed_fields(ModelConfig, out["model"], "model.")})
+        return cls(**out)
+
+
+def _typed_fields(cls, d, where: str) -> dict:
+    """The fields of dataclass `cls` in `d`, each of its default's type (ints pass for floats,
+    lists for tuples; fields whose default is None or a dataclass are not checked here)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where or 'config'}: expected a JSON object of {cls.__name__} fields, got {type(d).__name__}")
+    defaults = cls() if cls is not ModelConfig else ModelConfig(height=192, width=320)
+    out = {}
+    for key, value in d.items():
+        if key not in cls.__dataclass_fields__:
+            raise ValueError(f"{where}{key}: not a {cls.__name__} field")
+        default = getattr(defaults, key)
+        want = type(default)
+        if default is None or hasattr(default, "__dataclass_fields__"):
+            ok = True
+        elif want is tuple:
+            ok = isinstance(value, (list, tuple))
+        elif want is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        else:
+            ok = isinstance(value, want) and (want is bool or not isinstance(value, bool))
+        if not ok:
+            raise ValueError(f"{where}{key}: expected {want.__name__}, got {value!r}")
+        out[key] = float(value) if want is float else value
+    return out
 
 
 def seed_everything(seed: int) -> None:
@@ -113,7 +144,7 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, cfg.lr_step, cfg.lr_gamma)
         self.epoch = 0
         if not self._resume() and init is not None:
-            self.model.load_state_dict(load_checkpoint(init)["model"])
+            _load_weights(self.model, load_checkpoint(init), init)
         self.forward = _Forward(self.model)
         if self.dist.enabled:  # after loading: DDP starts every rank from rank 0's weights
             ids = [self.device.index] if self.device.type == "cuda" else None
@@ -269,7 +300,7 @@ class Trainer:
         if mine != theirs:
             changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             raise ValueError(f"{last}: made with another config ({', '.join(changed)} differ); use a new --run folder")
-        self.model.load_state_dict(state["model"])
+        _load_weights(self.model, state, last)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.epoch = state["epoch"]
@@ -299,14 +330,34 @@ class _Forward(nn.Module):
 
 
 def load_checkpoint(path: Path) -> dict:
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    """A checkpoint written by Trainer.save; InputError naming the file when it is missing,
+    unreadable (truncated, corrupt) or not one of ours."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise InputError(path, "", "checkpoint not found") from None
+    except Exception as exc:  # torch raises RuntimeError, pickle errors, EOFError, ... for bad files
+        raise InputError(path, "", f"not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    missing = [k for k in ("model", "config", "epoch") if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise InputError(path, missing[0], "missing: not a checkpoint written by sfm-pseudo train")
     state["config"] = json.loads(json.dumps(state["config"]))  # tuples -> lists, as in config.json
     return state
 
 
 def model_from_checkpoint(path: Path) -> SurroundDepthModel:
     state = load_checkpoint(path)
-    model = SurroundDepthModel(TrainConfig.from_dict(state["config"]).model)
-    model.load_state_dict(state["model"])
+    try:
+        model = SurroundDepthModel(TrainConfig.from_dict(state["config"]).model)
+    except ValueError as exc:
+        raise InputError(path, "config", str(exc)) from None
+    _load_weights(model, state, path)
     return model.eval()
+
+
+def _load_weights(model: nn.Module, state: dict, path: Path) -> None:
+    try:
+        model.load_state_dict(state["model"])
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        raise InputError(path, "model", f"weights do not fit this network ({str(exc).splitlines()[0]})") from None
 

@@ -260,3 +260,31 @@ def test_evaluation_needs_ground_truth_and_a_depth_map_of_the_image_size(pair_sc
 def test_make_synthetic_refuses_absurd_values(tmp_path, args):
     res = _run("make-synthetic", tmp_path / "s", *args)
     assert res.exit_code == 2 and "Traceback" not in res.output and not (tmp_path / "s").exists()
+
+
+def test_bad_checkpoints_and_train_configs_are_named(surround_scene, tmp_path):
+    import torch
+
+    truncated = tmp_path / "truncated.pt"
+    torch.save({"model": {}, "config": {}, "epoch": 1, "pad": list(range(10000))}, truncated)
+    truncated.write_bytes(truncated.read_bytes()[:200])
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": [1, 2, 3]}, foreign)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_text("not a checkpoint")
+    for ckpt, why in ((truncated, "not a readable checkpoint"), (foreign, "missing: not a checkpoint"),
+                      (garbage, "not a readable checkpoint"), (tmp_path / "absent.pt", "checkpoint not found")):
+        res = _run("train", "--stage", "finetune", "--manifests", surround_scene, "--run", tmp_path / "ft",
+                   "--init", ckpt, "--epochs", "1", "--size", "96x64")
+        assert res.exit_code == 2 and why in res.output and str(ckpt) in res.output, res.output
+        assert "Traceback" not in res.output
+        if ckpt.exists():
+            res = _run("evaluate", "--checkpoint", ckpt, "--manifests", surround_scene)
+            assert res.exit_code == 2 and why in res.output and "Traceback" not in res.output
+    config = tmp_path / "config.json"
+    for doc, field in (({"epochs": "many"}, "epochs: expected int"), ({"model": {"height": "x"}}, "model.height"),
+                       ({"speed": 3}, "speed: not a TrainConfig field")):
+        config.write_text(json.dumps(doc))
+        res = _run("train", "--stage", "finetune", "--manifests", surround_scene, "--run", tmp_path / "c",
+                   "--config", config)
+        assert res.exit_code == 2 and field in res.output and str(config) in res.output, res.output
