@@ -21,7 +21,7 @@ small rotation, in a robust bundle adjustment in which
 Why not pycolmap's bundle adjuster (measured side by side on the same correspondences,
 benchmarks/bench_calibration_ba.py): `refine_sensor_from_rig` refines rotation and translation
 together, and a fixed metric baseline is not expressible there. Over 4 frames it recovers the
-rotations as well as this solver (0.012-0.015 against 0.008-0.014 degrees) in half the time,
+rotations as well as this solver (0.012-0.015 against 0.008-0.015 degrees), 1.2-2.6x faster,
 but moves the camera centres by 2-6 mm, a 0.2-0.6% error of a 1 m baseline, i.e. of the
 metric scale; with one frame the translations are unconstrained (its linear solver fails and
 the centres move by metres).

@@ -37,7 +37,7 @@ class SceneGraph:
     static rig calibration with the rig as the world of that frame).
     Nodes: image (M,), uv (M, 2) float64 original pixels. Edges: nodes (E, 2), kind (E,)
     SPATIAL | TEMPORAL, group (E,) ring pair index for spatial edges, ring index of the
-    camera for temporal ones, ratio (E,) Lowe ratio.
+    camera for temporal ones.
     """
 
     frame: np.ndarray
@@ -49,7 +49,6 @@ class SceneGraph:
     edges: np.ndarray
     kind: np.ndarray
     group: np.ndarray
-    ratio: np.ndarray
     frame_ids: tuple[str, ...]
     ring: tuple[str, ...]
 
@@ -113,7 +112,7 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
             poses.append(pose)
             uvs.append(uv)
     image = np.concatenate([np.full(len(u), i) for i, u in enumerate(uvs)]) if uvs else np.zeros(0, np.int64)
-    edges, kind, group, ratio = [], [], [], []
+    edges, kind, group = [], [], []
     for t, fid in enumerate(frame_ids):
         for k, (src, dst) in enumerate(m.pairs()):
             key = f"{fid}/pairs/{k}"
@@ -122,7 +121,6 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
                 edges.append(np.stack([idx[:, 0] + offsets[(t, src)], idx[:, 1] + offsets[(t, dst)]], 1))
                 kind.append(np.full(len(idx), SPATIAL))
                 group.append(np.full(len(idx), k))
-                ratio.append(mf[key]["ratio"][()])
         for name in m.ring:
             key = f"{fid}/temporal/{name}"
             if key not in mf:
@@ -134,14 +132,13 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
             edges.append(np.stack([idx[:, 0] + offsets[(t, name)], idx[:, 1] + offsets[(t1, name)]], 1))
             kind.append(np.full(len(idx), TEMPORAL))
             group.append(np.full(len(idx), ring_index[name]))
-            ratio.append(mf[key]["ratio"][()])
     cat = (lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt))
     return SceneGraph(
         frame=np.asarray(frames, np.int64), camera=np.asarray(cams, np.int64),
         K=np.asarray(Ks, np.float64).reshape(-1, 3, 3), world_from_cam=np.asarray(poses, np.float64).reshape(-1, 4, 4),
         image=image.astype(np.int64), uv=cat(uvs, (0, 2), np.float64),
         edges=cat(edges, (0, 2), np.int64), kind=cat(kind, (0,), np.int64), group=cat(group, (0,), np.int64),
-        ratio=cat(ratio, (0,), np.float32), frame_ids=tuple(frame_ids), ring=tuple(m.ring))
+        frame_ids=tuple(frame_ids), ring=tuple(m.ring))
 
 
 def _indices(mf: h5py.File, key: str, n_a: int, n_b: int) -> np.ndarray:
@@ -257,12 +254,8 @@ def _skew_row(v: np.ndarray, i: int) -> np.ndarray:
 def _fundamental(g: SceneGraph, world_from_cam: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     """F (E, 3, 3) of image pairs (ia, ib): x_b^T F x_a = 0."""
     b_from_a = np.linalg.inv(world_from_cam)[ib] @ world_from_cam[ia]
-    R, t = b_from_a[:, :3, :3], b_from_a[:, :3, 3]
-    tx = np.zeros_like(R)
-    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
-    tx[:, 1, 0], tx[:, 2, 0], tx[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
     Kinv = np.linalg.inv(g.K)
-    return np.swapaxes(Kinv[ib], 1, 2) @ tx @ R @ Kinv[ia]
+    return np.swapaxes(Kinv[ib], 1, 2) @ skew(b_from_a[:, :3, 3]) @ b_from_a[:, :3, :3] @ Kinv[ia]
 
 
 def connected_tracks(g: SceneGraph, keep: np.ndarray) -> np.ndarray:
@@ -291,8 +284,7 @@ def connected_tracks(g: SceneGraph, keep: np.ndarray) -> np.ndarray:
 class TrackPoints:
     """N-view triangulation of tracks. Per track (T,): X (T, 3) world, angle (degrees, the
     widest pair of rays), views, cameras (distinct). Per observation (O,): node, track, depth
-    (z in its camera), sigma (1-sigma depth, metres), error (reprojection, px), residual
-    (O, 2) projection minus observation."""
+    (z in its camera), sigma (1-sigma depth, metres), error (reprojection, px)."""
 
     X: np.ndarray
     angle: np.ndarray
@@ -303,7 +295,6 @@ class TrackPoints:
     depth: np.ndarray
     sigma: np.ndarray
     error: np.ndarray
-    residual: np.ndarray
 
 
 def triangulate_tracks(g: SceneGraph, track_of_node: np.ndarray, world_from_cam: np.ndarray, *,
@@ -354,7 +345,7 @@ def triangulate_tracks(g: SceneGraph, track_of_node: np.ndarray, world_from_cam:
     cam_pair = np.unique(track * 64 + g.camera[img])
     cameras = np.bincount(cam_pair // 64, minlength=T)
     return TrackPoints(X=X, angle=angle, views=views, cameras=cameras, node=node, track=track, depth=Xc[:, 2],
-                       sigma=sigma, error=np.linalg.norm(residual, axis=1), residual=residual)
+                       sigma=sigma, error=np.linalg.norm(residual, axis=1))
 
 
 def robust_spread(d: np.ndarray, *, sigmas: float = 3.0, iterations: int = 8) -> float:

@@ -84,7 +84,7 @@ def rig_scene(errors_deg: np.ndarray | None, *, frames: int, noise_px: float = 0
     g = SceneGraph(frame=np.array(img_frame), camera=np.array(img_cam), K=np.array(img_K),
                    world_from_cam=np.array(img_pose), image=np.repeat(np.arange(len(seen)), [len(s) for s in seen]),
                    uv=np.concatenate(uvs), edges=e, kind=np.concatenate(kind), group=np.concatenate(group),
-                   ratio=np.full(len(e), 0.5, np.float32), frame_ids=tuple(f"{t:06d}" for t in range(frames)),
+                   frame_ids=tuple(f"{t:06d}" for t in range(frames)),
                    ring=tuple(names))
     cameras = {n: Camera(n, SIZE[0], SIZE[1], Ks[n], stated[n]) for n in names}
     fr = tuple(Frame(id=f"{t:06d}", images={n: Path(f"{n}.png") for n in names}, world_from_rig=world_from_rig(t))

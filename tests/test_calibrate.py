@@ -68,18 +68,24 @@ def test_connected_tracks_drops_a_track_with_two_keypoints_in_one_image():
     g = SceneGraph(frame=np.zeros(3, int), camera=np.arange(3), K=np.repeat(np.eye(3)[None], 3, 0),
                    world_from_cam=np.repeat(np.eye(4)[None], 3, 0), image=np.array([0, 0, 1, 2, 2]),
                    uv=np.zeros((5, 2)), edges=np.array([[0, 2], [2, 1], [3, 4]]), kind=np.full(3, SPATIAL),
-                   group=np.zeros(3, int), ratio=np.zeros(3, np.float32), frame_ids=("0",), ring=("a", "b", "c"))
+                   group=np.zeros(3, int), frame_ids=("0",), ring=("a", "b", "c"))
     # 0-2-1 chains two keypoints of image 0 into one point: a contradiction, dropped.
     np.testing.assert_array_equal(connected_tracks(g, np.array([True, True, False])), [-1, -1, -1, -1, -1])
     np.testing.assert_array_equal(connected_tracks(g, np.array([True, False, False])), [0, -1, 0, -1, -1])
 
 
-@pytest.mark.parametrize("magnitude,seed", [(0.3, 1), (1.0, 2), (2.0, 3)])
-def test_calibration_recovers_a_known_miscalibration_over_four_frames(magnitude, seed):
-    g, m, truth = rig_scene(_errors(magnitude, seed), frames=4, seed=seed)
+def _calibrated(magnitude: float, seed: int, frames: int) -> tuple[dict, np.ndarray, np.ndarray]:
+    """solve() on the geometric rig off by `magnitude` degrees: the calibration document and the
+    gauge-free rotation errors (degrees, per camera) before and after."""
+    g, m, truth = rig_scene(_errors(magnitude, seed), frames=frames, seed=seed)
     before = aligned_errors_deg({n: m.cameras[n].rig_from_cam for n in m.ring}, truth["T_rig_from_cam"])
     doc = solve(g, m, CalibrateConfig())
-    after = aligned_errors_deg(_refined(doc), truth["T_rig_from_cam"])
+    return doc, before, aligned_errors_deg(_refined(doc), truth["T_rig_from_cam"])
+
+
+@pytest.mark.parametrize("magnitude,seed", [(0.3, 1), (1.0, 2), (2.0, 3)])
+def test_calibration_recovers_a_known_miscalibration_over_four_frames(magnitude, seed):
+    doc, before, after = _calibrated(magnitude, seed, frames=4)
     assert doc["applied"]
     assert before.max() > 0.5 * magnitude
     assert after.max() < 0.03
@@ -88,10 +94,7 @@ def test_calibration_recovers_a_known_miscalibration_over_four_frames(magnitude,
 
 @pytest.mark.parametrize("magnitude,seed", [(0.3, 4), (1.0, 5)])
 def test_one_frame_corrects_what_the_ring_observes(magnitude, seed):
-    g, m, truth = rig_scene(_errors(magnitude, seed), frames=1, seed=seed)
-    before = aligned_errors_deg({n: m.cameras[n].rig_from_cam for n in m.ring}, truth["T_rig_from_cam"])
-    doc = solve(g, m, CalibrateConfig())
-    after = aligned_errors_deg(_refined(doc), truth["T_rig_from_cam"])
+    doc, before, after = _calibrated(magnitude, seed, frames=1)
     assert doc["applied"]
     # The residuals fall to the matching noise (0.3 px of noise per coordinate)...
     assert doc["held_out"]["spread_after_px"] < 0.5

@@ -155,7 +155,7 @@ def test_schema_accepts_generated_and_rejects_bad(pair_scene):
             jsonschema.validate(bad, schema)
 
 
-@pytest.mark.parametrize("name", ["../../x", "/tmp/abs", "", "a/b", "./name", ".hidden", "-rf", "a\\b", "x" * 201,
+@pytest.mark.parametrize("name", ["../../x", "/abs/scene", "", "a/b", "./name", ".hidden", "-rf", "a\\b", "x" * 201,
                                   "name\n"])
 def test_a_scene_name_must_be_one_plain_folder_name(pair_scene, tmp_path, name):
     """The scene names OUT/<scene>/: anything else would write outside --out or into another
