@@ -34,7 +34,8 @@ from scipy.spatial.transform import Rotation
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sfm_pseudo.calibrate import calibrate, calibration_path  # noqa: E402
+from sfm_pseudo.cache import calibration_path  # noqa: E402
+from sfm_pseudo.calibrate import calibrate  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo  # noqa: E402
 from sfm_pseudo.extract_matches import PRESETS as EXTRACT  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402

@@ -17,13 +17,12 @@ import os
 import platform
 import tempfile
 import time
-from functools import partial
 from pathlib import Path
 
-from sfm_pseudo.extract_matches import extract_matches
-from sfm_pseudo.parallel import run_scenes
+from sfm_pseudo.extract_matches import ExtractConfig
+from sfm_pseudo.run import RunOptions, run_stage
 from sfm_pseudo.synthetic import make_synthetic
-from sfm_pseudo.triangulate import triangulate
+from sfm_pseudo.triangulate import TriangulateConfig
 
 DATASETS = {  # training images, and pixels per image relative to 1936x1216
     "DDAD (train, 1936x1216)": (12_650 * 6, 1.0),
@@ -43,10 +42,12 @@ def copies(manifest: Path, n: int, folder: Path, tag: str) -> list[Path]:
 
 
 def pipeline(scenes: list[Path], out: Path, **kw) -> tuple[float, float, int]:
-    """Wall seconds of extract-matches then triangulate, the scenes' own seconds, images."""
+    """Wall seconds of extract-matches then triangulate (as the CLI runs them: validation, lock,
+    report), the scenes' own seconds, images."""
+    opts = RunOptions(progress=False, **kw)
     t0 = time.perf_counter()
-    res = run_scenes(partial(extract_matches, out_dir=out), scenes, progress=False, **kw)
-    res2 = run_scenes(partial(triangulate, out_dir=out), scenes, progress=False, **kw)
+    res = run_stage("extract-matches", scenes, out, ExtractConfig(), opts).results
+    res2 = run_stage("triangulate", scenes, out, TriangulateConfig(), opts).results
     wall = time.perf_counter() - t0
     bad = [r.error for r in res + res2 if r.status != "done"]
     assert not bad, bad

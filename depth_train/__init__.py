@@ -1,5 +1,5 @@
 """depth_train: surround-view depth networks pretrained on sfm-pseudo caches.
 
-The networks, datasets, losses and training stages arrive with their issues; the package
-exists now so that the layout of DESIGN.md holds from the first commit.
+config (ModelConfig, TrainConfig), data (the surround dataset), networks, losses, train (the
+two stages) and evaluate; see DESIGN.md.
 """

@@ -24,12 +24,11 @@ import h5py
 import numpy as np
 import torch
 
-from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, open_cache
+from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path
 from sfm_pseudo.errors import CacheError
-from sfm_pseudo.geometry import scale_intrinsics
+from sfm_pseudo.geometry import relative_pose, scale_intrinsics
 from sfm_pseudo.images import read_image, read_mask
 from sfm_pseudo.manifest import Manifest, load_manifest
-from sfm_pseudo.triangulate import pseudo_depth_path
 
 
 @dataclass(frozen=True)
@@ -95,7 +94,7 @@ class SurroundDataset(torch.utils.data.Dataset):
                  else rig_from_cam[k] for k, c in enumerate(cams)]
         sample["neighbours"] = torch.tensor(nbrs)
         sample["nbr_valid"] = torch.tensor(valid)
-        sample["nbr_from_cam"] = torch.tensor(np.stack([[np.linalg.inv(world[j]) @ world[k] for j in nbrs[k]]
+        sample["nbr_from_cam"] = torch.tensor(np.stack([[relative_pose(world[k], world[j]) for j in nbrs[k]]
                                                         for k in range(len(cams))]), dtype=torch.float32)
         sample["masks"] = torch.stack([self._mask(c) for c in cams])
         sample["travel"] = torch.tensor([[self._travel(frame, frames[k], c) for c in cams] for k in ("prev", "next")],
@@ -117,8 +116,7 @@ class SurroundDataset(torch.utils.data.Dataset):
         return rng.uniform([0.8, 0.8, -0.05], [1.2, 1.2, 0.05])  # brightness, contrast, colour shift
 
     def _image(self, path: Path, jitter) -> torch.Tensor:
-        img = cv2.resize(read_image(path), (self.cfg.width, self.cfg.height), interpolation=cv2.INTER_AREA)
-        x = torch.from_numpy(img.astype(np.float32) / 255.0).permute(2, 0, 1)
+        x = network_input(path, self.cfg.width, self.cfg.height)
         if jitter is not None:
             b, c, shift = jitter
             mean = x.mean()
@@ -173,7 +171,7 @@ def ring_neighbours(m: Manifest) -> tuple[np.ndarray, np.ndarray]:
 
 def _scene_rotations(m: Manifest, cal_dir: str | Path | None) -> np.ndarray:
     """The applied calibration's rotations (N, 3, 3) in ring order, identity without one."""
-    from sfm_pseudo.calibrate import calibration_path, load_rotations
+    from sfm_pseudo.calibrate import load_rotations
 
     if cal_dir is not None and calibration_path(cal_dir, m.scene).is_file():
         return load_rotations(calibration_path(cal_dir, m.scene), m)
@@ -185,3 +183,10 @@ def _rotated(T: np.ndarray, R: np.ndarray) -> np.ndarray:
     out = np.array(T, dtype=np.float64)
     out[:3, :3] = out[:3, :3] @ R
     return out
+
+
+def network_input(path: Path, width: int, height: int) -> torch.Tensor:
+    """An image as the networks take it: RGB resized (area) to width x height, float32 in
+    [0, 1], (3, H, W). Training and evaluation read images only through this."""
+    img = cv2.resize(read_image(path), (width, height), interpolation=cv2.INTER_AREA)
+    return torch.from_numpy(img.astype(np.float32) / 255.0).permute(2, 0, 1)

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from sfm_pseudo.errors import InputError
+
 
 @dataclass(frozen=True)
 class Distributed:
@@ -69,3 +71,23 @@ def init_distributed(device: str) -> Distributed:
     if not dist.is_initialized():
         dist.init_process_group(backend)
     return Distributed(dist.get_rank(), dist.get_world_size(), local_rank, backend)
+
+
+def check_device(name: str) -> torch.device:
+    """The torch device `name`, or InputError naming --device when it is not one or this
+    machine does not have it (before any work, not as a traceback in the first step)."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as exc:
+        raise InputError("--device", name, f"not a torch device ({str(exc).splitlines()[0][:120]})") from None
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise InputError("--device", name, "CUDA is not available on this machine (this torch build or driver)")
+        if device.index is not None and device.index >= count:
+            raise InputError("--device", name, f"this machine has {count} CUDA device(s)")
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise InputError("--device", name, "MPS is not available on this machine")
+    elif device.type not in ("cpu", "cuda", "mps"):
+        raise InputError("--device", name, "unsupported device type (cpu, cuda or mps)")
+    return device

@@ -15,6 +15,8 @@ from sfm_pseudo.images import read_image
 from sfm_pseudo.gt import gt_depth_image
 from sfm_pseudo.manifest import load_manifest
 
+from .data import network_input
+
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
@@ -82,9 +84,7 @@ def predict(model, manifest, frame) -> np.ndarray:
     """Metric depth (N, H, W) of every ring camera of one frame, at the original image size."""
     cfg = model.cfg
     cams = [manifest.cameras[c] for c in manifest.ring]
-    imgs = [cv2.resize(read_image(frame.images[c.name]), (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
-            for c in cams]
-    x = torch.from_numpy(np.stack(imgs).astype(np.float32) / 255).permute(0, 3, 1, 2)[None]
+    x = torch.stack([network_input(frame.images[c.name], cfg.width, cfg.height) for c in cams])[None]
     from sfm_pseudo.geometry import scale_intrinsics
 
     K = torch.tensor(np.stack([scale_intrinsics(c.K, cfg.width / c.width, cfg.height / c.height) for c in cams]),
@@ -161,3 +161,24 @@ def save_depth_strip(model, manifest_path: Path, path: Path, *, frame_index: int
         fig.savefig(tmp, dpi=80, format="png")
     plt.close(fig)
     return path
+
+
+def evaluate_checkpoint(checkpoint: Path, manifests: list[Path], *, median_scaling: bool = False,
+                        max_depth: float = 200.0, out: Path | None = None) -> tuple[dict, Path]:
+    """The `evaluate` verb: every manifest checked for GT first (InputError, nothing written),
+    the metrics of the checkpoint, a depth strip PNG and the JSON report (default: beside the
+    checkpoint, <name>_eval.json). Returns (report, its path)."""
+    from sfm_pseudo.atomic import write_json
+    from sfm_pseudo.gt import require_ground_truth
+
+    from .train import model_from_checkpoint
+
+    for m in manifests:
+        require_ground_truth(load_manifest(m))
+    model = model_from_checkpoint(checkpoint)
+    report = evaluate(model, manifests, median_scaling=median_scaling, max_depth=max_depth)
+    out = Path(out) if out else Path(checkpoint).with_name(Path(checkpoint).stem + "_eval.json")
+    strip = save_depth_strip(model, manifests[0], out.with_name(out.stem + "_depth.png"), max_depth=min(max_depth, 80))
+    report["depth_strip"] = str(strip) if strip else None
+    write_json(out, report)
+    return report, out

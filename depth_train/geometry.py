@@ -49,16 +49,16 @@ def backproject(depth: torch.Tensor, inv_K: torch.Tensor) -> torch.Tensor:
     return rays * depth.reshape(B, 1, H * W)
 
 
-def project(points: torch.Tensor, K: torch.Tensor, T: torch.Tensor, eps: float = 1e-6):
-    """points (B, 3, P) in frame a, K (B, 3, 3), T = b_from_a (B, 4, 4) -> (uv (B, 2, P), z (B, 1, P))."""
-    X = T[:, :3, :3] @ points + T[:, :3, 3:]
+def project(points: torch.Tensor, K: torch.Tensor, b_from_a: torch.Tensor, eps: float = 1e-6):
+    """points (B, 3, P) in frame a, K (B, 3, 3) of camera b, b_from_a (B, 4, 4) -> (uv (B, 2, P),
+    z (B, 1, P)) in camera b."""
+    X = b_from_a[:, :3, :3] @ points + b_from_a[:, :3, 3:]
     z = X[:, 2:3]
     uv = (K @ (X / z.clamp_min(eps)))[:, :2]
     return uv, z
 
 
-def to_grid_sample(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Pixel coordinates (B, 2, H*W) -> grid_sample coordinates (B, H, W, 2), align_corners=True."""
-    B = uv.shape[0]
-    g = uv.reshape(B, 2, height, width).permute(0, 2, 3, 1)
-    return torch.stack([2 * g[..., 0] / (width - 1) - 1, 2 * g[..., 1] / (height - 1) - 1], -1)
+def pixels_to_grid(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Pixel coordinates (*, 2) of an image of height x width -> grid_sample coordinates (*, 2)
+    in [-1, 1], for align_corners=True."""
+    return torch.stack([2 * uv[..., 0] / (width - 1) - 1, 2 * uv[..., 1] / (height - 1) - 1], -1)

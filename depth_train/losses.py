@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .geometry import backproject, project, to_grid_sample
+from .geometry import backproject, pixels_to_grid, project
 
 
 def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -45,15 +45,10 @@ def warp(source: torch.Tensor, depth: torch.Tensor, K_target: torch.Tensor, K_so
     pts = backproject(depth, torch.linalg.inv(K_target))
     uv, z = project(pts, K_source, source_from_target)
     Hs, Ws = source.shape[-2:]
-    grid = to_grid_sample(uv, H, W) if (Hs, Ws) == (H, W) else _grid_for(uv, H, W, Hs, Ws)
+    grid = pixels_to_grid(uv.reshape(B, 2, H, W).permute(0, 2, 3, 1), Hs, Ws)  # (B, H, W, 2)
     warped = F.grid_sample(source, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     inside = (uv[:, 0] >= 0) & (uv[:, 0] <= Ws - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= Hs - 1) & (z[:, 0] > 1e-3)
     return warped, inside.view(B, 1, H, W)
-
-
-def _grid_for(uv, H, W, Hs, Ws):
-    g = uv.reshape(uv.shape[0], 2, H, W).permute(0, 2, 3, 1)
-    return torch.stack([2 * g[..., 0] / (Ws - 1) - 1, 2 * g[..., 1] / (Hs - 1) - 1], -1)
 
 
 def temporal_loss(target: torch.Tensor, warped: list[torch.Tensor], sources: list[torch.Tensor],
@@ -90,7 +85,7 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, scale: int = 0) -> 
 def sample_depth(depth: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     """`depth` (B, 1, H, W) sampled bilinearly at uv (B, P, 2, pixels of this resolution): (B, P)."""
     B, _, H, W = depth.shape
-    grid = torch.stack([2 * uv[..., 0] / (W - 1) - 1, 2 * uv[..., 1] / (H - 1) - 1], -1)[:, None]  # (B, 1, P, 2)
+    grid = pixels_to_grid(uv, H, W)[:, None]  # (B, 1, P, 2)
     return F.grid_sample(depth, grid, mode="bilinear", align_corners=True)[:, 0, 0]
 
 

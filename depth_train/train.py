@@ -20,7 +20,6 @@ from __future__ import annotations
 import contextlib
 import json
 import random
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,77 +33,11 @@ from sfm_pseudo.errors import InputError
 from sfm_pseudo.lock import output_lock
 
 from .data import DataConfig, SurroundDataset
-from .distributed import init_distributed
+from .distributed import check_device, init_distributed
 from .losses import (scale_ratio, smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss,
                      translation_ratio, velocity_loss, warp)
-from .networks import ModelConfig, SurroundDepthModel
-
-STAGES = ("pretrain", "finetune")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    stage: str = "pretrain"
-    epochs: int = 20
-    batch_size: int = 1
-    lr: float = 1e-4
-    lr_step: int = 15  # epochs between learning-rate decays
-    lr_gamma: float = 0.1
-    seed: int = 0
-    device: str = "cpu"
-    num_workers: int = 0
-    pseudo_weight: float = 1.0
-    sigma_weighting: bool = False  # weight pseudo points by 1 / sigma
-    spatial_weight: float = 1.0
-    temporal_weight: float = 1.0
-    velocity_weight: float = 0.0  # > 0: supervise the predicted camera travel with the world poses
-    # (PackNet-SfM's velocity loss; not in SurroundDepth's recipe, off by default)
-    save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
-    sync_bn: bool = False  # under torchrun: batch-norm statistics over the global batch (CUDA only)
-    model: ModelConfig = field(default_factory=lambda: ModelConfig(height=192, width=320))
-
-    def __post_init__(self):
-        if self.stage not in STAGES:
-            raise ValueError(f"stage must be one of {STAGES}, got '{self.stage}'")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        """From a run's config.json (or any subset of its fields): ValueError naming the field
-        that is unknown or of the wrong type."""
-        out = _typed_fields(cls, d, "")
-        if "model" in out:
-            out["model"] = ModelConfig.from_dict({**asdict(ModelConfig(height=192, width=320)),
-                                                  **_typed_fields(ModelConfig, out["model"], "model.")})
-        return cls(**out)
-
-
-def _typed_fields(cls, d, where: str) -> dict:
-    """The fields of dataclass `cls` in `d`, each of its default's type (ints pass for floats,
-    lists for tuples; fields whose default is None or a dataclass are not checked here)."""
-    if not isinstance(d, dict):
-        raise ValueError(f"{where or 'config'}: expected a JSON object of {cls.__name__} fields, got {type(d).__name__}")
-    defaults = cls() if cls is not ModelConfig else ModelConfig(height=192, width=320)
-    out = {}
-    for key, value in d.items():
-        if key not in cls.__dataclass_fields__:
-            raise ValueError(f"{where}{key}: not a {cls.__name__} field")
-        default = getattr(defaults, key)
-        want = type(default)
-        if default is None or hasattr(default, "__dataclass_fields__"):
-            ok = True
-        elif want is tuple:
-            ok = isinstance(value, (list, tuple))
-        elif want is float:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        else:
-            ok = isinstance(value, want) and (want is bool or not isinstance(value, bool))
-        if not ok:
-            raise ValueError(f"{where}{key}: expected {want.__name__}, got {value!r}")
-        out[key] = float(value) if want is float else value
-    return out
+from .config import TrainConfig
+from .networks import SurroundDepthModel
 
 
 def seed_everything(seed: int) -> None:
@@ -120,11 +53,12 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, manifests: list[Path], *, pseudo_dir: Path | None, run: Path,
                  init: Path | None = None):
         if cfg.stage == "pretrain" and pseudo_dir is None:
-            raise ValueError("pretraining needs the pseudo-depth caches (--pseudo DIR)")
+            raise InputError("--pseudo", "", "pretraining needs the pseudo-depth caches (--pseudo DIR)")
+        check_device(cfg.device)
         self.dist = init_distributed(cfg.device)
         if cfg.batch_size % self.dist.world_size:
-            raise ValueError(f"batch size {cfg.batch_size} (global) does not split over {self.dist.world_size} "
-                             "processes")
+            raise InputError("--batch-size", str(cfg.batch_size), f"the global batch does not split over "
+                             f"{self.dist.world_size} processes")
         seed_everything(cfg.seed)
         self.cfg, self.run = cfg, Path(run)
         self.device = self.dist.device(cfg.device)
@@ -133,12 +67,12 @@ class Trainer:
         self.data = SurroundDataset(manifests, pseudo_dir=pseudo_dir, calibration_dir=pseudo_dir,
                                     cfg=DataConfig(height=mc.height, width=mc.width, augment=True), seed=cfg.seed)
         if len(self.data) == 0:
-            raise ValueError("no training samples: a target frame needs a previous and a next frame, so every "
-                             "scene needs at least 3 frames")
+            raise InputError("--manifests", "", "no training samples: a target frame needs a previous and a next "
+                             "frame, so every scene needs at least 3 frames")
         self.model = SurroundDepthModel(mc).to(self.device)
         if cfg.sync_bn:
             if self.device.type != "cuda":
-                raise ValueError("sync_bn needs CUDA devices (torch's SyncBatchNorm has no CPU implementation)")
+                raise InputError("--sync-bn", "", "needs CUDA devices (torch's SyncBatchNorm has no CPU implementation)")
             self.model = nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, cfg.lr_step, cfg.lr_gamma)
@@ -299,7 +233,8 @@ class Trainer:
         mine, theirs = _defining(self.cfg.to_dict()), _defining(state["config"])
         if mine != theirs:
             changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-            raise ValueError(f"{last}: made with another config ({', '.join(changed)} differ); use a new --run folder")
+            raise InputError(last, "config", f"made with another config ({', '.join(changed)} differ); use a new "
+                             "--run folder")
         _load_weights(self.model, state, last)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])

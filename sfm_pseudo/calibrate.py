@@ -49,9 +49,8 @@ from scipy.spatial.transform import Rotation
 
 from . import __version__
 from .atomic import write_json
-from .cache import MATCHES_FORMAT, canonical, open_cache
+from .cache import MATCHES_FORMAT, calibration_path, canonical, is_current, matches_path, open_cache
 from .errors import CacheError
-from .extract_matches import matches_path
 from .manifest import Manifest, load_manifest
 from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph, matches_config,
                      robust_spread, rotate_cameras, SampsonResiduals, solve_normal,
@@ -90,10 +89,6 @@ class CalibrateConfig:
         return {**asdict(self), "loss_scales": list(self.loss_scales), "algorithm": ALGORITHM}
 
 
-def calibration_path(out_dir: Path, scene: str) -> Path:
-    return Path(out_dir) / scene / "calibration.json"
-
-
 def calibrate(manifest_path: Path, out_dir: Path, cfg: CalibrateConfig = CalibrateConfig(), *,
               overwrite: bool = False) -> tuple[str, Path, dict]:
     """Calibrate one scene from OUT/<scene>/matches.h5. Returns (status, path, stats)."""
@@ -105,25 +100,16 @@ def calibrate(manifest_path: Path, out_dir: Path, cfg: CalibrateConfig = Calibra
             raise CacheError(src, "manifest_sha256", "made from another version of the manifest; rerun extract-matches")
         match_cfg = matches_config(mf)
         config = {"calibrate": cfg.to_dict(), "matches_config": match_cfg}
-        if not overwrite and is_current(path, config=config, manifest_sha256=m.sha256):
+        if not overwrite and is_current(path, fmt=CALIBRATION_FORMAT, config=config, manifest_sha256=m.sha256):
             return "skipped", path, json.loads(path.read_text())["summary"]
         g = load_graph(mf, m, use_world_poses=match_cfg.get("use_world_poses", True))
     t0 = time.perf_counter()
-    band = match_cfg["match"].get("guided_band", 0.0) / match_cfg["sift"]["scale"]
+    band = match_cfg["match"].get("guided_band", 0.0)
     doc = solve(g, m, cfg, band=band or None)
     doc["seconds"] = time.perf_counter() - t0
     write_json(path, {"format": CALIBRATION_FORMAT, "version": __version__, "manifest_sha256": m.sha256,
                       "config": canonical(config), "scene": m.scene, **doc})
     return "done", path, doc["summary"]
-
-
-def is_current(path: Path, *, config: dict, manifest_sha256: str) -> bool:
-    try:
-        doc = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return False
-    return (isinstance(doc, dict) and doc.get("format") == CALIBRATION_FORMAT and doc.get("config") == canonical(config)
-            and doc.get("manifest_sha256") == manifest_sha256)
 
 
 def load_rotations(path: Path, m: Manifest) -> np.ndarray:

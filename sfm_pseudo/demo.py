@@ -6,15 +6,18 @@ import time
 from pathlib import Path
 
 from .atomic import write_json
-from .evaluate_pseudo import evaluate_pseudo, format_table
-from .extract_matches import extract_matches
+from .calibrate import CalibrateConfig
+from .evaluate_pseudo import EvalConfig, format_table
+from .extract_matches import PRESETS as EXTRACT_PRESETS
+from .run import RunOptions, run_stage
 from .synthetic import make_synthetic
-from .triangulate import triangulate
+from .triangulate import PRESETS as TRIANGULATE_PRESETS
 
 
 def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 384), train: bool = False,
              train_steps: int = 100) -> dict:
-    """make-synthetic -> extract-matches -> triangulate -> evaluate-pseudo under `out`.
+    """make-synthetic -> extract-matches -> triangulate -> evaluate-pseudo under `out`, each
+    stage run as the CLI runs it (sfm_pseudo.run: validation, lock, report).
 
     Returns the report (also written to out/demo_report.json); report["table"] is the text
     table of evaluate-pseudo.
@@ -25,13 +28,16 @@ def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 
     manifest = make_synthetic(out / "scene", cameras=6, frames=frames, size=size)
     timings["make-synthetic"] = time.perf_counter() - t
     stages = {}
-    for name, fn in (("extract-matches", extract_matches), ("triangulate", triangulate),
-                     ("evaluate-pseudo", evaluate_pseudo)):
-        t = time.perf_counter()
-        status, path, stats = fn(manifest, out / "pipeline")
-        timings[name] = time.perf_counter() - t
-        stages[name] = {"status": status, "output": str(path)}
-    metrics = stats  # evaluate-pseudo, the last stage, returns the scene metrics
+    for name, cfg, extra in (("extract-matches", EXTRACT_PRESETS["overlap"], {}),
+                             ("triangulate", TRIANGULATE_PRESETS["default"], {"calibration": CalibrateConfig()}),
+                             ("evaluate-pseudo", EvalConfig(), {})):
+        outcome = run_stage(name, [manifest], out / "pipeline", cfg, RunOptions(jobs=1), **extra)
+        [result] = outcome.results
+        if result.status == "failed":
+            raise RuntimeError(f"demo: {name} failed: {result.error}")
+        timings[name] = outcome.seconds
+        stages[name] = {"status": result.status, "output": result.output}
+    metrics = result.stats  # evaluate-pseudo, the last stage, returns the scene metrics
     if train:
         stages["train"] = _train(manifest, out, train_steps)
     report = {"manifest": str(manifest), "stages": stages,

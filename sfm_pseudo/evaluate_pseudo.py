@@ -15,11 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_json
-from .cache import PSEUDO_DEPTH_FORMAT, open_cache
+from .cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path, read_pseudo_depth
 from .errors import CacheError
 from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
-from .triangulate import pseudo_depth_path, read_pseudo_depth
 
 
 @dataclass(frozen=True)
@@ -113,7 +112,6 @@ MULTI_VIEW = "multi-view"  # points of tracks with more than two views (partner 
 def calibration_health(out_dir: Path, scene: str) -> dict | None:
     """The calibration beside the caches, condensed: applied, degrees per camera, per pair the
     residual median before/after and the matches, warnings. None when there is none."""
-    from .calibrate import calibration_path
 
     path = calibration_path(out_dir, scene)
     try:

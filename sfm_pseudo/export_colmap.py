@@ -18,10 +18,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .cache import PSEUDO_DEPTH_FORMAT, open_cache
-from .calibrate import calibration_path, load_rotations
+from .cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path, read_pseudo_depth
+from .calibrate import load_rotations
+from .geometry import relative_pose
 from .manifest import Manifest, load_manifest
-from .triangulate import pseudo_depth_path, read_pseudo_depth
 
 
 def colmap_path(out_dir: Path, scene: str) -> Path:
@@ -51,7 +51,7 @@ def export_colmap(manifest_path: Path, out_dir: Path) -> tuple[str, Path, dict]:
     rig = pycolmap.Rig(rig_id=1)
     rig.add_ref_sensor(_sensor(pycolmap, ids[ref]))
     for name in m.ring[1:]:
-        rig.add_sensor(_sensor(pycolmap, ids[name]), _rigid(pycolmap, np.linalg.inv(rig_from_cam[name]) @ rig_from_cam[ref]))
+        rig.add_sensor(_sensor(pycolmap, ids[name]), _rigid(pycolmap, relative_pose(rig_from_cam[ref], rig_from_cam[name])))
     rec.add_rig(rig)
     stats = {"frames": 0, "images": 0, "points": 0, "observations": 0}
     src = pseudo_depth_path(out_dir, m.scene)

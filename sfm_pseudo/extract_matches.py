@@ -14,7 +14,7 @@ Cache layout (`sfm-pseudo/matches@1`; root attributes as in sfm_pseudo.cache):
         ratio          (M,)   float32   Lowe ratio, the worse of the two directions
         epipolar       (M, 2) float32   distance to the epipolar line in dst and in src, pixels
                                         of the original image
-        inlier         (M,)   bool      both distances <= gamma / working scale
+        inlier         (M,)   bool      both distances <= gamma
 
 `k` is the index of the pair in `Manifest.pairs()`. Every ratio-test match is stored with its
 distances, so later stages can re-threshold gamma without matching again (up to the guided
@@ -29,19 +29,19 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from .cache import MATCHES_FORMAT, is_current, write_cache
+from .cache import MATCHES_FORMAT, chunk_path, is_current, matches_path, pair_key, temporal_key, write_cache
 from .errors import CacheError, InputError
 from .features import SiftConfig, decode_reduction, detect
 from .images import read_image, read_mask
 from .manifest import Manifest, load_manifest
-from .geometry import fundamental_matrix
-from .matching import MatchConfig, epipolar_filter, match_descriptors, match_queries
+from .geometry import fundamental_matrix, nearest_pixel, relative_pose
+from .matching import MatchConfig, calibrated_epipolar_distances, match_descriptors, match_queries
 from .regions import RegionConfig, pair_regions
 
 
@@ -54,8 +54,11 @@ class ExtractConfig:
     temporal: bool = True  # also match each camera with itself in the next frame (needs world poses)
 
     def to_dict(self) -> dict:
-        return {"sift": self.sift.to_dict(), "region": self.region.to_dict(), "match": self.match.to_dict(),
-                "use_world_poses": self.use_world_poses, "temporal": self.temporal}
+        """The cache key: every field (asdict, so a new one cannot be left out) and ALGORITHM."""
+        return {**asdict(self), "algorithm": ALGORITHM}
+
+
+ALGORITHM = 1  # bump when the matches change for the same config (part of the cache key)
 
 
 TEMPORAL_QUERY_PX = 8.0  # spatial matches this close to their epipolar line are checked over time
@@ -70,14 +73,6 @@ PRESETS = {
     # scene calibration and the multi-view tracks.
     "overlap": ExtractConfig(),
 }
-
-
-def matches_path(out_dir: Path, scene: str) -> Path:
-    return Path(out_dir) / scene / "matches.h5"
-
-
-def chunk_path(out_dir: Path, scene: str, k: int) -> Path:
-    return Path(out_dir) / scene / "matches.chunks" / f"{k:04d}.h5"
 
 
 def extract_matches(manifest_path: Path, out_dir: Path, cfg: ExtractConfig = ExtractConfig(), *,
@@ -169,7 +164,7 @@ def scene_regions(m: Manifest, cfg: RegionConfig) -> dict[tuple[str, str], tuple
     out = {}
     for src, dst in m.pairs():
         a, b = m.cameras[src], m.cameras[dst]
-        T = np.linalg.inv(b.rig_from_cam) @ a.rig_from_cam
+        T = relative_pose(a.rig_from_cam, b.rig_from_cam)
         out[(src, dst)] = pair_regions(a.K, (a.width, a.height), b.K, (b.width, b.height), T, cfg)
     return out
 
@@ -219,7 +214,7 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
     for k, (src, dst) in enumerate(m.pairs()):
         if src not in feats or dst not in feats:
             continue
-        a, b = _match_pair(f.create_group(f"{frame.id}/pairs/{k}"), m, frame, src, dst, feats, regions[(src, dst)],
+        a, b = _match_pair(f.create_group(pair_key(frame.id, k)), m, frame, src, dst, feats, regions[(src, dst)],
                            cfg, stats)
         matched[src].append(a)
         matched[dst].append(b)
@@ -246,7 +241,7 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
             continue
         (a, qa), (b, qb) = feats0[name], feats1[name]
         t = time.perf_counter()
-        T = np.linalg.inv(w1) @ w0
+        T = relative_pose(w0, w1)
         F = fundamental_matrix(cam.K, cam.K, T)
         fwd, r_fwd = match_queries(a.descriptors, b.descriptors, qa, cfg.match, uv_a=a.uv, uv_b=b.uv,
                                    **_guidance(F, cfg))
@@ -256,13 +251,13 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         matches, first = np.unique(both, axis=0, return_index=True)
         ratio = np.concatenate([r_fwd, r_bwd])[first]
         sec["matching"] += time.perf_counter() - t
-        F, epi = epipolar_filter(cam.K, cam.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
-        g = f.create_group(f"{f0.id}/temporal/{name}")
+        F, epi = calibrated_epipolar_distances(cam.K, cam.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
+        g = f.create_group(temporal_key(f0.id, name))
         g.attrs.update(camera=name, next=f1.id, F=F, cam_next_from_cam=T)
         g.create_dataset("matches", data=matches.astype(np.int32))
         g.create_dataset("ratio", data=ratio.astype(np.float32))
         g.create_dataset("epipolar", data=epi)
-        g.create_dataset("inlier", data=np.all(epi <= cfg.match.gamma / cfg.sift.scale, axis=1))
+        g.create_dataset("inlier", data=np.all(epi <= cfg.match.gamma, axis=1))
         stats["temporal_matches"] += len(matches)
 
 
@@ -279,8 +274,8 @@ def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfi
     matches = np.stack([ia[local[:, 0]], ib[local[:, 1]]], 1) if len(local) else np.zeros((0, 2), np.int64)
     sec["matching"] += time.perf_counter() - t
     t = time.perf_counter()
-    F, epi = epipolar_filter(m.cameras[src].K, m.cameras[dst].K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
-    inlier = np.all(epi <= cfg.match.gamma / cfg.sift.scale, axis=1)
+    F, epi = calibrated_epipolar_distances(m.cameras[src].K, m.cameras[dst].K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
+    inlier = np.all(epi <= cfg.match.gamma, axis=1)
     sec["filtering"] += time.perf_counter() - t
     g.attrs.update(src=src, dst=dst, F=F, cam_dst_from_cam_src=T, candidates=[len(ia), len(ib)])
     g.create_dataset("matches", data=matches.astype(np.int32))
@@ -297,28 +292,8 @@ def _guidance(F: np.ndarray, cfg: ExtractConfig) -> dict:
     """Guided-matching arguments in original pixels (none when cfg.match.guided_band is 0)."""
     if cfg.match.guided_band <= 0:
         return {}
-    return {"F": F, "band": cfg.match.guided_band / cfg.sift.scale}
+    return {"F": F, "band": cfg.match.guided_band}
 
 
 def _inside(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    h, w = mask.shape
-    iu = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
-    iv = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
-    return mask[iv, iu]
-
-
-def read_pair_matches(f, frame_id: str, k: int, *, gamma_px: float | None = None) -> dict:
-    """One pair's matches from an open matches.h5: uv_src, uv_dst (M, 2), ratio, epipolar, names.
-
-    gamma_px re-thresholds the stored epipolar distances (original pixels); None keeps the
-    cache's own inlier flags.
-    """
-    g = f[f"{frame_id}/pairs/{k}"]
-    src, dst = g.attrs["src"], g.attrs["dst"]
-    idx = g["matches"][()]
-    epi = g["epipolar"][()]
-    keep = g["inlier"][()] if gamma_px is None else np.all(epi <= gamma_px, axis=1)
-    return {"src": src, "dst": dst, "T": g.attrs["cam_dst_from_cam_src"],
-            "uv_src": f[f"{frame_id}/{src}/keypoints"][()][idx[keep, 0]],
-            "uv_dst": f[f"{frame_id}/{dst}/keypoints"][()][idx[keep, 1]],
-            "ratio": g["ratio"][()][keep], "epipolar": epi[keep]}
+    return mask[nearest_pixel(uv, mask.shape)]

@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from .geometry import nearest_pixel
+
 
 @dataclass(frozen=True)
 class SiftConfig:
@@ -47,9 +49,6 @@ class Features:
 
     def __len__(self) -> int:
         return len(self.uv)
-
-    def subset(self, keep: np.ndarray) -> "Features":
-        return Features(self.uv[keep], self.scale[keep], self.orientation[keep], self.descriptors[keep])
 
 
 def decode_reduction(scale: float) -> int:
@@ -162,9 +161,6 @@ def _colmap(img, mask, cfg: SiftConfig):
     kp, desc = sift.extract(np.ascontiguousarray(img))
     uv = kp[:, :2] - 0.5  # COLMAP: (0.5, 0.5) is the centre of the top-left pixel
     if mask is not None and len(uv):
-        h, w = mask.shape
-        iu = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
-        iv = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
-        keep = mask[iv, iu]
+        keep = mask[nearest_pixel(uv, mask.shape)]
         kp, desc, uv = kp[keep], desc[keep], uv[keep]
     return uv, kp[:, 2], np.degrees(kp[:, 3]), desc

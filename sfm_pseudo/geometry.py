@@ -50,6 +50,14 @@ def relative_pose(ref_from_cam_i: np.ndarray, ref_from_cam_j: np.ndarray) -> np.
     return invert_pose(ref_from_cam_j) @ np.asarray(ref_from_cam_i, dtype=np.float64)
 
 
+def nearest_pixel(uv: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column (N,) int of the pixel nearest to each uv (N, 2, OpenCV convention: pixel
+    centres at integers), clipped into an image of `shape` (H, W, ...): index with img[rows, cols]."""
+    h, w = shape[:2]
+    return (np.clip(np.round(uv[:, 1]).astype(np.int64), 0, h - 1),
+            np.clip(np.round(uv[:, 0]).astype(np.int64), 0, w - 1))
+
+
 def transform_points(b_from_a: np.ndarray, X_a: np.ndarray) -> np.ndarray:
     """Map points (*, N, 3) from frame a to frame b with a (4, 4) or (*, 4, 4) transform."""
     T = np.asarray(b_from_a, dtype=np.float64)
@@ -207,12 +215,6 @@ def triangulation_angle(X_i: np.ndarray, cam_j_from_cam_i: np.ndarray) -> np.nda
 def depths_in_both(X_i: np.ndarray, cam_j_from_cam_i: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """z of X (N, 3, camera i frame) in camera i and in camera j, (N,) each."""
     return X_i[..., 2], transform_points(cam_j_from_cam_i, X_i)[..., 2]
-
-
-def in_front(X_i: np.ndarray, cam_j_from_cam_i: np.ndarray, *, min_depth: float = 0.0) -> np.ndarray:
-    """Cheirality: True where X lies in front of both cameras (z > min_depth in each), (N,)."""
-    z_i, z_j = depths_in_both(X_i, cam_j_from_cam_i)
-    return (z_i > min_depth) & (z_j > min_depth)
 
 
 def reprojection_errors(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray, X_i: np.ndarray,

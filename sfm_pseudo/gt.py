@@ -52,9 +52,7 @@ def true_correspondences(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.
         v, u = np.nonzero(depth_i > 0)
         uv_i = np.stack([u, v], 1).astype(np.float64)
     uv_i = np.asarray(uv_i, dtype=np.float64)
-    ui = np.clip(np.round(uv_i[:, 0]).astype(int), 0, W - 1)
-    vi = np.clip(np.round(uv_i[:, 1]).astype(int), 0, H - 1)
-    z_i = depth_i[vi, ui].astype(np.float64)
+    z_i = depth_i[geo.nearest_pixel(uv_i, depth_i.shape)].astype(np.float64)
     X_j = geo.transform_points(cam_j_from_cam_i, geo.backproject(K_i, uv_i, z_i))
     uv_j, z_j = geo.project(K_j, X_j)
     Hj, Wj = depth_j.shape
@@ -62,8 +60,6 @@ def true_correspondences(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.
     inside &= (uv_j[:, 0] > -0.5) & (uv_j[:, 0] < Wj - 0.5) & (uv_j[:, 1] > -0.5) & (uv_j[:, 1] < Hj - 0.5)
     visible = np.zeros(len(uv_i), dtype=bool)
     idx = np.flatnonzero(inside)
-    uj = np.clip(np.round(uv_j[idx, 0]).astype(int), 0, Wj - 1)
-    vj = np.clip(np.round(uv_j[idx, 1]).astype(int), 0, Hj - 1)
-    d_j = depth_j[vj, uj]
+    d_j = depth_j[geo.nearest_pixel(uv_j[idx], depth_j.shape)]
     visible[idx] = (d_j > 0) & (np.abs(d_j - z_j[idx]) <= rel_tol * z_j[idx])
     return uv_i, uv_j, visible

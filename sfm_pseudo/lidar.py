@@ -37,9 +37,9 @@ def cam_from_lidar(frame: Frame, camera: Camera) -> np.ndarray:
     lid = frame.lidar
     world_from_cam = frame.world_from_camera(camera)
     if lid.world_from_lidar is not None and world_from_cam is not None:
-        return geo.invert_pose(world_from_cam) @ lid.world_from_lidar
+        return geo.relative_pose(lid.world_from_lidar, world_from_cam)
     rig_from_lidar = lid.rig_from_lidar if lid.rig_from_lidar is not None else np.eye(4)
-    return geo.invert_pose(camera.rig_from_cam) @ rig_from_lidar
+    return geo.relative_pose(rig_from_lidar, camera.rig_from_cam)
 
 
 def lidar_depth_image(frame: Frame, camera: Camera, *, min_z: float = 0.1) -> np.ndarray:

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from . import geometry as geo
 from .errors import InputError, ManifestError
 from .images import image_size
 
@@ -99,8 +100,8 @@ class Manifest:
         if use_world_poses:
             wa, wb = frame.world_from_camera(a), frame.world_from_camera(b)
             if wa is not None and wb is not None:
-                return np.linalg.inv(wb) @ wa
-        return np.linalg.inv(b.rig_from_cam) @ a.rig_from_cam
+                return geo.relative_pose(wa, wb)
+        return geo.relative_pose(a.rig_from_cam, b.rig_from_cam)
 
 
 # --------------------------------------------------------------------------------------

@@ -33,9 +33,9 @@ class MatchConfig:
     mutual: bool = True
     matcher: str = "auto"  # auto | brute | flann
     flann_above: int = 400_000_000  # auto: FLANN when n_a * n_b exceeds this (20k x 20k)
-    gamma: float = 1.0  # epipolar threshold, pixels at the working resolution, in both images
+    gamma: float = 1.0  # epipolar threshold, pixels of the original image, in both images
     guided_band: float = 16.0  # compare only keypoints this close to each other's epipolar line
-    # (working px, both images; 0 = compare with every keypoint of the region)
+    # (original px, both images; 0 = compare with every keypoint of the region)
 
     def __post_init__(self):
         if self.matcher not in ("auto", "brute", "flann"):
@@ -59,7 +59,7 @@ def two_nearest(query: np.ndarray, train: np.ndarray, *, method: str = "brute",
     """Indices (Q, 2) and Euclidean distances (Q, 2) of the two nearest train descriptors."""
     if method == "flann":
         return _flann_two_nearest(query, train)
-    return _brute_two_nearest(query, train, block=block)[0]
+    return _exact_both_ways(query, train, block=block)[0]
 
 
 def _flann_two_nearest(query, train):
@@ -70,12 +70,12 @@ def _flann_two_nearest(query, train):
     return idx.astype(np.int64), np.sqrt(np.maximum(d2, 0)).astype(np.float32)
 
 
-def _brute_two_nearest(a: np.ndarray, b: np.ndarray, *, block: int = 2048):
+def _exact_both_ways(a: np.ndarray, b: np.ndarray, *, block: int = 2048):
     """Exact two nearest neighbours in both directions: ((idx_ab, d_ab), (idx_ba, d_ba))."""
-    return nearest_two(a, b, block=block), nearest_two(b, a, block=block)
+    return exact_two_nearest(a, b, block=block), exact_two_nearest(b, a, block=block)
 
 
-def nearest_two(query: np.ndarray, train: np.ndarray, *, block: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+def exact_two_nearest(query: np.ndarray, train: np.ndarray, *, block: int = 2048) -> tuple[np.ndarray, np.ndarray]:
     """Exact two nearest train descriptors of each query, for unit-norm descriptors.
 
     For unit vectors |x - y|^2 = 2 - 2 x.y, so the nearest neighbours are the largest dot
@@ -97,7 +97,7 @@ def nearest_two(query: np.ndarray, train: np.ndarray, *, block: int = 2048) -> t
     return torch.cat(idx).numpy(), torch.cat(dist).numpy()
 
 
-def guided_nearest_two(desc_q: np.ndarray, uv_q: np.ndarray, desc_t: np.ndarray, uv_t: np.ndarray,
+def guided_two_nearest(desc_q: np.ndarray, uv_q: np.ndarray, desc_t: np.ndarray, uv_t: np.ndarray,
                        F: np.ndarray, band: float, *, block: int = 128, reverse: bool = True):
     """Two nearest neighbours under the epipolar constraint, for unit-norm descriptors.
 
@@ -240,20 +240,20 @@ def match_queries(desc_a: np.ndarray, desc_b: np.ndarray, queries: np.ndarray, c
     Returns matches (M, 2) into a and b, and the ratio (M,)."""
     guided = _is_guided(F, band, uv_a, uv_b)
     if guided:
-        (nn_ab, d_ab), _ = guided_nearest_two(desc_a[queries], uv_a[queries], desc_b, uv_b, F, band, block=block,
+        (nn_ab, d_ab), _ = guided_two_nearest(desc_a[queries], uv_a[queries], desc_b, uv_b, F, band, block=block,
                                                 reverse=False)
     else:
-        nn_ab, d_ab = nearest_two(desc_a[queries], desc_b)
+        nn_ab, d_ab = exact_two_nearest(desc_a[queries], desc_b)
     ratio = _ratio(d_ab)
     keep = ratio < cfg.ratio
     if cfg.mutual and keep.any():
         cand = np.flatnonzero(keep)
         back = nn_ab[cand, 0]
         if guided:
-            (nn_ba, d_ba), _ = guided_nearest_two(desc_b[back], uv_b[back], desc_a, uv_a, F.T, band, block=block,
+            (nn_ba, d_ba), _ = guided_two_nearest(desc_b[back], uv_b[back], desc_a, uv_a, F.T, band, block=block,
                                                     reverse=False)
         else:
-            nn_ba, d_ba = nearest_two(desc_b[back], desc_a)
+            nn_ba, d_ba = exact_two_nearest(desc_b[back], desc_a)
         ratio_ba = _ratio(d_ba)
         ok = (nn_ba[:, 0] == queries[cand]) & (ratio_ba < cfg.ratio)
         keep[cand[~ok]] = False
@@ -274,13 +274,13 @@ def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, cfg: MatchConfig,
     guided matching (module doc), which needs the locations.
     """
     if _is_guided(F, band, uv_a, uv_b):
-        (nn_ab, d_ab), (nn_ba, d_ba) = guided_nearest_two(desc_a, uv_a, desc_b, uv_b, F, band, block=block)
+        (nn_ab, d_ab), (nn_ba, d_ba) = guided_two_nearest(desc_a, uv_a, desc_b, uv_b, F, band, block=block)
     else:
         method = cfg.matcher
         if method == "auto":
             method = "flann" if len(desc_a) * len(desc_b) > cfg.flann_above else "brute"
         if method == "brute":
-            (nn_ab, d_ab), (nn_ba, d_ba) = _brute_two_nearest(desc_a, desc_b)
+            (nn_ab, d_ab), (nn_ba, d_ba) = _exact_both_ways(desc_a, desc_b)
         else:
             nn_ab, d_ab = _flann_two_nearest(desc_a, desc_b)
             nn_ba, d_ba = _flann_two_nearest(desc_b, desc_a) if cfg.mutual else (None, None)
@@ -315,7 +315,7 @@ def _collapse_duplicates(matches, ratio, uv_a, uv_b, tol: float = 0.01):
     return matches[keep], ratio[keep]
 
 
-def epipolar_filter(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray, uv_i: np.ndarray,
+def calibrated_epipolar_distances(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray, uv_i: np.ndarray,
                     uv_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """F from the calibration and the epipolar distances (M, 2) [in image j, in image i], px."""
     F = geo.fundamental_matrix(K_i, K_j, cam_j_from_cam_i)

@@ -21,8 +21,9 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .cache import pair_key, temporal_key
 from .errors import CacheError
-from .geometry import skew
+from .geometry import relative_pose, skew
 from .manifest import Manifest
 
 SPATIAL, TEMPORAL = 0, 1
@@ -115,14 +116,14 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
     edges, kind, group = [], [], []
     for t, fid in enumerate(frame_ids):
         for k, (src, dst) in enumerate(m.pairs()):
-            key = f"{fid}/pairs/{k}"
+            key = pair_key(fid, k)
             if key in mf and (t, src) in offsets and (t, dst) in offsets:
                 idx = _indices(mf, key, counts[(t, src)], counts[(t, dst)])
                 edges.append(np.stack([idx[:, 0] + offsets[(t, src)], idx[:, 1] + offsets[(t, dst)]], 1))
                 kind.append(np.full(len(idx), SPATIAL))
                 group.append(np.full(len(idx), k))
         for name in m.ring:
-            key = f"{fid}/temporal/{name}"
+            key = temporal_key(fid, name)
             if key not in mf:
                 continue
             t1 = frame_ids.index(str(mf[key].attrs["next"]))
@@ -198,7 +199,7 @@ class SampsonResiduals:
         self.fa, self.fb = f[g.image[e[:, 0]]], f[g.image[e[:, 1]]]
 
     def _essential(self, world_from_cam: np.ndarray) -> np.ndarray:
-        b_from_a = np.linalg.inv(world_from_cam)[self.ib] @ world_from_cam[self.ia]
+        b_from_a = relative_pose(world_from_cam[self.ia], world_from_cam[self.ib])
         return skew(b_from_a[:, :3, 3]) @ b_from_a[:, :3, :3]
 
     def _lines(self, E: np.ndarray):
@@ -253,7 +254,7 @@ def _skew_row(v: np.ndarray, i: int) -> np.ndarray:
 
 def _fundamental(g: SceneGraph, world_from_cam: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     """F (E, 3, 3) of image pairs (ia, ib): x_b^T F x_a = 0."""
-    b_from_a = np.linalg.inv(world_from_cam)[ib] @ world_from_cam[ia]
+    b_from_a = relative_pose(world_from_cam[ia], world_from_cam[ib])
     Kinv = np.linalg.inv(g.K)
     return np.swapaxes(Kinv[ib], 1, 2) @ skew(b_from_a[:, :3, 3]) @ b_from_a[:, :3, :3] @ Kinv[ia]
 

@@ -40,16 +40,14 @@ import h5py
 import numpy as np
 
 from . import geometry as geo
-from .cache import MATCHES_FORMAT, PSEUDO_DEPTH_FORMAT, is_current, open_cache, write_cache
+from .cache import (MATCHES_FORMAT, PSEUDO_DEPTH_FORMAT, image_key, is_current, matches_path, open_cache,
+                    pseudo_depth_path, write_cache)
 from .calibrate import CalibrateConfig, calibrate as run_calibration, load_rotations
 from .errors import CacheError
-from .extract_matches import matches_path
 from .manifest import Manifest, load_manifest
 from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph,
                      matches_config, robust_spread, rotate_cameras, triangulate_tracks)
 
-FIELDS = ("uv", "depth", "sigma", "angle", "reproj", "partner")
-TRACK_FIELDS = ("track", "views")
 ALGORITHM = 2  # bump when results change for the same config (part of the cache key)
 
 
@@ -95,10 +93,6 @@ PRESETS = {
 }
 
 
-def pseudo_depth_path(out_dir: Path, scene: str) -> Path:
-    return Path(out_dir) / scene / "pseudo_depth.h5"
-
-
 def triangulate(manifest_path: Path, out_dir: Path, cfg: TriangulateConfig = TriangulateConfig(), *,
                 overwrite: bool = False, calibration: CalibrateConfig = CalibrateConfig()) -> tuple[str, Path, dict]:
     """Triangulate one scene from OUT/<scene>/matches.h5. Returns (status, path, stats)."""
@@ -119,12 +113,12 @@ def triangulate(manifest_path: Path, out_dir: Path, cfg: TriangulateConfig = Tri
         config["calibration"] = np.round(rotations, 12).tolist()
     if not overwrite and is_current(path, fmt=PSEUDO_DEPTH_FORMAT, config=config, manifest_sha256=m.sha256):
         return "skipped", path, {}
-    band = match_cfg["match"].get("guided_band", 0.0) / match_cfg["sift"]["scale"]
+    band = match_cfg["match"].get("guided_band", 0.0)
     if band and cfg.gamma is not None and cfg.gamma > band:
         raise CacheError(src_path, "config.match.guided_band",
                          f"holds only matches within {band:g} px of their epipolar lines, below gamma "
                          f"{cfg.gamma:g} px; rerun extract-matches with --guided-band >= "
-                         f"{cfg.gamma * match_cfg['sift']['scale']:g}")
+                         f"{cfg.gamma:g}")
     with open_cache(src_path, MATCHES_FORMAT) as mf:
         g = load_graph(mf, m, use_world_poses=match_cfg.get("use_world_poses", True))
     poses = rotate_cameras(g.world_from_cam, g.camera, rotations)
@@ -242,7 +236,7 @@ def _pair_points(g: SceneGraph, m: Manifest, poses: np.ndarray, keep: np.ndarray
 
 def _two_view(g: SceneGraph, poses: np.ndarray, edges: np.ndarray, cfg: TriangulateConfig, gate) -> dict:
     ia, ib = g.image[edges[0, 0]], g.image[edges[0, 1]]
-    T = geo.invert_pose(poses[ib]) @ poses[ia]
+    T = geo.relative_pose(poses[ia], poses[ib])
     K_i, K_j = g.K[ia], g.K[ib]
     uv_i, uv_j = g.uv[edges[:, 0]], g.uv[edges[:, 1]]
     X = geo.TRIANGULATORS[cfg.method](K_i, K_j, T, uv_i, uv_j)
@@ -270,7 +264,7 @@ def _fill(f: h5py.File, g: SceneGraph, m: Manifest, points: dict, stats: dict) -
     for i in range(g.n_images):
         name = m.ring[g.camera[i]]
         cam = m.cameras[name]
-        grp = f.create_group(f"{g.frame_ids[g.frame[i]]}/{name}")
+        grp = f.create_group(image_key(g.frame_ids[g.frame[i]], name))
         grp.attrs.update(width=cam.width, height=cam.height)
         rows = order[bounds[i]:bounds[i + 1]]
         for field, dt in dtypes.items():
@@ -280,16 +274,10 @@ def _fill(f: h5py.File, g: SceneGraph, m: Manifest, points: dict, stats: dict) -
         stats["images"] += 1
     for frame in m.frames:  # an image of the manifest without keypoints still gets its empty group
         for name in m.ring:
-            if name in frame.images and f"{frame.id}/{name}" not in f:
-                grp = f.create_group(f"{frame.id}/{name}")
+            if name in frame.images and image_key(frame.id, name) not in f:
+                grp = f.create_group(image_key(frame.id, name))
                 grp.attrs.update(width=m.cameras[name].width, height=m.cameras[name].height)
                 for field, dt in dtypes.items():
                     grp.create_dataset(field, data=np.zeros((0, 2) if field == "uv" else (0,), dt))
                 stats["images"] += 1
     return stats
-
-
-def read_pseudo_depth(f: h5py.File, frame_id: str, camera: str) -> dict[str, np.ndarray]:
-    """One image's points from an open pseudo_depth.h5: FIELDS, and the track fields when present."""
-    grp = f[f"{frame_id}/{camera}"]
-    return {field: grp[field][()] for field in FIELDS + TRACK_FIELDS if field in grp}

@@ -191,7 +191,8 @@ def test_reports_are_strict_json(tmp_path):
 
 @pytest.mark.parametrize("damage", ["config", "keypoints", "pairs"])
 def test_a_structurally_broken_matches_cache_is_named(pair_scene, tmp_path, damage):
-    from sfm_pseudo.extract_matches import extract_matches, matches_path
+    from sfm_pseudo.cache import matches_path
+    from sfm_pseudo.extract_matches import extract_matches
 
     extract_matches(pair_scene, tmp_path)
     m = load_manifest(pair_scene)

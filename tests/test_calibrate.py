@@ -131,7 +131,7 @@ def test_export_colmap_reads_back_with_pycolmap(surround_pseudo, surround_scene)
 
     from sfm_pseudo.export_colmap import export_colmap
     from sfm_pseudo.manifest import load_manifest
-    from sfm_pseudo.triangulate import pseudo_depth_path
+    from sfm_pseudo.cache import pseudo_depth_path
 
     _, path, stats = export_colmap(surround_scene, surround_pseudo)
     rec = pycolmap.Reconstruction(str(path))

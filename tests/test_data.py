@@ -90,7 +90,7 @@ def test_the_scene_calibration_refines_the_extrinsics(surround_scene, surround_p
 
     from scipy.spatial.transform import Rotation
 
-    from sfm_pseudo.calibrate import calibration_path
+    from sfm_pseudo.cache import calibration_path
 
     m = load_manifest(surround_scene)
     cal = tmp_path / m.scene / "calibration.json"

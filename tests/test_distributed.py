@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from depth_train.train import Trainer, TrainConfig
+from sfm_pseudo.errors import InputError
 from sfm_pseudo.synthetic import make_synthetic
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,5 +60,5 @@ def test_sync_batch_norm_is_refused_on_the_cpu(two_targets, tmp_path):
     from depth_train.networks import ModelConfig
 
     cfg = TrainConfig(stage="finetune", epochs=1, sync_bn=True, model=ModelConfig(height=64, width=96, cvt_depth=1))
-    with pytest.raises(ValueError, match="CUDA"):
+    with pytest.raises(InputError, match="CUDA"):
         Trainer(cfg, [two_targets], pseudo_dir=None, run=tmp_path)

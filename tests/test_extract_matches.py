@@ -12,7 +12,8 @@ from click.testing import CliRunner
 
 from cli import main
 from sfm_pseudo.cache import MATCHES_FORMAT
-from sfm_pseudo.extract_matches import PRESETS, extract_matches, read_pair_matches, scene_regions
+from sfm_pseudo.cache import read_pair_matches
+from sfm_pseudo.extract_matches import PRESETS, extract_matches, scene_regions
 from sfm_pseudo.gt import true_correspondences
 from sfm_pseudo.manifest import load_manifest
 

@@ -29,7 +29,7 @@ def rigs(draw):
     T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * np.radians(draw(st.floats(1, 70)))).as_matrix()
     T[:3, 3] = _unit(rng) * rng.uniform(0.2, 3.0)
     X = rng.uniform([-10, -10, 2], [10, 10, 60], (64, 3))
-    keep = geo.in_front(X, T, min_depth=0.5)
+    keep = np.min(geo.depths_in_both(X, T), axis=0) > 0.5  # in front of both cameras
     assume(keep.sum() >= 4)
     return K(), K(), T, X[keep]
 
@@ -147,7 +147,7 @@ def test_triangulation_angle_and_cheirality():
     T[0, 3] = -2.0  # camera j sits 2 m to the right of camera i
     X = np.array([[1.0, 0.0, 1.0], [1.0, 0.0, -1.0]])
     np.testing.assert_allclose(geo.triangulation_angle(X[:1], T), [90.0], atol=1e-9)
-    assert geo.in_front(X, T).tolist() == [True, False]
+    assert (np.min(geo.depths_in_both(X, T), axis=0) > 0).tolist() == [True, False]
 
 
 def test_scale_intrinsics_pixel_centre_convention():

@@ -106,11 +106,11 @@ def test_mask_restricts_keypoints(pair_scene):
 
 @pytest.mark.parametrize("na,nb,block", [(300, 500, 4096), (1000, 700, 128), (5, 3, 2)])
 def test_one_pass_brute_force_is_exact_both_ways(na, nb, block):
-    from sfm_pseudo.matching import _brute_two_nearest
+    from sfm_pseudo.matching import _exact_both_ways
 
     rng = np.random.default_rng(na)
     a, b = _unit(rng.normal(size=(na, 128))).astype(np.float32), _unit(rng.normal(size=(nb, 128))).astype(np.float32)
-    (i_ab, d_ab), (i_ba, d_ba) = _brute_two_nearest(a, b, block=block)
+    (i_ab, d_ab), (i_ba, d_ba) = _exact_both_ways(a, b, block=block)
     D = np.linalg.norm(a[:, None].astype(np.float64) - b[None], axis=2)
     np.testing.assert_array_equal(i_ab, np.argsort(D, 1)[:, :2])
     np.testing.assert_array_equal(i_ba, np.argsort(D.T, 1)[:, :2])
@@ -175,12 +175,12 @@ def _reference_two_nearest(uv_a, desc_a, uv_b, desc_b, F, band):
 @pytest.mark.parametrize("motion", sorted(BASELINES))
 @pytest.mark.parametrize("block", [1, 64, 100_000])
 def test_guided_two_nearest_equals_masked_brute_force(motion, block):
-    from sfm_pseudo.matching import guided_nearest_two
+    from sfm_pseudo.matching import guided_two_nearest
 
     uv_a, desc_a, uv_b, desc_b, F = _guided_problem(motion=motion)
     band = {"side pair": 12.0, "forward motion": 1.0, "parallel": 0.5}[motion]
     D = _reference_two_nearest(uv_a, desc_a, uv_b, desc_b, F, band)
-    (i_ab, d_ab), (i_ba, d_ba) = guided_nearest_two(desc_a, uv_a, desc_b, uv_b, F, band, block=block)
+    (i_ab, d_ab), (i_ba, d_ba) = guided_two_nearest(desc_a, uv_a, desc_b, uv_b, F, band, block=block)
     for D_, idx, dist in ((D, i_ab, d_ab), (D.T, i_ba, d_ba)):
         want = np.sort(D_, 1)[:, :2]
         np.testing.assert_allclose(dist, want, atol=1e-3)

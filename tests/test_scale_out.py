@@ -141,7 +141,8 @@ def test_frame_chunks_merge_into_the_unchunked_cache(tmp_path):
     again = tmp_path / "again"
     assert _cli("extract-matches", scene, "--out", again, "-j", "1", "--chunk-frames", "2").wait() == 0
     (again / "long" / "matches.h5").unlink()
-    from sfm_pseudo.extract_matches import ExtractConfig, chunk_path, extract_matches
+    from sfm_pseudo.cache import chunk_path
+    from sfm_pseudo.extract_matches import ExtractConfig, extract_matches
 
     for k in (0, 2):
         extract_matches(scene, again, ExtractConfig(), chunk=(k, 2))

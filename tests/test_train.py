@@ -14,6 +14,7 @@ from cli import main
 from depth_train.evaluate import depth_metrics, evaluate
 from depth_train.networks import ModelConfig
 from depth_train.train import Trainer, TrainConfig, load_checkpoint, model_from_checkpoint
+from sfm_pseudo.errors import InputError
 
 SMALL = ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100)
 
@@ -58,7 +59,7 @@ def test_checkpoint_round_trip_and_resume(surround_scene, surround_pseudo, pretr
     cfg = TrainConfig.from_dict(state["config"])
     resumed = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
     assert resumed.epoch == 100 and resumed.train(progress=False) == []  # nothing left to do
-    with pytest.raises(ValueError, match="another config"):
+    with pytest.raises(InputError, match="another config"):
         Trainer(TrainConfig(stage="pretrain", epochs=3, model=SMALL), [surround_scene], pseudo_dir=surround_pseudo, run=run)
 
 
@@ -151,7 +152,7 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surro
     assert resumed.epoch == 1
     assert [h["epoch"] for h in resumed.train(progress=False)] == [2]
     assert load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")["epoch"] == 2
-    with pytest.raises(ValueError, match="lr differ"):
+    with pytest.raises(InputError, match="lr differ"):
         Trainer(dataclasses.replace(longer, lr=1e-3), [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
 
 

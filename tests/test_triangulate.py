@@ -14,7 +14,8 @@ from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT
 from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo, gt_at, metrics
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.triangulate import FIELDS, TRACK_FIELDS, TriangulateConfig, triangulate
+from sfm_pseudo.cache import PSEUDO_DEPTH_FIELDS as FIELDS, TRACK_FIELDS
+from sfm_pseudo.triangulate import TriangulateConfig, triangulate
 
 from conftest import write_variant
 
@@ -115,7 +116,7 @@ def test_scene_calibration_recovers_a_yaw_error(pair_scene, tmp_path):
 
     from scipy.spatial.transform import Rotation
 
-    from sfm_pseudo.calibrate import calibration_path
+    from sfm_pseudo.cache import calibration_path
     from sfm_pseudo.manifest import load_manifest
 
     bad = write_variant(pair_scene, tmp_path, _yaw_dst_camera(0.4))

@@ -3,7 +3,8 @@ joint pose network; `SurroundDepthModel` puts them together from one `ModelConfi
 
 from .cvt import CrossViewTransformer
 from .decoder import DepthDecoder, disp_to_depth
-from .model import ModelConfig, SurroundDepthModel
+from ..config import ModelConfig
+from .model import SurroundDepthModel
 from .pose import PoseNetwork
 from .resnet import ResNetEncoder, load_encoder_weights
 

@@ -3,58 +3,15 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
-
 import torch
 from torch import nn
 
 from .cvt import CrossViewTransformer
 from .decoder import DepthDecoder, disp_to_depth
 from .pose import PoseNetwork
-from .precision import PRECISIONS, autocast
+from ..config import ModelConfig
+from .precision import autocast
 from .resnet import CHANNELS, ResNetEncoder
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    num_views: int = 6
-    height: int = 384
-    width: int = 640
-    encoder_depth: int = 18  # 18 or 34
-    cvt: bool = True
-    cvt_levels: tuple[int, ...] = (0, 1, 2, 3, 4)
-    cvt_depth: int = 8  # Z, transformer blocks per level (the paper's 8)
-    cvt_head_dim: int = 64  # attention heads per level = channels / head_dim (ViT's 64)
-    cvt_grid: tuple[int, int] | None = None  # default: the 1/32 grid of the input
-    min_depth: float = 0.1
-    max_depth: float = 200.0
-    focal_scale: float | None = None  # if set: depth *= fx / focal_scale (the seed code's option)
-    init_depth: float = 10.0  # the untrained network predicts this depth everywhere (disparity bias)
-    precision: str = "fp32"  # fp32 | bf16 (autocast of the convolutions and attention; heads in fp32)
-    joint_pose: bool = True
-    pose_encoder_depth: int = 18
-    scales: tuple[int, ...] = field(default=(0, 1, 2, 3))
-
-    def __post_init__(self):
-        if self.height % 32 or self.width % 32:
-            raise ValueError(f"image size {self.width}x{self.height} must be a multiple of 32")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got '{self.precision}'")
-
-    @property
-    def grid(self) -> tuple[int, int]:
-        return self.cvt_grid or (self.height // 32, self.width // 32)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
-        d = dict(d)
-        for k in ("cvt_levels", "scales", "cvt_grid"):
-            if d.get(k) is not None:
-                d[k] = tuple(d[k])
-        return cls(**d)
 
 
 class SurroundDepthModel(nn.Module):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import torch
 
-PRECISIONS = ("fp32", "bf16")
 
 
 def autocast(x: torch.Tensor, precision: str):

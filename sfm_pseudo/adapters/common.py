@@ -53,11 +53,56 @@ def write_manifests(out: Path, docs: list[dict], source: Path) -> tuple[list[Pat
 
 
 def pose_matrix(qw: float, qx: float, qy: float, qz: float, t) -> np.ndarray:
-    """4x4 from a scalar-first Hamilton quaternion and a translation (normalising the quaternion)."""
+    """4x4 from a scalar-first Hamilton quaternion and a translation (normalising the quaternion).
+    ValueError for a quaternion or translation that is not finite numbers or a zero quaternion."""
+    q = _numbers([qx, qy, qz, qw], 4, "quaternion")
+    if np.linalg.norm(q) < 1e-9:
+        raise ValueError("quaternion is zero")
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()  # scipy is scalar-last
-    T[:3, 3] = t
+    T[:3, :3] = Rotation.from_quat(q).as_matrix()  # scipy is scalar-last
+    T[:3, 3] = _numbers(t, 3, "translation")
     return T
+
+
+def _numbers(values, n: int, what: str) -> np.ndarray:
+    if isinstance(values, (str, bytes)) or any(isinstance(v, (bool, str)) for v in np.atleast_1d(values)):
+        raise ValueError(f"{what} must be {n} numbers")
+    try:
+        a = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be {n} numbers") from None
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} must be {n} finite numbers, got {values!r}")
+    return a
+
+
+def positive_int(value, file, field: str) -> int:
+    """An image width or height: a JSON integer > 0 (not a string, not a float)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise InputError(file, field, f"expected a positive integer, got {value!r}")
+    return value
+
+
+def at(obj, path: str, file, where: str = ""):
+    """obj[k1][k2]... for path 'k1.k2'; InputError naming the file and where.path when a key is
+    missing or a level is not an object."""
+    for key in path.split("."):
+        if not isinstance(obj, dict) or key not in obj:
+            raise InputError(file, f"{where}.{path}" if where else path, "missing")
+        obj = obj[key]
+    return obj
+
+
+def guarded(file, build, *args, **kw):
+    """build(*args, **kw), with any structural fault left in a dataset file (a value of the wrong
+    type, a missing key the adapter does not name itself) as one InputError naming the file."""
+    try:
+        return build(*args, **kw)
+    except InputError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        detail = f"missing key {exc}" if isinstance(exc, KeyError) else str(exc)
+        raise InputError(file, "", f"unexpected content ({type(exc).__name__}: {detail})") from None
 
 
 def ring_chain(order: list[str], present: set[str]) -> tuple[list[str], bool]:

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..manifest import manifest_dict
-from .common import image_root_for, pose_matrix, ring_chain, write_manifests
+from .common import at, guarded, image_root_for, pose_matrix, positive_int, ring_chain, write_manifests
 
 RING = ["CAMERA_01", "CAMERA_05", "CAMERA_07", "CAMERA_09", "CAMERA_08", "CAMERA_06"]
 SPLITS = {"train": "0", "val": "1", "test": "2"}
@@ -33,7 +33,8 @@ def convert_ddad(src: Path, out: Path, *, split: str | None = None, masks: Path 
     returns the paths. `notes` (when given) receives the scenes whose image files are absent."""
     src, out = Path(src), Path(out)
     scene_files, dataset_root = _scene_files(src, split)
-    docs = [_scene_manifest(f, out, dataset_root=dataset_root, masks=masks, root_var=root_var) for f in scene_files]
+    docs = [guarded(f, _scene_manifest, f, out, dataset_root=dataset_root, masks=masks, root_var=root_var)
+            for f in scene_files]
     paths, absent = write_manifests(out, docs, src)
     if notes is not None:
         notes += absent
@@ -79,14 +80,18 @@ def _scene_manifest(scene_file: Path, out: Path, *, dataset_root: Path, masks: P
                     root_var: str | None) -> dict:
     scene_dir = scene_file.parent
     scene = _read_json(scene_file)
+    if not isinstance(scene, dict):
+        raise InputError(scene_file, "", "not a DGP scene (expected a JSON object)")
     data = {d["key"]: d for d in scene.get("data", [])}
     samples = scene.get("samples", [])
     if not samples:
         raise InputError(scene_file, "samples", "no samples")
-    calib_path = scene_dir / "calibration" / f"{samples[0]['calibration_key']}.json"
+    calib_path = scene_dir / "calibration" / f"{at(samples[0], 'calibration_key', scene_file, 'samples[0]')}.json"
     calib = _read_json(calib_path)
-    extr = {n: _pose(e) for n, e in zip(calib["names"], calib["extrinsics"])}
-    intr = dict(zip(calib["names"], calib["intrinsics"]))
+    names = at(calib, "names", calib_path)
+    extr = {n: _pose(e, calib_path, f"extrinsics[{k}]")
+            for k, (n, e) in enumerate(zip(names, at(calib, "extrinsics", calib_path)))}
+    intr = dict(zip(names, at(calib, "intrinsics", calib_path)))
     frames, sizes = [], {}
     for i, sample in enumerate(samples):
         if sample.get("calibration_key") != samples[0]["calibration_key"]:
@@ -97,10 +102,13 @@ def _scene_manifest(scene_file: Path, out: Path, *, dataset_root: Path, masks: P
     ring, closed = ring_chain(RING, set(cams))
     cameras = {}
     for name in cams:
+        if name not in intr or name not in extr:
+            raise InputError(calib_path, "names", f"no calibration for camera {name}")
         c = intr[name]
+        fx, fy, cx, cy = (at(c, k, calib_path, f"intrinsics[{name}]") for k in ("fx", "fy", "cx", "cy"))
         cameras[name] = {
             "width": sizes[name][0], "height": sizes[name][1],
-            "K": [[c["fx"], c.get("skew", 0.0), c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]],
+            "K": [[fx, c.get("skew", 0.0), cx], [0.0, fy, cy], [0.0, 0.0, 1.0]],
             "distortion": _distortion(c), "T_rig_from_cam": extr[name]}
         mask = _mask_for(masks, name)
         if mask is not None:
@@ -110,9 +118,13 @@ def _scene_manifest(scene_file: Path, out: Path, *, dataset_root: Path, masks: P
         image_root=image_root_for(scene_dir, out, dataset_root=dataset_root, root_var=root_var))
 
 
-def _pose(p: dict) -> np.ndarray:
-    r, t = p["rotation"], p["translation"]
-    return pose_matrix(r["qw"], r["qx"], r["qy"], r["qz"], [t["x"], t["y"], t["z"]])
+def _pose(p: dict, file: Path, where: str) -> np.ndarray:
+    r, t = at(p, "rotation", file, where), at(p, "translation", file, where)
+    q = [at(r, k, file, f"{where}.rotation") for k in ("qw", "qx", "qy", "qz")]
+    try:
+        return pose_matrix(*q, [at(t, k, file, f"{where}.translation") for k in ("x", "y", "z")])
+    except ValueError as exc:
+        raise InputError(file, where, str(exc)) from None
 
 
 def _frame(sample: dict, data: dict, extr: dict, sizes: dict, scene_file: Path, i: int) -> dict:
@@ -120,16 +132,19 @@ def _frame(sample: dict, data: dict, extr: dict, sizes: dict, scene_file: Path, 
     for key in sample["datum_keys"]:
         if key not in data:
             raise InputError(scene_file, f"samples[{i}].datum_keys", f"unknown datum '{key}'")
-        d = data[key]
-        name = d["id"]["name"]
-        if "image" in d["datum"]:
-            img = d["datum"]["image"]
-            images[name] = img["filename"]
-            world_from_cam[name] = _pose(img["pose"])
-            sizes.setdefault(name, (int(img["width"]), int(img["height"])))
-        elif "point_cloud" in d["datum"]:
-            pc = d["datum"]["point_cloud"]
-            lidar = {"path": pc["filename"], "format": "dgp-npz", "T_world_from_lidar": _pose(pc["pose"]),
+        d, where = data[key], f"data[key={key}]"
+        name = at(d, "id.name", scene_file, where)
+        datum = at(d, "datum", scene_file, where)
+        if "image" in datum:
+            img, where = datum["image"], f"{where}.datum.image"
+            images[name] = at(img, "filename", scene_file, where)
+            world_from_cam[name] = _pose(at(img, "pose", scene_file, where), scene_file, f"{where}.pose")
+            sizes.setdefault(name, tuple(positive_int(at(img, k, scene_file, where), scene_file, f"{where}.{k}")
+                                         for k in ("width", "height")))
+        elif "point_cloud" in datum:
+            pc, where = datum["point_cloud"], f"{where}.datum.point_cloud"
+            lidar = {"path": at(pc, "filename", scene_file, where), "format": "dgp-npz",
+                     "T_world_from_lidar": _pose(at(pc, "pose", scene_file, where), scene_file, f"{where}.pose"),
                      "T_rig_from_lidar": extr.get(name, np.eye(4))}
     if not images:
         raise InputError(scene_file, f"samples[{i}]", "no camera datum")

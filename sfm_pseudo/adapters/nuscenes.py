@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..manifest import manifest_dict
-from .common import image_root_for, pose_matrix, write_manifests
+from .common import guarded, positive_int, image_root_for, pose_matrix, write_manifests
 
 RING = ["CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT", "CAM_FRONT_RIGHT"]
 LIDAR = "LIDAR_TOP"
@@ -43,11 +43,11 @@ def convert_nuscenes(src: Path, out: Path, *, version: str = "v1.0-trainval", sc
         raise InputError(src, "--split", "nuScenes splits live in the devkit's code, not in the tables: "
                                          "name the scenes instead")
     src, out = Path(src), Path(out)
-    t = _Tables(src / version)
+    t = guarded(src / version, _Tables, src / version)
     wanted = t.scene.values() if not scenes else [_by_name(t, n, src / version) for n in scenes]
     found: list[str] = []
-    docs = [_scene_manifest(t, scene, src, out, root_var=root_var, min_translation=min_translation, notes=found)
-            for scene in wanted]
+    docs = [guarded(t.folder, _scene_manifest, t, scene, src, out, root_var=root_var, min_translation=min_translation,
+                    notes=found) for scene in wanted]
     paths, absent = write_manifests(out, docs, src / version / "scene.json")
     if notes is not None:
         notes += found + absent
@@ -68,6 +68,11 @@ class _Tables:
                                            "--version the table folder?)") from None
             except json.JSONDecodeError as exc:
                 raise InputError(path, "", f"invalid JSON ({exc})") from None
+            if not isinstance(rows, list):
+                raise InputError(path, "", f"expected a list of records, found a JSON {type(rows).__name__}")
+            bad = next((i for i, r in enumerate(rows) if not isinstance(r, dict) or "token" not in r), None)
+            if bad is not None:
+                raise InputError(path, f"[{bad}].token", "missing: every record needs a token")
             setattr(self, name, {r["token"]: r for r in rows})
         self.channel = {tok: s["channel"] for tok, s in self.sensor.items()}
         self.by_sample: dict[str, list[dict]] = {}
@@ -123,7 +128,9 @@ def _frame(t: _Tables, sample: dict, cameras: dict, others: set[str]) -> dict:
         calib = t.calibrated_sensor[sd["calibrated_sensor_token"]]
         ego = _pose(t.ego_pose[sd["ego_pose_token"]])
         if channel in RING:
-            cam = {"width": int(sd["width"]), "height": int(sd["height"]),
+            table = t.folder / "sample_data.json"
+            cam = {"width": positive_int(sd.get("width"), table, f"token={sd['token']}.width"),
+                   "height": positive_int(sd.get("height"), table, f"token={sd['token']}.height"),
                    "K": np.asarray(calib["camera_intrinsic"], dtype=np.float64), "distortion": None,
                    "T_rig_from_cam": _pose(calib)}
             if channel in cameras and not _same_camera(cameras[channel], cam):

@@ -1,0 +1,133 @@
+"""The options of a model and of a training run, as frozen dataclasses (no torch import: the
+CLI builds its options from these, and a run's config.json is `TrainConfig.to_dict()`)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from sfm_pseudo.errors import InputError
+
+PRECISIONS = ("fp32", "bf16")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    num_views: int = 6
+    height: int = 384
+    width: int = 640
+    encoder_depth: int = 18  # 18 or 34
+    cvt: bool = True
+    cvt_levels: tuple[int, ...] = (0, 1, 2, 3, 4)
+    cvt_depth: int = 8  # Z, transformer blocks per level (the paper's 8)
+    cvt_head_dim: int = 64  # attention heads per level = channels / head_dim (ViT's 64)
+    cvt_grid: tuple[int, int] | None = None  # default: the 1/32 grid of the input
+    min_depth: float = 0.1
+    max_depth: float = 200.0
+    focal_scale: float | None = None  # if set: depth *= fx / focal_scale (the seed code's option)
+    init_depth: float = 10.0  # the untrained network predicts this depth everywhere (disparity bias)
+    precision: str = "fp32"  # fp32 | bf16 (autocast of the convolutions and attention; heads in fp32)
+    joint_pose: bool = True
+    pose_encoder_depth: int = 18
+    scales: tuple[int, ...] = field(default=(0, 1, 2, 3))
+
+    def __post_init__(self):
+        if self.height % 32 or self.width % 32:
+            raise ValueError(f"image size {self.width}x{self.height} must be a multiple of 32")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got '{self.precision}'")
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self.cvt_grid or (self.height // 32, self.width // 32)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        d = dict(d)
+        for k in ("cvt_levels", "scales", "cvt_grid"):
+            if d.get(k) is not None:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+STAGES = ("pretrain", "finetune")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    stage: str = "pretrain"
+    epochs: int = 20
+    batch_size: int = 1
+    lr: float = 1e-4
+    lr_step: int = 15  # epochs between learning-rate decays
+    lr_gamma: float = 0.1
+    seed: int = 0
+    device: str = "cpu"
+    num_workers: int = 0
+    pseudo_weight: float = 1.0
+    sigma_weighting: bool = False  # weight pseudo points by 1 / sigma
+    spatial_weight: float = 1.0
+    temporal_weight: float = 1.0
+    velocity_weight: float = 0.0  # > 0: supervise the predicted camera travel with the world poses
+    # (PackNet-SfM's velocity loss; not in SurroundDepth's recipe, off by default)
+    save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
+    sync_bn: bool = False  # under torchrun: batch-norm statistics over the global batch (CUDA only)
+    model: ModelConfig = field(default_factory=lambda: ModelConfig(height=192, width=320))
+
+    def __post_init__(self):
+        if self.stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got '{self.stage}'")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_file(cls, path: Path) -> "TrainConfig":
+        """From a JSON file of TrainConfig fields (`--config`); InputError naming the file and
+        the field."""
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text()))
+        except OSError as exc:
+            raise InputError(path, "", f"cannot read it ({exc.strerror or exc})") from None
+        except ValueError as exc:  # JSONDecodeError is one
+            raise InputError(path, "", f"not a train config ({exc})") from None
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        """From a run's config.json (or any subset of its fields): ValueError naming the field
+        that is unknown or of the wrong type."""
+        out = _typed_fields(cls, d, "")
+        if "model" in out:
+            out["model"] = ModelConfig.from_dict({**asdict(ModelConfig(height=192, width=320)),
+                                                  **_typed_fields(ModelConfig, out["model"], "model.")})
+        return cls(**out)
+
+
+def _typed_fields(cls, d, where: str) -> dict:
+    """The fields of dataclass `cls` in `d`, each of its default's type (ints pass for floats,
+    lists for tuples; fields whose default is None or a dataclass are not checked here)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where or 'config'}: expected a JSON object of {cls.__name__} fields, got {type(d).__name__}")
+    defaults = cls() if cls is not ModelConfig else ModelConfig(height=192, width=320)
+    out = {}
+    for key, value in d.items():
+        if key not in cls.__dataclass_fields__:
+            raise ValueError(f"{where}{key}: not a {cls.__name__} field")
+        default = getattr(defaults, key)
+        want = type(default)
+        if default is None or hasattr(default, "__dataclass_fields__"):
+            ok = True
+        elif want is tuple:
+            ok = isinstance(value, (list, tuple))
+        elif want is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        else:
+            ok = isinstance(value, want) and (want is bool or not isinstance(value, bool))
+        if not ok:
+            raise ValueError(f"{where}{key}: expected {want.__name__}, got {value!r}")
+        out[key] = float(value) if want is float else value
+    return out

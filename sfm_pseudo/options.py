@@ -1,0 +1,140 @@
+"""Command-line options bound to config dataclass fields.
+
+A default lives in one place, the config dataclass (or a stage's named presets): an option
+bound to a field defaults to "not given", `--help` shows the dataclass's value for every
+preset, and `configure` writes the given values into the preset the user picked. Values are
+checked by the dataclass itself (its `__post_init__`), so the command line, a `--config` file
+and a Python caller meet the same rules.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping
+
+import click
+
+MAX_SIDE = 8192  # px: larger image sizes are a typo (and a renderer or network would not fit in memory)
+
+
+class FiniteRange(click.FloatRange):
+    """click.FloatRange that also refuses NaN and infinities (NaN passes every range check)."""
+
+    name = "float"  # the metavar: FLOAT
+
+    def _describe_range(self) -> str:
+        if self.min is None and self.max is None:
+            return "finite"
+        return super()._describe_range()
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number
+
+
+class ImageSize(click.ParamType):
+    """WIDTHxHEIGHT in pixels, each in 1..MAX_SIDE; converts to (width, height)."""
+
+    name = "WIDTHxHEIGHT"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        try:
+            w, h = (int(x) for x in str(value).lower().split("x"))
+        except ValueError:
+            self.fail(f"{value!r}: expected WIDTHxHEIGHT, e.g. 640x384", param, ctx)
+        if not (0 < w <= MAX_SIDE and 0 < h <= MAX_SIDE):
+            self.fail(f"{value!r}: width and height must be in 1..{MAX_SIDE}", param, ctx)
+        return w, h
+
+
+def get_field(cfg: Any, path: str) -> Any:
+    """cfg.a.b for path 'a.b'."""
+    for name in path.split("."):
+        cfg = getattr(cfg, name)
+    return cfg
+
+
+def set_fields(cfg: Any, values: Mapping[str, Any]) -> Any:
+    """A copy of the (frozen, nested) dataclass with the dotted fields set; the dataclasses'
+    own checks run on the result (ValueError)."""
+    top: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
+    for path, value in values.items():
+        head, _, rest = path.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            top[head] = value
+    for head, sub in nested.items():
+        top[head] = set_fields(getattr(cfg, head), sub)
+    return dataclasses.replace(cfg, **top) if top else cfg
+
+
+class ConfigOption(click.Option):
+    """A click option that sets `field` (dotted; a tuple of fields for a tuple value) of the
+    config named `root`; None (not given) keeps the preset's value."""
+
+    def __init__(self, param_decls, *, field: str | tuple[str, ...], presets: Mapping[str, Any], root: str = "cfg",
+                 none: str = "none", sep: str = " ", **kw):
+        self.field, self.root = field, root
+        if not kw.get("is_flag"):  # a plain flag is off unless given; --x/--no-x pairs show theirs
+            kw["help"] = f"{kw.get('help', '')} [{_defaults(presets, field, none, sep)}]".strip()
+        super().__init__(param_decls, default=None, **kw)
+
+
+def config_option(*decls: str, field: str | tuple[str, ...], presets: Mapping[str, Any] | Any, root: str = "cfg",
+                  none: str = "none", sep: str = " ", **kw):
+    """click.option bound to a config field. presets: {name: config} (the first is the default),
+    or one config. none: how --help shows a default of None (e.g. 'adaptive', 'off'); sep: between
+    the values of a tuple of fields."""
+    if not isinstance(presets, Mapping):
+        presets = {"": presets}
+    return click.option(*decls, cls=ConfigOption, field=field, presets=presets, root=root, none=none, sep=sep, **kw)
+
+
+def configure(ctx: click.Context, bases: Mapping[str, Any]) -> dict[str, Any]:
+    """Each root config of `bases` with the ConfigOptions the user gave; a value the dataclass
+    refuses is a usage error (exit 2) naming the option."""
+    given: dict[str, dict[str, Any]] = {}
+    flags: dict[str, list[str]] = {}
+    for p in ctx.command.params:
+        if isinstance(p, ConfigOption) and ctx.params.get(p.name) is not None:
+            fields = p.field if isinstance(p.field, tuple) else (p.field,)
+            values = ctx.params[p.name] if isinstance(p.field, tuple) else (ctx.params[p.name],)
+            given.setdefault(p.root, {}).update(zip(fields, values))
+            flags.setdefault(p.root, []).append(p.opts[0])
+    out = dict(bases)
+    for root, values in given.items():
+        try:
+            out[root] = set_fields(bases[root], values)
+        except ValueError as exc:
+            raise click.UsageError(f"{', '.join(flags[root])}: {exc}") from None
+    return out
+
+
+def _defaults(presets: Mapping[str, Any], field: str | tuple[str, ...], none: str, sep: str) -> str:
+    """'0.01', or '16; paper: 0' when presets differ."""
+    shown = {name: _show(cfg, field, none, sep) for name, cfg in presets.items()}
+    first, *_ = shown.values()
+    rest = [f"{name}: {text}" for name, text in list(shown.items())[1:] if text != first]
+    return "; ".join([first, *rest])
+
+
+def _show(cfg: Any, field: str | tuple[str, ...], none: str, sep: str) -> str:
+    values = [get_field(cfg, f) for f in field] if isinstance(field, tuple) else [get_field(cfg, field)]
+    return sep.join(_text(v, none) for v in values)
+
+
+def _text(value: Any, none: str) -> str:
+    if value is None:
+        return none
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)

@@ -1,0 +1,183 @@
+"""A stage run over many scenes: validate every input, take the output lock, plan the tasks,
+run them, write the report.
+
+The CLI parses options and calls `run_stage`; benchmarks and tests call the same function.
+Bad input (a manifest, the output folder, the backend) raises InputError before anything is
+written; a scene that fails is recorded in the report and the others go on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any, Callable
+
+from .errors import InputError, ManifestError
+from .lock import output_lock
+from .manifest import Manifest, load_manifest
+from .parallel import SceneResult, Unit, join_chunks, run_units, summary_line, write_report
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a stage runs; none of it changes what a scene's cache holds."""
+
+    jobs: int | None = None  # scenes in parallel (None: every core)
+    backend: str = "loky"  # loky | dask | ray
+    scheduler: str | None = None  # dask tcp://HOST:PORT or ray address (None: local)
+    timeout: float | None = None  # seconds a scene may take
+    overwrite: bool = False  # redo scenes whose cache is current
+    strict_paths: bool = False  # refuse manifests whose paths leave their image_root
+    progress: bool | None = None  # None: a bar on a terminal only
+
+
+@dataclass
+class RunOutcome:
+    stage: str
+    results: list[SceneResult]
+    seconds: float
+    report: Path
+
+    @property
+    def failed(self) -> list[SceneResult]:
+        return [r for r in self.results if r.status == "failed"]
+
+    def summary(self) -> str:
+        """One line: counts, time, the report's path and the failed scenes' names."""
+        return summary_line(self.stage, self.results, self.seconds, self.report)
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A per-scene stage: `task(manifest, out_dir=, cfg=, **extra)` (and `overwrite=` when it
+    keeps a cache); `merge` joins a scene's chunks; `check(manifest)` refuses a scene the stage
+    cannot use (InputError)."""
+
+    name: str
+    task: Callable[..., tuple[str, Path, dict]]
+    cached: bool = True
+    merge: Callable[..., tuple[str, Path, dict]] | None = None
+    check: Callable[[Manifest], None] | None = None
+
+
+def load_manifests(paths: list[Path], *, strict_paths: bool = False, check_images: bool = True) -> list[Manifest]:
+    """Every manifest, validated before any work starts; two manifests of one scene name are a
+    ManifestError (their caches would overwrite each other)."""
+    loaded = [load_manifest(p, check_images=check_images, strict_paths=strict_paths) for p in paths]
+    seen: dict[str, str] = {}
+    for m in loaded:
+        if m.scene in seen:
+            raise ManifestError(m.file, "scene", f"scene name '{m.scene}' also used by {seen[m.scene]}")
+        seen[m.scene] = m.file
+    return loaded
+
+
+def prepare_out(out: Path, option: str = "--out") -> Path:
+    """Create the output folder and prove it writable (a probe file, which also catches a
+    read-only file system for root); InputError naming the option otherwise."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-probe.", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(option, str(out), f"cannot write there ({exc.strerror or exc})") from None
+    return out
+
+
+def check_backend(backend: str, scheduler: str | None, *, timeout: float = 10.0) -> None:
+    """Fail fast, before the lock and any work, when the cluster cannot be used."""
+    if backend == "dask":
+        try:
+            from dask.distributed import Client
+        except ImportError:
+            raise InputError("--backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'") from None
+        if scheduler:
+            try:
+                Client(scheduler, timeout=f"{timeout:g}s").close()
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise InputError("--scheduler", scheduler, f"no dask scheduler answers ({exc})") from None
+    elif backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise InputError("--backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'") from None
+    elif backend != "loky":
+        raise InputError("--backend", backend, "unknown backend (loky, dask or ray)")
+
+
+def plan_units(paths: list[Path], loaded: list[Manifest], task: Callable, chunk_frames: int | None) -> list[Unit]:
+    """One unit per scene, or one per chunk of `chunk_frames` frames for the longer scenes."""
+    units = []
+    for path, m in zip(paths, loaded):
+        if not chunk_frames or len(m.frames) <= chunk_frames:
+            units.append(Unit(Path(path), task))
+        else:
+            n = -(-len(m.frames) // chunk_frames)
+            units += [Unit(Path(path), partial(task, chunk=(k, chunk_frames)), k) for k in range(n)]
+    return units
+
+
+def run_stage(name: str, manifests: list[Path], out: Path, cfg: Any, opts: RunOptions = RunOptions(), *,
+              chunk_frames: int | None = None, **extra) -> RunOutcome:
+    """Run the stage `name` (a verb: extract-matches, calibrate, triangulate, evaluate-pseudo)
+    over the scenes under the output lock and write OUT/<stage>_report.json.
+
+    cfg: the stage's config; extra: further configs of its task (triangulate: calibration=).
+    chunk_frames: split longer scenes into tasks of that many frames (stages with a merge).
+    InputError before anything is written when an input is bad; scene failures are in the
+    outcome (the CLI exits 1 on them).
+    """
+    stage = stages()[name]
+    manifests = [Path(p) for p in manifests]
+    loaded = load_manifests(manifests, strict_paths=opts.strict_paths)
+    for m in loaded:
+        if stage.check is not None:
+            stage.check(m)
+    if chunk_frames and stage.merge is None:
+        raise InputError("--chunk-frames", str(chunk_frames), f"{name} does not split scenes")
+    check_backend(opts.backend, opts.scheduler)
+    out = prepare_out(out)
+    if stage.cached:
+        extra["overwrite"] = opts.overwrite
+    task = partial(stage.task, out_dir=out, cfg=cfg, **extra)
+    t0 = time.perf_counter()
+    with output_lock(out, name):
+        _remove_stale_temporaries(out)  # from a killed run: the lock is ours
+        units = plan_units(manifests, loaded, task, chunk_frames)
+        results = run_units(units, jobs=opts.jobs, desc=name, backend=opts.backend, scheduler=opts.scheduler,
+                            timeout=opts.timeout, progress=opts.progress)
+        if chunk_frames:
+            results = join_chunks(results, partial(stage.merge, out_dir=out, cfg=cfg, chunk_frames=chunk_frames))
+    seconds = time.perf_counter() - t0
+    config = {**cfg.to_dict(), **{k: v.to_dict() for k, v in extra.items() if hasattr(v, "to_dict")}}
+    report = write_report(out / f"{name.replace('-', '_')}_report.json", stage=name, config=config,
+                          results=results, seconds=seconds)
+    return RunOutcome(name, results, seconds, report)
+
+
+def _remove_stale_temporaries(out: Path) -> None:
+    for stale in [*out.glob("*/.*.tmp"), *out.glob("*/*.chunks/.*.tmp")]:
+        with contextlib.suppress(OSError):
+            stale.unlink()
+
+
+def stages() -> dict[str, Stage]:
+    """The per-scene stages by verb (imported here, lazily: the stages pull in OpenCV and torch)."""
+    from .calibrate import calibrate
+    from .evaluate_pseudo import evaluate_pseudo
+    from .extract_matches import extract_matches, merge_chunks
+    from .gt import require_ground_truth
+    from .triangulate import triangulate
+
+    return {"extract-matches": Stage("extract-matches", extract_matches, merge=merge_chunks),
+            "calibrate": Stage("calibrate", calibrate),
+            "triangulate": Stage("triangulate", triangulate),
+            # a scene without GT would give an empty table and exit 0
+            "evaluate-pseudo": Stage("evaluate-pseudo", evaluate_pseudo, cached=False, check=require_ground_truth)}

@@ -1,0 +1,155 @@
+"""The run module and the one source of options: what the CLI, the benchmarks and a Python
+caller share."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import click
+import h5py
+import pytest
+from click.testing import CliRunner
+
+import cli
+from depth_train.config import TrainConfig
+from sfm_pseudo import __version__
+from sfm_pseudo.cache import MATCHES_FORMAT, matches_path, open_cache
+from sfm_pseudo.calibrate import CalibrateConfig
+from sfm_pseudo.errors import CacheError
+from sfm_pseudo.extract_matches import ExtractConfig
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.options import ConfigOption, get_field
+from sfm_pseudo.run import RunOptions, run_stage
+from sfm_pseudo.triangulate import TriangulateConfig
+
+from conftest import REPO
+
+# Fields deliberately not on the command line (tuning for developers; a --config would carry them).
+NOT_OPTIONS = {
+    ExtractConfig: {"match.mutual", "match.flann_above", "region.margin"},
+    TriangulateConfig: set(),
+    CalibrateConfig: {"loss_scales", "min_gain", "max_edges", "min_edges", "max_tracks", "observable_deg",
+                      "significance", "min_pair_matches", "seed"},
+    TrainConfig: {"stage", "lr_gamma", "pseudo_weight", "sigma_weighting", "spatial_weight", "temporal_weight",
+                  "save_every", "model.num_views", "model.encoder_depth", "model.cvt_levels", "model.cvt_head_dim",
+                  "model.cvt_grid", "model.min_depth", "model.max_depth", "model.focal_scale", "model.init_depth",
+                  "model.joint_pose", "model.pose_encoder_depth", "model.scales"},
+}
+
+
+def _fields(cfg, prefix=""):
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _fields(value, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}"
+
+
+def _bound(command: click.Command, root: str) -> set[str]:
+    out = set()
+    for p in command.params:
+        if isinstance(p, ConfigOption) and p.root == root:
+            out |= set(p.field) if isinstance(p.field, tuple) else {p.field}
+    return out
+
+
+@pytest.mark.parametrize("command,root,cfg", [
+    (cli.extract_matches_cmd, "cfg", ExtractConfig()),
+    (cli.triangulate_cmd, "cfg", TriangulateConfig()),
+    (cli.triangulate_cmd, "calibration", CalibrateConfig()),
+    (cli.calibrate_cmd, "calibration", CalibrateConfig()),
+    (cli.train_cmd, "cfg", TrainConfig()),
+])
+def test_every_config_field_is_an_option_or_listed(command, root, cfg):
+    """A new config field must get an option (its default then shows in --help) or be listed
+    here on purpose."""
+    fields = set(_fields(cfg))
+    bound = _bound(command, root)
+    assert bound <= fields, f"options bound to no field: {bound - fields}"
+    assert fields - bound == NOT_OPTIONS[type(cfg)], "fields without an option"
+
+
+@pytest.mark.parametrize("command,presets", [(cli.extract_matches_cmd, cli.EXTRACT),
+                                             (cli.triangulate_cmd, cli.TRIANGULATE)])
+def test_help_shows_the_dataclass_defaults_of_every_preset(command, presets):
+    ctx = click.Context(command)
+    for p in command.params:
+        if not (isinstance(p, ConfigOption) and p.root == "cfg") or p.is_flag and not p.secondary_opts:
+            continue
+        help_text = p.get_help_record(ctx)[1]
+        for name, cfg in presets.items():
+            values = [get_field(cfg, f) for f in (p.field if isinstance(p.field, tuple) else (p.field,))]
+            for v in values:
+                text = "on" if v is True else "off" if v is False else f"{v:g}" if isinstance(v, float) else str(v)
+                assert text in help_text or v is None, (p.name, name, text, help_text)
+
+
+def test_options_override_the_chosen_preset_only(pair_scene, tmp_path):
+    ctx = cli.extract_matches_cmd.make_context("extract-matches", [str(pair_scene), "--out", str(tmp_path), "--preset",
+                                                                   "paper", "--ratio", "0.6", "--static-calibration"])
+    cfg = cli.configure(ctx, {"cfg": cli.EXTRACT["paper"]})["cfg"]
+    assert cfg == dataclasses.replace(cli.EXTRACT["paper"], use_world_poses=False,
+                                      match=dataclasses.replace(cli.EXTRACT["paper"].match, ratio=0.6))
+
+
+def test_run_stage_is_what_the_cli_runs(pair_scene, tmp_path):
+    opts = RunOptions(jobs=1, progress=False)
+    outcome = run_stage("extract-matches", [pair_scene], tmp_path / "lib", ExtractConfig(), opts)
+    assert [r.status for r in outcome.results] == ["done"] and not outcome.failed
+    report = json.loads(outcome.report.read_text())
+    assert report["config"] == ExtractConfig().to_dict() and report["counts"]["done"] == 1
+    assert CliRunner().invoke(cli.main, ["extract-matches", str(pair_scene), "--out", str(tmp_path / "cli"),
+                                         "-j", "1"]).exit_code == 0
+    scene = load_manifest(pair_scene).scene
+    with h5py.File(tmp_path / "lib" / scene / "matches.h5") as a, h5py.File(tmp_path / "cli" / scene / "matches.h5") as b:
+        assert a.attrs["config"] == b.attrs["config"]
+        assert (a[f"{load_manifest(pair_scene).frames[0].id}/pairs/0/matches"][()]
+                == b[f"{load_manifest(pair_scene).frames[0].id}/pairs/0/matches"][()]).all()
+    again = run_stage("extract-matches", [pair_scene], tmp_path / "lib", ExtractConfig(), opts)
+    assert [r.status for r in again.results] == ["skipped"]
+
+
+def test_caches_of_another_release_or_algorithm_are_redone_and_refused(pair_scene, tmp_path):
+    opts = RunOptions(jobs=1, progress=False)
+    run_stage("extract-matches", [pair_scene], tmp_path, ExtractConfig(), opts)
+    path = matches_path(tmp_path, load_manifest(pair_scene).scene)
+    with h5py.File(path, "r+") as f:
+        f.attrs["version"] = "0.0.0-ancient"
+    with pytest.raises(CacheError, match="written by sfm-pseudo 0.0.0-ancient"):  # a later stage refuses it
+        open_cache(path, MATCHES_FORMAT)
+    assert [r.status for r in run_stage("extract-matches", [pair_scene], tmp_path, ExtractConfig(), opts).results] \
+        == ["done"]  # not "skipped"
+    with h5py.File(path, "r+") as f:
+        assert f.attrs["version"] == __version__
+        config = json.loads(f.attrs["config"])
+        assert config["algorithm"] >= 1
+        f.attrs["config"] = json.dumps({**config, "algorithm": 0})  # made by an older algorithm
+    assert [r.status for r in run_stage("extract-matches", [pair_scene], tmp_path, ExtractConfig(), opts).results] \
+        == ["done"]
+
+
+def test_a_full_disk_in_a_real_scene_process(pair_scene, tmp_path):
+    """A real (tmpfs) file system that fills up while the scene's own process writes the cache:
+    the scene fails saying so, no temporary file stays, and the old cache is kept."""
+    small = tmp_path / "small"
+    small.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=48k", "tmpfs", str(small)], capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        out = small / "out"
+        scene = load_manifest(pair_scene).scene
+        (out / scene).mkdir(parents=True)
+        (out / scene / "matches.h5").write_bytes(b"old cache")
+        proc = subprocess.run([sys.executable, str(REPO / "cli.py"), "extract-matches", str(pair_scene), "--out",
+                               str(out), "--overwrite"], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 1
+        assert "No space left on device" in proc.stderr and "SIGSEGV" not in proc.stderr
+        assert len(proc.stderr.splitlines()) < 5, proc.stderr  # no wall of h5py tracebacks
+        assert (out / scene / "matches.h5").read_bytes() == b"old cache"
+        assert not list(out.rglob("*.tmp"))
+    finally:
+        subprocess.run(["umount", str(small)])
