@@ -57,7 +57,7 @@ from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_r
                      triangulate_tracks)
 
 CALIBRATION_FORMAT = "sfm-pseudo/calibration@1"
-ALGORITHM = 1  # bump when the calibration's results change for the same inputs
+ALGORITHM = 2  # bump when the calibration's results change for the same inputs
 
 
 @dataclass(frozen=True)
@@ -152,6 +152,9 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     test = np.flatnonzero((edge_track >= 0) & held & (g.kind == SPATIAL))
     identity = np.zeros((C, 3))
     warnings = []
+    if len(g.frame_ids) > 1 and not (g.kind == TEMPORAL).any():
+        warnings.append("no temporal matches (extract-matches --no-temporal, the paper preset, or a manifest "
+                        "without world poses): calibrated from the spatial ring alone, as for one frame")
     rotvec, fit_info = identity, {"rounds": []}
     if len(fit) >= cfg.min_edges:
         rotvec, fit_info = _fit(g, g.edges[fit], cfg)
@@ -267,7 +270,9 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     info, basis = np.linalg.eigh(J.T @ J)
     std_deg = np.degrees(robust_spread(np.abs(r)) / np.sqrt(np.maximum(info, 1e-30)))
     observed = std_deg <= cfg.observable_deg
-    if len(set(g.frame[g.image[edges[:, 0]]].tolist())) == 1:
+    # One frame, or several without temporal matches: the same spatial ring, seen again.
+    spatial_only = bool(np.all(g.frame[g.image[edges[:, 0]]] == g.frame[g.image[edges[:, 1]]]))
+    if spatial_only:
         observed |= np.abs(np.degrees(basis.T @ x)) >= cfg.significance * std_deg
     if not observed.all():
         B = basis[:, observed]
@@ -275,6 +280,7 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
                             f_scale=cfg.loss_scales[-1], x_scale=1e-3, max_nfev=100, ftol=1e-6, xtol=1e-6)
         x = np.clip(B @ sol.x, -lim, lim)
     return x.reshape(C, 3), {"rounds": rounds, "matches": int(len(edges)),
+                             "spatial_only": spatial_only,
                              "direction_sigma_deg": sorted(float(v) for v in std_deg),
                              "unobserved_directions": int((~observed).sum())}
 

@@ -104,6 +104,22 @@ def test_one_frame_corrects_what_the_ring_observes(magnitude, seed):
     assert doc["fit"]["unobserved_directions"] > 0
 
 
+def test_frames_without_temporal_matches_calibrate_as_one_frame_and_say_so():
+    """Matches made with --no-temporal: several frames of the same spatial ring observe what one
+    frame does, so the one-frame rule applies, and the document says why."""
+    import dataclasses
+
+    g, m, truth = rig_scene(_errors(1.0, 4), frames=3, seed=4)
+    spatial = g.kind == SPATIAL
+    g = dataclasses.replace(g, edges=g.edges[spatial], kind=g.kind[spatial], group=g.group[spatial])
+    before = aligned_errors_deg({n: m.cameras[n].rig_from_cam for n in m.ring}, truth["T_rig_from_cam"])
+    doc = solve(g, m, CalibrateConfig())
+    after = aligned_errors_deg(_refined(doc), truth["T_rig_from_cam"])
+    assert any("no temporal matches" in w for w in doc["warnings"])
+    assert doc["applied"] and doc["fit"]["spatial_only"]
+    assert np.mean(after) < 0.2 * np.mean(before)  # 0.83 -> 0.06 deg (0.33 under the several-frame rule)
+
+
 def test_a_correction_that_does_not_generalise_is_refused():
     g, m, truth = rig_scene(None, frames=4, seed=6)  # the calibration is right: nothing to gain
     doc = solve(g, m, CalibrateConfig())

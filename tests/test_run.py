@@ -153,3 +153,10 @@ def test_a_full_disk_in_a_real_scene_process(pair_scene, tmp_path):
         assert not list(out.rglob("*.tmp"))
     finally:
         subprocess.run(["umount", str(small)])
+
+
+def test_a_timed_out_scene_leaves_no_temporary_file(pair_scene, tmp_path):
+    outcome = run_stage("extract-matches", [pair_scene], tmp_path, ExtractConfig(), RunOptions(timeout=0.3))
+    [result] = outcome.results
+    assert result.status == "failed" and "TimeoutError" in result.error
+    assert not list(tmp_path.rglob("*.tmp")) and not list(tmp_path.rglob("*.h5"))
