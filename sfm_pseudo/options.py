@@ -38,7 +38,10 @@ class FiniteRange(click.FloatRange):
 class ImageSize(click.ParamType):
     """WIDTHxHEIGHT in pixels, each in 1..MAX_SIDE; converts to (width, height)."""
 
-    name = "WIDTHxHEIGHT"
+    name = "size"
+
+    def get_metavar(self, param, ctx=None) -> str:
+        return "WxH"
 
     def convert(self, value, param, ctx):
         if isinstance(value, tuple):

@@ -160,3 +160,16 @@ def test_a_timed_out_scene_leaves_no_temporary_file(pair_scene, tmp_path):
     [result] = outcome.results
     assert result.status == "failed" and "TimeoutError" in result.error
     assert not list(tmp_path.rglob("*.tmp")) and not list(tmp_path.rglob("*.h5"))
+
+
+def test_a_read_only_output_folder_is_refused_before_any_work(pair_scene, tmp_path):
+    """As root every permission check passes; a read-only file system does not."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)], capture_output=True).returncode:
+        pytest.skip("cannot mount a read-only tmpfs here (needs root)")
+    try:
+        res = CliRunner().invoke(cli.main, ["extract-matches", str(pair_scene), "--out", str(ro)])
+        assert res.exit_code == 2 and "--out" in res.output and "Read-only file system" in res.output, res.output
+    finally:
+        subprocess.run(["umount", str(ro)])
