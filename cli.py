@@ -413,6 +413,18 @@ def _train_options(fn):
         opt("--device", field="device", help="torch device, e.g. cpu, cuda or cuda:1."),
         opt("--seed", field="seed", type=click.IntRange(0), help="Seed; runs on the CPU are deterministic."),
         opt("--workers", field="num_workers", type=click.IntRange(0), help="DataLoader worker processes."),
+        opt("--encoder-weights", field="encoder_weights", type=click.Path(exists=True, dir_okay=False),
+            help="A local torchvision ResNet state dict (resnet34-*.pth for the recipe's ResNet-34) to start "
+                 "both encoders from ImageNet, as the recipe does; nothing is downloaded.", none="random init"),
+        opt("--pseudo-weight", field="pseudo_weight", type=FiniteRange(0),
+            help="pretrain: weight of the pseudo-depth L1 (metres) at every scale."),
+        opt("--spatial-weight", field="spatial_weight", type=FiniteRange(0),
+            help="finetune: weight of the spatial photometric loss at every scale (0 = temporal only)."),
+        opt("--jitter", field="jitter", type=FiniteRange(0, 1),
+            help="Probability of a colour jitter of the networks' input (the losses see clean images)."),
+        opt("--gt-poses", field="gt_poses", is_flag=True, flag_value=True,
+            help="Warp over time with the manifest's world poses instead of the pose network's (an oracle "
+                 "for experiments; the pose network is not trained)."),
         opt("--velocity-weight", field="velocity_weight", type=FiniteRange(0),
             help="Weight of a loss between the predicted camera travel and the one of the manifest's world "
                  "poses (PackNet-SfM's velocity supervision; not in SurroundDepth; 0 = off)."),
@@ -435,7 +447,8 @@ def _train_options(fn):
 @click.option("--run", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Run folder: config.json and checkpoints/; rerunning resumes from checkpoints/last.pt.")
 @click.option("--init", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Checkpoint to start from (the pretrained one, to finetune).")
+              help="Checkpoint to start from (the pretrained one, to finetune); its network (size, depth, "
+                   "CVT) is the default of this run.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="JSON file of TrainConfig fields (as in a run's config.json); options given here override it.")
 @_train_options
@@ -450,14 +463,19 @@ def train_cmd(ctx, stage, manifests, pseudo, run, init, config_file, **_):
     """
     import dataclasses
 
-    from depth_train.train import Trainer
+    from depth_train.train import Trainer, checkpoint_config
 
     base = TrainConfig.from_file(config_file) if config_file else TRAIN
+    if init is not None and config_file is None:  # the network of the checkpoint, unless options change it
+        base = dataclasses.replace(base, model=checkpoint_config(init).model)
     cfg = dataclasses.replace(configure(ctx, {"cfg": base})["cfg"], stage=stage)
     trainer = Trainer(cfg, list(manifests), pseudo_dir=pseudo, run=run, init=init)
     if stage == "finetune" and init is None and trainer.epoch == 0:
         click.echo("warning: finetuning without --init starts from random weights (the recipe finetunes a "
                    "pretrained checkpoint: --init RUN/checkpoints/last.pt)", err=True)
+    elif trainer.initialised_from == "random":
+        click.echo(f"note: training from random init: the recipe starts both encoders from ImageNet weights "
+                   f"(--encoder-weights resnet{cfg.model.encoder_depth}-*.pth, a local torchvision file)", err=True)
     history = trainer.train()
     if not trainer.dist.is_main:
         return

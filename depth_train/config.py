@@ -1,5 +1,10 @@
 """The options of a model and of a training run, as frozen dataclasses (no torch import: the
-CLI builds its options from these, and a run's config.json is `TrainConfig.to_dict()`)."""
+CLI builds its options from these, and a run's config.json is `TrainConfig.to_dict()`).
+
+The defaults are SurroundDepth's recipe (weiyithu/SurroundDepth: options.py and the DDAD
+configs): ResNet-34 encoders, depth scaled by the focal length, the loss weights below, Adam
+1e-4 decayed x0.1 after 15 of 20 epochs. Departures from it are options, off by default.
+"""
 
 from __future__ import annotations
 
@@ -17,7 +22,7 @@ class ModelConfig:
     num_views: int = 6
     height: int = 384
     width: int = 640
-    encoder_depth: int = 18  # 18 or 34
+    encoder_depth: int = 34  # 18 or 34 (the recipe: 34, ImageNet weights via TrainConfig.encoder_weights)
     cvt: bool = True
     cvt_levels: tuple[int, ...] = (0, 1, 2, 3, 4)
     cvt_depth: int = 8  # Z, transformer blocks per level (the paper's 8)
@@ -25,11 +30,16 @@ class ModelConfig:
     cvt_grid: tuple[int, int] | None = None  # default: the 1/32 grid of the input
     min_depth: float = 0.1
     max_depth: float = 200.0
-    focal_scale: float | None = None  # if set: depth *= fx / focal_scale (the seed code's option)
-    init_depth: float = 10.0  # the untrained network predicts this depth everywhere (disparity bias)
+    # depth *= fx' / focal_scale, fx' = the focal length at a 640 px wide input (the recipe's 500
+    # px at its 640x384: cameras of other focal lengths share one disparity-to-depth map, and the
+    # depth range does not change with the training size); None = no focal scaling
+    focal_scale: float | None = 500.0
+    # None: the recipe's start (disparity 0.5, a fraction of a metre); a number: start from this
+    # depth everywhere (a departure: the disparity bias is set so)
+    init_depth: float | None = None
     precision: str = "fp32"  # fp32 | bf16 (autocast of the convolutions and attention; heads in fp32)
     joint_pose: bool = True
-    pose_encoder_depth: int = 18
+    pose_encoder_depth: int = 34
     scales: tuple[int, ...] = field(default=(0, 1, 2, 3))
 
     def __post_init__(self):
@@ -63,15 +73,21 @@ class TrainConfig:
     epochs: int = 20
     batch_size: int = 1
     lr: float = 1e-4
-    lr_step: int = 15  # epochs between learning-rate decays
+    lr_step: int = 15  # epochs between learning-rate decays (x lr_gamma)
     lr_gamma: float = 0.1
     seed: int = 0
     device: str = "cpu"
     num_workers: int = 0
-    pseudo_weight: float = 1.0
-    sigma_weighting: bool = False  # weight pseudo points by 1 / sigma
-    spatial_weight: float = 1.0
+    # Each loss is computed at every scale (depth upsampled to the input size) and averaged over
+    # the scales. pretrain: temporal + pseudo_weight x pseudo-depth L1 + smoothness; finetune:
+    # temporal + spatial_weight x spatial + smoothness.
+    pseudo_weight: float = 0.1
+    sigma_weighting: bool = False  # weight pseudo points by 1 / sigma (a departure)
+    spatial_weight: float = 0.075
     temporal_weight: float = 1.0
+    jitter: float = 0.5  # probability of a colour jitter of the networks' input (never of the loss images)
+    gt_poses: bool = False  # temporal warps with the manifest's world poses, not the pose network (an oracle)
+    encoder_weights: str | None = None  # torchvision ResNet state dict for both encoders; None = random init
     velocity_weight: float = 0.0  # > 0: supervise the predicted camera travel with the world poses
     # (PackNet-SfM's velocity loss; not in SurroundDepth's recipe, off by default)
     save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
@@ -81,6 +97,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got '{self.stage}'")
+        if not 0 <= self.jitter <= 1:
+            raise ValueError(f"jitter is a probability, got {self.jitter}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -10,8 +10,13 @@ padded to a fixed count with weight 0. Where the pseudo-depth folder holds the s
 calibration.json (the calibrate stage) and its correction was applied, the refined camera
 rotations are used for the extrinsics, the spatial poses and the joint pose network, as they
 were for the pseudo depths. HDF5 files are opened lazily, one handle per worker process, so the
-dataset is safe with DataLoader workers. Colour augmentation is drawn once per sample and
-applied identically to every view and time.
+dataset is safe with DataLoader workers.
+
+Colour jitter (the recipe's: with probability `jitter`, once per sample and identically for
+every view and time) changes only `images_aug`, `prev_aug`, `next_aug`, the networks' input;
+the photometric losses compare the clean `images`, `prev`, `next`. `prev_from_cam` and
+`next_from_cam` (N, 4, 4) are the true source_from_target motions of each camera from the
+world poses (`gt_pose_valid` False without them), for oracle runs and diagnostics.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ class DataConfig:
     height: int = 192
     width: int = 320
     max_points: int = 2000  # pseudo points per image (a deterministic subsample when more)
-    augment: bool = False
+    jitter: float = 0.0  # probability of a colour jitter of the network input of a sample
     min_angle: float = 0.0  # drop pseudo points below this triangulation angle (degrees)
     max_reproj: float | None = None  # ... or above this reprojection error (px)
 
@@ -82,7 +87,9 @@ class SurroundDataset(torch.utils.data.Dataset):
         H, W = self.cfg.height, self.cfg.width
         jitter = self._jitter(i)
         frames = {"images": m.frames[t], "prev": m.frames[t - 1], "next": m.frames[t + 1]}
-        sample = {k: torch.stack([self._image(fr.images[c.name], jitter) for c in cams]) for k, fr in frames.items()}
+        sample = {k: torch.stack([network_input(fr.images[c.name], W, H) for c in cams]) for k, fr in frames.items()}
+        for k in frames:
+            sample[f"{k}_aug"] = sample[k] if jitter is None else _jittered(sample[k], jitter)
         sample["K"] = torch.tensor(np.stack([scale_intrinsics(c.K, W / c.width, H / c.height) for c in cams]),
                                    dtype=torch.float32)
         R = self.rotations[s]
@@ -99,6 +106,7 @@ class SurroundDataset(torch.utils.data.Dataset):
         sample["masks"] = torch.stack([self._mask(c) for c in cams])
         sample["travel"] = torch.tensor([[self._travel(frame, frames[k], c) for c in cams] for k in ("prev", "next")],
                                         dtype=torch.float32)
+        sample.update(self._true_motion(m, t, cams, R))
         if self.pseudo[s] is not None:
             sample.update(self._points(self._h5(s), frame.id, cams))
         return sample
@@ -110,18 +118,25 @@ class SurroundDataset(torch.utils.data.Dataset):
         return float("nan") if a is None or b is None else float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
 
     def _jitter(self, i: int) -> np.ndarray | None:
-        if not self.cfg.augment:
-            return None
         rng = np.random.default_rng((self.seed, self.epoch, i))  # new colours every epoch, same on every rank
+        if rng.random() >= self.cfg.jitter:
+            return None
         return rng.uniform([0.8, 0.8, -0.05], [1.2, 1.2, 0.05])  # brightness, contrast, colour shift
 
-    def _image(self, path: Path, jitter) -> torch.Tensor:
-        x = network_input(path, self.cfg.width, self.cfg.height)
-        if jitter is not None:
-            b, c, shift = jitter
-            mean = x.mean()
-            x = ((x - mean) * c + mean) * b + shift
-        return x.clamp(0, 1)
+    @staticmethod
+    def _true_motion(m: Manifest, t: int, cams, R: np.ndarray) -> dict[str, torch.Tensor]:
+        """source_from_target of each camera to t-1 and t+1 from the world poses (identity and
+        gt_pose_valid False where a pose is missing)."""
+        out, valid = {}, True
+        for key, s in (("prev_from_cam", t - 1), ("next_from_cam", t + 1)):
+            poses = []
+            for k, c in enumerate(cams):
+                a, b = m.frames[t].world_from_camera(c), m.frames[s].world_from_camera(c)
+                valid &= a is not None and b is not None
+                poses.append(np.eye(4) if a is None or b is None else relative_pose(_rotated(a, R[k]), _rotated(b, R[k])))
+            out[key] = torch.tensor(np.stack(poses), dtype=torch.float32)
+        out["gt_pose_valid"] = torch.tensor(valid)
+        return out
 
     def _mask(self, cam) -> torch.Tensor:
         if cam.mask is None:
@@ -183,6 +198,13 @@ def _rotated(T: np.ndarray, R: np.ndarray) -> np.ndarray:
     out = np.array(T, dtype=np.float64)
     out[:3, :3] = out[:3, :3] @ R
     return out
+
+
+def _jittered(x: torch.Tensor, jitter: np.ndarray) -> torch.Tensor:
+    """Images (..., 3, H, W) with one brightness, contrast and colour shift, clipped to [0, 1]."""
+    b, c, shift = (float(v) for v in jitter)
+    mean = x.mean()
+    return (((x - mean) * c + mean) * b + shift).clamp(0, 1)
 
 
 def network_input(path: Path, width: int, height: int) -> torch.Tensor:

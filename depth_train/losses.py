@@ -37,40 +37,49 @@ def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0
 
 
 def warp(source: torch.Tensor, depth: torch.Tensor, K_target: torch.Tensor, K_source: torch.Tensor,
-         source_from_target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+         source_from_target: torch.Tensor, *, padding: str = "zeros",
+         source_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Resample `source` (B, 3, H, W) into the target view: target depth (B, 1, H, W), intrinsics
-    (B, 3, 3), pose (B, 4, 4). Returns (warped (B, 3, H, W), valid (B, 1, H, W) bool): valid
-    where the point lands inside the source image and in front of it."""
+    (B, 3, 3), pose (B, 4, 4); padding: grid_sample's ("border" for temporal warps, as the
+    recipe). Returns (warped (B, 3, H, W), valid (B, 1, H, W) bool): valid where the point lands
+    inside the source image, in front of it and, with source_mask (B, 1, H, W), on a pixel the
+    source's own mask keeps (sampled nearest, as the recipe warps the neighbour's mask)."""
     B, _, H, W = depth.shape
     pts = backproject(depth, torch.linalg.inv(K_target))
     uv, z = project(pts, K_source, source_from_target)
     Hs, Ws = source.shape[-2:]
     grid = pixels_to_grid(uv.reshape(B, 2, H, W).permute(0, 2, 3, 1), Hs, Ws)  # (B, H, W, 2)
-    warped = F.grid_sample(source, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    warped = F.grid_sample(source, grid, mode="bilinear", padding_mode=padding, align_corners=True)
     inside = (uv[:, 0] >= 0) & (uv[:, 0] <= Ws - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= Hs - 1) & (z[:, 0] > 1e-3)
-    return warped, inside.view(B, 1, H, W)
+    inside = inside.view(B, 1, H, W)
+    if source_mask is not None:
+        kept = F.grid_sample(source_mask.float(), grid, mode="nearest", padding_mode="zeros", align_corners=True)
+        inside = inside & (kept > 0.5)
+    return warped, inside
 
 
 def temporal_loss(target: torch.Tensor, warped: list[torch.Tensor], sources: list[torch.Tensor],
                   mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Per-pixel minimum reprojection over the warped sources (t-1, t+1), auto-masked: a pixel
-    counts only where some warped source beats every unwarped one (static scenes and objects
-    moving with the camera otherwise teach infinite depth)."""
+    """Per-pixel minimum reprojection over the warped sources (t-1, t+1), auto-masked, as the
+    recipe (Monodepth2): the minimum is taken over the warped and the unwarped sources, so a
+    pixel that an unwarped source explains best (a static scene, an object moving with the
+    camera) adds its identity error and no gradient; masked pixels (mask False) add 0; the mean
+    is over all pixels. (Ties are broken by a fixed 1e-5 ramp, not random noise.)"""
     reproj = torch.cat([photometric_error(w, target) for w in warped], 1)
+    if mask is not None:
+        reproj = reproj * mask
     identity = torch.cat([photometric_error(s, target) for s in sources], 1)
     identity = identity + 1e-5 * torch.linspace(0, 1, identity.shape[1], device=identity.device).view(1, -1, 1, 1)
-    best, _ = reproj.min(1, keepdim=True)
-    keep = best < identity.min(1, keepdim=True)[0]
-    if mask is not None:
-        keep = keep & mask
-    return (best * keep).sum() / keep.sum().clamp_min(1)
+    return torch.cat([identity, reproj], 1).min(1)[0].mean()
 
 
 def spatial_loss(target: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor,
                  mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Photometric error into a ring neighbour, averaged where the warp is valid (and unmasked)."""
+    """Photometric error into a ring neighbour where the warp is valid (and unmasked), as the
+    recipe: the mean is over all pixels, so only the overlap (valid) contributes and a smaller
+    overlap weighs less."""
     keep = valid if mask is None else valid & mask
-    return (photometric_error(warped, target) * keep).sum() / keep.sum().clamp_min(1)
+    return (photometric_error(warped, target) * keep).mean()
 
 
 def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, scale: int = 0) -> torch.Tensor:
@@ -92,11 +101,14 @@ def sample_depth(depth: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
 def sparse_depth_loss(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tensor,
                       weight: torch.Tensor | None = None) -> torch.Tensor:
     """L1 in metres between `depth` (B, 1, H, W) sampled bilinearly at uv (B, P, 2, pixels of this
-    resolution) and the pseudo depths target (B, P). weight (B, P): 0 drops a point (padding),
+    resolution) and the pseudo depths target (B, P): the (weighted) mean of each image, averaged
+    over the images that have points, as the recipe. weight (B, P): 0 drops a point (padding),
     1/sigma weights by confidence."""
     pred = sample_depth(depth, uv)
     w = torch.ones_like(target) if weight is None else weight
-    return ((pred - target).abs() * w).sum() / w.sum().clamp_min(1e-7)
+    per_image = ((pred - target).abs() * w).sum(1) / w.sum(1).clamp_min(1e-7)
+    has = w.sum(1) > 0
+    return per_image[has].mean() if has.any() else per_image.sum() * 0
 
 
 def scale_ratio(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import pickle
 import random
 from pathlib import Path
 
@@ -65,7 +66,7 @@ class Trainer:
         mc = cfg.model
         # Finetuning with --pseudo reads the pseudo depths too: not as a loss, as a scale diagnostic.
         self.data = SurroundDataset(manifests, pseudo_dir=pseudo_dir, calibration_dir=pseudo_dir,
-                                    cfg=DataConfig(height=mc.height, width=mc.width, augment=True), seed=cfg.seed)
+                                    cfg=DataConfig(height=mc.height, width=mc.width, jitter=cfg.jitter), seed=cfg.seed)
         if len(self.data) == 0:
             raise InputError("--manifests", "", "no training samples: a target frame needs a previous and a next "
                              "frame, so every scene needs at least 3 frames")
@@ -77,55 +78,78 @@ class Trainer:
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, cfg.lr_step, cfg.lr_gamma)
         self.epoch = 0
-        if not self._resume() and init is not None:
-            _load_weights(self.model, load_checkpoint(init), init)
+        self.initialised_from = "resumed"
+        if not self._resume():
+            self.initialised_from = self._initialise(init)
         self.forward = _Forward(self.model)
         if self.dist.enabled:  # after loading: DDP starts every rank from rank 0's weights
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.forward = nn.parallel.DistributedDataParallel(self.forward, device_ids=ids)
 
+    def _initialise(self, init: Path | None) -> str:
+        """A new run's weights: --init's checkpoint, else the encoders' ImageNet weights
+        (encoder_weights), else random. Returns which, for the CLI to say."""
+        if init is not None:
+            _load_weights(self.model, load_checkpoint(init), init)
+            return f"checkpoint {init}"
+        if self.cfg.encoder_weights is None:
+            return "random"
+        try:
+            self.model.load_encoder_weights(self.cfg.encoder_weights)
+        except (OSError, RuntimeError, ValueError, KeyError, pickle.UnpicklingError) as exc:
+            raise InputError("--encoder-weights", self.cfg.encoder_weights,
+                             f"not a torchvision ResNet-{self.cfg.model.encoder_depth} state dict "
+                             f"({str(exc).splitlines()[0][:160]})") from None
+        return f"encoder weights {self.cfg.encoder_weights}"
+
     # -- steps ---------------------------------------------------------------------------
 
     def process_batch(self, batch: dict) -> dict:
-        """Depth of every view at every scale (upsampled to full size) and the temporal poses."""
+        """Depth of every view at every scale (upsampled to full size, focal-scaled) and the
+        temporal poses, from the jittered input; the losses use the clean images."""
         batch = {k: v.to(self.device) for k, v in batch.items()}
-        disp, poses = self.forward(batch["images"], batch["prev"], batch["next"], batch["rig_from_cam"])
+        disp, poses = self.forward(batch["images_aug"], batch["prev_aug"], batch["next_aug"], batch["rig_from_cam"])
+        if self.cfg.gt_poses:  # the oracle: the manifest's motion (the pose network's output goes unused)
+            poses = {"prev": batch["prev_from_cam"], "next": batch["next_from_cam"]}
         H, W = batch["images"].shape[-2:]
         depth = {s: self.model.depth(F.interpolate(d.flatten(0, 1), (H, W), mode="bilinear", align_corners=False)
                                      .view(*d.shape[:2], 1, H, W), batch["K"]) for s, d in disp.items()}
         return {"batch": batch, "disp": disp, "depth": depth, "poses": poses}
 
     def compute_losses(self, out: dict) -> dict[str, torch.Tensor]:
+        """The recipe's loss, scale by scale and averaged over the scales: temporal photometric +
+        smoothness, plus pseudo_weight x the pseudo-depth L1 (pretrain) or spatial_weight x the
+        spatial photometric loss (finetune); velocity_weight adds the velocity loss (a departure)."""
         b, cfg = out["batch"], self.cfg
-        B, N = b["images"].shape[:2]
         flat = lambda x: x.flatten(0, 1)  # noqa: E731  (B, N, ...) -> (B*N, ...)
         target, K, masks = flat(b["images"]), flat(b["K"]), flat(b["masks"])
-        losses = {"temporal": 0.0, "smooth": 0.0}
+        terms = ["temporal", "smooth", "pseudo" if cfg.stage == "pretrain" else "spatial"]
+        losses = {k: 0.0 for k in terms}
         for s, depth in out["depth"].items():
             d = flat(depth)
-            warped = [warp(flat(b[k]), d, K, K, flat(out["poses"][k]))[0] for k in ("prev", "next")]
+            warped = [warp(flat(b[k]), d, K, K, flat(out["poses"][k]), padding="border")[0] for k in ("prev", "next")]
             losses["temporal"] = losses["temporal"] + temporal_loss(target, warped, [flat(b["prev"]), flat(b["next"])],
                                                                     mask=masks)
             disp = flat(out["disp"][s])
             img = F.interpolate(target, disp.shape[-2:], mode="area")
             losses["smooth"] = losses["smooth"] + smoothness_loss(disp, img, s)
+            if cfg.stage == "pretrain":
+                weight = flat(b["pseudo_weight"])
+                if cfg.sigma_weighting:
+                    weight = weight / flat(b["pseudo_sigma"]).clamp_min(1e-3)
+                losses["pseudo"] = losses["pseudo"] + sparse_depth_loss(d, flat(b["pseudo_uv"]), flat(b["pseudo_depth"]),
+                                                                        weight)
+            else:
+                losses["spatial"] = losses["spatial"] + self._spatial(out, s)
         n_scales = len(out["depth"])
         losses = {k: v / n_scales for k, v in losses.items()}
         total = cfg.temporal_weight * losses["temporal"] + losses["smooth"]
+        total = total + (cfg.pseudo_weight * losses["pseudo"] if cfg.stage == "pretrain"
+                         else cfg.spatial_weight * losses["spatial"])
         if cfg.velocity_weight > 0:
             losses["velocity"] = velocity_loss(torch.stack([out["poses"]["prev"], out["poses"]["next"]], 1),
                                                b["travel"])  # (B, 2, N, 4, 4) against (B, 2, N)
             total = total + cfg.velocity_weight * losses["velocity"]
-        if cfg.stage == "pretrain":
-            weight = flat(b["pseudo_weight"])
-            if cfg.sigma_weighting:
-                weight = weight / flat(b["pseudo_sigma"]).clamp_min(1e-3)
-            losses["pseudo"] = sparse_depth_loss(flat(out["depth"][0]), flat(b["pseudo_uv"]), flat(b["pseudo_depth"]),
-                                                 weight)
-            total = total + cfg.pseudo_weight * losses["pseudo"]
-        else:
-            losses["spatial"] = self._spatial(out)
-            total = total + cfg.spatial_weight * losses["spatial"]
         losses["total"] = total
         return losses
 
@@ -141,22 +165,22 @@ class Trainer:
                                                              b["travel"]))}
         diag["scale_pseudo"] = float(scale_ratio(flat(out["depth"][0]), flat(b["pseudo_uv"]), flat(b["pseudo_depth"]),
                                                  flat(b["pseudo_weight"]))) if "pseudo_uv" in b else float("nan")
-        diag["spatial"] = float(losses["spatial"]) if "spatial" in losses else float(self._spatial(out))
+        diag["spatial"] = float(losses["spatial"]) if "spatial" in losses else float(self._spatial(out, 0))
         return diag
 
-    def _spatial(self, out: dict) -> torch.Tensor:
-        """Each view against its two ring neighbours at the same time, with the extrinsics."""
+    def _spatial(self, out: dict, scale: int) -> torch.Tensor:
+        """Each view against its two ring neighbours at the same time, with the extrinsics: the
+        neighbour's mask is warped along, and an open chain's missing side adds 0."""
         b = out["batch"]
-        B, N = b["images"].shape[:2]
-        depth = out["depth"][0]
+        B = b["images"].shape[0]
+        depth = out["depth"][scale]
         terms = []
         for side in range(2):
             nbr = b["neighbours"][:, :, side]  # (B, N)
-            src = torch.stack([b["images"][i, nbr[i]] for i in range(B)])
-            K_src = torch.stack([b["K"][i, nbr[i]] for i in range(B)])
+            src, K_src, src_mask = (torch.stack([b[key][i, nbr[i]] for i in range(B)]) for key in ("images", "K", "masks"))
             warped, valid = warp(src.flatten(0, 1), depth.flatten(0, 1), b["K"].flatten(0, 1), K_src.flatten(0, 1),
-                                 b["nbr_from_cam"][:, :, side].flatten(0, 1))
-            valid = valid & b["nbr_valid"][:, :, side].flatten(0, 1).view(-1, 1, 1, 1)  # an open chain's ends
+                                 b["nbr_from_cam"][:, :, side].flatten(0, 1), source_mask=src_mask.flatten(0, 1))
+            valid = valid & b["nbr_valid"][:, :, side].flatten(0, 1).view(-1, 1, 1, 1)
             terms.append(spatial_loss(b["images"].flatten(0, 1), warped, valid, b["masks"].flatten(0, 1)))
         return sum(terms) / len(terms)
 
@@ -280,12 +304,18 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
-def model_from_checkpoint(path: Path) -> SurroundDepthModel:
-    state = load_checkpoint(path)
+def checkpoint_config(path: Path, state: dict | None = None) -> TrainConfig:
+    """The TrainConfig a checkpoint was trained with (InputError naming the file)."""
+    state = state if state is not None else load_checkpoint(path)
     try:
-        model = SurroundDepthModel(TrainConfig.from_dict(state["config"]).model)
+        return TrainConfig.from_dict(state["config"])
     except ValueError as exc:
         raise InputError(path, "config", str(exc)) from None
+
+
+def model_from_checkpoint(path: Path) -> SurroundDepthModel:
+    state = load_checkpoint(path)
+    model = SurroundDepthModel(checkpoint_config(path, state).model)
     _load_weights(model, state, path)
     return model.eval()
 

@@ -45,15 +45,22 @@ def test_rescaled_pseudo_points_match_the_gt_depth_at_training_size(surround_sce
 
 
 def test_workers_and_augmentation(surround_scene, surround_pseudo):
-    ds = SurroundDataset([surround_scene], pseudo_dir=surround_pseudo, cfg=DataConfig(height=64, width=96, augment=True))
+    ds = SurroundDataset([surround_scene], pseudo_dir=surround_pseudo, cfg=DataConfig(height=64, width=96, jitter=1.0))
     loader = torch.utils.data.DataLoader(ds, batch_size=1, num_workers=2)
     a = next(iter(loader))
     b = ds[0]
-    torch.testing.assert_close(a["images"][0], b["images"])  # deterministic per sample, in any process
+    torch.testing.assert_close(a["images_aug"][0], b["images_aug"])  # deterministic per sample, in any process
     plain = SurroundDataset([surround_scene], pseudo_dir=surround_pseudo, cfg=DataConfig(height=64, width=96))[0]
-    ratio = (b["images"] + 1e-3) / (plain["images"] + 1e-3)
-    assert not torch.allclose(b["images"], plain["images"])
-    # The same colour change for every view: per-view mean ratios agree.
+    for k in ("images", "prev", "next"):  # the loss images stay clean; only the networks' input is jittered
+        torch.testing.assert_close(b[k], plain[k])
+        torch.testing.assert_close(plain[f"{k}_aug"], plain[k])
+    ratio = (b["images_aug"] + 1e-3) / (plain["images"] + 1e-3)
+    assert not torch.allclose(b["images_aug"], plain["images"])
+    # The same colour change for every view: per-view mean ratios agree. With probability 0.5
+    # about half the samples are jittered.
+    half = SurroundDataset([surround_scene], pseudo_dir=surround_pseudo, cfg=DataConfig(height=64, width=96, jitter=0.5))
+    drawn = [half._jitter(i) is not None for i in range(200)]
+    assert 70 < sum(drawn) < 130
     per_view = ratio.mean((1, 2, 3))
     assert per_view.std() < 0.05 * per_view.mean()
 

@@ -179,7 +179,7 @@ def test_patch_expand_equals_depthwise_transposed_conv():
 def test_bf16_autocast_agrees_with_fp32_and_keeps_float32_outputs():
     """Same weights, bf16 convolutions and attention: float32 disparities within a few percent
     of the fp32 ones; the heads and the pose algebra stay float32 (joint pose exact)."""
-    cfg = ModelConfig(height=64, width=96, cvt_depth=2)
+    cfg = ModelConfig(height=64, width=96, cvt_depth=2, focal_scale=None)
     fp32 = SurroundDepthModel(cfg).eval()
     bf16 = SurroundDepthModel(ModelConfig(**{**cfg.to_dict(), "precision": "bf16"})).eval()
     bf16.load_state_dict(fp32.state_dict())
@@ -200,3 +200,24 @@ def test_bf16_autocast_agrees_with_fp32_and_keeps_float32_outputs():
     assert grads and all(g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
     with pytest.raises(ValueError, match="precision"):
         ModelConfig(precision="fp16")
+
+
+def test_focal_scaling_is_the_recipes_and_does_not_depend_on_the_training_size():
+    """depth = disp_to_depth x fx' / 500, fx' the focal length at a 640 px wide input: a camera
+    of fx 500 at 640 px keeps the plain depth, at any training width; twice the focal length,
+    twice the depth."""
+    from depth_train.networks.decoder import disp_to_depth
+
+    disp = torch.full((1, 2, 1, 4, 4), 0.3)
+    plain = disp_to_depth(disp, 0.1, 200.0)
+    for width, height in ((640, 384), (160, 96)):
+        model = SurroundDepthModel(ModelConfig(height=height, width=width, cvt=False, encoder_depth=18,
+                                               pose_encoder_depth=18))
+        K = torch.eye(3).repeat(1, 2, 1, 1)
+        K[0, 0, 0, 0] = 500.0 * width / 640
+        K[0, 1, 0, 0] = 1000.0 * width / 640
+        depth = model.depth(disp, K)
+        torch.testing.assert_close(depth[0, 0], plain[0, 0])
+        torch.testing.assert_close(depth[0, 1], 2 * plain[0, 1])
+    with pytest.raises(ValueError, match="intrinsics"):
+        model.depth(disp)

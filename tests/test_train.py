@@ -16,14 +16,16 @@ from depth_train.networks import ModelConfig
 from depth_train.train import Trainer, TrainConfig, load_checkpoint, model_from_checkpoint
 from sfm_pseudo.errors import InputError
 
-SMALL = ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100)
+SMALL = ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100, encoder_depth=18, pose_encoder_depth=18)
 
 
 @pytest.fixture(scope="module")
 def pretrained(surround_scene, surround_pseudo, tmp_path_factory):
-    """100 steps of pretraining on the one target frame of the synthetic scene."""
+    """100 steps of pretraining on the one target frame of the synthetic scene: the recipe's
+    losses and start (disparity 0.5: a fraction of a metre), ResNet-18 for speed, lr 2e-4 decayed
+    x0.1 after 70 steps."""
     run = tmp_path_factory.mktemp("run")
-    cfg = TrainConfig(stage="pretrain", epochs=100, lr=2e-4, lr_step=1000, save_every=50, model=SMALL)
+    cfg = TrainConfig(stage="pretrain", epochs=100, lr=2e-4, lr_step=70, save_every=50, model=SMALL)
     trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
     history = trainer.train(progress=False)
     return run, history
@@ -33,7 +35,8 @@ def test_pretraining_learns_the_metric_scale(surround_scene, pretrained):
     run, history = pretrained
     assert history[-1]["pseudo"] < 0.2 * history[0]["pseudo"]
     # The diagnostics see it: the scale against the pseudo depths comes to 1, and they are saved.
-    assert abs(history[-1]["scale_pseudo"] - 1) < 0.1 < abs(history[0]["scale_pseudo"] - 1)
+    late = np.median([h["scale_pseudo"] for h in history[-20:]])  # one step an epoch: a noisy ratio
+    assert abs(late - 1) < 0.1 < abs(history[0]["scale_pseudo"] - 1)
     assert all(np.isfinite(h["translation_ratio"]) and np.isfinite(h["spatial"]) for h in history)
     assert json.loads((run / "history.json").read_text())[-1]["scale_pseudo"] == pytest.approx(history[-1]["scale_pseudo"])
     report = evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)

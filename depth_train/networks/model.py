@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+
 import torch
 from torch import nn
 
@@ -11,7 +12,9 @@ from .decoder import DepthDecoder, disp_to_depth
 from .pose import PoseNetwork
 from ..config import ModelConfig
 from .precision import autocast
-from .resnet import CHANNELS, ResNetEncoder
+from .resnet import CHANNELS, ResNetEncoder, load_encoder_weights
+
+FOCAL_REFERENCE_WIDTH = 640  # px: the recipe's input width, where focal_scale = 500 px
 
 
 class SurroundDepthModel(nn.Module):
@@ -27,7 +30,8 @@ class SurroundDepthModel(nn.Module):
                                                          depth=cfg.cvt_depth,
                                                          heads=max(1, CHANNELS[k] // cfg.cvt_head_dim))
         self.decoder = DepthDecoder(CHANNELS, cfg.scales)
-        self.decoder.init_depth(cfg.init_depth, cfg.min_depth, cfg.max_depth)
+        if cfg.init_depth is not None:
+            self.decoder.init_depth(cfg.init_depth, cfg.min_depth, cfg.max_depth)
         self.pose_net = PoseNetwork(cfg.pose_encoder_depth, joint=cfg.joint_pose, precision=cfg.precision)
 
     def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
@@ -40,13 +44,21 @@ class SurroundDepthModel(nn.Module):
         return {s: d.view(B, N, *d.shape[1:]) for s, d in disp.items()}
 
     def depth(self, disp: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
-        """Disparity (B, N, 1, h, w) -> metric depth; with focal_scale, scaled by fx / focal_scale."""
+        """Disparity (B, N, 1, h, w) -> metric depth; with focal_scale, scaled by fx' / focal_scale
+        where fx' is the focal length of K (the input size's intrinsics, (B, N, 3, 3)) at a 640 px
+        wide input."""
         depth = disp_to_depth(disp, self.cfg.min_depth, self.cfg.max_depth)
         if self.cfg.focal_scale is not None:
             if K is None:
                 raise ValueError("focal_scale needs the intrinsics K (B, N, 3, 3)")
-            depth = depth * (K[..., 0, 0] / self.cfg.focal_scale)[..., None, None, None]
+            fx = K[..., 0, 0] * (FOCAL_REFERENCE_WIDTH / self.cfg.width)
+            depth = depth * (fx / self.cfg.focal_scale)[..., None, None, None]
         return depth
+
+    def load_encoder_weights(self, path) -> None:
+        """Both encoders (depth and pose) from one local torchvision ResNet file of their depth."""
+        for encoder in (self.encoder, self.pose_net.encoder):
+            load_encoder_weights(encoder, path)
 
     def pose(self, target: torch.Tensor, source: torch.Tensor, rig_from_cam: torch.Tensor) -> torch.Tensor:
         """Per-camera source_from_target (B, N, 4, 4), see PoseNetwork."""

@@ -1,0 +1,176 @@
+"""Does the training recipe keep and improve the SfM-learned metric scale? (the paper's Table 4)
+
+Two synthetic training streets (six cameras, FRAMES frames each, rendered at 640x384) and a
+held-out street of another seed; the recipe's defaults (depth_train.config) trained at 160x96.
+Rows, each scored on the held-out frames:
+
+    pretrain                 P steps of SfM pretraining (the recipe's stage 1)
+    pretrain + finetune      + F steps of the recipe's finetuning (stage 2)
+    continued pretraining    + F more steps of pretraining (the fair comparator: same steps)
+    finetune from scratch    P + F steps of finetuning only
+    temporal-only finetune   + F steps of finetuning without the spatial loss
+    GT-pose finetune         + F steps of finetuning with the true motion (an oracle)
+
+The first three rows run for every seed (--seeds); the others once. Columns: scale-aware abs
+rel and delta < 1.25 without median scaling, the median pred/GT scale inside and outside the
+camera overlaps, the multi-view consistency abs rel, and the median predicted / true camera
+travel (translation ratio) on the held-out frames.
+
+    .venv/bin/python benchmarks/bench_training_recipe.py [--pre-epochs 10] [--ft-epochs 10]
+        [--seeds 3] [--frames 10] [--encoder-weights resnet34.pth] [--out results.json]
+
+Rows are written to --out as they finish, so a long run that is stopped keeps what it has.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from depth_train.config import ModelConfig, TrainConfig  # noqa: E402
+from depth_train.data import DataConfig, SurroundDataset  # noqa: E402
+from depth_train.evaluate import evaluate, predict  # noqa: E402
+from depth_train.losses import translation_ratio  # noqa: E402
+from depth_train.train import Trainer, model_from_checkpoint  # noqa: E402
+from sfm_pseudo.extract_matches import PRESETS as EXTRACT, scene_regions  # noqa: E402
+from sfm_pseudo.gt import gt_depth_image  # noqa: E402
+from sfm_pseudo.manifest import load_manifest  # noqa: E402
+from sfm_pseudo.regions import RegionConfig  # noqa: E402
+from sfm_pseudo.run import RunOptions, run_stage  # noqa: E402
+from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
+from sfm_pseudo.triangulate import PRESETS as TRIANGULATE  # noqa: E402
+
+TRAIN_SEEDS, HELD_OUT_SEED = (11, 12), 13
+
+
+def scenes(tmp: Path, frames: int) -> tuple[list[Path], Path, Path]:
+    """Training manifests with their pseudo depths, and the held-out manifest."""
+    train = [make_synthetic(tmp / f"train{s}", cameras=6, frames=frames, seed=s) for s in TRAIN_SEEDS]
+    held = make_synthetic(tmp / "held", cameras=6, frames=4, seed=HELD_OUT_SEED)
+    for stage, cfg in (("extract-matches", EXTRACT["overlap"]), ("triangulate", TRIANGULATE["default"])):
+        outcome = run_stage(stage, train, tmp / "pseudo", cfg, RunOptions(progress=False))
+        assert not outcome.failed, [r.error for r in outcome.failed]
+    return train, tmp / "pseudo", held
+
+
+def overlap_scale(model, manifest: Path) -> tuple[float, float]:
+    """Median pred/GT inside and outside the cameras' overlap regions (calibrated frusta)."""
+    m = load_manifest(manifest)
+    regions = scene_regions(m, RegionConfig())
+    inside, outside = [], []
+    for frame in m.frames:
+        depth = predict(model, m, frame)
+        for k, name in enumerate(m.ring):
+            gt, _ = gt_depth_image(frame, m.cameras[name])
+            ok = (gt > 0.1) & (gt < 80)
+            overlap = np.zeros_like(ok)
+            for (src, dst), (a, b) in regions.items():
+                overlap |= a if src == name else b if dst == name else False
+            ratio = depth[k] / np.maximum(gt, 1e-6)
+            inside.append(ratio[ok & overlap])
+            outside.append(ratio[ok & ~overlap])
+    return float(np.median(np.concatenate(inside))), float(np.median(np.concatenate(outside)))
+
+
+@torch.no_grad()
+def held_out_translation(model, manifest: Path) -> float:
+    cfg = model.cfg
+    data = SurroundDataset([manifest], cfg=DataConfig(height=cfg.height, width=cfg.width))
+    ratios = []
+    for i in range(len(data)):
+        b = {k: v[None] for k, v in data[i].items()}
+        poses = torch.stack([model.pose(b["images"], b[k], b["rig_from_cam"]) for k in ("prev", "next")], 1)
+        ratios.append(float(translation_ratio(poses, b["travel"])))
+    return float(np.median(ratios))
+
+
+def score(checkpoint: Path, held: Path) -> dict:
+    model = model_from_checkpoint(checkpoint)
+    report = evaluate(model, [held], max_depth=80)
+    inside, outside = overlap_scale(model, held)
+    return {"abs_rel": report["mean"]["abs_rel"], "a1": report["mean"]["a1"], "scale": report["scale_ratio_median"],
+            "scale_overlap": inside, "scale_outside": outside,
+            "consistency": report["consistency"]["mean"].get("abs_rel"),
+            "translation_ratio": held_out_translation(model, held)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pre-epochs", type=int, default=10)
+    ap.add_argument("--ft-epochs", type=int, default=10)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--size", default="160x96")
+    ap.add_argument("--encoder-weights", default=None, help="torchvision ResNet-34 file (the recipe's init)")
+    ap.add_argument("--encoder-depth", type=int, default=34)
+    ap.add_argument("--cvt-depth", type=int, default=1, help="transformer blocks per level (the paper: 8)")
+    ap.add_argument("--out", type=Path, default=None, help="JSON of the rows, written as they finish")
+    args = ap.parse_args()
+    w, h = (int(v) for v in args.size.split("x"))
+    model = ModelConfig(height=h, width=w, cvt_depth=args.cvt_depth, encoder_depth=args.encoder_depth,
+                        pose_encoder_depth=args.encoder_depth)
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}; 2 training streets x "
+          f"{args.frames} frames, held-out street seed {HELD_OUT_SEED}; {w}x{h}, ResNet-{args.encoder_depth} "
+          f"({'ImageNet' if args.encoder_weights else 'random init'}), CVT depth {args.cvt_depth}; "
+          f"P = {args.pre_epochs}, F = {args.ft_epochs} epochs")
+    rows: list[dict] = []
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        train, pseudo, held = scenes(tmp, args.frames)
+        base = TrainConfig(model=model, encoder_weights=args.encoder_weights, save_every=10 ** 6)
+
+        def run(name: str, seed: int, stage: str, epochs: int, init: Path | None = None, **extra) -> Path:
+            cfg = dataclasses.replace(base, stage=stage, epochs=epochs, seed=seed,
+                                      lr_step=max(1, round(0.75 * epochs)), **extra)
+            t0 = time.perf_counter()
+            folder = tmp / f"{name}_{seed}"
+            history = Trainer(cfg, train, pseudo_dir=pseudo, run=folder, init=init).train(progress=False)
+            last = folder / "checkpoints" / "last.pt"
+            row = {"row": name, "seed": seed, "steps": epochs * 2 * (args.frames - 2),
+                   "seconds": round(time.perf_counter() - t0, 1), **score(last, held),
+                   "train_scale_pseudo": history[-1].get("scale_pseudo"),
+                   "train_translation_ratio": history[-1].get("translation_ratio")}
+            rows.append(row)
+            print(f"  {name:<24} seed {seed}: abs rel {row['abs_rel']:.3f}, scale {row['scale']:.3f}, "
+                  f"translation {row['translation_ratio']:.3f} ({row['seconds']:.0f} s)", flush=True)
+            if args.out:
+                args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out)}, "rows": rows}, indent=1))
+            return last
+
+        P, F = args.pre_epochs, args.ft_epochs
+        for seed in range(args.seeds):
+            pre = run("pretrain", seed, "pretrain", P)
+            run("pretrain + finetune", seed, "finetune", F, init=pre)
+            run("continued pretraining", seed, "pretrain", F, init=pre)
+            if seed == 0:
+                run("finetune from scratch", seed, "finetune", P + F)
+                run("temporal-only finetune", seed, "finetune", F, init=pre, spatial_weight=0.0)
+                run("GT-pose finetune", seed, "finetune", F, init=pre, gt_poses=True)
+    print(f"\n{'row':<24} | {'seeds':>5} | {'abs rel':>15} | {'d<1.25':>6} | {'scale':>6} | {'in ovl':>6} | "
+          f"{'outside':>7} | {'consist':>7} | {'transl':>6}")
+    for name in dict.fromkeys(r["row"] for r in rows):
+        sel = [r for r in rows if r["row"] == name]
+        m = {k: np.mean([np.nan if r[k] is None else r[k] for r in sel])  # None: no pixel in range
+             for k in ("abs_rel", "a1", "scale", "scale_overlap", "scale_outside", "consistency", "translation_ratio")}
+        sd = np.std([r["abs_rel"] for r in sel]) if len(sel) > 1 else float("nan")
+        print(f"{name:<24} | {len(sel):5d} | {m['abs_rel']:.3f} +- {sd:.3f} | {m['a1']:6.3f} | {m['scale']:6.3f} | "
+              f"{m['scale_overlap']:6.3f} | {m['scale_outside']:7.3f} | {m['consistency']:7.3f} | "
+              f"{m['translation_ratio']:6.3f}")
+    print(f"total {time.perf_counter() - t_start:.0f} s; epochs of {2 * (args.frames - 2)} steps (batch 1)")
+
+
+if __name__ == "__main__":
+    main()
