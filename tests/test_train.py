@@ -48,6 +48,21 @@ def test_pretraining_learns_the_metric_scale(surround_scene, pretrained):
     assert report["mean"]["abs_rel"] < 0.8 * untrained["mean"]["abs_rel"]
 
 
+@pytest.mark.xfail(strict=True, reason="issue 13, open: the recipe's finetuning drifts the scale by 5.5% in ten "
+                   "steps on this one-sample scene (the old normalisation: 15% in one step); a departure that holds "
+                   "it (warm-up, trust region) is not built yet")
+def test_a_short_recipe_finetune_keeps_the_pretrained_scale(surround_scene, surround_pseudo, pretrained, tmp_path):
+    """The recipe's finetuning (lr 1e-4, spatial 0.075 at every scale, mean over all pixels)
+    from a pretrained checkpoint: ten steps should move the scale by less than 5%."""
+    run, _ = pretrained
+    before = evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)
+    cfg = TrainConfig(stage="finetune", epochs=10, model=SMALL, save_every=100)
+    Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "ft",
+            init=run / "checkpoints" / "last.pt").train(progress=False)
+    after = evaluate(model_from_checkpoint(tmp_path / "ft" / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)
+    assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
+
+
 def test_checkpoint_round_trip_and_resume(surround_scene, surround_pseudo, pretrained, tmp_path):
     run, _ = pretrained
     state = load_checkpoint(run / "checkpoints" / "last.pt")
