@@ -56,8 +56,10 @@ def _train(manifest: Path, out: Path, steps: int) -> dict:
     from depth_train.networks import ModelConfig
     from depth_train.train import Trainer, TrainConfig, model_from_checkpoint
 
-    cfg = TrainConfig(stage="pretrain", epochs=steps, lr=2e-4, lr_step=10 * steps, save_every=steps,
-                      model=ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100))
+    # The recipe's losses and start; ResNet-18 and lr 2e-4 (x0.1 after 70% of the steps) to be quick.
+    cfg = TrainConfig(stage="pretrain", epochs=steps, lr=2e-4, lr_step=max(1, int(0.7 * steps)), save_every=steps,
+                      model=ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100, encoder_depth=18,
+                                        pose_encoder_depth=18))
     run = out / "run"
     history = Trainer(cfg, [manifest], pseudo_dir=out / "pipeline", run=run).train()
     report = evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [manifest], max_depth=80)
