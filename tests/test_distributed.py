@@ -28,8 +28,10 @@ def two_targets(tmp_path_factory) -> Path:
 
 
 def _train(scene: Path, run: Path, processes: int) -> subprocess.CompletedProcess:
+    small = run.parent / "resnet18.json"  # ResNet-18 encoders: only the data split matters here
+    small.write_text(json.dumps({"model": {"encoder_depth": 18, "pose_encoder_depth": 18}}))
     args = ["train", "--stage", "finetune", "--manifests", str(scene), "--run", str(run), "--epochs", "3",
-            "--batch-size", "2", "--size", "96x64", "--cvt-depth", "1", "--lr", "1e-3"]
+            "--batch-size", "2", "--size", "96x64", "--cvt-depth", "1", "--lr", "1e-3", "--config", str(small)]
     launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}"]
     # "--": torchrun would otherwise take train's --run for its own --run-path.
     cmd = (launcher + ["--"] if processes > 1 else [sys.executable]) + [str(REPO / "cli.py"), *args]
@@ -59,6 +61,7 @@ def test_two_gloo_processes_follow_the_single_process_loss_curve(two_targets, tm
 def test_sync_batch_norm_is_refused_on_the_cpu(two_targets, tmp_path):
     from depth_train.networks import ModelConfig
 
-    cfg = TrainConfig(stage="finetune", epochs=1, sync_bn=True, model=ModelConfig(height=64, width=96, cvt_depth=1))
+    cfg = TrainConfig(stage="finetune", epochs=1, sync_bn=True, model=ModelConfig(height=64, width=96, cvt_depth=1,
+                                                                                  encoder_depth=18, pose_encoder_depth=18))
     with pytest.raises(InputError, match="CUDA"):
         Trainer(cfg, [two_targets], pseudo_dir=None, run=tmp_path)
