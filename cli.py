@@ -152,13 +152,16 @@ def _scene_options(fn=None, *, cluster: bool = True):
     return fn
 
 
-def _run(stage: str, params: dict, cfg, **extra) -> None:
-    """Run a per-scene stage with the parsed options; print the summary; exit 1 on failures."""
+def _run(stage: str, params: dict, cfg, *, after=None, **extra) -> None:
+    """Run a per-scene stage with the parsed options; print the summary, then `after()` (once
+    the stage ran, failed scenes or not); exit 1 on failures."""
     from sfm_pseudo.run import RunOptions, run_stage
 
     opts = RunOptions(**{k: params[k] for k in ("jobs", "backend", "scheduler", "timeout", "overwrite",
                                                  "strict_paths") if k in params})
     outcome = run_stage(stage, params["manifests"], params["out"], cfg, opts, **extra)
+    if after is not None:
+        after()
     click.echo(outcome.summary())
     for r in outcome.failed:
         click.echo(f"  failed {r.manifest}: {r.error.splitlines()[0]}", err=True)
@@ -344,12 +347,11 @@ def evaluate_pseudo_cmd(ctx, **params):
     """Score pseudo depths against LiDAR or dense GT -> OUT/<scene>/pseudo_eval.json (+ PNGs)."""
     from sfm_pseudo.evaluate_pseudo import format_table
 
-    try:
-        _run("evaluate-pseudo", params, configure(ctx, {"cfg": EvalConfig()})["cfg"])
-    finally:
+    def tables():
         for m in params["manifests"]:
-            if (params["out"] / "evaluate_pseudo_report.json").is_file():
-                click.echo(format_table(params["out"], m))
+            click.echo(format_table(params["out"], m))
+
+    _run("evaluate-pseudo", params, configure(ctx, {"cfg": EvalConfig()})["cfg"], after=tables)
 
 
 @main.command("convert")

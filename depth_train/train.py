@@ -172,14 +172,16 @@ class Trainer:
         """Each view against its two ring neighbours at the same time, with the extrinsics: the
         neighbour's mask is warped along, and an open chain's missing side adds 0."""
         b = out["batch"]
-        B = b["images"].shape[0]
         depth = out["depth"][scale]
+        if "nbr" not in out:  # the neighbours' images, intrinsics and masks (B, N, 2, ...), once per batch
+            rows = torch.arange(b["images"].shape[0], device=depth.device)[:, None, None]
+            out["nbr"] = {key: b[key][rows, b["neighbours"]] for key in ("images", "K", "masks")}
+        nbr = out["nbr"]
         terms = []
         for side in range(2):
-            nbr = b["neighbours"][:, :, side]  # (B, N)
-            src, K_src, src_mask = (torch.stack([b[key][i, nbr[i]] for i in range(B)]) for key in ("images", "K", "masks"))
-            warped, valid = warp(src.flatten(0, 1), depth.flatten(0, 1), b["K"].flatten(0, 1), K_src.flatten(0, 1),
-                                 b["nbr_from_cam"][:, :, side].flatten(0, 1), source_mask=src_mask.flatten(0, 1))
+            src, K_src, src_mask = (nbr[key][:, :, side].flatten(0, 1) for key in ("images", "K", "masks"))
+            warped, valid = warp(src, depth.flatten(0, 1), b["K"].flatten(0, 1), K_src,
+                                 b["nbr_from_cam"][:, :, side].flatten(0, 1), source_mask=src_mask)
             valid = valid & b["nbr_valid"][:, :, side].flatten(0, 1).view(-1, 1, 1, 1)
             terms.append(spatial_loss(b["images"].flatten(0, 1), warped, valid, b["masks"].flatten(0, 1)))
         return sum(terms) / len(terms)

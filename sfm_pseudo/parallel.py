@@ -149,17 +149,38 @@ def default_jobs() -> int:
     return os.cpu_count() or 1
 
 
+def check_backend(backend: str, scheduler: str | None, *, timeout: float = 10.0) -> None:
+    """Fail fast, before the lock and any work, when the backend cannot be used: its package
+    is missing, or (with `scheduler`) no dask scheduler answers within `timeout` seconds."""
+    if backend == "dask":
+        try:
+            from dask.distributed import Client
+        except ImportError:
+            raise InputError("--backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'") from None
+        if scheduler:
+            try:
+                Client(scheduler, timeout=f"{timeout:g}s").close()
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise InputError("--scheduler", scheduler, f"no dask scheduler answers ({exc})") from None
+    elif backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise InputError("--backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'") from None
+    elif backend != "loky":
+        raise InputError("--backend", backend, "unknown backend (loky, dask or ray)")
+
+
 @contextlib.contextmanager
 def _backend(backend: str, scheduler: str | None, jobs: int) -> Iterator[None]:
     """joblib's parallel_config for loky (local processes), dask or ray."""
+    check_backend(backend, None)  # a missing package or an unknown name: InputError, not ImportError
     if backend == "loky":
         with joblib.parallel_config(backend="loky", n_jobs=jobs):
             yield
     elif backend == "dask":
-        try:
-            from dask.distributed import Client, LocalCluster
-        except ImportError:
-            raise InputError("--backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'") from None
+        from dask.distributed import Client, LocalCluster
+
         if scheduler:
             client, cluster = Client(scheduler), None
         else:  # a private cluster on the loopback interface, with workers that may have children
@@ -177,17 +198,13 @@ def _backend(backend: str, scheduler: str | None, jobs: int) -> Iterator[None]:
             if cluster is not None:
                 cluster.close()
     elif backend == "ray":
-        try:
-            import ray
-            from ray.util.joblib import register_ray
-        except ImportError:
-            raise InputError("--backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'") from None
+        import ray
+        from ray.util.joblib import register_ray
+
         register_ray()
         ray.init(address=scheduler or None, ignore_reinit_error=True)
         with joblib.parallel_config(backend="ray", n_jobs=-1):
             yield
-    else:
-        raise InputError("--backend", backend, "unknown backend (loky, dask or ray)")
 
 
 def run_scenes(task: Callable[[Path], tuple[str, Path, dict]], manifests: list[Path], **kw) -> list[SceneResult]:

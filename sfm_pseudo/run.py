@@ -20,7 +20,7 @@ from typing import Any, Callable
 from .errors import InputError, ManifestError
 from .lock import output_lock
 from .manifest import Manifest, load_manifest
-from .parallel import SceneResult, Unit, join_chunks, run_units, summary_line, write_report
+from .parallel import SceneResult, Unit, check_backend, join_chunks, run_units, summary_line, write_report
 
 
 @dataclass(frozen=True)
@@ -89,27 +89,6 @@ def prepare_out(out: Path, option: str = "--out") -> Path:
     except OSError as exc:
         raise InputError(option, str(out), f"cannot write there ({exc.strerror or exc})") from None
     return out
-
-
-def check_backend(backend: str, scheduler: str | None, *, timeout: float = 10.0) -> None:
-    """Fail fast, before the lock and any work, when the cluster cannot be used."""
-    if backend == "dask":
-        try:
-            from dask.distributed import Client
-        except ImportError:
-            raise InputError("--backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'") from None
-        if scheduler:
-            try:
-                Client(scheduler, timeout=f"{timeout:g}s").close()
-            except (OSError, TimeoutError, ValueError) as exc:
-                raise InputError("--scheduler", scheduler, f"no dask scheduler answers ({exc})") from None
-    elif backend == "ray":
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            raise InputError("--backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'") from None
-    elif backend != "loky":
-        raise InputError("--backend", backend, "unknown backend (loky, dask or ray)")
 
 
 def plan_units(paths: list[Path], loaded: list[Manifest], task: Callable, chunk_frames: int | None) -> list[Unit]:

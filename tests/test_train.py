@@ -49,7 +49,8 @@ def test_pretraining_learns_the_metric_scale(surround_scene, pretrained):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 13, open: the recipe's finetuning drifts the scale by 5.5% in ten "
-                   "steps on this one-sample scene (the old normalisation: 15% in one step); a departure that holds "
+                   "steps on this one-sample scene (the issue measured 15% in one step with the old normalisation); "
+                   "a departure that holds "
                    "it (warm-up, trust region) is not built yet")
 def test_a_short_recipe_finetune_keeps_the_pretrained_scale(surround_scene, surround_pseudo, pretrained, tmp_path):
     """The recipe's finetuning (lr 1e-4, spatial 0.075 at every scale, mean over all pixels)
