@@ -24,7 +24,9 @@ from sfm_pseudo.triangulate import PRESETS as TRIANGULATE_PRESETS
 
 EXTRACT = {"overlap": EXTRACT_PRESETS["overlap"], "paper": EXTRACT_PRESETS["paper"]}  # default first
 TRIANGULATE = {"default": TRIANGULATE_PRESETS["default"], "paper": TRIANGULATE_PRESETS["paper"]}
-TRAIN = TrainConfig()
+# recipe = SurroundDepth's, faithfully; metric = the departures that keep and improve the scale in
+# benchmarks/bench_training_recipe.py (the pose supervised by the pseudo tracks, a warm-up).
+TRAIN = {"recipe": TrainConfig(), "metric": TrainConfig(track_weight=10.0, warmup_steps=100)}
 
 
 def handles_errors(fn):
@@ -405,6 +407,9 @@ def _train_options(fn):
             help="Samples (all cameras of a frame) per step, over all processes under torchrun."),
         opt("--lr", field="lr", type=FiniteRange(0, min_open=True), help="Adam learning rate."),
         opt("--lr-step", field="lr_step", type=click.IntRange(1), help="Epochs between x0.1 decays."),
+        opt("--warmup-steps", field="warmup_steps", type=click.IntRange(0),
+            help="Ramp the learning rate up linearly over the first steps of the run (0 = off, the recipe; "
+                 "a departure that keeps Adam's first steps from throwing a pretrained network off its scale)."),
         opt("--size", field=("model.width", "model.height"), type=ImageSize(), sep="x",
             help="Training size WIDTHxHEIGHT, multiples of 32."),
         opt("--cvt/--no-cvt", field="model.cvt", help="Cross-view transformer on or off."),
@@ -422,11 +427,18 @@ def _train_options(fn):
             help="pretrain: weight of the pseudo-depth L1 (metres) at every scale."),
         opt("--spatial-weight", field="spatial_weight", type=FiniteRange(0),
             help="finetune: weight of the spatial photometric loss at every scale (0 = temporal only)."),
+        opt("--spatial-norm", field="spatial_norm", type=click.Choice(["all", "valid"]),
+            help="finetune: the spatial loss's mean over all pixels (the recipe; moving points out of the "
+                 "overlap lowers it) or over the overlap's valid pixels (a departure without that minimum)."),
         opt("--jitter", field="jitter", type=FiniteRange(0, 1),
             help="Probability of a colour jitter of the networks' input (the losses see clean images)."),
         opt("--gt-poses", field="gt_poses", is_flag=True, flag_value=True,
             help="Warp over time with the manifest's world poses instead of the pose network's (an oracle "
                  "for experiments; the pose network is not trained)."),
+        opt("--track-weight", field="track_weight", type=FiniteRange(0),
+            help="Weight of a loss that moves the pseudo points (metric depth) by the predicted motion into the "
+                 "same camera at t-1 and t+1, where their tracks are seen (needs --pseudo; makes the pose "
+                 "network metric; not in SurroundDepth; 0 = off)."),
         opt("--velocity-weight", field="velocity_weight", type=FiniteRange(0),
             help="Weight of a loss between the predicted camera travel and the one of the manifest's world "
                  "poses (PackNet-SfM's velocity supervision; not in SurroundDepth; 0 = off)."),
@@ -451,12 +463,17 @@ def _train_options(fn):
 @click.option("--init", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Checkpoint to start from (the pretrained one, to finetune); its network (size, depth, "
                    "CVT) is the default of this run.")
+@click.option("--preset", type=click.Choice(list(TRAIN)), default=None,
+              help="recipe: SurroundDepth's recipe (the default); metric: plus the departures that keep the "
+                   "metric scale through finetuning (--track-weight, --warmup-steps; needs --pseudo in both "
+                   "stages). Option defaults in this help are the recipe's, then the metric preset's.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="JSON file of TrainConfig fields (as in a run's config.json); options given here override it.")
+              help="JSON file of TrainConfig fields (as in a run's config.json; not with --preset); options given "
+                   "here override it.")
 @_train_options
 @click.pass_context
 @handles_errors
-def train_cmd(ctx, stage, manifests, pseudo, run, init, config_file, **_):
+def train_cmd(ctx, stage, manifests, pseudo, run, init, preset, config_file, **_):
     """Pretrain or finetune the surround depth network; checkpoints go to RUN/checkpoints/.
 
     More than one GPU or machine: start it with torchrun, e.g. `torchrun --nproc_per_node 8 --
@@ -467,7 +484,9 @@ def train_cmd(ctx, stage, manifests, pseudo, run, init, config_file, **_):
 
     from depth_train.train import Trainer, checkpoint_config
 
-    base = TrainConfig.from_file(config_file) if config_file else TRAIN
+    if preset is not None and config_file is not None:
+        raise click.UsageError("--preset and --config: give one (a config file holds every field)")
+    base = TrainConfig.from_file(config_file) if config_file else TRAIN[preset or "recipe"]
     if init is not None and config_file is None:  # the network of the checkpoint, unless options change it
         base = dataclasses.replace(base, model=checkpoint_config(init).model)
     cfg = dataclasses.replace(configure(ctx, {"cfg": base})["cfg"], stage=stage)

@@ -11,6 +11,14 @@ Rows, each scored on the held-out frames:
     temporal-only finetune   + F steps of finetuning without the spatial loss
     GT-pose finetune         + F steps of finetuning with the true motion (an oracle)
 
+With --velocity-weight W > 0 the first three rows run again with the velocity departure in both
+stages (PackNet-SfM's supervision of the predicted travel by the world poses, weight W), and
+with --track-weight W > 0 with the track departure (the motion supervised by the pseudo
+points' temporal tracks): "velocity: ..." and "track: ..." rows, side by side with the
+recipe's in the same run. --warmup-steps W adds a twin of every "+ finetune" row whose
+learning rate ramps up over its first W steps. --main-only skips the three
+single-seed rows.
+
 The first three rows run for every seed (--seeds); the others once. Columns: scale-aware abs
 rel and delta < 1.25 without median scaling, the median pred/GT scale inside and outside the
 camera overlaps, the multi-view consistency abs rel, and the median predicted / true camera
@@ -18,6 +26,7 @@ travel (translation ratio) on the held-out frames.
 
     .venv/bin/python benchmarks/bench_training_recipe.py [--pre-epochs 10] [--ft-epochs 10]
         [--seeds 3] [--frames 10] [--encoder-weights resnet34.pth] [--out results.json]
+        [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--main-only]
 
 Rows are written to --out as they finish, so a long run that is stopped keeps what it has.
 """
@@ -91,7 +100,9 @@ def held_out_translation(model, manifest: Path) -> float:
     ratios = []
     for i in range(len(data)):
         b = {k: v[None] for k, v in data[i].items()}
-        poses = torch.stack([model.pose(b["images"], b[k], b["rig_from_cam"]) for k in ("prev", "next")], 1)
+        with torch.no_grad():
+            poses = model.temporal_poses(b["images"], b["prev"], b["next"], b["rig_from_cam"])
+        poses = torch.stack([poses["prev"], poses["next"]], 1)
         ratios.append(float(translation_ratio(poses, b["travel"])))
     return float(np.median(ratios))
 
@@ -117,6 +128,15 @@ def main() -> None:
     ap.add_argument("--encoder-depth", type=int, default=34)
     ap.add_argument("--cvt-depth", type=int, default=1, help="transformer blocks per level (the paper: 8)")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the rows, written as they finish")
+    ap.add_argument("--velocity-weight", type=float, default=0.0,
+                    help="> 0: also the three main rows with the velocity departure at this weight")
+    ap.add_argument("--track-weight", type=float, default=0.0,
+                    help="> 0: also the three main rows with the track departure (pose supervised by the pseudo "
+                         "tracks) at this weight")
+    ap.add_argument("--warmup-steps", type=int, default=0,
+                    help="> 0: every '+ finetune' row also runs with this learning-rate warm-up")
+    ap.add_argument("--main-only", action="store_true", help="skip the single-seed rows (scratch, temporal-only, "
+                    "GT-pose)")
     args = ap.parse_args()
     w, h = (int(v) for v in args.size.split("x"))
     model = ModelConfig(height=h, width=w, cvt_depth=args.cvt_depth, encoder_depth=args.encoder_depth,
@@ -144,7 +164,7 @@ def main() -> None:
                    "train_scale_pseudo": history[-1].get("scale_pseudo"),
                    "train_translation_ratio": history[-1].get("translation_ratio")}
             rows.append(row)
-            print(f"  {name:<24} seed {seed}: abs rel {row['abs_rel']:.3f}, scale {row['scale']:.3f}, "
+            print(f"  {name:<32} seed {seed}: abs rel {row['abs_rel']:.3f}, scale {row['scale']:.3f}, "
                   f"translation {row['translation_ratio']:.3f} ({row['seconds']:.0f} s)", flush=True)
             if args.out:
                 args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out)}, "rows": rows}, indent=1))
@@ -152,21 +172,32 @@ def main() -> None:
 
         P, F = args.pre_epochs, args.ft_epochs
         for seed in range(args.seeds):
-            pre = run("pretrain", seed, "pretrain", P)
-            run("pretrain + finetune", seed, "finetune", F, init=pre)
-            run("continued pretraining", seed, "pretrain", F, init=pre)
-            if seed == 0:
+            def main_rows(prefix: str, names: tuple[str, str, str], extra: dict) -> Path:
+                pre = run(prefix + names[0], seed, "pretrain", P, **extra)
+                run(prefix + names[1], seed, "finetune", F, init=pre, **extra)
+                if args.warmup_steps > 0:
+                    run(prefix + names[1] + " + warm-up", seed, "finetune", F, init=pre,
+                        warmup_steps=args.warmup_steps, **extra)
+                run(prefix + names[2], seed, "pretrain", F, init=pre, **extra)
+                return pre
+
+            pre = main_rows("", ("pretrain", "pretrain + finetune", "continued pretraining"), {})
+            for label, extra in (("velocity", {"velocity_weight": args.velocity_weight}),
+                                 ("track", {"track_weight": args.track_weight})):
+                if next(iter(extra.values())) > 0:
+                    main_rows(f"{label}: ", ("pretrain", "+ finetune", "continued"), extra)
+            if seed == 0 and not args.main_only:
                 run("finetune from scratch", seed, "finetune", P + F)
                 run("temporal-only finetune", seed, "finetune", F, init=pre, spatial_weight=0.0)
                 run("GT-pose finetune", seed, "finetune", F, init=pre, gt_poses=True)
-    print(f"\n{'row':<24} | {'seeds':>5} | {'abs rel':>15} | {'d<1.25':>6} | {'scale':>6} | {'in ovl':>6} | "
+    print(f"\n{'row':<32} | {'seeds':>5} | {'abs rel':>15} | {'d<1.25':>6} | {'scale':>6} | {'in ovl':>6} | "
           f"{'outside':>7} | {'consist':>7} | {'transl':>6}")
     for name in dict.fromkeys(r["row"] for r in rows):
         sel = [r for r in rows if r["row"] == name]
         m = {k: np.mean([np.nan if r[k] is None else r[k] for r in sel])  # None: no pixel in range
              for k in ("abs_rel", "a1", "scale", "scale_overlap", "scale_outside", "consistency", "translation_ratio")}
         sd = np.std([r["abs_rel"] for r in sel]) if len(sel) > 1 else float("nan")
-        print(f"{name:<24} | {len(sel):5d} | {m['abs_rel']:.3f} +- {sd:.3f} | {m['a1']:6.3f} | {m['scale']:6.3f} | "
+        print(f"{name:<32} | {len(sel):5d} | {m['abs_rel']:.3f} +- {sd:.3f} | {m['a1']:6.3f} | {m['scale']:6.3f} | "
               f"{m['scale_overlap']:6.3f} | {m['scale_outside']:7.3f} | {m['consistency']:7.3f} | "
               f"{m['translation_ratio']:6.3f}")
     print(f"total {time.perf_counter() - t_start:.0f} s; epochs of {2 * (args.frames - 2)} steps (batch 1)")

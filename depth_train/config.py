@@ -65,6 +65,7 @@ class ModelConfig:
 
 
 STAGES = ("pretrain", "finetune")
+SPATIAL_NORMS = ("all", "valid")
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,7 @@ class TrainConfig:
     lr: float = 1e-4
     lr_step: int = 15  # epochs between learning-rate decays (x lr_gamma)
     lr_gamma: float = 0.1
+    warmup_steps: int = 0  # > 0: the learning rate ramps up linearly over the first steps (a departure)
     seed: int = 0
     device: str = "cpu"
     num_workers: int = 0
@@ -84,10 +86,12 @@ class TrainConfig:
     pseudo_weight: float = 0.1
     sigma_weighting: bool = False  # weight pseudo points by 1 / sigma (a departure)
     spatial_weight: float = 0.075
+    spatial_norm: str = "all"  # the recipe's mean over all pixels; "valid": over the overlap (a departure)
     temporal_weight: float = 1.0
     jitter: float = 0.5  # probability of a colour jitter of the networks' input (never of the loss images)
     gt_poses: bool = False  # temporal warps with the manifest's world poses, not the pose network (an oracle)
     encoder_weights: str | None = None  # torchvision ResNet state dict for both encoders; None = random init
+    track_weight: float = 0.0  # > 0: supervise the motion with the pseudo points' temporal tracks (a departure)
     velocity_weight: float = 0.0  # > 0: supervise the predicted camera travel with the world poses
     # (PackNet-SfM's velocity loss; not in SurroundDepth's recipe, off by default)
     save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
@@ -97,6 +101,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got '{self.stage}'")
+        if self.spatial_norm not in SPATIAL_NORMS:
+            raise ValueError(f"spatial_norm must be one of {SPATIAL_NORMS}, got '{self.spatial_norm}'")
         if not 0 <= self.jitter <= 1:
             raise ValueError(f"jitter is a probability, got {self.jitter}")
 

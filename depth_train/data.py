@@ -6,7 +6,9 @@ not targets), occlusion masks, the extrinsics and the spatial relative poses to 
 neighbours of the manifest's pairs (`neighbours` (N, 2), `nbr_valid` (N, 2): an end camera of
 an open chain has one neighbour, its other side points at itself and is not valid), how far each camera travelled to t-1 and t+1 (`travel` (2, N), metres, from the
 world poses; NaN without them), and the sparse pseudo depths of every image with uv rescaled,
-padded to a fixed count with weight 0. Where the pseudo-depth folder holds the scene's
+padded to a fixed count with weight 0, with each point's track id (`pseudo_track`, -1 without
+one) and where the same camera sees its track at t-1 and t+1 (`track_uv`, `track_weight`: the
+temporal correspondences of points of known metric depth, for the track loss). Where the pseudo-depth folder holds the scene's
 calibration.json (the calibrate stage) and its correction was applied, the refined camera
 rotations are used for the extrinsics, the spatial poses and the joint pose network, as they
 were for the pseudo depths. HDF5 files are opened lazily, one handle per worker process, so the
@@ -21,6 +23,7 @@ world poses (`gt_pose_valid` False without them), for oracle runs and diagnostic
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,6 +47,7 @@ class DataConfig:
     jitter: float = 0.0  # probability of a colour jitter of the network input of a sample
     min_angle: float = 0.0  # drop pseudo points below this triangulation angle (degrees)
     max_reproj: float | None = None  # ... or above this reprojection error (px)
+    image_cache: int = 1024  # decoded, resized images kept per process (uint8; each is read 3x an epoch)
 
 
 class SurroundDataset(torch.utils.data.Dataset):
@@ -64,14 +68,27 @@ class SurroundDataset(torch.utils.data.Dataset):
         # Targets: frames with a previous and a next frame.
         self.index = [(s, t) for s, m in enumerate(self.scenes) for t in range(1, len(m.frames) - 1)]
         self._handles: dict[int, h5py.File] = {}
+        self._images: OrderedDict[Path, torch.Tensor] = OrderedDict()  # LRU, at most cfg.image_cache
 
     def __len__(self) -> int:
         return len(self.index)
 
     def __getstate__(self):  # DataLoader workers open their own HDF5 handles
         state = self.__dict__.copy()
-        state["_handles"] = {}
+        state["_handles"], state["_images"] = {}, OrderedDict()
         return state
+
+    def _image(self, path: Path) -> torch.Tensor:
+        """network_input(path) through the LRU: PNG decoding dominates a small model's step."""
+        if path in self._images:
+            self._images.move_to_end(path)
+            return self._images[path].float() / 255.0
+        img = network_image(path, self.cfg.width, self.cfg.height)
+        if self.cfg.image_cache > 0:
+            self._images[path] = img
+            if len(self._images) > self.cfg.image_cache:
+                self._images.popitem(last=False)
+        return img.float() / 255.0
 
     def _h5(self, s: int) -> h5py.File | None:
         if self.pseudo[s] is None:
@@ -87,7 +104,7 @@ class SurroundDataset(torch.utils.data.Dataset):
         H, W = self.cfg.height, self.cfg.width
         jitter = self._jitter(i)
         frames = {"images": m.frames[t], "prev": m.frames[t - 1], "next": m.frames[t + 1]}
-        sample = {k: torch.stack([network_input(fr.images[c.name], W, H) for c in cams]) for k, fr in frames.items()}
+        sample = {k: torch.stack([self._image(fr.images[c.name]) for c in cams]) for k, fr in frames.items()}
         for k in frames:
             sample[f"{k}_aug"] = sample[k] if jitter is None else _jittered(sample[k], jitter)
         sample["K"] = torch.tensor(np.stack([scale_intrinsics(c.K, W / c.width, H / c.height) for c in cams]),
@@ -109,6 +126,7 @@ class SurroundDataset(torch.utils.data.Dataset):
         sample.update(self._true_motion(m, t, cams, R))
         if self.pseudo[s] is not None:
             sample.update(self._points(self._h5(s), frame.id, cams))
+            sample.update(self._track_partners(self._h5(s), m, t, cams, sample["pseudo_track"]))
         return sample
 
     @staticmethod
@@ -151,6 +169,7 @@ class SurroundDataset(torch.utils.data.Dataset):
         depth = np.zeros((len(cams), P), np.float32)
         sigma = np.ones((len(cams), P), np.float32)
         weight = np.zeros((len(cams), P), np.float32)
+        track = np.full((len(cams), P), -1, np.int64)
         for k, cam in enumerate(cams):
             g = f[f"{frame_id}/{cam.name}"]
             keep = g["angle"][()] >= self.cfg.min_angle
@@ -159,14 +178,43 @@ class SurroundDataset(torch.utils.data.Dataset):
             idx = np.flatnonzero(keep)
             if len(idx) > P:  # deterministic subsample
                 idx = np.sort(np.random.default_rng((self.seed, k, len(idx))).choice(idx, P, replace=False))
-            sx, sy = self.cfg.width / cam.width, self.cfg.height / cam.height
-            pts = g["uv"][()][idx]
-            uv[k, :len(idx)] = np.stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5], 1)
+            uv[k, :len(idx)] = self._scaled(g["uv"][()][idx], cam)
             depth[k, :len(idx)] = g["depth"][()][idx]
             sigma[k, :len(idx)] = g["sigma"][()][idx]
             weight[k, :len(idx)] = 1.0
+            if "track" in g:
+                track[k, :len(idx)] = g["track"][()][idx]
         return {"pseudo_uv": torch.from_numpy(uv), "pseudo_depth": torch.from_numpy(depth),
-                "pseudo_sigma": torch.from_numpy(sigma), "pseudo_weight": torch.from_numpy(weight)}
+                "pseudo_sigma": torch.from_numpy(sigma), "pseudo_weight": torch.from_numpy(weight),
+                "pseudo_track": torch.from_numpy(track)}
+
+    def _scaled(self, uv: np.ndarray, cam) -> np.ndarray:
+        """Original-image pixels (P, 2) -> training-size pixels (pixel-centre convention)."""
+        sx, sy = self.cfg.width / cam.width, self.cfg.height / cam.height
+        return np.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], 1)
+
+    def _track_partners(self, f: h5py.File, m: Manifest, t: int, cams, track: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Where each pseudo point's track is seen by the same camera at t-1 and t+1:
+        `track_uv` (N, 2, P, 2) training-size pixels and `track_weight` (N, 2, P), 1 where it is
+        (a temporal correspondence whose 3D point the pseudo depth fixes in metres)."""
+        N, P = track.shape
+        uv = np.zeros((N, 2, P, 2), np.float32)
+        weight = np.zeros((N, 2, P), np.float32)
+        for side, s in enumerate((t - 1, t + 1)):
+            for k, cam in enumerate(cams):
+                g = f.get(f"{m.frames[s].id}/{cam.name}")
+                mine = track[k].numpy()
+                if g is None or "track" not in g or not (mine >= 0).any():
+                    continue
+                theirs = g["track"][()]
+                if not len(theirs):
+                    continue
+                order = np.argsort(theirs, kind="stable")
+                at = np.clip(np.searchsorted(theirs[order], mine), 0, len(theirs) - 1)
+                found = (mine >= 0) & (theirs[order][at] == mine)  # a track has one keypoint per image
+                uv[k, side, found] = self._scaled(g["uv"][()][order[at[found]]], cam)
+                weight[k, side, found] = 1.0
+        return {"track_uv": torch.from_numpy(uv), "track_weight": torch.from_numpy(weight)}
 
 
 def ring_neighbours(m: Manifest) -> tuple[np.ndarray, np.ndarray]:
@@ -207,8 +255,13 @@ def _jittered(x: torch.Tensor, jitter: np.ndarray) -> torch.Tensor:
     return (((x - mean) * c + mean) * b + shift).clamp(0, 1)
 
 
+def network_image(path: Path, width: int, height: int) -> torch.Tensor:
+    """RGB resized (area) to width x height, uint8 (3, H, W)."""
+    img = cv2.resize(read_image(path), (width, height), interpolation=cv2.INTER_AREA)
+    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
+
+
 def network_input(path: Path, width: int, height: int) -> torch.Tensor:
     """An image as the networks take it: RGB resized (area) to width x height, float32 in
     [0, 1], (3, H, W). Training and evaluation read images only through this."""
-    img = cv2.resize(read_image(path), (width, height), interpolation=cv2.INTER_AREA)
-    return torch.from_numpy(img.astype(np.float32) / 255.0).permute(2, 0, 1)
+    return network_image(path, width, height).float() / 255.0

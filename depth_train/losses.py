@@ -21,10 +21,9 @@ def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """(1 - SSIM) / 2 per pixel over 3x3 windows (reflection padded), (B, C, H, W)."""
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x ** 2
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y ** 2
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    # One pooling pass over the five moments (five passes cost 5x the kernel launches).
+    mu_x, mu_y, xx, yy, xy = F.avg_pool2d(torch.cat([x, y, x * x, y * y, x * y], 1), 3, 1).chunk(5, 1)
+    sigma_x, sigma_y, sigma_xy = xx - mu_x ** 2, yy - mu_y ** 2, xy - mu_x * mu_y
     num = (2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)
     den = (mu_x ** 2 + mu_y ** 2 + c1) * (sigma_x + sigma_y + c2)
     return torch.clamp((1 - num / den) / 2, 0, 1)
@@ -74,12 +73,22 @@ def temporal_loss(target: torch.Tensor, warped: list[torch.Tensor], sources: lis
 
 
 def spatial_loss(target: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor,
-                 mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Photometric error into a ring neighbour where the warp is valid (and unmasked), as the
-    recipe: the mean is over all pixels, so only the overlap (valid) contributes and a smaller
-    overlap weighs less."""
-    keep = valid if mask is None else valid & mask
-    return (photometric_error(warped, target) * keep).mean()
+                 mask: torch.Tensor | None = None, *, norm: str = "all") -> torch.Tensor:
+    """Photometric error into a ring neighbour where the warp is valid (and unmasked), (B, 3, H,
+    W) images, (B, 1, H, W) bool valid and mask. norm "all" (the recipe): the mean over all
+    pixels, so only the overlap contributes, a smaller overlap weighs less, and a depth that
+    moves points out of the overlap lowers the loss for free (a minimum at "nothing overlaps").
+    norm "valid": the mean over the valid pixels of each image, averaged over the images that
+    have any (no such minimum; about 1 / overlap fraction heavier at the same weight)."""
+    keep = (valid if mask is None else valid & mask).float()
+    err = photometric_error(warped, target) * keep
+    if norm == "all":
+        return err.mean()
+    if norm == "valid":
+        count = keep.sum((1, 2, 3))
+        has = count > 0
+        return (err.sum((1, 2, 3))[has] / count[has]).mean() if has.any() else err.sum() * 0
+    raise ValueError(f"spatial norm must be 'all' or 'valid', got '{norm}'")
 
 
 def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, scale: int = 0) -> torch.Tensor:
@@ -109,6 +118,24 @@ def sparse_depth_loss(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tenso
     per_image = ((pred - target).abs() * w).sum(1) / w.sum(1).clamp_min(1e-7)
     has = w.sum(1) > 0
     return per_image[has].mean() if has.any() else per_image.sum() * 0
+
+
+def track_loss(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, source_from_target: torch.Tensor,
+               uv_source: torch.Tensor, weight: torch.Tensor, *, width: int) -> torch.Tensor:
+    """Pose supervision by the pseudo tracks: the points uv (B, P, 2) at their pseudo depth
+    (B, P, metres) moved by the predicted source_from_target (B, 4, 4) and projected with K
+    (B, 3, 3) should land where their track is seen in the source image, uv_source (B, P, 2).
+    The L1 pixel distance in units of the image width, the weighted mean of each image
+    (weight (B, P), 0 = no correspondence), averaged over the images that have any. Smooth in
+    the pose with one wide basin, where the photometric loss has a narrow one on a plateau;
+    metric through the pseudo depths; only the pose gets a gradient."""
+    rays = torch.linalg.inv(K) @ torch.cat([uv, torch.ones_like(uv[..., :1])], -1).transpose(1, 2)
+    moved, z = project(rays * depth[:, None], K, source_from_target)
+    err = (moved.transpose(1, 2) - uv_source).abs().sum(-1) / width
+    w = weight * (z[:, 0] > 1e-3)
+    per_image = (err * w).sum(1) / w.sum(1).clamp_min(1e-7)
+    has = w.sum(1) > 0
+    return per_image[has].mean() if has.any() else (err * 0).sum()
 
 
 def scale_ratio(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:

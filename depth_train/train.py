@@ -5,6 +5,12 @@
 - finetune: spatial (ring neighbours, known extrinsics) + temporal photometric, from a
   pretrained checkpoint (`init`). The seed paper found this better than training both at once.
 
+Departures, off by default (config.TrainConfig): track_weight supervises the pose network with
+the pseudo points' temporal tracks (the recipe's pose never becomes metric in short runs: its
+photometric loss over the motion is a narrow basin on a plateau), warmup_steps ramps the
+learning rate up (Adam's first steps throw a pretrained network off its scale), spatial_norm
+"valid", velocity_weight, gt_poses (an oracle).
+
 The run folder holds config.json (every option, written before training), history.json (the
 mean losses of every epoch) and checkpoints/epoch_NNN.pt + last.pt (model, optimiser,
 scheduler, epoch). A rerun with the same config resumes from last.pt.
@@ -36,7 +42,7 @@ from sfm_pseudo.lock import output_lock
 from .data import DataConfig, SurroundDataset
 from .distributed import check_device, init_distributed
 from .losses import (scale_ratio, smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss,
-                     translation_ratio, velocity_loss, warp)
+                     track_loss, translation_ratio, velocity_loss, warp)
 from .config import TrainConfig
 from .networks import SurroundDepthModel
 
@@ -70,6 +76,13 @@ class Trainer:
         if len(self.data) == 0:
             raise InputError("--manifests", "", "no training samples: a target frame needs a previous and a next "
                              "frame, so every scene needs at least 3 frames")
+        if cfg.track_weight > 0 and (pseudo_dir is None or not self.data[0]["track_weight"].any()):
+            raise InputError("--track-weight", str(cfg.track_weight), "needs pseudo depths with temporal tracks "
+                             "(--pseudo DIR of a triangulate run with tracks, on scenes of 3+ frames)")
+        if cfg.velocity_weight > 0 and not any(fr.world_from_camera(m.cameras[m.ring[0]]) is not None
+                                               for m in self.data.scenes for fr in m.frames):
+            raise InputError("--velocity-weight", str(cfg.velocity_weight), "no scene has world poses to take the "
+                             "camera travel from (T_world_from_rig or T_world_from_cam)")
         self.model = SurroundDepthModel(mc).to(self.device)
         if cfg.sync_bn:
             if self.device.type != "cuda":
@@ -146,6 +159,9 @@ class Trainer:
         total = cfg.temporal_weight * losses["temporal"] + losses["smooth"]
         total = total + (cfg.pseudo_weight * losses["pseudo"] if cfg.stage == "pretrain"
                          else cfg.spatial_weight * losses["spatial"])
+        if cfg.track_weight > 0:
+            losses["track"] = self._track(out)
+            total = total + cfg.track_weight * losses["track"]
         if cfg.velocity_weight > 0:
             losses["velocity"] = velocity_loss(torch.stack([out["poses"]["prev"], out["poses"]["next"]], 1),
                                                b["travel"])  # (B, 2, N, 4, 4) against (B, 2, N)
@@ -168,6 +184,16 @@ class Trainer:
         diag["spatial"] = float(losses["spatial"]) if "spatial" in losses else float(self._spatial(out, 0))
         return diag
 
+    def _track(self, out: dict) -> torch.Tensor:
+        """The track loss of both temporal sides (the pseudo points' temporal correspondences
+        under the predicted motion), averaged."""
+        b = out["batch"]
+        flat = lambda x: x.flatten(0, 1)  # noqa: E731
+        uv, depth, K = flat(b["pseudo_uv"]), flat(b["pseudo_depth"]), flat(b["K"])
+        return sum(track_loss(uv, depth, K, flat(out["poses"][key]), flat(b["track_uv"][:, :, side]),
+                              flat(b["track_weight"][:, :, side] * b["pseudo_weight"]), width=b["images"].shape[-1])
+                   for side, key in enumerate(("prev", "next"))) / 2
+
     def _spatial(self, out: dict, scale: int) -> torch.Tensor:
         """Each view against its two ring neighbours at the same time, with the extrinsics: the
         neighbour's mask is warped along, and an open chain's missing side adds 0."""
@@ -183,7 +209,8 @@ class Trainer:
             warped, valid = warp(src, depth.flatten(0, 1), b["K"].flatten(0, 1), K_src,
                                  b["nbr_from_cam"][:, :, side].flatten(0, 1), source_mask=src_mask)
             valid = valid & b["nbr_valid"][:, :, side].flatten(0, 1).view(-1, 1, 1, 1)
-            terms.append(spatial_loss(b["images"].flatten(0, 1), warped, valid, b["masks"].flatten(0, 1)))
+            terms.append(spatial_loss(b["images"].flatten(0, 1), warped, valid, b["masks"].flatten(0, 1),
+                                      norm=self.cfg.spatial_norm))
         return sum(terms) / len(terms)
 
     def train_epoch(self, progress: bool | None = None) -> dict[str, float]:
@@ -200,12 +227,12 @@ class Trainer:
         bar = tqdm(loader, desc=f"{self.cfg.stage} epoch {self.epoch + 1}/{self.cfg.epochs}", disable=disable,
                    leave=False)
         diags: dict[str, list[float]] = {}
-        for batch in bar:
+        for i, batch in enumerate(bar):
             out = self.process_batch(batch)
             losses = self.compute_losses(out)
             self.optimizer.zero_grad()
             losses["total"].backward()  # under DDP: gradients averaged over the processes here
-            self.optimizer.step()
+            self.step_optimizer(self.epoch * len(loader) + i)
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach() if torch.is_tensor(v) else v)
             for k, v in self.diagnostics(out, losses).items():
@@ -219,6 +246,19 @@ class Trainer:
         means.update({k: float(np.nanmedian(v)) if np.isfinite(v).any() else float("nan") for k, v in diags.items()
                       if k != "spatial" or k not in means})
         return self.dist.mean(means)
+
+    def step_optimizer(self, step: int) -> None:
+        """One Adam step; during the first cfg.warmup_steps steps of a run the learning rate
+        ramps linearly up to the scheduled one (Adam's first steps are close to sign descent:
+        at the full rate every weight moves by lr at once, which throws a pretrained network
+        out of its basin)."""
+        factor = min(1.0, (step + 1) / self.cfg.warmup_steps) if self.cfg.warmup_steps > 0 else 1.0
+        scheduled = [g["lr"] for g in self.optimizer.param_groups]
+        for g in self.optimizer.param_groups:
+            g["lr"] *= factor
+        self.optimizer.step()
+        for g, lr in zip(self.optimizer.param_groups, scheduled):
+            g["lr"] = lr
 
     def train(self, progress: bool | None = None) -> list[dict]:
         """Train to cfg.epochs; returns this call's epochs (loss means), also kept in history.json."""
@@ -286,8 +326,7 @@ class _Forward(nn.Module):
         self.model = model
 
     def forward(self, images, prev, next_, rig_from_cam):
-        poses = {k: self.model.pose(images, src, rig_from_cam) for k, src in (("prev", prev), ("next", next_))}
-        return self.model(images), poses
+        return self.model(images), self.model.temporal_poses(images, prev, next_, rig_from_cam)
 
 
 def load_checkpoint(path: Path) -> dict:

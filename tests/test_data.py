@@ -132,3 +132,25 @@ def test_pseudo_depth_of_another_manifest_is_refused(surround_scene, surround_ps
 
     with pytest.raises(CacheError, match="manifest_sha256"):
         SurroundDataset([write_variant(surround_scene, tmp_path, edit)], pseudo_dir=surround_pseudo)
+
+
+def test_track_partners_are_where_the_true_motion_moves_the_pseudo_points(surround_scene, surround_pseudo):
+    """Each pseudo point with a track seen by the same camera at t-1 / t+1: lifted at its pseudo
+    depth, moved by the true motion and projected, it lands on its partner (within a pixel at
+    160x96), so the track loss is zero at the true motion."""
+    from depth_train.losses import track_loss
+
+    s = SurroundDataset([surround_scene], pseudo_dir=surround_pseudo, cfg=DataConfig(height=96, width=160))[0]
+    assert s["track_weight"].sum() > 300 and (s["track_weight"] <= s["pseudo_weight"][:, None]).all()
+    for side, key in enumerate(("prev_from_cam", "next_from_cam")):
+        w = s["track_weight"][:, side]
+        K, T = s["K"], s[key]
+        rays = torch.linalg.inv(K) @ torch.cat([s["pseudo_uv"], torch.ones_like(s["pseudo_uv"][..., :1])], -1).mT
+        X = T[:, :3, :3] @ (rays * s["pseudo_depth"][:, None]) + T[:, :3, 3:]
+        uv = (K @ (X / X[:, 2:3]))[:, :2].mT
+        err = (uv - s["track_uv"][:, side]).norm(dim=-1)[w > 0]
+        assert err.median() < 0.3 and (err < 1.0).float().mean() > 0.95, (key, err.median(), err.max())
+        at_truth = track_loss(s["pseudo_uv"], s["pseudo_depth"], K, T, s["track_uv"][:, side], w, width=160)
+        ident = track_loss(s["pseudo_uv"], s["pseudo_depth"], K, torch.eye(4).expand_as(T), s["track_uv"][:, side],
+                           w, width=160)
+        assert at_truth < 0.002 < 0.01 < ident, (at_truth, ident)  # 0.002 x 160 px: a third of a pixel

@@ -140,3 +140,53 @@ def test_scale_and_translation_ratios_reference():
     travel = torch.tensor([1.0, 2.0, float("nan")])
     assert translation_ratio(poses, travel).item() == pytest.approx(0.5)
     assert torch.isnan(translation_ratio(poses, torch.full((3,), float("nan"))))
+
+
+def test_spatial_norms_by_hand_and_the_recipes_degenerate_minimum():
+    """A constant error e on the valid pixels: the recipe's mean over all pixels is e x the valid
+    fraction, so a depth that moves points out of the overlap lowers it; the valid-pixel mean
+    stays e whatever the overlap."""
+    target = torch.zeros(2, 3, 8, 10)
+    warped = torch.full_like(target, 0.5)  # L1 0.5; flat images: SSIM = c1 / (0.5^2 + c1)
+    c1 = 0.01 ** 2
+    e = 0.85 * (1 - c1 / (0.25 + c1)) / 2 + 0.15 * 0.5
+    wide, narrow = torch.zeros(2, 1, 8, 10, dtype=torch.bool), torch.zeros(2, 1, 8, 10, dtype=torch.bool)
+    wide[:, :, :, :6], narrow[:, :, :, :2] = True, True
+    narrow[1] = False  # the second image's points all left the overlap: it has no valid pixel
+    assert float(spatial_loss(target, warped, wide)) == pytest.approx(e * 0.6)
+    assert float(spatial_loss(target, warped, narrow)) == pytest.approx(e * 0.2 / 2)  # lower: the degenerate way
+    assert float(spatial_loss(target, warped, wide, norm="valid")) == pytest.approx(e)
+    # An image without valid pixels is left out of the mean (adding it as 0 would reward leaving).
+    assert float(spatial_loss(target, warped, narrow, norm="valid")) == pytest.approx(e)
+    assert float(spatial_loss(target, warped, torch.zeros_like(wide), norm="valid")) == 0
+    with pytest.raises(ValueError, match="spatial norm"):
+        spatial_loss(target, warped, wide, norm="overlap")
+
+
+def test_track_loss_reference_and_its_wide_basin():
+    """One point at 10 m on the optical axis of a camera with f = 100 px, seen 1 m nearer at
+    the source (t = (0, 0, -1)): by hand, and smooth in the translation (no plateau)."""
+    from depth_train.losses import track_loss
+
+    K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])[None]
+    uv = torch.tensor([[[50.0, 40.0], [70.0, 40.0]]])  # the centre and 20 px right of it
+    depth = torch.tensor([[10.0, 10.0]])
+    truth = torch.eye(4)[None].clone()
+    truth[0, 2, 3] = -1.0
+    # At the source: the centre stays; the other point at x = 2 m, z = 9 m -> 50 + 100 x 2 / 9.
+    target = torch.tensor([[[50.0, 40.0], [50 + 200 / 9, 40.0]]])
+    weight = torch.ones(1, 2)
+    assert float(track_loss(uv, depth, K, truth, target, weight, width=100)) == pytest.approx(0, abs=1e-5)
+    still = track_loss(uv, depth, K, torch.eye(4)[None], target, weight, width=100)
+    assert float(still) == pytest.approx((200 / 9 - 20) / 2 / 100, rel=1e-4)  # one point off by 2.2 px
+    losses = []
+    for s in (0.0, 0.25, 0.5, 0.75, 1.0, 1.5):
+        T = truth.clone()
+        T[0, 2, 3] = -s
+        losses.append(float(track_loss(uv, depth, K, T, target, weight, width=100)))
+    assert all(a > b for a, b in zip(losses[:4], losses[1:5])) and losses[5] > losses[4]  # one basin
+    # Only the pose moves it: no gradient reaches the depth or the pixels' own coordinates.
+    T = truth.clone().requires_grad_(True)
+    track_loss(uv, depth, K, T + 0.1, target, weight, width=100).backward()
+    assert T.grad.abs().sum() > 0
+    assert float(track_loss(uv, depth, K, truth, target, torch.zeros(1, 2), width=100)) == 0  # no correspondence

@@ -221,3 +221,18 @@ def test_focal_scaling_is_the_recipes_and_does_not_depend_on_the_training_size()
         torch.testing.assert_close(depth[0, 1], 2 * plain[0, 1])
     with pytest.raises(ValueError, match="intrinsics"):
         model.depth(disp)
+
+
+def test_temporal_poses_see_pairs_in_time_order_and_invert_the_previous():
+    """As Monodepth2 and the recipe: the pose network gets (t-1, t) and (t, t+1), both forward in
+    time, and the motion to t-1 is the inverse of the one it predicts from t-1 to t."""
+    torch.manual_seed(0)
+    model = SurroundDepthModel(ModelConfig(height=64, width=96, cvt=False, encoder_depth=18,
+                                           pose_encoder_depth=18)).eval()
+    cur, prev, nxt = torch.rand(3, 1, 6, 3, 64, 96)
+    T = _rigs()
+    with torch.no_grad():
+        poses = model.temporal_poses(cur, prev, nxt, T)
+        torch.testing.assert_close(poses["next"], model.pose(cur, nxt, T))
+        torch.testing.assert_close(poses["prev"] @ model.pose(prev, cur, T), torch.eye(4).expand(1, 6, 4, 4),
+                                   atol=1e-5, rtol=0)

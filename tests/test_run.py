@@ -73,7 +73,8 @@ def test_every_config_field_is_an_option_or_listed(command, root, cfg):
 
 
 @pytest.mark.parametrize("command,presets", [(cli.extract_matches_cmd, cli.EXTRACT),
-                                             (cli.triangulate_cmd, cli.TRIANGULATE)])
+                                             (cli.triangulate_cmd, cli.TRIANGULATE),
+                                             (cli.train_cmd, cli.TRAIN)])
 def test_help_shows_the_dataclass_defaults_of_every_preset(command, presets):
     ctx = click.Context(command)
     for p in command.params:

@@ -22,21 +22,24 @@ SMALL = ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100, encoder_dep
 @pytest.fixture(scope="module")
 def pretrained(surround_scene, surround_pseudo, tmp_path_factory):
     """100 steps of pretraining on the one target frame of the synthetic scene: the recipe's
-    losses and start (disparity 0.5: a fraction of a metre), ResNet-18 for speed, lr 2e-4 decayed
-    x0.1 after 70 steps."""
+    losses and start (disparity 0.5: a fraction of a metre) plus the track loss that makes the
+    pose metric (the metric preset's departure), ResNet-18 for speed, lr 2e-4 decayed x0.1
+    after 70 steps."""
     run = tmp_path_factory.mktemp("run")
-    cfg = TrainConfig(stage="pretrain", epochs=100, lr=2e-4, lr_step=70, save_every=50, model=SMALL)
+    cfg = TrainConfig(stage="pretrain", epochs=100, lr=2e-4, lr_step=70, save_every=50, model=SMALL, track_weight=10.0)
     trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
     history = trainer.train(progress=False)
     return run, history
 
 
-def test_pretraining_learns_the_metric_scale(surround_scene, pretrained):
+def test_pretraining_learns_the_metric_scale_and_motion(surround_scene, pretrained):
     run, history = pretrained
     assert history[-1]["pseudo"] < 0.2 * history[0]["pseudo"]
     # The diagnostics see it: the scale against the pseudo depths comes to 1, and they are saved.
     late = np.median([h["scale_pseudo"] for h in history[-20:]])  # one step an epoch: a noisy ratio
     assert abs(late - 1) < 0.1 < abs(history[0]["scale_pseudo"] - 1)
+    # The pose too: its travel is the true one (the recipe alone stays below 15% of it).
+    assert abs(np.median([h["translation_ratio"] for h in history[-20:]]) - 1) < 0.1
     assert all(np.isfinite(h["translation_ratio"]) and np.isfinite(h["spatial"]) for h in history)
     assert json.loads((run / "history.json").read_text())[-1]["scale_pseudo"] == pytest.approx(history[-1]["scale_pseudo"])
     report = evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)
@@ -48,19 +51,30 @@ def test_pretraining_learns_the_metric_scale(surround_scene, pretrained):
     assert report["mean"]["abs_rel"] < 0.8 * untrained["mean"]["abs_rel"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13, open: the recipe's finetuning drifts the scale by 5.5% in ten "
-                   "steps on this one-sample scene (the issue measured 15% in one step with the old normalisation); "
-                   "a departure that holds "
-                   "it (warm-up, trust region) is not built yet")
+def _finetune(scene, pseudo, pretrained, run, steps: int = 20, **extra) -> tuple[dict, dict]:
+    """The scores before and after `steps` finetuning steps from the pretrained checkpoint."""
+    ckpt = pretrained[0] / "checkpoints" / "last.pt"
+    before = evaluate(model_from_checkpoint(ckpt), [scene], max_depth=80)
+    cfg = TrainConfig(stage="finetune", epochs=steps, model=SMALL, save_every=100, **extra)
+    Trainer(cfg, [scene], pseudo_dir=pseudo, run=run, init=ckpt).train(progress=False)
+    return before, evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [scene], max_depth=80)
+
+
+def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scale(surround_scene, surround_pseudo,
+                                                                                  pretrained, tmp_path):
+    """The metric preset's finetuning (the recipe's losses + the track loss, a 10-step warm-up)
+    from a pretrained checkpoint: the scale moves by less than 5% and the depth improves."""
+    before, after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", track_weight=10.0,
+                              warmup_steps=10)
+    assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
+    assert after["mean"]["abs_rel"] < before["mean"]["abs_rel"]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 13: the recipe's own finetuning (no warm-up: Adam's first steps move "
+                   "every weight by lr) moves the scale by 29% in 10 steps here, even from a metric pose; the "
+                   "metric preset's departures hold it (the test above)")
 def test_a_short_recipe_finetune_keeps_the_pretrained_scale(surround_scene, surround_pseudo, pretrained, tmp_path):
-    """The recipe's finetuning (lr 1e-4, spatial 0.075 at every scale, mean over all pixels)
-    from a pretrained checkpoint: ten steps should move the scale by less than 5%."""
-    run, _ = pretrained
-    before = evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)
-    cfg = TrainConfig(stage="finetune", epochs=10, model=SMALL, save_every=100)
-    Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "ft",
-            init=run / "checkpoints" / "last.pt").train(progress=False)
-    after = evaluate(model_from_checkpoint(tmp_path / "ft" / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)
+    before, after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", steps=10)
     assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
 
 
@@ -199,6 +213,26 @@ def test_train_refuses_a_locked_run_folder_and_scenes_without_targets(surround_s
                                     str(tmp_path / "none"), "--epochs", "1"])
     assert res.exit_code == 2 and "no training samples" in res.output
     assert not (tmp_path / "none" / "checkpoints").exists()
+
+    def no_world_poses(doc):
+        for fr in doc["frames"]:
+            fr["T_world_from_rig"] = None
+            fr.pop("T_world_from_cam", None)
+
+    blind = write_variant(surround_scene, tmp_path, no_world_poses, "blind.json")
+    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(blind), "--run",
+                                    str(tmp_path / "blind"), "--epochs", "1", "--velocity-weight", "0.1"])
+    assert res.exit_code == 2 and "--velocity-weight" in res.output and "no scene has world poses" in res.output
+    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "norm"), "--spatial-norm", "overlap"])
+    assert res.exit_code == 2 and "--spatial-norm" in res.output
+    # The metric preset supervises the pose with the pseudo tracks: finetuning without --pseudo is refused.
+    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
+                                    str(tmp_path / "metric"), "--preset", "metric"])
+    assert res.exit_code == 2 and "--track-weight" in res.output and "needs pseudo depths" in res.output
+    (tmp_path / "cfg.json").write_text("{}")
+    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "both"), "--preset", "metric", "--config",
+                                           str(tmp_path / "cfg.json")])
+    assert res.exit_code == 2 and "--preset and --config" in res.output
 
 
 def test_collectives_use_the_device_of_their_backend():

@@ -64,6 +64,17 @@ class SurroundDepthModel(nn.Module):
         """Per-camera source_from_target (B, N, 4, 4), see PoseNetwork."""
         return self.pose_net(target, source, rig_from_cam)
 
+    def temporal_poses(self, images: torch.Tensor, prev: torch.Tensor, next_: torch.Tensor,
+                       rig_from_cam: torch.Tensor) -> dict[str, torch.Tensor]:
+        """source_from_target of each camera to t-1 and t+1, {"prev", "next"} (B, N, 4, 4), from
+        images at t, t-1, t+1 (B, N, 3, H, W). The pose network sees each pair in temporal order
+        (earlier, later), and the motion to t-1 is the inverse of the one it predicts from t-1 to
+        t, as in Monodepth2 and SurroundDepth: one forward motion then explains both sides (fed
+        (t, t-1) instead, the network has to learn to reverse its output for the previous frame,
+        which short runs never do)."""
+        return {"prev": torch.linalg.inv(self.pose(prev, images, rig_from_cam)),
+                "next": self.pose(images, next_, rig_from_cam)}
+
     def num_parameters(self) -> dict[str, int]:
         count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
         return {"encoder": count(self.encoder), "cvt": count(self.cvts), "decoder": count(self.decoder),
