@@ -22,7 +22,8 @@ single-seed rows.
 The first three rows run for every seed (--seeds); the others once. Columns: scale-aware abs
 rel and delta < 1.25 without median scaling, the median pred/GT scale inside and outside the
 camera overlaps, the multi-view consistency abs rel, and the median predicted / true camera
-travel (translation ratio) on the held-out frames.
+travel (translation ratio) and the median cosine between the predicted and the true
+translation (t cos: its direction) on the held-out frames.
 
     .venv/bin/python benchmarks/bench_training_recipe.py [--pre-epochs 10] [--ft-epochs 10]
         [--seeds 3] [--frames 10] [--encoder-weights resnet34.pth] [--out results.json]
@@ -94,17 +95,20 @@ def overlap_scale(model, manifest: Path) -> tuple[float, float]:
 
 
 @torch.no_grad()
-def held_out_translation(model, manifest: Path) -> float:
+def held_out_motion(model, manifest: Path) -> tuple[float, float]:
+    """Median predicted / true travel and median cosine between the predicted and the true
+    translation (the direction: a travel of the right length can point anywhere)."""
     cfg = model.cfg
     data = SurroundDataset([manifest], cfg=DataConfig(height=cfg.height, width=cfg.width))
-    ratios = []
+    ratios, cosines = [], []
     for i in range(len(data)):
         b = {k: v[None] for k, v in data[i].items()}
-        with torch.no_grad():
-            poses = model.temporal_poses(b["images"], b["prev"], b["next"], b["rig_from_cam"])
-        poses = torch.stack([poses["prev"], poses["next"]], 1)
-        ratios.append(float(translation_ratio(poses, b["travel"])))
-    return float(np.median(ratios))
+        poses = model.temporal_poses(b["images"], b["prev"], b["next"], b["rig_from_cam"])
+        pred = torch.stack([poses["prev"], poses["next"]], 1)
+        true = torch.stack([b["prev_from_cam"], b["next_from_cam"]], 1)
+        ratios.append(float(translation_ratio(pred, b["travel"])))
+        cosines.append(torch.nn.functional.cosine_similarity(pred[..., :3, 3], true[..., :3, 3], dim=-1).flatten())
+    return float(np.median(ratios)), float(torch.cat(cosines).median())
 
 
 def score(checkpoint: Path, held: Path) -> dict:
@@ -114,7 +118,7 @@ def score(checkpoint: Path, held: Path) -> dict:
     return {"abs_rel": report["mean"]["abs_rel"], "a1": report["mean"]["a1"], "scale": report["scale_ratio_median"],
             "scale_overlap": inside, "scale_outside": outside,
             "consistency": report["consistency"]["mean"].get("abs_rel"),
-            "translation_ratio": held_out_translation(model, held)}
+            **dict(zip(("translation_ratio", "translation_cosine"), held_out_motion(model, held)))}
 
 
 def main() -> None:
@@ -191,15 +195,16 @@ def main() -> None:
                 run("temporal-only finetune", seed, "finetune", F, init=pre, spatial_weight=0.0)
                 run("GT-pose finetune", seed, "finetune", F, init=pre, gt_poses=True)
     print(f"\n{'row':<32} | {'seeds':>5} | {'abs rel':>15} | {'d<1.25':>6} | {'scale':>6} | {'in ovl':>6} | "
-          f"{'outside':>7} | {'consist':>7} | {'transl':>6}")
+          f"{'outside':>7} | {'consist':>7} | {'transl':>6} | {'t cos':>6}")
     for name in dict.fromkeys(r["row"] for r in rows):
         sel = [r for r in rows if r["row"] == name]
         m = {k: np.mean([np.nan if r[k] is None else r[k] for r in sel])  # None: no pixel in range
-             for k in ("abs_rel", "a1", "scale", "scale_overlap", "scale_outside", "consistency", "translation_ratio")}
+             for k in ("abs_rel", "a1", "scale", "scale_overlap", "scale_outside", "consistency", "translation_ratio",
+                       "translation_cosine")}
         sd = np.std([r["abs_rel"] for r in sel]) if len(sel) > 1 else float("nan")
         print(f"{name:<32} | {len(sel):5d} | {m['abs_rel']:.3f} +- {sd:.3f} | {m['a1']:6.3f} | {m['scale']:6.3f} | "
               f"{m['scale_overlap']:6.3f} | {m['scale_outside']:7.3f} | {m['consistency']:7.3f} | "
-              f"{m['translation_ratio']:6.3f}")
+              f"{m['translation_ratio']:6.3f} | {m['translation_cosine']:6.3f}")
     print(f"total {time.perf_counter() - t_start:.0f} s; epochs of {2 * (args.frames - 2)} steps (batch 1)")
 
 
