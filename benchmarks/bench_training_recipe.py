@@ -16,7 +16,8 @@ stages (PackNet-SfM's supervision of the predicted travel by the world poses, we
 with --track-weight W > 0 with the track departure (the motion supervised by the pseudo
 points' temporal tracks): "velocity: ..." and "track: ..." rows, side by side with the
 recipe's in the same run. --warmup-steps W adds a twin of every "+ finetune" row whose
-learning rate ramps up over its first W steps. --main-only skips the three
+learning rate ramps up over its first W steps, --valid-norm one with the spatial loss averaged
+over the overlap's valid pixels; --departures-only skips the recipe's own rows. --main-only skips the three
 single-seed rows.
 
 The first three rows run for every seed (--seeds); the others once. Columns: scale-aware abs
@@ -27,7 +28,8 @@ translation (t cos: its direction) on the held-out frames.
 
     .venv/bin/python benchmarks/bench_training_recipe.py [--pre-epochs 10] [--ft-epochs 10]
         [--seeds 3] [--frames 10] [--encoder-weights resnet34.pth] [--out results.json]
-        [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--main-only]
+        [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
+        [--departures-only] [--main-only]
 
 Rows are written to --out as they finish, so a long run that is stopped keeps what it has.
 """
@@ -139,6 +141,9 @@ def main() -> None:
                          "tracks) at this weight")
     ap.add_argument("--warmup-steps", type=int, default=0,
                     help="> 0: every '+ finetune' row also runs with this learning-rate warm-up")
+    ap.add_argument("--valid-norm", action="store_true",
+                    help="every '+ finetune' row also runs with --spatial-norm valid")
+    ap.add_argument("--departures-only", action="store_true", help="skip the recipe's own rows")
     ap.add_argument("--main-only", action="store_true", help="skip the single-seed rows (scratch, temporal-only, "
                     "GT-pose)")
     args = ap.parse_args()
@@ -182,15 +187,19 @@ def main() -> None:
                 if args.warmup_steps > 0:
                     run(prefix + names[1] + " + warm-up", seed, "finetune", F, init=pre,
                         warmup_steps=args.warmup_steps, **extra)
+                if args.valid_norm:
+                    run(prefix + names[1] + " + valid norm", seed, "finetune", F, init=pre, spatial_norm="valid",
+                        **extra)
                 run(prefix + names[2], seed, "pretrain", F, init=pre, **extra)
                 return pre
 
-            pre = main_rows("", ("pretrain", "pretrain + finetune", "continued pretraining"), {})
+            if not args.departures_only:
+                pre = main_rows("", ("pretrain", "pretrain + finetune", "continued pretraining"), {})
             for label, extra in (("velocity", {"velocity_weight": args.velocity_weight}),
                                  ("track", {"track_weight": args.track_weight})):
                 if next(iter(extra.values())) > 0:
                     main_rows(f"{label}: ", ("pretrain", "+ finetune", "continued"), extra)
-            if seed == 0 and not args.main_only:
+            if seed == 0 and not (args.main_only or args.departures_only):
                 run("finetune from scratch", seed, "finetune", P + F)
                 run("temporal-only finetune", seed, "finetune", F, init=pre, spatial_weight=0.0)
                 run("GT-pose finetune", seed, "finetune", F, init=pre, gt_poses=True)
