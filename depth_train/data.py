@@ -1,18 +1,24 @@
 """SurroundDataset: manifests + pseudo_depth.h5 caches -> training samples of all N cameras.
 
-A sample is frame t of one scene: the N images resized to the training size (intrinsics scaled
-with the pixel-centre convention), the same cameras at t-1 and t+1 (frames without both are
-not targets), occlusion masks, the extrinsics and the spatial relative poses to the ring
-neighbours of the manifest's pairs (`neighbours` (N, 2), `nbr_valid` (N, 2): an end camera of
-an open chain has one neighbour, its other side points at itself and is not valid), how far each camera travelled to t-1 and t+1 (`travel` (2, N), metres, from the
-world poses; NaN without them), and the sparse pseudo depths of every image with uv rescaled,
-padded to a fixed count with weight 0, with each point's track id (`pseudo_track`, -1 without
-one) and where the same camera sees its track at t-1 and t+1 (`track_uv`, `track_weight`: the
-temporal correspondences of points of known metric depth, for the track loss). Where the pseudo-depth folder holds the scene's
-calibration.json (the calibrate stage) and its correction was applied, the refined camera
-rotations are used for the extrinsics, the spatial poses and the joint pose network, as they
-were for the pseudo depths. HDF5 files are opened lazily, one handle per worker process, so the
-dataset is safe with DataLoader workers.
+A sample is frame t of one scene:
+
+- the N images resized to the training size (intrinsics scaled with the pixel-centre
+  convention), and the same cameras at t-1 and t+1 (frames without both are not targets);
+- occlusion masks, the extrinsics, and the spatial relative poses to the ring neighbours of
+  the manifest's pairs (`neighbours` (N, 2), `nbr_valid` (N, 2): an end camera of an open
+  chain has one neighbour; its other side points at itself and is not valid);
+- how far each camera travelled to t-1 and t+1 (`travel` (2, N), metres, from the world
+  poses; NaN without them);
+- the sparse pseudo depths of every image, uv rescaled, padded to a fixed count with weight 0,
+  with each point's track id (`pseudo_track`, -1 without one) and where the same camera sees
+  its track at t-1 and t+1 (`track_uv` (N, 2, P, 2), `track_weight` (N, 2, P)): the temporal
+  correspondences of points of known metric depth, for the track loss.
+
+Where the pseudo-depth folder holds the scene's calibration.json (the calibrate stage) and its
+correction was applied, the refined camera rotations are used for the extrinsics, the spatial
+poses and the joint pose network, as they were for the pseudo depths. HDF5 files are opened
+lazily, one handle per worker process, so the dataset is safe with DataLoader workers; decoded
+images are kept in a bounded per-process cache (`DataConfig.image_cache`).
 
 Colour jitter (the recipe's: with probability `jitter`, once per sample and identically for
 every view and time) changes only `images_aug`, `prev_aug`, `next_aug`, the networks' input;
