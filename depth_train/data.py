@@ -86,12 +86,11 @@ class SurroundDataset(torch.utils.data.Dataset):
 
     def _image(self, path: Path) -> torch.Tensor:
         """network_input(path) through the LRU: PNG decoding dominates a small model's step."""
-        if path in self._images:
-            self._images.move_to_end(path)
-            return self._images[path].float() / 255.0
-        img = network_image(path, self.cfg.width, self.cfg.height)
+        img = self._images.pop(path, None)
+        if img is None:
+            img = network_image(path, self.cfg.width, self.cfg.height)
         if self.cfg.image_cache > 0:
-            self._images[path] = img
+            self._images[path] = img  # (re)inserted last: the most recently used
             if len(self._images) > self.cfg.image_cache:
                 self._images.popitem(last=False)
         return img.float() / 255.0
@@ -102,6 +101,20 @@ class SurroundDataset(torch.utils.data.Dataset):
         if s not in self._handles:
             self._handles[s] = h5py.File(self.pseudo[s], "r")
         return self._handles[s]
+
+    def has_track_partners(self) -> bool:
+        """Whether some scene's pseudo depths hold temporal correspondences (a track seen by the
+        same camera at t and t-1 or t+1), read from the caches only; the track loss needs them."""
+        firsts = {s: t for s, t in reversed(self.index)}  # each scene's first target frame
+        for s, t in firsts.items():
+            if self.pseudo[s] is None:
+                continue
+            m = self.scenes[s]
+            cams = [m.cameras[c] for c in m.ring]
+            track = self._points(self._h5(s), m.frames[t].id, cams)["pseudo_track"]
+            if self._track_partners(self._h5(s), m, t, cams, track)["track_weight"].any():
+                return True
+        return False
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         s, t = self.index[i]
@@ -209,17 +222,12 @@ class SurroundDataset(torch.utils.data.Dataset):
         for side, s in enumerate((t - 1, t + 1)):
             for k, cam in enumerate(cams):
                 g = f.get(f"{m.frames[s].id}/{cam.name}")
-                mine = track[k].numpy()
-                if g is None or "track" not in g or not (mine >= 0).any():
+                if g is None or "track" not in g:
                     continue
-                theirs = g["track"][()]
-                if not len(theirs):
-                    continue
-                order = np.argsort(theirs, kind="stable")
-                at = np.clip(np.searchsorted(theirs[order], mine), 0, len(theirs) - 1)
-                found = (mine >= 0) & (theirs[order][at] == mine)  # a track has one keypoint per image
-                uv[k, side, found] = self._scaled(g["uv"][()][order[at[found]]], cam)
-                weight[k, side, found] = 1.0
+                common, mine_at, theirs_at = np.intersect1d(track[k].numpy(), g["track"][()], return_indices=True)
+                ok = common >= 0  # -1: padding or a point without a track; a track has one keypoint per image
+                uv[k, side, mine_at[ok]] = self._scaled(g["uv"][()][theirs_at[ok]], cam)
+                weight[k, side, mine_at[ok]] = 1.0
         return {"track_uv": torch.from_numpy(uv), "track_weight": torch.from_numpy(weight)}
 
 

@@ -76,7 +76,7 @@ class Trainer:
         if len(self.data) == 0:
             raise InputError("--manifests", "", "no training samples: a target frame needs a previous and a next "
                              "frame, so every scene needs at least 3 frames")
-        if cfg.track_weight > 0 and (pseudo_dir is None or not self.data[0]["track_weight"].any()):
+        if cfg.track_weight > 0 and not self.data.has_track_partners():
             raise InputError("--track-weight", str(cfg.track_weight), "needs pseudo depths with temporal tracks "
                              "(--pseudo DIR of a triangulate run with tracks, on scenes of 3+ frames)")
         if cfg.velocity_weight > 0 and not any(fr.world_from_camera(m.cameras[m.ring[0]]) is not None

@@ -185,7 +185,7 @@ def test_track_loss_reference_and_its_wide_basin():
         T[0, 2, 3] = -s
         losses.append(float(track_loss(uv, depth, K, T, target, weight, width=100)))
     assert all(a > b for a, b in zip(losses[:4], losses[1:5])) and losses[5] > losses[4]  # one basin
-    # Only the pose moves it: no gradient reaches the depth or the pixels' own coordinates.
+    # Differentiable in the pose (the pose network's only signal from it).
     T = truth.clone().requires_grad_(True)
     track_loss(uv, depth, K, T + 0.1, target, weight, width=100).backward()
     assert T.grad.abs().sum() > 0
