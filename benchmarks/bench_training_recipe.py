@@ -20,14 +20,16 @@ learning rate ramps up over its first W steps, --valid-norm one with the spatial
 over the overlap's valid pixels; --departures-only skips the recipe's own rows. --main-only skips the three
 single-seed rows.
 
-The first three rows run for every seed (--seeds); the others once. Columns: scale-aware abs
+The main rows run for every seed (--seeds 0 1 2); the others once, with the first seed. Seeds
+can run apart (a seed a run, each with its own --out) and be merged: --table A.json B.json
+prints the table of their rows, with the seed-to-seed spread. Columns: scale-aware abs
 rel and delta < 1.25 without median scaling, the median pred/GT scale inside and outside the
 camera overlaps, the multi-view consistency abs rel, and the median predicted / true camera
 travel (translation ratio) and the median cosine between the predicted and the true
 translation (t cos: its direction) on the held-out frames.
 
     .venv/bin/python benchmarks/bench_training_recipe.py [--pre-epochs 10] [--ft-epochs 10]
-        [--seeds 3] [--frames 10] [--encoder-weights resnet34.pth] [--out results.json]
+        [--seeds 0 1 2] [--frames 10] [--encoder-weights resnet34.pth] [--out results.json]
         [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
         [--departures-only] [--main-only]
 
@@ -44,6 +46,7 @@ import platform
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -123,11 +126,31 @@ def score(checkpoint: Path, held: Path) -> dict:
             **dict(zip(("translation_ratio", "translation_cosine"), held_out_motion(model, held)))}
 
 
+def print_table(rows: list[dict]) -> None:
+    """One line per row name: the mean over its seeds, and the seed-to-seed spread of abs rel."""
+    print(f"\n{'row':<32} | {'seeds':>5} | {'abs rel':>15} | {'d<1.25':>6} | {'scale':>15} | {'in ovl':>6} | "
+          f"{'outside':>7} | {'consist':>7} | {'transl':>6} | {'t cos':>6}")
+    for name in dict.fromkeys(r["row"] for r in rows):
+        sel = [r for r in rows if r["row"] == name]
+        # None: no pixel in range; absent: a column added after that row's run
+        with warnings.catch_warnings():  # a column no seed has: NaN, quietly
+            warnings.simplefilter("ignore", RuntimeWarning)
+            m = {k: np.nanmean([np.nan if r.get(k) is None else r[k] for r in sel])
+                 for k in ("abs_rel", "a1", "scale", "scale_overlap", "scale_outside", "consistency",
+                           "translation_ratio", "translation_cosine")}
+        sd = {k: np.std([r[k] for r in sel]) if len(sel) > 1 else np.nan for k in ("abs_rel", "scale")}
+        print(f"{name:<32} | {len(sel):5d} | {m['abs_rel']:.3f} +- {sd['abs_rel']:.3f} | {m['a1']:6.3f} | "
+              f"{m['scale']:.3f} +- {sd['scale']:.3f} | "
+              f"{m['scale_overlap']:6.3f} | {m['scale_outside']:7.3f} | {m['consistency']:7.3f} | "
+              f"{m['translation_ratio']:6.3f} | {m['translation_cosine']:6.3f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pre-epochs", type=int, default=10)
     ap.add_argument("--ft-epochs", type=int, default=10)
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
+                    help="training seeds of the main rows (the single-seed rows run with the first)")
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--size", default="160x96")
     ap.add_argument("--encoder-weights", default=None, help="torchvision ResNet-34 file (the recipe's init)")
@@ -146,7 +169,14 @@ def main() -> None:
     ap.add_argument("--departures-only", action="store_true", help="skip the recipe's own rows")
     ap.add_argument("--main-only", action="store_true", help="skip the single-seed rows (scratch, temporal-only, "
                     "GT-pose)")
+    ap.add_argument("--table", type=Path, nargs="+", default=None, metavar="JSON",
+                    help="train nothing: print the table of the rows in these --out files (runs of other seeds "
+                         "merged; a row and seed found twice is taken once)")
     args = ap.parse_args()
+    if args.table:
+        rows = {(r["row"], r["seed"]): r for f in args.table for r in json.loads(f.read_text())["rows"]}
+        print_table(list(rows.values()))
+        return
     w, h = (int(v) for v in args.size.split("x"))
     model = ModelConfig(height=h, width=w, cvt_depth=args.cvt_depth, encoder_depth=args.encoder_depth,
                         pose_encoder_depth=args.encoder_depth)
@@ -180,7 +210,7 @@ def main() -> None:
             return last
 
         P, F = args.pre_epochs, args.ft_epochs
-        for seed in range(args.seeds):
+        for seed in args.seeds:
             def main_rows(prefix: str, names: tuple[str, str, str], extra: dict) -> Path:
                 pre = run(prefix + names[0], seed, "pretrain", P, **extra)
                 run(prefix + names[1], seed, "finetune", F, init=pre, **extra)
@@ -199,21 +229,11 @@ def main() -> None:
                                  ("track", {"track_weight": args.track_weight})):
                 if next(iter(extra.values())) > 0:
                     main_rows(f"{label}: ", ("pretrain", "+ finetune", "continued"), extra)
-            if seed == 0 and not (args.main_only or args.departures_only):
+            if seed == args.seeds[0] and not (args.main_only or args.departures_only):
                 run("finetune from scratch", seed, "finetune", P + F)
                 run("temporal-only finetune", seed, "finetune", F, init=pre, spatial_weight=0.0)
                 run("GT-pose finetune", seed, "finetune", F, init=pre, gt_poses=True)
-    print(f"\n{'row':<32} | {'seeds':>5} | {'abs rel':>15} | {'d<1.25':>6} | {'scale':>6} | {'in ovl':>6} | "
-          f"{'outside':>7} | {'consist':>7} | {'transl':>6} | {'t cos':>6}")
-    for name in dict.fromkeys(r["row"] for r in rows):
-        sel = [r for r in rows if r["row"] == name]
-        m = {k: np.mean([np.nan if r[k] is None else r[k] for r in sel])  # None: no pixel in range
-             for k in ("abs_rel", "a1", "scale", "scale_overlap", "scale_outside", "consistency", "translation_ratio",
-                       "translation_cosine")}
-        sd = np.std([r["abs_rel"] for r in sel]) if len(sel) > 1 else float("nan")
-        print(f"{name:<32} | {len(sel):5d} | {m['abs_rel']:.3f} +- {sd:.3f} | {m['a1']:6.3f} | {m['scale']:6.3f} | "
-              f"{m['scale_overlap']:6.3f} | {m['scale_outside']:7.3f} | {m['consistency']:7.3f} | "
-              f"{m['translation_ratio']:6.3f} | {m['translation_cosine']:6.3f}")
+    print_table(rows)
     print(f"total {time.perf_counter() - t_start:.0f} s; epochs of {2 * (args.frames - 2)} steps (batch 1)")
 
 

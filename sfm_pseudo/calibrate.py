@@ -57,7 +57,7 @@ from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_r
                      triangulate_tracks)
 
 CALIBRATION_FORMAT = "sfm-pseudo/calibration@1"
-ALGORITHM = 2  # bump when the calibration's results change for the same inputs
+ALGORITHM = 3  # bump when the calibration's results change for the same inputs
 
 
 @dataclass(frozen=True)
@@ -162,6 +162,13 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         rotvec, fit_info["tracks"] = _refine_tracks(g, np.where(fit_tracks, track, -1), rotvec, cfg, rng)
     else:
         warnings.append(f"only {len(fit)} consistent matches: calibration not corrected")
+    weak = fit_info.get("unobserved_sigma_deg", [])
+    if fit_info.get("spatial_only") and weak:
+        spread = f"{min(weak):.2f}" + (f"-{max(weak):.2f}" if max(weak) > min(weak) + 0.005 else "")
+        warnings.append(f"spatial ring only: {len(weak)} direction(s) of the correction are measured only to "
+                        f"{spread} deg (1-sigma) and stay at the given calibration; "
+                        "they slide points along their epipolar lines, so the depths may carry their error "
+                        "(calibrate from several frames to observe them)")
     # The check: held-out multi-view tracks (several frames), whose reprojection sees a turn
     # that slides points along their epipolar lines; else the held-out spatial matches.
     held_tracks = np.where(track >= 0, np.append(held_of_track, False)[np.where(track >= 0, track, T)], False)
@@ -282,7 +289,8 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     return x.reshape(C, 3), {"rounds": rounds, "matches": int(len(edges)),
                              "spatial_only": spatial_only,
                              "direction_sigma_deg": sorted(float(v) for v in std_deg),
-                             "unobserved_directions": int((~observed).sum())}
+                             "unobserved_directions": int((~observed).sum()),
+                             "unobserved_sigma_deg": sorted(float(v) for v in std_deg[~observed])}
 
 
 class _TrackProblem:

@@ -101,7 +101,11 @@ def test_one_frame_corrects_what_the_ring_observes(magnitude, seed):
     assert doc["held_out"]["spread_before_px"] > 2 * doc["held_out"]["spread_after_px"]
     # ...the rotations come closer, and what one frame cannot see is left alone.
     assert np.mean(after) < 0.6 * np.mean(before)
-    assert doc["fit"]["unobserved_directions"] > 0
+    assert doc["fit"]["unobserved_directions"] == len(doc["fit"]["unobserved_sigma_deg"]) > 0
+    # The user is told that depth may carry what was left: the weak directions and their sigma.
+    weak = [w for w in doc["warnings"] if w.startswith("spatial ring only")]
+    assert len(weak) == 1 and f"{max(doc['fit']['unobserved_sigma_deg']):.2f} deg (1-sigma)" in weak[0]
+    assert min(doc["fit"]["unobserved_sigma_deg"]) > CalibrateConfig().observable_deg
 
 
 def test_frames_without_temporal_matches_calibrate_as_one_frame_and_say_so():
