@@ -425,6 +425,9 @@ def _train_options(fn):
                  "both encoders from ImageNet, as the recipe does; nothing is downloaded.", none="random init"),
         opt("--pseudo-weight", field="pseudo_weight", type=FiniteRange(0),
             help="pretrain: weight of the pseudo-depth L1 (metres) at every scale."),
+        opt("--finetune-pseudo-weight", field="finetune_pseudo_weight", type=FiniteRange(0),
+            help="finetune: keep this weight of the pseudo-depth L1 as a scale and shape anchor (needs --pseudo; "
+                 "not in SurroundDepth, whose finetuning has no SfM term; 0 = off)."),
         opt("--spatial-weight", field="spatial_weight", type=FiniteRange(0),
             help="finetune: weight of the spatial photometric loss at every scale (0 = temporal only)."),
         opt("--spatial-norm", field="spatial_norm", type=click.Choice(["all", "valid"]),

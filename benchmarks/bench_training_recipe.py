@@ -17,8 +17,12 @@ with --track-weight W > 0 with the track departure (the motion supervised by the
 points' temporal tracks): "velocity: ..." and "track: ..." rows, side by side with the
 recipe's in the same run. --warmup-steps W adds a twin of every "+ finetune" row whose
 learning rate ramps up over its first W steps, --valid-norm one with the spatial loss averaged
-over the overlap's valid pixels; --departures-only skips the recipe's own rows. --main-only skips the three
-single-seed rows.
+over the overlap's valid pixels, --finetune-pseudo-weight W one that keeps W x the pseudo-depth
+term; --twins-only runs of the main rows only the pretraining and those twins (training on the
+CPU is deterministic, so the rows of an earlier run with the same seeds stand);
+--departures-only skips the recipe's own rows. --main-only skips the three
+single-seed rows, --single-seed-only runs only them (and the pretraining they start from). The
+single-seed rows run for the recipe and for each departure asked for.
 
 The main rows run for every seed (--seeds 0 1 2); the others once, with the first seed. Seeds
 can run apart (a seed a run, each with its own --out) and be merged: --table A.json B.json
@@ -31,7 +35,8 @@ translation (t cos: its direction) on the held-out frames.
     .venv/bin/python benchmarks/bench_training_recipe.py [--pre-epochs 10] [--ft-epochs 10]
         [--seeds 0 1 2] [--frames 10] [--encoder-weights resnet34.pth] [--out results.json]
         [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
-        [--departures-only] [--main-only]
+        [--finetune-pseudo-weight 0.1] [--twins-only] [--departures-only] [--main-only]
+        [--single-seed-only] [--table A.json B.json]
 
 Rows are written to --out as they finish, so a long run that is stopped keeps what it has.
 """
@@ -166,9 +171,17 @@ def main() -> None:
                     help="> 0: every '+ finetune' row also runs with this learning-rate warm-up")
     ap.add_argument("--valid-norm", action="store_true",
                     help="every '+ finetune' row also runs with --spatial-norm valid")
+    ap.add_argument("--finetune-pseudo-weight", type=float, default=0.0,
+                    help="> 0: every '+ finetune' row also runs keeping the pseudo-depth term at this weight")
+    ap.add_argument("--twins-only", action="store_true",
+                    help="of the main rows, only the pretraining and the '+ finetune' twins (warm-up, valid norm, "
+                         "pseudo term): the others are deterministic, so an earlier run's rows stand")
     ap.add_argument("--departures-only", action="store_true", help="skip the recipe's own rows")
     ap.add_argument("--main-only", action="store_true", help="skip the single-seed rows (scratch, temporal-only, "
                     "GT-pose)")
+    ap.add_argument("--single-seed-only", action="store_true",
+                    help="only the pretraining and the single-seed rows (scratch, temporal-only, GT-pose), with the "
+                         "first seed")
     ap.add_argument("--table", type=Path, nargs="+", default=None, metavar="JSON",
                     help="train nothing: print the table of the rows in these --out files (runs of other seeds "
                          "merged; a row and seed found twice is taken once)")
@@ -210,29 +223,43 @@ def main() -> None:
             return last
 
         P, F = args.pre_epochs, args.ft_epochs
-        for seed in args.seeds:
+        for seed in args.seeds[:1] if args.single_seed_only else args.seeds:
             def main_rows(prefix: str, names: tuple[str, str, str], extra: dict) -> Path:
                 pre = run(prefix + names[0], seed, "pretrain", P, **extra)
-                run(prefix + names[1], seed, "finetune", F, init=pre, **extra)
+                if not args.twins_only:
+                    run(prefix + names[1], seed, "finetune", F, init=pre, **extra)
+                if args.finetune_pseudo_weight > 0:
+                    run(prefix + names[1] + " + pseudo term", seed, "finetune", F, init=pre,
+                        finetune_pseudo_weight=args.finetune_pseudo_weight, **extra)
                 if args.warmup_steps > 0:
                     run(prefix + names[1] + " + warm-up", seed, "finetune", F, init=pre,
                         warmup_steps=args.warmup_steps, **extra)
                 if args.valid_norm:
                     run(prefix + names[1] + " + valid norm", seed, "finetune", F, init=pre, spatial_norm="valid",
                         **extra)
-                run(prefix + names[2], seed, "pretrain", F, init=pre, **extra)
+                if not args.twins_only:
+                    run(prefix + names[2], seed, "pretrain", F, init=pre, **extra)
                 return pre
 
-            if not args.departures_only:
-                pre = main_rows("", ("pretrain", "pretrain + finetune", "continued pretraining"), {})
-            for label, extra in (("velocity", {"velocity_weight": args.velocity_weight}),
-                                 ("track", {"track_weight": args.track_weight})):
-                if next(iter(extra.values())) > 0:
-                    main_rows(f"{label}: ", ("pretrain", "+ finetune", "continued"), extra)
-            if seed == args.seeds[0] and not (args.main_only or args.departures_only):
-                run("finetune from scratch", seed, "finetune", P + F)
-                run("temporal-only finetune", seed, "finetune", F, init=pre, spatial_weight=0.0)
-                run("GT-pose finetune", seed, "finetune", F, init=pre, gt_poses=True)
+            def single_rows(prefix: str, pre: Path, extra: dict) -> None:
+                run(prefix + "finetune from scratch", seed, "finetune", P + F, **extra)
+                run(prefix + "temporal-only finetune", seed, "finetune", F, init=pre, spatial_weight=0.0, **extra)
+                run(prefix + "GT-pose finetune", seed, "finetune", F, init=pre, gt_poses=True, **extra)
+
+            single = seed == args.seeds[0] and not args.main_only
+            variants = [("", {})] * (not args.departures_only) + [
+                (f"{label}: ", extra) for label, extra in (("velocity", {"velocity_weight": args.velocity_weight}),
+                                                           ("track", {"track_weight": args.track_weight}))
+                if next(iter(extra.values())) > 0]
+            for prefix, extra in variants:
+                if args.single_seed_only:
+                    pre = run(prefix + "pretrain", seed, "pretrain", P, **extra)
+                else:
+                    names = (("pretrain", "pretrain + finetune", "continued pretraining") if not prefix else
+                             ("pretrain", "+ finetune", "continued"))
+                    pre = main_rows(prefix, names, extra)
+                if single:
+                    single_rows(prefix, pre, extra)
     print_table(rows)
     print(f"total {time.perf_counter() - t_start:.0f} s; epochs of {2 * (args.frames - 2)} steps (batch 1)")
 

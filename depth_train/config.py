@@ -84,6 +84,7 @@ class TrainConfig:
     # the scales. pretrain: temporal + pseudo_weight x pseudo-depth L1 + smoothness; finetune:
     # temporal + spatial_weight x spatial + smoothness.
     pseudo_weight: float = 0.1
+    finetune_pseudo_weight: float = 0.0  # > 0: finetuning keeps this x the pseudo-depth L1 (a departure)
     sigma_weighting: bool = False  # weight pseudo points by 1 / sigma (a departure)
     spatial_weight: float = 0.075
     spatial_norm: str = "all"  # the recipe's mean over all pixels; "valid": over the overlap (a departure)

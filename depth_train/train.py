@@ -61,6 +61,9 @@ class Trainer:
                  init: Path | None = None):
         if cfg.stage == "pretrain" and pseudo_dir is None:
             raise InputError("--pseudo", "", "pretraining needs the pseudo-depth caches (--pseudo DIR)")
+        if cfg.stage == "finetune" and cfg.finetune_pseudo_weight > 0 and pseudo_dir is None:
+            raise InputError("--finetune-pseudo-weight", str(cfg.finetune_pseudo_weight),
+                             "needs the pseudo-depth caches (--pseudo DIR)")
         check_device(cfg.device)
         self.dist = init_distributed(cfg.device)
         if cfg.batch_size % self.dist.world_size:
@@ -132,11 +135,14 @@ class Trainer:
     def compute_losses(self, out: dict) -> dict[str, torch.Tensor]:
         """The recipe's loss, scale by scale and averaged over the scales: temporal photometric +
         smoothness, plus pseudo_weight x the pseudo-depth L1 (pretrain) or spatial_weight x the
-        spatial photometric loss (finetune); velocity_weight adds the velocity loss (a departure)."""
+        spatial photometric loss (finetune). Departures: finetune_pseudo_weight keeps the
+        pseudo-depth term in finetuning, track_weight and velocity_weight supervise the motion."""
         b, cfg = out["batch"], self.cfg
         flat = lambda x: x.flatten(0, 1)  # noqa: E731  (B, N, ...) -> (B*N, ...)
         target, K, masks = flat(b["images"]), flat(b["K"]), flat(b["masks"])
-        terms = ["temporal", "smooth", "pseudo" if cfg.stage == "pretrain" else "spatial"]
+        pretrain = cfg.stage == "pretrain"
+        pseudo_weight = cfg.pseudo_weight if pretrain else cfg.finetune_pseudo_weight
+        terms = ["temporal", "smooth"] + ["pseudo"] * (pseudo_weight > 0 or pretrain) + ["spatial"] * (not pretrain)
         losses = {k: 0.0 for k in terms}
         for s, depth in out["depth"].items():
             d = flat(depth)
@@ -146,19 +152,21 @@ class Trainer:
             disp = flat(out["disp"][s])
             img = F.interpolate(target, disp.shape[-2:], mode="area")
             losses["smooth"] = losses["smooth"] + smoothness_loss(disp, img, s)
-            if cfg.stage == "pretrain":
+            if "pseudo" in losses:
                 weight = flat(b["pseudo_weight"])
                 if cfg.sigma_weighting:
                     weight = weight / flat(b["pseudo_sigma"]).clamp_min(1e-3)
                 losses["pseudo"] = losses["pseudo"] + sparse_depth_loss(d, flat(b["pseudo_uv"]), flat(b["pseudo_depth"]),
                                                                         weight)
-            else:
+            if not pretrain:
                 losses["spatial"] = losses["spatial"] + self._spatial(out, s)
         n_scales = len(out["depth"])
         losses = {k: v / n_scales for k, v in losses.items()}
         total = cfg.temporal_weight * losses["temporal"] + losses["smooth"]
-        total = total + (cfg.pseudo_weight * losses["pseudo"] if cfg.stage == "pretrain"
-                         else cfg.spatial_weight * losses["spatial"])
+        if "pseudo" in losses:
+            total = total + pseudo_weight * losses["pseudo"]
+        if not pretrain:
+            total = total + cfg.spatial_weight * losses["spatial"]
         if cfg.track_weight > 0:
             losses["track"] = self._track(out)
             total = total + cfg.track_weight * losses["track"]
@@ -297,6 +305,9 @@ class Trainer:
             return False
         state = load_checkpoint(last)
         mine, theirs = _defining(self.cfg.to_dict()), _defining(state["config"])
+        # A field newer than the checkpoint had its default there (options are added, not changed).
+        defaults = _defining(TrainConfig().to_dict())
+        theirs = {**{k: defaults[k] for k in mine if k not in theirs and k in defaults}, **theirs}
         if mine != theirs:
             changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             raise InputError(last, "config", f"made with another config ({', '.join(changed)} differ); use a new "

@@ -187,6 +187,17 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surro
     assert load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")["epoch"] == 2
     with pytest.raises(InputError, match="lr differ"):
         Trainer(dataclasses.replace(longer, lr=1e-3), [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
+    # A checkpoint from before an option existed had that option's default: it resumes, unless
+    # the option is now set to something else.
+    last = tmp_path / "r" / "checkpoints" / "last.pt"
+    state = torch.load(last, weights_only=False)
+    del state["config"]["finetune_pseudo_weight"]
+    torch.save(state, last)
+    assert Trainer(dataclasses.replace(longer, epochs=3), [surround_scene], pseudo_dir=surround_pseudo,
+                   run=tmp_path / "r").epoch == 2
+    with pytest.raises(InputError, match="finetune_pseudo_weight differ"):
+        Trainer(dataclasses.replace(longer, epochs=3, finetune_pseudo_weight=0.1), [surround_scene],
+                pseudo_dir=surround_pseudo, run=tmp_path / "r")
 
 
 def test_train_refuses_a_locked_run_folder_and_scenes_without_targets(surround_scene, surround_pseudo, tmp_path):
@@ -240,3 +251,26 @@ def test_collectives_use_the_device_of_their_backend():
 
     assert Distributed(rank=1, world_size=2, local_rank=1, backend="nccl").collective_device == torch.device("cuda", 1)
     assert Distributed(rank=1, world_size=2, local_rank=1, backend="gloo").collective_device == torch.device("cpu")
+
+
+def test_finetuning_can_keep_the_pseudo_depth_term(surround_scene, surround_pseudo, tmp_path):
+    """--finetune-pseudo-weight W adds W x the same pseudo-depth L1 that pretraining uses to the
+    finetuning loss (and nothing else changes); it needs --pseudo."""
+    cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL, jitter=0.0, finetune_pseudo_weight=0.5)
+    trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "a")
+    batch = {k: v[None] for k, v in trainer.data[0].items()}
+    with torch.no_grad():
+        losses = trainer.compute_losses(trainer.process_batch(batch))
+        pretrain = Trainer(TrainConfig(stage="pretrain", epochs=1, model=SMALL, jitter=0.0), [surround_scene],
+                           pseudo_dir=surround_pseudo, run=tmp_path / "b")
+        pretrain.model.load_state_dict(trainer.model.state_dict())
+        reference = pretrain.compute_losses(pretrain.process_batch(batch))
+    assert float(losses["pseudo"]) > 0
+    torch.testing.assert_close(losses["pseudo"], reference["pseudo"])  # the pretraining term, as it is
+    expected = losses["temporal"] + losses["smooth"] + 0.075 * losses["spatial"] + 0.5 * losses["pseudo"]
+    torch.testing.assert_close(losses["total"], expected)
+    plain = Trainer(TrainConfig(stage="finetune", epochs=1, model=SMALL), [surround_scene], pseudo_dir=surround_pseudo,
+                    run=tmp_path / "c")
+    assert "pseudo" not in plain.compute_losses(plain.process_batch(batch))
+    with pytest.raises(InputError, match="--finetune-pseudo-weight"):
+        Trainer(cfg, [surround_scene], pseudo_dir=None, run=tmp_path / "d")
