@@ -19,7 +19,8 @@ recipe's in the same run. --warmup-steps W adds a twin of every "+ finetune" row
 learning rate ramps up over its first W steps, --valid-norm one with the spatial loss averaged
 over the overlap's valid pixels, --finetune-pseudo-weight W one that keeps W x the pseudo-depth
 term; --twins-only runs of the main rows only the pretraining and those twins (training on the
-CPU is deterministic, so the rows of an earlier run with the same seeds stand);
+CPU is deterministic at a given thread count, so the rows of an earlier run with the same seeds
+and threads stand; another thread count moves them in the third digit);
 --departures-only skips the recipe's own rows. --main-only skips the three
 single-seed rows, --single-seed-only runs only them (and the pretraining they start from). The
 single-seed rows run for the recipe and for each departure asked for.
@@ -175,7 +176,7 @@ def main() -> None:
                     help="> 0: every '+ finetune' row also runs keeping the pseudo-depth term at this weight")
     ap.add_argument("--twins-only", action="store_true",
                     help="of the main rows, only the pretraining and the '+ finetune' twins (warm-up, valid norm, "
-                         "pseudo term): the others are deterministic, so an earlier run's rows stand")
+                         "pseudo term): the others are deterministic at a thread count, so an earlier run's rows stand")
     ap.add_argument("--departures-only", action="store_true", help="skip the recipe's own rows")
     ap.add_argument("--main-only", action="store_true", help="skip the single-seed rows (scratch, temporal-only, "
                     "GT-pose)")
