@@ -248,10 +248,11 @@ def main() -> None:
                 run(prefix + "GT-pose finetune", seed, "finetune", F, init=pre, gt_poses=True, **extra)
 
             single = seed == args.seeds[0] and not args.main_only
-            variants = [("", {})] * (not args.departures_only) + [
-                (f"{label}: ", extra) for label, extra in (("velocity", {"velocity_weight": args.velocity_weight}),
-                                                           ("track", {"track_weight": args.track_weight}))
-                if next(iter(extra.values())) > 0]
+            variants = [] if args.departures_only else [("", {})]  # (row prefix, TrainConfig fields)
+            if args.velocity_weight > 0:
+                variants.append(("velocity: ", {"velocity_weight": args.velocity_weight}))
+            if args.track_weight > 0:
+                variants.append(("track: ", {"track_weight": args.track_weight}))
             for prefix, extra in variants:
                 if args.single_seed_only:
                     pre = run(prefix + "pretrain", seed, "pretrain", P, **extra)

@@ -81,13 +81,11 @@ def spatial_loss(target: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor
     norm "valid": the mean over the valid pixels of each image, averaged over the images that
     have any (no such minimum; about 1 / overlap fraction heavier at the same weight)."""
     keep = (valid if mask is None else valid & mask).float()
-    err = photometric_error(warped, target) * keep
+    err = photometric_error(warped, target)
     if norm == "all":
-        return err.mean()
+        return (err * keep).mean()
     if norm == "valid":
-        count = keep.sum((1, 2, 3))
-        has = count > 0
-        return (err.sum((1, 2, 3))[has] / count[has]).mean() if has.any() else err.sum() * 0
+        return image_mean(err, keep)
     raise ValueError(f"spatial norm must be 'all' or 'valid', got '{norm}'")
 
 
@@ -114,10 +112,17 @@ def sparse_depth_loss(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tenso
     over the images that have points, as the recipe. weight (B, P): 0 drops a point (padding),
     1/sigma weights by confidence."""
     pred = sample_depth(depth, uv)
-    w = torch.ones_like(target) if weight is None else weight
-    per_image = ((pred - target).abs() * w).sum(1) / w.sum(1).clamp_min(1e-7)
-    has = w.sum(1) > 0
-    return per_image[has].mean() if has.any() else per_image.sum() * 0
+    return image_mean((pred - target).abs(), torch.ones_like(target) if weight is None else weight)
+
+
+def image_mean(err: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """The weighted mean of each image's errors err (B, ...), weight of the same shape (0 =
+    not counted), averaged over the images with any weight; a zero that keeps the graph when
+    none has."""
+    err, weight = err.flatten(1), weight.flatten(1)
+    count = weight.sum(1)
+    has = count > 0
+    return ((err * weight).sum(1)[has] / count[has]).mean() if has.any() else (err * 0).sum()
 
 
 def track_loss(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, source_from_target: torch.Tensor,
@@ -132,10 +137,7 @@ def track_loss(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, source_fr
     rays = torch.linalg.inv(K) @ torch.cat([uv, torch.ones_like(uv[..., :1])], -1).transpose(1, 2)
     moved, z = project(rays * depth[:, None], K, source_from_target)
     err = (moved.transpose(1, 2) - uv_source).abs().sum(-1) / width
-    w = weight * (z[:, 0] > 1e-3)
-    per_image = (err * w).sum(1) / w.sum(1).clamp_min(1e-7)
-    has = w.sum(1) > 0
-    return per_image[has].mean() if has.any() else (err * 0).sum()
+    return image_mean(err, weight * (z[:, 0] > 1e-3))
 
 
 def scale_ratio(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:

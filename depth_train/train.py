@@ -142,8 +142,11 @@ class Trainer:
         target, K, masks = flat(b["images"]), flat(b["K"]), flat(b["masks"])
         pretrain = cfg.stage == "pretrain"
         pseudo_weight = cfg.pseudo_weight if pretrain else cfg.finetune_pseudo_weight
-        terms = ["temporal", "smooth"] + ["pseudo"] * (pseudo_weight > 0 or pretrain) + ["spatial"] * (not pretrain)
-        losses = {k: 0.0 for k in terms}
+        losses = {"temporal": 0.0, "smooth": 0.0}
+        if pretrain or pseudo_weight > 0:  # pretraining logs its pseudo term even at weight 0
+            losses["pseudo"] = 0.0
+        if not pretrain:
+            losses["spatial"] = 0.0
         for s, depth in out["depth"].items():
             d = flat(depth)
             warped = [warp(flat(b[k]), d, K, K, flat(out["poses"][k]), padding="border")[0] for k in ("prev", "next")]
@@ -304,10 +307,9 @@ class Trainer:
         if not last.is_file():
             return False
         state = load_checkpoint(last)
-        mine, theirs = _defining(self.cfg.to_dict()), _defining(state["config"])
-        # A field newer than the checkpoint had its default there (options are added, not changed).
-        defaults = _defining(TrainConfig().to_dict())
-        theirs = {**{k: defaults[k] for k in mine if k not in theirs and k in defaults}, **theirs}
+        # A field newer than the checkpoint (here or in its model) had its default there.
+        mine = _defining(self.cfg.to_dict())
+        theirs = _with_defaults(_defining(state["config"]), _defining(TrainConfig().to_dict()))
         if mine != theirs:
             changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             raise InputError(last, "config", f"made with another config ({', '.join(changed)} differ); use a new "
@@ -320,6 +322,14 @@ class Trainer:
 
 
 RUNTIME_FIELDS = ("epochs", "device", "num_workers", "save_every")  # may change when a run resumes
+
+
+def _with_defaults(config: dict, defaults: dict) -> dict:
+    """config with the fields it lacks taken from defaults, nested dicts (the model) too."""
+    out = {k: v for k, v in defaults.items() if k not in config}
+    for k, v in config.items():
+        out[k] = _with_defaults(v, defaults[k]) if isinstance(v, dict) and isinstance(defaults.get(k), dict) else v
+    return out
 
 
 def _defining(config: dict) -> dict:

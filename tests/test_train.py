@@ -191,7 +191,7 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surro
     # the option is now set to something else.
     last = tmp_path / "r" / "checkpoints" / "last.pt"
     state = torch.load(last, weights_only=False)
-    del state["config"]["finetune_pseudo_weight"]
+    del state["config"]["finetune_pseudo_weight"], state["config"]["model"]["precision"]
     torch.save(state, last)
     assert Trainer(dataclasses.replace(longer, epochs=3), [surround_scene], pseudo_dir=surround_pseudo,
                    run=tmp_path / "r").epoch == 2
