@@ -155,15 +155,15 @@ def _scene_options(fn=None, *, cluster: bool = True):
 
 
 def _run(stage: str, params: dict, cfg, *, after=None, **extra) -> None:
-    """Run a per-scene stage with the parsed options; print the summary, then `after()` (once
-    the stage ran, failed scenes or not); exit 1 on failures."""
+    """Run a per-scene stage with the parsed options; call `after(outcome)` (once the stage ran,
+    failed scenes or not), then print the summary; exit 1 on failures."""
     from sfm_pseudo.run import RunOptions, run_stage
 
     opts = RunOptions(**{k: params[k] for k in ("jobs", "backend", "scheduler", "timeout", "overwrite",
                                                  "strict_paths") if k in params})
     outcome = run_stage(stage, params["manifests"], params["out"], cfg, opts, **extra)
     if after is not None:
-        after()
+        after(outcome)
     click.echo(outcome.summary())
     for r in outcome.failed:
         click.echo(f"  failed {r.manifest}: {r.error.splitlines()[0]}", err=True)
@@ -349,9 +349,10 @@ def evaluate_pseudo_cmd(ctx, **params):
     """Score pseudo depths against LiDAR or dense GT -> OUT/<scene>/pseudo_eval.json (+ PNGs)."""
     from sfm_pseudo.evaluate_pseudo import format_table
 
-    def tables():
-        for m in params["manifests"]:
-            click.echo(format_table(params["out"], m))
+    def tables(outcome):
+        failed = {str(r.manifest) for r in outcome.failed}
+        for m in params["manifests"]:  # a failed scene's pseudo_eval.json, if any, is an older run's
+            click.echo(f"{m}: failed, no table" if str(m) in failed else format_table(params["out"], m))
 
     _run("evaluate-pseudo", params, configure(ctx, {"cfg": EvalConfig()})["cfg"], after=tables)
 

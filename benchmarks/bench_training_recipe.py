@@ -1,8 +1,8 @@
 """Does the training recipe keep and improve the SfM-learned metric scale? (the paper's Table 4)
 
-Two synthetic training streets (six cameras, FRAMES frames each, rendered at 640x384) and a
-held-out street of another seed; the recipe's defaults (depth_train.config) trained at 160x96.
-Rows, each scored on the held-out frames:
+Synthetic training streets (--train-streets, six cameras, FRAMES frames each, rendered at
+640x384) and held-out streets of other seeds (--held-out, 4 frames each); the recipe's defaults
+(depth_train.config) trained at 160x96. Rows, each scored on the held-out frames:
 
     pretrain                 P steps of SfM pretraining (the recipe's stage 1)
     pretrain + finetune      + F steps of the recipe's finetuning (stage 2)
@@ -34,7 +34,8 @@ travel (translation ratio) and the median cosine between the predicted and the t
 translation (t cos: its direction) on the held-out frames.
 
     .venv/bin/python benchmarks/bench_training_recipe.py [--pre-epochs 10] [--ft-epochs 10]
-        [--seeds 0 1 2] [--frames 10] [--encoder-weights resnet34.pth] [--out results.json]
+        [--seeds 0 1 2] [--frames 10] [--train-streets 11 12 14 15] [--held-out 13 16]
+        [--encoder-weights resnet34.pth] [--out results.json]
         [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
         [--finetune-pseudo-weight 0.1] [--twins-only] [--departures-only] [--main-only]
         [--single-seed-only] [--table A.json B.json]
@@ -73,44 +74,53 @@ from sfm_pseudo.run import RunOptions, run_stage  # noqa: E402
 from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
 from sfm_pseudo.triangulate import PRESETS as TRIANGULATE  # noqa: E402
 
-TRAIN_SEEDS, HELD_OUT_SEED = (11, 12), 13
+# Four streets: at the same number of steps, two streets of 8 frames generalise to a third at
+# held-out scale 1.10-1.25 (pretraining, track loss, seed 0), four of 5 frames at 1.04-1.12.
+TRAIN_STREETS, HELD_OUT_STREETS = (11, 12, 14, 15), (13, 16)
 
 
-def scenes(tmp: Path, frames: int) -> tuple[list[Path], Path, Path]:
-    """Training manifests with their pseudo depths, and the held-out manifest."""
-    train = [make_synthetic(tmp / f"train{s}", cameras=6, frames=frames, seed=s) for s in TRAIN_SEEDS]
-    held = make_synthetic(tmp / "held", cameras=6, frames=4, seed=HELD_OUT_SEED)
+def scenes(tmp: Path, frames: int, train_streets: list[int], held_out: list[int]) -> tuple[list[Path], Path, list[Path]]:
+    """Training manifests with their pseudo depths, and the held-out manifests."""
+    train = [make_synthetic(tmp / f"train{s}", cameras=6, frames=frames, seed=s) for s in train_streets]
+    held = [make_synthetic(tmp / f"held{s}", cameras=6, frames=4, seed=s) for s in held_out]
     for stage, cfg in (("extract-matches", EXTRACT["overlap"]), ("triangulate", TRIANGULATE["default"])):
         outcome = run_stage(stage, train, tmp / "pseudo", cfg, RunOptions(progress=False))
         assert not outcome.failed, [r.error for r in outcome.failed]
     return train, tmp / "pseudo", held
 
 
-def overlap_scale(model, manifest: Path) -> tuple[float, float]:
-    """Median pred/GT inside and outside the cameras' overlap regions (calibrated frusta)."""
-    m = load_manifest(manifest)
-    regions = scene_regions(m, RegionConfig())
-    inside, outside = [], []
-    for frame in m.frames:
-        depth = predict(model, m, frame)
-        for k, name in enumerate(m.ring):
-            gt, _ = gt_depth_image(frame, m.cameras[name])
-            ok = (gt > 0.1) & (gt < 80)
-            overlap = np.zeros_like(ok)
-            for (src, dst), (a, b) in regions.items():
-                overlap |= a if src == name else b if dst == name else False
-            ratio = depth[k] / np.maximum(gt, 1e-6)
-            inside.append(ratio[ok & overlap])
-            outside.append(ratio[ok & ~overlap])
-    return float(np.median(np.concatenate(inside))), float(np.median(np.concatenate(outside)))
+def pixel_ratios(model, manifests: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(M,) pred/GT, GT depth and whether in a camera overlap (calibrated frusta), for every
+    pixel of the manifests' frames with ground truth in (0.1, 80) m."""
+    ratio, depth, inside = [], [], []
+    for m in map(load_manifest, manifests):
+        regions = scene_regions(m, RegionConfig())
+        for frame in m.frames:
+            pred = predict(model, m, frame)
+            for k, name in enumerate(m.ring):
+                gt, _ = gt_depth_image(frame, m.cameras[name])
+                ok = (gt > 0.1) & (gt < 80)
+                overlap = np.zeros_like(ok)
+                for (src, dst), (a, b) in regions.items():
+                    overlap |= a if src == name else b if dst == name else False
+                ratio.append(pred[k][ok] / gt[ok])
+                depth.append(gt[ok])
+                inside.append(overlap[ok])
+    return np.concatenate(ratio), np.concatenate(depth), np.concatenate(inside)
+
+
+def overlap_scale(model, manifests: list[Path]) -> tuple[float, float]:
+    """Median pred/GT inside and outside the cameras' overlap regions."""
+    ratio, _, inside = pixel_ratios(model, manifests)
+    return float(np.median(ratio[inside])), float(np.median(ratio[~inside]))
 
 
 @torch.no_grad()
-def held_out_motion(model, manifest: Path) -> tuple[float, float]:
+def held_out_motion(model, manifests: list[Path]) -> tuple[float, float]:
     """Median predicted / true travel and median cosine between the predicted and the true
     translation (the direction: a travel of the right length can point anywhere)."""
     cfg = model.cfg
-    data = SurroundDataset([manifest], cfg=DataConfig(height=cfg.height, width=cfg.width))
+    data = SurroundDataset(manifests, cfg=DataConfig(height=cfg.height, width=cfg.width))
     ratios, cosines = [], []
     for i in range(len(data)):
         b = {k: v[None] for k, v in data[i].items()}
@@ -122,9 +132,9 @@ def held_out_motion(model, manifest: Path) -> tuple[float, float]:
     return float(np.median(ratios)), float(torch.cat(cosines).median())
 
 
-def score(checkpoint: Path, held: Path) -> dict:
+def score(checkpoint: Path, held: list[Path]) -> dict:
     model = model_from_checkpoint(checkpoint)
-    report = evaluate(model, [held], max_depth=80)
+    report = evaluate(model, held, max_depth=80)
     inside, outside = overlap_scale(model, held)
     return {"abs_rel": report["mean"]["abs_rel"], "a1": report["mean"]["a1"], "scale": report["scale_ratio_median"],
             "scale_overlap": inside, "scale_outside": outside,
@@ -157,7 +167,11 @@ def main() -> None:
     ap.add_argument("--ft-epochs", type=int, default=10)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
                     help="training seeds of the main rows (the single-seed rows run with the first)")
-    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=10, help="frames of each training street")
+    ap.add_argument("--train-streets", type=int, nargs="+", default=list(TRAIN_STREETS), metavar="SEED",
+                    help="the synthetic streets (world seeds) to train on")
+    ap.add_argument("--held-out", type=int, nargs="+", default=list(HELD_OUT_STREETS), metavar="SEED",
+                    help="the streets every row is scored on (4 frames each; not among --train-streets)")
     ap.add_argument("--size", default="160x96")
     ap.add_argument("--encoder-weights", default=None, help="torchvision ResNet-34 file (the recipe's init)")
     ap.add_argument("--encoder-depth", type=int, default=34)
@@ -187,6 +201,8 @@ def main() -> None:
                     help="train nothing: print the table of the rows in these --out files (runs of other seeds "
                          "merged; a row and seed found twice is taken once)")
     args = ap.parse_args()
+    if set(args.train_streets) & set(args.held_out):
+        ap.error(f"--held-out {sorted(set(args.train_streets) & set(args.held_out))} is also a training street")
     if args.table:
         rows = {(r["row"], r["seed"]): r for f in args.table for r in json.loads(f.read_text())["rows"]}
         print_table(list(rows.values()))
@@ -194,15 +210,16 @@ def main() -> None:
     w, h = (int(v) for v in args.size.split("x"))
     model = ModelConfig(height=h, width=w, cvt_depth=args.cvt_depth, encoder_depth=args.encoder_depth,
                         pose_encoder_depth=args.encoder_depth)
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}; 2 training streets x "
-          f"{args.frames} frames, held-out street seed {HELD_OUT_SEED}; {w}x{h}, ResNet-{args.encoder_depth} "
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}; training streets "
+          f"{args.train_streets} x {args.frames} frames, held-out streets {args.held_out}; {w}x{h}, ResNet-{args.encoder_depth} "
           f"({'ImageNet' if args.encoder_weights else 'random init'}), CVT depth {args.cvt_depth}; "
           f"P = {args.pre_epochs}, F = {args.ft_epochs} epochs")
     rows: list[dict] = []
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        train, pseudo, held = scenes(tmp, args.frames)
+        train, pseudo, held = scenes(tmp, args.frames, args.train_streets, args.held_out)
+        steps_per_epoch = len(train) * (args.frames - 2)
         base = TrainConfig(model=model, encoder_weights=args.encoder_weights, save_every=10 ** 6)
 
         def run(name: str, seed: int, stage: str, epochs: int, init: Path | None = None, **extra) -> Path:
@@ -212,7 +229,7 @@ def main() -> None:
             folder = tmp / f"{name}_{seed}"
             history = Trainer(cfg, train, pseudo_dir=pseudo, run=folder, init=init).train(progress=False)
             last = folder / "checkpoints" / "last.pt"
-            row = {"row": name, "seed": seed, "steps": epochs * 2 * (args.frames - 2),
+            row = {"row": name, "seed": seed, "steps": epochs * steps_per_epoch,
                    "seconds": round(time.perf_counter() - t0, 1), **score(last, held),
                    "train_scale_pseudo": history[-1].get("scale_pseudo"),
                    "train_translation_ratio": history[-1].get("translation_ratio")}
@@ -263,7 +280,7 @@ def main() -> None:
                 if single:
                     single_rows(prefix, pre, extra)
     print_table(rows)
-    print(f"total {time.perf_counter() - t_start:.0f} s; epochs of {2 * (args.frames - 2)} steps (batch 1)")
+    print(f"total {time.perf_counter() - t_start:.0f} s; epochs of {steps_per_epoch} steps (batch 1)")
 
 
 if __name__ == "__main__":

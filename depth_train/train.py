@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from sfm_pseudo.atomic import atomic_path, write_json
+from sfm_pseudo.atomic import atomic_copy, atomic_path, write_json
 from sfm_pseudo.errors import InputError
 from sfm_pseudo.lock import output_lock
 
@@ -296,9 +296,9 @@ class Trainer:
                  "scheduler": self.scheduler.state_dict(), "epoch": self.epoch, "config": self.cfg.to_dict()}
         folder = self.run / "checkpoints"
         path = folder / f"epoch_{self.epoch:03d}.pt"
-        for target in (path, folder / "last.pt"):
-            with atomic_path(target) as tmp:
-                torch.save(state, tmp)
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
+        atomic_copy(path, folder / "last.pt")
         write_json(folder / f"epoch_{self.epoch:03d}.json", self.cfg.to_dict())  # options beside the weights
         return path
 

@@ -10,6 +10,7 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -35,6 +36,21 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def atomic_copy(src: str | Path, dst: str | Path) -> Path:
+    """Put the bytes of `src` at `dst` atomically and return `dst`: a hard link where the
+    filesystem has them (a checkpoint's second name costs no second write of hundreds of MB),
+    else a copy. Either way `dst` is replaced by rename, so it is never half there; and since
+    every writer here replaces files rather than writing into them, a linked pair never changes
+    together."""
+    with atomic_path(dst) as tmp:
+        tmp.unlink()
+        try:
+            os.link(src, tmp)
+        except OSError:  # no hard links here (some network and FAT filesystems)
+            shutil.copyfile(src, tmp)
+    return Path(dst)
 
 
 def write_json(path: str | Path, obj, *, indent: int = 2) -> Path:

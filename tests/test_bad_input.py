@@ -189,6 +189,27 @@ def test_reports_are_strict_json(tmp_path):
         {"a": None, "b": [1.0, None], "c": {"d": None}}
 
 
+@pytest.mark.parametrize("links", [True, False], ids=["hard link", "copy"])
+def test_atomic_copy_replaces_the_target_whole(tmp_path, monkeypatch, links):
+    from sfm_pseudo import atomic
+
+    if not links:  # a filesystem without hard links: the copy takes over
+        monkeypatch.setattr(atomic.os, "link", lambda *a: (_ for _ in ()).throw(OSError(1, "no links")))
+    src, dst = tmp_path / "epoch_002.pt", tmp_path / "last.pt"
+    src.write_bytes(b"new weights")
+    dst.write_bytes(b"old weights, longer than the new")
+    assert atomic.atomic_copy(src, dst) == dst and dst.read_bytes() == b"new weights"
+    assert (src.stat().st_ino == dst.stat().st_ino) is links  # one write, not two, where links exist
+    newer = tmp_path / "epoch_003.pt"
+    newer.write_bytes(b"newer weights")
+    atomic.atomic_copy(newer, dst)  # the next epoch: last.pt moves on, the older epoch keeps its bytes
+    assert dst.read_bytes() == b"newer weights" and src.read_bytes() == b"new weights"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["epoch_002.pt", "epoch_003.pt", "last.pt"]  # no temp
+    with pytest.raises(FileNotFoundError):
+        atomic.atomic_copy(tmp_path / "missing.pt", dst)
+    assert dst.read_bytes() == b"newer weights"  # a failed copy leaves the old target
+
+
 @pytest.mark.parametrize("damage", ["config", "keypoints", "pairs"])
 def test_a_structurally_broken_matches_cache_is_named(pair_scene, tmp_path, damage):
     from sfm_pseudo.cache import matches_path

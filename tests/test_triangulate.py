@@ -163,7 +163,13 @@ def test_cli_chain_and_table(pair_scene, tmp_path):
         res = r.invoke(main, [verb, str(pair_scene), "--out", str(tmp_path), "-j", "1"])
         assert res.exit_code == 0, res.output
     assert "CAM_FRONT_LEFT-CAM_BACK_LEFT" in res.output and "scene" in res.output
-    assert (tmp_path / load_manifest(pair_scene).scene / "pseudo_depth_points.png").stat().st_size > 10_000
+    scene = tmp_path / load_manifest(pair_scene).scene
+    assert (scene / "pseudo_depth_points.png").stat().st_size > 10_000
+    # A rerun that fails prints no table: the pseudo_eval.json still there is the earlier run's.
+    (scene / "pseudo_depth.h5").unlink()
+    res = r.invoke(main, ["evaluate-pseudo", str(pair_scene), "--out", str(tmp_path), "-j", "1"])
+    assert res.exit_code == 1 and f"{pair_scene}: failed, no table" in res.output
+    assert "CAM_FRONT_LEFT-CAM_BACK_LEFT" not in res.output and (scene / "pseudo_eval.json").is_file()
 
 
 def test_triangulate_without_matches_fails_the_scene(pair_scene, tmp_path):
