@@ -142,8 +142,9 @@ class Trainer:
         target, K, masks = flat(b["images"]), flat(b["K"]), flat(b["masks"])
         pretrain = cfg.stage == "pretrain"
         pseudo_weight = cfg.pseudo_weight if pretrain else cfg.finetune_pseudo_weight
+        with_pseudo = pretrain or pseudo_weight > 0  # pretraining logs its pseudo term even at weight 0
         losses = {"temporal": 0.0, "smooth": 0.0}
-        if pretrain or pseudo_weight > 0:  # pretraining logs its pseudo term even at weight 0
+        if with_pseudo:
             losses["pseudo"] = 0.0
         if not pretrain:
             losses["spatial"] = 0.0
@@ -155,7 +156,7 @@ class Trainer:
             disp = flat(out["disp"][s])
             img = F.interpolate(target, disp.shape[-2:], mode="area")
             losses["smooth"] = losses["smooth"] + smoothness_loss(disp, img, s)
-            if "pseudo" in losses:
+            if with_pseudo:
                 weight = flat(b["pseudo_weight"])
                 if cfg.sigma_weighting:
                     weight = weight / flat(b["pseudo_sigma"]).clamp_min(1e-3)
@@ -166,7 +167,7 @@ class Trainer:
         n_scales = len(out["depth"])
         losses = {k: v / n_scales for k, v in losses.items()}
         total = cfg.temporal_weight * losses["temporal"] + losses["smooth"]
-        if "pseudo" in losses:
+        if with_pseudo:
             total = total + pseudo_weight * losses["pseudo"]
         if not pretrain:
             total = total + cfg.spatial_weight * losses["spatial"]

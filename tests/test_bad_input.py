@@ -193,8 +193,11 @@ def test_reports_are_strict_json(tmp_path):
 def test_atomic_copy_replaces_the_target_whole(tmp_path, monkeypatch, links):
     from sfm_pseudo import atomic
 
-    if not links:  # a filesystem without hard links: the copy takes over
-        monkeypatch.setattr(atomic.os, "link", lambda *a: (_ for _ in ()).throw(OSError(1, "no links")))
+    def no_links(*_):
+        raise OSError(1, "no hard links on this filesystem")
+
+    if not links:  # the copy takes over
+        monkeypatch.setattr(atomic.os, "link", no_links)
     src, dst = tmp_path / "epoch_002.pt", tmp_path / "last.pt"
     src.write_bytes(b"new weights")
     dst.write_bytes(b"old weights, longer than the new")
