@@ -421,6 +421,11 @@ def _train_options(fn):
         opt("--device", field="device", help="torch device, e.g. cpu, cuda or cuda:1."),
         opt("--seed", field="seed", type=click.IntRange(0), help="Seed; runs on the CPU are deterministic."),
         opt("--workers", field="num_workers", type=click.IntRange(0), help="DataLoader worker processes."),
+        opt("--save-every", field="save_every", type=click.IntRange(1),
+            help="Epochs between checkpoints (the last epoch is always saved)."),
+        opt("--keep-checkpoints", field="keep_checkpoints", type=click.IntRange(0),
+            help="Keep only the newest K epoch checkpoints (each holds the weights and Adam's state: about "
+                 "600 MB with ResNet-34; 0 = keep all)."),
         opt("--encoder-weights", field="encoder_weights", type=click.Path(exists=True, dir_okay=False),
             help="A local torchvision ResNet state dict (resnet34-*.pth for the recipe's ResNet-34) to start "
                  "both encoders from ImageNet, as the recipe does; nothing is downloaded.", none="random init"),

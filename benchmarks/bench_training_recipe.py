@@ -20,7 +20,8 @@ learning rate ramps up over its first W steps, --valid-norm one with the spatial
 over the overlap's valid pixels, --finetune-pseudo-weight W one that keeps W x the pseudo-depth
 term; --twins-only runs of the main rows only the pretraining and those twins (training on the
 CPU is deterministic at a given thread count, so the rows of an earlier run with the same seeds
-and threads stand; another thread count moves them in the third digit);
+and threads stand; another thread count moves them in the third digit); --skip-plain-finetune
+keeps the pretraining, the twins and continued pretraining (the rows a preset is judged by);
 --departures-only skips the recipe's own rows. --main-only skips the three
 single-seed rows, --single-seed-only runs only them (and the pretraining they start from). The
 single-seed rows run for the recipe and for each departure asked for.
@@ -37,7 +38,8 @@ translation (t cos: its direction) on the held-out frames.
         [--seeds 0 1 2] [--frames 10] [--train-streets 11 12 14 15] [--held-out 13 16]
         [--encoder-weights resnet34.pth] [--out results.json]
         [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
-        [--finetune-pseudo-weight 0.1] [--twins-only] [--departures-only] [--main-only]
+        [--finetune-pseudo-weight 0.1] [--twins-only] [--skip-plain-finetune]
+        [--departures-only] [--main-only]
         [--single-seed-only] [--table A.json B.json]
 
 Rows are written to --out as they finish, so a long run that is stopped keeps what it has.
@@ -191,6 +193,9 @@ def main() -> None:
     ap.add_argument("--twins-only", action="store_true",
                     help="of the main rows, only the pretraining and the '+ finetune' twins (warm-up, valid norm, "
                          "pseudo term): the others are deterministic at a thread count, so an earlier run's rows stand")
+    ap.add_argument("--skip-plain-finetune", action="store_true",
+                    help="of the '+ finetune' rows, only the twins asked for (warm-up, valid norm, pseudo term): "
+                         "the pretraining, the twins and continued pretraining")
     ap.add_argument("--departures-only", action="store_true", help="skip the recipe's own rows")
     ap.add_argument("--main-only", action="store_true", help="skip the single-seed rows (scratch, temporal-only, "
                     "GT-pose)")
@@ -244,7 +249,7 @@ def main() -> None:
         for seed in args.seeds[:1] if args.single_seed_only else args.seeds:
             def main_rows(prefix: str, names: tuple[str, str, str], extra: dict) -> Path:
                 pre = run(prefix + names[0], seed, "pretrain", P, **extra)
-                if not args.twins_only:
+                if not (args.twins_only or args.skip_plain_finetune):
                     run(prefix + names[1], seed, "finetune", F, init=pre, **extra)
                 if args.finetune_pseudo_weight > 0:
                     run(prefix + names[1] + " + pseudo term", seed, "finetune", F, init=pre,

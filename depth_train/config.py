@@ -96,6 +96,7 @@ class TrainConfig:
     velocity_weight: float = 0.0  # > 0: supervise the predicted camera travel with the world poses
     # (PackNet-SfM's velocity loss; not in SurroundDepth's recipe, off by default)
     save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
+    keep_checkpoints: int = 0  # > 0: only the newest epoch checkpoints are kept (each holds the optimizer)
     sync_bn: bool = False  # under torchrun: batch-norm statistics over the global batch (CUDA only)
     model: ModelConfig = field(default_factory=lambda: ModelConfig(height=192, width=320))
 

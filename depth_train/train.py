@@ -13,7 +13,8 @@ learning rate up (Adam's first steps throw a pretrained network off its scale), 
 
 The run folder holds config.json (every option, written before training), history.json (the
 mean losses of every epoch) and checkpoints/epoch_NNN.pt + last.pt (model, optimiser,
-scheduler, epoch). A rerun with the same config resumes from last.pt.
+scheduler, epoch; keep_checkpoints > 0 keeps the newest epochs only). A rerun with the same
+config resumes from last.pt.
 
 Under torchrun the same code trains data-parallel (DistributedDataParallel): `batch_size` is
 the global batch, split evenly over the processes by a DistributedSampler (the one sampler
@@ -301,6 +302,11 @@ class Trainer:
             torch.save(state, tmp)
         atomic_copy(path, folder / "last.pt")
         write_json(folder / f"epoch_{self.epoch:03d}.json", self.cfg.to_dict())  # options beside the weights
+        if self.cfg.keep_checkpoints > 0:  # last.pt is its own link (or copy): unlinking the others is safe
+            saved = sorted(folder.glob("epoch_[0-9]*.pt"), key=lambda p: int(p.stem.removeprefix("epoch_")))
+            for old in saved[:-self.cfg.keep_checkpoints]:
+                old.unlink()
+                old.with_suffix(".json").unlink(missing_ok=True)
         return path
 
     def _resume(self) -> bool:
@@ -322,7 +328,7 @@ class Trainer:
         return True
 
 
-RUNTIME_FIELDS = ("epochs", "device", "num_workers", "save_every")  # may change when a run resumes
+RUNTIME_FIELDS = ("epochs", "device", "num_workers", "save_every", "keep_checkpoints")  # may change when a run resumes
 
 
 def _with_defaults(config: dict, defaults: dict) -> dict:

@@ -29,8 +29,11 @@ def two_targets(tmp_path_factory) -> Path:
 
 
 def _train(scene: Path, run: Path, processes: int) -> subprocess.CompletedProcess:
-    small = run.parent / "resnet18.json"  # ResNet-18 encoders: only the data split matters here
-    small.write_text(json.dumps({"model": {"encoder_depth": 18, "pose_encoder_depth": 18}}))
+    # ResNet-18 encoders: only the data split matters here. A start at 10 m, not the recipe's
+    # fraction of a metre, whose warps leave the neighbours' images (a spatial loss of 0 to compare).
+    small = run.parent / "resnet18.json"
+    small.write_text(json.dumps({"save_every": 2, "model": {"encoder_depth": 18, "pose_encoder_depth": 18,
+                                                            "init_depth": 10.0}}))
     args = ["train", "--stage", "finetune", "--manifests", str(scene), "--run", str(run), "--epochs", "2",
             "--batch-size", "2", "--size", "96x64", "--cvt-depth", "1", "--lr", "1e-3", "--config", str(small)]
     launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}"]
@@ -51,6 +54,7 @@ def test_two_gloo_processes_follow_the_single_process_loss_curve(two_targets, tm
     curves = {n: json.loads((runs[n] / "history.json").read_text()) for n in runs}
     assert [r["epoch"] for r in curves[2]] == [1, 2]
     for a, b in zip(curves[1], curves[2]):
+        assert a["spatial"] > 0.01  # the comparison is not of zeros
         for key in ("total", "temporal", "spatial"):
             # Batch-norm statistics are per process (6 images, not 12): close, not equal.
             assert b[key] == pytest.approx(a[key], rel=0.01), (key, a, b)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.distance import cdist
 
 from sfm_pseudo.features import SiftConfig, detect
 from sfm_pseudo.images import read_image
@@ -111,7 +112,7 @@ def test_one_pass_brute_force_is_exact_both_ways(na, nb, block):
     rng = np.random.default_rng(na)
     a, b = _unit(rng.normal(size=(na, 128))).astype(np.float32), _unit(rng.normal(size=(nb, 128))).astype(np.float32)
     (i_ab, d_ab), (i_ba, d_ba) = _exact_both_ways(a, b, block=block)
-    D = np.linalg.norm(a[:, None].astype(np.float64) - b[None], axis=2)
+    D = cdist(a.astype(np.float64), b.astype(np.float64))  # the float64 reference distances
     np.testing.assert_array_equal(i_ab, np.argsort(D, 1)[:, :2])
     np.testing.assert_array_equal(i_ba, np.argsort(D.T, 1)[:, :2])
     np.testing.assert_allclose(d_ab, np.sort(D, 1)[:, :2], atol=1e-3)
@@ -167,7 +168,7 @@ def _reference_two_nearest(uv_a, desc_a, uv_b, desc_b, F, band):
     from sfm_pseudo import geometry as geo
 
     d_b, d_a = geo.epipolar_distances(F, uv_a[:, None, :], uv_b[None, :, :])
-    D = np.linalg.norm(desc_a[:, None, :] - desc_b[None, :, :], axis=2)
+    D = cdist(desc_a.astype(np.float64), desc_b.astype(np.float64))
     D[(d_a > band) | (d_b > band)] = np.inf
     return D
 

@@ -21,12 +21,12 @@ SMALL = ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100, encoder_dep
 
 @pytest.fixture(scope="module")
 def pretrained(surround_scene, surround_pseudo, tmp_path_factory):
-    """100 steps of pretraining on the one target frame of the synthetic scene: the recipe's
+    """70 steps of pretraining on the one target frame of the synthetic scene: the recipe's
     losses and start (disparity 0.5: a fraction of a metre) plus the track loss that makes the
-    pose metric (the metric preset's departure), ResNet-18 for speed, lr 2e-4 decayed x0.1
-    after 70 steps."""
+    pose metric (the metric preset's departure), ResNet-18 for speed, lr 4e-4 decayed x0.1
+    after 50 steps, a checkpoint every 35 steps."""
     run = tmp_path_factory.mktemp("run")
-    cfg = TrainConfig(stage="pretrain", epochs=100, lr=2e-4, lr_step=70, save_every=50, model=SMALL, track_weight=10.0)
+    cfg = TrainConfig(stage="pretrain", epochs=70, lr=4e-4, lr_step=50, save_every=35, model=SMALL, track_weight=10.0)
     trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
     history = trainer.train(progress=False)
     return run, history
@@ -81,23 +81,23 @@ def test_a_short_recipe_finetune_keeps_the_pretrained_scale(surround_scene, surr
 def test_checkpoint_round_trip_and_resume(surround_scene, surround_pseudo, pretrained, tmp_path):
     run, _ = pretrained
     state = load_checkpoint(run / "checkpoints" / "last.pt")
-    assert state["epoch"] == 100 and (run / "config.json").is_file()
-    assert sorted(p.name for p in (run / "checkpoints").glob("epoch_*.pt")) == ["epoch_050.pt", "epoch_100.pt"]
-    assert json.loads((run / "checkpoints" / "epoch_100.json").read_text()) == state["config"]
+    assert state["epoch"] == 70 and (run / "config.json").is_file()
+    assert sorted(p.name for p in (run / "checkpoints").glob("epoch_*.pt")) == ["epoch_035.pt", "epoch_070.pt"]
+    assert json.loads((run / "checkpoints" / "epoch_070.json").read_text()) == state["config"]
     model = model_from_checkpoint(run / "checkpoints" / "last.pt")
-    again = model_from_checkpoint(run / "checkpoints" / "epoch_100.pt")
+    again = model_from_checkpoint(run / "checkpoints" / "epoch_070.pt")
     x = torch.rand(1, 6, 3, 64, 96)
     with torch.no_grad():
         torch.testing.assert_close(model(x)[0], again(x)[0])
     cfg = TrainConfig.from_dict(state["config"])
     resumed = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
-    assert resumed.epoch == 100 and resumed.train(progress=False) == []  # nothing left to do
+    assert resumed.epoch == 70 and resumed.train(progress=False) == []  # nothing left to do
     with pytest.raises(InputError, match="another config"):
         Trainer(TrainConfig(stage="pretrain", epochs=3, model=SMALL), [surround_scene], pseudo_dir=surround_pseudo, run=run)
 
 
 def test_training_is_deterministic_on_cpu(surround_scene, surround_pseudo, tmp_path):
-    cfg = TrainConfig(stage="pretrain", epochs=2, model=SMALL)
+    cfg = TrainConfig(stage="pretrain", epochs=2, model=SMALL, save_every=2)
     a = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "a").train(progress=False)
     b = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "b").train(progress=False)
     assert a == b
@@ -180,11 +180,14 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surro
 
     cfg = TrainConfig(stage="pretrain", epochs=1, model=SMALL)
     Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r").train(progress=False)
-    longer = dataclasses.replace(cfg, epochs=2, num_workers=0, save_every=2)
+    # Runtime settings may change; keep_checkpoints=1 then leaves the newest epoch alone.
+    longer = dataclasses.replace(cfg, epochs=2, num_workers=0, save_every=2, keep_checkpoints=1)
     resumed = Trainer(longer, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
     assert resumed.epoch == 1
     assert [h["epoch"] for h in resumed.train(progress=False)] == [2]
     assert load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")["epoch"] == 2
+    assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == ["epoch_002.json", "epoch_002.pt",
+                                                                                 "last.pt"]
     with pytest.raises(InputError, match="lr differ"):
         Trainer(dataclasses.replace(longer, lr=1e-3), [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
     # A checkpoint from before an option existed had that option's default: it resumes, unless
