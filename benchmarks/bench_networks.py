@@ -1,5 +1,7 @@
 """Forward time and peak memory of the depth network on the CPU: CVT against the Monodepth2-
-style baseline (same encoder and decoder, no CVT), 6 views, side by side in one run.
+style baseline (same encoder and decoder, no CVT), 6 views, side by side in one run; then the
+time of one Adam step over the whole model (depth and pose networks), torch's per-tensor loop
+against its fused kernel (what depth_train uses).
 
     .venv/bin/python benchmarks/bench_networks.py [--repeat 4] [--threads 2]
 
@@ -45,6 +47,26 @@ def interleaved(models: dict, x: torch.Tensor, repeat: int) -> dict[str, float]:
     return best
 
 
+def adam_steps(model: torch.nn.Module, repeat: int) -> dict[str, float]:
+    """Best time of one Adam step (of 5 steps, --repeat rounds) per implementation, on random
+    gradients: the optimizer's cost does not depend on the input size."""
+    params = list(model.parameters())
+    for p in params:
+        p.grad = torch.randn_like(p)
+    optimizers = {name: torch.optim.Adam(params, lr=1e-4, **kw)
+                  for name, kw in (("per-tensor", {"foreach": False}), ("foreach", {"foreach": True}),
+                                   ("fused", {"fused": True}))}
+    best = {k: float("inf") for k in optimizers}
+    for _ in range(repeat):
+        for k, opt in optimizers.items():
+            opt.step()  # the state exists: the timed steps are the steady ones
+            t0 = time.perf_counter()
+            for _ in range(5):
+                opt.step()
+            best[k] = min(best[k], (time.perf_counter() - t0) / 5)
+    return best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=4)
@@ -64,6 +86,14 @@ def main() -> None:
             for name, t in times.items():
                 print(f"{W}x{H:<4} | {precision:>9} | {name:<22} | {t:9.3f} | {t / base:10.2f} | "
                       f"{depth_params(models[name]):14.1f}")
+    print(f"\n{'encoders':>9} | {'params M':>8} | {'Adam':<10} | {'step ms':>7} | {'x fused':>7}")
+    for depth in (18, 34):  # at the training benchmarks' 160x96, CVT depth 1
+        model = SurroundDepthModel(ModelConfig(height=96, width=160, cvt_depth=1, encoder_depth=depth,
+                                               pose_encoder_depth=depth))
+        n = sum(p.numel() for p in model.parameters()) / 1e6
+        times = adam_steps(model, args.repeat)
+        for name, t in times.items():
+            print(f"ResNet-{depth:<2} | {n:8.1f} | {name:<10} | {t * 1000:7.1f} | {t / times['fused']:7.2f}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory of the run: {peak:.0f} MB")
 

@@ -36,13 +36,17 @@ translation (t cos: its direction) on the held-out frames.
 
     .venv/bin/python benchmarks/bench_training_recipe.py [--pre-epochs 10] [--ft-epochs 10]
         [--seeds 0 1 2] [--frames 10] [--train-streets 11 12 14 15] [--held-out 13 16]
-        [--encoder-weights resnet34.pth] [--out results.json]
+        [--encoder-weights resnet34.pth] [--out results.json] [--work DIR]
         [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
         [--finetune-pseudo-weight 0.1] [--twins-only] [--skip-plain-finetune]
         [--departures-only] [--main-only]
         [--single-seed-only] [--table A.json B.json]
 
-Rows are written to --out as they finish, so a long run that is stopped keeps what it has.
+Rows are written to --out as they finish, so a long run that is stopped keeps what it has; with
+--work DIR the streets, their pseudo depths and the training runs stay in DIR, and a later run
+(another row, another seed) renders nothing again and reuses the runs it shares. Columns "ovl"
+and "out": the held-out pixels' abs rel inside and outside the camera overlaps; "train": abs
+rel on the training frames.
 """
 
 from __future__ import annotations
@@ -83,8 +87,12 @@ TRAIN_STREETS, HELD_OUT_STREETS = (11, 12, 14, 15), (13, 16)
 
 def scenes(tmp: Path, frames: int, train_streets: list[int], held_out: list[int]) -> tuple[list[Path], Path, list[Path]]:
     """Training manifests with their pseudo depths, and the held-out manifests."""
-    train = [make_synthetic(tmp / f"train{s}", cameras=6, frames=frames, seed=s) for s in train_streets]
-    held = [make_synthetic(tmp / f"held{s}", cameras=6, frames=4, seed=s) for s in held_out]
+    def street(folder: Path, frames: int, seed: int) -> Path:  # rendered once per --work folder
+        done = folder / "manifest.json"
+        return done if done.is_file() else make_synthetic(folder, cameras=6, frames=frames, seed=seed)
+
+    train = [street(tmp / f"train{s}_f{frames}", frames, s) for s in train_streets]
+    held = [street(tmp / f"held{s}", 4, s) for s in held_out]
     for stage, cfg in (("extract-matches", EXTRACT["overlap"]), ("triangulate", TRIANGULATE["default"])):
         outcome = run_stage(stage, train, tmp / "pseudo", cfg, RunOptions(progress=False))
         assert not outcome.failed, [r.error for r in outcome.failed]
@@ -111,10 +119,13 @@ def pixel_ratios(model, manifests: list[Path]) -> tuple[np.ndarray, np.ndarray, 
     return np.concatenate(ratio), np.concatenate(depth), np.concatenate(inside)
 
 
-def overlap_scale(model, manifests: list[Path]) -> tuple[float, float]:
-    """Median pred/GT inside and outside the cameras' overlap regions."""
+def overlap_scores(model, manifests: list[Path]) -> dict[str, float]:
+    """Median pred/GT and the pixels' mean abs rel, inside and outside the cameras' overlap
+    regions (where the pseudo depths and the spatial loss are, and where neither reaches)."""
     ratio, _, inside = pixel_ratios(model, manifests)
-    return float(np.median(ratio[inside])), float(np.median(ratio[~inside]))
+    err = np.abs(ratio - 1)
+    return {"scale_overlap": float(np.median(ratio[inside])), "scale_outside": float(np.median(ratio[~inside])),
+            "abs_rel_overlap": float(err[inside].mean()), "abs_rel_outside": float(err[~inside].mean())}
 
 
 @torch.no_grad()
@@ -134,30 +145,32 @@ def held_out_motion(model, manifests: list[Path]) -> tuple[float, float]:
     return float(np.median(ratios)), float(torch.cat(cosines).median())
 
 
-def score(checkpoint: Path, held: list[Path]) -> dict:
+def score(checkpoint: Path, held: list[Path], train: list[Path]) -> dict:
+    """The columns of a row: on the held-out frames, and abs rel on the training frames (the
+    gap between the two is what the training streets do not teach about unseen ones)."""
     model = model_from_checkpoint(checkpoint)
     report = evaluate(model, held, max_depth=80)
-    inside, outside = overlap_scale(model, held)
     return {"abs_rel": report["mean"]["abs_rel"], "a1": report["mean"]["a1"], "scale": report["scale_ratio_median"],
-            "scale_overlap": inside, "scale_outside": outside,
+            **overlap_scores(model, held), "train_abs_rel": evaluate(model, train, max_depth=80)["mean"]["abs_rel"],
             "consistency": report["consistency"]["mean"].get("abs_rel"),
             **dict(zip(("translation_ratio", "translation_cosine"), held_out_motion(model, held)))}
 
 
 def print_table(rows: list[dict]) -> None:
     """One line per row name: the mean over its seeds, and the seed-to-seed spread of abs rel."""
-    print(f"\n{'row':<32} | {'seeds':>5} | {'abs rel':>15} | {'d<1.25':>6} | {'scale':>15} | {'in ovl':>6} | "
-          f"{'outside':>7} | {'consist':>7} | {'transl':>6} | {'t cos':>6}")
+    print(f"\n{'row':<32} | {'seeds':>5} | {'abs rel':>15} | {'ovl':>5} | {'out':>5} | {'train':>5} | {'d<1.25':>6} | "
+          f"{'scale':>15} | {'in ovl':>6} | {'outside':>7} | {'consist':>7} | {'transl':>6} | {'t cos':>6}")
     for name in dict.fromkeys(r["row"] for r in rows):
         sel = [r for r in rows if r["row"] == name]
         # None: no pixel in range; absent: a column added after that row's run
         with warnings.catch_warnings():  # a column no seed has: NaN, quietly
             warnings.simplefilter("ignore", RuntimeWarning)
             m = {k: np.nanmean([np.nan if r.get(k) is None else r[k] for r in sel])
-                 for k in ("abs_rel", "a1", "scale", "scale_overlap", "scale_outside", "consistency",
-                           "translation_ratio", "translation_cosine")}
+                 for k in ("abs_rel", "abs_rel_overlap", "abs_rel_outside", "train_abs_rel", "a1", "scale",
+                           "scale_overlap", "scale_outside", "consistency", "translation_ratio", "translation_cosine")}
         sd = {k: np.std([r[k] for r in sel]) if len(sel) > 1 else np.nan for k in ("abs_rel", "scale")}
-        print(f"{name:<32} | {len(sel):5d} | {m['abs_rel']:.3f} +- {sd['abs_rel']:.3f} | {m['a1']:6.3f} | "
+        print(f"{name:<32} | {len(sel):5d} | {m['abs_rel']:.3f} +- {sd['abs_rel']:.3f} | {m['abs_rel_overlap']:5.3f} | "
+              f"{m['abs_rel_outside']:5.3f} | {m['train_abs_rel']:5.3f} | {m['a1']:6.3f} | "
               f"{m['scale']:.3f} +- {sd['scale']:.3f} | "
               f"{m['scale_overlap']:6.3f} | {m['scale_outside']:7.3f} | {m['consistency']:7.3f} | "
               f"{m['translation_ratio']:6.3f} | {m['translation_cosine']:6.3f}")
@@ -179,6 +192,10 @@ def main() -> None:
     ap.add_argument("--encoder-depth", type=int, default=34)
     ap.add_argument("--cvt-depth", type=int, default=1, help="transformer blocks per level (the paper: 8)")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the rows, written as they finish")
+    ap.add_argument("--work", type=Path, default=None,
+                    help="keep the streets, pseudo depths and training runs in this folder (default: a temporary "
+                         "one): a later run with it renders nothing again and resumes or reuses every training run "
+                         "of the same config (a row of the same name with another config is refused)")
     ap.add_argument("--velocity-weight", type=float, default=0.0,
                     help="> 0: also the three main rows with the velocity departure at this weight")
     ap.add_argument("--track-weight", type=float, default=0.0,
@@ -221,8 +238,8 @@ def main() -> None:
           f"P = {args.pre_epochs}, F = {args.ft_epochs} epochs")
     rows: list[dict] = []
     t_start = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = args.work or Path(scratch)
         train, pseudo, held = scenes(tmp, args.frames, args.train_streets, args.held_out)
         steps_per_epoch = len(train) * (args.frames - 2)
         base = TrainConfig(model=model, encoder_weights=args.encoder_weights, save_every=10 ** 6)
@@ -231,18 +248,20 @@ def main() -> None:
             cfg = dataclasses.replace(base, stage=stage, epochs=epochs, seed=seed,
                                       lr_step=max(1, round(0.75 * epochs)), **extra)
             t0 = time.perf_counter()
-            folder = tmp / f"{name}_{seed}"
+            folder = tmp / "runs" / f"{name}_{seed}"
+            reused = (folder / "checkpoints" / "last.pt").is_file()
             history = Trainer(cfg, train, pseudo_dir=pseudo, run=folder, init=init).train(progress=False)
+            history = history or json.loads((folder / "history.json").read_text())  # a finished run of --work
             last = folder / "checkpoints" / "last.pt"
             row = {"row": name, "seed": seed, "steps": epochs * steps_per_epoch,
-                   "seconds": round(time.perf_counter() - t0, 1), **score(last, held),
+                   "seconds": round(time.perf_counter() - t0, 1), "reused": reused, **score(last, held, train),
                    "train_scale_pseudo": history[-1].get("scale_pseudo"),
                    "train_translation_ratio": history[-1].get("translation_ratio")}
             rows.append(row)
             print(f"  {name:<32} seed {seed}: abs rel {row['abs_rel']:.3f}, scale {row['scale']:.3f}, "
                   f"translation {row['translation_ratio']:.3f} ({row['seconds']:.0f} s)", flush=True)
             if args.out:
-                args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out)}, "rows": rows}, indent=1))
+                args.out.write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1, default=str))
             return last
 
         P, F = args.pre_epochs, args.ft_epochs

@@ -92,7 +92,10 @@ class Trainer:
             if self.device.type != "cuda":
                 raise InputError("--sync-bn", "", "needs CUDA devices (torch's SyncBatchNorm has no CPU implementation)")
             self.model = nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        # Fused Adam: one kernel for all parameters, 3x faster than the per-tensor loop on the
+        # CPU (34 against 101 ms a step with ResNet-34: benchmarks/bench_networks.py).
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr,
+                                          fused=self.device.type in ("cpu", "cuda"))
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, cfg.lr_step, cfg.lr_gamma)
         self.epoch = 0
         self.initialised_from = "resumed"

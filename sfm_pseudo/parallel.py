@@ -18,9 +18,11 @@ import contextlib
 import multiprocessing
 import os
 import signal
+import socket
 import threading
 import time
 import traceback
+import urllib.parse
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
@@ -158,10 +160,8 @@ def check_backend(backend: str, scheduler: str | None, *, timeout: float = 10.0)
         except ImportError:
             raise InputError("--backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'") from None
         if scheduler:
-            try:
-                Client(scheduler, timeout=f"{timeout:g}s").close()
-            except (OSError, TimeoutError, ValueError) as exc:
-                raise InputError("--scheduler", scheduler, f"no dask scheduler answers ({exc})") from None
+            _refuses_connections(scheduler)
+            _probe_scheduler(Client, scheduler, timeout)
     elif backend == "ray":
         try:
             import ray  # noqa: F401
@@ -169,6 +169,44 @@ def check_backend(backend: str, scheduler: str | None, *, timeout: float = 10.0)
             raise InputError("--backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'") from None
     elif backend != "loky":
         raise InputError("--backend", backend, "unknown backend (loky, dask or ray)")
+
+
+def _refuses_connections(scheduler: str) -> None:
+    """InputError at once when nothing listens at a tcp:// scheduler address: dask's Client
+    retries a refused connection until its timeout, a wait that tells the user nothing."""
+    url = urllib.parse.urlsplit(scheduler)
+    if url.scheme != "tcp" or not url.hostname or url.port is None:
+        return  # another protocol (tls://, ucx://, inproc://): dask's own check below
+    try:
+        socket.create_connection((url.hostname, url.port), timeout=1.0).close()
+    except ConnectionRefusedError:
+        raise InputError("--scheduler", scheduler, "connection refused: no dask scheduler listens there") from None
+    except OSError:
+        pass  # unreachable or slow: dask's Client waits its timeout and says so
+
+
+def _probe_scheduler(client_type, scheduler: str, timeout: float) -> None:
+    """Connect and disconnect a dask Client, or InputError within about `timeout` seconds.
+    In a daemon thread: a port that accepts and never speaks dask's protocol hangs the
+    Client's handshake past its own timeout."""
+    outcome: list[BaseException | None] = []
+
+    def probe() -> None:
+        try:
+            client_type(scheduler, timeout=f"{timeout:g}s").close()
+            outcome.append(None)
+        except BaseException as exc:  # reported below, in the caller's thread
+            outcome.append(exc)
+
+    worker = threading.Thread(target=probe, name="dask-scheduler-probe", daemon=True)
+    worker.start()
+    worker.join(timeout + 2.0)
+    if not outcome:
+        raise InputError("--scheduler", scheduler, f"no dask scheduler answers within {timeout:g} s")
+    if isinstance(outcome[0], (OSError, TimeoutError, ValueError)):
+        raise InputError("--scheduler", scheduler, f"no dask scheduler answers ({outcome[0]})")
+    if outcome[0] is not None:
+        raise outcome[0]
 
 
 @contextlib.contextmanager

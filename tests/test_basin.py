@@ -13,16 +13,16 @@ from depth_train.data import network_input
 from depth_train.losses import photometric_error, spatial_loss, ssim_dissimilarity, temporal_loss, warp
 from sfm_pseudo.geometry import relative_pose, scale_intrinsics
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.synthetic import make_synthetic
 
 W, H = 160, 96
 SCALES = np.round(np.arange(0.8, 1.2001, 0.025), 3)
 
 
 @pytest.fixture(scope="module")
-def rig(tmp_path_factory):
-    """The six-camera street at 640x384, read at the training size: images, GT depth, K."""
-    m = load_manifest(make_synthetic(tmp_path_factory.mktemp("basin"), cameras=6, frames=3, size=(640, 384), seed=5))
+def rig(surround_scene):
+    """The six-camera street at 640x384 (the session's surround scene), read at the training
+    size: images, GT depth, K."""
+    m = load_manifest(surround_scene)
     cams = [m.cameras[c] for c in m.ring]
 
     def frame(t):

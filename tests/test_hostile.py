@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import socket
 from pathlib import Path
 
 import pytest
@@ -85,8 +86,23 @@ def test_bad_option_values(scene, tmp_path, verb, args, needle):
 
 def test_unreachable_dask_scheduler_fails_fast(scene, tmp_path):
     pytest.importorskip("dask.distributed")
-    _refused(tmp_path, "extract-matches", scene, "--out", tmp_path / "out", "--backend", "dask",
-             "--scheduler", "tcp://127.0.0.1:9", needle="--scheduler")
+    error = _refused(tmp_path, "extract-matches", scene, "--out", tmp_path / "out", "--backend", "dask",
+                     "--scheduler", "tcp://127.0.0.1:9", needle="--scheduler")
+    assert "refused" in error  # at once: nothing listens on the discard port
+
+
+def test_a_listener_that_is_no_dask_scheduler_times_out(tmp_path):
+    """A port that accepts and never answers: dask's Client waits its timeout, then a clear error."""
+    pytest.importorskip("dask.distributed")
+    from sfm_pseudo.errors import InputError
+    from sfm_pseudo.parallel import check_backend
+
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        address = "tcp://127.0.0.1:%d" % silent.getsockname()[1]
+        with pytest.raises(InputError, match="no dask scheduler answers"):
+            check_backend("dask", address, timeout=1.0)
 
 
 def test_chunks_of_a_stage_that_does_not_split(scene, tmp_path):

@@ -139,8 +139,6 @@ def test_frame_chunks_merge_into_the_unchunked_cache(tmp_path):
         assert all(f"{fr}/temporal" in f for fr in list(f)[:4])  # frames 0-3 look one ahead, 1->2 and 3->4 too
     # A chunk left over from an interrupted run is reused, a missing one redone, then merged.
     again = tmp_path / "again"
-    assert _cli("extract-matches", scene, "--out", again, "-j", "1", "--chunk-frames", "2").wait() == 0
-    (again / "long" / "matches.h5").unlink()
     from sfm_pseudo.cache import chunk_path
     from sfm_pseudo.extract_matches import ExtractConfig, extract_matches
 
