@@ -25,8 +25,10 @@ from sfm_pseudo.triangulate import PRESETS as TRIANGULATE_PRESETS
 EXTRACT = {"overlap": EXTRACT_PRESETS["overlap"], "paper": EXTRACT_PRESETS["paper"]}  # default first
 TRIANGULATE = {"default": TRIANGULATE_PRESETS["default"], "paper": TRIANGULATE_PRESETS["paper"]}
 # recipe = SurroundDepth's, faithfully; metric = the departures that keep and improve the scale in
-# benchmarks/bench_training_recipe.py (the pose supervised by the pseudo tracks, a warm-up).
-TRAIN = {"recipe": TrainConfig(), "metric": TrainConfig(track_weight=10.0, warmup_steps=100)}
+# benchmarks/bench_training_recipe.py (the pose supervised by the pseudo tracks, a warm-up, a start
+# at the pseudo depths).
+TRAIN = {"recipe": TrainConfig(), "metric": TrainConfig(track_weight=10.0, warmup_steps=100,
+                                                       init_depth_from_pseudo=True)}
 
 
 def handles_errors(fn):
@@ -448,6 +450,10 @@ def _train_options(fn):
             help="Weight of a loss that moves the pseudo points (metric depth) by the predicted motion into the "
                  "same camera at t-1 and t+1, where their tracks are seen (needs --pseudo; makes the pose "
                  "network metric; not in SurroundDepth; 0 = off)."),
+        opt("--init-depth-from-pseudo/--recipe-init-depth", field="init_depth_from_pseudo",
+            help="Start an untrained depth network at the training frames' median pseudo depth (needs --pseudo; "
+                 "a departure) or at the recipe's disparity 0.5, a fraction of a metre, from which some seeds "
+                 "never reach street depths."),
         opt("--velocity-weight", field="velocity_weight", type=FiniteRange(0),
             help="Weight of a loss between the predicted camera travel and the one of the manifest's world "
                  "poses (PackNet-SfM's velocity supervision; not in SurroundDepth; 0 = off)."),
@@ -474,7 +480,7 @@ def _train_options(fn):
                    "CVT) is the default of this run.")
 @click.option("--preset", type=click.Choice(list(TRAIN)), default=None,
               help="recipe: SurroundDepth's recipe (the default); metric: plus the departures that keep the "
-                   "metric scale through finetuning (--track-weight, --warmup-steps; needs --pseudo in both "
+                   "metric scale through finetuning (--track-weight, --warmup-steps, --init-depth-from-pseudo; needs --pseudo in both "
                    "stages). Option defaults in this help are the recipe's, then the metric preset's.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="JSON file of TrainConfig fields (as in a run's config.json; not with --preset); options given "

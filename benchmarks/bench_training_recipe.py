@@ -38,6 +38,7 @@ translation (t cos: its direction) on the held-out frames.
         [--seeds 0 1 2] [--frames 10] [--train-streets 11 12 14 15] [--held-out 13 16]
         [--encoder-weights resnet34.pth] [--out results.json] [--work DIR]
         [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
+        [--init-depth-from-pseudo]
         [--finetune-pseudo-weight 0.1] [--twins-only] [--skip-plain-finetune]
         [--departures-only] [--main-only]
         [--single-seed-only] [--table A.json B.json]
@@ -201,6 +202,9 @@ def main() -> None:
     ap.add_argument("--track-weight", type=float, default=0.0,
                     help="> 0: also the three main rows with the track departure (pose supervised by the pseudo "
                          "tracks) at this weight")
+    ap.add_argument("--init-depth-from-pseudo", action="store_true",
+                    help="every row trained from scratch starts at the median pseudo depth (the metric preset's "
+                         "start), not at the recipe's disparity 0.5")
     ap.add_argument("--warmup-steps", type=int, default=0,
                     help="> 0: every '+ finetune' row also runs with this learning-rate warm-up")
     ap.add_argument("--valid-norm", action="store_true",
@@ -242,7 +246,8 @@ def main() -> None:
         tmp = args.work or Path(scratch)
         train, pseudo, held = scenes(tmp, args.frames, args.train_streets, args.held_out)
         steps_per_epoch = len(train) * (args.frames - 2)
-        base = TrainConfig(model=model, encoder_weights=args.encoder_weights, save_every=10 ** 6)
+        base = TrainConfig(model=model, encoder_weights=args.encoder_weights, save_every=10 ** 6,
+                           init_depth_from_pseudo=args.init_depth_from_pseudo)
 
         def run(name: str, seed: int, stage: str, epochs: int, init: Path | None = None, **extra) -> Path:
             cfg = dataclasses.replace(base, stage=stage, epochs=epochs, seed=seed,

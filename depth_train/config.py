@@ -93,6 +93,9 @@ class TrainConfig:
     gt_poses: bool = False  # temporal warps with the manifest's world poses, not the pose network (an oracle)
     encoder_weights: str | None = None  # torchvision ResNet state dict for both encoders; None = random init
     track_weight: float = 0.0  # > 0: supervise the motion with the pseudo points' temporal tracks (a departure)
+    # Start an untrained depth head at the training frames' median pseudo depth instead of the
+    # recipe's disparity 0.5 (a fraction of a metre), from which some seeds never climb (a departure)
+    init_depth_from_pseudo: bool = False
     velocity_weight: float = 0.0  # > 0: supervise the predicted camera travel with the world poses
     # (PackNet-SfM's velocity loss; not in SurroundDepth's recipe, off by default)
     save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)

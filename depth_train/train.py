@@ -25,6 +25,7 @@ alone writes the run folder.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import pickle
 import random
@@ -46,6 +47,7 @@ from .losses import (scale_ratio, smoothness_loss, sparse_depth_loss, spatial_lo
                      track_loss, translation_ratio, velocity_loss, warp)
 from .config import TrainConfig
 from .networks import SurroundDepthModel
+from .networks.model import FOCAL_REFERENCE_WIDTH
 
 
 def seed_everything(seed: int) -> None:
@@ -87,6 +89,12 @@ class Trainer:
                                                for m in self.data.scenes for fr in m.frames):
             raise InputError("--velocity-weight", str(cfg.velocity_weight), "no scene has world poses to take the "
                              "camera travel from (T_world_from_rig or T_world_from_cam)")
+        if cfg.init_depth_from_pseudo and mc.init_depth is None:
+            start = self.data.median_pseudo_depth(mc.focal_scale, FOCAL_REFERENCE_WIDTH)
+            if start is None:
+                raise InputError("--init-depth-from-pseudo", "", "needs pseudo depths (--pseudo DIR)")
+            # Only the untrained head: weights from --init or a resumed checkpoint replace it.
+            mc = dataclasses.replace(mc, init_depth=start)
         self.model = SurroundDepthModel(mc).to(self.device)
         if cfg.sync_bn:
             if self.device.type != "cuda":

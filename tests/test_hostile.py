@@ -92,11 +92,17 @@ def test_unreachable_dask_scheduler_fails_fast(scene, tmp_path):
 
 
 def test_a_listener_that_is_no_dask_scheduler_times_out(tmp_path):
-    """A port that accepts and never answers: dask's Client waits its timeout, then a clear error."""
+    """A port that accepts and never answers: a clear error after the timeout (dask's own Client
+    would hang); a real scheduler passes the same check."""
     pytest.importorskip("dask.distributed")
+    from dask.distributed import LocalCluster
+
     from sfm_pseudo.errors import InputError
     from sfm_pseudo.parallel import check_backend
 
+    with LocalCluster(n_workers=0, processes=False, protocol="tcp://", scheduler_port=0,
+                      dashboard_address=None) as cluster:
+        check_backend("dask", cluster.scheduler_address, timeout=5.0)
     with socket.socket() as silent:
         silent.bind(("127.0.0.1", 0))
         silent.listen()

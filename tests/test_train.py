@@ -51,6 +51,17 @@ def test_pretraining_learns_the_metric_scale_and_motion(surround_scene, pretrain
     assert report["mean"]["abs_rel"] < 0.8 * untrained["mean"]["abs_rel"]
 
 
+def test_an_untrained_network_can_start_at_the_median_pseudo_depth(surround_scene, surround_pseudo, tmp_path):
+    """The metric preset's start: the first step's median pred / pseudo depth is near 1, where the
+    recipe's disparity 0.5 starts at 0.024 (the fixture above)."""
+    cfg = TrainConfig(stage="pretrain", epochs=1, model=SMALL, save_every=1, init_depth_from_pseudo=True)
+    history = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r").train(progress=False)
+    assert 0.8 < history[0]["scale_pseudo"] < 1.25
+    finetune = TrainConfig(stage="finetune", epochs=1, model=SMALL, init_depth_from_pseudo=True)
+    with pytest.raises(InputError, match="--init-depth-from-pseudo"):
+        Trainer(finetune, [surround_scene], pseudo_dir=None, run=tmp_path / "f")
+
+
 def _finetune(scene, pseudo, pretrained, run, steps: int = 20, **extra) -> tuple[dict, dict]:
     """The scores before and after `steps` finetuning steps from the pretrained checkpoint."""
     ckpt = pretrained[0] / "checkpoints" / "last.pt"
