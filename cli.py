@@ -480,8 +480,9 @@ def _train_options(fn):
                    "CVT) is the default of this run.")
 @click.option("--preset", type=click.Choice(list(TRAIN)), default=None,
               help="recipe: SurroundDepth's recipe (the default); metric: plus the departures that keep the "
-                   "metric scale through finetuning (--track-weight, --warmup-steps, --init-depth-from-pseudo; needs --pseudo in both "
-                   "stages). Option defaults in this help are the recipe's, then the metric preset's.")
+                   "metric scale through finetuning (--track-weight, --warmup-steps, --init-depth-from-pseudo; "
+                   "needs --pseudo in both stages). Option defaults in this help are the recipe's, then the "
+                   "metric preset's.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="JSON file of TrainConfig fields (as in a run's config.json; not with --preset); options given "
                    "here override it.")
