@@ -254,9 +254,9 @@ def main() -> None:
                                       lr_step=max(1, round(0.75 * epochs)), **extra)
             t0 = time.perf_counter()
             folder = tmp / "runs" / f"{name}_{seed}"
-            reused = (folder / "checkpoints" / "last.pt").is_file()
             history = Trainer(cfg, train, pseudo_dir=pseudo, run=folder, init=init).train(progress=False)
-            history = history or json.loads((folder / "history.json").read_text())  # a finished run of --work
+            reused = not history  # a run of --work that had finished: nothing was trained
+            history = history or json.loads((folder / "history.json").read_text())
             last = folder / "checkpoints" / "last.pt"
             row = {"row": name, "seed": seed, "steps": epochs * steps_per_epoch,
                    "seconds": round(time.perf_counter() - t0, 1), "reused": reused, **score(last, held, train),

@@ -117,21 +117,21 @@ class SurroundDataset(torch.utils.data.Dataset):
         return False
 
     def median_pseudo_depth(self, focal_scale: float | None, reference_width: int) -> float | None:
-        """Median over the target frames' pseudo points of depth / (fx' / focal_scale): the depth
-        the network's disparity head must output (before focal scaling) to sit at the pseudo
-        depths; None without pseudo points. fx' is the focal length at a reference_width wide
-        input; focal_scale None: no focal scaling."""
-        ratios = []
+        """Median over the target frames' pseudo points (as training reads them) of depth /
+        (fx' / focal_scale): the depth the network's disparity head must output, before focal
+        scaling, to sit at the pseudo depths; None without pseudo points. fx' is the focal
+        length at a reference_width wide input; focal_scale None: no focal scaling."""
+        depths = []
         for s, t in self.index:
             if self.pseudo[s] is None:
                 continue
-            m, f = self.scenes[s], self._h5(s)
-            for name in m.ring:
-                cam, g = m.cameras[name], f.get(f"{m.frames[t].id}/{name}")
-                if g is not None:
-                    factor = 1.0 if focal_scale is None else cam.K[0, 0] * reference_width / cam.width / focal_scale
-                    ratios.append(g["depth"][()] / factor)
-        depth = np.concatenate(ratios) if ratios else np.zeros(0)
+            m = self.scenes[s]
+            cams = [m.cameras[c] for c in m.ring]
+            points = self._points(self._h5(s), m.frames[t].id, cams)
+            factor = np.ones((len(cams), 1)) if focal_scale is None else np.array(
+                [[c.K[0, 0] * reference_width / c.width / focal_scale] for c in cams])
+            depths.append((points["pseudo_depth"].numpy() / factor)[points["pseudo_weight"].numpy() > 0])
+        depth = np.concatenate(depths) if depths else np.zeros(0)
         return float(np.median(depth)) if depth.size else None
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:

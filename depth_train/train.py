@@ -89,11 +89,11 @@ class Trainer:
                                                for m in self.data.scenes for fr in m.frames):
             raise InputError("--velocity-weight", str(cfg.velocity_weight), "no scene has world poses to take the "
                              "camera travel from (T_world_from_rig or T_world_from_cam)")
-        if cfg.init_depth_from_pseudo and mc.init_depth is None:
+        if cfg.init_depth_from_pseudo and mc.init_depth is None and init is None:  # --init has its weights
             start = self.data.median_pseudo_depth(mc.focal_scale, FOCAL_REFERENCE_WIDTH)
             if start is None:
                 raise InputError("--init-depth-from-pseudo", "", "needs pseudo depths (--pseudo DIR)")
-            # Only the untrained head: weights from --init or a resumed checkpoint replace it.
+            # Only the untrained head: a resumed checkpoint loads its weights over it.
             mc = dataclasses.replace(mc, init_depth=start)
         self.model = SurroundDepthModel(mc).to(self.device)
         if cfg.sync_bn:
