@@ -26,6 +26,14 @@ keeps the pretraining, the twins and continued pretraining (the rows a preset is
 single-seed rows, --single-seed-only runs only them (and the pretraining they start from). The
 single-seed rows run for the recipe and for each departure asked for.
 
+The synthetic pseudo depths are nearly exact (median abs rel 0.0007), real ones are not (DDAD
+scene_02: 0.016 with the scene calibration, 0.108 with the paper's recipe). --pseudo-noise SIGMA
+and --pseudo-bias DEG train every row on a copy of them with a real rig's errors (matching
+noise; a per-camera bias as of an uncorrected rotation: see degraded_pseudo) and print its abs
+rel against the clean copy; the rows are then named with the tag "[noiseSIGMA_biasDEG]" and
+their runs kept apart in --work. "--pseudo-noise 0.024 --pseudo-bias 1.5" gives a median abs rel
+of 0.117, the paper's DDAD level (0.024 alone: 0.016, ours on DDAD).
+
 The main rows run for every seed (--seeds 0 1 2); the others once, with the first seed. Seeds
 can run apart (a seed a run, each with its own --out) and be merged: --table A.json B.json
 prints the table of their rows, with the seed-to-seed spread. Columns: scale-aware abs
@@ -38,7 +46,7 @@ translation (t cos: its direction) on the held-out frames.
         [--seeds 0 1 2] [--frames 10] [--train-streets 11 12 14 15] [--held-out 13 16]
         [--encoder-weights resnet34.pth] [--out results.json] [--work DIR]
         [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
-        [--init-depth-from-pseudo]
+        [--init-depth-from-pseudo] [--pseudo-noise 0.024] [--pseudo-bias 1.5]
         [--finetune-pseudo-weight 0.1] [--twins-only] [--skip-plain-finetune]
         [--departures-only] [--main-only]
         [--single-seed-only] [--table A.json B.json]
@@ -57,6 +65,7 @@ import dataclasses
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -65,6 +74,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
@@ -73,6 +83,7 @@ from depth_train.data import DataConfig, SurroundDataset  # noqa: E402
 from depth_train.evaluate import evaluate, predict  # noqa: E402
 from depth_train.losses import translation_ratio  # noqa: E402
 from depth_train.train import Trainer, model_from_checkpoint  # noqa: E402
+from sfm_pseudo.cache import image_key, pseudo_depth_path  # noqa: E402
 from sfm_pseudo.extract_matches import PRESETS as EXTRACT, scene_regions  # noqa: E402
 from sfm_pseudo.gt import gt_depth_image  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
@@ -98,6 +109,50 @@ def scenes(tmp: Path, frames: int, train_streets: list[int], held_out: list[int]
         outcome = run_stage(stage, train, tmp / "pseudo", cfg, RunOptions(progress=False))
         assert not outcome.failed, [r.error for r in outcome.failed]
     return train, tmp / "pseudo", held
+
+
+def degraded_pseudo(pseudo: Path, train: list[Path], out: Path, *, noise: float, bias_deg: float,
+                    seed: int = 0) -> tuple[Path, dict[str, float]]:
+    """A copy of the pseudo depths with a real rig's errors (--pseudo-noise, --pseudo-bias),
+    and its median / p95 abs rel against the clean ones (themselves within 0.1% of the truth).
+
+    The synthetic pseudo depths are nearly exact (median abs rel 0.0007), so continued pretraining
+    on them is close to training on the ground truth. Real ones are not: DDAD scene_02 scores
+    0.016 with the scene calibration, 0.046 with the given one, 0.108 with the paper's recipe.
+    Two errors, drawn once per street from `seed`:
+      noise  every point's depth times exp(N(0, noise)) (matching noise);
+      bias   every camera's points get the inverse-depth offset of a rotation error
+             delta ~ N(0, bias_deg) about the axis that moves them along the epipolar line:
+             1/z' = 1/z + delta / b, b the distance to the nearest ring neighbour (to first
+             order, what an uncorrected rotation of one camera of a stereo pair does to its
+             triangulated depths). Training itself keeps the true extrinsics.
+    """
+    rel, names = [], [load_manifest(t).scene for t in train]
+    if not all(pseudo_depth_path(out, name).is_file() for name in names):  # made once per --work
+        shutil.rmtree(out, ignore_errors=True)  # one of other streets
+        part = out.with_name(out.name + ".part")
+        shutil.rmtree(part, ignore_errors=True)
+        shutil.copytree(pseudo, part, ignore=shutil.ignore_patterns("matches.h5", "*.lock"))
+        for i, m in enumerate(map(load_manifest, train)):
+            rng = np.random.default_rng([seed, i])
+            centres = np.stack([m.cameras[n].rig_from_cam[:3, 3] for n in m.ring])
+            gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1) + np.diag(np.full(len(m.ring), np.inf))
+            offset = np.deg2rad(rng.normal(0, bias_deg, len(m.ring))) / gaps.min(1)  # (N,) 1/m
+            with h5py.File(pseudo_depth_path(part, m.scene), "r+") as f:
+                for frame in m.frames:
+                    for k, name in enumerate(m.ring):
+                        d = f[image_key(frame.id, name)]["depth"]
+                        z = d[()].astype(np.float64)
+                        z2 = z * np.exp(rng.normal(0, noise, z.shape)) if noise > 0 else z
+                        z2 = 1 / np.maximum(1 / z2 + offset[k], 1e-3)  # a point pushed past infinity: 1 km
+                        d[...] = z2.astype(np.float32)
+        part.rename(out)
+    for m in map(load_manifest, train):
+        with h5py.File(pseudo_depth_path(pseudo, m.scene), "r") as a, h5py.File(pseudo_depth_path(out, m.scene), "r") as b:
+            rel += [np.abs(b[k]["depth"][()] / a[k]["depth"][()] - 1)
+                    for k in (image_key(fr.id, n) for fr in m.frames for n in m.ring) if k in a]
+    rel = np.concatenate(rel)
+    return out, {"median_abs_rel": float(np.median(rel)), "p95_abs_rel": float(np.percentile(rel, 95))}
 
 
 def pixel_ratios(model, manifests: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -159,10 +214,12 @@ def score(checkpoint: Path, held: list[Path], train: list[Path]) -> dict:
 
 def print_table(rows: list[dict]) -> None:
     """One line per row name: the mean over its seeds, and the seed-to-seed spread of abs rel."""
-    print(f"\n{'row':<32} | {'seeds':>5} | {'abs rel':>15} | {'ovl':>5} | {'out':>5} | {'train':>5} | {'d<1.25':>6} | "
+    label = {id(r): r["row"] + (f" [{r['pseudo']}]" if r.get("pseudo") else "") for r in rows}
+    width = max([32] + [len(n) for n in label.values()])
+    print(f"\n{'row':<{width}} | {'seeds':>5} | {'abs rel':>15} | {'ovl':>5} | {'out':>5} | {'train':>5} | {'d<1.25':>6} | "
           f"{'scale':>15} | {'in ovl':>6} | {'outside':>7} | {'consist':>7} | {'transl':>6} | {'t cos':>6}")
-    for name in dict.fromkeys(r["row"] for r in rows):
-        sel = [r for r in rows if r["row"] == name]
+    for name in dict.fromkeys(label.values()):
+        sel = [r for r in rows if label[id(r)] == name]
         # None: no pixel in range; absent: a column added after that row's run
         with warnings.catch_warnings():  # a column no seed has: NaN, quietly
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -170,7 +227,7 @@ def print_table(rows: list[dict]) -> None:
                  for k in ("abs_rel", "abs_rel_overlap", "abs_rel_outside", "train_abs_rel", "a1", "scale",
                            "scale_overlap", "scale_outside", "consistency", "translation_ratio", "translation_cosine")}
         sd = {k: np.std([r[k] for r in sel]) if len(sel) > 1 else np.nan for k in ("abs_rel", "scale")}
-        print(f"{name:<32} | {len(sel):5d} | {m['abs_rel']:.3f} +- {sd['abs_rel']:.3f} | {m['abs_rel_overlap']:5.3f} | "
+        print(f"{name:<{width}} | {len(sel):5d} | {m['abs_rel']:.3f} +- {sd['abs_rel']:.3f} | {m['abs_rel_overlap']:5.3f} | "
               f"{m['abs_rel_outside']:5.3f} | {m['train_abs_rel']:5.3f} | {m['a1']:6.3f} | "
               f"{m['scale']:.3f} +- {sd['scale']:.3f} | "
               f"{m['scale_overlap']:6.3f} | {m['scale_outside']:7.3f} | {m['consistency']:7.3f} | "
@@ -205,6 +262,12 @@ def main() -> None:
     ap.add_argument("--init-depth-from-pseudo", action="store_true",
                     help="every row trained from scratch starts at the median pseudo depth (the metric preset's "
                          "start), not at the recipe's disparity 0.5")
+    ap.add_argument("--pseudo-noise", type=float, default=0.0, metavar="SIGMA",
+                    help="train on pseudo depths with this log-normal matching noise per point (0.024 gives "
+                         "DDAD's median abs rel of 0.016)")
+    ap.add_argument("--pseudo-bias", type=float, default=0.0, metavar="DEG",
+                    help="train on pseudo depths biased per camera as by an uncorrected rotation error of this "
+                         "standard deviation (degrees) of each camera")
     ap.add_argument("--warmup-steps", type=int, default=0,
                     help="> 0: every '+ finetune' row also runs with this learning-rate warm-up")
     ap.add_argument("--valid-norm", action="store_true",
@@ -230,7 +293,7 @@ def main() -> None:
     if set(args.train_streets) & set(args.held_out):
         ap.error(f"--held-out {sorted(set(args.train_streets) & set(args.held_out))} is also a training street")
     if args.table:
-        rows = {(r["row"], r["seed"]): r for f in args.table for r in json.loads(f.read_text())["rows"]}
+        rows = {(r.get("pseudo"), r["row"], r["seed"]): r for f in args.table for r in json.loads(f.read_text())["rows"]}
         print_table(list(rows.values()))
         return
     w, h = (int(v) for v in args.size.split("x"))
@@ -245,6 +308,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as scratch:
         tmp = args.work or Path(scratch)
         train, pseudo, held = scenes(tmp, args.frames, args.train_streets, args.held_out)
+        runs, tag, error = tmp / "runs", None, None
+        if args.pseudo_noise > 0 or args.pseudo_bias > 0:
+            tag = f"noise{args.pseudo_noise:g}_bias{args.pseudo_bias:g}"
+            pseudo, error = degraded_pseudo(pseudo, train, tmp / f"pseudo_{tag}", noise=args.pseudo_noise,
+                                            bias_deg=args.pseudo_bias)
+            runs = tmp / f"runs_{tag}"  # the same row names, other training data
+            print(f"pseudo depths {tag}: median abs rel {error['median_abs_rel']:.4f}, "
+                  f"p95 {error['p95_abs_rel']:.4f} against the clean ones", flush=True)
         steps_per_epoch = len(train) * (args.frames - 2)
         base = TrainConfig(model=model, encoder_weights=args.encoder_weights, save_every=10 ** 6,
                            init_depth_from_pseudo=args.init_depth_from_pseudo)
@@ -253,12 +324,12 @@ def main() -> None:
             cfg = dataclasses.replace(base, stage=stage, epochs=epochs, seed=seed,
                                       lr_step=max(1, round(0.75 * epochs)), **extra)
             t0 = time.perf_counter()
-            folder = tmp / "runs" / f"{name}_{seed}"
+            folder = runs / f"{name}_{seed}"
             history = Trainer(cfg, train, pseudo_dir=pseudo, run=folder, init=init).train(progress=False)
             reused = not history  # a run of --work that had finished: nothing was trained
             history = history or json.loads((folder / "history.json").read_text())
             last = folder / "checkpoints" / "last.pt"
-            row = {"row": name, "seed": seed, "steps": epochs * steps_per_epoch,
+            row = {"row": name, "seed": seed, "pseudo": tag, "steps": epochs * steps_per_epoch,
                    "seconds": round(time.perf_counter() - t0, 1), "reused": reused, **score(last, held, train),
                    "train_scale_pseudo": history[-1].get("scale_pseudo"),
                    "train_translation_ratio": history[-1].get("translation_ratio")}
@@ -266,7 +337,7 @@ def main() -> None:
             print(f"  {name:<32} seed {seed}: abs rel {row['abs_rel']:.3f}, scale {row['scale']:.3f}, "
                   f"translation {row['translation_ratio']:.3f} ({row['seconds']:.0f} s)", flush=True)
             if args.out:
-                args.out.write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1, default=str))
+                args.out.write_text(json.dumps({"args": vars(args), "pseudo_error": error, "rows": rows}, indent=1, default=str))
             return last
 
         P, F = args.pre_epochs, args.ft_epochs
