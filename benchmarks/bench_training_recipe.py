@@ -83,7 +83,7 @@ from depth_train.data import DataConfig, SurroundDataset  # noqa: E402
 from depth_train.evaluate import evaluate, predict  # noqa: E402
 from depth_train.losses import translation_ratio  # noqa: E402
 from depth_train.train import Trainer, model_from_checkpoint  # noqa: E402
-from sfm_pseudo.cache import image_key, pseudo_depth_path  # noqa: E402
+from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, image_key, open_cache, pseudo_depth_path  # noqa: E402
 from sfm_pseudo.extract_matches import PRESETS as EXTRACT, scene_regions  # noqa: E402
 from sfm_pseudo.gt import gt_depth_image  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
@@ -127,32 +127,37 @@ def degraded_pseudo(pseudo: Path, train: list[Path], out: Path, *, noise: float,
              order, what an uncorrected rotation of one camera of a stereo pair does to its
              triangulated depths). Training itself keeps the true extrinsics.
     """
-    rel, names = [], [load_manifest(t).scene for t in train]
-    if not all(pseudo_depth_path(out, name).is_file() for name in names):  # made once per --work
+    streets = [load_manifest(t) for t in train]
+    if not all(pseudo_depth_path(out, m.scene).is_file() for m in streets):  # made once per --work
         shutil.rmtree(out, ignore_errors=True)  # one of other streets
         part = out.with_name(out.name + ".part")
         shutil.rmtree(part, ignore_errors=True)
         shutil.copytree(pseudo, part, ignore=shutil.ignore_patterns("matches.h5", "*.lock"))
-        for i, m in enumerate(map(load_manifest, train)):
+        for i, m in enumerate(streets):
             rng = np.random.default_rng([seed, i])
             centres = np.stack([m.cameras[n].rig_from_cam[:3, 3] for n in m.ring])
             gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1) + np.diag(np.full(len(m.ring), np.inf))
             offset = np.deg2rad(rng.normal(0, bias_deg, len(m.ring))) / gaps.min(1)  # (N,) 1/m
             with h5py.File(pseudo_depth_path(part, m.scene), "r+") as f:
-                for frame in m.frames:
-                    for k, name in enumerate(m.ring):
-                        d = f[image_key(frame.id, name)]["depth"]
-                        z = d[()].astype(np.float64)
-                        z2 = z * np.exp(rng.normal(0, noise, z.shape)) if noise > 0 else z
-                        z2 = 1 / np.maximum(1 / z2 + offset[k], 1e-3)  # a point pushed past infinity: 1 km
-                        d[...] = z2.astype(np.float32)
+                for key in _image_keys(m):
+                    d = f[key]["depth"]
+                    z = d[()].astype(np.float64)
+                    z = z * np.exp(rng.normal(0, noise, z.shape)) if noise > 0 else z
+                    d[...] = (1 / np.maximum(1 / z + offset[m.ring.index(key.split("/")[-1])], 1e-3)  # past infinity: 1 km
+                              ).astype(np.float32)
         part.rename(out)
-    for m in map(load_manifest, train):
-        with h5py.File(pseudo_depth_path(pseudo, m.scene), "r") as a, h5py.File(pseudo_depth_path(out, m.scene), "r") as b:
-            rel += [np.abs(b[k]["depth"][()] / a[k]["depth"][()] - 1)
-                    for k in (image_key(fr.id, n) for fr in m.frames for n in m.ring) if k in a]
+    rel = []
+    for m in streets:
+        with (open_cache(pseudo_depth_path(pseudo, m.scene), PSEUDO_DEPTH_FORMAT) as a,
+              open_cache(pseudo_depth_path(out, m.scene), PSEUDO_DEPTH_FORMAT) as b):
+            rel += [np.abs(b[key]["depth"][()] / a[key]["depth"][()] - 1) for key in _image_keys(m)]
     rel = np.concatenate(rel)
     return out, {"median_abs_rel": float(np.median(rel)), "p95_abs_rel": float(np.percentile(rel, 95))}
+
+
+def _image_keys(m) -> list[str]:
+    """The pseudo-depth groups of a manifest's images (triangulate writes one for each)."""
+    return [image_key(frame.id, name) for frame in m.frames for name in m.ring if name in frame.images]
 
 
 def pixel_ratios(model, manifests: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
