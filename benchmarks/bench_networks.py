@@ -1,7 +1,9 @@
 """Forward time and peak memory of the depth network on the CPU: CVT against the Monodepth2-
 style baseline (same encoder and decoder, no CVT), 6 views, side by side in one run; then the
 time of one Adam step over the whole model (depth and pose networks), torch's per-tensor loop
-against its fused kernel (what depth_train uses).
+against its fused kernel (what depth_train uses); then SSIM's 3x3 window means (forward and
+backward, the photometric losses' hot path): avg_pool2d against the depthwise box convolution
+that depth_train.losses uses.
 
     .venv/bin/python benchmarks/bench_networks.py [--repeat 4] [--threads 2]
 
@@ -67,6 +69,28 @@ def adam_steps(model: torch.nn.Module, repeat: int) -> dict[str, float]:
     return best
 
 
+def box_means(repeat: int) -> dict[tuple[int, int], dict[str, float]]:
+    """Best time of forward + backward of the 3x3 means of SSIM's five moments (15 channels) of 6
+    views, avg_pool2d against a depthwise convolution (the same numbers to 1e-6)."""
+    import torch.nn.functional as F
+
+    out = {}
+    for H, W in ((96, 160), (192, 320)):
+        x = torch.rand(6, 15, H + 2, W + 2, requires_grad=True)
+        box = torch.full((15, 1, 3, 3), 1 / 9)
+        ways = {"avg_pool2d": lambda: F.avg_pool2d(x, 3, 1), "depthwise conv": lambda: F.conv2d(x, box, groups=15)}
+        assert torch.allclose(ways["avg_pool2d"](), ways["depthwise conv"](), atol=1e-6)
+        best = dict.fromkeys(ways, float("inf"))
+        for _ in range(repeat):
+            for k, f in ways.items():
+                t0 = time.perf_counter()
+                for _ in range(5):
+                    f().sum().backward()
+                best[k] = min(best[k], (time.perf_counter() - t0) / 5)
+        out[(H, W)] = best
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=4)
@@ -94,6 +118,10 @@ def main() -> None:
         times = adam_steps(model, args.repeat)
         for name, t in times.items():
             print(f"ResNet-{depth:<2} | {n:8.1f} | {name:<10} | {t * 1000:7.1f} | {t / times['fused']:7.2f}")
+    print(f"\n{'size':>8} | {'SSIM 3x3 means':<14} | {'fwd+bwd ms':>10} | {'x conv':>6}")
+    for (H, W), times in box_means(args.repeat).items():
+        for name, t in times.items():
+            print(f"{W}x{H:<4} | {name:<14} | {t * 1000:10.1f} | {t / times['depthwise conv']:6.2f}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory of the run: {peak:.0f} MB")
 

@@ -21,8 +21,11 @@ def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """(1 - SSIM) / 2 per pixel over 3x3 windows (reflection padded), (B, C, H, W)."""
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    # One pooling pass over the five moments (five passes cost 5x the kernel launches).
-    mu_x, mu_y, xx, yy, xy = F.avg_pool2d(torch.cat([x, y, x * x, y * y, x * y], 1), 3, 1).chunk(5, 1)
+    # One pass over the five moments, as a depthwise 3x3 box convolution: the same means as
+    # avg_pool2d(3, 1), 2-4x faster on the CPU forward and backward (benchmarks/bench_networks.py).
+    moments = torch.cat([x, y, x * x, y * y, x * y], 1)
+    box = moments.new_full((moments.shape[1], 1, 3, 3), 1 / 9)
+    mu_x, mu_y, xx, yy, xy = F.conv2d(moments, box, groups=moments.shape[1]).chunk(5, 1)
     sigma_x, sigma_y, sigma_xy = xx - mu_x ** 2, yy - mu_y ** 2, xy - mu_x * mu_y
     num = (2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)
     den = (mu_x ** 2 + mu_y ** 2 + c1) * (sigma_x + sigma_y + c2)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -12,6 +14,32 @@ from sfm_pseudo.synthetic import make_synthetic
 
 REPO = Path(__file__).resolve().parents[1]
 GOLDEN = Path(__file__).resolve().parent / "golden"
+
+
+def small_model():
+    """The training tests' network: 96x64, ResNet-18 encoders, one CVT block (a ModelConfig)."""
+    from depth_train.networks import ModelConfig
+
+    return ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100, encoder_depth=18, pose_encoder_depth=18)
+
+
+def pytest_configure(config):
+    """Under pytest-xdist (the README's `-n auto`), share the cores among the workers: torch's
+    OpenMP threads spin-wait, so N workers of all-cores torch each run slower than one."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+    if workers > 1:
+        import torch
+
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
+
+
+# The modules that take longest start first, so that no worker is left with one at the end.
+SLOW_FIRST = ("test_train.py", "test_distributed.py", "test_scale_out.py", "test_cli.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: k for k, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))  # stable: the rest keep their order
 
 
 def realdata_root() -> Path:
@@ -28,16 +56,37 @@ def realdata() -> Path:
     return root
 
 
+def made_once(tmp_path_factory, name: str, make) -> Path:
+    """The folder `name` that `make(folder)` fills, made once per test run: under pytest-xdist
+    the first worker makes it in the run's common temporary folder and the others wait for it
+    (a rendered scene takes 20 s); tests must treat it as read-only."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # shared by this run's workers
+    folder, done = root / name, root / f"{name}.done"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if `make` raises
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            make(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def pair_scene(tmp_path_factory) -> Path:
     """The golden two-camera scene: manifest path (seed 0, 2 frames, 640x384)."""
-    return make_synthetic(tmp_path_factory.mktemp("pair"), cameras=2, frames=2, size=(640, 384), seed=0)
+    folder = made_once(tmp_path_factory, "pair", lambda d: make_synthetic(d, cameras=2, frames=2, size=(640, 384),
+                                                                          seed=0))
+    return folder / "manifest.json"
 
 
 @pytest.fixture(scope="session")
 def surround_scene(tmp_path_factory) -> Path:
     """The six-camera surround scene: manifest path (seed 0, 3 frames, 640x384)."""
-    return make_synthetic(tmp_path_factory.mktemp("surround"), cameras=6, frames=3, size=(640, 384), seed=0)
+    folder = made_once(tmp_path_factory, "surround", lambda d: make_synthetic(d, cameras=6, frames=3,
+                                                                              size=(640, 384), seed=0))
+    return folder / "manifest.json"
 
 
 @pytest.fixture(scope="session")
@@ -46,10 +95,11 @@ def surround_pseudo(surround_scene, tmp_path_factory) -> Path:
     from sfm_pseudo.extract_matches import extract_matches
     from sfm_pseudo.triangulate import triangulate
 
-    out = tmp_path_factory.mktemp("surround_pseudo")
-    extract_matches(surround_scene, out)
-    triangulate(surround_scene, out)
-    return out
+    def make(out):
+        extract_matches(surround_scene, out)
+        triangulate(surround_scene, out)
+
+    return made_once(tmp_path_factory, "surround_pseudo", make)
 
 
 def write_variant(manifest: Path, tmp: Path, edit, name: str = "variant.json") -> Path:

@@ -102,6 +102,22 @@ def test_ssim_of_constant_and_identical_images():
                                atol=1e-4, rtol=1e-3)
 
 
+def test_ssim_of_textured_images_by_hand():
+    """SSIM's 3x3 window statistics at an interior pixel and at a corner (reflection padded),
+    computed with numpy from the definition."""
+    g = torch.Generator().manual_seed(1)
+    x, y = torch.rand(1, 2, 6, 7, generator=g), torch.rand(1, 2, 6, 7, generator=g)
+    got = ssim_dissimilarity(x, y)
+    xp, yp = (np.pad(t[0].double().numpy(), ((0, 0), (1, 1), (1, 1)), mode="reflect") for t in (x, y))
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    for c, r, col in ((0, 3, 4), (1, 0, 0), (1, 5, 6)):
+        a, b = xp[c, r:r + 3, col:col + 3], yp[c, r:r + 3, col:col + 3]  # the window centred on (r, col)
+        ma, mb = a.mean(), b.mean()
+        va, vb, cov = (a * a).mean() - ma ** 2, (b * b).mean() - mb ** 2, (a * b).mean() - ma * mb
+        ssim = (2 * ma * mb + c1) * (2 * cov + c2) / ((ma ** 2 + mb ** 2 + c1) * (va + vb + c2))
+        assert float(got[0, c, r, col]) == pytest.approx(np.clip((1 - ssim) / 2, 0, 1), abs=1e-5)
+
+
 def test_auto_masked_minimum_reprojection_by_hand():
     target = _flat(0.5)
 

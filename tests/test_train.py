@@ -12,11 +12,12 @@ from click.testing import CliRunner
 
 from cli import main
 from depth_train.evaluate import depth_metrics, evaluate
-from depth_train.networks import ModelConfig
 from depth_train.train import Trainer, TrainConfig, load_checkpoint, model_from_checkpoint
 from sfm_pseudo.errors import InputError
 
-SMALL = ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100, encoder_depth=18, pose_encoder_depth=18)
+from conftest import small_model
+
+SMALL = small_model()
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +33,13 @@ def pretrained(surround_scene, surround_pseudo, tmp_path_factory):
     return run, history
 
 
-def test_pretraining_learns_the_metric_scale_and_motion(surround_scene, pretrained):
+@pytest.fixture(scope="module")
+def pretrained_scores(surround_scene, pretrained) -> dict:
+    """The pretrained checkpoint's scores on its scene (what the finetuning tests start from)."""
+    return evaluate(model_from_checkpoint(pretrained[0] / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)
+
+
+def test_pretraining_learns_the_metric_scale_and_motion(surround_scene, pretrained, pretrained_scores):
     run, history = pretrained
     assert history[-1]["pseudo"] < 0.2 * history[0]["pseudo"]
     # The diagnostics see it: the scale against the pseudo depths comes to 1, and they are saved.
@@ -42,7 +49,7 @@ def test_pretraining_learns_the_metric_scale_and_motion(surround_scene, pretrain
     assert abs(np.median([h["translation_ratio"] for h in history[-20:]]) - 1) < 0.1
     assert all(np.isfinite(h["translation_ratio"]) and np.isfinite(h["spatial"]) for h in history)
     assert json.loads((run / "history.json").read_text())[-1]["scale_pseudo"] == pytest.approx(history[-1]["scale_pseudo"])
-    report = evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)
+    report = pretrained_scores  # the last checkpoint's
     assert abs(report["scale_ratio_median"] - 1) < 0.1  # without median scaling: the scale is learned
     from depth_train.networks import SurroundDepthModel
 
@@ -51,32 +58,23 @@ def test_pretraining_learns_the_metric_scale_and_motion(surround_scene, pretrain
     assert report["mean"]["abs_rel"] < 0.8 * untrained["mean"]["abs_rel"]
 
 
-def test_an_untrained_network_can_start_at_the_median_pseudo_depth(surround_scene, surround_pseudo, tmp_path):
-    """The metric preset's start: the first step's median pred / pseudo depth is near 1, where the
-    recipe's disparity 0.5 starts at 0.024 (the fixture above)."""
-    cfg = TrainConfig(stage="pretrain", epochs=1, model=SMALL, save_every=1, init_depth_from_pseudo=True)
-    history = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r").train(progress=False)
-    assert 0.8 < history[0]["scale_pseudo"] < 1.25
-    finetune = TrainConfig(stage="finetune", epochs=1, model=SMALL, init_depth_from_pseudo=True)
-    with pytest.raises(InputError, match="--init-depth-from-pseudo"):
-        Trainer(finetune, [surround_scene], pseudo_dir=None, run=tmp_path / "f")
 
 
-def _finetune(scene, pseudo, pretrained, run, steps: int = 20, **extra) -> tuple[dict, dict]:
-    """The scores before and after `steps` finetuning steps from the pretrained checkpoint."""
+def _finetune(scene, pseudo, pretrained, run, steps: int = 20, **extra) -> dict:
+    """The scores after `steps` finetuning steps from the pretrained checkpoint."""
     ckpt = pretrained[0] / "checkpoints" / "last.pt"
-    before = evaluate(model_from_checkpoint(ckpt), [scene], max_depth=80)
     cfg = TrainConfig(stage="finetune", epochs=steps, model=SMALL, save_every=100, **extra)
     Trainer(cfg, [scene], pseudo_dir=pseudo, run=run, init=ckpt).train(progress=False)
-    return before, evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [scene], max_depth=80)
+    return evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [scene], max_depth=80)
 
 
 def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scale(surround_scene, surround_pseudo,
-                                                                                  pretrained, tmp_path):
+                                                                                  pretrained, pretrained_scores,
+                                                                                  tmp_path):
     """The metric preset's finetuning (the recipe's losses + the track loss, a 10-step warm-up)
     from a pretrained checkpoint: the scale moves by less than 5% and the depth improves."""
-    before, after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", track_weight=10.0,
-                              warmup_steps=10)
+    before = pretrained_scores
+    after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", track_weight=10.0, warmup_steps=10)
     assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
     assert after["mean"]["abs_rel"] < before["mean"]["abs_rel"]
 
@@ -84,8 +82,10 @@ def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scal
 @pytest.mark.xfail(strict=True, reason="issue 13: the recipe's own finetuning (no warm-up: Adam's first steps move "
                    "every weight by lr) moves the scale by more than 5% in 5 steps here, even from a metric pose; the "
                    "metric preset's departures hold it (the test above)")
-def test_a_short_recipe_finetune_keeps_the_pretrained_scale(surround_scene, surround_pseudo, pretrained, tmp_path):
-    before, after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", steps=5)
+def test_a_short_recipe_finetune_keeps_the_pretrained_scale(surround_scene, surround_pseudo, pretrained,
+                                                            pretrained_scores, tmp_path):
+    before = pretrained_scores
+    after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", steps=5)
     assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
 
 
@@ -107,11 +107,6 @@ def test_checkpoint_round_trip_and_resume(surround_scene, surround_pseudo, pretr
         Trainer(TrainConfig(stage="pretrain", epochs=3, model=SMALL), [surround_scene], pseudo_dir=surround_pseudo, run=run)
 
 
-def test_training_is_deterministic_on_cpu(surround_scene, surround_pseudo, tmp_path):
-    cfg = TrainConfig(stage="pretrain", epochs=2, model=SMALL, save_every=2)
-    a = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "a").train(progress=False)
-    b = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "b").train(progress=False)
-    assert a == b
 
 
 def test_finetune_from_pretrained_through_the_cli(surround_scene, pretrained, tmp_path):
@@ -133,10 +128,6 @@ def test_finetune_from_pretrained_through_the_cli(surround_scene, pretrained, tm
     assert "multi-view consistency abs rel" in res.output
 
 
-def test_pretrain_without_pseudo_depth_is_a_usage_error(surround_scene, tmp_path):
-    res = CliRunner().invoke(main, ["train", "--stage", "pretrain", "--manifests", str(surround_scene), "--run",
-                                    str(tmp_path / "r")])
-    assert res.exit_code == 2 and "--pseudo" in res.output
 
 
 def test_depth_metrics_reference():
@@ -186,105 +177,9 @@ def test_consistency_of_true_depths_and_of_a_wrong_scale(surround_scene):
         assert mean(frame_consistency(scale * gt, m, frame, max_depth=80)) > 2.5 * mean(true)
 
 
-def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surround_pseudo, tmp_path):
-    import dataclasses
-
-    cfg = TrainConfig(stage="pretrain", epochs=1, model=SMALL)
-    Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r").train(progress=False)
-    # Runtime settings may change; keep_checkpoints=1 then leaves the newest epoch alone.
-    longer = dataclasses.replace(cfg, epochs=2, num_workers=0, save_every=2, keep_checkpoints=1)
-    resumed = Trainer(longer, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
-    assert resumed.epoch == 1
-    assert [h["epoch"] for h in resumed.train(progress=False)] == [2]
-    assert load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")["epoch"] == 2
-    assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == ["epoch_002.json", "epoch_002.pt",
-                                                                                 "last.pt"]
-    with pytest.raises(InputError, match="lr differ"):
-        Trainer(dataclasses.replace(longer, lr=1e-3), [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
-    # A checkpoint from before an option existed had that option's default: it resumes, unless
-    # the option is now set to something else.
-    last = tmp_path / "r" / "checkpoints" / "last.pt"
-    state = torch.load(last, weights_only=False)
-    del state["config"]["finetune_pseudo_weight"], state["config"]["model"]["precision"]
-    torch.save(state, last)
-    assert Trainer(dataclasses.replace(longer, epochs=3), [surround_scene], pseudo_dir=surround_pseudo,
-                   run=tmp_path / "r").epoch == 2
-    with pytest.raises(InputError, match="finetune_pseudo_weight differ"):
-        Trainer(dataclasses.replace(longer, epochs=3, finetune_pseudo_weight=0.1), [surround_scene],
-                pseudo_dir=surround_pseudo, run=tmp_path / "r")
 
 
-def test_train_refuses_a_locked_run_folder_and_scenes_without_targets(surround_scene, surround_pseudo, tmp_path):
-    import os
-    import socket
-
-    from conftest import write_variant
-
-    run = tmp_path / "locked"
-    run.mkdir()
-    (run / ".sfm-pseudo.lock").write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
-                                                       "stage": "train"}))
-    args = ["train", "--stage", "pretrain", "--manifests", str(surround_scene), "--pseudo", str(surround_pseudo),
-            "--epochs", "1", "--size", "96x64", "--cvt-depth", "1"]
-    res = CliRunner().invoke(main, args + ["--run", str(run)])
-    assert res.exit_code == 2 and "another sfm-pseudo run holds" in res.output
-    assert not (run / "config.json").exists()
-
-    def two_frames(doc):
-        doc["frames"] = doc["frames"][:2]
-
-    short = write_variant(surround_scene, tmp_path, two_frames)
-    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(short), "--run",
-                                    str(tmp_path / "none"), "--epochs", "1"])
-    assert res.exit_code == 2 and "no training samples" in res.output
-    assert not (tmp_path / "none" / "checkpoints").exists()
-
-    def no_world_poses(doc):
-        for fr in doc["frames"]:
-            fr["T_world_from_rig"] = None
-            fr.pop("T_world_from_cam", None)
-
-    blind = write_variant(surround_scene, tmp_path, no_world_poses, "blind.json")
-    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(blind), "--run",
-                                    str(tmp_path / "blind"), "--epochs", "1", "--velocity-weight", "0.1"])
-    assert res.exit_code == 2 and "--velocity-weight" in res.output and "no scene has world poses" in res.output
-    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "norm"), "--spatial-norm", "overlap"])
-    assert res.exit_code == 2 and "--spatial-norm" in res.output
-    # The metric preset supervises the pose with the pseudo tracks: finetuning without --pseudo is refused.
-    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
-                                    str(tmp_path / "metric"), "--preset", "metric"])
-    assert res.exit_code == 2 and "--track-weight" in res.output and "needs pseudo depths" in res.output
-    (tmp_path / "cfg.json").write_text("{}")
-    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "both"), "--preset", "metric", "--config",
-                                           str(tmp_path / "cfg.json")])
-    assert res.exit_code == 2 and "--preset and --config" in res.output
 
 
-def test_collectives_use_the_device_of_their_backend():
-    from depth_train.distributed import Distributed
-
-    assert Distributed(rank=1, world_size=2, local_rank=1, backend="nccl").collective_device == torch.device("cuda", 1)
-    assert Distributed(rank=1, world_size=2, local_rank=1, backend="gloo").collective_device == torch.device("cpu")
 
 
-def test_finetuning_can_keep_the_pseudo_depth_term(surround_scene, surround_pseudo, tmp_path):
-    """--finetune-pseudo-weight W adds W x the same pseudo-depth L1 that pretraining uses to the
-    finetuning loss (and nothing else changes); it needs --pseudo."""
-    cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL, jitter=0.0, finetune_pseudo_weight=0.5)
-    trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "a")
-    batch = {k: v[None] for k, v in trainer.data[0].items()}
-    with torch.no_grad():
-        losses = trainer.compute_losses(trainer.process_batch(batch))
-        pretrain = Trainer(TrainConfig(stage="pretrain", epochs=1, model=SMALL, jitter=0.0), [surround_scene],
-                           pseudo_dir=surround_pseudo, run=tmp_path / "b")
-        pretrain.model.load_state_dict(trainer.model.state_dict())
-        reference = pretrain.compute_losses(pretrain.process_batch(batch))
-    assert float(losses["pseudo"]) > 0
-    torch.testing.assert_close(losses["pseudo"], reference["pseudo"])  # the pretraining term, as it is
-    expected = losses["temporal"] + losses["smooth"] + 0.075 * losses["spatial"] + 0.5 * losses["pseudo"]
-    torch.testing.assert_close(losses["total"], expected)
-    plain = Trainer(TrainConfig(stage="finetune", epochs=1, model=SMALL), [surround_scene], pseudo_dir=surround_pseudo,
-                    run=tmp_path / "c")
-    assert "pseudo" not in plain.compute_losses(plain.process_batch(batch))
-    with pytest.raises(InputError, match="--finetune-pseudo-weight"):
-        Trainer(cfg, [surround_scene], pseudo_dir=None, run=tmp_path / "d")

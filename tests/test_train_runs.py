@@ -1,0 +1,147 @@
+"""Training runs and their folders: the metric start, determinism, extending a run, refusing
+locked folders and bad options, the collectives' device, the finetuning pseudo-depth term.
+(tests/test_train.py holds what needs its pretrained checkpoint; a module to a test worker.)"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from cli import main
+from depth_train.train import Trainer, TrainConfig, load_checkpoint
+from sfm_pseudo.errors import InputError
+
+from conftest import small_model
+
+SMALL = small_model()
+
+
+def test_an_untrained_network_can_start_at_the_median_pseudo_depth(surround_scene, surround_pseudo, tmp_path):
+    """The metric preset's start: the first step's median pred / pseudo depth is near 1, where the
+    recipe's disparity 0.5 starts at 0.024 (the pretrained fixture of test_train.py)."""
+    cfg = TrainConfig(stage="pretrain", epochs=1, model=SMALL, save_every=1, init_depth_from_pseudo=True)
+    history = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r").train(progress=False)
+    assert 0.8 < history[0]["scale_pseudo"] < 1.25
+    finetune = TrainConfig(stage="finetune", epochs=1, model=SMALL, init_depth_from_pseudo=True)
+    with pytest.raises(InputError, match="--init-depth-from-pseudo"):
+        Trainer(finetune, [surround_scene], pseudo_dir=None, run=tmp_path / "f")
+
+
+def test_training_is_deterministic_on_cpu(surround_scene, surround_pseudo, tmp_path):
+    cfg = TrainConfig(stage="pretrain", epochs=2, model=SMALL, save_every=2)
+    a = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "a").train(progress=False)
+    b = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "b").train(progress=False)
+    assert a == b
+
+
+def test_pretrain_without_pseudo_depth_is_a_usage_error(surround_scene, tmp_path):
+    res = CliRunner().invoke(main, ["train", "--stage", "pretrain", "--manifests", str(surround_scene), "--run",
+                                    str(tmp_path / "r")])
+    assert res.exit_code == 2 and "--pseudo" in res.output
+
+
+def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surround_pseudo, tmp_path):
+    import dataclasses
+
+    cfg = TrainConfig(stage="pretrain", epochs=1, model=SMALL)
+    Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r").train(progress=False)
+    # Runtime settings may change; keep_checkpoints=1 then leaves the newest epoch alone.
+    longer = dataclasses.replace(cfg, epochs=2, num_workers=0, save_every=2, keep_checkpoints=1)
+    resumed = Trainer(longer, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
+    assert resumed.epoch == 1
+    assert [h["epoch"] for h in resumed.train(progress=False)] == [2]
+    assert load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")["epoch"] == 2
+    assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == ["epoch_002.json", "epoch_002.pt",
+                                                                                 "last.pt"]
+    with pytest.raises(InputError, match="lr differ"):
+        Trainer(dataclasses.replace(longer, lr=1e-3), [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
+    # A checkpoint from before an option existed had that option's default: it resumes, unless
+    # the option is now set to something else.
+    last = tmp_path / "r" / "checkpoints" / "last.pt"
+    state = torch.load(last, weights_only=False)
+    del state["config"]["finetune_pseudo_weight"], state["config"]["model"]["precision"]
+    torch.save(state, last)
+    assert Trainer(dataclasses.replace(longer, epochs=3), [surround_scene], pseudo_dir=surround_pseudo,
+                   run=tmp_path / "r").epoch == 2
+    with pytest.raises(InputError, match="finetune_pseudo_weight differ"):
+        Trainer(dataclasses.replace(longer, epochs=3, finetune_pseudo_weight=0.1), [surround_scene],
+                pseudo_dir=surround_pseudo, run=tmp_path / "r")
+
+
+def test_train_refuses_a_locked_run_folder_and_scenes_without_targets(surround_scene, surround_pseudo, tmp_path):
+    import os
+    import socket
+
+    from conftest import write_variant
+
+    run = tmp_path / "locked"
+    run.mkdir()
+    (run / ".sfm-pseudo.lock").write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                                                       "stage": "train"}))
+    args = ["train", "--stage", "pretrain", "--manifests", str(surround_scene), "--pseudo", str(surround_pseudo),
+            "--epochs", "1", "--size", "96x64", "--cvt-depth", "1"]
+    res = CliRunner().invoke(main, args + ["--run", str(run)])
+    assert res.exit_code == 2 and "another sfm-pseudo run holds" in res.output
+    assert not (run / "config.json").exists()
+
+    def two_frames(doc):
+        doc["frames"] = doc["frames"][:2]
+
+    short = write_variant(surround_scene, tmp_path, two_frames)
+    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(short), "--run",
+                                    str(tmp_path / "none"), "--epochs", "1"])
+    assert res.exit_code == 2 and "no training samples" in res.output
+    assert not (tmp_path / "none" / "checkpoints").exists()
+
+    def no_world_poses(doc):
+        for fr in doc["frames"]:
+            fr["T_world_from_rig"] = None
+            fr.pop("T_world_from_cam", None)
+
+    blind = write_variant(surround_scene, tmp_path, no_world_poses, "blind.json")
+    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(blind), "--run",
+                                    str(tmp_path / "blind"), "--epochs", "1", "--velocity-weight", "0.1"])
+    assert res.exit_code == 2 and "--velocity-weight" in res.output and "no scene has world poses" in res.output
+    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "norm"), "--spatial-norm", "overlap"])
+    assert res.exit_code == 2 and "--spatial-norm" in res.output
+    # The metric preset supervises the pose with the pseudo tracks: finetuning without --pseudo is refused.
+    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
+                                    str(tmp_path / "metric"), "--preset", "metric"])
+    assert res.exit_code == 2 and "--track-weight" in res.output and "needs pseudo depths" in res.output
+    (tmp_path / "cfg.json").write_text("{}")
+    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "both"), "--preset", "metric", "--config",
+                                           str(tmp_path / "cfg.json")])
+    assert res.exit_code == 2 and "--preset and --config" in res.output
+
+
+def test_collectives_use_the_device_of_their_backend():
+    from depth_train.distributed import Distributed
+
+    assert Distributed(rank=1, world_size=2, local_rank=1, backend="nccl").collective_device == torch.device("cuda", 1)
+    assert Distributed(rank=1, world_size=2, local_rank=1, backend="gloo").collective_device == torch.device("cpu")
+
+
+def test_finetuning_can_keep_the_pseudo_depth_term(surround_scene, surround_pseudo, tmp_path):
+    """--finetune-pseudo-weight W adds W x the same pseudo-depth L1 that pretraining uses to the
+    finetuning loss (and nothing else changes); it needs --pseudo."""
+    cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL, jitter=0.0, finetune_pseudo_weight=0.5)
+    trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "a")
+    batch = {k: v[None] for k, v in trainer.data[0].items()}
+    with torch.no_grad():
+        losses = trainer.compute_losses(trainer.process_batch(batch))
+        pretrain = Trainer(TrainConfig(stage="pretrain", epochs=1, model=SMALL, jitter=0.0), [surround_scene],
+                           pseudo_dir=surround_pseudo, run=tmp_path / "b")
+        pretrain.model.load_state_dict(trainer.model.state_dict())
+        reference = pretrain.compute_losses(pretrain.process_batch(batch))
+    assert float(losses["pseudo"]) > 0
+    torch.testing.assert_close(losses["pseudo"], reference["pseudo"])  # the pretraining term, as it is
+    expected = losses["temporal"] + losses["smooth"] + 0.075 * losses["spatial"] + 0.5 * losses["pseudo"]
+    torch.testing.assert_close(losses["total"], expected)
+    plain = Trainer(TrainConfig(stage="finetune", epochs=1, model=SMALL), [surround_scene], pseudo_dir=surround_pseudo,
+                    run=tmp_path / "c")
+    assert "pseudo" not in plain.compute_losses(plain.process_batch(batch))
+    with pytest.raises(InputError, match="--finetune-pseudo-weight"):
+        Trainer(cfg, [surround_scene], pseudo_dir=None, run=tmp_path / "d")
