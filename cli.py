@@ -103,16 +103,20 @@ def make_synthetic_cmd(out, cameras, frames, size, seed, no_masks, miscalib, pix
 @main.command()
 @click.option("--out", default="sfm_pseudo_demo", show_default=True, type=click.Path(file_okay=False, path_type=Path),
               help="Folder for the synthetic scene and every output.")
+@click.option("--frames", default=3, show_default=True, type=click.IntRange(1, 100),
+              help="Time steps of the synthetic scene (the rig moves 1 m forward per frame).")
+@click.option("--size", default="640x384", show_default=True, type=ImageSize(),
+              help="Image size in pixels (320x192: a quarter of the pixels, about 4x quicker).")
 @click.option("--train", "train_too", is_flag=True,
               help="Also pretrain the depth network on the pseudo depths for 100 steps at 96x64 "
                    "(a couple of minutes on a CPU) and report the learned scale.")
 @handles_errors
-def demo(out, train_too):
+def demo(out, frames, size, train_too):
     """Run the pipeline end to end on a synthetic six-camera scene and print the report."""
     from sfm_pseudo.demo import run_demo
     from sfm_pseudo.run import prepare_out
 
-    report = run_demo(prepare_out(out), train=train_too)
+    report = run_demo(prepare_out(out), frames=frames, size=size, train=train_too)
     click.echo(report["table"])
     m = report["summary"]
     click.echo(f"demo: {m['points']} pseudo-depth points ({m['points_per_image']} per image), median abs rel "

@@ -50,7 +50,8 @@ def _overlay(path: Path, samples, what: str) -> Path:
             label = "abs rel error (white: no GT)"
         ax.set_title(f"{cam} frame {frame.id}: {len(uv)} points", fontsize=9)
         fig.colorbar(sc, ax=ax, fraction=0.03, label=label)
-    fig.tight_layout()
+    # A fixed layout: tight_layout measures every text's extent, 1-2 s of a 6-camera figure.
+    fig.subplots_adjust(left=0.01, right=0.97, bottom=0.02, top=0.95, wspace=0.2, hspace=0.15)
     return _save(fig, path)
 
 

@@ -33,8 +33,10 @@ def pytest_configure(config):
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
 
 
-# The modules that take longest start first, so that no worker is left with one at the end.
-SLOW_FIRST = ("test_train.py", "test_distributed.py", "test_scale_out.py", "test_cli.py")
+# The module that takes longest (a third of the suite) starts first, on a worker of its own, so
+# that no worker is left with it at the end; the rest keep their order (setup.cfg turns off
+# xdist's reordering by module size), and each worker takes the next module as it gets free.
+SLOW_FIRST = ("test_train.py",)
 
 
 def pytest_collection_modifyitems(items):

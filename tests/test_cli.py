@@ -49,7 +49,9 @@ def test_broken_manifest_one_line_exit_2(pair_scene, tmp_path):
 
 
 def test_demo_runs_every_stage(tmp_path):
-    res = CliRunner().invoke(main, ["demo", "--out", str(tmp_path / "demo")])
+    # At a quarter of the default pixels (the default scene is tests' surround_scene, its
+    # pipeline covered there): every stage still runs as a newcomer's `sfm-pseudo demo` does.
+    res = CliRunner().invoke(main, ["demo", "--out", str(tmp_path / "demo"), "--size", "320x192"])
     assert res.exit_code == 0, res.output
     report = json.loads((tmp_path / "demo" / "demo_report.json").read_text())
     assert set(report["stages"]) == {"extract-matches", "triangulate", "evaluate-pseudo"}
