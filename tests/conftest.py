@@ -24,8 +24,8 @@ def small_model():
 
 
 def pytest_configure(config):
-    """Under pytest-xdist (the README's `-n auto`), share the cores among the workers: torch's
-    OpenMP threads spin-wait, so N workers of all-cores torch each run slower than one."""
+    """Under pytest-xdist (setup.cfg's `-n auto`), share the cores among the workers, rather than
+    each worker's torch starting a thread per core of the machine."""
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
     if workers > 1:
         import torch
