@@ -34,8 +34,9 @@ def pytest_configure(config):
 
 
 # The module that takes longest (a third of the suite) starts first, on a worker of its own, so
-# that no worker is left with it at the end; the rest keep their order (setup.cfg turns off
-# xdist's reordering by number of tests, which sends a long module of few tests last), and each worker takes the next module as it gets free.
+# that no worker is left with it at the end. The rest keep their order: setup.cfg turns off
+# xdist's reordering by number of tests, which sends a long module of few tests last. Each
+# worker takes the next module as it gets free.
 SLOW_FIRST = ("test_train.py",)
 
 
