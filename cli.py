@@ -106,7 +106,7 @@ def make_synthetic_cmd(out, cameras, frames, size, seed, no_masks, miscalib, pix
 @click.option("--frames", default=3, show_default=True, type=click.IntRange(1, 100),
               help="Time steps of the synthetic scene (the rig moves 1 m forward per frame).")
 @click.option("--size", default="640x384", show_default=True, type=ImageSize(),
-              help="Image size in pixels (320x192: a quarter of the pixels, about 4x quicker).")
+              help="Image size in pixels (320x192: a quarter of the pixels, a quicker run).")
 @click.option("--train", "train_too", is_flag=True,
               help="Also pretrain the depth network on the pseudo depths for 100 steps at 96x64 "
                    "(a couple of minutes on a CPU) and report the learned scale.")

@@ -22,7 +22,8 @@ def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
     # One pass over the five moments, as a depthwise 3x3 box convolution: the same means as
-    # avg_pool2d(3, 1), 2-4x faster on the CPU forward and backward (benchmarks/bench_networks.py).
+    # avg_pool2d(3, 1), 4.3-4.7x faster on the CPU forward and backward at 160x96-320x192
+    # (benchmarks/bench_networks.py).
     moments = torch.cat([x, y, x * x, y * y, x * y], 1)
     box = moments.new_full((moments.shape[1], 1, 3, 3), 1 / 9)
     mu_x, mu_y, xx, yy, xy = F.conv2d(moments, box, groups=moments.shape[1]).chunk(5, 1)

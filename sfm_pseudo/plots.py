@@ -50,8 +50,10 @@ def _overlay(path: Path, samples, what: str) -> Path:
             label = "abs rel error (white: no GT)"
         ax.set_title(f"{cam} frame {frame.id}: {len(uv)} points", fontsize=9)
         fig.colorbar(sc, ax=ax, fraction=0.03, label=label)
-    # A fixed layout: tight_layout measures every text's extent, 1-2 s of a 6-camera figure.
-    fig.subplots_adjust(left=0.01, right=0.97, bottom=0.02, top=0.95, wspace=0.2, hspace=0.15)
+    # A fixed layout (tight_layout measures every text's extent: 1-2 s of a 6-camera figure),
+    # with 0.7 inch on the right for the last colour bar's ticks and label.
+    fig.subplots_adjust(left=0.01, right=1 - 0.7 / fig.get_figwidth(), bottom=0.02, top=0.95, wspace=0.2,
+                        hspace=0.15)
     return _save(fig, path)
 
 
