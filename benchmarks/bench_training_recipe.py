@@ -139,25 +139,26 @@ def degraded_pseudo(pseudo: Path, train: list[Path], out: Path, *, noise: float,
             gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1) + np.diag(np.full(len(m.ring), np.inf))
             offset = np.deg2rad(rng.normal(0, bias_deg, len(m.ring))) / gaps.min(1)  # (N,) 1/m
             with h5py.File(pseudo_depth_path(part, m.scene), "r+") as f:
-                for key in _image_keys(m):
+                for key, k in _image_keys(m):
                     d = f[key]["depth"]
                     z = d[()].astype(np.float64)
                     z = z * np.exp(rng.normal(0, noise, z.shape)) if noise > 0 else z
-                    d[...] = (1 / np.maximum(1 / z + offset[m.ring.index(key.split("/")[-1])], 1e-3)  # past infinity: 1 km
-                              ).astype(np.float32)
+                    d[...] = (1 / np.maximum(1 / z + offset[k], 1e-3)).astype(np.float32)  # past infinity: 1 km
         part.rename(out)
     rel = []
     for m in streets:
         with (open_cache(pseudo_depth_path(pseudo, m.scene), PSEUDO_DEPTH_FORMAT) as a,
               open_cache(pseudo_depth_path(out, m.scene), PSEUDO_DEPTH_FORMAT) as b):
-            rel += [np.abs(b[key]["depth"][()] / a[key]["depth"][()] - 1) for key in _image_keys(m)]
+            rel += [np.abs(b[key]["depth"][()] / a[key]["depth"][()] - 1) for key, _ in _image_keys(m)]
     rel = np.concatenate(rel)
     return out, {"median_abs_rel": float(np.median(rel)), "p95_abs_rel": float(np.percentile(rel, 95))}
 
 
-def _image_keys(m) -> list[str]:
-    """The pseudo-depth groups of a manifest's images (triangulate writes one for each)."""
-    return [image_key(frame.id, name) for frame in m.frames for name in m.ring if name in frame.images]
+def _image_keys(m) -> list[tuple[str, int]]:
+    """The pseudo-depth groups of a manifest's images (triangulate writes one for each), with
+    each image's camera index in the ring."""
+    return [(image_key(frame.id, name), k) for frame in m.frames for k, name in enumerate(m.ring)
+            if name in frame.images]
 
 
 def pixel_ratios(model, manifests: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
