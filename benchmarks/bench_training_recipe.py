@@ -18,9 +18,10 @@ points' temporal tracks): "velocity: ..." and "track: ..." rows, side by side wi
 recipe's in the same run. --warmup-steps W adds a twin of every "+ finetune" row whose
 learning rate ramps up over its first W steps, --valid-norm one with the spatial loss averaged
 over the overlap's valid pixels, --finetune-pseudo-weight W one that keeps W x the pseudo-depth
-term; --twins-only runs of the main rows only the pretraining and those twins (training on the
-CPU is deterministic at a given thread count, so the rows of an earlier run with the same seeds
-and threads stand; another thread count moves them in the third digit); --skip-plain-finetune
+term (warmed up too when --warmup-steps is given); --twins-only runs of the main rows only the
+pretraining and those twins (training on the CPU is deterministic at a given thread count, so
+the rows of an earlier run with the same seeds and threads stand; another thread count moves
+them in the third digit); --skip-plain-finetune
 keeps the pretraining, the twins and continued pretraining (the rows a preset is judged by);
 --departures-only skips the recipe's own rows. --main-only skips the three
 single-seed rows, --single-seed-only runs only them (and the pretraining they start from). The
@@ -32,7 +33,9 @@ and --pseudo-bias DEG train every row on a copy of them with a real rig's errors
 noise; a per-camera bias as of an uncorrected rotation: see degraded_pseudo) and print its abs
 rel against the clean copy; the rows are then named with the tag "[noiseSIGMA_biasDEG]" and
 their runs kept apart in --work. "--pseudo-noise 0.024 --pseudo-bias 1.5" gives a median abs rel
-of 0.117, the paper's DDAD level (0.024 alone: 0.016, ours on DDAD).
+of 0.117, the paper's DDAD level (0.024 alone: 0.016, ours on DDAD). The bias is drawn per street
+(it averages out over the training streets) or, with --pseudo-bias-per rig, once for the rig (a
+systematic error, as of one miscalibrated car; rows tagged "..._rig").
 
 The main rows run for every seed (--seeds 0 1 2); the others once, with the first seed. Seeds
 can run apart (a seed a run, each with its own --out) and be merged: --table A.json B.json
@@ -46,7 +49,7 @@ translation (t cos: its direction) on the held-out frames.
         [--seeds 0 1 2] [--frames 10] [--train-streets 11 12 14 15] [--held-out 13 16]
         [--encoder-weights resnet34.pth] [--out results.json] [--work DIR]
         [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
-        [--init-depth-from-pseudo] [--pseudo-noise 0.024] [--pseudo-bias 1.5]
+        [--init-depth-from-pseudo] [--pseudo-noise 0.024] [--pseudo-bias 1.5] [--pseudo-bias-per rig]
         [--finetune-pseudo-weight 0.1] [--twins-only] [--skip-plain-finetune]
         [--departures-only] [--main-only]
         [--single-seed-only] [--table A.json B.json]
@@ -105,14 +108,17 @@ def scenes(tmp: Path, frames: int, train_streets: list[int], held_out: list[int]
 
     train = [street(tmp / f"train{s}_f{frames}", frames, s) for s in train_streets]
     held = [street(tmp / f"held{s}", 4, s) for s in held_out]
-    for stage, cfg in (("extract-matches", EXTRACT["overlap"]), ("triangulate", TRIANGULATE["default"])):
-        outcome = run_stage(stage, train, tmp / "pseudo", cfg, RunOptions(progress=False))
-        assert not outcome.failed, [r.error for r in outcome.failed]
+    # made once per --work; skipped when made, so that seeds started side by side on one --work do
+    # not meet at the stages' folder lock
+    if not all(pseudo_depth_path(tmp / "pseudo", load_manifest(t).scene).is_file() for t in train):
+        for stage, cfg in (("extract-matches", EXTRACT["overlap"]), ("triangulate", TRIANGULATE["default"])):
+            outcome = run_stage(stage, train, tmp / "pseudo", cfg, RunOptions(progress=False))
+            assert not outcome.failed, [r.error for r in outcome.failed]
     return train, tmp / "pseudo", held
 
 
 def degraded_pseudo(pseudo: Path, train: list[Path], out: Path, *, noise: float, bias_deg: float,
-                    seed: int = 0) -> tuple[Path, dict[str, float]]:
+                    bias_per: str = "street", seed: int = 0) -> tuple[Path, dict[str, float]]:
     """A copy of the pseudo depths with a real rig's errors (--pseudo-noise, --pseudo-bias),
     and its median / p95 abs rel against the clean ones (themselves within 0.1% of the truth).
 
@@ -126,6 +132,10 @@ def degraded_pseudo(pseudo: Path, train: list[Path], out: Path, *, noise: float,
              1/z' = 1/z + delta / b, b the distance to the nearest ring neighbour (to first
              order, what an uncorrected rotation of one camera of a stereo pair does to its
              triangulated depths). Training itself keeps the true extrinsics.
+    bias_per "street" draws each street's camera errors anew, so that over several streets they
+    average out; "rig" draws them once for all streets (scaled to an RMS of bias_deg), as of one
+    miscalibrated car: a systematic error that more pseudo-depth supervision cannot average
+    away. The noise is the same draw either way, so the two copies differ in the bias only.
     """
     streets = [load_manifest(t) for t in train]
     if not all(pseudo_depth_path(out, m.scene).is_file() for m in streets):  # made once per --work
@@ -137,7 +147,11 @@ def degraded_pseudo(pseudo: Path, train: list[Path], out: Path, *, noise: float,
             rng = np.random.default_rng([seed, i])
             centres = np.stack([m.cameras[n].rig_from_cam[:3, 3] for n in m.ring])
             gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1) + np.diag(np.full(len(m.ring), np.inf))
-            offset = np.deg2rad(rng.normal(0, bias_deg, len(m.ring))) / gaps.min(1)  # (N,) 1/m
+            delta = rng.normal(0, bias_deg, len(m.ring))  # drawn either way: the same noise draws below
+            if bias_per == "rig":  # one draw of six is a poor sample of the spread: scaled to an RMS of bias_deg
+                delta = np.random.default_rng([seed, -1 % 2 ** 32]).normal(0, 1, len(m.ring))
+                delta *= bias_deg / np.sqrt(np.mean(delta ** 2))
+            offset = np.deg2rad(delta) / gaps.min(1)  # (N,) 1/m
             with h5py.File(pseudo_depth_path(part, m.scene), "r+") as f:
                 for key, k in _image_keys(m):
                     d = f[key]["depth"]
@@ -274,12 +288,16 @@ def main() -> None:
     ap.add_argument("--pseudo-bias", type=float, default=0.0, metavar="DEG",
                     help="train on pseudo depths biased per camera as by an uncorrected rotation error of this "
                          "standard deviation (degrees) of each camera")
+    ap.add_argument("--pseudo-bias-per", choices=("street", "rig"), default="street",
+                    help="draw the --pseudo-bias camera errors anew for every street (they average out over "
+                         "streets) or once for the rig (one miscalibrated car: systematic; rows tagged '_rig')")
     ap.add_argument("--warmup-steps", type=int, default=0,
                     help="> 0: every '+ finetune' row also runs with this learning-rate warm-up")
     ap.add_argument("--valid-norm", action="store_true",
                     help="every '+ finetune' row also runs with --spatial-norm valid")
     ap.add_argument("--finetune-pseudo-weight", type=float, default=0.0,
-                    help="> 0: every '+ finetune' row also runs keeping the pseudo-depth term at this weight")
+                    help="> 0: every '+ finetune' row also runs keeping the pseudo-depth term at this weight (with "
+                         "the warm-up of --warmup-steps, if given)")
     ap.add_argument("--twins-only", action="store_true",
                     help="of the main rows, only the pretraining and the '+ finetune' twins (warm-up, valid norm, "
                          "pseudo term): the others are deterministic at a thread count, so an earlier run's rows stand")
@@ -317,8 +335,9 @@ def main() -> None:
         runs, tag, error = tmp / "runs", None, None
         if args.pseudo_noise > 0 or args.pseudo_bias > 0:
             tag = f"noise{args.pseudo_noise:g}_bias{args.pseudo_bias:g}"
+            tag += "_rig" if args.pseudo_bias_per == "rig" and args.pseudo_bias > 0 else ""
             pseudo, error = degraded_pseudo(pseudo, train, tmp / f"pseudo_{tag}", noise=args.pseudo_noise,
-                                            bias_deg=args.pseudo_bias)
+                                            bias_deg=args.pseudo_bias, bias_per=args.pseudo_bias_per)
             runs = tmp / f"runs_{tag}"  # the same row names, other training data
             print(f"pseudo depths {tag}: median abs rel {error['median_abs_rel']:.4f}, "
                   f"p95 {error['p95_abs_rel']:.4f} against the clean ones", flush=True)
@@ -352,9 +371,10 @@ def main() -> None:
                 pre = run(prefix + names[0], seed, "pretrain", P, **extra)
                 if not (args.twins_only or args.skip_plain_finetune):
                     run(prefix + names[1], seed, "finetune", F, init=pre, **extra)
-                if args.finetune_pseudo_weight > 0:
-                    run(prefix + names[1] + " + pseudo term", seed, "finetune", F, init=pre,
-                        finetune_pseudo_weight=args.finetune_pseudo_weight, **extra)
+                if args.finetune_pseudo_weight > 0:  # with --warmup-steps, warmed up too: the preset plus the term
+                    warm = {"warmup_steps": args.warmup_steps} if args.warmup_steps > 0 else {}
+                    run(prefix + names[1] + (" + warm-up" if warm else "") + " + pseudo term", seed, "finetune", F,
+                        init=pre, finetune_pseudo_weight=args.finetune_pseudo_weight, **warm, **extra)
                 if args.warmup_steps > 0:
                     run(prefix + names[1] + " + warm-up", seed, "finetune", F, init=pre,
                         warmup_steps=args.warmup_steps, **extra)
