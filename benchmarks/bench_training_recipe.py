@@ -143,15 +143,16 @@ def degraded_pseudo(pseudo: Path, train: list[Path], out: Path, *, noise: float,
         part = out.with_name(out.name + ".part")
         shutil.rmtree(part, ignore_errors=True)
         shutil.copytree(pseudo, part, ignore=shutil.ignore_patterns("matches.h5", "*.lock"))
+        # the rig's errors, one draw for all streets; six values are a poor sample of the spread,
+        # so scaled to an RMS of bias_deg
+        rig = np.random.default_rng([seed, 2 ** 32 - 1]).normal(0, 1, len(streets[0].ring))
+        rig *= bias_deg / np.sqrt(np.mean(rig ** 2))
         for i, m in enumerate(streets):
             rng = np.random.default_rng([seed, i])
             centres = np.stack([m.cameras[n].rig_from_cam[:3, 3] for n in m.ring])
             gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1) + np.diag(np.full(len(m.ring), np.inf))
             delta = rng.normal(0, bias_deg, len(m.ring))  # drawn either way: the same noise draws below
-            if bias_per == "rig":  # one draw of six is a poor sample of the spread: scaled to an RMS of bias_deg
-                delta = np.random.default_rng([seed, -1 % 2 ** 32]).normal(0, 1, len(m.ring))
-                delta *= bias_deg / np.sqrt(np.mean(delta ** 2))
-            offset = np.deg2rad(delta) / gaps.min(1)  # (N,) 1/m
+            offset = np.deg2rad(rig if bias_per == "rig" else delta) / gaps.min(1)  # (N,) 1/m
             with h5py.File(pseudo_depth_path(part, m.scene), "r+") as f:
                 for key, k in _image_keys(m):
                     d = f[key]["depth"]
