@@ -39,7 +39,10 @@ systematic error, as of one miscalibrated car; rows tagged "..._rig").
 
 The main rows run for every seed (--seeds 0 1 2); the others once, with the first seed. Seeds
 can run apart (a seed a run, each with its own --out) and be merged: --table A.json B.json
-prints the table of their rows, with the seed-to-seed spread. Columns: scale-aware abs
+prints the table of their rows, with the seed-to-seed spread, and under it every row's gain
+over continued pretraining paired by seed (both start from the same pretraining, so the spread
+they share cancels): mean +- sd, the seeds it wins, the paired t, and the mean gain over the
+larger of the two rows' seed-to-seed spreads (the issue's target: above 1). Columns: scale-aware abs
 rel and delta < 1.25 without median scaling, the median pred/GT scale inside and outside the
 camera overlaps, the multi-view consistency abs rel, and the median predicted / true camera
 travel (translation ratio) and the median cosine between the predicted and the true
@@ -255,6 +258,49 @@ def print_table(rows: list[dict]) -> None:
               f"{m['translation_ratio']:6.3f} | {m['translation_cosine']:6.3f}")
 
 
+def comparator(name: str) -> str:
+    """The fair comparator of a row: continued pretraining of the same departure ("track: ...")."""
+    prefix = name.split(": ", 1)[0] + ": " if ": " in name else ""
+    return prefix + ("continued" if prefix else "continued pretraining")
+
+
+def paired_gains(rows: list[dict]) -> list[dict]:
+    """Every row against its comparator, paired by seed (both start from the same pretraining, so
+    the seed-to-seed spread they share cancels): per row with 2+ seeds in common, the mean and sd
+    of comparator abs rel - row abs rel (> 0: the row is better), the seeds it wins, the paired t
+    and the mean gain over the seed-to-seed spread (the issue's target: > 1). The spread is the
+    larger of the two rows' sds: an sd of 3 seeds is itself noisy, and one row's can be near 0 by
+    chance (continued pretraining, 12 more epochs, seeds 3-5: 0.0006 where the finetuning's is 0.012)."""
+    by = {(r.get("pseudo"), r["row"], r["seed"]): r["abs_rel"] for r in rows}
+    out = []
+    for pseudo, name in dict.fromkeys((p, n) for p, n, _ in by):
+        ref = comparator(name)
+        seeds = sorted(s for p, n, s in by if (p, n) == (pseudo, name) and (pseudo, ref, s) in by)
+        if name == ref or len(seeds) < 2:
+            continue
+        gain = np.array([by[pseudo, ref, s] - by[pseudo, name, s] for s in seeds])
+        spread = max(np.std([by[pseudo, ref, s] for s in seeds]), np.std([by[pseudo, name, s] for s in seeds]))
+        sd = gain.std(ddof=1)
+        out.append({"row": name, "pseudo": pseudo, "against": ref, "seeds": seeds, "gain": float(gain.mean()),
+                    "gain_sd": float(sd), "wins": int((gain > 0).sum()),
+                    "t": float(gain.mean() / (sd / np.sqrt(len(gain)))) if sd > 0 else float("nan"),
+                    "gain_over_spread": float(gain.mean() / spread) if spread > 0 else float("nan")})
+    return out
+
+
+def print_paired(rows: list[dict]) -> None:
+    gains = paired_gains(rows)
+    if not gains:
+        return
+    label = [g["row"] + (f" [{g['pseudo']}]" if g.get("pseudo") else "") for g in gains]
+    width = max([32] + [len(n) for n in label])
+    print("\npaired by seed against continued pretraining (gain = its abs rel - the row's; > 0: the row is better)")
+    print(f"{'row':<{width}} | {'seeds':>5} | {'gain':>15} | {'wins':>5} | {'t':>6} | {'gain/spread':>11}")
+    for name, g in zip(label, gains):
+        print(f"{name:<{width}} | {len(g['seeds']):5d} | {g['gain']:+.3f} +- {g['gain_sd']:.3f} | "
+              f"{g['wins']:>2d}/{len(g['seeds']):<2d} | {g['t']:6.2f} | {g['gain_over_spread']:11.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pre-epochs", type=int, default=10)
@@ -320,6 +366,7 @@ def main() -> None:
     if args.table:
         rows = {(r.get("pseudo"), r["row"], r["seed"]): r for f in args.table for r in json.loads(f.read_text())["rows"]}
         print_table(list(rows.values()))
+        print_paired(list(rows.values()))
         return
     w, h = (int(v) for v in args.size.split("x"))
     model = ModelConfig(height=h, width=w, cvt_depth=args.cvt_depth, encoder_depth=args.encoder_depth,
@@ -407,6 +454,7 @@ def main() -> None:
                 if single:
                     single_rows(prefix, pre, extra)
     print_table(rows)
+    print_paired(rows)
     print(f"total {time.perf_counter() - t_start:.0f} s; epochs of {steps_per_epoch} steps (batch 1)")
 
 

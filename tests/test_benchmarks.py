@@ -11,6 +11,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from conftest import REPO
@@ -49,3 +50,36 @@ def test_benchmark_answers_help(script, answers):
     code, out, error = answers[str(script)]
     assert code == 0, error or out[-2000:]
     assert "usage:" in out
+
+
+def _bench(name: str):
+    """A benchmark script imported as a module (its folder first on sys.path, as when it runs)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(REPO / "benchmarks"))
+    return module
+
+
+def test_training_recipe_paired_gains_hand_computed():
+    bench = _bench("bench_training_recipe")
+    abs_rel = {"track: + finetune": (0.20, 0.25, 0.21, None), "track: continued": (0.22, 0.26, 0.22, 0.30),
+               "pretrain + finetune": (0.30, 0.40, None, None), "continued pretraining": (0.31, 0.38, None, None)}
+    rows = [{"row": name, "seed": seed, "pseudo": "x", "abs_rel": v}
+            for name, values in abs_rel.items() for seed, v in enumerate(values) if v is not None]
+    gains = {g["row"]: g for g in bench.paired_gains(rows)}
+    assert set(gains) == {"track: + finetune", "pretrain + finetune"}  # comparators are not compared with themselves
+    g = gains["track: + finetune"]
+    # gains 0.02, 0.01, 0.01 over the seeds both have (seed 3 has no finetune row)
+    assert g["against"] == "track: continued" and g["seeds"] == [0, 1, 2] and g["wins"] == 3
+    assert g["gain"] == pytest.approx(0.04 / 3)
+    assert g["gain_sd"] == pytest.approx(np.std([0.02, 0.01, 0.01], ddof=1))
+    assert g["t"] == pytest.approx(g["gain"] / (g["gain_sd"] / np.sqrt(3)))
+    # the spread: the larger of the two rows' (the finetune row's 0.0216 here, over 0.0189)
+    assert g["gain_over_spread"] == pytest.approx(g["gain"] / np.std([0.20, 0.25, 0.21]))
+    g = gains["pretrain + finetune"]
+    assert g["against"] == "continued pretraining" and g["wins"] == 1 and g["gain"] == pytest.approx(-0.005)
