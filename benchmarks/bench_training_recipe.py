@@ -270,7 +270,7 @@ def paired_gains(rows: list[dict]) -> list[dict]:
     of comparator abs rel - row abs rel (> 0: the row is better), the seeds it wins, the paired t
     and the mean gain over the seed-to-seed spread (the issue's target: > 1). The spread is the
     larger of the two rows' sds: an sd of 3 seeds is itself noisy, and one row's can be near 0 by
-    chance (continued pretraining, 12 more epochs, seeds 3-5: 0.0006 where the finetuning's is 0.012)."""
+    chance (continued pretraining, 12 more epochs, seeds 3-5: 0.0009 where the finetuning's is 0.012)."""
     by = {(r.get("pseudo"), r["row"], r["seed"]): r["abs_rel"] for r in rows}
     out = []
     for pseudo, name in dict.fromkeys((p, n) for p, n, _ in by):
@@ -289,6 +289,7 @@ def paired_gains(rows: list[dict]) -> list[dict]:
 
 
 def print_paired(rows: list[dict]) -> None:
+    """The table of paired_gains, one line per row it compares."""
     gains = paired_gains(rows)
     if not gains:
         return
