@@ -41,7 +41,7 @@ The main rows run for every seed (--seeds 0 1 2); the others once, with the firs
 can run apart (a seed a run, each with its own --out) and be merged: --table A.json B.json
 prints the table of their rows, with the seed-to-seed spread, and under it every row's gain
 over continued pretraining paired by seed (both start from the same pretraining, so the spread
-they share cancels): mean +- sd, the seeds it wins, the paired t, and the mean gain over the
+they share cancels): mean +- sd, the seeds it wins, the paired t and its p, and the mean gain over the
 larger of the two rows' seed-to-seed spreads (the issue's target: above 1). Columns: scale-aware abs
 rel and delta < 1.25 without median scaling, the median pred/GT scale inside and outside the
 camera overlaps, the multi-view consistency abs rel, and the median predicted / true camera
@@ -82,6 +82,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import h5py  # noqa: E402
 import numpy as np  # noqa: E402
+import scipy.stats  # noqa: E402
 import torch  # noqa: E402
 
 from depth_train.config import ModelConfig, TrainConfig  # noqa: E402
@@ -236,9 +237,14 @@ def score(checkpoint: Path, held: list[Path], train: list[Path]) -> dict:
             **dict(zip(("translation_ratio", "translation_cosine"), held_out_motion(model, held)))}
 
 
+def _label(row: dict) -> str:
+    """A row's name in the tables, with the tag of its pseudo-depth copy."""
+    return row["row"] + (f" [{row['pseudo']}]" if row.get("pseudo") else "")
+
+
 def print_table(rows: list[dict]) -> None:
     """One line per row name: the mean over its seeds, and the seed-to-seed spread of abs rel."""
-    label = {id(r): r["row"] + (f" [{r['pseudo']}]" if r.get("pseudo") else "") for r in rows}
+    label = {id(r): _label(r) for r in rows}
     width = max([32] + [len(n) for n in label.values()])
     print(f"\n{'row':<{width}} | {'seeds':>5} | {'abs rel':>15} | {'ovl':>5} | {'out':>5} | {'train':>5} | {'d<1.25':>6} | "
           f"{'scale':>15} | {'in ovl':>6} | {'outside':>7} | {'consist':>7} | {'transl':>6} | {'t cos':>6}")
@@ -268,7 +274,7 @@ def paired_gains(rows: list[dict]) -> list[dict]:
     """Every row against its comparator, paired by seed (both start from the same pretraining, so
     the seed-to-seed spread they share cancels): per row with 2+ seeds in common, the mean and sd
     of comparator abs rel - row abs rel (> 0: the row is better), the seeds it wins, the paired t
-    and the mean gain over the seed-to-seed spread (the issue's target: > 1). The spread is the
+    with its two-sided p, and the mean gain over the seed-to-seed spread (the issue's target: > 1). The spread is the
     larger of the two rows' sds: an sd of 3 seeds is itself noisy, and one row's can be near 0 by
     chance (continued pretraining, 12 more epochs, seeds 3-5: 0.0009 where the finetuning's is 0.012)."""
     by = {(r.get("pseudo"), r["row"], r["seed"]): r["abs_rel"] for r in rows}
@@ -280,10 +286,10 @@ def paired_gains(rows: list[dict]) -> list[dict]:
             continue
         gain = np.array([by[pseudo, ref, s] - by[pseudo, name, s] for s in seeds])
         spread = max(np.std([by[pseudo, ref, s] for s in seeds]), np.std([by[pseudo, name, s] for s in seeds]))
-        sd = gain.std(ddof=1)
+        test = scipy.stats.ttest_rel([by[pseudo, ref, s] for s in seeds], [by[pseudo, name, s] for s in seeds])
         out.append({"row": name, "pseudo": pseudo, "against": ref, "seeds": seeds, "gain": float(gain.mean()),
-                    "gain_sd": float(sd), "wins": int((gain > 0).sum()),
-                    "t": float(gain.mean() / (sd / np.sqrt(len(gain)))) if sd > 0 else float("nan"),
+                    "gain_sd": float(gain.std(ddof=1)), "wins": int((gain > 0).sum()),
+                    "t": float(test.statistic), "p": float(test.pvalue),
                     "gain_over_spread": float(gain.mean() / spread) if spread > 0 else float("nan")})
     return out
 
@@ -293,13 +299,13 @@ def print_paired(rows: list[dict]) -> None:
     gains = paired_gains(rows)
     if not gains:
         return
-    label = [g["row"] + (f" [{g['pseudo']}]" if g.get("pseudo") else "") for g in gains]
+    label = [_label(g) for g in gains]
     width = max([32] + [len(n) for n in label])
     print("\npaired by seed against continued pretraining (gain = its abs rel - the row's; > 0: the row is better)")
-    print(f"{'row':<{width}} | {'seeds':>5} | {'gain':>15} | {'wins':>5} | {'t':>6} | {'gain/spread':>11}")
+    print(f"{'row':<{width}} | {'seeds':>5} | {'gain':>15} | {'wins':>5} | {'t':>6} | {'p':>5} | {'gain/spread':>11}")
     for name, g in zip(label, gains):
         print(f"{name:<{width}} | {len(g['seeds']):5d} | {g['gain']:+.3f} +- {g['gain_sd']:.3f} | "
-              f"{g['wins']:>2d}/{len(g['seeds']):<2d} | {g['t']:6.2f} | {g['gain_over_spread']:11.2f}")
+              f"{g['wins']:>2d}/{len(g['seeds']):<2d} | {g['t']:6.2f} | {g['p']:5.2f} | {g['gain_over_spread']:11.2f}")
 
 
 def main() -> None:

@@ -77,9 +77,10 @@ def test_training_recipe_paired_gains_hand_computed():
     # gains 0.02, 0.01, 0.01 over the seeds both have (seed 3 has no finetune row)
     assert g["against"] == "track: continued" and g["seeds"] == [0, 1, 2] and g["wins"] == 3
     assert g["gain"] == pytest.approx(0.04 / 3)
-    assert g["gain_sd"] == pytest.approx(np.std([0.02, 0.01, 0.01], ddof=1))
-    assert g["t"] == pytest.approx(g["gain"] / (g["gain_sd"] / np.sqrt(3)))
-    # the spread: the larger of the two rows' (the finetune row's 0.0216 here, over 0.0189)
-    assert g["gain_over_spread"] == pytest.approx(g["gain"] / np.std([0.20, 0.25, 0.21]))
+    assert g["gain_sd"] == pytest.approx(0.01 / np.sqrt(3))  # deviations +2/3, -1/3, -1/3 of 0.01
+    assert g["t"] == pytest.approx(4.0)  # (0.04/3) / (0.01/sqrt(3) / sqrt(3))
+    assert g["p"] == pytest.approx(1 - 4 / np.sqrt(18))  # t with 2 dof: P(|T| > t) = 1 - t / sqrt(t^2 + 2)
+    # the spread: the larger of the two rows' population sds (the finetune row's 0.0216, over 0.0189)
+    assert g["gain_over_spread"] == pytest.approx((0.04 / 3) / 0.021602, rel=1e-4)
     g = gains["pretrain + finetune"]
     assert g["against"] == "continued pretraining" and g["wins"] == 1 and g["gain"] == pytest.approx(-0.005)
