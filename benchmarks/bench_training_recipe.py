@@ -200,13 +200,20 @@ def pixel_ratios(model, manifests: list[Path]) -> tuple[np.ndarray, np.ndarray, 
     return np.concatenate(ratio), np.concatenate(depth), np.concatenate(inside)
 
 
-def overlap_scores(model, manifests: list[Path]) -> dict[str, float]:
+DEPTH_BINS = (0, 5, 10, 20, 40, 80)  # m: ranges of true depth (the pseudo points: 22 / 62 / 15 / 1.3 / 0%)
+
+
+def overlap_scores(model, manifests: list[Path]) -> dict:
     """Median pred/GT and the pixels' mean abs rel, inside and outside the cameras' overlap
-    regions (where the pseudo depths and the spatial loss are, and where neither reaches)."""
-    ratio, _, inside = pixel_ratios(model, manifests)
+    regions (where the pseudo depths and the spatial loss are, and where neither reaches), and the
+    pixels' mean abs rel by range of true depth (DEPTH_BINS; None: no pixel in the range)."""
+    ratio, depth, inside = pixel_ratios(model, manifests)
     err = np.abs(ratio - 1)
+    which = np.digitize(depth, DEPTH_BINS) - 1
     return {"scale_overlap": float(np.median(ratio[inside])), "scale_outside": float(np.median(ratio[~inside])),
-            "abs_rel_overlap": float(err[inside].mean()), "abs_rel_outside": float(err[~inside].mean())}
+            "abs_rel_overlap": float(err[inside].mean()), "abs_rel_outside": float(err[~inside].mean()),
+            "abs_rel_by_depth": [float(err[which == b].mean()) if (which == b).any() else None
+                                 for b in range(len(DEPTH_BINS) - 1)]}
 
 
 @torch.no_grad()
@@ -270,14 +277,15 @@ def comparator(name: str) -> str:
     return prefix + ("continued" if prefix else "continued pretraining")
 
 
-def paired_gains(rows: list[dict]) -> list[dict]:
+def paired_gains(rows: list[dict], value=lambda r: r["abs_rel"]) -> list[dict]:
     """Every row against its comparator, paired by seed (both start from the same pretraining, so
     the seed-to-seed spread they share cancels): per row with 2+ seeds in common, the mean and sd
     of comparator abs rel - row abs rel (> 0: the row is better), the seeds it wins, the paired t
     with its two-sided p, and the mean gain over the seed-to-seed spread (the issue's target: > 1). The spread is the
     larger of the two rows' sds: an sd of 3 seeds is itself noisy, and one row's can be near 0 by
-    chance (continued pretraining, 12 more epochs, seeds 3-5: 0.0009 where the finetuning's is 0.012)."""
-    by = {(r.get("pseudo"), r["row"], r["seed"]): r["abs_rel"] for r in rows}
+    chance (continued pretraining, 12 more epochs, seeds 3-5: 0.0009 where the finetuning's is 0.012).
+    `value` picks another error of a row (None: the row lacks it, and its seed is left out)."""
+    by = {(r.get("pseudo"), r["row"], r["seed"]): v for r in rows if (v := value(r)) is not None}
     out = []
     for pseudo, name in dict.fromkeys((p, n) for p, n, _ in by):
         ref = comparator(name)
@@ -306,6 +314,32 @@ def print_paired(rows: list[dict]) -> None:
     for name, g in zip(label, gains):
         print(f"{name:<{width}} | {len(g['seeds']):5d} | {g['gain']:+.3f} +- {g['gain_sd']:.3f} | "
               f"{g['wins']:>2d}/{len(g['seeds']):<2d} | {g['t']:6.2f} | {g['p']:5.2f} | {g['gain_over_spread']:11.2f}")
+    print_where(rows, width)
+
+
+def _where(key: str, b: int | None = None):
+    """A row's error `key` (its DEPTH_BINS range b), None where the row lacks it (an older run)."""
+    def value(r: dict):
+        v = r.get(key)
+        return v if b is None or v is None else v[b]
+    return value
+
+
+def print_where(rows: list[dict], width: int) -> None:
+    """Where on the held-out pixels the paired gains come from: inside / outside the overlaps and
+    by range of true depth (mean gain over the seeds, and the seeds it wins)."""
+    columns = {"ovl": _where("abs_rel_overlap"), "outside": _where("abs_rel_outside"),
+               **{f"{a}-{b} m": _where("abs_rel_by_depth", i) for i, (a, b) in enumerate(zip(DEPTH_BINS, DEPTH_BINS[1:]))}}
+    gains = {c: {(g["pseudo"], g["row"]): g for g in paired_gains(rows, value)} for c, value in columns.items()}
+    keys = list(dict.fromkeys(k for by in gains.values() for k in by))
+    if not keys:
+        return
+    print("\nwhere the gain is (mean gain in the pixels' abs rel, wins / seeds)")
+    print(f"{'row':<{width}} | " + " | ".join(f"{c:>13}" for c in columns))
+    for key in keys:
+        cells = [f"{g['gain']:+.3f} {g['wins']:>2d}/{len(g['seeds']):<2d}" if (g := gains[c].get(key)) else "-"
+                 for c in columns]
+        print(f"{_label({'row': key[1], 'pseudo': key[0]}):<{width}} | " + " | ".join(f"{c:>13}" for c in cells))
 
 
 def main() -> None:

@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from bench_training_recipe import pixel_ratios, scenes  # noqa: E402
+from bench_training_recipe import DEPTH_BINS, pixel_ratios, scenes  # noqa: E402
 from depth_train.config import ModelConfig, TrainConfig  # noqa: E402
 from depth_train.evaluate import evaluate  # noqa: E402
 from depth_train.train import Trainer, model_from_checkpoint  # noqa: E402
@@ -44,9 +44,6 @@ def parse_set(text: str) -> tuple[list[int], int]:
         return [int(s) for s in streets.split(",")], int(frames)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--sets {text!r}: expected STREET,STREET,...xFRAMES, e.g. 11,12x8")
-
-
-DEPTH_BINS = (0, 5, 10, 20, 40, 80)  # m: the median pred/GT of each range of true depth
 
 
 def scale_row(model, manifest: Path) -> dict:

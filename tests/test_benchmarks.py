@@ -84,3 +84,24 @@ def test_training_recipe_paired_gains_hand_computed():
     assert g["gain_over_spread"] == pytest.approx((0.04 / 3) / 0.021602, rel=1e-4)
     g = gains["pretrain + finetune"]
     assert g["against"] == "continued pretraining" and g["wins"] == 1 and g["gain"] == pytest.approx(-0.005)
+
+
+def test_training_recipe_where_the_gain_is(capsys):
+    bench = _bench("bench_training_recipe")
+    # by-depth abs rel of 5 ranges; seed 2's rows come from an older run without the column
+    by_depth = {("+ finetune", 0): [0.1, 0.2, 0.3, 0.5, None], ("continued", 0): [0.2, 0.2, 0.3, 0.75, None],
+                ("+ finetune", 1): [0.1, 0.1, 0.4, 0.5, None], ("continued", 1): [0.3, 0.2, 0.3, 0.25, None]}
+    rows = [{"row": "track: " + name, "seed": seed, "pseudo": None, "abs_rel": 0.2, "abs_rel_overlap": 0.1,
+             "abs_rel_outside": 0.3, **({"abs_rel_by_depth": by_depth[name, seed]} if seed < 2 else {})}
+            for name in ("+ finetune", "continued") for seed in range(3)]
+    near = bench.paired_gains(rows, bench._where("abs_rel_by_depth", 0))
+    assert len(near) == 1 and near[0]["seeds"] == [0, 1] and near[0]["gain"] == pytest.approx(0.15)
+    assert near[0]["wins"] == 2
+    far = bench.paired_gains(rows, bench._where("abs_rel_by_depth", 3))  # +0.25 and -0.25: no net gain
+    assert far[0]["gain"] == pytest.approx(0.0) and far[0]["wins"] == 1
+    assert bench.paired_gains(rows, bench._where("abs_rel_by_depth", 4)) == []  # no pixels there
+    bench.print_where(rows, 32)
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("track: + finetune")][0]
+    cells = [c.strip() for c in line.split("|")[1:]]
+    # ovl, outside (3 seeds, equal), 0-5 m, 5-10 m, 10-20 m, 20-40 m, 40-80 m
+    assert cells == ["+0.000  0/3", "+0.000  0/3", "+0.150  2/2", "+0.050  1/2", "-0.050  0/2", "+0.000  1/2", "-"]
