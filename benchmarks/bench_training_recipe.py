@@ -42,7 +42,9 @@ can run apart (a seed a run, each with its own --out) and be merged: --table A.j
 prints the table of their rows, with the seed-to-seed spread, and under it every row's gain
 over continued pretraining paired by seed (both start from the same pretraining, so the spread
 they share cancels): mean +- sd, the seeds it wins, the paired t and its p, and the mean gain over the
-larger of the two rows' seed-to-seed spreads (the issue's target: above 1). Columns: scale-aware abs
+larger of the two rows' seed-to-seed spreads (the issue's target: above 1); and under that,
+where the gain is: the same paired gain in the pixels' abs rel inside and outside the overlaps
+and by range of true depth (0-5, 5-10, 10-20, 20-40, 40-80 m). Columns: scale-aware abs
 rel and delta < 1.25 without median scaling, the median pred/GT scale inside and outside the
 camera overlaps, the multi-view consistency abs rel, and the median predicted / true camera
 travel (translation ratio) and the median cosine between the predicted and the true
