@@ -202,7 +202,14 @@ def pixel_ratios(model, manifests: list[Path]) -> tuple[np.ndarray, np.ndarray, 
     return np.concatenate(ratio), np.concatenate(depth), np.concatenate(inside)
 
 
-DEPTH_BINS = (0, 5, 10, 20, 40, 80)  # m: ranges of true depth (the pseudo points: 22 / 62 / 15 / 1.3 / 0%)
+DEPTH_BINS = (0, 5, 10, 20, 40, 80)  # m: ranges of true depth
+
+
+def by_depth_range(values: np.ndarray, depth: np.ndarray, reduce=np.mean) -> list[float | None]:
+    """reduce(values) of the pixels in each DEPTH_BINS range of true depth (M,), None where a range
+    has no pixel."""
+    which = np.digitize(depth, DEPTH_BINS) - 1
+    return [float(reduce(values[which == b])) if (which == b).any() else None for b in range(len(DEPTH_BINS) - 1)]
 
 
 def overlap_scores(model, manifests: list[Path]) -> dict:
@@ -211,11 +218,9 @@ def overlap_scores(model, manifests: list[Path]) -> dict:
     pixels' mean abs rel by range of true depth (DEPTH_BINS; None: no pixel in the range)."""
     ratio, depth, inside = pixel_ratios(model, manifests)
     err = np.abs(ratio - 1)
-    which = np.digitize(depth, DEPTH_BINS) - 1
     return {"scale_overlap": float(np.median(ratio[inside])), "scale_outside": float(np.median(ratio[~inside])),
             "abs_rel_overlap": float(err[inside].mean()), "abs_rel_outside": float(err[~inside].mean()),
-            "abs_rel_by_depth": [float(err[which == b].mean()) if (which == b).any() else None
-                                 for b in range(len(DEPTH_BINS) - 1)]}
+            "abs_rel_by_depth": by_depth_range(err, depth)}
 
 
 @torch.no_grad()
@@ -294,9 +299,9 @@ def paired_gains(rows: list[dict], value=lambda r: r["abs_rel"]) -> list[dict]:
         seeds = sorted(s for p, n, s in by if (p, n) == (pseudo, name) and (pseudo, ref, s) in by)
         if name == ref or len(seeds) < 2:
             continue
-        gain = np.array([by[pseudo, ref, s] - by[pseudo, name, s] for s in seeds])
-        spread = max(np.std([by[pseudo, ref, s] for s in seeds]), np.std([by[pseudo, name, s] for s in seeds]))
-        test = scipy.stats.ttest_rel([by[pseudo, ref, s] for s in seeds], [by[pseudo, name, s] for s in seeds])
+        theirs, ours = (np.array([by[pseudo, n, s] for s in seeds]) for n in (ref, name))
+        gain, spread = theirs - ours, max(theirs.std(), ours.std())
+        test = scipy.stats.ttest_rel(theirs, ours)
         out.append({"row": name, "pseudo": pseudo, "against": ref, "seeds": seeds, "gain": float(gain.mean()),
                     "gain_sd": float(gain.std(ddof=1)), "wins": int((gain > 0).sum()),
                     "t": float(test.statistic), "p": float(test.pvalue),

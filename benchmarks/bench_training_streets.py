@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from bench_training_recipe import DEPTH_BINS, pixel_ratios, scenes  # noqa: E402
+from bench_training_recipe import DEPTH_BINS, by_depth_range, pixel_ratios, scenes  # noqa: E402
 from depth_train.config import ModelConfig, TrainConfig  # noqa: E402
 from depth_train.evaluate import evaluate  # noqa: E402
 from depth_train.train import Trainer, model_from_checkpoint  # noqa: E402
@@ -49,11 +49,9 @@ def parse_set(text: str) -> tuple[list[int], int]:
 def scale_row(model, manifest: Path) -> dict:
     report = evaluate(model, [manifest], max_depth=80)
     ratio, depth, inside = pixel_ratios(model, [manifest])
-    which = np.digitize(depth, DEPTH_BINS) - 1
     return {"abs_rel": report["mean"]["abs_rel"], "scale": report["scale_ratio_median"],
             "scale_overlap": float(np.median(ratio[inside])), "scale_outside": float(np.median(ratio[~inside])),
-            "scale_by_depth": [float(np.median(ratio[which == b])) if (which == b).any() else None
-                               for b in range(len(DEPTH_BINS) - 1)]}
+            "scale_by_depth": by_depth_range(ratio, depth, np.median)}
 
 
 def main() -> None:

@@ -105,3 +105,12 @@ def test_training_recipe_where_the_gain_is(capsys):
     cells = [c.strip() for c in line.split("|")[1:]]
     # ovl, outside (3 seeds, equal), 0-5 m, 5-10 m, 10-20 m, 20-40 m, 40-80 m
     assert cells == ["+0.000  0/3", "+0.000  0/3", "+0.150  2/2", "+0.050  1/2", "-0.050  0/2", "+0.000  1/2", "-"]
+
+
+def test_training_recipe_by_depth_range_hand_computed():
+    bench = _bench("bench_training_recipe")
+    depth = np.array([1.0, 4.0, 7.0, 12.0, 30.0, 30.0, 35.0])  # nothing at 40-80 m
+    values = np.array([0.1, 0.3, 0.5, 0.2, 0.1, 0.4, 0.7])
+    means = bench.by_depth_range(values, depth)
+    assert means[:4] == pytest.approx([0.2, 0.5, 0.2, 0.4]) and means[4] is None
+    assert bench.by_depth_range(values, depth, np.median)[3] == pytest.approx(0.4)
