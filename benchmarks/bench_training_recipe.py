@@ -35,7 +35,11 @@ rel against the clean copy; the rows are then named with the tag "[noiseSIGMA_bi
 their runs kept apart in --work. "--pseudo-noise 0.024 --pseudo-bias 1.5" gives a median abs rel
 of 0.117, the paper's DDAD level (0.024 alone: 0.016, ours on DDAD). The bias is drawn per street
 (it averages out over the training streets) or, with --pseudo-bias-per rig, once for the rig (a
-systematic error, as of one miscalibrated car; rows tagged "..._rig").
+systematic error, as of one miscalibrated car; rows tagged "..._rig"). Our pipeline gives about
+740 points an image on these streets and 1100 on DDAD scene_02; the paper's recipe gives 127 there.
+--pseudo-keep SHARE trains on a sparser copy that keeps that share of the tracks, whole (of the
+same degraded points when combined with the two above; rows tagged "..._keepSHARE"): whether
+the photometric losses gain more where the pseudo depths are as sparse as the paper's.
 
 The main rows run for every seed (--seeds 0 1 2); the others once, with the first seed. Seeds
 can run apart (a seed a run, each with its own --out) and be merged: --table A.json B.json
@@ -55,6 +59,7 @@ translation (t cos: its direction) on the held-out frames.
         [--encoder-weights resnet34.pth] [--out results.json] [--work DIR]
         [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
         [--init-depth-from-pseudo] [--pseudo-noise 0.024] [--pseudo-bias 1.5] [--pseudo-bias-per rig]
+        [--pseudo-keep 0.15]
         [--finetune-pseudo-weight 0.1] [--twins-only] [--skip-plain-finetune]
         [--departures-only] [--main-only]
         [--single-seed-only] [--table A.json B.json]
@@ -124,7 +129,7 @@ def scenes(tmp: Path, frames: int, train_streets: list[int], held_out: list[int]
 
 
 def degraded_pseudo(pseudo: Path, train: list[Path], out: Path, *, noise: float, bias_deg: float,
-                    bias_per: str = "street", seed: int = 0) -> tuple[Path, dict[str, float]]:
+                    bias_per: str = "street", keep: float = 1.0, seed: int = 0) -> tuple[Path, dict[str, float]]:
     """A copy of the pseudo depths with a real rig's errors (--pseudo-noise, --pseudo-bias),
     and its median / p95 abs rel against the clean ones (themselves within 0.1% of the truth).
 
@@ -142,6 +147,9 @@ def degraded_pseudo(pseudo: Path, train: list[Path], out: Path, *, noise: float,
     average out; "rig" draws them once for all streets (scaled to an RMS of bias_deg), as of one
     miscalibrated car: a systematic error that more pseudo-depth supervision cannot average
     away. The noise is the same draw either way, so the two copies differ in the bias only.
+    keep < 1 then keeps that share of the points (see kept_points): a sparser cache with the same
+    errors, a subset of the copy with keep = 1. The stats are those of the kept points, with
+    "points": the share kept.
     """
     streets = [load_manifest(t) for t in train]
     if not all(pseudo_depth_path(out, m.scene).is_file() for m in streets):  # made once per --work
@@ -165,14 +173,45 @@ def degraded_pseudo(pseudo: Path, train: list[Path], out: Path, *, noise: float,
                     z = d[()].astype(np.float64)
                     z = z * np.exp(rng.normal(0, noise, z.shape)) if noise > 0 else z
                     d[...] = (1 / np.maximum(1 / z + offset[k], 1e-3)).astype(np.float32)  # past infinity: 1 km
+                    if keep < 1:
+                        _subset(f[key], kept_points(f[key], keep=keep, seed=seed, street=i, image=key))
         part.rename(out)
-    rel = []
-    for m in streets:
+    rel, n_clean = [], 0
+    for i, m in enumerate(streets):
         with (open_cache(pseudo_depth_path(pseudo, m.scene), PSEUDO_DEPTH_FORMAT) as a,
               open_cache(pseudo_depth_path(out, m.scene), PSEUDO_DEPTH_FORMAT) as b):
-            rel += [np.abs(b[key]["depth"][()] / a[key]["depth"][()] - 1) for key, _ in _image_keys(m)]
+            for key, _ in _image_keys(m):
+                clean = a[key]["depth"][()]
+                rel.append(np.abs(b[key]["depth"][()] / clean[kept_points(a[key], keep=keep, seed=seed, street=i,
+                                                                          image=key)] - 1))
+                n_clean += len(clean)
     rel = np.concatenate(rel)
-    return out, {"median_abs_rel": float(np.median(rel)), "p95_abs_rel": float(np.percentile(rel, 95))}
+    return out, {"median_abs_rel": float(np.median(rel)), "p95_abs_rel": float(np.percentile(rel, 95)),
+                 "points": len(rel) / max(n_clean, 1)}
+
+
+def kept_points(group: h5py.Group, *, keep: float, seed: int, street: int, image: str) -> np.ndarray:
+    """(N,) bool: the points of an image that a --pseudo-keep copy keeps. Whole tracks, each with
+    probability `keep` (a hash of its id, so that a kept point's partners at t-1 and t+1, which the
+    track loss needs, are kept with it), and a point without a track (id -1) with probability
+    `keep`, drawn per image."""
+    n = len(group["depth"])
+    if keep >= 1:
+        return np.ones(n, bool)
+    track = group["track"][()].astype(np.int64) if "track" in group else np.full(n, -1)
+    # Fibonacci hashing: id x 2^32 / golden ratio mod 2^32, spread evenly over [0, 1) for consecutive ids
+    u = ((track.astype(np.uint64) * np.uint64(2654435769) + np.uint64(street * 40503 + seed)) % np.uint64(2 ** 32))
+    u = u.astype(np.float64) / 2 ** 32
+    loose = np.random.default_rng([seed, street, *image.encode()]).random(n)
+    return np.where(track >= 0, u, loose) < keep
+
+
+def _subset(group: h5py.Group, mask: np.ndarray) -> None:
+    """Keep only the masked points in every per-point dataset of an image's group."""
+    for name in list(group):
+        data = group[name][()]
+        del group[name]
+        group.create_dataset(name, data=data[mask])
 
 
 def _image_keys(m) -> list[tuple[str, int]]:
@@ -386,6 +425,10 @@ def main() -> None:
     ap.add_argument("--pseudo-bias-per", choices=("street", "rig"), default="street",
                     help="draw the --pseudo-bias camera errors anew for every street (they average out over "
                          "streets) or once for the rig (one miscalibrated car: systematic; rows tagged '_rig')")
+    ap.add_argument("--pseudo-keep", type=float, default=1.0, metavar="SHARE",
+                    help="< 1: train on a sparser copy of the pseudo depths that keeps this share of the tracks (with "
+                         "--pseudo-noise / --pseudo-bias, of the same degraded points; rows tagged '_keepSHARE'). "
+                         "0.15 gives the paper's density on DDAD scene_02: about 110 points an image against 740")
     ap.add_argument("--warmup-steps", type=int, default=0,
                     help="> 0: every '+ finetune' row also runs with this learning-rate warm-up")
     ap.add_argument("--valid-norm", action="store_true",
@@ -409,6 +452,8 @@ def main() -> None:
                     help="train nothing: print the table of the rows in these --out files (runs of other seeds "
                          "merged; a row and seed found twice is taken once)")
     args = ap.parse_args()
+    if not 0 < args.pseudo_keep <= 1:
+        ap.error(f"--pseudo-keep {args.pseudo_keep:g}: a share of the points, in (0, 1]")
     if set(args.train_streets) & set(args.held_out):
         ap.error(f"--held-out {sorted(set(args.train_streets) & set(args.held_out))} is also a training street")
     if args.table:
@@ -429,14 +474,16 @@ def main() -> None:
         tmp = args.work or Path(scratch)
         train, pseudo, held = scenes(tmp, args.frames, args.train_streets, args.held_out)
         runs, tag, error = tmp / "runs", None, None
-        if args.pseudo_noise > 0 or args.pseudo_bias > 0:
+        if args.pseudo_noise > 0 or args.pseudo_bias > 0 or args.pseudo_keep < 1:
             tag = f"noise{args.pseudo_noise:g}_bias{args.pseudo_bias:g}"
             tag += "_rig" if args.pseudo_bias_per == "rig" and args.pseudo_bias > 0 else ""
+            tag += f"_keep{args.pseudo_keep:g}" if args.pseudo_keep < 1 else ""
             pseudo, error = degraded_pseudo(pseudo, train, tmp / f"pseudo_{tag}", noise=args.pseudo_noise,
-                                            bias_deg=args.pseudo_bias, bias_per=args.pseudo_bias_per)
+                                            bias_deg=args.pseudo_bias, bias_per=args.pseudo_bias_per,
+                                            keep=args.pseudo_keep)
             runs = tmp / f"runs_{tag}"  # the same row names, other training data
-            print(f"pseudo depths {tag}: median abs rel {error['median_abs_rel']:.4f}, "
-                  f"p95 {error['p95_abs_rel']:.4f} against the clean ones", flush=True)
+            print(f"pseudo depths {tag}: {error['points']:.1%} of the points, median abs rel "
+                  f"{error['median_abs_rel']:.4f}, p95 {error['p95_abs_rel']:.4f} against the clean ones", flush=True)
         steps_per_epoch = len(train) * (args.frames - 2)
         base = TrainConfig(model=model, encoder_weights=args.encoder_weights, save_every=10 ** 6,
                            init_depth_from_pseudo=args.init_depth_from_pseudo)

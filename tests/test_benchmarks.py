@@ -114,3 +114,52 @@ def test_training_recipe_by_depth_range_hand_computed():
     means = bench.by_depth_range(values, depth)
     assert means[:4] == pytest.approx([0.2, 0.5, 0.2, 0.4]) and means[4] is None
     assert bench.by_depth_range(values, depth, np.median)[3] == pytest.approx(0.4)
+
+
+def _tracks(folder, manifest, bench) -> dict[str, dict[int, float]]:
+    """Per image of a pseudo-depth copy: track id -> depth."""
+    import h5py
+
+    from sfm_pseudo.cache import pseudo_depth_path
+    from sfm_pseudo.manifest import load_manifest
+    m = load_manifest(manifest)
+    with h5py.File(pseudo_depth_path(folder, m.scene), "r") as f:
+        return {key: dict(zip(f[key]["track"][()].tolist(), f[key]["depth"][()].tolist()))
+                for key, _ in bench._image_keys(m)}
+
+
+def test_training_recipe_sparse_copy_keeps_whole_tracks(surround_scene, surround_pseudo, tmp_path):
+    bench = _bench("bench_training_recipe")
+    dense, _ = bench.degraded_pseudo(surround_pseudo, [surround_scene], tmp_path / "dense", noise=0.05, bias_deg=0.0)
+    sparse, stats = bench.degraded_pseudo(surround_pseudo, [surround_scene], tmp_path / "sparse", noise=0.05,
+                                          bias_deg=0.0, keep=0.3)
+    full, kept = _tracks(dense, surround_scene, bench), _tracks(sparse, surround_scene, bench)
+    all_ids = set().union(*(set(v) for v in full.values()))
+    kept_ids = set().union(*(set(v) for v in kept.values()))
+    assert -1 not in all_ids and len(all_ids) > 500
+    # a track is kept in every image that sees it or in none: the track loss keeps its partners
+    for key in full:
+        assert set(kept[key]) == set(full[key]) & kept_ids
+        # the same degraded points, a subset of the keep = 1 copy (its noise draws)
+        assert all(kept[key][t] == full[key][t] for t in kept[key])
+    assert len(kept_ids) / len(all_ids) == pytest.approx(0.3, abs=0.02)  # Fibonacci hashing: evenly spread
+    n_full, n_kept = sum(map(len, full.values())), sum(map(len, kept.values()))
+    assert stats["points"] == pytest.approx(n_kept / n_full)
+    assert stats["median_abs_rel"] == pytest.approx(0.05 * 0.6745, rel=0.15)  # |exp(N(0, s)) - 1|: s x 0.6745
+
+
+def test_training_recipe_kept_points_without_tracks(tmp_path):
+    import h5py
+    bench = _bench("bench_training_recipe")
+    with h5py.File(tmp_path / "p.h5", "w") as f:
+        f["a/depth"], f["a/track"] = np.ones(4000, np.float32), np.full(4000, -1)
+        f["b/depth"], f["b/track"] = np.ones(4000, np.float32), np.full(4000, -1)
+        keep = {k: bench.kept_points(f[k], keep=0.25, seed=0, street=0, image=k) for k in "ab"}
+        assert keep["a"].mean() == pytest.approx(0.25, abs=0.03)  # drawn per point: binomial spread
+        assert (keep["a"] != keep["b"]).any()  # drawn per image
+        assert (bench.kept_points(f["a"], keep=0.25, seed=0, street=0, image="a") == keep["a"]).all()
+        assert bench.kept_points(f["a"], keep=1.0, seed=0, street=0, image="a").all()
+        f["a/uv"] = np.arange(8000, dtype=np.float32).reshape(4000, 2)
+        bench._subset(f["a"], keep["a"])
+        assert len(f["a/depth"]) == len(f["a/track"]) == keep["a"].sum()
+        assert (f["a/uv"][()][:, 0] == 2 * np.flatnonzero(keep["a"])).all()  # rows stay aligned
