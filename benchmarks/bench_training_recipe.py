@@ -199,9 +199,9 @@ def kept_points(group: h5py.Group, *, keep: float, seed: int, street: int, image
     if keep >= 1:
         return np.ones(n, bool)
     track = group["track"][()].astype(np.int64) if "track" in group else np.full(n, -1)
-    # Fibonacci hashing: id x 2^32 / golden ratio mod 2^32, spread evenly over [0, 1) for consecutive ids
-    u = ((track.astype(np.uint64) * np.uint64(2654435769) + np.uint64(street * 40503 + seed)) % np.uint64(2 ** 32))
-    u = u.astype(np.float64) / 2 ** 32
+    # Fibonacci hashing: the fractional part of id / golden ratio, spread evenly over [0, 1) for
+    # consecutive ids (-1 wraps to a value that `loose` replaces)
+    u = (track.astype(np.uint64) * np.uint64(2654435769) + np.uint64(street * 40503 + seed)) % np.uint64(2 ** 32) / 2 ** 32
     loose = np.random.default_rng([seed, street, *image.encode()]).random(n)
     return np.where(track >= 0, u, loose) < keep
 
