@@ -440,6 +440,14 @@ def _train_options(fn):
         opt("--finetune-pseudo-weight", field="finetune_pseudo_weight", type=FiniteRange(0),
             help="finetune: keep this weight of the pseudo-depth L1 as a scale and shape anchor (needs --pseudo; "
                  "not in SurroundDepth, whose finetuning has no SfM term; 0 = off)."),
+        opt("--finetune-pseudo-shape/--finetune-pseudo-metric", field="finetune_pseudo_shape",
+            help="finetune: the kept pseudo-depth term compares only the shape (log depth up to each image's "
+                 "scale), so that it holds the structure and leaves the scale to the photometric losses, or "
+                 "the metric depths (the L1 in metres of pretraining)."),
+        opt("--sigma-weighting/--uniform-weighting", field="sigma_weighting",
+            help="Weight each pseudo-depth point by 1 / its sigma (the triangulation's depth uncertainty), in "
+                 "pretraining's term and in finetuning's kept one, so that the sharpest (near, wide-angle) points "
+                 "count most (a departure), or all points alike (the recipe)."),
         opt("--spatial-weight", field="spatial_weight", type=FiniteRange(0),
             help="finetune: weight of the spatial photometric loss at every scale (0 = temporal only)."),
         opt("--spatial-norm", field="spatial_norm", type=click.Choice(["all", "valid"]),

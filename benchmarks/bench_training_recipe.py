@@ -18,7 +18,9 @@ points' temporal tracks): "velocity: ..." and "track: ..." rows, side by side wi
 recipe's in the same run. --warmup-steps W adds a twin of every "+ finetune" row whose
 learning rate ramps up over its first W steps, --valid-norm one with the spatial loss averaged
 over the overlap's valid pixels, --finetune-pseudo-weight W one that keeps W x the pseudo-depth
-term (warmed up too when --warmup-steps is given); --twins-only runs of the main rows only the
+term (warmed up too when --warmup-steps is given; with --pseudo-term-sigma each point weighted by
+1 / its triangulation sigma, with --pseudo-term-shape comparing only the shape, log depth up to
+each image's scale); --twins-only runs of the main rows only the
 pretraining and those twins (training on the CPU is deterministic at a given thread count, so
 the rows of an earlier run with the same seeds and threads stand; another thread count moves
 them in the third digit); --skip-plain-finetune
@@ -60,7 +62,7 @@ translation (t cos: its direction) on the held-out frames.
         [--velocity-weight 0.1] [--track-weight 10] [--warmup-steps 12] [--valid-norm]
         [--init-depth-from-pseudo] [--pseudo-noise 0.024] [--pseudo-bias 1.5] [--pseudo-bias-per rig]
         [--pseudo-keep 0.15]
-        [--finetune-pseudo-weight 0.1] [--twins-only] [--skip-plain-finetune]
+        [--finetune-pseudo-weight 0.1] [--pseudo-term-sigma] [--pseudo-term-shape] [--twins-only] [--skip-plain-finetune]
         [--departures-only] [--main-only]
         [--single-seed-only] [--table A.json B.json]
 
@@ -436,6 +438,15 @@ def main() -> None:
     ap.add_argument("--finetune-pseudo-weight", type=float, default=0.0,
                     help="> 0: every '+ finetune' row also runs keeping the pseudo-depth term at this weight (with "
                          "the warm-up of --warmup-steps, if given)")
+    ap.add_argument("--pseudo-term-sigma", action="store_true",
+                    help="with --finetune-pseudo-weight: the kept term weights each point by 1 / its sigma (the "
+                         "triangulation's depth uncertainty), so that it holds the near points, where the "
+                         "triangulation is sharpest, and leaves the far ones to the photometric losses; "
+                         "rows '... + pseudo term 1/sigma'")
+    ap.add_argument("--pseudo-term-shape", action="store_true",
+                    help="with --finetune-pseudo-weight: the kept term compares only the shape (log depth up to "
+                         "each image's scale), so that it holds the structure and leaves the scale to the "
+                         "photometric losses; rows '... + pseudo term shape'")
     ap.add_argument("--twins-only", action="store_true",
                     help="of the main rows, only the pretraining and the '+ finetune' twins (warm-up, valid norm, "
                          "pseudo term): the others are deterministic at a thread count, so an earlier run's rows stand")
@@ -454,6 +465,8 @@ def main() -> None:
     args = ap.parse_args()
     if not 0 < args.pseudo_keep <= 1:
         ap.error(f"--pseudo-keep {args.pseudo_keep:g}: a share of the points, in (0, 1]")
+    if (args.pseudo_term_sigma or args.pseudo_term_shape) and not args.finetune_pseudo_weight > 0:
+        ap.error("--pseudo-term-sigma and --pseudo-term-shape change the term of --finetune-pseudo-weight: give that too")
     if set(args.train_streets) & set(args.held_out):
         ap.error(f"--held-out {sorted(set(args.train_streets) & set(args.held_out))} is also a training street")
     if args.table:
@@ -516,8 +529,10 @@ def main() -> None:
                     run(prefix + names[1], seed, "finetune", F, init=pre, **extra)
                 if args.finetune_pseudo_weight > 0:  # with --warmup-steps, warmed up too: the preset plus the term
                     warm = {"warmup_steps": args.warmup_steps} if args.warmup_steps > 0 else {}
-                    run(prefix + names[1] + (" + warm-up" if warm else "") + " + pseudo term", seed, "finetune", F,
-                        init=pre, finetune_pseudo_weight=args.finetune_pseudo_weight, **warm, **extra)
+                    term = {"finetune_pseudo_shape": args.pseudo_term_shape, "sigma_weighting": args.pseudo_term_sigma}
+                    run(prefix + names[1] + (" + warm-up" if warm else "") + " + pseudo term"
+                        + " shape" * args.pseudo_term_shape + " 1/sigma" * args.pseudo_term_sigma, seed, "finetune", F,
+                        init=pre, finetune_pseudo_weight=args.finetune_pseudo_weight, **warm, **term, **extra)
                 if args.warmup_steps > 0:
                     run(prefix + names[1] + " + warm-up", seed, "finetune", F, init=pre,
                         warmup_steps=args.warmup_steps, **extra)

@@ -119,6 +119,19 @@ def sparse_depth_loss(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tenso
     return image_mean((pred - target).abs(), torch.ones_like(target) if weight is None else weight)
 
 
+def shape_depth_loss(depth: torch.Tensor, uv: torch.Tensor, target: torch.Tensor,
+                     weight: torch.Tensor | None = None) -> torch.Tensor:
+    """The pseudo depths' shape without their scale: the L1 of log(pred / target) after each
+    image's weighted mean of it is taken out, the weighted mean of each image, averaged over the
+    images that have points. Shapes as sparse_depth_loss. Scaling an image's depths leaves it
+    unchanged, so it holds the structure (which points are nearer than which, by how much) and
+    leaves the scale to the other terms; relative, so a near point weighs as much as a far one."""
+    w = torch.ones_like(target) if weight is None else weight
+    log_ratio = torch.log(sample_depth(depth, uv).clamp_min(1e-3)) - torch.log(target.clamp_min(1e-3))
+    offset = (log_ratio * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp_min(1e-12)
+    return image_mean((log_ratio - offset).abs(), w)
+
+
 def image_mean(err: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """The weighted mean of each image's errors err (B, ...), weight of the same shape (0 =
     not counted), averaged over the images with any weight; a zero that keeps the graph when

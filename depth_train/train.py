@@ -43,7 +43,7 @@ from sfm_pseudo.lock import output_lock
 
 from .data import DataConfig, SurroundDataset
 from .distributed import check_device, init_distributed
-from .losses import (scale_ratio, smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss,
+from .losses import (scale_ratio, shape_depth_loss, smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss,
                      track_loss, translation_ratio, velocity_loss, warp)
 from .config import TrainConfig
 from .networks import SurroundDepthModel
@@ -172,8 +172,8 @@ class Trainer:
                 weight = flat(b["pseudo_weight"])
                 if cfg.sigma_weighting:
                     weight = weight / flat(b["pseudo_sigma"]).clamp_min(1e-3)
-                losses["pseudo"] = losses["pseudo"] + sparse_depth_loss(d, flat(b["pseudo_uv"]), flat(b["pseudo_depth"]),
-                                                                        weight)
+                term = shape_depth_loss if cfg.finetune_pseudo_shape and not pretrain else sparse_depth_loss
+                losses["pseudo"] = losses["pseudo"] + term(d, flat(b["pseudo_uv"]), flat(b["pseudo_depth"]), weight)
             if not pretrain:
                 losses["spatial"] = losses["spatial"] + self._spatial(out, s)
         n_scales = len(out["depth"])

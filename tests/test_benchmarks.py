@@ -163,3 +163,15 @@ def test_training_recipe_kept_points_without_tracks(tmp_path):
         bench._subset(f["a"], keep["a"])
         assert len(f["a/depth"]) == len(f["a/track"]) == keep["a"].sum()
         assert (f["a/uv"][()][:, 0] == 2 * np.flatnonzero(keep["a"])).all()  # rows stay aligned
+
+
+@pytest.mark.parametrize("flag", ["--pseudo-term-shape", "--pseudo-term-sigma"])
+def test_training_recipe_refuses_a_pseudo_term_option_without_the_term(flag, monkeypatch, capsys):
+    """The two options change the term of --finetune-pseudo-weight: alone they are refused before
+    anything is rendered or trained."""
+    bench = _bench("bench_training_recipe")
+    monkeypatch.setattr(sys, "argv", ["bench_training_recipe.py", flag])
+    with pytest.raises(SystemExit) as exc:
+        bench.main()
+    assert exc.value.code == 2
+    assert "--finetune-pseudo-weight" in capsys.readouterr().err

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from depth_train.losses import (photometric_error, smoothness_loss, sparse_depth_loss, spatial_loss,
-                                temporal_loss, warp)
+from depth_train.losses import (photometric_error, shape_depth_loss, smoothness_loss, sparse_depth_loss,
+                                spatial_loss, temporal_loss, warp)
 from sfm_pseudo.gt import true_correspondences
 from sfm_pseudo.images import read_image
 from sfm_pseudo.manifest import load_manifest
@@ -85,6 +85,49 @@ def test_sparse_depth_loss_is_zero_at_gt_and_grows_with_scale(sample):
     weight[0, :10] = 1
     np.testing.assert_allclose(sparse_depth_loss(depth * 1.2, uv, target, weight).item(),
                                0.2 * target[0, :10].mean().item(), rtol=1e-4)
+
+
+def test_shape_depth_loss_ignores_each_images_scale(sample):
+    """Zero at the truth and at the truth times any scale per image; a shape error costs the
+    same at either scale."""
+    fr = sample.frames[0]
+    depth = torch.cat([_depth(fr, "CAM_FRONT"), _depth(fr, "CAM_BACK")])
+    rng = np.random.default_rng(0)
+    uv, target = [], []
+    for d in depth[:, 0].numpy():
+        v, u = np.nonzero(d > 0)
+        pick = rng.choice(len(u), 100, replace=False)
+        uv.append(np.stack([u[pick], v[pick]], 1))
+        target.append(d[v[pick], u[pick]])
+    uv, target = torch.tensor(np.stack(uv), dtype=torch.float32), torch.tensor(np.stack(target))
+    scales = torch.tensor([1.3, 0.6]).view(2, 1, 1, 1)
+    assert shape_depth_loss(depth, uv, target) < 1e-5
+    assert shape_depth_loss(depth * scales, uv, target) < 1e-5
+    assert sparse_depth_loss(depth * scales, uv, target) > 0.5  # the metric term sees the scale
+    warped = depth ** 1.1  # far points stretched more than near ones: a shape error
+    lost = shape_depth_loss(warped, uv, target)
+    assert lost > 0.01
+    np.testing.assert_allclose(shape_depth_loss(warped * scales, uv, target).item(), lost.item(), rtol=1e-4)
+
+
+def test_shape_depth_loss_hand_computed():
+    """Two points of one image, log ratios 0 and log 2 around their mean log(2)/2: each off by
+    log(2)/2; with weights 3 and 1 the mean is log(2)/4 and the offsets 1/4 and 3/4 of log 2,
+    weighted mean (3 x 1/4 + 1 x 3/4) / 4 x log 2 = 3/8 log 2. Padding (weight 0) is left out."""
+    depth = torch.tensor([[2.0, 4.0, 9.0]]).expand(2, 3)[None, None]  # (1, 1, 2, 3), rows alike
+    uv = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]])
+    target = torch.tensor([[2.0, 2.0, 1.0]])
+    np.testing.assert_allclose(shape_depth_loss(depth, uv, target, torch.tensor([[1.0, 1.0, 0.0]])).item(),
+                               np.log(2) / 2, rtol=1e-5)
+    np.testing.assert_allclose(shape_depth_loss(depth, uv, target, torch.tensor([[3.0, 1.0, 0.0]])).item(),
+                               3 / 8 * np.log(2), rtol=1e-5)
+
+
+def test_shape_depth_loss_gradcheck():
+    depth = (torch.rand(2, 1, 4, 5, dtype=torch.float64) + 1).requires_grad_()
+    uv = torch.tensor([[[0.5, 0.5], [2.2, 1.7], [3.6, 2.9]]] * 2, dtype=torch.float64)
+    target = torch.rand(2, 3, dtype=torch.float64) + 1
+    assert torch.autograd.gradcheck(lambda d: shape_depth_loss(d, uv, target), (depth,))
 
 
 def test_smoothness_is_zero_for_flat_disparity_and_edge_aware():

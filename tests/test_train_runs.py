@@ -145,3 +145,48 @@ def test_finetuning_can_keep_the_pseudo_depth_term(surround_scene, surround_pseu
     assert "pseudo" not in plain.compute_losses(plain.process_batch(batch))
     with pytest.raises(InputError, match="--finetune-pseudo-weight"):
         Trainer(cfg, [surround_scene], pseudo_dir=None, run=tmp_path / "d")
+
+
+def test_sigma_weighting_weights_each_pseudo_point_by_its_confidence(surround_scene, surround_pseudo, tmp_path):
+    """sigma_weighting: the pseudo-depth term is each image's 1/sigma-weighted mean. With every
+    sigma but one point's per image made huge, the term is that point's error alone: what the
+    unweighted term gives when only that point is kept."""
+    batch = {k: v[None] for k, v in Trainer(TrainConfig(stage="pretrain", epochs=1, model=SMALL), [surround_scene],
+                                             pseudo_dir=surround_pseudo, run=tmp_path / "data").data[0].items()}
+    keep = batch["pseudo_weight"] > 0  # (1, N, P)
+    first = keep & (keep.cumsum(-1) == 1)  # each image's first real point
+    sharp = batch | {"pseudo_sigma": torch.where(first, 0.05, 1e9)}
+    only = batch | {"pseudo_weight": first.float()}
+    terms = []
+    for sigma_weighting, b in ((True, sharp), (False, only), (False, batch)):
+        cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL, jitter=0.0, finetune_pseudo_weight=0.1,
+                          sigma_weighting=sigma_weighting)
+        trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / f"r{len(terms)}", init=None)
+        torch.manual_seed(0)
+        trainer.model.eval()
+        with torch.no_grad():
+            terms.append(float(trainer.compute_losses(trainer.process_batch(b))["pseudo"]))
+    assert first.any(-1).sum() >= 2
+    assert terms[0] == pytest.approx(terms[1], rel=1e-4)
+    assert abs(terms[1] - terms[2]) > 1e-3 * terms[2]  # one point is not the mean of all: the check can fail
+
+
+def test_finetuning_can_keep_only_the_shape_of_the_pseudo_depths(surround_scene, surround_pseudo, tmp_path):
+    """finetune_pseudo_shape: the kept term ignores each image's scale (the pseudo depths doubled
+    leave it as it is, where the metric term changes), and it needs finetune_pseudo_weight."""
+    batch = {k: v[None] for k, v in Trainer(TrainConfig(stage="pretrain", epochs=1, model=SMALL), [surround_scene],
+                                             pseudo_dir=surround_pseudo, run=tmp_path / "data").data[0].items()}
+    doubled = batch | {"pseudo_depth": batch["pseudo_depth"] * 2}
+    terms = {}
+    for shape in (True, False):
+        cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL, jitter=0.0, finetune_pseudo_weight=0.5,
+                          finetune_pseudo_shape=shape)
+        trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / f"r{shape}")
+        trainer.model.eval()
+        with torch.no_grad():
+            terms[shape] = [float(trainer.compute_losses(trainer.process_batch(b))["pseudo"]) for b in (batch, doubled)]
+    assert terms[True][0] > 0
+    assert terms[True][1] == pytest.approx(terms[True][0], rel=1e-4)
+    assert abs(terms[False][1] - terms[False][0]) > 0.1 * terms[False][0]
+    with pytest.raises(ValueError, match="finetune_pseudo_shape"):
+        TrainConfig(stage="finetune", finetune_pseudo_shape=True)
