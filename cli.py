@@ -26,9 +26,10 @@ EXTRACT = {"overlap": EXTRACT_PRESETS["overlap"], "paper": EXTRACT_PRESETS["pape
 TRIANGULATE = {"default": TRIANGULATE_PRESETS["default"], "paper": TRIANGULATE_PRESETS["paper"]}
 # recipe = SurroundDepth's, faithfully; metric = the departures that keep and improve the scale in
 # benchmarks/bench_training_recipe.py (the pose supervised by the pseudo tracks, a warm-up, a start
-# at the pseudo depths).
+# at the pseudo depths, finetuning that keeps the pseudo depths' shape but not their scale).
 TRAIN = {"recipe": TrainConfig(), "metric": TrainConfig(track_weight=10.0, warmup_steps=100,
-                                                       init_depth_from_pseudo=True)}
+                                                       init_depth_from_pseudo=True, finetune_pseudo_weight=0.5,
+                                                       finetune_pseudo_shape=True)}
 
 
 def handles_errors(fn):

@@ -85,8 +85,8 @@ class TrainConfig:
     # temporal + spatial_weight x spatial + smoothness.
     pseudo_weight: float = 0.1
     finetune_pseudo_weight: float = 0.0  # > 0: finetuning keeps this x the pseudo-depth L1 (a departure)
-    # with finetune_pseudo_weight: the kept term compares only the shape (log depth up to each
-    # image's scale, losses.shape_depth_loss), so the photometric losses can correct the SfM scale
+    # the kept term (finetune_pseudo_weight > 0; at 0 there is none to shape) compares only the shape
+    # (log depth up to each image's scale, losses.shape_depth_loss): the photometric losses set the scale
     finetune_pseudo_shape: bool = False
     sigma_weighting: bool = False  # weight pseudo points by 1 / sigma (a departure)
     spatial_weight: float = 0.075
@@ -111,8 +111,6 @@ class TrainConfig:
             raise ValueError(f"stage must be one of {STAGES}, got '{self.stage}'")
         if self.spatial_norm not in SPATIAL_NORMS:
             raise ValueError(f"spatial_norm must be one of {SPATIAL_NORMS}, got '{self.spatial_norm}'")
-        if self.stage == "finetune" and self.finetune_pseudo_shape and not self.finetune_pseudo_weight > 0:
-            raise ValueError("finetune_pseudo_shape shapes the term of finetune_pseudo_weight, which is 0")
         if not 0 <= self.jitter <= 1:
             raise ValueError(f"jitter is a probability, got {self.jitter}")
 

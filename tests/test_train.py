@@ -71,10 +71,17 @@ def _finetune(scene, pseudo, pretrained, run, steps: int = 20, **extra) -> dict:
 def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scale(surround_scene, surround_pseudo,
                                                                                   pretrained, pretrained_scores,
                                                                                   tmp_path):
-    """The metric preset's finetuning (the recipe's losses + the track loss, a 10-step warm-up)
-    from a pretrained checkpoint: the scale moves by less than 5% and the depth improves."""
+    """The metric preset's finetuning (the recipe's losses + the track loss + the pseudo depths'
+    shape term; a 10-step warm-up here) from a pretrained checkpoint: the scale moves by less
+    than 5% and the depth improves."""
+    from cli import TRAIN
+
+    metric = TRAIN["metric"]
     before = pretrained_scores
-    after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", track_weight=10.0, warmup_steps=10)
+    after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", warmup_steps=10,
+                      track_weight=metric.track_weight, finetune_pseudo_weight=metric.finetune_pseudo_weight,
+                      finetune_pseudo_shape=metric.finetune_pseudo_shape)
+    assert metric.finetune_pseudo_shape and metric.finetune_pseudo_weight > 0
     assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
     assert after["mean"]["abs_rel"] < before["mean"]["abs_rel"]
 

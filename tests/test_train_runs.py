@@ -107,9 +107,13 @@ def test_train_refuses_a_locked_run_folder_and_scenes_without_targets(surround_s
     assert res.exit_code == 2 and "--velocity-weight" in res.output and "no scene has world poses" in res.output
     res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "norm"), "--spatial-norm", "overlap"])
     assert res.exit_code == 2 and "--spatial-norm" in res.output
-    # The metric preset supervises the pose with the pseudo tracks: finetuning without --pseudo is refused.
+    # The metric preset keeps the pseudo depths' shape and supervises the pose with their tracks:
+    # finetuning without --pseudo is refused, and so it is without the shape term (weight 0).
     res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
                                     str(tmp_path / "metric"), "--preset", "metric"])
+    assert res.exit_code == 2 and "--finetune-pseudo-weight" in res.output and "needs the pseudo" in res.output
+    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
+                                    str(tmp_path / "metric"), "--preset", "metric", "--finetune-pseudo-weight", "0"])
     assert res.exit_code == 2 and "--track-weight" in res.output and "needs pseudo depths" in res.output
     (tmp_path / "cfg.json").write_text("{}")
     res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "both"), "--preset", "metric", "--config",
@@ -173,7 +177,7 @@ def test_sigma_weighting_weights_each_pseudo_point_by_its_confidence(surround_sc
 
 def test_finetuning_can_keep_only_the_shape_of_the_pseudo_depths(surround_scene, surround_pseudo, tmp_path):
     """finetune_pseudo_shape: the kept term ignores each image's scale (the pseudo depths doubled
-    leave it as it is, where the metric term changes), and it needs finetune_pseudo_weight."""
+    leave it as it is, where the metric term changes)."""
     batch = {k: v[None] for k, v in Trainer(TrainConfig(stage="pretrain", epochs=1, model=SMALL), [surround_scene],
                                              pseudo_dir=surround_pseudo, run=tmp_path / "data").data[0].items()}
     doubled = batch | {"pseudo_depth": batch["pseudo_depth"] * 2}
@@ -188,5 +192,3 @@ def test_finetuning_can_keep_only_the_shape_of_the_pseudo_depths(surround_scene,
     assert terms[True][0] > 0
     assert terms[True][1] == pytest.approx(terms[True][0], rel=1e-4)
     assert abs(terms[False][1] - terms[False][0]) > 0.1 * terms[False][0]
-    with pytest.raises(ValueError, match="finetune_pseudo_shape"):
-        TrainConfig(stage="finetune", finetune_pseudo_shape=True)
