@@ -439,8 +439,9 @@ def _train_options(fn):
         opt("--pseudo-weight", field="pseudo_weight", type=FiniteRange(0),
             help="pretrain: weight of the pseudo-depth L1 (metres) at every scale."),
         opt("--finetune-pseudo-weight", field="finetune_pseudo_weight", type=FiniteRange(0),
-            help="finetune: keep this weight of the pseudo-depth L1 as a scale and shape anchor (needs --pseudo; "
-                 "not in SurroundDepth, whose finetuning has no SfM term; 0 = off)."),
+            help="finetune: keep this weight of the pseudo-depth term (the metric L1 in metres, or with "
+                 "--finetune-pseudo-shape only the shape) as an anchor (needs --pseudo; not in SurroundDepth, whose "
+                 "finetuning has no SfM term; 0 = off)."),
         opt("--finetune-pseudo-shape/--finetune-pseudo-metric", field="finetune_pseudo_shape",
             help="finetune: the kept pseudo-depth term compares only the shape (log depth up to each image's "
                  "scale), so that it holds the structure and leaves the scale to the photometric losses, or "

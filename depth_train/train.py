@@ -328,6 +328,9 @@ class Trainer:
         # A field newer than the checkpoint (here or in its model) had its default there.
         mine = _defining(self.cfg.to_dict())
         theirs = _with_defaults(_defining(state["config"]), _defining(TrainConfig().to_dict()))
+        if self.cfg.stage == "pretrain":  # what only finetuning reads (a preset sets it for both stages)
+            for k in FINETUNE_ONLY_FIELDS:
+                mine.pop(k, None), theirs.pop(k, None)
         if mine != theirs:
             changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             raise InputError(last, "config", f"made with another config ({', '.join(changed)} differ); use a new "
@@ -340,6 +343,7 @@ class Trainer:
 
 
 RUNTIME_FIELDS = ("epochs", "device", "num_workers", "save_every", "keep_checkpoints")  # may change when a run resumes
+FINETUNE_ONLY_FIELDS = ("finetune_pseudo_weight", "finetune_pseudo_shape")  # do not define a pretraining run
 
 
 def _with_defaults(config: dict, defaults: dict) -> dict:

@@ -66,9 +66,13 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surro
     torch.save(state, last)
     assert Trainer(dataclasses.replace(longer, epochs=3), [surround_scene], pseudo_dir=surround_pseudo,
                    run=tmp_path / "r").epoch == 2
-    with pytest.raises(InputError, match="finetune_pseudo_weight differ"):
-        Trainer(dataclasses.replace(longer, epochs=3, finetune_pseudo_weight=0.1), [surround_scene],
-                pseudo_dir=surround_pseudo, run=tmp_path / "r")
+    with pytest.raises(InputError, match="model differ"):
+        Trainer(dataclasses.replace(longer, epochs=3, model=dataclasses.replace(SMALL, precision="bf16")),
+                [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
+    # What only finetuning reads does not define a pretraining run (a preset that gained a
+    # finetuning term still extends the pretraining it made before).
+    assert Trainer(dataclasses.replace(longer, epochs=3, finetune_pseudo_weight=0.5, finetune_pseudo_shape=True),
+                   [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r").epoch == 2
 
 
 def test_train_refuses_a_locked_run_folder_and_scenes_without_targets(surround_scene, surround_pseudo, tmp_path):
