@@ -327,10 +327,7 @@ class Trainer:
         state = load_checkpoint(last)
         # A field newer than the checkpoint (here or in its model) had its default there.
         mine = _defining(self.cfg.to_dict())
-        theirs = _with_defaults(_defining(state["config"]), _defining(TrainConfig().to_dict()))
-        if self.cfg.stage == "pretrain":  # what only finetuning reads (a preset sets it for both stages)
-            for k in FINETUNE_ONLY_FIELDS:
-                mine.pop(k, None), theirs.pop(k, None)
+        theirs = _defining(_with_defaults(state["config"], TrainConfig().to_dict()))
         if mine != theirs:
             changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             raise InputError(last, "config", f"made with another config ({', '.join(changed)} differ); use a new "
@@ -343,7 +340,8 @@ class Trainer:
 
 
 RUNTIME_FIELDS = ("epochs", "device", "num_workers", "save_every", "keep_checkpoints")  # may change when a run resumes
-FINETUNE_ONLY_FIELDS = ("finetune_pseudo_weight", "finetune_pseudo_shape")  # do not define a pretraining run
+# read by finetuning only: a preset sets them for both stages, and they do not define a pretraining
+FINETUNE_ONLY_FIELDS = ("finetune_pseudo_weight", "finetune_pseudo_shape")
 
 
 def _with_defaults(config: dict, defaults: dict) -> dict:
@@ -356,8 +354,10 @@ def _with_defaults(config: dict, defaults: dict) -> dict:
 
 def _defining(config: dict) -> dict:
     """The fields of a TrainConfig that define a run (what a resume must keep): all but the
-    runtime settings, so a run can be extended (more epochs) or moved to another device."""
-    return {k: v for k, v in json.loads(json.dumps(config)).items() if k not in RUNTIME_FIELDS}
+    runtime settings, so a run can be extended (more epochs) or moved to another device, and
+    for a pretraining all but the fields only finetuning reads."""
+    skip = RUNTIME_FIELDS + (FINETUNE_ONLY_FIELDS if config.get("stage") == "pretrain" else ())
+    return {k: v for k, v in json.loads(json.dumps(config)).items() if k not in skip}
 
 
 class _Forward(nn.Module):

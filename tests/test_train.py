@@ -77,11 +77,11 @@ def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scal
     from cli import TRAIN
 
     metric = TRAIN["metric"]
+    assert metric.finetune_pseudo_shape and metric.finetune_pseudo_weight > 0  # the term is exercised
     before = pretrained_scores
     after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", warmup_steps=10,
                       track_weight=metric.track_weight, finetune_pseudo_weight=metric.finetune_pseudo_weight,
                       finetune_pseudo_shape=metric.finetune_pseudo_shape)
-    assert metric.finetune_pseudo_shape and metric.finetune_pseudo_weight > 0
     assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
     assert after["mean"]["abs_rel"] < before["mean"]["abs_rel"]
 

@@ -62,10 +62,13 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surro
     # the option is now set to something else.
     last = tmp_path / "r" / "checkpoints" / "last.pt"
     state = torch.load(last, weights_only=False)
-    del state["config"]["finetune_pseudo_weight"], state["config"]["model"]["precision"]
+    del state["config"]["track_weight"], state["config"]["model"]["precision"]
     torch.save(state, last)
     assert Trainer(dataclasses.replace(longer, epochs=3), [surround_scene], pseudo_dir=surround_pseudo,
                    run=tmp_path / "r").epoch == 2
+    with pytest.raises(InputError, match="track_weight differ"):
+        Trainer(dataclasses.replace(longer, epochs=3, track_weight=1.0), [surround_scene], pseudo_dir=surround_pseudo,
+                run=tmp_path / "r")
     with pytest.raises(InputError, match="model differ"):
         Trainer(dataclasses.replace(longer, epochs=3, model=dataclasses.replace(SMALL, precision="bf16")),
                 [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
@@ -155,44 +158,52 @@ def test_finetuning_can_keep_the_pseudo_depth_term(surround_scene, surround_pseu
         Trainer(cfg, [surround_scene], pseudo_dir=None, run=tmp_path / "d")
 
 
-def test_sigma_weighting_weights_each_pseudo_point_by_its_confidence(surround_scene, surround_pseudo, tmp_path):
+def _pseudo_terms(scene, pseudo, run, batches, **fields) -> list[float]:
+    """The finetuning's kept pseudo-depth term on each batch (sample 0 of the scene's data when a
+    batch is None), for a fresh network of TrainConfig(fields) in eval mode (seeded: the same
+    weights for every call)."""
+    cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL, jitter=0.0, **fields)
+    trainer = Trainer(cfg, [scene], pseudo_dir=pseudo, run=run)
+    trainer.model.eval()
+    with torch.no_grad():
+        return [float(trainer.compute_losses(trainer.process_batch(b))["pseudo"]) for b in batches]
+
+
+@pytest.fixture()
+def pseudo_batch(surround_scene, surround_pseudo, tmp_path) -> dict:
+    """Sample 0 of the surround scene with its pseudo points, as a batch of one."""
+    trainer = Trainer(TrainConfig(stage="pretrain", epochs=1, model=SMALL), [surround_scene],
+                      pseudo_dir=surround_pseudo, run=tmp_path / "data")
+    return {k: v[None] for k, v in trainer.data[0].items()}
+
+
+def test_sigma_weighting_weights_each_pseudo_point_by_its_confidence(surround_scene, surround_pseudo, pseudo_batch,
+                                                                     tmp_path):
     """sigma_weighting: the pseudo-depth term is each image's 1/sigma-weighted mean. With every
     sigma but one point's per image made huge, the term is that point's error alone: what the
     unweighted term gives when only that point is kept."""
-    batch = {k: v[None] for k, v in Trainer(TrainConfig(stage="pretrain", epochs=1, model=SMALL), [surround_scene],
-                                             pseudo_dir=surround_pseudo, run=tmp_path / "data").data[0].items()}
-    keep = batch["pseudo_weight"] > 0  # (1, N, P)
+    keep = pseudo_batch["pseudo_weight"] > 0  # (1, N, P)
     first = keep & (keep.cumsum(-1) == 1)  # each image's first real point
-    sharp = batch | {"pseudo_sigma": torch.where(first, 0.05, 1e9)}
-    only = batch | {"pseudo_weight": first.float()}
-    terms = []
-    for sigma_weighting, b in ((True, sharp), (False, only), (False, batch)):
-        cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL, jitter=0.0, finetune_pseudo_weight=0.1,
-                          sigma_weighting=sigma_weighting)
-        trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / f"r{len(terms)}", init=None)
-        torch.manual_seed(0)
-        trainer.model.eval()
-        with torch.no_grad():
-            terms.append(float(trainer.compute_losses(trainer.process_batch(b))["pseudo"]))
     assert first.any(-1).sum() >= 2
-    assert terms[0] == pytest.approx(terms[1], rel=1e-4)
-    assert abs(terms[1] - terms[2]) > 1e-3 * terms[2]  # one point is not the mean of all: the check can fail
+    sharp = pseudo_batch | {"pseudo_sigma": torch.where(first, 0.05, 1e9)}
+    only = pseudo_batch | {"pseudo_weight": first.float()}
+    weighted, = _pseudo_terms(surround_scene, surround_pseudo, tmp_path / "a", [sharp], finetune_pseudo_weight=0.1,
+                              sigma_weighting=True)
+    alone, everyone = _pseudo_terms(surround_scene, surround_pseudo, tmp_path / "b", [only, pseudo_batch],
+                                    finetune_pseudo_weight=0.1)
+    assert weighted == pytest.approx(alone, rel=1e-4)
+    assert abs(alone - everyone) > 1e-3 * everyone  # one point is not the mean of all: the check can fail
 
 
-def test_finetuning_can_keep_only_the_shape_of_the_pseudo_depths(surround_scene, surround_pseudo, tmp_path):
+def test_finetuning_can_keep_only_the_shape_of_the_pseudo_depths(surround_scene, surround_pseudo, pseudo_batch,
+                                                                 tmp_path):
     """finetune_pseudo_shape: the kept term ignores each image's scale (the pseudo depths doubled
     leave it as it is, where the metric term changes)."""
-    batch = {k: v[None] for k, v in Trainer(TrainConfig(stage="pretrain", epochs=1, model=SMALL), [surround_scene],
-                                             pseudo_dir=surround_pseudo, run=tmp_path / "data").data[0].items()}
-    doubled = batch | {"pseudo_depth": batch["pseudo_depth"] * 2}
-    terms = {}
-    for shape in (True, False):
-        cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL, jitter=0.0, finetune_pseudo_weight=0.5,
-                          finetune_pseudo_shape=shape)
-        trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / f"r{shape}")
-        trainer.model.eval()
-        with torch.no_grad():
-            terms[shape] = [float(trainer.compute_losses(trainer.process_batch(b))["pseudo"]) for b in (batch, doubled)]
-    assert terms[True][0] > 0
-    assert terms[True][1] == pytest.approx(terms[True][0], rel=1e-4)
-    assert abs(terms[False][1] - terms[False][0]) > 0.1 * terms[False][0]
+    doubled = pseudo_batch | {"pseudo_depth": pseudo_batch["pseudo_depth"] * 2}
+    shape = _pseudo_terms(surround_scene, surround_pseudo, tmp_path / "a", [pseudo_batch, doubled],
+                          finetune_pseudo_weight=0.5, finetune_pseudo_shape=True)
+    metric = _pseudo_terms(surround_scene, surround_pseudo, tmp_path / "b", [pseudo_batch, doubled],
+                           finetune_pseudo_weight=0.5)
+    assert shape[0] > 0
+    assert shape[1] == pytest.approx(shape[0], rel=1e-4)
+    assert abs(metric[1] - metric[0]) > 0.1 * metric[0]
