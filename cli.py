@@ -8,7 +8,9 @@ written, 2 bad arguments or input (nothing written).
 from __future__ import annotations
 
 import functools
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import click
@@ -47,8 +49,16 @@ def handles_errors(fn):
             where = f"{exc.filename}: " if exc.filename else ""
             click.echo(f"error: {where}{exc.strerror or exc}", err=True)
             sys.exit(1)
+        except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (_terminate): the locks are released on the way out
+            click.echo("error: interrupted; what was finished is kept, and a rerun goes on from it", err=True)
+            sys.exit(130)
 
     return wrapper
+
+
+def _terminate(signum, frame):
+    """SIGTERM ends a command as Ctrl-C does: through the `finally` blocks that release its lock."""
+    raise KeyboardInterrupt
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -59,6 +69,8 @@ def main():
     The flow (see DESIGN.md): make-synthetic or convert -> extract-matches -> triangulate ->
     evaluate-pseudo -> train -> evaluate. Each scene is one manifest JSON file.
     """
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
 
 
 @main.command("make-synthetic")
@@ -172,6 +184,9 @@ def _run(stage: str, params: dict, cfg, *, after=None, **extra) -> None:
     if after is not None:
         after(outcome)
     click.echo(outcome.summary())
+    for scene, warnings in outcome.warnings.items():
+        for w in warnings:
+            click.echo(f"  warning: {scene}: {w}", err=True)
     for r in outcome.failed:
         click.echo(f"  failed {r.manifest}: {r.error.splitlines()[0]}", err=True)
     if outcome.failed:
@@ -332,10 +347,13 @@ def export_colmap_cmd(manifests, out):
     Open OUT/<scene>/colmap/ in COLMAP's GUI (File > Import model; images under the manifest's
     image_root) or read it with pycolmap.Reconstruction.
     """
-    from sfm_pseudo.export_colmap import export_colmap
-    from sfm_pseudo.run import load_manifests
+    from sfm_pseudo.export_colmap import check_export, export_colmap
+    from sfm_pseudo.run import check_writable, load_manifests
 
     load_manifests(manifests)
+    check_writable(out, "--out")
+    for path in manifests:  # every scene's inputs and target checked before any is written
+        check_export(path, out)
     for path in manifests:
         _, model, stats = export_colmap(path, out)
         click.echo(f"export-colmap: {model} ({stats['frames']} frames, {stats['images']} images, "
@@ -382,8 +400,10 @@ def evaluate_pseudo_cmd(ctx, **params):
               help="nuScenes: the table folder under SRC (v1.0-mini, v1.0-trainval, ...).")
 @click.option("--min-translation", type=FiniteRange(0), default=0.0, show_default=True,
               help="nuScenes: drop frames whose ego moved less than this (m) since the last kept one.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace manifests in OUT that sfm-pseudo did not write or that were edited since.")
 @handles_errors
-def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version, min_translation):
+def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version, min_translation, overwrite):
     """Write one manifest per scene of a dataset into OUT.
 
     \b
@@ -395,13 +415,13 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
     if dataset == "ddad":
         from sfm_pseudo.adapters.ddad import convert_ddad
 
-        paths = convert_ddad(src, out, split=split, masks=masks, root_var=root_var, notes=notes)
+        paths = convert_ddad(src, out, split=split, masks=masks, root_var=root_var, notes=notes, overwrite=overwrite)
     else:
         from sfm_pseudo.adapters.nuscenes import convert_nuscenes
 
         paths = convert_nuscenes(src, out, version=nusc_version, split=split, root_var=root_var,
                                  scenes=scenes.split(",") if scenes else None, min_translation=min_translation,
-                                 notes=notes)
+                                 notes=notes, overwrite=overwrite)
     for note in notes:
         click.echo(f"note: {note}", err=True)
     click.echo(f"convert {dataset}: wrote {len(paths)} manifests to {out}")

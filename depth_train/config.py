@@ -9,6 +9,7 @@ configs): ResNet-34 encoders, depth scaled by the focal length, the loss weights
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -47,6 +48,24 @@ class ModelConfig:
             raise ValueError(f"image size {self.width}x{self.height} must be a multiple of 32")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got '{self.precision}'")
+        _check(self, {
+            "height": (self.height >= MIN_SIZE, f">= {MIN_SIZE}"), "width": (self.width >= MIN_SIZE, f">= {MIN_SIZE}"),
+            "num_views": (self.num_views >= 1, ">= 1"),
+            "encoder_depth": (self.encoder_depth in ENCODER_DEPTHS, "18 or 34"),
+            "pose_encoder_depth": (self.pose_encoder_depth in ENCODER_DEPTHS, "18 or 34"),
+            "cvt_depth": (self.cvt_depth >= 1, ">= 1"), "cvt_head_dim": (self.cvt_head_dim >= 1, ">= 1"),
+            "cvt_levels": (_distinct_in(self.cvt_levels, range(5), empty=True), "distinct levels of 0-4"),
+            "cvt_grid": (self.cvt_grid is None or (len(self.cvt_grid) == 2 and all(_int(g) and g >= 1
+                                                                                   for g in self.cvt_grid)),
+                         "null or two integers >= 1"),
+            "scales": (_distinct_in(self.scales, range(4)) and 0 in self.scales, "distinct scales of 0-3, with 0"),
+            "min_depth": (_finite(self.min_depth) and self.min_depth > 0, "finite and > 0"),
+            "max_depth": (_finite(self.max_depth) and self.max_depth > self.min_depth, "finite and > min_depth"),
+            "focal_scale": (self.focal_scale is None or (_finite(self.focal_scale) and self.focal_scale > 0),
+                            "null or finite and > 0"),
+            "init_depth": (self.init_depth is None or (_finite(self.init_depth) and
+                                                       self.min_depth < self.init_depth < self.max_depth),
+                           "null or between min_depth and max_depth")})
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -66,6 +85,29 @@ class ModelConfig:
 
 STAGES = ("pretrain", "finetune")
 SPATIAL_NORMS = ("all", "valid")
+ENCODER_DEPTHS = (18, 34)
+MIN_SIZE = 64  # pixels: the encoder's deepest features are 1/32 of the input, and need 2 x 2
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _distinct_in(values, allowed, *, empty: bool = False) -> bool:
+    return (empty or len(values) > 0) and all(_int(v) and v in allowed for v in values) and \
+        len(set(values)) == len(values)
+
+
+def _check(cfg, checks: dict[str, tuple[bool, str]]) -> None:
+    """ValueError naming the first field whose check fails, and the rule: the dataclasses
+    validate themselves, so the CLI's options and a --config file meet the same rules."""
+    for name, (ok, rule) in checks.items():
+        if not ok:
+            raise ValueError(f"{name}: {getattr(cfg, name)!r} is out of range (must be {rule})")
 
 
 @dataclass(frozen=True)
@@ -113,6 +155,15 @@ class TrainConfig:
             raise ValueError(f"spatial_norm must be one of {SPATIAL_NORMS}, got '{self.spatial_norm}'")
         if not 0 <= self.jitter <= 1:
             raise ValueError(f"jitter is a probability, got {self.jitter}")
+        weights = ("pseudo_weight", "finetune_pseudo_weight", "spatial_weight", "temporal_weight", "track_weight",
+                   "velocity_weight")
+        _check(self, {"epochs": (self.epochs >= 1, ">= 1"), "batch_size": (self.batch_size >= 1, ">= 1"),
+                      "lr": (_finite(self.lr) and self.lr > 0, "finite and > 0"), "lr_step": (self.lr_step >= 1, ">= 1"),
+                      "lr_gamma": (_finite(self.lr_gamma) and 0 < self.lr_gamma <= 1, "in (0, 1]"),
+                      "warmup_steps": (self.warmup_steps >= 0, ">= 0"), "seed": (self.seed >= 0, ">= 0"),
+                      "num_workers": (self.num_workers >= 0, ">= 0"), "save_every": (self.save_every >= 1, ">= 1"),
+                      "keep_checkpoints": (self.keep_checkpoints >= 0, ">= 0"),
+                      **{w: (_finite(getattr(self, w)) and getattr(self, w) >= 0, "finite and >= 0") for w in weights}})
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -38,8 +38,7 @@ import h5py
 import numpy as np
 import torch
 
-from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path
-from sfm_pseudo.errors import CacheError
+from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path, read_pseudo_depth
 from sfm_pseudo.geometry import relative_pose, scale_intrinsics
 from sfm_pseudo.images import read_image, read_mask
 from sfm_pseudo.manifest import Manifest, load_manifest
@@ -65,10 +64,12 @@ class SurroundDataset(torch.utils.data.Dataset):
         self.pseudo = [None if pseudo_dir is None else pseudo_depth_path(pseudo_dir, m.scene) for m in self.scenes]
         for m, path in zip(self.scenes, self.pseudo):
             if path is not None:
-                with open_cache(path, PSEUDO_DEPTH_FORMAT) as f:  # fail early, with the file named
-                    if f.attrs.get("manifest_sha256") != m.sha256:
-                        raise CacheError(path, "manifest_sha256", f"made from another version of {m.file}; "
-                                         "rerun extract-matches and triangulate")
+                with open_cache(path, PSEUDO_DEPTH_FORMAT, manifest=m) as f:  # fail early, with the file named
+                    for frame in m.frames:  # every value checked once here, not in an epoch's step
+                        for cam in m.ring:
+                            if f"{frame.id}/{cam}" in f:
+                                c = m.cameras[cam]
+                                read_pseudo_depth(f, frame.id, cam, size=(c.width, c.height))
         cal_dir = calibration_dir if calibration_dir is not None else pseudo_dir
         self.rotations = [_scene_rotations(m, cal_dir) for m in self.scenes]  # (N, 3, 3) per scene, ring order
         # Targets: frames with a previous and a next frame.
@@ -208,19 +209,19 @@ class SurroundDataset(torch.utils.data.Dataset):
         weight = np.zeros((len(cams), P), np.float32)
         track = np.full((len(cams), P), -1, np.int64)
         for k, cam in enumerate(cams):
-            g = f[f"{frame_id}/{cam.name}"]
-            keep = g["angle"][()] >= self.cfg.min_angle
+            g = read_pseudo_depth(f, frame_id, cam.name, size=(cam.width, cam.height))
+            keep = g["angle"] >= self.cfg.min_angle
             if self.cfg.max_reproj is not None:
-                keep &= g["reproj"][()] <= self.cfg.max_reproj
+                keep &= g["reproj"] <= self.cfg.max_reproj
             idx = np.flatnonzero(keep)
             if len(idx) > P:  # deterministic subsample
                 idx = np.sort(np.random.default_rng((self.seed, k, len(idx))).choice(idx, P, replace=False))
-            uv[k, :len(idx)] = self._scaled(g["uv"][()][idx], cam)
-            depth[k, :len(idx)] = g["depth"][()][idx]
-            sigma[k, :len(idx)] = g["sigma"][()][idx]
+            uv[k, :len(idx)] = self._scaled(g["uv"][idx], cam)
+            depth[k, :len(idx)] = g["depth"][idx]
+            sigma[k, :len(idx)] = g["sigma"][idx]
             weight[k, :len(idx)] = 1.0
             if "track" in g:
-                track[k, :len(idx)] = g["track"][()][idx]
+                track[k, :len(idx)] = g["track"][idx]
         return {"pseudo_uv": torch.from_numpy(uv), "pseudo_depth": torch.from_numpy(depth),
                 "pseudo_sigma": torch.from_numpy(sigma), "pseudo_weight": torch.from_numpy(weight),
                 "pseudo_track": torch.from_numpy(track)}
@@ -239,12 +240,14 @@ class SurroundDataset(torch.utils.data.Dataset):
         weight = np.zeros((N, 2, P), np.float32)
         for side, s in enumerate((t - 1, t + 1)):
             for k, cam in enumerate(cams):
-                g = f.get(f"{m.frames[s].id}/{cam.name}")
-                if g is None or "track" not in g:
+                if f.get(f"{m.frames[s].id}/{cam.name}") is None:
                     continue
-                common, mine_at, theirs_at = np.intersect1d(track[k].numpy(), g["track"][()], return_indices=True)
+                g = read_pseudo_depth(f, m.frames[s].id, cam.name, size=(cam.width, cam.height))
+                if "track" not in g:
+                    continue
+                common, mine_at, theirs_at = np.intersect1d(track[k].numpy(), g["track"], return_indices=True)
                 ok = common >= 0  # -1: padding or a point without a track; a track has one keypoint per image
-                uv[k, side, mine_at[ok]] = self._scaled(g["uv"][()][theirs_at[ok]], cam)
+                uv[k, side, mine_at[ok]] = self._scaled(g["uv"][theirs_at[ok]], cam)
                 weight[k, side, mine_at[ok]] = 1.0
         return {"track_uv": torch.from_numpy(uv), "track_weight": torch.from_numpy(weight)}
 

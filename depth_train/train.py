@@ -29,6 +29,7 @@ import dataclasses
 import json
 import pickle
 import random
+import re
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from sfm_pseudo.atomic import atomic_copy, atomic_path, write_json
+from sfm_pseudo.atomic import atomic_copy, atomic_path, remove_temporaries, write_json
 from sfm_pseudo.errors import InputError
 from sfm_pseudo.lock import output_lock
 
@@ -67,6 +68,7 @@ class Trainer:
         if cfg.stage == "finetune" and cfg.finetune_pseudo_weight > 0 and pseudo_dir is None:
             raise InputError("--finetune-pseudo-weight", str(cfg.finetune_pseudo_weight),
                              "needs the pseudo-depth caches (--pseudo DIR)")
+        check_run_folder(run)
         check_device(cfg.device)
         self.dist = init_distributed(cfg.device)
         if cfg.batch_size % self.dist.world_size:
@@ -290,8 +292,9 @@ class Trainer:
         # One run per folder (a second one would rewrite config.json and the checkpoints).
         with output_lock(self.run, "train") if self.dist.is_main else contextlib.nullcontext():
             if self.dist.is_main:
+                remove_temporaries(self.run, self.run / "checkpoints")  # of a killed run: the lock is ours
                 write_json(self.run / "config.json", self.cfg.to_dict())
-            past = [r for r in json.loads(log.read_text()) if r["epoch"] <= self.epoch] if log.is_file() else []
+            past = [r for r in read_history(log) if r["epoch"] <= self.epoch]
             history = []
             while self.epoch < self.cfg.epochs:
                 history.append({"epoch": self.epoch + 1, **self.train_epoch(progress)})
@@ -309,12 +312,13 @@ class Trainer:
                  "scheduler": self.scheduler.state_dict(), "epoch": self.epoch, "config": self.cfg.to_dict()}
         folder = self.run / "checkpoints"
         path = folder / f"epoch_{self.epoch:03d}.pt"
-        with atomic_path(path) as tmp:
-            torch.save(state, tmp)
+        save_state(state, path)
         atomic_copy(path, folder / "last.pt")
         write_json(folder / f"epoch_{self.epoch:03d}.json", self.cfg.to_dict())  # options beside the weights
         if self.cfg.keep_checkpoints > 0:  # last.pt is its own link (or copy): unlinking the others is safe
-            saved = sorted(folder.glob("epoch_[0-9]*.pt"), key=lambda p: int(p.stem.removeprefix("epoch_")))
+            # only the names save() gives (a user's epoch_0_best.pt beside them stays)
+            saved = sorted((p for p in folder.glob("epoch_*.pt") if CHECKPOINT_NAME.fullmatch(p.name)),
+                           key=lambda p: int(p.stem.removeprefix("epoch_")))
             for old in saved[:-self.cfg.keep_checkpoints]:
                 old.unlink()
                 old.with_suffix(".json").unlink(missing_ok=True)
@@ -342,6 +346,73 @@ class Trainer:
 RUNTIME_FIELDS = ("epochs", "device", "num_workers", "save_every", "keep_checkpoints")  # may change when a run resumes
 # read by finetuning only: a preset sets them for both stages, and they do not define a pretraining
 FINETUNE_ONLY_FIELDS = ("finetune_pseudo_weight", "finetune_pseudo_shape")
+
+
+CHECKPOINT_NAME = re.compile(r"epoch_\d{3,}\.pt")  # what Trainer.save names an epoch's checkpoint
+
+
+def check_run_folder(run: Path) -> None:
+    """InputError (nothing written) unless `run` can be a run folder: new or empty, or one that
+    train wrote (its config.json a TrainConfig's fields), and writable."""
+    from sfm_pseudo.run import check_writable
+
+    run = Path(run)
+    check_writable(run, "--run")
+    if not run.exists() or not any(run.iterdir()):
+        return
+    try:
+        doc = json.loads((run / "config.json").read_text())
+        ours = isinstance(doc, dict) and {"stage", "model"} <= set(doc) <= set(TrainConfig.__dataclass_fields__)
+    except (OSError, ValueError):
+        ours = False
+    if not ours:
+        raise InputError("--run", str(run), "a folder that is not a training run (no config.json written by "
+                         "sfm-pseudo train): give a new or empty folder")
+    read_history(run / "history.json")
+
+
+def read_history(path: Path) -> list[dict]:
+    """A run's history.json (the epochs' loss means), [] when there is none; InputError naming
+    the file when it is not a list of objects with an integer epoch."""
+    if not Path(path).is_file():
+        return []
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(path, "", f"not a readable history ({exc})") from None
+    if not isinstance(doc, list) or not all(isinstance(r, dict) and isinstance(r.get("epoch"), int) for r in doc):
+        raise InputError(path, "", "not a history written by sfm-pseudo train (a list of epochs)")
+    return doc
+
+
+def save_state(state: dict, path: Path) -> None:
+    """torch.save, atomically, with a full disk reported as OSError "No space left on device"
+    (torch itself says only "enforce fail ... unexpected pos")."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        sink = _Sink(f)
+        try:
+            torch.save(state, sink)
+        except RuntimeError:
+            if sink.error is not None:
+                raise OSError(sink.error.errno, sink.error.strerror, str(path)) from None
+            raise
+
+
+class _Sink:
+    """A file object for torch.save that remembers the OSError its writes met."""
+
+    def __init__(self, f):
+        self.f, self.error = f, None
+
+    def write(self, data) -> int:
+        try:
+            return self.f.write(data)
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
+
+    def flush(self) -> None:
+        self.f.flush()
 
 
 def _with_defaults(config: dict, defaults: dict) -> dict:
@@ -384,6 +455,12 @@ def load_checkpoint(path: Path) -> dict:
     missing = [k for k in ("model", "config", "epoch") if not isinstance(state, dict) or k not in state]
     if missing:
         raise InputError(path, missing[0], "missing: not a checkpoint written by sfm-pseudo train")
+    if not isinstance(state["model"], dict):
+        raise InputError(path, "model", "not a state dict: not a checkpoint written by sfm-pseudo train")
+    bad = [k for k, v in state["model"].items() if torch.is_tensor(v) and v.is_floating_point()
+           and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise InputError(path, f"model.{bad[0]}", f"NaN or infinite weights in {len(bad)} tensors (a diverged run?)")
     state["config"] = json.loads(json.dumps(state["config"]))  # tuples -> lists, as in config.json
     return state
 

@@ -11,9 +11,34 @@ import json
 import math
 import os
 import shutil
+import re
 import tempfile
 from pathlib import Path
 from typing import Iterator
+
+# Every temporary file or folder this tool makes is named `.<target>.sfm-pseudo-<8 random>.tmp`:
+# the only temporaries a rerun may remove (a user's `.draft.tmp` beside them is not ours).
+TMP_TAG = ".sfm-pseudo-"
+TMP_NAME = re.compile(r"\..+\.sfm-pseudo-[A-Za-z0-9_]{8}\.tmp")
+
+
+def is_temporary(path: str | Path) -> bool:
+    """Whether `path` is named as this tool's temporaries are (see TMP_NAME)."""
+    return TMP_NAME.fullmatch(Path(path).name) is not None
+
+
+def remove_temporaries(*folders: str | Path) -> int:
+    """Remove this tool's temporary files and folders (TMP_NAME) directly inside `folders`,
+    left by a killed run; call it only while holding the folder's lock. Returns how many."""
+    removed = 0
+    for folder in folders:
+        for path in Path(folder).glob(f".*{TMP_TAG}*.tmp"):
+            if not is_temporary(path):
+                continue
+            with contextlib.suppress(OSError):
+                shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+                removed += 1
+    return removed
 
 
 @contextlib.contextmanager
@@ -21,7 +46,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path to write; on success it is fsynced and renamed to `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}{TMP_TAG}", suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
     os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
@@ -53,11 +78,16 @@ def atomic_copy(src: str | Path, dst: str | Path) -> Path:
     return Path(dst)
 
 
+def json_text(obj, *, indent: int = 2) -> str:
+    """Strict JSON text: NaN and infinities become null (bare NaN is not JSON, and other
+    readers refuse it)."""
+    return json.dumps(_strict(obj), indent=indent, allow_nan=False) + "\n"
+
+
 def write_json(path: str | Path, obj, *, indent: int = 2) -> Path:
-    """Write strict JSON atomically and return the path: NaN and infinities become null (bare
-    NaN is not JSON, and other readers refuse it)."""
+    """Write json_text(obj) atomically and return the path."""
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(_strict(obj), indent=indent, allow_nan=False) + "\n")
+        tmp.write_text(json_text(obj, indent=indent))
     return Path(path)
 
 

@@ -66,7 +66,7 @@ def temporal_key(frame_id: str, camera: str) -> str:
     return f"{frame_id}/temporal/{camera}"
 
 
-def _same_release(version) -> bool:
+def same_release(version) -> bool:
     """Caches are reused across patch releases only: a new minor version may change results."""
     if not isinstance(version, str):
         return False
@@ -82,7 +82,7 @@ def is_current(path: Path, *, fmt: str, config: dict, manifest_sha256: str) -> b
     this format and release, and made with this config and manifest."""
     a = _header(Path(path))
     return (a is not None and a.get("format") == fmt and a.get("config") == canonical(config)
-            and a.get("manifest_sha256") == manifest_sha256 and _same_release(a.get("version")))
+            and a.get("manifest_sha256") == manifest_sha256 and same_release(a.get("version")))
 
 
 def _header(path: Path) -> dict | None:
@@ -121,26 +121,45 @@ def write_cache(path: Path, *, fmt: str, config: dict, manifest_sha256: str, sce
     return path
 
 
-def open_cache(path: Path, fmt: str) -> h5py.File:
-    """Open a cache for reading; CacheError when it is missing, of another format or written by
-    another release."""
+def open_cache(path: Path, fmt: str, *, manifest=None) -> h5py.File:
+    """Open a cache for reading: the one way every stage and `depth_train` read one. CacheError
+    naming the file and the field when it is missing, of another format, written by another
+    release, or (given its `manifest`) made for another scene or another version of it."""
     if not Path(path).is_file():
         raise CacheError(path, "", "cache not found (run the stage that writes it first)")
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
         raise CacheError(path, "", f"not a readable HDF5 file ({exc})") from None
-    got = f.attrs.get("format")
-    if got != fmt:
+    try:
+        _check_header(path, dict(f.attrs), fmt, manifest)
+    except CacheError:
         f.close()
-        raise CacheError(path, "format", f"expected '{fmt}', found '{got}'")
-    version = f.attrs.get("version")
-    if not _same_release(version):
-        f.close()
-        raise CacheError(path, "version", f"written by sfm-pseudo {version}, this is {__version__} (results may "
-                         "differ): rerun the stage that writes it")
+        raise
     return f
 
+
+def _check_header(path: Path, attrs: dict, fmt: str, manifest) -> None:
+    got = attrs.get("format")
+    if got != fmt:
+        raise CacheError(path, "format", f"expected '{fmt}', found '{got}'")
+    version = attrs.get("version")
+    if not same_release(version):
+        raise CacheError(path, "version", f"written by sfm-pseudo {version}, this is {__version__} (results may "
+                         "differ): rerun the stage that writes it")
+    if manifest is not None:
+        check_made_for(path, attrs, manifest)
+
+
+def check_made_for(path: Path, header: dict, manifest) -> None:
+    """CacheError unless a cache's (or calibration.json's) header names this manifest's scene
+    and its SHA-256."""
+    if header.get("scene") != manifest.scene:
+        raise CacheError(path, "scene", f"made for scene '{header.get('scene')}', not '{manifest.scene}' "
+                         f"of {manifest.file}")
+    if header.get("manifest_sha256") != manifest.sha256:
+        raise CacheError(path, "manifest_sha256", f"made from another version of the manifest ({manifest.file}); rerun the "
+                         "stages from extract-matches")
 
 
 def read_pair_matches(f: h5py.File, frame_id: str, k: int, *, gamma_px: float | None = None) -> dict:
@@ -160,8 +179,51 @@ def read_pair_matches(f: h5py.File, frame_id: str, k: int, *, gamma_px: float | 
             "ratio": g["ratio"][()][keep], "epipolar": epi[keep]}
 
 
-def read_pseudo_depth(f: h5py.File, frame_id: str, camera: str) -> dict[str, np.ndarray]:
+def read_pseudo_depth(f: h5py.File, frame_id: str, camera: str, *, size: tuple[int, int]) -> dict[str, np.ndarray]:
     """One image's points from an open pseudo_depth.h5: the required fields, and the track
-    fields when present."""
-    grp = f[image_key(frame_id, camera)]
-    return {field: grp[field][()] for field in PSEUDO_DEPTH_FIELDS + TRACK_FIELDS if field in grp}
+    fields when present, each checked (CacheError naming the file and the dataset): numeric, of
+    one length N, uv (N, 2) inside the image of `size` (width, height), depth finite and
+    positive, sigma, angle and reproj finite and >= 0, partner and track integers."""
+    key = image_key(frame_id, camera)
+    grp = f[key]
+    out = {}
+    for field in PSEUDO_DEPTH_FIELDS + TRACK_FIELDS:
+        if field not in grp:
+            if field in PSEUDO_DEPTH_FIELDS:
+                raise CacheError(f.filename, f"{key}/{field}", "missing")
+            continue
+        out[field] = _dataset(f, grp, key, field)
+    n = len(out["uv"])
+    where = lambda field: f"{key}/{field}"  # noqa: E731
+    if out["uv"].ndim != 2 or out["uv"].shape[1] != 2:
+        raise CacheError(f.filename, where("uv"), f"expected shape (N, 2), found {out['uv'].shape}")
+    for field, a in out.items():
+        if field != "uv" and a.shape[:1] != (n,):
+            raise CacheError(f.filename, where(field), f"{a.shape[0] if a.ndim else 'no'} rows for {n} points of uv")
+    for field in ("partner", "track", "views"):
+        if field in out and not np.issubdtype(out[field].dtype, np.integer):
+            raise CacheError(f.filename, where(field), f"expected integers, found {out[field].dtype}")
+    w, h = size
+    uv, depth = out["uv"], out["depth"]
+    inside = np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) \
+        & (uv[:, 1] <= h - 0.5)
+    _all(f, where("uv"), inside, f"pixels outside the {w}x{h} image")
+    _all(f, where("depth"), np.isfinite(depth) & (depth > 0), "depths that are not finite and positive")
+    for field in ("sigma", "angle", "reproj"):
+        _all(f, where(field), np.isfinite(out[field]) & (out[field] >= 0), "values that are not finite and >= 0")
+    return out
+
+
+def _dataset(f: h5py.File, grp, key: str, field: str) -> np.ndarray:
+    ds = grp[field]
+    if not isinstance(ds, h5py.Dataset) or not (np.issubdtype(ds.dtype, np.number) and ds.dtype.kind != "c"):
+        raise CacheError(f.filename, f"{key}/{field}", f"expected a real numeric dataset, found "
+                         f"{getattr(ds, 'dtype', type(ds).__name__)}")
+    return ds[()]
+
+
+def _all(f: h5py.File, where: str, ok: np.ndarray, what: str) -> None:
+    if not np.all(ok):
+        bad = int(np.count_nonzero(~ok))
+        raise CacheError(f.filename, where, f"{bad} {what} (the cache is damaged or not sfm-pseudo's: rerun "
+                         "triangulate)")

@@ -49,7 +49,8 @@ from scipy.spatial.transform import Rotation
 
 from . import __version__
 from .atomic import write_json
-from .cache import MATCHES_FORMAT, calibration_path, canonical, is_current, matches_path, open_cache
+from .cache import (MATCHES_FORMAT, same_release, calibration_path, canonical, check_made_for, is_current, matches_path,
+                    open_cache)
 from .errors import CacheError
 from .manifest import Manifest, load_manifest
 from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph, matches_config,
@@ -57,6 +58,7 @@ from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_r
                      triangulate_tracks)
 
 CALIBRATION_FORMAT = "sfm-pseudo/calibration@1"
+MAX_ROTATION_DEG = 30.0  # the largest bound a fit may have (the CLI's --calib-max-rotation range)
 ALGORITHM = 3  # bump when the calibration's results change for the same inputs
 
 
@@ -76,7 +78,7 @@ class CalibrateConfig:
     seed: int = 0
 
     def __post_init__(self):
-        checks = {"max_rotation_deg": self.max_rotation_deg > 0, "prior_deg": self.prior_deg > 0,
+        checks = {"max_rotation_deg": 0 < self.max_rotation_deg <= MAX_ROTATION_DEG, "prior_deg": self.prior_deg > 0,
                   "observable_deg": self.observable_deg > 0, "significance": self.significance >= 0,
                   "holdout": 0 < self.holdout < 1, "min_gain": 0 <= self.min_gain < 1, "max_edges": self.max_edges >= self.min_edges > 0,
                   "loss_scales": len(self.loss_scales) > 0 and all(s > 0 for s in self.loss_scales)}
@@ -95,9 +97,7 @@ def calibrate(manifest_path: Path, out_dir: Path, cfg: CalibrateConfig = Calibra
     m = load_manifest(manifest_path, check_images=False)
     src = matches_path(out_dir, m.scene)
     path = calibration_path(out_dir, m.scene)
-    with open_cache(src, MATCHES_FORMAT) as mf:
-        if mf.attrs["manifest_sha256"] != m.sha256:
-            raise CacheError(src, "manifest_sha256", "made from another version of the manifest; rerun extract-matches")
+    with open_cache(src, MATCHES_FORMAT, manifest=m) as mf:
         match_cfg = matches_config(mf)
         config = {"calibrate": cfg.to_dict(), "matches_config": match_cfg}
         if not overwrite and is_current(path, fmt=CALIBRATION_FORMAT, config=config, manifest_sha256=m.sha256):
@@ -114,20 +114,35 @@ def calibrate(manifest_path: Path, out_dir: Path, cfg: CalibrateConfig = Calibra
 
 def load_rotations(path: Path, m: Manifest) -> np.ndarray:
     """The applied corrections of a calibration.json as (C, 3, 3) in ring order (identity where
-    the correction was refused)."""
+    the correction was refused): the one reader of the file, for triangulate, training and the
+    COLMAP export. CacheError naming the file and the field unless it is of this format and
+    release, made for this scene and manifest version, and every correction finite and within
+    the bound it was fitted under (at most MAX_ROTATION_DEG)."""
     try:
         doc = json.loads(Path(path).read_text())
         if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
             found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
             raise CacheError(path, "format", f"expected '{CALIBRATION_FORMAT}', found '{found}'")
+        if not same_release(doc.get("version")):
+            raise CacheError(path, "version", f"written by sfm-pseudo {doc.get('version')}, this is {__version__}: "
+                             "rerun calibrate")
+        check_made_for(path, doc, m)
+        bound = json.loads(doc["config"])["calibrate"]["max_rotation_deg"]
         rotvec = np.array([doc["cameras"][name]["rotvec"] if doc["applied"] else [0.0, 0.0, 0.0] for name in m.ring],
                           np.float64)
     except (OSError, ValueError) as exc:
         raise CacheError(path, "", f"not a readable calibration ({exc})") from None
     except (KeyError, TypeError) as exc:
-        raise CacheError(path, f"cameras.{exc}", "missing or malformed") from None
+        raise CacheError(path, f"{exc}", "missing or malformed") from None
     if rotvec.shape != (len(m.ring), 3) or not np.all(np.isfinite(rotvec)):
         raise CacheError(path, "cameras.*.rotvec", "not a finite 3-vector per camera")
+    if not isinstance(bound, (int, float)) or not 0 < bound <= MAX_ROTATION_DEG:
+        raise CacheError(path, "config.calibrate.max_rotation_deg", f"{bound!r} is not in (0, {MAX_ROTATION_DEG:g}]")
+    angles = np.degrees(np.linalg.norm(rotvec, axis=1))
+    if np.any(angles > bound + 1e-6):
+        worst = int(np.argmax(angles))
+        raise CacheError(path, f"cameras.{m.ring[worst]}.rotvec", f"a correction of {angles[worst]:.2f} deg, over "
+                         f"the {bound:g} deg bound of its own fit")
     return Rotation.from_rotvec(rotvec).as_matrix()
 
 

@@ -75,16 +75,15 @@ def evaluate_pseudo(manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalCo
     pair_of = {frozenset(p): f"{p[0]}-{p[1]}" for p in pairs}
     rows = []  # (pair key, camera, depth, gt, sigma)
     source = None
-    with open_cache(src, PSEUDO_DEPTH_FORMAT) as f:
-        if f.attrs["manifest_sha256"] != m.sha256:
-            raise CacheError(src, "manifest_sha256", "made from another version of the manifest; rerun triangulate")
+    with open_cache(src, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
         images = 0
         samples = []
         for frame in m.frames:
             for name in m.ring:
                 if f"{frame.id}/{name}" not in f:
                     continue
-                pts = read_pseudo_depth(f, frame.id, name)
+                cam = m.cameras[name]
+                pts = read_pseudo_depth(f, frame.id, name, size=(cam.width, cam.height))
                 gt_img, kind = gt_depth_image(frame, m.cameras[name])
                 source = source or kind
                 images += 1
@@ -97,7 +96,7 @@ def evaluate_pseudo(manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalCo
                 if len(samples) < len(m.ring):
                     samples.append((frame, name, pts, gt))
     report = _report(m, rows, images, source, cfg)
-    report["calibration"] = calibration_health(out_dir, m.scene)
+    report["calibration"] = calibration_health(out_dir, m)
     out = Path(out_dir) / m.scene / "pseudo_eval.json"
     write_json(out, report)
     if cfg.pictures:
@@ -109,15 +108,26 @@ def evaluate_pseudo(manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalCo
 MULTI_VIEW = "multi-view"  # points of tracks with more than two views (partner -1)
 
 
-def calibration_health(out_dir: Path, scene: str) -> dict | None:
+def calibration_health(out_dir: Path, m) -> dict | None:
     """The calibration beside the caches, condensed: applied, degrees per camera, per pair the
-    residual median before/after and the matches, warnings. None when there is none."""
+    residual median before/after and the matches, warnings. None when there is none; {"error":
+    why} when it does not pass calibrate.load_rotations (another scene's, damaged, ...)."""
+    from .calibrate import load_rotations
 
-    path = calibration_path(out_dir, scene)
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError):
+    path = calibration_path(out_dir, m.scene)
+    if not path.is_file():
         return None
+    try:
+        load_rotations(path, m)
+        doc = json.loads(path.read_text())
+        return _health(doc)
+    except CacheError as exc:
+        return {"error": str(exc)}
+    except (KeyError, TypeError, AttributeError) as exc:
+        return {"error": f"{path}: malformed ({type(exc).__name__}: {exc})"}
+
+
+def _health(doc: dict) -> dict:
     return {"applied": doc.get("applied"), "cameras_deg": {n: c["degrees"] for n, c in doc.get("cameras", {}).items()},
             "pairs": {v["pair"][0] + "-" + v["pair"][1]: {k: v.get(k) for k in ("matches", "median_before_px",
                                                                                   "median_after_px")}
@@ -169,7 +179,8 @@ def _pictures(folder: Path, samples, calibration: dict | None) -> list[str]:
         from .plots import save_calibration_picture, save_pictures
     except ImportError:  # matplotlib is the optional `viz` extra
         return []
-    return save_pictures(folder, samples) + ([save_calibration_picture(folder, calibration)] if calibration else [])
+    health = calibration if calibration and "error" not in calibration else None
+    return save_pictures(folder, samples) + ([save_calibration_picture(folder, health)] if health else [])
 
 
 COLUMNS = [("points", "points", "{:d}"), ("scored", "scored", "{:d}"), ("median_abs_rel", "med absrel", "{:.4f}"),
@@ -190,7 +201,9 @@ def format_table(out_dir: Path, manifest_path: Path) -> str:
         cells = [fmt.format(row[key]) if row.get(key) is not None else "-" for key, _, fmt in COLUMNS]
         lines.append(f"{name:<34}" + "".join(f"{c:>12}" for c in cells))
     cal = report.get("calibration")
-    if cal:
+    if cal and "error" in cal:
+        lines.append(f"calibration not shown: {cal['error']}")
+    elif cal:
         degs = ", ".join(f"{n} {d:.3f}" for n, d in cal["cameras_deg"].items())
         lines.append(f"calibration {'applied' if cal['applied'] else 'not applied'}: correction (deg) {degs}")
         for pair, row in cal["pairs"].items():

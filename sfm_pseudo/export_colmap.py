@@ -11,6 +11,8 @@ rig_from_world the reference camera's world pose. Points are the tracks of pseud
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -18,21 +20,54 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from .atomic import TMP_TAG, write_json
 from .cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path, read_pseudo_depth
 from .calibrate import load_rotations
 from .geometry import relative_pose
+from .errors import InputError
 from .manifest import Manifest, load_manifest
+
+
+MARKER = ".sfm-pseudo-export.json"  # in every model folder this stage writes: the files it wrote
+MARKER_FORMAT = "sfm-pseudo/colmap-export@1"
 
 
 def colmap_path(out_dir: Path, scene: str) -> Path:
     return Path(out_dir) / scene / "colmap"
 
 
+def check_export(manifest_path: Path, out_dir: Path) -> Manifest:
+    """Everything export_colmap reads and replaces, checked before anything is written:
+    InputError (CacheError) for a pseudo_depth.h5 or calibration.json that is not this scene's
+    current one, or a model folder this stage did not write (a user's database.db, sparse/)."""
+    m = load_manifest(manifest_path, check_images=False)
+    open_cache(pseudo_depth_path(out_dir, m.scene), PSEUDO_DEPTH_FORMAT, manifest=m).close()
+    cal = calibration_path(out_dir, m.scene)
+    if cal.is_file():
+        load_rotations(cal, m)
+    path = colmap_path(out_dir, m.scene)
+    if path.exists() and not _ours(path):
+        raise InputError(path, "", f"exists and was not written by export-colmap (no {MARKER}, or files it did "
+                         "not write): move it away or export to another --out")
+    return m
+
+
+def _ours(folder: Path) -> bool:
+    """A model folder this stage wrote: its marker lists every entry in it."""
+    try:
+        doc = json.loads((folder / MARKER).read_text())
+        listed = set(doc["files"]) if doc.get("format") == MARKER_FORMAT else None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+    return listed is not None and {p.name for p in folder.iterdir()} <= listed | {MARKER}
+
+
 def export_colmap(manifest_path: Path, out_dir: Path) -> tuple[str, Path, dict]:
-    """Write OUT/<scene>/colmap/ (atomically: the folder appears complete or not at all)."""
+    """Write OUT/<scene>/colmap/ (atomically: the folder appears complete or not at all; an
+    older one is replaced only when this stage wrote it, see check_export)."""
     import pycolmap
 
-    m = load_manifest(manifest_path, check_images=False)
+    m = check_export(manifest_path, out_dir)
     cal = calibration_path(out_dir, m.scene)
     rotations = load_rotations(cal, m) if cal.is_file() else np.repeat(np.eye(3)[None], len(m.ring), 0)
     rig_from_cam = {}
@@ -55,19 +90,29 @@ def export_colmap(manifest_path: Path, out_dir: Path) -> tuple[str, Path, dict]:
     rec.add_rig(rig)
     stats = {"frames": 0, "images": 0, "points": 0, "observations": 0}
     src = pseudo_depth_path(out_dir, m.scene)
-    with open_cache(src, PSEUDO_DEPTH_FORMAT) as f:
+    with open_cache(src, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
         _add_frames(pycolmap, rec, m, f, ids, rig_from_cam, stats)
     path = colmap_path(out_dir, m.scene)
+    _install(rec, path)
+    return "done", path, stats
+
+
+def _install(rec, path: Path) -> None:
+    """Write the model beside `path`, with its marker, and swap it into place by renames."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".colmap.", suffix=".tmp", dir=path.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".colmap{TMP_TAG}", suffix=".tmp", dir=path.parent))
+    old = None
     try:
         rec.write(str(tmp))
-        if path.exists():  # the old model goes only once the new one is complete
-            shutil.rmtree(path)
+        write_json(tmp / MARKER, {"format": MARKER_FORMAT, "files": sorted(p.name for p in tmp.iterdir())})
+        if path.exists():  # ours (check_export): the old model goes only once the new one is complete
+            old = Path(tempfile.mkdtemp(prefix=f".colmap-old{TMP_TAG}", suffix=".tmp", dir=path.parent))
+            os.replace(path, old / "colmap")
         tmp.rename(path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return "done", path, stats
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def _sensor(pycolmap, camera_id: int):
@@ -96,7 +141,8 @@ def _add_frames(pycolmap, rec, m: Manifest, f: h5py.File, ids: dict, rig_from_ca
         pending = []
         for name in names:
             image_id += 1
-            pts = read_pseudo_depth(f, frame.id, name)
+            cam = m.cameras[name]
+            pts = read_pseudo_depth(f, frame.id, name, size=(cam.width, cam.height))
             fr.add_data_id(pycolmap.data_t(sensor_id=_sensor(pycolmap, ids[name]), id=image_id))
             points2D = pycolmap.Point2DList([pycolmap.Point2D(np.asarray(uv, np.float64) + 0.5) for uv in pts["uv"]])
             try:

@@ -16,19 +16,34 @@ def require_ground_truth(m) -> None:
                          "score against")
 
 
+DEPTH_DTYPES = (np.float32, np.float64)  # dense GT: metres, 0 = none
+
+
+def check_depth_file(path, camera) -> None:
+    """InputError naming the file and the field unless a dense GT file is a .npy of float32 or
+    float64 metres with the camera's (H, W) shape; reads the header only."""
+    try:
+        depth = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(path, "", f"not a readable .npy depth map ({exc})") from None
+    if not isinstance(depth, np.ndarray) or depth.dtype not in DEPTH_DTYPES:
+        raise InputError(path, "dtype", f"depth map is {getattr(depth, 'dtype', type(depth).__name__)}, expected "
+                         "float32 or float64 metres")
+    if depth.shape != (camera.height, camera.width):
+        raise InputError(path, "shape", f"depth map is {depth.shape}, camera {camera.name} is "
+                         f"{camera.height}x{camera.width} (H x W)")
+
+
 def gt_depth_image(frame, camera) -> tuple[np.ndarray | None, str | None]:
     """(depth (H, W) metres with 0 = none, "dense" | "lidar") of a camera at a frame: the dense
     GT file when the manifest names one, else its LiDAR rasterised into the camera, else (None,
     None). A dense file that is not an (H, W) array of the camera's size is an InputError."""
     if camera.name in frame.depth:
         path = frame.depth[camera.name]
-        try:
-            depth = np.load(path)
-        except (OSError, ValueError) as exc:
-            raise InputError(path, "", f"not a readable .npy depth map ({exc})") from None
-        if depth.shape != (camera.height, camera.width):
-            raise InputError(path, "shape", f"depth map is {depth.shape}, camera {camera.name} is "
-                             f"{camera.height}x{camera.width} (H x W)")
+        check_depth_file(path, camera)
+        depth = np.load(path, allow_pickle=False)
+        if not np.all(np.isfinite(depth)) or depth.min() < 0:
+            raise InputError(path, "values", "depth map holds NaN, infinity or negative depths (0 = none)")
         return depth, "dense"
     if frame.lidar is not None:
         from .lidar import lidar_depth_image

@@ -79,10 +79,47 @@ def read_image(path: Path, *, grayscale: bool = False, reduce: int = 1) -> np.nd
     if path.stat().st_size == 0:
         raise InputError(path, "", "empty image file")
     _check_complete(path)
+    bits = png_significant_bits(path)
+    if bits is not None:
+        return _read_deep_png(path, bits, grayscale=grayscale, reduce=reduce)
     flag = _REDUCED_GRAY[reduce] if grayscale else cv2.IMREAD_COLOR
     img = cv2.imread(str(path), flag)
     if img is None:
         raise InputError(path, "", "image cannot be decoded (corrupt or truncated)")
+    return img if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def png_significant_bits(path: Path) -> int | None:
+    """For a 16-bit PNG, the bits its samples use: the sBIT chunk's when it has one, else None
+    here (read_image then takes them from the pixels); None for any other file."""
+    with open(path, "rb") as f:
+        head = f.read(64 * 1024)
+    if head[:8] != b"\x89PNG\r\n\x1a\n" or len(head) < 26 or head[24] != 16:
+        return None
+    pos = 8
+    while pos + 8 <= len(head):
+        length, kind = struct.unpack(">I4s", head[pos:pos + 8])
+        if kind == b"sBIT":
+            return max(head[pos + 8:pos + 8 + length] or b"\x10")
+        if kind == b"IDAT":
+            break
+        pos += 12 + length
+    return 0  # 16-bit, no sBIT: from the pixels
+
+
+def _read_deep_png(path: Path, bits: int, *, grayscale: bool, reduce: int) -> np.ndarray:
+    """A 16-bit PNG as uint8 scaled by the bits its samples use: OpenCV keeps the top 8 of 16
+    bits, so 12-bit data stored in 16 bits (0-4095) decodes nearly black. Without an sBIT chunk
+    the bits are the fewest of 10, 12, 14, 16 that hold the image's largest sample."""
+    img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | (cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR))
+    if img is None:
+        raise InputError(path, "", "image cannot be decoded (corrupt or truncated)")
+    if not bits:
+        top = int(img.max())
+        bits = next(b for b in (10, 12, 14, 16) if top < 2 ** b)
+    img = np.clip(np.rint(img.astype(np.float32) * (255.0 / (2 ** bits - 1))), 0, 255).astype(np.uint8)
+    if reduce > 1:
+        img = cv2.resize(img, (-(-img.shape[1] // reduce), -(-img.shape[0] // reduce)), interpolation=cv2.INTER_AREA)
     return img if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

@@ -22,7 +22,10 @@ def load_points(path, fmt: str) -> np.ndarray:
         elif fmt == "nuscenes-bin":
             pts = np.fromfile(path, dtype=np.float32).reshape(-1, 5)[:, :3]
         elif fmt == "npy":
-            pts = np.load(path)[:, :3]
+            pts = np.load(path, allow_pickle=False)
+            if pts.ndim != 2 or pts.shape[1] < 3 or not np.issubdtype(pts.dtype, np.floating):
+                raise InputError(path, "lidar", f"expected (N, 3+) floating-point points, found {pts.shape} {pts.dtype}")
+            pts = pts[:, :3]
         else:
             raise InputError(path, "lidar.format", f"unknown LiDAR format '{fmt}'")
     except (OSError, KeyError, ValueError) as exc:

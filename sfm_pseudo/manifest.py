@@ -24,6 +24,7 @@ import numpy as np
 
 from . import geometry as geo
 from .errors import InputError, ManifestError
+from .gt import check_depth_file
 from .images import image_size
 
 FORMAT = "sfm-pseudo/manifest@1"
@@ -204,7 +205,7 @@ class _Reader:
             self.fail(where, "rotation has determinant -1 (a reflection)")
         return T
 
-    def intrinsics(self, value: Any, where: str) -> np.ndarray:
+    def intrinsics(self, value: Any, where: str, size: tuple[int, int]) -> np.ndarray:
         K = self.matrix(value, where, (3, 3))
         if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0:
             self.fail(where, "not upper triangular")
@@ -212,12 +213,22 @@ class _Reader:
             self.fail(where, "K[2][2] must be 1")
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             self.fail(where, "focal lengths must be positive")
+        for f, extent, axis in ((K[0, 0], size[0], "horizontal"), (K[1, 1], size[1], "vertical")):
+            fov = np.degrees(2 * np.arctan(extent / (2 * f)))
+            if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
+                self.fail(where, f"focal length {f:g} px gives a {axis} field of view of {fov:.3g} deg over "
+                          f"{extent} px (a pinhole camera has {MIN_FOV_DEG:g}-{MAX_FOV_DEG:g})")
+        if np.abs(K[:2, :2]).max() > 1e12 or np.abs(K[:2, 2]).max() > 1e12:
+            self.fail(where, "entries beyond 1e12 px")
         return K
 
     def file_path(self, value: Any, where: str) -> Path:
         if not isinstance(value, str) or not value:
             self.fail(where, "expected a non-empty path string")
-        p = (self.root / value).resolve()
+        try:
+            p = (self.root / value).resolve()
+        except (RuntimeError, OSError) as exc:  # a symlink loop
+            self.fail(where, f"path '{value}' cannot be resolved ({exc})")
         if self.strict_paths and not p.is_relative_to(self.root.resolve()):
             self.fail(where, f"path '{value}' leaves image_root (strict paths)")
         return p
@@ -258,6 +269,8 @@ class _Reader:
 
     def camera(self, name: str, c: Any) -> Camera:
         w = f"cameras.{name}"
+        if name_problem(name, "camera name"):
+            self.fail(w, name_problem(name, "camera name"))
         if not isinstance(c, dict):
             self.fail(w, "expected an object")
         width, height = self.get(c, "width", w, int), self.get(c, "height", w, int)
@@ -267,7 +280,8 @@ class _Reader:
         dist = self.get(c, "distortion", w, dict, required=False)
         mask = self.get(c, "mask", w, str, required=False)
         return Camera(
-            name=name, width=width, height=height, K=self.intrinsics(self.get(c, "K", w, list), f"{w}.K"),
+            name=name, width=width, height=height,
+            K=self.intrinsics(self.get(c, "K", w, list), f"{w}.K", (width, height)),
             rig_from_cam=self.rigid(self.get(c, "T_rig_from_cam", w, list), f"{w}.T_rig_from_cam"),
             distortion=None if dist is None else self.distortion(dist, f"{w}.distortion"),
             mask=None if mask is None else self.file_path(mask, f"{w}.mask"))
@@ -298,6 +312,8 @@ class _Reader:
         if not isinstance(f, dict):
             self.fail(w, "expected an object")
         fid = self.get(f, "id", w, (str, int))
+        if name_problem(str(fid), "frame id"):
+            self.fail(f"{w}.id", name_problem(str(fid), "frame id"))
         images_doc = self.get(f, "images", w, dict)
         if not images_doc:
             self.fail(f"{w}.images", "no images")
@@ -338,30 +354,82 @@ class _Reader:
     # -- files on disk -------------------------------------------------------------------
 
     def check_images(self, m: Manifest) -> None:
-        """Every image exists and has its camera's size; masks exist too."""
-        for name, cam in m.cameras.items():
-            if cam.mask is not None and not cam.mask.is_file():
-                self.fail(f"cameras.{name}.mask", f"file not found ({cam.mask})")
+        """Every image exists and has its camera's size, and so has every mask; dense GT files
+        are float arrays of that size and LiDAR .npy files (N, 3+) (headers only)."""
         for i, fr in enumerate(m.frames):
             for cam, p in fr.images.items():
                 where = f"frames[{i}].images.{cam}"
-                if p.is_dir():
-                    self.fail(where, f"a folder, not an image ({p})")
-                if not p.is_file():
-                    self.fail(where, f"file not found ({p})")
+                self.check_size(p, where, m.cameras[cam])
+        for i, fr in enumerate(m.frames):
+            for cam, p in fr.depth.items():
                 try:
-                    w, h = image_size(p)
+                    check_depth_file(p, m.cameras[cam])
                 except InputError as exc:
-                    self.fail(where, f"{exc.reason} ({p})")
-                c = m.cameras[cam]
-                if (w, h) != (c.width, c.height):
-                    self.fail(where, f"image is {w}x{h}, camera {cam} declares {c.width}x{c.height}")
+                    self.fail(f"frames[{i}].depth.{cam}", f"{exc.reason} ({p})")
+            if fr.lidar is not None and fr.lidar.format == "npy":
+                self.check_points(fr.lidar.path, f"frames[{i}].lidar.path")
+        for name, cam in m.cameras.items():
+            if cam.mask is not None:
+                self.check_size(cam.mask, f"cameras.{name}.mask", cam)
+
+    def check_size(self, p: Path, where: str, c: Camera) -> None:
+        """An image (or mask) file that exists, decodes its header, and has camera c's size."""
+        try:
+            if p.is_dir():
+                self.fail(where, f"a folder, not an image ({p})")
+            if not p.is_file():
+                self.fail(where, f"file not found ({p})")
+            w, h = image_size(p)
+        except InputError as exc:
+            self.fail(where, f"{exc.reason} ({p})")
+        except OSError as exc:  # a symlink loop, a name too long, ...
+            self.fail(where, f"cannot be read ({exc.strerror or exc}: {p})")
+        if (w, h) != (c.width, c.height):
+            self.fail(where, f"image is {w}x{h}, camera {c.name} declares {c.width}x{c.height}")
+
+    def check_points(self, p: Path, where: str) -> None:
+        try:
+            pts = np.load(p, mmap_mode="r", allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            self.fail(where, f"not a readable .npy point cloud ({exc})")
+        if pts.ndim != 2 or pts.shape[1] < 3 or not np.issubdtype(pts.dtype, np.floating):
+            self.fail(where, f"expected (N, 3+) floating-point points, found {pts.shape} {pts.dtype} ({p})")
+
+
+def manifest_warnings(m: Manifest) -> list[str]:
+    """What makes a valid manifest give nothing, for the run's report and summary: no frames,
+    or ring neighbours at one position (a pair without a baseline triangulates nothing)."""
+    warnings = [] if m.frames else ["no frames: nothing to match or triangulate"]
+    for a, b in m.pairs():
+        baseline = np.linalg.norm(m.cameras[a].rig_from_cam[:3, 3] - m.cameras[b].rig_from_cam[:3, 3])
+        if baseline < MIN_BASELINE_M:
+            warnings.append(f"cameras {a} and {b} are {baseline:.2g} m apart: their pair has no baseline to "
+                            "triangulate from")
+    return warnings
+
+
+MIN_BASELINE_M = 1e-3
 
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
 SCENE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]{0,199}")
+# Camera names and frame ids name HDF5 groups (OUT/<scene>/*.h5: "<frame>/<camera>", "<frame>/pairs/<k>",
+# "<frame>/temporal/<camera>"): one plain name each, and no camera named as the groups beside it.
+PLAIN_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:+-]{0,199}")
+RESERVED_CAMERAS = ("pairs", "temporal")
+MIN_FOV_DEG, MAX_FOV_DEG = 0.01, 179.0  # a focal length outside this field of view is no camera
+
+
+def name_problem(name: str, what: str) -> str | None:
+    """Why `name` cannot be a camera name or frame id (`what`), or None."""
+    if not PLAIN_NAME.fullmatch(name):
+        return (f"{what} '{name}' is not a plain name (letters, digits, '_', '.', ':', '+', '-'; not starting "
+                "with '.', ':' or '-'; 1-200 characters): it names a group in the caches")
+    if what == "camera name" and name in RESERVED_CAMERAS:
+        return f"camera name '{name}' is reserved (the caches hold a group of that name beside the cameras)"
+    return None
 
 
 def scene_name_problem(name: str) -> str | None:
@@ -371,6 +439,8 @@ def scene_name_problem(name: str) -> str | None:
     if not SCENE_NAME.fullmatch(name):
         return (f"'{name}' is not a plain folder name (letters, digits, '_', '.', '+', '-'; not starting "
                 "with '.' or '-'; 1-200 characters): it names the scene's output folder")
+    if name.endswith("_report.json"):
+        return f"'{name}' is the name of a stage's report in the output folder"
     return None
 
 

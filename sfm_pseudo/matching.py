@@ -126,7 +126,9 @@ def guided_two_nearest(desc_q: np.ndarray, uv_q: np.ndarray, desc_t: np.ndarray,
     angle_q, half, angle_t = _pencil_angles(F, hq[:, :2], back, band)
     # Unit lines: |l . x_t| is the distance in the train image, that times norm_t / norm_q the
     # one in the query image; float32 is exact to ~1e-4 px on images of a few thousand px.
-    unit = torch.from_numpy((lines / norm_t[:, None]).astype(np.float32))
+    with np.errstate(divide="ignore", invalid="ignore"):  # F = 0 (no baseline): no line, nothing matches
+        unit = torch.from_numpy(np.nan_to_num(lines / norm_t[:, None], nan=0.0, posinf=0.0, neginf=0.0)
+                                .astype(np.float32))
     ht32 = torch.from_numpy(ht.astype(np.float32))
     band_q = torch.from_numpy((band * norm_q).astype(np.float32))
     norm_t = torch.from_numpy(norm_t.astype(np.float32))

@@ -86,10 +86,23 @@ def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, thr
 
 
 def _child(task, manifest: Path, threads: int, conn, owner: int | None = None) -> None:
+    _leave_interrupts_to_the_run()
     if owner is not None:
         threading.Thread(target=_exit_with, args=(owner,), daemon=True).start()
-    conn.send(_run_here(task, manifest, threads))
-    conn.close()
+    result = _run_here(task, manifest, threads)
+    try:
+        conn.send(result)
+        conn.close()
+    except OSError:  # BrokenPipeError: the worker that waits for it is gone (the run was stopped)
+        os._exit(70)
+
+
+def _leave_interrupts_to_the_run() -> None:
+    """In a scene's process or a local worker: ignore Ctrl-C, which the terminal sends to every
+    process of the group. The run's own process handles it (one line, the lock released) and
+    its scenes end with it (_exit_with), instead of each printing a KeyboardInterrupt traceback."""
+    if multiprocessing.parent_process() is not None and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _exit_with(owner: int, every: float = 0.5) -> None:
@@ -169,6 +182,9 @@ def check_backend(backend: str, scheduler: str | None, *, timeout: float = 10.0)
             raise InputError("--backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'") from None
     elif backend != "loky":
         raise InputError("--backend", backend, "unknown backend (loky, dask or ray)")
+    elif scheduler:
+        raise InputError("--scheduler", scheduler, "the loky backend runs on this machine: give --backend dask "
+                         "or ray with a scheduler")
 
 
 def _refuses_connections(scheduler: str) -> None:
@@ -286,6 +302,7 @@ def run_units(units: list[Unit], *, jobs: int | None = None, desc: str = "scenes
 
 
 def _run_unit(unit: Unit, threads: int, timeout: float | None, owner: int | None = None) -> SceneResult:
+    _leave_interrupts_to_the_run()
     result = _run_one(unit.task, unit.manifest, threads, timeout, owner)
     result.chunk = unit.chunk
     return result
@@ -319,10 +336,11 @@ def join_chunks(results: list[SceneResult], merge: Callable[[Path], tuple[str, P
     return out
 
 
-def write_report(path: Path, *, stage: str, config: dict, results: list[SceneResult], seconds: float) -> Path:
+def write_report(path: Path, *, stage: str, config: dict, results: list[SceneResult], seconds: float,
+                 warnings: dict[str, list[str]] | None = None) -> Path:
     counts = {s: sum(r.status == s for r in results) for s in ("done", "skipped", "failed")}
     report = {"stage": stage, "seconds": round(seconds, 3), "counts": counts, "config": config,
-              "scenes": [asdict(r) for r in results]}
+              "warnings": warnings or {}, "scenes": [asdict(r) for r in results]}
     return write_json(path, report)
 
 

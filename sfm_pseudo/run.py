@@ -8,18 +8,18 @@ written; a scene that fails is recorded in the report and the others go on.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable
 
+from .atomic import remove_temporaries
 from .errors import InputError, ManifestError
 from .lock import output_lock
-from .manifest import Manifest, load_manifest
+from .manifest import Manifest, load_manifest, manifest_warnings
 from .parallel import SceneResult, Unit, check_backend, join_chunks, run_units, summary_line, write_report
 
 
@@ -42,6 +42,7 @@ class RunOutcome:
     results: list[SceneResult]
     seconds: float
     report: Path
+    warnings: dict[str, list[str]] = field(default_factory=dict)  # scene -> what makes it give nothing
 
     @property
     def failed(self) -> list[SceneResult]:
@@ -49,7 +50,9 @@ class RunOutcome:
 
     def summary(self) -> str:
         """One line: counts, time, the report's path and the failed scenes' names."""
-        return summary_line(self.stage, self.results, self.seconds, self.report)
+        line = summary_line(self.stage, self.results, self.seconds, self.report)
+        n = sum(len(w) for w in self.warnings.values())
+        return line + (f"; {n} warning{'s' * (n > 1)} (in the report)" if n else "")
 
 
 @dataclass(frozen=True)
@@ -91,6 +94,30 @@ def prepare_out(out: Path, option: str = "--out") -> Path:
     return out
 
 
+def check_writable(path: Path, option: str) -> None:
+    """InputError naming the option unless `path` (a folder, or a file's folder) could be written:
+    the nearest folder that exists takes a probe file. Nothing is left behind or created."""
+    probe_dir = Path(path).absolute()
+    while not probe_dir.exists():
+        probe_dir = probe_dir.parent
+    if not probe_dir.is_dir():
+        raise InputError(option, str(path), f"cannot write there ({probe_dir} is not a folder)")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".write-probe.", dir=probe_dir)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(option, str(path), f"cannot write there ({exc.strerror or exc})") from None
+
+
+def check_scene_folders(out: Path, loaded: list[Manifest]) -> None:
+    """InputError when OUT/<scene> of some scene is in the way: a file, not a folder."""
+    for m in loaded:
+        folder = Path(out) / m.scene
+        if folder.exists() and not folder.is_dir():
+            raise InputError(folder, "", f"is in the way of scene {m.scene}'s output folder (not a folder)")
+
+
 def plan_units(paths: list[Path], loaded: list[Manifest], task: Callable, chunk_frames: int | None) -> list[Unit]:
     """One unit per scene, or one per chunk of `chunk_frames` frames for the longer scenes."""
     units = []
@@ -122,6 +149,7 @@ def run_stage(name: str, manifests: list[Path], out: Path, cfg: Any, opts: RunOp
     if chunk_frames and stage.merge is None:
         raise InputError("--chunk-frames", str(chunk_frames), f"{name} does not split scenes")
     check_backend(opts.backend, opts.scheduler)
+    check_scene_folders(out, loaded)
     out = prepare_out(out)
     if stage.cached:
         extra["overwrite"] = opts.overwrite
@@ -136,15 +164,16 @@ def run_stage(name: str, manifests: list[Path], out: Path, cfg: Any, opts: RunOp
             results = join_chunks(results, partial(stage.merge, out_dir=out, cfg=cfg, chunk_frames=chunk_frames))
     seconds = time.perf_counter() - t0
     config = {**cfg.to_dict(), **{k: v.to_dict() for k, v in extra.items() if hasattr(v, "to_dict")}}
+    warnings = {m.scene: w for m in loaded if (w := manifest_warnings(m))}
     report = write_report(out / f"{name.replace('-', '_')}_report.json", stage=name, config=config,
-                          results=results, seconds=seconds)
-    return RunOutcome(name, results, seconds, report)
+                          results=results, seconds=seconds, warnings=warnings)
+    return RunOutcome(name, results, seconds, report, warnings)
 
 
 def _remove_stale_temporaries(out: Path) -> None:
-    for stale in [*out.glob("*/.*.tmp"), *out.glob("*/*.chunks/.*.tmp")]:
-        with contextlib.suppress(OSError):
-            stale.unlink()
+    """This tool's temporaries (atomic.TMP_NAME) in the scene folders and their chunk folders;
+    other hidden files stay."""
+    remove_temporaries(*[p for p in [*out.glob("*/"), *out.glob("*/*.chunks/")] if p.is_dir()])
 
 
 def stages() -> dict[str, Stage]:

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from .atomic import atomic_path, write_json
+from .owned import check_replaceable, record
 from .manifest import manifest_dict
 
 # ---------------------------------------------------------------------------------------
@@ -363,11 +364,16 @@ def _degrade(img: np.ndarray, gain: float, noise: float, rng: np.random.Generato
 
 def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: tuple[int, int] = (640, 384),
                    seed: int = 0, masks: bool = True, scene: str | None = None,
-                   miscalib: Miscalibration | None = None) -> Path:
-    """Render a scene into `out` and return the path of its manifest (and OUT/truth.json)."""
+                   miscalib: Miscalibration | None = None, overwrite: bool = False) -> Path:
+    """Render a scene into `out` and return the path of its manifest (and OUT/truth.json).
+
+    A file already at one of the scene's paths is replaced only when an earlier make-synthetic
+    wrote it and nobody changed it since (the ledger of `out`, sfm_pseudo.owned), or with
+    `overwrite`; else InputError before anything is written."""
     out = Path(out)
     width, height = size
     specs = ring_rig(cameras)
+    check_replaceable(_scene_files(out, [s.name for s in specs], frames, masks), out, overwrite=overwrite)
     world = make_world(seed)
     Ks = {s.name: intrinsics(s, width, height) for s in specs}
     rigs = {s.name: rig_from_cam(s) for s in specs}
@@ -404,7 +410,17 @@ def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: 
                  "config": dataclasses.asdict(miscalib),
                  "cameras": {k: {**v, "rotvec": list(map(float, v["rotvec"]))} for k, v in errors.items()}}}
     write_json(out / "truth.json", truth)
-    return write_json(out / "manifest.json", doc)
+    path = write_json(out / "manifest.json", doc)
+    record(_scene_files(out, [s.name for s in specs], frames, masks), out)
+    return path
+
+
+def _scene_files(out: Path, names: list[str], frames: int, masks: bool) -> list[Path]:
+    """Every file make_synthetic writes under `out`."""
+    files = [out / "manifest.json", out / "truth.json"]
+    files += [out / kind / n / f"{t:06d}.{ext}" for t in range(frames) for n in names
+              for kind, ext in (("rgb", "png"), ("depth", "npy"))]
+    return files + ([out / "masks" / f"{n}.png" for n in names] if masks else [])
 
 
 def read_truth(manifest_path: str | Path) -> dict:

@@ -99,10 +99,7 @@ def triangulate(manifest_path: Path, out_dir: Path, cfg: TriangulateConfig = Tri
     m = load_manifest(manifest_path, check_images=False)
     src_path = matches_path(out_dir, m.scene)
     path = pseudo_depth_path(out_dir, m.scene)
-    with open_cache(src_path, MATCHES_FORMAT) as mf:
-        if mf.attrs["manifest_sha256"] != m.sha256:
-            raise CacheError(src_path, "manifest_sha256", "made from another version of the manifest; "
-                             "rerun extract-matches")
+    with open_cache(src_path, MATCHES_FORMAT, manifest=m) as mf:
         match_cfg = matches_config(mf)
     stats: dict = {}
     rotations = np.repeat(np.eye(3)[None], len(m.ring), 0)

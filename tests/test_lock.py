@@ -99,12 +99,47 @@ def test_concurrent_runs_never_hold_the_lock_together(tmp_path):
     assert not (tmp_path / LOCK_NAME).exists()
 
 
-@pytest.mark.parametrize("content", ['{"pid": "abc"}', "[1, 2]", "garbage", "", '{"pid": -5}'])
-def test_a_lock_holding_garbage_is_stale(tmp_path, content):
+@pytest.mark.parametrize("content", ['{"pid": "abc"}', "[1, 2]", "garbage", "", '{"pid": -5}', '{"pid": 7}'])
+def test_a_file_that_is_no_lock_of_ours_is_refused_and_kept(tmp_path, content):
+    """Not JSON, or not an object with a positive pid and a host: a file this tool did not write
+    (issue 31: it used to be deleted as a stale lock)."""
     (tmp_path / LOCK_NAME).write_text(content)
-    with output_lock(tmp_path, "triangulate") as path:
-        assert json.loads(path.read_text())["pid"] == os.getpid()
-    assert not (tmp_path / LOCK_NAME).exists()
+    with pytest.raises(InputError, match="not a lock file that sfm-pseudo wrote"):
+        with output_lock(tmp_path, "triangulate"):
+            pass
+    assert (tmp_path / LOCK_NAME).read_text() == content
+
+
+def test_runs_started_together_on_a_dead_owners_lock_hold_it_one_at_a_time(tmp_path, monkeypatch):
+    """The takeover of a stale lock races: each run read the dead owner's lock, removed it, and one
+    of them removed the other's new lock too (issue 31: both ran, 1 try in 10). The liveness check
+    is slowed down here, in the forked runs too, so that the window is wide on every try."""
+    import multiprocessing as mp
+    import time
+
+    from sfm_pseudo import lock
+
+    alive = lock._alive
+    monkeypatch.setattr(lock, "_alive", lambda pid: time.sleep(0.05) or alive(pid))
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    ctx = mp.get_context("fork")
+    for _ in range(3):
+        _write_lock(tmp_path, dead.pid)
+        ready, results = ctx.Event(), ctx.Queue()
+        procs = [ctx.Process(target=_hold, args=(tmp_path, ready, results)) for _ in range(6)]
+        for p in procs:
+            p.start()
+        ready.set()
+        got = [results.get(timeout=60) for _ in procs]
+        for p in procs:
+            p.join(30)
+        held = sorted((start, end) for _, start, end in got if start is not None)
+        assert len(held) >= 1
+        for (_, end), (start, _) in zip(held, held[1:]):
+            assert start >= end  # one holder at a time
+        assert not (tmp_path / LOCK_NAME).exists()
 
 
 def test_a_lock_that_is_a_folder_is_a_clear_error(pair_scene, tmp_path):

@@ -9,13 +9,19 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..atomic import write_json
+from ..atomic import json_text, write_json
 from ..errors import InputError, ManifestError
 from ..manifest import load_manifest, scene_name_problem
+from ..owned import check_replaceable, record
 
 
-def write_manifests(out: Path, docs: list[dict], source: Path) -> tuple[list[Path], list[str]]:
+def write_manifests(out: Path, docs: list[dict], source: Path, *, overwrite: bool = False
+                    ) -> tuple[list[Path], list[str]]:
     """Write OUT/<scene>.json for every manifest document, all or nothing.
+
+    A manifest already at OUT/<scene>.json is replaced only when this tool wrote it and nobody
+    edited it since (the ledger of OUT, sfm_pseudo.owned), or with `overwrite`; else
+    InputError before anything is written.
 
     Each is written to a hidden file beside its final name (so that its relative image_root
     resolves as it will) and read back with the loader; only when every one passes are they
@@ -28,6 +34,8 @@ def write_manifests(out: Path, docs: list[dict], source: Path) -> tuple[list[Pat
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise InputError(source, "scene", f"scene names used twice: {', '.join(dup)}")
+    finals = {out / f"{doc['scene']}.json": json_text(doc).encode() for doc in docs}
+    check_replaceable(finals, out, overwrite=overwrite, contents=finals)
     out.mkdir(parents=True, exist_ok=True)
     staged, notes = [], []
     try:
@@ -46,6 +54,7 @@ def write_manifests(out: Path, docs: list[dict], source: Path) -> tuple[list[Pat
                              "(extract-matches needs them)")
         for tmp, final in staged:
             os.replace(tmp, final)
+        record(finals, out)
     finally:
         for tmp, _ in staged:
             tmp.unlink(missing_ok=True)

@@ -28,14 +28,15 @@ SPLITS = {"train": "0", "val": "1", "test": "2"}
 
 
 def convert_ddad(src: Path, out: Path, *, split: str | None = None, masks: Path | None = None,
-                 root_var: str | None = None, notes: list[str] | None = None) -> list[Path]:
+                 root_var: str | None = None, notes: list[str] | None = None, overwrite: bool = False) -> list[Path]:
     """Write OUT/<scene>.json for every scene of SRC (of `split`, when given), all or nothing;
-    returns the paths. `notes` (when given) receives the scenes whose image files are absent."""
+    returns the paths. `notes` (when given) receives the scenes whose image files are absent.
+    overwrite: replace manifests that this tool did not write or that were edited since."""
     src, out = Path(src), Path(out)
     scene_files, dataset_root = _scene_files(src, split)
     docs = [guarded(f, _scene_manifest, f, out, dataset_root=dataset_root, masks=masks, root_var=root_var)
             for f in scene_files]
-    paths, absent = write_manifests(out, docs, src)
+    paths, absent = write_manifests(out, docs, src, overwrite=overwrite)
     if notes is not None:
         notes += absent
     return paths

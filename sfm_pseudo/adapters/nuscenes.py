@@ -28,7 +28,7 @@ TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "se
 
 def convert_nuscenes(src: Path, out: Path, *, version: str = "v1.0-trainval", scenes: list[str] | None = None,
                      split: str | None = None, root_var: str | None = None, min_translation: float = 0.0,
-                     notes: list[str] | None = None) -> list[Path]:
+                     notes: list[str] | None = None, overwrite: bool = False) -> list[Path]:
     """Write OUT/<scene name>.json for every scene (or the named ones), all or nothing; returns
     the paths. `notes` (when given) receives what a user should know: cameras left out of the
     ring, image files that are absent.
@@ -38,6 +38,7 @@ def convert_nuscenes(src: Path, out: Path, *, version: str = "v1.0-trainval", sc
 
     min_translation: drop a keyframe whose ego position moved less than this many metres since
     the last kept one (static frames teach a depth network nothing, as the seed paper notes).
+    overwrite: replace manifests that this tool did not write or that were edited since.
     """
     if split is not None:
         raise InputError(src, "--split", "nuScenes splits live in the devkit's code, not in the tables: "
@@ -48,7 +49,7 @@ def convert_nuscenes(src: Path, out: Path, *, version: str = "v1.0-trainval", sc
     found: list[str] = []
     docs = [guarded(t.folder, _scene_manifest, t, scene, src, out, root_var=root_var, min_translation=min_translation,
                     notes=found) for scene in wanted]
-    paths, absent = write_manifests(out, docs, src / version / "scene.json")
+    paths, absent = write_manifests(out, docs, src / version / "scene.json", overwrite=overwrite)
     if notes is not None:
         notes += found + absent
     return paths
