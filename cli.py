@@ -2,7 +2,7 @@
 per-scene stages); the defaults shown by --help come from the config dataclasses.
 
 Exit codes: 0 success, 1 some scenes failed (the others are kept) or an output could not be
-written, 2 bad arguments or input (nothing written).
+written, 2 bad arguments or input (nothing written), 130 interrupted (Ctrl-C, SIGTERM).
 """
 
 from __future__ import annotations
@@ -13,22 +13,32 @@ import sys
 import threading
 from pathlib import Path
 
-import click
 
-from depth_train.config import TrainConfig
-from sfm_pseudo import __version__
-from sfm_pseudo.calibrate import CalibrateConfig
-from sfm_pseudo.errors import InputError
-from sfm_pseudo.evaluate_pseudo import EvalConfig
-from sfm_pseudo.extract_matches import PRESETS as EXTRACT_PRESETS
-from sfm_pseudo.options import FiniteRange, ImageSize, config_option, configure
-from sfm_pseudo.triangulate import PRESETS as TRIANGULATE_PRESETS
+def _interrupted_while_starting(signum, frame):
+    sys.stderr.write("error: interrupted\n")
+    sys.exit(130)
+
+
+if Path(sys.argv[0]).name == "sfm-pseudo":  # the command, not a test importing it: Ctrl-C during the imports
+    signal.signal(signal.SIGINT, _interrupted_while_starting)
+
+import click  # noqa: E402
+
+from depth_train.config import TrainConfig  # noqa: E402
+from sfm_pseudo import __version__  # noqa: E402
+from sfm_pseudo.calibrate import CalibrateConfig  # noqa: E402
+from sfm_pseudo.errors import InputError  # noqa: E402
+from sfm_pseudo.evaluate_pseudo import EvalConfig  # noqa: E402
+from sfm_pseudo.extract_matches import PRESETS as EXTRACT_PRESETS  # noqa: E402
+from sfm_pseudo.options import FiniteRange, ImageSize, config_option, configure  # noqa: E402
+from sfm_pseudo.triangulate import PRESETS as TRIANGULATE_PRESETS  # noqa: E402
 
 EXTRACT = {"overlap": EXTRACT_PRESETS["overlap"], "paper": EXTRACT_PRESETS["paper"]}  # default first
 TRIANGULATE = {"default": TRIANGULATE_PRESETS["default"], "paper": TRIANGULATE_PRESETS["paper"]}
 # recipe = SurroundDepth's, faithfully; metric = the departures that keep and improve the scale in
 # benchmarks/bench_training_recipe.py (the pose supervised by the pseudo tracks, a warm-up, a start
 # at the pseudo depths, finetuning that keeps the pseudo depths' shape but not their scale).
+MIN_SCENE_SIDE = 32  # px: a synthetic image smaller than this has nothing for SIFT to find
 TRAIN = {"recipe": TrainConfig(), "metric": TrainConfig(track_weight=10.0, warmup_steps=100,
                                                        init_depth_from_pseudo=True, finetune_pseudo_weight=0.5,
                                                        finetune_pseudo_shape=True)}
@@ -70,6 +80,7 @@ def main():
     evaluate-pseudo -> train -> evaluate. Each scene is one manifest JSON file.
     """
     if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # KeyboardInterrupt: handles_errors says it
         signal.signal(signal.SIGTERM, _terminate)
 
 
@@ -80,7 +91,7 @@ def main():
                    "surround rig, other = evenly spaced ring.")
 @click.option("--frames", default=3, show_default=True, type=click.IntRange(1, 10000),
               help="Number of time steps; the rig moves 1 m forward per frame.")
-@click.option("--size", default="640x384", show_default=True, type=ImageSize(), help="Image size in pixels.")
+@click.option("--size", default="640x384", show_default=True, type=ImageSize(MIN_SCENE_SIDE), help="Image size in pixels.")
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0, 2**32 - 1),
               help="Seed of the world layout and textures.")
 @click.option("--no-masks", is_flag=True, help="Do not write ego-vehicle occlusion masks.")
@@ -96,9 +107,11 @@ def main():
                    "rig pose per frame).")
 @click.option("--miscalib-seed", type=click.IntRange(0), default=0, show_default=True,
               help="Seed of the drawn errors (axes, gains, offsets, noise).")
+@click.option("--overwrite", is_flag=True,
+              help="Replace files in OUT that an earlier make-synthetic did not write, or that were edited since.")
 @handles_errors
 def make_synthetic_cmd(out, cameras, frames, size, seed, no_masks, miscalib, pixel_noise, gain, trigger_ms,
-                       miscalib_seed):
+                       miscalib_seed, overwrite):
     """Render a synthetic street scene with exact GT depth into OUT (writes OUT/manifest.json)."""
     from sfm_pseudo.run import prepare_out
     from sfm_pseudo.synthetic import Miscalibration, make_synthetic
@@ -108,7 +121,7 @@ def make_synthetic_cmd(out, cameras, frames, size, seed, no_masks, miscalib, pix
         errors = Miscalibration(rotation_deg=miscalib, noise=pixel_noise, gain=gain, trigger_ms=trigger_ms,
                                 seed=miscalib_seed)
     path = make_synthetic(prepare_out(out, "OUT"), cameras=cameras, frames=frames, size=size, seed=seed,
-                          masks=not no_masks, miscalib=errors)
+                          masks=not no_masks, miscalib=errors, overwrite=overwrite)
     click.echo(f"wrote {path} ({cameras} cameras x {frames} frames at {size[0]}x{size[1]})"
                + ("; calibration and capture errors in truth.json" if errors else ""))
 
@@ -118,7 +131,7 @@ def make_synthetic_cmd(out, cameras, frames, size, seed, no_masks, miscalib, pix
               help="Folder for the synthetic scene and every output.")
 @click.option("--frames", default=3, show_default=True, type=click.IntRange(1, 100),
               help="Time steps of the synthetic scene (the rig moves 1 m forward per frame).")
-@click.option("--size", default="640x384", show_default=True, type=ImageSize(),
+@click.option("--size", default="640x384", show_default=True, type=ImageSize(MIN_SCENE_SIDE),
               help="Image size in pixels (320x192: a quarter of the pixels, a quicker run).")
 @click.option("--train", "train_too", is_flag=True,
               help="Also pretrain the depth network on the pseudo depths for 100 steps at 96x64 "
@@ -126,14 +139,19 @@ def make_synthetic_cmd(out, cameras, frames, size, seed, no_masks, miscalib, pix
 @handles_errors
 def demo(out, frames, size, train_too):
     """Run the pipeline end to end on a synthetic six-camera scene and print the report."""
-    from sfm_pseudo.demo import run_demo
+    from sfm_pseudo.demo import StageFailed, run_demo
     from sfm_pseudo.run import prepare_out
 
-    report = run_demo(prepare_out(out), frames=frames, size=size, train=train_too)
+    try:
+        report = run_demo(prepare_out(out), frames=frames, size=size, train=train_too)
+    except StageFailed as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(1)
     click.echo(report["table"])
     m = report["summary"]
-    click.echo(f"demo: {m['points']} pseudo-depth points ({m['points_per_image']} per image), median abs rel "
-               f"{m['median_abs_rel']:.4f} against GT; report {out / 'demo_report.json'}")
+    error = "-" if m.get("median_abs_rel") is None else f"{m['median_abs_rel']:.4f}"
+    click.echo(f"demo: {m['points']} pseudo-depth points ({m.get('points_per_image', 0)} per image), median abs rel "
+               f"{error} against GT; report {out / 'demo_report.json'}")
     if "train" in report["stages"]:
         t = report["stages"]["train"]
         click.echo(f"demo train: pseudo-depth loss {t['first_pseudo_loss_m']} -> {t['last_pseudo_loss_m']} m, "
@@ -310,7 +328,7 @@ def _triangulate_options(fn):
             help="Keep points with depth in [MIN, MAX] metres in every view."),
         opt("--min-angle", field="min_angle", type=FiniteRange(0),
             help="Smallest triangulation angle (widest pair of rays), degrees."),
-        opt("--pixel-sigma", field="pixel_sigma", type=FiniteRange(0, min_open=True),
+        opt("--pixel-sigma", field="pixel_sigma", type=FiniteRange(0, 100, min_open=True),
             help="Matching noise (px) behind the stored 1-sigma depth uncertainty."),
         opt("--max-rel-sigma", field="max_rel_sigma", type=FiniteRange(0, min_open=True), none="off",
             help="Reject points whose predicted sigma exceeds this fraction of their depth."),

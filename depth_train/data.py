@@ -38,7 +38,8 @@ import h5py
 import numpy as np
 import torch
 
-from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path, read_pseudo_depth
+from sfm_pseudo.cache import (PSEUDO_DEPTH_FORMAT, calibration_path, check_pseudo_depth, open_cache, pseudo_depth_path,
+                              read_pseudo_depth)
 from sfm_pseudo.geometry import relative_pose, scale_intrinsics
 from sfm_pseudo.images import read_image, read_mask
 from sfm_pseudo.manifest import Manifest, load_manifest
@@ -65,11 +66,7 @@ class SurroundDataset(torch.utils.data.Dataset):
         for m, path in zip(self.scenes, self.pseudo):
             if path is not None:
                 with open_cache(path, PSEUDO_DEPTH_FORMAT, manifest=m) as f:  # fail early, with the file named
-                    for frame in m.frames:  # every value checked once here, not in an epoch's step
-                        for cam in m.ring:
-                            if f"{frame.id}/{cam}" in f:
-                                c = m.cameras[cam]
-                                read_pseudo_depth(f, frame.id, cam, size=(c.width, c.height))
+                    check_pseudo_depth(f, m)  # every value checked once here, not in an epoch's step
         cal_dir = calibration_dir if calibration_dir is not None else pseudo_dir
         self.rotations = [_scene_rotations(m, cal_dir) for m in self.scenes]  # (N, 3, 3) per scene, ring order
         # Targets: frames with a previous and a next frame.

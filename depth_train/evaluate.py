@@ -170,11 +170,13 @@ def evaluate_checkpoint(checkpoint: Path, manifests: list[Path], *, median_scali
     checkpoint, <name>_eval.json). Returns (report, its path)."""
     from sfm_pseudo.atomic import write_json
     from sfm_pseudo.gt import require_ground_truth
+    from sfm_pseudo.run import check_writable
 
     from .train import model_from_checkpoint
 
     for m in manifests:
         require_ground_truth(load_manifest(m))
+    check_writable(Path(out).parent if out is not None else Path(checkpoint).parent, "--out")
     model = model_from_checkpoint(checkpoint)
     report = evaluate(model, manifests, median_scaling=median_scaling, max_depth=max_depth)
     out = Path(out) if out else Path(checkpoint).with_name(Path(checkpoint).stem + "_eval.json")

@@ -38,9 +38,9 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from sfm_pseudo.atomic import atomic_copy, atomic_path, remove_temporaries, write_json
+from sfm_pseudo.atomic import atomic_copy, atomic_path, is_temporary, remove_temporaries, write_json
 from sfm_pseudo.errors import InputError
-from sfm_pseudo.lock import output_lock
+from sfm_pseudo.lock import LOCK_NAME, output_lock
 
 from .data import DataConfig, SurroundDataset
 from .distributed import check_device, init_distributed
@@ -358,8 +358,8 @@ def check_run_folder(run: Path) -> None:
 
     run = Path(run)
     check_writable(run, "--run")
-    if not run.exists() or not any(run.iterdir()):
-        return
+    if not run.exists() or all(p.name == LOCK_NAME or is_temporary(p) for p in run.iterdir()):
+        return  # new, or empty but for a run's lock or its temporaries
     try:
         doc = json.loads((run / "config.json").read_text())
         ours = isinstance(doc, dict) and {"stage", "model"} <= set(doc) <= set(TrainConfig.__dataclass_fields__)

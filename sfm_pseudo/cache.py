@@ -214,6 +214,16 @@ def read_pseudo_depth(f: h5py.File, frame_id: str, camera: str, *, size: tuple[i
     return out
 
 
+def check_pseudo_depth(f: h5py.File, manifest) -> None:
+    """read_pseudo_depth of every image of an open pseudo_depth.h5 (CacheError at the first bad
+    one): for commands that must refuse a damaged cache before they write anything."""
+    for frame in manifest.frames:
+        for name in manifest.ring:
+            if image_key(frame.id, name) in f:
+                cam = manifest.cameras[name]
+                read_pseudo_depth(f, frame.id, name, size=(cam.width, cam.height))
+
+
 def _dataset(f: h5py.File, grp, key: str, field: str) -> np.ndarray:
     ds = grp[field]
     if not isinstance(ds, h5py.Dataset) or not (np.issubdtype(ds.dtype, np.number) and ds.dtype.kind != "c"):

@@ -14,6 +14,10 @@ from .synthetic import make_synthetic
 from .triangulate import PRESETS as TRIANGULATE_PRESETS
 
 
+class StageFailed(RuntimeError):
+    """A stage of the demo failed on its scene (the error names the stage and why)."""
+
+
 def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 384), train: bool = False,
              train_steps: int = 100) -> dict:
     """make-synthetic -> extract-matches -> triangulate -> evaluate-pseudo under `out`, each
@@ -34,7 +38,7 @@ def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 
         outcome = run_stage(name, [manifest], out / "pipeline", cfg, RunOptions(jobs=1), **extra)
         [result] = outcome.results
         if result.status == "failed":
-            raise RuntimeError(f"demo: {name} failed: {result.error}")
+            raise StageFailed(f"demo: {name} failed: {result.error.splitlines()[0]}")
         timings[name] = outcome.seconds
         stages[name] = {"status": result.status, "output": result.output}
     metrics = result.stats  # evaluate-pseudo, the last stage, returns the scene metrics

@@ -21,7 +21,8 @@ import h5py
 import numpy as np
 
 from .atomic import TMP_TAG, write_json
-from .cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path, read_pseudo_depth
+from .cache import (PSEUDO_DEPTH_FORMAT, calibration_path, check_pseudo_depth, open_cache, pseudo_depth_path,
+                    read_pseudo_depth)
 from .calibrate import load_rotations
 from .geometry import relative_pose
 from .errors import InputError
@@ -41,7 +42,8 @@ def check_export(manifest_path: Path, out_dir: Path) -> Manifest:
     InputError (CacheError) for a pseudo_depth.h5 or calibration.json that is not this scene's
     current one, or a model folder this stage did not write (a user's database.db, sparse/)."""
     m = load_manifest(manifest_path, check_images=False)
-    open_cache(pseudo_depth_path(out_dir, m.scene), PSEUDO_DEPTH_FORMAT, manifest=m).close()
+    with open_cache(pseudo_depth_path(out_dir, m.scene), PSEUDO_DEPTH_FORMAT, manifest=m) as f:
+        check_pseudo_depth(f, m)
     cal = calibration_path(out_dir, m.scene)
     if cal.is_file():
         load_rotations(cal, m)

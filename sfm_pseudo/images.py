@@ -10,6 +10,10 @@ import numpy as np
 
 from .errors import InputError
 
+# OpenCV's warnings (libpng's on damaged ancillary chunks, ...) go to the terminal past every
+# report; what matters about an image this module says itself, as an InputError.
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 

@@ -36,9 +36,12 @@ class FiniteRange(click.FloatRange):
 
 
 class ImageSize(click.ParamType):
-    """WIDTHxHEIGHT in pixels, each in 1..MAX_SIDE; converts to (width, height)."""
+    """WIDTHxHEIGHT in pixels, each in min_side..MAX_SIDE; converts to (width, height)."""
 
     name = "size"
+
+    def __init__(self, min_side: int = 1):
+        self.min_side = min_side
 
     def get_metavar(self, param, ctx=None) -> str:
         return "WxH"
@@ -50,8 +53,8 @@ class ImageSize(click.ParamType):
             w, h = (int(x) for x in str(value).lower().split("x"))
         except ValueError:
             self.fail(f"{value!r}: expected WIDTHxHEIGHT, e.g. 640x384", param, ctx)
-        if not (0 < w <= MAX_SIDE and 0 < h <= MAX_SIDE):
-            self.fail(f"{value!r}: width and height must be in 1..{MAX_SIDE}", param, ctx)
+        if not (self.min_side <= w <= MAX_SIDE and self.min_side <= h <= MAX_SIDE):
+            self.fail(f"{value!r}: width and height must be in {self.min_side}..{MAX_SIDE}", param, ctx)
         return w, h
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import signal
 import socket
@@ -66,6 +67,8 @@ def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, thr
     ctx.set_forkserver_preload(PRELOAD)
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(task, manifest, threads, send, owner))
+    with _interrupts_ignored():  # inherited by the forkserver (started here the first time) and its children
+        multiprocessing.forkserver.ensure_running()
     t0 = time.perf_counter()
     proc.start()
     send.close()
@@ -80,6 +83,9 @@ def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, thr
         except EOFError:  # the child died before it could answer
             proc.join()
             return SceneResult(str(manifest), "failed", time.perf_counter() - t0, None, _death(proc.exitcode))
+    except BaseException:  # Ctrl-C or SIGTERM of the run: its scene goes with it (it ignores SIGINT)
+        proc.kill()
+        raise
     finally:
         recv.close()
         proc.join()
@@ -95,6 +101,21 @@ def _child(task, manifest: Path, threads: int, conn, owner: int | None = None) -
         conn.close()
     except OSError:  # BrokenPipeError: the worker that waits for it is gone (the run was stopped)
         os._exit(70)
+
+
+@contextlib.contextmanager
+def _interrupts_ignored() -> Iterator[None]:
+    """SIGINT ignored while a process is spawned (milliseconds): it then ignores it from its first
+    instruction (Python installs no KeyboardInterrupt handler where SIGINT is ignored), so that
+    Ctrl-C during the forkserver's imports prints no traceback either."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def _leave_interrupts_to_the_run() -> None:

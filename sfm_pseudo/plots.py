@@ -59,17 +59,25 @@ def _overlay(path: Path, samples, what: str) -> Path:
 
 def _error_vs_depth(path: Path, samples) -> Path:
     fig, ax = plt.subplots(figsize=(6, 4))
+    errors = []
     for frame, cam, pts, gt in samples:
         ok = np.isfinite(gt)
-        ax.scatter(gt[ok], np.abs(pts["depth"][ok] - gt[ok]) / gt[ok], s=3, alpha=0.6, label=cam)
+        errors.append(np.abs(pts["depth"][ok] - gt[ok]) / gt[ok])
+        ax.scatter(gt[ok], errors[-1], s=3, alpha=0.6, label=cam)
     ax.set_xlabel("ground-truth depth (m)")
     ax.set_ylabel("abs rel error")
-    ax.set_yscale("log")
+    _log_scale(ax, np.concatenate(errors))
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, markerscale=3)
     ax.set_title("pseudo-depth error against depth")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def _log_scale(ax, values: np.ndarray) -> None:
+    """A log y axis where there is a positive value to show (matplotlib refuses one without)."""
+    if np.any(np.isfinite(values) & (values > 0)):
+        ax.set_yscale("log")
 
 
 def _save(fig, path: Path) -> Path:
@@ -98,7 +106,7 @@ def save_calibration_picture(folder: Path, calibration: dict) -> str:
     for k, p in enumerate(pairs):
         ax_p.annotate(str(calibration["pairs"][p]["matches"]), (k, np.nanmax([before[k], after[k], 1e-3])),
                       ha="center", va="bottom", fontsize=7)
-    ax_p.set_yscale("log")
+    _log_scale(ax_p, np.array(before + after, np.float64))
     ax_p.set_xticks(x, pairs, rotation=30, ha="right", fontsize=7)
     ax_p.set_ylabel("median epipolar residual, px")
     ax_p.set_title("per pair (numbers: matches)")

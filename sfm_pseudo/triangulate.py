@@ -76,6 +76,8 @@ class TriangulateConfig:
         for name in ("gate_sigmas", "gate_floor", "pixel_sigma"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
+        if self.pixel_sigma > 100:  # matching noise of 100 px is no match; beyond, sigmas overflow to inf
+            raise ValueError(f"pixel_sigma must be at most 100 px, got {self.pixel_sigma}")
         if not (np.isfinite(self.min_angle) and self.min_angle >= 0):
             raise ValueError(f"min_angle must be a finite number >= 0, got {self.min_angle}")
         if not (np.isfinite(self.max_depth) and 0 <= self.min_depth < self.max_depth):
