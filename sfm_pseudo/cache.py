@@ -116,9 +116,18 @@ def write_cache(path: Path, *, fmt: str, config: dict, manifest_sha256: str, sce
         f.attrs["stats"] = json.dumps(stats)
         f.flush()
         image = f.id.get_file_image()
+    check_ours(path)
     with atomic_path(path) as tmp:
         tmp.write_bytes(image)
     return path
+
+
+def check_ours(path: Path) -> None:
+    """CacheError unless `path` is absent or a cache this tool wrote (an HDF5 or JSON file whose
+    `format` starts with "sfm-pseudo/", of any version): nothing else is ever replaced."""
+    header = _header(Path(path)) if Path(path).exists() else {"format": "sfm-pseudo/"}
+    if not (header and isinstance(header.get("format"), str) and header["format"].startswith("sfm-pseudo/")):
+        raise CacheError(path, "", "exists and is not a file sfm-pseudo wrote: move it away (it is not replaced)")
 
 
 def open_cache(path: Path, fmt: str, *, manifest=None) -> h5py.File:
@@ -185,33 +194,41 @@ def read_pseudo_depth(f: h5py.File, frame_id: str, camera: str, *, size: tuple[i
     one length N, uv (N, 2) inside the image of `size` (width, height), depth finite and
     positive, sigma, angle and reproj finite and >= 0, partner and track integers."""
     key = image_key(frame_id, camera)
-    grp = f[key]
-    out = {}
-    for field in PSEUDO_DEPTH_FIELDS + TRACK_FIELDS:
-        if field not in grp:
-            if field in PSEUDO_DEPTH_FIELDS:
-                raise CacheError(f.filename, f"{key}/{field}", "missing")
-            continue
-        out[field] = _dataset(f, grp, key, field)
-    n = len(out["uv"])
-    where = lambda field: f"{key}/{field}"  # noqa: E731
-    if out["uv"].ndim != 2 or out["uv"].shape[1] != 2:
-        raise CacheError(f.filename, where("uv"), f"expected shape (N, 2), found {out['uv'].shape}")
-    for field, a in out.items():
-        if field != "uv" and a.shape[:1] != (n,):
-            raise CacheError(f.filename, where(field), f"{a.shape[0] if a.ndim else 'no'} rows for {n} points of uv")
-    for field in ("partner", "track", "views"):
-        if field in out and not np.issubdtype(out[field].dtype, np.integer):
-            raise CacheError(f.filename, where(field), f"expected integers, found {out[field].dtype}")
-    w, h = size
-    uv, depth = out["uv"], out["depth"]
-    inside = np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) \
-        & (uv[:, 1] <= h - 0.5)
-    _all(f, where("uv"), inside, f"pixels outside the {w}x{h} image")
-    _all(f, where("depth"), np.isfinite(depth) & (depth > 0), "depths that are not finite and positive")
-    for field in ("sigma", "angle", "reproj"):
-        _all(f, where(field), np.isfinite(out[field]) & (out[field] >= 0), "values that are not finite and >= 0")
+    out = _pseudo_fields(f, key)
+    _check_points(f, key, out, size)
     return out
+
+
+def _pseudo_fields(f: h5py.File, key: str) -> dict[str, np.ndarray]:
+    """The point fields of one image group, each a real numeric dataset of N rows."""
+    grp, out = f[key], {}
+    for field in PSEUDO_DEPTH_FIELDS + TRACK_FIELDS:
+        if field in grp:
+            out[field] = _dataset(f, grp, key, field)
+        elif field in PSEUDO_DEPTH_FIELDS:
+            raise CacheError(f.filename, f"{key}/{field}", "missing")
+    uv = out["uv"]
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise CacheError(f.filename, f"{key}/uv", f"expected shape (N, 2), found {uv.shape}")
+    for field, a in out.items():
+        if a.shape[:1] != (len(uv),):
+            raise CacheError(f.filename, f"{key}/{field}", f"{a.shape[0] if a.ndim else 'no'} rows for {len(uv)} "
+                             "points of uv")
+        if field in ("partner", "track", "views") and not np.issubdtype(a.dtype, np.integer):
+            raise CacheError(f.filename, f"{key}/{field}", f"expected integers, found {a.dtype}")
+    return out
+
+
+def _check_points(f: h5py.File, key: str, out: dict[str, np.ndarray], size: tuple[int, int]) -> None:
+    """The values' ranges: uv inside the image (OpenCV pixel centres), depth finite and > 0,
+    sigma, angle and reproj finite and >= 0."""
+    (w, h), uv = size, out["uv"]
+    with np.errstate(invalid="ignore"):  # NaN compares False: counted below
+        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+    _all(f, f"{key}/uv", inside, f"pixels outside the {w}x{h} image")
+    _all(f, f"{key}/depth", np.isfinite(out["depth"]) & (out["depth"] > 0), "depths that are not finite and positive")
+    for field in ("sigma", "angle", "reproj"):
+        _all(f, f"{key}/{field}", np.isfinite(out[field]) & (out[field] >= 0), "values that are not finite and >= 0")
 
 
 def check_pseudo_depth(f: h5py.File, manifest) -> None:

@@ -49,8 +49,8 @@ from scipy.spatial.transform import Rotation
 
 from . import __version__
 from .atomic import write_json
-from .cache import (MATCHES_FORMAT, same_release, calibration_path, canonical, check_made_for, is_current, matches_path,
-                    open_cache)
+from .cache import (MATCHES_FORMAT, calibration_path, canonical, check_made_for, check_ours, is_current, matches_path,
+                    open_cache, same_release)
 from .errors import CacheError
 from .manifest import Manifest, load_manifest
 from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph, matches_config,
@@ -107,6 +107,7 @@ def calibrate(manifest_path: Path, out_dir: Path, cfg: CalibrateConfig = Calibra
     band = match_cfg["match"].get("guided_band", 0.0)
     doc = solve(g, m, cfg, band=band or None)
     doc["seconds"] = time.perf_counter() - t0
+    check_ours(path)
     write_json(path, {"format": CALIBRATION_FORMAT, "version": __version__, "manifest_sha256": m.sha256,
                       "config": canonical(config), "scene": m.scene, **doc})
     return "done", path, doc["summary"]

@@ -9,6 +9,7 @@ from .atomic import write_json
 from .calibrate import CalibrateConfig
 from .evaluate_pseudo import EvalConfig, format_table
 from .extract_matches import PRESETS as EXTRACT_PRESETS
+from .owned import check_replaceable, record
 from .run import RunOptions, run_stage
 from .synthetic import make_synthetic
 from .triangulate import PRESETS as TRIANGULATE_PRESETS
@@ -27,6 +28,7 @@ def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 
     table of evaluate-pseudo.
     """
     out = Path(out)
+    check_replaceable([out / "demo_report.json"], out)  # a user's file of that name stays
     timings = {}
     t = time.perf_counter()
     manifest = make_synthetic(out / "scene", cameras=6, frames=frames, size=size)
@@ -49,7 +51,7 @@ def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 
               "summary": {k: metrics.get(k) for k in ("points", "scored", "points_per_image", "median_abs_rel",
                                                       "p95_abs_rel", "frac_abs_rel_gt_0_1")},
               "table": format_table(out / "pipeline", manifest)}
-    write_json(out / "demo_report.json", report)
+    record([write_json(out / "demo_report.json", report)], out)
     return report
 
 

@@ -4,9 +4,9 @@ Outside its own caches (recognised by their `format`), the tool writes files int
 the user also keeps files in: the manifests of `convert`, the scene of `make-synthetic`. Each
 such folder keeps a ledger, `.sfm-pseudo-files` (JSON), of the files written under it (paths
 relative to it) and the SHA-256 of what was written. A file at a target path may be replaced only when the ledger has
-it unchanged (or it already holds exactly the new content); anything else, a user's file or a
-hand-edited manifest, is refused before anything is written, unless the user says
-`--overwrite`.
+it unchanged, or claimed by a write that was interrupted (or it already holds exactly the new
+content); anything else, a user's file or a hand-edited manifest, is refused before anything
+is written, unless the user says `--overwrite`.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from typing import Iterable
 from .atomic import write_json
 from .errors import InputError
 
+PENDING = "pending"  # claimed by a write in progress (claim)
 LEDGER = ".sfm-pseudo-files"  # JSON, named without .json: OUT/*.json are the manifests
 
 
@@ -60,13 +61,21 @@ def check_replaceable(paths: Iterable[str | Path], root: str | Path, *, overwrit
     for p in map(Path, paths):
         if p.is_dir() or (p.exists() and not p.is_file()):
             raise InputError(p, "", "is in the way of a file this command writes (not a regular file)")
-        if not p.exists() or overwrite or ledger.get(_key(p, Path(root))) == _digest(p):
+        if not p.exists() or overwrite or ledger.get(_key(p, Path(root))) in (PENDING, _digest(p)):
             continue
         new = contents.get(p)
         if new is not None and p.read_bytes() == new:
             continue
         raise InputError(p, "", "exists and was not written by sfm-pseudo, or was edited since: move it away, "
                          "or pass --overwrite to replace it")
+
+
+def claim(paths: Iterable[str | Path], root: str | Path) -> None:
+    """Enter `paths` in the ledger of `root` as being written (PENDING), before a long write of
+    many files: if it is interrupted, a rerun may replace what it left."""
+    root = Path(root)
+    ledger = {**_ledger(root), **{_key(Path(p), root): PENDING for p in paths}}
+    write_json(root / LEDGER, {"format": "sfm-pseudo/ledger@1", "files": dict(sorted(ledger.items()))})
 
 
 def record(paths: Iterable[str | Path], root: str | Path) -> None:

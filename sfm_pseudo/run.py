@@ -8,6 +8,7 @@ written; a scene that fails is recorded in the report and the others go on.
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 import time
@@ -150,6 +151,9 @@ def run_stage(name: str, manifests: list[Path], out: Path, cfg: Any, opts: RunOp
         raise InputError("--chunk-frames", str(chunk_frames), f"{name} does not split scenes")
     check_backend(opts.backend, opts.scheduler)
     check_scene_folders(out, loaded)
+    report_path = Path(out) / f"{name.replace('-', '_')}_report.json"
+    if report_path.exists() and not _is_report(report_path, name):
+        raise InputError(report_path, "", "exists and is not a report of this stage: move it away (it is not replaced)")
     out = prepare_out(out)
     if stage.cached:
         extra["overwrite"] = opts.overwrite
@@ -165,9 +169,17 @@ def run_stage(name: str, manifests: list[Path], out: Path, cfg: Any, opts: RunOp
     seconds = time.perf_counter() - t0
     config = {**cfg.to_dict(), **{k: v.to_dict() for k, v in extra.items() if hasattr(v, "to_dict")}}
     warnings = {m.scene: w for m in loaded if (w := manifest_warnings(m))}
-    report = write_report(out / f"{name.replace('-', '_')}_report.json", stage=name, config=config,
-                          results=results, seconds=seconds, warnings=warnings)
+    report = write_report(report_path, stage=name, config=config, results=results, seconds=seconds,
+                          warnings=warnings)
     return RunOutcome(name, results, seconds, report, warnings)
+
+
+def _is_report(path: Path, stage: str) -> bool:
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("stage") == stage and "scenes" in doc
 
 
 def _remove_stale_temporaries(out: Path) -> None:

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from .atomic import atomic_path, write_json
-from .owned import check_replaceable, record
+from .owned import check_replaceable, claim, record
 from .manifest import manifest_dict
 
 # ---------------------------------------------------------------------------------------
@@ -373,7 +373,9 @@ def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: 
     out = Path(out)
     width, height = size
     specs = ring_rig(cameras)
-    check_replaceable(_scene_files(out, [s.name for s in specs], frames, masks), out, overwrite=overwrite)
+    files = _scene_files(out, [s.name for s in specs], frames, masks)
+    check_replaceable(files, out, overwrite=overwrite)
+    claim(files, out)  # ours from now: a render that is interrupted can be run again
     world = make_world(seed)
     Ks = {s.name: intrinsics(s, width, height) for s in specs}
     rigs = {s.name: rig_from_cam(s) for s in specs}
@@ -393,6 +395,7 @@ def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: 
             ego_masks.setdefault(s.name, ego)
         frames_doc.append({"id": fid, "timestamp": 0.1 * t, "images": _rel(images, out),
                            "T_world_from_rig": wr, "depth": _rel(depths, out)})
+
     for s in specs:
         stated = rigs[s.name].copy()  # what the manifest claims: rotated about the camera centre
         stated[:3, :3] = stated[:3, :3] @ rotation_matrix(errors[s.name]["rotvec"])
@@ -411,7 +414,7 @@ def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: 
                  "cameras": {k: {**v, "rotvec": list(map(float, v["rotvec"]))} for k, v in errors.items()}}}
     write_json(out / "truth.json", truth)
     path = write_json(out / "manifest.json", doc)
-    record(_scene_files(out, [s.name for s in specs], frames, masks), out)
+    record(files, out)
     return path
 
 

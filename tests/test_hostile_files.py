@@ -98,6 +98,20 @@ def test_the_temporary_sweep_removes_only_the_tools_temporaries(pair_scene, tmp_
     assert not ours.exists()
 
 
+def test_files_of_the_tools_names_that_it_did_not_write_are_kept(pair_scene, tmp_path):
+    """A cache or report name is the tool's, but a file there that is not its own (no
+    sfm-pseudo `format`, or a report of no stage) is refused, not replaced."""
+    out = tmp_path / "out"
+    (out / _scene(pair_scene)).mkdir(parents=True)
+    (out / _scene(pair_scene) / "matches.h5").write_text("my notes")
+    res = _run("extract-matches", pair_scene, "--out", out)
+    assert res.exit_code == 1 and "is not a file sfm-pseudo wrote" in res.output
+    assert (out / _scene(pair_scene) / "matches.h5").read_text() == "my notes"
+    (out / "triangulate_report.json").write_text('{"mine": 1}')
+    _refused(tmp_path, "triangulate", pair_scene, "--out", out, needle="not a report of this stage")
+    assert (out / "triangulate_report.json").read_text() == '{"mine": 1}'
+
+
 def test_convert_replaces_only_its_own_unedited_manifests(tmp_path):
     """convert run twice replaced a hand-edited OUT/<scene>.json (write_manifests is what every
     adapter writes through)."""
@@ -145,6 +159,26 @@ def test_make_synthetic_keeps_a_users_manifest(tmp_path):
     assert (out / "manifest.json").read_text() == "mine"
     assert _run("make-synthetic", out, "--size", "64x48", "--frames", "1", "--overwrite").exit_code == 0
     assert _run("make-synthetic", out, "--size", "64x48", "--frames", "1", "--seed", "3").exit_code == 0  # its own
+
+
+def test_an_interrupted_make_synthetic_can_be_run_again(tmp_path, monkeypatch):
+    from sfm_pseudo import synthetic
+
+    render, calls = synthetic.render, []
+
+    def interrupted(*args, **kw):
+        calls.append(1)
+        if len(calls) > 3:
+            raise KeyboardInterrupt
+        return render(*args, **kw)
+
+    monkeypatch.setattr(synthetic, "render", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        synthetic.make_synthetic(tmp_path / "s", cameras=2, frames=2, size=(64, 48))
+    assert list((tmp_path / "s").rglob("*.png")) and not (tmp_path / "s" / "manifest.json").exists()
+    monkeypatch.setattr(synthetic, "render", render)
+    synthetic.make_synthetic(tmp_path / "s", cameras=2, frames=2, size=(64, 48))
+    assert load_manifest(tmp_path / "s" / "manifest.json").frames
 
 
 # --- silent wrong results: one reader that checks everything ----------------------------------

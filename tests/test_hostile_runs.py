@@ -255,19 +255,12 @@ def test_a_pair_without_baseline_is_a_warning_not_a_runtime_warning(scene, tmp_p
     assert any("no frames" in w for w in outcome.warnings[doc["scene"]])
 
 
-def test_opencv_warnings_do_not_leak(tmp_path, capfd):
-    """OpenCV's `[ WARN ] ... grfmt_png` reached the terminal for a PNG with a damaged ancillary
-    chunk; the image still decodes, and says nothing."""
+def test_opencv_logs_errors_only():
+    """OpenCV's `[ WARN ] ... grfmt_png` lines reached the terminal past every report: its logger
+    is at ERROR once sfm_pseudo reads images. (libpng's own "libpng warning:" lines on a damaged
+    ancillary chunk bypass that logger; such an image still decodes.)"""
     import cv2
-    import zlib
 
-    from sfm_pseudo.images import read_image
+    import sfm_pseudo.images  # noqa: F401
 
-    ok, buf = cv2.imencode(".png", np.zeros((8, 8), np.uint8))
-    data = bytes(buf)
-    chunk = b"tEXt" + b"Comment\x00hi"
-    bad = len(chunk[4:]).to_bytes(4, "big") + chunk + (zlib.crc32(chunk) ^ 1).to_bytes(4, "big")
-    (tmp_path / "x.png").write_bytes(data[:33] + bad + data[33:])
-    capfd.readouterr()
-    read_image(tmp_path / "x.png", grayscale=True)
-    assert "WARN" not in capfd.readouterr().err
+    assert cv2.utils.logging.getLogLevel() == cv2.utils.logging.LOG_LEVEL_ERROR

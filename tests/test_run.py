@@ -143,13 +143,15 @@ def test_a_full_disk_in_a_real_scene_process(pair_scene, tmp_path):
         out = small / "out"
         scene = load_manifest(pair_scene).scene
         (out / scene).mkdir(parents=True)
-        (out / scene / "matches.h5").write_bytes(b"old cache")
+        with h5py.File(out / scene / "matches.h5", "w") as f:  # an old cache of ours (a stranger's is not replaced)
+            f.attrs["format"] = "sfm-pseudo/matches@1"
+        old = (out / scene / "matches.h5").read_bytes()
         proc = subprocess.run([sys.executable, str(REPO / "cli.py"), "extract-matches", str(pair_scene), "--out",
                                str(out), "--overwrite"], capture_output=True, text=True, timeout=300)
         assert proc.returncode == 1
         assert "No space left on device" in proc.stderr and "SIGSEGV" not in proc.stderr
         assert len(proc.stderr.splitlines()) < 5, proc.stderr  # no wall of h5py tracebacks
-        assert (out / scene / "matches.h5").read_bytes() == b"old cache"
+        assert (out / scene / "matches.h5").read_bytes() == old
         assert not list(out.rglob("*.tmp"))
     finally:
         subprocess.run(["umount", str(small)])
