@@ -24,24 +24,19 @@ if Path(sys.argv[0]).name == "sfm-pseudo":  # the command, not a test importing 
 
 import click  # noqa: E402
 
-from depth_train.config import TrainConfig  # noqa: E402
+from depth_train.config import PRESETS as TRAIN_PRESETS, TrainConfig  # noqa: E402
 from sfm_pseudo import __version__  # noqa: E402
 from sfm_pseudo.calibrate import CalibrateConfig  # noqa: E402
 from sfm_pseudo.errors import InputError  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import EvalConfig  # noqa: E402
 from sfm_pseudo.extract_matches import PRESETS as EXTRACT_PRESETS  # noqa: E402
-from sfm_pseudo.options import FiniteRange, ImageSize, config_option, configure  # noqa: E402
+from sfm_pseudo.options import Both, FiniteRange, ImageSize, assignments, config_option, configure  # noqa: E402
 from sfm_pseudo.triangulate import PRESETS as TRIANGULATE_PRESETS  # noqa: E402
 
 EXTRACT = {"overlap": EXTRACT_PRESETS["overlap"], "paper": EXTRACT_PRESETS["paper"]}  # default first
 TRIANGULATE = {"default": TRIANGULATE_PRESETS["default"], "paper": TRIANGULATE_PRESETS["paper"]}
-# recipe = SurroundDepth's, faithfully; metric = the departures that keep and improve the scale in
-# benchmarks/bench_training_recipe.py (the pose supervised by the pseudo tracks, a warm-up, a start
-# at the pseudo depths, finetuning that keeps the pseudo depths' shape but not their scale).
 MIN_SCENE_SIDE = 32  # px: a synthetic image smaller than this has nothing for SIFT to find
-TRAIN = {"recipe": TrainConfig(), "metric": TrainConfig(track_weight=10.0, warmup_steps=100,
-                                                       init_depth_from_pseudo=True, finetune_pseudo_weight=0.5,
-                                                       finetune_pseudo_shape=True)}
+TRAIN = TRAIN_PRESETS  # recipe (the default) and metric: depth_train.config.PRESETS
 
 
 def handles_errors(fn):
@@ -458,6 +453,9 @@ def _train_options(fn):
                  "a departure that keeps Adam's first steps from throwing a pretrained network off its scale)."),
         opt("--size", field=("model.width", "model.height"), type=ImageSize(), sep="x",
             help="Training size WIDTHxHEIGHT, multiples of 32."),
+        opt("--encoder-depth", field=("model.encoder_depth", "model.pose_encoder_depth"), sep="/",
+            type=Both(click.Choice(["18", "34"]), cast=int),
+            help="ResNet depth of the depth and the pose encoders (18: about 2x faster; the recipe: 34)."),
         opt("--cvt/--no-cvt", field="model.cvt", help="Cross-view transformer on or off."),
         opt("--cvt-depth", field="model.cvt_depth", type=click.IntRange(1), help="Transformer blocks per CVT level."),
         opt("--precision", field="model.precision", type=click.Choice(["fp32", "bf16"]),
@@ -536,12 +534,14 @@ def _train_options(fn):
                    "needs --pseudo in both stages). Option defaults in this help are the recipe's, then the "
                    "metric preset's.")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="JSON file of TrainConfig fields (as in a run's config.json; not with --preset); options given "
-                   "here override it.")
+              help="JSON file of TrainConfig fields (any of them, as in a run's config.json) over the preset.")
+@click.option("--set", "sets", multiple=True, metavar="FIELD=VALUE",
+              help="Set a TrainConfig field over the preset and --config, e.g. --set model.cvt_depth=4 "
+                   "(repeatable; VALUE is JSON). Options given here come last.")
 @_train_options
 @click.pass_context
 @handles_errors
-def train_cmd(ctx, stage, manifests, pseudo, run, init, preset, config_file, **_):
+def train_cmd(ctx, stage, manifests, pseudo, run, init, preset, config_file, sets, **_):
     """Pretrain or finetune the surround depth network; checkpoints go to RUN/checkpoints/.
 
     More than one GPU or machine: start it with torchrun, e.g. `torchrun --nproc_per_node 8 --
@@ -550,13 +550,9 @@ def train_cmd(ctx, stage, manifests, pseudo, run, init, preset, config_file, **_
     """
     import dataclasses
 
-    from depth_train.train import Trainer, checkpoint_config
+    from depth_train.train import Trainer
 
-    if preset is not None and config_file is not None:
-        raise click.UsageError("--preset and --config: give one (a config file holds every field)")
-    base = TrainConfig.from_file(config_file) if config_file else TRAIN[preset or "recipe"]
-    if init is not None and config_file is None:  # the network of the checkpoint, unless options change it
-        base = dataclasses.replace(base, model=checkpoint_config(init).model)
+    base = compose_train_config(preset=preset, init=init, config_file=config_file, sets=sets)
     cfg = dataclasses.replace(configure(ctx, {"cfg": base})["cfg"], stage=stage)
     trainer = Trainer(cfg, list(manifests), pseudo_dir=pseudo, run=run, init=init)
     if stage == "finetune" and init is None and trainer.epoch == 0:
@@ -571,6 +567,50 @@ def train_cmd(ctx, stage, manifests, pseudo, run, init, preset, config_file, **_
     last = history[-1] if history else {"epoch": trainer.epoch}
     click.echo(f"train {stage}: {trainer.epoch} epochs; last epoch " +
                ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k != "epoch") + f"; checkpoints in {run / 'checkpoints'}")
+
+
+@main.command("predict")
+@click.argument("manifests", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="A checkpoint written by train.")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Output folder: OUT/<scene>/<frame>/<camera>.npy (m), _depth.png (m x 256), _color.png.")
+@click.option("--ply", is_flag=True, help="Also each frame's surround point cloud in the rig frame (surround.ply).")
+@click.option("--batch-size", type=click.IntRange(1), default=4, show_default=True, help="Frames per forward pass.")
+@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda or cuda:1.")
+@click.option("--overwrite", is_flag=True, help="Replace files in OUT that predict did not write or that were edited.")
+@handles_errors
+def predict_cmd(manifests, checkpoint, out, ply, batch_size, device, overwrite):
+    """Metric depth of every image of the manifests' frames from a trained checkpoint."""
+    from depth_train.predict import predict_checkpoint
+
+    report = predict_checkpoint(checkpoint, list(manifests), out, batch_size=batch_size, ply=ply, device=device,
+                                overwrite=overwrite)
+    frames = sum(s["frames"] for s in report["scenes"].values())
+    images = sum(s["images"] for s in report["scenes"].values())
+    click.echo(f"predict: {frames} frames, {images} images of {len(report['scenes'])} scenes in "
+               f"{report['seconds']:.1f}s; depth in {out}, report {out / 'predict_report.json'}")
+
+
+def compose_train_config(*, preset: str | None, init: Path | None = None, config_file: Path | None = None,
+                         sets: tuple[str, ...] = ()) -> TrainConfig:
+    """The run's config before its options: the preset (recipe by default), with --init the
+    network of the checkpoint, then the --config file's fields, then each --set."""
+    import dataclasses
+
+    from depth_train.train import checkpoint_config
+
+    cfg = TRAIN[preset or "recipe"]
+    if init is not None:  # the network of the checkpoint, unless the file, --set or options change it
+        cfg = dataclasses.replace(cfg, model=checkpoint_config(init).model)
+    if config_file is not None:
+        cfg = TrainConfig.from_file(config_file, cfg)
+    if sets:
+        try:
+            cfg = TrainConfig.from_dict(assignments(sets), cfg)
+        except ValueError as exc:
+            raise InputError("--set", " ".join(sets), str(exc)) from None
+    return cfg
 
 
 @main.command("evaluate")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from sfm_pseudo.errors import InputError
@@ -169,25 +169,27 @@ class TrainConfig:
         return asdict(self)
 
     @classmethod
-    def from_file(cls, path: Path) -> "TrainConfig":
-        """From a JSON file of TrainConfig fields (`--config`); InputError naming the file and
-        the field."""
+    def from_file(cls, path: Path, base: "TrainConfig | None" = None) -> "TrainConfig":
+        """From a JSON file of TrainConfig fields (`--config`), over `base` (default: the
+        defaults); InputError naming the file and the field."""
         try:
-            return cls.from_dict(json.loads(Path(path).read_text()))
+            return cls.from_dict(json.loads(Path(path).read_text()), base)
         except OSError as exc:
             raise InputError(path, "", f"cannot read it ({exc.strerror or exc})") from None
         except ValueError as exc:  # JSONDecodeError is one
             raise InputError(path, "", f"not a train config ({exc})") from None
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        """From a run's config.json (or any subset of its fields): ValueError naming the field
-        that is unknown or of the wrong type."""
+    def from_dict(cls, d: dict, base: "TrainConfig | None" = None) -> "TrainConfig":
+        """From a run's config.json, or any subset of its fields over `base` (default: the
+        defaults; a preset, say): ValueError naming the field that is unknown, of the wrong type
+        or out of range."""
+        base = base if base is not None else cls()
         out = _typed_fields(cls, d, "")
         if "model" in out:
-            out["model"] = ModelConfig.from_dict({**asdict(ModelConfig(height=192, width=320)),
-                                                  **_typed_fields(ModelConfig, out["model"], "model.")})
-        return cls(**out)
+            out["model"] = ModelConfig.from_dict({**asdict(base.model), **_typed_fields(ModelConfig, out["model"],
+                                                                                        "model.")})
+        return replace(base, **out)
 
 
 def _typed_fields(cls, d, where: str) -> dict:
@@ -214,3 +216,12 @@ def _typed_fields(cls, d, where: str) -> dict:
             raise ValueError(f"{where}{key}: expected {want.__name__}, got {value!r}")
         out[key] = float(value) if want is float else value
     return out
+
+
+# The named starting points of a run, for the CLI's --preset and for Python users alike.
+# recipe = SurroundDepth's, faithfully; metric = the departures that keep and improve the scale in
+# benchmarks/bench_training_recipe.py (the pose supervised by the pseudo tracks, a warm-up, a start
+# at the pseudo depths, finetuning that keeps the pseudo depths' shape but not their scale).
+PRESETS = {"recipe": TrainConfig(),
+           "metric": TrainConfig(track_weight=10.0, warmup_steps=100, init_depth_from_pseudo=True,
+                                 finetune_pseudo_weight=0.5, finetune_pseudo_shape=True)}

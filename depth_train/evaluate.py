@@ -6,16 +6,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
-import torch
 
 from sfm_pseudo import geometry as geo
 from sfm_pseudo.images import read_image
 from sfm_pseudo.gt import gt_depth_image
 from sfm_pseudo.manifest import load_manifest
 
-from .data import network_input
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
@@ -81,17 +78,11 @@ def frame_consistency(depth: np.ndarray, manifest, frame, *, min_depth: float = 
 
 
 def predict(model, manifest, frame) -> np.ndarray:
-    """Metric depth (N, H, W) of every ring camera of one frame, at the original image size."""
-    cfg = model.cfg
-    cams = [manifest.cameras[c] for c in manifest.ring]
-    x = torch.stack([network_input(frame.images[c.name], cfg.width, cfg.height) for c in cams])[None]
-    from sfm_pseudo.geometry import scale_intrinsics
+    """Metric depth (N, H, W) of every ring camera of one frame, at the original image size
+    (the `predict` verb's forward pass, predict.predict_frames)."""
+    from .predict import predict_frames
 
-    K = torch.tensor(np.stack([scale_intrinsics(c.K, cfg.width / c.width, cfg.height / c.height) for c in cams]),
-                     dtype=torch.float32)[None]
-    with torch.no_grad():
-        depth = model.depth(model(x)[0], K)[0, :, 0].numpy()
-    return np.stack([cv2.resize(d, (c.width, c.height), interpolation=cv2.INTER_LINEAR) for d, c in zip(depth, cams)])
+    return predict_frames(model, manifest, [frame])[0]
 
 
 def evaluate(model, manifests: list[Path], *, median_scaling: bool = False, min_depth: float = 0.1,

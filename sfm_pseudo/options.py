@@ -10,10 +10,13 @@ and a Python caller meet the same rules.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from typing import Any, Mapping
 
 import click
+
+from .errors import InputError
 
 MAX_SIDE = 8192  # px: larger image sizes are a typo (and a renderer or network would not fit in memory)
 
@@ -56,6 +59,46 @@ class ImageSize(click.ParamType):
         if not (self.min_side <= w <= MAX_SIDE and self.min_side <= h <= MAX_SIDE):
             self.fail(f"{value!r}: width and height must be in {self.min_side}..{MAX_SIDE}", param, ctx)
         return w, h
+
+
+def assignments(items: tuple[str, ...] | list[str], option: str = "--set") -> dict[str, Any]:
+    """`FIELD=VALUE` items (dotted fields: model.encoder_depth=18) as a nested dict; VALUE is
+    JSON (18, 1e-4, true, null, [0, 1]) or else a plain string (cuda:1). InputError naming the
+    option and the item when one is not FIELD=VALUE."""
+    out: dict[str, Any] = {}
+    for item in items:
+        path, eq, text = item.partition("=")
+        if not eq or not path or any(not part.isidentifier() for part in path.split(".")):
+            raise InputError(option, item, "expected FIELD=VALUE, e.g. model.encoder_depth=18")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        *parents, leaf = path.split(".")
+        node = out
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise InputError(option, item, f"{part} is set to a value and has fields too")
+        node[leaf] = value
+    return out
+
+
+class Both(click.ParamType):
+    """One value for two fields (a tuple field option): `--encoder-depth 18` sets the depth and
+    the pose encoders."""
+
+    def __init__(self, inner: click.ParamType, cast=lambda v: v):
+        self.inner, self.cast, self.name = inner, cast, inner.name
+
+    def get_metavar(self, param, ctx=None) -> str | None:
+        return self.inner.get_metavar(param, ctx) if ctx is not None else None
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        v = self.cast(self.inner.convert(value, param, ctx))
+        return v, v
 
 
 def get_field(cfg: Any, path: str) -> Any:

@@ -122,10 +122,45 @@ def test_train_refuses_a_locked_run_folder_and_scenes_without_targets(surround_s
     res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
                                     str(tmp_path / "metric"), "--preset", "metric", "--finetune-pseudo-weight", "0"])
     assert res.exit_code == 2 and "--track-weight" in res.output and "needs pseudo depths" in res.output
-    (tmp_path / "cfg.json").write_text("{}")
-    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "both"), "--preset", "metric", "--config",
-                                           str(tmp_path / "cfg.json")])
-    assert res.exit_code == 2 and "--preset and --config" in res.output
+    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "set"), "--set", "model.cvt_depth"])
+    assert res.exit_code == 2 and "--set" in res.output and "FIELD=VALUE" in res.output
+    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "set"), "--set", "model.encoder_depth=50"])
+    assert res.exit_code == 2 and "--set" in res.output and "encoder_depth" in res.output
+    assert not (tmp_path / "set").exists()
+
+
+def test_a_run_config_is_the_preset_then_the_file_then_set_then_the_options(tmp_path):
+    """--preset, --config and --set combine (issue 32): the metric preset with ResNet-18 needs no
+    hand-written TrainConfig; depth_train.config.PRESETS is the CLI's own table."""
+    import click
+
+    import cli
+    from depth_train.config import PRESETS, TrainConfig
+
+    assert cli.TRAIN is PRESETS and PRESETS["recipe"] == TrainConfig()
+    (tmp_path / "cfg.json").write_text(json.dumps({"lr": 2e-4, "model": {"cvt_depth": 2}}))
+    cfg = cli.compose_train_config(preset="metric", config_file=tmp_path / "cfg.json",
+                                   sets=("model.encoder_depth=18", "model.pose_encoder_depth=18", "lr=3e-4",
+                                         "device=cuda:1"))
+    assert cfg.track_weight == PRESETS["metric"].track_weight and cfg.finetune_pseudo_shape  # the preset's
+    assert cfg.model.cvt_depth == 2  # the file's
+    assert (cfg.lr, cfg.model.encoder_depth, cfg.model.pose_encoder_depth, cfg.device) == (3e-4, 18, 18, "cuda:1")
+    assert cfg.model.height == PRESETS["metric"].model.height  # a nested field set alone keeps its siblings
+    seen = {}
+
+    @cli.main.command("probe-config", hidden=True)  # the train options on a command that only configures
+    @cli._train_options
+    @click.pass_context
+    def probe(ctx, **_):
+        seen["cfg"] = cli.configure(ctx, {"cfg": cfg})["cfg"]
+
+    try:
+        res = CliRunner().invoke(cli.main, ["probe-config", "--encoder-depth", "34", "--lr", "1e-3"])
+    finally:
+        cli.main.commands.pop("probe-config")
+    assert res.exit_code == 0, res.output
+    assert (seen["cfg"].model.encoder_depth, seen["cfg"].model.pose_encoder_depth, seen["cfg"].lr) == (34, 34, 1e-3)
+    assert seen["cfg"].model.cvt_depth == 2
 
 
 def test_collectives_use_the_device_of_their_backend():
