@@ -44,14 +44,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from . import __version__
 from .atomic import write_json
 from .cache import (MATCHES_FORMAT, calibration_path, canonical, check_made_for, check_ours, is_current, matches_path,
                     open_cache, same_release)
 from .errors import CacheError
+from .geometry import rotation_matrices
 from .manifest import Manifest, load_manifest
 from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph, matches_config,
                      robust_spread, rotate_cameras, SampsonResiduals, solve_normal,
@@ -144,7 +143,7 @@ def load_rotations(path: Path, m: Manifest) -> np.ndarray:
         worst = int(np.argmax(angles))
         raise CacheError(path, f"cameras.{m.ring[worst]}.rotvec", f"a correction of {angles[worst]:.2f} deg, over "
                          f"the {bound:g} deg bound of its own fit")
-    return Rotation.from_rotvec(rotvec).as_matrix()
+    return rotation_matrices(rotvec)
 
 
 # --------------------------------------------------------------------------------------
@@ -201,7 +200,7 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     used = rotvec if applied else identity
     pairs = _pair_health(g, m, used, band, cfg, warnings)
     cameras = {}
-    R = Rotation.from_rotvec(rotvec).as_matrix()
+    R = rotation_matrices(rotvec)
     for c, name in enumerate(m.ring):
         refined = m.cameras[name].rig_from_cam.copy()
         refined[:3, :3] = refined[:3, :3] @ R[c]
@@ -222,7 +221,7 @@ def _num(x: float) -> float | None:
 
 
 def _poses(g: SceneGraph, rotvec: np.ndarray) -> np.ndarray:
-    return rotate_cameras(g.world_from_cam, g.camera, Rotation.from_rotvec(rotvec).as_matrix())
+    return rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(rotvec))
 
 
 class _HeldOut:
@@ -258,6 +257,8 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     so minimising it over every spatial and temporal match of a track is the bundle adjustment
     with the points eliminated; unlike explicit points it stays smooth when a far point's rays
     turn parallel."""
+    from scipy.optimize import least_squares  # here, not above: a 0.45 s import every command (--help too) paid
+
     C = int(g.camera.max()) + 1
     prior = 1.0 / np.radians(cfg.prior_deg)
     lim = np.radians(cfg.max_rotation_deg)
@@ -337,7 +338,7 @@ class _TrackProblem:
         self.w = (self.f[:, 0] / np.maximum(np.linalg.norm(X[self.track] - self.c, axis=1), 1e-3)) ** 2
 
     def points(self, rotvec: np.ndarray):
-        Rw = self.R0 @ Rotation.from_rotvec(rotvec).as_matrix()[self.cam]
+        Rw = self.R0 @ rotation_matrices(rotvec)[self.cam]
         d = np.einsum("oij,oj->oi", Rw, self.rays)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         P = (np.eye(3) - d[:, :, None] * d[:, None, :]) * self.w[:, None, None]
@@ -359,6 +360,8 @@ def _refine_tracks(g: SceneGraph, track: np.ndarray, rotvec: np.ndarray, cfg: Ca
     """From the Sampson fit, the reprojection bundle adjustment over the multi-view tracks (3+
     views, angle >= 1 degree): the trifocal consistency that pairwise epipolar errors see only
     in part. Returns the corrections unchanged when there are too few such tracks."""
+    from scipy.optimize import least_squares  # here, not above: a 0.45 s import every command (--help too) paid
+
     C = rotvec.shape[0]
     pts = triangulate_tracks(g, track, _poses(g, rotvec))
     good = (pts.views >= 3) & (pts.angle >= 1.0) & (pts.cameras >= 2)
@@ -384,7 +387,7 @@ def _refine_tracks(g: SceneGraph, track: np.ndarray, rotvec: np.ndarray, cfg: Ca
 def _pair_health(g: SceneGraph, m: Manifest, rotvec: np.ndarray, band: float | None, cfg: CalibrateConfig,
                  warnings: list[str]) -> dict:
     """Per ring pair: matches, robust residual spread and median before/after the correction."""
-    R = Rotation.from_rotvec(rotvec).as_matrix()
+    R = rotation_matrices(rotvec)
     before = epipolar_residuals(g, g.world_from_cam).max(1)
     after = epipolar_residuals(g, rotate_cameras(g.world_from_cam, g.camera, R)).max(1)
     out = {}

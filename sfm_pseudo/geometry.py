@@ -119,6 +119,14 @@ def essential_matrix(cam_j_from_cam_i: np.ndarray) -> np.ndarray:
     return skew(T[..., :3, 3]) @ T[..., :3, :3]
 
 
+def rotation_matrices(rotvec: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula: rotation vectors (*, 3), radians -> rotation matrices (*, 3, 3)."""
+    rotvec = np.asarray(rotvec, np.float64)
+    theta = np.linalg.norm(rotvec, axis=-1)[..., None, None]
+    K = skew(rotvec / np.where(theta[..., 0] > 0, theta[..., 0], 1.0))
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
+
+
 def fundamental_matrix(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray) -> np.ndarray:
     """F = K_j^-T [t]x R K_i^-1 (*, 3, 3), x_j^T F x_i = 0 in pixels."""
     Kj_inv = np.linalg.inv(K_j)

@@ -20,6 +20,7 @@ import multiprocessing.forkserver
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 import traceback
@@ -46,14 +47,13 @@ class SceneResult:
     chunk: int | None = None  # the chunk of the scene's frames, for units finer than a scene
 
 
-# Imported once by the forkserver, so that a scene's process starts with them (torch alone
-# would cost a second a scene: the stages import it lazily).
-PRELOAD = ["torch", "cv2", "h5py", "scipy.optimize", "sfm_pseudo.extract_matches", "sfm_pseudo.triangulate",
-           "sfm_pseudo.evaluate_pseudo"]
+# Imported once by the forkserver, so that a scene's process starts with them; a stage adds its
+# own (extract-matches: torch, a 1.8 s import; calibrate and triangulate: scipy.optimize, 0.45 s).
+PRELOAD = ("cv2", "h5py", "sfm_pseudo.extract_matches", "sfm_pseudo.triangulate", "sfm_pseudo.evaluate_pseudo")
 
 
 def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int,
-             timeout: float | None = None, owner: int | None = None) -> SceneResult:
+             timeout: float | None = None, owner: int | None = None, preload: tuple[str, ...] = ()) -> SceneResult:
     """Run one scene in a child process (isolated), or here when this process is daemonic or
     SFM_PSEUDO_IN_PROCESS=1 asks for it (debuggers, profilers; then without a timeout)."""
     if multiprocessing.current_process().daemon or os.environ.get("SFM_PSEUDO_IN_PROCESS") == "1":
@@ -64,7 +64,7 @@ def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, thr
     # A forkserver, not fork: the server is a fresh interpreter without thread pools (OpenCV's
     # and OpenMP's do not survive a fork), forked once per scene with the stages imported.
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(PRELOAD)
+    ctx.set_forkserver_preload([*PRELOAD, *preload])
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(task, manifest, threads, send, owner))
     with _interrupts_ignored():  # inherited by the forkserver (started here the first time) and its children
@@ -151,10 +151,12 @@ def _death(exitcode: int | None) -> str:
 
 def _run_here(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int) -> SceneResult:
     import cv2
-    import torch
 
     cv2.setNumThreads(threads)  # N workers share the cores: no oversubscribed nested pools
-    torch.set_num_threads(threads)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)
+    else:  # torch is imported later, if the stage uses it: its pool is sized from this
+        os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     return _capture(task, manifest)
 
 
@@ -298,7 +300,7 @@ class Unit:
 
 def run_units(units: list[Unit], *, jobs: int | None = None, desc: str = "scenes", backend: str = "loky",
               progress: bool | None = None, threads: int | None = None, scheduler: str | None = None,
-              timeout: float | None = None) -> list[SceneResult]:
+              timeout: float | None = None, preload: tuple[str, ...] = ()) -> list[SceneResult]:
     """Run every unit's `task(manifest)`, in parallel, results sorted by scene and chunk.
 
     threads: OpenCV and torch threads inside each job (default: the cores divided by the jobs,
@@ -306,6 +308,7 @@ def run_units(units: list[Unit], *, jobs: int | None = None, desc: str = "scenes
     backend: loky (local processes), dask (scheduler = tcp://HOST:PORT of an existing cluster,
     else a LocalCluster of `jobs` workers on 127.0.0.1) or ray (scheduler = ray address).
     timeout: seconds a unit may take before its process is killed and the unit failed.
+    preload: modules the scenes' processes need beyond PRELOAD (imported once, by the forkserver).
     """
     jobs = jobs or default_jobs()
     # Scenes on this machine watch this process and end with it; on a remote cluster they cannot.
@@ -315,16 +318,17 @@ def run_units(units: list[Unit], *, jobs: int | None = None, desc: str = "scenes
     results = []
     with _backend(backend, scheduler, n):
         gen = joblib.Parallel(return_as="generator_unordered")(
-            joblib.delayed(_run_unit)(u, threads, timeout, owner) for u in units)
+            joblib.delayed(_run_unit)(u, threads, timeout, owner, preload) for u in units)
         bar = tqdm(gen, total=len(units), desc=desc, unit="scene" if all(u.chunk is None for u in units) else "task",
                    disable=None if progress is None else not progress)
         results.extend(bar)
     return sorted(results, key=lambda r: (r.manifest, r.chunk if r.chunk is not None else -1))
 
 
-def _run_unit(unit: Unit, threads: int, timeout: float | None, owner: int | None = None) -> SceneResult:
+def _run_unit(unit: Unit, threads: int, timeout: float | None, owner: int | None = None,
+              preload: tuple[str, ...] = ()) -> SceneResult:
     _leave_interrupts_to_the_run()
-    result = _run_one(unit.task, unit.manifest, threads, timeout, owner)
+    result = _run_one(unit.task, unit.manifest, threads, timeout, owner, preload)
     result.chunk = unit.chunk
     return result
 

@@ -67,6 +67,7 @@ class Stage:
     cached: bool = True
     merge: Callable[..., tuple[str, Path, dict]] | None = None
     check: Callable[[Manifest], None] | None = None
+    preload: tuple[str, ...] = ()  # modules its scenes' processes import (beyond parallel.PRELOAD)
 
 
 def load_manifests(paths: list[Path], *, strict_paths: bool = False, check_images: bool = True) -> list[Manifest]:
@@ -163,7 +164,7 @@ def run_stage(name: str, manifests: list[Path], out: Path, cfg: Any, opts: RunOp
         _remove_stale_temporaries(out)  # from a killed run: the lock is ours
         units = plan_units(manifests, loaded, task, chunk_frames)
         results = run_units(units, jobs=opts.jobs, desc=name, backend=opts.backend, scheduler=opts.scheduler,
-                            timeout=opts.timeout, progress=opts.progress)
+                            timeout=opts.timeout, progress=opts.progress, preload=stage.preload)
         if chunk_frames:
             results = join_chunks(results, partial(stage.merge, out_dir=out, cfg=cfg, chunk_frames=chunk_frames))
     seconds = time.perf_counter() - t0
@@ -196,8 +197,8 @@ def stages() -> dict[str, Stage]:
     from .gt import require_ground_truth
     from .triangulate import triangulate
 
-    return {"extract-matches": Stage("extract-matches", extract_matches, merge=merge_chunks),
-            "calibrate": Stage("calibrate", calibrate),
-            "triangulate": Stage("triangulate", triangulate),
+    return {"extract-matches": Stage("extract-matches", extract_matches, merge=merge_chunks, preload=("torch",)),
+            "calibrate": Stage("calibrate", calibrate, preload=("scipy.optimize",)),
+            "triangulate": Stage("triangulate", triangulate, preload=("scipy.optimize",)),
             # a scene without GT would give an empty table and exit 0
             "evaluate-pseudo": Stage("evaluate-pseudo", evaluate_pseudo, cached=False, check=require_ground_truth)}

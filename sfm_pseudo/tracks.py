@@ -18,8 +18,6 @@ from dataclasses import dataclass
 
 import h5py
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from .cache import pair_key, temporal_key
 from .errors import CacheError
@@ -266,6 +264,9 @@ def connected_tracks(g: SceneGraph, keep: np.ndarray) -> np.ndarray:
     """
     M = len(g.uv)
     e = g.edges[keep]
+    from scipy.sparse import coo_matrix  # here, not above: scipy.sparse is a 0.2 s import every command paid
+    from scipy.sparse.csgraph import connected_components
+
     adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(M, M))
     _, label = connected_components(adj, directed=False)
     in_edge = np.zeros(M, bool)

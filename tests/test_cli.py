@@ -14,7 +14,7 @@ from sfm_pseudo.manifest import load_manifest
 from conftest import REPO, write_variant
 
 VERBS = ["demo", "make-synthetic", "convert", "extract-matches", "triangulate", "evaluate-pseudo", "train",
-         "evaluate"]
+         "evaluate", "predict"]
 
 
 def test_help_lists_every_design_verb():
@@ -57,3 +57,11 @@ def test_demo_runs_every_stage(tmp_path):
     assert set(report["stages"]) == {"extract-matches", "triangulate", "evaluate-pseudo"}
     assert report["summary"]["median_abs_rel"] < 0.01 and report["summary"]["points_per_image"] > 100
     assert res.output.count("CAM_") >= 6 and "demo:" in res.output
+
+
+def test_the_command_line_imports_no_heavy_module_it_does_not_use():
+    """--help and option parsing pay for no solver or network (issue 32: --help took 0.87 s, 0.45 s
+    of it scipy.optimize): torch, scipy.optimize and scipy.sparse load in the verbs that use them."""
+    code = "import sys, cli; print(' '.join(m for m in ('torch', 'scipy.optimize', 'scipy.sparse') if m in sys.modules))"
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+    assert loaded.stdout.strip() == ""

@@ -173,3 +173,16 @@ def test_shapes_broadcast(shape):
         uv, z = geo.project(K, X)
         assert uv.shape == shape[:-1] + (2,) and z.shape == shape[:-1]
         np.testing.assert_allclose(geo.backproject(K, uv, z), X, atol=1e-9)
+
+
+def test_rotation_matrices_follow_rodrigues():
+    """Reference values: a quarter turn about z by hand, and scipy's rotations (any shape)."""
+    from scipy.spatial.transform import Rotation
+
+    from sfm_pseudo.geometry import rotation_matrices
+
+    np.testing.assert_allclose(rotation_matrices([0, 0, np.pi / 2]), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
+    np.testing.assert_array_equal(rotation_matrices(np.zeros(3)), np.eye(3))
+    r = np.random.default_rng(0).normal(size=(4, 2, 3))
+    np.testing.assert_allclose(rotation_matrices(r), Rotation.from_rotvec(r.reshape(-1, 3)).as_matrix().reshape(4, 2, 3, 3),
+                               atol=1e-14)
