@@ -466,6 +466,9 @@ def _train_options(fn):
         opt("--workers", field="num_workers", type=click.IntRange(0), help="DataLoader worker processes."),
         opt("--save-every", field="save_every", type=click.IntRange(1),
             help="Epochs between checkpoints (the last epoch is always saved)."),
+        opt("--tensorboard", field="tensorboard", is_flag=True, flag_value=True,
+            help="Write RUN/tensorboard/ (losses and scale diagnostics every --set log_every=N steps, the views' "
+                 "disparity each epoch; extra 'tensorboard'). RUN/history.png plots the epochs either way."),
         opt("--keep-checkpoints", field="keep_checkpoints", type=click.IntRange(0),
             help="Keep only the newest K epoch checkpoints (each holds the weights and Adam's state: about "
                  "600 MB with ResNet-34; 0 = keep all)."),

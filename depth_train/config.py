@@ -146,6 +146,8 @@ class TrainConfig:
     save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
     keep_checkpoints: int = 0  # > 0: only the newest epoch checkpoints are kept (each holds the optimizer)
     sync_bn: bool = False  # under torchrun: batch-norm statistics over the global batch (CUDA only)
+    tensorboard: bool = False  # RUN/tensorboard/: losses and diagnostics every log_every steps, depth images an epoch
+    log_every: int = 10  # steps between TensorBoard scalars
     model: ModelConfig = field(default_factory=lambda: ModelConfig(height=192, width=320))
 
     def __post_init__(self):
@@ -162,7 +164,7 @@ class TrainConfig:
                       "lr_gamma": (_finite(self.lr_gamma) and 0 < self.lr_gamma <= 1, "in (0, 1]"),
                       "warmup_steps": (self.warmup_steps >= 0, ">= 0"), "seed": (self.seed >= 0, ">= 0"),
                       "num_workers": (self.num_workers >= 0, ">= 0"), "save_every": (self.save_every >= 1, ">= 1"),
-                      "keep_checkpoints": (self.keep_checkpoints >= 0, ">= 0"),
+                      "keep_checkpoints": (self.keep_checkpoints >= 0, ">= 0"), "log_every": (self.log_every >= 1, ">= 1"),
                       **{w: (_finite(getattr(self, w)) and getattr(self, w) >= 0, "finite and >= 0") for w in weights}})
 
     def to_dict(self) -> dict:

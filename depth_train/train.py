@@ -12,7 +12,8 @@ learning rate up (Adam's first steps throw a pretrained network off its scale), 
 "valid", velocity_weight, gt_poses (an oracle).
 
 The run folder holds config.json (every option, written before training), history.json (the
-mean losses of every epoch) and checkpoints/epoch_NNN.pt + last.pt (model, optimiser,
+mean losses of every epoch), history.png (their curves, with each checkpoint), tensorboard/
+(with `tensorboard`) and checkpoints/epoch_NNN.pt + last.pt (model, optimiser,
 scheduler, epoch; keep_checkpoints > 0 keeps the newest epochs only). A rerun with the same
 config resumes from last.pt.
 
@@ -42,6 +43,7 @@ from sfm_pseudo.atomic import atomic_copy, atomic_path, is_temporary, remove_tem
 from sfm_pseudo.errors import InputError
 from sfm_pseudo.lock import LOCK_NAME, output_lock
 
+from .curves import save_history_plot
 from .data import DataConfig, SurroundDataset
 from .distributed import check_device, init_distributed
 from .losses import (scale_ratio, shape_depth_loss, smoothness_loss, sparse_depth_loss, spatial_loss, temporal_loss,
@@ -70,6 +72,8 @@ class Trainer:
                              "needs the pseudo-depth caches (--pseudo DIR)")
         check_run_folder(run)
         check_device(cfg.device)
+        if cfg.tensorboard:
+            check_tensorboard()
         self.dist = init_distributed(cfg.device)
         if cfg.batch_size % self.dist.world_size:
             raise InputError("--batch-size", str(cfg.batch_size), f"the global batch does not split over "
@@ -108,6 +112,7 @@ class Trainer:
                                           fused=self.device.type in ("cpu", "cuda"))
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, cfg.lr_step, cfg.lr_gamma)
         self.epoch = 0
+        self.writer, self._steps_per_epoch = None, 1  # TensorBoard's, opened by train() on rank 0
         self.initialised_from = "resumed"
         if not self._resume():
             self.initialised_from = self._initialise(init)
@@ -247,6 +252,7 @@ class Trainer:
         sampler.set_epoch(self.epoch)
         loader = torch.utils.data.DataLoader(self.data, batch_size=self.cfg.batch_size // self.dist.world_size,
                                              sampler=sampler, num_workers=self.cfg.num_workers)
+        self._steps_per_epoch = len(loader)
         sums: dict[str, float] = {}
         # Rank 0 only; None = on when writing to a terminal.
         disable = True if not self.dist.is_main else None if progress is None else not progress
@@ -261,8 +267,10 @@ class Trainer:
             self.step_optimizer(self.epoch * len(loader) + i)
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach() if torch.is_tensor(v) else v)
-            for k, v in self.diagnostics(out, losses).items():
+            step_diags = self.diagnostics(out, losses)
+            for k, v in step_diags.items():
                 diags.setdefault(k, []).append(v)
+            self.log_step(self.epoch * len(loader) + i, losses, step_diags, out)
             bar.set_postfix(loss=f"{float(losses['total'].detach()):.4f}",
                             scale=f"{diags['scale_pseudo'][-1]:.3f}", trans=f"{diags['translation_ratio'][-1]:.3f}")
         self.scheduler.step()
@@ -272,6 +280,18 @@ class Trainer:
         means.update({k: float(np.nanmedian(v)) if np.isfinite(v).any() else float("nan") for k, v in diags.items()
                       if k != "spatial" or k not in means})
         return self.dist.mean(means)
+
+    def log_step(self, step: int, losses: dict, diags: dict, out: dict) -> None:
+        """TensorBoard (cfg.tensorboard, rank 0): the losses and diagnostics every log_every
+        steps, and the views' depth at the first step of each epoch."""
+        if self.writer is None:
+            return
+        if step % self.cfg.log_every == 0:
+            for k, v in {**{f"loss/{k}": v for k, v in losses.items()}, **{f"scale/{k}": v for k, v in diags.items()}}.items():
+                self.writer.add_scalar(k, float(v.detach() if torch.is_tensor(v) else v), step)
+        if step % max(1, self._steps_per_epoch) == 0:
+            disp = out["disp"][0][0].detach().float()  # (N, 1, h, w) of the first sample: near is bright
+            self.writer.add_images("depth/disparity", disp / disp.amax(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6), step)
 
     def step_optimizer(self, step: int) -> None:
         """One Adam step; during the first cfg.warmup_steps steps of a run the learning rate
@@ -294,14 +314,22 @@ class Trainer:
             if self.dist.is_main:
                 remove_temporaries(self.run, self.run / "checkpoints")  # of a killed run: the lock is ours
                 write_json(self.run / "config.json", self.cfg.to_dict())
+                self.writer = tensorboard_writer(self.run) if self.cfg.tensorboard else None
             past = [r for r in read_history(log) if r["epoch"] <= self.epoch]
             history = []
-            while self.epoch < self.cfg.epochs:
-                history.append({"epoch": self.epoch + 1, **self.train_epoch(progress)})
-                if self.dist.is_main:
-                    if self.epoch % self.cfg.save_every == 0 or self.epoch == self.cfg.epochs:
-                        self.save()
-                    write_json(log, past + history)
+            try:
+                while self.epoch < self.cfg.epochs:
+                    history.append({"epoch": self.epoch + 1, **self.train_epoch(progress)})
+                    if self.dist.is_main:
+                        saving = self.epoch % self.cfg.save_every == 0 or self.epoch == self.cfg.epochs
+                        if saving:
+                            self.save()
+                        write_json(log, past + history)
+                        if saving:  # the picture with the checkpoints (~0.3 s), not every epoch
+                            save_history_plot(past + history, self.run / "history.png")
+            finally:
+                if self.writer is not None:
+                    self.writer.close()
             self.dist.barrier()  # the last checkpoint is on disk before any process returns
         return history
 
@@ -343,7 +371,8 @@ class Trainer:
         return True
 
 
-RUNTIME_FIELDS = ("epochs", "device", "num_workers", "save_every", "keep_checkpoints")  # may change when a run resumes
+# may change when a run resumes
+RUNTIME_FIELDS = ("epochs", "device", "num_workers", "save_every", "keep_checkpoints", "tensorboard", "log_every")
 # read by finetuning only: a preset sets them for both stages, and they do not define a pretraining
 FINETUNE_ONLY_FIELDS = ("finetune_pseudo_weight", "finetune_pseudo_shape")
 
@@ -369,6 +398,20 @@ def check_run_folder(run: Path) -> None:
         raise InputError("--run", str(run), "a folder that is not a training run (no config.json written by "
                          "sfm-pseudo train): give a new or empty folder")
     read_history(run / "history.json")
+
+
+def check_tensorboard() -> None:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        raise InputError("--tensorboard", "", "needs the tensorboard package: pip install 'sfm-pseudo[tensorboard]'") \
+            from None
+
+
+def tensorboard_writer(run: Path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(Path(run) / "tensorboard"))
 
 
 def read_history(path: Path) -> list[dict]:

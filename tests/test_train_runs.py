@@ -242,3 +242,22 @@ def test_finetuning_can_keep_only_the_shape_of_the_pseudo_depths(surround_scene,
     assert shape[0] > 0
     assert shape[1] == pytest.approx(shape[0], rel=1e-4)
     assert abs(metric[1] - metric[0]) > 0.1 * metric[0]
+
+
+def test_training_shows_itself_in_tensorboard_and_history_png(surround_scene, tmp_path):
+    """TensorBoard events hold the losses and the scale diagnostics every log_every steps and the
+    views' disparity each epoch; RUN/history.png plots the epochs (issue 32)."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = TrainConfig(stage="finetune", epochs=2, model=SMALL, tensorboard=True, log_every=1)
+    Trainer(cfg, [surround_scene], pseudo_dir=None, run=tmp_path / "r").train(progress=False)
+    events = EventAccumulator(str(tmp_path / "r" / "tensorboard"))
+    events.Reload()
+    tags = events.Tags()
+    assert {"loss/total", "loss/spatial", "scale/translation_ratio"} <= set(tags["scalars"])
+    assert [e.step for e in events.Scalars("loss/total")] == [0, 1]  # one sample: a step an epoch
+    assert "depth/disparity" in tags["images"]
+    assert (tmp_path / "r" / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="log_every"):
+        TrainConfig(log_every=0)
