@@ -71,7 +71,7 @@ def _terminate(signum, frame):
 def main():
     """Metric sparse pseudo depths for surround camera rigs, and surround depth training.
 
-    The flow (see DESIGN.md): make-synthetic or convert -> extract-matches -> triangulate ->
+    The flow (docs/formats.md has the files): make-synthetic or convert -> extract-matches -> triangulate ->
     evaluate-pseudo -> train -> evaluate. Each scene is one manifest JSON file.
     """
     if threading.current_thread() is threading.main_thread():

@@ -12,7 +12,7 @@ learning rate up (Adam's first steps throw a pretrained network off its scale), 
 "valid", velocity_weight, gt_poses (an oracle).
 
 The run folder holds config.json (every option, written before training), history.json (the
-mean losses of every epoch), history.png (their curves, with each checkpoint), tensorboard/
+mean losses of every epoch), history.png (their curves, at the end and every minute), tensorboard/
 (with `tensorboard`) and checkpoints/epoch_NNN.pt + last.pt (model, optimiser,
 scheduler, epoch; keep_checkpoints > 0 keeps the newest epochs only). A rerun with the same
 config resumes from last.pt.
@@ -31,6 +31,7 @@ import json
 import pickle
 import random
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -316,17 +317,17 @@ class Trainer:
                 write_json(self.run / "config.json", self.cfg.to_dict())
                 self.writer = tensorboard_writer(self.run) if self.cfg.tensorboard else None
             past = [r for r in read_history(log) if r["epoch"] <= self.epoch]
-            history = []
+            history, plotted = [], time.monotonic()
             try:
                 while self.epoch < self.cfg.epochs:
                     history.append({"epoch": self.epoch + 1, **self.train_epoch(progress)})
                     if self.dist.is_main:
-                        saving = self.epoch % self.cfg.save_every == 0 or self.epoch == self.cfg.epochs
-                        if saving:
+                        if self.epoch % self.cfg.save_every == 0 or self.epoch == self.cfg.epochs:
                             self.save()
                         write_json(log, past + history)
-                        if saving:  # the picture with the checkpoints (~0.3 s), not every epoch
+                        if self.epoch == self.cfg.epochs or time.monotonic() - plotted > PLOT_EVERY_S:
                             save_history_plot(past + history, self.run / "history.png")
+                            plotted = time.monotonic()
             finally:
                 if self.writer is not None:
                     self.writer.close()
@@ -371,6 +372,7 @@ class Trainer:
         return True
 
 
+PLOT_EVERY_S = 60.0  # history.png is drawn at the end and at most this often (~0.3 s a picture)
 # may change when a run resumes
 RUNTIME_FIELDS = ("epochs", "device", "num_workers", "save_every", "keep_checkpoints", "tensorboard", "log_every")
 # read by finetuning only: a preset sets them for both stages, and they do not define a pretraining

@@ -1,7 +1,7 @@
 """The caches of a run: where they live, how they are written, when they are reused, and how
 they are read.
 
-Layout of an output folder (one stage per file, see DESIGN.md):
+Layout of an output folder (one stage per file, docs/formats.md):
 
     OUT/<scene>/matches.h5            sfm-pseudo/matches@1       (extract-matches)
     OUT/<scene>/matches.chunks/K.h5   the same, frames of chunk K (merged into matches.h5)

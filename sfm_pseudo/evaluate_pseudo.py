@@ -1,6 +1,6 @@
 """Stage `evaluate-pseudo`: score pseudo depths against LiDAR or dense ground truth.
 
-Protocol (DESIGN.md): LiDAR is rasterised into each camera with a z-buffer; a point at (u, v)
+Protocol: LiDAR is rasterised into each camera with a z-buffer; a point at (u, v)
 is scored against the median of the valid LiDAR depths in the (2r+1)^2 window around
 (round(u), round(v)), r = 2, and left unscored when there are none. Dense GT is read at
 (round(u), round(v)). Writes OUT/<scene>/pseudo_eval.json and, with matplotlib, PNG pictures.

@@ -6,7 +6,7 @@ COLMAP's rig frame is its reference sensor: the first ring camera. Each camera's
 sensor_from_rig is cam_c_from_cam_ref of the (refined) calibration and each frame's
 rig_from_world the reference camera's world pose. Points are the tracks of pseudo_depth.h5
 (one 3D point per track id, from its first observation's depth); keypoints are shifted by
-+0.5 px into COLMAP's pixel convention here, at the boundary (DESIGN.md).
++0.5 px into COLMAP's pixel convention here, at the boundary (docs/formats.md).
 """
 
 from __future__ import annotations

@@ -1,27 +1,11 @@
 """Stage `extract-matches`: region-masked SIFT, mutual ratio matching and the calibrated
-epipolar filter for every ring pair of every frame, into OUT/<scene>/matches.h5.
+epipolar filter for every ring pair of every frame, into OUT/<scene>/matches.h5
+(`sfm-pseudo/matches@1`, laid out in docs/formats.md).
 
-Cache layout (`sfm-pseudo/matches@1`; root attributes as in sfm_pseudo.cache):
-
-    /<frame_id>/<camera>/            attrs: width, height
-        keypoints      (N, 2) float32   original-image pixels, OpenCV convention
-        scales         (N,)   float32   keypoint size, original pixels
-        orientations   (N,)   float32   degrees
-    /<frame_id>/pairs/<k>/           attrs: src, dst (camera names), F (3x3, x_dst^T F x_src = 0),
-                                            cam_dst_from_cam_src (4x4), candidates (keypoints
-                                            in the two regions)
-        matches        (M, 2) int32     keypoint indices in src and dst (mutual + ratio test)
-        ratio          (M,)   float32   Lowe ratio, the worse of the two directions
-        epipolar       (M, 2) float32   distance to the epipolar line in dst and in src, pixels
-                                        of the original image
-        inlier         (M,)   bool      both distances <= gamma
-
-`k` is the index of the pair in `Manifest.pairs()`. Every ratio-test match is stored with its
-distances, so later stages can re-threshold gamma without matching again (up to the guided
-band, 16 px by default, when matching is guided). With `temporal`
-(default, when the manifest has world poses) each camera is also matched with itself in the
-next frame, under /<frame_id>/temporal/<camera>/ (same datasets; attrs camera, next,
-F, cam_next_from_cam): triangulate uses these to correct the calibration.
+Every ratio-test match is stored with its distances, so later stages can re-threshold gamma
+without matching again (up to the guided band, 16 px by default, when matching is guided). With
+`temporal` (default, when the manifest has world poses) each camera is also matched with itself
+in the next frame: triangulate uses these to correct the calibration.
 """
 
 from __future__ import annotations

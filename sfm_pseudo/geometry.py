@@ -1,6 +1,6 @@
 """Two-view geometry of a calibrated rig: poses, epipolar geometry, triangulation, uncertainty.
 
-Pure, vectorised numpy. Conventions (DESIGN.md): pixels are OpenCV's ((0, 0) is the centre of
+Pure, vectorised numpy. Conventions (docs/formats.md): pixels are OpenCV's ((0, 0) is the centre of
 the top-left pixel), cameras are OpenCV optical frames, transforms are 4x4 and named
 `a_from_b` (they map points in frame b to frame a). Shapes use `*` for any leading batch
 dimensions and `N` for points.

@@ -2,7 +2,7 @@
 
 A manifest describes one scene: the cameras of the rig (intrinsics, extrinsics, masks), the
 ring order in which neighbouring cameras overlap, and the frames (one image per camera, with
-optional world poses, LiDAR and dense ground truth). See DESIGN.md for the contract and
+optional world poses, LiDAR and dense ground truth). See docs/formats.md for the contract and
 `data_manifests/manifest.schema.json` for its JSON Schema.
 
 Every fault is reported as a ManifestError naming the file, the JSON path and the reason, e.g.

@@ -21,7 +21,7 @@ Default flow for one scene:
    max_depth], reprojects within the gate in every view and has a triangulation angle of at
    least `min_angle` degrees (optionally sigma / depth <= max_rel_sigma).
 
-Output `OUT/<scene>/pseudo_depth.h5`, format `sfm-pseudo/pseudo-depth@1` (DESIGN.md):
+Output `OUT/<scene>/pseudo_depth.h5`, format `sfm-pseudo/pseudo-depth@1` (docs/formats.md):
 
     /<frame_id>/<camera>/    attrs: width, height
         uv (N, 2) float32, depth, sigma, angle, reproj (N,) float32, partner (N,) int16

@@ -33,9 +33,9 @@ NOT_OPTIONS = {
     TriangulateConfig: set(),
     CalibrateConfig: {"loss_scales", "min_gain", "max_edges", "min_edges", "max_tracks", "observable_deg",
                       "significance", "min_pair_matches", "seed"},
-    TrainConfig: {"stage", "lr_gamma", "temporal_weight", "model.num_views", "model.encoder_depth", "model.cvt_levels", "model.cvt_head_dim",
-                  "model.cvt_grid", "model.min_depth", "model.max_depth", "model.focal_scale", "model.init_depth",
-                  "model.joint_pose", "model.pose_encoder_depth", "model.scales"},
+    TrainConfig: {"stage", "lr_gamma", "temporal_weight", "log_every", "model.num_views", "model.cvt_levels",
+                  "model.cvt_head_dim", "model.cvt_grid", "model.min_depth", "model.max_depth", "model.focal_scale",
+                  "model.init_depth", "model.joint_pose", "model.scales"},
 }
 
 
