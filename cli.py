@@ -455,7 +455,7 @@ def _train_options(fn):
             help="Training size WIDTHxHEIGHT, multiples of 32."),
         opt("--encoder-depth", field=("model.encoder_depth", "model.pose_encoder_depth"), sep="/",
             type=Both(click.Choice(["18", "34"]), cast=int),
-            help="ResNet depth of the depth and the pose encoders (18: about 2x faster; the recipe: 34)."),
+            help="ResNet depth of the depth and the pose encoders (the recipe: 34)."),
         opt("--cvt/--no-cvt", field="model.cvt", help="Cross-view transformer on or off."),
         opt("--cvt-depth", field="model.cvt_depth", type=click.IntRange(1), help="Transformer blocks per CVT level."),
         opt("--precision", field="model.precision", type=click.Choice(["fp32", "bf16"]),

@@ -96,25 +96,6 @@ def test_an_image_path_that_is_a_symlink_loop(scene, tmp_path):
     _refused(tmp_path, "extract-matches", scene, "--out", tmp_path / "out", needle="frames[0].images")
 
 
-def test_keep_checkpoints_leaves_a_users_checkpoint_and_a_rerun_removes_its_temporaries(surround_scene, tmp_path):
-    """--keep-checkpoints 1 beside a user's checkpoints/epoch_0_best.pt gave a traceback; a
-    temporary left by kill -9 during a checkpoint write stayed for good."""
-    import dataclasses
-
-    from depth_train.train import Trainer, TrainConfig
-
-    cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL, keep_checkpoints=1)
-    run = tmp_path / "run"
-    Trainer(cfg, [surround_scene], pseudo_dir=None, run=run).train(progress=False)
-    ckpts = run / "checkpoints"
-    (ckpts / "epoch_0_best.pt").write_text("mine")
-    killed = ckpts / ".epoch_002.pt.sfm-pseudo-k1lled00.tmp"
-    killed.write_text("168 MB of a half-written checkpoint")
-    Trainer(dataclasses.replace(cfg, epochs=2), [surround_scene], pseudo_dir=None, run=run).train(progress=False)
-    assert sorted(p.name for p in ckpts.iterdir()) == ["epoch_002.json", "epoch_002.pt", "epoch_0_best.pt", "last.pt"]
-    assert (ckpts / "epoch_0_best.pt").read_text() == "mine"
-
-
 def test_a_full_disk_during_a_checkpoint_write_says_so(tmp_path, monkeypatch):
     """torch said `RuntimeError: [enforce fail at inline_container.cc:672] unexpected pos`."""
     import builtins
@@ -132,39 +113,81 @@ def test_a_full_disk_during_a_checkpoint_write_says_so(tmp_path, monkeypatch):
 # --- interrupted runs ---------------------------------------------------------------------------
 
 
-def _start(manifest: Path, out: Path) -> subprocess.Popen:
-    return subprocess.Popen([str(REPO / ".venv" / "bin" / "sfm-pseudo") if (REPO / ".venv").is_dir() else "sfm-pseudo",
-                             "extract-matches", str(manifest), "--out", str(out), "-j", "1"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+def _start(manifest: Path, out: Path, log: Path) -> subprocess.Popen:
+    """The command in a session of its own, its output in `log`: a pipe would keep the test
+    waiting for the forkserver too, which may still be importing torch when the run is over."""
+    exe = REPO / ".venv" / "bin" / "sfm-pseudo"
+    with open(log, "w") as f:
+        return subprocess.Popen([str(exe) if exe.exists() else "sfm-pseudo", "extract-matches", str(manifest), "--out",
+                                 str(out), "-j", "1"], stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def _while_running(proc: subprocess.Popen, out: Path) -> None:
+def _while_running(proc: subprocess.Popen, out: Path, log: Path, *, in_scene: bool) -> None:
+    """Until the run holds its lock (its forkserver is then starting), or (in_scene) until the
+    forkserver has forked the scene's own process."""
+    import psutil
+
     deadline = time.monotonic() + 60
-    while not (out / ".sfm-pseudo.lock").exists():  # the run has validated its input and taken the lock
-        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+    while not (out / ".sfm-pseudo.lock").exists() or (in_scene and not _scene_processes(psutil, proc.pid)):
+        assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
         time.sleep(0.05)
-    time.sleep(1.0)  # into the scene's own process
+    time.sleep(0.3)
 
 
-@pytest.mark.parametrize("how", ["SIGINT to the group (Ctrl-C)", "SIGTERM", "SIGKILL"])
+def _scene_processes(psutil, pid: int) -> list:
+    try:
+        return [p for p in psutil.Process(pid).children(recursive=True) if "forkserver" in " ".join(p.parent().cmdline())]
+    except psutil.Error:  # a process ended while we looked
+        return []
+
+
+@pytest.mark.parametrize("how", ["SIGINT to the group (Ctrl-C) in the forkserver's start", "SIGINT in the scene",
+                                 "SIGTERM"])
 def test_an_interrupted_run_ends_in_one_line_and_releases_its_lock(surround_scene, tmp_path, how):
-    """Ctrl-C printed a KeyboardInterrupt traceback from the scene's process; kill -9, SIGTERM or
-    SIGINT to the run printed a BrokenPipeError traceback, and SIGTERM left the lock. The
-    scene's process holds the same stderr: communicate() returns once it has ended too."""
-    out = tmp_path / "out"
-    proc = _start(surround_scene, out)
-    _while_running(proc, out)
+    """Ctrl-C printed a KeyboardInterrupt traceback from the scene's process (and from the
+    forkserver while it imports the stages); SIGTERM left the lock."""
+    pytest.importorskip("psutil")
+    out, log = tmp_path / "out", tmp_path / "log"
+    proc = _start(surround_scene, out, log)
+    _while_running(proc, out, log, in_scene=how == "SIGINT in the scene")
     if how.startswith("SIGINT"):
         os.killpg(proc.pid, signal.SIGINT)
     else:
-        proc.send_signal(signal.SIGTERM if how == "SIGTERM" else signal.SIGKILL)
-    stdout, stderr = proc.communicate(timeout=60)
-    assert "Traceback" not in stderr, stderr
-    if how == "SIGKILL":
-        assert proc.returncode == -signal.SIGKILL and stderr == ""
-        return
-    assert proc.returncode == 130 and stderr.count("error: interrupted") == 1, (stdout, stderr)
+        proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=60)
+    time.sleep(1.0)  # what the scene's process may still print, it prints within 0.5 s of the run's end
+    output = log.read_text()
+    assert "Traceback" not in output, output
+    assert proc.returncode == 130 and output.count("error: interrupted") == 1, output
     assert not (out / ".sfm-pseudo.lock").exists()
+
+
+def _scene_result(manifest):
+    return "done", manifest, {}
+
+
+def test_a_scene_whose_run_is_gone_ends_without_a_traceback(tmp_path):
+    """kill -9 of the run printed a BrokenPipeError traceback from its scene's process, which
+    found no one to send its result to (kill -9 of a whole run: test_scale_out)."""
+    import multiprocessing as mp
+
+    from sfm_pseudo.parallel import _child
+
+    ctx = mp.get_context("spawn")  # not fork: a forked copy of this threaded worker may deadlock in OpenCV
+    recv, send = ctx.Pipe(duplex=False)
+    recv.close()  # the worker that waited for the result is gone
+    err = tmp_path / "stderr"
+    with open(err, "w") as f:
+        saved = os.dup(2)
+        os.dup2(f.fileno(), 2)
+        try:
+            proc = ctx.Process(target=_child, args=(_scene_result, tmp_path / "m.json", 1, send))
+            proc.start()
+            proc.join(60)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+    assert proc.exitcode == 70 and "Traceback" not in err.read_text(), err.read_text()
 
 
 # --- late or unclear errors: refused up front -----------------------------------------------------
@@ -231,7 +254,7 @@ def test_options_that_would_be_ignored_or_overflow(scene, tmp_path):
              needle="--pixel-sigma")
 
 
-def test_a_pair_without_baseline_is_a_warning_not_a_runtime_warning(scene, tmp_path):
+def test_a_pair_without_baseline_is_a_warning_not_a_runtime_warning(scene, tmp_path, monkeypatch):
     """Two cameras at one pose: RuntimeWarnings leaked from matching.py and the run finished
     "done" with nothing in it; `frames: []` too."""
     import warnings
@@ -243,6 +266,7 @@ def test_a_pair_without_baseline_is_a_warning_not_a_runtime_warning(scene, tmp_p
     doc = json.loads(scene.read_text())
     a, b = doc["ring"]
     _edit(scene, lambda d: d["cameras"][b].update(T_rig_from_cam=d["cameras"][a]["T_rig_from_cam"]))
+    monkeypatch.setenv("SFM_PSEUDO_IN_PROCESS", "1")  # the scenes inline: no forkserver to start
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         extract_matches(scene, tmp_path / "direct")

@@ -48,6 +48,11 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surro
 
     cfg = TrainConfig(stage="pretrain", epochs=1, model=SMALL)
     Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r").train(progress=False)
+    # A user's checkpoint beside ours, and a temporary that kill -9 left mid-write (issue 31:
+    # --keep-checkpoints gave a traceback on epoch_0_best.pt; the temporary stayed for good).
+    (tmp_path / "r" / "checkpoints" / "epoch_0_best.pt").write_text("mine")
+    killed = tmp_path / "r" / "checkpoints" / ".epoch_002.pt.sfm-pseudo-k1lled00.tmp"
+    killed.write_text("half a checkpoint")
     # Runtime settings may change; keep_checkpoints=1 then leaves the newest epoch alone.
     longer = dataclasses.replace(cfg, epochs=2, num_workers=0, save_every=2, keep_checkpoints=1)
     resumed = Trainer(longer, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
@@ -55,7 +60,8 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(surround_scene, surro
     assert [h["epoch"] for h in resumed.train(progress=False)] == [2]
     assert load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")["epoch"] == 2
     assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == ["epoch_002.json", "epoch_002.pt",
-                                                                                 "last.pt"]
+                                                                                 "epoch_0_best.pt", "last.pt"]
+    assert (tmp_path / "r" / "checkpoints" / "epoch_0_best.pt").read_text() == "mine"
     with pytest.raises(InputError, match="lr differ"):
         Trainer(dataclasses.replace(longer, lr=1e-3), [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r")
     # A checkpoint from before an option existed had that option's default: it resumes, unless
