@@ -80,12 +80,10 @@ def _hold(folder, ready, results):
         results.put((os.getpid(), None, None))
 
 
-def test_concurrent_runs_never_hold_the_lock_together(tmp_path):
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")
+def _assert_one_holder_at_a_time(ctx, folder, runs: int = 6) -> None:
+    """Start `runs` processes that each take the lock for 0.3 s, all at once."""
     ready, results = ctx.Event(), ctx.Queue()
-    procs = [ctx.Process(target=_hold, args=(tmp_path, ready, results)) for _ in range(6)]
+    procs = [ctx.Process(target=_hold, args=(folder, ready, results)) for _ in range(runs)]
     for p in procs:
         p.start()
     ready.set()
@@ -96,7 +94,13 @@ def test_concurrent_runs_never_hold_the_lock_together(tmp_path):
     assert len(held) >= 1
     for (_, end), (start, _) in zip(held, held[1:]):
         assert start >= end  # one holder at a time
-    assert not (tmp_path / LOCK_NAME).exists()
+    assert not (folder / LOCK_NAME).exists()
+
+
+def test_concurrent_runs_never_hold_the_lock_together(tmp_path):
+    import multiprocessing as mp
+
+    _assert_one_holder_at_a_time(mp.get_context("spawn"), tmp_path)
 
 
 @pytest.mark.parametrize("content", ['{"pid": "abc"}', "[1, 2]", "garbage", "", '{"pid": -5}', '{"pid": 7}'])
@@ -124,22 +128,9 @@ def test_runs_started_together_on_a_dead_owners_lock_hold_it_one_at_a_time(tmp_p
 
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    ctx = mp.get_context("fork")
     for _ in range(3):
         _write_lock(tmp_path, dead.pid)
-        ready, results = ctx.Event(), ctx.Queue()
-        procs = [ctx.Process(target=_hold, args=(tmp_path, ready, results)) for _ in range(6)]
-        for p in procs:
-            p.start()
-        ready.set()
-        got = [results.get(timeout=60) for _ in procs]
-        for p in procs:
-            p.join(30)
-        held = sorted((start, end) for _, start, end in got if start is not None)
-        assert len(held) >= 1
-        for (_, end), (start, _) in zip(held, held[1:]):
-            assert start >= end  # one holder at a time
-        assert not (tmp_path / LOCK_NAME).exists()
+        _assert_one_holder_at_a_time(mp.get_context("fork"), tmp_path)  # fork: the runs keep the slow check
 
 
 def test_a_lock_that_is_a_folder_is_a_clear_error(pair_scene, tmp_path):
