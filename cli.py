@@ -591,7 +591,8 @@ def predict_cmd(manifests, checkpoint, out, ply, batch_size, device, overwrite):
                                 overwrite=overwrite)
     frames = sum(s["frames"] for s in report["scenes"].values())
     images = sum(s["images"] for s in report["scenes"].values())
-    click.echo(f"predict: {frames} frames, {images} images of {len(report['scenes'])} scenes in "
+    scenes = len(report["scenes"])
+    click.echo(f"predict: {frames} frames, {images} images of {scenes} scene{'s' * (scenes != 1)} in "
                f"{report['seconds']:.1f}s; depth in {out}, report {out / 'predict_report.json'}")
 
 
