@@ -89,6 +89,13 @@ class Trainer:
         if len(self.data) == 0:
             raise InputError("--manifests", "", "no training samples: a target frame needs a previous and a next "
                              "frame, so every scene needs at least 3 frames")
+        views = ring_size(self.data.scenes, "--manifests")
+        if views != mc.num_views:  # a new network takes the rig's cameras; a trained one cannot
+            if init is not None or (self.run / "checkpoints" / "last.pt").is_file():
+                raise InputError("--manifests", "", f"rings of {views} cameras; the network of the run or of --init "
+                                 f"takes {mc.num_views} views")
+            mc = dataclasses.replace(mc, num_views=views)
+            self.cfg = cfg = dataclasses.replace(cfg, model=mc)
         if cfg.track_weight > 0 and not self.data.has_track_partners():
             raise InputError("--track-weight", str(cfg.track_weight), "needs pseudo depths with temporal tracks "
                              "(--pseudo DIR of a triangulate run with tracks, on scenes of 3+ frames)")
@@ -380,6 +387,16 @@ FINETUNE_ONLY_FIELDS = ("finetune_pseudo_weight", "finetune_pseudo_shape")
 
 
 CHECKPOINT_NAME = re.compile(r"epoch_\d{3,}\.pt")  # what Trainer.save names an epoch's checkpoint
+
+
+def ring_size(scenes, option: str) -> int:
+    """The number of ring cameras, the same in every scene (the networks take a fixed number of
+    views); InputError naming `option` otherwise."""
+    sizes = sorted({len(m.ring) for m in scenes})
+    if len(sizes) != 1:
+        raise InputError(option, "", f"scenes with rings of {', '.join(map(str, sizes))} cameras: one network takes "
+                         "one number of views (run the rigs apart)")
+    return sizes[0]
 
 
 def check_run_folder(run: Path) -> None:

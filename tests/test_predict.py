@@ -97,3 +97,11 @@ def test_predict_keeps_a_users_file_and_refuses_bad_input(surround_scene, checkp
     (tmp_path / "file").write_text("x")
     _refused(tmp_path, "predict", surround_scene, "--checkpoint", checkpoint, "--out", tmp_path / "file" / "o",
              needle="--out")
+
+
+def test_a_rig_of_another_size_than_the_network_is_refused(pair_scene, checkpoint, tmp_path):
+    """A 2-camera manifest and a 6-view network: a RuntimeError traceback in the transformer."""
+    _refused(tmp_path, "predict", pair_scene, "--checkpoint", checkpoint, "--out", tmp_path / "o",
+             needle="model.num_views")
+    _refused(tmp_path, "evaluate", "--checkpoint", checkpoint, "--manifests", pair_scene, "--out",
+             tmp_path / "e.json", needle="model.num_views")

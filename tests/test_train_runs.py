@@ -267,3 +267,24 @@ def test_training_shows_itself_in_tensorboard_and_history_png(surround_scene, tm
     assert (tmp_path / "r" / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="log_every"):
         TrainConfig(log_every=0)
+
+
+def test_a_new_network_takes_the_rigs_number_of_cameras(surround_scene, tmp_path):
+    """A two-camera rig trains a two-view network (ModelConfig.num_views defaults to six); rigs
+    of different sizes in one run are refused."""
+    from conftest import write_variant
+
+    def two_cameras(doc):
+        keep = doc["ring"][:2]
+        doc.update(ring=keep, ring_closed=False, cameras={c: doc["cameras"][c] for c in keep})
+        for fr in doc["frames"]:
+            fr["images"] = {c: fr["images"][c] for c in keep}
+            fr["depth"] = {c: fr["depth"][c] for c in keep}
+
+    pair = write_variant(surround_scene, tmp_path, two_cameras, "pair.json")
+    cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL)
+    trainer = Trainer(cfg, [pair], pseudo_dir=None, run=tmp_path / "r")
+    trainer.train(progress=False)
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["model"]["num_views"] == 2
+    with pytest.raises(InputError, match="rings of 2, 6 cameras"):
+        Trainer(cfg, [pair, surround_scene], pseudo_dir=None, run=tmp_path / "both")
