@@ -250,28 +250,14 @@ def test_finetuning_can_keep_only_the_shape_of_the_pseudo_depths(surround_scene,
     assert abs(metric[1] - metric[0]) > 0.1 * metric[0]
 
 
-def test_training_shows_itself_in_tensorboard_and_history_png(surround_scene, tmp_path):
-    """TensorBoard events hold the losses and the scale diagnostics every log_every steps and the
-    views' disparity each epoch; RUN/history.png plots the epochs (issue 32)."""
+def test_a_new_network_takes_the_rigs_number_of_cameras_and_training_shows_itself(surround_scene, tmp_path):
+    """A two-camera rig trains a two-view network (ModelConfig.num_views defaults to six); rigs
+    of different sizes in one run are refused. The same run's TensorBoard events hold the losses
+    and the scale diagnostics every log_every steps and the views' disparity each epoch, and
+    RUN/history.png plots the epochs (issue 32)."""
     pytest.importorskip("tensorboard")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    cfg = TrainConfig(stage="finetune", epochs=2, model=SMALL, tensorboard=True, log_every=1)
-    Trainer(cfg, [surround_scene], pseudo_dir=None, run=tmp_path / "r").train(progress=False)
-    events = EventAccumulator(str(tmp_path / "r" / "tensorboard"))
-    events.Reload()
-    tags = events.Tags()
-    assert {"loss/total", "loss/spatial", "scale/translation_ratio"} <= set(tags["scalars"])
-    assert [e.step for e in events.Scalars("loss/total")] == [0, 1]  # one sample: a step an epoch
-    assert "depth/disparity" in tags["images"]
-    assert (tmp_path / "r" / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    with pytest.raises(ValueError, match="log_every"):
-        TrainConfig(log_every=0)
-
-
-def test_a_new_network_takes_the_rigs_number_of_cameras(surround_scene, tmp_path):
-    """A two-camera rig trains a two-view network (ModelConfig.num_views defaults to six); rigs
-    of different sizes in one run are refused."""
     from conftest import write_variant
 
     def two_cameras(doc):
@@ -282,9 +268,17 @@ def test_a_new_network_takes_the_rigs_number_of_cameras(surround_scene, tmp_path
             fr["depth"] = {c: fr["depth"][c] for c in keep}
 
     pair = write_variant(surround_scene, tmp_path, two_cameras, "pair.json")
-    cfg = TrainConfig(stage="finetune", epochs=1, model=SMALL)
-    trainer = Trainer(cfg, [pair], pseudo_dir=None, run=tmp_path / "r")
-    trainer.train(progress=False)
+    cfg = TrainConfig(stage="finetune", epochs=2, model=SMALL, tensorboard=True, log_every=1)
+    Trainer(cfg, [pair], pseudo_dir=None, run=tmp_path / "r").train(progress=False)
     assert json.loads((tmp_path / "r" / "config.json").read_text())["model"]["num_views"] == 2
+    events = EventAccumulator(str(tmp_path / "r" / "tensorboard"))
+    events.Reload()
+    tags = events.Tags()
+    assert {"loss/total", "loss/spatial", "scale/translation_ratio"} <= set(tags["scalars"])
+    assert [e.step for e in events.Scalars("loss/total")] == [0, 1]  # one sample: a step an epoch
+    assert "depth/disparity" in tags["images"]
+    assert (tmp_path / "r" / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="log_every"):
+        TrainConfig(log_every=0)
     with pytest.raises(InputError, match="rings of 2, 6 cameras"):
         Trainer(cfg, [pair, surround_scene], pseudo_dir=None, run=tmp_path / "both")
