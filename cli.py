@@ -223,8 +223,7 @@ def _extract_options(fn):
             help="Working resolution as a fraction of the image size."),
         opt("--crops/--no-crops", field="sift.crops",
             help="Run SIFT on aligned crops of each camera's matching regions instead of the whole image "
-                 "(the same keypoints away from the crop border, 1.25x faster on DDAD); off with "
-                 "--max-features."),
+                 "(the same keypoints away from the crop border; docs/pipeline.md); off with --max-features."),
         opt("--region", field="region.rule", type=click.Choice(["overlap", "paper", "full"]),
             help="Where to look for matches: calibrated frustum overlap, the paper's thirds, or the whole image."),
         opt("--region-fraction", field="region.fraction", type=FiniteRange(0, 1, min_open=True),
@@ -470,8 +469,8 @@ def _train_options(fn):
             help="Write RUN/tensorboard/ (losses and scale diagnostics every --set log_every=N steps, the views' "
                  "disparity each epoch; extra 'tensorboard'). RUN/history.png plots the epochs either way."),
         opt("--keep-checkpoints", field="keep_checkpoints", type=click.IntRange(0),
-            help="Keep only the newest K epoch checkpoints (each holds the weights and Adam's state: about "
-                 "600 MB with ResNet-34; 0 = keep all)."),
+            help="Keep only the newest K epoch checkpoints (each holds the weights and Adam's state; "
+                 "0 = keep all)."),
         opt("--encoder-weights", field="encoder_weights", type=click.Path(exists=True, dir_okay=False),
             help="A local torchvision ResNet state dict (resnet34-*.pth for the recipe's ResNet-34) to start "
                  "both encoders from ImageNet, as the recipe does; nothing is downloaded.", none="random init"),
@@ -505,8 +504,7 @@ def _train_options(fn):
                  "network metric; not in SurroundDepth; 0 = off)."),
         opt("--init-depth-from-pseudo/--recipe-init-depth", field="init_depth_from_pseudo",
             help="Start an untrained depth network at the training frames' median pseudo depth (needs --pseudo; "
-                 "a departure) or at the recipe's disparity 0.5, a fraction of a metre, from which some seeds "
-                 "never reach street depths."),
+                 "a departure) or at the recipe's disparity 0.5, a fraction of a metre (docs/training.md)."),
         opt("--velocity-weight", field="velocity_weight", type=FiniteRange(0),
             help="Weight of a loss between the predicted camera travel and the one of the manifest's world "
                  "poses (PackNet-SfM's velocity supervision; not in SurroundDepth; 0 = off)."),
