@@ -38,8 +38,7 @@ import h5py
 import numpy as np
 import torch
 
-from sfm_pseudo.cache import (PSEUDO_DEPTH_FORMAT, calibration_path, check_pseudo_depth, open_cache, pseudo_depth_path,
-                              read_pseudo_depth)
+from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, calibration_path, check_pseudo_depth, open_cache, pseudo_depth_path
 from sfm_pseudo.geometry import relative_pose, scale_intrinsics
 from sfm_pseudo.images import read_image, read_mask
 from sfm_pseudo.manifest import Manifest, load_manifest
@@ -206,7 +205,7 @@ class SurroundDataset(torch.utils.data.Dataset):
         weight = np.zeros((len(cams), P), np.float32)
         track = np.full((len(cams), P), -1, np.int64)
         for k, cam in enumerate(cams):
-            g = read_pseudo_depth(f, frame_id, cam.name, size=(cam.width, cam.height))
+            g = _image_points(f, frame_id, cam.name)
             keep = g["angle"] >= self.cfg.min_angle
             if self.cfg.max_reproj is not None:
                 keep &= g["reproj"] <= self.cfg.max_reproj
@@ -237,16 +236,23 @@ class SurroundDataset(torch.utils.data.Dataset):
         weight = np.zeros((N, 2, P), np.float32)
         for side, s in enumerate((t - 1, t + 1)):
             for k, cam in enumerate(cams):
-                if f.get(f"{m.frames[s].id}/{cam.name}") is None:
+                g = f.get(f"{m.frames[s].id}/{cam.name}")
+                if g is None or "track" not in g:
                     continue
-                g = read_pseudo_depth(f, m.frames[s].id, cam.name, size=(cam.width, cam.height))
-                if "track" not in g:
-                    continue
+                g = _image_points(f, m.frames[s].id, cam.name, ("uv", "track"))
                 common, mine_at, theirs_at = np.intersect1d(track[k].numpy(), g["track"], return_indices=True)
                 ok = common >= 0  # -1: padding or a point without a track; a track has one keypoint per image
                 uv[k, side, mine_at[ok]] = self._scaled(g["uv"][theirs_at[ok]], cam)
                 weight[k, side, mine_at[ok]] = 1.0
         return {"track_uv": torch.from_numpy(uv), "track_weight": torch.from_numpy(weight)}
+
+
+def _image_points(f: h5py.File, frame_id: str, camera: str,
+                  fields: tuple[str, ...] = ("uv", "depth", "sigma", "angle", "reproj", "track")) -> dict:
+    """One image's point fields, read in a training step: the whole cache was checked once when
+    the dataset opened it (cache.check_pseudo_depth), so not again here."""
+    g = f[f"{frame_id}/{camera}"]
+    return {k: g[k][()] for k in fields if k in g}
 
 
 def ring_neighbours(m: Manifest) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,6 @@ import numpy as np
 
 from sfm_pseudo import geometry as geo
 from sfm_pseudo.images import read_image
-from sfm_pseudo.errors import InputError
 from sfm_pseudo.gt import gt_depth_image
 from sfm_pseudo.manifest import load_manifest
 
@@ -164,16 +163,14 @@ def evaluate_checkpoint(checkpoint: Path, manifests: list[Path], *, median_scali
     from sfm_pseudo.gt import require_ground_truth
     from sfm_pseudo.run import check_writable
 
-    from .train import model_from_checkpoint, ring_size
+    from .train import check_views, model_from_checkpoint
 
     loaded = [load_manifest(m) for m in manifests]
     for m in loaded:
         require_ground_truth(m)
     check_writable(Path(out).parent if out is not None else Path(checkpoint).parent, "--out")
     model = model_from_checkpoint(checkpoint)
-    if ring_size(loaded, "--manifests") != model.cfg.num_views:
-        raise InputError(checkpoint, "model.num_views", f"the network takes {model.cfg.num_views} views; the "
-                         f"manifests' rings have {ring_size(loaded, '--manifests')} cameras")
+    check_views(model, loaded, checkpoint, "--manifests")
     report = evaluate(model, manifests, median_scaling=median_scaling, max_depth=max_depth)
     out = Path(out) if out else Path(checkpoint).with_name(Path(checkpoint).stem + "_eval.json")
     strip = save_depth_strip(model, manifests[0], out.with_name(out.stem + "_depth.png"), max_depth=min(max_depth, 80))

@@ -26,7 +26,6 @@ import torch
 from tqdm import tqdm
 
 from sfm_pseudo.atomic import atomic_path, write_json
-from sfm_pseudo.errors import InputError
 from sfm_pseudo.geometry import scale_intrinsics
 from sfm_pseudo.images import read_image
 from sfm_pseudo.lock import output_lock
@@ -141,15 +140,13 @@ def predict_checkpoint(checkpoint: Path, manifests: list[Path], out: Path, *, ba
     from sfm_pseudo.run import check_writable, load_manifests
 
     from .distributed import check_device
-    from .train import model_from_checkpoint, ring_size
+    from .train import check_views, model_from_checkpoint
 
     loaded = load_manifests([Path(p) for p in manifests])
     check_writable(out, "--out")
     check_device(device)
     model = model_from_checkpoint(checkpoint).to(device)
-    if ring_size(loaded, "MANIFESTS") != model.cfg.num_views:
-        raise InputError(checkpoint, "model.num_views", f"the network takes {model.cfg.num_views} views; the "
-                         f"manifests' rings have {ring_size(loaded, 'MANIFESTS')} cameras")
+    check_views(model, loaded, checkpoint, "MANIFESTS")
     report_path = Path(out) / "predict_report.json"
     files = [p for m in loaded for fr in m.frames for p in outputs(out, m, fr, ply=ply)] + [report_path]
     check_replaceable(files, out, overwrite=overwrite)

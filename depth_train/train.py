@@ -399,6 +399,14 @@ def ring_size(scenes, option: str) -> int:
     return sizes[0]
 
 
+def check_views(model, scenes, checkpoint: Path, option: str) -> None:
+    """InputError unless the scenes' rings have as many cameras as the network takes views."""
+    views = ring_size(scenes, option)
+    if views != model.cfg.num_views:
+        raise InputError(checkpoint, "model.num_views", f"the network takes {model.cfg.num_views} views; the "
+                         f"scenes' rings have {views} cameras")
+
+
 def check_run_folder(run: Path) -> None:
     """InputError (nothing written) unless `run` can be a run folder: new or empty, or one that
     train wrote (its config.json a TrainConfig's fields), and writable."""

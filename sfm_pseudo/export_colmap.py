@@ -47,11 +47,14 @@ def check_export(manifest_path: Path, out_dir: Path) -> Manifest:
     cal = calibration_path(out_dir, m.scene)
     if cal.is_file():
         load_rotations(cal, m)
-    path = colmap_path(out_dir, m.scene)
+    _check_target(colmap_path(out_dir, m.scene))
+    return m
+
+
+def _check_target(path: Path) -> None:
     if path.exists() and not _ours(path):
         raise InputError(path, "", f"exists and was not written by export-colmap (no {MARKER}, or files it did "
                          "not write): move it away or export to another --out")
-    return m
 
 
 def _ours(folder: Path) -> bool:
@@ -66,10 +69,12 @@ def _ours(folder: Path) -> bool:
 
 def export_colmap(manifest_path: Path, out_dir: Path) -> tuple[str, Path, dict]:
     """Write OUT/<scene>/colmap/ (atomically: the folder appears complete or not at all; an
-    older one is replaced only when this stage wrote it, see check_export)."""
+    older one is replaced only when this stage wrote it). Every input is checked before the
+    model is written; check_export checks them without writing (the CLI: every scene first)."""
     import pycolmap
 
-    m = check_export(manifest_path, out_dir)
+    m = load_manifest(manifest_path, check_images=False)
+    _check_target(colmap_path(out_dir, m.scene))  # the cache's points are checked as they are read
     cal = calibration_path(out_dir, m.scene)
     rotations = load_rotations(cal, m) if cal.is_file() else np.repeat(np.eye(3)[None], len(m.ring), 0)
     rig_from_cam = {}

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from .atomic import atomic_path, write_json
+from .geometry import rotation_matrices
 from .owned import check_replaceable, claim, record
 from .manifest import manifest_dict
 
@@ -343,11 +344,6 @@ class Miscalibration:
 FRAME_DT = 0.1  # seconds between frames (the rig moves `speed` metres per frame)
 
 
-def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula, (3,) radians -> (3, 3)."""
-    return cv2.Rodrigues(np.asarray(rotvec, np.float64).reshape(3, 1))[0]
-
-
 def _degrade(img: np.ndarray, gain: float, noise: float, rng: np.random.Generator) -> np.ndarray:
     if gain == 1.0 and noise == 0.0:
         return img
@@ -398,7 +394,7 @@ def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: 
 
     for s in specs:
         stated = rigs[s.name].copy()  # what the manifest claims: rotated about the camera centre
-        stated[:3, :3] = stated[:3, :3] @ rotation_matrix(errors[s.name]["rotvec"])
+        stated[:3, :3] = stated[:3, :3] @ rotation_matrices(errors[s.name]["rotvec"])
         cams_doc[s.name] = {"width": width, "height": height, "K": Ks[s.name], "distortion": None,
                             "T_rig_from_cam": stated}
         if masks:
