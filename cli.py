@@ -24,7 +24,7 @@ if Path(sys.argv[0]).name == "sfm-pseudo":  # the command, not a test importing 
 
 import click  # noqa: E402
 
-from depth_train.config import PRESETS as TRAIN_PRESETS, TrainConfig  # noqa: E402
+from depth_train.config import PRESETS as TRAIN, TrainConfig  # noqa: E402  (recipe, the default; metric)
 from sfm_pseudo import __version__  # noqa: E402
 from sfm_pseudo.calibrate import CalibrateConfig  # noqa: E402
 from sfm_pseudo.errors import InputError  # noqa: E402
@@ -36,7 +36,6 @@ from sfm_pseudo.triangulate import PRESETS as TRIANGULATE_PRESETS  # noqa: E402
 EXTRACT = {"overlap": EXTRACT_PRESETS["overlap"], "paper": EXTRACT_PRESETS["paper"]}  # default first
 TRIANGULATE = {"default": TRIANGULATE_PRESETS["default"], "paper": TRIANGULATE_PRESETS["paper"]}
 MIN_SCENE_SIDE = 32  # px: a synthetic image smaller than this has nothing for SIFT to find
-TRAIN = TRAIN_PRESETS  # recipe (the default) and metric: depth_train.config.PRESETS
 
 
 def handles_errors(fn):

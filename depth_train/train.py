@@ -120,7 +120,7 @@ class Trainer:
                                           fused=self.device.type in ("cpu", "cuda"))
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, cfg.lr_step, cfg.lr_gamma)
         self.epoch = 0
-        self.writer, self._steps_per_epoch = None, 1  # TensorBoard's, opened by train() on rank 0
+        self.writer = None  # TensorBoard's, opened by train() on rank 0
         self.initialised_from = "resumed"
         if not self._resume():
             self.initialised_from = self._initialise(init)
@@ -260,7 +260,6 @@ class Trainer:
         sampler.set_epoch(self.epoch)
         loader = torch.utils.data.DataLoader(self.data, batch_size=self.cfg.batch_size // self.dist.world_size,
                                              sampler=sampler, num_workers=self.cfg.num_workers)
-        self._steps_per_epoch = len(loader)
         sums: dict[str, float] = {}
         # Rank 0 only; None = on when writing to a terminal.
         disable = True if not self.dist.is_main else None if progress is None else not progress
@@ -278,7 +277,7 @@ class Trainer:
             step_diags = self.diagnostics(out, losses)
             for k, v in step_diags.items():
                 diags.setdefault(k, []).append(v)
-            self.log_step(self.epoch * len(loader) + i, losses, step_diags, out)
+            self.log_step(self.epoch * len(loader) + i, losses, step_diags, out, first_of_epoch=i == 0)
             bar.set_postfix(loss=f"{float(losses['total'].detach()):.4f}",
                             scale=f"{diags['scale_pseudo'][-1]:.3f}", trans=f"{diags['translation_ratio'][-1]:.3f}")
         self.scheduler.step()
@@ -289,7 +288,7 @@ class Trainer:
                       if k != "spatial" or k not in means})
         return self.dist.mean(means)
 
-    def log_step(self, step: int, losses: dict, diags: dict, out: dict) -> None:
+    def log_step(self, step: int, losses: dict, diags: dict, out: dict, *, first_of_epoch: bool) -> None:
         """TensorBoard (cfg.tensorboard, rank 0): the losses and diagnostics every log_every
         steps, and the views' depth at the first step of each epoch."""
         if self.writer is None:
@@ -297,7 +296,7 @@ class Trainer:
         if step % self.cfg.log_every == 0:
             for k, v in {**{f"loss/{k}": v for k, v in losses.items()}, **{f"scale/{k}": v for k, v in diags.items()}}.items():
                 self.writer.add_scalar(k, float(v.detach() if torch.is_tensor(v) else v), step)
-        if step % max(1, self._steps_per_epoch) == 0:
+        if first_of_epoch:
             disp = out["disp"][0][0].detach().float()  # (N, 1, h, w) of the first sample: near is bright
             self.writer.add_images("depth/disparity", disp / disp.amax(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6), step)
 

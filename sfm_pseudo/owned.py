@@ -3,10 +3,10 @@
 Outside its own caches (recognised by their `format`), the tool writes files into folders that
 the user also keeps files in: the manifests of `convert`, the scene of `make-synthetic`. Each
 such folder keeps a ledger, `.sfm-pseudo-files` (JSON), of the files written under it (paths
-relative to it) and the SHA-256 of what was written. A file at a target path may be replaced only when the ledger has
-it unchanged, or claimed by a write that was interrupted (or it already holds exactly the new
-content); anything else, a user's file or a hand-edited manifest, is refused before anything
-is written, unless the user says `--overwrite`.
+relative to it) and the SHA-256 of what was written. A file at a target path may be replaced
+only when the ledger has it unchanged, or claimed by a write that was interrupted (or it
+already holds exactly the new content); anything else, a user's file or a hand-edited
+manifest, is refused before anything is written, unless the user says `--overwrite`.
 """
 
 from __future__ import annotations
@@ -43,14 +43,6 @@ def _key(path: Path, root: Path) -> str:
     return path.relative_to(root).as_posix()
 
 
-def written_unchanged(path: str | Path, root: str | Path) -> bool:
-    """Whether the ledger of `root` (a folder above `path`) records `path` with the content it
-    has now."""
-    path, root = Path(path), Path(root)
-    recorded = _ledger(root).get(_key(path, root))
-    return recorded is not None and recorded == _digest(path)
-
-
 def check_replaceable(paths: Iterable[str | Path], root: str | Path, *, overwrite: bool = False,
                       contents: dict[Path, bytes] | None = None) -> None:
     """InputError naming the first of `paths` (files under `root`) that exists and may not be
@@ -74,13 +66,15 @@ def claim(paths: Iterable[str | Path], root: str | Path) -> None:
     """Enter `paths` in the ledger of `root` as being written (PENDING), before a long write of
     many files: if it is interrupted, a rerun may replace what it left."""
     root = Path(root)
-    ledger = {**_ledger(root), **{_key(Path(p), root): PENDING for p in paths}}
-    write_json(root / LEDGER, {"format": "sfm-pseudo/ledger@1", "files": dict(sorted(ledger.items()))})
+    _write_ledger(root, {**_ledger(root), **{_key(Path(p), root): PENDING for p in paths}})
 
 
 def record(paths: Iterable[str | Path], root: str | Path) -> None:
     """Add `paths` (files under `root`, as they are now on disk) to the ledger of `root`."""
     root = Path(root)
-    ledger = _ledger(root)
-    ledger.update({_key(p, root): d for p in map(Path, paths) if (d := _digest(p)) is not None})
-    write_json(root / LEDGER, {"format": "sfm-pseudo/ledger@1", "files": dict(sorted(ledger.items()))})
+    digests = {_key(p, root): _digest(p) for p in map(Path, paths)}
+    _write_ledger(root, {**_ledger(root), **{k: d for k, d in digests.items() if d is not None}})
+
+
+def _write_ledger(root: Path, files: dict[str, str]) -> None:
+    write_json(root / LEDGER, {"format": "sfm-pseudo/ledger@1", "files": dict(sorted(files.items()))})
