@@ -394,14 +394,15 @@ def evaluate_pseudo_cmd(ctx, **params):
 
 
 @main.command("convert")
-@click.argument("dataset", type=click.Choice(["ddad", "nuscenes"]))
+@click.argument("dataset", type=click.Choice(["ddad", "nuscenes", "pandaset"]))
 @click.argument("src", type=click.Path(exists=True, path_type=Path))
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default=None,
               help="DDAD: scenes of this split of the dataset JSON (default: every listed scene). "
                    "(nuScenes keeps its splits in the devkit's code: use --scenes.)")
 @click.option("--masks", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
-              help="DDAD: folder of ego-vehicle masks per camera (CAMERA_01.png or 01.png, 255 = valid).")
+              help="DDAD: folder of ego-vehicle masks per camera (255 = valid), or VFDepth's folder of mask sets "
+                   "with mask_idx_dict.pkl.")
 @click.option("--root-var", default=None, metavar="NAME[=DIR]",
               help="Write image_root as ${NAME:-DIR}/<scene> so the environment variable NAME can "
                    "relocate the data (DIR defaults to the dataset root).")
@@ -421,12 +422,17 @@ def convert_cmd(dataset, src, out, split, masks, root_var, scenes, nusc_version,
     SRC for ddad: a DGP scene dataset JSON (scene_dataset_v1.0.json), the folder holding it,
                   or one scene folder (scene_<hash>.json with calibration/).
     SRC for nuscenes: the dataset root holding samples/, sweeps/ and the VERSION table folder.
+    SRC for pandaset: one sequence folder (camera/, lidar/) or a folder of them (needs pandas).
     """
     notes: list[str] = []
     if dataset == "ddad":
         from sfm_pseudo.adapters.ddad import convert_ddad
 
         paths = convert_ddad(src, out, split=split, masks=masks, root_var=root_var, notes=notes, overwrite=overwrite)
+    elif dataset == "pandaset":
+        from sfm_pseudo.adapters.pandaset import convert_pandaset
+
+        paths = convert_pandaset(src, out, root_var=root_var, notes=notes, overwrite=overwrite)
     else:
         from sfm_pseudo.adapters.nuscenes import convert_nuscenes
 

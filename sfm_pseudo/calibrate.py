@@ -50,6 +50,8 @@ from .atomic import write_json
 from .cache import (MATCHES_FORMAT, calibration_path, canonical, check_made_for, check_ours, is_current, matches_path,
                     open_cache, same_release)
 from .errors import CacheError
+from .calibration_evidence import (SAME_PLACE, common_rotation, depth_jacobian, depth_sensitivity, distinct_positions,
+                                   edge_depths, positions, ring_baseline, temporal_baselines)
 from .geometry import rotation_matrices
 from .manifest import Manifest, load_manifest
 from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph, matches_config,
@@ -58,7 +60,7 @@ from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_r
 
 CALIBRATION_FORMAT = "sfm-pseudo/calibration@1"
 MAX_ROTATION_DEG = 30.0  # the largest bound a fit may have (the CLI's --calib-max-rotation range)
-ALGORITHM = 3  # bump when the calibration's results change for the same inputs
+ALGORITHM = 4  # bump when the calibration's results change for the same inputs
 
 
 @dataclass(frozen=True)
@@ -74,12 +76,18 @@ class CalibrateConfig:
     observable_deg: float = 0.05  # correct the directions the scene measures to this 1-sigma...
     significance: float = 3.0  # ...and, with one frame, the others whose fitted change exceeds this many sigma
     min_pair_matches: int = 15  # fewer matches on a pair: warned as barely overlapping
+    neutral_ratio: float = 0.1  # depth-neutral: moves depth by at most this fraction of what 1 px along the line does
+    neutral_tolerance: float = 0.5  # ...and, applied, moves the held-out depths by at most this many noise sigma
+    chi2_quantile: float = 0.999  # the correction must be significant at this level against the matching noise
+    worse_factor: float = 1.25  # a pair whose residual spread grows by this factor under the correction is dropped
     seed: int = 0
 
     def __post_init__(self):
         checks = {"max_rotation_deg": 0 < self.max_rotation_deg <= MAX_ROTATION_DEG, "prior_deg": self.prior_deg > 0,
                   "observable_deg": self.observable_deg > 0, "significance": self.significance >= 0,
                   "holdout": 0 < self.holdout < 1, "min_gain": 0 <= self.min_gain < 1, "max_edges": self.max_edges >= self.min_edges > 0,
+                  "neutral_ratio": 0 <= self.neutral_ratio <= 1, "neutral_tolerance": self.neutral_tolerance >= 0,
+                  "chi2_quantile": 0 < self.chi2_quantile < 1, "worse_factor": self.worse_factor >= 1,
                   "loss_scales": len(self.loss_scales) > 0 and all(s > 0 for s in self.loss_scales)}
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -114,10 +122,16 @@ def calibrate(manifest_path: Path, out_dir: Path, cfg: CalibrateConfig = Calibra
 
 def load_rotations(path: Path, m: Manifest) -> np.ndarray:
     """The applied corrections of a calibration.json as (C, 3, 3) in ring order (identity where
-    the correction was refused): the one reader of the file, for triangulate, training and the
-    COLMAP export. CacheError naming the file and the field unless it is of this format and
-    release, made for this scene and manifest version, and every correction finite and within
-    the bound it was fitted under (at most MAX_ROTATION_DEG)."""
+    the correction was refused), for training and the COLMAP export (see load_calibration)."""
+    return load_calibration(path, m)[0]
+
+
+def load_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int]]:
+    """(the applied corrections (C, 3, 3) in ring order, the ring pairs that fit worse under
+    them and are not triangulated): the one reader of calibration.json. CacheError naming the
+    file and the field unless it is of this format and release, made for this scene and
+    manifest version, and every correction finite and within the bound it was fitted under (at
+    most MAX_ROTATION_DEG)."""
     try:
         doc = json.loads(Path(path).read_text())
         if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
@@ -130,6 +144,7 @@ def load_rotations(path: Path, m: Manifest) -> np.ndarray:
         bound = json.loads(doc["config"])["calibrate"]["max_rotation_deg"]
         rotvec = np.array([doc["cameras"][name]["rotvec"] if doc["applied"] else [0.0, 0.0, 0.0] for name in m.ring],
                           np.float64)
+        worse = sorted(int(k) for k, p in doc["pairs"].items() if k.isdigit() and isinstance(p, dict) and p.get("worse") is True)
     except (OSError, ValueError) as exc:
         raise CacheError(path, "", f"not a readable calibration ({exc})") from None
     except (KeyError, TypeError) as exc:
@@ -143,7 +158,9 @@ def load_rotations(path: Path, m: Manifest) -> np.ndarray:
         worst = int(np.argmax(angles))
         raise CacheError(path, f"cameras.{m.ring[worst]}.rotvec", f"a correction of {angles[worst]:.2f} deg, over "
                          f"the {bound:g} deg bound of its own fit")
-    return rotation_matrices(rotvec)
+    if any(k >= len(m.pairs()) for k in worse):
+        raise CacheError(path, "pairs", f"names pair {max(worse)}; the manifest has {len(m.pairs())} ring pairs")
+    return rotation_matrices(rotvec), (worse if doc["applied"] else [])
 
 
 # --------------------------------------------------------------------------------------
@@ -152,9 +169,20 @@ def load_rotations(path: Path, m: Manifest) -> np.ndarray:
 
 
 def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | None = None) -> dict:
-    """Fit, verify on held-out tracks, and describe the correction (the calibration.json body)."""
+    """Fit, verify on held-out tracks, and describe the correction (the calibration.json body).
+
+    The no-harm rule: a correction is applied only when a check that sees depth confirms it.
+    With held-out tracks seen from three positions or more (a moving rig over several frames),
+    their reprojection must drop by `min_gain`. Without them (one frame, a two-camera rig, a car
+    standing still) only the depth-neutral part of the correction may be applied, and only when
+    re-triangulating the held-out matches shows their depths within `neutral_tolerance` noise
+    sigma of where they were. Either way the correction must be significant against the
+    matching noise (`chi2_quantile`) and inside its bound."""
     C = len(m.ring)
     keep = np.ones(len(g.edges), bool) if band is None else np.all(epipolar_residuals(g, g.world_from_cam) <= band, 1)
+    warnings: list[str] = []
+    evidence, keep = _evidence(g, keep, warnings)
+    pos = positions(g, tolerance=evidence["same_place_m"])
     track = connected_tracks(g, keep)
     T = int(track.max()) + 1 if track.size and track.max() >= 0 else 0
     edge_track = np.where(keep, track[g.edges[:, 0]], -1)  # both ends share it (or it is -1)
@@ -166,37 +194,38 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         fit = np.sort(rng.choice(fit, cfg.max_edges, replace=False))
     test = np.flatnonzero((edge_track >= 0) & held & (g.kind == SPATIAL))
     identity = np.zeros((C, 3))
-    warnings = []
     if len(g.frame_ids) > 1 and not (g.kind == TEMPORAL).any():
         warnings.append("no temporal matches (extract-matches --no-temporal, the paper preset, or a manifest "
                         "without world poses): calibrated from the spatial ring alone, as for one frame")
-    rotvec, fit_info = identity, {"rounds": []}
-    if len(fit) >= cfg.min_edges:
-        rotvec, fit_info = _fit(g, g.edges[fit], cfg)
+    rotvec, fit_info, directions = identity, {"rounds": []}, None
+    enough = len(fit) >= cfg.min_edges
+    if enough:
+        rotvec, fit_info, directions = _fit(g, g.edges[fit], cfg)
         fit_tracks = np.where(track >= 0, np.append(~held_of_track, False)[np.where(track >= 0, track, T)], False)
-        rotvec, fit_info["tracks"] = _refine_tracks(g, np.where(fit_tracks, track, -1), rotvec, cfg, rng)
+        rotvec, fit_info["tracks"] = _refine_tracks(g, np.where(fit_tracks, track, -1), rotvec, cfg, rng, pos)
     else:
         warnings.append(f"only {len(fit)} consistent matches: calibration not corrected")
-    weak = fit_info.get("unobserved_sigma_deg", [])
-    if fit_info.get("spatial_only") and weak:
-        spread = f"{min(weak):.2f}" + (f"-{max(weak):.2f}" if max(weak) > min(weak) + 0.005 else "")
-        warnings.append(f"spatial ring only: {len(weak)} direction(s) of the correction are measured only to "
-                        f"{spread} deg (1-sigma) and stay at the given calibration; "
-                        "they slide points along their epipolar lines, so the depths may carry their error "
-                        "(calibrate from several frames to observe them)")
-    # The check: held-out multi-view tracks (several frames), whose reprojection sees a turn
-    # that slides points along their epipolar lines; else the held-out spatial matches.
     held_tracks = np.where(track >= 0, np.append(held_of_track, False)[np.where(track >= 0, track, T)], False)
-    check = _HeldOut(g, np.where(held_tracks, track, -1), g.edges[test], cfg.min_edges)
+    check = _HeldOut(g, np.where(held_tracks, track, -1), g.edges[test], cfg.min_edges, pos)
+    fitted = rotvec
+    decision = {"sees_depth": check.sees_depth, "part": "all"}
+    if enough and not check.sees_depth:
+        rotvec, decision = _depth_neutral(g, g.edges[fit], g.edges[test], fitted, directions, cfg)
     before, after = check.spread(identity), check.spread(rotvec)
-    bound = np.degrees(np.linalg.norm(rotvec, axis=1)).max(initial=0) >= 0.999 * cfg.max_rotation_deg
+    bound = np.degrees(np.linalg.norm(fitted, axis=1)).max(initial=0) >= 0.999 * cfg.max_rotation_deg
     # Noise alone moves the held-out spread by a few percent (pure mismatches: up to 7%).
-    gained = np.isfinite(after) and after <= (1 - cfg.min_gain) * before
-    applied = bool(len(fit) >= cfg.min_edges and gained and not bound)
-    if len(fit) >= cfg.min_edges and not applied:
-        why = (f"it reached the bound of {cfg.max_rotation_deg} degrees" if bound else
-               f"held-out residual spread {after:.3f} px is not {cfg.min_gain:.0%} below {before:.3f} px")
-        warnings.append(f"correction refused: {why}; the given calibration is kept")
+    gained = bool(np.isfinite(after) and after <= (1 - cfg.min_gain) * before)
+    significant = _significant(fitted, directions, cfg, decision)
+    applied = bool(enough and gained and significant and not bound and decision.get("depth_unchanged", True)
+                   and np.any(rotvec != 0))
+    if enough and not applied:
+        warnings.append(f"correction refused: {_why(bound, gained, significant, before, after, decision, cfg)}; "
+                        "the given calibration is kept")
+    weak = fit_info.get("unobserved_sigma_deg", [])
+    if fit_info.get("spatial_only") and weak and check.sees_depth:
+        spread = f"{min(weak):.2f}" + (f"-{max(weak):.2f}" if max(weak) > min(weak) + 0.005 else "")
+        warnings.append(f"{len(weak)} direction(s) of the correction are measured only to {spread} deg (1-sigma) "
+                        "and stay at the given calibration")
     used = rotvec if applied else identity
     pairs = _pair_health(g, m, used, band, cfg, warnings)
     cameras = {}
@@ -205,15 +234,73 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         refined = m.cameras[name].rig_from_cam.copy()
         refined[:3, :3] = refined[:3, :3] @ R[c]
         cameras[name] = {"rotvec": rotvec[c].tolist(), "degrees": float(np.degrees(np.linalg.norm(rotvec[c]))),
+                         "fitted_rotvec": fitted[c].tolist(),
                          "T_rig_from_cam": (refined if applied else m.cameras[name].rig_from_cam).tolist()}
-    summary = {"applied": applied, "matches_fit": int(len(fit)), "matches_held_out": int(len(test)),
+    rigs = np.stack([m.cameras[n].rig_from_cam for n in m.ring])
+    summary = {"applied": applied, "part": decision["part"] if applied else None,
+               "matches_fit": int(len(fit)), "matches_held_out": int(len(test)),
                "held_out_spread_px": [_num(before), _num(after)],
                "max_correction_deg": float(max((c["degrees"] for c in cameras.values()), default=0.0)),
                "warnings": len(warnings)}
     return {"applied": applied, "cameras": cameras, "pairs": pairs, "held_out": {
         "matches": int(len(test)), "measured_on": check.kind, "spread_before_px": _num(before),
-        "spread_after_px": _num(after)},
+        "spread_after_px": _num(after)}, "decision": decision, "evidence": evidence,
+        "explained": common_rotation(fitted, rigs),
         "fit": fit_info, "warnings": warnings, "summary": summary}
+
+
+def _evidence(g: SceneGraph, keep: np.ndarray, warnings: list[str]) -> tuple[dict, np.ndarray]:
+    """What the scene offers: the ring's baseline, the temporal baselines; temporal matches of
+    cameras that did not move (no epipolar geometry, no information on the rig) leave `keep`."""
+    baseline = ring_baseline(g)
+    same_place = SAME_PLACE * baseline if np.isfinite(baseline) else 0.0
+    moved = temporal_baselines(g)
+    temporal = g.kind == TEMPORAL
+    still = temporal & (moved <= same_place)
+    doc = {"ring_baseline_m": _num(baseline), "same_place_m": same_place,
+           "temporal_matches": int(temporal.sum()),
+           "temporal_baseline_m": _num(np.median(moved[temporal])) if temporal.any() else None,
+           "temporal_without_baseline": int(still.sum())}
+    if still.any():
+        warnings.append(f"{int(still.sum())} temporal matches come from cameras that moved "
+                        f"{1000 * np.median(moved[still]):.0f} mm (under {SAME_PLACE:.0%} of the ring's "
+                        f"{baseline:.2f} m baseline): without a baseline they say nothing of the rig's rotations "
+                        "and are left out of the calibration")
+    return doc, keep & ~still
+
+
+def _significant(x: np.ndarray, directions, cfg: CalibrateConfig, decision: dict) -> bool:
+    """Whether the correction stands out of the matching noise: its squared Mahalanobis length
+    over the corrected directions (sigma from the residual spread and the information) above
+    the chi-square quantile of that many degrees of freedom."""
+    from scipy.special import chdtri  # the chi-square quantile, without scipy.stats' 0.5 s import
+
+    if directions is None:
+        return False
+    basis, std, observed = directions
+    k = int(observed.sum())
+    if k == 0:
+        return False
+    z2 = float(np.sum((basis[:, observed].T @ x.ravel() / std[observed]) ** 2))
+    decision["chi2"], decision["chi2_threshold"] = z2, float(chdtri(k, 1 - cfg.chi2_quantile))
+    return z2 > decision["chi2_threshold"]
+
+
+def _why(bound, gained, significant, before, after, decision, cfg) -> str:
+    if bound:
+        return f"it reached the bound of {cfg.max_rotation_deg} degrees"
+    if not decision["sees_depth"] and not decision.get("directions"):
+        return ("no check in this scene sees depth (one frame, two cameras or a rig standing still: no track "
+                "is seen from three positions) and too few matches to fit a depth-neutral part")
+    if not decision.get("depth_unchanged", True):
+        return (f"its depth-neutral part moved the held-out depths by {decision['depth_moved_sigma']:.2f} noise sigma "
+                f"(at most {cfg.neutral_tolerance:g})")
+    if not significant:
+        return "it is not significant against the matching noise"
+    what = "" if decision["sees_depth"] else ("no check in this scene sees depth (one frame, two cameras or a rig "
+                                              "standing still: no track is seen from three positions), and the "
+                                              "depth-neutral part of the correction does not help: ")
+    return f"{what}held-out residual spread {after:.3f} px is not {cfg.min_gain:.0%} below {before:.3f} px"
 
 
 def _num(x: float) -> float | None:
@@ -226,19 +313,20 @@ def _poses(g: SceneGraph, rotvec: np.ndarray) -> np.ndarray:
 
 class _HeldOut:
     """The residual spread (px) of what was held out of the fit, under a correction: the
-    reprojection errors of the held-out tracks of 3+ views when there are min_tracks of them,
-    else the Sampson errors of the held-out spatial matches."""
+    reprojection errors of the held-out tracks seen from 3+ positions (they see depth) when
+    there are min_tracks of them, else the Sampson errors of the held-out spatial matches."""
 
-    def __init__(self, g: SceneGraph, track: np.ndarray, spatial: np.ndarray, min_tracks: int):
+    def __init__(self, g: SceneGraph, track: np.ndarray, spatial: np.ndarray, min_tracks: int, pos: np.ndarray):
         self.g, self.spatial = g, spatial
         pts = triangulate_tracks(g, track, g.world_from_cam)
-        multi = np.flatnonzero((pts.views >= 3) & (pts.cameras >= 2))
+        multi = np.flatnonzero((distinct_positions(g, track, pos) >= 3) & (pts.cameras >= 2))
         self.track = None
         if len(multi) >= min_tracks:
             lut = np.full(len(pts.X) + 1, -1)
             lut[multi] = np.arange(len(multi))
             self.track = np.where(track >= 0, lut[np.where(track >= 0, track, len(pts.X))], -1)
-        self.kind = "multi-view tracks" if self.track is not None else "spatial matches"
+        self.sees_depth = self.track is not None
+        self.kind = "multi-view tracks" if self.sees_depth else "spatial matches"
 
     def spread(self, rotvec: np.ndarray) -> float:
         poses = _poses(self.g, rotvec)
@@ -250,31 +338,118 @@ class _HeldOut:
         return robust_spread(np.abs(SampsonResiduals(self.g, self.spatial)(poses)))
 
 
-def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.ndarray, dict]:
+def _depth_neutral(g: SceneGraph, fit: np.ndarray, test: np.ndarray, x: np.ndarray, directions,
+                   cfg: CalibrateConfig) -> tuple[np.ndarray, dict]:
+    """The depth-neutral part of a correction, for a scene with no check that sees depth.
+
+    The robust Sampson fit again, from the given calibration, with a penalty on the depths it
+    moves: each match's two-view log depth (`edge_depths`, which depends on where the match sits
+    along its epipolar lines only) changes by D x, and a change of one pixel along the line
+    (log depth s, the median sensitivity) costs as much as 1 / neutral_ratio pixels of residual.
+    What is left turns matches across their epipolar lines and leaves depths where they were
+    (a stereo pair's relative pitch). The outcome is checked on the held-out matches:
+    re-triangulated, their depths must move by at most `neutral_tolerance` times the depth
+    noise of their matching error."""
+    C = x.shape[0]
+    zero = np.zeros_like(x)
+    scale = cfg.loss_scales[-1]
+    sampson = SampsonResiduals(g, fit)
+    inl = fit[np.abs(sampson(_poses(g, x))) <= 3 * scale]
+    if len(inl) > 4000:
+        inl = np.sort(np.random.default_rng(cfg.seed + 1).choice(inl, 4000, replace=False))
+    out = {"sees_depth": False, "part": "depth-neutral", "directions": 0}
+    D = depth_jacobian(g, inl, zero)
+    sens = depth_sensitivity(g, inl, g.world_from_cam)
+    ok = np.all(np.isfinite(D), 1) & np.isfinite(sens)
+    if ok.sum() < cfg.min_edges:
+        return zero, out
+    inl, D = inl[ok], D[ok]
+    s = float(np.median(sens[ok]))
+    mu = 1.0 / (cfg.neutral_ratio * s) ** 2 if cfg.neutral_ratio > 0 else 1e30
+    prior = (scale / np.radians(cfg.prior_deg)) ** 2
+    res = SampsonResiduals(g, inl)
+    xn = np.zeros(3 * C)
+    log_z0 = np.log(edge_depths(g, inl, g.world_from_cam))
+    for loss in np.repeat(cfg.loss_scales, 5):  # Gauss-Newton, Cauchy weights, coarse to fine
+        poses = _poses(g, xn.reshape(C, 3))
+        r, J = res(poses), res.jacobian(poses, C)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = np.log(edge_depths(g, inl, poses)) - log_z0  # the depth moved so far, exactly
+        use = np.isfinite(d)  # D stays the one at the given calibration (recomputed it changed nothing)
+        w = 1.0 / (1.0 + (r / loss) ** 2)
+        A = (J * w[:, None]).T @ J + mu * D[use].T @ D[use] + prior * np.eye(3 * C)
+        b = (J * w[:, None]).T @ (J @ xn - r) + mu * D[use].T @ (D[use] @ xn - d[use])
+        xn = np.linalg.solve(A, b)
+    lim = np.radians(cfg.max_rotation_deg)
+    xn = np.clip(xn, -lim, lim).reshape(C, 3)
+    moved, noise_depth = _depth_change(g, test if len(test) >= cfg.min_edges else inl, xn, cfg)
+    out.update(directions=3 * C, line_depth_per_px=s,
+               depth_moved_sigma=float(moved / noise_depth) if noise_depth > 0 else None,
+               depth_unchanged=bool(moved <= cfg.neutral_tolerance * noise_depth))
+    return xn, out
+
+
+def _depth_change(g: SceneGraph, edges: np.ndarray, x: np.ndarray, cfg: CalibrateConfig) -> tuple[float, float]:
+    """(median |change of log depth| of `edges` under x, median depth noise: the sensitivity of
+    each times the matching noise of the corrected residuals)."""
+    poses = _poses(g, x)
+    z0, z1 = edge_depths(g, edges, g.world_from_cam), edge_depths(g, edges, poses)
+    sens = depth_sensitivity(g, edges, poses)
+    noise = robust_spread(np.abs(SampsonResiduals(g, edges)(poses)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = np.abs(np.log(z1) - np.log(z0))
+    ok = np.isfinite(d) & np.isfinite(sens)
+    if not ok.any():
+        return float("inf"), 0.0
+    return float(np.median(d[ok])), float(np.median(sens[ok]) * noise)
+
+
+def _objective(g: SceneGraph, sampson: SampsonResiduals, cfg: CalibrateConfig, scale: float, C: int):
+    """(fun, jac) of the robust Sampson fit over the 3C corrections, with the prior in units of
+    the loss scale (so that it weighs like one inlier residual per axis)."""
+    prior = 1.0 / np.radians(cfg.prior_deg)
+
+    def fun(p):
+        return np.concatenate([sampson(_poses(g, p.reshape(C, 3))), scale * prior * p])
+
+    def jac(p):
+        # d/d delta of the re-orientation; at these angles (<= a few degrees) the rotation
+        # vector's own Jacobian is the identity to 1%, and it leaves the optimum unchanged.
+        return np.vstack([sampson.jacobian(_poses(g, p.reshape(C, 3)), C), scale * prior * np.eye(3 * C)])
+    return fun, jac
+
+
+def _fit_in(g: SceneGraph, edges: np.ndarray, basis: np.ndarray, cfg: CalibrateConfig,
+            x0: np.ndarray | None = None) -> np.ndarray:
+    """The robust Sampson fit restricted to the span of `basis` (3C, k); returns (C, 3)."""
+    from scipy.optimize import least_squares
+
+    C = basis.shape[0] // 3
+    lim = np.radians(cfg.max_rotation_deg)
+    fun, jac = _objective(g, SampsonResiduals(g, edges), cfg, cfg.loss_scales[-1], C)
+    y0 = np.zeros(basis.shape[1]) if x0 is None else basis.T @ x0.ravel()
+    sol = least_squares(lambda y: fun(basis @ y), y0, jac=lambda y: jac(basis @ y) @ basis, loss="cauchy",
+                        f_scale=cfg.loss_scales[-1], x_scale=1e-3, max_nfev=100, ftol=1e-6, xtol=1e-6)
+    return np.clip(basis @ sol.x, -lim, lim).reshape(C, 3)
+
+
+def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.ndarray, dict, tuple]:
     """Robust least squares of the Sampson errors of `edges` over 3 rotation parameters a camera.
 
     The Sampson error is the reprojection error of the optimal two-view point to first order,
     so minimising it over every spatial and temporal match of a track is the bundle adjustment
     with the points eliminated; unlike explicit points it stays smooth when a far point's rays
-    turn parallel."""
+    turn parallel. Returns (corrections (C, 3), the fit's report, (principal directions (3C,
+    3C), their 1-sigma (rad), which are corrected))."""
     from scipy.optimize import least_squares  # here, not above: a 0.45 s import every command (--help too) paid
 
     C = int(g.camera.max()) + 1
-    prior = 1.0 / np.radians(cfg.prior_deg)
     lim = np.radians(cfg.max_rotation_deg)
     x = np.zeros(3 * C)
     rounds = []
     sampson = SampsonResiduals(g, edges)
     for scale in cfg.loss_scales:
-        def fun(p, scale=scale):
-            # The prior is in units of the loss scale, so it weighs like one inlier residual per axis.
-            return np.concatenate([sampson(_poses(g, p.reshape(C, 3))), scale * prior * p])
-
-        def jac(p, scale=scale):
-            # d/d delta of the re-orientation; at these angles (<= a few degrees) the rotation
-            # vector's own Jacobian is the identity to 1%, and it leaves the optimum unchanged.
-            return np.vstack([sampson.jacobian(_poses(g, p.reshape(C, 3)), C), scale * prior * np.eye(3 * C)])
-
+        fun, jac = _objective(g, sampson, cfg, scale, C)
         sol = least_squares(fun, x, jac=jac, loss="cauchy", f_scale=scale, bounds=(-lim, lim), x_scale=1e-3,
                             max_nfev=100, ftol=1e-6, xtol=1e-6)
         x = sol.x
@@ -287,27 +462,25 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     # fitted again. With several frames the weak directions are the rig's common rotation
     # about the direction of travel, which no depth depends on. With one frame they are the
     # turns that slide a camera's points along their nearly parallel epipolar lines, which do
-    # bias depth: fitted freely they follow the noise (twice the depth error of a 0.3-degree
-    # miscalibration), so they move only when the fitted change exceeds `significance` sigma
-    # (a large error, such as a 1.5-degree one).
+    # bias depth: fitted freely they follow the noise, so they move only when the fitted change
+    # exceeds `significance` sigma (and then only what is depth-neutral is applied: solve()).
     J = sol.jac[:-3 * C]
     info, basis = np.linalg.eigh(J.T @ J)
-    std_deg = np.degrees(robust_spread(np.abs(r)) / np.sqrt(np.maximum(info, 1e-30)))
+    std = robust_spread(np.abs(r)) / np.sqrt(np.maximum(info, 1e-30))
+    std_deg = np.degrees(std)
     observed = std_deg <= cfg.observable_deg
     # One frame, or several without temporal matches: the same spatial ring, seen again.
     spatial_only = bool(np.all(g.frame[g.image[edges[:, 0]]] == g.frame[g.image[edges[:, 1]]]))
     if spatial_only:
         observed |= np.abs(np.degrees(basis.T @ x)) >= cfg.significance * std_deg
     if not observed.all():
-        B = basis[:, observed]
-        sol = least_squares(lambda y: fun(B @ y), B.T @ x, jac=lambda y: jac(B @ y) @ B, loss="cauchy",
-                            f_scale=cfg.loss_scales[-1], x_scale=1e-3, max_nfev=100, ftol=1e-6, xtol=1e-6)
-        x = np.clip(B @ sol.x, -lim, lim)
+        x = _fit_in(g, edges, basis[:, observed], cfg, x.reshape(C, 3)).ravel()
     return x.reshape(C, 3), {"rounds": rounds, "matches": int(len(edges)),
                              "spatial_only": spatial_only,
                              "direction_sigma_deg": sorted(float(v) for v in std_deg),
                              "unobserved_directions": int((~observed).sum()),
-                             "unobserved_sigma_deg": sorted(float(v) for v in std_deg[~observed])}
+                             "unobserved_sigma_deg": sorted(float(v) for v in std_deg[~observed])}, \
+        (basis, std, observed)
 
 
 class _TrackProblem:
@@ -356,15 +529,15 @@ class _TrackProblem:
 
 
 def _refine_tracks(g: SceneGraph, track: np.ndarray, rotvec: np.ndarray, cfg: CalibrateConfig,
-                   rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+                   rng: np.random.Generator, pos: np.ndarray) -> tuple[np.ndarray, dict]:
     """From the Sampson fit, the reprojection bundle adjustment over the multi-view tracks (3+
-    views, angle >= 1 degree): the trifocal consistency that pairwise epipolar errors see only
-    in part. Returns the corrections unchanged when there are too few such tracks."""
+    positions, angle >= 1 degree): the trifocal consistency that pairwise epipolar errors see
+    only in part. Returns the corrections unchanged when there are too few such tracks."""
     from scipy.optimize import least_squares  # here, not above: a 0.45 s import every command (--help too) paid
 
     C = rotvec.shape[0]
     pts = triangulate_tracks(g, track, _poses(g, rotvec))
-    good = (pts.views >= 3) & (pts.angle >= 1.0) & (pts.cameras >= 2)
+    good = (distinct_positions(g, track, pos) >= 3) & (pts.angle >= 1.0) & (pts.cameras >= 2)
     ok = np.zeros(len(pts.X), bool)
     np.logical_or.at(ok, pts.track, pts.error > 4 * cfg.loss_scales[-1])
     ids = np.flatnonzero(good & ~ok)
@@ -397,10 +570,16 @@ def _pair_health(g: SceneGraph, m: Manifest, rotvec: np.ndarray, band: float | N
             sel &= before <= band
         b, a = before[sel], after[sel]
         sb, sa = robust_spread(b), robust_spread(a)
+        worse = bool(len(b) and np.any(rotvec != 0) and sa > cfg.worse_factor * sb
+                     and np.median(a) > np.median(b) + sb)
         out[str(k)] = {"pair": [src, dst], "matches": int(sel.sum()),
                        "median_before_px": _num(np.median(b)) if len(b) else None,
                        "median_after_px": _num(np.median(a)) if len(a) else None,
-                       "spread_before_px": _num(sb), "spread_after_px": _num(sa)}
+                       "spread_before_px": _num(sb), "spread_after_px": _num(sa), "worse": worse}
+        if worse:
+            warnings.append(f"pair {k} ({src}-{dst}) fits worse under the correction (residual spread {sb:.2f} -> "
+                            f"{sa:.2f} px, median {np.median(b):.2f} -> {np.median(a):.2f} px): its matches are "
+                            "not triangulated")
         if sel.sum() < cfg.min_pair_matches * max(1, len(g.frame_ids)):
             warnings.append(f"pair {k} ({src}-{dst}) has {int(sel.sum())} matches over {len(g.frame_ids)} frames: "
                             "it barely overlaps, its geometry is weakly checked")

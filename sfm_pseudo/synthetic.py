@@ -82,6 +82,12 @@ def ring_rig(n: int) -> tuple[CameraSpec, ...]:
         for k in range(n))
 
 
+def stereo_rig(baseline: float, *, hfov: float = 70.0) -> tuple[CameraSpec, CameraSpec]:
+    """Two forward cameras side by side, `baseline` metres apart (a stereo rig)."""
+    return (CameraSpec("LEFT", 0.0, hfov, (1.5, baseline / 2, 1.55)),
+            CameraSpec("RIGHT", 0.0, hfov, (1.5, -baseline / 2, 1.55)))
+
+
 def intrinsics(spec: CameraSpec, width: int, height: int) -> np.ndarray:
     """Pinhole K with square pixels and the principal point at the image centre."""
     f = (width / 2) / np.tan(np.radians(spec.hfov_deg) / 2)
@@ -312,6 +318,8 @@ class Miscalibration:
     gain: per-camera exposure gains drawn uniformly from [1 - gain, 1 + gain].
     trigger_ms: each camera fires at a uniform random offset in [-trigger_ms, trigger_ms] ms
     from the frame's timestamp (the rig keeps moving); the manifest has one rig pose per frame.
+    axis: the rotation's axis in each camera's frame (x right: a pitch; y down: a yaw), instead
+    of a random one.
     """
 
     rotation_deg: float = 0.0
@@ -319,6 +327,7 @@ class Miscalibration:
     gain: float = 0.0
     trigger_ms: float = 0.0
     seed: int = 0
+    axis: tuple[float, float, float] | None = None
 
     def __post_init__(self):
         for name in ("rotation_deg", "noise", "gain", "trigger_ms"):
@@ -327,13 +336,17 @@ class Miscalibration:
                 raise ValueError(f"miscalibration {name} must be a finite value >= 0, got {value}")
         if self.gain >= 1:
             raise ValueError(f"miscalibration gain must be < 1, got {self.gain}")
+        if self.axis is not None and not (len(self.axis) == 3 and np.all(np.isfinite(self.axis))
+                                          and np.linalg.norm(self.axis) > 0):
+            raise ValueError(f"miscalibration axis must be a non-zero 3-vector, got {self.axis}")
 
     def draw(self, names: list[str]) -> dict[str, dict]:
         """Per camera: rotvec (3,) radians (cam frame), gain, trigger offset in seconds."""
         rng = np.random.default_rng(10_000 + self.seed)
         out = {}
         for k, name in enumerate(names):
-            axis = rng.standard_normal(3)
+            axis = rng.standard_normal(3)  # drawn either way: the other draws stay what they were
+            axis = np.asarray(self.axis if self.axis is not None else axis, float)
             axis /= np.linalg.norm(axis)
             angle = 0.0 if k == 0 else np.radians(self.rotation_deg)
             out[name] = {"rotvec": axis * angle, "gain": float(rng.uniform(1 - self.gain, 1 + self.gain)),
@@ -360,15 +373,20 @@ def _degrade(img: np.ndarray, gain: float, noise: float, rng: np.random.Generato
 
 def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: tuple[int, int] = (640, 384),
                    seed: int = 0, masks: bool = True, scene: str | None = None,
-                   miscalib: Miscalibration | None = None, overwrite: bool = False) -> Path:
+                   miscalib: Miscalibration | None = None, overwrite: bool = False,
+                   rig: tuple[CameraSpec, ...] | None = None, ring_closed: bool | None = None) -> Path:
     """Render a scene into `out` and return the path of its manifest (and OUT/truth.json).
+
+    rig: the cameras (default ring_rig(cameras)); ring_closed: whether the last camera's pair
+    with the first is a ring pair (default: with more than two cameras).
 
     A file already at one of the scene's paths is replaced only when an earlier make-synthetic
     wrote it and nobody changed it since (the ledger of `out`, sfm_pseudo.owned), or with
     `overwrite`; else InputError before anything is written."""
     out = Path(out)
     width, height = size
-    specs = ring_rig(cameras)
+    specs = tuple(rig) if rig is not None else ring_rig(cameras)
+    cameras = len(specs)
     files = _scene_files(out, [s.name for s in specs], frames, masks)
     check_replaceable(files, out, overwrite=overwrite)
     claim(files, out)  # ours from now: a render that is interrupted can be run again
@@ -402,7 +420,7 @@ def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: 
             cams_doc[s.name]["mask"] = path.relative_to(out).as_posix()
     doc = manifest_dict(dataset="synthetic", scene=scene or f"synthetic_{cameras}cam_seed{seed}",
                         cameras=cams_doc, ring=[s.name for s in specs], frames=frames_doc,
-                        ring_closed=cameras > 2)
+                        ring_closed=cameras > 2 if ring_closed is None else ring_closed and cameras > 2)
     doc["synthetic"] = {"seed": seed, "cameras": cameras, "frames": frames, "size": [width, height]}
     truth = {"T_rig_from_cam": {s.name: rigs[s.name].tolist() for s in specs},
              "miscalibration": None if miscalib is None else {

@@ -42,7 +42,7 @@ import numpy as np
 from . import geometry as geo
 from .cache import (MATCHES_FORMAT, PSEUDO_DEPTH_FORMAT, image_key, is_current, matches_path, open_cache,
                     pseudo_depth_path, write_cache)
-from .calibrate import CalibrateConfig, calibrate as run_calibration, load_rotations
+from .calibrate import CalibrateConfig, calibrate as run_calibration, load_calibration
 from .errors import CacheError
 from .manifest import Manifest, load_manifest
 from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph,
@@ -108,8 +108,10 @@ def triangulate(manifest_path: Path, out_dir: Path, cfg: TriangulateConfig = Tri
     config = {"triangulate": cfg.to_dict(), "matches_config": match_cfg}
     if cfg.calibrate:
         _, cal_path, stats["calibration"] = run_calibration(manifest_path, out_dir, calibration, overwrite=overwrite)
-        rotations = load_rotations(cal_path, m)
+        rotations, worse = load_calibration(cal_path, m)
         config["calibration"] = np.round(rotations, 12).tolist()
+        if worse:
+            config["dropped_pairs"] = worse
     if not overwrite and is_current(path, fmt=PSEUDO_DEPTH_FORMAT, config=config, manifest_sha256=m.sha256):
         return "skipped", path, {}
     band = match_cfg["match"].get("guided_band", 0.0)
@@ -122,6 +124,9 @@ def triangulate(manifest_path: Path, out_dir: Path, cfg: TriangulateConfig = Tri
         g = load_graph(mf, m, use_world_poses=match_cfg.get("use_world_poses", True))
     poses = rotate_cameras(g.world_from_cam, g.camera, rotations)
     keep, stats["gates"] = gate_matches(g, m, poses, cfg, band or np.inf)
+    if config.get("dropped_pairs"):  # pairs that fit worse under the correction (calibration.json says which)
+        keep &= ~((g.kind == SPATIAL) & np.isin(g.group, config["dropped_pairs"]))
+        stats["dropped_pairs"] = config["dropped_pairs"]
     points = _track_points(g, poses, keep, cfg, stats) if cfg.tracks else _pair_points(g, m, poses, keep, cfg, stats)
     write_cache(path, fmt=PSEUDO_DEPTH_FORMAT, config=config, manifest_sha256=m.sha256, scene=m.scene,
                 fill=lambda f: _fill(f, g, m, points, stats))

@@ -9,7 +9,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from sfm_pseudo.manifest import Camera, Frame, Manifest
-from sfm_pseudo.synthetic import SURROUND, intrinsics, rig_from_cam, world_from_rig
+from sfm_pseudo.synthetic import SURROUND, CameraSpec, intrinsics, rig_from_cam, stereo_rig, world_from_rig
 from sfm_pseudo.tracks import SPATIAL, TEMPORAL, SceneGraph
 
 SIZE = (640, 384)
@@ -25,27 +25,48 @@ def street_points(n: int, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([facade, ground, far])
 
 
+def stereo(baseline: float) -> tuple[CameraSpec, ...]:
+    return stereo_rig(baseline)
+
+
+def _rig_pose(t: int, speed: float) -> np.ndarray:
+    """The street's trajectory; under 5 cm a frame, a car standing still that creeps `speed` m."""
+    if speed >= 0.05:
+        return world_from_rig(t, speed=speed)
+    W = world_from_rig(0)
+    W[0, 3] += speed * t
+    return W
+
+
 def rig_scene(errors_deg: np.ndarray | None, *, frames: int, noise_px: float = 0.3, seed: int = 0,
-              outliers: float = 0.1, n_points: int = 6000) -> tuple[SceneGraph, Manifest, dict]:
-    """The six-camera surround rig over `frames` frames, its calibration rotated by errors_deg
-    ((6, 3) rotation vectors in degrees, camera frame; None = exact). Returns the graph (the
-    stated calibration), the manifest that states it, and the truth: T_rig_from_cam per camera,
-    the world points X and the point of each node."""
+              outliers: float = 0.1, n_points: int = 6000, specs: tuple[CameraSpec, ...] = SURROUND,
+              closed: bool | None = None, shift_m: np.ndarray | None = None, speed: float = 1.0
+              ) -> tuple[SceneGraph, Manifest, dict]:
+    """A rig (`specs`, default the six-camera surround rig; a ring, closed unless `closed` is
+    False or it has two cameras) over `frames` frames moving at `speed` (1: the synthetic
+    street's motion; under 0.05: standing, creeping `speed` m a frame), its calibration rotated by errors_deg ((C, 3) rotation
+    vectors in degrees, camera frame; None = exact) and its camera centres moved by shift_m
+    ((C, 3) metres, rig frame; None = exact). Returns the graph (the stated calibration), the
+    manifest that states it, and the truth: T_rig_from_cam per camera, the world points X and
+    the point of each node."""
     rng = np.random.default_rng(seed)
-    specs = SURROUND
+    C = len(specs)
+    closed = C > 2 if closed is None else closed and C > 2
     names = [s.name for s in specs]
     Ks = {s.name: intrinsics(s, *SIZE) for s in specs}
     true = {s.name: rig_from_cam(s) for s in specs}
-    errors = np.zeros((6, 3)) if errors_deg is None else np.radians(np.asarray(errors_deg, float))
+    errors = np.zeros((C, 3)) if errors_deg is None else np.radians(np.asarray(errors_deg, float))
+    shifts = np.zeros((C, 3)) if shift_m is None else np.asarray(shift_m, float)
     stated = {}
     for c, name in enumerate(names):
         T = true[name].copy()
         T[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(errors[c]).as_matrix()
+        T[:3, 3] += shifts[c]
         stated[name] = T
     X = street_points(n_points, rng)
     img_frame, img_cam, img_K, img_pose, uvs, seen = [], [], [], [], [], []
     for t in range(frames):
-        W = world_from_rig(t)
+        W = _rig_pose(t, speed)
         for c, name in enumerate(names):
             cam_from_world = np.linalg.inv(W @ true[name])
             Xc = X @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
@@ -73,13 +94,13 @@ def rig_scene(errors_deg: np.ndarray | None, *, frames: int, noise_px: float = 0
             kind.append(np.full(len(e), k))
             group.append(np.full(len(e), g))
 
-    pairs = [(names[i], names[(i + 1) % 6]) for i in range(6)]
+    pairs = [(names[i], names[(i + 1) % C]) for i in range(C if closed else C - 1)]
     for t in range(frames):
-        for k in range(6):
-            link(t * 6 + k, t * 6 + (k + 1) % 6, SPATIAL, k)
+        for k in range(len(pairs)):
+            link(t * C + k, t * C + (k + 1) % C, SPATIAL, k)
         if t + 1 < frames:
-            for c in range(6):
-                link(t * 6 + c, (t + 1) * 6 + c, TEMPORAL, c)
+            for c in range(C):
+                link(t * C + c, (t + 1) * C + c, TEMPORAL, c)
     e = np.concatenate(edges)
     g = SceneGraph(frame=np.array(img_frame), camera=np.array(img_cam), K=np.array(img_K),
                    world_from_cam=np.array(img_pose), image=np.repeat(np.arange(len(seen)), [len(s) for s in seen]),
@@ -87,10 +108,11 @@ def rig_scene(errors_deg: np.ndarray | None, *, frames: int, noise_px: float = 0
                    frame_ids=tuple(f"{t:06d}" for t in range(frames)),
                    ring=tuple(names))
     cameras = {n: Camera(n, SIZE[0], SIZE[1], Ks[n], stated[n]) for n in names}
-    fr = tuple(Frame(id=f"{t:06d}", images={n: Path(f"{n}.png") for n in names}, world_from_rig=world_from_rig(t))
+    fr = tuple(Frame(id=f"{t:06d}", images={n: Path(f"{n}.png") for n in names},
+                     world_from_rig=_rig_pose(t, speed))
                for t in range(frames))
     m = Manifest(file=Path("geometry.json"), dataset="synthetic", scene="geometry", image_root=Path("."),
-                 cameras=cameras, ring=tuple(names), frames=fr, sha256="0" * 64)
+                 cameras=cameras, ring=tuple(names), frames=fr, sha256="0" * 64, ring_closed=closed)
     assert all(p == q for p, q in zip(m.pairs(), pairs))
     return g, m, {"T_rig_from_cam": true, "X": X, "point_of_node": np.concatenate(seen)}
 
@@ -102,3 +124,31 @@ def aligned_errors_deg(refined: dict[str, np.ndarray], true: dict[str, np.ndarra
     G = Rotation.from_matrix([true[n][:3, :3] @ refined[n][:3, :3].T for n in names]).mean().as_matrix()
     return np.array([np.degrees(Rotation.from_matrix(true[n][:3, :3].T @ G @ refined[n][:3, :3]).magnitude())
                      for n in names])
+
+
+def depth_errors(g: SceneGraph, m: Manifest, truth: dict, doc: dict) -> dict[str, float]:
+    """Median abs rel against the true depths of the true spatial matches, triangulated
+    (calibration_evidence.edge_depths) under the given calibration, under the correction the
+    document applies and under the full fitted correction."""
+    from sfm_pseudo.calibration_evidence import edge_depths
+    from sfm_pseudo.geometry import rotation_matrices
+    from sfm_pseudo.tracks import rotate_cameras
+
+    e = g.edges[g.kind == SPATIAL]
+    pn = truth["point_of_node"]
+    e = e[pn[e[:, 0]] == pn[e[:, 1]]]
+    img = g.image[e[:, 0]]
+    names = list(m.ring)
+    fix = np.stack([np.linalg.inv(m.cameras[n].rig_from_cam) @ truth["T_rig_from_cam"][n] for n in names])
+    true_pose = g.world_from_cam[img] @ fix[g.camera[img]]
+    X = truth["X"][pn[e[:, 0]]]
+    z_true = np.einsum("ej,ej->e", true_pose[:, :3, 2], X - true_pose[:, :3, 3])
+    zero = np.zeros((len(names), 3))
+    corrections = {"given": zero, "fitted": np.array([doc["cameras"][n]["fitted_rotvec"] for n in names]),
+                   "applied": np.array([doc["cameras"][n]["rotvec"] for n in names]) if doc["applied"] else zero}
+    out = {}
+    for name, rotvec in corrections.items():
+        z = edge_depths(g, e, rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(rotvec)))
+        ok = np.isfinite(z)
+        out[name] = float(np.median(np.abs(z[ok] - z_true[ok]) / z_true[ok]))
+    return out

@@ -113,3 +113,11 @@ def write_variant(manifest: Path, tmp: Path, edit, name: str = "variant.json") -
     out = tmp / name
     out.write_text(json.dumps(doc))
     return out
+
+
+def shared_folder(name: str) -> Path:
+    """A folder of the shared real data beside DDAD's (skips the test when it is absent)."""
+    root = realdata_root() / name
+    if not root.is_dir():
+        pytest.skip(f"{name} not found at {root} (set SFM_PSEUDO_REALDATA to the folder holding it)")
+    return root

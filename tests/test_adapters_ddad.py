@@ -100,3 +100,33 @@ def test_cli_convert_ddad_single_scene_folder(realdata, tmp_path):
     assert len(load_manifest(tmp_path / "scene_01.json").frames) == 3
     help_text = CliRunner().invoke(main, ["convert", "--help"]).output
     assert "scene_dataset_v1.0.json" in help_text and "samples/" in help_text
+
+
+def test_vfdepth_mask_sets_are_picked_by_the_scene_index(realdata, tmp_path):
+    """VFDepth's masks: set folders and mask_idx_dict.pkl. DDAD names scene folders by index;
+    the sample's scene_02 is val scene 000150 (set 0)."""
+    import cv2
+    import pickle
+
+    from conftest import shared_folder
+    from sfm_pseudo.errors import InputError
+
+    masks = shared_folder("ddad_masks_vfdepth")
+    sets = pickle.loads((masks / "mask_idx_dict.pkl").read_bytes())
+    scene = tmp_path / "000150"
+    scene.symlink_to((realdata / "scene_02").resolve(), target_is_directory=True)
+    (path,) = convert_ddad(scene, tmp_path / "out", masks=masks)
+    m = load_manifest(path)
+    for name in m.ring:
+        assert m.cameras[name].mask == (masks / str(sets[150]) / f"{name}_mask.png").resolve()
+        img = cv2.imread(str(m.cameras[name].mask), cv2.IMREAD_GRAYSCALE)
+        assert img.shape == (m.cameras[name].height, m.cameras[name].width)
+    # A folder not named by its index cannot pick a set: the error says what to pass instead.
+    with pytest.raises(InputError, match="not a DDAD scene index.*--masks"):
+        convert_ddad(realdata, tmp_path / "out2", masks=masks)
+    # A pickle that would run code is not loaded.
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "mask_idx_dict.pkl").write_bytes(pickle.dumps({150: __import__("fractions").Fraction(1, 2)}))
+    with pytest.raises(InputError, match="not a plain dict|fractions"):
+        convert_ddad(scene, tmp_path / "out3", masks=bad)

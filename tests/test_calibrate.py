@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from calib_util import aligned_errors_deg, rig_scene
+from calib_util import depth_errors, aligned_errors_deg, rig_scene
 
 from sfm_pseudo.calibrate import CalibrateConfig, solve
 from sfm_pseudo.tracks import SPATIAL, SceneGraph, connected_tracks, robust_spread, triangulate_tracks
@@ -93,35 +93,34 @@ def test_calibration_recovers_a_known_miscalibration_over_four_frames(magnitude,
 
 
 @pytest.mark.parametrize("magnitude,seed", [(0.3, 4), (1.0, 5)])
-def test_one_frame_corrects_what_the_ring_observes(magnitude, seed):
-    doc, before, after = _calibrated(magnitude, seed, frames=1)
-    assert doc["applied"]
-    # The residuals fall to the matching noise (0.3 px of noise per coordinate)...
-    assert doc["held_out"]["spread_after_px"] < 0.5
-    assert doc["held_out"]["spread_before_px"] > 2 * doc["held_out"]["spread_after_px"]
-    # ...the rotations come closer, and what one frame cannot see is left alone.
-    assert np.mean(after) < 0.6 * np.mean(before)
-    assert doc["fit"]["unobserved_directions"] == len(doc["fit"]["unobserved_sigma_deg"]) > 0
-    # The user is told that depth may carry what was left: the weak directions and their sigma.
-    weak = [w for w in doc["warnings"] if w.startswith("spatial ring only")]
-    assert len(weak) == 1 and f"{max(doc['fit']['unobserved_sigma_deg']):.2f} deg (1-sigma)" in weak[0]
-    assert min(doc["fit"]["unobserved_sigma_deg"]) > CalibrateConfig().observable_deg
+def test_one_frame_applies_only_the_depth_neutral_part(magnitude, seed):
+    """One frame has no check that sees depth: the part of the correction that turns matches
+    across their epipolar lines is applied (the residuals fall to the matching noise), the turns
+    that would move depths stay at the given calibration, and depth is no worse."""
+    g, m, truth = rig_scene(_errors(magnitude, seed), frames=1, seed=seed)
+    doc = solve(g, m, CalibrateConfig())
+    assert doc["applied"] and doc["summary"]["part"] == "depth-neutral" and not doc["decision"]["sees_depth"]
+    # 1.25 -> 0.39 px and 7.97 -> 1.73 px: what is left would move depths.
+    assert doc["held_out"]["spread_after_px"] < (0.5 if magnitude < 0.5 else 0.25 * doc["held_out"]["spread_before_px"])
+    assert doc["decision"]["depth_moved_sigma"] < CalibrateConfig().neutral_tolerance
+    err = depth_errors(g, m, truth, doc)
+    assert err["applied"] <= 1.02 * err["given"]
 
 
 def test_frames_without_temporal_matches_calibrate_as_one_frame_and_say_so():
     """Matches made with --no-temporal: several frames of the same spatial ring observe what one
-    frame does, so the one-frame rule applies, and the document says why."""
+    frame does (no track is seen from three positions), so the one-frame rule applies, and the
+    document says why."""
     import dataclasses
 
     g, m, truth = rig_scene(_errors(1.0, 4), frames=3, seed=4)
     spatial = g.kind == SPATIAL
     g = dataclasses.replace(g, edges=g.edges[spatial], kind=g.kind[spatial], group=g.group[spatial])
-    before = aligned_errors_deg({n: m.cameras[n].rig_from_cam for n in m.ring}, truth["T_rig_from_cam"])
     doc = solve(g, m, CalibrateConfig())
-    after = aligned_errors_deg(_refined(doc), truth["T_rig_from_cam"])
     assert any("no temporal matches" in w for w in doc["warnings"])
-    assert doc["applied"] and doc["fit"]["spatial_only"]
-    assert np.mean(after) < 0.2 * np.mean(before)  # 0.83 -> 0.06 deg (0.33 under the several-frame rule)
+    assert doc["applied"] and doc["fit"]["spatial_only"] and doc["summary"]["part"] == "depth-neutral"
+    err = depth_errors(g, m, truth, doc)
+    assert err["applied"] <= 1.02 * err["given"]
 
 
 def test_a_correction_that_does_not_generalise_is_refused():
@@ -206,5 +205,6 @@ def test_a_fit_to_pure_mismatches_is_refused_by_the_held_out_matches(seed):
     these seeds); the guard needs a real gain."""
     g, m, truth = rig_scene(None, frames=1, seed=seed, outliers=1.0, n_points=3000)
     doc = solve(g, m, CalibrateConfig(observable_deg=100.0))
-    assert doc["summary"]["max_correction_deg"] > 0.5  # it did move
-    assert not doc["applied"] and any("10% below" in w for w in doc["warnings"])
+    fitted = np.degrees(np.linalg.norm([c["fitted_rotvec"] for c in doc["cameras"].values()], axis=1))
+    assert fitted.max() > 0.5  # it did move
+    assert not doc["applied"] and any("correction refused" in w for w in doc["warnings"])

@@ -102,6 +102,7 @@ def _scene_manifest(scene_file: Path, out: Path, *, dataset_root: Path, masks: P
     cams = sorted(sizes)
     ring, closed = ring_chain(RING, set(cams))
     cameras = {}
+    masks = _mask_folder(masks, scene_dir)
     for name in cams:
         if name not in intr or name not in extr:
             raise InputError(calib_path, "names", f"no calibration for camera {name}")
@@ -165,10 +166,52 @@ def _distortion(c: dict):
     return {"model": "OPENCV", "coeffs": coeffs} if any(coeffs) else None
 
 
+MASK_SETS = "mask_idx_dict.pkl"  # VFDepth's {DDAD scene index: mask set}, beside the set folders 0/, 1/, ...
+
+
+def _mask_folder(masks: Path | None, scene_dir: Path) -> Path | None:
+    """The folder of this scene's masks: `masks` itself, or, where it holds VFDepth's
+    mask_idx_dict.pkl, the set that the dict gives the scene (DDAD's folders are named by the
+    scene index, 000000-000199)."""
+    if masks is None or not (Path(masks) / MASK_SETS).is_file():
+        return masks
+    index = Path(masks) / MASK_SETS
+    sets = _read_mask_sets(index)
+    if not scene_dir.name.isdigit():
+        raise InputError(index, "", f"scene folder '{scene_dir.name}' is not a DDAD scene index (000000-000199), so "
+                         f"its mask set is unknown: pass one set's folder instead, e.g. --masks {Path(masks) / '0'}")
+    if int(scene_dir.name) not in sets:
+        raise InputError(index, str(int(scene_dir.name)), "no mask set for this scene")
+    folder = Path(masks) / str(sets[int(scene_dir.name)])
+    if not folder.is_dir():
+        raise InputError(index, str(int(scene_dir.name)), f"names mask set {sets[int(scene_dir.name)]}, but {folder} "
+                         "is not a folder")
+    return folder
+
+
+def _read_mask_sets(path: Path) -> dict[int, int]:
+    """The pickled {scene index: set} dict, read without running code: plain containers only."""
+    import pickle
+
+    class Plain(pickle.Unpickler):
+        def find_class(self, module, name):
+            raise pickle.UnpicklingError(f"holds a {module}.{name}, not a plain dict of integers")
+
+    try:
+        with open(path, "rb") as f:
+            sets = Plain(f).load()
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError) as exc:
+        raise InputError(path, "", f"not a readable pickled dict ({exc})") from None
+    if not isinstance(sets, dict) or not all(isinstance(k, int) and isinstance(v, int) for k, v in sets.items()):
+        raise InputError(path, "", "expected a dict {scene index (int): mask set (int)}")
+    return sets
+
+
 def _mask_for(masks: Path | None, camera: str) -> Path | None:
     if masks is None:
         return None
-    for name in (f"{camera}.png", f"{camera.split('_')[-1]}.png"):  # vidar names them 01.png ...
+    # Ours / DDAD's CAMERA_01.png, vidar's 01.png, VFDepth's CAMERA_01_mask.png.
+    for name in (f"{camera}.png", f"{camera.split('_')[-1]}.png", f"{camera}_mask.png"):
         if (Path(masks) / name).is_file():
             return (Path(masks) / name).resolve()
     return None

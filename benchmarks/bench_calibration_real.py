@@ -1,0 +1,117 @@
+"""Scene calibration on real rigs, scored against LiDAR: the default (calibrate under the
+no-harm rule), the given calibration (--no-calibrate) and the paper recipe, side by side.
+
+    .venv/bin/python benchmarks/bench_calibration_real.py [--realdata ../shared/realdata]
+                     [--scenes ddad pandaset] [--markdown benchmarks/results/calibration_real.md]
+
+Scenes: the DDAD sample's scene_02 (6 cameras, 3 frames, a moving car) and PandaSet sequence
+002 frames 00-09 (6 cameras, a car standing still; converted with `convert pandaset`, which
+needs pandas). Per scene and recipe: points, median and p95 abs rel against LiDAR; and what
+calibrate decided (applied, which part, whether a check saw depth), how much of the fitted
+correction is one rotation of the whole rig, and calibrate's share of extract-matches' time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from common import machine, write_markdown  # noqa: E402
+from sfm_pseudo.cache import calibration_path  # noqa: E402
+from sfm_pseudo.calibrate import calibrate  # noqa: E402
+from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo  # noqa: E402
+from sfm_pseudo.extract_matches import PRESETS as EXTRACT  # noqa: E402
+from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
+from sfm_pseudo.manifest import load_manifest  # noqa: E402
+from sfm_pseudo.triangulate import PRESETS as TRIANGULATE  # noqa: E402
+from sfm_pseudo.triangulate import triangulate  # noqa: E402
+
+
+def manifests(realdata: Path, tmp: Path, scenes: list[str]) -> dict[str, tuple[Path, float]]:
+    """name -> (manifest, the paper recipe's gamma)."""
+    out = {}
+    if "ddad" in scenes:
+        out["DDAD scene_02 (3 frames, moving)"] = (REPO / "data_manifests" / "ddad_sample" / "scene_02.json", 1.0)
+    if "pandaset" in scenes:
+        from sfm_pseudo.adapters.pandaset import convert_pandaset
+
+        (path,) = convert_pandaset(realdata / "pandaset_002_head", tmp / "manifests")
+        out["PandaSet 002 frames 00-09 (standing)"] = (path, 10.0)
+    return out
+
+
+def run_scene(name: str, manifest: Path, paper_gamma: float, tmp: Path) -> dict:
+    ours, paper = tmp / name.split()[0] / "ours", tmp / name.split()[0] / "paper"
+    t0 = time.perf_counter()
+    extract_matches(manifest, ours, EXTRACT["overlap"])
+    extract_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    calibrate(manifest, ours, overwrite=True)
+    calibrate_s = time.perf_counter() - t0
+    doc = json.loads(calibration_path(ours, load_manifest(manifest, check_images=False).scene).read_text())
+    rows = {}
+    triangulate(manifest, ours, overwrite=True)
+    rows["default"] = evaluate_pseudo(manifest, ours, EvalConfig(pictures=False))[2]
+    triangulate(manifest, ours, dataclasses.replace(TRIANGULATE["default"], calibrate=False), overwrite=True)
+    rows["--no-calibrate"] = evaluate_pseudo(manifest, ours, EvalConfig(pictures=False))[2]
+    extract_matches(manifest, paper, EXTRACT["paper"])
+    triangulate(manifest, paper, dataclasses.replace(TRIANGULATE["paper"], gamma=paper_gamma))
+    rows[f"paper, gamma {paper_gamma:g}"] = evaluate_pseudo(manifest, paper, EvalConfig(pictures=False))[2]
+    fitted = [c["fitted_rotvec"] for c in doc["cameras"].values()]
+    return {"scene": name, "rows": rows, "extract_s": extract_s, "calibrate_s": calibrate_s,
+            "applied": doc["applied"], "part": doc["summary"]["part"], "sees_depth": doc["decision"]["sees_depth"],
+            "explained": doc["explained"], "fitted_max_deg": max(sum(v * v for v in r) ** 0.5 for r in fitted) * 57.2958,
+            "warnings": doc["warnings"], "pairs": doc["pairs"]}
+
+
+def table(results: list[dict]) -> str:
+    lines = ["| scene | recipe | points | median abs rel | p95 abs rel |", "|---|---|---|---|---|"]
+    for r in results:
+        for recipe, s in r["rows"].items():
+            lines.append(f"| {r['scene']} | {recipe} | {s['points']} | {s['median_abs_rel']:.4f} | "
+                         f"{s['p95_abs_rel']:.4f} |")
+    lines += ["", "| scene | applied | part | check sees depth | fitted max deg | common rotation deg | "
+              "common share | calibrate / extract-matches |", "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        e = r["explained"]
+        lines.append(f"| {r['scene']} | {r['applied']} | {r['part'] or '-'} | {r['sees_depth']} | "
+                     f"{r['fitted_max_deg']:.2f} | {e['common_deg']:.2f} | {e['share']:.0%} | "
+                     f"{r['calibrate_s']:.1f} s / {r['extract_s']:.1f} s = {r['calibrate_s'] / r['extract_s']:.0%} |")
+    for r in results:
+        lines += ["", f"{r['scene']}, calibrate's warnings:"] + [f"- {w}" for w in r["warnings"]]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--realdata", type=Path, default=Path(os.environ.get("SFM_PSEUDO_REALDATA",
+                                                                         REPO.parent / "shared" / "realdata")))
+    ap.add_argument("--scenes", nargs="+", default=["ddad", "pandaset"], choices=["ddad", "pandaset"])
+    ap.add_argument("--markdown", type=Path, default=None, help="also write the tables here")
+    ap.add_argument("--out", type=Path, default=None, help="JSON of the results")
+    args = ap.parse_args()
+    print(f"machine: {machine()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        results = [run_scene(name, path, gamma, tmp) for name, (path, gamma) in manifests(args.realdata, tmp,
+                                                                                            args.scenes).items()]
+    text = table(results)
+    print(text)
+    if args.out:
+        args.out.write_text(json.dumps(results, indent=2, default=float))
+    if args.markdown:
+        write_markdown(args.markdown, "Scene calibration on real rigs (LiDAR ground truth)", text)
+
+
+if __name__ == "__main__":
+    main()

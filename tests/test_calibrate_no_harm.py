@@ -1,0 +1,148 @@
+"""The no-harm rule of calibrate (issue 30): a correction is applied only when a check that sees
+depth confirms it. Rigs built from geometry (tests/calib_util.py), scored against their true
+depths."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calib_util import depth_errors, rig_scene, stereo
+from sfm_pseudo.calibrate import CalibrateConfig, solve
+from sfm_pseudo.calibration_evidence import (common_rotation, distinct_positions, edge_depths, positions,
+                                             temporal_baselines)
+from sfm_pseudo.synthetic import SURROUND
+from sfm_pseudo.tracks import SPATIAL, TEMPORAL, _fundamental, connected_tracks
+
+SHAPES = {"6-camera ring": {}, "stereo 0.3 m": {"specs": stereo(0.3)}, "stereo 0.5 m": {"specs": stereo(0.5)},
+          "5-camera partial ring": {"specs": SURROUND[:5], "closed": False}}
+
+
+@pytest.mark.parametrize("shape", list(SHAPES))
+def test_a_clean_one_frame_rig_is_left_alone(shape):
+    g, m, truth = rig_scene(None, frames=1, seed=3, **SHAPES[shape])
+    doc = solve(g, m, CalibrateConfig())
+    assert not doc["applied"] and not doc["decision"]["sees_depth"]
+    assert any(w.startswith("correction refused") for w in doc["warnings"])
+    assert all(c["T_rig_from_cam"] == m.cameras[n].rig_from_cam.tolist() for n, c in doc["cameras"].items())
+
+
+@pytest.mark.parametrize("baseline", [0.3, 0.5])
+def test_a_stereo_pitch_is_corrected_without_moving_depth(baseline):
+    """A relative pitch about the baseline moves matches across their (horizontal) epipolar
+    lines and barely along them: depth-neutral, so one frame may correct it."""
+    err = np.zeros((2, 3))
+    err[1, 0] = 0.2  # degrees about the right camera's x axis
+    g, m, truth = rig_scene(err, frames=1, specs=stereo(baseline), seed=2)
+    doc = solve(g, m, CalibrateConfig())
+    assert doc["applied"] and doc["summary"]["part"] == "depth-neutral"
+    R = {n: np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring}
+    T = {n: truth["T_rig_from_cam"][n][:3, :3] for n in m.ring}
+    rel = Rotation.from_matrix((T["LEFT"].T @ T["RIGHT"]).T @ (R["LEFT"].T @ R["RIGHT"]))
+    assert np.degrees(rel.magnitude()) < 0.12  # from 0.2 (0.094 and 0.110: the depth penalty shrinks it)
+    err = depth_errors(g, m, truth, doc)
+    assert err["applied"] <= 1.02 * err["given"]
+
+
+def test_a_harmful_correction_is_refused():
+    """One frame whose camera centres are 6-8 cm off: a rotation fitted to its epipolar
+    residuals would more than double the depth error; the scene has no check that sees depth,
+    and the depth-neutral part does not lower the residuals, so nothing is applied."""
+    shift = np.zeros((6, 3))
+    shift[2], shift[4] = [0.0, 0.08, 0.0], [0.06, 0.0, 0.0]
+    g, m, truth = rig_scene(None, frames=1, seed=4, shift_m=shift)
+    doc = solve(g, m, CalibrateConfig())
+    err = depth_errors(g, m, truth, doc)
+    assert err["fitted"] > 2 * err["given"]  # what applying the fit would have done
+    assert not doc["applied"] and "no check in this scene sees depth" in " ".join(doc["warnings"])
+
+
+def test_a_standing_car_calibrates_as_one_frame():
+    """Three frames 3 mm apart: the temporal matches have no baseline, are left out and said
+    so; tracks seen twice from one place do not count as a depth check."""
+    rng = np.random.default_rng(5)
+    err = np.vstack([np.zeros(3), rng.normal(0, 0.17, (5, 3))])
+    g, m, truth = rig_scene(err, frames=3, speed=0.003, seed=5)
+    doc = solve(g, m, CalibrateConfig())
+    assert doc["evidence"]["temporal_without_baseline"] == doc["evidence"]["temporal_matches"] > 0
+    assert any("moved 3 mm" in w and "left out of the calibration" in w for w in doc["warnings"])
+    assert not doc["decision"]["sees_depth"] and doc["summary"]["part"] == "depth-neutral"
+    err = depth_errors(g, m, truth, doc)
+    assert err["applied"] <= 1.02 * err["given"]
+
+
+def test_a_moving_rig_sees_depth_and_corrects_everything():
+    rng = np.random.default_rng(1)
+    err = np.vstack([np.zeros(3), rng.normal(0, 0.17, (5, 3))])
+    g, m, truth = rig_scene(err, frames=4, seed=1)
+    doc = solve(g, m, CalibrateConfig())
+    assert doc["decision"]["sees_depth"] and doc["applied"] and doc["summary"]["part"] == "all"
+    assert doc["decision"]["chi2"] > doc["decision"]["chi2_threshold"]
+    err = depth_errors(g, m, truth, doc)
+    assert err["applied"] < 0.5 * err["given"]
+
+
+def test_positions_join_images_taken_from_one_place():
+    g, m, truth = rig_scene(None, frames=3, speed=0.003, seed=0, n_points=600)
+    pos = positions(g, tolerance=0.01)
+    assert pos.max() + 1 == 6  # six cameras, three frames each at the same place
+    assert np.all(pos[g.camera == 0] == pos[g.camera == 0][0])
+    track = connected_tracks(g, np.ones(len(g.edges), bool))
+    seen = distinct_positions(g, track, pos)
+    cams = np.zeros(seen.shape, int)
+    np.add.at(cams, track[track >= 0], 0)
+    assert seen.max() <= 3  # a track spans at most three neighbouring cameras of the ring
+    moved = temporal_baselines(g)
+    assert np.allclose(moved[g.kind == TEMPORAL], 0.003) and np.isnan(moved[g.kind == SPATIAL]).all()
+
+
+def test_edge_depths_are_the_true_depths_and_ignore_offsets_across_the_line():
+    g, m, truth = rig_scene(None, frames=1, seed=1, noise_px=0.0, outliers=0.0, n_points=900)
+    e = g.edges[g.kind == SPATIAL]
+    X = truth["X"][truth["point_of_node"][e[:, 0]]]
+    W = g.world_from_cam[g.image[e[:, 0]]]
+    z_true = np.einsum("ej,ej->e", W[:, :3, 2], X - W[:, :3, 3])
+    np.testing.assert_allclose(edge_depths(g, e, g.world_from_cam), z_true, rtol=1e-6)
+    # Move each keypoint in b by 0.5 px across its epipolar line: the depth barely changes
+    # (it would move a far point's plain midpoint by much more).
+    F = _fundamental(g, g.world_from_cam, g.image[e[:, 0]], g.image[e[:, 1]])
+    line = np.einsum("eij,ej->ei", F, np.concatenate([g.uv[e[:, 0]], np.ones((len(e), 1))], 1))
+    normal = line[:, :2] / np.linalg.norm(line[:, :2], axis=1, keepdims=True)
+    uv = g.uv.copy()
+    uv[e[:, 1]] += 0.5 * normal
+    import dataclasses
+
+    z = edge_depths(dataclasses.replace(g, uv=uv), e, g.world_from_cam)
+    assert np.median(np.abs(z / z_true - 1)) < 1e-3
+
+
+def test_common_rotation_splits_a_rig_turn_from_per_camera_turns():
+    rig = np.stack([m for m in np.repeat(np.eye(4)[None], 3, 0)])
+    for c, yaw in enumerate([0.0, 120.0, 240.0]):
+        rig[c, :3, :3] = Rotation.from_euler("z", yaw, degrees=True).as_matrix()
+    turn = Rotation.from_rotvec(np.radians([0.0, 0.5, 0.0]))  # rig frame, 0.5 deg
+    # In camera frames: R_c = rig_R_c^T Q rig_R_c, the same rig-frame turn for every camera.
+    rotvec = np.stack([(Rotation.from_matrix(r[:3, :3]).inv() * turn * Rotation.from_matrix(r[:3, :3])).as_rotvec()
+                       for r in rig])
+    out = common_rotation(rotvec, rig)
+    assert out["common_deg"] == pytest.approx(0.5, abs=1e-9) and out["share"] == pytest.approx(1.0, abs=1e-9)
+    assert max(out["per_camera_deg"]) < 1e-9
+    lone = np.zeros((3, 3))
+    lone[1] = np.radians([0.3, 0.0, 0.0])  # one camera alone
+    out = common_rotation(lone, rig)
+    assert out["common_deg"] == pytest.approx(0.1, abs=1e-3) and out["share"] == pytest.approx(1 / 3, abs=1e-3)
+
+
+def test_a_pair_that_fits_worse_under_the_correction_is_flagged():
+    from sfm_pseudo.calibrate import _pair_health
+
+    g, m, truth = rig_scene(None, frames=1, seed=2)
+    bogus = np.zeros((6, 3))
+    bogus[3] = np.radians([0.4, 0.0, 0.0])  # camera 3 turned by a correction it did not need
+    warnings: list[str] = []
+    pairs = _pair_health(g, m, bogus, None, CalibrateConfig(), warnings)
+    assert [k for k, p in pairs.items() if k != "temporal" and p["worse"]] == ["2", "3"]  # camera 3's two pairs
+    assert sum("fits worse" in w and "not triangulated" in w for w in warnings) == 2
+    assert not any(p["worse"] for k, p in _pair_health(g, m, np.zeros((6, 3)), None, CalibrateConfig(), []).items()
+                   if k != "temporal")
