@@ -212,12 +212,13 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     if enough and not check.sees_depth:
         rotvec, decision = _depth_neutral(g, g.edges[fit], g.edges[test], fitted, directions, cfg)
     before, after = check.spread(identity), check.spread(rotvec)
-    bound = np.degrees(np.linalg.norm(fitted, axis=1)).max(initial=0) >= 0.999 * cfg.max_rotation_deg
+    bound = max(np.degrees(np.linalg.norm(x, axis=1)).max(initial=0) for x in (fitted, rotvec)) \
+        >= 0.999 * cfg.max_rotation_deg
     # Noise alone moves the held-out spread by a few percent (pure mismatches: up to 7%).
     gained = bool(np.isfinite(after) and after <= (1 - cfg.min_gain) * before)
     significant = _significant(fitted, directions, cfg, decision)
     applied = bool(enough and gained and significant and not bound and decision.get("depth_unchanged", True)
-                   and np.any(rotvec != 0))
+                   and decision.get("within_fit", True) and np.any(rotvec != 0))
     if enough and not applied:
         warnings.append(f"correction refused: {_why(bound, gained, significant, before, after, decision, cfg)}; "
                         "the given calibration is kept")
@@ -292,6 +293,9 @@ def _why(bound, gained, significant, before, after, decision, cfg) -> str:
     if not decision["sees_depth"] and not decision.get("directions"):
         return ("no check in this scene sees depth (one frame, two cameras or a rig standing still: no track "
                 "is seen from three positions) and too few matches to fit a depth-neutral part")
+    if not decision.get("within_fit", True):
+        return ("no check in this scene sees depth, and its depth-neutral part outgrew the fitted correction "
+                "(a turn that neither depths nor residuals pin down)")
     if not decision.get("depth_unchanged", True):
         return (f"its depth-neutral part moved the held-out depths by {decision['depth_moved_sigma']:.2f} noise sigma "
                 f"(at most {cfg.neutral_tolerance:g})")
@@ -368,6 +372,13 @@ def _depth_neutral(g: SceneGraph, fit: np.ndarray, test: np.ndarray, x: np.ndarr
     mu = 1.0 / (cfg.neutral_ratio * s) ** 2 if cfg.neutral_ratio > 0 else 1e30
     prior = (scale / np.radians(cfg.prior_deg)) ** 2
     res = SampsonResiduals(g, inl)
+    # Only the directions the scene measures well (1-sigma <= observable_deg): with one frame a
+    # camera's roll and pitch move its matches, which sit at the image's side, nearly alike, and
+    # their weakly measured difference would otherwise take degrees of roll that move no depth.
+    basis, std, _ = directions
+    B = basis[:, np.degrees(std) <= cfg.observable_deg]
+    if B.shape[1] == 0:
+        return zero, out
     xn = np.zeros(3 * C)
     log_z0 = np.log(edge_depths(g, inl, g.world_from_cam))
     for loss in np.repeat(cfg.loss_scales, 5):  # Gauss-Newton, Cauchy weights, coarse to fine
@@ -375,17 +386,21 @@ def _depth_neutral(g: SceneGraph, fit: np.ndarray, test: np.ndarray, x: np.ndarr
         r, J = res(poses), res.jacobian(poses, C)
         with np.errstate(invalid="ignore", divide="ignore"):
             d = np.log(edge_depths(g, inl, poses)) - log_z0  # the depth moved so far, exactly
-        use = np.isfinite(d)  # D stays the one at the given calibration (recomputed it changed nothing)
+        use = np.isfinite(d)  # D stays the one at the given calibration (recomputing it let the fit drift)
         w = 1.0 / (1.0 + (r / loss) ** 2)
         A = (J * w[:, None]).T @ J + mu * D[use].T @ D[use] + prior * np.eye(3 * C)
         b = (J * w[:, None]).T @ (J @ xn - r) + mu * D[use].T @ (D[use] @ xn - d[use])
-        xn = np.linalg.solve(A, b)
-    lim = np.radians(cfg.max_rotation_deg)
-    xn = np.clip(xn, -lim, lim).reshape(C, 3)
+        xn = B @ np.linalg.solve(B.T @ A @ B, B.T @ b)
+    xn = xn.reshape(C, 3)
     moved, noise_depth = _depth_change(g, test if len(test) >= cfg.min_edges else inl, xn, cfg)
+    # A part of the correction is no larger than the correction: a turn that grows beyond the
+    # full fit is one the depths and residuals barely see (a stereo rig's common roll, which
+    # tilts both epipolar lines and can mimic a pitch where the matches sit on one side).
+    part, whole = np.degrees(np.linalg.norm(xn)), np.degrees(np.linalg.norm(x))  # over all cameras
     out.update(directions=3 * C, line_depth_per_px=s,
                depth_moved_sigma=float(moved / noise_depth) if noise_depth > 0 else None,
-               depth_unchanged=bool(moved <= cfg.neutral_tolerance * noise_depth))
+               depth_unchanged=bool(moved <= cfg.neutral_tolerance * noise_depth),
+               within_fit=bool(part <= 1.5 * whole + 0.05))
     return xn, out
 
 
@@ -571,7 +586,7 @@ def _pair_health(g: SceneGraph, m: Manifest, rotvec: np.ndarray, band: float | N
         b, a = before[sel], after[sel]
         sb, sa = robust_spread(b), robust_spread(a)
         worse = bool(len(b) and np.any(rotvec != 0) and sa > cfg.worse_factor * sb
-                     and np.median(a) > np.median(b) + sb)
+                     and np.median(a) > cfg.worse_factor * np.median(b))
         out[str(k)] = {"pair": [src, dst], "matches": int(sel.sum()),
                        "median_before_px": _num(np.median(b)) if len(b) else None,
                        "median_after_px": _num(np.median(a)) if len(a) else None,

@@ -19,6 +19,7 @@ from .cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_dep
 from .errors import CacheError
 from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
+from .residual_diagnosis import diagnose, json_part, save_residual_picture
 
 
 @dataclass(frozen=True)
@@ -97,10 +98,12 @@ def evaluate_pseudo(manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalCo
                     samples.append((frame, name, pts, gt))
     report = _report(m, rows, images, source, cfg)
     report["calibration"] = calibration_health(out_dir, m)
+    diagnosis = diagnose(out_dir, m)
+    report["residual_model"] = json_part(diagnosis)
     out = Path(out_dir) / m.scene / "pseudo_eval.json"
     write_json(out, report)
     if cfg.pictures:
-        report["pictures"] = _pictures(out.parent, samples, report["calibration"])
+        report["pictures"] = _pictures(out.parent, samples, report["calibration"], diagnosis)
         write_json(out, report)
     return "done", out, report["scene_metrics"]
 
@@ -174,13 +177,14 @@ def sigma_quartiles(depth: np.ndarray, gt: np.ndarray, sigma: np.ndarray) -> lis
     return out
 
 
-def _pictures(folder: Path, samples, calibration: dict | None) -> list[str]:
+def _pictures(folder: Path, samples, calibration: dict | None, diagnosis: dict | None) -> list[str]:
     try:
         from .plots import save_calibration_picture, save_pictures
     except ImportError:  # matplotlib is the optional `viz` extra
         return []
     health = calibration if calibration and "error" not in calibration else None
-    return save_pictures(folder, samples) + ([save_calibration_picture(folder, health)] if health else [])
+    return (save_pictures(folder, samples) + ([save_calibration_picture(folder, health)] if health else [])
+            + ([save_residual_picture(folder, diagnosis)] if diagnosis else []))
 
 
 COLUMNS = [("points", "points", "{:d}"), ("scored", "scored", "{:d}"), ("median_abs_rel", "med absrel", "{:.4f}"),

@@ -40,7 +40,7 @@ def test_a_stereo_pitch_is_corrected_without_moving_depth(baseline):
     R = {n: np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring}
     T = {n: truth["T_rig_from_cam"][n][:3, :3] for n in m.ring}
     rel = Rotation.from_matrix((T["LEFT"].T @ T["RIGHT"]).T @ (R["LEFT"].T @ R["RIGHT"]))
-    assert np.degrees(rel.magnitude()) < 0.12  # from 0.2 (0.094 and 0.110: the depth penalty shrinks it)
+    assert np.degrees(rel.magnitude()) < 0.12  # from 0.2 (0.085 and 0.084: the depth penalty shrinks it)
     err = depth_errors(g, m, truth, doc)
     assert err["applied"] <= 1.02 * err["given"]
 
