@@ -35,7 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from common import machine, write_markdown  # noqa: E402
+from common import machine, replace_block, write_markdown  # noqa: E402
 from sfm_pseudo.cache import calibration_path  # noqa: E402
 from sfm_pseudo.calibrate import calibrate  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo  # noqa: E402
@@ -126,8 +126,9 @@ def tables(rows: list[dict]) -> str:
         for name, key in (("default", "ours"), ("--no-calibrate", "given"), (f"paper, gamma {r['paper_gamma']:g}",
                                                                              "paper")):
             s = r[key]
-            lines.append(f"| {label(r)} | {name} | {s['points']} | {s['median_abs_rel']:.4f} | {s['p95_abs_rel']:.4f} "
-                         f"| {s['points'] / ref['points']:.2f} | {s['median_abs_rel'] / ref['median_abs_rel']:.2f} |")
+            med, p95 = s.get("median_abs_rel", np.nan), s.get("p95_abs_rel", np.nan)
+            lines.append(f"| {label(r)} | {name} | {s['points']} | {med:.4f} | {p95:.4f} "
+                         f"| {s['points'] / ref['points']:.2f} | {med / ref['median_abs_rel']:.2f} |")
     lines += ["", "| scene | applied | part | check sees depth | rotation error deg, absolute (max, mean) | "
               "gauge-free (max, mean) | calibrate s / extract-matches s |", "|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -142,7 +143,7 @@ def targets(rows: list[dict]) -> str:
     clean = {(r["street"], r["rig"], r["frames"]): r for r in rows if r["error"] is None}
 
     def ratio(r, a, b, key="median_abs_rel"):
-        return r[a][key] / max(r[b][key], 1e-12)
+        return r[a].get(key, np.nan) / max(r[b].get(key, np.nan), 1e-12)
 
     out = ["Targets (issue 30):"]
 
@@ -180,6 +181,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1], help="miscalibration draws of each kind")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the rows")
     ap.add_argument("--markdown", type=Path, default=None, help="also write the tables here")
+    ap.add_argument("--readme", type=Path, default=None, help="fill this document's generated summary block")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
     print(f"machine: {machine()}; {size[0]}x{size[1]}, dense GT; streets {args.streets}, seeds {args.seeds}")
@@ -196,6 +198,25 @@ def main() -> None:
     print(text)
     if args.markdown:
         write_markdown(args.markdown, "Scene calibration on synthetic rigs with known errors", text)
+    if args.readme:
+        replace_block(args.readme, "benchmarks/bench_calibration.py", summary(rows, args))
+
+
+def summary(rows: list[dict], args) -> str:
+    """One row per scene kind: the median over its draws of default / --no-calibrate / paper."""
+    kinds: dict[str, list[dict]] = {}
+    for r in rows:
+        kinds.setdefault(r["scene"], []).append(r)
+    lines = [f"`.venv/bin/python benchmarks/bench_calibration.py --seeds {' '.join(map(str, args.seeds))} "
+             f"--readme README.md` (rendered {args.size} rigs, dense ground truth; points at median abs rel, "
+             "the median over the draws):", "",
+             "| synthetic scene | draws | default | --no-calibrate | paper recipe | applied |", "|---|---|---|---|---|---|"]
+    for scene, rs in kinds.items():
+        cell = {k: f"{int(np.median([r[k]['points'] for r in rs])):,} @ "
+                   f"{np.median([r[k].get('median_abs_rel', np.nan) for r in rs]):.4f}" for k in ("ours", "given", "paper")}
+        applied = ", ".join(sorted({(r["part"] or "refused") for r in rs}))
+        lines.append(f"| {scene} | {len(rs)} | {cell['ours']} | {cell['given']} | {cell['paper']} | {applied} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

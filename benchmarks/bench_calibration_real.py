@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from common import machine, write_markdown  # noqa: E402
+from common import machine, replace_block, write_markdown  # noqa: E402
 from sfm_pseudo.cache import calibration_path  # noqa: E402
 from sfm_pseudo.calibrate import calibrate  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo  # noqa: E402
@@ -87,6 +87,21 @@ def table(results: list[dict]) -> str:
         lines.append(f"| {r['scene']} | {r['applied']} | {r['part'] or '-'} | {r['sees_depth']} | "
                      f"{r['fitted_max_deg']:.2f} | {e['common_deg']:.2f} | {e['share']:.0%} | "
                      f"{r['calibrate_s']:.1f} s / {r['extract_s']:.1f} s = {r['calibrate_s'] / r['extract_s']:.0%} |")
+    lines += ["", "Which model explains each scene (held-out residual spread, px; fewest parameters within 5% of "
+              "the best wins):", "", "| scene | measured on | model | parameters | held-out spread px | fitted |",
+              "|---|---|---|---|---|---|"]
+    for r in results:
+        e = r["explained"]
+        for name, mod in e.get("models", {}).items():
+            fitted = (f"{mod['degrees']:.2f} deg" if "degrees" in mod else
+                      ", ".join(f"{v:+.1f}" for v in mod["dt_ms"]) + " ms" if "dt_ms" in mod else
+                      ", ".join(f"{v:+.3f}" for v in mod["dt_frames"]) + " frames" if "dt_frames" in mod else "")
+            mark = " (verdict)" if name == e.get("verdict") else ""
+            spread = mod["held_out_spread_px"]
+            lines.append(f"| {r['scene']} | {e.get('measured_on')} | {name}{mark} | {mod['parameters']} | "
+                         f"{'-' if spread is None else f'{spread:.3f}'} | {fitted} |")
+        if "trigger offsets" in e and isinstance(e["trigger offsets"], str):
+            lines.append(f"| {r['scene']} | | trigger offsets | | | {e['trigger offsets']} |")
     for r in results:
         lines += ["", f"{r['scene']}, calibrate's warnings:"] + [f"- {w}" for w in r["warnings"]]
     return "\n".join(lines)
@@ -99,6 +114,7 @@ def main() -> None:
     ap.add_argument("--scenes", nargs="+", default=["ddad", "pandaset"], choices=["ddad", "pandaset"])
     ap.add_argument("--markdown", type=Path, default=None, help="also write the tables here")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the results")
+    ap.add_argument("--readme", type=Path, default=None, help="fill this document's generated summary block")
     args = ap.parse_args()
     print(f"machine: {machine()}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -111,6 +127,24 @@ def main() -> None:
         args.out.write_text(json.dumps(results, indent=2, default=float))
     if args.markdown:
         write_markdown(args.markdown, "Scene calibration on real rigs (LiDAR ground truth)", text)
+    if args.readme:
+        replace_block(args.readme, "benchmarks/bench_calibration_real.py", summary(results, args))
+
+
+def summary(results: list[dict], args) -> str:
+    lines = [f"`.venv/bin/python benchmarks/bench_calibration_real.py --scenes {' '.join(args.scenes)} --readme "
+             "README.md` (LiDAR ground truth; points at median abs rel):", "",
+             "| real scene | default | --no-calibrate | paper recipe | calibration | explained by |",
+             "|---|---|---|---|---|---|"]
+    for r in results:
+        cells = [f"{s['points']:,} @ {s['median_abs_rel']:.4f}" for s in r["rows"].values()]
+        e = r["explained"]
+        what = f"{r['part']} part applied" if r["applied"] else "refused"
+        verdict = e.get("verdict") or "-"
+        if verdict == "rig rotation":
+            verdict += f" ({e['models']['rig rotation']['degrees']:.2f} deg)"
+        lines.append(f"| {r['scene']} | {' | '.join(cells)} | {what} | {verdict} ({e.get('measured_on')}) |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

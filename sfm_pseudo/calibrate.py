@@ -50,6 +50,7 @@ from .atomic import write_json
 from .cache import (MATCHES_FORMAT, calibration_path, canonical, check_made_for, check_ours, is_current, matches_path,
                     open_cache, same_release)
 from .errors import CacheError
+from .calibration_models import compare_models
 from .calibration_evidence import (SAME_PLACE, common_rotation, depth_jacobian, depth_sensitivity, distinct_positions,
                                    edge_depths, positions, ring_baseline, temporal_baselines)
 from .geometry import rotation_matrices
@@ -211,6 +212,10 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     decision = {"sees_depth": check.sees_depth, "part": "all"}
     if enough and not check.sees_depth:
         rotvec, decision = _depth_neutral(g, g.edges[fit], g.edges[test], fitted, directions, cfg)
+        # Without a depth check a pair that the given calibration fits better is evidence
+        # against the correction itself, not a pair to drop.
+        worse = [k for k, p in _pair_health(g, m, rotvec, band, cfg, []).items() if k.isdigit() and p["worse"]]
+        decision["pairs_worse"] = worse
     before, after = check.spread(identity), check.spread(rotvec)
     bound = max(np.degrees(np.linalg.norm(x, axis=1)).max(initial=0) for x in (fitted, rotvec)) \
         >= 0.999 * cfg.max_rotation_deg
@@ -218,7 +223,7 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     gained = bool(np.isfinite(after) and after <= (1 - cfg.min_gain) * before)
     significant = _significant(fitted, directions, cfg, decision)
     applied = bool(enough and gained and significant and not bound and decision.get("depth_unchanged", True)
-                   and decision.get("within_fit", True) and np.any(rotvec != 0))
+                   and decision.get("within_fit", True) and not decision.get("pairs_worse") and np.any(rotvec != 0))
     if enough and not applied:
         warnings.append(f"correction refused: {_why(bound, gained, significant, before, after, decision, cfg)}; "
                         "the given calibration is kept")
@@ -238,6 +243,10 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
                          "fitted_rotvec": fitted[c].tolist(),
                          "T_rig_from_cam": (refined if applied else m.cameras[name].rig_from_cam).tolist()}
     rigs = np.stack([m.cameras[n].rig_from_cam for n in m.ring])
+    explained = common_rotation(fitted, rigs)
+    if enough:
+        explained.update(compare_models(g, rigs, g.edges[fit], check, fitted, loss_scale=cfg.loss_scales[-1],
+                                        frame_period_s=_frame_period(m)))
     summary = {"applied": applied, "part": decision["part"] if applied else None,
                "matches_fit": int(len(fit)), "matches_held_out": int(len(test)),
                "held_out_spread_px": [_num(before), _num(after)],
@@ -246,7 +255,7 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     return {"applied": applied, "cameras": cameras, "pairs": pairs, "held_out": {
         "matches": int(len(test)), "measured_on": check.kind, "spread_before_px": _num(before),
         "spread_after_px": _num(after)}, "decision": decision, "evidence": evidence,
-        "explained": common_rotation(fitted, rigs),
+        "explained": explained,
         "fit": fit_info, "warnings": warnings, "summary": summary}
 
 
@@ -293,6 +302,9 @@ def _why(bound, gained, significant, before, after, decision, cfg) -> str:
     if not decision["sees_depth"] and not decision.get("directions"):
         return ("no check in this scene sees depth (one frame, two cameras or a rig standing still: no track "
                 "is seen from three positions) and too few matches to fit a depth-neutral part")
+    if decision.get("pairs_worse"):
+        return (f"no check in this scene sees depth, and its depth-neutral part makes ring pair(s) "
+                f"{', '.join(decision['pairs_worse'])} fit worse than the given calibration")
     if not decision.get("within_fit", True):
         return ("no check in this scene sees depth, and its depth-neutral part outgrew the fitted correction "
                 "(a turn that neither depths nor residuals pin down)")
@@ -305,6 +317,11 @@ def _why(bound, gained, significant, before, after, decision, cfg) -> str:
                                               "standing still: no track is seen from three positions), and the "
                                               "depth-neutral part of the correction does not help: ")
     return f"{what}held-out residual spread {after:.3f} px is not {cfg.min_gain:.0%} below {before:.3f} px"
+
+
+def _frame_period(m: Manifest) -> float | None:
+    times = [f.timestamp for f in m.frames if f.timestamp is not None]
+    return float(np.median(np.diff(sorted(times)))) if len(times) == len(m.frames) > 1 else None
 
 
 def _num(x: float) -> float | None:
@@ -333,7 +350,9 @@ class _HeldOut:
         self.kind = "multi-view tracks" if self.sees_depth else "spatial matches"
 
     def spread(self, rotvec: np.ndarray) -> float:
-        poses = _poses(self.g, rotvec)
+        return self.spread_of(_poses(self.g, rotvec))
+
+    def spread_of(self, poses: np.ndarray) -> float:
         if self.track is not None:
             pts = triangulate_tracks(self.g, self.track, poses)
             return robust_spread(np.where(pts.depth > 0, pts.error, np.inf))
@@ -585,8 +604,10 @@ def _pair_health(g: SceneGraph, m: Manifest, rotvec: np.ndarray, band: float | N
             sel &= before <= band
         b, a = before[sel], after[sel]
         sb, sa = robust_spread(b), robust_spread(a)
+        # Worse: spread and median grow by worse_factor, and the median by more than the pair's
+        # own residual spread (not a shift within its matching noise).
         worse = bool(len(b) and np.any(rotvec != 0) and sa > cfg.worse_factor * sb
-                     and np.median(a) > cfg.worse_factor * np.median(b))
+                     and np.median(a) > max(cfg.worse_factor * np.median(b), np.median(b) + sb))
         out[str(k)] = {"pair": [src, dst], "matches": int(sel.sum()),
                        "median_before_px": _num(np.median(b)) if len(b) else None,
                        "median_after_px": _num(np.median(a)) if len(a) else None,

@@ -40,13 +40,15 @@ def _rig_pose(t: int, speed: float) -> np.ndarray:
 
 def rig_scene(errors_deg: np.ndarray | None, *, frames: int, noise_px: float = 0.3, seed: int = 0,
               outliers: float = 0.1, n_points: int = 6000, specs: tuple[CameraSpec, ...] = SURROUND,
-              closed: bool | None = None, shift_m: np.ndarray | None = None, speed: float = 1.0
-              ) -> tuple[SceneGraph, Manifest, dict]:
+              closed: bool | None = None, shift_m: np.ndarray | None = None, speed: float = 1.0,
+              trigger: np.ndarray | None = None) -> tuple[SceneGraph, Manifest, dict]:
     """A rig (`specs`, default the six-camera surround rig; a ring, closed unless `closed` is
     False or it has two cameras) over `frames` frames moving at `speed` (1: the synthetic
     street's motion; under 0.05: standing, creeping `speed` m a frame), its calibration rotated by errors_deg ((C, 3) rotation
     vectors in degrees, camera frame; None = exact) and its camera centres moved by shift_m
-    ((C, 3) metres, rig frame; None = exact). Returns the graph (the stated calibration), the
+    ((C, 3) metres, rig frame; None = exact); with `trigger` ((C,) frame periods) camera c
+    fires that much after the frame's time (its keypoints seen from there, its pose stated at
+    the frame's time). Returns the graph (the stated calibration), the
     manifest that states it, and the truth: T_rig_from_cam per camera, the world points X and
     the point of each node."""
     rng = np.random.default_rng(seed)
@@ -68,7 +70,8 @@ def rig_scene(errors_deg: np.ndarray | None, *, frames: int, noise_px: float = 0
     for t in range(frames):
         W = _rig_pose(t, speed)
         for c, name in enumerate(names):
-            cam_from_world = np.linalg.inv(W @ true[name])
+            fired = W if trigger is None else _rig_pose(t + float(trigger[c]), speed)
+            cam_from_world = np.linalg.inv(fired @ true[name])
             Xc = X @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
             uv = (Xc / Xc[:, 2:3]) @ Ks[name].T
             vis = (Xc[:, 2] > 1.0) & (uv[:, 0] >= 0) & (uv[:, 0] < SIZE[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < SIZE[1])

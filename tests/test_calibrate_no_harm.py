@@ -146,3 +146,40 @@ def test_a_pair_that_fits_worse_under_the_correction_is_flagged():
     assert sum("fits worse" in w and "not triangulated" in w for w in warnings) == 2
     assert not any(p["worse"] for k, p in _pair_health(g, m, np.zeros((6, 3)), None, CalibrateConfig(), []).items()
                    if k != "temporal")
+
+
+def _rig_turn(rotvec_rig_deg) -> np.ndarray:
+    """(6, 3) camera-frame rotation vectors (degrees) of one rig-frame turn of the surround rig."""
+    from sfm_pseudo.synthetic import rig_from_cam
+
+    q = Rotation.from_rotvec(np.radians(rotvec_rig_deg))
+    return np.degrees(np.stack([(Rotation.from_matrix(rig_from_cam(s)[:3, :3]).inv() * q
+                                 * Rotation.from_matrix(rig_from_cam(s)[:3, :3])).as_rotvec() for s in SURROUND]))
+
+
+@pytest.mark.parametrize("case", ["rig rotation", "per-camera rotations", "trigger offsets"])
+def test_the_model_that_explains_the_scene_is_named(case):
+    """Three scenes, each with one kind of error: the verdict names it (the fewest parameters
+    within 5% of the best held-out spread), and the rig rotation and trigger offsets are
+    recovered."""
+    from test_calibrate import _errors
+
+    kw = {"rig rotation": {"errors_deg": _rig_turn([0.0, 0.4, 0.0])},
+          "per-camera rotations": {"errors_deg": _errors(0.3, 1)},
+          "trigger offsets": {"errors_deg": None, "trigger": np.array([0.0, 0.05, -0.04, 0.03, -0.05, 0.04])}}[case]
+    g, m, truth = rig_scene(frames=4, seed=1, **kw)
+    doc = solve(g, m, CalibrateConfig())
+    ex = doc["explained"]
+    assert ex["verdict"] == case and ex["measured_on"] == "multi-view tracks"
+    if case == "rig rotation":
+        assert ex["models"][case]["degrees"] == pytest.approx(0.4, abs=0.03)
+        assert ex["share"] > 0.95
+    if case == "trigger offsets":
+        dt = np.array(ex["models"][case]["dt_frames"])
+        np.testing.assert_allclose(dt - dt[0], kw["trigger"] - kw["trigger"][0], atol=0.01)
+
+
+def test_a_standing_rig_has_no_trigger_model():
+    g, m, truth = rig_scene(None, frames=3, speed=0.003, seed=2)
+    ex = solve(g, m, CalibrateConfig())["explained"]
+    assert "trigger offsets" not in ex["models"] and ex["trigger offsets"].startswith("not fitted")

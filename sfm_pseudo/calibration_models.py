@@ -1,0 +1,118 @@
+"""Which model of the rig's error explains a scene: calibrate's per-camera rotations against one
+rotation of the whole rig and against per-camera trigger-time offsets, each fitted to the same
+matches and scored on the same held-out check (`explained.models` in calibration.json).
+
+- `per-camera rotations` (3 parameters a camera): calibrate's own fit.
+- `rig rotation` (3): one rotation of every camera about its own centre, the same in the rig
+  frame (cameras mounted right among themselves, the rig turned against the poses).
+- `trigger offsets` (1 a camera): each camera fires dt_c after its pose's time; its pose moves
+  along its own trajectory by dt_c (the camera's motion to its next frame, or from its previous
+  one, scaled by dt_c / frame period). A rig that does not move cannot show it.
+
+The verdict is the model with the fewest parameters whose held-out spread is within 5% of the
+best one's; without a check that sees depth the held-out spread is that of the spatial
+matches, which the report says.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .calibration_evidence import SAME_PLACE, ring_baseline
+from .geometry import rotation_matrices
+from .tracks import SampsonResiduals, SceneGraph, rotate_cameras
+
+TIE = 1.05  # held-out spreads within 5% of the best count as explaining the scene as well
+MAX_EDGES = 4000  # matches each model is fitted to
+
+
+def rig_rotation_poses(g: SceneGraph, rig_from_cam: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """world_from_cam with every camera turned by the rig-frame rotation vector q (3,)."""
+    R = rig_from_cam[:, :3, :3]
+    per_cam = np.swapaxes(R, 1, 2) @ rotation_matrices(q[None])[0] @ R  # the same turn, in each camera's frame
+    return rotate_cameras(g.world_from_cam, g.camera, per_cam)
+
+
+def camera_motion(g: SceneGraph) -> tuple[np.ndarray, np.ndarray]:
+    """Per image, its camera's motion over one frame period: (rotation vectors (I, 3), translations
+    (I, 3)) of W_next W^-1 (world frame), from the camera's previous frame (negated) for its last
+    frame; zeros for a camera seen in one frame only."""
+    from scipy.spatial.transform import Rotation
+
+    I = g.n_images
+    rv, t = np.zeros((I, 3)), np.zeros((I, 3))
+    for i in range(I):
+        sign, j = 1, g.image_index(int(g.frame[i]) + 1, int(g.camera[i]))
+        if j < 0:
+            sign, j = -1, g.image_index(int(g.frame[i]) - 1, int(g.camera[i]))
+        if j < 0:
+            continue
+        M = g.world_from_cam[j] @ np.linalg.inv(g.world_from_cam[i])
+        if sign < 0:  # the motion from the previous frame to this one: M's inverse
+            M = np.linalg.inv(M)
+        rv[i], t[i] = Rotation.from_matrix(M[:3, :3]).as_rotvec(), M[:3, 3]
+    return rv, t
+
+
+def trigger_poses(g: SceneGraph, motion: tuple[np.ndarray, np.ndarray], dt: np.ndarray) -> np.ndarray:
+    """world_from_cam with camera c's pose moved by dt[c] frame periods along its motion."""
+    rv, t = motion
+    s = dt[g.camera][:, None]
+    D = np.repeat(np.eye(4)[None], g.n_images, 0)
+    D[:, :3, :3] = rotation_matrices(s * rv)
+    D[:, :3, 3] = s * t
+    return D @ g.world_from_cam
+
+
+def compare_models(g: SceneGraph, rig_from_cam: np.ndarray, fit: np.ndarray, check, per_camera: np.ndarray, *,
+                   loss_scale: float, frame_period_s: float | None) -> dict:
+    """Fit the rig rotation and the trigger offsets to the `fit` edges and score every model,
+    with the given calibration, on `check` (calibrate._HeldOut: spread_of(poses))."""
+    from scipy.optimize import least_squares
+
+    C = rig_from_cam.shape[0]
+    if len(fit) > MAX_EDGES:  # a few thousand matches pin down 3 or C parameters; the check is the held-out set
+        fit = fit[np.sort(np.random.default_rng(0).choice(len(fit), MAX_EDGES, replace=False))]
+    sampson = SampsonResiduals(g, fit)
+
+    def robust(fun, x0, lim):
+        sol = least_squares(fun, x0, loss="cauchy", f_scale=loss_scale, bounds=(-lim, lim), x_scale=1e-3,
+                            diff_step=1e-4, max_nfev=40, ftol=1e-6, xtol=1e-6)
+        return sol.x
+
+    q = robust(lambda q: sampson(rig_rotation_poses(g, rig_from_cam, q)), np.zeros(3), np.radians(5.0))
+    models = {"given calibration": (0, g.world_from_cam, {}),
+              "rig rotation": (3, rig_rotation_poses(g, rig_from_cam, q), {"rotvec_rig": q.tolist(),
+                                                                           "degrees": float(np.degrees(np.linalg.norm(q)))}),
+              "per-camera rotations": (3 * C, rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(per_camera)),
+                                       {})}
+    motion = camera_motion(g)
+    moved = float(np.median(np.linalg.norm(motion[1], axis=1)))
+    if moved > SAME_PLACE * ring_baseline(g):  # a car that stands moves its cameras along nothing
+        dt = robust(lambda d: sampson(trigger_poses(g, motion, d)), np.zeros(C), 0.5)
+        extra = {"dt_frames": dt.tolist()}
+        if frame_period_s:
+            extra["dt_ms"] = (1000.0 * frame_period_s * dt).tolist()
+        models["trigger offsets"] = (C, trigger_poses(g, motion, dt), extra)
+    out = {}
+    for name, (k, poses, extra) in models.items():
+        out[name] = {"parameters": k, "held_out_spread_px": _num(check.spread_of(poses)),
+                     "fit_spread_px": _num(_spread(sampson(poses))), **extra}
+    scored = {n: v["held_out_spread_px"] for n, v in out.items() if v["held_out_spread_px"] is not None}
+    verdict = None
+    if scored:
+        best = min(scored.values())
+        verdict = min((n for n, v in scored.items() if v <= TIE * best), key=lambda n: out[n]["parameters"])
+    return {"models": out, "verdict": verdict, "measured_on": check.kind,
+            "camera_moved_m_per_frame": moved,
+            **({} if "trigger offsets" in models else {"trigger offsets": "not fitted: the rig does not move"})}
+
+
+def _spread(r: np.ndarray) -> float:
+    from .tracks import robust_spread
+
+    return robust_spread(np.abs(r))
+
+
+def _num(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
