@@ -9,7 +9,8 @@ a random axis. Both start from the stated calibration and the same tracks (the c
 components of the matches; pycolmap's points triangulated from all views first). pycolmap:
 rig_from_world constant (the metric world poses), sensor_from_rig refined (rotation and
 translation: it has no rotation-only mode), points refined, intrinsics constant, Cauchy loss
-1 px. Printed: the rotation error after the best common rotation (the gauge a scene cannot
+1 px; and the same with sensor_from_rig's translation held (pyceres SubsetManifold on the
+adjuster's own problem). Printed: the rotation error after the best common rotation (the gauge a scene cannot
 fix), how far the solver moved the camera centres (the metric baseline), and the time.
 """
 
@@ -23,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -34,8 +36,15 @@ from sfm_pseudo.calibrate import CalibrateConfig, solve  # noqa: E402
 from sfm_pseudo.tracks import connected_tracks, triangulate_tracks  # noqa: E402
 
 
-def pycolmap_calibrate(g, m) -> tuple[dict, float]:
-    """Refined T_rig_from_cam per camera from pycolmap's bundle adjustment, and seconds."""
+def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, float]:
+    """Refined T_rig_from_cam per camera from pycolmap's bundle adjustment, and seconds.
+
+    hold_translation: the bundle adjuster's own ceres problem (pyceres), with each
+    sensor_from_rig block (quaternion x y z w, translation: one 7-vector block) given a
+    SubsetManifold that holds its 3 translation parameters. pyceres cannot take a manifold
+    written in Python (its trampoline's Plus throws), so the quaternion moves in its 4 ambient
+    parameters and is normalised after the solve. COLMAP's translation is that of
+    sensor_from_rig, t = -R c: held, a turn of R moves the camera centre c."""
     import pycolmap
 
     ring = list(m.ring)
@@ -88,12 +97,25 @@ def pycolmap_calibrate(g, m) -> tuple[dict, float]:
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     opts.ceres.loss_function_scale = 1.0
     t0 = time.perf_counter()
-    pycolmap.bundle_adjustment(rec, opts)
+    if not hold_translation:
+        pycolmap.bundle_adjustment(rec, opts)
+    else:
+        import pyceres
+
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in rec.reg_image_ids():
+            config.add_image(image_id)
+        adjuster = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
+        for block in rec.rigs[1].non_ref_sensors.values():
+            adjuster.problem.set_manifold(block.params, pyceres.SubsetManifold(7, [4, 5, 6]))
+        adjuster.solve()
     seconds = time.perf_counter() - t0
     out = {ref: stated[ref]}
     for c, n in enumerate(ring[1:], start=1):
-        cam_from_ref = rec.rig(1).sensor_from_rig(sensor(c)).matrix()
-        T = np.vstack([cam_from_ref, [0, 0, 0, 1]])
+        p = rec.rigs[1].non_ref_sensors[sensor(c)].params
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(p[:4] / np.linalg.norm(p[:4])).as_matrix()
+        T[:3, 3] = p[4:]
         out[n] = stated[ref] @ np.linalg.inv(T)
     return out, seconds
 
@@ -116,7 +138,9 @@ def main() -> None:
             doc = solve(g, m, CalibrateConfig())
             ours = (time.perf_counter() - t0, {n: np.array(c["T_rig_from_cam"]) for n, c in doc["cameras"].items()})
             theirs_T, theirs_s = pycolmap_calibrate(g, m)
-            for name, (seconds, refined) in (("ours (rotations, SfM)", ours), ("pycolmap BA", (theirs_s, theirs_T))):
+            held_T, held_s = pycolmap_calibrate(g, m, hold_translation=True)
+            for name, (seconds, refined) in (("ours (rotations, SfM)", ours), ("pycolmap BA", (theirs_s, theirs_T)),
+                                             ("pycolmap BA, t held", (held_s, held_T))):
                 err = aligned_errors_deg(refined, truth["T_rig_from_cam"])
                 moved = max(np.linalg.norm(refined[n][:3, 3] - m.cameras[n].rig_from_cam[:3, 3]) for n in m.ring)
                 print(f"{frames:6d} | {magnitude:9.1f} | {name:<22} | {err.max():12.4f} | {err.mean():6.4f} | "

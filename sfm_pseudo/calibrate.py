@@ -61,7 +61,7 @@ from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_r
 
 CALIBRATION_FORMAT = "sfm-pseudo/calibration@1"
 MAX_ROTATION_DEG = 30.0  # the largest bound a fit may have (the CLI's --calib-max-rotation range)
-ALGORITHM = 4  # bump when the calibration's results change for the same inputs
+ALGORITHM = 5  # bump when the calibration's results change for the same inputs
 
 
 @dataclass(frozen=True)

@@ -88,7 +88,7 @@ def load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> S
 def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> SceneGraph:
     ring_index = {name: i for i, name in enumerate(m.ring)}
     frame_ids = [fr.id for fr in m.frames]
-    frames, cams, Ks, poses, offsets, counts, uvs = [], [], [], [], {}, {}, []
+    frames, cams, Ks, poses, offsets, counts, uvs, local = [], [], [], [], {}, {}, [], {}
     n = 0
     for t, fr in enumerate(m.frames):
         for name in m.ring:
@@ -102,8 +102,11 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
                 pose = None if fr.world_from_rig is None else fr.world_from_rig @ cam.rig_from_cam
             pose = cam.rig_from_cam if pose is None else pose
             uv = mf[key][()].astype(np.float64)
+            # A keypoint location is one node: SIFT gives a blob two orientations at the same
+            # spot, and two nodes there would split its track or make it a contradiction.
+            uv, local[(t, name)] = np.unique(uv, axis=0, return_inverse=True)
+            counts[(t, name)] = len(local[(t, name)])
             offsets[(t, name)] = n
-            counts[(t, name)] = len(uv)
             n += len(uv)
             frames.append(t)
             cams.append(ring_index[name])
@@ -117,7 +120,8 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
             key = pair_key(fid, k)
             if key in mf and (t, src) in offsets and (t, dst) in offsets:
                 idx = _indices(mf, key, counts[(t, src)], counts[(t, dst)])
-                edges.append(np.stack([idx[:, 0] + offsets[(t, src)], idx[:, 1] + offsets[(t, dst)]], 1))
+                edges.append(np.stack([local[(t, src)][idx[:, 0]] + offsets[(t, src)],
+                                       local[(t, dst)][idx[:, 1]] + offsets[(t, dst)]], 1))
                 kind.append(np.full(len(idx), SPATIAL))
                 group.append(np.full(len(idx), k))
         for name in m.ring:
@@ -128,16 +132,20 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
             if (t, name) not in offsets or (t1, name) not in offsets:
                 continue
             idx = _indices(mf, key, counts[(t, name)], counts[(t1, name)])
-            edges.append(np.stack([idx[:, 0] + offsets[(t, name)], idx[:, 1] + offsets[(t1, name)]], 1))
+            edges.append(np.stack([local[(t, name)][idx[:, 0]] + offsets[(t, name)],
+                                   local[(t1, name)][idx[:, 1]] + offsets[(t1, name)]], 1))
             kind.append(np.full(len(idx), TEMPORAL))
             group.append(np.full(len(idx), ring_index[name]))
     cat = (lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt))
+    edges, kind, group = cat(edges, (0, 2), np.int64), cat(kind, (0,), np.int64), cat(group, (0,), np.int64)
+    _, first = np.unique(edges, axis=0, return_index=True)  # both orientations matched alike: one edge
+    first = np.sort(first)
+    edges, kind, group = edges[first], kind[first], group[first]
     return SceneGraph(
         frame=np.asarray(frames, np.int64), camera=np.asarray(cams, np.int64),
         K=np.asarray(Ks, np.float64).reshape(-1, 3, 3), world_from_cam=np.asarray(poses, np.float64).reshape(-1, 4, 4),
         image=image.astype(np.int64), uv=cat(uvs, (0, 2), np.float64),
-        edges=cat(edges, (0, 2), np.int64), kind=cat(kind, (0,), np.int64), group=cat(group, (0,), np.int64),
-        frame_ids=tuple(frame_ids), ring=tuple(m.ring))
+        edges=edges, kind=kind, group=group, frame_ids=tuple(frame_ids), ring=tuple(m.ring))
 
 
 def _indices(mf: h5py.File, key: str, n_a: int, n_b: int) -> np.ndarray:

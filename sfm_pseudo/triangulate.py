@@ -48,7 +48,7 @@ from .manifest import Manifest, load_manifest
 from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph,
                      matches_config, robust_spread, rotate_cameras, triangulate_tracks)
 
-ALGORITHM = 2  # bump when results change for the same config (part of the cache key)
+ALGORITHM = 3  # bump when results change for the same config (part of the cache key)
 
 
 @dataclass(frozen=True)
