@@ -1,7 +1,8 @@
 """Rig self-calibration: our solver (calibrate.solve) against pycolmap's bundle adjuster with
 `refine_sensor_from_rig`, on the same correspondences of a rig built from geometry alone.
 
-    .venv/bin/python benchmarks/bench_calibration_ba.py 2>/dev/null   (pycolmap logs to stderr)
+    .venv/bin/python benchmarks/bench_calibration_ba.py [--markdown benchmarks/results/calibration_ba.md] 2>/dev/null
+    (pycolmap logs to stderr)
 
 Scene: the six-camera surround rig (tests/calib_util.py), 6000 street points, 0.3 px of
 matching noise, 10% wrong matches; every camera but the first rotated by the given angle about
@@ -17,8 +18,6 @@ fix), how far the solver moved the camera centres (the metric baseline), and the
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -29,8 +28,10 @@ from scipy.spatial.transform import Rotation
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 from calib_util import aligned_errors_deg, rig_scene  # noqa: E402
+from common import machine, write_markdown  # noqa: E402
 
 from sfm_pseudo.calibrate import CalibrateConfig, solve  # noqa: E402
 from sfm_pseudo.tracks import connected_tracks, triangulate_tracks  # noqa: E402
@@ -106,8 +107,10 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
         for image_id in rec.reg_image_ids():
             config.add_image(image_id)
         adjuster = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
-        for block in rec.rigs[1].non_ref_sensors.values():
-            adjuster.problem.set_manifold(block.params, pyceres.SubsetManifold(7, [4, 5, 6]))
+        problem = adjuster.problem  # held, with the manifolds: the problem does not own them (a segfault)
+        manifolds = [pyceres.SubsetManifold(7, [4, 5, 6]) for _ in rec.rigs[1].non_ref_sensors]
+        for block, manifold in zip(rec.rigs[1].non_ref_sensors.values(), manifolds):
+            problem.set_manifold(block.params, manifold)
         adjuster.solve()
     seconds = time.perf_counter() - t0
     out = {ref: stated[ref]}
@@ -122,11 +125,11 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.parse_args()
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores; geometric surround rig, 6 cameras")
-    head = (f"{'frames':>6} | {'error deg':>9} | {'solver':<22} | {'rot. err max':>12} | {'mean':>6} | "
-            f"{'centre moved cm':>15} | {'seconds':>7}")
-    print(head + "\n" + "-" * len(head))
+    ap.add_argument("--markdown", type=Path, default=None, help="also write the table here")
+    args = ap.parse_args()
+    print(f"machine: {machine()}; geometric surround rig, 6 cameras")
+    lines = ["| frames | error deg | solver | rot. err max deg | mean | centre moved cm | seconds |",
+             "|---|---|---|---|---|---|---|"]
     rng = np.random.default_rng(0)
     for frames in (4, 1):
         for magnitude in (0.3, 1.0):
@@ -143,8 +146,11 @@ def main() -> None:
                                              ("pycolmap BA, t held", (held_s, held_T))):
                 err = aligned_errors_deg(refined, truth["T_rig_from_cam"])
                 moved = max(np.linalg.norm(refined[n][:3, 3] - m.cameras[n].rig_from_cam[:3, 3]) for n in m.ring)
-                print(f"{frames:6d} | {magnitude:9.1f} | {name:<22} | {err.max():12.4f} | {err.mean():6.4f} | "
-                      f"{100 * moved:15.2f} | {seconds:7.2f}")
+                lines.append(f"| {frames} | {magnitude:.1f} | {name} | {err.max():.4f} | {err.mean():.4f} | "
+                             f"{100 * moved:.2f} | {seconds:.2f} |")
+                print(lines[-1], flush=True)
+    if args.markdown:
+        write_markdown(args.markdown, "Rig calibration: our solver against pycolmap's bundle adjuster", "\n".join(lines))
 
 
 if __name__ == "__main__":
