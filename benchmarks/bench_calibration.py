@@ -182,12 +182,13 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="JSON of the rows")
     ap.add_argument("--markdown", type=Path, default=None, help="also write the tables here")
     ap.add_argument("--readme", type=Path, default=None, help="fill this document's generated summary block")
+    ap.add_argument("--from-json", type=Path, default=None, help="print (and write) the tables of an earlier --out")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
     print(f"machine: {machine()}; {size[0]}x{size[1]}, dense GT; streets {args.streets}, seeds {args.seeds}")
-    rows = []
+    rows = json.loads(args.from_json.read_text()) if args.from_json else []
     with tempfile.TemporaryDirectory() as tmp:
-        for s in scenes(args.streets, args.seeds):
+        for s in ([] if args.from_json else scenes(args.streets, args.seeds)):
             rows.append(run_scene(Path(tmp), s, size))
             print(f"  {label(rows[-1])}: {rows[-1]['ours']['points']} points at "
                   f"{rows[-1]['ours']['median_abs_rel']:.4f} (--no-calibrate {rows[-1]['given']['points']} at "
@@ -202,18 +203,25 @@ def main() -> None:
         replace_block(args.readme, "benchmarks/bench_calibration.py", summary(rows, args))
 
 
+def _cell(stats: list[dict]) -> str:
+    points = int(np.median([s["points"] for s in stats]))
+    if not points:
+        return "no points"
+    return f"{points:,} @ {np.median([s.get('median_abs_rel', np.nan) for s in stats]):.4f}"
+
+
 def summary(rows: list[dict], args) -> str:
     """One row per scene kind: the median over its draws of default / --no-calibrate / paper."""
     kinds: dict[str, list[dict]] = {}
     for r in rows:
         kinds.setdefault(r["scene"], []).append(r)
-    lines = [f"`.venv/bin/python benchmarks/bench_calibration.py --seeds {' '.join(map(str, args.seeds))} "
+    seeds = sorted({r["seed"] for r in rows})
+    lines = [f"`.venv/bin/python benchmarks/bench_calibration.py --seeds {' '.join(map(str, seeds))} "
              f"--readme README.md` (rendered {args.size} rigs, dense ground truth; points at median abs rel, "
              "the median over the draws):", "",
              "| synthetic scene | draws | default | --no-calibrate | paper recipe | applied |", "|---|---|---|---|---|---|"]
     for scene, rs in kinds.items():
-        cell = {k: f"{int(np.median([r[k]['points'] for r in rs])):,} @ "
-                   f"{np.median([r[k].get('median_abs_rel', np.nan) for r in rs]):.4f}" for k in ("ours", "given", "paper")}
+        cell = {k: _cell([r[k] for r in rs]) for k in ("ours", "given", "paper")}
         applied = ", ".join(sorted({(r["part"] or "refused") for r in rs}))
         lines.append(f"| {scene} | {len(rs)} | {cell['ours']} | {cell['given']} | {cell['paper']} | {applied} |")
     return "\n".join(lines)
