@@ -30,7 +30,8 @@ from sfm_pseudo.calibrate import CalibrateConfig  # noqa: E402
 from sfm_pseudo.errors import InputError  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import EvalConfig  # noqa: E402
 from sfm_pseudo.extract_matches import PRESETS as EXTRACT_PRESETS  # noqa: E402
-from sfm_pseudo.options import Both, FiniteRange, ImageSize, assignments, config_option, configure  # noqa: E402
+from sfm_pseudo.options import (Both, FiniteRange, ImageSize, assignments, config_option, configure,  # noqa: E402
+                                set_option)
 from sfm_pseudo.triangulate import PRESETS as TRIANGULATE_PRESETS  # noqa: E402
 
 EXTRACT = {"overlap": EXTRACT_PRESETS["overlap"], "paper": EXTRACT_PRESETS["paper"]}  # default first
@@ -164,22 +165,19 @@ def _scene_options(fn=None, *, cluster: bool = True):
         return functools.partial(_scene_options, cluster=cluster)
     if cluster:
         fn = click.option("--strict-paths", is_flag=True,
-                          help="Refuse manifests whose paths resolve outside their image_root.")(fn)
+                          help="Refuse paths outside each image_root.")(fn)
         fn = click.option("--overwrite", is_flag=True,
-                          help="Redo scenes whose cache exists with the same config and manifest.")(fn)
+                          help="Redo scenes whose output is current.")(fn)
         fn = click.option("--timeout", type=FiniteRange(0, min_open=True), default=None, metavar="SECONDS",
-                          help="Fail a scene (and kill its process) that takes longer than this; the other "
-                               "scenes go on [no limit].")(fn)
+                          help="Fail a scene that takes longer [no limit].")(fn)
         fn = click.option("--scheduler", default=None, metavar="ADDR",
-                          help="dask: tcp://HOST:PORT of a running scheduler (default: a local cluster on "
-                               "127.0.0.1 with -j workers); ray: the cluster address.")(fn)
+                          help="A running dask scheduler or ray cluster.")(fn)
         fn = click.option("--backend", type=click.Choice(["loky", "dask", "ray"]), default="loky",
-                          show_default=True, help="Where scenes run: loky = local worker processes; dask or "
-                                                  "ray = a cluster (extras 'dask' / 'ray').")(fn)
+                          show_default=True, help="Where scenes run (docs/cluster.md).")(fn)
     fn = click.option("-j", "--jobs", type=click.IntRange(1), default=None,
-                      help="Scenes processed in parallel [all cores].")(fn)
+                      help="Scenes in parallel [all cores].")(fn)
     fn = click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
-                      help="Output folder; each scene writes OUT/<scene>/.")(fn)
+                      help="Output folder (OUT/<scene>/).")(fn)
     fn = click.argument("manifests", nargs=-1, required=True,
                         type=click.Path(dir_okay=False, path_type=Path))(fn)
     return fn
@@ -210,39 +208,16 @@ def _extract_options(fn):
     for o in reversed([
         opt("--features", "backend_features", field="sift.backend", type=click.Choice(["opencv", "colmap"]),
             help="SIFT implementation."),
-        opt("--contrast-threshold", field="sift.contrast_threshold", type=FiniteRange(0),
-            help="SIFT contrast threshold (OpenCV scale; COLMAP peak threshold = this / 3)."),
-        opt("--edge-threshold", field="sift.edge_threshold", type=FiniteRange(0, min_open=True),
-            help="SIFT edge threshold."),
         opt("--max-features", field="sift.max_features", type=click.IntRange(0),
-            help="Cap on keypoints per image, 0 = none."),
-        opt("--precise-upscale/--no-precise-upscale", field="sift.precise_upscale",
-            help="OpenCV's exact 2x upsampling for the first octave."),
+            help="Keypoints per image, 0 = all."),
         opt("--scale", field="sift.scale", type=FiniteRange(0, 1, min_open=True),
-            help="Working resolution as a fraction of the image size."),
-        opt("--crops/--no-crops", field="sift.crops",
-            help="Run SIFT on aligned crops of each camera's matching regions instead of the whole image "
-                 "(the same keypoints away from the crop border; docs/pipeline.md); off with --max-features."),
-        opt("--region", field="region.rule", type=click.Choice(["overlap", "paper", "full"]),
-            help="Where to look for matches: calibrated frustum overlap, the paper's thirds, or the whole image."),
-        opt("--region-fraction", field="region.fraction", type=FiniteRange(0, 1, min_open=True),
-            help="Paper rule: width fraction of each image."),
-        opt("--overlap-depth", field=("region.near", "region.far"), nargs=2, type=FiniteRange(), metavar="NEAR FAR",
-            help="Overlap rule: depth range of the projected frustum, metres."),
-        opt("--ratio", field="match.ratio", type=FiniteRange(0, 1, min_open=True), help="Lowe ratio test threshold."),
+            help="Working resolution, fraction of the image."),
         opt("--gamma", field="match.gamma", type=FiniteRange(0, min_open=True),
-            help="Epipolar threshold of the stored inlier flags, pixels of the original image, in both images."),
-        opt("--matcher", field="match.matcher", type=click.Choice(["auto", "brute", "flann"]),
-            help="Nearest-neighbour search of unguided matching: exact brute force, FLANN, or by size."),
+            help="Epipolar gate of the stored inlier flags, px."),
         opt("--guided-band", field="match.guided_band", type=FiniteRange(0), metavar="PX",
-            help="Guided matching: compare only keypoints within PX (original pixels) of each other's "
-                 "epipolar line, and apply the ratio test among those; 0 = compare with the whole region "
-                 "(the paper). Must be >= --gamma and above any gamma triangulate will use."),
-        opt("--static-calibration", field="use_world_poses", is_flag=True, flag_value=False,
-            help="Build F from T_rig_from_cam only, ignoring per-frame world poses."),
+            help="Match within PX of the epipolar line; 0 = unguided."),
         opt("--temporal/--no-temporal", field="temporal",
-            help="Also match each camera with itself in the next frame, for the scene calibration and "
-                 "multi-view tracks (needs world poses)."),
+            help="Match each camera with its next frame."),
     ]):
         fn = o(fn)
     return fn
@@ -251,13 +226,11 @@ def _extract_options(fn):
 @main.command("extract-matches")
 @_scene_options
 @click.option("--preset", type=click.Choice(list(EXTRACT)), default="overlap", show_default=True,
-              help="Starting configuration: 'overlap' = calibrated overlap regions; 'paper' = "
-                   "SurroundDepth's left/right thirds. Options below override it; [a; paper: b] in "
-                   "their help are the two presets' values.")
+              help="overlap, or SurroundDepth's thirds; [a; paper: b] below.")
 @_extract_options
+@functools.partial(set_option, example="match.ratio=0.8")
 @click.option("--chunk-frames", type=click.IntRange(1), default=None, metavar="N",
-              help="Split scenes longer than N frames into chunks of N frames, run as separate tasks "
-                   "and merged into the scene's matches.h5 (the same file as unsplit) [no split].")
+              help="Split longer scenes into N-frame tasks [no split].")
 @click.pass_context
 @handles_errors
 def extract_matches_cmd(ctx, **params):
@@ -266,26 +239,9 @@ def extract_matches_cmd(ctx, **params):
     _run("extract-matches", params, cfg, chunk_frames=params["chunk_frames"])
 
 
-def _calibrate_options(fn):
-    """Options of the calibration, shared by `calibrate` and `triangulate`."""
-    opt = functools.partial(config_option, presets=CalibrateConfig(), root="calibration")
-    for o in reversed([
-        opt("--calib-max-rotation", field="max_rotation_deg", type=FiniteRange(0, 30, min_open=True), metavar="DEG",
-            help="Largest correction of a camera, degrees; a fit that reaches it is refused."),
-        opt("--calib-prior", field="prior_deg", type=FiniteRange(0, 30, min_open=True), metavar="DEG",
-            help="1-sigma prior on each correction: decides only what the scene cannot observe (the "
-                 "whole rig's rotation with one frame)."),
-        opt("--calib-holdout", field="holdout", type=FiniteRange(0, 1, min_open=True, max_open=True),
-            help="Fraction of tracks held out of the fit; the correction is applied only if it lowers "
-                 "their residual."),
-    ]):
-        fn = o(fn)
-    return fn
-
-
 @main.command("calibrate")
 @_scene_options
-@_calibrate_options
+@functools.partial(set_option, example="max_rotation_deg=2")
 @click.pass_context
 @handles_errors
 def calibrate_cmd(ctx, **params):
@@ -302,29 +258,13 @@ def _triangulate_options(fn):
     opt = functools.partial(config_option, presets=TRIANGULATE)
     for o in reversed([
         opt("--calibrate/--no-calibrate", "calibrate", field="calibrate",
-            help="Correct the rig's rotations from the scene first (the calibrate stage, "
-                 "OUT/<scene>/calibration.json)."),
+            help="Calibrate the rig's rotations first."),
         opt("--tracks/--no-tracks", field="tracks",
-            help="Join matches over pairs and frames into multi-view tracks, each triangulated from all "
-                 "its views; --no-tracks triangulates each pair on its own."),
-        opt("--method", field="method", type=click.Choice(["midpoint", "dlt"]),
-            help="Two-view triangulation with --no-tracks."),
+            help="Multi-view tracks, or each pair alone."),
         opt("--gamma", field="gamma", type=FiniteRange(0, min_open=True), none="adaptive",
-            help="Fixed epipolar gate in both images, pixels of the original image, instead of the adaptive one."),
-        opt("--max-reproj", field="max_reproj", type=FiniteRange(0, min_open=True), none="adaptive",
-            help="Fixed reprojection gate in every view, pixels, instead of the adaptive one."),
-        opt("--gate-sigmas", field="gate_sigmas", type=FiniteRange(0, min_open=True),
-            help="Adaptive gates: this many robust sigmas of each pair's residuals after calibration."),
-        opt("--gate-floor", field="gate_floor", type=FiniteRange(0, min_open=True), metavar="PX",
-            help="Adaptive gates are at least this wide, pixels."),
+            help="Fixed epipolar gate, px."),
         opt("--depth-range", field=("min_depth", "max_depth"), nargs=2, type=FiniteRange(), metavar="MIN MAX",
-            help="Keep points with depth in [MIN, MAX] metres in every view."),
-        opt("--min-angle", field="min_angle", type=FiniteRange(0),
-            help="Smallest triangulation angle (widest pair of rays), degrees."),
-        opt("--pixel-sigma", field="pixel_sigma", type=FiniteRange(0, 100, min_open=True),
-            help="Matching noise (px) behind the stored 1-sigma depth uncertainty."),
-        opt("--max-rel-sigma", field="max_rel_sigma", type=FiniteRange(0, min_open=True), none="off",
-            help="Reject points whose predicted sigma exceeds this fraction of their depth."),
+            help="Depth range kept, metres."),
     ]):
         fn = o(fn)
     return fn
@@ -333,12 +273,9 @@ def _triangulate_options(fn):
 @main.command("triangulate")
 @_scene_options
 @click.option("--preset", type=click.Choice(list(TRIANGULATE)), default="default", show_default=True,
-              help="'default' = scene calibration, adaptive gates, multi-view tracks, cheirality, "
-                   "angle and depth checks; 'paper' = SurroundDepth: the given calibration, gamma 1 px, "
-                   "pairs on their own, 0 < z < 200 m. Options below override it; [a; paper: b] in their "
-                   "help are the two presets' values.")
+              help="default, or SurroundDepth's recipe; [a; paper: b] below.")
 @_triangulate_options
-@_calibrate_options
+@functools.partial(set_option, example="min_angle=0.5 or calibration.holdout=0.3")
 @click.pass_context
 @handles_errors
 def triangulate_cmd(ctx, **params):

@@ -60,7 +60,7 @@ from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_r
                      triangulate_tracks)
 
 CALIBRATION_FORMAT = "sfm-pseudo/calibration@1"
-MAX_ROTATION_DEG = 30.0  # the largest bound a fit may have (the CLI's --calib-max-rotation range)
+MAX_ROTATION_DEG = 30.0  # the largest bound a fit may have (a file could hold any: load_calibration checks it)
 ALGORITHM = 5  # bump when the calibration's results change for the same inputs
 
 

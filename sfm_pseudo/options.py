@@ -84,6 +84,56 @@ def assignments(items: tuple[str, ...] | list[str], option: str = "--set") -> di
     return out
 
 
+def apply_assignments(cfg: Any, values: Mapping[str, Any], where: str = "") -> Any:
+    """A copy of the (frozen, nested) dataclass with the fields of `values` (nested, as
+    `assignments` gives them) set, each checked against its current value's type: ints pass for
+    floats, lists for tuples, None or a number where the default is None. ValueError naming the
+    field that is unknown or of the wrong type; the dataclasses' own range checks follow."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if key not in getattr(cfg, "__dataclass_fields__", {}):
+            known = ", ".join(getattr(cfg, "__dataclass_fields__", {}))
+            raise ValueError(f"{where}{key}: not a field of {type(cfg).__name__} (its fields: {known})")
+        current = getattr(cfg, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, Mapping):
+                raise ValueError(f"{where}{key}: has fields; set one of them, e.g. {where}{key}."
+                                 f"{next(iter(current.__dataclass_fields__))}=...")
+            out[key] = apply_assignments(current, value, f"{where}{key}.")
+            continue
+        out[key] = _typed(value, current, f"{where}{key}")
+    return dataclasses.replace(cfg, **out) if out else cfg
+
+
+def _typed(value: Any, current: Any, name: str) -> Any:
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if current is None:
+        ok = value is None or number
+    elif isinstance(current, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(current, float):
+        ok = number
+        value = float(value) if ok else value
+    elif isinstance(current, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(current, tuple):
+        ok = isinstance(value, (list, tuple)) and len(value) == len(current)
+        value = tuple(value) if ok else value
+    else:
+        ok = isinstance(value, type(current))
+    if not ok:
+        raise ValueError(f"{name}: expected {type(current).__name__ if current is not None else 'a number or null'}"
+                         f"{f' of {len(current)} values' if isinstance(current, tuple) else ''}, got {value!r}")
+    return value
+
+
+def set_option(fn, *, example: str):
+    """The repeatable `--set FIELD=VALUE` of a pipeline verb (applied after --preset and the
+    options; docs/pipeline.md lists the fields)."""
+    return click.option("--set", "sets", multiple=True, metavar="FIELD=VALUE",
+                        help=f"Any config field, e.g. {example}.")(fn)
+
+
 class Both(click.ParamType):
     """One value for two fields (a tuple field option): `--encoder-depth 18` sets the depth and
     the pose encoders."""
@@ -163,6 +213,23 @@ def configure(ctx: click.Context, bases: Mapping[str, Any]) -> dict[str, Any]:
             out[root] = set_fields(bases[root], values)
         except ValueError as exc:
             raise click.UsageError(f"{', '.join(flags[root])}: {exc}") from None
+    sets = ctx.params.get("sets") or ()
+    if sets:
+        try:
+            nested = assignments(sets)
+        except InputError as exc:
+            raise click.UsageError(str(exc)) from None
+        routed: dict[str, dict[str, Any]] = {}
+        for key, value in nested.items():  # 'calibration.x' goes to the calibration root where there is one
+            root = key if key in out and key != "cfg" and isinstance(value, Mapping) else "cfg" if "cfg" in out \
+                else next(iter(out))
+            routed.setdefault(root, {}).update(value if root == key else {key: value})
+        for root, values in routed.items():
+            try:
+                out[root] = apply_assignments(out[root], values, "calibration." if root == "calibration" and
+                                              "cfg" in out else "")
+            except (ValueError, TypeError) as exc:
+                raise click.UsageError(f"--set {' '.join(sets)}: {exc}") from None
     return out
 
 

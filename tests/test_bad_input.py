@@ -164,11 +164,11 @@ def test_fuzzed_manifests_load_or_raise_manifest_error(pair_scene, tmp_path_fact
 
 
 NON_FINITE = [
-    ("triangulate", "--gamma", "nan"), ("triangulate", "--min-angle", "nan"), ("triangulate", "--max-reproj", "inf"),
-    ("triangulate", "--depth-range", "nan 10"), ("triangulate", "--gate-sigmas", "nan"),
-    ("extract-matches", "--contrast-threshold", "nan"), ("extract-matches", "--contrast-threshold", "-0.01"),
-    ("extract-matches", "--edge-threshold", "-1"), ("extract-matches", "--timeout", "nan"),
-    ("calibrate", "--calib-prior", "nan"),
+    ("triangulate", "--gamma", "nan"), ("triangulate", "--set", "min_angle=NaN"), ("triangulate", "--set", "max_reproj=Infinity"),
+    ("triangulate", "--depth-range", "nan 10"), ("triangulate", "--set", "gate_sigmas=NaN"),
+    ("extract-matches", "--set", "sift.contrast_threshold=NaN"), ("extract-matches", "--set", "sift.contrast_threshold=-0.01"),
+    ("extract-matches", "--set", "sift.edge_threshold=-1"), ("extract-matches", "--timeout", "nan"),
+    ("calibrate", "--set", "prior_deg=NaN"), ("triangulate", "--set", "calibration.prior_deg=-1"),
 ]
 
 

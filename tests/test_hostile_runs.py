@@ -250,8 +250,8 @@ def test_outputs_that_cannot_be_written_are_refused_before_the_work(surround_sce
 def test_options_that_would_be_ignored_or_overflow(scene, tmp_path):
     _refused(tmp_path, "extract-matches", scene, "--out", tmp_path / "out", "--scheduler", "tcp://127.0.0.1:1",
              needle="--scheduler")
-    _refused(tmp_path, "triangulate", scene, "--out", tmp_path / "out", "--pixel-sigma", "1e300",
-             needle="--pixel-sigma")
+    _refused(tmp_path, "triangulate", scene, "--out", tmp_path / "out", "--set", "pixel_sigma=1e300",
+             needle="pixel_sigma")
 
 
 def test_a_pair_without_baseline_is_a_warning_not_a_runtime_warning(scene, tmp_path, monkeypatch):

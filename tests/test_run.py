@@ -27,13 +27,15 @@ from sfm_pseudo.triangulate import TriangulateConfig
 
 from conftest import REPO
 
-# Fields deliberately not on the command line (tuning for developers; a --config would carry them).
+# The everyday options of each verb; every other field is reached with --set FIELD=VALUE
+# (test_every_field_is_reachable_with_set), train's through --config and --set as well.
+OPTIONS = {
+    (ExtractConfig, "cfg"): {"sift.backend", "sift.max_features", "sift.scale", "match.gamma", "match.guided_band",
+                             "temporal"},
+    (TriangulateConfig, "cfg"): {"calibrate", "tracks", "gamma", "min_depth", "max_depth"},
+    (CalibrateConfig, "calibration"): set(),
+}
 NOT_OPTIONS = {
-    ExtractConfig: {"match.mutual", "match.flann_above", "region.margin"},
-    TriangulateConfig: set(),
-    CalibrateConfig: {"loss_scales", "min_gain", "max_edges", "min_edges", "max_tracks", "observable_deg",
-                      "significance", "min_pair_matches", "seed", "neutral_ratio", "neutral_tolerance",
-                      "chi2_quantile", "worse_factor"},
     TrainConfig: {"stage", "lr_gamma", "temporal_weight", "log_every", "model.num_views", "model.cvt_levels",
                   "model.cvt_head_dim", "model.cvt_grid", "model.min_depth", "model.max_depth", "model.focal_scale",
                   "model.init_depth", "model.joint_pose", "model.scales"},
@@ -62,15 +64,45 @@ def _bound(command: click.Command, root: str) -> set[str]:
     (cli.triangulate_cmd, "cfg", TriangulateConfig()),
     (cli.triangulate_cmd, "calibration", CalibrateConfig()),
     (cli.calibrate_cmd, "calibration", CalibrateConfig()),
-    (cli.train_cmd, "cfg", TrainConfig()),
 ])
-def test_every_config_field_is_an_option_or_listed(command, root, cfg):
-    """A new config field must get an option (its default then shows in --help) or be listed
-    here on purpose."""
-    fields = set(_fields(cfg))
-    bound = _bound(command, root)
+def test_the_pipeline_verbs_have_their_everyday_options(command, root, cfg):
+    assert _bound(command, root) == OPTIONS[(type(cfg), root)]
+
+
+def test_every_train_field_is_an_option_or_listed():
+    """A new TrainConfig field must get an option (its default then shows in --help) or be
+    listed here on purpose."""
+    fields, bound = set(_fields(TrainConfig())), _bound(cli.train_cmd, "cfg")
     assert bound <= fields, f"options bound to no field: {bound - fields}"
-    assert fields - bound == NOT_OPTIONS[type(cfg)], "fields without an option"
+    assert fields - bound == NOT_OPTIONS[TrainConfig], "fields without an option"
+
+
+@pytest.mark.parametrize("command,bases,prefix", [
+    (cli.extract_matches_cmd, {"cfg": ExtractConfig()}, ""),
+    (cli.triangulate_cmd, {"cfg": TriangulateConfig(), "calibration": CalibrateConfig()}, ""),
+    (cli.calibrate_cmd, {"calibration": CalibrateConfig()}, ""),
+])
+def test_every_field_is_reachable_with_set(command, bases, prefix, tmp_path):
+    """--set FIELD=VALUE for every field of the verb's configs, with a value other than the
+    current one where the type allows: the config changes in that field only."""
+    for root, base in bases.items():
+        prefix = "calibration." if root == "calibration" and "cfg" in bases else ""
+        for path in _fields(base):
+            value = get_field(base, path)
+            if isinstance(value, bool):
+                new = not value
+            elif isinstance(value, (int, float)) and path not in ("seed",):
+                new = value  # ranges differ per field; the type path is what is tested
+            else:
+                new = value
+            text = json.dumps(list(new) if isinstance(new, tuple) else new)
+            ctx = command.make_context("x", ["m.json", "--out", str(tmp_path), "--set", f"{prefix}{path}={text}"])
+            try:
+                got = cli.configure(ctx, bases)[root]
+            except click.UsageError as exc:  # a flipped flag may be refused by the config's own rules
+                assert isinstance(value, bool), (path, exc)
+                continue
+            assert get_field(got, path) == new, path
 
 
 @pytest.mark.parametrize("command,presets", [(cli.extract_matches_cmd, cli.EXTRACT),
@@ -89,12 +121,24 @@ def test_help_shows_the_dataclass_defaults_of_every_preset(command, presets):
                 assert text in help_text or v is None, (p.name, name, text, help_text)
 
 
-def test_options_override_the_chosen_preset_only(pair_scene, tmp_path):
-    ctx = cli.extract_matches_cmd.make_context("extract-matches", [str(pair_scene), "--out", str(tmp_path), "--preset",
-                                                                   "paper", "--ratio", "0.6", "--static-calibration"])
+def test_options_and_sets_override_the_chosen_preset_only(pair_scene, tmp_path):
+    ctx = cli.extract_matches_cmd.make_context("extract-matches", [
+        str(pair_scene), "--out", str(tmp_path), "--preset", "paper", "--gamma", "2", "--set", "match.ratio=0.6",
+        "--set", "use_world_poses=false", "--set", "region.near=3"])
     cfg = cli.configure(ctx, {"cfg": cli.EXTRACT["paper"]})["cfg"]
-    assert cfg == dataclasses.replace(cli.EXTRACT["paper"], use_world_poses=False,
-                                      match=dataclasses.replace(cli.EXTRACT["paper"].match, ratio=0.6))
+    paper = cli.EXTRACT["paper"]
+    assert cfg == dataclasses.replace(paper, use_world_poses=False,
+                                      match=dataclasses.replace(paper.match, ratio=0.6, gamma=2.0),
+                                      region=dataclasses.replace(paper.region, near=3.0))
+
+
+def test_triangulate_sets_reach_both_configs(pair_scene, tmp_path):
+    ctx = cli.triangulate_cmd.make_context("triangulate", [
+        str(pair_scene), "--out", str(tmp_path), "--set", "min_angle=0.5", "--set", "calibration.holdout=0.3",
+        "--set", "max_depth=50"])
+    cfgs = cli.configure(ctx, {"cfg": cli.TRIANGULATE["default"], "calibration": CalibrateConfig()})
+    assert cfgs["cfg"] == dataclasses.replace(cli.TRIANGULATE["default"], min_angle=0.5, max_depth=50.0)
+    assert cfgs["calibration"] == CalibrateConfig(holdout=0.3)
 
 
 def test_run_stage_is_what_the_cli_runs(pair_scene, tmp_path):
@@ -176,3 +220,11 @@ def test_a_read_only_output_folder_is_refused_before_any_work(pair_scene, tmp_pa
         assert res.exit_code == 2 and "--out" in res.output and "Read-only file system" in res.output, res.output
     finally:
         subprocess.run(["umount", str(ro)])
+
+
+def test_docs_name_every_field_that_set_reaches():
+    text = (REPO / "docs" / "pipeline.md").read_text()
+    section = text.split("## Options and `--set`", 1)[1].split("\n## ", 1)[0]
+    for cfg in (ExtractConfig(), TriangulateConfig(), CalibrateConfig()):
+        for path in _fields(cfg):
+            assert path.rsplit(".", 1)[-1] in section, path
