@@ -386,72 +386,26 @@ def _train_options(fn):
     for o in reversed([
         opt("--epochs", field="epochs", type=click.IntRange(1), help="Epochs."),
         opt("--batch-size", field="batch_size", type=click.IntRange(1),
-            help="Samples (all cameras of a frame) per step, over all processes under torchrun."),
+            help="Frames (all cameras) per step, all processes."),
         opt("--lr", field="lr", type=FiniteRange(0, min_open=True), help="Adam learning rate."),
-        opt("--lr-step", field="lr_step", type=click.IntRange(1), help="Epochs between x0.1 decays."),
-        opt("--warmup-steps", field="warmup_steps", type=click.IntRange(0),
-            help="Ramp the learning rate up linearly over the first steps of the run (0 = off, the recipe; "
-                 "a departure that keeps Adam's first steps from throwing a pretrained network off its scale)."),
         opt("--size", field=("model.width", "model.height"), type=ImageSize(), sep="x",
-            help="Training size WIDTHxHEIGHT, multiples of 32."),
+            help="Training size, multiples of 32."),
         opt("--encoder-depth", field=("model.encoder_depth", "model.pose_encoder_depth"), sep="/",
             type=Both(click.Choice(["18", "34"]), cast=int),
-            help="ResNet depth of the depth and the pose encoders (the recipe: 34)."),
-        opt("--cvt/--no-cvt", field="model.cvt", help="Cross-view transformer on or off."),
-        opt("--cvt-depth", field="model.cvt_depth", type=click.IntRange(1), help="Transformer blocks per CVT level."),
+            help="ResNet depth of both encoders."),
         opt("--precision", field="model.precision", type=click.Choice(["fp32", "bf16"]),
-            help="bf16: autocast the convolutions and attention (fast on AMX/AVX512-BF16 CPUs and Ampere+ "
-                 "GPUs; disparity heads and pose algebra stay fp32)."),
-        opt("--device", field="device", help="torch device, e.g. cpu, cuda or cuda:1."),
-        opt("--seed", field="seed", type=click.IntRange(0), help="Seed; runs on the CPU are deterministic."),
+            help="bf16 autocast (docs/training.md)."),
+        opt("--device", field="device", help="torch device: cpu, cuda, cuda:1."),
+        opt("--seed", field="seed", type=click.IntRange(0), help="Seed (CPU runs are deterministic)."),
         opt("--workers", field="num_workers", type=click.IntRange(0), help="DataLoader worker processes."),
         opt("--save-every", field="save_every", type=click.IntRange(1),
-            help="Epochs between checkpoints (the last epoch is always saved)."),
+            help="Epochs between checkpoints."),
         opt("--tensorboard", field="tensorboard", is_flag=True, flag_value=True,
-            help="Write RUN/tensorboard/ (losses and scale diagnostics every --set log_every=N steps, the views' "
-                 "disparity each epoch; extra 'tensorboard'). RUN/history.png plots the epochs either way."),
+            help="Also write RUN/tensorboard/."),
         opt("--keep-checkpoints", field="keep_checkpoints", type=click.IntRange(0),
-            help="Keep only the newest K epoch checkpoints (each holds the weights and Adam's state; "
-                 "0 = keep all)."),
+            help="Newest K epoch checkpoints kept, 0 = all."),
         opt("--encoder-weights", field="encoder_weights", type=click.Path(exists=True, dir_okay=False),
-            help="A local torchvision ResNet state dict (resnet34-*.pth for the recipe's ResNet-34) to start "
-                 "both encoders from ImageNet, as the recipe does; nothing is downloaded.", none="random init"),
-        opt("--pseudo-weight", field="pseudo_weight", type=FiniteRange(0),
-            help="pretrain: weight of the pseudo-depth L1 (metres) at every scale."),
-        opt("--finetune-pseudo-weight", field="finetune_pseudo_weight", type=FiniteRange(0),
-            help="finetune: keep this weight of the pseudo-depth term (the metric L1 in metres, or with "
-                 "--finetune-pseudo-shape only the shape) as an anchor (needs --pseudo; not in SurroundDepth, whose "
-                 "finetuning has no SfM term; 0 = off)."),
-        opt("--finetune-pseudo-shape/--finetune-pseudo-metric", field="finetune_pseudo_shape",
-            help="finetune: the kept pseudo-depth term compares only the shape (log depth up to each image's "
-                 "scale), so that it holds the structure and leaves the scale to the photometric losses, or "
-                 "the metric depths (the L1 in metres of pretraining)."),
-        opt("--sigma-weighting/--uniform-weighting", field="sigma_weighting",
-            help="Weight each pseudo-depth point by 1 / its sigma (the triangulation's depth uncertainty), in "
-                 "pretraining's term and in finetuning's kept one, so that the sharpest (near, wide-angle) points "
-                 "count most (a departure), or all points alike (the recipe)."),
-        opt("--spatial-weight", field="spatial_weight", type=FiniteRange(0),
-            help="finetune: weight of the spatial photometric loss at every scale (0 = temporal only)."),
-        opt("--spatial-norm", field="spatial_norm", type=click.Choice(["all", "valid"]),
-            help="finetune: the spatial loss's mean over all pixels (the recipe; moving points out of the "
-                 "overlap lowers it) or over the overlap's valid pixels (a departure without that minimum)."),
-        opt("--jitter", field="jitter", type=FiniteRange(0, 1),
-            help="Probability of a colour jitter of the networks' input (the losses see clean images)."),
-        opt("--gt-poses", field="gt_poses", is_flag=True, flag_value=True,
-            help="Warp over time with the manifest's world poses instead of the pose network's (an oracle "
-                 "for experiments; the pose network is not trained)."),
-        opt("--track-weight", field="track_weight", type=FiniteRange(0),
-            help="Weight of a loss that moves the pseudo points (metric depth) by the predicted motion into the "
-                 "same camera at t-1 and t+1, where their tracks are seen (needs --pseudo; makes the pose "
-                 "network metric; not in SurroundDepth; 0 = off)."),
-        opt("--init-depth-from-pseudo/--recipe-init-depth", field="init_depth_from_pseudo",
-            help="Start an untrained depth network at the training frames' median pseudo depth (needs --pseudo; "
-                 "a departure) or at the recipe's disparity 0.5, a fraction of a metre (docs/training.md)."),
-        opt("--velocity-weight", field="velocity_weight", type=FiniteRange(0),
-            help="Weight of a loss between the predicted camera travel and the one of the manifest's world "
-                 "poses (PackNet-SfM's velocity supervision; not in SurroundDepth; 0 = off)."),
-        opt("--sync-bn/--no-sync-bn", field="sync_bn",
-            help="Under torchrun: batch-norm statistics over the global batch (CUDA only)."),
+            help="Local ImageNet ResNet weights (.pth).", none="random init"),
     ]):
         fn = o(fn)
     return fn
@@ -459,28 +413,21 @@ def _train_options(fn):
 
 @main.command("train")
 @click.option("--stage", type=click.Choice(["pretrain", "finetune"]), required=True,
-              help="pretrain = pseudo-depth + temporal photometric (learns the scale); finetune = "
-                   "spatial + temporal photometric, from --init.")
+              help="pretrain on pseudo depths, or finetune from --init.")
 @click.option("--manifests", multiple=True, required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Scene manifests to train on (repeat the option).")
+              help="Scene manifests (repeat the option).")
 @click.option("--pseudo", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Folder that triangulate wrote (DIR/<scene>/pseudo_depth.h5); needed to pretrain. Its "
-                   "calibration.json (the scene calibration) refines the extrinsics in both stages.")
+              help="The folder triangulate wrote (needed to pretrain).")
 @click.option("--run", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Run folder: config.json and checkpoints/; rerunning resumes from checkpoints/last.pt.")
+              help="Run folder; a rerun resumes.")
 @click.option("--init", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Checkpoint to start from (the pretrained one, to finetune); its network (size, depth, "
-                   "CVT) is the default of this run.")
+              help="Checkpoint to start from (its network is the default).")
 @click.option("--preset", type=click.Choice(list(TRAIN)), default=None,
-              help="recipe: SurroundDepth's recipe (the default); metric: plus the departures that keep the "
-                   "metric scale through finetuning (--track-weight, --warmup-steps, --init-depth-from-pseudo; "
-                   "needs --pseudo in both stages). Option defaults in this help are the recipe's, then the "
-                   "metric preset's.")
+              help="recipe (SurroundDepth's), or metric (docs/training.md).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="JSON file of TrainConfig fields (any of them, as in a run's config.json) over the preset.")
+              help="JSON of TrainConfig fields, over the preset.")
 @click.option("--set", "sets", multiple=True, metavar="FIELD=VALUE",
-              help="Set a TrainConfig field over the preset and --config, e.g. --set model.cvt_depth=4 "
-                   "(repeatable; VALUE is JSON). Options given here come last.")
+              help="Any TrainConfig field, e.g. model.cvt_depth=4.")
 @_train_options
 @click.pass_context
 @handles_errors

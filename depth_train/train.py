@@ -69,7 +69,7 @@ class Trainer:
         if cfg.stage == "pretrain" and pseudo_dir is None:
             raise InputError("--pseudo", "", "pretraining needs the pseudo-depth caches (--pseudo DIR)")
         if cfg.stage == "finetune" and cfg.finetune_pseudo_weight > 0 and pseudo_dir is None:
-            raise InputError("--finetune-pseudo-weight", str(cfg.finetune_pseudo_weight),
+            raise InputError("finetune_pseudo_weight", str(cfg.finetune_pseudo_weight),
                              "needs the pseudo-depth caches (--pseudo DIR)")
         check_run_folder(run)
         check_device(cfg.device)
@@ -97,22 +97,22 @@ class Trainer:
             mc = dataclasses.replace(mc, num_views=views)
             self.cfg = cfg = dataclasses.replace(cfg, model=mc)
         if cfg.track_weight > 0 and not self.data.has_track_partners():
-            raise InputError("--track-weight", str(cfg.track_weight), "needs pseudo depths with temporal tracks "
+            raise InputError("track_weight", str(cfg.track_weight), "needs pseudo depths with temporal tracks "
                              "(--pseudo DIR of a triangulate run with tracks, on scenes of 3+ frames)")
         if cfg.velocity_weight > 0 and not any(fr.world_from_camera(m.cameras[m.ring[0]]) is not None
                                                for m in self.data.scenes for fr in m.frames):
-            raise InputError("--velocity-weight", str(cfg.velocity_weight), "no scene has world poses to take the "
+            raise InputError("velocity_weight", str(cfg.velocity_weight), "no scene has world poses to take the "
                              "camera travel from (T_world_from_rig or T_world_from_cam)")
         if cfg.init_depth_from_pseudo and mc.init_depth is None and init is None:  # --init has its weights
             start = self.data.median_pseudo_depth(mc.focal_scale, FOCAL_REFERENCE_WIDTH)
             if start is None:
-                raise InputError("--init-depth-from-pseudo", "", "needs pseudo depths (--pseudo DIR)")
+                raise InputError("init_depth_from_pseudo", "", "needs pseudo depths (--pseudo DIR)")
             # Only the untrained head: a resumed checkpoint loads its weights over it.
             mc = dataclasses.replace(mc, init_depth=start)
         self.model = SurroundDepthModel(mc).to(self.device)
         if cfg.sync_bn:
             if self.device.type != "cuda":
-                raise InputError("--sync-bn", "", "needs CUDA devices (torch's SyncBatchNorm has no CPU implementation)")
+                raise InputError("sync_bn", "", "needs CUDA devices (torch's SyncBatchNorm has no CPU implementation)")
             self.model = nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
         # Fused Adam: one kernel for all parameters, 3x faster than the per-tensor loop on the
         # CPU (34 against 101 ms a step with ResNet-34: benchmarks/bench_networks.py).

@@ -35,7 +35,7 @@ def _train(scene: Path, run: Path, processes: int) -> subprocess.CompletedProces
     small.write_text(json.dumps({"save_every": 2, "model": {"encoder_depth": 18, "pose_encoder_depth": 18,
                                                             "init_depth": 10.0}}))
     args = ["train", "--stage", "finetune", "--manifests", str(scene), "--run", str(run), "--epochs", "2",
-            "--batch-size", "2", "--size", "96x64", "--cvt-depth", "1", "--lr", "1e-3", "--config", str(small)]
+            "--batch-size", "2", "--size", "96x64", "--set", "model.cvt_depth=1", "--lr", "1e-3", "--config", str(small)]
     launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}"]
     # "--": torchrun would otherwise take train's --run for its own --run-path.
     cmd = (launcher + ["--"] if processes > 1 else [sys.executable]) + [str(REPO / "cli.py"), *args]

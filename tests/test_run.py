@@ -38,7 +38,10 @@ OPTIONS = {
 NOT_OPTIONS = {
     TrainConfig: {"stage", "lr_gamma", "temporal_weight", "log_every", "model.num_views", "model.cvt_levels",
                   "model.cvt_head_dim", "model.cvt_grid", "model.min_depth", "model.max_depth", "model.focal_scale",
-                  "model.init_depth", "model.joint_pose", "model.scales"},
+                  "model.init_depth", "model.joint_pose", "model.scales", "lr_step", "warmup_steps", "model.cvt",
+                  "model.cvt_depth", "pseudo_weight", "finetune_pseudo_weight", "finetune_pseudo_shape",
+                  "sigma_weighting", "spatial_weight", "spatial_norm", "jitter", "gt_poses", "track_weight",
+                  "init_depth_from_pseudo", "velocity_weight", "sync_bn"},
 }
 
 

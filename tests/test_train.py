@@ -120,7 +120,7 @@ def test_finetune_from_pretrained_through_the_cli(surround_scene, pretrained, tm
     run, _ = pretrained
     res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
                                     str(tmp_path / "ft"), "--init", str(run / "checkpoints" / "last.pt"),
-                                    "--epochs", "2", "--size", "96x64", "--cvt-depth", "1"])
+                                    "--epochs", "2", "--size", "96x64", "--set", "model.cvt_depth=1"])
     assert res.exit_code == 0, res.output
     assert "spatial" in res.output
     res = CliRunner().invoke(main, ["evaluate", "--checkpoint", str(tmp_path / "ft" / "checkpoints" / "last.pt"),

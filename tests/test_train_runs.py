@@ -26,7 +26,7 @@ def test_an_untrained_network_can_start_at_the_median_pseudo_depth(surround_scen
     history = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=tmp_path / "r").train(progress=False)
     assert 0.8 < history[0]["scale_pseudo"] < 1.25
     finetune = TrainConfig(stage="finetune", epochs=1, model=SMALL, init_depth_from_pseudo=True)
-    with pytest.raises(InputError, match="--init-depth-from-pseudo"):
+    with pytest.raises(InputError, match="init_depth_from_pseudo"):
         Trainer(finetune, [surround_scene], pseudo_dir=None, run=tmp_path / "f")
 
 
@@ -95,7 +95,7 @@ def test_train_refuses_a_locked_run_folder_and_scenes_without_targets(surround_s
     (run / ".sfm-pseudo.lock").write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
                                                        "stage": "train"}))
     args = ["train", "--stage", "pretrain", "--manifests", str(surround_scene), "--pseudo", str(surround_pseudo),
-            "--epochs", "1", "--size", "96x64", "--cvt-depth", "1"]
+            "--epochs", "1", "--size", "96x64", "--set", "model.cvt_depth=1"]
     res = CliRunner().invoke(main, args + ["--run", str(run)])
     assert res.exit_code == 2 and "another sfm-pseudo run holds" in res.output
     assert not (run / "config.json").exists()
@@ -116,18 +116,18 @@ def test_train_refuses_a_locked_run_folder_and_scenes_without_targets(surround_s
 
     blind = write_variant(surround_scene, tmp_path, no_world_poses, "blind.json")
     res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(blind), "--run",
-                                    str(tmp_path / "blind"), "--epochs", "1", "--velocity-weight", "0.1"])
-    assert res.exit_code == 2 and "--velocity-weight" in res.output and "no scene has world poses" in res.output
-    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "norm"), "--spatial-norm", "overlap"])
-    assert res.exit_code == 2 and "--spatial-norm" in res.output
+                                    str(tmp_path / "blind"), "--epochs", "1", "--set", "velocity_weight=0.1"])
+    assert res.exit_code == 2 and "velocity_weight" in res.output and "no scene has world poses" in res.output
+    res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "norm"), "--set", "spatial_norm=overlap"])
+    assert res.exit_code == 2 and "spatial_norm" in res.output
     # The metric preset keeps the pseudo depths' shape and supervises the pose with their tracks:
     # finetuning without --pseudo is refused, and so it is without the shape term (weight 0).
     res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
                                     str(tmp_path / "metric"), "--preset", "metric"])
-    assert res.exit_code == 2 and "--finetune-pseudo-weight" in res.output and "needs the pseudo" in res.output
+    assert res.exit_code == 2 and "finetune_pseudo_weight" in res.output and "needs the pseudo" in res.output
     res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
-                                    str(tmp_path / "metric"), "--preset", "metric", "--finetune-pseudo-weight", "0"])
-    assert res.exit_code == 2 and "--track-weight" in res.output and "needs pseudo depths" in res.output
+                                    str(tmp_path / "metric"), "--preset", "metric", "--set", "finetune_pseudo_weight=0"])
+    assert res.exit_code == 2 and "track_weight" in res.output and "needs pseudo depths" in res.output
     res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "set"), "--set", "model.cvt_depth"])
     assert res.exit_code == 2 and "--set" in res.output and "FIELD=VALUE" in res.output
     res = CliRunner().invoke(main, args + ["--run", str(tmp_path / "set"), "--set", "model.encoder_depth=50"])
@@ -195,7 +195,7 @@ def test_finetuning_can_keep_the_pseudo_depth_term(surround_scene, surround_pseu
     plain = Trainer(TrainConfig(stage="finetune", epochs=1, model=SMALL), [surround_scene], pseudo_dir=surround_pseudo,
                     run=tmp_path / "c")
     assert "pseudo" not in plain.compute_losses(plain.process_batch(batch))
-    with pytest.raises(InputError, match="--finetune-pseudo-weight"):
+    with pytest.raises(InputError, match="finetune_pseudo_weight"):
         Trainer(cfg, [surround_scene], pseudo_dir=None, run=tmp_path / "d")
 
 
