@@ -115,12 +115,16 @@ def main() -> None:
     ap.add_argument("--markdown", type=Path, default=None, help="also write the tables here")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the results")
     ap.add_argument("--readme", type=Path, default=None, help="fill this document's generated summary block")
+    ap.add_argument("--from-json", type=Path, default=None, help="print (and write) the tables of an earlier --out")
     args = ap.parse_args()
     print(f"machine: {machine()}")
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        results = [run_scene(name, path, gamma, tmp) for name, (path, gamma) in manifests(args.realdata, tmp,
-                                                                                            args.scenes).items()]
+    if args.from_json:
+        results = json.loads(args.from_json.read_text())
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            results = [run_scene(name, path, gamma, tmp) for name, (path, gamma) in manifests(args.realdata, tmp,
+                                                                                                args.scenes).items()]
     text = table(results)
     print(text)
     if args.out:
@@ -132,18 +136,20 @@ def main() -> None:
 
 
 def summary(results: list[dict], args) -> str:
-    lines = [f"`.venv/bin/python benchmarks/bench_calibration_real.py --scenes {' '.join(args.scenes)} --readme "
-             "README.md` (LiDAR ground truth; points at median abs rel):", "",
-             "| real scene | default | --no-calibrate | paper recipe | calibration | explained by |",
-             "|---|---|---|---|---|---|"]
+    lines = ["`.venv/bin/python benchmarks/bench_calibration_real.py --readme README.md` (LiDAR ground truth; "
+             "points at median abs rel):", "",
+             "| real scene | default | --no-calibrate | paper recipe | calibration | one rig rotation in the fit | "
+             "explained by (held-out spread, px) |", "|---|---|---|---|---|---|---|"]
     for r in results:
         cells = [f"{s['points']:,} @ {s['median_abs_rel']:.4f}" for s in r["rows"].values()]
         e = r["explained"]
-        what = f"{r['part']} part applied" if r["applied"] else "refused"
-        verdict = e.get("verdict") or "-"
-        if verdict == "rig rotation":
-            verdict += f" ({e['models']['rig rotation']['degrees']:.2f} deg)"
-        lines.append(f"| {r['scene']} | {' | '.join(cells)} | {what} | {verdict} ({e.get('measured_on')}) |")
+        what = ("applied" if r["part"] == "all" else f"{r['part']} part applied") if r["applied"] else "refused"
+        models = e.get("models", {})
+        verdict = ", ".join(f"{'**' + n + '**' if n == e.get('verdict') else n} {m['held_out_spread_px']:.2f}"
+                            for n, m in models.items() if m["held_out_spread_px"] is not None) or "-"
+        common = f"{e['share']:.0%} ({e['common_deg']:.2f} deg)"
+        lines.append(f"| {r['scene']} | {' | '.join(cells)} | {what} | {common} | {verdict} (on "
+                     f"{e.get('measured_on')}) |")
     return "\n".join(lines)
 
 
