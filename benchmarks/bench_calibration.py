@@ -42,19 +42,31 @@ from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo  # noqa: E402
 from sfm_pseudo.extract_matches import PRESETS as EXTRACT  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
-from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic, read_truth, stereo_rig  # noqa: E402
+
+from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic, read_truth, stereo_rig
 from sfm_pseudo.triangulate import PRESETS as TRIANGULATE  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
 
-RIGS = {"ring": (SURROUND, True), "partial ring": (SURROUND[:5], False),
-        "stereo 0.3 m": (stereo_rig(0.3), False), "stereo 0.5 m": (stereo_rig(0.5), False)}
+RIGS = {
+    "ring": (SURROUND, True),
+    "partial ring": (SURROUND[:5], False),
+    "stereo 0.3 m": (stereo_rig(0.3), False),
+    "stereo 0.5 m": (stereo_rig(0.5), False),
+}
 NOISY = dict(noise=2.0, gain=0.2)
-SCENES = [  # rig, frames, error (degrees, axis or None = random), miscalibration seed base, paper gamma
-    ("ring", 4, None, 1, 1.0), ("ring", 4, (0.3, None), 1, 1.0),
-    ("ring", 1, None, 1, 1.0), ("ring", 1, (0.3, None), 1, 1.0), ("ring", 1, (1.5, None), 2, 10.0),
-    ("partial ring", 1, None, 1, 1.0), ("partial ring", 1, (0.3, None), 3, 1.0),
-    ("stereo 0.3 m", 1, None, 1, 1.0), ("stereo 0.3 m", 1, (0.2, (1.0, 0.0, 0.0)), 4, 1.0),
-    ("stereo 0.5 m", 1, None, 1, 1.0), ("stereo 0.5 m", 1, (0.2, (1.0, 0.0, 0.0)), 4, 1.0),
+# rig, frames, error (degrees, axis or None = random), miscalibration seed base, paper gamma
+SCENES = [
+    ("ring", 4, None, 1, 1.0),
+    ("ring", 4, (0.3, None), 1, 1.0),
+    ("ring", 1, None, 1, 1.0),
+    ("ring", 1, (0.3, None), 1, 1.0),
+    ("ring", 1, (1.5, None), 2, 10.0),
+    ("partial ring", 1, None, 1, 1.0),
+    ("partial ring", 1, (0.3, None), 3, 1.0),
+    ("stereo 0.3 m", 1, None, 1, 1.0),
+    ("stereo 0.3 m", 1, (0.2, (1.0, 0.0, 0.0)), 4, 1.0),
+    ("stereo 0.5 m", 1, None, 1, 1.0),
+    ("stereo 0.5 m", 1, (0.2, (1.0, 0.0, 0.0)), 4, 1.0),
 ]
 
 
@@ -67,32 +79,64 @@ def scenes(streets: list[int], seeds: list[int]) -> list[dict]:
     out = []
     for street in streets:
         for rig, frames, error, base, gamma in SCENES:
-            for seed in (seeds if error else seeds[:1]):
-                mc = None if error is None else Miscalibration(rotation_deg=error[0], axis=error[1],
-                                                               seed=base + seed - 1, **NOISY)
-                out.append({"street": street, "rig": rig, "frames": frames, "error": error, "seed": seed,
-                            "miscalib": mc, "paper_gamma": gamma, "scene": name_of(rig, frames, error)})
+            for seed in seeds if error else seeds[:1]:
+                mc = (
+                    None
+                    if error is None
+                    else Miscalibration(
+                        rotation_deg=error[0], axis=error[1], seed=base + seed - 1, **NOISY
+                    )
+                )
+                out.append(
+                    {
+                        "street": street,
+                        "rig": rig,
+                        "frames": frames,
+                        "error": error,
+                        "seed": seed,
+                        "miscalib": mc,
+                        "paper_gamma": gamma,
+                        "scene": name_of(rig, frames, error),
+                    }
+                )
     return out
 
 
 def rotation_errors(manifest: Path, out: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(absolute, gauge-free) rotation error per camera, degrees, of calibration.json's T_rig_from_cam."""
+    """(absolute, gauge-free) rotation error per camera, degrees, of calibration.json's
+    T_rig_from_cam."""
     m = load_manifest(manifest, check_images=False)
     truth = read_truth(manifest)["T_rig_from_cam"]
     doc = json.loads(calibration_path(out, m.scene).read_text())
     est = {n: np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring}
     true = {n: np.array(truth[n])[:3, :3] for n in m.ring}
-    absolute = np.array([np.degrees(Rotation.from_matrix(true[n].T @ est[n]).magnitude()) for n in m.ring])
+    absolute = np.array(
+        [np.degrees(Rotation.from_matrix(true[n].T @ est[n]).magnitude()) for n in m.ring]
+    )
     G = Rotation.from_matrix([true[n] @ est[n].T for n in m.ring]).mean().as_matrix()
-    free = np.array([np.degrees(Rotation.from_matrix(true[n].T @ G @ est[n]).magnitude()) for n in m.ring])
+    free = np.array(
+        [np.degrees(Rotation.from_matrix(true[n].T @ G @ est[n]).magnitude()) for n in m.ring]
+    )
     return absolute, free
 
 
 def run_scene(tmp: Path, s: dict, size) -> dict:
     rig, closed = RIGS[s["rig"]]
-    root = tmp / f"street{s['street']}" / s["scene"].replace(" ", "_").replace(",", "") / f"m{s['seed']}"
-    manifest = make_synthetic(root, frames=s["frames"], size=size, seed=s["street"], miscalib=s["miscalib"],
-                              rig=rig, ring_closed=closed)
+    root = (
+        tmp
+        / f"street{s['street']}"
+        / s["scene"].replace(" ", "_").replace(",", "")
+        / f"m{s['seed']}"
+    )
+    manifest = make_synthetic(
+        root,
+        frames=s["frames"],
+        size=size,
+        seed=s["street"],
+        miscalib=s["miscalib"],
+        rig=rig,
+        ring_closed=closed,
+    )
     row = {k: v for k, v in s.items() if k != "miscalib"}
     t0 = time.perf_counter()
     extract_matches(manifest, root / "ours", EXTRACT["overlap"])
@@ -101,14 +145,28 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
     _, path, _ = calibrate(manifest, root / "ours")
     row["calibrate_s"] = time.perf_counter() - t0
     doc = json.loads(path.read_text())
-    row.update(applied=doc["applied"], part=doc["summary"]["part"], sees_depth=doc["decision"]["sees_depth"])
+    row.update(
+        applied=doc["applied"],
+        part=doc["summary"]["part"],
+        sees_depth=doc["decision"]["sees_depth"],
+    )
     triangulate(manifest, root / "ours")
     row["ours"] = evaluate_pseudo(manifest, root / "ours", EvalConfig(pictures=False))[2]
-    row["abs_err_deg"], row["free_err_deg"] = (e.tolist() for e in rotation_errors(manifest, root / "ours"))
-    triangulate(manifest, root / "ours", dataclasses.replace(TRIANGULATE["default"], calibrate=False), overwrite=True)
+    row["abs_err_deg"], row["free_err_deg"] = (
+        e.tolist() for e in rotation_errors(manifest, root / "ours")
+    )
+    triangulate(
+        manifest,
+        root / "ours",
+        dataclasses.replace(TRIANGULATE["default"], calibrate=False),
+        overwrite=True,
+    )
     row["given"] = evaluate_pseudo(manifest, root / "ours", EvalConfig(pictures=False))[2]
-    extract_matches(manifest, root / "paper", EXTRACT["paper"])  # unguided: triangulate re-gates at paper_gamma
-    triangulate(manifest, root / "paper", dataclasses.replace(TRIANGULATE["paper"], gamma=s["paper_gamma"]))
+    # unguided: triangulate re-gates at paper_gamma
+    extract_matches(manifest, root / "paper", EXTRACT["paper"])
+    triangulate(
+        manifest, root / "paper", dataclasses.replace(TRIANGULATE["paper"], gamma=s["paper_gamma"])
+    )
     row["paper"] = evaluate_pseudo(manifest, root / "paper", EvalConfig(pictures=False))[2]
     return row
 
@@ -119,22 +177,38 @@ def label(r: dict) -> str:
 
 def tables(rows: list[dict]) -> str:
     clean = {(r["street"], r["rig"], r["frames"]): r for r in rows if r["error"] is None}
-    lines = ["| scene | recipe | points | median abs rel | p95 abs rel | points / clean | error / clean |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| scene | recipe | points | median abs rel | p95 abs rel | points / clean | error / clean "
+        "|",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         ref = clean[(r["street"], r["rig"], r["frames"])]["ours"]
-        for name, key in (("default", "ours"), ("--no-calibrate", "given"), (f"paper, gamma {r['paper_gamma']:g}",
-                                                                             "paper")):
+        for name, key in (
+            ("default", "ours"),
+            ("--no-calibrate", "given"),
+            (f"paper, gamma {r['paper_gamma']:g}", "paper"),
+        ):
             s = r[key]
             med, p95 = s.get("median_abs_rel", np.nan), s.get("p95_abs_rel", np.nan)
-            lines.append(f"| {label(r)} | {name} | {s['points']} | {med:.4f} | {p95:.4f} "
-                         f"| {s['points'] / ref['points']:.2f} | {med / ref['median_abs_rel']:.2f} |")
-    lines += ["", "| scene | applied | part | check sees depth | rotation error deg, absolute (max, mean) | "
-              "gauge-free (max, mean) | calibrate s / extract-matches s |", "|---|---|---|---|---|---|---|"]
+            lines.append(
+                f"| {label(r)} | {name} | {s['points']} | {med:.4f} | {p95:.4f} "
+                f"| {s['points'] / ref['points']:.2f} | {med / ref['median_abs_rel']:.2f} |"
+            )
+    lines += [
+        "",
+        "| scene | applied | part | check sees depth | rotation error deg, absolute (max, mean) | "
+        "gauge-free (max, mean) | calibrate s / extract-matches s |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         a, f = np.array(r["abs_err_deg"]), np.array(r["free_err_deg"])
-        lines.append(f"| {label(r)} | {r['applied']} | {r['part'] or '-'} | {r['sees_depth']} | {a.max():.3f}, "
-                     f"{a.mean():.3f} | {f.max():.3f}, {f.mean():.3f} | {r['calibrate_s']:.2f} / {r['extract_s']:.1f} |")
+        lines.append(
+            f"| {label(r)} | {r['applied']} | {r['part'] or '-'} | {r['sees_depth']} | "
+            f"{a.max():.3f}, "
+            f"{a.mean():.3f} | {f.max():.3f}, {f.mean():.3f} | {r['calibrate_s']:.2f} / "
+            f"{r['extract_s']:.1f} |"
+        )
     return "\n".join(lines)
 
 
@@ -149,28 +223,58 @@ def targets(rows: list[dict]) -> str:
 
     def line(what: str, sel: list[dict], ok, worst) -> None:
         if sel:
-            out.append(f"- {what}: {sum(map(ok, sel))} of {len(sel)} draws; worst {max(map(worst, sel)):.3f}")
+            out.append(
+                f"- {what}: {sum(map(ok, sel))} of {len(sel)} draws; worst "
+                f"{max(map(worst, sel)):.3f}"
+            )
 
     one_clean = [r for r in rows if r["frames"] == 1 and r["error"] is None]
-    line("one frame, true calibration: error <= 1.02x and points >= 0.98x of --no-calibrate", one_clean,
-         lambda r: ratio(r, "ours", "given") <= 1.02 and ratio(r, "ours", "given", "points") >= 0.98,
-         lambda r: ratio(r, "ours", "given"))
+    line(
+        "one frame, true calibration: error <= 1.02x and points >= 0.98x of --no-calibrate",
+        one_clean,
+        lambda r: ratio(r, "ours", "given") <= 1.02 and ratio(r, "ours", "given", "points") >= 0.98,
+        lambda r: ratio(r, "ours", "given"),
+    )
     mis1 = [r for r in rows if r["frames"] == 1 and r["error"] and r["error"][1] is None]
-    line("one frame, miscalibrated: error never above --no-calibrate", mis1,
-         lambda r: ratio(r, "ours", "given") <= 1.0, lambda r: ratio(r, "ours", "given"))
+    line(
+        "one frame, miscalibrated: error never above --no-calibrate",
+        mis1,
+        lambda r: ratio(r, "ours", "given") <= 1.0,
+        lambda r: ratio(r, "ours", "given"),
+    )
     if mis1:
-        out.append(f"- one frame, miscalibrated: mean error ratio {np.mean([ratio(r, 'ours', 'given') for r in mis1]):.3f}"
-                   " (target <= 0.7)")
+        out.append(
+            "- one frame, miscalibrated: mean error ratio "
+            f"{np.mean([ratio(r, 'ours', 'given') for r in mis1]):.3f}"
+            " (target <= 0.7)"
+        )
     pitch = [r for r in rows if r["error"] and r["error"][1] is not None]
-    line("stereo, 0.2 deg pitch: recovered to 0.03 deg (gauge-free, max)", pitch,
-         lambda r: max(r["free_err_deg"]) <= 0.03, lambda r: max(r["free_err_deg"]))
+    line(
+        "stereo, 0.2 deg pitch: recovered to 0.03 deg (gauge-free, max)",
+        pitch,
+        lambda r: max(r["free_err_deg"]) <= 0.03,
+        lambda r: max(r["free_err_deg"]),
+    )
     mis4 = [r for r in rows if r["frames"] == 4 and r["error"]]
-    line("four frames, 0.3 deg: >= 90% of the clean scene's points at <= 1.5x its error", mis4,
-         lambda r: (r["ours"]["points"] >= 0.9 * clean[(r["street"], r["rig"], 4)]["ours"]["points"]
-                    and r["ours"]["median_abs_rel"] <= 1.5 * clean[(r["street"], r["rig"], 4)]["ours"]["median_abs_rel"]),
-         lambda r: r["ours"]["median_abs_rel"] / clean[(r["street"], r["rig"], 4)]["ours"]["median_abs_rel"])
-    line("four frames, 0.3 deg: absolute rotation error <= 0.03 deg per camera", mis4,
-         lambda r: max(r["abs_err_deg"]) <= 0.03, lambda r: max(r["abs_err_deg"]))
+    line(
+        "four frames, 0.3 deg: >= 90% of the clean scene's points at <= 1.5x its error",
+        mis4,
+        lambda r: (
+            r["ours"]["points"] >= 0.9 * clean[(r["street"], r["rig"], 4)]["ours"]["points"]
+            and r["ours"]["median_abs_rel"]
+            <= 1.5 * clean[(r["street"], r["rig"], 4)]["ours"]["median_abs_rel"]
+        ),
+        lambda r: (
+            r["ours"]["median_abs_rel"]
+            / clean[(r["street"], r["rig"], 4)]["ours"]["median_abs_rel"]
+        ),
+    )
+    line(
+        "four frames, 0.3 deg: absolute rotation error <= 0.03 deg per camera",
+        mis4,
+        lambda r: max(r["abs_err_deg"]) <= 0.03,
+        lambda r: max(r["abs_err_deg"]),
+    )
     return "\n".join(out)
 
 
@@ -178,21 +282,37 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="640x384")
     ap.add_argument("--streets", type=int, nargs="+", default=[5], help="street (world) seeds")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[1], help="miscalibration draws of each kind")
+    ap.add_argument(
+        "--seeds", type=int, nargs="+", default=[1], help="miscalibration draws of each kind"
+    )
     ap.add_argument("--out", type=Path, default=None, help="JSON of the rows")
     ap.add_argument("--markdown", type=Path, default=None, help="also write the tables here")
-    ap.add_argument("--readme", type=Path, default=None, help="fill this document's generated summary block")
-    ap.add_argument("--from-json", type=Path, default=None, help="print (and write) the tables of an earlier --out")
+    ap.add_argument(
+        "--readme", type=Path, default=None, help="fill this document's generated summary block"
+    )
+    ap.add_argument(
+        "--from-json",
+        type=Path,
+        default=None,
+        help="print (and write) the tables of an earlier --out",
+    )
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
-    print(f"machine: {machine()}; {size[0]}x{size[1]}, dense GT; streets {args.streets}, seeds {args.seeds}")
+    print(
+        f"machine: {machine()}; {size[0]}x{size[1]}, dense GT; streets {args.streets}, seeds "
+        f"{args.seeds}"
+    )
     rows = json.loads(args.from_json.read_text()) if args.from_json else []
     with tempfile.TemporaryDirectory() as tmp:
-        for s in ([] if args.from_json else scenes(args.streets, args.seeds)):
+        for s in [] if args.from_json else scenes(args.streets, args.seeds):
             rows.append(run_scene(Path(tmp), s, size))
-            print(f"  {label(rows[-1])}: {rows[-1]['ours']['points']} points at "
-                  f"{rows[-1]['ours']['median_abs_rel']:.4f} (--no-calibrate {rows[-1]['given']['points']} at "
-                  f"{rows[-1]['given']['median_abs_rel']:.4f})", flush=True)
+            print(
+                f"  {label(rows[-1])}: {rows[-1]['ours']['points']} points at "
+                f"{rows[-1]['ours']['median_abs_rel']:.4f} (--no-calibrate "
+                f"{rows[-1]['given']['points']} at "
+                f"{rows[-1]['given']['median_abs_rel']:.4f})",
+                flush=True,
+            )
             if args.out:
                 args.out.write_text(json.dumps(rows, indent=1))
     text = tables(rows) + "\n\n" + targets(rows)
@@ -216,14 +336,22 @@ def summary(rows: list[dict], args) -> str:
     for r in rows:
         kinds.setdefault(r["scene"], []).append(r)
     seeds = sorted({r["seed"] for r in rows})
-    lines = [f"`.venv/bin/python benchmarks/bench_calibration.py --seeds {' '.join(map(str, seeds))} "
-             f"--readme README.md` (rendered {args.size} rigs, dense ground truth; points at median abs rel, "
-             "the median over the draws):", "",
-             "| synthetic scene | draws | default | --no-calibrate | paper recipe | applied |", "|---|---|---|---|---|---|"]
+    lines = [
+        f"`.venv/bin/python benchmarks/bench_calibration.py --seeds {' '.join(map(str, seeds))} "
+        f"--readme README.md` (rendered {args.size} rigs, dense ground truth; points at median abs "
+        "rel, "
+        "the median over the draws):",
+        "",
+        "| synthetic scene | draws | default | --no-calibrate | paper recipe | applied |",
+        "|---|---|---|---|---|---|",
+    ]
     for scene, rs in kinds.items():
         cell = {k: _cell([r[k] for r in rs]) for k in ("ours", "given", "paper")}
         applied = ", ".join(sorted({(r["part"] or "refused") for r in rs}))
-        lines.append(f"| {scene} | {len(rs)} | {cell['ours']} | {cell['given']} | {cell['paper']} | {applied} |")
+        lines.append(
+            f"| {scene} | {len(rs)} | {cell['ours']} | {cell['given']} | {cell['paper']} | "
+            f"{applied} |"
+        )
     return "\n".join(lines)
 
 

@@ -1,7 +1,8 @@
 """Rig self-calibration: our solver (calibrate.solve) against pycolmap's bundle adjuster with
 `refine_sensor_from_rig`, on the same correspondences of a rig built from geometry alone.
 
-    .venv/bin/python benchmarks/bench_calibration_ba.py [--markdown benchmarks/results/calibration_ba.md] 2>/dev/null
+    .venv/bin/python benchmarks/bench_calibration_ba.py \
+        [--markdown benchmarks/results/calibration_ba.md] 2>/dev/null
     (pycolmap logs to stderr)
 
 Scene: the six-camera surround rig (tests/calib_util.py), 6000 street points, 0.3 px of
@@ -11,8 +12,8 @@ components of the matches; pycolmap's points triangulated from all views first).
 rig_from_world constant (the metric world poses), sensor_from_rig refined (rotation and
 translation: it has no rotation-only mode), points refined, intrinsics constant, Cauchy loss
 1 px; and the same with sensor_from_rig's translation held (pyceres SubsetManifold on the
-adjuster's own problem). Printed: the rotation error after the best common rotation (the gauge a scene cannot
-fix), how far the solver moved the camera centres (the metric baseline), and the time.
+adjuster's own problem). Printed: the rotation error after the best common rotation (the gauge a
+scene cannot fix), how far the solver moved the camera centres (the metric baseline), and the time.
 """
 
 from __future__ import annotations
@@ -32,7 +33,6 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from calib_util import aligned_errors_deg, rig_scene  # noqa: E402
 from common import machine, write_markdown  # noqa: E402
-
 from sfm_pseudo.calibrate import CalibrateConfig, solve  # noqa: E402
 from sfm_pseudo.tracks import connected_tracks, triangulate_tracks  # noqa: E402
 
@@ -53,14 +53,22 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
     stated = {n: m.cameras[n].rig_from_cam for n in ring}
     track = connected_tracks(g, np.ones(len(g.edges), bool))
     pts = triangulate_tracks(g, track, g.world_from_cam)
-    rigid = lambda T: pycolmap.Rigid3d(pycolmap.Rotation3d(np.ascontiguousarray(T[:3, :3])),  # noqa: E731
-                                       np.ascontiguousarray(T[:3, 3]))
+    rigid = lambda T: pycolmap.Rigid3d(
+        pycolmap.Rotation3d(np.ascontiguousarray(T[:3, :3])), np.ascontiguousarray(T[:3, 3])
+    )
     sensor = lambda c: pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=c + 1)  # noqa: E731
     rec = pycolmap.Reconstruction()
     for c, n in enumerate(ring):
         K = m.cameras[n].K
-        rec.add_camera(pycolmap.Camera(model="PINHOLE", width=m.cameras[n].width, height=m.cameras[n].height,
-                                       camera_id=c + 1, params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]))
+        rec.add_camera(
+            pycolmap.Camera(
+                model="PINHOLE",
+                width=m.cameras[n].width,
+                height=m.cameras[n].height,
+                camera_id=c + 1,
+                params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5],
+            )
+        )
     rig = pycolmap.Rig(rig_id=1)
     rig.add_ref_sensor(sensor(0))
     for c, n in enumerate(ring[1:], start=1):
@@ -69,14 +77,23 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
     nodes_of_image = [np.flatnonzero(g.image == i) for i in range(g.n_images)]
     for t in range(len(g.frame_ids)):
         ref_img = g.image_index(t, 0)
-        fr = pycolmap.Frame(frame_id=t + 1, rig_id=1, rig_from_world=rigid(np.linalg.inv(g.world_from_cam[ref_img])))
+        fr = pycolmap.Frame(
+            frame_id=t + 1, rig_id=1, rig_from_world=rigid(np.linalg.inv(g.world_from_cam[ref_img]))
+        )
         images = [i for i in range(g.n_images) if g.frame[i] == t]
         for i in images:
             fr.add_data_id(pycolmap.data_t(sensor_id=sensor(int(g.camera[i])), id=i + 1))
         rec.add_frame(fr)
         for i in images:
-            p2d = pycolmap.Point2DList([pycolmap.Point2D(uv + 0.5) for uv in g.uv[nodes_of_image[i]]])
-            im = pycolmap.Image(name=f"{t}_{g.camera[i]}", points2D=p2d, camera_id=int(g.camera[i]) + 1, image_id=i + 1)
+            p2d = pycolmap.Point2DList(
+                [pycolmap.Point2D(uv + 0.5) for uv in g.uv[nodes_of_image[i]]]
+            )
+            im = pycolmap.Image(
+                name=f"{t}_{g.camera[i]}",
+                points2D=p2d,
+                camera_id=int(g.camera[i]) + 1,
+                image_id=i + 1,
+            )
             im.frame_id = t + 1
             rec.add_image(im)
     local = np.zeros(len(g.uv), np.int64)
@@ -89,7 +106,9 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
         tr = int(pts.track[k])
         if tr not in pid:
             pid[tr] = rec.add_point3D(pts.X[tr], pycolmap.Track(), np.zeros(3, np.uint8))
-        rec.add_observation(pid[tr], pycolmap.TrackElement(int(g.image[pts.node[k]]) + 1, int(local[pts.node[k]])))
+        rec.add_observation(
+            pid[tr], pycolmap.TrackElement(int(g.image[pts.node[k]]) + 1, int(local[pts.node[k]]))
+        )
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_rig_from_world = False
     opts.refine_sensor_from_rig = True
@@ -107,7 +126,8 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
         for image_id in rec.reg_image_ids():
             config.add_image(image_id)
         adjuster = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
-        problem = adjuster.problem  # held, with the manifolds: the problem does not own them (a segfault)
+        # held, with the manifolds: the problem does not own them (a segfault)
+        problem = adjuster.problem
         manifolds = [pyceres.SubsetManifold(7, [4, 5, 6]) for _ in rec.rigs[1].non_ref_sensors]
         for block, manifold in zip(rec.rigs[1].non_ref_sensors.values(), manifolds):
             problem.set_manifold(block.params, manifold)
@@ -128,8 +148,10 @@ def main() -> None:
     ap.add_argument("--markdown", type=Path, default=None, help="also write the table here")
     args = ap.parse_args()
     print(f"machine: {machine()}; geometric surround rig, 6 cameras")
-    lines = ["| frames | error deg | solver | rot. err max deg | mean | centre moved cm | seconds |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| frames | error deg | solver | rot. err max deg | mean | centre moved cm | seconds |",
+        "|---|---|---|---|---|---|---|",
+    ]
     rng = np.random.default_rng(0)
     for frames in (4, 1):
         for magnitude in (0.3, 1.0):
@@ -139,18 +161,33 @@ def main() -> None:
             g, m, truth = rig_scene(errors, frames=frames, seed=int(10 * magnitude) + frames)
             t0 = time.perf_counter()
             doc = solve(g, m, CalibrateConfig())
-            ours = (time.perf_counter() - t0, {n: np.array(c["T_rig_from_cam"]) for n, c in doc["cameras"].items()})
+            ours = (
+                time.perf_counter() - t0,
+                {n: np.array(c["T_rig_from_cam"]) for n, c in doc["cameras"].items()},
+            )
             theirs_T, theirs_s = pycolmap_calibrate(g, m)
             held_T, held_s = pycolmap_calibrate(g, m, hold_translation=True)
-            for name, (seconds, refined) in (("ours (rotations, SfM)", ours), ("pycolmap BA", (theirs_s, theirs_T)),
-                                             ("pycolmap BA, t held", (held_s, held_T))):
+            for name, (seconds, refined) in (
+                ("ours (rotations, SfM)", ours),
+                ("pycolmap BA", (theirs_s, theirs_T)),
+                ("pycolmap BA, t held", (held_s, held_T)),
+            ):
                 err = aligned_errors_deg(refined, truth["T_rig_from_cam"])
-                moved = max(np.linalg.norm(refined[n][:3, 3] - m.cameras[n].rig_from_cam[:3, 3]) for n in m.ring)
-                lines.append(f"| {frames} | {magnitude:.1f} | {name} | {err.max():.4f} | {err.mean():.4f} | "
-                             f"{100 * moved:.2f} | {seconds:.2f} |")
+                moved = max(
+                    np.linalg.norm(refined[n][:3, 3] - m.cameras[n].rig_from_cam[:3, 3])
+                    for n in m.ring
+                )
+                lines.append(
+                    f"| {frames} | {magnitude:.1f} | {name} | {err.max():.4f} | {err.mean():.4f} | "
+                    f"{100 * moved:.2f} | {seconds:.2f} |"
+                )
                 print(lines[-1], flush=True)
     if args.markdown:
-        write_markdown(args.markdown, "Rig calibration: our solver against pycolmap's bundle adjuster", "\n".join(lines))
+        write_markdown(
+            args.markdown,
+            "Rig calibration: our solver against pycolmap's bundle adjuster",
+            "\n".join(lines),
+        )
 
 
 if __name__ == "__main__":

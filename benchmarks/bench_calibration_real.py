@@ -41,7 +41,10 @@ def manifests(realdata: Path, tmp: Path, scenes: list[str]) -> dict[str, tuple[P
     """name -> (manifest, the paper recipe's gamma)."""
     out = {}
     if "ddad" in scenes:
-        out["DDAD scene_02 (3 frames, moving)"] = (REPO / "data_manifests" / "ddad_sample" / "scene_02.json", 1.0)
+        out["DDAD scene_02 (3 frames, moving)"] = (
+            REPO / "data_manifests" / "ddad_sample" / "scene_02.json",
+            1.0,
+        )
     if "pandaset" in scenes:
         from sfm_pseudo.adapters.pandaset import convert_pandaset
 
@@ -58,48 +61,86 @@ def run_scene(name: str, manifest: Path, paper_gamma: float, tmp: Path) -> dict:
     t0 = time.perf_counter()
     calibrate(manifest, ours, overwrite=True)
     calibrate_s = time.perf_counter() - t0
-    doc = json.loads(calibration_path(ours, load_manifest(manifest, check_images=False).scene).read_text())
+    doc = json.loads(
+        calibration_path(ours, load_manifest(manifest, check_images=False).scene).read_text()
+    )
     rows = {}
     triangulate(manifest, ours, overwrite=True)
     rows["default"] = evaluate_pseudo(manifest, ours, EvalConfig(pictures=False))[2]
-    triangulate(manifest, ours, dataclasses.replace(TRIANGULATE["default"], calibrate=False), overwrite=True)
+    triangulate(
+        manifest, ours, dataclasses.replace(TRIANGULATE["default"], calibrate=False), overwrite=True
+    )
     rows["--no-calibrate"] = evaluate_pseudo(manifest, ours, EvalConfig(pictures=False))[2]
     extract_matches(manifest, paper, EXTRACT["paper"])
     triangulate(manifest, paper, dataclasses.replace(TRIANGULATE["paper"], gamma=paper_gamma))
-    rows[f"paper, gamma {paper_gamma:g}"] = evaluate_pseudo(manifest, paper, EvalConfig(pictures=False))[2]
+    rows[f"paper, gamma {paper_gamma:g}"] = evaluate_pseudo(
+        manifest, paper, EvalConfig(pictures=False)
+    )[2]
     fitted = [c["fitted_rotvec"] for c in doc["cameras"].values()]
-    return {"scene": name, "rows": rows, "extract_s": extract_s, "calibrate_s": calibrate_s,
-            "applied": doc["applied"], "part": doc["summary"]["part"], "sees_depth": doc["decision"]["sees_depth"],
-            "explained": doc["explained"], "fitted_max_deg": max(sum(v * v for v in r) ** 0.5 for r in fitted) * 57.2958,
-            "warnings": doc["warnings"], "pairs": doc["pairs"]}
+    return {
+        "scene": name,
+        "rows": rows,
+        "extract_s": extract_s,
+        "calibrate_s": calibrate_s,
+        "applied": doc["applied"],
+        "part": doc["summary"]["part"],
+        "sees_depth": doc["decision"]["sees_depth"],
+        "explained": doc["explained"],
+        "fitted_max_deg": max(sum(v * v for v in r) ** 0.5 for r in fitted) * 57.2958,
+        "warnings": doc["warnings"],
+        "pairs": doc["pairs"],
+    }
 
 
 def table(results: list[dict]) -> str:
     lines = ["| scene | recipe | points | median abs rel | p95 abs rel |", "|---|---|---|---|---|"]
     for r in results:
         for recipe, s in r["rows"].items():
-            lines.append(f"| {r['scene']} | {recipe} | {s['points']} | {s['median_abs_rel']:.4f} | "
-                         f"{s['p95_abs_rel']:.4f} |")
-    lines += ["", "| scene | applied | part | check sees depth | fitted max deg | common rotation deg | "
-              "common share | calibrate / extract-matches |", "|---|---|---|---|---|---|---|---|"]
+            lines.append(
+                f"| {r['scene']} | {recipe} | {s['points']} | {s['median_abs_rel']:.4f} | "
+                f"{s['p95_abs_rel']:.4f} |"
+            )
+    lines += [
+        "",
+        "| scene | applied | part | check sees depth | fitted max deg | common rotation deg | "
+        "common share | calibrate / extract-matches |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in results:
         e = r["explained"]
-        lines.append(f"| {r['scene']} | {r['applied']} | {r['part'] or '-'} | {r['sees_depth']} | "
-                     f"{r['fitted_max_deg']:.2f} | {e['common_deg']:.2f} | {e['share']:.0%} | "
-                     f"{r['calibrate_s']:.1f} s / {r['extract_s']:.1f} s = {r['calibrate_s'] / r['extract_s']:.0%} |")
-    lines += ["", "Which model explains each scene (held-out residual spread, px; fewest parameters within 5% of "
-              "the best wins):", "", "| scene | measured on | model | parameters | held-out spread px | fitted |",
-              "|---|---|---|---|---|---|"]
+        lines.append(
+            f"| {r['scene']} | {r['applied']} | {r['part'] or '-'} | {r['sees_depth']} | "
+            f"{r['fitted_max_deg']:.2f} | {e['common_deg']:.2f} | {e['share']:.0%} | "
+            f"{r['calibrate_s']:.1f} s / {r['extract_s']:.1f} s = "
+            f"{r['calibrate_s'] / r['extract_s']:.0%} |"
+        )
+    lines += [
+        "",
+        "Which model explains each scene (held-out residual spread, px; fewest parameters within "
+        "5% of "
+        "the best wins):",
+        "",
+        "| scene | measured on | model | parameters | held-out spread px | fitted |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in results:
         e = r["explained"]
         for name, mod in e.get("models", {}).items():
-            fitted = (f"{mod['degrees']:.2f} deg" if "degrees" in mod else
-                      ", ".join(f"{v:+.1f}" for v in mod["dt_ms"]) + " ms" if "dt_ms" in mod else
-                      ", ".join(f"{v:+.3f}" for v in mod["dt_frames"]) + " frames" if "dt_frames" in mod else "")
+            fitted = (
+                f"{mod['degrees']:.2f} deg"
+                if "degrees" in mod
+                else ", ".join(f"{v:+.1f}" for v in mod["dt_ms"]) + " ms"
+                if "dt_ms" in mod
+                else ", ".join(f"{v:+.3f}" for v in mod["dt_frames"]) + " frames"
+                if "dt_frames" in mod
+                else ""
+            )
             mark = " (verdict)" if name == e.get("verdict") else ""
             spread = mod["held_out_spread_px"]
-            lines.append(f"| {r['scene']} | {e.get('measured_on')} | {name}{mark} | {mod['parameters']} | "
-                         f"{'-' if spread is None else f'{spread:.3f}'} | {fitted} |")
+            lines.append(
+                f"| {r['scene']} | {e.get('measured_on')} | {name}{mark} | {mod['parameters']} | "
+                f"{'-' if spread is None else f'{spread:.3f}'} | {fitted} |"
+            )
         if "trigger offsets" in e and isinstance(e["trigger offsets"], str):
             lines.append(f"| {r['scene']} | | trigger offsets | | | {e['trigger offsets']} |")
     for r in results:
@@ -109,13 +150,25 @@ def table(results: list[dict]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--realdata", type=Path, default=Path(os.environ.get("SFM_PSEUDO_REALDATA",
-                                                                         REPO.parent / "shared" / "realdata")))
-    ap.add_argument("--scenes", nargs="+", default=["ddad", "pandaset"], choices=["ddad", "pandaset"])
+    ap.add_argument(
+        "--realdata",
+        type=Path,
+        default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
+    )
+    ap.add_argument(
+        "--scenes", nargs="+", default=["ddad", "pandaset"], choices=["ddad", "pandaset"]
+    )
     ap.add_argument("--markdown", type=Path, default=None, help="also write the tables here")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the results")
-    ap.add_argument("--readme", type=Path, default=None, help="fill this document's generated summary block")
-    ap.add_argument("--from-json", type=Path, default=None, help="print (and write) the tables of an earlier --out")
+    ap.add_argument(
+        "--readme", type=Path, default=None, help="fill this document's generated summary block"
+    )
+    ap.add_argument(
+        "--from-json",
+        type=Path,
+        default=None,
+        help="print (and write) the tables of an earlier --out",
+    )
     args = ap.parse_args()
     print(f"machine: {machine()}")
     if args.from_json:
@@ -123,8 +176,10 @@ def main() -> None:
     else:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
-            results = [run_scene(name, path, gamma, tmp) for name, (path, gamma) in manifests(args.realdata, tmp,
-                                                                                                args.scenes).items()]
+            results = [
+                run_scene(name, path, gamma, tmp)
+                for name, (path, gamma) in manifests(args.realdata, tmp, args.scenes).items()
+            ]
     text = table(results)
     print(text)
     if args.out:
@@ -136,20 +191,38 @@ def main() -> None:
 
 
 def summary(results: list[dict], args) -> str:
-    lines = ["`.venv/bin/python benchmarks/bench_calibration_real.py --readme README.md` (LiDAR ground truth; "
-             "points at median abs rel):", "",
-             "| real scene | default | --no-calibrate | paper recipe | calibration | one rig rotation in the fit | "
-             "explained by (held-out spread, px) |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "`.venv/bin/python benchmarks/bench_calibration_real.py --readme README.md` (LiDAR ground "
+        "truth; "
+        "points at median abs rel):",
+        "",
+        "| real scene | default | --no-calibrate | paper recipe | calibration | one rig rotation "
+        "in the fit | "
+        "explained by (held-out spread, px) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in results:
         cells = [f"{s['points']:,} @ {s['median_abs_rel']:.4f}" for s in r["rows"].values()]
         e = r["explained"]
-        what = ("applied" if r["part"] == "all" else f"{r['part']} part applied") if r["applied"] else "refused"
+        what = (
+            ("applied" if r["part"] == "all" else f"{r['part']} part applied")
+            if r["applied"]
+            else "refused"
+        )
         models = e.get("models", {})
-        verdict = ", ".join(f"{'**' + n + '**' if n == e.get('verdict') else n} {m['held_out_spread_px']:.2f}"
-                            for n, m in models.items() if m["held_out_spread_px"] is not None) or "-"
+        verdict = (
+            ", ".join(
+                f"{'**' + n + '**' if n == e.get('verdict') else n} {m['held_out_spread_px']:.2f}"
+                for n, m in models.items()
+                if m["held_out_spread_px"] is not None
+            )
+            or "-"
+        )
         common = f"{e['share']:.0%} ({e['common_deg']:.2f} deg)"
-        lines.append(f"| {r['scene']} | {' | '.join(cells)} | {what} | {common} | {verdict} (on "
-                     f"{e.get('measured_on')}) |")
+        lines.append(
+            f"| {r['scene']} | {' | '.join(cells)} | {what} | {common} | {verdict} (on "
+            f"{e.get('measured_on')}) |"
+        )
     return "\n".join(lines)
 
 

@@ -60,13 +60,21 @@ def colmap_known_poses(manifest: Path, work: Path) -> dict:
     db = work / "database.db"
     root = m.image_root
     rel = {(fr.id, c): fr.images[c].relative_to(root).as_posix() for fr in m.frames for c in m.ring}
-    for c in m.ring:  # one PINHOLE camera per ring camera, with its K (COLMAP's pixel centres: +0.5)
+    # one PINHOLE camera per ring camera, with its K (COLMAP's pixel centres: +0.5)
+    for c in m.ring:
         K = m.cameras[c].K
-        reader = pycolmap.ImageReaderOptions(camera_model="PINHOLE",
-                                             camera_params=f"{K[0, 0]},{K[1, 1]},{K[0, 2] + 0.5},{K[1, 2] + 0.5}")
-        pycolmap.extract_features(db, root, image_names=[rel[(fr.id, c)] for fr in m.frames],
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                  device=pycolmap.Device.cpu)
+        reader = pycolmap.ImageReaderOptions(
+            camera_model="PINHOLE",
+            camera_params=f"{K[0, 0]},{K[1, 1]},{K[0, 2] + 0.5},{K[1, 2] + 0.5}",
+        )
+        pycolmap.extract_features(
+            db,
+            root,
+            image_names=[rel[(fr.id, c)] for fr in m.frames],
+            camera_mode=pycolmap.CameraMode.SINGLE,
+            reader_options=reader,
+            device=pycolmap.Device.cpu,
+        )
     pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
     pose = {name: (fr, c) for (fid, c), name in rel.items() for fr in m.frames if fr.id == fid}
     rec = pycolmap.Reconstruction()
@@ -79,9 +87,11 @@ def colmap_known_poses(manifest: Path, work: Path) -> dict:
     for frame in database.read_all_frames():
         image = images[next(d.id for d in frame.data_ids)]
         fr, c = pose[image.name]
-        T = np.linalg.inv(fr.world_from_camera(m.cameras[c]))  # the trivial rig's frame is its camera
-        frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(np.ascontiguousarray(T[:3, :3])),
-                                                np.ascontiguousarray(T[:3, 3]))
+        # the trivial rig's frame is its camera
+        T = np.linalg.inv(fr.world_from_camera(m.cameras[c]))
+        frame.rig_from_world = pycolmap.Rigid3d(
+            pycolmap.Rotation3d(np.ascontiguousarray(T[:3, :3])), np.ascontiguousarray(T[:3, 3])
+        )
         rec.add_frame(frame)
     for image in images.values():
         keypoints = database.read_keypoints(image.image_id)[:, :2].astype(np.float64)
@@ -91,16 +101,27 @@ def colmap_known_poses(manifest: Path, work: Path) -> dict:
     out = work / "sparse"
     out.mkdir()
     result = pycolmap.triangulate_points(rec, db, root, out)
-    return {"points": result.num_points3D(), "observations": sum(p.track.length() for p in result.points3D.values())}
+    return {
+        "points": result.num_points3D(),
+        "observations": sum(p.track.length() for p in result.points3D.values()),
+    }
 
 
 def our_points(out: Path) -> int:
-    return sum(s["stats"].get("points", 0) for s in json.loads((out / "triangulate_report.json").read_text())["scenes"])
+    return sum(
+        s["stats"].get("points", 0)
+        for s in json.loads((out / "triangulate_report.json").read_text())["scenes"]
+    )
 
 
 def table(rows: list[tuple[str, float, str]], machine: str) -> str:
     base = next(t for name, t, _ in rows if name.startswith("COLMAP"))
-    lines = [f"machine: {machine}", "", "| command | wall s (median) | / COLMAP | points |", "|---|---|---|---|"]
+    lines = [
+        f"machine: {machine}",
+        "",
+        "| command | wall s (median) | / COLMAP | points |",
+        "|---|---|---|---|",
+    ]
     lines += [f"| {name} | {t:.2f} | {t / base:.2f}x | {points} |" for name, t, points in rows]
     return "\n".join(lines)
 
@@ -111,7 +132,9 @@ def main() -> None:
     ap.add_argument("--size", default="640x384")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--markdown", type=Path, default=None, help="also write the table here")
-    ap.add_argument("--colmap-only", nargs=2, type=Path, metavar=("MANIFEST", "WORK"), help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--colmap-only", nargs=2, type=Path, metavar=("MANIFEST", "WORK"), help=argparse.SUPPRESS
+    )
     args = ap.parse_args()
     if args.colmap_only:  # the COLMAP row's own process (timed from outside, import included)
         print(json.dumps(colmap_known_poses(*args.colmap_only)))
@@ -119,40 +142,82 @@ def main() -> None:
     exe = str(REPO / ".venv" / "bin" / "sfm-pseudo")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        subprocess.run([exe, "make-synthetic", str(tmp / "scene"), "--frames", str(args.frames), "--size", args.size,
-                        "--seed", "7"], check=True, capture_output=True)
+        subprocess.run(
+            [
+                exe,
+                "make-synthetic",
+                str(tmp / "scene"),
+                "--frames",
+                str(args.frames),
+                "--size",
+                args.size,
+                "--seed",
+                "7",
+            ],
+            check=True,
+            capture_output=True,
+        )
         manifest, out = tmp / "scene" / "manifest.json", tmp / "out"
         fresh = lambda: shutil.rmtree(out, ignore_errors=True)  # noqa: E731
         extract = [exe, "extract-matches", str(manifest), "--out", str(out)]
         triangulate = [exe, "triangulate", str(manifest), "--out", str(out)]
         rows = [("sfm-pseudo --help", timed([exe, "--help"], args.repeats), "")]
         t_extract = timed(extract, args.repeats, before=fresh)
-        t_tri = timed(triangulate, args.repeats, before=lambda: (fresh(), subprocess.run(extract, check=True,
-                                                                                          capture_output=True)))
+        t_tri = timed(
+            triangulate,
+            args.repeats,
+            before=lambda: (fresh(), subprocess.run(extract, check=True, capture_output=True)),
+        )
         points = our_points(out)
-        rows += [("extract-matches", t_extract, ""), ("triangulate", t_tri, str(points)),
-                 ("extract-matches + triangulate", t_extract + t_tri, f"{points} (pseudo-depth points)")]
-        colmap = [sys.executable, str(Path(__file__).resolve()), "--colmap-only", str(manifest), str(tmp / "colmap")]
+        rows += [
+            ("extract-matches", t_extract, ""),
+            ("triangulate", t_tri, str(points)),
+            ("extract-matches + triangulate", t_extract + t_tri, f"{points} (pseudo-depth points)"),
+        ]
+        colmap = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--colmap-only",
+            str(manifest),
+            str(tmp / "colmap"),
+        ]
         t_colmap = timed(colmap, args.repeats)
-        got = json.loads(subprocess.run(colmap, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
-        rows.append(("COLMAP known poses (pycolmap SIFT, exhaustive matching, triangulate_points)", t_colmap,
-                     f"{got['points']} 3D points, {got['observations']} observations"))
+        got = json.loads(
+            subprocess.run(colmap, check=True, capture_output=True, text=True).stdout.splitlines()[
+                -1
+            ]
+        )
+        rows.append(
+            (
+                "COLMAP known poses (pycolmap SIFT, exhaustive matching, triangulate_points)",
+                t_colmap,
+                f"{got['points']} 3D points, {got['observations']} observations",
+            )
+        )
     machine = f"{_cpu_name()}, {_cores()} cores, Python {platform.python_version()}"
     text = table(rows, machine)
     print(text)
     if args.markdown:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout
-        head = (f"# Fixed costs on a {args.frames * 6}-image {args.size} street\n\nWritten by "
-                f"`benchmarks/bench_fixed_costs.py --frames {args.frames} --size {args.size} --repeats {args.repeats}` "
-                f"at commit {commit.strip()} on {_dt.date.today().isoformat()}.\n\n")
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO
+        ).stdout
+        head = (
+            f"# Fixed costs on a {args.frames * 6}-image {args.size} street\n\nWritten by "
+            f"`benchmarks/bench_fixed_costs.py --frames {args.frames} --size {args.size} --repeats "
+            f"{args.repeats}` "
+            f"at commit {commit.strip()} on {_dt.date.today().isoformat()}.\n\n"
+        )
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
         args.markdown.write_text(head + text + "\n")
 
 
 def _cpu_name() -> str:
     try:
-        return next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                    if ln.startswith("model name"))
+        return next(
+            ln.split(":", 1)[1].strip()
+            for ln in Path("/proc/cpuinfo").read_text().splitlines()
+            if ln.startswith("model name")
+        )
     except (OSError, StopIteration):
         return platform.processor() or platform.machine()
 

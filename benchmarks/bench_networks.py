@@ -28,8 +28,12 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from depth_train.networks import ModelConfig, SurroundDepthModel  # noqa: E402
 
-VARIANTS = (("baseline (no CVT)", {"cvt": False}), ("CVT Z=8, all levels", {}),
-            ("CVT Z=8, levels 2-4", {"cvt_levels": (2, 3, 4)}), ("CVT Z=2, all levels", {"cvt_depth": 2}))
+VARIANTS = (
+    ("baseline (no CVT)", {"cvt": False}),
+    ("CVT Z=8, all levels", {}),
+    ("CVT Z=8, levels 2-4", {"cvt_levels": (2, 3, 4)}),
+    ("CVT Z=2, all levels", {"cvt_depth": 2}),
+)
 
 
 def depth_params(model) -> float:
@@ -55,9 +59,14 @@ def adam_steps(model: torch.nn.Module, repeat: int) -> dict[str, float]:
     params = list(model.parameters())
     for p in params:
         p.grad = torch.randn_like(p)
-    optimizers = {name: torch.optim.Adam(params, lr=1e-4, **kw)
-                  for name, kw in (("per-tensor", {"foreach": False}), ("foreach", {"foreach": True}),
-                                   ("fused", {"fused": True}))}
+    optimizers = {
+        name: torch.optim.Adam(params, lr=1e-4, **kw)
+        for name, kw in (
+            ("per-tensor", {"foreach": False}),
+            ("foreach", {"foreach": True}),
+            ("fused", {"fused": True}),
+        )
+    }
     best = {k: float("inf") for k in optimizers}
     for _ in range(repeat):
         for k, opt in optimizers.items():
@@ -78,7 +87,10 @@ def box_means(repeat: int) -> dict[tuple[int, int], dict[str, float]]:
     for H, W in ((96, 160), (192, 320)):
         x = torch.rand(6, 15, H + 2, W + 2, requires_grad=True)
         box = torch.full((15, 1, 3, 3), 1 / 9)
-        ways = {"avg_pool2d": lambda: F.avg_pool2d(x, 3, 1), "depthwise conv": lambda: F.conv2d(x, box, groups=15)}
+        ways = {
+            "avg_pool2d": lambda: F.avg_pool2d(x, 3, 1),
+            "depthwise conv": lambda: F.conv2d(x, box, groups=15),
+        }
         assert torch.allclose(ways["avg_pool2d"](), ways["depthwise conv"](), atol=1e-6)
         best = dict.fromkeys(ways, float("inf"))
         for _ in range(repeat):
@@ -97,31 +109,49 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores ({args.threads} torch threads), "
-          f"torch {torch.__version__}, 6 views, batch 1, best of {args.repeat} interleaved rounds")
-    print(f"{'size':>8} | {'precision':>9} | {'model':<22} | {'forward s':>9} | {'x baseline':>10} | "
-          f"{'depth params M':>14}")
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores ({args.threads} torch threads), "
+        f"torch {torch.__version__}, 6 views, batch 1, best of {args.repeat} interleaved rounds"
+    )
+    print(
+        f"{'size':>8} | {'precision':>9} | {'model':<22} | {'forward s':>9} | {'x baseline':>10} | "
+        f"{'depth params M':>14}"
+    )
     for H, W in ((192, 320), (384, 640)):
         for precision in ("fp32", "bf16"):
-            models = {name: SurroundDepthModel(ModelConfig(height=H, width=W, precision=precision, **kw)).eval()
-                      for name, kw in VARIANTS}
+            models = {
+                name: SurroundDepthModel(
+                    ModelConfig(height=H, width=W, precision=precision, **kw)
+                ).eval()
+                for name, kw in VARIANTS
+            }
             times = interleaved(models, torch.rand(1, 6, 3, H, W), args.repeat)
             base = times[VARIANTS[0][0]]
             for name, t in times.items():
-                print(f"{W}x{H:<4} | {precision:>9} | {name:<22} | {t:9.3f} | {t / base:10.2f} | "
-                      f"{depth_params(models[name]):14.1f}")
+                print(
+                    f"{W}x{H:<4} | {precision:>9} | {name:<22} | {t:9.3f} | {t / base:10.2f} | "
+                    f"{depth_params(models[name]):14.1f}"
+                )
     print(f"\n{'encoders':>9} | {'params M':>8} | {'Adam':<10} | {'step ms':>7} | {'x fused':>7}")
     for depth in (18, 34):  # at the training benchmarks' 160x96, CVT depth 1
-        model = SurroundDepthModel(ModelConfig(height=96, width=160, cvt_depth=1, encoder_depth=depth,
-                                               pose_encoder_depth=depth))
+        model = SurroundDepthModel(
+            ModelConfig(
+                height=96, width=160, cvt_depth=1, encoder_depth=depth, pose_encoder_depth=depth
+            )
+        )
         n = sum(p.numel() for p in model.parameters()) / 1e6
         times = adam_steps(model, args.repeat)
         for name, t in times.items():
-            print(f"ResNet-{depth:<2} | {n:8.1f} | {name:<10} | {t * 1000:7.1f} | {t / times['fused']:7.2f}")
+            print(
+                f"ResNet-{depth:<2} | {n:8.1f} | {name:<10} | {t * 1000:7.1f} | "
+                f"{t / times['fused']:7.2f}"
+            )
     print(f"\n{'size':>8} | {'SSIM 3x3 means':<14} | {'fwd+bwd ms':>10} | {'x conv':>6}")
     for (H, W), times in box_means(args.repeat).items():
         for name, t in times.items():
-            print(f"{W}x{H:<4} | {name:<14} | {t * 1000:10.1f} | {t / times['depthwise conv']:6.2f}")
+            print(
+                f"{W}x{H:<4} | {name:<14} | {t * 1000:10.1f} | {t / times['depthwise conv']:6.2f}"
+            )
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory of the run: {peak:.0f} MB")
 

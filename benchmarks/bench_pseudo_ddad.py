@@ -32,12 +32,29 @@ from sfm_pseudo.triangulate import triangulate  # noqa: E402
 ROWS = [
     ("paper recipe, gamma 1 px", "paper", TRIANGULATE["paper"]),
     ("paper recipe, gamma 3 px", "paper", dataclasses.replace(TRIANGULATE["paper"], gamma=3.0)),
-    ("ours, gamma 3, pairs, no calib.", "overlap", dataclasses.replace(TRIANGULATE["default"], calibrate=False,
-                                                                       tracks=False, gamma=3.0, max_reproj=2.0)),
-    ("ours, given calibration", "overlap", dataclasses.replace(TRIANGULATE["default"], calibrate=False)),
-    ("ours, pairs (no tracks)", "overlap", dataclasses.replace(TRIANGULATE["default"], tracks=False)),
+    (
+        "ours, gamma 3, pairs, no calib.",
+        "overlap",
+        dataclasses.replace(
+            TRIANGULATE["default"], calibrate=False, tracks=False, gamma=3.0, max_reproj=2.0
+        ),
+    ),
+    (
+        "ours, given calibration",
+        "overlap",
+        dataclasses.replace(TRIANGULATE["default"], calibrate=False),
+    ),
+    (
+        "ours, pairs (no tracks)",
+        "overlap",
+        dataclasses.replace(TRIANGULATE["default"], tracks=False),
+    ),
     ("ours (default)", "overlap", TRIANGULATE["default"]),
-    ("ours + sigma/z <= 0.05", "overlap", dataclasses.replace(TRIANGULATE["default"], max_rel_sigma=0.05)),
+    (
+        "ours + sigma/z <= 0.05",
+        "overlap",
+        dataclasses.replace(TRIANGULATE["default"], max_rel_sigma=0.05),
+    ),
 ]
 
 
@@ -48,7 +65,10 @@ def main() -> None:
     if args.realdata:
         os.environ["SFM_PSEUDO_REALDATA"] = str(args.realdata.resolve())
     manifest = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores; DDAD scene_02, 18 images, LiDAR r = 2 window")
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores; DDAD scene_02, 18 images, LiDAR r "
+        "= 2 window"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         outs = {}
         for preset in ("paper", "overlap"):
@@ -56,8 +76,11 @@ def main() -> None:
             outs[preset] = Path(tmp) / preset
             extract_matches(manifest, outs[preset], EXTRACT[preset])
             print(f"extract-matches --preset {preset}: {time.perf_counter() - t0:.1f} s")
-        head = (f"{'recipe':<32} | {'points':>6} | {'scored':>6} | {'med absrel':>10} | {'mean absrel':>11} | "
-                f"{'d<1.25':>6} | {'>10%':>6} | {'x points':>8}")
+        head = (
+            f"{'recipe':<32} | {'points':>6} | {'scored':>6} | {'med absrel':>10} | "
+            f"{'mean absrel':>11} | "
+            f"{'d<1.25':>6} | {'>10%':>6} | {'x points':>8}"
+        )
         print("\n" + head + "\n" + "-" * len(head))
         base = None
         quartiles = {}
@@ -68,18 +91,30 @@ def main() -> None:
             import json
 
             quartiles[name] = json.loads(path.read_text())["sigma_quartiles"]
-            print(f"{name:<32} | {s['points']:6d} | {s['scored']:6d} | {s['median_abs_rel']:10.3f} | "
-                  f"{s['mean_abs_rel']:11.3f} | {s['delta_1_25']:6.3f} | {s['frac_abs_rel_gt_0_1']:6.3f} | "
-                  f"{s['points'] / base:7.2f}x")
+            print(
+                f"{name:<32} | {s['points']:6d} | {s['scored']:6d} | {s['median_abs_rel']:10.3f} | "
+                f"{s['mean_abs_rel']:11.3f} | {s['delta_1_25']:6.3f} | "
+                f"{s['frac_abs_rel_gt_0_1']:6.3f} | "
+                f"{s['points'] / base:7.2f}x"
+            )
             if stats.get("calibration"):
                 c = stats["calibration"]
-                print(f"{'':<32}   (calibration applied: {c['applied']}, largest correction "
-                      f"{c['max_correction_deg']:.3f} deg, held-out spread {c['held_out_spread_px']} px)")
-        print("\nsigma quartiles of 'ours (default)' (sigma / depth predicted; median abs rel measured)")
+                print(
+                    f"{'':<32}   (calibration applied: {c['applied']}, largest correction "
+                    f"{c['max_correction_deg']:.3f} deg, held-out spread {c['held_out_spread_px']} "
+                    "px)"
+                )
+        print(
+            "\nsigma quartiles of 'ours (default)' (sigma / depth predicted; median abs rel "
+            "measured)"
+        )
         print(f"{'quartile':>8} | {'points':>6} | {'pred. sigma/z':>13} | {'med absrel':>10}")
         for q in quartiles["ours (default)"]:
-            print(f"{q['quartile']:>8} | {q['points']:6d} | {q['median_predicted_rel_sigma']:13.4f} | "
-                  f"{q['median_abs_rel']:10.3f}")
+            print(
+                f"{q['quartile']:>8} | {q['points']:6d} | {q['median_predicted_rel_sigma']:13.4f} "
+                "| "
+                f"{q['median_abs_rel']:10.3f}"
+            )
 
 
 if __name__ == "__main__":

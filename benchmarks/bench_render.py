@@ -13,7 +13,14 @@ import os
 import platform
 import time
 
-from sfm_pseudo.synthetic import SURROUND, intrinsics, make_world, render, rig_from_cam, world_from_rig
+from sfm_pseudo.synthetic import (
+    SURROUND,
+    intrinsics,
+    make_world,
+    render,
+    rig_from_cam,
+    world_from_rig,
+)
 
 
 def time_sample(width: int, height: int, repeat: int) -> tuple[float, float]:
@@ -25,7 +32,14 @@ def time_sample(width: int, height: int, repeat: int) -> tuple[float, float]:
         t0 = time.perf_counter()
         wr = world_from_rig(0)
         for spec in SURROUND:
-            render(world, intrinsics(spec, width, height), wr @ rig_from_cam(spec), width, height, world_from_rig=wr)
+            render(
+                world,
+                intrinsics(spec, width, height),
+                wr @ rig_from_cam(spec),
+                width,
+                height,
+                world_from_rig=wr,
+            )
         best = min(best, time.perf_counter() - t0)
     return t_world, best
 
@@ -34,11 +48,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
-    print(f"{'size':>10} | {'world build s':>13} | {'6 images s':>10} | {'per image s':>11} | {'Mpix/s':>6}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, python "
+        f"{platform.python_version()}"
+    )
+    print(
+        f"{'size':>10} | {'world build s':>13} | {'6 images s':>10} | {'per image s':>11} | "
+        f"{'Mpix/s':>6}"
+    )
     for w, h in [(320, 192), (640, 384), (1936, 1216)]:
         t_world, t = time_sample(w, h, args.repeat if w < 1000 else 1)
-        print(f"{w}x{h:<5} | {t_world:13.3f} | {t:10.3f} | {t / 6:11.3f} | {6 * w * h / t / 1e6:6.2f}")
+        print(
+            f"{w}x{h:<5} | {t_world:13.3f} | {t:10.3f} | {t / 6:11.3f} | {6 * w * h / t / 1e6:6.2f}"
+        )
 
 
 if __name__ == "__main__":

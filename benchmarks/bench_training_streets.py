@@ -1,6 +1,7 @@
 """How many training streets does the SfM-learned scale need to hold on a street it has not seen?
 
-    .venv/bin/python benchmarks/bench_training_streets.py [--sets 11,12x8 11,12,14,15x5 11,12,14,15,19,20x4]
+    .venv/bin/python benchmarks/bench_training_streets.py \
+        [--sets 11,12x8 11,12,14,15x5 11,12,14,15,19,20x4]
         [--epochs 16] [--held-out 13 16 17 18] [--track-weight 10] [--seed 0] [--out rows.json]
 
 Each --sets entry is STREETS x FRAMES: the synthetic streets (world seeds) to pretrain on and
@@ -98,8 +99,10 @@ def main() -> None:
                 f"--sets {streets}: {sorted(set(streets) & set(args.held_out))} is also held out"
             )
     print(
-        f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}; 160x96, ResNet-34 "
-        f"(random init), CVT depth 1, {args.epochs} epochs, track weight {args.track_weight}, seed {args.seed}"
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}; "
+        "160x96, ResNet-34 "
+        f"(random init), CVT depth 1, {args.epochs} epochs, track weight {args.track_weight}, seed "
+        f"{args.seed}"
     )
     model = ModelConfig(height=96, width=160, cvt_depth=1, encoder_depth=34, pose_encoder_depth=34)
     rows = []
@@ -149,7 +152,8 @@ def print_table(rows: list[dict], held_out: list[int]) -> None:
     for r in rows:
         held = [r["held_out"][s] for s in held_out]
         cells = " | ".join(f"{h['abs_rel']:13.3f} / {h['scale']:.3f}" for h in held)
-        mean = f"{np.mean([h['abs_rel'] for h in held]):.3f} / {np.mean([h['scale'] for h in held]):.3f}"
+        mean_abs_rel, mean_scale = (np.mean([h[k] for h in held]) for k in ("abs_rel", "scale"))
+        mean = f"{mean_abs_rel:.3f} / {mean_scale:.3f}"
         scales = [t["scale"] for t in r["train"].values()]
         label = f"{len(r['streets'])} x {r['frames']} frames"
         print(

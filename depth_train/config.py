@@ -23,7 +23,8 @@ class ModelConfig:
     num_views: int = 6
     height: int = 384
     width: int = 640
-    encoder_depth: int = 34  # 18 or 34 (the recipe: 34, ImageNet weights via TrainConfig.encoder_weights)
+    # 18 or 34 (the recipe: 34, ImageNet weights via TrainConfig.encoder_weights)
+    encoder_depth: int = 34
     cvt: bool = True
     cvt_levels: tuple[int, ...] = (0, 1, 2, 3, 4)
     cvt_depth: int = 8  # Z, transformer blocks per level (the paper's 8)
@@ -38,7 +39,8 @@ class ModelConfig:
     # None: the recipe's start (disparity 0.5, a fraction of a metre); a number: start from this
     # depth everywhere (a departure: the disparity bias is set so)
     init_depth: float | None = None
-    precision: str = "fp32"  # fp32 | bf16 (autocast of the convolutions and attention; heads in fp32)
+    # fp32 | bf16 (autocast of the convolutions and attention; heads in fp32)
+    precision: str = "fp32"
     joint_pose: bool = True
     pose_encoder_depth: int = 34
     scales: tuple[int, ...] = field(default=(0, 1, 2, 3))
@@ -48,24 +50,49 @@ class ModelConfig:
             raise ValueError(f"image size {self.width}x{self.height} must be a multiple of 32")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got '{self.precision}'")
-        _check(self, {
-            "height": (self.height >= MIN_SIZE, f">= {MIN_SIZE}"), "width": (self.width >= MIN_SIZE, f">= {MIN_SIZE}"),
-            "num_views": (self.num_views >= 1, ">= 1"),
-            "encoder_depth": (self.encoder_depth in ENCODER_DEPTHS, "18 or 34"),
-            "pose_encoder_depth": (self.pose_encoder_depth in ENCODER_DEPTHS, "18 or 34"),
-            "cvt_depth": (self.cvt_depth >= 1, ">= 1"), "cvt_head_dim": (self.cvt_head_dim >= 1, ">= 1"),
-            "cvt_levels": (_distinct_in(self.cvt_levels, range(5), empty=True), "distinct levels of 0-4"),
-            "cvt_grid": (self.cvt_grid is None or (len(self.cvt_grid) == 2 and all(_int(g) and g >= 1
-                                                                                   for g in self.cvt_grid)),
-                         "null or two integers >= 1"),
-            "scales": (_distinct_in(self.scales, range(4)) and 0 in self.scales, "distinct scales of 0-3, with 0"),
-            "min_depth": (_finite(self.min_depth) and self.min_depth > 0, "finite and > 0"),
-            "max_depth": (_finite(self.max_depth) and self.max_depth > self.min_depth, "finite and > min_depth"),
-            "focal_scale": (self.focal_scale is None or (_finite(self.focal_scale) and self.focal_scale > 0),
-                            "null or finite and > 0"),
-            "init_depth": (self.init_depth is None or (_finite(self.init_depth) and
-                                                       self.min_depth < self.init_depth < self.max_depth),
-                           "null or between min_depth and max_depth")})
+        _check(
+            self,
+            {
+                "height": (self.height >= MIN_SIZE, f">= {MIN_SIZE}"),
+                "width": (self.width >= MIN_SIZE, f">= {MIN_SIZE}"),
+                "num_views": (self.num_views >= 1, ">= 1"),
+                "encoder_depth": (self.encoder_depth in ENCODER_DEPTHS, "18 or 34"),
+                "pose_encoder_depth": (self.pose_encoder_depth in ENCODER_DEPTHS, "18 or 34"),
+                "cvt_depth": (self.cvt_depth >= 1, ">= 1"),
+                "cvt_head_dim": (self.cvt_head_dim >= 1, ">= 1"),
+                "cvt_levels": (
+                    _distinct_in(self.cvt_levels, range(5), empty=True),
+                    "distinct levels of 0-4",
+                ),
+                "cvt_grid": (
+                    self.cvt_grid is None
+                    or (len(self.cvt_grid) == 2 and all(_int(g) and g >= 1 for g in self.cvt_grid)),
+                    "null or two integers >= 1",
+                ),
+                "scales": (
+                    _distinct_in(self.scales, range(4)) and 0 in self.scales,
+                    "distinct scales of 0-3, with 0",
+                ),
+                "min_depth": (_finite(self.min_depth) and self.min_depth > 0, "finite and > 0"),
+                "max_depth": (
+                    _finite(self.max_depth) and self.max_depth > self.min_depth,
+                    "finite and > min_depth",
+                ),
+                "focal_scale": (
+                    self.focal_scale is None
+                    or (_finite(self.focal_scale) and self.focal_scale > 0),
+                    "null or finite and > 0",
+                ),
+                "init_depth": (
+                    self.init_depth is None
+                    or (
+                        _finite(self.init_depth)
+                        and self.min_depth < self.init_depth < self.max_depth
+                    ),
+                    "null or between min_depth and max_depth",
+                ),
+            },
+        )
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -98,8 +125,11 @@ def _int(x) -> bool:
 
 
 def _distinct_in(values, allowed, *, empty: bool = False) -> bool:
-    return (empty or len(values) > 0) and all(_int(v) and v in allowed for v in values) and \
-        len(set(values)) == len(values)
+    return (
+        (empty or len(values) > 0)
+        and all(_int(v) and v in allowed for v in values)
+        and len(set(values)) == len(values)
+    )
 
 
 def _check(cfg, checks: dict[str, tuple[bool, str]]) -> None:
@@ -118,7 +148,8 @@ class TrainConfig:
     lr: float = 1e-4
     lr_step: int = 15  # epochs between learning-rate decays (x lr_gamma)
     lr_gamma: float = 0.1
-    warmup_steps: int = 0  # > 0: the learning rate ramps up linearly over the first steps (a departure)
+    # > 0: the learning rate ramps up linearly over the first steps (a departure)
+    warmup_steps: int = 0
     seed: int = 0
     device: str = "cpu"
     num_workers: int = 0
@@ -126,27 +157,37 @@ class TrainConfig:
     # the scales. pretrain: temporal + pseudo_weight x pseudo-depth L1 + smoothness; finetune:
     # temporal + spatial_weight x spatial + smoothness.
     pseudo_weight: float = 0.1
-    finetune_pseudo_weight: float = 0.0  # > 0: finetuning keeps this x the pseudo-depth L1 (a departure)
-    # the kept term (finetune_pseudo_weight > 0; at 0 there is none to shape) compares only the shape
-    # (log depth up to each image's scale, losses.shape_depth_loss): the photometric losses set the scale
+    # > 0: finetuning keeps this x the pseudo-depth L1 (a departure)
+    finetune_pseudo_weight: float = 0.0
+    # the kept term (finetune_pseudo_weight > 0; at 0 there is none to shape) compares only the
+    # shape (log depth up to each image's scale, losses.shape_depth_loss): the photometric losses
+    # set the scale
     finetune_pseudo_shape: bool = False
     sigma_weighting: bool = False  # weight pseudo points by 1 / sigma (a departure)
     spatial_weight: float = 0.075
-    spatial_norm: str = "all"  # the recipe's mean over all pixels; "valid": over the overlap (a departure)
+    # the recipe's mean over all pixels; "valid": over the overlap (a departure)
+    spatial_norm: str = "all"
     temporal_weight: float = 1.0
-    jitter: float = 0.5  # probability of a colour jitter of the networks' input (never of the loss images)
-    gt_poses: bool = False  # temporal warps with the manifest's world poses, not the pose network (an oracle)
-    encoder_weights: str | None = None  # torchvision ResNet state dict for both encoders; None = random init
-    track_weight: float = 0.0  # > 0: supervise the motion with the pseudo points' temporal tracks (a departure)
+    # probability of a colour jitter of the networks' input (never of the loss images)
+    jitter: float = 0.5
+    # temporal warps with the manifest's world poses, not the pose network (an oracle)
+    gt_poses: bool = False
+    # torchvision ResNet state dict for both encoders; None = random init
+    encoder_weights: str | None = None
+    # > 0: supervise the motion with the pseudo points' temporal tracks (a departure)
+    track_weight: float = 0.0
     # Start an untrained depth head at the training frames' median pseudo depth instead of the
-    # recipe's disparity 0.5 (a fraction of a metre), from which some seeds never climb (a departure)
+    # recipe's disparity 0.5 (a fraction of a metre), from which some seeds never climb (a
+    # departure)
     init_depth_from_pseudo: bool = False
     velocity_weight: float = 0.0  # > 0: supervise the predicted camera travel with the world poses
     # (PackNet-SfM's velocity loss; not in SurroundDepth's recipe, off by default)
     save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
-    keep_checkpoints: int = 0  # > 0: only the newest epoch checkpoints are kept (each holds the optimizer)
+    # > 0: only the newest epoch checkpoints are kept (each holds the optimizer)
+    keep_checkpoints: int = 0
     sync_bn: bool = False  # under torchrun: batch-norm statistics over the global batch (CUDA only)
-    tensorboard: bool = False  # RUN/tensorboard/: losses and diagnostics every log_every steps, depth images an epoch
+    # RUN/tensorboard/: losses and diagnostics every log_every steps, depth images an epoch
+    tensorboard: bool = False
     log_every: int = 10  # steps between TensorBoard scalars
     model: ModelConfig = field(default_factory=lambda: ModelConfig(height=192, width=320))
 
@@ -154,18 +195,39 @@ class TrainConfig:
         if self.stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got '{self.stage}'")
         if self.spatial_norm not in SPATIAL_NORMS:
-            raise ValueError(f"spatial_norm must be one of {SPATIAL_NORMS}, got '{self.spatial_norm}'")
+            raise ValueError(
+                f"spatial_norm must be one of {SPATIAL_NORMS}, got '{self.spatial_norm}'"
+            )
         if not 0 <= self.jitter <= 1:
             raise ValueError(f"jitter is a probability, got {self.jitter}")
-        weights = ("pseudo_weight", "finetune_pseudo_weight", "spatial_weight", "temporal_weight", "track_weight",
-                   "velocity_weight")
-        _check(self, {"epochs": (self.epochs >= 1, ">= 1"), "batch_size": (self.batch_size >= 1, ">= 1"),
-                      "lr": (_finite(self.lr) and self.lr > 0, "finite and > 0"), "lr_step": (self.lr_step >= 1, ">= 1"),
-                      "lr_gamma": (_finite(self.lr_gamma) and 0 < self.lr_gamma <= 1, "in (0, 1]"),
-                      "warmup_steps": (self.warmup_steps >= 0, ">= 0"), "seed": (self.seed >= 0, ">= 0"),
-                      "num_workers": (self.num_workers >= 0, ">= 0"), "save_every": (self.save_every >= 1, ">= 1"),
-                      "keep_checkpoints": (self.keep_checkpoints >= 0, ">= 0"), "log_every": (self.log_every >= 1, ">= 1"),
-                      **{w: (_finite(getattr(self, w)) and getattr(self, w) >= 0, "finite and >= 0") for w in weights}})
+        weights = (
+            "pseudo_weight",
+            "finetune_pseudo_weight",
+            "spatial_weight",
+            "temporal_weight",
+            "track_weight",
+            "velocity_weight",
+        )
+        _check(
+            self,
+            {
+                "epochs": (self.epochs >= 1, ">= 1"),
+                "batch_size": (self.batch_size >= 1, ">= 1"),
+                "lr": (_finite(self.lr) and self.lr > 0, "finite and > 0"),
+                "lr_step": (self.lr_step >= 1, ">= 1"),
+                "lr_gamma": (_finite(self.lr_gamma) and 0 < self.lr_gamma <= 1, "in (0, 1]"),
+                "warmup_steps": (self.warmup_steps >= 0, ">= 0"),
+                "seed": (self.seed >= 0, ">= 0"),
+                "num_workers": (self.num_workers >= 0, ">= 0"),
+                "save_every": (self.save_every >= 1, ">= 1"),
+                "keep_checkpoints": (self.keep_checkpoints >= 0, ">= 0"),
+                "log_every": (self.log_every >= 1, ">= 1"),
+                **{
+                    w: (_finite(getattr(self, w)) and getattr(self, w) >= 0, "finite and >= 0")
+                    for w in weights
+                },
+            },
+        )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -189,8 +251,9 @@ class TrainConfig:
         base = base if base is not None else cls()
         out = _typed_fields(cls, d, "")
         if "model" in out:
-            out["model"] = ModelConfig.from_dict({**asdict(base.model), **_typed_fields(ModelConfig, out["model"],
-                                                                                        "model.")})
+            out["model"] = ModelConfig.from_dict(
+                {**asdict(base.model), **_typed_fields(ModelConfig, out["model"], "model.")}
+            )
         return replace(base, **out)
 
 
@@ -198,7 +261,10 @@ def _typed_fields(cls, d, where: str) -> dict:
     """The fields of dataclass `cls` in `d`, each of its default's type (ints pass for floats,
     lists for tuples; fields whose default is None or a dataclass are not checked here)."""
     if not isinstance(d, dict):
-        raise ValueError(f"{where or 'config'}: expected a JSON object of {cls.__name__} fields, got {type(d).__name__}")
+        raise ValueError(
+            f"{where or 'config'}: expected a JSON object of {cls.__name__} fields, got "
+            f"{type(d).__name__}"
+        )
     defaults = cls() if cls is not ModelConfig else ModelConfig(height=192, width=320)
     out = {}
     for key, value in d.items():
@@ -224,6 +290,13 @@ def _typed_fields(cls, d, where: str) -> dict:
 # recipe = SurroundDepth's, faithfully; metric = the departures that keep and improve the scale in
 # benchmarks/bench_training_recipe.py (the pose supervised by the pseudo tracks, a warm-up, a start
 # at the pseudo depths, finetuning that keeps the pseudo depths' shape but not their scale).
-PRESETS = {"recipe": TrainConfig(),
-           "metric": TrainConfig(track_weight=10.0, warmup_steps=100, init_depth_from_pseudo=True,
-                                 finetune_pseudo_weight=0.5, finetune_pseudo_shape=True)}
+PRESETS = {
+    "recipe": TrainConfig(),
+    "metric": TrainConfig(
+        track_weight=10.0,
+        warmup_steps=100,
+        init_depth_from_pseudo=True,
+        finetune_pseudo_weight=0.5,
+        finetune_pseudo_shape=True,
+    ),
+}

@@ -25,7 +25,9 @@ def save_history_plot(history: list[dict], path: Path) -> Path | None:
 
     epochs = [h["epoch"] for h in history]
     losses = [k for k in history[-1] if k not in SCALES and k != "epoch"]
-    fig, axes = plt.subplots(1, len(losses) + 1, figsize=(3.2 * (len(losses) + 1), 3.0), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(losses) + 1, figsize=(3.2 * (len(losses) + 1), 3.0), squeeze=False
+    )
     for ax, key in zip(axes[0], losses):
         values = [h.get(key, math.nan) for h in history]
         ax.plot(epochs, values, marker=".")

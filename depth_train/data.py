@@ -38,7 +38,13 @@ import h5py
 import numpy as np
 import torch
 
-from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, calibration_path, check_pseudo_depth, open_cache, pseudo_depth_path
+from sfm_pseudo.cache import (
+    PSEUDO_DEPTH_FORMAT,
+    calibration_path,
+    check_pseudo_depth,
+    open_cache,
+    pseudo_depth_path,
+)
 from sfm_pseudo.geometry import relative_pose, scale_intrinsics
 from sfm_pseudo.images import read_image, read_mask
 from sfm_pseudo.manifest import Manifest, load_manifest
@@ -52,26 +58,43 @@ class DataConfig:
     jitter: float = 0.0  # probability of a colour jitter of the network input of a sample
     min_angle: float = 0.0  # drop pseudo points below this triangulation angle (degrees)
     max_reproj: float | None = None  # ... or above this reprojection error (px)
-    image_cache: int = 1024  # decoded, resized images kept per process (uint8; each is read 3x an epoch)
+    # decoded, resized images kept per process (uint8; each is read 3x an epoch)
+    image_cache: int = 1024
 
 
 class SurroundDataset(torch.utils.data.Dataset):
-    def __init__(self, manifests: list[str | Path], *, pseudo_dir: str | Path | None = None,
-                 cfg: DataConfig = DataConfig(), seed: int = 0, calibration_dir: str | Path | None = None):
+    def __init__(
+        self,
+        manifests: list[str | Path],
+        *,
+        pseudo_dir: str | Path | None = None,
+        cfg: DataConfig = DataConfig(),
+        seed: int = 0,
+        calibration_dir: str | Path | None = None,
+    ):
         self.cfg, self.seed = cfg, seed
         self.epoch = 0  # set by the trainer: augmentation is drawn per (seed, epoch, sample)
         self.scenes: list[Manifest] = [load_manifest(p, check_images=False) for p in manifests]
-        self.pseudo = [None if pseudo_dir is None else pseudo_depth_path(pseudo_dir, m.scene) for m in self.scenes]
+        self.pseudo = [
+            None if pseudo_dir is None else pseudo_depth_path(pseudo_dir, m.scene)
+            for m in self.scenes
+        ]
         for m, path in zip(self.scenes, self.pseudo):
             if path is not None:
-                with open_cache(path, PSEUDO_DEPTH_FORMAT, manifest=m) as f:  # fail early, with the file named
-                    check_pseudo_depth(f, m)  # every value checked once here, not in an epoch's step
+                # fail early, with the file named
+                with open_cache(path, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
+                    # every value checked once here, not in an epoch's step
+                    check_pseudo_depth(f, m)
         cal_dir = calibration_dir if calibration_dir is not None else pseudo_dir
-        self.rotations = [_scene_rotations(m, cal_dir) for m in self.scenes]  # (N, 3, 3) per scene, ring order
+        # (N, 3, 3) per scene, ring order
+        self.rotations = [_scene_rotations(m, cal_dir) for m in self.scenes]
         # Targets: frames with a previous and a next frame.
-        self.index = [(s, t) for s, m in enumerate(self.scenes) for t in range(1, len(m.frames) - 1)]
+        self.index = [
+            (s, t) for s, m in enumerate(self.scenes) for t in range(1, len(m.frames) - 1)
+        ]
         self._handles: dict[int, h5py.File] = {}
-        self._images: OrderedDict[Path, torch.Tensor] = OrderedDict()  # LRU, at most cfg.image_cache
+        # LRU, at most cfg.image_cache
+        self._images: OrderedDict[Path, torch.Tensor] = OrderedDict()
 
     def __len__(self) -> int:
         return len(self.index)
@@ -125,9 +148,14 @@ class SurroundDataset(torch.utils.data.Dataset):
             m = self.scenes[s]
             cams = [m.cameras[c] for c in m.ring]
             points = self._points(self._h5(s), m.frames[t].id, cams)
-            factor = np.ones((len(cams), 1)) if focal_scale is None else np.array(
-                [[c.K[0, 0] * reference_width / c.width / focal_scale] for c in cams])
-            depths.append((points["pseudo_depth"].numpy() / factor)[points["pseudo_weight"].numpy() > 0])
+            factor = (
+                np.ones((len(cams), 1))
+                if focal_scale is None
+                else np.array([[c.K[0, 0] * reference_width / c.width / focal_scale] for c in cams])
+            )
+            depths.append(
+                (points["pseudo_depth"].numpy() / factor)[points["pseudo_weight"].numpy() > 0]
+            )
         depth = np.concatenate(depths) if depths else np.zeros(0)
         return float(np.median(depth)) if depth.size else None
 
@@ -138,25 +166,40 @@ class SurroundDataset(torch.utils.data.Dataset):
         H, W = self.cfg.height, self.cfg.width
         jitter = self._jitter(i)
         frames = {"images": m.frames[t], "prev": m.frames[t - 1], "next": m.frames[t + 1]}
-        sample = {k: torch.stack([self._image(fr.images[c.name]) for c in cams]) for k, fr in frames.items()}
+        sample = {
+            k: torch.stack([self._image(fr.images[c.name]) for c in cams])
+            for k, fr in frames.items()
+        }
         for k in frames:
             sample[f"{k}_aug"] = sample[k] if jitter is None else _jittered(sample[k], jitter)
-        sample["K"] = torch.tensor(np.stack([scale_intrinsics(c.K, W / c.width, H / c.height) for c in cams]),
-                                   dtype=torch.float32)
+        sample["K"] = torch.tensor(
+            np.stack([scale_intrinsics(c.K, W / c.width, H / c.height) for c in cams]),
+            dtype=torch.float32,
+        )
         R = self.rotations[s]
         rig_from_cam = np.stack([_rotated(c.rig_from_cam, R[k]) for k, c in enumerate(cams)])
         sample["rig_from_cam"] = torch.tensor(rig_from_cam, dtype=torch.float32)
         nbrs, valid = ring_neighbours(m)
         frame = m.frames[t]
-        world = [_rotated(frame.world_from_camera(c), R[k]) if frame.world_from_camera(c) is not None
-                 else rig_from_cam[k] for k, c in enumerate(cams)]
+        world = [
+            _rotated(frame.world_from_camera(c), R[k])
+            if frame.world_from_camera(c) is not None
+            else rig_from_cam[k]
+            for k, c in enumerate(cams)
+        ]
         sample["neighbours"] = torch.tensor(nbrs)
         sample["nbr_valid"] = torch.tensor(valid)
-        sample["nbr_from_cam"] = torch.tensor(np.stack([[relative_pose(world[k], world[j]) for j in nbrs[k]]
-                                                        for k in range(len(cams))]), dtype=torch.float32)
+        sample["nbr_from_cam"] = torch.tensor(
+            np.stack(
+                [[relative_pose(world[k], world[j]) for j in nbrs[k]] for k in range(len(cams))]
+            ),
+            dtype=torch.float32,
+        )
         sample["masks"] = torch.stack([self._mask(c) for c in cams])
-        sample["travel"] = torch.tensor([[self._travel(frame, frames[k], c) for c in cams] for k in ("prev", "next")],
-                                        dtype=torch.float32)
+        sample["travel"] = torch.tensor(
+            [[self._travel(frame, frames[k], c) for c in cams] for k in ("prev", "next")],
+            dtype=torch.float32,
+        )
         sample.update(self._true_motion(m, t, cams, R))
         if self.pseudo[s] is not None:
             sample.update(self._points(self._h5(s), frame.id, cams))
@@ -165,15 +208,20 @@ class SurroundDataset(torch.utils.data.Dataset):
 
     @staticmethod
     def _travel(frame, other, cam) -> float:  # the centres: the calibration's rotation leaves them
-        """How far the camera moved between the two frames (m, from the world poses; NaN without)."""
+        """How far the camera moved between the two frames (m, from the world poses; NaN
+        without)."""
         a, b = frame.world_from_camera(cam), other.world_from_camera(cam)
-        return float("nan") if a is None or b is None else float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+        return (
+            float("nan") if a is None or b is None else float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+        )
 
     def _jitter(self, i: int) -> np.ndarray | None:
-        rng = np.random.default_rng((self.seed, self.epoch, i))  # new colours every epoch, same on every rank
+        # new colours every epoch, same on every rank
+        rng = np.random.default_rng((self.seed, self.epoch, i))
         if rng.random() >= self.cfg.jitter:
             return None
-        return rng.uniform([0.8, 0.8, -0.05], [1.2, 1.2, 0.05])  # brightness, contrast, colour shift
+        # brightness, contrast, colour shift
+        return rng.uniform([0.8, 0.8, -0.05], [1.2, 1.2, 0.05])
 
     @staticmethod
     def _true_motion(m: Manifest, t: int, cams, R: np.ndarray) -> dict[str, torch.Tensor]:
@@ -185,7 +233,11 @@ class SurroundDataset(torch.utils.data.Dataset):
             for k, c in enumerate(cams):
                 a, b = m.frames[t].world_from_camera(c), m.frames[s].world_from_camera(c)
                 valid &= a is not None and b is not None
-                poses.append(np.eye(4) if a is None or b is None else relative_pose(_rotated(a, R[k]), _rotated(b, R[k])))
+                poses.append(
+                    np.eye(4)
+                    if a is None or b is None
+                    else relative_pose(_rotated(a, R[k]), _rotated(b, R[k]))
+                )
             out[key] = torch.tensor(np.stack(poses), dtype=torch.float32)
         out["gt_pose_valid"] = torch.tensor(valid)
         return out
@@ -211,23 +263,31 @@ class SurroundDataset(torch.utils.data.Dataset):
                 keep &= g["reproj"] <= self.cfg.max_reproj
             idx = np.flatnonzero(keep)
             if len(idx) > P:  # deterministic subsample
-                idx = np.sort(np.random.default_rng((self.seed, k, len(idx))).choice(idx, P, replace=False))
-            uv[k, :len(idx)] = self._scaled(g["uv"][idx], cam)
-            depth[k, :len(idx)] = g["depth"][idx]
-            sigma[k, :len(idx)] = g["sigma"][idx]
-            weight[k, :len(idx)] = 1.0
+                idx = np.sort(
+                    np.random.default_rng((self.seed, k, len(idx))).choice(idx, P, replace=False)
+                )
+            uv[k, : len(idx)] = self._scaled(g["uv"][idx], cam)
+            depth[k, : len(idx)] = g["depth"][idx]
+            sigma[k, : len(idx)] = g["sigma"][idx]
+            weight[k, : len(idx)] = 1.0
             if "track" in g:
-                track[k, :len(idx)] = g["track"][idx]
-        return {"pseudo_uv": torch.from_numpy(uv), "pseudo_depth": torch.from_numpy(depth),
-                "pseudo_sigma": torch.from_numpy(sigma), "pseudo_weight": torch.from_numpy(weight),
-                "pseudo_track": torch.from_numpy(track)}
+                track[k, : len(idx)] = g["track"][idx]
+        return {
+            "pseudo_uv": torch.from_numpy(uv),
+            "pseudo_depth": torch.from_numpy(depth),
+            "pseudo_sigma": torch.from_numpy(sigma),
+            "pseudo_weight": torch.from_numpy(weight),
+            "pseudo_track": torch.from_numpy(track),
+        }
 
     def _scaled(self, uv: np.ndarray, cam) -> np.ndarray:
         """Original-image pixels (P, 2) -> training-size pixels (pixel-centre convention)."""
         sx, sy = self.cfg.width / cam.width, self.cfg.height / cam.height
         return np.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], 1)
 
-    def _track_partners(self, f: h5py.File, m: Manifest, t: int, cams, track: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _track_partners(
+        self, f: h5py.File, m: Manifest, t: int, cams, track: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
         """Where each pseudo point's track is seen by the same camera at t-1 and t+1:
         `track_uv` (N, 2, P, 2) training-size pixels and `track_weight` (N, 2, P), 1 where it is
         (a temporal correspondence whose 3D point the pseudo depth fixes in metres)."""
@@ -240,15 +300,22 @@ class SurroundDataset(torch.utils.data.Dataset):
                 if g is None or "track" not in g:
                     continue
                 g = _image_points(f, m.frames[s].id, cam.name, ("uv", "track"))
-                common, mine_at, theirs_at = np.intersect1d(track[k].numpy(), g["track"], return_indices=True)
-                ok = common >= 0  # -1: padding or a point without a track; a track has one keypoint per image
+                common, mine_at, theirs_at = np.intersect1d(
+                    track[k].numpy(), g["track"], return_indices=True
+                )
+                # -1: padding or a point without a track; a track has one keypoint per image
+                ok = common >= 0
                 uv[k, side, mine_at[ok]] = self._scaled(g["uv"][theirs_at[ok]], cam)
                 weight[k, side, mine_at[ok]] = 1.0
         return {"track_uv": torch.from_numpy(uv), "track_weight": torch.from_numpy(weight)}
 
 
-def _image_points(f: h5py.File, frame_id: str, camera: str,
-                  fields: tuple[str, ...] = ("uv", "depth", "sigma", "angle", "reproj", "track")) -> dict:
+def _image_points(
+    f: h5py.File,
+    frame_id: str,
+    camera: str,
+    fields: tuple[str, ...] = ("uv", "depth", "sigma", "angle", "reproj", "track"),
+) -> dict:
     """One image's point fields, read in a training step: the whole cache was checked once when
     the dataset opened it (cache.check_pseudo_depth), so not again here."""
     g = f[f"{frame_id}/{camera}"]

@@ -43,7 +43,9 @@ class Distributed:
     def collective_device(self) -> torch.device:
         """Where tensors of a collective must live: NCCL reduces only CUDA tensors (this
         process's GPU), gloo CPU tensors."""
-        return torch.device("cuda", self.local_rank) if self.backend == "nccl" else torch.device("cpu")
+        return (
+            torch.device("cuda", self.local_rank) if self.backend == "nccl" else torch.device("cpu")
+        )
 
     def barrier(self) -> None:
         if self.enabled:
@@ -54,7 +56,9 @@ class Distributed:
         if not self.enabled or not values:
             return values
         keys = sorted(values)
-        t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=self.collective_device)
+        t = torch.tensor(
+            [values[k] for k in keys], dtype=torch.float64, device=self.collective_device
+        )
         dist.all_reduce(t)
         return {k: float(v) / self.world_size for k, v in zip(keys, t)}
 
@@ -79,11 +83,17 @@ def check_device(name: str) -> torch.device:
     try:
         device = torch.device(name)
     except (RuntimeError, TypeError) as exc:
-        raise InputError("--device", name, f"not a torch device ({str(exc).splitlines()[0][:120]})") from None
+        raise InputError(
+            "--device", name, f"not a torch device ({str(exc).splitlines()[0][:120]})"
+        ) from None
     if device.type == "cuda":
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if count == 0:
-            raise InputError("--device", name, "CUDA is not available on this machine (this torch build or driver)")
+            raise InputError(
+                "--device",
+                name,
+                "CUDA is not available on this machine (this torch build or driver)",
+            )
         if device.index is not None and device.index >= count:
             raise InputError("--device", name, f"this machine has {count} CUDA device(s)")
     elif device.type == "mps" and not torch.backends.mps.is_available():

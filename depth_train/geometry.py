@@ -21,14 +21,21 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
 def skew(v: torch.Tensor) -> torch.Tensor:
     """(*, 3) -> (*, 3, 3) cross-product matrices."""
     z = torch.zeros_like(v[..., 0])
-    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1),
-                        torch.stack([v[..., 2], z, -v[..., 0]], -1),
-                        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+    return torch.stack(
+        [
+            torch.stack([z, -v[..., 2], v[..., 1]], -1),
+            torch.stack([v[..., 2], z, -v[..., 0]], -1),
+            torch.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
 
 
 def pose_from_vector(axis_angle: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
     """(*, 3), (*, 3) -> (*, 4, 4) rigid transforms [R(axis_angle) | translation]."""
-    T = torch.zeros(axis_angle.shape[:-1] + (4, 4), dtype=axis_angle.dtype, device=axis_angle.device)
+    T = torch.zeros(
+        axis_angle.shape[:-1] + (4, 4), dtype=axis_angle.dtype, device=axis_angle.device
+    )
     T[..., :3, :3] = axis_angle_to_matrix(axis_angle)
     T[..., :3, 3] = translation
     T[..., 3, 3] = 1.0
@@ -37,9 +44,14 @@ def pose_from_vector(axis_angle: torch.Tensor, translation: torch.Tensor) -> tor
 
 def pixel_grid(height: int, width: int, *, device=None, dtype=torch.float32) -> torch.Tensor:
     """(3, H*W) homogeneous pixel centres [u, v, 1] in row-major order."""
-    v, u = torch.meshgrid(torch.arange(height, device=device, dtype=dtype),
-                          torch.arange(width, device=device, dtype=dtype), indexing="ij")
-    return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(height * width, device=device, dtype=dtype)])
+    v, u = torch.meshgrid(
+        torch.arange(height, device=device, dtype=dtype),
+        torch.arange(width, device=device, dtype=dtype),
+        indexing="ij",
+    )
+    return torch.stack(
+        [u.reshape(-1), v.reshape(-1), torch.ones(height * width, device=device, dtype=dtype)]
+    )
 
 
 def backproject(depth: torch.Tensor, inv_K: torch.Tensor) -> torch.Tensor:

@@ -38,43 +38,70 @@ KITTI_SCALE = 256.0  # depth PNG units per metre
 COLOR_MAX_DEPTH = 80.0  # m: the far end of the colour scale
 
 
-def predict_frames(model, manifest: Manifest, frames: list[Frame], *, device: str = "cpu") -> np.ndarray:
+def predict_frames(
+    model, manifest: Manifest, frames: list[Frame], *, device: str = "cpu"
+) -> np.ndarray:
     """Metric depth (F, N, H, W) float32 of every ring camera of `frames` (one forward pass of
     the batch), resized to the original image size."""
     cfg = model.cfg
     cams = [manifest.cameras[c] for c in manifest.ring]
-    x = torch.stack([torch.stack([network_input(fr.images[c.name], cfg.width, cfg.height) for c in cams])
-                     for fr in frames]).to(device)
-    K = torch.tensor(np.stack([scale_intrinsics(c.K, cfg.width / c.width, cfg.height / c.height) for c in cams]),
-                     dtype=torch.float32, device=device).expand(len(frames), -1, -1, -1)
+    x = torch.stack(
+        [
+            torch.stack([network_input(fr.images[c.name], cfg.width, cfg.height) for c in cams])
+            for fr in frames
+        ]
+    ).to(device)
+    K = torch.tensor(
+        np.stack([scale_intrinsics(c.K, cfg.width / c.width, cfg.height / c.height) for c in cams]),
+        dtype=torch.float32,
+        device=device,
+    ).expand(len(frames), -1, -1, -1)
     with torch.no_grad():
         depth = model.depth(model(x)[0], K)[:, :, 0].cpu().numpy()
-    return np.stack([np.stack([cv2.resize(d, (c.width, c.height), interpolation=cv2.INTER_LINEAR)
-                               for d, c in zip(frame, cams)]) for frame in depth])
+    return np.stack(
+        [
+            np.stack(
+                [
+                    cv2.resize(d, (c.width, c.height), interpolation=cv2.INTER_LINEAR)
+                    for d, c in zip(frame, cams)
+                ]
+            )
+            for frame in depth
+        ]
+    )
 
 
 def batches(m: Manifest, size: int) -> Iterator[list[Frame]]:
     for k in range(0, len(m.frames), size):
-        yield list(m.frames[k:k + size])
+        yield list(m.frames[k : k + size])
 
 
 def outputs(out: Path, m: Manifest, frame: Frame, *, ply: bool) -> list[Path]:
     """The files predict writes for one frame."""
     folder = Path(out) / m.scene / frame.id
-    files = [folder / f"{c}{suffix}" for c in m.ring for suffix in (".npy", "_depth.png", "_color.png")]
+    files = [
+        folder / f"{c}{suffix}" for c in m.ring for suffix in (".npy", "_depth.png", "_color.png")
+    ]
     return files + ([folder / "surround.ply"] if ply else [])
 
 
-def write_frame(out: Path, m: Manifest, frame: Frame, depth: np.ndarray, *, ply: bool,
-                max_depth: float) -> list[Path]:
+def write_frame(
+    out: Path, m: Manifest, frame: Frame, depth: np.ndarray, *, ply: bool, max_depth: float
+) -> list[Path]:
     """Write one frame's depth maps (N, H, W), pictures and (ply) point cloud; their paths."""
     folder = Path(out) / m.scene / frame.id
     written = []
     for name, d in zip(m.ring, depth):
-        written.append(_write(folder / f"{name}.npy", lambda f, d=d: np.save(f, d.astype(np.float32))))
+        written.append(
+            _write(folder / f"{name}.npy", lambda f, d=d: np.save(f, d.astype(np.float32)))
+        )
         png = np.clip(np.rint(d * KITTI_SCALE), 0, 65535).astype(np.uint16)
-        written.append(_write(folder / f"{name}_depth.png", lambda f, png=png: f.write(_encode(png))))
-        written.append(_write(folder / f"{name}_color.png", lambda f, d=d: f.write(_encode(colorize(d)))))
+        written.append(
+            _write(folder / f"{name}_depth.png", lambda f, png=png: f.write(_encode(png)))
+        )
+        written.append(
+            _write(folder / f"{name}_color.png", lambda f, d=d: f.write(_encode(colorize(d))))
+        )
     if ply:
         points, colors = surround_points(m, frame, depth, max_depth=max_depth)
         written.append(_write(folder / "surround.ply", lambda f: write_ply(f, points, colors)))
@@ -82,22 +109,30 @@ def write_frame(out: Path, m: Manifest, frame: Frame, depth: np.ndarray, *, ply:
 
 
 def colorize(depth: np.ndarray, max_depth: float = COLOR_MAX_DEPTH) -> np.ndarray:
-    """(H, W) metres -> (H, W, 3) BGR uint8, turbo from red (near) to blue (max_depth and beyond)."""
+    """(H, W) metres -> (H, W, 3) BGR uint8, turbo from red (near) to blue (max_depth and
+    beyond)."""
     level = np.clip(255.0 * (1.0 - depth / max_depth), 0, 255).astype(np.uint8)
     return cv2.applyColorMap(level, cv2.COLORMAP_TURBO)
 
 
-def surround_points(m: Manifest, frame: Frame, depth: np.ndarray, *, stride: int = 4,
-                    max_depth: float = COLOR_MAX_DEPTH) -> tuple[np.ndarray, np.ndarray]:
+def surround_points(
+    m: Manifest,
+    frame: Frame,
+    depth: np.ndarray,
+    *,
+    stride: int = 4,
+    max_depth: float = COLOR_MAX_DEPTH,
+) -> tuple[np.ndarray, np.ndarray]:
     """Every `stride`-th pixel of each camera lifted by its depth into the rig frame (the
     manifest's T_rig_from_cam): points (P, 3) float32 metres and colours (P, 3) uint8 RGB."""
     points, colors = [], []
     for name, d in zip(m.ring, depth):
         cam = m.cameras[name]
-        v, u = np.mgrid[0:cam.height:stride, 0:cam.width:stride].reshape(2, -1)
+        v, u = np.mgrid[0 : cam.height : stride, 0 : cam.width : stride].reshape(2, -1)
         z = d[v, u].astype(np.float64)
         ok = (z > 0) & (z < max_depth)
-        rays = np.linalg.solve(cam.K, np.stack([u[ok], v[ok], np.ones(ok.sum())]))  # (3, P) at z = 1
+        # (3, P) at z = 1
+        rays = np.linalg.solve(cam.K, np.stack([u[ok], v[ok], np.ones(ok.sum())]))
         X = cam.rig_from_cam[:3, :3] @ (rays * z[ok]) + cam.rig_from_cam[:3, 3:]
         points.append(X.T.astype(np.float32))
         colors.append(read_image(frame.images[name])[v[ok], u[ok]])
@@ -106,15 +141,26 @@ def surround_points(m: Manifest, frame: Frame, depth: np.ndarray, *, stride: int
 
 def write_ply(f, points: np.ndarray, colors: np.ndarray) -> None:
     """A binary little-endian PLY of (P, 3) float32 points with (P, 3) uint8 RGB colours."""
-    vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
-                                          ("blue", "u1")])
+    vertex = np.empty(
+        len(points),
+        dtype=[
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+        ],
+    )
     for k, axis in enumerate("xyz"):
         vertex[axis] = points[:, k]
     for k, channel in enumerate(("red", "green", "blue")):
         vertex[channel] = colors[:, k]
-    header = ("ply\nformat binary_little_endian 1.0\ncomment sfm-pseudo predict: rig frame, metres\n"
-              f"element vertex {len(vertex)}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment sfm-pseudo predict: rig frame, metres\n"
+        f"element vertex {len(vertex)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
     f.write(header.encode("ascii"))
     f.write(vertex.tobytes())
 
@@ -132,9 +178,17 @@ def _write(path: Path, fill) -> Path:
     return path
 
 
-def predict_checkpoint(checkpoint: Path, manifests: list[Path], out: Path, *, batch_size: int = 4,
-                       ply: bool = False, device: str = "cpu", overwrite: bool = False,
-                       progress: bool | None = None) -> dict:
+def predict_checkpoint(
+    checkpoint: Path,
+    manifests: list[Path],
+    out: Path,
+    *,
+    batch_size: int = 4,
+    ply: bool = False,
+    device: str = "cpu",
+    overwrite: bool = False,
+    progress: bool | None = None,
+) -> dict:
     """The `predict` verb: every input checked first (InputError, nothing written), then the
     depth of every frame of the manifests under OUT's lock, and OUT/predict_report.json."""
     from sfm_pseudo.run import check_writable, load_manifests
@@ -148,25 +202,46 @@ def predict_checkpoint(checkpoint: Path, manifests: list[Path], out: Path, *, ba
     model = model_from_checkpoint(checkpoint).to(device)
     check_views(model, loaded, checkpoint, "MANIFESTS")
     report_path = Path(out) / "predict_report.json"
-    files = [p for m in loaded for fr in m.frames for p in outputs(out, m, fr, ply=ply)] + [report_path]
+    files = [p for m in loaded for fr in m.frames for p in outputs(out, m, fr, ply=ply)] + [
+        report_path
+    ]
     check_replaceable(files, out, overwrite=overwrite)
     t0, scenes = time.perf_counter(), {}
     with output_lock(out, "predict"):
         claim(files, out)
-        bar = tqdm(total=sum(len(m.frames) for m in loaded), desc="predict", unit="frame",
-                   disable=None if progress is None else not progress)
+        bar = tqdm(
+            total=sum(len(m.frames) for m in loaded),
+            desc="predict",
+            unit="frame",
+            disable=None if progress is None else not progress,
+        )
         for m in loaded:
             medians = []
             for frames in batches(m, batch_size):
                 for frame, depth in zip(frames, predict_frames(model, m, frames, device=device)):
-                    write_frame(out, m, frame, depth, ply=ply, max_depth=min(model.cfg.max_depth, COLOR_MAX_DEPTH))
+                    write_frame(
+                        out,
+                        m,
+                        frame,
+                        depth,
+                        ply=ply,
+                        max_depth=min(model.cfg.max_depth, COLOR_MAX_DEPTH),
+                    )
                     medians.append(float(np.median(depth)))
                 bar.update(len(frames))
-            scenes[m.scene] = {"frames": len(m.frames), "images": len(m.frames) * len(m.ring),
-                               "median_depth_m": float(np.median(medians)) if medians else None}
+            scenes[m.scene] = {
+                "frames": len(m.frames),
+                "images": len(m.frames) * len(m.ring),
+                "median_depth_m": float(np.median(medians)) if medians else None,
+            }
         bar.close()
-        report = {"checkpoint": str(checkpoint), "out": str(out), "ply": ply,
-                  "seconds": round(time.perf_counter() - t0, 3), "scenes": scenes}
+        report = {
+            "checkpoint": str(checkpoint),
+            "out": str(out),
+            "ply": ply,
+            "seconds": round(time.perf_counter() - t0, 3),
+            "scenes": scenes,
+        }
         write_json(report_path, report)
         record(files, out)
     return report

@@ -10,8 +10,8 @@ import contextlib
 import json
 import math
 import os
-import shutil
 import re
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator

@@ -81,8 +81,13 @@ def is_current(path: Path, *, fmt: str, config: dict, manifest_sha256: str) -> b
     """True when `path` (an HDF5 cache, or a JSON one such as calibration.json) is complete, of
     this format and release, and made with this config and manifest."""
     a = _header(Path(path))
-    return (a is not None and a.get("format") == fmt and a.get("config") == canonical(config)
-            and a.get("manifest_sha256") == manifest_sha256 and same_release(a.get("version")))
+    return (
+        a is not None
+        and a.get("format") == fmt
+        and a.get("config") == canonical(config)
+        and a.get("manifest_sha256") == manifest_sha256
+        and same_release(a.get("version"))
+    )
 
 
 def _header(path: Path) -> dict | None:
@@ -99,8 +104,15 @@ def _header(path: Path) -> dict | None:
         return None  # unreadable: redo it
 
 
-def write_cache(path: Path, *, fmt: str, config: dict, manifest_sha256: str, scene: str,
-                fill: Callable[[h5py.File], dict]) -> Path:
+def write_cache(
+    path: Path,
+    *,
+    fmt: str,
+    config: dict,
+    manifest_sha256: str,
+    scene: str,
+    fill: Callable[[h5py.File], dict],
+) -> Path:
     """Create the cache atomically: `fill(file)` writes the groups and returns stats (JSON).
 
     The file is built in memory and only its finished image is written to disk: HDF5 that
@@ -109,9 +121,16 @@ def write_cache(path: Path, *, fmt: str, config: dict, manifest_sha256: str, sce
     the old cache. A scene killed while it computes (timeout, kill -9) leaves nothing on disk.
     """
     with h5py.File(f"{scene}-{id(fill)}.h5", "w", driver="core", backing_store=False) as f:
-        f.attrs.update({"format": fmt, "version": __version__, "manifest_sha256": manifest_sha256,
-                        "config": canonical(config), "scene": scene,
-                        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")})
+        f.attrs.update(
+            {
+                "format": fmt,
+                "version": __version__,
+                "manifest_sha256": manifest_sha256,
+                "config": canonical(config),
+                "scene": scene,
+                "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            }
+        )
         stats = fill(f)
         f.attrs["stats"] = json.dumps(stats)
         f.flush()
@@ -126,8 +145,14 @@ def check_ours(path: Path) -> None:
     """CacheError unless `path` is absent or a cache this tool wrote (an HDF5 or JSON file whose
     `format` starts with "sfm-pseudo/", of any version): nothing else is ever replaced."""
     header = _header(Path(path)) if Path(path).exists() else {"format": "sfm-pseudo/"}
-    if not (header and isinstance(header.get("format"), str) and header["format"].startswith("sfm-pseudo/")):
-        raise CacheError(path, "", "exists and is not a file sfm-pseudo wrote: move it away (it is not replaced)")
+    if not (
+        header
+        and isinstance(header.get("format"), str)
+        and header["format"].startswith("sfm-pseudo/")
+    ):
+        raise CacheError(
+            path, "", "exists and is not a file sfm-pseudo wrote: move it away (it is not replaced)"
+        )
 
 
 def open_cache(path: Path, fmt: str, *, manifest=None) -> h5py.File:
@@ -154,8 +179,12 @@ def _check_header(path: Path, attrs: dict, fmt: str, manifest) -> None:
         raise CacheError(path, "format", f"expected '{fmt}', found '{got}'")
     version = attrs.get("version")
     if not same_release(version):
-        raise CacheError(path, "version", f"written by sfm-pseudo {version}, this is {__version__} (results may "
-                         "differ): rerun the stage that writes it")
+        raise CacheError(
+            path,
+            "version",
+            f"written by sfm-pseudo {version}, this is {__version__} (results may "
+            "differ): rerun the stage that writes it",
+        )
     if manifest is not None:
         check_made_for(path, attrs, manifest)
 
@@ -164,14 +193,23 @@ def check_made_for(path: Path, header: dict, manifest) -> None:
     """CacheError unless a cache's (or calibration.json's) header names this manifest's scene
     and its SHA-256."""
     if header.get("scene") != manifest.scene:
-        raise CacheError(path, "scene", f"made for scene '{header.get('scene')}', not '{manifest.scene}' "
-                         f"of {manifest.file}")
+        raise CacheError(
+            path,
+            "scene",
+            f"made for scene '{header.get('scene')}', not '{manifest.scene}' of {manifest.file}",
+        )
     if header.get("manifest_sha256") != manifest.sha256:
-        raise CacheError(path, "manifest_sha256", f"made from another version of the manifest ({manifest.file}); rerun the "
-                         "stages from extract-matches")
+        raise CacheError(
+            path,
+            "manifest_sha256",
+            f"made from another version of the manifest ({manifest.file}); rerun the "
+            "stages from extract-matches",
+        )
 
 
-def read_pair_matches(f: h5py.File, frame_id: str, k: int, *, gamma_px: float | None = None) -> dict:
+def read_pair_matches(
+    f: h5py.File, frame_id: str, k: int, *, gamma_px: float | None = None
+) -> dict:
     """One pair's matches from an open matches.h5: uv_src, uv_dst (M, 2), ratio, epipolar, names.
 
     gamma_px re-thresholds the stored epipolar distances (original pixels); None keeps the
@@ -182,13 +220,20 @@ def read_pair_matches(f: h5py.File, frame_id: str, k: int, *, gamma_px: float | 
     idx = g["matches"][()]
     epi = g["epipolar"][()]
     keep = g["inlier"][()] if gamma_px is None else np.all(epi <= gamma_px, axis=1)
-    return {"src": src, "dst": dst, "T": g.attrs["cam_dst_from_cam_src"],
-            "uv_src": f[image_key(frame_id, src) + "/keypoints"][()][idx[keep, 0]],
-            "uv_dst": f[image_key(frame_id, dst) + "/keypoints"][()][idx[keep, 1]],
-            "ratio": g["ratio"][()][keep], "epipolar": epi[keep]}
+    return {
+        "src": src,
+        "dst": dst,
+        "T": g.attrs["cam_dst_from_cam_src"],
+        "uv_src": f[image_key(frame_id, src) + "/keypoints"][()][idx[keep, 0]],
+        "uv_dst": f[image_key(frame_id, dst) + "/keypoints"][()][idx[keep, 1]],
+        "ratio": g["ratio"][()][keep],
+        "epipolar": epi[keep],
+    }
 
 
-def read_pseudo_depth(f: h5py.File, frame_id: str, camera: str, *, size: tuple[int, int]) -> dict[str, np.ndarray]:
+def read_pseudo_depth(
+    f: h5py.File, frame_id: str, camera: str, *, size: tuple[int, int]
+) -> dict[str, np.ndarray]:
     """One image's points from an open pseudo_depth.h5: the required fields, and the track
     fields when present, each checked (CacheError naming the file and the dataset): numeric, of
     one length N, uv (N, 2) inside the image of `size` (width, height), depth finite and
@@ -212,23 +257,40 @@ def _pseudo_fields(f: h5py.File, key: str) -> dict[str, np.ndarray]:
         raise CacheError(f.filename, f"{key}/uv", f"expected shape (N, 2), found {uv.shape}")
     for field, a in out.items():
         if a.shape[:1] != (len(uv),):
-            raise CacheError(f.filename, f"{key}/{field}", f"{a.shape[0] if a.ndim else 'no'} rows for {len(uv)} "
-                             "points of uv")
+            raise CacheError(
+                f.filename,
+                f"{key}/{field}",
+                f"{a.shape[0] if a.ndim else 'no'} rows for {len(uv)} points of uv",
+            )
         if field in ("partner", "track", "views") and not np.issubdtype(a.dtype, np.integer):
             raise CacheError(f.filename, f"{key}/{field}", f"expected integers, found {a.dtype}")
     return out
 
 
-def _check_points(f: h5py.File, key: str, out: dict[str, np.ndarray], size: tuple[int, int]) -> None:
+def _check_points(
+    f: h5py.File, key: str, out: dict[str, np.ndarray], size: tuple[int, int]
+) -> None:
     """The values' ranges: uv inside the image (OpenCV pixel centres), depth finite and > 0,
     sigma, angle and reproj finite and >= 0."""
     (w, h), uv = size, out["uv"]
     with np.errstate(invalid="ignore"):  # NaN compares False: counted below
-        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+        inside = (
+            (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+        )
     _all(f, f"{key}/uv", inside, f"pixels outside the {w}x{h} image")
-    _all(f, f"{key}/depth", np.isfinite(out["depth"]) & (out["depth"] > 0), "depths that are not finite and positive")
+    _all(
+        f,
+        f"{key}/depth",
+        np.isfinite(out["depth"]) & (out["depth"] > 0),
+        "depths that are not finite and positive",
+    )
     for field in ("sigma", "angle", "reproj"):
-        _all(f, f"{key}/{field}", np.isfinite(out[field]) & (out[field] >= 0), "values that are not finite and >= 0")
+        _all(
+            f,
+            f"{key}/{field}",
+            np.isfinite(out[field]) & (out[field] >= 0),
+            "values that are not finite and >= 0",
+        )
 
 
 def check_pseudo_depth(f: h5py.File, manifest) -> None:
@@ -243,14 +305,22 @@ def check_pseudo_depth(f: h5py.File, manifest) -> None:
 
 def _dataset(f: h5py.File, grp, key: str, field: str) -> np.ndarray:
     ds = grp[field]
-    if not isinstance(ds, h5py.Dataset) or not (np.issubdtype(ds.dtype, np.number) and ds.dtype.kind != "c"):
-        raise CacheError(f.filename, f"{key}/{field}", f"expected a real numeric dataset, found "
-                         f"{getattr(ds, 'dtype', type(ds).__name__)}")
+    if not isinstance(ds, h5py.Dataset) or not (
+        np.issubdtype(ds.dtype, np.number) and ds.dtype.kind != "c"
+    ):
+        raise CacheError(
+            f.filename,
+            f"{key}/{field}",
+            f"expected a real numeric dataset, found {getattr(ds, 'dtype', type(ds).__name__)}",
+        )
     return ds[()]
 
 
 def _all(f: h5py.File, where: str, ok: np.ndarray, what: str) -> None:
     if not np.all(ok):
         bad = int(np.count_nonzero(~ok))
-        raise CacheError(f.filename, where, f"{bad} {what} (the cache is damaged or not sfm-pseudo's: rerun "
-                         "triangulate)")
+        raise CacheError(
+            f.filename,
+            where,
+            f"{bad} {what} (the cache is damaged or not sfm-pseudo's: rerun triangulate)",
+        )

@@ -47,27 +47,58 @@ import numpy as np
 
 from . import __version__
 from .atomic import write_json
-from .cache import (MATCHES_FORMAT, calibration_path, canonical, check_made_for, check_ours, is_current, matches_path,
-                    open_cache, same_release)
-from .errors import CacheError
+from .cache import (
+    MATCHES_FORMAT,
+    calibration_path,
+    canonical,
+    check_made_for,
+    check_ours,
+    is_current,
+    matches_path,
+    open_cache,
+    same_release,
+)
+from .calibration_evidence import (
+    SAME_PLACE,
+    common_rotation,
+    depth_jacobian,
+    depth_sensitivity,
+    distinct_positions,
+    edge_depths,
+    positions,
+    ring_baseline,
+    temporal_baselines,
+)
 from .calibration_models import compare_models
-from .calibration_evidence import (SAME_PLACE, common_rotation, depth_jacobian, depth_sensitivity, distinct_positions,
-                                   edge_depths, positions, ring_baseline, temporal_baselines)
+from .errors import CacheError
 from .geometry import rotation_matrices
 from .manifest import Manifest, load_manifest
-from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph, matches_config,
-                     robust_spread, rotate_cameras, SampsonResiduals, solve_normal,
-                     triangulate_tracks)
+from .tracks import (
+    SPATIAL,
+    TEMPORAL,
+    SampsonResiduals,
+    SceneGraph,
+    connected_tracks,
+    epipolar_residuals,
+    load_graph,
+    matches_config,
+    robust_spread,
+    rotate_cameras,
+    solve_normal,
+    triangulate_tracks,
+)
 
 CALIBRATION_FORMAT = "sfm-pseudo/calibration@1"
-MAX_ROTATION_DEG = 30.0  # the largest bound a fit may have (a file could hold any: load_calibration checks it)
+# the largest bound a fit may have (a file could hold any: load_calibration checks it)
+MAX_ROTATION_DEG = 30.0
 ALGORITHM = 5  # bump when the calibration's results change for the same inputs
 
 
 @dataclass(frozen=True)
 class CalibrateConfig:
     max_rotation_deg: float = 3.0  # bound on each camera's correction
-    prior_deg: float = 1.0  # 1-sigma prior on each correction (weak: fixes only unobserved components)
+    # 1-sigma prior on each correction (weak: fixes only unobserved components)
+    prior_deg: float = 1.0
     loss_scales: tuple[float, ...] = (3.0, 1.0)  # px, Cauchy scale of each round (coarse to fine)
     holdout: float = 0.2  # fraction of tracks kept out of the fit to verify it
     min_gain: float = 0.1  # applied only if it lowers the held-out residual spread by this fraction
@@ -75,21 +106,34 @@ class CalibrateConfig:
     min_edges: int = 50  # fewer: no correction
     max_tracks: int = 1000  # multi-view tracks in the reprojection refinement
     observable_deg: float = 0.05  # correct the directions the scene measures to this 1-sigma...
-    significance: float = 3.0  # ...and, with one frame, the others whose fitted change exceeds this many sigma
+    # ...and, with one frame, the others whose fitted change exceeds this many sigma
+    significance: float = 3.0
     min_pair_matches: int = 15  # fewer matches on a pair: warned as barely overlapping
-    neutral_ratio: float = 0.1  # depth-neutral: moves depth by at most this fraction of what 1 px along the line does
-    neutral_tolerance: float = 0.5  # ...and, applied, moves the held-out depths by at most this many noise sigma
-    chi2_quantile: float = 0.999  # the correction must be significant at this level against the matching noise
-    worse_factor: float = 1.25  # a pair whose residual spread grows by this factor under the correction is dropped
+    # depth-neutral: moves depth by at most this fraction of what 1 px along the line does
+    neutral_ratio: float = 0.1
+    # ...and, applied, moves the held-out depths by at most this many noise sigma
+    neutral_tolerance: float = 0.5
+    # the correction must be significant at this level against the matching noise
+    chi2_quantile: float = 0.999
+    # a pair whose residual spread grows by this factor under the correction is dropped
+    worse_factor: float = 1.25
     seed: int = 0
 
     def __post_init__(self):
-        checks = {"max_rotation_deg": 0 < self.max_rotation_deg <= MAX_ROTATION_DEG, "prior_deg": self.prior_deg > 0,
-                  "observable_deg": self.observable_deg > 0, "significance": self.significance >= 0,
-                  "holdout": 0 < self.holdout < 1, "min_gain": 0 <= self.min_gain < 1, "max_edges": self.max_edges >= self.min_edges > 0,
-                  "neutral_ratio": 0 <= self.neutral_ratio <= 1, "neutral_tolerance": self.neutral_tolerance >= 0,
-                  "chi2_quantile": 0 < self.chi2_quantile < 1, "worse_factor": self.worse_factor >= 1,
-                  "loss_scales": len(self.loss_scales) > 0 and all(s > 0 for s in self.loss_scales)}
+        checks = {
+            "max_rotation_deg": 0 < self.max_rotation_deg <= MAX_ROTATION_DEG,
+            "prior_deg": self.prior_deg > 0,
+            "observable_deg": self.observable_deg > 0,
+            "significance": self.significance >= 0,
+            "holdout": 0 < self.holdout < 1,
+            "min_gain": 0 <= self.min_gain < 1,
+            "max_edges": self.max_edges >= self.min_edges > 0,
+            "neutral_ratio": 0 <= self.neutral_ratio <= 1,
+            "neutral_tolerance": self.neutral_tolerance >= 0,
+            "chi2_quantile": 0 < self.chi2_quantile < 1,
+            "worse_factor": self.worse_factor >= 1,
+            "loss_scales": len(self.loss_scales) > 0 and all(s > 0 for s in self.loss_scales),
+        }
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not np.isfinite(value)):
@@ -99,8 +143,13 @@ class CalibrateConfig:
         return {**asdict(self), "loss_scales": list(self.loss_scales), "algorithm": ALGORITHM}
 
 
-def calibrate(manifest_path: Path, out_dir: Path, cfg: CalibrateConfig = CalibrateConfig(), *,
-              overwrite: bool = False) -> tuple[str, Path, dict]:
+def calibrate(
+    manifest_path: Path,
+    out_dir: Path,
+    cfg: CalibrateConfig = CalibrateConfig(),
+    *,
+    overwrite: bool = False,
+) -> tuple[str, Path, dict]:
     """Calibrate one scene from OUT/<scene>/matches.h5. Returns (status, path, stats)."""
     m = load_manifest(manifest_path, check_images=False)
     src = matches_path(out_dir, m.scene)
@@ -108,7 +157,9 @@ def calibrate(manifest_path: Path, out_dir: Path, cfg: CalibrateConfig = Calibra
     with open_cache(src, MATCHES_FORMAT, manifest=m) as mf:
         match_cfg = matches_config(mf)
         config = {"calibrate": cfg.to_dict(), "matches_config": match_cfg}
-        if not overwrite and is_current(path, fmt=CALIBRATION_FORMAT, config=config, manifest_sha256=m.sha256):
+        if not overwrite and is_current(
+            path, fmt=CALIBRATION_FORMAT, config=config, manifest_sha256=m.sha256
+        ):
             return "skipped", path, json.loads(path.read_text())["summary"]
         g = load_graph(mf, m, use_world_poses=match_cfg.get("use_world_poses", True))
     t0 = time.perf_counter()
@@ -116,8 +167,17 @@ def calibrate(manifest_path: Path, out_dir: Path, cfg: CalibrateConfig = Calibra
     doc = solve(g, m, cfg, band=band or None)
     doc["seconds"] = time.perf_counter() - t0
     check_ours(path)
-    write_json(path, {"format": CALIBRATION_FORMAT, "version": __version__, "manifest_sha256": m.sha256,
-                      "config": canonical(config), "scene": m.scene, **doc})
+    write_json(
+        path,
+        {
+            "format": CALIBRATION_FORMAT,
+            "version": __version__,
+            "manifest_sha256": m.sha256,
+            "config": canonical(config),
+            "scene": m.scene,
+            **doc,
+        },
+    )
     return "done", path, doc["summary"]
 
 
@@ -139,13 +199,26 @@ def load_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int]]:
             found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
             raise CacheError(path, "format", f"expected '{CALIBRATION_FORMAT}', found '{found}'")
         if not same_release(doc.get("version")):
-            raise CacheError(path, "version", f"written by sfm-pseudo {doc.get('version')}, this is {__version__}: "
-                             "rerun calibrate")
+            raise CacheError(
+                path,
+                "version",
+                f"written by sfm-pseudo {doc.get('version')}, this is {__version__}: "
+                "rerun calibrate",
+            )
         check_made_for(path, doc, m)
         bound = json.loads(doc["config"])["calibrate"]["max_rotation_deg"]
-        rotvec = np.array([doc["cameras"][name]["rotvec"] if doc["applied"] else [0.0, 0.0, 0.0] for name in m.ring],
-                          np.float64)
-        worse = sorted(int(k) for k, p in doc["pairs"].items() if k.isdigit() and isinstance(p, dict) and p.get("worse") is True)
+        rotvec = np.array(
+            [
+                doc["cameras"][name]["rotvec"] if doc["applied"] else [0.0, 0.0, 0.0]
+                for name in m.ring
+            ],
+            np.float64,
+        )
+        worse = sorted(
+            int(k)
+            for k, p in doc["pairs"].items()
+            if k.isdigit() and isinstance(p, dict) and p.get("worse") is True
+        )
     except (OSError, ValueError) as exc:
         raise CacheError(path, "", f"not a readable calibration ({exc})") from None
     except (KeyError, TypeError) as exc:
@@ -153,14 +226,23 @@ def load_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int]]:
     if rotvec.shape != (len(m.ring), 3) or not np.all(np.isfinite(rotvec)):
         raise CacheError(path, "cameras.*.rotvec", "not a finite 3-vector per camera")
     if not isinstance(bound, (int, float)) or not 0 < bound <= MAX_ROTATION_DEG:
-        raise CacheError(path, "config.calibrate.max_rotation_deg", f"{bound!r} is not in (0, {MAX_ROTATION_DEG:g}]")
+        raise CacheError(
+            path,
+            "config.calibrate.max_rotation_deg",
+            f"{bound!r} is not in (0, {MAX_ROTATION_DEG:g}]",
+        )
     angles = np.degrees(np.linalg.norm(rotvec, axis=1))
     if np.any(angles > bound + 1e-6):
         worst = int(np.argmax(angles))
-        raise CacheError(path, f"cameras.{m.ring[worst]}.rotvec", f"a correction of {angles[worst]:.2f} deg, over "
-                         f"the {bound:g} deg bound of its own fit")
+        raise CacheError(
+            path,
+            f"cameras.{m.ring[worst]}.rotvec",
+            f"a correction of {angles[worst]:.2f} deg, over the {bound:g} deg bound of its own fit",
+        )
     if any(k >= len(m.pairs()) for k in worse):
-        raise CacheError(path, "pairs", f"names pair {max(worse)}; the manifest has {len(m.pairs())} ring pairs")
+        raise CacheError(
+            path, "pairs", f"names pair {max(worse)}; the manifest has {len(m.pairs())} ring pairs"
+        )
     return rotation_matrices(rotvec), (worse if doc["applied"] else [])
 
 
@@ -180,7 +262,11 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     sigma of where they were. Either way the correction must be significant against the
     matching noise (`chi2_quantile`) and inside its bound."""
     C = len(m.ring)
-    keep = np.ones(len(g.edges), bool) if band is None else np.all(epipolar_residuals(g, g.world_from_cam) <= band, 1)
+    keep = (
+        np.ones(len(g.edges), bool)
+        if band is None
+        else np.all(epipolar_residuals(g, g.world_from_cam) <= band, 1)
+    )
     warnings: list[str] = []
     evidence, keep = _evidence(g, keep, warnings)
     pos = positions(g, tolerance=evidence["same_place_m"])
@@ -196,17 +282,25 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     test = np.flatnonzero((edge_track >= 0) & held & (g.kind == SPATIAL))
     identity = np.zeros((C, 3))
     if len(g.frame_ids) > 1 and not (g.kind == TEMPORAL).any():
-        warnings.append("no temporal matches (extract-matches --no-temporal, the paper preset, or a manifest "
-                        "without world poses): calibrated from the spatial ring alone, as for one frame")
+        warnings.append(
+            "no temporal matches (extract-matches --no-temporal, the paper preset, or a manifest "
+            "without world poses): calibrated from the spatial ring alone, as for one frame"
+        )
     rotvec, fit_info, directions = identity, {"rounds": []}, None
     enough = len(fit) >= cfg.min_edges
     if enough:
         rotvec, fit_info, directions = _fit(g, g.edges[fit], cfg)
-        fit_tracks = np.where(track >= 0, np.append(~held_of_track, False)[np.where(track >= 0, track, T)], False)
-        rotvec, fit_info["tracks"] = _refine_tracks(g, np.where(fit_tracks, track, -1), rotvec, cfg, rng, pos)
+        fit_tracks = np.where(
+            track >= 0, np.append(~held_of_track, False)[np.where(track >= 0, track, T)], False
+        )
+        rotvec, fit_info["tracks"] = _refine_tracks(
+            g, np.where(fit_tracks, track, -1), rotvec, cfg, rng, pos
+        )
     else:
         warnings.append(f"only {len(fit)} consistent matches: calibration not corrected")
-    held_tracks = np.where(track >= 0, np.append(held_of_track, False)[np.where(track >= 0, track, T)], False)
+    held_tracks = np.where(
+        track >= 0, np.append(held_of_track, False)[np.where(track >= 0, track, T)], False
+    )
     check = _HeldOut(g, np.where(held_tracks, track, -1), g.edges[test], cfg.min_edges, pos)
     fitted = rotvec
     decision = {"sees_depth": check.sees_depth, "part": "all"}
@@ -214,24 +308,44 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         rotvec, decision = _depth_neutral(g, g.edges[fit], g.edges[test], fitted, directions, cfg)
         # Without a depth check a pair that the given calibration fits better is evidence
         # against the correction itself, not a pair to drop.
-        worse = [k for k, p in _pair_health(g, m, rotvec, band, cfg, []).items() if k.isdigit() and p["worse"]]
+        worse = [
+            k
+            for k, p in _pair_health(g, m, rotvec, band, cfg, []).items()
+            if k.isdigit() and p["worse"]
+        ]
         decision["pairs_worse"] = worse
     before, after = check.spread(identity), check.spread(rotvec)
-    bound = max(np.degrees(np.linalg.norm(x, axis=1)).max(initial=0) for x in (fitted, rotvec)) \
+    bound = (
+        max(np.degrees(np.linalg.norm(x, axis=1)).max(initial=0) for x in (fitted, rotvec))
         >= 0.999 * cfg.max_rotation_deg
+    )
     # Noise alone moves the held-out spread by a few percent (pure mismatches: up to 7%).
     gained = bool(np.isfinite(after) and after <= (1 - cfg.min_gain) * before)
     significant = _significant(fitted, directions, cfg, decision)
-    applied = bool(enough and gained and significant and not bound and decision.get("depth_unchanged", True)
-                   and decision.get("within_fit", True) and not decision.get("pairs_worse") and np.any(rotvec != 0))
+    applied = bool(
+        enough
+        and gained
+        and significant
+        and not bound
+        and decision.get("depth_unchanged", True)
+        and decision.get("within_fit", True)
+        and not decision.get("pairs_worse")
+        and np.any(rotvec != 0)
+    )
     if enough and not applied:
-        warnings.append(f"correction refused: {_why(bound, gained, significant, before, after, decision, cfg)}; "
-                        "the given calibration is kept")
+        warnings.append(
+            "correction refused: "
+            f"{_why(bound, gained, significant, before, after, decision, cfg)}; "
+            "the given calibration is kept"
+        )
     weak = fit_info.get("unobserved_sigma_deg", [])
     if fit_info.get("spatial_only") and weak and check.sees_depth:
         spread = f"{min(weak):.2f}" + (f"-{max(weak):.2f}" if max(weak) > min(weak) + 0.005 else "")
-        warnings.append(f"{len(weak)} direction(s) of the correction are measured only to {spread} deg (1-sigma) "
-                        "and stay at the given calibration")
+        warnings.append(
+            f"{len(weak)} direction(s) of the correction are measured only to {spread} deg "
+            "(1-sigma) "
+            "and stay at the given calibration"
+        )
     used = rotvec if applied else identity
     pairs = _pair_health(g, m, used, band, cfg, warnings)
     cameras = {}
@@ -239,24 +353,52 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     for c, name in enumerate(m.ring):
         refined = m.cameras[name].rig_from_cam.copy()
         refined[:3, :3] = refined[:3, :3] @ R[c]
-        cameras[name] = {"rotvec": rotvec[c].tolist(), "degrees": float(np.degrees(np.linalg.norm(rotvec[c]))),
-                         "fitted_rotvec": fitted[c].tolist(),
-                         "T_rig_from_cam": (refined if applied else m.cameras[name].rig_from_cam).tolist()}
+        cameras[name] = {
+            "rotvec": rotvec[c].tolist(),
+            "degrees": float(np.degrees(np.linalg.norm(rotvec[c]))),
+            "fitted_rotvec": fitted[c].tolist(),
+            "T_rig_from_cam": (refined if applied else m.cameras[name].rig_from_cam).tolist(),
+        }
     rigs = np.stack([m.cameras[n].rig_from_cam for n in m.ring])
     explained = common_rotation(fitted, rigs)
     if enough:
-        explained.update(compare_models(g, rigs, g.edges[fit], check, fitted, loss_scale=cfg.loss_scales[-1],
-                                        frame_period_s=_frame_period(m)))
-    summary = {"applied": applied, "part": decision["part"] if applied else None,
-               "matches_fit": int(len(fit)), "matches_held_out": int(len(test)),
-               "held_out_spread_px": [_num(before), _num(after)],
-               "max_correction_deg": float(max((c["degrees"] for c in cameras.values()), default=0.0)),
-               "warnings": len(warnings)}
-    return {"applied": applied, "cameras": cameras, "pairs": pairs, "held_out": {
-        "matches": int(len(test)), "measured_on": check.kind, "spread_before_px": _num(before),
-        "spread_after_px": _num(after)}, "decision": decision, "evidence": evidence,
+        explained.update(
+            compare_models(
+                g,
+                rigs,
+                g.edges[fit],
+                check,
+                fitted,
+                loss_scale=cfg.loss_scales[-1],
+                frame_period_s=_frame_period(m),
+            )
+        )
+    summary = {
+        "applied": applied,
+        "part": decision["part"] if applied else None,
+        "matches_fit": int(len(fit)),
+        "matches_held_out": int(len(test)),
+        "held_out_spread_px": [_num(before), _num(after)],
+        "max_correction_deg": float(max((c["degrees"] for c in cameras.values()), default=0.0)),
+        "warnings": len(warnings),
+    }
+    return {
+        "applied": applied,
+        "cameras": cameras,
+        "pairs": pairs,
+        "held_out": {
+            "matches": int(len(test)),
+            "measured_on": check.kind,
+            "spread_before_px": _num(before),
+            "spread_after_px": _num(after),
+        },
+        "decision": decision,
+        "evidence": evidence,
         "explained": explained,
-        "fit": fit_info, "warnings": warnings, "summary": summary}
+        "fit": fit_info,
+        "warnings": warnings,
+        "summary": summary,
+    }
 
 
 def _evidence(g: SceneGraph, keep: np.ndarray, warnings: list[str]) -> tuple[dict, np.ndarray]:
@@ -267,15 +409,21 @@ def _evidence(g: SceneGraph, keep: np.ndarray, warnings: list[str]) -> tuple[dic
     moved = temporal_baselines(g)
     temporal = g.kind == TEMPORAL
     still = temporal & (moved <= same_place)
-    doc = {"ring_baseline_m": _num(baseline), "same_place_m": same_place,
-           "temporal_matches": int(temporal.sum()),
-           "temporal_baseline_m": _num(np.median(moved[temporal])) if temporal.any() else None,
-           "temporal_without_baseline": int(still.sum())}
+    doc = {
+        "ring_baseline_m": _num(baseline),
+        "same_place_m": same_place,
+        "temporal_matches": int(temporal.sum()),
+        "temporal_baseline_m": _num(np.median(moved[temporal])) if temporal.any() else None,
+        "temporal_without_baseline": int(still.sum()),
+    }
     if still.any():
-        warnings.append(f"{int(still.sum())} temporal matches come from cameras that moved "
-                        f"{1000 * np.median(moved[still]):.0f} mm (under {SAME_PLACE:.0%} of the ring's "
-                        f"{baseline:.2f} m baseline): without a baseline they say nothing of the rig's rotations "
-                        "and are left out of the calibration")
+        warnings.append(
+            f"{int(still.sum())} temporal matches come from cameras that moved "
+            f"{1000 * np.median(moved[still]):.0f} mm (under {SAME_PLACE:.0%} of the ring's "
+            f"{baseline:.2f} m baseline): without a baseline they say nothing of the rig's "
+            "rotations "
+            "and are left out of the calibration"
+        )
     return doc, keep & ~still
 
 
@@ -300,23 +448,43 @@ def _why(bound, gained, significant, before, after, decision, cfg) -> str:
     if bound:
         return f"it reached the bound of {cfg.max_rotation_deg} degrees"
     if not decision["sees_depth"] and not decision.get("directions"):
-        return ("no check in this scene sees depth (one frame, two cameras or a rig standing still: no track "
-                "is seen from three positions) and too few matches to fit a depth-neutral part")
+        return (
+            "no check in this scene sees depth (one frame, two cameras or a rig standing still: no "
+            "track "
+            "is seen from three positions) and too few matches to fit a depth-neutral part"
+        )
     if decision.get("pairs_worse"):
-        return (f"no check in this scene sees depth, and its depth-neutral part makes ring pair(s) "
-                f"{', '.join(decision['pairs_worse'])} fit worse than the given calibration")
+        return (
+            f"no check in this scene sees depth, and its depth-neutral part makes ring pair(s) "
+            f"{', '.join(decision['pairs_worse'])} fit worse than the given calibration"
+        )
     if not decision.get("within_fit", True):
-        return ("no check in this scene sees depth, and its depth-neutral part outgrew the fitted correction "
-                "(a turn that neither depths nor residuals pin down)")
+        return (
+            "no check in this scene sees depth, and its depth-neutral part outgrew the fitted "
+            "correction "
+            "(a turn that neither depths nor residuals pin down)"
+        )
     if not decision.get("depth_unchanged", True):
-        return (f"its depth-neutral part moved the held-out depths by {decision['depth_moved_sigma']:.2f} noise sigma "
-                f"(at most {cfg.neutral_tolerance:g})")
+        return (
+            "its depth-neutral part moved the held-out depths by "
+            f"{decision['depth_moved_sigma']:.2f} noise sigma "
+            f"(at most {cfg.neutral_tolerance:g})"
+        )
     if not significant:
         return "it is not significant against the matching noise"
-    what = "" if decision["sees_depth"] else ("no check in this scene sees depth (one frame, two cameras or a rig "
-                                              "standing still: no track is seen from three positions), and the "
-                                              "depth-neutral part of the correction does not help: ")
-    return f"{what}held-out residual spread {after:.3f} px is not {cfg.min_gain:.0%} below {before:.3f} px"
+    what = (
+        ""
+        if decision["sees_depth"]
+        else (
+            "no check in this scene sees depth (one frame, two cameras or a rig "
+            "standing still: no track is seen from three positions), and the "
+            "depth-neutral part of the correction does not help: "
+        )
+    )
+    return (
+        f"{what}held-out residual spread {after:.3f} px is not {cfg.min_gain:.0%} below "
+        f"{before:.3f} px"
+    )
 
 
 def _frame_period(m: Manifest) -> float | None:
@@ -337,7 +505,14 @@ class _HeldOut:
     reprojection errors of the held-out tracks seen from 3+ positions (they see depth) when
     there are min_tracks of them, else the Sampson errors of the held-out spatial matches."""
 
-    def __init__(self, g: SceneGraph, track: np.ndarray, spatial: np.ndarray, min_tracks: int, pos: np.ndarray):
+    def __init__(
+        self,
+        g: SceneGraph,
+        track: np.ndarray,
+        spatial: np.ndarray,
+        min_tracks: int,
+        pos: np.ndarray,
+    ):
         self.g, self.spatial = g, spatial
         pts = triangulate_tracks(g, track, g.world_from_cam)
         multi = np.flatnonzero((distinct_positions(g, track, pos) >= 3) & (pts.cameras >= 2))
@@ -361,8 +536,14 @@ class _HeldOut:
         return robust_spread(np.abs(SampsonResiduals(self.g, self.spatial)(poses)))
 
 
-def _depth_neutral(g: SceneGraph, fit: np.ndarray, test: np.ndarray, x: np.ndarray, directions,
-                   cfg: CalibrateConfig) -> tuple[np.ndarray, dict]:
+def _depth_neutral(
+    g: SceneGraph,
+    fit: np.ndarray,
+    test: np.ndarray,
+    x: np.ndarray,
+    directions,
+    cfg: CalibrateConfig,
+) -> tuple[np.ndarray, dict]:
     """The depth-neutral part of a correction, for a scene with no check that sees depth.
 
     The robust Sampson fit again, from the given calibration, with a penalty on the depths it
@@ -405,7 +586,8 @@ def _depth_neutral(g: SceneGraph, fit: np.ndarray, test: np.ndarray, x: np.ndarr
         r, J = res(poses), res.jacobian(poses, C)
         with np.errstate(invalid="ignore", divide="ignore"):
             d = np.log(edge_depths(g, inl, poses)) - log_z0  # the depth moved so far, exactly
-        use = np.isfinite(d)  # D stays the one at the given calibration (recomputing it let the fit drift)
+        # D stays the one at the given calibration (recomputing it let the fit drift)
+        use = np.isfinite(d)
         w = 1.0 / (1.0 + (r / loss) ** 2)
         A = (J * w[:, None]).T @ J + mu * D[use].T @ D[use] + prior * np.eye(3 * C)
         b = (J * w[:, None]).T @ (J @ xn - r) + mu * D[use].T @ (D[use] @ xn - d[use])
@@ -416,14 +598,19 @@ def _depth_neutral(g: SceneGraph, fit: np.ndarray, test: np.ndarray, x: np.ndarr
     # full fit is one the depths and residuals barely see (a stereo rig's common roll, which
     # tilts both epipolar lines and can mimic a pitch where the matches sit on one side).
     part, whole = np.degrees(np.linalg.norm(xn)), np.degrees(np.linalg.norm(x))  # over all cameras
-    out.update(directions=3 * C, line_depth_per_px=s,
-               depth_moved_sigma=float(moved / noise_depth) if noise_depth > 0 else None,
-               depth_unchanged=bool(moved <= cfg.neutral_tolerance * noise_depth),
-               within_fit=bool(part <= 1.5 * whole + 0.05))
+    out.update(
+        directions=3 * C,
+        line_depth_per_px=s,
+        depth_moved_sigma=float(moved / noise_depth) if noise_depth > 0 else None,
+        depth_unchanged=bool(moved <= cfg.neutral_tolerance * noise_depth),
+        within_fit=bool(part <= 1.5 * whole + 0.05),
+    )
     return xn, out
 
 
-def _depth_change(g: SceneGraph, edges: np.ndarray, x: np.ndarray, cfg: CalibrateConfig) -> tuple[float, float]:
+def _depth_change(
+    g: SceneGraph, edges: np.ndarray, x: np.ndarray, cfg: CalibrateConfig
+) -> tuple[float, float]:
     """(median |change of log depth| of `edges` under x, median depth noise: the sensitivity of
     each times the matching noise of the corrected residuals)."""
     poses = _poses(g, x)
@@ -438,7 +625,9 @@ def _depth_change(g: SceneGraph, edges: np.ndarray, x: np.ndarray, cfg: Calibrat
     return float(np.median(d[ok])), float(np.median(sens[ok]) * noise)
 
 
-def _objective(g: SceneGraph, sampson: SampsonResiduals, cfg: CalibrateConfig, scale: float, C: int):
+def _objective(
+    g: SceneGraph, sampson: SampsonResiduals, cfg: CalibrateConfig, scale: float, C: int
+):
     """(fun, jac) of the robust Sampson fit over the 3C corrections, with the prior in units of
     the loss scale (so that it weighs like one inlier residual per axis)."""
     prior = 1.0 / np.radians(cfg.prior_deg)
@@ -449,12 +638,20 @@ def _objective(g: SceneGraph, sampson: SampsonResiduals, cfg: CalibrateConfig, s
     def jac(p):
         # d/d delta of the re-orientation; at these angles (<= a few degrees) the rotation
         # vector's own Jacobian is the identity to 1%, and it leaves the optimum unchanged.
-        return np.vstack([sampson.jacobian(_poses(g, p.reshape(C, 3)), C), scale * prior * np.eye(3 * C)])
+        return np.vstack(
+            [sampson.jacobian(_poses(g, p.reshape(C, 3)), C), scale * prior * np.eye(3 * C)]
+        )
+
     return fun, jac
 
 
-def _fit_in(g: SceneGraph, edges: np.ndarray, basis: np.ndarray, cfg: CalibrateConfig,
-            x0: np.ndarray | None = None) -> np.ndarray:
+def _fit_in(
+    g: SceneGraph,
+    edges: np.ndarray,
+    basis: np.ndarray,
+    cfg: CalibrateConfig,
+    x0: np.ndarray | None = None,
+) -> np.ndarray:
     """The robust Sampson fit restricted to the span of `basis` (3C, k); returns (C, 3)."""
     from scipy.optimize import least_squares
 
@@ -462,8 +659,17 @@ def _fit_in(g: SceneGraph, edges: np.ndarray, basis: np.ndarray, cfg: CalibrateC
     lim = np.radians(cfg.max_rotation_deg)
     fun, jac = _objective(g, SampsonResiduals(g, edges), cfg, cfg.loss_scales[-1], C)
     y0 = np.zeros(basis.shape[1]) if x0 is None else basis.T @ x0.ravel()
-    sol = least_squares(lambda y: fun(basis @ y), y0, jac=lambda y: jac(basis @ y) @ basis, loss="cauchy",
-                        f_scale=cfg.loss_scales[-1], x_scale=1e-3, max_nfev=100, ftol=1e-6, xtol=1e-6)
+    sol = least_squares(
+        lambda y: fun(basis @ y),
+        y0,
+        jac=lambda y: jac(basis @ y) @ basis,
+        loss="cauchy",
+        f_scale=cfg.loss_scales[-1],
+        x_scale=1e-3,
+        max_nfev=100,
+        ftol=1e-6,
+        xtol=1e-6,
+    )
     return np.clip(basis @ sol.x, -lim, lim).reshape(C, 3)
 
 
@@ -475,7 +681,8 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     with the points eliminated; unlike explicit points it stays smooth when a far point's rays
     turn parallel. Returns (corrections (C, 3), the fit's report, (principal directions (3C,
     3C), their 1-sigma (rad), which are corrected))."""
-    from scipy.optimize import least_squares  # here, not above: a 0.45 s import every command (--help too) paid
+    # here, not above: a 0.45 s import every command (--help too) paid
+    from scipy.optimize import least_squares
 
     C = int(g.camera.max()) + 1
     lim = np.radians(cfg.max_rotation_deg)
@@ -484,12 +691,27 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     sampson = SampsonResiduals(g, edges)
     for scale in cfg.loss_scales:
         fun, jac = _objective(g, sampson, cfg, scale, C)
-        sol = least_squares(fun, x, jac=jac, loss="cauchy", f_scale=scale, bounds=(-lim, lim), x_scale=1e-3,
-                            max_nfev=100, ftol=1e-6, xtol=1e-6)
+        sol = least_squares(
+            fun,
+            x,
+            jac=jac,
+            loss="cauchy",
+            f_scale=scale,
+            bounds=(-lim, lim),
+            x_scale=1e-3,
+            max_nfev=100,
+            ftol=1e-6,
+            xtol=1e-6,
+        )
         x = sol.x
-        r = sol.fun[:-3 * C]
-        rounds.append({"loss_scale_px": scale, "evaluations": int(sol.nfev),
-                       "median_abs_residual_px": float(np.median(np.abs(r)))})
+        r = sol.fun[: -3 * C]
+        rounds.append(
+            {
+                "loss_scale_px": scale,
+                "evaluations": int(sol.nfev),
+                "median_abs_residual_px": float(np.median(np.abs(r))),
+            }
+        )
     # Correct only what the scene measures: along each principal direction of the 3C
     # corrections, the 1-sigma (residual spread / sqrt(information)) must be at most
     # observable_deg; the other directions stay at the given calibration and the rest is
@@ -498,7 +720,7 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     # turns that slide a camera's points along their nearly parallel epipolar lines, which do
     # bias depth: fitted freely they follow the noise, so they move only when the fitted change
     # exceeds `significance` sigma (and then only what is depth-neutral is applied: solve()).
-    J = sol.jac[:-3 * C]
+    J = sol.jac[: -3 * C]
     info, basis = np.linalg.eigh(J.T @ J)
     std = robust_spread(np.abs(r)) / np.sqrt(np.maximum(info, 1e-30))
     std_deg = np.degrees(std)
@@ -509,12 +731,18 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
         observed |= np.abs(np.degrees(basis.T @ x)) >= cfg.significance * std_deg
     if not observed.all():
         x = _fit_in(g, edges, basis[:, observed], cfg, x.reshape(C, 3)).ravel()
-    return x.reshape(C, 3), {"rounds": rounds, "matches": int(len(edges)),
-                             "spatial_only": spatial_only,
-                             "direction_sigma_deg": sorted(float(v) for v in std_deg),
-                             "unobserved_directions": int((~observed).sum()),
-                             "unobserved_sigma_deg": sorted(float(v) for v in std_deg[~observed])}, \
-        (basis, std, observed)
+    return (
+        x.reshape(C, 3),
+        {
+            "rounds": rounds,
+            "matches": int(len(edges)),
+            "spatial_only": spatial_only,
+            "direction_sigma_deg": sorted(float(v) for v in std_deg),
+            "unobserved_directions": int((~observed).sum()),
+            "unobserved_sigma_deg": sorted(float(v) for v in std_deg[~observed]),
+        },
+        (basis, std, observed),
+    )
 
 
 class _TrackProblem:
@@ -542,7 +770,9 @@ class _TrackProblem:
         self.rays = np.concatenate([(self.uv - self.pp) / self.f, np.ones((len(node), 1))], 1)
         self.w = np.ones(len(node))
         X, _ = self.points(rotvec)
-        self.w = (self.f[:, 0] / np.maximum(np.linalg.norm(X[self.track] - self.c, axis=1), 1e-3)) ** 2
+        self.w = (
+            self.f[:, 0] / np.maximum(np.linalg.norm(X[self.track] - self.c, axis=1), 1e-3)
+        ) ** 2
 
     def points(self, rotvec: np.ndarray):
         Rw = self.R0 @ rotation_matrices(rotvec)[self.cam]
@@ -562,12 +792,19 @@ class _TrackProblem:
         return res.ravel()
 
 
-def _refine_tracks(g: SceneGraph, track: np.ndarray, rotvec: np.ndarray, cfg: CalibrateConfig,
-                   rng: np.random.Generator, pos: np.ndarray) -> tuple[np.ndarray, dict]:
+def _refine_tracks(
+    g: SceneGraph,
+    track: np.ndarray,
+    rotvec: np.ndarray,
+    cfg: CalibrateConfig,
+    rng: np.random.Generator,
+    pos: np.ndarray,
+) -> tuple[np.ndarray, dict]:
     """From the Sampson fit, the reprojection bundle adjustment over the multi-view tracks (3+
     positions, angle >= 1 degree): the trifocal consistency that pairwise epipolar errors see
     only in part. Returns the corrections unchanged when there are too few such tracks."""
-    from scipy.optimize import least_squares  # here, not above: a 0.45 s import every command (--help too) paid
+    # here, not above: a 0.45 s import every command (--help too) paid
+    from scipy.optimize import least_squares
 
     C = rotvec.shape[0]
     pts = triangulate_tracks(g, track, _poses(g, rotvec))
@@ -585,14 +822,29 @@ def _refine_tracks(g: SceneGraph, track: np.ndarray, rotvec: np.ndarray, cfg: Ca
     prior = 1.0 / np.radians(cfg.prior_deg)
     lim = np.radians(cfg.max_rotation_deg)
     scale = cfg.loss_scales[-1]
-    sol = least_squares(lambda p: np.concatenate([problem.residuals(p.reshape(C, 3)), scale * prior * p]),
-                        rotvec.ravel(), loss="cauchy", f_scale=scale, bounds=(-lim, lim), x_scale=1e-3,
-                        diff_step=1e-5, max_nfev=30, ftol=1e-8, xtol=1e-8)
+    sol = least_squares(
+        lambda p: np.concatenate([problem.residuals(p.reshape(C, 3)), scale * prior * p]),
+        rotvec.ravel(),
+        loss="cauchy",
+        f_scale=scale,
+        bounds=(-lim, lim),
+        x_scale=1e-3,
+        diff_step=1e-5,
+        max_nfev=30,
+        ftol=1e-8,
+        xtol=1e-8,
+    )
     return sol.x.reshape(C, 3), {"tracks": int(len(ids)), "evaluations": int(sol.nfev)}
 
 
-def _pair_health(g: SceneGraph, m: Manifest, rotvec: np.ndarray, band: float | None, cfg: CalibrateConfig,
-                 warnings: list[str]) -> dict:
+def _pair_health(
+    g: SceneGraph,
+    m: Manifest,
+    rotvec: np.ndarray,
+    band: float | None,
+    cfg: CalibrateConfig,
+    warnings: list[str],
+) -> dict:
     """Per ring pair: matches, robust residual spread and median before/after the correction."""
     R = rotation_matrices(rotvec)
     before = epipolar_residuals(g, g.world_from_cam).max(1)
@@ -606,21 +858,39 @@ def _pair_health(g: SceneGraph, m: Manifest, rotvec: np.ndarray, band: float | N
         sb, sa = robust_spread(b), robust_spread(a)
         # Worse: spread and median grow by worse_factor, and the median by more than the pair's
         # own residual spread (not a shift within its matching noise).
-        worse = bool(len(b) and np.any(rotvec != 0) and sa > cfg.worse_factor * sb
-                     and np.median(a) > max(cfg.worse_factor * np.median(b), np.median(b) + sb))
-        out[str(k)] = {"pair": [src, dst], "matches": int(sel.sum()),
-                       "median_before_px": _num(np.median(b)) if len(b) else None,
-                       "median_after_px": _num(np.median(a)) if len(a) else None,
-                       "spread_before_px": _num(sb), "spread_after_px": _num(sa), "worse": worse}
+        worse = bool(
+            len(b)
+            and np.any(rotvec != 0)
+            and sa > cfg.worse_factor * sb
+            and np.median(a) > max(cfg.worse_factor * np.median(b), np.median(b) + sb)
+        )
+        out[str(k)] = {
+            "pair": [src, dst],
+            "matches": int(sel.sum()),
+            "median_before_px": _num(np.median(b)) if len(b) else None,
+            "median_after_px": _num(np.median(a)) if len(a) else None,
+            "spread_before_px": _num(sb),
+            "spread_after_px": _num(sa),
+            "worse": worse,
+        }
         if worse:
-            warnings.append(f"pair {k} ({src}-{dst}) fits worse under the correction (residual spread {sb:.2f} -> "
-                            f"{sa:.2f} px, median {np.median(b):.2f} -> {np.median(a):.2f} px): its matches are "
-                            "not triangulated")
+            warnings.append(
+                f"pair {k} ({src}-{dst}) fits worse under the correction (residual spread {sb:.2f} "
+                "-> "
+                f"{sa:.2f} px, median {np.median(b):.2f} -> {np.median(a):.2f} px): its matches "
+                "are "
+                "not triangulated"
+            )
         if sel.sum() < cfg.min_pair_matches * max(1, len(g.frame_ids)):
-            warnings.append(f"pair {k} ({src}-{dst}) has {int(sel.sum())} matches over {len(g.frame_ids)} frames: "
-                            "it barely overlaps, its geometry is weakly checked")
-    temporal = (g.kind == TEMPORAL)
-    out["temporal"] = {"matches": int(temporal.sum()),
-                       "median_before_px": _num(np.median(before[temporal])) if temporal.any() else None,
-                       "median_after_px": _num(np.median(after[temporal])) if temporal.any() else None}
+            warnings.append(
+                f"pair {k} ({src}-{dst}) has {int(sel.sum())} matches over {len(g.frame_ids)} "
+                "frames: "
+                "it barely overlaps, its geometry is weakly checked"
+            )
+    temporal = g.kind == TEMPORAL
+    out["temporal"] = {
+        "matches": int(temporal.sum()),
+        "median_before_px": _num(np.median(before[temporal])) if temporal.any() else None,
+        "median_after_px": _num(np.median(after[temporal])) if temporal.any() else None,
+    }
     return out

@@ -26,7 +26,8 @@ import numpy as np
 from .geometry import rotation_matrices
 from .tracks import SPATIAL, TEMPORAL, SceneGraph, _fundamental, rotate_cameras
 
-SAME_PLACE = 0.05  # centres closer than this fraction of the ring's median baseline are one position
+# centres closer than this fraction of the ring's median baseline are one position
+SAME_PLACE = 0.05
 
 
 def ring_baseline(g: SceneGraph) -> float:
@@ -80,7 +81,7 @@ def edge_depths(g: SceneGraph, edges: np.ndarray, world_from_cam: np.ndarray) ->
     w = ca - cb
     b = np.sum(da * db, 1)
     d, e = np.sum(da * w, 1), np.sum(db * w, 1)
-    den = 1 - b ** 2
+    den = 1 - b**2
     with np.errstate(divide="ignore", invalid="ignore"):
         s = (b * e - d) / den
         t = (e - b * d) / den
@@ -106,7 +107,9 @@ def _on_lines(g: SceneGraph, edges: np.ndarray, world_from_cam: np.ndarray, *, i
 
 
 def _rays(g: SceneGraph, img: np.ndarray, uv: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
-    x = np.einsum("eij,ej->ei", np.linalg.inv(g.K)[img], np.concatenate([uv, np.ones((len(uv), 1))], 1))
+    x = np.einsum(
+        "eij,ej->ei", np.linalg.inv(g.K)[img], np.concatenate([uv, np.ones((len(uv), 1))], 1)
+    )
     d = np.einsum("eij,ej->ei", world_from_cam[img, :3, :3], x)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
@@ -128,7 +131,9 @@ def depth_sensitivity(g: SceneGraph, edges: np.ndarray, world_from_cam: np.ndarr
         return np.abs(np.log(z[0]) - np.log(z[1]))
 
 
-def depth_jacobian(g: SceneGraph, edges: np.ndarray, rotvec: np.ndarray, *, step: float = 1e-4) -> np.ndarray:
+def depth_jacobian(
+    g: SceneGraph, edges: np.ndarray, rotvec: np.ndarray, *, step: float = 1e-4
+) -> np.ndarray:
     """(E, 3C) d log z / d correction (radian) of each edge's two-view depth at `rotvec` (C, 3),
     by central differences."""
     C = rotvec.shape[0]
@@ -138,7 +143,13 @@ def depth_jacobian(g: SceneGraph, edges: np.ndarray, rotvec: np.ndarray, *, step
         for sign in (step, -step):
             x = rotvec.ravel().copy()
             x[k] += sign
-            z.append(edge_depths(g, edges, rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(x.reshape(C, 3)))))
+            z.append(
+                edge_depths(
+                    g,
+                    edges,
+                    rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(x.reshape(C, 3))),
+                )
+            )
         with np.errstate(invalid="ignore", divide="ignore"):
             J[:, k] = (np.log(z[0]) - np.log(z[1])) / (2 * step)
     return J
@@ -162,6 +173,10 @@ def common_rotation(rotvec: np.ndarray, rig_from_cam: np.ndarray) -> dict:
     common = Rotation.from_matrix(in_rig).mean()
     rest = (common.inv() * Rotation.from_matrix(in_rig)).magnitude()
     total = float(np.sum(np.linalg.norm(rotvec, axis=1) ** 2))
-    share = 1.0 - float(np.sum(rest ** 2)) / total if total > 0 else 0.0
-    return {"common_rotvec_rig": common.as_rotvec().tolist(), "common_deg": float(np.degrees(common.magnitude())),
-            "per_camera_deg": np.degrees(rest).tolist(), "share": max(0.0, share)}
+    share = 1.0 - float(np.sum(rest**2)) / total if total > 0 else 0.0
+    return {
+        "common_rotvec_rig": common.as_rotvec().tolist(),
+        "common_deg": float(np.degrees(common.magnitude())),
+        "per_camera_deg": np.degrees(rest).tolist(),
+        "share": max(0.0, share),
+    }

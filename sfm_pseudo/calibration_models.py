@@ -29,7 +29,8 @@ MAX_EDGES = 4000  # matches each model is fitted to
 def rig_rotation_poses(g: SceneGraph, rig_from_cam: np.ndarray, q: np.ndarray) -> np.ndarray:
     """world_from_cam with every camera turned by the rig-frame rotation vector q (3,)."""
     R = rig_from_cam[:, :3, :3]
-    per_cam = np.swapaxes(R, 1, 2) @ rotation_matrices(q[None])[0] @ R  # the same turn, in each camera's frame
+    # the same turn, in each camera's frame
+    per_cam = np.swapaxes(R, 1, 2) @ rotation_matrices(q[None])[0] @ R
     return rotate_cameras(g.world_from_cam, g.camera, per_cam)
 
 
@@ -54,7 +55,9 @@ def camera_motion(g: SceneGraph) -> tuple[np.ndarray, np.ndarray]:
     return rv, t
 
 
-def trigger_poses(g: SceneGraph, motion: tuple[np.ndarray, np.ndarray], dt: np.ndarray) -> np.ndarray:
+def trigger_poses(
+    g: SceneGraph, motion: tuple[np.ndarray, np.ndarray], dt: np.ndarray
+) -> np.ndarray:
     """world_from_cam with camera c's pose moved by dt[c] frame periods along its motion."""
     rv, t = motion
     s = dt[g.camera][:, None]
@@ -64,28 +67,57 @@ def trigger_poses(g: SceneGraph, motion: tuple[np.ndarray, np.ndarray], dt: np.n
     return D @ g.world_from_cam
 
 
-def compare_models(g: SceneGraph, rig_from_cam: np.ndarray, fit: np.ndarray, check, per_camera: np.ndarray, *,
-                   loss_scale: float, frame_period_s: float | None) -> dict:
+def compare_models(
+    g: SceneGraph,
+    rig_from_cam: np.ndarray,
+    fit: np.ndarray,
+    check,
+    per_camera: np.ndarray,
+    *,
+    loss_scale: float,
+    frame_period_s: float | None,
+) -> dict:
     """Fit the rig rotation and the trigger offsets to the `fit` edges and score every model,
     with the given calibration, on `check` (calibrate._HeldOut: spread_of(poses))."""
     from scipy.optimize import least_squares
 
     C = rig_from_cam.shape[0]
-    if len(fit) > MAX_EDGES:  # a few thousand matches pin down 3 or C parameters; the check is the held-out set
+    # a few thousand matches pin down 3 or C parameters; the check is the held-out set
+    if len(fit) > MAX_EDGES:
         fit = fit[np.sort(np.random.default_rng(0).choice(len(fit), MAX_EDGES, replace=False))]
     sampson = SampsonResiduals(g, fit)
 
     def robust(fun, x0, lim):
-        sol = least_squares(fun, x0, loss="cauchy", f_scale=loss_scale, bounds=(-lim, lim), x_scale=1e-3,
-                            diff_step=1e-4, max_nfev=40, ftol=1e-6, xtol=1e-6)
+        sol = least_squares(
+            fun,
+            x0,
+            loss="cauchy",
+            f_scale=loss_scale,
+            bounds=(-lim, lim),
+            x_scale=1e-3,
+            diff_step=1e-4,
+            max_nfev=40,
+            ftol=1e-6,
+            xtol=1e-6,
+        )
         return sol.x
 
-    q = robust(lambda q: sampson(rig_rotation_poses(g, rig_from_cam, q)), np.zeros(3), np.radians(5.0))
-    models = {"given calibration": (0, g.world_from_cam, {}),
-              "rig rotation": (3, rig_rotation_poses(g, rig_from_cam, q), {"rotvec_rig": q.tolist(),
-                                                                           "degrees": float(np.degrees(np.linalg.norm(q)))}),
-              "per-camera rotations": (3 * C, rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(per_camera)),
-                                       {})}
+    q = robust(
+        lambda q: sampson(rig_rotation_poses(g, rig_from_cam, q)), np.zeros(3), np.radians(5.0)
+    )
+    models = {
+        "given calibration": (0, g.world_from_cam, {}),
+        "rig rotation": (
+            3,
+            rig_rotation_poses(g, rig_from_cam, q),
+            {"rotvec_rig": q.tolist(), "degrees": float(np.degrees(np.linalg.norm(q)))},
+        ),
+        "per-camera rotations": (
+            3 * C,
+            rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(per_camera)),
+            {},
+        ),
+    }
     motion = camera_motion(g)
     moved = float(np.median(np.linalg.norm(motion[1], axis=1)))
     if moved > SAME_PLACE * ring_baseline(g):  # a car that stands moves its cameras along nothing
@@ -96,16 +128,32 @@ def compare_models(g: SceneGraph, rig_from_cam: np.ndarray, fit: np.ndarray, che
         models["trigger offsets"] = (C, trigger_poses(g, motion, dt), extra)
     out = {}
     for name, (k, poses, extra) in models.items():
-        out[name] = {"parameters": k, "held_out_spread_px": _num(check.spread_of(poses)),
-                     "fit_spread_px": _num(_spread(sampson(poses))), **extra}
-    scored = {n: v["held_out_spread_px"] for n, v in out.items() if v["held_out_spread_px"] is not None}
+        out[name] = {
+            "parameters": k,
+            "held_out_spread_px": _num(check.spread_of(poses)),
+            "fit_spread_px": _num(_spread(sampson(poses))),
+            **extra,
+        }
+    scored = {
+        n: v["held_out_spread_px"] for n, v in out.items() if v["held_out_spread_px"] is not None
+    }
     verdict = None
     if scored:
         best = min(scored.values())
-        verdict = min((n for n, v in scored.items() if v <= TIE * best), key=lambda n: out[n]["parameters"])
-    return {"models": out, "verdict": verdict, "measured_on": check.kind,
-            "camera_moved_m_per_frame": moved,
-            **({} if "trigger offsets" in models else {"trigger offsets": "not fitted: the rig does not move"})}
+        verdict = min(
+            (n for n, v in scored.items() if v <= TIE * best), key=lambda n: out[n]["parameters"]
+        )
+    return {
+        "models": out,
+        "verdict": verdict,
+        "measured_on": check.kind,
+        "camera_moved_m_per_frame": moved,
+        **(
+            {}
+            if "trigger offsets" in models
+            else {"trigger offsets": "not fitted: the rig does not move"}
+        ),
+    }
 
 
 def _spread(r: np.ndarray) -> float:

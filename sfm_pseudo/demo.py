@@ -19,8 +19,14 @@ class StageFailed(RuntimeError):
     """A stage of the demo failed on its scene (the error names the stage and why)."""
 
 
-def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 384), train: bool = False,
-             train_steps: int = 100) -> dict:
+def run_demo(
+    out: str | Path,
+    *,
+    frames: int = 3,
+    size: tuple[int, int] = (640, 384),
+    train: bool = False,
+    train_steps: int = 100,
+) -> dict:
     """make-synthetic -> extract-matches -> triangulate -> evaluate-pseudo under `out`, each
     stage run as the CLI runs it (sfm_pseudo.run: validation, lock, report).
 
@@ -34,9 +40,11 @@ def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 
     manifest = make_synthetic(out / "scene", cameras=6, frames=frames, size=size)
     timings["make-synthetic"] = time.perf_counter() - t
     stages = {}
-    for name, cfg, extra in (("extract-matches", EXTRACT_PRESETS["overlap"], {}),
-                             ("triangulate", TRIANGULATE_PRESETS["default"], {"calibration": CalibrateConfig()}),
-                             ("evaluate-pseudo", EvalConfig(), {})):
+    for name, cfg, extra in (
+        ("extract-matches", EXTRACT_PRESETS["overlap"], {}),
+        ("triangulate", TRIANGULATE_PRESETS["default"], {"calibration": CalibrateConfig()}),
+        ("evaluate-pseudo", EvalConfig(), {}),
+    ):
         outcome = run_stage(name, [manifest], out / "pipeline", cfg, RunOptions(jobs=1), **extra)
         [result] = outcome.results
         if result.status == "failed":
@@ -46,11 +54,23 @@ def run_demo(out: str | Path, *, frames: int = 3, size: tuple[int, int] = (640, 
     metrics = result.stats  # evaluate-pseudo, the last stage, returns the scene metrics
     if train:
         stages["train"] = _train(manifest, out, train_steps)
-    report = {"manifest": str(manifest), "stages": stages,
-              "seconds": {k: round(v, 2) for k, v in timings.items()},
-              "summary": {k: metrics.get(k) for k in ("points", "scored", "points_per_image", "median_abs_rel",
-                                                      "p95_abs_rel", "frac_abs_rel_gt_0_1")},
-              "table": format_table(out / "pipeline", manifest)}
+    report = {
+        "manifest": str(manifest),
+        "stages": stages,
+        "seconds": {k: round(v, 2) for k, v in timings.items()},
+        "summary": {
+            k: metrics.get(k)
+            for k in (
+                "points",
+                "scored",
+                "points_per_image",
+                "median_abs_rel",
+                "p95_abs_rel",
+                "frac_abs_rel_gt_0_1",
+            )
+        },
+        "table": format_table(out / "pipeline", manifest),
+    }
     record([write_json(out / "demo_report.json", report)], out)
     return report
 
@@ -60,16 +80,29 @@ def _train(manifest: Path, out: Path, steps: int) -> dict:
     network taking the metric scale from the pseudo depths."""
     from depth_train.evaluate import evaluate
     from depth_train.networks import ModelConfig
-    from depth_train.train import Trainer, TrainConfig, model_from_checkpoint
+    from depth_train.train import TrainConfig, Trainer, model_from_checkpoint
 
-    # The recipe's losses and start; ResNet-18 and lr 2e-4 (x0.1 after 70% of the steps) to be quick.
-    cfg = TrainConfig(stage="pretrain", epochs=steps, lr=2e-4, lr_step=max(1, int(0.7 * steps)), save_every=steps,
-                      model=ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100, encoder_depth=18,
-                                        pose_encoder_depth=18))
+    # The recipe's losses and start; ResNet-18 and lr 2e-4 (x0.1 after 70% of the steps) to be
+    # quick.
+    cfg = TrainConfig(
+        stage="pretrain",
+        epochs=steps,
+        lr=2e-4,
+        lr_step=max(1, int(0.7 * steps)),
+        save_every=steps,
+        model=ModelConfig(
+            height=64, width=96, cvt_depth=1, max_depth=100, encoder_depth=18, pose_encoder_depth=18
+        ),
+    )
     run = out / "run"
     history = Trainer(cfg, [manifest], pseudo_dir=out / "pipeline", run=run).train()
-    report = evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [manifest], max_depth=80)
-    return {"run": str(run), "first_pseudo_loss_m": round(history[0]["pseudo"], 3) if history else None,
-            "last_pseudo_loss_m": round(history[-1]["pseudo"], 3) if history else None,
-            "scale_ratio_median": round(report["scale_ratio_median"], 3),
-            "abs_rel": round(report["mean"]["abs_rel"], 3)}
+    report = evaluate(
+        model_from_checkpoint(run / "checkpoints" / "last.pt"), [manifest], max_depth=80
+    )
+    return {
+        "run": str(run),
+        "first_pseudo_loss_m": round(history[0]["pseudo"], 3) if history else None,
+        "last_pseudo_loss_m": round(history[-1]["pseudo"], 3) if history else None,
+        "scale_ratio_median": round(report["scale_ratio_median"], 3),
+        "abs_rel": round(report["mean"]["abs_rel"], 3),
+    }

@@ -15,7 +15,13 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_json
-from .cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path, read_pseudo_depth
+from .cache import (
+    PSEUDO_DEPTH_FORMAT,
+    calibration_path,
+    open_cache,
+    pseudo_depth_path,
+    read_pseudo_depth,
+)
 from .errors import CacheError
 from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
@@ -43,7 +49,9 @@ def gt_at(gt: np.ndarray, uv: np.ndarray, radius: int) -> np.ndarray:
     uu = u[:, None] + du.ravel()[None]
     vv = v[:, None] + dv.ravel()[None]
     inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-    vals = np.where(inside, gt[np.clip(vv, 0, H - 1), np.clip(uu, 0, W - 1)], 0.0).astype(np.float64)
+    vals = np.where(inside, gt[np.clip(vv, 0, H - 1), np.clip(uu, 0, W - 1)], 0.0).astype(
+        np.float64
+    )
     vals[vals <= 0] = np.nan
     out = np.full(len(uv), np.nan)
     has = ~np.all(np.isnan(vals), axis=1)
@@ -61,13 +69,20 @@ def metrics(pred: np.ndarray, gt: np.ndarray, *, images: int = 0) -> dict:
     if len(p) == 0:
         return out
     rel = np.abs(p - g) / g
-    out.update(median_abs_rel=float(np.median(rel)), mean_abs_rel=float(rel.mean()),
-               p95_abs_rel=float(np.percentile(rel, 95)), rmse=float(np.sqrt(np.mean((p - g) ** 2))),
-               delta_1_25=float(np.mean(np.maximum(p / g, g / p) < 1.25)), frac_abs_rel_gt_0_1=float(np.mean(rel > 0.1)))
+    out.update(
+        median_abs_rel=float(np.median(rel)),
+        mean_abs_rel=float(rel.mean()),
+        p95_abs_rel=float(np.percentile(rel, 95)),
+        rmse=float(np.sqrt(np.mean((p - g) ** 2))),
+        delta_1_25=float(np.mean(np.maximum(p / g, g / p) < 1.25)),
+        frac_abs_rel_gt_0_1=float(np.mean(rel > 0.1)),
+    )
     return out
 
 
-def evaluate_pseudo(manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalConfig()) -> tuple[str, Path, dict]:
+def evaluate_pseudo(
+    manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalConfig()
+) -> tuple[str, Path, dict]:
     """Score one scene's pseudo_depth.h5; returns (status, path of pseudo_eval.json, report)."""
     m = load_manifest(manifest_path, check_images=False)
     require_ground_truth(m)
@@ -92,7 +107,10 @@ def evaluate_pseudo(manifest_path: Path, out_dir: Path, cfg: EvalConfig = EvalCo
                     continue
                 gt_img = np.where(gt_img <= cfg.max_depth, gt_img, 0)
                 gt = gt_at(gt_img, pts["uv"], cfg.window_radius if kind == "lidar" else 0)
-                keys = [pair_of.get(frozenset((name, m.ring[p])), "?") if p >= 0 else MULTI_VIEW for p in pts["partner"]]
+                keys = [
+                    pair_of.get(frozenset((name, m.ring[p])), "?") if p >= 0 else MULTI_VIEW
+                    for p in pts["partner"]
+                ]
                 rows.append((np.array(keys, dtype=object), name, pts["depth"], gt, pts["sigma"]))
                 if len(samples) < len(m.ring):
                     samples.append((frame, name, pts, gt))
@@ -131,33 +149,60 @@ def calibration_health(out_dir: Path, m) -> dict | None:
 
 
 def _health(doc: dict) -> dict:
-    return {"applied": doc.get("applied"), "cameras_deg": {n: c["degrees"] for n, c in doc.get("cameras", {}).items()},
-            "pairs": {v["pair"][0] + "-" + v["pair"][1]: {k: v.get(k) for k in ("matches", "median_before_px",
-                                                                                  "median_after_px")}
-                      for key, v in doc.get("pairs", {}).items() if key != "temporal"},
-            "held_out": doc.get("held_out"), "warnings": doc.get("warnings", [])}
-
-
+    return {
+        "applied": doc.get("applied"),
+        "cameras_deg": {n: c["degrees"] for n, c in doc.get("cameras", {}).items()},
+        "pairs": {
+            v["pair"][0] + "-" + v["pair"][1]: {
+                k: v.get(k) for k in ("matches", "median_before_px", "median_after_px")
+            }
+            for key, v in doc.get("pairs", {}).items()
+            if key != "temporal"
+        },
+        "held_out": doc.get("held_out"),
+        "warnings": doc.get("warnings", []),
+    }
 
 
 def _report(m, rows, images, source, cfg) -> dict:
     if not rows:
-        return {"scene": m.scene, "source": source, "config": cfg.to_dict(), "scene_metrics": {"points": 0},
-                "pairs": {}, "cameras": {}, "sigma_quartiles": []}
+        return {
+            "scene": m.scene,
+            "source": source,
+            "config": cfg.to_dict(),
+            "scene_metrics": {"points": 0},
+            "pairs": {},
+            "cameras": {},
+            "sigma_quartiles": [],
+        }
     keys = np.concatenate([r[0] for r in rows])
     cams = np.concatenate([np.full(len(r[2]), r[1], dtype=object) for r in rows])
     depth = np.concatenate([r[2] for r in rows]).astype(np.float64)
     gt = np.concatenate([r[3] for r in rows])
     sigma = np.concatenate([r[4] for r in rows]).astype(np.float64)
     per_image = images / max(len(m.frames), 1)
-    pairs = {f"{a}-{b}": metrics(depth[keys == f"{a}-{b}"], gt[keys == f"{a}-{b}"], images=2 * len(m.frames))
-             for a, b in m.pairs()}
+    pairs = {
+        f"{a}-{b}": metrics(
+            depth[keys == f"{a}-{b}"], gt[keys == f"{a}-{b}"], images=2 * len(m.frames)
+        )
+        for a, b in m.pairs()
+    }
     if np.any(keys == MULTI_VIEW):
-        pairs[MULTI_VIEW] = metrics(depth[keys == MULTI_VIEW], gt[keys == MULTI_VIEW], images=images)
+        pairs[MULTI_VIEW] = metrics(
+            depth[keys == MULTI_VIEW], gt[keys == MULTI_VIEW], images=images
+        )
     cameras = {c: metrics(depth[cams == c], gt[cams == c], images=len(m.frames)) for c in m.ring}
-    return {"scene": m.scene, "source": source, "config": cfg.to_dict(),
-            "scene_metrics": metrics(depth, gt, images=images), "images": images, "cameras_per_frame": per_image,
-            "pairs": pairs, "cameras": cameras, "sigma_quartiles": sigma_quartiles(depth, gt, sigma)}
+    return {
+        "scene": m.scene,
+        "source": source,
+        "config": cfg.to_dict(),
+        "scene_metrics": metrics(depth, gt, images=images),
+        "images": images,
+        "cameras_per_frame": per_image,
+        "pairs": pairs,
+        "cameras": cameras,
+        "sigma_quartiles": sigma_quartiles(depth, gt, sigma),
+    }
 
 
 def sigma_quartiles(depth: np.ndarray, gt: np.ndarray, sigma: np.ndarray) -> list[dict]:
@@ -170,10 +215,20 @@ def sigma_quartiles(depth: np.ndarray, gt: np.ndarray, sigma: np.ndarray) -> lis
     edges = np.quantile(rel_sigma, [0, 0.25, 0.5, 0.75, 1.0])
     out = []
     for q in range(4):
-        sel = (rel_sigma >= edges[q]) & ((rel_sigma < edges[q + 1]) if q < 3 else (rel_sigma <= edges[q + 1]))
-        out.append({"quartile": q + 1, "rel_sigma_range": [float(edges[q]), float(edges[q + 1])],
-                    "points": int(sel.sum()), "median_abs_rel": float(np.median(rel[sel])) if sel.any() else None,
-                    "median_predicted_rel_sigma": float(np.median(rel_sigma[sel])) if sel.any() else None})
+        sel = (rel_sigma >= edges[q]) & (
+            (rel_sigma < edges[q + 1]) if q < 3 else (rel_sigma <= edges[q + 1])
+        )
+        out.append(
+            {
+                "quartile": q + 1,
+                "rel_sigma_range": [float(edges[q]), float(edges[q + 1])],
+                "points": int(sel.sum()),
+                "median_abs_rel": float(np.median(rel[sel])) if sel.any() else None,
+                "median_predicted_rel_sigma": float(np.median(rel_sigma[sel]))
+                if sel.any()
+                else None,
+            }
+        )
     return out
 
 
@@ -183,13 +238,23 @@ def _pictures(folder: Path, samples, calibration: dict | None, diagnosis: dict |
     except ImportError:  # matplotlib is the optional `viz` extra
         return []
     health = calibration if calibration and "error" not in calibration else None
-    return (save_pictures(folder, samples) + ([save_calibration_picture(folder, health)] if health else [])
-            + ([save_residual_picture(folder, diagnosis)] if diagnosis else []))
+    return (
+        save_pictures(folder, samples)
+        + ([save_calibration_picture(folder, health)] if health else [])
+        + ([save_residual_picture(folder, diagnosis)] if diagnosis else [])
+    )
 
 
-COLUMNS = [("points", "points", "{:d}"), ("scored", "scored", "{:d}"), ("median_abs_rel", "med absrel", "{:.4f}"),
-           ("mean_abs_rel", "mean absrel", "{:.4f}"), ("rmse", "rmse m", "{:.3f}"), ("delta_1_25", "d<1.25", "{:.4f}"),
-           ("frac_abs_rel_gt_0_1", ">10%", "{:.4f}"), ("points_per_image", "pts/img", "{:.1f}")]
+COLUMNS = [
+    ("points", "points", "{:d}"),
+    ("scored", "scored", "{:d}"),
+    ("median_abs_rel", "med absrel", "{:.4f}"),
+    ("mean_abs_rel", "mean absrel", "{:.4f}"),
+    ("rmse", "rmse m", "{:.3f}"),
+    ("delta_1_25", "d<1.25", "{:.4f}"),
+    ("frac_abs_rel_gt_0_1", ">10%", "{:.4f}"),
+    ("points_per_image", "pts/img", "{:.1f}"),
+]
 
 
 def format_table(out_dir: Path, manifest_path: Path) -> str:
@@ -202,17 +267,24 @@ def format_table(out_dir: Path, manifest_path: Path) -> str:
     head = f"{'pair':<34}" + "".join(f"{title:>12}" for _, title, _ in COLUMNS)
     lines = [f"{m.scene} (ground truth: {report['source']})", head]
     for name, row in list(report["pairs"].items()) + [("scene", report["scene_metrics"])]:
-        cells = [fmt.format(row[key]) if row.get(key) is not None else "-" for key, _, fmt in COLUMNS]
+        cells = [
+            fmt.format(row[key]) if row.get(key) is not None else "-" for key, _, fmt in COLUMNS
+        ]
         lines.append(f"{name:<34}" + "".join(f"{c:>12}" for c in cells))
     cal = report.get("calibration")
     if cal and "error" in cal:
         lines.append(f"calibration not shown: {cal['error']}")
     elif cal:
         degs = ", ".join(f"{n} {d:.3f}" for n, d in cal["cameras_deg"].items())
-        lines.append(f"calibration {'applied' if cal['applied'] else 'not applied'}: correction (deg) {degs}")
+        lines.append(
+            f"calibration {'applied' if cal['applied'] else 'not applied'}: correction (deg) {degs}"
+        )
         for pair, row in cal["pairs"].items():
             before, after = row["median_before_px"], row["median_after_px"]
-            lines.append(f"  {pair:<32} matches {row['matches']:>6}  epipolar median "
-                         f"{'-' if before is None else f'{before:.2f}'} -> {'-' if after is None else f'{after:.2f}'} px")
+            lines.append(
+                f"  {pair:<32} matches {row['matches']:>6}  epipolar median "
+                f"{'-' if before is None else f'{before:.2f}'} -> "
+                f"{'-' if after is None else f'{after:.2f}'} px"
+            )
         lines += [f"  warning: {w}" for w in cal["warnings"]]
     return "\n".join(lines)

@@ -21,13 +21,18 @@ import h5py
 import numpy as np
 
 from .atomic import TMP_TAG, write_json
-from .cache import (PSEUDO_DEPTH_FORMAT, calibration_path, check_pseudo_depth, open_cache, pseudo_depth_path,
-                    read_pseudo_depth)
+from .cache import (
+    PSEUDO_DEPTH_FORMAT,
+    calibration_path,
+    check_pseudo_depth,
+    open_cache,
+    pseudo_depth_path,
+    read_pseudo_depth,
+)
 from .calibrate import load_rotations
-from .geometry import relative_pose
 from .errors import InputError
+from .geometry import relative_pose
 from .manifest import Manifest, load_manifest
-
 
 MARKER = ".sfm-pseudo-export.json"  # in every model folder this stage writes: the files it wrote
 MARKER_FORMAT = "sfm-pseudo/colmap-export@1"
@@ -53,8 +58,12 @@ def check_export(manifest_path: Path, out_dir: Path) -> Manifest:
 
 def _check_target(path: Path) -> None:
     if path.exists() and not _ours(path):
-        raise InputError(path, "", f"exists and was not written by export-colmap (no {MARKER}, or files it did "
-                         "not write): move it away or export to another --out")
+        raise InputError(
+            path,
+            "",
+            f"exists and was not written by export-colmap (no {MARKER}, or files it did "
+            "not write): move it away or export to another --out",
+        )
 
 
 def _ours(folder: Path) -> bool:
@@ -76,7 +85,9 @@ def export_colmap(manifest_path: Path, out_dir: Path) -> tuple[str, Path, dict]:
     m = load_manifest(manifest_path, check_images=False)
     _check_target(colmap_path(out_dir, m.scene))  # the cache's points are checked as they are read
     cal = calibration_path(out_dir, m.scene)
-    rotations = load_rotations(cal, m) if cal.is_file() else np.repeat(np.eye(3)[None], len(m.ring), 0)
+    rotations = (
+        load_rotations(cal, m) if cal.is_file() else np.repeat(np.eye(3)[None], len(m.ring), 0)
+    )
     rig_from_cam = {}
     for c, name in enumerate(m.ring):
         T = m.cameras[name].rig_from_cam.copy()
@@ -87,13 +98,23 @@ def export_colmap(manifest_path: Path, out_dir: Path) -> tuple[str, Path, dict]:
     for name, cid in ids.items():
         cam = m.cameras[name]
         K = cam.K
-        rec.add_camera(pycolmap.Camera(model="PINHOLE", width=cam.width, height=cam.height, camera_id=cid,
-                                       params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]))
+        rec.add_camera(
+            pycolmap.Camera(
+                model="PINHOLE",
+                width=cam.width,
+                height=cam.height,
+                camera_id=cid,
+                params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5],
+            )
+        )
     ref = m.ring[0]
     rig = pycolmap.Rig(rig_id=1)
     rig.add_ref_sensor(_sensor(pycolmap, ids[ref]))
     for name in m.ring[1:]:
-        rig.add_sensor(_sensor(pycolmap, ids[name]), _rigid(pycolmap, relative_pose(rig_from_cam[ref], rig_from_cam[name])))
+        rig.add_sensor(
+            _sensor(pycolmap, ids[name]),
+            _rigid(pycolmap, relative_pose(rig_from_cam[ref], rig_from_cam[name])),
+        )
     rec.add_rig(rig)
     stats = {"frames": 0, "images": 0, "points": 0, "observations": 0}
     src = pseudo_depth_path(out_dir, m.scene)
@@ -111,9 +132,14 @@ def _install(rec, path: Path) -> None:
     old = None
     try:
         rec.write(str(tmp))
-        write_json(tmp / MARKER, {"format": MARKER_FORMAT, "files": sorted(p.name for p in tmp.iterdir())})
-        if path.exists():  # ours (check_export): the old model goes only once the new one is complete
-            old = Path(tempfile.mkdtemp(prefix=f".colmap-old{TMP_TAG}", suffix=".tmp", dir=path.parent))
+        write_json(
+            tmp / MARKER, {"format": MARKER_FORMAT, "files": sorted(p.name for p in tmp.iterdir())}
+        )
+        # ours (check_export): the old model goes only once the new one is complete
+        if path.exists():
+            old = Path(
+                tempfile.mkdtemp(prefix=f".colmap-old{TMP_TAG}", suffix=".tmp", dir=path.parent)
+            )
             os.replace(path, old / "colmap")
         tmp.rename(path)
     finally:
@@ -127,7 +153,9 @@ def _sensor(pycolmap, camera_id: int):
 
 
 def _rigid(pycolmap, T: np.ndarray):
-    return pycolmap.Rigid3d(pycolmap.Rotation3d(np.ascontiguousarray(T[:3, :3])), np.ascontiguousarray(T[:3, 3]))
+    return pycolmap.Rigid3d(
+        pycolmap.Rotation3d(np.ascontiguousarray(T[:3, :3])), np.ascontiguousarray(T[:3, 3])
+    )
 
 
 def _world_from_cam(m: Manifest, frame, name: str, rig_from_cam: dict) -> np.ndarray:
@@ -136,7 +164,9 @@ def _world_from_cam(m: Manifest, frame, name: str, rig_from_cam: dict) -> np.nda
     return world_from_rig @ rig_from_cam[name]
 
 
-def _add_frames(pycolmap, rec, m: Manifest, f: h5py.File, ids: dict, rig_from_cam: dict, stats: dict) -> None:
+def _add_frames(
+    pycolmap, rec, m: Manifest, f: h5py.File, ids: dict, rig_from_cam: dict, stats: dict
+) -> None:
     point_of_track: dict[int, int] = {}
     image_id = 0
     for t, frame in enumerate(m.frames):
@@ -144,33 +174,49 @@ def _add_frames(pycolmap, rec, m: Manifest, f: h5py.File, ids: dict, rig_from_ca
         if not names:
             continue
         ref_pose = _world_from_cam(m, frame, m.ring[0], rig_from_cam)
-        fr = pycolmap.Frame(frame_id=t + 1, rig_id=1, rig_from_world=_rigid(pycolmap, np.linalg.inv(ref_pose)))
+        fr = pycolmap.Frame(
+            frame_id=t + 1, rig_id=1, rig_from_world=_rigid(pycolmap, np.linalg.inv(ref_pose))
+        )
         pending = []
         for name in names:
             image_id += 1
             cam = m.cameras[name]
             pts = read_pseudo_depth(f, frame.id, name, size=(cam.width, cam.height))
             fr.add_data_id(pycolmap.data_t(sensor_id=_sensor(pycolmap, ids[name]), id=image_id))
-            points2D = pycolmap.Point2DList([pycolmap.Point2D(np.asarray(uv, np.float64) + 0.5) for uv in pts["uv"]])
+            points2D = pycolmap.Point2DList(
+                [pycolmap.Point2D(np.asarray(uv, np.float64) + 0.5) for uv in pts["uv"]]
+            )
             try:
                 rel = frame.images[name].resolve().relative_to(m.image_root.resolve()).as_posix()
             except ValueError:
                 rel = frame.images[name].name
-            image = pycolmap.Image(name=rel, points2D=points2D, camera_id=ids[name], image_id=image_id)
+            image = pycolmap.Image(
+                name=rel, points2D=points2D, camera_id=ids[name], image_id=image_id
+            )
             image.frame_id = t + 1
-            pending.append((image, pts, _world_from_cam(m, frame, name, rig_from_cam), m.cameras[name].K))
+            pending.append(
+                (image, pts, _world_from_cam(m, frame, name, rig_from_cam), m.cameras[name].K)
+            )
         rec.add_frame(fr)
         stats["frames"] += 1
         for image, pts, pose, K in pending:
             rec.add_image(image)
             stats["images"] += 1
             track = pts.get("track", np.full(len(pts["uv"]), -1))
-            for k in np.flatnonzero(track >= 0):  # one point per track, observed in every image of it
+            # one point per track, observed in every image of it
+            for k in np.flatnonzero(track >= 0):
                 tid = int(track[k])
                 if tid not in point_of_track:
-                    ray = np.linalg.solve(K, [pts["uv"][k][0], pts["uv"][k][1], 1.0]) * pts["depth"][k]
+                    ray = (
+                        np.linalg.solve(K, [pts["uv"][k][0], pts["uv"][k][1], 1.0])
+                        * pts["depth"][k]
+                    )
                     xyz = pose[:3, :3] @ ray + pose[:3, 3]
-                    point_of_track[tid] = rec.add_point3D(xyz, pycolmap.Track(), np.zeros(3, np.uint8))
+                    point_of_track[tid] = rec.add_point3D(
+                        xyz, pycolmap.Track(), np.zeros(3, np.uint8)
+                    )
                     stats["points"] += 1
-                rec.add_observation(point_of_track[tid], pycolmap.TrackElement(image.image_id, int(k)))
+                rec.add_observation(
+                    point_of_track[tid], pycolmap.TrackElement(image.image_id, int(k))
+                )
                 stats["observations"] += 1

@@ -19,12 +19,20 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .cache import MATCHES_FORMAT, chunk_path, is_current, matches_path, pair_key, temporal_key, write_cache
+from .cache import (
+    MATCHES_FORMAT,
+    chunk_path,
+    is_current,
+    matches_path,
+    pair_key,
+    temporal_key,
+    write_cache,
+)
 from .errors import CacheError, InputError
 from .features import SiftConfig, decode_reduction, detect
+from .geometry import fundamental_matrix, nearest_pixel, relative_pose
 from .images import read_image, read_mask
 from .manifest import Manifest, load_manifest
-from .geometry import fundamental_matrix, nearest_pixel, relative_pose
 from .matching import MatchConfig, calibrated_epipolar_distances, match_descriptors, match_queries
 from .regions import RegionConfig, pair_regions
 
@@ -35,7 +43,8 @@ class ExtractConfig:
     region: RegionConfig = field(default_factory=RegionConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     use_world_poses: bool = True  # per-frame world poses for F when the manifest has them
-    temporal: bool = True  # also match each camera with itself in the next frame (needs world poses)
+    # also match each camera with itself in the next frame (needs world poses)
+    temporal: bool = True
 
     def to_dict(self) -> dict:
         """The cache key: every field (asdict, so a new one cannot be left out) and ALGORITHM."""
@@ -50,17 +59,26 @@ TEMPORAL_QUERY_PX = 8.0  # spatial matches this close to their epipolar line are
 PRESETS = {
     # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8) at full resolution, fixed thirds,
     # one-way ratio test 0.75 over the whole region, gamma 1 px in both images.
-    "paper": ExtractConfig(sift=SiftConfig(precise_upscale=False, crops=False),
-                           region=RegionConfig(rule="paper", fraction=0.33),
-                           match=MatchConfig(mutual=False, guided_band=0.0), temporal=False),
+    "paper": ExtractConfig(
+        sift=SiftConfig(precise_upscale=False, crops=False),
+        region=RegionConfig(rule="paper", fraction=0.33),
+        match=MatchConfig(mutual=False, guided_band=0.0),
+        temporal=False,
+    ),
     # Calibrated overlap regions, guided mutual matching, SIFT on crops, temporal matches for the
     # scene calibration and the multi-view tracks.
     "overlap": ExtractConfig(),
 }
 
 
-def extract_matches(manifest_path: Path, out_dir: Path, cfg: ExtractConfig = ExtractConfig(), *,
-                    overwrite: bool = False, chunk: tuple[int, int] | None = None) -> tuple[str, Path, dict]:
+def extract_matches(
+    manifest_path: Path,
+    out_dir: Path,
+    cfg: ExtractConfig = ExtractConfig(),
+    *,
+    overwrite: bool = False,
+    chunk: tuple[int, int] | None = None,
+) -> tuple[str, Path, dict]:
     """Match one scene. Returns (status 'done' | 'skipped', path of matches.h5, stats).
 
     chunk = (k, n): only frames [k n, (k + 1) n), into OUT/<scene>/matches.chunks/<k>.h5, for
@@ -69,22 +87,44 @@ def extract_matches(manifest_path: Path, out_dir: Path, cfg: ExtractConfig = Ext
     m = load_manifest(manifest_path, check_images=False)
     for name in m.ring:
         if m.cameras[name].distortion is not None:
-            raise InputError(m.file, f"cameras.{name}.distortion",
-                             "lens distortion is not supported yet: undistort the images to pinhole first")
+            raise InputError(
+                m.file,
+                f"cameras.{name}.distortion",
+                "lens distortion is not supported yet: undistort the images to pinhole first",
+            )
     path = matches_path(out_dir, m.scene)
     config = cfg.to_dict()
-    if not overwrite and is_current(path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256):
+    if not overwrite and is_current(
+        path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256
+    ):
         return "skipped", path, {}
-    start, stop = (0, len(m.frames)) if chunk is None else (chunk[0] * chunk[1], (chunk[0] + 1) * chunk[1])
+    start, stop = (
+        (0, len(m.frames)) if chunk is None else (chunk[0] * chunk[1], (chunk[0] + 1) * chunk[1])
+    )
     if chunk is not None:
         path, config = chunk_path(out_dir, m.scene, chunk[0]), {**config, "frames": [start, stop]}
-        if not overwrite and is_current(path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256):
+        if not overwrite and is_current(
+            path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256
+        ):
             return "skipped", path, {}
-    stats = {"frames": 0, "images": 0, "keypoints": 0, "matches": 0, "inliers": 0, "temporal_matches": 0,
-             "seconds": {"io": 0.0, "sift": 0.0, "matching": 0.0, "filtering": 0.0}}
+    stats = {
+        "frames": 0,
+        "images": 0,
+        "keypoints": 0,
+        "matches": 0,
+        "inliers": 0,
+        "temporal_matches": 0,
+        "seconds": {"io": 0.0, "sift": 0.0, "matching": 0.0, "filtering": 0.0},
+    }
     t0 = time.perf_counter()
-    write_cache(path, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256, scene=m.scene,
-                fill=lambda f: _fill(f, m, cfg, start, stop, stats))
+    write_cache(
+        path,
+        fmt=MATCHES_FORMAT,
+        config=config,
+        manifest_sha256=m.sha256,
+        scene=m.scene,
+        fill=lambda f: _fill(f, m, cfg, start, stop, stats),
+    )
     stats["seconds"]["total"] = time.perf_counter() - t0
     return "done", path, stats
 
@@ -100,10 +140,13 @@ def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict
     for i in range(start, last):
         frame = m.frames[i]
         if i < stop:
-            feats = _match_frame(f, m, frame, regions, masks, cfg, stats)  # camera -> (features, matched kps)
+            # camera -> (features, matched kps)
+            feats = _match_frame(f, m, frame, regions, masks, cfg, stats)
         else:  # the next chunk's first frame, matched here only as the temporal partner of the last
             aside = {**stats, "seconds": stats["seconds"]}  # its time counts, its counts do not
-            with h5py.File(f"aside-{id(aside)}", "w", driver="core", backing_store=False) as scratch:
+            with h5py.File(
+                f"aside-{id(aside)}", "w", driver="core", backing_store=False
+            ) as scratch:
                 feats = _match_frame(scratch, m, frame, regions, masks, cfg, aside)
         if cfg.temporal and prev is not None:
             _match_temporal(f, m, prev, (frame, feats), masks, cfg, stats)
@@ -111,7 +154,9 @@ def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict
     return stats
 
 
-def merge_chunks(manifest_path: Path, out_dir: Path, cfg: ExtractConfig, chunk_frames: int) -> tuple[str, Path, dict]:
+def merge_chunks(
+    manifest_path: Path, out_dir: Path, cfg: ExtractConfig, chunk_frames: int
+) -> tuple[str, Path, dict]:
     """Join a scene's chunk files into OUT/<scene>/matches.h5 (atomically; the same cache as an
     unchunked run) and remove them. Returns (status, path, summed stats)."""
     m = load_manifest(manifest_path, check_images=False)
@@ -121,7 +166,9 @@ def merge_chunks(manifest_path: Path, out_dir: Path, cfg: ExtractConfig, chunk_f
     for k, part in enumerate(parts):
         config = {**cfg.to_dict(), "frames": [k * chunk_frames, (k + 1) * chunk_frames]}
         if not is_current(part, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256):
-            raise CacheError(part, "config", "chunk missing or made with another config; rerun extract-matches")
+            raise CacheError(
+                part, "config", "chunk missing or made with another config; rerun extract-matches"
+            )
         with h5py.File(part, "r") as src:
             stats = _add(stats, json.loads(src.attrs["stats"]))
 
@@ -132,19 +179,31 @@ def merge_chunks(manifest_path: Path, out_dir: Path, cfg: ExtractConfig, chunk_f
                     src.copy(src[name], f, name=name)
         return stats
 
-    write_cache(path, fmt=MATCHES_FORMAT, config=cfg.to_dict(), manifest_sha256=m.sha256, scene=m.scene, fill=fill)
+    write_cache(
+        path,
+        fmt=MATCHES_FORMAT,
+        config=cfg.to_dict(),
+        manifest_sha256=m.sha256,
+        scene=m.scene,
+        fill=fill,
+    )
     shutil.rmtree(parts[0].parent)
     return "done", path, stats
 
 
 def _add(a: dict, b: dict) -> dict:
     """Sum of two stats dicts (numbers added, nested dicts recursively)."""
-    return {k: _add(a.get(k, {}), b[k]) if isinstance(b.get(k), dict) else a.get(k, 0) + b.get(k, 0)
-            for k in set(a) | set(b)}
+    return {
+        k: _add(a.get(k, {}), b[k]) if isinstance(b.get(k), dict) else a.get(k, 0) + b.get(k, 0)
+        for k in set(a) | set(b)
+    }
 
 
-def scene_regions(m: Manifest, cfg: RegionConfig) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
-    """Region masks of every ring pair from the static calibration: {(src, dst): (mask_src, mask_dst)}."""
+def scene_regions(
+    m: Manifest, cfg: RegionConfig
+) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
+    """Region masks of every ring pair from the static calibration: {(src, dst): (mask_src,
+    mask_dst)}."""
     out = {}
     for src, dst in m.pairs():
         a, b = m.cameras[src], m.cameras[dst]
@@ -179,13 +238,20 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
         reduce = decode_reduction(cfg.sift.scale)
         gray = read_image(frame.images[name], grayscale=True, reduce=reduce)
         # JPEG rounds a reduced size up, other formats may round it down.
-        sizes = {(-(-cam.height // reduce), -(-cam.width // reduce)), (cam.height // reduce, cam.width // reduce)}
+        sizes = {
+            (-(-cam.height // reduce), -(-cam.width // reduce)),
+            (cam.height // reduce, cam.width // reduce),
+        }
         if gray.shape not in sizes:
-            raise ValueError(f"{frame.images[name]}: image is {gray.shape[1] * reduce}x{gray.shape[0] * reduce}, "
-                             f"camera {name} declares {cam.width}x{cam.height}")
+            raise ValueError(
+                f"{frame.images[name]}: image is "
+                f"{gray.shape[1] * reduce}x{gray.shape[0] * reduce}, "
+                f"camera {name} declares {cam.width}x{cam.height}"
+            )
         sec["io"] += time.perf_counter() - t
         t = time.perf_counter()
-        feats[name] = detect(gray, masks[name], cfg.sift, full_size=(cam.width, cam.height))  # once, all regions
+        # once, all regions
+        feats[name] = detect(gray, masks[name], cfg.sift, full_size=(cam.width, cam.height))
         sec["sift"] += time.perf_counter() - t
         g = f.create_group(f"{frame.id}/{name}")
         g.attrs.update(width=cam.width, height=cam.height)
@@ -198,13 +264,27 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
     for k, (src, dst) in enumerate(m.pairs()):
         if src not in feats or dst not in feats:
             continue
-        a, b = _match_pair(f.create_group(pair_key(frame.id, k)), m, frame, src, dst, feats, regions[(src, dst)],
-                           cfg, stats)
+        a, b = _match_pair(
+            f.create_group(pair_key(frame.id, k)),
+            m,
+            frame,
+            src,
+            dst,
+            feats,
+            regions[(src, dst)],
+            cfg,
+            stats,
+        )
         matched[src].append(a)
         matched[dst].append(b)
     stats["frames"] += 1
-    return {name: (feats[name], np.unique(np.concatenate(matched[name])) if matched[name] else
-                   np.zeros(0, np.int64)) for name in feats}
+    return {
+        name: (
+            feats[name],
+            np.unique(np.concatenate(matched[name])) if matched[name] else np.zeros(0, np.int64),
+        )
+        for name in feats
+    }
 
 
 def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats: dict) -> None:
@@ -227,15 +307,19 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         t = time.perf_counter()
         T = relative_pose(w0, w1)
         F = fundamental_matrix(cam.K, cam.K, T)
-        fwd, r_fwd = match_queries(a.descriptors, b.descriptors, qa, cfg.match, uv_a=a.uv, uv_b=b.uv,
-                                   **_guidance(F, cfg))
-        bwd, r_bwd = match_queries(b.descriptors, a.descriptors, qb, cfg.match, uv_a=b.uv, uv_b=a.uv,
-                                   **_guidance(F.T, cfg))
+        fwd, r_fwd = match_queries(
+            a.descriptors, b.descriptors, qa, cfg.match, uv_a=a.uv, uv_b=b.uv, **_guidance(F, cfg)
+        )
+        bwd, r_bwd = match_queries(
+            b.descriptors, a.descriptors, qb, cfg.match, uv_a=b.uv, uv_b=a.uv, **_guidance(F.T, cfg)
+        )
         both = np.concatenate([fwd, bwd[:, ::-1]])
         matches, first = np.unique(both, axis=0, return_index=True)
         ratio = np.concatenate([r_fwd, r_bwd])[first]
         sec["matching"] += time.perf_counter() - t
-        F, epi = calibrated_epipolar_distances(cam.K, cam.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
+        F, epi = calibrated_epipolar_distances(
+            cam.K, cam.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]]
+        )
         g = f.create_group(temporal_key(f0.id, name))
         g.attrs.update(camera=name, next=f1.id, F=F, cam_next_from_cam=T)
         g.create_dataset("matches", data=matches.astype(np.int32))
@@ -253,12 +337,19 @@ def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfi
     F = fundamental_matrix(m.cameras[src].K, m.cameras[dst].K, T)
     ia = np.flatnonzero(_inside(masks[0], a.uv))
     ib = np.flatnonzero(_inside(masks[1], b.uv))
-    local, ratio = match_descriptors(a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib],
-                                     **_guidance(F, cfg))
-    matches = np.stack([ia[local[:, 0]], ib[local[:, 1]]], 1) if len(local) else np.zeros((0, 2), np.int64)
+    local, ratio = match_descriptors(
+        a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib], **_guidance(F, cfg)
+    )
+    matches = (
+        np.stack([ia[local[:, 0]], ib[local[:, 1]]], 1)
+        if len(local)
+        else np.zeros((0, 2), np.int64)
+    )
     sec["matching"] += time.perf_counter() - t
     t = time.perf_counter()
-    F, epi = calibrated_epipolar_distances(m.cameras[src].K, m.cameras[dst].K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]])
+    F, epi = calibrated_epipolar_distances(
+        m.cameras[src].K, m.cameras[dst].K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]]
+    )
     inlier = np.all(epi <= cfg.match.gamma, axis=1)
     sec["filtering"] += time.perf_counter() - t
     g.attrs.update(src=src, dst=dst, F=F, cam_dst_from_cam_src=T, candidates=[len(ia), len(ib)])

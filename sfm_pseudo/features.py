@@ -19,12 +19,15 @@ from .geometry import nearest_pixel
 @dataclass(frozen=True)
 class SiftConfig:
     backend: str = "opencv"  # opencv | colmap
-    contrast_threshold: float = 0.01  # OpenCV's contrastThreshold (COLMAP: peak_threshold = this / 3)
+    # OpenCV's contrastThreshold (COLMAP: peak_threshold = this / 3)
+    contrast_threshold: float = 0.01
     edge_threshold: float = 8.0
     max_features: int = 0  # cap on keypoints per image, 0 = none (a cap starves the regions)
-    precise_upscale: bool = True  # OpenCV's enable_precise_upscale (exact 2x upsampling of octave -1)
+    # OpenCV's enable_precise_upscale (exact 2x upsampling of octave -1)
+    precise_upscale: bool = True
     scale: float = 1.0  # working resolution as a fraction of the original image (0 < scale <= 1)
-    crops: bool = True  # detect on crops of the mask's parts instead of the whole image (see mask_crops)
+    # detect on crops of the mask's parts instead of the whole image (see mask_crops)
+    crops: bool = True
 
     def __post_init__(self):
         if self.backend not in ("opencv", "colmap"):
@@ -32,9 +35,13 @@ class SiftConfig:
         if not 0 < self.scale <= 1:
             raise ValueError("scale must be in (0, 1]")
         if not (np.isfinite(self.contrast_threshold) and self.contrast_threshold >= 0):
-            raise ValueError(f"contrast_threshold must be a finite number >= 0, got {self.contrast_threshold}")
+            raise ValueError(
+                f"contrast_threshold must be a finite number >= 0, got {self.contrast_threshold}"
+            )
         if not (np.isfinite(self.edge_threshold) and self.edge_threshold > 0):
-            raise ValueError(f"edge_threshold must be a finite number > 0, got {self.edge_threshold}")
+            raise ValueError(
+                f"edge_threshold must be a finite number > 0, got {self.edge_threshold}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -56,8 +63,13 @@ def decode_reduction(scale: float) -> int:
     return max(r for r in (1, 2, 4, 8) if 1.0 / r >= scale - 1e-9)
 
 
-def detect(gray: np.ndarray, mask: np.ndarray | None, cfg: SiftConfig, *,
-           full_size: tuple[int, int] | None = None) -> Features:
+def detect(
+    gray: np.ndarray,
+    mask: np.ndarray | None,
+    cfg: SiftConfig,
+    *,
+    full_size: tuple[int, int] | None = None,
+) -> Features:
     """SIFT where mask (H, W, bool, full resolution) is True (None = everywhere).
 
     gray: (h, w) uint8, the image at full resolution or already reduced at decoding (then give
@@ -67,8 +79,13 @@ def detect(gray: np.ndarray, mask: np.ndarray | None, cfg: SiftConfig, *,
     size = (max(1, round(w * cfg.scale)), max(1, round(h * cfg.scale)))
     if size != (gray.shape[1], gray.shape[0]):
         work = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-        work_mask = None if mask is None else cv2.resize(mask.astype(np.uint8), size,
-                                                         interpolation=cv2.INTER_NEAREST).astype(bool)
+        work_mask = (
+            None
+            if mask is None
+            else cv2.resize(mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(
+                bool
+            )
+        )
     else:
         work, work_mask = gray, mask
     sx, sy = size[0] / w, size[1] / h
@@ -77,16 +94,21 @@ def detect(gray: np.ndarray, mask: np.ndarray | None, cfg: SiftConfig, *,
     uv = np.stack([(uv[:, 0] + 0.5) / sx - 0.5, (uv[:, 1] + 0.5) / sy - 0.5], 1) if len(uv) else uv
     norm = np.linalg.norm(desc, axis=1, keepdims=True)
     desc = desc / np.maximum(norm, 1e-12)
-    return Features(uv.astype(np.float32).reshape(-1, 2), (size_px / np.sqrt(sx * sy)).astype(np.float32),
-                    ori.astype(np.float32), desc.astype(np.float32).reshape(-1, 128))
+    return Features(
+        uv.astype(np.float32).reshape(-1, 2),
+        (size_px / np.sqrt(sx * sy)).astype(np.float32),
+        ori.astype(np.float32),
+        desc.astype(np.float32).reshape(-1, 128),
+    )
 
 
 CROP_ALIGN = 64  # working px: crop origins on the sampling grid of every octave up to 2^6
 CROP_MARGIN = 64  # working px around the mask: blur, border and descriptor support
 
 
-def mask_crops(mask: np.ndarray, *, margin: int = CROP_MARGIN, align: int = CROP_ALIGN,
-               max_cover: float = 0.8) -> list[tuple[slice, slice]]:
+def mask_crops(
+    mask: np.ndarray, *, margin: int = CROP_MARGIN, align: int = CROP_ALIGN, max_cover: float = 0.8
+) -> list[tuple[slice, slice]]:
     """Boxes (rows, cols) that cover `mask` (H, W, bool), one per connected part of the mask
     dilated by `margin`, with origins on a multiple of `align`; the whole image when they would
     cover more than `max_cover` of it.
@@ -133,8 +155,12 @@ def _detect_crops(img: np.ndarray, mask: np.ndarray | None, cfg: SiftConfig):
 
 
 def _opencv(img, mask, cfg: SiftConfig):
-    sift = cv2.SIFT_create(nfeatures=cfg.max_features, contrastThreshold=cfg.contrast_threshold,
-                           edgeThreshold=cfg.edge_threshold, enable_precise_upscale=cfg.precise_upscale)
+    sift = cv2.SIFT_create(
+        nfeatures=cfg.max_features,
+        contrastThreshold=cfg.contrast_threshold,
+        edgeThreshold=cfg.edge_threshold,
+        enable_precise_upscale=cfg.precise_upscale,
+    )
     kps, desc = sift.detectAndCompute(img, None if mask is None else mask.astype(np.uint8) * 255)
     if desc is None or not kps:
         return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128))

@@ -23,10 +23,14 @@ def skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrix [v]x: (*, 3) -> (*, 3, 3), so that skew(a) @ b = a x b."""
     v = np.asarray(v, dtype=np.float64)
     z = np.zeros(v.shape[:-1])
-    return np.stack([
-        np.stack([z, -v[..., 2], v[..., 1]], -1),
-        np.stack([v[..., 2], z, -v[..., 0]], -1),
-        np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
 
 
 def invert_pose(a_from_b: np.ndarray) -> np.ndarray:
@@ -52,10 +56,13 @@ def relative_pose(ref_from_cam_i: np.ndarray, ref_from_cam_j: np.ndarray) -> np.
 
 def nearest_pixel(uv: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     """Row and column (N,) int of the pixel nearest to each uv (N, 2, OpenCV convention: pixel
-    centres at integers), clipped into an image of `shape` (H, W, ...): index with img[rows, cols]."""
+    centres at integers), clipped into an image of `shape` (H, W, ...): index with img[rows,
+    cols]."""
     h, w = shape[:2]
-    return (np.clip(np.round(uv[:, 1]).astype(np.int64), 0, h - 1),
-            np.clip(np.round(uv[:, 0]).astype(np.int64), 0, w - 1))
+    return (
+        np.clip(np.round(uv[:, 1]).astype(np.int64), 0, h - 1),
+        np.clip(np.round(uv[:, 0]).astype(np.int64), 0, w - 1),
+    )
 
 
 def transform_points(b_from_a: np.ndarray, X_a: np.ndarray) -> np.ndarray:
@@ -127,7 +134,9 @@ def rotation_matrices(rotvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
 
 
-def fundamental_matrix(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray) -> np.ndarray:
+def fundamental_matrix(
+    K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray
+) -> np.ndarray:
     """F = K_j^-T [t]x R K_i^-1 (*, 3, 3), x_j^T F x_i = 0 in pixels."""
     Kj_inv = np.linalg.inv(K_j)
     return np.swapaxes(Kj_inv, -1, -2) @ essential_matrix(cam_j_from_cam_i) @ np.linalg.inv(K_i)
@@ -138,7 +147,9 @@ def homogeneous(uv: np.ndarray) -> np.ndarray:
     return np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], -1)
 
 
-def epipolar_distances(F: np.ndarray, uv_i: np.ndarray, uv_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def epipolar_distances(
+    F: np.ndarray, uv_i: np.ndarray, uv_j: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Point-to-epipolar-line distances in pixels, (*, N) each.
 
     Returns (d_j, d_i): d_j is the distance of uv_j to the line F x_i in image j, d_i the
@@ -171,8 +182,13 @@ def sampson_distance(F: np.ndarray, uv_i: np.ndarray, uv_j: np.ndarray) -> np.nd
 # ---------------------------------------------------------------------------------------
 
 
-def triangulate_midpoint(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray,
-                         uv_i: np.ndarray, uv_j: np.ndarray) -> np.ndarray:
+def triangulate_midpoint(
+    K_i: np.ndarray,
+    K_j: np.ndarray,
+    cam_j_from_cam_i: np.ndarray,
+    uv_i: np.ndarray,
+    uv_j: np.ndarray,
+) -> np.ndarray:
     """Midpoint of the shortest segment between the two viewing rays, in camera i (N, 3).
 
     Parallel rays give non-finite points (check with `triangulation_angle`).
@@ -190,8 +206,13 @@ def triangulate_midpoint(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.
     return 0.5 * (s[..., None] * a + c + r[..., None] * b)
 
 
-def triangulate_dlt(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray,
-                    uv_i: np.ndarray, uv_j: np.ndarray) -> np.ndarray:
+def triangulate_dlt(
+    K_i: np.ndarray,
+    K_j: np.ndarray,
+    cam_j_from_cam_i: np.ndarray,
+    uv_i: np.ndarray,
+    uv_j: np.ndarray,
+) -> np.ndarray:
     """Linear (DLT) triangulation in camera i (N, 3), one batched 4x4 SVD per point.
 
     Works on normalised rays rather than pixels, which keeps the system well conditioned.
@@ -200,9 +221,15 @@ def triangulate_dlt(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarr
     b = pixel_rays(K_j, uv_j)
     P_i = np.hstack([np.eye(3), np.zeros((3, 1))])
     P_j = np.asarray(cam_j_from_cam_i, dtype=np.float64)[:3, :]
-    A = np.stack([
-        a[:, 0:1] * P_i[2] - P_i[0], a[:, 1:2] * P_i[2] - P_i[1],
-        b[:, 0:1] * P_j[2] - P_j[0], b[:, 1:2] * P_j[2] - P_j[1]], axis=1)  # (N, 4, 4)
+    A = np.stack(
+        [
+            a[:, 0:1] * P_i[2] - P_i[0],
+            a[:, 1:2] * P_i[2] - P_i[1],
+            b[:, 0:1] * P_j[2] - P_j[0],
+            b[:, 1:2] * P_j[2] - P_j[1],
+        ],
+        axis=1,
+    )  # (N, 4, 4)
     _, _, Vt = np.linalg.svd(A)
     Xh = Vt[:, -1, :]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -225,17 +252,31 @@ def depths_in_both(X_i: np.ndarray, cam_j_from_cam_i: np.ndarray) -> tuple[np.nd
     return X_i[..., 2], transform_points(cam_j_from_cam_i, X_i)[..., 2]
 
 
-def reprojection_errors(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray, X_i: np.ndarray,
-                        uv_i: np.ndarray, uv_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def reprojection_errors(
+    K_i: np.ndarray,
+    K_j: np.ndarray,
+    cam_j_from_cam_i: np.ndarray,
+    X_i: np.ndarray,
+    uv_i: np.ndarray,
+    uv_j: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixel distances (N,) between the projections of X (camera i frame) and the observations."""
     p_i, _ = project(K_i, X_i)
     p_j, _ = project(K_j, transform_points(cam_j_from_cam_i, X_i))
     return np.linalg.norm(p_i - uv_i, axis=-1), np.linalg.norm(p_j - uv_j, axis=-1)
 
 
-def depth_sigma(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray, uv_i: np.ndarray,
-                uv_j: np.ndarray, *, pixel_sigma: float = 0.5, method: str = "midpoint",
-                step: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+def depth_sigma(
+    K_i: np.ndarray,
+    K_j: np.ndarray,
+    cam_j_from_cam_i: np.ndarray,
+    uv_i: np.ndarray,
+    uv_j: np.ndarray,
+    *,
+    pixel_sigma: float = 0.5,
+    method: str = "midpoint",
+    step: float = 0.25,
+) -> tuple[np.ndarray, np.ndarray]:
     """1-sigma depth uncertainty (metres) of triangulated points in camera i and camera j.
 
     First-order propagation of isotropic pixel noise (`pixel_sigma`, px, on each of the four
@@ -260,4 +301,3 @@ def depth_sigma(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray, 
             var_i += ((ends[0][0] - ends[1][0]) / (2 * step)) ** 2
             var_j += ((ends[0][1] - ends[1][1]) / (2 * step)) ** 2
     return pixel_sigma * np.sqrt(var_i), pixel_sigma * np.sqrt(var_j)
-

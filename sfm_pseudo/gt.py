@@ -12,8 +12,11 @@ from .errors import InputError
 def require_ground_truth(m) -> None:
     """InputError naming the manifest when no frame has dense GT or LiDAR: nothing to score."""
     if not any(fr.depth or fr.lidar is not None for fr in m.frames):
-        raise InputError(m.file, "frames", "no ground truth (dense `depth` or `lidar`) in any frame: nothing to "
-                         "score against")
+        raise InputError(
+            m.file,
+            "frames",
+            "no ground truth (dense `depth` or `lidar`) in any frame: nothing to score against",
+        )
 
 
 DEPTH_DTYPES = (np.float32, np.float64)  # dense GT: metres, 0 = none
@@ -27,11 +30,19 @@ def check_depth_file(path, camera) -> None:
     except (OSError, ValueError) as exc:
         raise InputError(path, "", f"not a readable .npy depth map ({exc})") from None
     if not isinstance(depth, np.ndarray) or depth.dtype not in DEPTH_DTYPES:
-        raise InputError(path, "dtype", f"depth map is {getattr(depth, 'dtype', type(depth).__name__)}, expected "
-                         "float32 or float64 metres")
+        raise InputError(
+            path,
+            "dtype",
+            f"depth map is {getattr(depth, 'dtype', type(depth).__name__)}, expected "
+            "float32 or float64 metres",
+        )
     if depth.shape != (camera.height, camera.width):
-        raise InputError(path, "shape", f"depth map is {depth.shape}, camera {camera.name} is "
-                         f"{camera.height}x{camera.width} (H x W)")
+        raise InputError(
+            path,
+            "shape",
+            f"depth map is {depth.shape}, camera {camera.name} is "
+            f"{camera.height}x{camera.width} (H x W)",
+        )
 
 
 def gt_depth_image(frame, camera) -> tuple[np.ndarray | None, str | None]:
@@ -43,7 +54,9 @@ def gt_depth_image(frame, camera) -> tuple[np.ndarray | None, str | None]:
         check_depth_file(path, camera)
         depth = np.load(path, allow_pickle=False)
         if not np.all(np.isfinite(depth)) or depth.min() < 0:
-            raise InputError(path, "values", "depth map holds NaN, infinity or negative depths (0 = none)")
+            raise InputError(
+                path, "values", "depth map holds NaN, infinity or negative depths (0 = none)"
+            )
         return depth, "dense"
     if frame.lidar is not None:
         from .lidar import lidar_depth_image
@@ -52,9 +65,16 @@ def gt_depth_image(frame, camera) -> tuple[np.ndarray | None, str | None]:
     return None, None
 
 
-def true_correspondences(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray,
-                         depth_i: np.ndarray, depth_j: np.ndarray, *, uv_i: np.ndarray | None = None,
-                         rel_tol: float = 0.02) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def true_correspondences(
+    K_i: np.ndarray,
+    K_j: np.ndarray,
+    cam_j_from_cam_i: np.ndarray,
+    depth_i: np.ndarray,
+    depth_j: np.ndarray,
+    *,
+    uv_i: np.ndarray | None = None,
+    rel_tol: float = 0.02,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where pixels of image i land in image j, using i's depth and j's depth for visibility.
 
     uv_i: (N, 2) query pixels (rounded to read the depth); every valid pixel of i when None.
@@ -72,7 +92,12 @@ def true_correspondences(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.
     uv_j, z_j = geo.project(K_j, X_j)
     Hj, Wj = depth_j.shape
     inside = (z_i > 0) & (z_j > 0) & np.all(np.isfinite(uv_j), axis=1)
-    inside &= (uv_j[:, 0] > -0.5) & (uv_j[:, 0] < Wj - 0.5) & (uv_j[:, 1] > -0.5) & (uv_j[:, 1] < Hj - 0.5)
+    inside &= (
+        (uv_j[:, 0] > -0.5)
+        & (uv_j[:, 0] < Wj - 0.5)
+        & (uv_j[:, 1] > -0.5)
+        & (uv_j[:, 1] < Hj - 0.5)
+    )
     visible = np.zeros(len(uv_i), dtype=bool)
     idx = np.flatnonzero(inside)
     d_j = depth_j[geo.nearest_pixel(uv_j[idx], depth_j.shape)]

@@ -66,8 +66,12 @@ def _jpeg_size(path: Path) -> tuple[int, int] | None:
             f.seek(length - 2, 1)
 
 
-_REDUCED_GRAY = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
-                 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+_REDUCED_GRAY = {
+    1: cv2.IMREAD_GRAYSCALE,
+    2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
+    4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+    8: cv2.IMREAD_REDUCED_GRAYSCALE_8,
+}
 
 
 def read_image(path: Path, *, grayscale: bool = False, reduce: int = 1) -> np.ndarray:
@@ -102,9 +106,9 @@ def png_significant_bits(path: Path) -> int | None:
         return None
     pos = 8
     while pos + 8 <= len(head):
-        length, kind = struct.unpack(">I4s", head[pos:pos + 8])
+        length, kind = struct.unpack(">I4s", head[pos : pos + 8])
         if kind == b"sBIT":
-            return max(head[pos + 8:pos + 8 + length] or b"\x10")
+            return max(head[pos + 8 : pos + 8 + length] or b"\x10")
         if kind == b"IDAT":
             break
         pos += 12 + length
@@ -115,15 +119,23 @@ def _read_deep_png(path: Path, bits: int, *, grayscale: bool, reduce: int) -> np
     """A 16-bit PNG as uint8 scaled by the bits its samples use: OpenCV keeps the top 8 of 16
     bits, so 12-bit data stored in 16 bits (0-4095) decodes nearly black. Without an sBIT chunk
     the bits are the fewest of 10, 12, 14, 16 that hold the image's largest sample."""
-    img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | (cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR))
+    img = cv2.imread(
+        str(path), cv2.IMREAD_ANYDEPTH | (cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+    )
     if img is None:
         raise InputError(path, "", "image cannot be decoded (corrupt or truncated)")
     if not bits:
         top = int(img.max())
-        bits = next(b for b in (10, 12, 14, 16) if top < 2 ** b)
-    img = np.clip(np.rint(img.astype(np.float32) * (255.0 / (2 ** bits - 1))), 0, 255).astype(np.uint8)
+        bits = next(b for b in (10, 12, 14, 16) if top < 2**b)
+    img = np.clip(np.rint(img.astype(np.float32) * (255.0 / (2**bits - 1))), 0, 255).astype(
+        np.uint8
+    )
     if reduce > 1:
-        img = cv2.resize(img, (-(-img.shape[1] // reduce), -(-img.shape[0] // reduce)), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(
+            img,
+            (-(-img.shape[1] // reduce), -(-img.shape[0] // reduce)),
+            interpolation=cv2.INTER_AREA,
+        )
     return img if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
@@ -144,5 +156,7 @@ def read_mask(path: Path, *, size: tuple[int, int]) -> np.ndarray:
     """Occlusion mask as (H, W) bool, True = valid; checks it has the camera's (width, height)."""
     mask = read_image(path, grayscale=True)
     if (mask.shape[1], mask.shape[0]) != tuple(size):
-        raise InputError(path, "", f"mask is {mask.shape[1]}x{mask.shape[0]}, camera is {size[0]}x{size[1]}")
+        raise InputError(
+            path, "", f"mask is {mask.shape[1]}x{mask.shape[0]}, camera is {size[0]}x{size[1]}"
+        )
     return mask > 127

@@ -24,7 +24,11 @@ def load_points(path, fmt: str) -> np.ndarray:
         elif fmt == "npy":
             pts = np.load(path, allow_pickle=False)
             if pts.ndim != 2 or pts.shape[1] < 3 or not np.issubdtype(pts.dtype, np.floating):
-                raise InputError(path, "lidar", f"expected (N, 3+) floating-point points, found {pts.shape} {pts.dtype}")
+                raise InputError(
+                    path,
+                    "lidar",
+                    f"expected (N, 3+) floating-point points, found {pts.shape} {pts.dtype}",
+                )
             pts = pts[:, :3]
         else:
             raise InputError(path, "lidar.format", f"unknown LiDAR format '{fmt}'")

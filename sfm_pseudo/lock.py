@@ -33,8 +33,13 @@ def _read(path: Path) -> dict | None:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    ok = (isinstance(doc, dict) and isinstance(doc.get("pid"), int) and not isinstance(doc["pid"], bool)
-          and doc["pid"] > 0 and isinstance(doc.get("host"), str))
+    ok = (
+        isinstance(doc, dict)
+        and isinstance(doc.get("pid"), int)
+        and not isinstance(doc["pid"], bool)
+        and doc["pid"] > 0
+        and isinstance(doc.get("host"), str)
+    )
     return doc if ok else None
 
 
@@ -61,9 +66,14 @@ def output_lock(out_dir: Path, stage: str) -> Iterator[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / LOCK_NAME
-    me = {"pid": os.getpid(), "host": socket.gethostname(), "stage": stage,
-          "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
-    with _folder_guard(out_dir):  # one process at a time between reading a stale lock and replacing it
+    me = {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "stage": stage,
+        "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    # one process at a time between reading a stale lock and replacing it
+    with _folder_guard(out_dir):
         _acquire(path, me, out_dir)
     try:
         yield path
@@ -82,15 +92,25 @@ def _acquire(path: Path, me: dict, out_dir: Path) -> None:
         except FileExistsError:
             pass
         if path.is_dir():
-            raise InputError(out_dir, LOCK_NAME, f"{path} is a folder, not a lock file: remove it") from None
+            raise InputError(
+                out_dir, LOCK_NAME, f"{path} is a folder, not a lock file: remove it"
+            ) from None
         owner = _read(path)
         if owner is None:
-            raise InputError(path, "", "not a lock file that sfm-pseudo wrote (it is left as it is): remove it "
-                             "if no run uses this folder")
+            raise InputError(
+                path,
+                "",
+                "not a lock file that sfm-pseudo wrote (it is left as it is): remove it "
+                "if no run uses this folder",
+            )
         if owner["host"] != me["host"] or _alive(owner["pid"]):
-            raise InputError(out_dir, "", f"another sfm-pseudo run holds this output folder (pid "
-                             f"{owner['pid']} on {owner['host']}, {owner.get('stage')} since "
-                             f"{owner.get('started')}); wait for it or remove {path} if it is gone")
+            raise InputError(
+                out_dir,
+                "",
+                f"another sfm-pseudo run holds this output folder (pid "
+                f"{owner['pid']} on {owner['host']}, {owner.get('stage')} since "
+                f"{owner.get('started')}); wait for it or remove {path} if it is gone",
+            )
         path.unlink(missing_ok=True)  # stale: its owner died without cleaning up
 
 
@@ -100,7 +120,8 @@ def _folder_guard(folder: Path) -> Iterator[None]:
     runs that both find a dead owner's lock could each remove it and the other's new one."""
     fd = os.open(folder, os.O_RDONLY)
     try:
-        with contextlib.suppress(OSError):  # a file system without flock: the hard link alone guards
+        # a file system without flock: the hard link alone guards
+        with contextlib.suppress(OSError):
             fcntl.flock(fd, fcntl.LOCK_EX)
         yield
     finally:

@@ -95,7 +95,9 @@ class Manifest:
         last = n if (self.ring_closed and n > 2) else n - 1
         return [(self.ring[i], self.ring[(i + 1) % n]) for i in range(last)]
 
-    def cam_from_cam(self, frame: Frame, *, src: str, dst: str, use_world_poses: bool = True) -> np.ndarray:
+    def cam_from_cam(
+        self, frame: Frame, *, src: str, dst: str, use_world_poses: bool = True
+    ) -> np.ndarray:
         """T_dst_from_src (4, 4): per-frame world poses when both exist, else static calibration."""
         a, b = self.cameras[src], self.cameras[dst]
         if use_world_poses:
@@ -110,7 +112,9 @@ class Manifest:
 # --------------------------------------------------------------------------------------
 
 
-def load_manifest(path: str | Path, *, check_images: bool = True, strict_paths: bool = False) -> Manifest:
+def load_manifest(
+    path: str | Path, *, check_images: bool = True, strict_paths: bool = False
+) -> Manifest:
     """Read and validate a manifest.
 
     check_images: also require every image to exist with the declared size (header only).
@@ -124,8 +128,12 @@ def load_manifest(path: str | Path, *, check_images: bool = True, strict_paths: 
     try:
         doc = json.loads(raw, object_pairs_hook=_unique_keys)
     except _DuplicateKey as exc:
-        raise ManifestError(path, "", f"key '{exc.args[0]}' appears twice in one object (JSON keeps only the "
-                            "last: a camera or frame would silently vanish)") from None
+        raise ManifestError(
+            path,
+            "",
+            f"key '{exc.args[0]}' appears twice in one object (JSON keeps only the "
+            "last: a camera or frame would silently vanish)",
+        ) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ManifestError(path, "", f"invalid JSON ({exc})") from None
     except RecursionError:
@@ -163,7 +171,16 @@ class _Reader:
 
     # -- primitive values ----------------------------------------------------------------
 
-    def get(self, obj: dict, key: str, where: str, types, *, required: bool = True, nullable: bool = False):
+    def get(
+        self,
+        obj: dict,
+        key: str,
+        where: str,
+        types,
+        *,
+        required: bool = True,
+        nullable: bool = False,
+    ):
         here = f"{where}.{key}" if where else key
         if key not in obj:
             if required:
@@ -183,10 +200,15 @@ class _Reader:
         return value
 
     def matrix(self, value: Any, where: str, shape: tuple[int, int]) -> np.ndarray:
-        if not (isinstance(value, list) and len(value) == shape[0]
-                and all(isinstance(r, list) and len(r) == shape[1] for r in value)):
+        if not (
+            isinstance(value, list)
+            and len(value) == shape[0]
+            and all(isinstance(r, list) and len(r) == shape[1] for r in value)
+        ):
             self.fail(where, f"expected a {shape[0]}x{shape[1]} matrix (list of rows)")
-        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for r in value for x in r):
+        if not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for r in value for x in r
+        ):
             self.fail(where, "matrix entries must be numbers")
         m = np.asarray(value, dtype=np.float64)
         if not np.all(np.isfinite(m)):
@@ -200,7 +222,9 @@ class _Reader:
         R = T[:3, :3]
         err = np.abs(R.T @ R - np.eye(3)).max()
         if err > ROTATION_TOL:
-            self.fail(where, f"rotation not orthonormal (|R^T R - I| = {err:.2e} > {ROTATION_TOL:g})")
+            self.fail(
+                where, f"rotation not orthonormal (|R^T R - I| = {err:.2e} > {ROTATION_TOL:g})"
+            )
         if np.linalg.det(R) < 0:
             self.fail(where, "rotation has determinant -1 (a reflection)")
         return T
@@ -216,8 +240,11 @@ class _Reader:
         for f, extent, axis in ((K[0, 0], size[0], "horizontal"), (K[1, 1], size[1], "vertical")):
             fov = np.degrees(2 * np.arctan(extent / (2 * f)))
             if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
-                self.fail(where, f"focal length {f:g} px gives a {axis} field of view of {fov:.3g} deg over "
-                          f"{extent} px (a pinhole camera has {MIN_FOV_DEG:g}-{MAX_FOV_DEG:g})")
+                self.fail(
+                    where,
+                    f"focal length {f:g} px gives a {axis} field of view of {fov:.3g} deg over "
+                    f"{extent} px (a pinhole camera has {MIN_FOV_DEG:g}-{MAX_FOV_DEG:g})",
+                )
         if np.abs(K[:2, :2]).max() > 1e12 or np.abs(K[:2, 2]).max() > 1e12:
             self.fail(where, "entries beyond 1e12 px")
         return K
@@ -254,12 +281,21 @@ class _Reader:
         seen: dict[str, int] = {}
         for i, fr in enumerate(frames):
             if fr.id in seen:
-                self.fail(f"frames[{i}].id", f"duplicate frame id '{fr.id}' (also frames[{seen[fr.id]}])")
+                self.fail(
+                    f"frames[{i}].id", f"duplicate frame id '{fr.id}' (also frames[{seen[fr.id]}])"
+                )
             seen[fr.id] = i
         return Manifest(
-            file=self.file.resolve(), dataset=self.get(doc, "dataset", "", str),
-            scene=self.scene(self.get(doc, "scene", "", str)), image_root=self.root, cameras=cameras,
-            ring=ring, frames=frames, sha256=sha256, ring_closed=True if closed is None else closed)
+            file=self.file.resolve(),
+            dataset=self.get(doc, "dataset", "", str),
+            scene=self.scene(self.get(doc, "scene", "", str)),
+            image_root=self.root,
+            cameras=cameras,
+            ring=ring,
+            frames=frames,
+            sha256=sha256,
+            ring_closed=True if closed is None else closed,
+        )
 
     def scene(self, name: str) -> str:
         problem = scene_name_problem(name)
@@ -280,18 +316,26 @@ class _Reader:
         dist = self.get(c, "distortion", w, dict, required=False)
         mask = self.get(c, "mask", w, str, required=False)
         return Camera(
-            name=name, width=width, height=height,
+            name=name,
+            width=width,
+            height=height,
             K=self.intrinsics(self.get(c, "K", w, list), f"{w}.K", (width, height)),
             rig_from_cam=self.rigid(self.get(c, "T_rig_from_cam", w, list), f"{w}.T_rig_from_cam"),
             distortion=None if dist is None else self.distortion(dist, f"{w}.distortion"),
-            mask=None if mask is None else self.file_path(mask, f"{w}.mask"))
+            mask=None if mask is None else self.file_path(mask, f"{w}.mask"),
+        )
 
     def distortion(self, d: dict, where: str) -> Distortion:
         model = self.get(d, "model", where, str)
         if model not in DISTORTION_MODELS:
-            self.fail(f"{where}.model", f"unknown model '{model}' (one of {', '.join(DISTORTION_MODELS)})")
+            self.fail(
+                f"{where}.model", f"unknown model '{model}' (one of {', '.join(DISTORTION_MODELS)})"
+            )
         coeffs = self.get(d, "coeffs", where, list)
-        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in coeffs):
+        if not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+            for x in coeffs
+        ):
             self.fail(f"{where}.coeffs", "coefficients must be finite numbers")
         return Distortion(model, np.asarray(coeffs, dtype=np.float64))
 
@@ -333,23 +377,32 @@ class _Reader:
             if cam not in cameras:
                 self.fail(f"{w}.depth.{cam}", f"unknown camera '{cam}'")
         return Frame(
-            id=str(fid), images=images,
+            id=str(fid),
+            images=images,
             timestamp=self.get(f, "timestamp", w, (int, float), required=False),
             world_from_rig=None if rig is None else self.rigid(rig, f"{w}.T_world_from_rig"),
-            world_from_cam={c: self.rigid(m, f"{w}.T_world_from_cam.{c}") for c, m in per_cam.items()},
+            world_from_cam={
+                c: self.rigid(m, f"{w}.T_world_from_cam.{c}") for c, m in per_cam.items()
+            },
             lidar=None if lidar is None else self.lidar(lidar, f"{w}.lidar"),
-            depth={c: self.file_path(p, f"{w}.depth.{c}") for c, p in depth.items()})
+            depth={c: self.file_path(p, f"{w}.depth.{c}") for c, p in depth.items()},
+        )
 
     def lidar(self, d: dict, where: str) -> Lidar:
         fmt = self.get(d, "format", where, str)
         if fmt not in LIDAR_FORMATS:
-            self.fail(f"{where}.format", f"unknown LiDAR format '{fmt}' (one of {', '.join(LIDAR_FORMATS)})")
+            self.fail(
+                f"{where}.format",
+                f"unknown LiDAR format '{fmt}' (one of {', '.join(LIDAR_FORMATS)})",
+            )
         wl = self.get(d, "T_world_from_lidar", where, list, required=False)
         rl = self.get(d, "T_rig_from_lidar", where, list, required=False)
         return Lidar(
-            path=self.file_path(self.get(d, "path", where, str), f"{where}.path"), format=fmt,
+            path=self.file_path(self.get(d, "path", where, str), f"{where}.path"),
+            format=fmt,
             world_from_lidar=None if wl is None else self.rigid(wl, f"{where}.T_world_from_lidar"),
-            rig_from_lidar=None if rl is None else self.rigid(rl, f"{where}.T_rig_from_lidar"))
+            rig_from_lidar=None if rl is None else self.rigid(rl, f"{where}.T_rig_from_lidar"),
+        )
 
     # -- files on disk -------------------------------------------------------------------
 
@@ -393,7 +446,10 @@ class _Reader:
         except (OSError, ValueError) as exc:
             self.fail(where, f"not a readable .npy point cloud ({exc})")
         if pts.ndim != 2 or pts.shape[1] < 3 or not np.issubdtype(pts.dtype, np.floating):
-            self.fail(where, f"expected (N, 3+) floating-point points, found {pts.shape} {pts.dtype} ({p})")
+            self.fail(
+                where,
+                f"expected (N, 3+) floating-point points, found {pts.shape} {pts.dtype} ({p})",
+            )
 
 
 def manifest_warnings(m: Manifest) -> list[str]:
@@ -401,10 +457,14 @@ def manifest_warnings(m: Manifest) -> list[str]:
     or ring neighbours at one position (a pair without a baseline triangulates nothing)."""
     warnings = [] if m.frames else ["no frames: nothing to match or triangulate"]
     for a, b in m.pairs():
-        baseline = np.linalg.norm(m.cameras[a].rig_from_cam[:3, 3] - m.cameras[b].rig_from_cam[:3, 3])
+        baseline = np.linalg.norm(
+            m.cameras[a].rig_from_cam[:3, 3] - m.cameras[b].rig_from_cam[:3, 3]
+        )
         if baseline < MIN_BASELINE_M:
-            warnings.append(f"cameras {a} and {b} are {baseline:.2g} m apart: their pair has no baseline to "
-                            "triangulate from")
+            warnings.append(
+                f"cameras {a} and {b} are {baseline:.2g} m apart: their pair has no baseline to "
+                "triangulate from"
+            )
     return warnings
 
 
@@ -415,8 +475,9 @@ _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
 SCENE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]{0,199}")
-# Camera names and frame ids name HDF5 groups (OUT/<scene>/*.h5: "<frame>/<camera>", "<frame>/pairs/<k>",
-# "<frame>/temporal/<camera>"): one plain name each, and no camera named as the groups beside it.
+# Camera names and frame ids name HDF5 groups (OUT/<scene>/*.h5: "<frame>/<camera>",
+# "<frame>/pairs/<k>", "<frame>/temporal/<camera>"): one plain name each, and no camera named as the
+# groups beside it.
 PLAIN_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:+-]{0,199}")
 RESERVED_CAMERAS = ("pairs", "temporal")
 MIN_FOV_DEG, MAX_FOV_DEG = 0.01, 179.0  # a focal length outside this field of view is no camera
@@ -425,10 +486,16 @@ MIN_FOV_DEG, MAX_FOV_DEG = 0.01, 179.0  # a focal length outside this field of v
 def name_problem(name: str, what: str) -> str | None:
     """Why `name` cannot be a camera name or frame id (`what`), or None."""
     if not PLAIN_NAME.fullmatch(name):
-        return (f"{what} '{name}' is not a plain name (letters, digits, '_', '.', ':', '+', '-'; not starting "
-                "with '.', ':' or '-'; 1-200 characters): it names a group in the caches")
+        return (
+            f"{what} '{name}' is not a plain name (letters, digits, '_', '.', ':', '+', '-'; not "
+            "starting "
+            "with '.', ':' or '-'; 1-200 characters): it names a group in the caches"
+        )
     if what == "camera name" and name in RESERVED_CAMERAS:
-        return f"camera name '{name}' is reserved (the caches hold a group of that name beside the cameras)"
+        return (
+            f"camera name '{name}' is reserved (the caches hold a group of that name beside the "
+            "cameras)"
+        )
     return None
 
 
@@ -437,8 +504,11 @@ def scene_name_problem(name: str) -> str | None:
     (OUT/<scene>/), so it must be one plain folder name: letters, digits, '_', '.', '+', '-',
     not starting with '.' or '-', at most 200 characters (no '/', '..', '' or absolute paths)."""
     if not SCENE_NAME.fullmatch(name):
-        return (f"'{name}' is not a plain folder name (letters, digits, '_', '.', '+', '-'; not starting "
-                "with '.' or '-'; 1-200 characters): it names the scene's output folder")
+        return (
+            f"'{name}' is not a plain folder name (letters, digits, '_', '.', '+', '-'; not "
+            "starting "
+            "with '.' or '-'; 1-200 characters): it names the scene's output folder"
+        )
     if name.endswith("_report.json"):
         return f"'{name}' is the name of a stage's report in the output folder"
     return None
@@ -451,6 +521,7 @@ def expand_root(root: str, fail=None) -> str:
     "${SFM_PSEUDO_REALDATA:-../../../shared/realdata}/ddad_dgp_testscene/scene_02"; a relative
     result is relative to the manifest file, like any image_root.
     """
+
     def sub(match):
         value = os.environ.get(match.group(1))
         if value is None:
@@ -469,8 +540,14 @@ def _as_tuple(types) -> tuple:
 
 
 def _type_name(types) -> str:
-    names = {dict: "an object", list: "a list", str: "a string", int: "an integer",
-             float: "a number", bool: "a boolean"}
+    names = {
+        dict: "an object",
+        list: "a list",
+        str: "a string",
+        int: "an integer",
+        float: "a number",
+        bool: "a boolean",
+    }
     return " or ".join(names.get(t, t.__name__) for t in _as_tuple(types))
 
 
@@ -479,11 +556,26 @@ def _type_name(types) -> str:
 # --------------------------------------------------------------------------------------
 
 
-def manifest_dict(*, dataset: str, scene: str, cameras: dict[str, dict], ring: list[str],
-                  frames: list[dict], image_root: str = ".", ring_closed: bool | None = None) -> dict:
+def manifest_dict(
+    *,
+    dataset: str,
+    scene: str,
+    cameras: dict[str, dict],
+    ring: list[str],
+    frames: list[dict],
+    image_root: str = ".",
+    ring_closed: bool | None = None,
+) -> dict:
     """Assemble a manifest document (numpy arrays become nested lists)."""
-    doc = {"format": FORMAT, "dataset": dataset, "scene": scene, "image_root": image_root,
-           "cameras": cameras, "ring": list(ring), "frames": frames}
+    doc = {
+        "format": FORMAT,
+        "dataset": dataset,
+        "scene": scene,
+        "image_root": image_root,
+        "cameras": cameras,
+        "ring": list(ring),
+        "frames": frames,
+    }
     if ring_closed is not None:
         doc["ring_closed"] = ring_closed
     return _jsonable(doc)

@@ -8,8 +8,8 @@ test weighs a match against the other candidates on its epipolar line, not again
 anywhere in the image (repeated windows, lane marks), so it keeps more true matches. Matches
 beyond the band would fail any epipolar threshold a later stage applies, as long as that
 threshold stays below the band. It trusts the calibration to within the band: to re-fit a
-calibration from the matches alone (`calibrate`, with errors beyond the band), match unguided, since guided
-candidates lean toward the epipolar lines of the calibration in doubt.
+calibration from the matches alone (`calibrate`, with errors beyond the band), match unguided, since
+guided candidates lean toward the epipolar lines of the calibration in doubt.
 
 Without a calibration (or `guided_band` 0): brute force is exact and, as blocks of torch matrix
 products with one pass serving both directions, fast up to tens of thousands of descriptors;
@@ -47,15 +47,18 @@ class MatchConfig:
         if not (np.isfinite(self.guided_band) and self.guided_band >= 0):
             raise ValueError("guided_band must be >= 0 (0 = unguided)")
         if 0 < self.guided_band < self.gamma:
-            raise ValueError(f"guided_band ({self.guided_band}) must not be below gamma ({self.gamma}): "
-                             "matches between the two would be lost")
+            raise ValueError(
+                f"guided_band ({self.guided_band}) must not be below gamma ({self.gamma}): "
+                "matches between the two would be lost"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def two_nearest(query: np.ndarray, train: np.ndarray, *, method: str = "brute",
-                block: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+def two_nearest(
+    query: np.ndarray, train: np.ndarray, *, method: str = "brute", block: int = 4096
+) -> tuple[np.ndarray, np.ndarray]:
     """Indices (Q, 2) and Euclidean distances (Q, 2) of the two nearest train descriptors."""
     if method == "flann":
         return _flann_two_nearest(query, train)
@@ -75,7 +78,9 @@ def _exact_both_ways(a: np.ndarray, b: np.ndarray, *, block: int = 2048):
     return exact_two_nearest(a, b, block=block), exact_two_nearest(b, a, block=block)
 
 
-def exact_two_nearest(query: np.ndarray, train: np.ndarray, *, block: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+def exact_two_nearest(
+    query: np.ndarray, train: np.ndarray, *, block: int = 2048
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact two nearest train descriptors of each query, for unit-norm descriptors.
 
     For unit vectors |x - y|^2 = 2 - 2 x.y, so the nearest neighbours are the largest dot
@@ -91,14 +96,23 @@ def exact_two_nearest(query: np.ndarray, train: np.ndarray, *, block: int = 2048
     t_all = torch.from_numpy(np.ascontiguousarray(train, np.float32))
     idx, dist = [], []
     for s in range(0, len(q_all), block):
-        sim, i = torch.topk(q_all[s:s + block] @ t_all.T, 2, dim=1)
+        sim, i = torch.topk(q_all[s : s + block] @ t_all.T, 2, dim=1)
         idx.append(i)
         dist.append((2.0 - 2.0 * sim).clamp_min_(0).sqrt_())
     return torch.cat(idx).numpy(), torch.cat(dist).numpy()
 
 
-def guided_two_nearest(desc_q: np.ndarray, uv_q: np.ndarray, desc_t: np.ndarray, uv_t: np.ndarray,
-                       F: np.ndarray, band: float, *, block: int = 128, reverse: bool = True):
+def guided_two_nearest(
+    desc_q: np.ndarray,
+    uv_q: np.ndarray,
+    desc_t: np.ndarray,
+    uv_t: np.ndarray,
+    F: np.ndarray,
+    band: float,
+    *,
+    block: int = 128,
+    reverse: bool = True,
+):
     """Two nearest neighbours under the epipolar constraint, for unit-norm descriptors.
 
     A (query, train) pair is a candidate when each keypoint lies within `band` px of the
@@ -126,9 +140,13 @@ def guided_two_nearest(desc_q: np.ndarray, uv_q: np.ndarray, desc_t: np.ndarray,
     angle_q, half, angle_t = _pencil_angles(F, hq[:, :2], back, band)
     # Unit lines: |l . x_t| is the distance in the train image, that times norm_t / norm_q the
     # one in the query image; float32 is exact to ~1e-4 px on images of a few thousand px.
-    with np.errstate(divide="ignore", invalid="ignore"):  # F = 0 (no baseline): no line, nothing matches
-        unit = torch.from_numpy(np.nan_to_num(lines / norm_t[:, None], nan=0.0, posinf=0.0, neginf=0.0)
-                                .astype(np.float32))
+    # F = 0 (no baseline): no line, nothing matches
+    with np.errstate(divide="ignore", invalid="ignore"):
+        unit = torch.from_numpy(
+            np.nan_to_num(lines / norm_t[:, None], nan=0.0, posinf=0.0, neginf=0.0).astype(
+                np.float32
+            )
+        )
     ht32 = torch.from_numpy(ht.astype(np.float32))
     band_q = torch.from_numpy((band * norm_q).astype(np.float32))
     norm_t = torch.from_numpy(norm_t.astype(np.float32))
@@ -163,14 +181,15 @@ def _windows(angle_q: np.ndarray, half: np.ndarray, angle_t: np.ndarray, block: 
     """(query indices, train indices) per block of queries consecutive in angle."""
     order_t = np.argsort(angle_t, kind="stable")
     sorted_t = angle_t[order_t]
-    tripled = np.concatenate([sorted_t - np.pi, sorted_t, sorted_t + np.pi])  # unrolled for wrap-around
+    # unrolled for wrap-around
+    tripled = np.concatenate([sorted_t - np.pi, sorted_t, sorted_t + np.pi])
     everything = np.arange(len(angle_t))
     # Queries close to the epipole have wide windows: kept apart so as not to widen the others'.
     wide = half > 0.05
     for group in (np.flatnonzero(~wide), np.flatnonzero(wide)):
         group = group[np.argsort(angle_q[group], kind="stable")]
         for s in range(0, len(group), block):
-            rows = group[s:s + block]
+            rows = group[s : s + block]
             lo, hi = np.min(angle_q[rows] - half[rows]), np.max(angle_q[rows] + half[rows])
             if hi - lo >= np.pi:
                 cols = everything
@@ -233,17 +252,27 @@ def _ratio(dist: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(dist[:, 1]) & np.isfinite(r), r, 1.0)
 
 
-def match_queries(desc_a: np.ndarray, desc_b: np.ndarray, queries: np.ndarray, cfg: MatchConfig, *,
-                  uv_a: np.ndarray | None = None, uv_b: np.ndarray | None = None, F: np.ndarray | None = None,
-                  band: float = 0.0, block: int = 128) -> tuple[np.ndarray, np.ndarray]:
+def match_queries(
+    desc_a: np.ndarray,
+    desc_b: np.ndarray,
+    queries: np.ndarray,
+    cfg: MatchConfig,
+    *,
+    uv_a: np.ndarray | None = None,
+    uv_b: np.ndarray | None = None,
+    F: np.ndarray | None = None,
+    band: float = 0.0,
+    block: int = 128,
+) -> tuple[np.ndarray, np.ndarray]:
     """Ratio-test matches of a subset of a (indices `queries`) against all of b, with the mutual
     check against all of a: the same answer as full matching for those keypoints, at a
     fraction of the cost. Guided by F (x_b^T F x_a = 0) within `band` px when both are given.
     Returns matches (M, 2) into a and b, and the ratio (M,)."""
     guided = _is_guided(F, band, uv_a, uv_b)
     if guided:
-        (nn_ab, d_ab), _ = guided_two_nearest(desc_a[queries], uv_a[queries], desc_b, uv_b, F, band, block=block,
-                                                reverse=False)
+        (nn_ab, d_ab), _ = guided_two_nearest(
+            desc_a[queries], uv_a[queries], desc_b, uv_b, F, band, block=block, reverse=False
+        )
     else:
         nn_ab, d_ab = exact_two_nearest(desc_a[queries], desc_b)
     ratio = _ratio(d_ab)
@@ -252,8 +281,9 @@ def match_queries(desc_a: np.ndarray, desc_b: np.ndarray, queries: np.ndarray, c
         cand = np.flatnonzero(keep)
         back = nn_ab[cand, 0]
         if guided:
-            (nn_ba, d_ba), _ = guided_two_nearest(desc_b[back], uv_b[back], desc_a, uv_a, F.T, band, block=block,
-                                                    reverse=False)
+            (nn_ba, d_ba), _ = guided_two_nearest(
+                desc_b[back], uv_b[back], desc_a, uv_a, F.T, band, block=block, reverse=False
+            )
         else:
             nn_ba, d_ba = exact_two_nearest(desc_b[back], desc_a)
         ratio_ba = _ratio(d_ba)
@@ -264,10 +294,17 @@ def match_queries(desc_a: np.ndarray, desc_b: np.ndarray, queries: np.ndarray, c
     return np.stack([queries[sel], nn_ab[sel, 0]], 1), ratio[sel].astype(np.float32)
 
 
-def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, cfg: MatchConfig,
-                      uv_a: np.ndarray | None = None, uv_b: np.ndarray | None = None, *,
-                      F: np.ndarray | None = None, band: float = 0.0, block: int = 128
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def match_descriptors(
+    desc_a: np.ndarray,
+    desc_b: np.ndarray,
+    cfg: MatchConfig,
+    uv_a: np.ndarray | None = None,
+    uv_b: np.ndarray | None = None,
+    *,
+    F: np.ndarray | None = None,
+    band: float = 0.0,
+    block: int = 128,
+) -> tuple[np.ndarray, np.ndarray]:
     """Mutual ratio-test matches: indices (M, 2) into a and b, and the ratio (M,) (worse direction).
 
     uv_a, uv_b (optional): keypoint locations; SIFT repeats a keypoint at the same location
@@ -276,7 +313,9 @@ def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, cfg: MatchConfig,
     guided matching (module doc), which needs the locations.
     """
     if _is_guided(F, band, uv_a, uv_b):
-        (nn_ab, d_ab), (nn_ba, d_ba) = guided_two_nearest(desc_a, uv_a, desc_b, uv_b, F, band, block=block)
+        (nn_ab, d_ab), (nn_ba, d_ba) = guided_two_nearest(
+            desc_a, uv_a, desc_b, uv_b, F, band, block=block
+        )
     else:
         method = cfg.matcher
         if method == "auto":
@@ -306,8 +345,12 @@ def _collapse_duplicates(matches, ratio, uv_a, uv_b, tol: float = 0.01):
     """Keep one match per keypoint location in each image, the one with the best ratio (the
     survivors keep their input order)."""
     order = np.argsort(ratio, kind="stable")
-    loc_a = np.unique(np.round(uv_a[matches[order, 0]] / tol), axis=0, return_inverse=True)[1].ravel()
-    loc_b = np.unique(np.round(uv_b[matches[order, 1]] / tol), axis=0, return_inverse=True)[1].ravel()
+    loc_a = np.unique(np.round(uv_a[matches[order, 0]] / tol), axis=0, return_inverse=True)[
+        1
+    ].ravel()
+    loc_b = np.unique(np.round(uv_b[matches[order, 1]] / tol), axis=0, return_inverse=True)[
+        1
+    ].ravel()
     first_a = np.zeros(len(matches), bool)
     first_a[np.unique(loc_a, return_index=True)[1]] = True
     first_b = np.zeros(len(matches), bool)
@@ -317,8 +360,13 @@ def _collapse_duplicates(matches, ratio, uv_a, uv_b, tol: float = 0.01):
     return matches[keep], ratio[keep]
 
 
-def calibrated_epipolar_distances(K_i: np.ndarray, K_j: np.ndarray, cam_j_from_cam_i: np.ndarray, uv_i: np.ndarray,
-                    uv_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def calibrated_epipolar_distances(
+    K_i: np.ndarray,
+    K_j: np.ndarray,
+    cam_j_from_cam_i: np.ndarray,
+    uv_i: np.ndarray,
+    uv_j: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """F from the calibration and the epipolar distances (M, 2) [in image j, in image i], px."""
     F = geo.fundamental_matrix(K_i, K_j, cam_j_from_cam_i)
     d_j, d_i = geo.epipolar_distances(F, uv_i, uv_j)

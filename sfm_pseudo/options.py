@@ -18,7 +18,8 @@ import click
 
 from .errors import InputError
 
-MAX_SIDE = 8192  # px: larger image sizes are a typo (and a renderer or network would not fit in memory)
+# px: larger image sizes are a typo (and a renderer or network would not fit in memory)
+MAX_SIDE = 8192
 
 
 class FiniteRange(click.FloatRange):
@@ -57,7 +58,9 @@ class ImageSize(click.ParamType):
         except ValueError:
             self.fail(f"{value!r}: expected WIDTHxHEIGHT, e.g. 640x384", param, ctx)
         if not (self.min_side <= w <= MAX_SIDE and self.min_side <= h <= MAX_SIDE):
-            self.fail(f"{value!r}: width and height must be in {self.min_side}..{MAX_SIDE}", param, ctx)
+            self.fail(
+                f"{value!r}: width and height must be in {self.min_side}..{MAX_SIDE}", param, ctx
+            )
         return w, h
 
 
@@ -93,12 +96,16 @@ def apply_assignments(cfg: Any, values: Mapping[str, Any], where: str = "") -> A
     for key, value in values.items():
         if key not in getattr(cfg, "__dataclass_fields__", {}):
             known = ", ".join(getattr(cfg, "__dataclass_fields__", {}))
-            raise ValueError(f"{where}{key}: not a field of {type(cfg).__name__} (its fields: {known})")
+            raise ValueError(
+                f"{where}{key}: not a field of {type(cfg).__name__} (its fields: {known})"
+            )
         current = getattr(cfg, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, Mapping):
-                raise ValueError(f"{where}{key}: has fields; set one of them, e.g. {where}{key}."
-                                 f"{next(iter(current.__dataclass_fields__))}=...")
+                raise ValueError(
+                    f"{where}{key}: has fields; set one of them, e.g. {where}{key}."
+                    f"{next(iter(current.__dataclass_fields__))}=..."
+                )
             out[key] = apply_assignments(current, value, f"{where}{key}.")
             continue
         out[key] = _typed(value, current, f"{where}{key}")
@@ -122,16 +129,24 @@ def _typed(value: Any, current: Any, name: str) -> Any:
     else:
         ok = isinstance(value, type(current))
     if not ok:
-        raise ValueError(f"{name}: expected {type(current).__name__ if current is not None else 'a number or null'}"
-                         f"{f' of {len(current)} values' if isinstance(current, tuple) else ''}, got {value!r}")
+        raise ValueError(
+            f"{name}: expected "
+            f"{type(current).__name__ if current is not None else 'a number or null'}"
+            f"{f' of {len(current)} values' if isinstance(current, tuple) else ''}, got {value!r}"
+        )
     return value
 
 
 def set_option(fn, *, example: str):
     """The repeatable `--set FIELD=VALUE` of a pipeline verb (applied after --preset and the
     options; docs/pipeline.md lists the fields)."""
-    return click.option("--set", "sets", multiple=True, metavar="FIELD=VALUE",
-                        help=f"Any config field, e.g. {example}.")(fn)
+    return click.option(
+        "--set",
+        "sets",
+        multiple=True,
+        metavar="FIELD=VALUE",
+        help=f"Any config field, e.g. {example}.",
+    )(fn)
 
 
 class Both(click.ParamType):
@@ -178,22 +193,40 @@ class ConfigOption(click.Option):
     """A click option that sets `field` (dotted; a tuple of fields for a tuple value) of the
     config named `root`; None (not given) keeps the preset's value."""
 
-    def __init__(self, param_decls, *, field: str | tuple[str, ...], presets: Mapping[str, Any], root: str = "cfg",
-                 none: str = "none", sep: str = " ", **kw):
+    def __init__(
+        self,
+        param_decls,
+        *,
+        field: str | tuple[str, ...],
+        presets: Mapping[str, Any],
+        root: str = "cfg",
+        none: str = "none",
+        sep: str = " ",
+        **kw,
+    ):
         self.field, self.root = field, root
         if not kw.get("is_flag"):  # a plain flag is off unless given; --x/--no-x pairs show theirs
             kw["help"] = f"{kw.get('help', '')} [{_defaults(presets, field, none, sep)}]".strip()
         super().__init__(param_decls, default=None, **kw)
 
 
-def config_option(*decls: str, field: str | tuple[str, ...], presets: Mapping[str, Any] | Any, root: str = "cfg",
-                  none: str = "none", sep: str = " ", **kw):
+def config_option(
+    *decls: str,
+    field: str | tuple[str, ...],
+    presets: Mapping[str, Any] | Any,
+    root: str = "cfg",
+    none: str = "none",
+    sep: str = " ",
+    **kw,
+):
     """click.option bound to a config field. presets: {name: config} (the first is the default),
     or one config. none: how --help shows a default of None (e.g. 'adaptive', 'off'); sep: between
     the values of a tuple of fields."""
     if not isinstance(presets, Mapping):
         presets = {"": presets}
-    return click.option(*decls, cls=ConfigOption, field=field, presets=presets, root=root, none=none, sep=sep, **kw)
+    return click.option(
+        *decls, cls=ConfigOption, field=field, presets=presets, root=root, none=none, sep=sep, **kw
+    )
 
 
 def configure(ctx: click.Context, bases: Mapping[str, Any]) -> dict[str, Any]:
@@ -220,14 +253,23 @@ def configure(ctx: click.Context, bases: Mapping[str, Any]) -> dict[str, Any]:
         except InputError as exc:
             raise click.UsageError(str(exc)) from None
         routed: dict[str, dict[str, Any]] = {}
-        for key, value in nested.items():  # 'calibration.x' goes to the calibration root where there is one
-            root = key if key in out and key != "cfg" and isinstance(value, Mapping) else "cfg" if "cfg" in out \
+        # 'calibration.x' goes to the calibration root where there is one
+        for key, value in nested.items():
+            root = (
+                key
+                if key in out and key != "cfg" and isinstance(value, Mapping)
+                else "cfg"
+                if "cfg" in out
                 else next(iter(out))
+            )
             routed.setdefault(root, {}).update(value if root == key else {key: value})
         for root, values in routed.items():
             try:
-                out[root] = apply_assignments(out[root], values, "calibration." if root == "calibration" and
-                                              "cfg" in out else "")
+                out[root] = apply_assignments(
+                    out[root],
+                    values,
+                    "calibration." if root == "calibration" and "cfg" in out else "",
+                )
             except (ValueError, TypeError) as exc:
                 raise click.UsageError(f"--set {' '.join(sets)}: {exc}") from None
     return out
@@ -242,7 +284,9 @@ def _defaults(presets: Mapping[str, Any], field: str | tuple[str, ...], none: st
 
 
 def _show(cfg: Any, field: str | tuple[str, ...], none: str, sep: str) -> str:
-    values = [get_field(cfg, f) for f in field] if isinstance(field, tuple) else [get_field(cfg, field)]
+    values = (
+        [get_field(cfg, f) for f in field] if isinstance(field, tuple) else [get_field(cfg, field)]
+    )
     return sep.join(_text(v, none) for v in values)
 
 

@@ -43,8 +43,13 @@ def _key(path: Path, root: Path) -> str:
     return path.relative_to(root).as_posix()
 
 
-def check_replaceable(paths: Iterable[str | Path], root: str | Path, *, overwrite: bool = False,
-                      contents: dict[Path, bytes] | None = None) -> None:
+def check_replaceable(
+    paths: Iterable[str | Path],
+    root: str | Path,
+    *,
+    overwrite: bool = False,
+    contents: dict[Path, bytes] | None = None,
+) -> None:
     """InputError naming the first of `paths` (files under `root`) that exists and may not be
     replaced: not recorded unchanged in the ledger of `root`, nor holding already its new bytes
     (`contents`). A folder or other non-file in the way is refused even with `overwrite`."""
@@ -52,14 +57,20 @@ def check_replaceable(paths: Iterable[str | Path], root: str | Path, *, overwrit
     ledger = None if overwrite else _ledger(Path(root))
     for p in map(Path, paths):
         if p.is_dir() or (p.exists() and not p.is_file()):
-            raise InputError(p, "", "is in the way of a file this command writes (not a regular file)")
+            raise InputError(
+                p, "", "is in the way of a file this command writes (not a regular file)"
+            )
         if not p.exists() or overwrite or ledger.get(_key(p, Path(root))) in (PENDING, _digest(p)):
             continue
         new = contents.get(p)
         if new is not None and p.read_bytes() == new:
             continue
-        raise InputError(p, "", "exists and was not written by sfm-pseudo, or was edited since: move it away, "
-                         "or pass --overwrite to replace it")
+        raise InputError(
+            p,
+            "",
+            "exists and was not written by sfm-pseudo, or was edited since: move it away, "
+            "or pass --overwrite to replace it",
+        )
 
 
 def claim(paths: Iterable[str | Path], root: str | Path) -> None:
@@ -77,4 +88,6 @@ def record(paths: Iterable[str | Path], root: str | Path) -> None:
 
 
 def _write_ledger(root: Path, files: dict[str, str]) -> None:
-    write_json(root / LEDGER, {"format": "sfm-pseudo/ledger@1", "files": dict(sorted(files.items()))})
+    write_json(
+        root / LEDGER, {"format": "sfm-pseudo/ledger@1", "files": dict(sorted(files.items()))}
+    )

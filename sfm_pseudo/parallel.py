@@ -49,16 +49,31 @@ class SceneResult:
 
 # Imported once by the forkserver, so that a scene's process starts with them; a stage adds its
 # own (extract-matches: torch, a 1.8 s import; calibrate and triangulate: scipy.optimize, 0.45 s).
-PRELOAD = ("cv2", "h5py", "sfm_pseudo.extract_matches", "sfm_pseudo.triangulate", "sfm_pseudo.evaluate_pseudo")
+PRELOAD = (
+    "cv2",
+    "h5py",
+    "sfm_pseudo.extract_matches",
+    "sfm_pseudo.triangulate",
+    "sfm_pseudo.evaluate_pseudo",
+)
 
 
-def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int,
-             timeout: float | None = None, owner: int | None = None, preload: tuple[str, ...] = ()) -> SceneResult:
+def _run_one(
+    task: Callable[[Path], tuple[str, Path, dict]],
+    manifest: Path,
+    threads: int,
+    timeout: float | None = None,
+    owner: int | None = None,
+    preload: tuple[str, ...] = (),
+) -> SceneResult:
     """Run one scene in a child process (isolated), or here when this process is daemonic or
     SFM_PSEUDO_IN_PROCESS=1 asks for it (debuggers, profilers; then without a timeout)."""
     if multiprocessing.current_process().daemon or os.environ.get("SFM_PSEUDO_IN_PROCESS") == "1":
         return _run_here(task, manifest, threads)
-    if multiprocessing.get_start_method(allow_none=True) not in multiprocessing.get_all_start_methods():
+    if (
+        multiprocessing.get_start_method(allow_none=True)
+        not in multiprocessing.get_all_start_methods()
+    ):
         # A loky worker names its own start method, which a forkserver child cannot restore.
         multiprocessing.set_start_method("forkserver", force=True)
     # A forkserver, not fork: the server is a fresh interpreter without thread pools (OpenCV's
@@ -67,7 +82,8 @@ def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, thr
     ctx.set_forkserver_preload([*PRELOAD, *preload])
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(task, manifest, threads, send, owner))
-    with _interrupts_ignored():  # inherited by the forkserver (started here the first time) and its children
+    # inherited by the forkserver (started here the first time) and its children
+    with _interrupts_ignored():
         multiprocessing.forkserver.ensure_running()
     t0 = time.perf_counter()
     proc.start()
@@ -76,14 +92,22 @@ def _run_one(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, thr
         if not recv.poll(timeout):
             proc.kill()
             proc.join()
-            return SceneResult(str(manifest), "failed", time.perf_counter() - t0, None,
-                               f"TimeoutError: no result after {timeout:g} s; the scene's process was killed")
+            return SceneResult(
+                str(manifest),
+                "failed",
+                time.perf_counter() - t0,
+                None,
+                f"TimeoutError: no result after {timeout:g} s; the scene's process was killed",
+            )
         try:
             return recv.recv()
         except EOFError:  # the child died before it could answer
             proc.join()
-            return SceneResult(str(manifest), "failed", time.perf_counter() - t0, None, _death(proc.exitcode))
-    except BaseException:  # Ctrl-C or SIGTERM of the run: its scene goes with it (it ignores SIGINT)
+            return SceneResult(
+                str(manifest), "failed", time.perf_counter() - t0, None, _death(proc.exitcode)
+            )
+    # Ctrl-C or SIGTERM of the run: its scene goes with it (it ignores SIGINT)
+    except BaseException:
         proc.kill()
         raise
     finally:
@@ -122,7 +146,10 @@ def _leave_interrupts_to_the_run() -> None:
     """In a scene's process or a local worker: ignore Ctrl-C, which the terminal sends to every
     process of the group. The run's own process handles it (one line, the lock released) and
     its scenes end with it (_exit_with), instead of each printing a KeyboardInterrupt traceback."""
-    if multiprocessing.parent_process() is not None and threading.current_thread() is threading.main_thread():
+    if (
+        multiprocessing.parent_process() is not None
+        and threading.current_thread() is threading.main_thread()
+    ):
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
@@ -149,7 +176,9 @@ def _death(exitcode: int | None) -> str:
     return f"WorkerDied: the scene's process exited with code {exitcode} without a result"
 
 
-def _run_here(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int) -> SceneResult:
+def _run_here(
+    task: Callable[[Path], tuple[str, Path, dict]], manifest: Path, threads: int
+) -> SceneResult:
     import cv2
 
     cv2.setNumThreads(threads)  # N workers share the cores: no oversubscribed nested pools
@@ -166,7 +195,9 @@ def _capture(task: Callable[[Path], tuple[str, Path, dict]], manifest: Path) -> 
     try:
         status, output, stats = task(manifest)
         stats = {**stats, "worker_peak_rss_mb": round(_peak_rss_mb(), 1)}
-        return SceneResult(str(manifest), status, time.perf_counter() - t0, str(output), None, stats)
+        return SceneResult(
+            str(manifest), status, time.perf_counter() - t0, str(output), None, stats
+        )
     except Exception as exc:  # a failing scene must not take the others down
         msg = f"{type(exc).__name__}: {exc}"
         if not isinstance(exc, (OSError, ValueError)) and os.environ.get("SFM_PSEUDO_DEBUG"):
@@ -194,7 +225,9 @@ def check_backend(backend: str, scheduler: str | None, *, timeout: float = 10.0)
         try:
             from dask.distributed import Client
         except ImportError:
-            raise InputError("--backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'") from None
+            raise InputError(
+                "--backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'"
+            ) from None
         if scheduler:
             _refuses_connections(scheduler)
             _probe_scheduler(Client, scheduler, timeout)
@@ -202,12 +235,17 @@ def check_backend(backend: str, scheduler: str | None, *, timeout: float = 10.0)
         try:
             import ray  # noqa: F401
         except ImportError:
-            raise InputError("--backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'") from None
+            raise InputError(
+                "--backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'"
+            ) from None
     elif backend != "loky":
         raise InputError("--backend", backend, "unknown backend (loky, dask or ray)")
     elif scheduler:
-        raise InputError("--scheduler", scheduler, "the loky backend runs on this machine: give --backend dask "
-                         "or ray with a scheduler")
+        raise InputError(
+            "--scheduler",
+            scheduler,
+            "the loky backend runs on this machine: give --backend dask or ray with a scheduler",
+        )
 
 
 def _refuses_connections(scheduler: str) -> None:
@@ -219,7 +257,9 @@ def _refuses_connections(scheduler: str) -> None:
     try:
         socket.create_connection((url.hostname, url.port), timeout=1.0).close()
     except ConnectionRefusedError:
-        raise InputError("--scheduler", scheduler, "connection refused: no dask scheduler listens there") from None
+        raise InputError(
+            "--scheduler", scheduler, "connection refused: no dask scheduler listens there"
+        ) from None
     except OSError:
         pass  # unreachable or slow: dask's Client waits its timeout and says so
 
@@ -241,7 +281,9 @@ def _probe_scheduler(client_type, scheduler: str, timeout: float) -> None:
     worker.start()
     worker.join(timeout + 2.0)
     if not outcome:
-        raise InputError("--scheduler", scheduler, f"no dask scheduler answers within {timeout:g} s")
+        raise InputError(
+            "--scheduler", scheduler, f"no dask scheduler answers within {timeout:g} s"
+        )
     if isinstance(outcome[0], (OSError, TimeoutError, ValueError)):
         raise InputError("--scheduler", scheduler, f"no dask scheduler answers ({outcome[0]})")
     if outcome[0] is not None:
@@ -251,7 +293,8 @@ def _probe_scheduler(client_type, scheduler: str, timeout: float) -> None:
 @contextlib.contextmanager
 def _backend(backend: str, scheduler: str | None, jobs: int) -> Iterator[None]:
     """joblib's parallel_config for loky (local processes), dask or ray."""
-    check_backend(backend, None)  # a missing package or an unknown name: InputError, not ImportError
+    # a missing package or an unknown name: InputError, not ImportError
+    check_backend(backend, None)
     if backend == "loky":
         with joblib.parallel_config(backend="loky", n_jobs=jobs):
             yield
@@ -264,8 +307,13 @@ def _backend(backend: str, scheduler: str | None, jobs: int) -> Iterator[None]:
             import dask
 
             with dask.config.set({"distributed.worker.daemon": False}):
-                cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, host="127.0.0.1", dashboard_address=None,
-                                       processes=True)
+                cluster = LocalCluster(
+                    n_workers=jobs,
+                    threads_per_worker=1,
+                    host="127.0.0.1",
+                    dashboard_address=None,
+                    processes=True,
+                )
             client = Client(cluster)
         try:
             with joblib.parallel_config(backend="dask", n_jobs=-1):
@@ -284,7 +332,9 @@ def _backend(backend: str, scheduler: str | None, jobs: int) -> Iterator[None]:
             yield
 
 
-def run_scenes(task: Callable[[Path], tuple[str, Path, dict]], manifests: list[Path], **kw) -> list[SceneResult]:
+def run_scenes(
+    task: Callable[[Path], tuple[str, Path, dict]], manifests: list[Path], **kw
+) -> list[SceneResult]:
     """Run `task(manifest) -> (status, output path, stats)` over the manifests (see run_units)."""
     return run_units([Unit(Path(m), task) for m in manifests], **kw)
 
@@ -298,9 +348,18 @@ class Unit:
     chunk: int | None = None
 
 
-def run_units(units: list[Unit], *, jobs: int | None = None, desc: str = "scenes", backend: str = "loky",
-              progress: bool | None = None, threads: int | None = None, scheduler: str | None = None,
-              timeout: float | None = None, preload: tuple[str, ...] = ()) -> list[SceneResult]:
+def run_units(
+    units: list[Unit],
+    *,
+    jobs: int | None = None,
+    desc: str = "scenes",
+    backend: str = "loky",
+    progress: bool | None = None,
+    threads: int | None = None,
+    scheduler: str | None = None,
+    timeout: float | None = None,
+    preload: tuple[str, ...] = (),
+) -> list[SceneResult]:
     """Run every unit's `task(manifest)`, in parallel, results sorted by scene and chunk.
 
     threads: OpenCV and torch threads inside each job (default: the cores divided by the jobs,
@@ -318,22 +377,35 @@ def run_units(units: list[Unit], *, jobs: int | None = None, desc: str = "scenes
     results = []
     with _backend(backend, scheduler, n):
         gen = joblib.Parallel(return_as="generator_unordered")(
-            joblib.delayed(_run_unit)(u, threads, timeout, owner, preload) for u in units)
-        bar = tqdm(gen, total=len(units), desc=desc, unit="scene" if all(u.chunk is None for u in units) else "task",
-                   disable=None if progress is None else not progress)
+            joblib.delayed(_run_unit)(u, threads, timeout, owner, preload) for u in units
+        )
+        bar = tqdm(
+            gen,
+            total=len(units),
+            desc=desc,
+            unit="scene" if all(u.chunk is None for u in units) else "task",
+            disable=None if progress is None else not progress,
+        )
         results.extend(bar)
     return sorted(results, key=lambda r: (r.manifest, r.chunk if r.chunk is not None else -1))
 
 
-def _run_unit(unit: Unit, threads: int, timeout: float | None, owner: int | None = None,
-              preload: tuple[str, ...] = ()) -> SceneResult:
+def _run_unit(
+    unit: Unit,
+    threads: int,
+    timeout: float | None,
+    owner: int | None = None,
+    preload: tuple[str, ...] = (),
+) -> SceneResult:
     _leave_interrupts_to_the_run()
     result = _run_one(unit.task, unit.manifest, threads, timeout, owner, preload)
     result.chunk = unit.chunk
     return result
 
 
-def join_chunks(results: list[SceneResult], merge: Callable[[Path], tuple[str, Path, dict]]) -> list[SceneResult]:
+def join_chunks(
+    results: list[SceneResult], merge: Callable[[Path], tuple[str, Path, dict]]
+) -> list[SceneResult]:
     """One result per scene from its chunks' results: `merge(manifest)` (here, in this process)
     once every chunk is done (or skipped as already in its chunk file), skipped when every chunk
     named the scene's finished file, else failed with the chunks' errors.
@@ -352,7 +424,8 @@ def join_chunks(results: list[SceneResult], merge: Callable[[Path], tuple[str, P
             errors = "; ".join(f"chunk {p.chunk}: {p.error.splitlines()[0]}" for p in failed)
             out.append(SceneResult(manifest, "failed", seconds, None, errors))
         elif all(p.status == "skipped" for p in parts) and len({p.output for p in parts}) == 1:
-            out.append(SceneResult(manifest, "skipped", seconds, parts[0].output, None, {}))  # the scene's file
+            # the scene's file
+            out.append(SceneResult(manifest, "skipped", seconds, parts[0].output, None, {}))
         else:
             merged = _capture(merge, Path(manifest))
             merged.seconds += seconds
@@ -361,11 +434,24 @@ def join_chunks(results: list[SceneResult], merge: Callable[[Path], tuple[str, P
     return out
 
 
-def write_report(path: Path, *, stage: str, config: dict, results: list[SceneResult], seconds: float,
-                 warnings: dict[str, list[str]] | None = None) -> Path:
+def write_report(
+    path: Path,
+    *,
+    stage: str,
+    config: dict,
+    results: list[SceneResult],
+    seconds: float,
+    warnings: dict[str, list[str]] | None = None,
+) -> Path:
     counts = {s: sum(r.status == s for r in results) for s in ("done", "skipped", "failed")}
-    report = {"stage": stage, "seconds": round(seconds, 3), "counts": counts, "config": config,
-              "warnings": warnings or {}, "scenes": [asdict(r) for r in results]}
+    report = {
+        "stage": stage,
+        "seconds": round(seconds, 3),
+        "counts": counts,
+        "config": config,
+        "warnings": warnings or {},
+        "scenes": [asdict(r) for r in results],
+    }
     return write_json(path, report)
 
 
@@ -373,7 +459,10 @@ def summary_line(stage: str, results: list[SceneResult], seconds: float, report:
     done = sum(r.status == "done" for r in results)
     skipped = sum(r.status == "skipped" for r in results)
     failed = [Path(r.manifest).name for r in results if r.status == "failed"]
-    line = f"{stage}: {done} done, {skipped} skipped, {len(failed)} failed in {seconds:.1f}s; report {report}"
+    line = (
+        f"{stage}: {done} done, {skipped} skipped, {len(failed)} failed in {seconds:.1f}s; "
+        f"report {report}"
+    )
     if failed:
         line += f" (failed: {', '.join(failed[:5])}{' ...' if len(failed) > 5 else ''})"
     return line

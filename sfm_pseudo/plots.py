@@ -19,9 +19,11 @@ def save_pictures(folder: Path, samples) -> list[str]:
     """samples: [(frame, camera, points dict, gt (N,))], one per camera of one frame."""
     if not samples:
         return []
-    paths = [_overlay(folder / "pseudo_depth_points.png", samples, "depth"),
-             _overlay(folder / "pseudo_depth_error.png", samples, "error"),
-             _error_vs_depth(folder / "pseudo_depth_error_vs_depth.png", samples)]
+    paths = [
+        _overlay(folder / "pseudo_depth_points.png", samples, "depth"),
+        _overlay(folder / "pseudo_depth_error.png", samples, "error"),
+        _error_vs_depth(folder / "pseudo_depth_error_vs_depth.png", samples),
+    ]
     return [str(p) for p in paths]
 
 
@@ -39,8 +41,15 @@ def _overlay(path: Path, samples, what: str) -> Path:
         ax.imshow(read_image(frame.images[cam]))
         uv = pts["uv"]
         if what == "depth":
-            sc = ax.scatter(uv[:, 0], uv[:, 1], c=pts["depth"], s=4, cmap="turbo", vmin=0,
-                            vmax=max(float(np.percentile(pts["depth"], 95)) if len(uv) else 1.0, 1.0))
+            sc = ax.scatter(
+                uv[:, 0],
+                uv[:, 1],
+                c=pts["depth"],
+                s=4,
+                cmap="turbo",
+                vmin=0,
+                vmax=max(float(np.percentile(pts["depth"], 95)) if len(uv) else 1.0, 1.0),
+            )
             label = "depth (m)"
         else:
             ok = np.isfinite(gt)
@@ -52,8 +61,14 @@ def _overlay(path: Path, samples, what: str) -> Path:
         fig.colorbar(sc, ax=ax, fraction=0.03, label=label)
     # A fixed layout (tight_layout measures every text's extent: 1-2 s of a 6-camera figure),
     # with 0.7 inch on the right for the last colour bar's ticks and label.
-    fig.subplots_adjust(left=0.01, right=1 - 0.7 / fig.get_figwidth(), bottom=0.02, top=0.95, wspace=0.2,
-                        hspace=0.15)
+    fig.subplots_adjust(
+        left=0.01,
+        right=1 - 0.7 / fig.get_figwidth(),
+        bottom=0.02,
+        top=0.95,
+        wspace=0.2,
+        hspace=0.15,
+    )
     return _save(fig, path)
 
 
@@ -92,8 +107,11 @@ def save_calibration_picture(folder: Path, calibration: dict) -> str:
     epipolar residual before and after it (px, log scale) with the number of matches."""
     fig, (ax_c, ax_p) = plt.subplots(1, 2, figsize=(12, 4))
     names = list(calibration["cameras_deg"])
-    ax_c.bar(range(len(names)), [calibration["cameras_deg"][n] for n in names],
-             color="tab:blue" if calibration["applied"] else "tab:gray")
+    ax_c.bar(
+        range(len(names)),
+        [calibration["cameras_deg"][n] for n in names],
+        color="tab:blue" if calibration["applied"] else "tab:gray",
+    )
     ax_c.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
     ax_c.set_ylabel("rotation correction, degrees")
     ax_c.set_title("per camera" + ("" if calibration["applied"] else " (refused: not applied)"))
@@ -104,8 +122,13 @@ def save_calibration_picture(folder: Path, calibration: dict) -> str:
     ax_p.bar(x - 0.2, before, 0.4, label="given calibration", color="tab:red")
     ax_p.bar(x + 0.2, after, 0.4, label="scene calibration", color="tab:green")
     for k, p in enumerate(pairs):
-        ax_p.annotate(str(calibration["pairs"][p]["matches"]), (k, np.nanmax([before[k], after[k], 1e-3])),
-                      ha="center", va="bottom", fontsize=7)
+        ax_p.annotate(
+            str(calibration["pairs"][p]["matches"]),
+            (k, np.nanmax([before[k], after[k], 1e-3])),
+            ha="center",
+            va="bottom",
+            fontsize=7,
+        )
     _log_scale(ax_p, np.array(before + after, np.float64))
     ax_p.set_xticks(x, pairs, rotation=30, ha="right", fontsize=7)
     ax_p.set_ylabel("median epipolar residual, px")

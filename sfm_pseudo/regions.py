@@ -39,28 +39,47 @@ class RegionConfig:
         return asdict(self)
 
 
-def pair_regions(K_i: np.ndarray, size_i: tuple[int, int], K_j: np.ndarray, size_j: tuple[int, int],
-                 cam_j_from_cam_i: np.ndarray, cfg: RegionConfig) -> tuple[np.ndarray, np.ndarray]:
+def pair_regions(
+    K_i: np.ndarray,
+    size_i: tuple[int, int],
+    K_j: np.ndarray,
+    size_j: tuple[int, int],
+    cam_j_from_cam_i: np.ndarray,
+    cfg: RegionConfig,
+) -> tuple[np.ndarray, np.ndarray]:
     """Masks (H_i, W_i) and (H_j, W_j), bool, of the parts of images i and j to match."""
     if cfg.rule == "full":
         return np.ones(size_i[::-1], bool), np.ones(size_j[::-1], bool)
     if cfg.rule == "paper":
         mi, mj = np.zeros(size_i[::-1], bool), np.zeros(size_j[::-1], bool)
         mi[:, : int(round(cfg.fraction * size_i[0]))] = True
-        mj[:, size_j[0] - int(round(cfg.fraction * size_j[0])):] = True
+        mj[:, size_j[0] - int(round(cfg.fraction * size_j[0])) :] = True
         return mi, mj
     mi = frustum_projection(K_j, size_j, K_i, size_i, geo.invert_pose(cam_j_from_cam_i), cfg)
     mj = frustum_projection(K_i, size_i, K_j, size_j, cam_j_from_cam_i, cfg)
     return mi, mj
 
 
-def frustum_projection(K_src: np.ndarray, size_src: tuple[int, int], K_dst: np.ndarray, size_dst: tuple[int, int],
-                       dst_from_src: np.ndarray, cfg: RegionConfig, samples: int = 24) -> np.ndarray:
+def frustum_projection(
+    K_src: np.ndarray,
+    size_src: tuple[int, int],
+    K_dst: np.ndarray,
+    size_dst: tuple[int, int],
+    dst_from_src: np.ndarray,
+    cfg: RegionConfig,
+    samples: int = 24,
+) -> np.ndarray:
     """Mask (H_dst, W_dst) of where camera src's frustum [near, far] appears in camera dst."""
     w, h = size_src
     t = np.linspace(0, 1, samples)
-    border = np.concatenate([np.c_[t * (w - 1), np.zeros_like(t)], np.c_[t * (w - 1), np.full_like(t, h - 1)],
-                             np.c_[np.zeros_like(t), t * (h - 1)], np.c_[np.full_like(t, w - 1), t * (h - 1)]])
+    border = np.concatenate(
+        [
+            np.c_[t * (w - 1), np.zeros_like(t)],
+            np.c_[t * (w - 1), np.full_like(t, h - 1)],
+            np.c_[np.zeros_like(t), t * (h - 1)],
+            np.c_[np.full_like(t, w - 1), t * (h - 1)],
+        ]
+    )
     depths = np.geomspace(cfg.near, cfg.far, samples)
     X = geo.backproject(K_src, np.repeat(border, len(depths), 0), np.tile(depths, len(border)))
     X_dst = geo.transform_points(dst_from_src, X)
@@ -75,8 +94,13 @@ def frustum_projection(K_src: np.ndarray, size_src: tuple[int, int], K_dst: np.n
     # Dilating a convex polygon by a disc = the hull of its vertices shifted around the disc;
     # exact up to the 32-gon, and far cheaper than a morphological dilation of the mask.
     r = cfg.margin * W
-    ring = r * np.stack([np.cos(np.linspace(0, 2 * np.pi, 32, endpoint=False)),
-                         np.sin(np.linspace(0, 2 * np.pi, 32, endpoint=False))], 1)
+    ring = r * np.stack(
+        [
+            np.cos(np.linspace(0, 2 * np.pi, 32, endpoint=False)),
+            np.sin(np.linspace(0, 2 * np.pi, 32, endpoint=False)),
+        ],
+        1,
+    )
     hull = cv2.convexHull(uv.astype(np.float32))[:, 0]
     grown = (hull[:, None] + ring[None]).reshape(-1, 2) if r > 0 else hull
     cv2.fillConvexPoly(mask, cv2.convexHull(np.round(grown).astype(np.int32)), 1)

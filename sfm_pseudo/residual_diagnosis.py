@@ -21,7 +21,15 @@ from .cache import MATCHES_FORMAT, calibration_path, matches_path, open_cache
 from .calibration_evidence import edge_depths
 from .errors import CacheError
 from .manifest import Manifest
-from .tracks import SPATIAL, SceneGraph, _fundamental, load_graph, matches_config, robust_spread, rotate_cameras
+from .tracks import (
+    SPATIAL,
+    SceneGraph,
+    _fundamental,
+    load_graph,
+    matches_config,
+    robust_spread,
+    rotate_cameras,
+)
 
 MAX_POINTS = 4000  # per pair in the picture
 
@@ -38,18 +46,28 @@ def signed_residuals(g: SceneGraph, edges: np.ndarray, world_from_cam: np.ndarra
 
 
 def residual_model(r: np.ndarray, row: np.ndarray, inv_depth: np.ndarray) -> dict:
-    """Least squares of r on (1, row, 1 / z - its median) over the inliers (within 3 robust spreads of the
-    median), px; None entries when there are fewer than 10."""
+    """Least squares of r on (1, row, 1 / z - its median) over the inliers (within 3 robust spreads
+    of the median), px; None entries when there are fewer than 10."""
     ok = np.isfinite(r) & np.isfinite(row) & np.isfinite(inv_depth)
     med = np.median(r[ok]) if ok.any() else 0.0
     ok &= np.abs(r - med) <= 3 * robust_spread(np.abs(r[ok] - med)) if ok.sum() >= 5 else False
     if ok.sum() < 10:
-        return {"matches": int(ok.sum()), "offset_px": None, "per_row_px": None, "per_inverse_depth_px_m": None,
-                "residual_spread_px": None}
+        return {
+            "matches": int(ok.sum()),
+            "offset_px": None,
+            "per_row_px": None,
+            "per_inverse_depth_px_m": None,
+            "residual_spread_px": None,
+        }
     A = np.stack([np.ones(ok.sum()), row[ok], inv_depth[ok] - np.median(inv_depth[ok])], 1)
     coef, *_ = np.linalg.lstsq(A, r[ok], rcond=None)
-    return {"matches": int(ok.sum()), "offset_px": float(coef[0]), "per_row_px": float(coef[1]),
-            "per_inverse_depth_px_m": float(coef[2]), "residual_spread_px": robust_spread(np.abs(r[ok] - A @ coef))}
+    return {
+        "matches": int(ok.sum()),
+        "offset_px": float(coef[0]),
+        "per_row_px": float(coef[1]),
+        "per_inverse_depth_px_m": float(coef[2]),
+        "residual_spread_px": robust_spread(np.abs(r[ok] - A @ coef)),
+    }
 
 
 def diagnose(out_dir: Path, m: Manifest) -> dict | None:
@@ -69,7 +87,10 @@ def diagnose(out_dir: Path, m: Manifest) -> dict | None:
             rotations = load_calibration(cal, m)[0]
         except CacheError:
             pass  # evaluate-pseudo reports the file's problem itself (calibration_health)
-    poses = {"given": g.world_from_cam, "calibrated": rotate_cameras(g.world_from_cam, g.camera, rotations)}
+    poses = {
+        "given": g.world_from_cam,
+        "calibrated": rotate_cameras(g.world_from_cam, g.camera, rotations),
+    }
     rng = np.random.default_rng(0)
     out: dict = {}
     for k, (a, b) in enumerate(m.pairs()):
@@ -103,25 +124,48 @@ def save_residual_picture(folder: Path, diagnosis: dict) -> str:
     fig, axes = plt.subplots(len(pairs), 3, figsize=(13, 2.4 * len(pairs) + 0.6), squeeze=False)
     for ax_row, pair in zip(axes, pairs):
         s = diagnosis[pair]["_samples"]
-        for ax, (x_name, x_label) in zip(ax_row, (("row", "image row (px)"), ("column", "image column (px)"),
-                                                   ("inverse_depth", "inverse depth (1/m)"))):
+        for ax, (x_name, x_label) in zip(
+            ax_row,
+            (
+                ("row", "image row (px)"),
+                ("column", "image column (px)"),
+                ("inverse_depth", "inverse depth (1/m)"),
+            ),
+        ):
             for name, color in (("given", "tab:red"), ("calibrated", "tab:green")):
                 x = s[f"{name}_inverse_depth"] if x_name == "inverse_depth" else s[x_name]
                 ax.scatter(x, s[name], s=2, alpha=0.25, color=color, rasterized=True)
                 _binned_median(ax, x, s[name], color)
-            spread = np.nanpercentile(np.abs(np.concatenate([s["given"], s["calibrated"]])), 90) if len(s["row"]) else 1
+            spread = (
+                np.nanpercentile(np.abs(np.concatenate([s["given"], s["calibrated"]])), 90)
+                if len(s["row"])
+                else 1
+            )
             ax.set_ylim(-max(2 * spread, 1.0), max(2 * spread, 1.0))
             ax.axhline(0, color="black", lw=0.5)
             ax.set_xlabel(x_label, fontsize=8)
             ax.tick_params(labelsize=7)
         g, c = diagnosis[pair]["given"], diagnosis[pair]["calibrated"]
         ax_row[0].set_ylabel(f"{pair}\nresidual (px)", fontsize=8)
-        ax_row[1].set_title(_model_text("given", g) + "   |   " + _model_text("calibrated", c), fontsize=8)
-    fig.suptitle("signed epipolar residual in the second image of each pair (red: given calibration, green: "
-                 "calibrated)\nconstant = rotation, in 1/depth = translation or timing, in the row = rolling shutter",
-                 fontsize=9, y=1 - 0.1 / fig.get_figheight(), va="top")
-    fig.subplots_adjust(left=0.08, right=0.99, bottom=0.06, top=1 - 0.8 / fig.get_figheight(), hspace=0.6,
-                        wspace=0.2)
+        ax_row[1].set_title(
+            _model_text("given", g) + "   |   " + _model_text("calibrated", c), fontsize=8
+        )
+    fig.suptitle(
+        "signed epipolar residual in the second image of each pair (red: given calibration, green: "
+        "calibrated)\nconstant = rotation, in 1/depth = translation or timing, in the row = "
+        "rolling shutter",
+        fontsize=9,
+        y=1 - 0.1 / fig.get_figheight(),
+        va="top",
+    )
+    fig.subplots_adjust(
+        left=0.08,
+        right=0.99,
+        bottom=0.06,
+        top=1 - 0.8 / fig.get_figheight(),
+        hspace=0.6,
+        wspace=0.2,
+    )
     return str(_save(fig, folder / "calibration_residuals.png"))
 
 
@@ -139,8 +183,10 @@ def _binned_median(ax, x: np.ndarray, y: np.ndarray, color: str, bins: int = 12)
 def _model_text(name: str, fit: dict) -> str:
     if fit["offset_px"] is None:
         return f"{name}: too few matches"
-    return (f"{name}: offset {fit['offset_px']:+.2f} px, row {fit['per_row_px']:+.2f} px/height, "
-            f"1/z {fit['per_inverse_depth_px_m']:+.2f} px m")
+    return (
+        f"{name}: offset {fit['offset_px']:+.2f} px, row {fit['per_row_px']:+.2f} px/height, "
+        f"1/z {fit['per_inverse_depth_px_m']:+.2f} px m"
+    )
 
 
 def json_part(diagnosis: dict | None) -> dict | None:

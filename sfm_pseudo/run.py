@@ -21,7 +21,15 @@ from .atomic import remove_temporaries
 from .errors import InputError, ManifestError
 from .lock import output_lock
 from .manifest import Manifest, load_manifest, manifest_warnings
-from .parallel import SceneResult, Unit, check_backend, join_chunks, run_units, summary_line, write_report
+from .parallel import (
+    SceneResult,
+    Unit,
+    check_backend,
+    join_chunks,
+    run_units,
+    summary_line,
+    write_report,
+)
 
 
 @dataclass(frozen=True)
@@ -43,7 +51,8 @@ class RunOutcome:
     results: list[SceneResult]
     seconds: float
     report: Path
-    warnings: dict[str, list[str]] = field(default_factory=dict)  # scene -> what makes it give nothing
+    # scene -> what makes it give nothing
+    warnings: dict[str, list[str]] = field(default_factory=dict)
 
     @property
     def failed(self) -> list[SceneResult]:
@@ -70,14 +79,18 @@ class Stage:
     preload: tuple[str, ...] = ()  # modules its scenes' processes import (beyond parallel.PRELOAD)
 
 
-def load_manifests(paths: list[Path], *, strict_paths: bool = False, check_images: bool = True) -> list[Manifest]:
+def load_manifests(
+    paths: list[Path], *, strict_paths: bool = False, check_images: bool = True
+) -> list[Manifest]:
     """Every manifest, validated before any work starts; two manifests of one scene name are a
     ManifestError (their caches would overwrite each other)."""
     loaded = [load_manifest(p, check_images=check_images, strict_paths=strict_paths) for p in paths]
     seen: dict[str, str] = {}
     for m in loaded:
         if m.scene in seen:
-            raise ManifestError(m.file, "scene", f"scene name '{m.scene}' also used by {seen[m.scene]}")
+            raise ManifestError(
+                m.file, "scene", f"scene name '{m.scene}' also used by {seen[m.scene]}"
+            )
         seen[m.scene] = m.file
     return loaded
 
@@ -117,10 +130,14 @@ def check_scene_folders(out: Path, loaded: list[Manifest]) -> None:
     for m in loaded:
         folder = Path(out) / m.scene
         if folder.exists() and not folder.is_dir():
-            raise InputError(folder, "", f"is in the way of scene {m.scene}'s output folder (not a folder)")
+            raise InputError(
+                folder, "", f"is in the way of scene {m.scene}'s output folder (not a folder)"
+            )
 
 
-def plan_units(paths: list[Path], loaded: list[Manifest], task: Callable, chunk_frames: int | None) -> list[Unit]:
+def plan_units(
+    paths: list[Path], loaded: list[Manifest], task: Callable, chunk_frames: int | None
+) -> list[Unit]:
     """One unit per scene, or one per chunk of `chunk_frames` frames for the longer scenes."""
     units = []
     for path, m in zip(paths, loaded):
@@ -132,8 +149,16 @@ def plan_units(paths: list[Path], loaded: list[Manifest], task: Callable, chunk_
     return units
 
 
-def run_stage(name: str, manifests: list[Path], out: Path, cfg: Any, opts: RunOptions = RunOptions(), *,
-              chunk_frames: int | None = None, **extra) -> RunOutcome:
+def run_stage(
+    name: str,
+    manifests: list[Path],
+    out: Path,
+    cfg: Any,
+    opts: RunOptions = RunOptions(),
+    *,
+    chunk_frames: int | None = None,
+    **extra,
+) -> RunOutcome:
     """Run the stage `name` (a verb: extract-matches, calibrate, triangulate, evaluate-pseudo)
     over the scenes under the output lock and write OUT/<stage>_report.json.
 
@@ -154,7 +179,11 @@ def run_stage(name: str, manifests: list[Path], out: Path, cfg: Any, opts: RunOp
     check_scene_folders(out, loaded)
     report_path = Path(out) / f"{name.replace('-', '_')}_report.json"
     if report_path.exists() and not _is_report(report_path, name):
-        raise InputError(report_path, "", "exists and is not a report of this stage: move it away (it is not replaced)")
+        raise InputError(
+            report_path,
+            "",
+            "exists and is not a report of this stage: move it away (it is not replaced)",
+        )
     out = prepare_out(out)
     if stage.cached:
         extra["overwrite"] = opts.overwrite
@@ -163,15 +192,29 @@ def run_stage(name: str, manifests: list[Path], out: Path, cfg: Any, opts: RunOp
     with output_lock(out, name):
         _remove_stale_temporaries(out)  # from a killed run: the lock is ours
         units = plan_units(manifests, loaded, task, chunk_frames)
-        results = run_units(units, jobs=opts.jobs, desc=name, backend=opts.backend, scheduler=opts.scheduler,
-                            timeout=opts.timeout, progress=opts.progress, preload=stage.preload)
+        results = run_units(
+            units,
+            jobs=opts.jobs,
+            desc=name,
+            backend=opts.backend,
+            scheduler=opts.scheduler,
+            timeout=opts.timeout,
+            progress=opts.progress,
+            preload=stage.preload,
+        )
         if chunk_frames:
-            results = join_chunks(results, partial(stage.merge, out_dir=out, cfg=cfg, chunk_frames=chunk_frames))
+            results = join_chunks(
+                results, partial(stage.merge, out_dir=out, cfg=cfg, chunk_frames=chunk_frames)
+            )
     seconds = time.perf_counter() - t0
-    config = {**cfg.to_dict(), **{k: v.to_dict() for k, v in extra.items() if hasattr(v, "to_dict")}}
+    config = {
+        **cfg.to_dict(),
+        **{k: v.to_dict() for k, v in extra.items() if hasattr(v, "to_dict")},
+    }
     warnings = {m.scene: w for m in loaded if (w := manifest_warnings(m))}
-    report = write_report(report_path, stage=name, config=config, results=results, seconds=seconds,
-                          warnings=warnings)
+    report = write_report(
+        report_path, stage=name, config=config, results=results, seconds=seconds, warnings=warnings
+    )
     return RunOutcome(name, results, seconds, report, warnings)
 
 
@@ -197,8 +240,14 @@ def stages() -> dict[str, Stage]:
     from .gt import require_ground_truth
     from .triangulate import triangulate
 
-    return {"extract-matches": Stage("extract-matches", extract_matches, merge=merge_chunks, preload=("torch",)),
-            "calibrate": Stage("calibrate", calibrate, preload=("scipy.optimize",)),
-            "triangulate": Stage("triangulate", triangulate, preload=("scipy.optimize",)),
-            # a scene without GT would give an empty table and exit 0
-            "evaluate-pseudo": Stage("evaluate-pseudo", evaluate_pseudo, cached=False, check=require_ground_truth)}
+    return {
+        "extract-matches": Stage(
+            "extract-matches", extract_matches, merge=merge_chunks, preload=("torch",)
+        ),
+        "calibrate": Stage("calibrate", calibrate, preload=("scipy.optimize",)),
+        "triangulate": Stage("triangulate", triangulate, preload=("scipy.optimize",)),
+        # a scene without GT would give an empty table and exit 0
+        "evaluate-pseudo": Stage(
+            "evaluate-pseudo", evaluate_pseudo, cached=False, check=require_ground_truth
+        ),
+    }

@@ -32,8 +32,8 @@ import numpy as np
 
 from .atomic import atomic_path, write_json
 from .geometry import rotation_matrices
-from .owned import check_replaceable, claim, record
 from .manifest import manifest_dict
+from .owned import check_replaceable, claim, record
 
 # ---------------------------------------------------------------------------------------
 # Rigs
@@ -77,15 +77,22 @@ def ring_rig(n: int) -> tuple[CameraSpec, ...]:
     step = 360.0 / n
     hfov = min(step + 15.0, 120.0)
     return tuple(
-        CameraSpec(f"CAM_{k:02d}", k * step, hfov,
-                   (1.5 * np.cos(np.radians(k * step)), 0.8 * np.sin(np.radians(k * step)), 1.55))
-        for k in range(n))
+        CameraSpec(
+            f"CAM_{k:02d}",
+            k * step,
+            hfov,
+            (1.5 * np.cos(np.radians(k * step)), 0.8 * np.sin(np.radians(k * step)), 1.55),
+        )
+        for k in range(n)
+    )
 
 
 def stereo_rig(baseline: float, *, hfov: float = 70.0) -> tuple[CameraSpec, CameraSpec]:
     """Two forward cameras side by side, `baseline` metres apart (a stereo rig)."""
-    return (CameraSpec("LEFT", 0.0, hfov, (1.5, baseline / 2, 1.55)),
-            CameraSpec("RIGHT", 0.0, hfov, (1.5, -baseline / 2, 1.55)))
+    return (
+        CameraSpec("LEFT", 0.0, hfov, (1.5, baseline / 2, 1.55)),
+        CameraSpec("RIGHT", 0.0, hfov, (1.5, -baseline / 2, 1.55)),
+    )
 
 
 def intrinsics(spec: CameraSpec, width: int, height: int) -> np.ndarray:
@@ -129,7 +136,8 @@ class World:
     tile: np.ndarray  # (T + 4, T + 4) float32 noise tile, wrap-padded by 2
 
 
-TEXEL_M = (0.01, 0.02, 0.04, 0.08, 0.16, 0.32, 0.64, 1.28)  # texel size of each texture octave, metres
+# texel size of each texture octave, metres
+TEXEL_M = (0.01, 0.02, 0.04, 0.08, 0.16, 0.32, 0.64, 1.28)
 OCTAVE_GAIN = (1.0, 1.0, 1.0, 1.0, 0.9, 0.8, 0.7, 0.6)
 TILE = 512
 
@@ -149,8 +157,11 @@ def make_world(seed: int) -> World:
         while x < 60:  # parked cars and vans
             length, width, h = rng.uniform(3.8, 5.2), rng.uniform(1.7, 2.0), rng.uniform(1.4, 2.2)
             y0 = 4.2 + rng.uniform(0, 0.6)
-            boxes.append(_side_box(x, x + length, y0, y0 + width, h, side, rng.uniform(0.2, 0.95, 3),
-                                   z0=0.25))
+            boxes.append(
+                _side_box(
+                    x, x + length, y0, y0 + width, h, side, rng.uniform(0.2, 0.95, 3), z0=0.25
+                )
+            )
             x += length + rng.uniform(1.5, 8.0)
         for x in np.arange(-60, 60, 9.0) + rng.uniform(0, 3):  # poles on the sidewalk
             boxes.append(_side_box(x, x + 0.3, 6.6, 6.9, 4.0, side, rng.uniform(0.3, 0.7, 3)))
@@ -165,7 +176,9 @@ def make_world(seed: int) -> World:
     raw = np.pad(rng.standard_normal((TILE, TILE)).astype(np.float32), 8, mode="wrap")
     noise = cv2.GaussianBlur(raw, (0, 0), 1.0)[8:-8, 8:-8]  # blurred with periodic borders
     noise /= noise.std()
-    return World(lo, hi, color, rng.uniform(0, 1000, (len(boxes), 2)), np.pad(noise, 2, mode="wrap"))
+    return World(
+        lo, hi, color, rng.uniform(0, 1000, (len(boxes), 2)), np.pad(noise, 2, mode="wrap")
+    )
 
 
 def _side_box(x0, x1, y0, y1, h, side, color, z0=0.0):
@@ -178,8 +191,14 @@ def _side_box(x0, x1, y0, y1, h, side, color, z0=0.0):
 # ---------------------------------------------------------------------------------------
 
 
-def _intersect(origin: np.ndarray, rays: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-               cam_from_frame: np.ndarray | None = None, K: np.ndarray | None = None):
+def _intersect(
+    origin: np.ndarray,
+    rays: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    cam_from_frame: np.ndarray | None = None,
+    K: np.ndarray | None = None,
+):
     """Nearest ray/box hits (slab method) for a grid of rays (H, W, 3), z_cam = 1 so t = depth.
 
     When the camera (cam_from_frame, K) is given, each box is only tested against the pixels
@@ -231,8 +250,14 @@ _OTHER_AXES = np.array([[1, 2], [0, 2], [0, 1]])
 _FACE_SHADE = np.array([[0.78, 0.9], [0.68, 0.86], [1.0, 0.55]])  # [axis][facing +/-]
 
 
-def _texture(world: World, points: np.ndarray, axis: np.ndarray, box: np.ndarray,
-             footprint: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def _texture(
+    world: World,
+    points: np.ndarray,
+    axis: np.ndarray,
+    box: np.ndarray,
+    footprint: np.ndarray,
+    shape: tuple[int, int],
+) -> np.ndarray:
     """Procedural intensity (P,) of surface points: octaves sampled from the noise tile."""
     other = _OTHER_AXES[axis]
     st = np.take_along_axis(points, other, axis=1) + world.tex_offset[box]
@@ -241,15 +266,26 @@ def _texture(world: World, points: np.ndarray, axis: np.ndarray, box: np.ndarray
         c, s = np.cos(0.7 * k), np.sin(0.7 * k)
         uv = (st @ np.array([[c, -s], [s, c]])) / texel
         uv = np.mod(uv, TILE) + 2.0
-        sample = cv2.remap(world.tile, uv[:, 0].astype(np.float32).reshape(shape),
-                           uv[:, 1].astype(np.float32).reshape(shape), cv2.INTER_LINEAR).ravel()
+        sample = cv2.remap(
+            world.tile,
+            uv[:, 0].astype(np.float32).reshape(shape),
+            uv[:, 1].astype(np.float32).reshape(shape),
+            cv2.INTER_LINEAR,
+        ).ravel()
         weight = np.clip((texel / footprint - 0.35) / 0.35, 0.0, 1.0).astype(np.float32)
         value += gain * weight * sample
     return value
 
 
-def render(world: World, K: np.ndarray, world_from_cam: np.ndarray, width: int, height: int,
-           *, world_from_rig: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render(
+    world: World,
+    K: np.ndarray,
+    world_from_cam: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    world_from_rig: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast one image.
 
     Returns rgb (H, W, 3) uint8, depth (H, W) float32 (z, metres, 0 where nothing or the ego
@@ -266,7 +302,9 @@ def render(world: World, K: np.ndarray, world_from_cam: np.ndarray, width: int, 
     if world_from_rig is not None:  # the ego body, an axis-aligned box in the rig frame
         rig_from_world = np.linalg.inv(world_from_rig)
         o_r = rig_from_world[:3, :3] @ origin + rig_from_world[:3, 3]
-        t_e, _, _ = _intersect(o_r, grid @ rig_from_world[:3, :3].T, EGO_BODY[0][None], EGO_BODY[1][None])
+        t_e, _, _ = _intersect(
+            o_r, grid @ rig_from_world[:3, :3].T, EGO_BODY[0][None], EGO_BODY[1][None]
+        )
         ego = t_e.ravel() < t
     hit = np.isfinite(t) & ~ego
     shape = (height, width)
@@ -336,8 +374,9 @@ class Miscalibration:
                 raise ValueError(f"miscalibration {name} must be a finite value >= 0, got {value}")
         if self.gain >= 1:
             raise ValueError(f"miscalibration gain must be < 1, got {self.gain}")
-        if self.axis is not None and not (len(self.axis) == 3 and np.all(np.isfinite(self.axis))
-                                          and np.linalg.norm(self.axis) > 0):
+        if self.axis is not None and not (
+            len(self.axis) == 3 and np.all(np.isfinite(self.axis)) and np.linalg.norm(self.axis) > 0
+        ):
             raise ValueError(f"miscalibration axis must be a non-zero 3-vector, got {self.axis}")
 
     def draw(self, names: list[str]) -> dict[str, dict]:
@@ -349,8 +388,11 @@ class Miscalibration:
             axis = np.asarray(self.axis if self.axis is not None else axis, float)
             axis /= np.linalg.norm(axis)
             angle = 0.0 if k == 0 else np.radians(self.rotation_deg)
-            out[name] = {"rotvec": axis * angle, "gain": float(rng.uniform(1 - self.gain, 1 + self.gain)),
-                         "trigger_s": float(rng.uniform(-1, 1) * self.trigger_ms / 1000.0)}
+            out[name] = {
+                "rotvec": axis * angle,
+                "gain": float(rng.uniform(1 - self.gain, 1 + self.gain)),
+                "trigger_s": float(rng.uniform(-1, 1) * self.trigger_ms / 1000.0),
+            }
         return out
 
 
@@ -371,10 +413,20 @@ def _degrade(img: np.ndarray, gain: float, noise: float, rng: np.random.Generato
 # ---------------------------------------------------------------------------------------
 
 
-def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: tuple[int, int] = (640, 384),
-                   seed: int = 0, masks: bool = True, scene: str | None = None,
-                   miscalib: Miscalibration | None = None, overwrite: bool = False,
-                   rig: tuple[CameraSpec, ...] | None = None, ring_closed: bool | None = None) -> Path:
+def make_synthetic(
+    out: str | Path,
+    *,
+    cameras: int = 6,
+    frames: int = 3,
+    size: tuple[int, int] = (640, 384),
+    seed: int = 0,
+    masks: bool = True,
+    scene: str | None = None,
+    miscalib: Miscalibration | None = None,
+    overwrite: bool = False,
+    rig: tuple[CameraSpec, ...] | None = None,
+    ring_closed: bool | None = None,
+) -> Path:
     """Render a scene into `out` and return the path of its manifest (and OUT/truth.json).
 
     rig: the cameras (default ring_rig(cameras)); ring_closed: whether the last camera's pair
@@ -401,31 +453,61 @@ def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: 
         wr = world_from_rig(t)
         images, depths = {}, {}
         for s in specs:
-            wr_c = world_from_rig(t + errors[s.name]["trigger_s"] / FRAME_DT)  # the rig when this camera fired
-            img, depth, ego = render(world, Ks[s.name], wr_c @ rigs[s.name], width, height, world_from_rig=wr_c)
+            # the rig when this camera fired
+            wr_c = world_from_rig(t + errors[s.name]["trigger_s"] / FRAME_DT)
+            img, depth, ego = render(
+                world, Ks[s.name], wr_c @ rigs[s.name], width, height, world_from_rig=wr_c
+            )
             img = _degrade(img, errors[s.name]["gain"], miscalib.noise if miscalib else 0.0, rng)
             images[s.name] = _write_png(out / "rgb" / s.name / f"{fid}.png", img[..., ::-1])
             depths[s.name] = _write_npy(out / "depth" / s.name / f"{fid}.npy", depth)
             ego_masks.setdefault(s.name, ego)
-        frames_doc.append({"id": fid, "timestamp": 0.1 * t, "images": _rel(images, out),
-                           "T_world_from_rig": wr, "depth": _rel(depths, out)})
+        frames_doc.append(
+            {
+                "id": fid,
+                "timestamp": 0.1 * t,
+                "images": _rel(images, out),
+                "T_world_from_rig": wr,
+                "depth": _rel(depths, out),
+            }
+        )
 
     for s in specs:
         stated = rigs[s.name].copy()  # what the manifest claims: rotated about the camera centre
         stated[:3, :3] = stated[:3, :3] @ rotation_matrices(errors[s.name]["rotvec"])
-        cams_doc[s.name] = {"width": width, "height": height, "K": Ks[s.name], "distortion": None,
-                            "T_rig_from_cam": stated}
+        cams_doc[s.name] = {
+            "width": width,
+            "height": height,
+            "K": Ks[s.name],
+            "distortion": None,
+            "T_rig_from_cam": stated,
+        }
         if masks:
-            path = _write_png(out / "masks" / f"{s.name}.png", np.where(ego_masks[s.name], 0, 255).astype(np.uint8))
+            path = _write_png(
+                out / "masks" / f"{s.name}.png",
+                np.where(ego_masks[s.name], 0, 255).astype(np.uint8),
+            )
             cams_doc[s.name]["mask"] = path.relative_to(out).as_posix()
-    doc = manifest_dict(dataset="synthetic", scene=scene or f"synthetic_{cameras}cam_seed{seed}",
-                        cameras=cams_doc, ring=[s.name for s in specs], frames=frames_doc,
-                        ring_closed=cameras > 2 if ring_closed is None else ring_closed and cameras > 2)
+    doc = manifest_dict(
+        dataset="synthetic",
+        scene=scene or f"synthetic_{cameras}cam_seed{seed}",
+        cameras=cams_doc,
+        ring=[s.name for s in specs],
+        frames=frames_doc,
+        ring_closed=cameras > 2 if ring_closed is None else ring_closed and cameras > 2,
+    )
     doc["synthetic"] = {"seed": seed, "cameras": cameras, "frames": frames, "size": [width, height]}
-    truth = {"T_rig_from_cam": {s.name: rigs[s.name].tolist() for s in specs},
-             "miscalibration": None if miscalib is None else {
-                 "config": dataclasses.asdict(miscalib),
-                 "cameras": {k: {**v, "rotvec": list(map(float, v["rotvec"]))} for k, v in errors.items()}}}
+    truth = {
+        "T_rig_from_cam": {s.name: rigs[s.name].tolist() for s in specs},
+        "miscalibration": None
+        if miscalib is None
+        else {
+            "config": dataclasses.asdict(miscalib),
+            "cameras": {
+                k: {**v, "rotvec": list(map(float, v["rotvec"]))} for k, v in errors.items()
+            },
+        },
+    }
     write_json(out / "truth.json", truth)
     path = write_json(out / "manifest.json", doc)
     record(files, out)
@@ -435,13 +517,18 @@ def make_synthetic(out: str | Path, *, cameras: int = 6, frames: int = 3, size: 
 def _scene_files(out: Path, names: list[str], frames: int, masks: bool) -> list[Path]:
     """Every file make_synthetic writes under `out`."""
     files = [out / "manifest.json", out / "truth.json"]
-    files += [out / kind / n / f"{t:06d}.{ext}" for t in range(frames) for n in names
-              for kind, ext in (("rgb", "png"), ("depth", "npy"))]
+    files += [
+        out / kind / n / f"{t:06d}.{ext}"
+        for t in range(frames)
+        for n in names
+        for kind, ext in (("rgb", "png"), ("depth", "npy"))
+    ]
     return files + ([out / "masks" / f"{n}.png" for n in names] if masks else [])
 
 
 def read_truth(manifest_path: str | Path) -> dict:
-    """The truth.json beside a synthetic manifest: {camera: true T_rig_from_cam (4, 4)} and errors."""
+    """The truth.json beside a synthetic manifest: {camera: true T_rig_from_cam (4, 4)} and
+    errors."""
     doc = json.loads((Path(manifest_path).parent / "truth.json").read_text())
     doc["T_rig_from_cam"] = {k: np.array(v) for k, v in doc["T_rig_from_cam"].items()}
     return doc

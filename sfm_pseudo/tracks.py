@@ -67,11 +67,15 @@ def matches_config(mf: h5py.File) -> dict:
         cfg = json.loads(mf.attrs["config"])
         scale, band = float(cfg["sift"]["scale"]), float(cfg["match"].get("guided_band", 0.0))
     except KeyError as exc:
-        raise CacheError(mf.filename, f"config.{exc.args[0]}", "missing: not a matches cache of this version") from None
+        raise CacheError(
+            mf.filename, f"config.{exc.args[0]}", "missing: not a matches cache of this version"
+        ) from None
     except (ValueError, TypeError, AttributeError) as exc:
         raise CacheError(mf.filename, "config", f"not a valid config ({exc})") from None
     if not (np.isfinite(scale) and 0 < scale <= 1 and np.isfinite(band) and band >= 0):
-        raise CacheError(mf.filename, "config.sift.scale", f"out of range (scale {scale}, band {band})")
+        raise CacheError(
+            mf.filename, "config.sift.scale", f"out of range (scale {scale}, band {band})"
+        )
     return cfg
 
 
@@ -81,8 +85,12 @@ def load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> S
     try:
         return _load_graph(mf, m, use_world_poses=use_world_poses)
     except (KeyError, ValueError, IndexError, TypeError) as exc:
-        raise CacheError(mf.filename, "", f"broken matches layout ({type(exc).__name__}: {exc}); rerun "
-                         "extract-matches with --overwrite") from None
+        raise CacheError(
+            mf.filename,
+            "",
+            f"broken matches layout ({type(exc).__name__}: {exc}); rerun "
+            "extract-matches with --overwrite",
+        ) from None
 
 
 def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> SceneGraph:
@@ -113,15 +121,26 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
             Ks.append(cam.K)
             poses.append(pose)
             uvs.append(uv)
-    image = np.concatenate([np.full(len(u), i) for i, u in enumerate(uvs)]) if uvs else np.zeros(0, np.int64)
+    image = (
+        np.concatenate([np.full(len(u), i) for i, u in enumerate(uvs)])
+        if uvs
+        else np.zeros(0, np.int64)
+    )
     edges, kind, group = [], [], []
     for t, fid in enumerate(frame_ids):
         for k, (src, dst) in enumerate(m.pairs()):
             key = pair_key(fid, k)
             if key in mf and (t, src) in offsets and (t, dst) in offsets:
                 idx = _indices(mf, key, counts[(t, src)], counts[(t, dst)])
-                edges.append(np.stack([local[(t, src)][idx[:, 0]] + offsets[(t, src)],
-                                       local[(t, dst)][idx[:, 1]] + offsets[(t, dst)]], 1))
+                edges.append(
+                    np.stack(
+                        [
+                            local[(t, src)][idx[:, 0]] + offsets[(t, src)],
+                            local[(t, dst)][idx[:, 1]] + offsets[(t, dst)],
+                        ],
+                        1,
+                    )
+                )
                 kind.append(np.full(len(idx), SPATIAL))
                 group.append(np.full(len(idx), k))
         for name in m.ring:
@@ -132,32 +151,58 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
             if (t, name) not in offsets or (t1, name) not in offsets:
                 continue
             idx = _indices(mf, key, counts[(t, name)], counts[(t1, name)])
-            edges.append(np.stack([local[(t, name)][idx[:, 0]] + offsets[(t, name)],
-                                   local[(t1, name)][idx[:, 1]] + offsets[(t1, name)]], 1))
+            edges.append(
+                np.stack(
+                    [
+                        local[(t, name)][idx[:, 0]] + offsets[(t, name)],
+                        local[(t1, name)][idx[:, 1]] + offsets[(t1, name)],
+                    ],
+                    1,
+                )
+            )
             kind.append(np.full(len(idx), TEMPORAL))
             group.append(np.full(len(idx), ring_index[name]))
-    cat = (lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt))
-    edges, kind, group = cat(edges, (0, 2), np.int64), cat(kind, (0,), np.int64), cat(group, (0,), np.int64)
-    _, first = np.unique(edges, axis=0, return_index=True)  # both orientations matched alike: one edge
+    cat = lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt)
+    edges, kind, group = (
+        cat(edges, (0, 2), np.int64),
+        cat(kind, (0,), np.int64),
+        cat(group, (0,), np.int64),
+    )
+    # both orientations matched alike: one edge
+    _, first = np.unique(edges, axis=0, return_index=True)
     first = np.sort(first)
     edges, kind, group = edges[first], kind[first], group[first]
     return SceneGraph(
-        frame=np.asarray(frames, np.int64), camera=np.asarray(cams, np.int64),
-        K=np.asarray(Ks, np.float64).reshape(-1, 3, 3), world_from_cam=np.asarray(poses, np.float64).reshape(-1, 4, 4),
-        image=image.astype(np.int64), uv=cat(uvs, (0, 2), np.float64),
-        edges=edges, kind=kind, group=group, frame_ids=tuple(frame_ids), ring=tuple(m.ring))
+        frame=np.asarray(frames, np.int64),
+        camera=np.asarray(cams, np.int64),
+        K=np.asarray(Ks, np.float64).reshape(-1, 3, 3),
+        world_from_cam=np.asarray(poses, np.float64).reshape(-1, 4, 4),
+        image=image.astype(np.int64),
+        uv=cat(uvs, (0, 2), np.float64),
+        edges=edges,
+        kind=kind,
+        group=group,
+        frame_ids=tuple(frame_ids),
+        ring=tuple(m.ring),
+    )
 
 
 def _indices(mf: h5py.File, key: str, n_a: int, n_b: int) -> np.ndarray:
     """The (M, 2) keypoint indices of a match group, checked against the keypoints they index."""
     idx = mf[key]["matches"][()].astype(np.int64).reshape(-1, 2)
     if len(idx) and (idx.min() < 0 or idx[:, 0].max() >= n_a or idx[:, 1].max() >= n_b):
-        raise CacheError(mf.filename, f"{key}/matches", f"indexes keypoints that do not exist ({n_a} and {n_b} "
-                         "keypoints); rerun extract-matches with --overwrite")
+        raise CacheError(
+            mf.filename,
+            f"{key}/matches",
+            f"indexes keypoints that do not exist ({n_a} and {n_b} "
+            "keypoints); rerun extract-matches with --overwrite",
+        )
     return idx
 
 
-def rotate_cameras(world_from_cam: np.ndarray, camera: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+def rotate_cameras(
+    world_from_cam: np.ndarray, camera: np.ndarray, rotations: np.ndarray
+) -> np.ndarray:
     """world_from_cam (I, 4, 4) with each image's camera re-oriented about its own centre:
     W' = W [R_c | 0], R_c = rotations[camera] (C, 3, 3). The centres (and so the metric
     baselines) stay where the calibration put them."""
@@ -199,8 +244,12 @@ class SampsonResiduals:
         e = edges[self.order]
         Kinv = np.linalg.inv(g.K)
         ones = np.ones((len(e), 1))
-        self.xa = np.einsum("eij,ej->ei", Kinv[g.image[e[:, 0]]], np.concatenate([g.uv[e[:, 0]], ones], 1))
-        self.xb = np.einsum("eij,ej->ei", Kinv[g.image[e[:, 1]]], np.concatenate([g.uv[e[:, 1]], ones], 1))
+        self.xa = np.einsum(
+            "eij,ej->ei", Kinv[g.image[e[:, 0]]], np.concatenate([g.uv[e[:, 0]], ones], 1)
+        )
+        self.xb = np.einsum(
+            "eij,ej->ei", Kinv[g.image[e[:, 1]]], np.concatenate([g.uv[e[:, 1]], ones], 1)
+        )
         f = g.K[:, [0, 1], [0, 1]]  # (I, 2) focal lengths in x and y
         self.fa, self.fb = f[g.image[e[:, 0]]], f[g.image[e[:, 1]]]
 
@@ -231,21 +280,36 @@ class SampsonResiduals:
         E = self._essential(world_from_cam)
         la, lb, num, den = self._lines(E)
         J = np.zeros((len(num), 3 * cameras))
-        w = np.concatenate([la[:, :2] / self.fb ** 2, lb[:, :2] / self.fa ** 2], 1)  # d den2 / d (la, lb)_12 / 2
+        # d den2 / d (la, lb)_12 / 2
+        w = np.concatenate([la[:, :2] / self.fb**2, lb[:, :2] / self.fa**2], 1)
         group = np.repeat(np.arange(len(E)), np.diff(self.bounds))
         Ee = E[group]  # (n, 3, 3), the edge's pair
         cam_a, cam_b = self.g.camera[self.ia][group], self.g.camera[self.ib][group]
         xa, xb = self.xa, self.xb
         # dE = E [da]x (camera a) and dE = -[db]x E (camera b); la = E xa, lb = E^T xb, so
         # d num = (xa x lb) . da + (xb x la) . db, and the rows of d la, d lb follow alike.
-        sides = ((cam_a, np.cross(xa, lb), (np.cross(xa, Ee[:, 0]), np.cross(xa, Ee[:, 1])),
-                  (_skew_row(lb, 0), _skew_row(lb, 1))),
-                 (cam_b, np.cross(xb, la), (_skew_row(la, 0), _skew_row(la, 1)),
-                  (np.cross(xb, Ee[:, :, 0]), np.cross(xb, Ee[:, :, 1]))))
+        sides = (
+            (
+                cam_a,
+                np.cross(xa, lb),
+                (np.cross(xa, Ee[:, 0]), np.cross(xa, Ee[:, 1])),
+                (_skew_row(lb, 0), _skew_row(lb, 1)),
+            ),
+            (
+                cam_b,
+                np.cross(xb, la),
+                (_skew_row(la, 0), _skew_row(la, 1)),
+                (np.cross(xb, Ee[:, :, 0]), np.cross(xb, Ee[:, :, 1])),
+            ),
+        )
         rows = np.arange(len(num))[:, None]
         for c, d_num, d_la, d_lb in sides:
-            d_den2 = 2 * (w[:, :1] * d_la[0] + w[:, 1:2] * d_la[1] + w[:, 2:3] * d_lb[0] + w[:, 3:4] * d_lb[1])
-            J[rows, 3 * c[:, None] + np.arange(3)] += d_num / den[:, None] - (num / (2 * den ** 3))[:, None] * d_den2
+            d_den2 = 2 * (
+                w[:, :1] * d_la[0] + w[:, 1:2] * d_la[1] + w[:, 2:3] * d_lb[0] + w[:, 3:4] * d_lb[1]
+            )
+            J[rows, 3 * c[:, None] + np.arange(3)] += (
+                d_num / den[:, None] - (num / (2 * den**3))[:, None] * d_den2
+            )
         out = np.empty_like(J)
         out[self.order] = J
         return out
@@ -258,7 +322,9 @@ def _skew_row(v: np.ndarray, i: int) -> np.ndarray:
     return np.stack(rows[i], 1)
 
 
-def _fundamental(g: SceneGraph, world_from_cam: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
+def _fundamental(
+    g: SceneGraph, world_from_cam: np.ndarray, ia: np.ndarray, ib: np.ndarray
+) -> np.ndarray:
     """F (E, 3, 3) of image pairs (ia, ib): x_b^T F x_a = 0."""
     b_from_a = relative_pose(world_from_cam[ia], world_from_cam[ib])
     Kinv = np.linalg.inv(g.K)
@@ -272,7 +338,8 @@ def connected_tracks(g: SceneGraph, keep: np.ndarray) -> np.ndarray:
     """
     M = len(g.uv)
     e = g.edges[keep]
-    from scipy.sparse import coo_matrix  # here, not above: scipy.sparse is a 0.2 s import every command paid
+    # here, not above: scipy.sparse is a 0.2 s import every command paid
+    from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(M, M))
@@ -307,8 +374,13 @@ class TrackPoints:
     error: np.ndarray
 
 
-def triangulate_tracks(g: SceneGraph, track_of_node: np.ndarray, world_from_cam: np.ndarray, *,
-                       pixel_sigma: float = 0.5) -> TrackPoints:
+def triangulate_tracks(
+    g: SceneGraph,
+    track_of_node: np.ndarray,
+    world_from_cam: np.ndarray,
+    *,
+    pixel_sigma: float = 0.5,
+) -> TrackPoints:
     """Triangulate every track from all its views.
 
     The point minimises the sum of squared distances to its viewing rays, each weighted by
@@ -325,7 +397,11 @@ def triangulate_tracks(g: SceneGraph, track_of_node: np.ndarray, world_from_cam:
     img = g.image[node]
     R = world_from_cam[img, :3, :3]
     c = world_from_cam[img, :3, 3]
-    rays = np.einsum("oij,oj->oi", np.linalg.inv(g.K)[img], np.concatenate([g.uv[node], np.ones((len(node), 1))], 1))
+    rays = np.einsum(
+        "oij,oj->oi",
+        np.linalg.inv(g.K)[img],
+        np.concatenate([g.uv[node], np.ones((len(node), 1))], 1),
+    )
     d = np.einsum("oij,oj->oi", R, rays)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     P = np.eye(3) - d[:, :, None] * d[:, None, :]
@@ -334,7 +410,11 @@ def triangulate_tracks(g: SceneGraph, track_of_node: np.ndarray, world_from_cam:
     w = np.ones(len(node))
     for _ in range(2):
         A = np.add.reduceat(P * w[:, None, None], starts, axis=0) if T else np.zeros((0, 3, 3))
-        b = np.add.reduceat(np.einsum("oij,oj->oi", P, c) * w[:, None], starts, axis=0) if T else np.zeros((0, 3))
+        b = (
+            np.add.reduceat(np.einsum("oij,oj->oi", P, c) * w[:, None], starts, axis=0)
+            if T
+            else np.zeros((0, 3))
+        )
         X = solve_normal(A, b)
         r = np.maximum(np.linalg.norm(X[track] - c, axis=1), 1e-3)
         w = (f / r) ** 2
@@ -354,8 +434,17 @@ def triangulate_tracks(g: SceneGraph, track_of_node: np.ndarray, world_from_cam:
     views = np.diff(np.append(starts, len(node)))
     cam_pair = np.unique(track * 64 + g.camera[img])
     cameras = np.bincount(cam_pair // 64, minlength=T)
-    return TrackPoints(X=X, angle=angle, views=views, cameras=cameras, node=node, track=track, depth=Xc[:, 2],
-                       sigma=sigma, error=np.linalg.norm(residual, axis=1))
+    return TrackPoints(
+        X=X,
+        angle=angle,
+        views=views,
+        cameras=cameras,
+        node=node,
+        track=track,
+        depth=Xc[:, 2],
+        sigma=sigma,
+        error=np.linalg.norm(residual, axis=1),
+    )
 
 
 def robust_spread(d: np.ndarray, *, sigmas: float = 3.0, iterations: int = 8) -> float:
@@ -385,7 +474,8 @@ def robust_spread(d: np.ndarray, *, sigmas: float = 3.0, iterations: int = 8) ->
 def _truncated_median_factor(k: float) -> float:
     from scipy.special import ndtr, ndtri  # scipy.stats' norm costs 20 ms a call
 
-    # |x| with x ~ N(0, 1) truncated to |x| <= k: its median m solves 2 Phi(m) - 1 = (2 Phi(k) - 1) / 2.
+    # |x| with x ~ N(0, 1) truncated to |x| <= k: its median m solves 2 Phi(m) - 1 = (2 Phi(k) - 1)
+    # / 2.
     return float(ndtri(0.5 + (2 * ndtr(k) - 1) / 4))
 
 

@@ -1,4 +1,5 @@
-"""Stage `triangulate`: metric sparse pseudo depths from the matches, in the scene's own calibration.
+"""Stage `triangulate`: metric sparse pseudo depths from the matches, in the scene's own
+calibration.
 
 Default flow for one scene:
 
@@ -40,13 +41,32 @@ import h5py
 import numpy as np
 
 from . import geometry as geo
-from .cache import (MATCHES_FORMAT, PSEUDO_DEPTH_FORMAT, image_key, is_current, matches_path, open_cache,
-                    pseudo_depth_path, write_cache)
-from .calibrate import CalibrateConfig, calibrate as run_calibration, load_calibration
+from .cache import (
+    MATCHES_FORMAT,
+    PSEUDO_DEPTH_FORMAT,
+    image_key,
+    is_current,
+    matches_path,
+    open_cache,
+    pseudo_depth_path,
+    write_cache,
+)
+from .calibrate import CalibrateConfig, load_calibration
+from .calibrate import calibrate as run_calibration
 from .errors import CacheError
 from .manifest import Manifest, load_manifest
-from .tracks import (SPATIAL, TEMPORAL, SceneGraph, connected_tracks, epipolar_residuals, load_graph,
-                     matches_config, robust_spread, rotate_cameras, triangulate_tracks)
+from .tracks import (
+    SPATIAL,
+    TEMPORAL,
+    SceneGraph,
+    connected_tracks,
+    epipolar_residuals,
+    load_graph,
+    matches_config,
+    robust_spread,
+    rotate_cameras,
+    triangulate_tracks,
+)
 
 ALGORITHM = 3  # bump when results change for the same config (part of the cache key)
 
@@ -76,7 +96,8 @@ class TriangulateConfig:
         for name in ("gate_sigmas", "gate_floor", "pixel_sigma"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
-        if self.pixel_sigma > 100:  # matching noise of 100 px is no match; beyond, sigmas overflow to inf
+        # matching noise of 100 px is no match; beyond, sigmas overflow to inf
+        if self.pixel_sigma > 100:
             raise ValueError(f"pixel_sigma must be at most 100 px, got {self.pixel_sigma}")
         if not (np.isfinite(self.min_angle) and self.min_angle >= 0):
             raise ValueError(f"min_angle must be a finite number >= 0, got {self.min_angle}")
@@ -89,14 +110,27 @@ class TriangulateConfig:
 
 PRESETS = {
     # SurroundDepth: the given calibration, gamma 1 px, each pair on its own, 0 < z < 200 m.
-    "paper": TriangulateConfig(tracks=False, calibrate=False, gamma=1.0, min_depth=1e-6, max_depth=200.0,
-                               max_reproj=1e9, min_angle=0.0),
+    "paper": TriangulateConfig(
+        tracks=False,
+        calibrate=False,
+        gamma=1.0,
+        min_depth=1e-6,
+        max_depth=200.0,
+        max_reproj=1e9,
+        min_angle=0.0,
+    ),
     "default": TriangulateConfig(),
 }
 
 
-def triangulate(manifest_path: Path, out_dir: Path, cfg: TriangulateConfig = TriangulateConfig(), *,
-                overwrite: bool = False, calibration: CalibrateConfig = CalibrateConfig()) -> tuple[str, Path, dict]:
+def triangulate(
+    manifest_path: Path,
+    out_dir: Path,
+    cfg: TriangulateConfig = TriangulateConfig(),
+    *,
+    overwrite: bool = False,
+    calibration: CalibrateConfig = CalibrateConfig(),
+) -> tuple[str, Path, dict]:
     """Triangulate one scene from OUT/<scene>/matches.h5. Returns (status, path, stats)."""
     m = load_manifest(manifest_path, check_images=False)
     src_path = matches_path(out_dir, m.scene)
@@ -107,34 +141,53 @@ def triangulate(manifest_path: Path, out_dir: Path, cfg: TriangulateConfig = Tri
     rotations = np.repeat(np.eye(3)[None], len(m.ring), 0)
     config = {"triangulate": cfg.to_dict(), "matches_config": match_cfg}
     if cfg.calibrate:
-        _, cal_path, stats["calibration"] = run_calibration(manifest_path, out_dir, calibration, overwrite=overwrite)
+        _, cal_path, stats["calibration"] = run_calibration(
+            manifest_path, out_dir, calibration, overwrite=overwrite
+        )
         rotations, worse = load_calibration(cal_path, m)
         config["calibration"] = np.round(rotations, 12).tolist()
         if worse:
             config["dropped_pairs"] = worse
-    if not overwrite and is_current(path, fmt=PSEUDO_DEPTH_FORMAT, config=config, manifest_sha256=m.sha256):
+    if not overwrite and is_current(
+        path, fmt=PSEUDO_DEPTH_FORMAT, config=config, manifest_sha256=m.sha256
+    ):
         return "skipped", path, {}
     band = match_cfg["match"].get("guided_band", 0.0)
     if band and cfg.gamma is not None and cfg.gamma > band:
-        raise CacheError(src_path, "config.match.guided_band",
-                         f"holds only matches within {band:g} px of their epipolar lines, below gamma "
-                         f"{cfg.gamma:g} px; rerun extract-matches with --guided-band >= "
-                         f"{cfg.gamma:g}")
+        raise CacheError(
+            src_path,
+            "config.match.guided_band",
+            f"holds only matches within {band:g} px of their epipolar lines, below gamma "
+            f"{cfg.gamma:g} px; rerun extract-matches with --guided-band >= "
+            f"{cfg.gamma:g}",
+        )
     with open_cache(src_path, MATCHES_FORMAT) as mf:
         g = load_graph(mf, m, use_world_poses=match_cfg.get("use_world_poses", True))
     poses = rotate_cameras(g.world_from_cam, g.camera, rotations)
     keep, stats["gates"] = gate_matches(g, m, poses, cfg, band or np.inf)
-    if config.get("dropped_pairs"):  # pairs that fit worse under the correction (calibration.json says which)
+    # pairs that fit worse under the correction (calibration.json says which)
+    if config.get("dropped_pairs"):
         keep &= ~((g.kind == SPATIAL) & np.isin(g.group, config["dropped_pairs"]))
         stats["dropped_pairs"] = config["dropped_pairs"]
-    points = _track_points(g, poses, keep, cfg, stats) if cfg.tracks else _pair_points(g, m, poses, keep, cfg, stats)
-    write_cache(path, fmt=PSEUDO_DEPTH_FORMAT, config=config, manifest_sha256=m.sha256, scene=m.scene,
-                fill=lambda f: _fill(f, g, m, points, stats))
+    points = (
+        _track_points(g, poses, keep, cfg, stats)
+        if cfg.tracks
+        else _pair_points(g, m, poses, keep, cfg, stats)
+    )
+    write_cache(
+        path,
+        fmt=PSEUDO_DEPTH_FORMAT,
+        config=config,
+        manifest_sha256=m.sha256,
+        scene=m.scene,
+        fill=lambda f: _fill(f, g, m, points, stats),
+    )
     return "done", path, stats
 
 
-def gate_matches(g: SceneGraph, m: Manifest, poses: np.ndarray, cfg: TriangulateConfig,
-                 band: float) -> tuple[np.ndarray, dict]:
+def gate_matches(
+    g: SceneGraph, m: Manifest, poses: np.ndarray, cfg: TriangulateConfig, band: float
+) -> tuple[np.ndarray, dict]:
     """The second gate: per edge True when both epipolar distances in the (corrected) poses are
     within its group's gamma. Returns (keep (E,), {group: gamma, inliers, spread})."""
     epi = epipolar_residuals(g, poses).max(1)
@@ -150,8 +203,12 @@ def gate_matches(g: SceneGraph, m: Manifest, poses: np.ndarray, cfg: Triangulate
         spread = robust_spread(d[d <= band])
         gamma = cfg.gamma if cfg.gamma is not None else _adaptive(spread, cfg, band)
         keep[sel] = d <= gamma
-        report[label] = {"gamma_px": float(gamma), "spread_px": float(spread) if np.isfinite(spread) else None,
-                         "matches": int(sel.sum()), "inliers": int(keep[sel].sum())}
+        report[label] = {
+            "gamma_px": float(gamma),
+            "spread_px": float(spread) if np.isfinite(spread) else None,
+            "matches": int(sel.sum()),
+            "inliers": int(keep[sel].sum()),
+        }
     return keep, report
 
 
@@ -161,11 +218,17 @@ def _adaptive(spread: float, cfg: TriangulateConfig, cap: float = np.inf) -> flo
     return float(min(max(cfg.gate_sigmas * spread, cfg.gate_floor), cap))
 
 
-def _track_points(g: SceneGraph, poses: np.ndarray, keep: np.ndarray, cfg: TriangulateConfig, stats: dict) -> dict:
+def _track_points(
+    g: SceneGraph, poses: np.ndarray, keep: np.ndarray, cfg: TriangulateConfig, stats: dict
+) -> dict:
     """Per observation arrays (node, depth, sigma, angle, reproj, partner, track, views)."""
     track = connected_tracks(g, keep)
     pts = triangulate_tracks(g, track, poses, pixel_sigma=cfg.pixel_sigma)
-    gate = cfg.max_reproj if cfg.max_reproj is not None else _adaptive(robust_spread(pts.error[pts.depth > 0]), cfg)
+    gate = (
+        cfg.max_reproj
+        if cfg.max_reproj is not None
+        else _adaptive(robust_spread(pts.error[pts.depth > 0]), cfg)
+    )
     # Drop the views that disagree with the rest of their track, then triangulate again.
     track[pts.node[~(pts.error <= gate) | ~(pts.depth > 0)]] = -1
     track = _renumber(track)
@@ -173,7 +236,9 @@ def _track_points(g: SceneGraph, poses: np.ndarray, keep: np.ndarray, cfg: Trian
     T = len(pts.X)
     bad = np.zeros(T, bool)
     with np.errstate(invalid="ignore"):
-        obs_bad = ~(pts.error <= gate) | ~(pts.depth >= cfg.min_depth) | ~(pts.depth <= cfg.max_depth)
+        obs_bad = (
+            ~(pts.error <= gate) | ~(pts.depth >= cfg.min_depth) | ~(pts.depth <= cfg.max_depth)
+        )
         if cfg.max_rel_sigma is not None:
             obs_bad |= ~(pts.sigma <= cfg.max_rel_sigma * pts.depth)
     np.logical_or.at(bad, pts.track, obs_bad)
@@ -185,11 +250,21 @@ def _track_points(g: SceneGraph, poses: np.ndarray, keep: np.ndarray, cfg: Trian
     node = pts.node[ok]
     two_view = (pts.views[pts.track] == 2)[ok]
     other = _other_camera(pts, g)[ok]
-    stats.update(reproj_gate_px=float(gate), tracks=int((~bad).sum()),
-                 multi_view_tracks=int(((~bad) & (pts.views > 2)).sum()))
-    return {"node": node, "depth": pts.depth[ok], "sigma": pts.sigma[ok], "angle": pts.angle[pts.track][ok],
-            "reproj": reproj[pts.track][ok], "partner": np.where(two_view, other, -1),
-            "track": ids[pts.track][ok], "views": pts.views[pts.track][ok]}
+    stats.update(
+        reproj_gate_px=float(gate),
+        tracks=int((~bad).sum()),
+        multi_view_tracks=int(((~bad) & (pts.views > 2)).sum()),
+    )
+    return {
+        "node": node,
+        "depth": pts.depth[ok],
+        "sigma": pts.sigma[ok],
+        "angle": pts.angle[pts.track][ok],
+        "reproj": reproj[pts.track][ok],
+        "partner": np.where(two_view, other, -1),
+        "track": ids[pts.track][ok],
+        "views": pts.views[pts.track][ok],
+    }
 
 
 def _renumber(track: np.ndarray) -> np.ndarray:
@@ -207,20 +282,29 @@ def _other_camera(pts, g: SceneGraph) -> np.ndarray:
     return total[pts.track] - cam
 
 
-def _pair_points(g: SceneGraph, m: Manifest, poses: np.ndarray, keep: np.ndarray, cfg: TriangulateConfig,
-                 stats: dict) -> dict:
+def _pair_points(
+    g: SceneGraph,
+    m: Manifest,
+    poses: np.ndarray,
+    keep: np.ndarray,
+    cfg: TriangulateConfig,
+    stats: dict,
+) -> dict:
     """Each ring pair's kept matches triangulated on their own, two points per match."""
     parts = []
     gate = cfg.max_reproj if cfg.max_reproj is not None else None
     for k in range(len(m.pairs())):
         for t in range(len(g.frame_ids)):
-            sel = np.flatnonzero(keep & (g.kind == SPATIAL) & (g.group == k)
-                                 & (g.frame[g.image[g.edges[:, 0]]] == t))
+            sel = np.flatnonzero(
+                keep & (g.kind == SPATIAL) & (g.group == k) & (g.frame[g.image[g.edges[:, 0]]] == t)
+            )
             if len(sel):
                 parts.append(_two_view(g, poses, g.edges[sel], cfg, gate))
     if gate is None and parts:  # adaptive: the gate from all pairs' errors, then filter
         gate = _adaptive(robust_spread(np.concatenate([p["error"] for p in parts])), cfg)
-    out: dict[str, list] = {key: [] for key in ("node", "depth", "sigma", "angle", "reproj", "partner")}
+    out: dict[str, list] = {
+        key: [] for key in ("node", "depth", "sigma", "angle", "reproj", "partner")
+    }
     for p in parts:
         ok = p["ok"] & (p["error"] <= gate)
         for side, other in ((0, 1), (1, 0)):
@@ -238,7 +322,9 @@ def _pair_points(g: SceneGraph, m: Manifest, poses: np.ndarray, keep: np.ndarray
     return res
 
 
-def _two_view(g: SceneGraph, poses: np.ndarray, edges: np.ndarray, cfg: TriangulateConfig, gate) -> dict:
+def _two_view(
+    g: SceneGraph, poses: np.ndarray, edges: np.ndarray, cfg: TriangulateConfig, gate
+) -> dict:
     ia, ib = g.image[edges[0, 0]], g.image[edges[0, 1]]
     T = geo.relative_pose(poses[ia], poses[ib])
     K_i, K_j = g.K[ia], g.K[ib]
@@ -246,15 +332,29 @@ def _two_view(g: SceneGraph, poses: np.ndarray, edges: np.ndarray, cfg: Triangul
     X = geo.TRIANGULATORS[cfg.method](K_i, K_j, T, uv_i, uv_j)
     z_i, z_j = geo.depths_in_both(X, T)
     e_i, e_j = geo.reprojection_errors(K_i, K_j, T, X, uv_i, uv_j)
-    s_i, s_j = geo.depth_sigma(K_i, K_j, T, uv_i, uv_j, pixel_sigma=cfg.pixel_sigma, method=cfg.method)
+    s_i, s_j = geo.depth_sigma(
+        K_i, K_j, T, uv_i, uv_j, pixel_sigma=cfg.pixel_sigma, method=cfg.method
+    )
     angle = geo.triangulation_angle(X, T)
     with np.errstate(invalid="ignore"):
         ok = np.all(np.isfinite(X), axis=1) & (angle >= cfg.min_angle)
-        ok &= (z_i >= cfg.min_depth) & (z_j >= cfg.min_depth) & (z_i <= cfg.max_depth) & (z_j <= cfg.max_depth)
+        ok &= (
+            (z_i >= cfg.min_depth)
+            & (z_j >= cfg.min_depth)
+            & (z_i <= cfg.max_depth)
+            & (z_j <= cfg.max_depth)
+        )
         if cfg.max_rel_sigma is not None:
             ok &= (s_i <= cfg.max_rel_sigma * z_i) & (s_j <= cfg.max_rel_sigma * z_j)
-    return {"nodes": edges, "z": (z_i, z_j), "s": (s_i, s_j), "angle": angle, "error": np.maximum(e_i, e_j),
-            "ok": ok, "cams": (g.camera[ia], g.camera[ib])}
+    return {
+        "nodes": edges,
+        "z": (z_i, z_j),
+        "s": (s_i, s_j),
+        "angle": angle,
+        "error": np.maximum(e_i, e_j),
+        "ok": ok,
+        "cams": (g.camera[ia], g.camera[ib]),
+    }
 
 
 def _fill(f: h5py.File, g: SceneGraph, m: Manifest, points: dict, stats: dict) -> dict:
@@ -262,18 +362,28 @@ def _fill(f: h5py.File, g: SceneGraph, m: Manifest, points: dict, stats: dict) -
     order = np.argsort(image, kind="stable")
     image = image[order]
     bounds = np.searchsorted(image, np.arange(g.n_images + 1))
-    dtypes = {"uv": np.float32, "depth": np.float32, "sigma": np.float32, "angle": np.float32,
-              "reproj": np.float32, "partner": np.int16, "track": np.int32, "views": np.uint8}
+    dtypes = {
+        "uv": np.float32,
+        "depth": np.float32,
+        "sigma": np.float32,
+        "angle": np.float32,
+        "reproj": np.float32,
+        "partner": np.int16,
+        "track": np.int32,
+        "views": np.uint8,
+    }
     stats.update(points=0, images=0)
     for i in range(g.n_images):
         name = m.ring[g.camera[i]]
         cam = m.cameras[name]
         grp = f.create_group(image_key(g.frame_ids[g.frame[i]], name))
         grp.attrs.update(width=cam.width, height=cam.height)
-        rows = order[bounds[i]:bounds[i + 1]]
+        rows = order[bounds[i] : bounds[i + 1]]
         for field, dt in dtypes.items():
             data = g.uv[points["node"][rows]] if field == "uv" else points[field][rows]
-            grp.create_dataset(field, data=np.asarray(data).astype(dt).reshape((-1, 2) if field == "uv" else (-1,)))
+            grp.create_dataset(
+                field, data=np.asarray(data).astype(dt).reshape((-1, 2) if field == "uv" else (-1,))
+            )
         stats["points"] += len(rows)
         stats["images"] += 1
     for frame in m.frames:  # an image of the manifest without keypoints still gets its empty group

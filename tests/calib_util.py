@@ -9,7 +9,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from sfm_pseudo.manifest import Camera, Frame, Manifest
-from sfm_pseudo.synthetic import SURROUND, CameraSpec, intrinsics, rig_from_cam, stereo_rig, world_from_rig
+from sfm_pseudo.synthetic import (
+    SURROUND,
+    CameraSpec,
+    intrinsics,
+    rig_from_cam,
+    stereo_rig,
+    world_from_rig,
+)
 from sfm_pseudo.tracks import SPATIAL, TEMPORAL, SceneGraph
 
 SIZE = (640, 384)
@@ -18,10 +25,23 @@ SIZE = (640, 384)
 def street_points(n: int, rng: np.random.Generator) -> np.ndarray:
     """Facades on both sides (y = +-9 m), ground and a far wall: (n, 3) world points."""
     k = n // 3
-    facade = np.stack([rng.uniform(-25, 35, k), rng.choice([-9.0, 9.0], k) + rng.uniform(-1, 1, k),
-                       rng.uniform(0.2, 7, k)], 1)
+    facade = np.stack(
+        [
+            rng.uniform(-25, 35, k),
+            rng.choice([-9.0, 9.0], k) + rng.uniform(-1, 1, k),
+            rng.uniform(0.2, 7, k),
+        ],
+        1,
+    )
     ground = np.stack([rng.uniform(-20, 30, k), rng.uniform(-8, 8, k), np.zeros(k)], 1)
-    far = np.stack([rng.uniform(-35, 45, n - 2 * k), rng.uniform(-30, 30, n - 2 * k), rng.uniform(0, 10, n - 2 * k)], 1)
+    far = np.stack(
+        [
+            rng.uniform(-35, 45, n - 2 * k),
+            rng.uniform(-30, 30, n - 2 * k),
+            rng.uniform(0, 10, n - 2 * k),
+        ],
+        1,
+    )
     return np.concatenate([facade, ground, far])
 
 
@@ -38,17 +58,27 @@ def _rig_pose(t: int, speed: float) -> np.ndarray:
     return W
 
 
-def rig_scene(errors_deg: np.ndarray | None, *, frames: int, noise_px: float = 0.3, seed: int = 0,
-              outliers: float = 0.1, n_points: int = 6000, specs: tuple[CameraSpec, ...] = SURROUND,
-              closed: bool | None = None, shift_m: np.ndarray | None = None, speed: float = 1.0,
-              trigger: np.ndarray | None = None) -> tuple[SceneGraph, Manifest, dict]:
+def rig_scene(
+    errors_deg: np.ndarray | None,
+    *,
+    frames: int,
+    noise_px: float = 0.3,
+    seed: int = 0,
+    outliers: float = 0.1,
+    n_points: int = 6000,
+    specs: tuple[CameraSpec, ...] = SURROUND,
+    closed: bool | None = None,
+    shift_m: np.ndarray | None = None,
+    speed: float = 1.0,
+    trigger: np.ndarray | None = None,
+) -> tuple[SceneGraph, Manifest, dict]:
     """A rig (`specs`, default the six-camera surround rig; a ring, closed unless `closed` is
     False or it has two cameras) over `frames` frames moving at `speed` (1: the synthetic
-    street's motion; under 0.05: standing, creeping `speed` m a frame), its calibration rotated by errors_deg ((C, 3) rotation
-    vectors in degrees, camera frame; None = exact) and its camera centres moved by shift_m
-    ((C, 3) metres, rig frame; None = exact); with `trigger` ((C,) frame periods) camera c
-    fires that much after the frame's time (its keypoints seen from there, its pose stated at
-    the frame's time). Returns the graph (the stated calibration), the
+    street's motion; under 0.05: standing, creeping `speed` m a frame), its calibration rotated by
+    errors_deg ((C, 3) rotation vectors in degrees, camera frame; None = exact) and its camera
+    centres moved by shift_m ((C, 3) metres, rig frame; None = exact); with `trigger` ((C,) frame
+    periods) camera c fires that much after the frame's time (its keypoints seen from there, its
+    pose stated at the frame's time). Returns the graph (the stated calibration), the
     manifest that states it, and the truth: T_rig_from_cam per camera, the world points X and
     the point of each node."""
     rng = np.random.default_rng(seed)
@@ -74,7 +104,13 @@ def rig_scene(errors_deg: np.ndarray | None, *, frames: int, noise_px: float = 0
             cam_from_world = np.linalg.inv(fired @ true[name])
             Xc = X @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
             uv = (Xc / Xc[:, 2:3]) @ Ks[name].T
-            vis = (Xc[:, 2] > 1.0) & (uv[:, 0] >= 0) & (uv[:, 0] < SIZE[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < SIZE[1])
+            vis = (
+                (Xc[:, 2] > 1.0)
+                & (uv[:, 0] >= 0)
+                & (uv[:, 0] < SIZE[0])
+                & (uv[:, 1] >= 0)
+                & (uv[:, 1] < SIZE[1])
+            )
             ids = np.flatnonzero(vis)
             img_frame.append(t)
             img_cam.append(c)
@@ -105,17 +141,39 @@ def rig_scene(errors_deg: np.ndarray | None, *, frames: int, noise_px: float = 0
             for c in range(C):
                 link(t * C + c, (t + 1) * C + c, TEMPORAL, c)
     e = np.concatenate(edges)
-    g = SceneGraph(frame=np.array(img_frame), camera=np.array(img_cam), K=np.array(img_K),
-                   world_from_cam=np.array(img_pose), image=np.repeat(np.arange(len(seen)), [len(s) for s in seen]),
-                   uv=np.concatenate(uvs), edges=e, kind=np.concatenate(kind), group=np.concatenate(group),
-                   frame_ids=tuple(f"{t:06d}" for t in range(frames)),
-                   ring=tuple(names))
+    g = SceneGraph(
+        frame=np.array(img_frame),
+        camera=np.array(img_cam),
+        K=np.array(img_K),
+        world_from_cam=np.array(img_pose),
+        image=np.repeat(np.arange(len(seen)), [len(s) for s in seen]),
+        uv=np.concatenate(uvs),
+        edges=e,
+        kind=np.concatenate(kind),
+        group=np.concatenate(group),
+        frame_ids=tuple(f"{t:06d}" for t in range(frames)),
+        ring=tuple(names),
+    )
     cameras = {n: Camera(n, SIZE[0], SIZE[1], Ks[n], stated[n]) for n in names}
-    fr = tuple(Frame(id=f"{t:06d}", images={n: Path(f"{n}.png") for n in names},
-                     world_from_rig=_rig_pose(t, speed))
-               for t in range(frames))
-    m = Manifest(file=Path("geometry.json"), dataset="synthetic", scene="geometry", image_root=Path("."),
-                 cameras=cameras, ring=tuple(names), frames=fr, sha256="0" * 64, ring_closed=closed)
+    fr = tuple(
+        Frame(
+            id=f"{t:06d}",
+            images={n: Path(f"{n}.png") for n in names},
+            world_from_rig=_rig_pose(t, speed),
+        )
+        for t in range(frames)
+    )
+    m = Manifest(
+        file=Path("geometry.json"),
+        dataset="synthetic",
+        scene="geometry",
+        image_root=Path("."),
+        cameras=cameras,
+        ring=tuple(names),
+        frames=fr,
+        sha256="0" * 64,
+        ring_closed=closed,
+    )
     assert all(p == q for p, q in zip(m.pairs(), pairs))
     return g, m, {"T_rig_from_cam": true, "X": X, "point_of_node": np.concatenate(seen)}
 
@@ -124,9 +182,17 @@ def aligned_errors_deg(refined: dict[str, np.ndarray], true: dict[str, np.ndarra
     """Per camera, the rotation error after the best common rotation of the whole rig (the
     gauge that a scene without a reference does not fix)."""
     names = list(true)
-    G = Rotation.from_matrix([true[n][:3, :3] @ refined[n][:3, :3].T for n in names]).mean().as_matrix()
-    return np.array([np.degrees(Rotation.from_matrix(true[n][:3, :3].T @ G @ refined[n][:3, :3]).magnitude())
-                     for n in names])
+    G = (
+        Rotation.from_matrix([true[n][:3, :3] @ refined[n][:3, :3].T for n in names])
+        .mean()
+        .as_matrix()
+    )
+    return np.array(
+        [
+            np.degrees(Rotation.from_matrix(true[n][:3, :3].T @ G @ refined[n][:3, :3]).magnitude())
+            for n in names
+        ]
+    )
 
 
 def depth_errors(g: SceneGraph, m: Manifest, truth: dict, doc: dict) -> dict[str, float]:
@@ -142,13 +208,20 @@ def depth_errors(g: SceneGraph, m: Manifest, truth: dict, doc: dict) -> dict[str
     e = e[pn[e[:, 0]] == pn[e[:, 1]]]
     img = g.image[e[:, 0]]
     names = list(m.ring)
-    fix = np.stack([np.linalg.inv(m.cameras[n].rig_from_cam) @ truth["T_rig_from_cam"][n] for n in names])
+    fix = np.stack(
+        [np.linalg.inv(m.cameras[n].rig_from_cam) @ truth["T_rig_from_cam"][n] for n in names]
+    )
     true_pose = g.world_from_cam[img] @ fix[g.camera[img]]
     X = truth["X"][pn[e[:, 0]]]
     z_true = np.einsum("ej,ej->e", true_pose[:, :3, 2], X - true_pose[:, :3, 3])
     zero = np.zeros((len(names), 3))
-    corrections = {"given": zero, "fitted": np.array([doc["cameras"][n]["fitted_rotvec"] for n in names]),
-                   "applied": np.array([doc["cameras"][n]["rotvec"] for n in names]) if doc["applied"] else zero}
+    corrections = {
+        "given": zero,
+        "fitted": np.array([doc["cameras"][n]["fitted_rotvec"] for n in names]),
+        "applied": np.array([doc["cameras"][n]["rotvec"] for n in names])
+        if doc["applied"]
+        else zero,
+    }
     out = {}
     for name, rotvec in corrections.items():
         z = edge_depths(g, e, rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(rotvec)))

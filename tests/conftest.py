@@ -20,7 +20,9 @@ def small_model():
     """The training tests' network: 96x64, ResNet-18 encoders, one CVT block (a ModelConfig)."""
     from depth_train.networks import ModelConfig
 
-    return ModelConfig(height=64, width=96, cvt_depth=1, max_depth=100, encoder_depth=18, pose_encoder_depth=18)
+    return ModelConfig(
+        height=64, width=96, cvt_depth=1, max_depth=100, encoder_depth=18, pose_encoder_depth=18
+    )
 
 
 def pytest_configure(config):
@@ -42,7 +44,8 @@ SLOW_FIRST = ("test_train.py",)
 
 def pytest_collection_modifyitems(items):
     rank = {name: k for k, name in enumerate(SLOW_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))  # stable: the rest keep their order
+    # stable: the rest keep their order
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))
 
 
 def realdata_root() -> Path:
@@ -54,8 +57,10 @@ def realdata_root() -> Path:
 def realdata() -> Path:
     root = realdata_root() / "ddad_dgp_testscene"
     if not root.is_dir():
-        pytest.skip(f"real DDAD sample not found at {root} (set SFM_PSEUDO_REALDATA to the folder "
-                    "holding ddad_dgp_testscene)")
+        pytest.skip(
+            f"real DDAD sample not found at {root} (set SFM_PSEUDO_REALDATA to the folder "
+            "holding ddad_dgp_testscene)"
+        )
     return root
 
 
@@ -79,16 +84,22 @@ def made_once(tmp_path_factory, name: str, make) -> Path:
 @pytest.fixture(scope="session")
 def pair_scene(tmp_path_factory) -> Path:
     """The golden two-camera scene: manifest path (seed 0, 2 frames, 640x384)."""
-    folder = made_once(tmp_path_factory, "pair", lambda d: make_synthetic(d, cameras=2, frames=2, size=(640, 384),
-                                                                          seed=0))
+    folder = made_once(
+        tmp_path_factory,
+        "pair",
+        lambda d: make_synthetic(d, cameras=2, frames=2, size=(640, 384), seed=0),
+    )
     return folder / "manifest.json"
 
 
 @pytest.fixture(scope="session")
 def surround_scene(tmp_path_factory) -> Path:
     """The six-camera surround scene: manifest path (seed 0, 3 frames, 640x384)."""
-    folder = made_once(tmp_path_factory, "surround", lambda d: make_synthetic(d, cameras=6, frames=3,
-                                                                              size=(640, 384), seed=0))
+    folder = made_once(
+        tmp_path_factory,
+        "surround",
+        lambda d: make_synthetic(d, cameras=6, frames=3, size=(640, 384), seed=0),
+    )
     return folder / "manifest.json"
 
 
@@ -119,5 +130,7 @@ def shared_folder(name: str) -> Path:
     """A folder of the shared real data beside DDAD's (skips the test when it is absent)."""
     root = realdata_root() / name
     if not root.is_dir():
-        pytest.skip(f"{name} not found at {root} (set SFM_PSEUDO_REALDATA to the folder holding it)")
+        pytest.skip(
+            f"{name} not found at {root} (set SFM_PSEUDO_REALDATA to the folder holding it)"
+        )
     return root

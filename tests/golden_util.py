@@ -25,8 +25,13 @@ def check_golden(name: str, summary: dict, tolerances: dict[str, float]) -> None
         got = summary[key]
         tol = tolerances.get(key, 0.0)
         if _numeric(want):
-            np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), atol=tol, rtol=0,
-                                       err_msg=f"{path}: {key}")
+            np.testing.assert_allclose(
+                np.asarray(got, float),
+                np.asarray(want, float),
+                atol=tol,
+                rtol=0,
+                err_msg=f"{path}: {key}",
+            )
         else:
             assert got == want, f"{path}: {key}: {got!r} != {want!r}"
 

@@ -7,13 +7,12 @@ import json
 import numpy as np
 import pytest
 
+from conftest import REPO
+from sfm_pseudo import geometry as geo
 from sfm_pseudo.adapters.common import ring_chain
 from sfm_pseudo.adapters.ddad import convert_ddad
-from sfm_pseudo.lidar import lidar_depth_image, load_points, cam_from_lidar
-from sfm_pseudo import geometry as geo
+from sfm_pseudo.lidar import cam_from_lidar, lidar_depth_image, load_points
 from sfm_pseudo.manifest import load_manifest
-
-from conftest import REPO
 
 pytestmark = pytest.mark.realdata
 
@@ -31,7 +30,11 @@ def test_scenes_rings_and_frames(converted):
     assert s2.ring_closed and len(s2.pairs()) == 6
     assert s1.ring == ("CAMERA_06", "CAMERA_01", "CAMERA_05") and not s1.ring_closed
     assert s1.pairs() == [("CAMERA_06", "CAMERA_01"), ("CAMERA_01", "CAMERA_05")]
-    assert [f.id for f in s2.frames] == ["15616458249936530", "15616458250936520", "15616458251936472"]
+    assert [f.id for f in s2.frames] == [
+        "15616458249936530",
+        "15616458250936520",
+        "15616458251936472",
+    ]
     assert all(f.lidar is not None and len(f.world_from_cam) == 6 for f in s2.frames)
 
 
@@ -43,12 +46,22 @@ def test_matrices_match_the_calibration_summary(converted, realdata):
         sensors = summary[scene]["sensors"]
         for name, cam in m.cameras.items():
             np.testing.assert_allclose(cam.K, sensors[name]["K"], atol=1e-9)
-            np.testing.assert_allclose(cam.rig_from_cam, sensors[name]["T_vehicle_from_sensor"], atol=1e-9)
+            np.testing.assert_allclose(
+                cam.rig_from_cam, sensors[name]["T_vehicle_from_sensor"], atol=1e-9
+            )
         for sample in summary[scene]["samples"]:
-            frame = next(f for f in m.frames if str(f.images["CAMERA_01"]).endswith(sample["CAMERA_01"]["file"]))
+            frame = next(
+                f
+                for f in m.frames
+                if str(f.images["CAMERA_01"]).endswith(sample["CAMERA_01"]["file"])
+            )
             for name in m.cameras:
-                np.testing.assert_allclose(frame.world_from_cam[name], sample[name]["T_world_from_sensor"], atol=1e-9)
-            np.testing.assert_allclose(frame.lidar.world_from_lidar, sample["LIDAR"]["T_world_from_sensor"], atol=1e-9)
+                np.testing.assert_allclose(
+                    frame.world_from_cam[name], sample[name]["T_world_from_sensor"], atol=1e-9
+                )
+            np.testing.assert_allclose(
+                frame.lidar.world_from_lidar, sample["LIDAR"]["T_world_from_sensor"], atol=1e-9
+            )
             assert str(frame.lidar.path).endswith(sample["LIDAR"]["file"])
 
 
@@ -63,9 +76,13 @@ def test_lidar_lands_in_images_and_matches_camviz_gt(converted, realdata):
     assert np.mean(np.abs(depth[both] - gt[both]) <= 0.05) >= 0.99
     for f in m.frames:  # every camera of every frame sees LiDAR points inside its image
         for name, c in m.cameras.items():
-            X = geo.transform_points(cam_from_lidar(f, c), load_points(f.lidar.path, f.lidar.format))
+            X = geo.transform_points(
+                cam_from_lidar(f, c), load_points(f.lidar.path, f.lidar.format)
+            )
             uv, z = geo.project(c.K, X[X[:, 2] > 0.1])
-            inside = (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
+            inside = (
+                (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
+            )
             assert inside.sum() > 1000, (f.id, name)
 
 
@@ -73,10 +90,14 @@ def test_shipped_sample_manifests_are_current(converted, realdata, tmp_path):
     """data_manifests/ddad_sample is a conversion of the sample: it must load and agree."""
     for name, fresh in converted.items():
         shipped = load_manifest(REPO / "data_manifests" / "ddad_sample" / f"{name}.json")
-        assert shipped.ring == fresh.ring and [f.id for f in shipped.frames] == [f.id for f in fresh.frames]
+        assert shipped.ring == fresh.ring and [f.id for f in shipped.frames] == [
+            f.id for f in fresh.frames
+        ]
         for c in fresh.cameras:
             np.testing.assert_array_equal(shipped.cameras[c].K, fresh.cameras[c].K)
-            np.testing.assert_array_equal(shipped.cameras[c].rig_from_cam, fresh.cameras[c].rig_from_cam)
+            np.testing.assert_array_equal(
+                shipped.cameras[c].rig_from_cam, fresh.cameras[c].rig_from_cam
+            )
         assert shipped.frames[0].images == fresh.frames[0].images
 
 
@@ -92,8 +113,10 @@ def test_cli_convert_ddad_single_scene_folder(realdata, tmp_path):
 
     from cli import main
 
-    res = CliRunner().invoke(main, ["convert", "ddad", str(realdata / "scene_01"), str(tmp_path),
-                                    "--root-var", "MY_DDAD"])
+    res = CliRunner().invoke(
+        main,
+        ["convert", "ddad", str(realdata / "scene_01"), str(tmp_path), "--root-var", "MY_DDAD"],
+    )
     assert res.exit_code == 0, res.output
     doc = json.loads((tmp_path / "scene_01.json").read_text())
     assert doc["image_root"].startswith("${MY_DDAD:-") and doc["ring_closed"] is False
@@ -105,8 +128,9 @@ def test_cli_convert_ddad_single_scene_folder(realdata, tmp_path):
 def test_vfdepth_mask_sets_are_picked_by_the_scene_index(realdata, tmp_path):
     """VFDepth's masks: set folders and mask_idx_dict.pkl. DDAD names scene folders by index;
     the sample's scene_02 is val scene 000150 (set 0)."""
-    import cv2
     import pickle
+
+    import cv2
 
     from conftest import shared_folder
     from sfm_pseudo.errors import InputError
@@ -127,6 +151,8 @@ def test_vfdepth_mask_sets_are_picked_by_the_scene_index(realdata, tmp_path):
     # A pickle that would run code is not loaded.
     bad = tmp_path / "bad"
     bad.mkdir()
-    (bad / "mask_idx_dict.pkl").write_bytes(pickle.dumps({150: __import__("fractions").Fraction(1, 2)}))
+    (bad / "mask_idx_dict.pkl").write_bytes(
+        pickle.dumps({150: __import__("fractions").Fraction(1, 2)})
+    )
     with pytest.raises(InputError, match="not a plain dict|fractions"):
         convert_ddad(scene, tmp_path / "out3", masks=bad)

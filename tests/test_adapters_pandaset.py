@@ -14,7 +14,9 @@ from sfm_pseudo.lidar import lidar_depth_image, load_points
 from sfm_pseudo.manifest import load_manifest
 
 pytestmark = pytest.mark.realdata
-pytest.importorskip("pandas", reason="PandaSet's LiDAR is a pandas pickle: pip install 'sfm-pseudo[pandaset]'")
+pytest.importorskip(
+    "pandas", reason="PandaSet's LiDAR is a pandas pickle: pip install 'sfm-pseudo[pandaset]'"
+)
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +48,12 @@ def test_ring_frames_and_intrinsics(converted, pandaset):
     for name in RING:
         intr = json.loads((pandaset / "camera" / name / "intrinsics.json").read_text())
         K = m.cameras[name].K
-        assert (K[0, 0], K[1, 1], K[0, 2], K[1, 2]) == (intr["fx"], intr["fy"], intr["cx"], intr["cy"])
+        assert (K[0, 0], K[1, 1], K[0, 2], K[1, 2]) == (
+            intr["fx"],
+            intr["fy"],
+            intr["cx"],
+            intr["cy"],
+        )
         assert (m.cameras[name].width, m.cameras[name].height) == (1920, 1080)
         assert all(f.images[name].is_file() for f in m.frames)
 
@@ -70,7 +77,8 @@ def test_lidar_is_world_points_that_land_in_every_camera(converted, pandaset):
     f = m.frames[3]
     pts = load_points(f.lidar.path, f.lidar.format)
     df = pd.read_pickle(pandaset / "lidar" / "03.pkl.gz")
-    np.testing.assert_allclose(pts, df[["x", "y", "z"]].to_numpy(), atol=1e-5)  # float32 of the world points
+    # float32 of the world points
+    np.testing.assert_allclose(pts, df[["x", "y", "z"]].to_numpy(), atol=1e-5)
     np.testing.assert_array_equal(f.lidar.world_from_lidar, np.eye(4))
     for name in RING:
         depth = lidar_depth_image(f, m.cameras[name])

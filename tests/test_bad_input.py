@@ -14,13 +14,12 @@ import pytest
 from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_manifest import BAD
 
 from cli import main
+from conftest import write_variant
 from sfm_pseudo.errors import ManifestError
 from sfm_pseudo.manifest import load_manifest
-
-from conftest import write_variant
-from test_manifest import BAD
 
 
 def _run(*args):
@@ -34,7 +33,9 @@ def test_every_manifest_fault_through_the_cli(pair_scene, tmp_path, name, edit, 
     res = _run("extract-matches", bad, "--out", out)
     assert res.exit_code == 2
     lines = res.output.strip().splitlines()
-    assert len(lines) == 1 and f"{field}: " in lines[0] and reason in lines[0] and str(bad) in lines[0]
+    assert (
+        len(lines) == 1 and f"{field}: " in lines[0] and reason in lines[0] and str(bad) in lines[0]
+    )
     assert not out.exists()  # nothing written
 
 
@@ -76,8 +77,13 @@ def test_strict_paths_through_the_cli(pair_scene, tmp_path):
     outside = tmp_path / "elsewhere.png"
     shutil.copy(pair_scene.parent / "rgb" / "CAM_FRONT_LEFT" / "000000.png", outside)
 
-    bad = write_variant(pair_scene, tmp_path, lambda d: d["frames"][0]["images"].update(
-        CAM_FRONT_LEFT=os.path.relpath(outside, pair_scene.parent)))
+    bad = write_variant(
+        pair_scene,
+        tmp_path,
+        lambda d: d["frames"][0]["images"].update(
+            CAM_FRONT_LEFT=os.path.relpath(outside, pair_scene.parent)
+        ),
+    )
     res = _run("extract-matches", bad, "--out", tmp_path / "out", "--strict-paths")
     assert res.exit_code == 2 and "leaves image_root" in res.output
 
@@ -92,7 +98,10 @@ def test_cache_of_another_format_is_redone_or_refused(pair_scene, tmp_path):
     res = _run("triangulate", pair_scene, "--out", out)
     assert res.exit_code == 1
     report = json.loads((out / "triangulate_report.json").read_text())
-    assert "expected 'sfm-pseudo/matches@1', found 'sfm-pseudo/matches@0'" in report["scenes"][0]["error"]
+    assert (
+        "expected 'sfm-pseudo/matches@1', found 'sfm-pseudo/matches@0'"
+        in report["scenes"][0]["error"]
+    )
     assert _run("extract-matches", pair_scene, "--out", out).exit_code == 0  # not current: redone
     with h5py.File(cache) as f:
         assert f.attrs["format"] == "sfm-pseudo/matches@1"
@@ -122,7 +131,8 @@ def test_full_disk_fails_the_scene_and_keeps_earlier_caches(pair_scene, tmp_path
         real_fsync(fd)
 
     monkeypatch.setattr(atomic.os, "fsync", full_disk)
-    monkeypatch.setenv("SFM_PSEUDO_IN_PROCESS", "1")  # so that the patched fsync is the one that runs
+    # so that the patched fsync is the one that runs
+    monkeypatch.setenv("SFM_PSEUDO_IN_PROCESS", "1")
     res = _run("extract-matches", pair_scene, second, "--out", out, "-j", "1", "--overwrite")
     monkeypatch.setattr(atomic.os, "fsync", real_fsync)
     assert res.exit_code == 1
@@ -132,15 +142,50 @@ def test_full_disk_fails_the_scene_and_keeps_earlier_caches(pair_scene, tmp_path
     assert not (out / "second" / "matches.h5").exists() and not list(out.rglob("*.tmp"))
 
 
-_JSON = st.recursive(st.none() | st.booleans() | st.integers(-5, 5) | st.floats(allow_nan=True) | st.text(max_size=5),
-                     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=5), inner, max_size=4),
-                     max_leaves=8)
+_JSON = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-5, 5)
+    | st.floats(allow_nan=True)
+    | st.text(max_size=5),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=5), inner, max_size=4)
+    ),
+    max_leaves=8,
+)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(path=st.lists(st.sampled_from(["cameras", "CAM_FRONT_LEFT", "K", "frames", 0, 1, "images", "ring",
-                                      "T_rig_from_cam", "T_world_from_rig", "lidar", "depth", "id", "width",
-                                      "mask", "format", "image_root"]), min_size=1, max_size=4), value=_JSON)
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    path=st.lists(
+        st.sampled_from(
+            [
+                "cameras",
+                "CAM_FRONT_LEFT",
+                "K",
+                "frames",
+                0,
+                1,
+                "images",
+                "ring",
+                "T_rig_from_cam",
+                "T_world_from_rig",
+                "lidar",
+                "depth",
+                "id",
+                "width",
+                "mask",
+                "format",
+                "image_root",
+            ]
+        ),
+        min_size=1,
+        max_size=4,
+    ),
+    value=_JSON,
+)
 def test_fuzzed_manifests_load_or_raise_manifest_error(pair_scene, tmp_path_factory, path, value):
     doc = json.loads(pair_scene.read_text())
     doc["image_root"] = str(pair_scene.parent)
@@ -164,15 +209,23 @@ def test_fuzzed_manifests_load_or_raise_manifest_error(pair_scene, tmp_path_fact
 
 
 NON_FINITE = [
-    ("triangulate", "--gamma", "nan"), ("triangulate", "--set", "min_angle=NaN"), ("triangulate", "--set", "max_reproj=Infinity"),
-    ("triangulate", "--depth-range", "nan 10"), ("triangulate", "--set", "gate_sigmas=NaN"),
-    ("extract-matches", "--set", "sift.contrast_threshold=NaN"), ("extract-matches", "--set", "sift.contrast_threshold=-0.01"),
-    ("extract-matches", "--set", "sift.edge_threshold=-1"), ("extract-matches", "--timeout", "nan"),
-    ("calibrate", "--set", "prior_deg=NaN"), ("triangulate", "--set", "calibration.prior_deg=-1"),
+    ("triangulate", "--gamma", "nan"),
+    ("triangulate", "--set", "min_angle=NaN"),
+    ("triangulate", "--set", "max_reproj=Infinity"),
+    ("triangulate", "--depth-range", "nan 10"),
+    ("triangulate", "--set", "gate_sigmas=NaN"),
+    ("extract-matches", "--set", "sift.contrast_threshold=NaN"),
+    ("extract-matches", "--set", "sift.contrast_threshold=-0.01"),
+    ("extract-matches", "--set", "sift.edge_threshold=-1"),
+    ("extract-matches", "--timeout", "nan"),
+    ("calibrate", "--set", "prior_deg=NaN"),
+    ("triangulate", "--set", "calibration.prior_deg=-1"),
 ]
 
 
-@pytest.mark.parametrize("verb,option,value", NON_FINITE, ids=[f"{v} {o} {x}" for v, o, x in NON_FINITE])
+@pytest.mark.parametrize(
+    "verb,option,value", NON_FINITE, ids=[f"{v} {o} {x}" for v, o, x in NON_FINITE]
+)
 def test_non_finite_and_negative_options_are_refused(pair_scene, tmp_path, verb, option, value):
     out = tmp_path / "out"
     res = _run(verb, pair_scene, "--out", out, option, *value.split())
@@ -184,9 +237,15 @@ def test_non_finite_and_negative_options_are_refused(pair_scene, tmp_path, verb,
 def test_reports_are_strict_json(tmp_path):
     from sfm_pseudo.atomic import write_json
 
-    path = write_json(tmp_path / "r.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": -float("inf")}})
-    assert json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}")) == \
-        {"a": None, "b": [1.0, None], "c": {"d": None}}
+    path = write_json(
+        tmp_path / "r.json",
+        {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": -float("inf")}},
+    )
+    assert json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}")) == {
+        "a": None,
+        "b": [1.0, None],
+        "c": {"d": None},
+    }
 
 
 @pytest.mark.parametrize("links", [True, False], ids=["hard link", "copy"])
@@ -202,12 +261,15 @@ def test_atomic_copy_replaces_the_target_whole(tmp_path, monkeypatch, links):
     src.write_bytes(b"new weights")
     dst.write_bytes(b"old weights, longer than the new")
     assert atomic.atomic_copy(src, dst) == dst and dst.read_bytes() == b"new weights"
-    assert (src.stat().st_ino == dst.stat().st_ino) is links  # one write, not two, where links exist
+    # one write, not two, where links exist
+    assert (src.stat().st_ino == dst.stat().st_ino) is links
     newer = tmp_path / "epoch_003.pt"
     newer.write_bytes(b"newer weights")
-    atomic.atomic_copy(newer, dst)  # the next epoch: last.pt moves on, the older epoch keeps its bytes
+    # the next epoch: last.pt moves on, the older epoch keeps its bytes
+    atomic.atomic_copy(newer, dst)
     assert dst.read_bytes() == b"newer weights" and src.read_bytes() == b"new weights"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["epoch_002.pt", "epoch_003.pt", "last.pt"]  # no temp
+    # no temp
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["epoch_002.pt", "epoch_003.pt", "last.pt"]
     with pytest.raises(FileNotFoundError):
         atomic.atomic_copy(tmp_path / "missing.pt", dst)
     assert dst.read_bytes() == b"newer weights"  # a failed copy leaves the old target
@@ -226,7 +288,8 @@ def test_a_structurally_broken_matches_cache_is_named(pair_scene, tmp_path, dama
             f.attrs["config"] = json.dumps({"match": {}})
         elif damage == "keypoints":
             del f[f"{m.frames[0].id}/{m.ring[0]}/keypoints"]
-            f[f"{m.frames[0].id}/{m.ring[0]}/keypoints"] = [[1.0, 2.0]]  # fewer than the matches index
+            # fewer than the matches index
+            f[f"{m.frames[0].id}/{m.ring[0]}/keypoints"] = [[1.0, 2.0]]
         else:
             del f[f"{m.frames[0].id}/pairs/0/matches"]
     for verb in ("calibrate", "triangulate"):
@@ -269,7 +332,11 @@ def test_evaluation_needs_ground_truth_and_a_depth_map_of_the_image_size(pair_sc
     bare = write_variant(pair_scene, tmp_path, no_gt, "bare.json")
     for verb in ("evaluate-pseudo",):
         res = _run(verb, bare, "--out", tmp_path / "out")
-        assert res.exit_code == 2 and "no ground truth" in res.output and not (tmp_path / "out").exists()
+        assert (
+            res.exit_code == 2
+            and "no ground truth" in res.output
+            and not (tmp_path / "out").exists()
+        )
     res = _run("evaluate", "--checkpoint", pair_scene, "--manifests", bare)
     assert res.exit_code == 2 and "no ground truth" in res.output
     m = load_manifest(pair_scene)
@@ -297,19 +364,48 @@ def test_bad_checkpoints_and_train_configs_are_named(surround_scene, tmp_path):
     torch.save({"weights": [1, 2, 3]}, foreign)
     garbage = tmp_path / "garbage.pt"
     garbage.write_text("not a checkpoint")
-    for ckpt, why in ((truncated, "not a readable checkpoint"), (foreign, "missing: not a checkpoint"),
-                      (garbage, "not a readable checkpoint"), (tmp_path / "absent.pt", "checkpoint not found")):
-        res = _run("train", "--stage", "finetune", "--manifests", surround_scene, "--run", tmp_path / "ft",
-                   "--init", ckpt, "--epochs", "1", "--size", "96x64")
+    for ckpt, why in (
+        (truncated, "not a readable checkpoint"),
+        (foreign, "missing: not a checkpoint"),
+        (garbage, "not a readable checkpoint"),
+        (tmp_path / "absent.pt", "checkpoint not found"),
+    ):
+        res = _run(
+            "train",
+            "--stage",
+            "finetune",
+            "--manifests",
+            surround_scene,
+            "--run",
+            tmp_path / "ft",
+            "--init",
+            ckpt,
+            "--epochs",
+            "1",
+            "--size",
+            "96x64",
+        )
         assert res.exit_code == 2 and why in res.output and str(ckpt) in res.output, res.output
         assert "Traceback" not in res.output
         if ckpt.exists():
             res = _run("evaluate", "--checkpoint", ckpt, "--manifests", surround_scene)
             assert res.exit_code == 2 and why in res.output and "Traceback" not in res.output
     config = tmp_path / "config.json"
-    for doc, field in (({"epochs": "many"}, "epochs: expected int"), ({"model": {"height": "x"}}, "model.height"),
-                       ({"speed": 3}, "speed: not a TrainConfig field")):
+    for doc, field in (
+        ({"epochs": "many"}, "epochs: expected int"),
+        ({"model": {"height": "x"}}, "model.height"),
+        ({"speed": 3}, "speed: not a TrainConfig field"),
+    ):
         config.write_text(json.dumps(doc))
-        res = _run("train", "--stage", "finetune", "--manifests", surround_scene, "--run", tmp_path / "c",
-                   "--config", config)
+        res = _run(
+            "train",
+            "--stage",
+            "finetune",
+            "--manifests",
+            surround_scene,
+            "--run",
+            tmp_path / "c",
+            "--config",
+            config,
+        )
         assert res.exit_code == 2 and field in res.output and str(config) in res.output, res.output

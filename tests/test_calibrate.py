@@ -4,10 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from calib_util import depth_errors, aligned_errors_deg, rig_scene
 
+from calib_util import aligned_errors_deg, depth_errors, rig_scene
 from sfm_pseudo.calibrate import CalibrateConfig, solve
-from sfm_pseudo.tracks import SPATIAL, SceneGraph, connected_tracks, robust_spread, triangulate_tracks
+from sfm_pseudo.tracks import (
+    SPATIAL,
+    SceneGraph,
+    connected_tracks,
+    robust_spread,
+    triangulate_tracks,
+)
 
 
 def _refined(doc: dict) -> dict:
@@ -28,7 +34,8 @@ def test_robust_spread_finds_the_inliers_among_band_outliers():
     inliers = np.abs(rng.normal(0, 0.5, 7000))
     outliers = rng.uniform(0, 16, 3000)
     assert robust_spread(np.concatenate([inliers, outliers])) == pytest.approx(0.5, rel=0.1)
-    assert np.median(np.concatenate([inliers, outliers])) / 0.6745 > 0.75  # a plain median is fooled
+    # a plain median is fooled
+    assert np.median(np.concatenate([inliers, outliers])) / 0.6745 > 0.75
     assert np.isnan(robust_spread(np.zeros(0)))
 
 
@@ -41,8 +48,11 @@ def test_tracks_join_views_and_triangulate_the_true_points():
     first = np.full(len(pts.X), -1)
     first[pts.track] = point
     assert np.all(first[pts.track] == point)
-    wide = pts.angle[pts.track] >= 0.25  # what triangulate keeps; nearly parallel rays are ill-posed
-    np.testing.assert_allclose(pts.X[pts.track][wide], truth["X"][point][wide], rtol=1e-6, atol=1e-6)
+    # what triangulate keeps; nearly parallel rays are ill-posed
+    wide = pts.angle[pts.track] >= 0.25
+    np.testing.assert_allclose(
+        pts.X[pts.track][wide], truth["X"][point][wide], rtol=1e-6, atol=1e-6
+    )
     assert pts.error[wide].max() < 1e-5
     assert (pts.views > 2).mean() > 0.2  # spatial and temporal matches make multi-view tracks
     # Depth in each observing camera: z of the true point in that camera.
@@ -65,20 +75,35 @@ def test_track_sigma_shrinks_with_views_and_grows_with_distance():
 
 def test_connected_tracks_drops_a_track_with_two_keypoints_in_one_image():
     # Image 0 holds nodes 0, 1; image 1 holds node 2; image 2 holds nodes 3, 4.
-    g = SceneGraph(frame=np.zeros(3, int), camera=np.arange(3), K=np.repeat(np.eye(3)[None], 3, 0),
-                   world_from_cam=np.repeat(np.eye(4)[None], 3, 0), image=np.array([0, 0, 1, 2, 2]),
-                   uv=np.zeros((5, 2)), edges=np.array([[0, 2], [2, 1], [3, 4]]), kind=np.full(3, SPATIAL),
-                   group=np.zeros(3, int), frame_ids=("0",), ring=("a", "b", "c"))
+    g = SceneGraph(
+        frame=np.zeros(3, int),
+        camera=np.arange(3),
+        K=np.repeat(np.eye(3)[None], 3, 0),
+        world_from_cam=np.repeat(np.eye(4)[None], 3, 0),
+        image=np.array([0, 0, 1, 2, 2]),
+        uv=np.zeros((5, 2)),
+        edges=np.array([[0, 2], [2, 1], [3, 4]]),
+        kind=np.full(3, SPATIAL),
+        group=np.zeros(3, int),
+        frame_ids=("0",),
+        ring=("a", "b", "c"),
+    )
     # 0-2-1 chains two keypoints of image 0 into one point: a contradiction, dropped.
-    np.testing.assert_array_equal(connected_tracks(g, np.array([True, True, False])), [-1, -1, -1, -1, -1])
-    np.testing.assert_array_equal(connected_tracks(g, np.array([True, False, False])), [0, -1, 0, -1, -1])
+    np.testing.assert_array_equal(
+        connected_tracks(g, np.array([True, True, False])), [-1, -1, -1, -1, -1]
+    )
+    np.testing.assert_array_equal(
+        connected_tracks(g, np.array([True, False, False])), [0, -1, 0, -1, -1]
+    )
 
 
 def _calibrated(magnitude: float, seed: int, frames: int) -> tuple[dict, np.ndarray, np.ndarray]:
     """solve() on the geometric rig off by `magnitude` degrees: the calibration document and the
     gauge-free rotation errors (degrees, per camera) before and after."""
     g, m, truth = rig_scene(_errors(magnitude, seed), frames=frames, seed=seed)
-    before = aligned_errors_deg({n: m.cameras[n].rig_from_cam for n in m.ring}, truth["T_rig_from_cam"])
+    before = aligned_errors_deg(
+        {n: m.cameras[n].rig_from_cam for n in m.ring}, truth["T_rig_from_cam"]
+    )
     doc = solve(g, m, CalibrateConfig())
     return doc, before, aligned_errors_deg(_refined(doc), truth["T_rig_from_cam"])
 
@@ -99,7 +124,11 @@ def test_one_frame_applies_only_the_depth_neutral_part(magnitude, seed):
     that would move depths stay at the given calibration, and depth is no worse."""
     g, m, truth = rig_scene(_errors(magnitude, seed), frames=1, seed=seed)
     doc = solve(g, m, CalibrateConfig())
-    assert doc["applied"] and doc["summary"]["part"] == "depth-neutral" and not doc["decision"]["sees_depth"]
+    assert (
+        doc["applied"]
+        and doc["summary"]["part"] == "depth-neutral"
+        and not doc["decision"]["sees_depth"]
+    )
     # 1.25 -> 0.66 px and 7.97 -> 5.37 px: what is left would move depths.
     assert doc["held_out"]["spread_after_px"] < 0.7 * doc["held_out"]["spread_before_px"]
     assert doc["decision"]["depth_moved_sigma"] < CalibrateConfig().neutral_tolerance
@@ -118,7 +147,9 @@ def test_frames_without_temporal_matches_calibrate_as_one_frame_and_say_so():
     g = dataclasses.replace(g, edges=g.edges[spatial], kind=g.kind[spatial], group=g.group[spatial])
     doc = solve(g, m, CalibrateConfig())
     assert any("no temporal matches" in w for w in doc["warnings"])
-    assert doc["applied"] and doc["fit"]["spatial_only"] and doc["summary"]["part"] == "depth-neutral"
+    assert (
+        doc["applied"] and doc["fit"]["spatial_only"] and doc["summary"]["part"] == "depth-neutral"
+    )
     err = depth_errors(g, m, truth, doc)
     assert err["applied"] <= 1.02 * err["given"]
 
@@ -129,7 +160,9 @@ def test_a_correction_that_does_not_generalise_is_refused():
     assert not doc["applied"]
     assert any("refused" in w for w in doc["warnings"])
     for name in m.ring:  # refused: the refined rig is the given one
-        np.testing.assert_array_equal(doc["cameras"][name]["T_rig_from_cam"], m.cameras[name].rig_from_cam)
+        np.testing.assert_array_equal(
+            doc["cameras"][name]["T_rig_from_cam"], m.cameras[name].rig_from_cam
+        )
 
 
 def test_too_few_matches_keep_the_calibration():
@@ -139,7 +172,12 @@ def test_too_few_matches_keep_the_calibration():
 
 
 def test_calibrate_config_refuses_bad_values():
-    for bad in ({"max_rotation_deg": float("nan")}, {"holdout": 1.0}, {"prior_deg": -1.0}, {"loss_scales": ()}):
+    for bad in (
+        {"max_rotation_deg": float("nan")},
+        {"holdout": 1.0},
+        {"prior_deg": -1.0},
+        {"loss_scales": ()},
+    ):
         with pytest.raises(ValueError):
             CalibrateConfig(**bad)
 
@@ -148,9 +186,9 @@ def test_export_colmap_reads_back_with_pycolmap(surround_pseudo, surround_scene)
     import h5py
     import pycolmap
 
+    from sfm_pseudo.cache import pseudo_depth_path
     from sfm_pseudo.export_colmap import export_colmap
     from sfm_pseudo.manifest import load_manifest
-    from sfm_pseudo.cache import pseudo_depth_path
 
     _, path, stats = export_colmap(surround_scene, surround_pseudo)
     rec = pycolmap.Reconstruction(str(path))
@@ -175,7 +213,9 @@ def test_sampson_jacobian_matches_finite_differences():
 
     g, m, truth = rig_scene(_errors(0.5, 8), frames=2, seed=8, n_points=800)
     sampson = SampsonResiduals(g, g.edges)
-    poses = rotate_cameras(g.world_from_cam, g.camera, Rotation.from_rotvec(np.full((6, 3), 0.01)).as_matrix())
+    poses = rotate_cameras(
+        g.world_from_cam, g.camera, Rotation.from_rotvec(np.full((6, 3), 0.01)).as_matrix()
+    )
     J = sampson.jacobian(poses, 6)
     h = 1e-7
     for col in range(18):
@@ -205,6 +245,8 @@ def test_a_fit_to_pure_mismatches_is_refused_by_the_held_out_matches(seed):
     these seeds); the guard needs a real gain."""
     g, m, truth = rig_scene(None, frames=1, seed=seed, outliers=1.0, n_points=3000)
     doc = solve(g, m, CalibrateConfig(observable_deg=100.0))
-    fitted = np.degrees(np.linalg.norm([c["fitted_rotvec"] for c in doc["cameras"].values()], axis=1))
+    fitted = np.degrees(
+        np.linalg.norm([c["fitted_rotvec"] for c in doc["cameras"].values()], axis=1)
+    )
     assert fitted.max() > 0.5  # it did move
     assert not doc["applied"] and any("correction refused" in w for w in doc["warnings"])

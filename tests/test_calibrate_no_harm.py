@@ -10,13 +10,22 @@ from scipy.spatial.transform import Rotation
 
 from calib_util import depth_errors, rig_scene, stereo
 from sfm_pseudo.calibrate import CalibrateConfig, solve
-from sfm_pseudo.calibration_evidence import (common_rotation, distinct_positions, edge_depths, positions,
-                                             temporal_baselines)
+from sfm_pseudo.calibration_evidence import (
+    common_rotation,
+    distinct_positions,
+    edge_depths,
+    positions,
+    temporal_baselines,
+)
 from sfm_pseudo.synthetic import SURROUND
 from sfm_pseudo.tracks import SPATIAL, TEMPORAL, _fundamental, connected_tracks
 
-SHAPES = {"6-camera ring": {}, "stereo 0.3 m": {"specs": stereo(0.3)}, "stereo 0.5 m": {"specs": stereo(0.5)},
-          "5-camera partial ring": {"specs": SURROUND[:5], "closed": False}}
+SHAPES = {
+    "6-camera ring": {},
+    "stereo 0.3 m": {"specs": stereo(0.3)},
+    "stereo 0.5 m": {"specs": stereo(0.5)},
+    "5-camera partial ring": {"specs": SURROUND[:5], "closed": False},
+}
 
 
 @pytest.mark.parametrize("shape", list(SHAPES))
@@ -25,7 +34,9 @@ def test_a_clean_one_frame_rig_is_left_alone(shape):
     doc = solve(g, m, CalibrateConfig())
     assert not doc["applied"] and not doc["decision"]["sees_depth"]
     assert any(w.startswith("correction refused") for w in doc["warnings"])
-    assert all(c["T_rig_from_cam"] == m.cameras[n].rig_from_cam.tolist() for n, c in doc["cameras"].items())
+    assert all(
+        c["T_rig_from_cam"] == m.cameras[n].rig_from_cam.tolist() for n, c in doc["cameras"].items()
+    )
 
 
 @pytest.mark.parametrize("baseline", [0.3, 0.5])
@@ -40,7 +51,8 @@ def test_a_stereo_pitch_is_corrected_without_moving_depth(baseline):
     R = {n: np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring}
     T = {n: truth["T_rig_from_cam"][n][:3, :3] for n in m.ring}
     rel = Rotation.from_matrix((T["LEFT"].T @ T["RIGHT"]).T @ (R["LEFT"].T @ R["RIGHT"]))
-    assert np.degrees(rel.magnitude()) < 0.12  # from 0.2 (0.085 and 0.084: the depth penalty shrinks it)
+    # from 0.2 (0.085 and 0.084: the depth penalty shrinks it)
+    assert np.degrees(rel.magnitude()) < 0.12
     err = depth_errors(g, m, truth, doc)
     assert err["applied"] <= 1.02 * err["given"]
 
@@ -94,7 +106,9 @@ def test_positions_join_images_taken_from_one_place():
     np.add.at(cams, track[track >= 0], 0)
     assert seen.max() <= 3  # a track spans at most three neighbouring cameras of the ring
     moved = temporal_baselines(g)
-    assert np.allclose(moved[g.kind == TEMPORAL], 0.003) and np.isnan(moved[g.kind == SPATIAL]).all()
+    assert (
+        np.allclose(moved[g.kind == TEMPORAL], 0.003) and np.isnan(moved[g.kind == SPATIAL]).all()
+    )
 
 
 def test_edge_depths_are_the_true_depths_and_ignore_offsets_across_the_line():
@@ -123,15 +137,25 @@ def test_common_rotation_splits_a_rig_turn_from_per_camera_turns():
         rig[c, :3, :3] = Rotation.from_euler("z", yaw, degrees=True).as_matrix()
     turn = Rotation.from_rotvec(np.radians([0.0, 0.5, 0.0]))  # rig frame, 0.5 deg
     # In camera frames: R_c = rig_R_c^T Q rig_R_c, the same rig-frame turn for every camera.
-    rotvec = np.stack([(Rotation.from_matrix(r[:3, :3]).inv() * turn * Rotation.from_matrix(r[:3, :3])).as_rotvec()
-                       for r in rig])
+    rotvec = np.stack(
+        [
+            (
+                Rotation.from_matrix(r[:3, :3]).inv() * turn * Rotation.from_matrix(r[:3, :3])
+            ).as_rotvec()
+            for r in rig
+        ]
+    )
     out = common_rotation(rotvec, rig)
-    assert out["common_deg"] == pytest.approx(0.5, abs=1e-9) and out["share"] == pytest.approx(1.0, abs=1e-9)
+    assert out["common_deg"] == pytest.approx(0.5, abs=1e-9) and out["share"] == pytest.approx(
+        1.0, abs=1e-9
+    )
     assert max(out["per_camera_deg"]) < 1e-9
     lone = np.zeros((3, 3))
     lone[1] = np.radians([0.3, 0.0, 0.0])  # one camera alone
     out = common_rotation(lone, rig)
-    assert out["common_deg"] == pytest.approx(0.1, abs=1e-3) and out["share"] == pytest.approx(1 / 3, abs=1e-3)
+    assert out["common_deg"] == pytest.approx(0.1, abs=1e-3) and out["share"] == pytest.approx(
+        1 / 3, abs=1e-3
+    )
 
 
 def test_a_pair_that_fits_worse_under_the_correction_is_flagged():
@@ -142,10 +166,14 @@ def test_a_pair_that_fits_worse_under_the_correction_is_flagged():
     bogus[3] = np.radians([0.4, 0.0, 0.0])  # camera 3 turned by a correction it did not need
     warnings: list[str] = []
     pairs = _pair_health(g, m, bogus, None, CalibrateConfig(), warnings)
-    assert [k for k, p in pairs.items() if k != "temporal" and p["worse"]] == ["2", "3"]  # camera 3's two pairs
+    # camera 3's two pairs
+    assert [k for k, p in pairs.items() if k != "temporal" and p["worse"]] == ["2", "3"]
     assert sum("fits worse" in w and "not triangulated" in w for w in warnings) == 2
-    assert not any(p["worse"] for k, p in _pair_health(g, m, np.zeros((6, 3)), None, CalibrateConfig(), []).items()
-                   if k != "temporal")
+    assert not any(
+        p["worse"]
+        for k, p in _pair_health(g, m, np.zeros((6, 3)), None, CalibrateConfig(), []).items()
+        if k != "temporal"
+    )
 
 
 def _rig_turn(rotvec_rig_deg) -> np.ndarray:
@@ -153,8 +181,18 @@ def _rig_turn(rotvec_rig_deg) -> np.ndarray:
     from sfm_pseudo.synthetic import rig_from_cam
 
     q = Rotation.from_rotvec(np.radians(rotvec_rig_deg))
-    return np.degrees(np.stack([(Rotation.from_matrix(rig_from_cam(s)[:3, :3]).inv() * q
-                                 * Rotation.from_matrix(rig_from_cam(s)[:3, :3])).as_rotvec() for s in SURROUND]))
+    return np.degrees(
+        np.stack(
+            [
+                (
+                    Rotation.from_matrix(rig_from_cam(s)[:3, :3]).inv()
+                    * q
+                    * Rotation.from_matrix(rig_from_cam(s)[:3, :3])
+                ).as_rotvec()
+                for s in SURROUND
+            ]
+        )
+    )
 
 
 @pytest.mark.parametrize("case", ["rig rotation", "per-camera rotations", "trigger offsets"])
@@ -164,9 +202,14 @@ def test_the_model_that_explains_the_scene_is_named(case):
     recovered."""
     from test_calibrate import _errors
 
-    kw = {"rig rotation": {"errors_deg": _rig_turn([0.0, 0.4, 0.0])},
-          "per-camera rotations": {"errors_deg": _errors(0.3, 1)},
-          "trigger offsets": {"errors_deg": None, "trigger": np.array([0.0, 0.05, -0.04, 0.03, -0.05, 0.04])}}[case]
+    kw = {
+        "rig rotation": {"errors_deg": _rig_turn([0.0, 0.4, 0.0])},
+        "per-camera rotations": {"errors_deg": _errors(0.3, 1)},
+        "trigger offsets": {
+            "errors_deg": None,
+            "trigger": np.array([0.0, 0.05, -0.04, 0.03, -0.05, 0.04]),
+        },
+    }[case]
     g, m, truth = rig_scene(frames=4, seed=1, **kw)
     doc = solve(g, m, CalibrateConfig())
     ex = doc["explained"]

@@ -9,12 +9,20 @@ import sys
 from click.testing import CliRunner
 
 from cli import main
+from conftest import REPO, write_variant
 from sfm_pseudo.manifest import load_manifest
 
-from conftest import REPO, write_variant
-
-VERBS = ["demo", "make-synthetic", "convert", "extract-matches", "triangulate", "evaluate-pseudo", "train",
-         "evaluate", "predict"]
+VERBS = [
+    "demo",
+    "make-synthetic",
+    "convert",
+    "extract-matches",
+    "triangulate",
+    "evaluate-pseudo",
+    "train",
+    "evaluate",
+    "predict",
+]
 
 
 def test_help_lists_every_design_verb():
@@ -24,8 +32,21 @@ def test_help_lists_every_design_verb():
 
 
 def test_make_synthetic_writes_a_loadable_scene(tmp_path):
-    res = CliRunner().invoke(main, ["make-synthetic", str(tmp_path / "s"), "--cameras", "3", "--frames", "1",
-                                    "--size", "96x64", "--seed", "4"])
+    res = CliRunner().invoke(
+        main,
+        [
+            "make-synthetic",
+            str(tmp_path / "s"),
+            "--cameras",
+            "3",
+            "--frames",
+            "1",
+            "--size",
+            "96x64",
+            "--seed",
+            "4",
+        ],
+    )
     assert res.exit_code == 0, res.output
     m = load_manifest(tmp_path / "s" / "manifest.json")
     assert len(m.cameras) == 3 and len(m.frames) == 1 and m.cameras[m.ring[0]].width == 96
@@ -39,13 +60,32 @@ def test_bad_size_option_is_exit_2(tmp_path):
 
 def test_broken_manifest_one_line_exit_2(pair_scene, tmp_path):
     """Through a real process: one line on stderr naming file and field, exit 2, no traceback."""
-    bad = write_variant(pair_scene, tmp_path, lambda d: d["cameras"]["CAM_FRONT_LEFT"].update(
-        K=[[500, 0, 320], [1, 500, 190], [0, 0, 1]]))
-    proc = subprocess.run([sys.executable, str(REPO / "cli.py"), "extract-matches", str(bad), "--out",
-                           str(tmp_path / "o")], capture_output=True, text=True)
+    bad = write_variant(
+        pair_scene,
+        tmp_path,
+        lambda d: d["cameras"]["CAM_FRONT_LEFT"].update(
+            K=[[500, 0, 320], [1, 500, 190], [0, 0, 1]]
+        ),
+    )
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "cli.py"),
+            "extract-matches",
+            str(bad),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and str(bad) in lines[0] and "cameras.CAM_FRONT_LEFT.K: not upper triangular" in lines[0]
+    assert (
+        len(lines) == 1
+        and str(bad) in lines[0]
+        and "cameras.CAM_FRONT_LEFT.K: not upper triangular" in lines[0]
+    )
 
 
 def test_demo_runs_every_stage(tmp_path):
@@ -55,13 +95,21 @@ def test_demo_runs_every_stage(tmp_path):
     assert res.exit_code == 0, res.output
     report = json.loads((tmp_path / "demo" / "demo_report.json").read_text())
     assert set(report["stages"]) == {"extract-matches", "triangulate", "evaluate-pseudo"}
-    assert report["summary"]["median_abs_rel"] < 0.01 and report["summary"]["points_per_image"] > 100
+    assert (
+        report["summary"]["median_abs_rel"] < 0.01 and report["summary"]["points_per_image"] > 100
+    )
     assert res.output.count("CAM_") >= 6 and "demo:" in res.output
 
 
 def test_the_command_line_imports_no_heavy_module_it_does_not_use():
     """--help and option parsing pay for no solver or network (issue 32: --help took 0.87 s, 0.45 s
-    of it scipy.optimize): torch, scipy.optimize and scipy.sparse load in the verbs that use them."""
-    code = "import sys, cli; print(' '.join(m for m in ('torch', 'scipy.optimize', 'scipy.sparse') if m in sys.modules))"
-    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+    of it scipy.optimize): torch, scipy.optimize and scipy.sparse load in the verbs that use
+    them."""
+    code = (
+        "import sys, cli; print(' '.join(m for m in ('torch', 'scipy.optimize', 'scipy.sparse') "
+        "if m in sys.modules))"
+    )
+    loaded = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
+    )
     assert loaded.stdout.strip() == ""

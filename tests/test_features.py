@@ -13,7 +13,7 @@ def _two_sides_mask(h: int, w: int) -> np.ndarray:
     """The left and the right quarter (the right one shorter): two parts, two crops."""
     mask = np.zeros((h, w), bool)
     mask[:, : w // 4] = True
-    mask[40:, w - w // 4:] = True
+    mask[40:, w - w // 4 :] = True
     return mask
 
 
@@ -42,8 +42,10 @@ def test_crops_give_the_keypoints_of_the_whole_image_away_from_the_crop_border(p
     assert abs(len(crop) - len(full)) <= 0.03 * len(full)
     iu, iv = np.round(crop.uv).astype(int).T
     assert np.all(mask[np.clip(iv, 0, 383), np.clip(iu, 0, 639)])  # only inside the mask
-    key = {(round(float(u), 3), round(float(v), 3), round(float(o), 2)): i
-           for i, ((u, v), o) in enumerate(zip(crop.uv, crop.orientation))}
+    key = {
+        (round(float(u), 3), round(float(v), 3), round(float(o), 2)): i
+        for i, ((u, v), o) in enumerate(zip(crop.uv, crop.orientation))
+    }
     # Keypoints farther from every crop border than their descriptor's support.
     boxes = mask_crops(mask)
     interior = []
@@ -54,8 +56,19 @@ def test_crops_give_the_keypoints_of_the_whole_image_away_from_the_crop_border(p
                 if gap > 4 * size + 8:
                     interior.append(i)
                 break
-    found = [(i, key.get((round(float(full.uv[i, 0]), 3), round(float(full.uv[i, 1]), 3),
-                          round(float(full.orientation[i]), 2)))) for i in interior]
+    found = [
+        (
+            i,
+            key.get(
+                (
+                    round(float(full.uv[i, 0]), 3),
+                    round(float(full.uv[i, 1]), 3),
+                    round(float(full.orientation[i]), 2),
+                )
+            ),
+        )
+        for i in interior
+    ]
     hits = [(i, j) for i, j in found if j is not None]
     assert len(hits) >= 0.99 * len(interior) and len(interior) > 0.5 * len(full)
     a, b = np.array(hits).T

@@ -22,11 +22,18 @@ def rigs(draw):
 
     def K():
         f = rng.uniform(300, 2500)
-        return np.array([[f, rng.uniform(-1, 1), rng.uniform(200, 1000)],
-                         [0, f * rng.uniform(0.95, 1.05), rng.uniform(150, 700)], [0, 0, 1]])
+        return np.array(
+            [
+                [f, rng.uniform(-1, 1), rng.uniform(200, 1000)],
+                [0, f * rng.uniform(0.95, 1.05), rng.uniform(150, 700)],
+                [0, 0, 1],
+            ]
+        )
 
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * np.radians(draw(st.floats(1, 70)))).as_matrix()
+    T[:3, :3] = Rotation.from_rotvec(
+        rng.normal(size=3) * np.radians(draw(st.floats(1, 70)))
+    ).as_matrix()
     T[:3, 3] = _unit(rng) * rng.uniform(0.2, 3.0)
     X = rng.uniform([-10, -10, 2], [10, 10, 60], (64, 3))
     keep = np.min(geo.depths_in_both(X, T), axis=0) > 0.5  # in front of both cameras
@@ -94,11 +101,17 @@ def test_relative_pose_composition(seed):
     world_from = [pose() for _ in range(3)]
     j_from_i = geo.relative_pose(world_from[0], world_from[1])
     k_from_j = geo.relative_pose(world_from[1], world_from[2])
-    np.testing.assert_allclose(k_from_j @ j_from_i, geo.relative_pose(world_from[0], world_from[2]), atol=1e-9)
-    np.testing.assert_allclose(geo.invert_pose(j_from_i), geo.relative_pose(world_from[1], world_from[0]), atol=1e-9)
+    np.testing.assert_allclose(
+        k_from_j @ j_from_i, geo.relative_pose(world_from[0], world_from[2]), atol=1e-9
+    )
+    np.testing.assert_allclose(
+        geo.invert_pose(j_from_i), geo.relative_pose(world_from[1], world_from[0]), atol=1e-9
+    )
     # The relative pose does not depend on the common frame it is expressed from.
     G = pose()
-    np.testing.assert_allclose(geo.relative_pose(G @ world_from[0], G @ world_from[1]), j_from_i, atol=1e-9)
+    np.testing.assert_allclose(
+        geo.relative_pose(G @ world_from[0], G @ world_from[1]), j_from_i, atol=1e-9
+    )
 
 
 def test_epipolar_distance_reference_value():
@@ -111,12 +124,16 @@ def test_epipolar_distance_reference_value():
     d_j, d_i = geo.epipolar_distances(F, np.array([[100.0, 200.0]]), np.array([[80.0, 203.0]]))
     np.testing.assert_allclose([d_j[0], d_i[0]], [3.0, 3.0], atol=1e-9)
     # Sampson distance of a pure vertical offset split over two images: 3 / sqrt(2).
-    np.testing.assert_allclose(geo.sampson_distance(F, np.array([[100.0, 200.0]]), np.array([[80.0, 203.0]])),
-                               [3 / np.sqrt(2)], atol=1e-9)
+    np.testing.assert_allclose(
+        geo.sampson_distance(F, np.array([[100.0, 200.0]]), np.array([[80.0, 203.0]])),
+        [3 / np.sqrt(2)],
+        atol=1e-9,
+    )
 
 
 def test_depth_sigma_matches_stereo_formula():
-    """Fronto-parallel stereo: sigma_z = z^2 / (f b) * sigma_disparity, sigma_disp = sqrt(2) sigma_px."""
+    """Fronto-parallel stereo: sigma_z = z^2 / (f b) * sigma_disparity, sigma_disp = sqrt(2)
+    sigma_px."""
     f, b, z, sigma = 800.0, 0.6, 20.0, 0.5
     K = np.array([[f, 0, 640], [0, f, 360], [0, 0, 1]])
     T = np.eye(4)
@@ -138,7 +155,9 @@ def test_depth_sigma_predicts_monte_carlo_spread():
     X = np.array([[4.0, 0.3, 9.0]])
     uv_i, uv_j = _observe(K, K, T, X)
     s_i, _ = geo.depth_sigma(K, K, T, uv_i, uv_j, pixel_sigma=0.3)
-    noisy = geo.triangulate_midpoint(K, K, T, uv_i + rng.normal(0, 0.3, (4000, 2)), uv_j + rng.normal(0, 0.3, (4000, 2)))
+    noisy = geo.triangulate_midpoint(
+        K, K, T, uv_i + rng.normal(0, 0.3, (4000, 2)), uv_j + rng.normal(0, 0.3, (4000, 2))
+    )
     np.testing.assert_allclose(noisy[:, 2].std(), s_i[0], rtol=0.1)
 
 
@@ -151,7 +170,8 @@ def test_triangulation_angle_and_cheirality():
 
 
 def test_scale_intrinsics_pixel_centre_convention():
-    """Halving a 4-pixel-wide image: old pixel centres 0.5 and 2.5 (between pairs) map to 0 and 1."""
+    """Halving a 4-pixel-wide image: old pixel centres 0.5 and 2.5 (between pairs) map to 0 and
+    1."""
     K = np.array([[10.0, 0, 1.5], [0, 10, 1.5], [0, 0, 1]])
     K2 = geo.scale_intrinsics(K, 0.5, 0.5)
     assert K2[0, 0] == 5.0 and K2[0, 2] == 0.5 and K2[1, 2] == 0.5
@@ -181,8 +201,13 @@ def test_rotation_matrices_follow_rodrigues():
 
     from sfm_pseudo.geometry import rotation_matrices
 
-    np.testing.assert_allclose(rotation_matrices([0, 0, np.pi / 2]), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
+    np.testing.assert_allclose(
+        rotation_matrices([0, 0, np.pi / 2]), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15
+    )
     np.testing.assert_array_equal(rotation_matrices(np.zeros(3)), np.eye(3))
     r = np.random.default_rng(0).normal(size=(4, 2, 3))
-    np.testing.assert_allclose(rotation_matrices(r), Rotation.from_rotvec(r.reshape(-1, 3)).as_matrix().reshape(4, 2, 3, 3),
-                               atol=1e-14)
+    np.testing.assert_allclose(
+        rotation_matrices(r),
+        Rotation.from_rotvec(r.reshape(-1, 3)).as_matrix().reshape(4, 2, 3, 3),
+        atol=1e-14,
+    )

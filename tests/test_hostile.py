@@ -18,12 +18,14 @@ import torch
 from click.testing import CliRunner
 
 from cli import main
-
 from conftest import realdata_root, write_variant
 
 
 def _tree(root: Path) -> dict:
-    return {str(p.relative_to(root)): p.stat().st_size if p.is_file() else -1 for p in sorted(root.rglob("*"))}
+    return {
+        str(p.relative_to(root)): p.stat().st_size if p.is_file() else -1
+        for p in sorted(root.rglob("*"))
+    }
 
 
 def _refused(tmp_path: Path, *args, needle: str = "") -> str:
@@ -69,29 +71,46 @@ def test_manifest_nested_deeply(tmp_path, verb):
     _refused(tmp_path, verb, deep, "--out", tmp_path / "out", needle="nested too deeply")
 
 
-@pytest.mark.parametrize("verb,args,needle", [
-    ("extract-matches", ["--gamma", "nan"], "--gamma"),
-    ("extract-matches", ["--guided-band", "0.5"], "--guided-band"),
-    ("extract-matches", ["--set", "region.near=80", "--set", "region.far=2"], "near < far"),
-    ("extract-matches", ["--set", "sift.contrast_threshold=-1"], "contrast_threshold"),
-    ("extract-matches", ["--set", "match.ratio=fast"], "match.ratio: expected float"),
-    ("extract-matches", ["--set", "match.ration=0.6"], "match.ration: not a field of MatchConfig"),
-    ("extract-matches", ["--set", "ratio"], "FIELD=VALUE"),
-    ("triangulate", ["--depth-range", "5", "1"], "--depth-range"),
-    ("triangulate", ["--set", "max_reproj=Infinity"], "max_reproj"),
-    ("triangulate", ["--set", "calibration.holdout=1.5"], "holdout"),
-    ("calibrate", ["--set", "holdout=1.5"], "holdout"),
-    ("calibrate", ["--timeout", "nan"], "--timeout"),
-    ("evaluate-pseudo", ["--max-depth", "-3"], "--max-depth"),
-])
+@pytest.mark.parametrize(
+    "verb,args,needle",
+    [
+        ("extract-matches", ["--gamma", "nan"], "--gamma"),
+        ("extract-matches", ["--guided-band", "0.5"], "--guided-band"),
+        ("extract-matches", ["--set", "region.near=80", "--set", "region.far=2"], "near < far"),
+        ("extract-matches", ["--set", "sift.contrast_threshold=-1"], "contrast_threshold"),
+        ("extract-matches", ["--set", "match.ratio=fast"], "match.ratio: expected float"),
+        (
+            "extract-matches",
+            ["--set", "match.ration=0.6"],
+            "match.ration: not a field of MatchConfig",
+        ),
+        ("extract-matches", ["--set", "ratio"], "FIELD=VALUE"),
+        ("triangulate", ["--depth-range", "5", "1"], "--depth-range"),
+        ("triangulate", ["--set", "max_reproj=Infinity"], "max_reproj"),
+        ("triangulate", ["--set", "calibration.holdout=1.5"], "holdout"),
+        ("calibrate", ["--set", "holdout=1.5"], "holdout"),
+        ("calibrate", ["--timeout", "nan"], "--timeout"),
+        ("evaluate-pseudo", ["--max-depth", "-3"], "--max-depth"),
+    ],
+)
 def test_bad_option_values(scene, tmp_path, verb, args, needle):
     _refused(tmp_path, verb, scene, "--out", tmp_path / "out", *args, needle=needle)
 
 
 def test_unreachable_dask_scheduler_fails_fast(scene, tmp_path):
     pytest.importorskip("dask.distributed")
-    error = _refused(tmp_path, "extract-matches", scene, "--out", tmp_path / "out", "--backend", "dask",
-                     "--scheduler", "tcp://127.0.0.1:9", needle="--scheduler")
+    error = _refused(
+        tmp_path,
+        "extract-matches",
+        scene,
+        "--out",
+        tmp_path / "out",
+        "--backend",
+        "dask",
+        "--scheduler",
+        "tcp://127.0.0.1:9",
+        needle="--scheduler",
+    )
     assert "refused" in error  # at once: nothing listens on the discard port
 
 
@@ -104,8 +123,9 @@ def test_a_listener_that_is_no_dask_scheduler_times_out(tmp_path):
     from sfm_pseudo.errors import InputError
     from sfm_pseudo.parallel import check_backend
 
-    with LocalCluster(n_workers=0, processes=False, protocol="tcp://", scheduler_port=0,
-                      dashboard_address=None) as cluster:
+    with LocalCluster(
+        n_workers=0, processes=False, protocol="tcp://", scheduler_port=0, dashboard_address=None
+    ) as cluster:
         check_backend("dask", cluster.scheduler_address, timeout=5.0)
     with socket.socket() as silent:
         silent.bind(("127.0.0.1", 0))
@@ -142,10 +162,16 @@ def test_export_colmap_without_pseudo_depths(scene, tmp_path):
 # --- make-synthetic and demo -----------------------------------------------------------------
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--seed", "-1"], "--seed"), (["--size", "0x10"], "--size"), (["--size", "99999x64"], "--size"),
-    (["--miscalib", "nan"], "--miscalib"), (["--frames", "0"], "--frames"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--seed", "-1"], "--seed"),
+        (["--size", "0x10"], "--size"),
+        (["--size", "99999x64"], "--size"),
+        (["--miscalib", "nan"], "--miscalib"),
+        (["--frames", "0"], "--frames"),
+    ],
+)
 def test_make_synthetic_bad_values(tmp_path, args, needle):
     _refused(tmp_path, "make-synthetic", tmp_path / "s", *args, needle=needle)
 
@@ -171,8 +197,13 @@ def _ddad_copy(tmp_path: Path) -> Path:
         if item.suffix == ".json":
             shutil.copy(item, dst / item.name)
         elif item.is_dir():
-            shutil.copytree(item, dst / item.name, ignore=lambda d, names: [n for n in names if not
-                            (Path(d, n).is_dir() or n.endswith(".json"))])
+            shutil.copytree(
+                item,
+                dst / item.name,
+                ignore=lambda d, names: [
+                    n for n in names if not (Path(d, n).is_dir() or n.endswith(".json"))
+                ],
+            )
     return dst
 
 
@@ -187,16 +218,31 @@ def _first_image(doc):
     return next(d for d in doc["data"] if "image" in d["datum"])
 
 
-@pytest.mark.parametrize("name,edit,needle", [
-    ("datum missing", lambda d: _first_image(d).pop("datum"), ".datum: missing"),
-    ("pose missing", lambda d: _first_image(d)["datum"]["image"].pop("pose"), ".pose: missing"),
-    ("nan quaternion", lambda d: _first_image(d)["datum"]["image"]["pose"]["rotation"].update(qw=float("nan")),
-     "finite"),
-    ("zero quaternion", lambda d: _first_image(d)["datum"]["image"]["pose"]["rotation"].update(
-        qw=0.0, qx=0.0, qy=0.0, qz=0.0), "quaternion is zero"),
-    ("string width", lambda d: _first_image(d)["datum"]["image"].update(width="1936"), "positive integer"),
-    ("data not a list", lambda d: d.update(data=7), "unexpected content"),
-])
+@pytest.mark.parametrize(
+    "name,edit,needle",
+    [
+        ("datum missing", lambda d: _first_image(d).pop("datum"), ".datum: missing"),
+        ("pose missing", lambda d: _first_image(d)["datum"]["image"].pop("pose"), ".pose: missing"),
+        (
+            "nan quaternion",
+            lambda d: _first_image(d)["datum"]["image"]["pose"]["rotation"].update(qw=float("nan")),
+            "finite",
+        ),
+        (
+            "zero quaternion",
+            lambda d: _first_image(d)["datum"]["image"]["pose"]["rotation"].update(
+                qw=0.0, qx=0.0, qy=0.0, qz=0.0
+            ),
+            "quaternion is zero",
+        ),
+        (
+            "string width",
+            lambda d: _first_image(d)["datum"]["image"].update(width="1936"),
+            "positive integer",
+        ),
+        ("data not a list", lambda d: d.update(data=7), "unexpected content"),
+    ],
+)
 def test_ddad_json_faults(tmp_path, name, edit, needle):
     src = _ddad_copy(tmp_path)
     _damage_scene(src, edit)
@@ -222,66 +268,156 @@ def _lyft_copy(tmp_path: Path) -> tuple[Path, str]:
     return dst, version
 
 
-@pytest.mark.parametrize("table,content,needle", [
-    ("sensor", {"token": "x"}, "expected a list of records"),
-    ("sample", [{"no_token": 1}], "[0].token: missing"),
-])
+@pytest.mark.parametrize(
+    "table,content,needle",
+    [
+        ("sensor", {"token": "x"}, "expected a list of records"),
+        ("sample", [{"no_token": 1}], "[0].token: missing"),
+    ],
+)
 def test_nuscenes_tables_that_are_not_lists_of_records(tmp_path, table, content, needle):
     src, version = _lyft_copy(tmp_path)
     (next(src.rglob(f"{version}/{table}.json"))).write_text(json.dumps(content))
     root = next(src.rglob(f"{version}/scene.json")).parent.parent
-    _refused(tmp_path, "convert", "nuscenes", root, tmp_path / "manifests", "--version", version, needle=needle)
+    _refused(
+        tmp_path,
+        "convert",
+        "nuscenes",
+        root,
+        tmp_path / "manifests",
+        "--version",
+        version,
+        needle=needle,
+    )
 
 
 def test_root_var_must_be_a_variable_name(tmp_path):
     src = _ddad_copy(tmp_path)
-    _refused(tmp_path, "convert", "ddad", src, tmp_path / "manifests", "--root-var", "1BAD", needle="root-var")
+    _refused(
+        tmp_path,
+        "convert",
+        "ddad",
+        src,
+        tmp_path / "manifests",
+        "--root-var",
+        "1BAD",
+        needle="root-var",
+    )
 
 
 # --- train and evaluate ----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--device", "foo"], "--device"),
-    (["--size", "100x50"], "--size"),
-    (["--epochs", "0"], "--epochs"),
-    (["--lr", "nan"], "--lr"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--device", "foo"], "--device"),
+        (["--size", "100x50"], "--size"),
+        (["--epochs", "0"], "--epochs"),
+        (["--lr", "nan"], "--lr"),
+    ],
+)
 def test_train_bad_options(long_scene, tmp_path, args, needle):
-    _refused(tmp_path, "train", "--stage", "finetune", "--manifests", long_scene, "--run", tmp_path / "run", *args,
-             needle=needle)
+    _refused(
+        tmp_path,
+        "train",
+        "--stage",
+        "finetune",
+        "--manifests",
+        long_scene,
+        "--run",
+        tmp_path / "run",
+        *args,
+        needle=needle,
+    )
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
 def test_train_on_a_device_this_machine_lacks(long_scene, tmp_path):
-    _refused(tmp_path, "train", "--stage", "finetune", "--manifests", long_scene, "--run", tmp_path / "run",
-             "--device", "cuda", needle="CUDA is not available")
+    _refused(
+        tmp_path,
+        "train",
+        "--stage",
+        "finetune",
+        "--manifests",
+        long_scene,
+        "--run",
+        tmp_path / "run",
+        "--device",
+        "cuda",
+        needle="CUDA is not available",
+    )
 
 
-@pytest.mark.parametrize("content,needle", [
-    ('{"epochs": "many"}', "epochs: expected int"),
-    ('{"model": {"height": 100}}', "multiple of 32"),
-    ("[1, 2]", "expected a JSON object"),
-    ("{", "not a train config"),
-])
+@pytest.mark.parametrize(
+    "content,needle",
+    [
+        ('{"epochs": "many"}', "epochs: expected int"),
+        ('{"model": {"height": 100}}', "multiple of 32"),
+        ("[1, 2]", "expected a JSON object"),
+        ("{", "not a train config"),
+    ],
+)
 def test_train_config_files(long_scene, tmp_path, content, needle):
     cfg = tmp_path / "cfg.json"
     cfg.write_text(content)
-    _refused(tmp_path, "train", "--stage", "finetune", "--manifests", long_scene, "--run", tmp_path / "run",
-             "--config", cfg, needle=needle)
+    _refused(
+        tmp_path,
+        "train",
+        "--stage",
+        "finetune",
+        "--manifests",
+        long_scene,
+        "--run",
+        tmp_path / "run",
+        "--config",
+        cfg,
+        needle=needle,
+    )
 
 
 def test_train_without_samples_or_pseudo_depths(scene, long_scene, tmp_path):
-    _refused(tmp_path, "train", "--stage", "finetune", "--manifests", scene, "--run", tmp_path / "run",
-             needle="no training samples")
-    _refused(tmp_path, "train", "--stage", "pretrain", "--manifests", long_scene, "--run", tmp_path / "run",
-             needle="--pseudo")
+    _refused(
+        tmp_path,
+        "train",
+        "--stage",
+        "finetune",
+        "--manifests",
+        scene,
+        "--run",
+        tmp_path / "run",
+        needle="no training samples",
+    )
+    _refused(
+        tmp_path,
+        "train",
+        "--stage",
+        "pretrain",
+        "--manifests",
+        long_scene,
+        "--run",
+        tmp_path / "run",
+        needle="--pseudo",
+    )
 
 
 @pytest.mark.parametrize("content", [b"", b"PK\x03\x04 not a zip", b"\x80\x04K\x01."])
 def test_bad_checkpoints(long_scene, tmp_path, content):
     ckpt = tmp_path / "bad.pt"
     ckpt.write_bytes(content)
-    _refused(tmp_path, "evaluate", "--checkpoint", ckpt, "--manifests", long_scene, needle=str(ckpt))
-    _refused(tmp_path, "train", "--stage", "finetune", "--manifests", long_scene, "--run", tmp_path / "run",
-             "--init", ckpt, needle=str(ckpt))
+    _refused(
+        tmp_path, "evaluate", "--checkpoint", ckpt, "--manifests", long_scene, needle=str(ckpt)
+    )
+    _refused(
+        tmp_path,
+        "train",
+        "--stage",
+        "finetune",
+        "--manifests",
+        long_scene,
+        "--run",
+        tmp_path / "run",
+        "--init",
+        ckpt,
+        needle=str(ckpt),
+    )

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_hostile import _refused
 
 from conftest import REPO, small_model, write_variant
-from test_hostile import _refused
 
 SMALL = small_model()
 
@@ -51,36 +51,95 @@ def _checkpoint(path: Path, *, nan: bool) -> Path:
     state = model.state_dict()
     if nan:
         next(v for v in state.values() if v.is_floating_point()).fill_(float("nan"))
-    torch.save({"model": state, "config": TrainConfig(stage="pretrain", model=SMALL).to_dict(), "epoch": 1}, path)
+    torch.save(
+        {
+            "model": state,
+            "config": TrainConfig(stage="pretrain", model=SMALL).to_dict(),
+            "epoch": 1,
+        },
+        path,
+    )
     return path
 
 
 def test_a_checkpoint_with_nan_weights_is_refused(surround_scene, tmp_path):
     """finetune --init with NaN weights segfaulted (rc 139) in backward and left the lock."""
     ckpt = _checkpoint(tmp_path / "nan.pt", nan=True)
-    _refused(tmp_path, "train", "--stage", "finetune", "--manifests", surround_scene, "--run", tmp_path / "run",
-             "--init", ckpt, "--epochs", "1", needle="NaN or infinite weights")
-    _refused(tmp_path, "evaluate", "--checkpoint", ckpt, "--manifests", surround_scene, needle="NaN or infinite")
+    _refused(
+        tmp_path,
+        "train",
+        "--stage",
+        "finetune",
+        "--manifests",
+        surround_scene,
+        "--run",
+        tmp_path / "run",
+        "--init",
+        ckpt,
+        "--epochs",
+        "1",
+        needle="NaN or infinite weights",
+    )
+    _refused(
+        tmp_path,
+        "evaluate",
+        "--checkpoint",
+        ckpt,
+        "--manifests",
+        surround_scene,
+        needle="NaN or infinite",
+    )
 
 
-@pytest.mark.parametrize("fields,needle", [
-    ({"batch_size": 0}, "batch_size"), ({"lr": -1}, "lr"), ({"epochs": -3}, "epochs"),
-    ({"model": {"encoder_depth": 50}}, "encoder_depth"), ({"model": {"cvt_grid": [0, 0]}}, "cvt_grid"),
-    ({"model": {"scales": []}}, "scales"), ({"model": {"min_depth": 0}}, "min_depth"),
-    ({"save_every": 0}, "save_every"), ({"lr_step": 0}, "lr_step"), ({"num_workers": -2}, "num_workers"),
-])
+@pytest.mark.parametrize(
+    "fields,needle",
+    [
+        ({"batch_size": 0}, "batch_size"),
+        ({"lr": -1}, "lr"),
+        ({"epochs": -3}, "epochs"),
+        ({"model": {"encoder_depth": 50}}, "encoder_depth"),
+        ({"model": {"cvt_grid": [0, 0]}}, "cvt_grid"),
+        ({"model": {"scales": []}}, "scales"),
+        ({"model": {"min_depth": 0}}, "min_depth"),
+        ({"save_every": 0}, "save_every"),
+        ({"lr_step": 0}, "lr_step"),
+        ({"num_workers": -2}, "num_workers"),
+    ],
+)
 def test_config_files_meet_the_options_ranges(surround_scene, tmp_path, fields, needle):
     """--config values skipped the CLI's range checks: tracebacks, several after writing
     run/config.json, and `epochs -3` trained "0 epochs" to exit 0."""
     cfg = tmp_path / "cfg.json"
     cfg.write_text(json.dumps({"epochs": 1, **fields}))  # one epoch, should a regression train
-    _refused(tmp_path, "train", "--stage", "finetune", "--manifests", surround_scene, "--run", tmp_path / "run",
-             "--config", cfg, needle=needle)
+    _refused(
+        tmp_path,
+        "train",
+        "--stage",
+        "finetune",
+        "--manifests",
+        surround_scene,
+        "--run",
+        tmp_path / "run",
+        "--config",
+        cfg,
+        needle=needle,
+    )
 
 
 def test_the_smallest_sizes_are_refused_as_options(surround_scene, tmp_path):
-    _refused(tmp_path, "train", "--stage", "finetune", "--manifests", surround_scene, "--run", tmp_path / "run",
-             "--size", "32x32", needle="--size")
+    _refused(
+        tmp_path,
+        "train",
+        "--stage",
+        "finetune",
+        "--manifests",
+        surround_scene,
+        "--run",
+        tmp_path / "run",
+        "--size",
+        "32x32",
+        needle="--size",
+    )
     from click.testing import CliRunner
 
     from cli import main
@@ -92,8 +151,15 @@ def test_the_smallest_sizes_are_refused_as_options(surround_scene, tmp_path):
 def test_an_image_path_that_is_a_symlink_loop(scene, tmp_path):
     loop = scene.parent / "loop.png"
     loop.symlink_to(loop)
-    _edit(scene, lambda d: d["frames"][0]["images"].update({next(iter(d["frames"][0]["images"])): "loop.png"}))
-    _refused(tmp_path, "extract-matches", scene, "--out", tmp_path / "out", needle="frames[0].images")
+    _edit(
+        scene,
+        lambda d: d["frames"][0]["images"].update(
+            {next(iter(d["frames"][0]["images"])): "loop.png"}
+        ),
+    )
+    _refused(
+        tmp_path, "extract-matches", scene, "--out", tmp_path / "out", needle="frames[0].images"
+    )
 
 
 def test_a_full_disk_during_a_checkpoint_write_says_so(tmp_path, monkeypatch):
@@ -103,10 +169,14 @@ def test_a_full_disk_during_a_checkpoint_write_says_so(tmp_path, monkeypatch):
     from depth_train import train
 
     real_open = builtins.open
-    monkeypatch.setattr(train, "open", lambda path, mode="r": real_open("/dev/full", mode), raising=False)
+    monkeypatch.setattr(
+        train, "open", lambda path, mode="r": real_open("/dev/full", mode), raising=False
+    )
     with pytest.raises(OSError) as info:
         train.save_state({"w": torch.zeros(100_000)}, tmp_path / "ckpt.pt")
-    assert info.value.strerror == "No space left on device" and info.value.filename == str(tmp_path / "ckpt.pt")
+    assert info.value.strerror == "No space left on device" and info.value.filename == str(
+        tmp_path / "ckpt.pt"
+    )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -118,8 +188,20 @@ def _start(manifest: Path, out: Path, log: Path) -> subprocess.Popen:
     waiting for the forkserver too, which may still be importing torch when the run is over."""
     exe = REPO / ".venv" / "bin" / "sfm-pseudo"
     with open(log, "w") as f:
-        return subprocess.Popen([str(exe) if exe.exists() else "sfm-pseudo", "extract-matches", str(manifest), "--out",
-                                 str(out), "-j", "1"], stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+        return subprocess.Popen(
+            [
+                str(exe) if exe.exists() else "sfm-pseudo",
+                "extract-matches",
+                str(manifest),
+                "--out",
+                str(out),
+                "-j",
+                "1",
+            ],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
 
 
 def _while_running(proc: subprocess.Popen, out: Path, log: Path, *, in_scene: bool) -> None:
@@ -128,7 +210,9 @@ def _while_running(proc: subprocess.Popen, out: Path, log: Path, *, in_scene: bo
     import psutil
 
     deadline = time.monotonic() + 60
-    while not (out / ".sfm-pseudo.lock").exists() or (in_scene and not _scene_processes(psutil, proc.pid)):
+    while not (out / ".sfm-pseudo.lock").exists() or (
+        in_scene and not _scene_processes(psutil, proc.pid)
+    ):
         assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
         time.sleep(0.05)
     time.sleep(0.3)
@@ -136,13 +220,19 @@ def _while_running(proc: subprocess.Popen, out: Path, log: Path, *, in_scene: bo
 
 def _scene_processes(psutil, pid: int) -> list:
     try:
-        return [p for p in psutil.Process(pid).children(recursive=True) if "forkserver" in " ".join(p.parent().cmdline())]
+        return [
+            p
+            for p in psutil.Process(pid).children(recursive=True)
+            if "forkserver" in " ".join(p.parent().cmdline())
+        ]
     except psutil.Error:  # a process ended while we looked
         return []
 
 
-@pytest.mark.parametrize("how", ["SIGINT to the group (Ctrl-C) in the forkserver's start", "SIGINT in the scene",
-                                 "SIGTERM"])
+@pytest.mark.parametrize(
+    "how",
+    ["SIGINT to the group (Ctrl-C) in the forkserver's start", "SIGINT in the scene", "SIGTERM"],
+)
 def test_an_interrupted_run_ends_in_one_line_and_releases_its_lock(surround_scene, tmp_path, how):
     """Ctrl-C printed a KeyboardInterrupt traceback from the scene's process (and from the
     forkserver while it imports the stages); SIGTERM left the lock."""
@@ -155,7 +245,8 @@ def test_an_interrupted_run_ends_in_one_line_and_releases_its_lock(surround_scen
     else:
         proc.send_signal(signal.SIGTERM)
     proc.wait(timeout=60)
-    time.sleep(1.0)  # what the scene's process may still print, it prints within 0.5 s of the run's end
+    # what the scene's process may still print, it prints within 0.5 s of the run's end
+    time.sleep(1.0)
     output = log.read_text()
     assert "Traceback" not in output, output
     assert proc.returncode == 130 and output.count("error: interrupted") == 1, output
@@ -173,7 +264,8 @@ def test_a_scene_whose_run_is_gone_ends_without_a_traceback(tmp_path):
 
     from sfm_pseudo.parallel import _child
 
-    ctx = mp.get_context("spawn")  # not fork: a forked copy of this threaded worker may deadlock in OpenCV
+    # not fork: a forked copy of this threaded worker may deadlock in OpenCV
+    ctx = mp.get_context("spawn")
     recv, send = ctx.Pipe(duplex=False)
     recv.close()  # the worker that waited for the result is gone
     err = tmp_path / "stderr"
@@ -193,17 +285,37 @@ def test_a_scene_whose_run_is_gone_ends_without_a_traceback(tmp_path):
 # --- late or unclear errors: refused up front -----------------------------------------------------
 
 
-@pytest.mark.parametrize("edit,needle", [
-    (lambda d: d["cameras"].update(temporal=d["cameras"].pop(d["ring"][0])) or d["ring"].__setitem__(0, "temporal")
-     or [f["images"].update(temporal=f["images"].pop(next(iter(f["images"])))) for f in d["frames"]], "reserved"),
-    (lambda d: d["frames"][0].update(id="x/pairs"), "frames[0].id"),
-    (lambda d: d["frames"][0].update(id=""), "frames[0].id"),
-    (lambda d: d["frames"][0].update(id="."), "frames[0].id"),
-    (lambda d: d["cameras"][d["ring"][0]]["K"][0].__setitem__(0, 1e-300), "field of view"),
-    (lambda d: d["cameras"][d["ring"][0]]["K"][0].__setitem__(0, 1e300), "field of view"),
-    (lambda d: d.update(scene="extract_matches_report.json"), "report"),
-], ids=["camera named temporal", "frame id x/pairs", "empty frame id", "frame id .", "focal 1e-300",
-        "focal 1e300", "scene named as a report"])
+@pytest.mark.parametrize(
+    "edit,needle",
+    [
+        (
+            lambda d: (
+                d["cameras"].update(temporal=d["cameras"].pop(d["ring"][0]))
+                or d["ring"].__setitem__(0, "temporal")
+                or [
+                    f["images"].update(temporal=f["images"].pop(next(iter(f["images"]))))
+                    for f in d["frames"]
+                ]
+            ),
+            "reserved",
+        ),
+        (lambda d: d["frames"][0].update(id="x/pairs"), "frames[0].id"),
+        (lambda d: d["frames"][0].update(id=""), "frames[0].id"),
+        (lambda d: d["frames"][0].update(id="."), "frames[0].id"),
+        (lambda d: d["cameras"][d["ring"][0]]["K"][0].__setitem__(0, 1e-300), "field of view"),
+        (lambda d: d["cameras"][d["ring"][0]]["K"][0].__setitem__(0, 1e300), "field of view"),
+        (lambda d: d.update(scene="extract_matches_report.json"), "report"),
+    ],
+    ids=[
+        "camera named temporal",
+        "frame id x/pairs",
+        "empty frame id",
+        "frame id .",
+        "focal 1e-300",
+        "focal 1e300",
+        "scene named as a report",
+    ],
+)
 def test_names_and_intrinsics_that_break_the_caches(scene, tmp_path, edit, needle):
     """They passed validation, then failed with raw h5py text or "SVD did not converge" (exit 1),
     or finished "done" with nothing in them."""
@@ -219,11 +331,19 @@ def test_files_that_do_not_fit_their_camera_are_refused_up_front(scene, tmp_path
     doc = json.loads(scene.read_text())
     cam = doc["ring"][0]
     cv2.imwrite(str(scene.parent / "small_mask.png"), np.full((10, 10), 255, np.uint8))
-    masked = write_variant(scene, tmp_path, lambda d: d["cameras"][cam].update(mask="small_mask.png"), "m.json")
-    _refused(tmp_path, "extract-matches", masked, "--out", tmp_path / "out", needle=f"cameras.{cam}.mask")
+    masked = write_variant(
+        scene, tmp_path, lambda d: d["cameras"][cam].update(mask="small_mask.png"), "m.json"
+    )
+    _refused(
+        tmp_path, "extract-matches", masked, "--out", tmp_path / "out", needle=f"cameras.{cam}.mask"
+    )
     np.save(scene.parent / "flat.npy", np.zeros((100, 2), np.float32))
-    lidar = write_variant(scene, tmp_path, lambda d: d["frames"][0].update(
-        lidar={"path": "flat.npy", "format": "npy"}), "l.json")
+    lidar = write_variant(
+        scene,
+        tmp_path,
+        lambda d: d["frames"][0].update(lidar={"path": "flat.npy", "format": "npy"}),
+        "l.json",
+    )
     _refused(tmp_path, "evaluate-pseudo", lidar, "--out", tmp_path / "out", needle="(N, 3+)")
 
 
@@ -241,17 +361,55 @@ def test_outputs_that_cannot_be_written_are_refused_before_the_work(surround_sce
     temporary file; train --run exited 1 where the pipeline exits 2."""
     ckpt = _checkpoint(tmp_path / "ok.pt", nan=False)
     (tmp_path / "file").write_text("x")
-    _refused(tmp_path, "evaluate", "--checkpoint", ckpt, "--manifests", surround_scene, "--out",
-             tmp_path / "file" / "eval.json", needle="--out")
-    _refused(tmp_path, "train", "--stage", "finetune", "--manifests", surround_scene, "--run",
-             tmp_path / "file" / "run", "--epochs", "1", "--size", "96x64", needle="--run")
+    _refused(
+        tmp_path,
+        "evaluate",
+        "--checkpoint",
+        ckpt,
+        "--manifests",
+        surround_scene,
+        "--out",
+        tmp_path / "file" / "eval.json",
+        needle="--out",
+    )
+    _refused(
+        tmp_path,
+        "train",
+        "--stage",
+        "finetune",
+        "--manifests",
+        surround_scene,
+        "--run",
+        tmp_path / "file" / "run",
+        "--epochs",
+        "1",
+        "--size",
+        "96x64",
+        needle="--run",
+    )
 
 
 def test_options_that_would_be_ignored_or_overflow(scene, tmp_path):
-    _refused(tmp_path, "extract-matches", scene, "--out", tmp_path / "out", "--scheduler", "tcp://127.0.0.1:1",
-             needle="--scheduler")
-    _refused(tmp_path, "triangulate", scene, "--out", tmp_path / "out", "--set", "pixel_sigma=1e300",
-             needle="pixel_sigma")
+    _refused(
+        tmp_path,
+        "extract-matches",
+        scene,
+        "--out",
+        tmp_path / "out",
+        "--scheduler",
+        "tcp://127.0.0.1:1",
+        needle="--scheduler",
+    )
+    _refused(
+        tmp_path,
+        "triangulate",
+        scene,
+        "--out",
+        tmp_path / "out",
+        "--set",
+        "pixel_sigma=1e300",
+        needle="pixel_sigma",
+    )
 
 
 def test_a_pair_without_baseline_is_a_warning_not_a_runtime_warning(scene, tmp_path, monkeypatch):
@@ -259,9 +417,8 @@ def test_a_pair_without_baseline_is_a_warning_not_a_runtime_warning(scene, tmp_p
     "done" with nothing in it; `frames: []` too."""
     import warnings
 
-    from sfm_pseudo.extract_matches import extract_matches
+    from sfm_pseudo.extract_matches import PRESETS, extract_matches
     from sfm_pseudo.run import RunOptions, run_stage
-    from sfm_pseudo.extract_matches import PRESETS
 
     doc = json.loads(scene.read_text())
     a, b = doc["ring"]
@@ -270,12 +427,19 @@ def test_a_pair_without_baseline_is_a_warning_not_a_runtime_warning(scene, tmp_p
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         extract_matches(scene, tmp_path / "direct")
-    outcome = run_stage("extract-matches", [scene], tmp_path / "out", PRESETS["overlap"], RunOptions(jobs=1))
-    assert "no baseline" in " ".join(outcome.warnings[doc["scene"]]) and "1 warning" in outcome.summary()
+    outcome = run_stage(
+        "extract-matches", [scene], tmp_path / "out", PRESETS["overlap"], RunOptions(jobs=1)
+    )
+    assert (
+        "no baseline" in " ".join(outcome.warnings[doc["scene"]])
+        and "1 warning" in outcome.summary()
+    )
     report = json.loads(outcome.report.read_text())
     assert "no baseline" in report["warnings"][doc["scene"]][0]
     empty = write_variant(scene, tmp_path, lambda d: d.update(frames=[]), "empty.json")
-    outcome = run_stage("extract-matches", [empty], tmp_path / "out2", PRESETS["overlap"], RunOptions(jobs=1))
+    outcome = run_stage(
+        "extract-matches", [empty], tmp_path / "out2", PRESETS["overlap"], RunOptions(jobs=1)
+    )
     assert any("no frames" in w for w in outcome.warnings[doc["scene"]])
 
 

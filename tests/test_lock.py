@@ -1,4 +1,5 @@
-"""One run per output folder: a live owner is refused with a clear message, a stale lock is taken."""
+"""One run per output folder: a live owner is refused with a clear message, a stale lock is
+taken."""
 
 from __future__ import annotations
 
@@ -18,8 +19,16 @@ from sfm_pseudo.lock import LOCK_NAME, output_lock
 
 def _write_lock(folder, pid, host=None):
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / LOCK_NAME).write_text(json.dumps({"pid": pid, "host": host or socket.gethostname(),
-                                                "stage": "extract-matches", "started": "then"}))
+    (folder / LOCK_NAME).write_text(
+        json.dumps(
+            {
+                "pid": pid,
+                "host": host or socket.gethostname(),
+                "stage": "extract-matches",
+                "started": "then",
+            }
+        )
+    )
 
 
 def test_live_owner_is_refused(pair_scene, tmp_path):
@@ -103,7 +112,9 @@ def test_concurrent_runs_never_hold_the_lock_together(tmp_path):
     _assert_one_holder_at_a_time(mp.get_context("spawn"), tmp_path)
 
 
-@pytest.mark.parametrize("content", ['{"pid": "abc"}', "[1, 2]", "garbage", "", '{"pid": -5}', '{"pid": 7}'])
+@pytest.mark.parametrize(
+    "content", ['{"pid": "abc"}', "[1, 2]", "garbage", "", '{"pid": -5}', '{"pid": 7}']
+)
 def test_a_file_that_is_no_lock_of_ours_is_refused_and_kept(tmp_path, content):
     """Not JSON, or not an object with a positive pid and a host: a file this tool did not write
     (issue 31: it used to be deleted as a stale lock)."""
@@ -130,10 +141,15 @@ def test_runs_started_together_on_a_dead_owners_lock_hold_it_one_at_a_time(tmp_p
     dead.wait()
     for _ in range(3):
         _write_lock(tmp_path, dead.pid)
-        _assert_one_holder_at_a_time(mp.get_context("fork"), tmp_path)  # fork: the runs keep the slow check
+        # fork: the runs keep the slow check
+        _assert_one_holder_at_a_time(mp.get_context("fork"), tmp_path)
 
 
 def test_a_lock_that_is_a_folder_is_a_clear_error(pair_scene, tmp_path):
     (tmp_path / LOCK_NAME).mkdir()
     res = CliRunner().invoke(main, ["triangulate", str(pair_scene), "--out", str(tmp_path)])
-    assert res.exit_code == 2 and "is a folder, not a lock file" in res.output and "Traceback" not in res.output
+    assert (
+        res.exit_code == 2
+        and "is a folder, not a lock file" in res.output
+        and "Traceback" not in res.output
+    )

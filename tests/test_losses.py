@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from depth_train.losses import (photometric_error, shape_depth_loss, smoothness_loss, sparse_depth_loss,
-                                spatial_loss, temporal_loss, warp)
+from depth_train.losses import (
+    photometric_error,
+    shape_depth_loss,
+    smoothness_loss,
+    sparse_depth_loss,
+    spatial_loss,
+    temporal_loss,
+    warp,
+)
 from sfm_pseudo.gt import true_correspondences
 from sfm_pseudo.images import read_image
 from sfm_pseudo.manifest import load_manifest
@@ -17,12 +24,17 @@ from sfm_pseudo.synthetic import make_synthetic
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
-    return load_manifest(make_synthetic(tmp_path_factory.mktemp("loss"), cameras=6, frames=3, size=(320, 192),
-                                        seed=2))
+    return load_manifest(
+        make_synthetic(
+            tmp_path_factory.mktemp("loss"), cameras=6, frames=3, size=(320, 192), seed=2
+        )
+    )
 
 
 def _img(frame, cam):
-    return torch.from_numpy(read_image(frame.images[cam]).astype(np.float32) / 255).permute(2, 0, 1)[None]
+    return torch.from_numpy(read_image(frame.images[cam]).astype(np.float32) / 255).permute(
+        2, 0, 1
+    )[None]
 
 
 def _depth(frame, cam):
@@ -39,16 +51,27 @@ def test_spatial_warp_with_gt_depth_reproduces_the_neighbour(sample):
         depth = _depth(fr, src)
         T = _t(m.cam_from_cam(fr, src=src, dst=dst))
         warped, valid = warp(_img(fr, dst), depth, _t(m.cameras[src].K), _t(m.cameras[dst].K), T)
-        uv_i, _, vis = true_correspondences(m.cameras[src].K, m.cameras[dst].K, T[0].double().numpy(),
-                                            depth[0, 0].numpy(), np.load(fr.depth[dst]))
+        uv_i, _, vis = true_correspondences(
+            m.cameras[src].K,
+            m.cameras[dst].K,
+            T[0].double().numpy(),
+            depth[0, 0].numpy(),
+            np.load(fr.depth[dst]),
+        )
         seen = torch.zeros_like(valid)  # visible in both views (not occluded in dst)
         seen[0, 0, uv_i[vis, 1].astype(int), uv_i[vis, 0].astype(int)] = True
         err = photometric_error(warped, _img(fr, src))
         shifted = photometric_error(torch.roll(warped, 7, dims=-1), _img(fr, src))
         assert (valid & seen).float().mean() > 0.03, (src, dst)
         assert err[valid & seen].median() < 0.5 * shifted[valid & seen].median(), (src, dst)
-        losses = [spatial_loss(_img(fr, src), *warp(_img(fr, dst), depth * s, _t(m.cameras[src].K),
-                                                     _t(m.cameras[dst].K), T), mask=depth > 0) for s in (1.0, 1.5, 0.6)]
+        losses = [
+            spatial_loss(
+                _img(fr, src),
+                *warp(_img(fr, dst), depth * s, _t(m.cameras[src].K), _t(m.cameras[dst].K), T),
+                mask=depth > 0,
+            )
+            for s in (1.0, 1.5, 0.6)
+        ]
         assert losses[0] < losses[1] and losses[0] < losses[2], (src, dst, losses)
 
 
@@ -59,7 +82,10 @@ def test_temporal_loss_is_lowest_at_the_true_scale(sample):
         c = m.cameras[cam]
         K = _t(c.K)
         depth = _depth(cur, cam)
-        poses = [_t(np.linalg.inv(f.world_from_camera(c)) @ cur.world_from_camera(c)) for f in (prev, nxt)]
+        poses = [
+            _t(np.linalg.inv(f.world_from_camera(c)) @ cur.world_from_camera(c))
+            for f in (prev, nxt)
+        ]
         sources = [_img(f, cam) for f in (prev, nxt)]
 
         def loss(scale):
@@ -83,8 +109,11 @@ def test_sparse_depth_loss_is_zero_at_gt_and_grows_with_scale(sample):
     np.testing.assert_allclose(l2.item(), 0.2 * target.mean().item(), rtol=1e-4)
     weight = torch.zeros_like(target)
     weight[0, :10] = 1
-    np.testing.assert_allclose(sparse_depth_loss(depth * 1.2, uv, target, weight).item(),
-                               0.2 * target[0, :10].mean().item(), rtol=1e-4)
+    np.testing.assert_allclose(
+        sparse_depth_loss(depth * 1.2, uv, target, weight).item(),
+        0.2 * target[0, :10].mean().item(),
+        rtol=1e-4,
+    )
 
 
 def test_shape_depth_loss_ignores_each_images_scale(sample):
@@ -104,10 +133,12 @@ def test_shape_depth_loss_ignores_each_images_scale(sample):
     assert shape_depth_loss(depth, uv, target) < 1e-5
     assert shape_depth_loss(depth * scales, uv, target) < 1e-5
     assert sparse_depth_loss(depth * scales, uv, target) > 0.5  # the metric term sees the scale
-    warped = depth ** 1.1  # far points stretched more than near ones: a shape error
+    warped = depth**1.1  # far points stretched more than near ones: a shape error
     lost = shape_depth_loss(warped, uv, target)
     assert lost > 0.01
-    np.testing.assert_allclose(shape_depth_loss(warped * scales, uv, target).item(), lost.item(), rtol=1e-4)
+    np.testing.assert_allclose(
+        shape_depth_loss(warped * scales, uv, target).item(), lost.item(), rtol=1e-4
+    )
 
 
 def test_shape_depth_loss_hand_computed():
@@ -117,10 +148,16 @@ def test_shape_depth_loss_hand_computed():
     depth = torch.tensor([[2.0, 4.0, 9.0]]).expand(2, 3)[None, None]  # (1, 1, 2, 3), rows alike
     uv = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]])
     target = torch.tensor([[2.0, 2.0, 1.0]])
-    np.testing.assert_allclose(shape_depth_loss(depth, uv, target, torch.tensor([[1.0, 1.0, 0.0]])).item(),
-                               np.log(2) / 2, rtol=1e-5)
-    np.testing.assert_allclose(shape_depth_loss(depth, uv, target, torch.tensor([[3.0, 1.0, 0.0]])).item(),
-                               3 / 8 * np.log(2), rtol=1e-5)
+    np.testing.assert_allclose(
+        shape_depth_loss(depth, uv, target, torch.tensor([[1.0, 1.0, 0.0]])).item(),
+        np.log(2) / 2,
+        rtol=1e-5,
+    )
+    np.testing.assert_allclose(
+        shape_depth_loss(depth, uv, target, torch.tensor([[3.0, 1.0, 0.0]])).item(),
+        3 / 8 * np.log(2),
+        rtol=1e-5,
+    )
 
 
 def test_shape_depth_loss_gradcheck():
@@ -139,7 +176,9 @@ def test_smoothness_is_zero_for_flat_disparity_and_edge_aware():
     edge = torch.zeros(1, 3, 16, 16)
     edge[..., 8:] = 1.0  # an image edge where the disparity jumps
     assert smoothness_loss(step, edge) < smoothness_loss(step, img)
-    assert smoothness_loss(step, img, scale=1) == pytest.approx(smoothness_loss(step, img).item() / 2)
+    assert smoothness_loss(step, img, scale=1) == pytest.approx(
+        smoothness_loss(step, img).item() / 2
+    )
 
 
 def test_automask_ignores_pixels_a_static_source_explains():
@@ -164,8 +203,12 @@ def test_velocity_loss_reference_and_the_datasets_travel(sample, tmp_path):
     for k, other in enumerate((sample.frames[0], sample.frames[2])):
         for n, name in enumerate(sample.ring):
             cam = sample.cameras[name]
-            rel = np.linalg.inv(other.world_from_camera(cam)) @ sample.frames[1].world_from_camera(cam)
-            assert float(item["travel"][k, n]) == pytest.approx(np.linalg.norm(rel[:3, 3]), rel=1e-5)
+            rel = np.linalg.inv(other.world_from_camera(cam)) @ sample.frames[1].world_from_camera(
+                cam
+            )
+            assert float(item["travel"][k, n]) == pytest.approx(
+                np.linalg.norm(rel[:3, 3]), rel=1e-5
+            )
     assert float(item["travel"].min()) > 0.1
 
 
@@ -191,13 +234,17 @@ def test_spatial_norms_by_hand_and_the_recipes_degenerate_minimum():
     stays e whatever the overlap."""
     target = torch.zeros(2, 3, 8, 10)
     warped = torch.full_like(target, 0.5)  # L1 0.5; flat images: SSIM = c1 / (0.5^2 + c1)
-    c1 = 0.01 ** 2
+    c1 = 0.01**2
     e = 0.85 * (1 - c1 / (0.25 + c1)) / 2 + 0.15 * 0.5
-    wide, narrow = torch.zeros(2, 1, 8, 10, dtype=torch.bool), torch.zeros(2, 1, 8, 10, dtype=torch.bool)
+    wide, narrow = (
+        torch.zeros(2, 1, 8, 10, dtype=torch.bool),
+        torch.zeros(2, 1, 8, 10, dtype=torch.bool),
+    )
     wide[:, :, :, :6], narrow[:, :, :, :2] = True, True
     narrow[1] = False  # the second image's points all left the overlap: it has no valid pixel
     assert float(spatial_loss(target, warped, wide)) == pytest.approx(e * 0.6)
-    assert float(spatial_loss(target, warped, narrow)) == pytest.approx(e * 0.2 / 2)  # lower: the degenerate way
+    # lower: the degenerate way
+    assert float(spatial_loss(target, warped, narrow)) == pytest.approx(e * 0.2 / 2)
     assert float(spatial_loss(target, warped, wide, norm="valid")) == pytest.approx(e)
     # An image without valid pixels is left out of the mean (adding it as 0 would reward leaving).
     assert float(spatial_loss(target, warped, narrow, norm="valid")) == pytest.approx(e)
@@ -219,17 +266,22 @@ def test_track_loss_reference_and_its_wide_basin():
     # At the source: the centre stays; the other point at x = 2 m, z = 9 m -> 50 + 100 x 2 / 9.
     target = torch.tensor([[[50.0, 40.0], [50 + 200 / 9, 40.0]]])
     weight = torch.ones(1, 2)
-    assert float(track_loss(uv, depth, K, truth, target, weight, width=100)) == pytest.approx(0, abs=1e-5)
+    assert float(track_loss(uv, depth, K, truth, target, weight, width=100)) == pytest.approx(
+        0, abs=1e-5
+    )
     still = track_loss(uv, depth, K, torch.eye(4)[None], target, weight, width=100)
-    assert float(still) == pytest.approx((200 / 9 - 20) / 2 / 100, rel=1e-4)  # one point off by 2.2 px
+    # one point off by 2.2 px
+    assert float(still) == pytest.approx((200 / 9 - 20) / 2 / 100, rel=1e-4)
     losses = []
     for s in (0.0, 0.25, 0.5, 0.75, 1.0, 1.5):
         T = truth.clone()
         T[0, 2, 3] = -s
         losses.append(float(track_loss(uv, depth, K, T, target, weight, width=100)))
-    assert all(a > b for a, b in zip(losses[:4], losses[1:5])) and losses[5] > losses[4]  # one basin
+    # one basin
+    assert all(a > b for a, b in zip(losses[:4], losses[1:5])) and losses[5] > losses[4]
     # Differentiable in the pose (the pose network's only signal from it).
     T = truth.clone().requires_grad_(True)
     track_loss(uv, depth, K, T + 0.1, target, weight, width=100).backward()
     assert T.grad.abs().sum() > 0
-    assert float(track_loss(uv, depth, K, truth, target, torch.zeros(1, 2), width=100)) == 0  # no correspondence
+    # no correspondence
+    assert float(track_loss(uv, depth, K, truth, target, torch.zeros(1, 2), width=100)) == 0

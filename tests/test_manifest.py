@@ -9,10 +9,9 @@ import shutil
 import numpy as np
 import pytest
 
+from conftest import write_variant
 from sfm_pseudo.errors import ManifestError
 from sfm_pseudo.manifest import load_manifest
-
-from conftest import write_variant
 
 
 def test_loads_typed_objects(pair_scene):
@@ -43,7 +42,9 @@ def test_cam_from_cam_prefers_world_poses(pair_scene, tmp_path):
     fr = m.frames[1]
     static = m.cam_from_cam(fr, src="CAM_FRONT_LEFT", dst="CAM_BACK_LEFT", use_world_poses=False)
     # Same rig pose for both cameras: world poses give the static calibration back.
-    np.testing.assert_allclose(m.cam_from_cam(fr, src="CAM_FRONT_LEFT", dst="CAM_BACK_LEFT"), static, atol=1e-12)
+    np.testing.assert_allclose(
+        m.cam_from_cam(fr, src="CAM_FRONT_LEFT", dst="CAM_BACK_LEFT"), static, atol=1e-12
+    )
 
     def shift(doc):  # a per-camera pose taken 40 ms later, 0.4 m further along
         f = doc["frames"][1]
@@ -56,7 +57,9 @@ def test_cam_from_cam_prefers_world_poses(pair_scene, tmp_path):
     m2 = load_manifest(write_variant(pair_scene, tmp_path, shift))
     moved = m2.cam_from_cam(m2.frames[1], src="CAM_FRONT_LEFT", dst="CAM_BACK_LEFT")
     wr = m2.frames[1].world_from_rig
-    expected_shift = -(np.linalg.inv(wr @ m2.cameras["CAM_BACK_LEFT"].rig_from_cam)[:3, :3] @ [0.4, 0, 0])
+    expected_shift = -(
+        np.linalg.inv(wr @ m2.cameras["CAM_BACK_LEFT"].rig_from_cam)[:3, :3] @ [0.4, 0, 0]
+    )
     np.testing.assert_allclose(moved[:3, 3] - static[:3, 3], expected_shift, atol=1e-9)
 
 
@@ -69,6 +72,7 @@ def _set(path, value):
             del obj[path[-1]]
         else:
             obj[path[-1]] = value(obj[path[-1]]) if callable(value) else value
+
     return edit
 
 
@@ -89,29 +93,81 @@ def _reflected(T):
 
 
 BAD = [
-    ("missing field", _set(["cameras", "CAM_FRONT_LEFT", "K"], _DELETE), "cameras.CAM_FRONT_LEFT.K", "missing field"),
-    ("K lower", _set(["cameras", "CAM_FRONT_LEFT", "K"], [[500, 0, 320], [3, 500, 190], [0, 0, 1]]),
-     "cameras.CAM_FRONT_LEFT.K", "not upper triangular"),
-    ("focal", _set(["cameras", "CAM_FRONT_LEFT", "K"], [[-500, 0, 320], [0, 500, 190], [0, 0, 1]]),
-     "cameras.CAM_FRONT_LEFT.K", "focal lengths must be positive"),
-    ("not orthonormal", _set(["cameras", "CAM_BACK_LEFT", "T_rig_from_cam"], _rot_scaled),
-     "cameras.CAM_BACK_LEFT.T_rig_from_cam", "not orthonormal"),
-    ("reflection", _set(["cameras", "CAM_BACK_LEFT", "T_rig_from_cam"], _reflected),
-     "cameras.CAM_BACK_LEFT.T_rig_from_cam", "determinant -1"),
-    ("nan", _set(["frames", 1, "T_world_from_rig"], lambda T: [[_NAN] + r[1:] for r in T]),
-     "frames[1].T_world_from_rig", "NaN"),
-    ("nan timestamp", _set(["frames", 0, "timestamp"], _NAN), "frames[0].timestamp", "not a finite number"),
-    ("unknown ring camera", _set(["ring"], ["CAM_FRONT_LEFT", "CAM_NOPE"]), "ring[1]", "unknown camera 'CAM_NOPE'"),
+    (
+        "missing field",
+        _set(["cameras", "CAM_FRONT_LEFT", "K"], _DELETE),
+        "cameras.CAM_FRONT_LEFT.K",
+        "missing field",
+    ),
+    (
+        "K lower",
+        _set(["cameras", "CAM_FRONT_LEFT", "K"], [[500, 0, 320], [3, 500, 190], [0, 0, 1]]),
+        "cameras.CAM_FRONT_LEFT.K",
+        "not upper triangular",
+    ),
+    (
+        "focal",
+        _set(["cameras", "CAM_FRONT_LEFT", "K"], [[-500, 0, 320], [0, 500, 190], [0, 0, 1]]),
+        "cameras.CAM_FRONT_LEFT.K",
+        "focal lengths must be positive",
+    ),
+    (
+        "not orthonormal",
+        _set(["cameras", "CAM_BACK_LEFT", "T_rig_from_cam"], _rot_scaled),
+        "cameras.CAM_BACK_LEFT.T_rig_from_cam",
+        "not orthonormal",
+    ),
+    (
+        "reflection",
+        _set(["cameras", "CAM_BACK_LEFT", "T_rig_from_cam"], _reflected),
+        "cameras.CAM_BACK_LEFT.T_rig_from_cam",
+        "determinant -1",
+    ),
+    (
+        "nan",
+        _set(["frames", 1, "T_world_from_rig"], lambda T: [[_NAN] + r[1:] for r in T]),
+        "frames[1].T_world_from_rig",
+        "NaN",
+    ),
+    (
+        "nan timestamp",
+        _set(["frames", 0, "timestamp"], _NAN),
+        "frames[0].timestamp",
+        "not a finite number",
+    ),
+    (
+        "unknown ring camera",
+        _set(["ring"], ["CAM_FRONT_LEFT", "CAM_NOPE"]),
+        "ring[1]",
+        "unknown camera 'CAM_NOPE'",
+    ),
     ("short ring", _set(["ring"], ["CAM_FRONT_LEFT"]), "ring", "at least 2 cameras"),
     ("duplicate frame", _set(["frames", 1, "id"], "000000"), "frames[1].id", "duplicate frame id"),
-    ("missing image", _set(["frames", 1, "images", "CAM_FRONT_LEFT"], "rgb/CAM_FRONT_LEFT/nope.png"),
-     "frames[1].images.CAM_FRONT_LEFT", "file not found"),
-    ("wrong size", _set(["cameras", "CAM_FRONT_LEFT", "width"], 641), "frames[0].images.CAM_FRONT_LEFT",
-     "image is 640x384, camera CAM_FRONT_LEFT declares 641x384"),
-    ("format", _set(["format"], "sfm-pseudo/manifest@0"), "format", "expected 'sfm-pseudo/manifest@1'"),
+    (
+        "missing image",
+        _set(["frames", 1, "images", "CAM_FRONT_LEFT"], "rgb/CAM_FRONT_LEFT/nope.png"),
+        "frames[1].images.CAM_FRONT_LEFT",
+        "file not found",
+    ),
+    (
+        "wrong size",
+        _set(["cameras", "CAM_FRONT_LEFT", "width"], 641),
+        "frames[0].images.CAM_FRONT_LEFT",
+        "image is 640x384, camera CAM_FRONT_LEFT declares 641x384",
+    ),
+    (
+        "format",
+        _set(["format"], "sfm-pseudo/manifest@0"),
+        "format",
+        "expected 'sfm-pseudo/manifest@1'",
+    ),
     ("type", _set(["frames"], {}), "frames", "expected a list"),
-    ("lidar format", _set(["frames", 0, "lidar"], {"path": "x.bin", "format": "las"}), "frames[0].lidar.format",
-     "unknown LiDAR format"),
+    (
+        "lidar format",
+        _set(["frames", 0, "lidar"], {"path": "x.bin", "format": "las"}),
+        "frames[0].lidar.format",
+        "unknown LiDAR format",
+    ),
 ]
 
 
@@ -147,6 +203,7 @@ def test_strict_paths_refuse_escape(pair_scene, tmp_path):
 def test_schema_accepts_generated_and_rejects_bad(pair_scene):
     jsonschema = pytest.importorskip("jsonschema")
     from conftest import REPO
+
     schema = json.loads((REPO / "data_manifests" / "manifest.schema.json").read_text())
     doc = json.loads(pair_scene.read_text())
     jsonschema.validate(doc, schema)
@@ -155,8 +212,10 @@ def test_schema_accepts_generated_and_rejects_bad(pair_scene):
             jsonschema.validate(bad, schema)
 
 
-@pytest.mark.parametrize("name", ["../../x", "/abs/scene", "", "a/b", "./name", ".hidden", "-rf", "a\\b", "x" * 201,
-                                  "name\n"])
+@pytest.mark.parametrize(
+    "name",
+    ["../../x", "/abs/scene", "", "a/b", "./name", ".hidden", "-rf", "a\\b", "x" * 201, "name\n"],
+)
 def test_a_scene_name_must_be_one_plain_folder_name(pair_scene, tmp_path, name):
     """The scene names OUT/<scene>/: anything else would write outside --out or into another
     scene's folder."""
@@ -175,10 +234,21 @@ def test_cli_refuses_an_escaping_scene_name_and_writes_nothing(pair_scene, tmp_p
     out = tmp_path / "out" / "inner"
     res = CliRunner().invoke(main, ["extract-matches", str(path), "--out", str(out)])
     assert res.exit_code == 2 and "scene" in res.output and "Traceback" not in res.output
-    assert not (tmp_path / "out" / "escaped").exists() and not list((tmp_path / "out").rglob("*.h5"))
+    assert not (tmp_path / "out" / "escaped").exists() and not list(
+        (tmp_path / "out").rglob("*.h5")
+    )
 
 
-@pytest.mark.parametrize("name", ["scene-0061", "000150", "scene_02", "host-a101-lidar0-1241893239199111666",
-                                  "synthetic_6cam_seed0", "v1.0+fix"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "scene-0061",
+        "000150",
+        "scene_02",
+        "host-a101-lidar0-1241893239199111666",
+        "synthetic_6cam_seed0",
+        "v1.0+fix",
+    ],
+)
 def test_real_scene_names_are_accepted(pair_scene, tmp_path, name):
     assert load_manifest(write_variant(pair_scene, tmp_path, _set(["scene"], name))).scene == name

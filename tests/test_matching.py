@@ -40,7 +40,9 @@ def test_flann_agrees_with_brute_force():
     same nearest neighbours (random 128-d noise would be the kd-trees' worst case, not ours)."""
     rng = np.random.default_rng(2)
     a = _unit(rng.normal(size=(300, 128)))
-    b = _unit(np.concatenate([a + rng.normal(scale=0.05, size=a.shape), rng.normal(size=(300, 128))]))
+    b = _unit(
+        np.concatenate([a + rng.normal(scale=0.05, size=a.shape), rng.normal(size=(300, 128))])
+    )
     i1, d1 = two_nearest(a, b, method="brute")
     i2, d2 = two_nearest(a, b, method="flann")
     same = i1[:, 0] == i2[:, 0]
@@ -88,7 +90,9 @@ def test_downscaled_keypoints_are_in_original_pixels(pair_scene):
 
     m = load_manifest(pair_scene)
     gray = read_image(m.frames[0].images["CAM_FRONT_LEFT"], grayscale=True)
-    half_img = cv2.resize(gray, (gray.shape[1] // 2, gray.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    half_img = cv2.resize(
+        gray, (gray.shape[1] // 2, gray.shape[0] // 2), interpolation=cv2.INTER_AREA
+    )
     ref = detect(half_img, None, SiftConfig(max_features=0))
     got = detect(gray, None, SiftConfig(max_features=0, scale=0.5))
     assert len(got) == len(ref) > 100
@@ -110,7 +114,10 @@ def test_one_pass_brute_force_is_exact_both_ways(na, nb, block):
     from sfm_pseudo.matching import _exact_both_ways
 
     rng = np.random.default_rng(na)
-    a, b = _unit(rng.normal(size=(na, 128))).astype(np.float32), _unit(rng.normal(size=(nb, 128))).astype(np.float32)
+    a, b = (
+        _unit(rng.normal(size=(na, 128))).astype(np.float32),
+        _unit(rng.normal(size=(nb, 128))).astype(np.float32),
+    )
     (i_ab, d_ab), (i_ba, d_ba) = _exact_both_ways(a, b, block=block)
     D = cdist(a.astype(np.float64), b.astype(np.float64))  # the float64 reference distances
     np.testing.assert_array_equal(i_ab, np.argsort(D, 1)[:, :2])
@@ -124,8 +131,11 @@ def test_query_subset_matching_equals_full_matching_on_the_subset():
 
     rng = np.random.default_rng(7)
     a = _unit(rng.normal(size=(400, 128))).astype(np.float32)
-    b = _unit(np.concatenate([a[:300] + rng.normal(scale=0.05, size=(300, 128)),
-                              rng.normal(size=(200, 128))])).astype(np.float32)
+    b = _unit(
+        np.concatenate(
+            [a[:300] + rng.normal(scale=0.05, size=(300, 128)), rng.normal(size=(200, 128))]
+        )
+    ).astype(np.float32)
     full, _ = match_descriptors(a, b, MatchConfig())
     queries = np.arange(0, 400, 3)
     sub, _ = match_queries(a, b, queries, MatchConfig())
@@ -134,9 +144,11 @@ def test_query_subset_matching_equals_full_matching_on_the_subset():
     assert len(sub) > 80
 
 
-BASELINES = {"side pair": ([0.05, 0.6, 0.02], [-1.0, 0.1, 0.3]),  # epipoles outside the images
-             "forward motion": ([0.01, 0.02, 0.0], [0.05, 0.02, -1.0]),  # epipoles inside
-             "parallel": ([0.0, 0.0, 0.0], [-1.0, 0.0, 0.0])}  # epipoles at infinity
+BASELINES = {
+    "side pair": ([0.05, 0.6, 0.02], [-1.0, 0.1, 0.3]),  # epipoles outside the images
+    "forward motion": ([0.01, 0.02, 0.0], [0.05, 0.02, -1.0]),  # epipoles inside
+    "parallel": ([0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]),
+}  # epipoles at infinity
 
 
 def _guided_problem(seed=3, n_a=700, n_b=900, motion="side pair"):
@@ -181,7 +193,9 @@ def test_guided_two_nearest_equals_masked_brute_force(motion, block):
     uv_a, desc_a, uv_b, desc_b, F = _guided_problem(motion=motion)
     band = {"side pair": 12.0, "forward motion": 1.0, "parallel": 0.5}[motion]
     D = _reference_two_nearest(uv_a, desc_a, uv_b, desc_b, F, band)
-    (i_ab, d_ab), (i_ba, d_ba) = guided_two_nearest(desc_a, uv_a, desc_b, uv_b, F, band, block=block)
+    (i_ab, d_ab), (i_ba, d_ba) = guided_two_nearest(
+        desc_a, uv_a, desc_b, uv_b, F, band, block=block
+    )
     for D_, idx, dist in ((D, i_ab, d_ab), (D.T, i_ba, d_ba)):
         want = np.sort(D_, 1)[:, :2]
         np.testing.assert_allclose(dist, want, atol=1e-3)
@@ -207,7 +221,9 @@ def test_guided_matching_keeps_every_unguided_match_inside_the_band():
     n = np.hypot(lines[:, 0], lines[:, 1])
     foot[:400] = uv_a[:400] + rng.normal(scale=30, size=(400, 2))
     s = (np.sum(lines[:400, :2] * foot[:400], 1) + lines[:400, 2]) / n[:400]
-    uv_b[:400] = foot[:400] - (s / n[:400])[:, None] * lines[:400, :2] + rng.normal(scale=1.0, size=(400, 2))
+    uv_b[:400] = (
+        foot[:400] - (s / n[:400])[:, None] * lines[:400, :2] + rng.normal(scale=1.0, size=(400, 2))
+    )
     desc_b[:400] = _unit(desc_a[:400] + rng.normal(scale=0.04, size=(400, 128)))
     band = 8.0
     free, _ = match_descriptors(desc_a, desc_b, MatchConfig())
@@ -226,7 +242,9 @@ def test_guided_query_matching_equals_guided_full_matching_on_the_subset():
     from sfm_pseudo.matching import match_queries
 
     uv_a, desc_a, uv_b, desc_b, F = _guided_problem(seed=9)
-    desc_b[:500] = _unit(desc_a[:500] + 0.3 * _unit(np.random.default_rng(1).normal(size=(500, 128))))
+    desc_b[:500] = _unit(
+        desc_a[:500] + 0.3 * _unit(np.random.default_rng(1).normal(size=(500, 128)))
+    )
     uv_b[:500] = uv_a[:500]  # on its epipolar line only by chance: some survive the band
     guide = {"F": F, "band": 40.0}
     full, _ = match_descriptors(desc_a, desc_b, MatchConfig(), uv_a, uv_b, **guide)

@@ -8,7 +8,13 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from depth_train import geometry as tg
-from depth_train.networks import CrossViewTransformer, ModelConfig, ResNetEncoder, SurroundDepthModel, load_encoder_weights
+from depth_train.networks import (
+    CrossViewTransformer,
+    ModelConfig,
+    ResNetEncoder,
+    SurroundDepthModel,
+    load_encoder_weights,
+)
 from depth_train.networks.pose import transfer_rig_motion
 from sfm_pseudo import geometry as geo
 from sfm_pseudo.synthetic import SURROUND, rig_from_cam
@@ -27,7 +33,7 @@ def test_shapes_at_every_scale(H, W):
     with torch.no_grad():
         out = model(torch.rand(1, 6, 3, H, W))
     for s in (0, 1, 2, 3):
-        assert out[s].shape == (1, 6, 1, H // 2 ** s, W // 2 ** s)
+        assert out[s].shape == (1, 6, 1, H // 2**s, W // 2**s)
         assert torch.all((out[s] > 0) & (out[s] < 1))
 
 
@@ -49,7 +55,8 @@ def test_view_permutation_equivariance():
             cvt.pe_view.zero_()
         x = torch.rand(2, 6, 3, 64, 96)
         perm = torch.tensor([3, 0, 5, 1, 4, 2])
-        # Compared before the sigmoid: the head starts near disparity 0, where outputs differ little.
+        # Compared before the sigmoid: the head starts near disparity 0, where outputs differ
+        # little.
         a, b = ({s: torch.logit(d.double()) for s, d in model(v).items()} for v in (x, x[:, perm]))
     for s in a:
         torch.testing.assert_close(b[s], a[s][:, perm], atol=1e-5, rtol=0)
@@ -110,12 +117,20 @@ def test_gradients_reach_every_parameter():
 def test_encoder_keys_are_torchvision_and_weights_load(tmp_path):
     enc = ResNetEncoder(18)
     keys = set(enc.state_dict())
-    for k in ("conv1.weight", "bn1.running_mean", "layer1.0.conv1.weight", "layer2.0.downsample.0.weight",
-              "layer2.0.downsample.1.weight", "layer4.1.bn2.bias"):
+    for k in (
+        "conv1.weight",
+        "bn1.running_mean",
+        "layer1.0.conv1.weight",
+        "layer2.0.downsample.0.weight",
+        "layer2.0.downsample.1.weight",
+        "layer4.1.bn2.bias",
+    ):
         assert k in keys
     assert len([k for k in keys if k.startswith("layer3.")]) == 2 * 12 + 6  # 2 blocks + downsample
-    state = {k: torch.randn_like(v, dtype=torch.float32) if v.is_floating_point() else v
-             for k, v in enc.state_dict().items()}
+    state = {
+        k: torch.randn_like(v, dtype=torch.float32) if v.is_floating_point() else v
+        for k, v in enc.state_dict().items()
+    }
     state["fc.weight"], state["fc.bias"] = torch.zeros(1000, 512), torch.zeros(1000)
     torch.save(state, tmp_path / "resnet18.pth")
     pose_enc = ResNetEncoder(18, num_input_images=2)
@@ -138,9 +153,14 @@ def test_config_round_trip_and_repr():
 def test_geometry_matches_sfm_pseudo():
     rng = np.random.default_rng(0)
     rv = rng.normal(size=(5, 3))
-    np.testing.assert_allclose(tg.axis_angle_to_matrix(torch.tensor(rv)).numpy(),
-                               Rotation.from_rotvec(rv).as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(tg.axis_angle_to_matrix(torch.zeros(1, 3, dtype=torch.float64)).numpy()[0], np.eye(3))
+    np.testing.assert_allclose(
+        tg.axis_angle_to_matrix(torch.tensor(rv)).numpy(),
+        Rotation.from_rotvec(rv).as_matrix(),
+        atol=1e-12,
+    )
+    np.testing.assert_allclose(
+        tg.axis_angle_to_matrix(torch.zeros(1, 3, dtype=torch.float64)).numpy()[0], np.eye(3)
+    )
     K = np.array([[200.0, 0, 47.5], [0, 210, 31.5], [0, 0, 1]])
     depth = rng.uniform(2, 30, (1, 1, 4, 6))
     pts = tg.backproject(torch.tensor(depth), torch.tensor(np.linalg.inv(K))[None])
@@ -211,8 +231,11 @@ def test_focal_scaling_is_the_recipes_and_does_not_depend_on_the_training_size()
     disp = torch.full((1, 2, 1, 4, 4), 0.3)
     plain = disp_to_depth(disp, 0.1, 200.0)
     for width, height in ((640, 384), (160, 96)):
-        model = SurroundDepthModel(ModelConfig(height=height, width=width, cvt=False, encoder_depth=18,
-                                               pose_encoder_depth=18))
+        model = SurroundDepthModel(
+            ModelConfig(
+                height=height, width=width, cvt=False, encoder_depth=18, pose_encoder_depth=18
+            )
+        )
         K = torch.eye(3).repeat(1, 2, 1, 1)
         K[0, 0, 0, 0] = 500.0 * width / 640
         K[0, 1, 0, 0] = 1000.0 * width / 640
@@ -227,12 +250,17 @@ def test_temporal_poses_see_pairs_in_time_order_and_invert_the_previous():
     """As Monodepth2 and the recipe: the pose network gets (t-1, t) and (t, t+1), both forward in
     time, and the motion to t-1 is the inverse of the one it predicts from t-1 to t."""
     torch.manual_seed(0)
-    model = SurroundDepthModel(ModelConfig(height=64, width=96, cvt=False, encoder_depth=18,
-                                           pose_encoder_depth=18)).eval()
+    model = SurroundDepthModel(
+        ModelConfig(height=64, width=96, cvt=False, encoder_depth=18, pose_encoder_depth=18)
+    ).eval()
     cur, prev, nxt = torch.rand(3, 1, 6, 3, 64, 96)
     T = _rigs()
     with torch.no_grad():
         poses = model.temporal_poses(cur, prev, nxt, T)
         torch.testing.assert_close(poses["next"], model.pose(cur, nxt, T))
-        torch.testing.assert_close(poses["prev"] @ model.pose(prev, cur, T), torch.eye(4).expand(1, 6, 4, 4),
-                                   atol=1e-5, rtol=0)
+        torch.testing.assert_close(
+            poses["prev"] @ model.pose(prev, cur, T),
+            torch.eye(4).expand(1, 6, 4, 4),
+            atol=1e-5,
+            rtol=0,
+        )

@@ -11,14 +11,13 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from test_hostile import _refused
 
 from cli import main
+from conftest import small_model
 from depth_train.evaluate import predict
 from depth_train.train import model_from_checkpoint
 from sfm_pseudo.manifest import load_manifest
-
-from conftest import small_model
-from test_hostile import _refused
 
 
 @pytest.fixture(scope="module")
@@ -31,25 +30,51 @@ def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     cfg = dataclasses.replace(small_model(), init_depth=10.0)
     path = tmp_path_factory.mktemp("ckpt") / "model.pt"
-    torch.save({"model": SurroundDepthModel(cfg).state_dict(), "epoch": 1,
-                "config": TrainConfig(stage="pretrain", model=cfg).to_dict()}, path)
+    torch.save(
+        {
+            "model": SurroundDepthModel(cfg).state_dict(),
+            "epoch": 1,
+            "config": TrainConfig(stage="pretrain", model=cfg).to_dict(),
+        },
+        path,
+    )
     return path
 
 
 def _read_ply(path):
     data = path.read_bytes()
     head, body = data.split(b"end_header\n", 1)
-    count = int(next(ln for ln in head.decode().splitlines() if ln.startswith("element vertex")).split()[-1])
-    vertex = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"),
-                                        ("b", "u1")], count=count)
+    count = int(
+        next(ln for ln in head.decode().splitlines() if ln.startswith("element vertex")).split()[-1]
+    )
+    vertex = np.frombuffer(
+        body,
+        dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")],
+        count=count,
+    )
     assert len(body) == vertex.nbytes
     return np.stack([vertex["x"], vertex["y"], vertex["z"]], 1).astype(np.float64), vertex
 
 
-def test_predict_writes_evaluates_depths_as_npy_png_and_a_point_cloud(surround_scene, checkpoint, tmp_path):
+def test_predict_writes_evaluates_depths_as_npy_png_and_a_point_cloud(
+    surround_scene, checkpoint, tmp_path
+):
     out = tmp_path / "pred"
-    res = CliRunner().invoke(main, ["predict", str(surround_scene), "--checkpoint", str(checkpoint), "--out",
-                                    str(out), "--ply", "--batch-size", "2"])  # 3 frames: batches of 2 and 1
+    res = CliRunner().invoke(
+        main,
+        [
+            "predict",
+            str(surround_scene),
+            "--checkpoint",
+            str(checkpoint),
+            "--out",
+            # 3 frames: batches of 2 and 1
+            str(out),
+            "--ply",
+            "--batch-size",
+            "2",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "3 frames, 18 images" in res.output
     m = load_manifest(surround_scene)
@@ -61,11 +86,14 @@ def test_predict_writes_evaluates_depths_as_npy_png_and_a_point_cloud(surround_s
             cam = m.cameras[name]
             assert depth.dtype == np.float32 and depth.shape == (cam.height, cam.width)
             np.testing.assert_allclose(depth, expected[k], rtol=1e-4)
-            png = cv2.imread(str(out / m.scene / frame.id / f"{name}_depth.png"), cv2.IMREAD_UNCHANGED)
+            png = cv2.imread(
+                str(out / m.scene / frame.id / f"{name}_depth.png"), cv2.IMREAD_UNCHANGED
+            )
             assert png.dtype == np.uint16 and np.abs(png / 256.0 - depth).max() <= 0.5 / 256 + 1e-6
             color = cv2.imread(str(out / m.scene / frame.id / f"{name}_color.png"))
             assert color.shape == (cam.height, cam.width, 3)
-    assert 3 < np.median(np.load(out / m.scene / m.frames[0].id / f"{m.ring[0]}.npy")) < 30  # street depths
+    # street depths
+    assert 3 < np.median(np.load(out / m.scene / m.frames[0].id / f"{m.ring[0]}.npy")) < 30
     # The point cloud: each camera's points go back to pixels of its stride-4 grid, at their depth.
     frame = m.frames[0]
     points, vertex = _read_ply(out / m.scene / frame.id / "surround.ply")
@@ -91,17 +119,61 @@ def test_predict_keeps_a_users_file_and_refuses_bad_input(surround_scene, checkp
     mine = out / m.scene / m.frames[0].id / f"{m.ring[0]}.npy"
     mine.parent.mkdir(parents=True)
     np.save(mine, np.zeros(3))
-    _refused(tmp_path, "predict", surround_scene, "--checkpoint", checkpoint, "--out", out, needle=mine.name)
-    _refused(tmp_path, "predict", surround_scene, "--checkpoint", checkpoint, "--out", out, "--device", "nope",
-             needle="--device")
+    _refused(
+        tmp_path,
+        "predict",
+        surround_scene,
+        "--checkpoint",
+        checkpoint,
+        "--out",
+        out,
+        needle=mine.name,
+    )
+    _refused(
+        tmp_path,
+        "predict",
+        surround_scene,
+        "--checkpoint",
+        checkpoint,
+        "--out",
+        out,
+        "--device",
+        "nope",
+        needle="--device",
+    )
     (tmp_path / "file").write_text("x")
-    _refused(tmp_path, "predict", surround_scene, "--checkpoint", checkpoint, "--out", tmp_path / "file" / "o",
-             needle="--out")
+    _refused(
+        tmp_path,
+        "predict",
+        surround_scene,
+        "--checkpoint",
+        checkpoint,
+        "--out",
+        tmp_path / "file" / "o",
+        needle="--out",
+    )
 
 
 def test_a_rig_of_another_size_than_the_network_is_refused(pair_scene, checkpoint, tmp_path):
     """A 2-camera manifest and a 6-view network: a RuntimeError traceback in the transformer."""
-    _refused(tmp_path, "predict", pair_scene, "--checkpoint", checkpoint, "--out", tmp_path / "o",
-             needle="model.num_views")
-    _refused(tmp_path, "evaluate", "--checkpoint", checkpoint, "--manifests", pair_scene, "--out",
-             tmp_path / "e.json", needle="model.num_views")
+    _refused(
+        tmp_path,
+        "predict",
+        pair_scene,
+        "--checkpoint",
+        checkpoint,
+        "--out",
+        tmp_path / "o",
+        needle="model.num_views",
+    )
+    _refused(
+        tmp_path,
+        "evaluate",
+        "--checkpoint",
+        checkpoint,
+        "--manifests",
+        pair_scene,
+        "--out",
+        tmp_path / "e.json",
+        needle="model.num_views",
+    )

@@ -98,6 +98,7 @@ def test_paired_gains_hand_computed():
         "track: continued": (0.22, 0.26, 0.22, 0.30),
         "pretrain + finetune": (0.30, 0.40, None, None),
         "continued pretraining": (0.31, 0.38, None, None),
+        "pretrain": (0.5, 0.6, None, None),
     }
     results = [
         {"row": name, "seed": seed, "pseudo": "x", "abs_rel": v}
@@ -106,7 +107,7 @@ def test_paired_gains_hand_computed():
         if v is not None
     ]
     gains = {g["row"]: g for g in report.paired_gains(results)}
-    # comparators are not compared with themselves
+    # comparators are not compared with themselves, nor the pretraining they continue
     assert set(gains) == {"track: + finetune", "pretrain + finetune"}
     g = gains["track: + finetune"]
     # gains 0.02, 0.01, 0.01 over the seeds both have (seed 3 has no finetune row)

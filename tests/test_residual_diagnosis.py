@@ -11,8 +11,15 @@ from sfm_pseudo.tracks import SPATIAL
 
 
 def _model(errors_deg=None, shift_m=None):
-    g, m, truth = rig_scene(errors_deg, frames=1, specs=stereo(0.5), seed=3, noise_px=0.2, outliers=0.05,
-                            shift_m=shift_m)
+    g, m, truth = rig_scene(
+        errors_deg,
+        frames=1,
+        specs=stereo(0.5),
+        seed=3,
+        noise_px=0.2,
+        outliers=0.05,
+        shift_m=shift_m,
+    )
     e = g.edges[g.kind == SPATIAL]
     X = truth["X"][truth["point_of_node"][e[:, 1]]]
     W = g.world_from_cam[g.image[e[:, 1]]]
@@ -43,7 +50,11 @@ def test_a_moved_centre_shows_in_inverse_depth():
 
 def test_a_clean_rig_has_no_structure():
     fit, f = _model()
-    assert abs(fit["offset_px"]) < 0.1 and abs(fit["per_row_px"]) < 0.3 and abs(fit["per_inverse_depth_px_m"]) < 1.0
+    assert (
+        abs(fit["offset_px"]) < 0.1
+        and abs(fit["per_row_px"]) < 0.3
+        and abs(fit["per_inverse_depth_px_m"]) < 1.0
+    )
 
 
 def test_too_few_matches_give_no_model():

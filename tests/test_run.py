@@ -14,6 +14,7 @@ import pytest
 from click.testing import CliRunner
 
 import cli
+from conftest import REPO
 from depth_train.config import TrainConfig
 from sfm_pseudo import __version__
 from sfm_pseudo.cache import MATCHES_FORMAT, matches_path, open_cache
@@ -25,23 +26,53 @@ from sfm_pseudo.options import ConfigOption, get_field
 from sfm_pseudo.run import RunOptions, run_stage
 from sfm_pseudo.triangulate import TriangulateConfig
 
-from conftest import REPO
-
 # The everyday options of each verb; every other field is reached with --set FIELD=VALUE
 # (test_every_field_is_reachable_with_set), train's through --config and --set as well.
 OPTIONS = {
-    (ExtractConfig, "cfg"): {"sift.backend", "sift.max_features", "sift.scale", "match.gamma", "match.guided_band",
-                             "temporal"},
+    (ExtractConfig, "cfg"): {
+        "sift.backend",
+        "sift.max_features",
+        "sift.scale",
+        "match.gamma",
+        "match.guided_band",
+        "temporal",
+    },
     (TriangulateConfig, "cfg"): {"calibrate", "tracks", "gamma", "min_depth", "max_depth"},
     (CalibrateConfig, "calibration"): set(),
 }
 NOT_OPTIONS = {
-    TrainConfig: {"stage", "lr_gamma", "temporal_weight", "log_every", "model.num_views", "model.cvt_levels",
-                  "model.cvt_head_dim", "model.cvt_grid", "model.min_depth", "model.max_depth", "model.focal_scale",
-                  "model.init_depth", "model.joint_pose", "model.scales", "lr_step", "warmup_steps", "model.cvt",
-                  "model.cvt_depth", "pseudo_weight", "finetune_pseudo_weight", "finetune_pseudo_shape",
-                  "sigma_weighting", "spatial_weight", "spatial_norm", "jitter", "gt_poses", "track_weight",
-                  "init_depth_from_pseudo", "velocity_weight", "sync_bn"},
+    TrainConfig: {
+        "stage",
+        "lr_gamma",
+        "temporal_weight",
+        "log_every",
+        "model.num_views",
+        "model.cvt_levels",
+        "model.cvt_head_dim",
+        "model.cvt_grid",
+        "model.min_depth",
+        "model.max_depth",
+        "model.focal_scale",
+        "model.init_depth",
+        "model.joint_pose",
+        "model.scales",
+        "lr_step",
+        "warmup_steps",
+        "model.cvt",
+        "model.cvt_depth",
+        "pseudo_weight",
+        "finetune_pseudo_weight",
+        "finetune_pseudo_shape",
+        "sigma_weighting",
+        "spatial_weight",
+        "spatial_norm",
+        "jitter",
+        "gt_poses",
+        "track_weight",
+        "init_depth_from_pseudo",
+        "velocity_weight",
+        "sync_bn",
+    },
 }
 
 
@@ -62,12 +93,15 @@ def _bound(command: click.Command, root: str) -> set[str]:
     return out
 
 
-@pytest.mark.parametrize("command,root,cfg", [
-    (cli.extract_matches_cmd, "cfg", ExtractConfig()),
-    (cli.triangulate_cmd, "cfg", TriangulateConfig()),
-    (cli.triangulate_cmd, "calibration", CalibrateConfig()),
-    (cli.calibrate_cmd, "calibration", CalibrateConfig()),
-])
+@pytest.mark.parametrize(
+    "command,root,cfg",
+    [
+        (cli.extract_matches_cmd, "cfg", ExtractConfig()),
+        (cli.triangulate_cmd, "cfg", TriangulateConfig()),
+        (cli.triangulate_cmd, "calibration", CalibrateConfig()),
+        (cli.calibrate_cmd, "calibration", CalibrateConfig()),
+    ],
+)
 def test_the_pipeline_verbs_have_their_everyday_options(command, root, cfg):
     assert _bound(command, root) == OPTIONS[(type(cfg), root)]
 
@@ -80,11 +114,14 @@ def test_every_train_field_is_an_option_or_listed():
     assert fields - bound == NOT_OPTIONS[TrainConfig], "fields without an option"
 
 
-@pytest.mark.parametrize("command,bases,prefix", [
-    (cli.extract_matches_cmd, {"cfg": ExtractConfig()}, ""),
-    (cli.triangulate_cmd, {"cfg": TriangulateConfig(), "calibration": CalibrateConfig()}, ""),
-    (cli.calibrate_cmd, {"calibration": CalibrateConfig()}, ""),
-])
+@pytest.mark.parametrize(
+    "command,bases,prefix",
+    [
+        (cli.extract_matches_cmd, {"cfg": ExtractConfig()}, ""),
+        (cli.triangulate_cmd, {"cfg": TriangulateConfig(), "calibration": CalibrateConfig()}, ""),
+        (cli.calibrate_cmd, {"calibration": CalibrateConfig()}, ""),
+    ],
+)
 def test_every_field_is_reachable_with_set(command, bases, prefix, tmp_path):
     """--set FIELD=VALUE for every field of the verb's configs, with a value other than the
     current one where the type allows: the config changes in that field only."""
@@ -99,48 +136,101 @@ def test_every_field_is_reachable_with_set(command, bases, prefix, tmp_path):
             else:
                 new = value
             text = json.dumps(list(new) if isinstance(new, tuple) else new)
-            ctx = command.make_context("x", ["m.json", "--out", str(tmp_path), "--set", f"{prefix}{path}={text}"])
+            ctx = command.make_context(
+                "x", ["m.json", "--out", str(tmp_path), "--set", f"{prefix}{path}={text}"]
+            )
             try:
                 got = cli.configure(ctx, bases)[root]
-            except click.UsageError as exc:  # a flipped flag may be refused by the config's own rules
+            # a flipped flag may be refused by the config's own rules
+            except click.UsageError as exc:
                 assert isinstance(value, bool), (path, exc)
                 continue
             assert get_field(got, path) == new, path
 
 
-@pytest.mark.parametrize("command,presets", [(cli.extract_matches_cmd, cli.EXTRACT),
-                                             (cli.triangulate_cmd, cli.TRIANGULATE),
-                                             (cli.train_cmd, cli.TRAIN)])
+@pytest.mark.parametrize(
+    "command,presets",
+    [
+        (cli.extract_matches_cmd, cli.EXTRACT),
+        (cli.triangulate_cmd, cli.TRIANGULATE),
+        (cli.train_cmd, cli.TRAIN),
+    ],
+)
 def test_help_shows_the_dataclass_defaults_of_every_preset(command, presets):
     ctx = click.Context(command)
     for p in command.params:
-        if not (isinstance(p, ConfigOption) and p.root == "cfg") or p.is_flag and not p.secondary_opts:
+        if (
+            not (isinstance(p, ConfigOption) and p.root == "cfg")
+            or p.is_flag
+            and not p.secondary_opts
+        ):
             continue
         help_text = p.get_help_record(ctx)[1]
         for name, cfg in presets.items():
-            values = [get_field(cfg, f) for f in (p.field if isinstance(p.field, tuple) else (p.field,))]
+            values = [
+                get_field(cfg, f) for f in (p.field if isinstance(p.field, tuple) else (p.field,))
+            ]
             for v in values:
-                text = "on" if v is True else "off" if v is False else f"{v:g}" if isinstance(v, float) else str(v)
+                text = (
+                    "on"
+                    if v is True
+                    else "off"
+                    if v is False
+                    else f"{v:g}"
+                    if isinstance(v, float)
+                    else str(v)
+                )
                 assert text in help_text or v is None, (p.name, name, text, help_text)
 
 
 def test_options_and_sets_override_the_chosen_preset_only(pair_scene, tmp_path):
-    ctx = cli.extract_matches_cmd.make_context("extract-matches", [
-        str(pair_scene), "--out", str(tmp_path), "--preset", "paper", "--gamma", "2", "--set", "match.ratio=0.6",
-        "--set", "use_world_poses=false", "--set", "region.near=3"])
+    ctx = cli.extract_matches_cmd.make_context(
+        "extract-matches",
+        [
+            str(pair_scene),
+            "--out",
+            str(tmp_path),
+            "--preset",
+            "paper",
+            "--gamma",
+            "2",
+            "--set",
+            "match.ratio=0.6",
+            "--set",
+            "use_world_poses=false",
+            "--set",
+            "region.near=3",
+        ],
+    )
     cfg = cli.configure(ctx, {"cfg": cli.EXTRACT["paper"]})["cfg"]
     paper = cli.EXTRACT["paper"]
-    assert cfg == dataclasses.replace(paper, use_world_poses=False,
-                                      match=dataclasses.replace(paper.match, ratio=0.6, gamma=2.0),
-                                      region=dataclasses.replace(paper.region, near=3.0))
+    assert cfg == dataclasses.replace(
+        paper,
+        use_world_poses=False,
+        match=dataclasses.replace(paper.match, ratio=0.6, gamma=2.0),
+        region=dataclasses.replace(paper.region, near=3.0),
+    )
 
 
 def test_triangulate_sets_reach_both_configs(pair_scene, tmp_path):
-    ctx = cli.triangulate_cmd.make_context("triangulate", [
-        str(pair_scene), "--out", str(tmp_path), "--set", "min_angle=0.5", "--set", "calibration.holdout=0.3",
-        "--set", "max_depth=50"])
+    ctx = cli.triangulate_cmd.make_context(
+        "triangulate",
+        [
+            str(pair_scene),
+            "--out",
+            str(tmp_path),
+            "--set",
+            "min_angle=0.5",
+            "--set",
+            "calibration.holdout=0.3",
+            "--set",
+            "max_depth=50",
+        ],
+    )
     cfgs = cli.configure(ctx, {"cfg": cli.TRIANGULATE["default"], "calibration": CalibrateConfig()})
-    assert cfgs["cfg"] == dataclasses.replace(cli.TRIANGULATE["default"], min_angle=0.5, max_depth=50.0)
+    assert cfgs["cfg"] == dataclasses.replace(
+        cli.TRIANGULATE["default"], min_angle=0.5, max_depth=50.0
+    )
     assert cfgs["calibration"] == CalibrateConfig(holdout=0.3)
 
 
@@ -150,13 +240,25 @@ def test_run_stage_is_what_the_cli_runs(pair_scene, tmp_path):
     assert [r.status for r in outcome.results] == ["done"] and not outcome.failed
     report = json.loads(outcome.report.read_text())
     assert report["config"] == ExtractConfig().to_dict() and report["counts"]["done"] == 1
-    assert CliRunner().invoke(cli.main, ["extract-matches", str(pair_scene), "--out", str(tmp_path / "cli"),
-                                         "-j", "1"]).exit_code == 0
+    assert (
+        CliRunner()
+        .invoke(
+            cli.main,
+            ["extract-matches", str(pair_scene), "--out", str(tmp_path / "cli"), "-j", "1"],
+        )
+        .exit_code
+        == 0
+    )
     scene = load_manifest(pair_scene).scene
-    with h5py.File(tmp_path / "lib" / scene / "matches.h5") as a, h5py.File(tmp_path / "cli" / scene / "matches.h5") as b:
+    with (
+        h5py.File(tmp_path / "lib" / scene / "matches.h5") as a,
+        h5py.File(tmp_path / "cli" / scene / "matches.h5") as b,
+    ):
         assert a.attrs["config"] == b.attrs["config"]
-        assert (a[f"{load_manifest(pair_scene).frames[0].id}/pairs/0/matches"][()]
-                == b[f"{load_manifest(pair_scene).frames[0].id}/pairs/0/matches"][()]).all()
+        assert (
+            a[f"{load_manifest(pair_scene).frames[0].id}/pairs/0/matches"][()]
+            == b[f"{load_manifest(pair_scene).frames[0].id}/pairs/0/matches"][()]
+        ).all()
     again = run_stage("extract-matches", [pair_scene], tmp_path / "lib", ExtractConfig(), opts)
     assert [r.status for r in again.results] == ["skipped"]
 
@@ -167,17 +269,22 @@ def test_caches_of_another_release_or_algorithm_are_redone_and_refused(pair_scen
     path = matches_path(tmp_path, load_manifest(pair_scene).scene)
     with h5py.File(path, "r+") as f:
         f.attrs["version"] = "0.0.0-ancient"
-    with pytest.raises(CacheError, match="written by sfm-pseudo 0.0.0-ancient"):  # a later stage refuses it
+    # a later stage refuses it
+    with pytest.raises(CacheError, match="written by sfm-pseudo 0.0.0-ancient"):
         open_cache(path, MATCHES_FORMAT)
-    assert [r.status for r in run_stage("extract-matches", [pair_scene], tmp_path, ExtractConfig(), opts).results] \
-        == ["done"]  # not "skipped"
+    assert [
+        r.status
+        for r in run_stage("extract-matches", [pair_scene], tmp_path, ExtractConfig(), opts).results
+    ] == ["done"]  # not "skipped"
     with h5py.File(path, "r+") as f:
         assert f.attrs["version"] == __version__
         config = json.loads(f.attrs["config"])
         assert config["algorithm"] >= 1
         f.attrs["config"] = json.dumps({**config, "algorithm": 0})  # made by an older algorithm
-    assert [r.status for r in run_stage("extract-matches", [pair_scene], tmp_path, ExtractConfig(), opts).results] \
-        == ["done"]
+    assert [
+        r.status
+        for r in run_stage("extract-matches", [pair_scene], tmp_path, ExtractConfig(), opts).results
+    ] == ["done"]
 
 
 def test_a_full_disk_in_a_real_scene_process(pair_scene, tmp_path):
@@ -185,17 +292,32 @@ def test_a_full_disk_in_a_real_scene_process(pair_scene, tmp_path):
     the scene fails saying so, no temporary file stays, and the old cache is kept."""
     small = tmp_path / "small"
     small.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=48k", "tmpfs", str(small)], capture_output=True).returncode:
+    if subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=48k", "tmpfs", str(small)], capture_output=True
+    ).returncode:
         pytest.skip("cannot mount a small tmpfs here (needs root)")
     try:
         out = small / "out"
         scene = load_manifest(pair_scene).scene
         (out / scene).mkdir(parents=True)
-        with h5py.File(out / scene / "matches.h5", "w") as f:  # an old cache of ours (a stranger's is not replaced)
+        # an old cache of ours (a stranger's is not replaced)
+        with h5py.File(out / scene / "matches.h5", "w") as f:
             f.attrs["format"] = "sfm-pseudo/matches@1"
         old = (out / scene / "matches.h5").read_bytes()
-        proc = subprocess.run([sys.executable, str(REPO / "cli.py"), "extract-matches", str(pair_scene), "--out",
-                               str(out), "--overwrite"], capture_output=True, text=True, timeout=300)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                str(REPO / "cli.py"),
+                "extract-matches",
+                str(pair_scene),
+                "--out",
+                str(out),
+                "--overwrite",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert proc.returncode == 1
         assert "No space left on device" in proc.stderr and "SIGSEGV" not in proc.stderr
         assert len(proc.stderr.splitlines()) < 5, proc.stderr  # no wall of h5py tracebacks
@@ -206,7 +328,9 @@ def test_a_full_disk_in_a_real_scene_process(pair_scene, tmp_path):
 
 
 def test_a_timed_out_scene_leaves_no_temporary_file(pair_scene, tmp_path):
-    outcome = run_stage("extract-matches", [pair_scene], tmp_path, ExtractConfig(), RunOptions(timeout=0.3))
+    outcome = run_stage(
+        "extract-matches", [pair_scene], tmp_path, ExtractConfig(), RunOptions(timeout=0.3)
+    )
     [result] = outcome.results
     assert result.status == "failed" and "TimeoutError" in result.error
     assert not list(tmp_path.rglob("*.tmp")) and not list(tmp_path.rglob("*.h5"))
@@ -216,11 +340,15 @@ def test_a_read_only_output_folder_is_refused_before_any_work(pair_scene, tmp_pa
     """As root every permission check passes; a read-only file system does not."""
     ro = tmp_path / "ro"
     ro.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)], capture_output=True).returncode:
+    if subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)], capture_output=True
+    ).returncode:
         pytest.skip("cannot mount a read-only tmpfs here (needs root)")
     try:
         res = CliRunner().invoke(cli.main, ["extract-matches", str(pair_scene), "--out", str(ro)])
-        assert res.exit_code == 2 and "--out" in res.output and "Read-only file system" in res.output, res.output
+        assert (
+            res.exit_code == 2 and "--out" in res.output and "Read-only file system" in res.output
+        ), res.output
     finally:
         subprocess.run(["umount", str(ro)])
 

@@ -13,21 +13,29 @@ import h5py
 import numpy as np
 import pytest
 
-from sfm_pseudo.synthetic import make_synthetic
-
 from conftest import REPO
+from sfm_pseudo.synthetic import make_synthetic
 
 
 @pytest.fixture(scope="module")
 def small_scenes(tmp_path_factory):
     root = tmp_path_factory.mktemp("small")
-    return [make_synthetic(root / f"s{k}", cameras=2, frames=2, size=(320, 192), seed=k, scene=f"small_{k}")
-            for k in range(4)]
+    return [
+        make_synthetic(
+            root / f"s{k}", cameras=2, frames=2, size=(320, 192), seed=k, scene=f"small_{k}"
+        )
+        for k in range(4)
+    ]
 
 
 def _cli(*args, **kw):
-    return subprocess.Popen([sys.executable, str(REPO / "cli.py"), *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, str(REPO / "cli.py"), *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
 
 
 def _contents(path):
@@ -35,8 +43,11 @@ def _contents(path):
     out = {}
     with h5py.File(path) as f:
         out["/"] = {k: v for k, v in f.attrs.items() if k not in ("created", "stats")}
-        f.visititems(lambda name, obj: out.__setitem__(name, (obj[()] if isinstance(obj, h5py.Dataset) else None,
-                                                              dict(obj.attrs))))
+        f.visititems(
+            lambda name, obj: out.__setitem__(
+                name, (obj[()] if isinstance(obj, h5py.Dataset) else None, dict(obj.attrs))
+            )
+        )
     return out
 
 
@@ -66,12 +77,15 @@ def test_kill_9_mid_run_resumes_to_identical_caches(small_scenes, tmp_path):
     assert 1 <= len(done_before) < 4, "the kill should land mid-run"
     for p in out.glob("*/matches.h5"):  # what looks complete is complete
         h5py.File(p).close()
-    rerun = _cli("extract-matches", *small_scenes, "--out", out, "-j", "1")  # takes over the stale lock
+    # takes over the stale lock
+    rerun = _cli("extract-matches", *small_scenes, "--out", out, "-j", "1")
     assert rerun.wait() == 0, rerun.stderr.read()
     assert f"{len(done_before)} skipped" in rerun.stdout.read()
     assert not list(out.glob("*/.*.tmp")) and not (out / ".sfm-pseudo.lock").exists()
     for k in range(4):
-        _assert_same(tmp_path / "ref" / f"small_{k}" / "matches.h5", out / f"small_{k}" / "matches.h5")
+        _assert_same(
+            tmp_path / "ref" / f"small_{k}" / "matches.h5", out / f"small_{k}" / "matches.h5"
+        )
 
 
 def test_dask_local_cluster_matches_loky(small_scenes, tmp_path):
@@ -81,16 +95,30 @@ def test_dask_local_cluster_matches_loky(small_scenes, tmp_path):
     from sfm_pseudo.extract_matches import extract_matches
     from sfm_pseudo.parallel import run_scenes
 
-    loky = run_scenes(partial(extract_matches, out_dir=tmp_path / "loky"), small_scenes[:2], jobs=2, progress=False)
-    dask = run_scenes(partial(extract_matches, out_dir=tmp_path / "dask"), small_scenes[:2], jobs=2, progress=False,
-                      backend="dask")
+    loky = run_scenes(
+        partial(extract_matches, out_dir=tmp_path / "loky"),
+        small_scenes[:2],
+        jobs=2,
+        progress=False,
+    )
+    dask = run_scenes(
+        partial(extract_matches, out_dir=tmp_path / "dask"),
+        small_scenes[:2],
+        jobs=2,
+        progress=False,
+        backend="dask",
+    )
     assert [r.status for r in loky] == [r.status for r in dask] == ["done", "done"]
     for k in range(2):
-        _assert_same(tmp_path / "loky" / f"small_{k}" / "matches.h5", tmp_path / "dask" / f"small_{k}" / "matches.h5")
+        _assert_same(
+            tmp_path / "loky" / f"small_{k}" / "matches.h5",
+            tmp_path / "dask" / f"small_{k}" / "matches.h5",
+        )
 
 
 def _crash_or_hang(manifest):
-    """A stand-in stage: scene 'crash' dies of SIGKILL (as the OOM killer does), 'hang' never ends."""
+    """A stand-in stage: scene 'crash' dies of SIGKILL (as the OOM killer does), 'hang' never
+    ends."""
     from pathlib import Path
 
     name = Path(manifest).stem
@@ -123,7 +151,9 @@ def test_a_dead_or_hung_scene_fails_alone(backend, tmp_path):
 def test_frame_chunks_merge_into_the_unchunked_cache(tmp_path):
     """A 5-frame scene in chunks of 2 (3 tasks, one chunk killed and redone) gives the cache of
     one unchunked run, with the temporal matches across the chunk borders."""
-    scene = make_synthetic(tmp_path / "long", cameras=2, frames=5, size=(320, 192), seed=3, scene="long")
+    scene = make_synthetic(
+        tmp_path / "long", cameras=2, frames=5, size=(320, 192), seed=3, scene="long"
+    )
     ref = _cli("extract-matches", scene, "--out", tmp_path / "ref", "-j", "1")
     assert ref.wait() == 0, ref.stderr.read()
     out = tmp_path / "chunked"
@@ -134,9 +164,12 @@ def test_frame_chunks_merge_into_the_unchunked_cache(tmp_path):
     _assert_same(tmp_path / "ref" / "long" / "matches.h5", out / "long" / "matches.h5")
     assert not (out / "long" / "matches.chunks").exists()
     report = json.loads((out / "extract_matches_report.json").read_text())
-    assert [(r["status"], r["stats"]["chunks"], r["stats"]["frames"]) for r in report["scenes"]] == [("done", 3, 5)]
+    assert [
+        (r["status"], r["stats"]["chunks"], r["stats"]["frames"]) for r in report["scenes"]
+    ] == [("done", 3, 5)]
     with h5py.File(out / "long" / "matches.h5") as f:
-        assert all(f"{fr}/temporal" in f for fr in list(f)[:4])  # frames 0-3 look one ahead, 1->2 and 3->4 too
+        # frames 0-3 look one ahead, 1->2 and 3->4 too
+        assert all(f"{fr}/temporal" in f for fr in list(f)[:4])
     # A chunk left over from an interrupted run is reused, a missing one redone, then merged.
     again = tmp_path / "again"
     from sfm_pseudo.cache import chunk_path
@@ -164,9 +197,11 @@ def test_a_killed_run_takes_its_scenes_with_it(tmp_path):
     not finish later and install its cache during the rerun."""
     scene = tmp_path / "slow.json"
     scene.write_text("{}")
-    code = (f"import sys; sys.path[:0] = [{str(REPO)!r}, {str(REPO / 'tests')!r}]\n"
-            "from test_scale_out import _sleeper\nfrom sfm_pseudo.parallel import run_scenes\n"
-            f"run_scenes(_sleeper, [{str(scene)!r}], jobs=1, progress=False)\n")
+    code = (
+        f"import sys; sys.path[:0] = [{str(REPO)!r}, {str(REPO / 'tests')!r}]\n"
+        "from test_scale_out import _sleeper\nfrom sfm_pseudo.parallel import run_scenes\n"
+        f"run_scenes(_sleeper, [{str(scene)!r}], jobs=1, progress=False)\n"
+    )
     run = subprocess.Popen([sys.executable, "-c", code])
     pid_file = tmp_path / "slow.json.pid"
     deadline = time.time() + 60

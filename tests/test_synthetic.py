@@ -8,7 +8,14 @@ from sfm_pseudo import geometry as geo
 from sfm_pseudo.gt import true_correspondences
 from sfm_pseudo.images import read_image
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.synthetic import SURROUND, intrinsics, make_world, render, rig_from_cam, world_from_rig
+from sfm_pseudo.synthetic import (
+    SURROUND,
+    intrinsics,
+    make_world,
+    render,
+    rig_from_cam,
+    world_from_rig,
+)
 
 
 def test_render_is_deterministic_and_seeded():
@@ -29,7 +36,7 @@ def test_gt_depth_never_below_ground_and_equal_on_visible_ground(pair_scene):
         depth = np.load(fr.depth[name])
         world_from_cam = fr.world_from_camera(cam)
         H, W = depth.shape
-        v, u = np.mgrid[H // 2:H, 0:W]
+        v, u = np.mgrid[H // 2 : H, 0:W]
         uv = np.stack([u.ravel(), v.ravel()], 1).astype(float)
         rays = geo.pixel_rays(cam.K, uv) @ world_from_cam[:3, :3].T
         ground = -world_from_cam[2, 3] / rays[:, 2]  # depth (z_cam) where the ray meets z = 0
@@ -46,8 +53,13 @@ def test_true_correspondences_are_photo_consistent(surround_scene):
     fr = m.frames[0]
     for src, dst in m.pairs():
         a, b = m.cameras[src], m.cameras[dst]
-        uv_i, uv_j, vis = true_correspondences(a.K, b.K, m.cam_from_cam(fr, src=src, dst=dst),
-                                               np.load(fr.depth[src]), np.load(fr.depth[dst]))
+        uv_i, uv_j, vis = true_correspondences(
+            a.K,
+            b.K,
+            m.cam_from_cam(fr, src=src, dst=dst),
+            np.load(fr.depth[src]),
+            np.load(fr.depth[dst]),
+        )
         assert vis.mean() > 0.03, f"{src}-{dst}: overlap too small"
         img_i = read_image(fr.images[src], grayscale=True).astype(float)
         img_j = read_image(fr.images[dst], grayscale=True).astype(float)

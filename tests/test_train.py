@@ -11,11 +11,10 @@ import torch
 from click.testing import CliRunner
 
 from cli import main
-from depth_train.evaluate import depth_metrics, evaluate
-from depth_train.train import Trainer, TrainConfig, load_checkpoint, model_from_checkpoint
-from sfm_pseudo.errors import InputError
-
 from conftest import small_model
+from depth_train.evaluate import depth_metrics, evaluate
+from depth_train.train import TrainConfig, Trainer, load_checkpoint, model_from_checkpoint
+from sfm_pseudo.errors import InputError
 
 SMALL = small_model()
 
@@ -27,7 +26,15 @@ def pretrained(surround_scene, surround_pseudo, tmp_path_factory):
     pose metric (the metric preset's departure), ResNet-18 for speed, lr 4e-4 decayed x0.1
     after 50 steps, a checkpoint every 35 steps."""
     run = tmp_path_factory.mktemp("run")
-    cfg = TrainConfig(stage="pretrain", epochs=70, lr=4e-4, lr_step=50, save_every=35, model=SMALL, track_weight=10.0)
+    cfg = TrainConfig(
+        stage="pretrain",
+        epochs=70,
+        lr=4e-4,
+        lr_step=50,
+        save_every=35,
+        model=SMALL,
+        track_weight=10.0,
+    )
     trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
     history = trainer.train(progress=False)
     return run, history
@@ -36,10 +43,16 @@ def pretrained(surround_scene, surround_pseudo, tmp_path_factory):
 @pytest.fixture(scope="module")
 def pretrained_scores(surround_scene, pretrained) -> dict:
     """The pretrained checkpoint's scores on its scene (what the finetuning tests start from)."""
-    return evaluate(model_from_checkpoint(pretrained[0] / "checkpoints" / "last.pt"), [surround_scene], max_depth=80)
+    return evaluate(
+        model_from_checkpoint(pretrained[0] / "checkpoints" / "last.pt"),
+        [surround_scene],
+        max_depth=80,
+    )
 
 
-def test_pretraining_learns_the_metric_scale_and_motion(surround_scene, pretrained, pretrained_scores):
+def test_pretraining_learns_the_metric_scale_and_motion(
+    surround_scene, pretrained, pretrained_scores
+):
     run, history = pretrained
     assert history[-1]["pseudo"] < 0.2 * history[0]["pseudo"]
     # The diagnostics see it: the scale against the pseudo depths comes to 1, and they are saved.
@@ -48,16 +61,17 @@ def test_pretraining_learns_the_metric_scale_and_motion(surround_scene, pretrain
     # The pose too: its travel is the true one (the recipe alone stays below 15% of it).
     assert abs(np.median([h["translation_ratio"] for h in history[-20:]]) - 1) < 0.1
     assert all(np.isfinite(h["translation_ratio"]) and np.isfinite(h["spatial"]) for h in history)
-    assert json.loads((run / "history.json").read_text())[-1]["scale_pseudo"] == pytest.approx(history[-1]["scale_pseudo"])
+    assert json.loads((run / "history.json").read_text())[-1]["scale_pseudo"] == pytest.approx(
+        history[-1]["scale_pseudo"]
+    )
     report = pretrained_scores  # the last checkpoint's
-    assert abs(report["scale_ratio_median"] - 1) < 0.1  # without median scaling: the scale is learned
+    # without median scaling: the scale is learned
+    assert abs(report["scale_ratio_median"] - 1) < 0.1
     from depth_train.networks import SurroundDepthModel
 
     torch.manual_seed(0)
     untrained = evaluate(SurroundDepthModel(SMALL).eval(), [surround_scene], max_depth=80)
     assert report["mean"]["abs_rel"] < 0.8 * untrained["mean"]["abs_rel"]
-
-
 
 
 def _finetune(scene, pseudo, pretrained, run, steps: int = 20, **extra) -> dict:
@@ -68,29 +82,42 @@ def _finetune(scene, pseudo, pretrained, run, steps: int = 20, **extra) -> dict:
     return evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [scene], max_depth=80)
 
 
-def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scale(surround_scene, surround_pseudo,
-                                                                                  pretrained, pretrained_scores,
-                                                                                  tmp_path):
+def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scale(
+    surround_scene, surround_pseudo, pretrained, pretrained_scores, tmp_path
+):
     """The metric preset's finetuning (the recipe's losses + the track loss + the pseudo depths'
     shape term; a 10-step warm-up here) from a pretrained checkpoint: the scale moves by less
     than 5% and the depth improves."""
     from cli import TRAIN
 
     metric = TRAIN["metric"]
-    assert metric.finetune_pseudo_shape and metric.finetune_pseudo_weight > 0  # the term is exercised
+    # the term is exercised
+    assert metric.finetune_pseudo_shape and metric.finetune_pseudo_weight > 0
     before = pretrained_scores
-    after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", warmup_steps=10,
-                      track_weight=metric.track_weight, finetune_pseudo_weight=metric.finetune_pseudo_weight,
-                      finetune_pseudo_shape=metric.finetune_pseudo_shape)
+    after = _finetune(
+        surround_scene,
+        surround_pseudo,
+        pretrained,
+        tmp_path / "ft",
+        warmup_steps=10,
+        track_weight=metric.track_weight,
+        finetune_pseudo_weight=metric.finetune_pseudo_weight,
+        finetune_pseudo_shape=metric.finetune_pseudo_shape,
+    )
     assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
     assert after["mean"]["abs_rel"] < before["mean"]["abs_rel"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: the recipe's own finetuning (no warm-up: Adam's first steps move "
-                   "every weight by lr) moves the scale by more than 5% in 5 steps here, even from a metric pose; the "
-                   "metric preset's departures hold it (the test above)")
-def test_a_short_recipe_finetune_keeps_the_pretrained_scale(surround_scene, surround_pseudo, pretrained,
-                                                            pretrained_scores, tmp_path):
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 13: the recipe's own finetuning (no warm-up: Adam's first steps move "
+    "every weight by lr) moves the scale by more than 5% in 5 steps here, even from a metric pose; "
+    "the "
+    "metric preset's departures hold it (the test above)",
+)
+def test_a_short_recipe_finetune_keeps_the_pretrained_scale(
+    surround_scene, surround_pseudo, pretrained, pretrained_scores, tmp_path
+):
     before = pretrained_scores
     after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", steps=5)
     assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
@@ -100,7 +127,10 @@ def test_checkpoint_round_trip_and_resume(surround_scene, surround_pseudo, pretr
     run, _ = pretrained
     state = load_checkpoint(run / "checkpoints" / "last.pt")
     assert state["epoch"] == 70 and (run / "config.json").is_file()
-    assert sorted(p.name for p in (run / "checkpoints").glob("epoch_*.pt")) == ["epoch_035.pt", "epoch_070.pt"]
+    assert sorted(p.name for p in (run / "checkpoints").glob("epoch_*.pt")) == [
+        "epoch_035.pt",
+        "epoch_070.pt",
+    ]
     assert json.loads((run / "checkpoints" / "epoch_070.json").read_text()) == state["config"]
     model = model_from_checkpoint(run / "checkpoints" / "last.pt")
     again = model_from_checkpoint(run / "checkpoints" / "epoch_070.pt")
@@ -111,30 +141,66 @@ def test_checkpoint_round_trip_and_resume(surround_scene, surround_pseudo, pretr
     resumed = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
     assert resumed.epoch == 70 and resumed.train(progress=False) == []  # nothing left to do
     with pytest.raises(InputError, match="another config"):
-        Trainer(TrainConfig(stage="pretrain", epochs=3, model=SMALL), [surround_scene], pseudo_dir=surround_pseudo, run=run)
-
-
+        Trainer(
+            TrainConfig(stage="pretrain", epochs=3, model=SMALL),
+            [surround_scene],
+            pseudo_dir=surround_pseudo,
+            run=run,
+        )
 
 
 def test_finetune_from_pretrained_through_the_cli(surround_scene, pretrained, tmp_path):
     run, _ = pretrained
-    res = CliRunner().invoke(main, ["train", "--stage", "finetune", "--manifests", str(surround_scene), "--run",
-                                    str(tmp_path / "ft"), "--init", str(run / "checkpoints" / "last.pt"),
-                                    "--epochs", "2", "--size", "96x64", "--set", "model.cvt_depth=1"])
+    res = CliRunner().invoke(
+        main,
+        [
+            "train",
+            "--stage",
+            "finetune",
+            "--manifests",
+            str(surround_scene),
+            "--run",
+            str(tmp_path / "ft"),
+            "--init",
+            str(run / "checkpoints" / "last.pt"),
+            "--epochs",
+            "2",
+            "--size",
+            "96x64",
+            "--set",
+            "model.cvt_depth=1",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "spatial" in res.output
-    res = CliRunner().invoke(main, ["evaluate", "--checkpoint", str(tmp_path / "ft" / "checkpoints" / "last.pt"),
-                                    "--manifests", str(surround_scene), "--median-scaling"])
+    res = CliRunner().invoke(
+        main,
+        [
+            "evaluate",
+            "--checkpoint",
+            str(tmp_path / "ft" / "checkpoints" / "last.pt"),
+            "--manifests",
+            str(surround_scene),
+            "--median-scaling",
+        ],
+    )
     assert res.exit_code == 0, res.output
     report = json.loads((tmp_path / "ft" / "checkpoints" / "last_eval.json").read_text())
     strip = tmp_path / "ft" / "checkpoints" / "last_eval_depth.png"
     assert report["depth_strip"] == str(strip) and strip.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert report["median_scaling"] and set(report["cameras"]) == {"CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK_LEFT",
-                                                                   "CAM_BACK", "CAM_BACK_RIGHT", "CAM_FRONT_RIGHT"}
-    assert len(report["consistency"]["pairs"]) == 12 and 0 <= report["consistency"]["mean"]["abs_rel"] < 1
+    assert report["median_scaling"] and set(report["cameras"]) == {
+        "CAM_FRONT",
+        "CAM_FRONT_LEFT",
+        "CAM_BACK_LEFT",
+        "CAM_BACK",
+        "CAM_BACK_RIGHT",
+        "CAM_FRONT_RIGHT",
+    }
+    assert (
+        len(report["consistency"]["pairs"]) == 12
+        and 0 <= report["consistency"]["mean"]["abs_rel"] < 1
+    )
     assert "multi-view consistency abs rel" in res.output
-
-
 
 
 def test_depth_metrics_reference():
@@ -161,7 +227,11 @@ def test_depth_consistency_reference():
     # The wall shifts 10 px (f b / z) to the left in j: 13 of the 16 sampled columns land inside.
     assert same["pixels"] == 12 * 13
     off = depth_consistency(wall, np.full((48, 64), 12.0), K, K, T, stride=4)
-    assert off["abs_rel"] == pytest.approx(2 / 12) and off["sq_rel"] == pytest.approx(4 / 12) and off["a1"] == 1.0
+    assert (
+        off["abs_rel"] == pytest.approx(2 / 12)
+        and off["sq_rel"] == pytest.approx(4 / 12)
+        and off["a1"] == 1.0
+    )
     T_far = np.eye(4)
     T_far[0, 3] = -100.0
     assert depth_consistency(wall, wall, K, K, T_far) is None  # no overlap
@@ -182,11 +252,3 @@ def test_consistency_of_true_depths_and_of_a_wrong_scale(surround_scene):
     assert mean(true) < 0.04  # what remains: occlusions between the views, nearest-pixel lookup
     for scale in (0.5, 2.0):
         assert mean(frame_consistency(scale * gt, m, frame, max_depth=80)) > 2.5 * mean(true)
-
-
-
-
-
-
-
-

@@ -10,14 +10,13 @@ import pytest
 from click.testing import CliRunner
 
 from cli import main
-from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT
+from conftest import write_variant
+from sfm_pseudo.cache import PSEUDO_DEPTH_FIELDS as FIELDS
+from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, TRACK_FIELDS
 from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo, gt_at, metrics
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.cache import PSEUDO_DEPTH_FIELDS as FIELDS, TRACK_FIELDS
 from sfm_pseudo.triangulate import TriangulateConfig, triangulate
-
-from conftest import write_variant
 
 
 @pytest.fixture(scope="module")
@@ -79,12 +78,16 @@ def test_pseudo_depth_layout_is_the_design_contract(pair_scene, pair_pseudo):
         for name in ("depth", "sigma", "angle", "reproj"):
             assert g[name].dtype == np.float32 and g[name].shape == (len(g["uv"]),)
         gate = json.loads(f.attrs["stats"])["reproj_gate_px"]
-        assert np.all(g["depth"][()] >= 0.5) and np.all(g["reproj"][()] <= gate) and 1.0 <= gate < 3.0
+        assert (
+            np.all(g["depth"][()] >= 0.5) and np.all(g["reproj"][()] <= gate) and 1.0 <= gate < 3.0
+        )
 
 
 def test_empty_image_keeps_its_group(pair_scene, tmp_path):
     extract_matches(pair_scene, tmp_path)
-    status, path, stats = triangulate(pair_scene, tmp_path, TriangulateConfig(min_depth=500, max_depth=600))
+    status, path, stats = triangulate(
+        pair_scene, tmp_path, TriangulateConfig(min_depth=500, max_depth=600)
+    )
     with h5py.File(path) as f:
         g = f[f"{load_manifest(pair_scene).frames[0].id}/CAM_FRONT_LEFT"]
         assert len(g["depth"]) == 0 and g["uv"].shape == (0, 2)
@@ -102,8 +105,10 @@ def _yaw_dst_camera(deg):
         from scipy.spatial.transform import Rotation
 
         T = np.array(doc["cameras"]["CAM_BACK_LEFT"]["T_rig_from_cam"])
-        T[:3, :3] = T[:3, :3] @ Rotation.from_euler("y", deg, degrees=True).as_matrix()  # about the camera's down axis
+        # about the camera's down axis
+        T[:3, :3] = T[:3, :3] @ Rotation.from_euler("y", deg, degrees=True).as_matrix()
         doc["cameras"]["CAM_BACK_LEFT"]["T_rig_from_cam"] = T.tolist()
+
     return edit
 
 
@@ -169,7 +174,9 @@ def test_cli_chain_and_table(pair_scene, tmp_path):
     (scene / "pseudo_depth.h5").unlink()
     res = r.invoke(main, ["evaluate-pseudo", str(pair_scene), "--out", str(tmp_path), "-j", "1"])
     assert res.exit_code == 1 and f"{pair_scene}: failed, no table" in res.output
-    assert "CAM_FRONT_LEFT-CAM_BACK_LEFT" not in res.output and (scene / "pseudo_eval.json").is_file()
+    assert (
+        "CAM_FRONT_LEFT-CAM_BACK_LEFT" not in res.output and (scene / "pseudo_eval.json").is_file()
+    )
 
 
 def test_triangulate_without_matches_fails_the_scene(pair_scene, tmp_path):
@@ -182,11 +189,27 @@ def test_triangulate_without_matches_fails_the_scene(pair_scene, tmp_path):
 def test_gamma_above_the_guided_band_of_the_matches_is_refused(pair_scene, tmp_path):
     """The cache holds only matches within the band: a wider gamma cannot be honoured."""
     r = CliRunner()
-    res = r.invoke(main, ["extract-matches", str(pair_scene), "--out", str(tmp_path), "-j", "1", "--guided-band", "4"])
+    res = r.invoke(
+        main,
+        [
+            "extract-matches",
+            str(pair_scene),
+            "--out",
+            str(tmp_path),
+            "-j",
+            "1",
+            "--guided-band",
+            "4",
+        ],
+    )
     assert res.exit_code == 0, res.output
-    res = r.invoke(main, ["triangulate", str(pair_scene), "--out", str(tmp_path), "-j", "1", "--gamma", "6"])
+    res = r.invoke(
+        main, ["triangulate", str(pair_scene), "--out", str(tmp_path), "-j", "1", "--gamma", "6"]
+    )
     assert res.exit_code == 1
     error = json.loads((tmp_path / "triangulate_report.json").read_text())["scenes"][0]["error"]
     assert "config.match.guided_band" in error and "--guided-band >= 6" in error
-    res = r.invoke(main, ["triangulate", str(pair_scene), "--out", str(tmp_path), "-j", "1", "--gamma", "3"])
+    res = r.invoke(
+        main, ["triangulate", str(pair_scene), "--out", str(tmp_path), "-j", "1", "--gamma", "3"]
+    )
     assert res.exit_code == 0, res.output

@@ -51,6 +51,13 @@ def comparator(name: str) -> str:
     return prefix + ("continued" if prefix else "continued pretraining")
 
 
+def _pretraining(comparator_name: str) -> str:
+    """The row a comparator continues ("track: continued" -> "track: pretrain")."""
+    return comparator_name.replace("continued pretraining", "pretrain").replace(
+        "continued", "pretrain"
+    )
+
+
 def markdown(header: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
     """A markdown table."""
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -91,7 +98,8 @@ def paired_gains(
     for pseudo, name in dict.fromkeys((p, n) for p, n, _ in by):
         ref = comparator(name)
         seeds = sorted(s for p, n, s in by if (p, n) == (pseudo, name) and (pseudo, ref, s) in by)
-        if name == ref or len(seeds) < 2:
+        # the comparator itself, and the pretraining both start from, are not compared
+        if name in (ref, _pretraining(ref)) or len(seeds) < 2:
             continue
         theirs, ours = (np.array([by[pseudo, n, s] for s in seeds]) for n in (ref, name))
         gain, spread = theirs - ours, max(theirs.std(), ours.std())

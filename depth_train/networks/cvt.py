@@ -30,11 +30,17 @@ class Block(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
         self.norm2 = nn.LayerNorm(dim)
-        self.mlp = nn.Sequential(nn.Linear(dim, int(dim * mlp_ratio)), nn.GELU(), nn.Linear(int(dim * mlp_ratio), dim))
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, int(dim * mlp_ratio)), nn.GELU(), nn.Linear(int(dim * mlp_ratio), dim)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, T, C)
         B, T, C = x.shape
-        q, k, v = self.qkv(self.norm1(x)).view(B, T, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
+        q, k, v = (
+            self.qkv(self.norm1(x))
+            .view(B, T, 3, self.heads, C // self.heads)
+            .permute(2, 0, 3, 1, 4)
+        )
         attn = F.scaled_dot_product_attention(q, k, v)  # (B, heads, T, C / heads)
         x = x + self.proj(attn.transpose(1, 2).reshape(B, T, C))
         return x + self.mlp(self.norm2(x))
@@ -51,7 +57,8 @@ class DepthwisePatchExpand(nn.Module):
     def __init__(self, channels: int, stride: tuple[int, int]):
         super().__init__()
         self.stride = stride
-        ref = nn.ConvTranspose2d(channels, channels, stride, stride, groups=channels)  # its initialisation
+        # its initialisation
+        ref = nn.ConvTranspose2d(channels, channels, stride, stride, groups=channels)
         self.weight = nn.Parameter(ref.weight.detach()[:, 0].clone())  # (C, sh, sw)
         self.bias = nn.Parameter(ref.bias.detach().clone())
 
@@ -72,8 +79,16 @@ class DepthwisePatchExpand(nn.Module):
 class CrossViewTransformer(nn.Module):
     """(B*N, C, H, W) -> (B*N, C, H, W), mixing information across the N views."""
 
-    def __init__(self, channels: int, num_views: int, size: tuple[int, int], grid: tuple[int, int],
-                 depth: int = 8, heads: int = 8, mlp_ratio: float = 2.0):
+    def __init__(
+        self,
+        channels: int,
+        num_views: int,
+        size: tuple[int, int],
+        grid: tuple[int, int],
+        depth: int = 8,
+        heads: int = 8,
+        mlp_ratio: float = 2.0,
+    ):
         super().__init__()
         H, W = size
         h, w = grid
@@ -81,8 +96,10 @@ class CrossViewTransformer(nn.Module):
             raise ValueError(f"level size {H}x{W} is not a multiple of the CVT grid {h}x{w}")
         self.num_views, self.grid = num_views, grid
         sh, sw = H // h, W // w
-        self.down = nn.Sequential(nn.Conv2d(channels, channels, (sh, sw), (sh, sw), groups=channels),
-                                  nn.Conv2d(channels, channels, 1))
+        self.down = nn.Sequential(
+            nn.Conv2d(channels, channels, (sh, sw), (sh, sw), groups=channels),
+            nn.Conv2d(channels, channels, 1),
+        )
         self.pe_view = nn.Parameter(torch.zeros(num_views, channels))
         self.pe_row = nn.Parameter(torch.zeros(h, channels))
         self.pe_col = nn.Parameter(torch.zeros(w, channels))
@@ -90,7 +107,9 @@ class CrossViewTransformer(nn.Module):
             nn.init.trunc_normal_(p, std=0.02)
         self.blocks = nn.Sequential(*[Block(channels, heads, mlp_ratio) for _ in range(depth)])
         self.norm = nn.LayerNorm(channels)
-        self.up = nn.Sequential(nn.Conv2d(channels, channels, 1), DepthwisePatchExpand(channels, (sh, sw)))
+        self.up = nn.Sequential(
+            nn.Conv2d(channels, channels, 1), DepthwisePatchExpand(channels, (sh, sw))
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         BN, C, H, W = x.shape
@@ -100,7 +119,12 @@ class CrossViewTransformer(nn.Module):
         y = self.down(x)  # (B*N, C, h, w)
         # (B*N, C, h, w) -> (B, N, h, w, C): views are contiguous blocks of the batch.
         tokens = y.view(B, N, C, h, w).permute(0, 1, 3, 4, 2)
-        tokens = tokens + self.pe_view[None, :, None, None] + self.pe_row[None, None, :, None] + self.pe_col[None, None, None]
+        tokens = (
+            tokens
+            + self.pe_view[None, :, None, None]
+            + self.pe_row[None, None, :, None]
+            + self.pe_col[None, None, None]
+        )
         tokens = self.norm(self.blocks(tokens.reshape(B, N * h * w, C)))
         y = tokens.view(B, N, h, w, C).permute(0, 1, 4, 2, 3).reshape(BN, C, h, w)
         pointwise, expand = self.up

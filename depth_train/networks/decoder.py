@@ -22,7 +22,8 @@ class ConvBlock(nn.Module):
 
 
 class DepthDecoder(nn.Module):
-    """Encoder features (5 levels) -> {scale: sigmoid disparity (B, 1, H / 2^scale, W / 2^scale)}."""
+    """Encoder features (5 levels) -> {scale: sigmoid disparity (B, 1, H / 2^scale, W /
+    2^scale)}."""
 
     def __init__(self, encoder_channels=(64, 64, 128, 256, 512), scales=(0, 1, 2, 3)):
         super().__init__()
@@ -34,8 +35,12 @@ class DepthDecoder(nn.Module):
             self.up0.append(ConvBlock(cin, DECODER_CHANNELS[i]))
             skip = encoder_channels[i - 1] if i > 0 else 0
             self.up1.append(ConvBlock(DECODER_CHANNELS[i] + skip, DECODER_CHANNELS[i]))
-        self.disp = nn.ModuleDict({str(s): nn.Conv2d(DECODER_CHANNELS[s], 1, 3, padding=1, padding_mode="reflect")
-                                   for s in self.scales})
+        self.disp = nn.ModuleDict(
+            {
+                str(s): nn.Conv2d(DECODER_CHANNELS[s], 1, 3, padding=1, padding_mode="reflect")
+                for s in self.scales
+            }
+        )
 
     def init_depth(self, depth: float, min_depth: float, max_depth: float) -> None:
         """Start from a plausible depth instead of disparity 0.5 (= about 2 min_depth): with a

@@ -21,10 +21,15 @@ class PoseDecoder(nn.Module):
 
     def __init__(self, channels: int = 512):
         super().__init__()
-        self.net = nn.Sequential(nn.Conv2d(channels, 256, 1), nn.ReLU(inplace=True),
-                                 nn.Conv2d(256, 256, 3, padding=1), nn.ReLU(inplace=True),
-                                 nn.Conv2d(256, 256, 3, padding=1), nn.ReLU(inplace=True),
-                                 nn.Conv2d(256, 6, 1))
+        self.net = nn.Sequential(
+            nn.Conv2d(channels, 256, 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(256, 256, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(256, 256, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(256, 6, 1),
+        )
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = 0.01 * self.net(x).mean(dim=(2, 3))  # small initial motions, as in Monodepth2
@@ -38,8 +43,11 @@ class PoseNetwork(nn.Module):
         self.encoder = ResNetEncoder(encoder_depth, num_input_images=2)
         self.decoder = PoseDecoder()
 
-    def forward(self, target: torch.Tensor, source: torch.Tensor, rig_from_cam: torch.Tensor) -> torch.Tensor:
-        """target, source (B, N, 3, H, W); rig_from_cam (B, N, 4, 4) -> source_from_target (B, N, 4, 4).
+    def forward(
+        self, target: torch.Tensor, source: torch.Tensor, rig_from_cam: torch.Tensor
+    ) -> torch.Tensor:
+        """target, source (B, N, 3, H, W); rig_from_cam (B, N, 4, 4) -> source_from_target (B, N, 4,
+        4).
 
         The result maps points in each camera's frame at the target time into the same
         camera's frame at the source time.

@@ -29,7 +29,9 @@ class BasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(cout)
         self.downsample = None
         if stride != 1 or cin != cout:
-            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+            self.downsample = nn.Sequential(
+                nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout)
+            )
 
     def forward(self, x):
         identity = x if self.downsample is None else self.downsample(x)
@@ -51,11 +53,17 @@ class ResNetEncoder(nn.Module):
         self.maxpool = nn.MaxPool2d(3, 2, 1)
         cin = 64
         for k, (cout, n) in enumerate(zip(CHANNELS[1:], LAYERS[depth]), start=1):
-            blocks = [BasicBlock(cin, cout, 1 if k == 1 else 2)] + [BasicBlock(cout, cout) for _ in range(n - 1)]
+            blocks = [BasicBlock(cin, cout, 1 if k == 1 else 2)] + [
+                BasicBlock(cout, cout) for _ in range(n - 1)
+            ]
             setattr(self, f"layer{k}", nn.Sequential(*blocks))
             cin = cout
-        self.register_buffer("mean", torch.tensor(MEAN * num_input_images).view(1, -1, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(STD * num_input_images).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer(
+            "mean", torch.tensor(MEAN * num_input_images).view(1, -1, 1, 1), persistent=False
+        )
+        self.register_buffer(
+            "std", torch.tensor(STD * num_input_images).view(1, -1, 1, 1), persistent=False
+        )
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
@@ -82,5 +90,7 @@ def load_encoder_weights(encoder: ResNetEncoder, path: str | Path) -> None:
         state["conv1.weight"] = torch.cat([state["conv1.weight"]] * k, 1) / k
     missing, unexpected = encoder.load_state_dict(state, strict=False)
     if missing or unexpected:
-        raise ValueError(f"{path}: not a torchvision ResNet state dict of this depth "
-                         f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+        raise ValueError(
+            f"{path}: not a torchvision ResNet state dict of this depth "
+            f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )

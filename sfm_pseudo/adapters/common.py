@@ -15,8 +15,9 @@ from ..manifest import load_manifest, scene_name_problem
 from ..owned import check_replaceable, record
 
 
-def write_manifests(out: Path, docs: list[dict], source: Path, *, overwrite: bool = False
-                    ) -> tuple[list[Path], list[str]]:
+def write_manifests(
+    out: Path, docs: list[dict], source: Path, *, overwrite: bool = False
+) -> tuple[list[Path], list[str]]:
     """Write OUT/<scene>.json for every manifest document, all or nothing.
 
     A manifest already at OUT/<scene>.json is replaced only when this tool wrote it and nobody
@@ -50,8 +51,11 @@ def write_manifests(out: Path, docs: list[dict], source: Path, *, overwrite: boo
             images = [p for fr in m.frames for p in fr.images.values()]
             absent = sum(not p.is_file() for p in images)
             if absent:
-                notes.append(f"{final.name}: {absent} of {len(images)} image files are absent under {m.image_root} "
-                             "(extract-matches needs them)")
+                notes.append(
+                    f"{final.name}: {absent} of {len(images)} image files are absent under "
+                    f"{m.image_root} "
+                    "(extract-matches needs them)"
+                )
         for tmp, final in staged:
             os.replace(tmp, final)
         record(finals, out)
@@ -74,7 +78,9 @@ def pose_matrix(qw: float, qx: float, qy: float, qz: float, t) -> np.ndarray:
 
 
 def _numbers(values, n: int, what: str) -> np.ndarray:
-    if isinstance(values, (str, bytes)) or any(isinstance(v, (bool, str)) for v in np.atleast_1d(values)):
+    if isinstance(values, (str, bytes)) or any(
+        isinstance(v, (bool, str)) for v in np.atleast_1d(values)
+    ):
         raise ValueError(f"{what} must be {n} numbers")
     try:
         a = np.asarray(values, dtype=np.float64)
@@ -141,7 +147,9 @@ def ring_chain(order: list[str], present: set[str]) -> tuple[list[str], bool]:
     return max(chains, key=len), False
 
 
-def image_root_for(scene_dir: Path, out_dir: Path, *, dataset_root: Path, root_var: str | None) -> str:
+def image_root_for(
+    scene_dir: Path, out_dir: Path, *, dataset_root: Path, root_var: str | None
+) -> str:
     """image_root of a manifest written to out_dir for a scene in scene_dir.
 
     Relative to the manifest folder; with root_var "NAME" (or "NAME=DIR"),
@@ -156,8 +164,11 @@ def image_root_for(scene_dir: Path, out_dir: Path, *, dataset_root: Path, root_v
         root_var, var_dir = root_var.split("=", 1)
         dataset_root = Path(var_dir).resolve()
     if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", root_var):
-        raise InputError(root_var, "--root-var", "not an environment variable name (letters, digits, '_'; not "
-                         "starting with a digit)")
+        raise InputError(
+            root_var,
+            "--root-var",
+            "not an environment variable name (letters, digits, '_'; not starting with a digit)",
+        )
     default = Path(os.path.relpath(dataset_root, Path(out_dir).resolve())).as_posix()
     inside = Path(os.path.relpath(scene_dir, dataset_root)).as_posix()
     return f"${{{root_var}:-{default}}}/{inside}"

@@ -21,21 +21,41 @@ import numpy as np
 
 from ..errors import InputError
 from ..manifest import manifest_dict
-from .common import at, guarded, image_root_for, pose_matrix, positive_int, ring_chain, write_manifests
+from .common import (
+    at,
+    guarded,
+    image_root_for,
+    pose_matrix,
+    positive_int,
+    ring_chain,
+    write_manifests,
+)
 
 RING = ["CAMERA_01", "CAMERA_05", "CAMERA_07", "CAMERA_09", "CAMERA_08", "CAMERA_06"]
 SPLITS = {"train": "0", "val": "1", "test": "2"}
 
 
-def convert_ddad(src: Path, out: Path, *, split: str | None = None, masks: Path | None = None,
-                 root_var: str | None = None, notes: list[str] | None = None, overwrite: bool = False) -> list[Path]:
+def convert_ddad(
+    src: Path,
+    out: Path,
+    *,
+    split: str | None = None,
+    masks: Path | None = None,
+    root_var: str | None = None,
+    notes: list[str] | None = None,
+    overwrite: bool = False,
+) -> list[Path]:
     """Write OUT/<scene>.json for every scene of SRC (of `split`, when given), all or nothing;
     returns the paths. `notes` (when given) receives the scenes whose image files are absent.
     overwrite: replace manifests that this tool did not write or that were edited since."""
     src, out = Path(src), Path(out)
     scene_files, dataset_root = _scene_files(src, split)
-    docs = [guarded(f, _scene_manifest, f, out, dataset_root=dataset_root, masks=masks, root_var=root_var)
-            for f in scene_files]
+    docs = [
+        guarded(
+            f, _scene_manifest, f, out, dataset_root=dataset_root, masks=masks, root_var=root_var
+        )
+        for f in scene_files
+    ]
     paths, absent = write_manifests(out, docs, src, overwrite=overwrite)
     if notes is not None:
         notes += absent
@@ -57,8 +77,12 @@ def _scene_files(src: Path, split: str | None) -> tuple[list[Path], Path]:
         if not datasets:
             scenes = sorted(src.glob("scene_*.json"))
             if not scenes:
-                raise InputError(src, "", "neither a DGP dataset (scene_dataset*.json) nor a scene folder "
-                                          "(scene_<hash>.json)")
+                raise InputError(
+                    src,
+                    "",
+                    "neither a DGP dataset (scene_dataset*.json) nor a scene folder "
+                    "(scene_<hash>.json)",
+                )
             return scenes[-1:], src.parent
         src = datasets[0]
     doc = _read_json(src)
@@ -77,8 +101,9 @@ def _scene_files(src: Path, split: str | None) -> tuple[list[Path], Path]:
     return files, src.parent.resolve()
 
 
-def _scene_manifest(scene_file: Path, out: Path, *, dataset_root: Path, masks: Path | None,
-                    root_var: str | None) -> dict:
+def _scene_manifest(
+    scene_file: Path, out: Path, *, dataset_root: Path, masks: Path | None, root_var: str | None
+) -> dict:
     scene_dir = scene_file.parent
     scene = _read_json(scene_file)
     if not isinstance(scene, dict):
@@ -87,16 +112,24 @@ def _scene_manifest(scene_file: Path, out: Path, *, dataset_root: Path, masks: P
     samples = scene.get("samples", [])
     if not samples:
         raise InputError(scene_file, "samples", "no samples")
-    calib_path = scene_dir / "calibration" / f"{at(samples[0], 'calibration_key', scene_file, 'samples[0]')}.json"
+    calib_path = (
+        scene_dir
+        / "calibration"
+        / f"{at(samples[0], 'calibration_key', scene_file, 'samples[0]')}.json"
+    )
     calib = _read_json(calib_path)
     names = at(calib, "names", calib_path)
-    extr = {n: _pose(e, calib_path, f"extrinsics[{k}]")
-            for k, (n, e) in enumerate(zip(names, at(calib, "extrinsics", calib_path)))}
+    extr = {
+        n: _pose(e, calib_path, f"extrinsics[{k}]")
+        for k, (n, e) in enumerate(zip(names, at(calib, "extrinsics", calib_path)))
+    }
     intr = dict(zip(names, at(calib, "intrinsics", calib_path)))
     frames, sizes = [], {}
     for i, sample in enumerate(samples):
         if sample.get("calibration_key") != samples[0]["calibration_key"]:
-            raise InputError(scene_file, f"samples[{i}].calibration_key", "calibration changes within a scene")
+            raise InputError(
+                scene_file, f"samples[{i}].calibration_key", "calibration changes within a scene"
+            )
         frames.append(_frame(sample, data, extr, sizes, scene_file, i))
     frames.sort(key=lambda f: f["id"])
     cams = sorted(sizes)
@@ -107,17 +140,28 @@ def _scene_manifest(scene_file: Path, out: Path, *, dataset_root: Path, masks: P
         if name not in intr or name not in extr:
             raise InputError(calib_path, "names", f"no calibration for camera {name}")
         c = intr[name]
-        fx, fy, cx, cy = (at(c, k, calib_path, f"intrinsics[{name}]") for k in ("fx", "fy", "cx", "cy"))
+        fx, fy, cx, cy = (
+            at(c, k, calib_path, f"intrinsics[{name}]") for k in ("fx", "fy", "cx", "cy")
+        )
         cameras[name] = {
-            "width": sizes[name][0], "height": sizes[name][1],
+            "width": sizes[name][0],
+            "height": sizes[name][1],
             "K": [[fx, c.get("skew", 0.0), cx], [0.0, fy, cy], [0.0, 0.0, 1.0]],
-            "distortion": _distortion(c), "T_rig_from_cam": extr[name]}
+            "distortion": _distortion(c),
+            "T_rig_from_cam": extr[name],
+        }
         mask = _mask_for(masks, name)
         if mask is not None:
             cameras[name]["mask"] = Path(os.path.relpath(mask, scene_dir)).as_posix()
     return manifest_dict(
-        dataset="ddad", scene=scene_dir.name, cameras=cameras, ring=ring, frames=frames, ring_closed=closed,
-        image_root=image_root_for(scene_dir, out, dataset_root=dataset_root, root_var=root_var))
+        dataset="ddad",
+        scene=scene_dir.name,
+        cameras=cameras,
+        ring=ring,
+        frames=frames,
+        ring_closed=closed,
+        image_root=image_root_for(scene_dir, out, dataset_root=dataset_root, root_var=root_var),
+    )
 
 
 def _pose(p: dict, file: Path, where: str) -> np.ndarray:
@@ -140,33 +184,53 @@ def _frame(sample: dict, data: dict, extr: dict, sizes: dict, scene_file: Path, 
         if "image" in datum:
             img, where = datum["image"], f"{where}.datum.image"
             images[name] = at(img, "filename", scene_file, where)
-            world_from_cam[name] = _pose(at(img, "pose", scene_file, where), scene_file, f"{where}.pose")
-            sizes.setdefault(name, tuple(positive_int(at(img, k, scene_file, where), scene_file, f"{where}.{k}")
-                                         for k in ("width", "height")))
+            world_from_cam[name] = _pose(
+                at(img, "pose", scene_file, where), scene_file, f"{where}.pose"
+            )
+            sizes.setdefault(
+                name,
+                tuple(
+                    positive_int(at(img, k, scene_file, where), scene_file, f"{where}.{k}")
+                    for k in ("width", "height")
+                ),
+            )
         elif "point_cloud" in datum:
             pc, where = datum["point_cloud"], f"{where}.datum.point_cloud"
-            lidar = {"path": at(pc, "filename", scene_file, where), "format": "dgp-npz",
-                     "T_world_from_lidar": _pose(at(pc, "pose", scene_file, where), scene_file, f"{where}.pose"),
-                     "T_rig_from_lidar": extr.get(name, np.eye(4))}
+            lidar = {
+                "path": at(pc, "filename", scene_file, where),
+                "format": "dgp-npz",
+                "T_world_from_lidar": _pose(
+                    at(pc, "pose", scene_file, where), scene_file, f"{where}.pose"
+                ),
+                "T_rig_from_lidar": extr.get(name, np.eye(4)),
+            }
     if not images:
         raise InputError(scene_file, f"samples[{i}]", "no camera datum")
     ref = images["CAMERA_01"] if "CAMERA_01" in images else images[sorted(images)[0]]
     fid = Path(ref).stem  # the image timestamp, 100 ns units: stable across runs
-    frame = {"id": fid, "timestamp": int(fid) * 1e-7 if fid.isdigit() else None, "images": images,
-             "T_world_from_cam": world_from_cam}
+    frame = {
+        "id": fid,
+        "timestamp": int(fid) * 1e-7 if fid.isdigit() else None,
+        "images": images,
+        "T_world_from_cam": world_from_cam,
+    }
     if lidar is not None:
         frame["lidar"] = lidar
-        frame["T_world_from_rig"] = lidar["T_world_from_lidar"] @ np.linalg.inv(lidar["T_rig_from_lidar"])
+        frame["T_world_from_rig"] = lidar["T_world_from_lidar"] @ np.linalg.inv(
+            lidar["T_rig_from_lidar"]
+        )
     return frame
 
 
 def _distortion(c: dict):
-    """OpenCV-order coefficients (k1, k2, p1, p2, k3) when the calibration gives any; else pinhole."""
+    """OpenCV-order coefficients (k1, k2, p1, p2, k3) when the calibration gives any; else
+    pinhole."""
     coeffs = [float(c.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3")]
     return {"model": "OPENCV", "coeffs": coeffs} if any(coeffs) else None
 
 
-MASK_SETS = "mask_idx_dict.pkl"  # VFDepth's {DDAD scene index: mask set}, beside the set folders 0/, 1/, ...
+# VFDepth's {DDAD scene index: mask set}, beside the set folders 0/, 1/, ...
+MASK_SETS = "mask_idx_dict.pkl"
 
 
 def _mask_folder(masks: Path | None, scene_dir: Path) -> Path | None:
@@ -178,14 +242,22 @@ def _mask_folder(masks: Path | None, scene_dir: Path) -> Path | None:
     index = Path(masks) / MASK_SETS
     sets = _read_mask_sets(index)
     if not scene_dir.name.isdigit():
-        raise InputError(index, "", f"scene folder '{scene_dir.name}' is not a DDAD scene index (000000-000199), so "
-                         f"its mask set is unknown: pass one set's folder instead, e.g. --masks {Path(masks) / '0'}")
+        raise InputError(
+            index,
+            "",
+            f"scene folder '{scene_dir.name}' is not a DDAD scene index (000000-000199), so "
+            "its mask set is unknown: pass one set's folder instead, e.g. --masks "
+            f"{Path(masks) / '0'}",
+        )
     if int(scene_dir.name) not in sets:
         raise InputError(index, str(int(scene_dir.name)), "no mask set for this scene")
     folder = Path(masks) / str(sets[int(scene_dir.name)])
     if not folder.is_dir():
-        raise InputError(index, str(int(scene_dir.name)), f"names mask set {sets[int(scene_dir.name)]}, but {folder} "
-                         "is not a folder")
+        raise InputError(
+            index,
+            str(int(scene_dir.name)),
+            f"names mask set {sets[int(scene_dir.name)]}, but {folder} is not a folder",
+        )
     return folder
 
 
@@ -202,7 +274,9 @@ def _read_mask_sets(path: Path) -> dict[int, int]:
             sets = Plain(f).load()
     except (OSError, pickle.UnpicklingError, EOFError, ValueError) as exc:
         raise InputError(path, "", f"not a readable pickled dict ({exc})") from None
-    if not isinstance(sets, dict) or not all(isinstance(k, int) and isinstance(v, int) for k, v in sets.items()):
+    if not isinstance(sets, dict) or not all(
+        isinstance(k, int) and isinstance(v, int) for k, v in sets.items()
+    ):
         raise InputError(path, "", "expected a dict {scene index (int): mask set (int)}")
     return sets
 

@@ -30,18 +30,37 @@ from ..manifest import manifest_dict
 from ..owned import check_replaceable, record
 from .common import at, guarded, image_root_for, pose_matrix, write_manifests
 
-RING = ["front_camera", "front_left_camera", "left_camera", "back_camera", "right_camera", "front_right_camera"]
+RING = [
+    "front_camera",
+    "front_left_camera",
+    "left_camera",
+    "back_camera",
+    "right_camera",
+    "front_right_camera",
+]
 
 
-def convert_pandaset(src: Path, out: Path, *, root_var: str | None = None, notes: list[str] | None = None,
-                     overwrite: bool = False) -> list[Path]:
+def convert_pandaset(
+    src: Path,
+    out: Path,
+    *,
+    root_var: str | None = None,
+    notes: list[str] | None = None,
+    overwrite: bool = False,
+) -> list[Path]:
     """Write OUT/<sequence>.json (and OUT/lidar/<sequence>/NN.npy) for every sequence under SRC;
     returns the manifest paths. A file of OUT that this tool did not write is refused (InputError)
     before anything is written, unless `overwrite`."""
     src, out = Path(src).resolve(), Path(out)
-    seqs = [src] if (src / "camera").is_dir() else sorted(p for p in src.iterdir() if (p / "camera").is_dir())
+    seqs = (
+        [src]
+        if (src / "camera").is_dir()
+        else sorted(p for p in src.iterdir() if (p / "camera").is_dir())
+    )
     if not seqs:
-        raise InputError(src, "", "neither a PandaSet sequence (camera/, lidar/) nor a folder of sequences")
+        raise InputError(
+            src, "", "neither a PandaSet sequence (camera/, lidar/) nor a folder of sequences"
+        )
     root = src if seqs != [src] else src.parent
     scenes = [guarded(s, _sequence, s, out, dataset_root=root, root_var=root_var) for s in seqs]
     clouds = {path: pkl for _, sweeps in scenes for path, pkl in sweeps.items()}
@@ -72,42 +91,71 @@ def _poses(path: Path, n: int | None = None) -> list[np.ndarray]:
     for i, p in enumerate(doc):
         h, t = at(p, "heading", path, f"[{i}]"), at(p, "position", path, f"[{i}]")
         try:
-            out.append(pose_matrix(*(at(h, k, path, f"[{i}].heading") for k in "wxyz"),
-                                   [at(t, k, path, f"[{i}].position") for k in "xyz"]))
+            out.append(
+                pose_matrix(
+                    *(at(h, k, path, f"[{i}].heading") for k in "wxyz"),
+                    [at(t, k, path, f"[{i}].position") for k in "xyz"],
+                )
+            )
         except ValueError as exc:
             raise InputError(path, f"[{i}]", str(exc)) from None
     return out
 
 
-def _sequence(seq: Path, out: Path, *, dataset_root: Path, root_var: str | None) -> tuple[dict, dict]:
+def _sequence(
+    seq: Path, out: Path, *, dataset_root: Path, root_var: str | None
+) -> tuple[dict, dict]:
     """(the manifest document, {OUT/lidar/<scene>/NN.npy: its source .pkl.gz})."""
     names = [n for n in RING if (seq / "camera" / n).is_dir()]
     if len(names) < 2:
         raise InputError(seq / "camera", "", f"fewer than two of the cameras {', '.join(RING)}")
-    frame_ids = sorted(p.name[:-len(".pkl.gz")] for p in (seq / "lidar").glob("*.pkl.gz"))
+    frame_ids = sorted(p.name[: -len(".pkl.gz")] for p in (seq / "lidar").glob("*.pkl.gz"))
     if not frame_ids:
         raise InputError(seq / "lidar", "", "no NN.pkl.gz sweeps")
     lidar_poses = _poses(seq / "lidar" / "poses.json", len(frame_ids))
-    times = _read_json(seq / "meta" / "timestamps.json") if (seq / "meta" / "timestamps.json").is_file() else None
+    times = (
+        _read_json(seq / "meta" / "timestamps.json")
+        if (seq / "meta" / "timestamps.json").is_file()
+        else None
+    )
     scene = seq.name
     cameras, cam_poses = {}, {}
     for name in names:
         d = seq / "camera" / name
         cam_poses[name] = _poses(d / "poses.json", len(frame_ids))
-        cameras[name] = _camera(d, name, frame_ids[0], lidar_poses, cam_poses[name][:len(frame_ids)])
+        cameras[name] = _camera(
+            d, name, frame_ids[0], lidar_poses, cam_poses[name][: len(frame_ids)]
+        )
     image_root = image_root_for(seq, out, dataset_root=dataset_root, root_var=root_var)
     clouds, frames = {}, []
     for i, fid in enumerate(frame_ids):
         npy = out / "lidar" / scene / f"{fid}.npy"
         clouds[npy] = seq / "lidar" / f"{fid}.pkl.gz"
-        frames.append({
-            "id": fid, "timestamp": float(times[i]) if isinstance(times, list) and i < len(times) else None,
-            "images": {n: f"camera/{n}/{fid}.jpg" for n in names},
-            "T_world_from_rig": lidar_poses[i], "T_world_from_cam": {n: cam_poses[n][i] for n in names},
-            "lidar": {"path": Path(os.path.relpath(npy.resolve(), seq)).as_posix(), "format": "npy",
-                      "T_world_from_lidar": np.eye(4)}})
-    doc = manifest_dict(dataset="pandaset", scene=scene, cameras=cameras, ring=names, frames=frames,
-                        ring_closed=len(names) == len(RING), image_root=image_root)
+        frames.append(
+            {
+                "id": fid,
+                "timestamp": float(times[i])
+                if isinstance(times, list) and i < len(times)
+                else None,
+                "images": {n: f"camera/{n}/{fid}.jpg" for n in names},
+                "T_world_from_rig": lidar_poses[i],
+                "T_world_from_cam": {n: cam_poses[n][i] for n in names},
+                "lidar": {
+                    "path": Path(os.path.relpath(npy.resolve(), seq)).as_posix(),
+                    "format": "npy",
+                    "T_world_from_lidar": np.eye(4),
+                },
+            }
+        )
+    doc = manifest_dict(
+        dataset="pandaset",
+        scene=scene,
+        cameras=cameras,
+        ring=names,
+        frames=frames,
+        ring_closed=len(names) == len(RING),
+        image_root=image_root,
+    )
     return doc, clouds
 
 
@@ -119,8 +167,13 @@ def _camera(d: Path, name: str, first: str, lidar_poses: list, cam_poses: list) 
     T = np.eye(4)
     T[:3, :3] = Rotation.from_matrix([p[:3, :3] for p in rig_from_cam]).mean().as_matrix()
     T[:3, 3] = np.mean([p[:3, 3] for p in rig_from_cam], axis=0)
-    return {"width": img[0], "height": img[1], "K": [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]],
-            "distortion": None, "T_rig_from_cam": T}
+    return {
+        "width": img[0],
+        "height": img[1],
+        "K": [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]],
+        "distortion": None,
+        "T_rig_from_cam": T,
+    }
 
 
 def _image_size(path: Path) -> tuple[int, int]:
@@ -136,12 +189,16 @@ def _write_points(pkl: Path, npy: Path) -> None:
     try:
         import pandas as pd
     except ImportError:
-        raise InputError(pkl, "", "reading PandaSet's LiDAR needs pandas: pip install 'sfm-pseudo[pandaset]'") from None
+        raise InputError(
+            pkl, "", "reading PandaSet's LiDAR needs pandas: pip install 'sfm-pseudo[pandaset]'"
+        ) from None
     try:
         df = pd.read_pickle(pkl)
         pts = df[["x", "y", "z"]].to_numpy(np.float32)
     except Exception as exc:  # pandas raises many kinds for a file that is not its pickle
-        raise InputError(pkl, "x, y, z", f"not a PandaSet LiDAR DataFrame ({type(exc).__name__}: {exc})") from None
+        raise InputError(
+            pkl, "x, y, z", f"not a PandaSet LiDAR DataFrame ({type(exc).__name__}: {exc})"
+        ) from None
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     npy.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(npy) as tmp:
