@@ -29,11 +29,8 @@ import click  # noqa: E402
 from depth_train.config import PRESETS as TRAIN
 from depth_train.config import TrainConfig
 from sfm_pseudo import __version__  # noqa: E402
-from sfm_pseudo.calibrate import CalibrateConfig  # noqa: E402
+from sfm_pseudo.config import EXTRACT_PRESETS, TRIANGULATE_PRESETS, CalibrateConfig, EvalConfig
 from sfm_pseudo.errors import InputError  # noqa: E402
-from sfm_pseudo.evaluate_pseudo import EvalConfig  # noqa: E402
-from sfm_pseudo.extract_matches import PRESETS as EXTRACT_PRESETS  # noqa: E402
-
 from sfm_pseudo.options import (
     Both,
     FiniteRange,
@@ -43,7 +40,6 @@ from sfm_pseudo.options import (
     configure,
     set_option,
 )
-from sfm_pseudo.triangulate import PRESETS as TRIANGULATE_PRESETS  # noqa: E402
 
 # default first
 EXTRACT = {"overlap": EXTRACT_PRESETS["overlap"], "paper": EXTRACT_PRESETS["paper"]}

@@ -38,13 +38,13 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from common import machine, replace_block, write_markdown  # noqa: E402
 from sfm_pseudo.cache import calibration_path  # noqa: E402
 from sfm_pseudo.calibrate import calibrate  # noqa: E402
-from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo  # noqa: E402
-from sfm_pseudo.extract_matches import PRESETS as EXTRACT  # noqa: E402
+from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
+from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE
+from sfm_pseudo.config import EvalConfig
+from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
-
 from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic, read_truth, stereo_rig
-from sfm_pseudo.triangulate import PRESETS as TRIANGULATE  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
 
 RIGS = {

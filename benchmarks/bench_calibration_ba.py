@@ -33,7 +33,8 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from calib_util import aligned_errors_deg, rig_scene  # noqa: E402
 from common import machine, write_markdown  # noqa: E402
-from sfm_pseudo.calibrate import CalibrateConfig, solve  # noqa: E402
+from sfm_pseudo.calibrate import solve
+from sfm_pseudo.config import CalibrateConfig
 from sfm_pseudo.tracks import connected_tracks, triangulate_tracks  # noqa: E402
 
 

@@ -25,10 +25,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sfm_pseudo.extract_matches import ExtractConfig, extract_matches  # noqa: E402
-from sfm_pseudo.features import SiftConfig  # noqa: E402
+from sfm_pseudo.config import ExtractConfig, MatchConfig, SiftConfig
+from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import expand_root  # noqa: E402
-from sfm_pseudo.matching import MatchConfig  # noqa: E402
 from sfm_pseudo.parallel import run_scenes  # noqa: E402
 
 

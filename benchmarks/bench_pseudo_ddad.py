@@ -23,10 +23,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo  # noqa: E402
-from sfm_pseudo.extract_matches import PRESETS as EXTRACT  # noqa: E402
+from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
+from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE
+from sfm_pseudo.config import EvalConfig
+from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
-from sfm_pseudo.triangulate import PRESETS as TRIANGULATE  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
 
 ROWS = [

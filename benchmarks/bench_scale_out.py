@@ -19,10 +19,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from sfm_pseudo.extract_matches import ExtractConfig
+from sfm_pseudo.config import ExtractConfig, TriangulateConfig
 from sfm_pseudo.run import RunOptions, run_stage
 from sfm_pseudo.synthetic import make_synthetic
-from sfm_pseudo.triangulate import TriangulateConfig
 
 DATASETS = {  # training images, and pixels per image relative to 1936x1216
     "DDAD (train, 1936x1216)": (12_650 * 6, 1.0),

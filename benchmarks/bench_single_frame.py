@@ -37,13 +37,13 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sfm_pseudo.cache import MATCHES_FORMAT, matches_path, open_cache  # noqa: E402
-from sfm_pseudo.calibrate import CalibrateConfig, calibrate  # noqa: E402
-from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo  # noqa: E402
-from sfm_pseudo.extract_matches import PRESETS as EXTRACT  # noqa: E402
+from sfm_pseudo.calibrate import calibrate
+from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
+from sfm_pseudo.config import CalibrateConfig, EvalConfig
+from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.synthetic import Miscalibration, make_synthetic, read_truth  # noqa: E402
-
 from sfm_pseudo.tracks import (
     SPATIAL,
     SampsonResiduals,

@@ -51,13 +51,13 @@ from depth_train.config import ModelConfig, TrainConfig  # noqa: E402
 from depth_train.train import Trainer  # noqa: E402
 from recipe import degrade, report, rows  # noqa: E402
 from sfm_pseudo.cache import pseudo_depth_path  # noqa: E402
+from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
+from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE
 from sfm_pseudo.errors import InputError  # noqa: E402
-from sfm_pseudo.extract_matches import PRESETS as EXTRACT  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.options import apply_assignments, assignments  # noqa: E402
 from sfm_pseudo.run import RunOptions, run_stage  # noqa: E402
 from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
-from sfm_pseudo.triangulate import PRESETS as TRIANGULATE  # noqa: E402
 
 # Four streets: at the same number of steps, two streets of 8 frames generalise to a third at
 # held-out scale 1.10-1.25 (pretraining, track loss, seed 0), four of 5 frames at 1.04-1.12.

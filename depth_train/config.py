@@ -20,26 +20,47 @@ PRECISIONS = ("fp32", "bf16")
 
 @dataclass(frozen=True)
 class ModelConfig:
+    """The depth and pose networks (SurroundDepth's, docs/training.md).
+
+    Args:
+        num_views: cameras of the rig, one image each per sample.
+        height: input height, px, a multiple of 32 and >= 64.
+        width: input width, px, a multiple of 32 and >= 64.
+        encoder_depth: ResNet depth of the depth encoder, 18 or 34 (the recipe: 34, ImageNet
+            weights via TrainConfig.encoder_weights).
+        cvt: the cross-view transformer over the tokens of all views at each level.
+        cvt_levels: the encoder levels (0-4) that get one.
+        cvt_depth: transformer blocks per level (the paper's 8).
+        cvt_head_dim: channels per attention head (heads = channels / this; ViT's 64).
+        cvt_grid: the token grid (rows, columns); None = the 1/32 grid of the input.
+        min_depth: the nearest depth the head can output, m.
+        max_depth: the farthest, m.
+        focal_scale: depth *= fx' / focal_scale, fx' the focal length at a 640 px wide input
+            (the recipe's 500 px at its 640x384): cameras of other focal lengths share one
+            disparity-to-depth map, and the range does not change with the training size;
+            None = no focal scaling.
+        init_depth: None = the recipe's start (disparity 0.5, a fraction of a metre); a depth in
+            m = start from it everywhere (a departure: the disparity bias is set so).
+        precision: "fp32" or "bf16" (autocast of the convolutions and attention; heads in fp32).
+        joint_pose: one rig motion from all views, each camera's pose P_i = T_i^-1 P T_i (the
+            paper); False: a pose per camera.
+        pose_encoder_depth: ResNet depth of the pose encoder, 18 or 34.
+        scales: the decoder's output scales (0: full size ... 3: 1/8) that the losses use.
+    """
+
     num_views: int = 6
     height: int = 384
     width: int = 640
-    # 18 or 34 (the recipe: 34, ImageNet weights via TrainConfig.encoder_weights)
     encoder_depth: int = 34
     cvt: bool = True
     cvt_levels: tuple[int, ...] = (0, 1, 2, 3, 4)
-    cvt_depth: int = 8  # Z, transformer blocks per level (the paper's 8)
-    cvt_head_dim: int = 64  # attention heads per level = channels / head_dim (ViT's 64)
-    cvt_grid: tuple[int, int] | None = None  # default: the 1/32 grid of the input
+    cvt_depth: int = 8
+    cvt_head_dim: int = 64
+    cvt_grid: tuple[int, int] | None = None
     min_depth: float = 0.1
     max_depth: float = 200.0
-    # depth *= fx' / focal_scale, fx' = the focal length at a 640 px wide input (the recipe's 500
-    # px at its 640x384: cameras of other focal lengths share one disparity-to-depth map, and the
-    # depth range does not change with the training size); None = no focal scaling
     focal_scale: float | None = 500.0
-    # None: the recipe's start (disparity 0.5, a fraction of a metre); a number: start from this
-    # depth everywhere (a departure: the disparity bias is set so)
     init_depth: float | None = None
-    # fp32 | bf16 (autocast of the convolutions and attention; heads in fp32)
     precision: str = "fp32"
     joint_pose: bool = True
     pose_encoder_depth: int = 34
@@ -142,53 +163,85 @@ def _check(cfg, checks: dict[str, tuple[bool, str]]) -> None:
 
 @dataclass(frozen=True)
 class TrainConfig:
+    """One training stage (docs/training.md): the recipe's defaults, departures off.
+
+    Each loss is computed at every scale (depth upsampled to the input size) and averaged over
+    the scales. pretrain: temporal + pseudo_weight x pseudo-depth L1 + smoothness; finetune:
+    temporal + spatial_weight x spatial + smoothness.
+
+    Args:
+        stage: "pretrain" (on the pseudo depths) or "finetune" (photometric).
+        epochs: passes over the training samples.
+        batch_size: samples (each all views of a frame) per step, per process.
+        lr: Adam's learning rate.
+        lr_step: epochs between learning-rate decays (x lr_gamma).
+        lr_gamma: the decay, in (0, 1].
+        warmup_steps: > 0: the learning rate ramps up linearly over the first steps (a
+            departure).
+        seed: weights, sample order and augmentation.
+        device: "cpu", "cuda", "cuda:1", ...
+        num_workers: data-loading processes (0: in the training process).
+        pseudo_weight: the pseudo-depth L1 in pretraining.
+        finetune_pseudo_weight: > 0: finetuning keeps this x the pseudo-depth term (a
+            departure).
+        finetune_pseudo_shape: the kept term compares only the shape (log depth up to each
+            image's scale, losses.shape_depth_loss), so the photometric losses set the scale.
+        sigma_weighting: weight each pseudo point by 1 / its triangulation sigma (a departure).
+        spatial_weight: the spatial (neighbour camera) photometric loss in finetuning.
+        spatial_norm: "all" (the recipe's mean over all pixels) or "valid" (over the overlap; a
+            departure).
+        temporal_weight: the temporal (t-1, t+1) photometric loss.
+        jitter: probability of a colour jitter of the networks' input (never of the loss
+            images).
+        gt_poses: temporal warps with the manifest's world poses, not the pose network (an
+            oracle).
+        encoder_weights: a torchvision ResNet state-dict file for both encoders; None = random
+            init. Nothing is downloaded.
+        track_weight: > 0: supervise the motion with the pseudo points' temporal tracks (a
+            departure).
+        init_depth_from_pseudo: start an untrained depth head at the training frames' median
+            pseudo depth instead of the recipe's disparity 0.5, from which some seeds never
+            climb (a departure).
+        velocity_weight: > 0: supervise the predicted camera travel with the world poses
+            (PackNet-SfM's velocity loss; not in SurroundDepth's recipe).
+        save_every: epochs between checkpoints (the last epoch is always saved).
+        keep_checkpoints: > 0: only the newest epoch checkpoints are kept (each holds the
+            optimizer).
+        sync_bn: under torchrun, batch-norm statistics over the global batch (CUDA only).
+        tensorboard: write RUN/tensorboard/: losses and diagnostics every log_every steps,
+            depth images every epoch.
+        log_every: steps between TensorBoard scalars.
+        model: the networks (ModelConfig).
+    """
+
     stage: str = "pretrain"
     epochs: int = 20
     batch_size: int = 1
     lr: float = 1e-4
-    lr_step: int = 15  # epochs between learning-rate decays (x lr_gamma)
+    lr_step: int = 15
     lr_gamma: float = 0.1
-    # > 0: the learning rate ramps up linearly over the first steps (a departure)
     warmup_steps: int = 0
     seed: int = 0
     device: str = "cpu"
     num_workers: int = 0
-    # Each loss is computed at every scale (depth upsampled to the input size) and averaged over
-    # the scales. pretrain: temporal + pseudo_weight x pseudo-depth L1 + smoothness; finetune:
-    # temporal + spatial_weight x spatial + smoothness.
     pseudo_weight: float = 0.1
-    # > 0: finetuning keeps this x the pseudo-depth L1 (a departure)
     finetune_pseudo_weight: float = 0.0
-    # the kept term (finetune_pseudo_weight > 0; at 0 there is none to shape) compares only the
-    # shape (log depth up to each image's scale, losses.shape_depth_loss): the photometric losses
-    # set the scale
     finetune_pseudo_shape: bool = False
-    sigma_weighting: bool = False  # weight pseudo points by 1 / sigma (a departure)
+    sigma_weighting: bool = False
     spatial_weight: float = 0.075
-    # the recipe's mean over all pixels; "valid": over the overlap (a departure)
     spatial_norm: str = "all"
     temporal_weight: float = 1.0
-    # probability of a colour jitter of the networks' input (never of the loss images)
     jitter: float = 0.5
-    # temporal warps with the manifest's world poses, not the pose network (an oracle)
     gt_poses: bool = False
-    # torchvision ResNet state dict for both encoders; None = random init
     encoder_weights: str | None = None
-    # > 0: supervise the motion with the pseudo points' temporal tracks (a departure)
     track_weight: float = 0.0
-    # Start an untrained depth head at the training frames' median pseudo depth instead of the
-    # recipe's disparity 0.5 (a fraction of a metre), from which some seeds never climb (a
-    # departure)
     init_depth_from_pseudo: bool = False
-    velocity_weight: float = 0.0  # > 0: supervise the predicted camera travel with the world poses
-    # (PackNet-SfM's velocity loss; not in SurroundDepth's recipe, off by default)
-    save_every: int = 1  # epochs between checkpoints (the last epoch is always saved)
-    # > 0: only the newest epoch checkpoints are kept (each holds the optimizer)
+    velocity_weight: float = 0.0
+    save_every: int = 1
     keep_checkpoints: int = 0
-    sync_bn: bool = False  # under torchrun: batch-norm statistics over the global batch (CUDA only)
-    # RUN/tensorboard/: losses and diagnostics every log_every steps, depth images an epoch
+    sync_bn: bool = False
     tensorboard: bool = False
-    log_every: int = 10  # steps between TensorBoard scalars
+    log_every: int = 10
     model: ModelConfig = field(default_factory=lambda: ModelConfig(height=192, width=320))
 
     def __post_init__(self):

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +69,7 @@ from .calibration_evidence import (
     temporal_baselines,
 )
 from .calibration_models import compare_models
+from .config import MAX_ROTATION_DEG, CalibrateConfig
 from .errors import CacheError
 from .geometry import rotation_matrices
 from .manifest import Manifest, load_manifest
@@ -89,58 +89,6 @@ from .tracks import (
 )
 
 CALIBRATION_FORMAT = "sfm-pseudo/calibration@1"
-# the largest bound a fit may have (a file could hold any: load_calibration checks it)
-MAX_ROTATION_DEG = 30.0
-ALGORITHM = 5  # bump when the calibration's results change for the same inputs
-
-
-@dataclass(frozen=True)
-class CalibrateConfig:
-    max_rotation_deg: float = 3.0  # bound on each camera's correction
-    # 1-sigma prior on each correction (weak: fixes only unobserved components)
-    prior_deg: float = 1.0
-    loss_scales: tuple[float, ...] = (3.0, 1.0)  # px, Cauchy scale of each round (coarse to fine)
-    holdout: float = 0.2  # fraction of tracks kept out of the fit to verify it
-    min_gain: float = 0.1  # applied only if it lowers the held-out residual spread by this fraction
-    max_edges: int = 20000  # matches in the fit (a random subset beyond that)
-    min_edges: int = 50  # fewer: no correction
-    max_tracks: int = 1000  # multi-view tracks in the reprojection refinement
-    observable_deg: float = 0.05  # correct the directions the scene measures to this 1-sigma...
-    # ...and, with one frame, the others whose fitted change exceeds this many sigma
-    significance: float = 3.0
-    min_pair_matches: int = 15  # fewer matches on a pair: warned as barely overlapping
-    # depth-neutral: moves depth by at most this fraction of what 1 px along the line does
-    neutral_ratio: float = 0.1
-    # ...and, applied, moves the held-out depths by at most this many noise sigma
-    neutral_tolerance: float = 0.5
-    # the correction must be significant at this level against the matching noise
-    chi2_quantile: float = 0.999
-    # a pair whose residual spread grows by this factor under the correction is dropped
-    worse_factor: float = 1.25
-    seed: int = 0
-
-    def __post_init__(self):
-        checks = {
-            "max_rotation_deg": 0 < self.max_rotation_deg <= MAX_ROTATION_DEG,
-            "prior_deg": self.prior_deg > 0,
-            "observable_deg": self.observable_deg > 0,
-            "significance": self.significance >= 0,
-            "holdout": 0 < self.holdout < 1,
-            "min_gain": 0 <= self.min_gain < 1,
-            "max_edges": self.max_edges >= self.min_edges > 0,
-            "neutral_ratio": 0 <= self.neutral_ratio <= 1,
-            "neutral_tolerance": self.neutral_tolerance >= 0,
-            "chi2_quantile": 0 < self.chi2_quantile < 1,
-            "worse_factor": self.worse_factor >= 1,
-            "loss_scales": len(self.loss_scales) > 0 and all(s > 0 for s in self.loss_scales),
-        }
-        for name, ok in checks.items():
-            value = getattr(self, name)
-            if not ok or (isinstance(value, float) and not np.isfinite(value)):
-                raise ValueError(f"calibrate: invalid {name} = {value}")
-
-    def to_dict(self) -> dict:
-        return {**asdict(self), "loss_scales": list(self.loss_scales), "algorithm": ALGORITHM}
 
 
 def calibrate(

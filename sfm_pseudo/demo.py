@@ -6,13 +6,13 @@ import time
 from pathlib import Path
 
 from .atomic import write_json
-from .calibrate import CalibrateConfig
-from .evaluate_pseudo import EvalConfig, format_table
-from .extract_matches import PRESETS as EXTRACT_PRESETS
+from .config import EXTRACT_PRESETS as EXTRACT_PRESETS
+from .config import TRIANGULATE_PRESETS as TRIANGULATE_PRESETS
+from .config import CalibrateConfig, EvalConfig
+from .evaluate_pseudo import format_table
 from .owned import check_replaceable, record
 from .run import RunOptions, run_stage
 from .synthetic import make_synthetic
-from .triangulate import PRESETS as TRIANGULATE_PRESETS
 
 
 class StageFailed(RuntimeError):

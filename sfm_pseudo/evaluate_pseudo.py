@@ -9,7 +9,6 @@ is scored against the median of the valid LiDAR depths in the (2r+1)^2 window ar
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,20 +21,11 @@ from .cache import (
     pseudo_depth_path,
     read_pseudo_depth,
 )
+from .config import EvalConfig
 from .errors import CacheError
 from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
 from .residual_diagnosis import diagnose, json_part, save_residual_picture
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    window_radius: int = 2
-    max_depth: float = 200.0  # GT beyond this is not scored
-    pictures: bool = True
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def gt_at(gt: np.ndarray, uv: np.ndarray, radius: int) -> np.ndarray:

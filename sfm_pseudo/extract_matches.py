@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import h5py
@@ -28,47 +27,16 @@ from .cache import (
     temporal_key,
     write_cache,
 )
+from .config import ExtractConfig, RegionConfig
 from .errors import CacheError, InputError
-from .features import SiftConfig, decode_reduction, detect
+from .features import decode_reduction, detect
 from .geometry import fundamental_matrix, nearest_pixel, relative_pose
 from .images import read_image, read_mask
 from .manifest import Manifest, load_manifest
-from .matching import MatchConfig, calibrated_epipolar_distances, match_descriptors, match_queries
-from .regions import RegionConfig, pair_regions
-
-
-@dataclass(frozen=True)
-class ExtractConfig:
-    sift: SiftConfig = field(default_factory=SiftConfig)
-    region: RegionConfig = field(default_factory=RegionConfig)
-    match: MatchConfig = field(default_factory=MatchConfig)
-    use_world_poses: bool = True  # per-frame world poses for F when the manifest has them
-    # also match each camera with itself in the next frame (needs world poses)
-    temporal: bool = True
-
-    def to_dict(self) -> dict:
-        """The cache key: every field (asdict, so a new one cannot be left out) and ALGORITHM."""
-        return {**asdict(self), "algorithm": ALGORITHM}
-
-
-ALGORITHM = 1  # bump when the matches change for the same config (part of the cache key)
-
+from .matching import calibrated_epipolar_distances, match_descriptors, match_queries
+from .regions import pair_regions
 
 TEMPORAL_QUERY_PX = 8.0  # spatial matches this close to their epipolar line are checked over time
-
-PRESETS = {
-    # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8) at full resolution, fixed thirds,
-    # one-way ratio test 0.75 over the whole region, gamma 1 px in both images.
-    "paper": ExtractConfig(
-        sift=SiftConfig(precise_upscale=False, crops=False),
-        region=RegionConfig(rule="paper", fraction=0.33),
-        match=MatchConfig(mutual=False, guided_band=0.0),
-        temporal=False,
-    ),
-    # Calibrated overlap regions, guided mutual matching, SIFT on crops, temporal matches for the
-    # scene calibration and the multi-view tracks.
-    "overlap": ExtractConfig(),
-}
 
 
 def extract_matches(

@@ -8,43 +8,13 @@ COLMAP's keypoints are +0.5 from that and are converted here, at the boundary.
 from __future__ import annotations
 
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from .config import SiftConfig
 from .geometry import nearest_pixel
-
-
-@dataclass(frozen=True)
-class SiftConfig:
-    backend: str = "opencv"  # opencv | colmap
-    # OpenCV's contrastThreshold (COLMAP: peak_threshold = this / 3)
-    contrast_threshold: float = 0.01
-    edge_threshold: float = 8.0
-    max_features: int = 0  # cap on keypoints per image, 0 = none (a cap starves the regions)
-    # OpenCV's enable_precise_upscale (exact 2x upsampling of octave -1)
-    precise_upscale: bool = True
-    scale: float = 1.0  # working resolution as a fraction of the original image (0 < scale <= 1)
-    # detect on crops of the mask's parts instead of the whole image (see mask_crops)
-    crops: bool = True
-
-    def __post_init__(self):
-        if self.backend not in ("opencv", "colmap"):
-            raise ValueError(f"unknown SIFT backend '{self.backend}' (opencv or colmap)")
-        if not 0 < self.scale <= 1:
-            raise ValueError("scale must be in (0, 1]")
-        if not (np.isfinite(self.contrast_threshold) and self.contrast_threshold >= 0):
-            raise ValueError(
-                f"contrast_threshold must be a finite number >= 0, got {self.contrast_threshold}"
-            )
-        if not (np.isfinite(self.edge_threshold) and self.edge_threshold > 0):
-            raise ValueError(
-                f"edge_threshold must be a finite number > 0, got {self.edge_threshold}"
-            )
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass(frozen=True, eq=False)

@@ -19,41 +19,11 @@ return plain arrays, never DMatch lists.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import cv2
 import numpy as np
 
 from . import geometry as geo
-
-
-@dataclass(frozen=True)
-class MatchConfig:
-    ratio: float = 0.75  # Lowe's ratio: nearest / second nearest distance
-    mutual: bool = True
-    matcher: str = "auto"  # auto | brute | flann
-    flann_above: int = 400_000_000  # auto: FLANN when n_a * n_b exceeds this (20k x 20k)
-    gamma: float = 1.0  # epipolar threshold, pixels of the original image, in both images
-    guided_band: float = 16.0  # compare only keypoints this close to each other's epipolar line
-    # (original px, both images; 0 = compare with every keypoint of the region)
-
-    def __post_init__(self):
-        if self.matcher not in ("auto", "brute", "flann"):
-            raise ValueError(f"unknown matcher '{self.matcher}' (auto, brute or flann)")
-        if not 0 < self.ratio <= 1:
-            raise ValueError("ratio must be in (0, 1]")
-        if not (np.isfinite(self.gamma) and self.gamma > 0):
-            raise ValueError("gamma must be a finite number > 0")
-        if not (np.isfinite(self.guided_band) and self.guided_band >= 0):
-            raise ValueError("guided_band must be >= 0 (0 = unguided)")
-        if 0 < self.guided_band < self.gamma:
-            raise ValueError(
-                f"guided_band ({self.guided_band}) must not be below gamma ({self.gamma}): "
-                "matches between the two would be lost"
-            )
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+from .config import MatchConfig
 
 
 def two_nearest(

@@ -11,32 +11,11 @@ Two rules:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import cv2
 import numpy as np
 
 from . import geometry as geo
-
-
-@dataclass(frozen=True)
-class RegionConfig:
-    rule: str = "overlap"  # overlap | paper | full
-    fraction: float = 0.33  # paper rule: width fraction of each image
-    near: float = 2.0  # overlap rule: depth range of the frustum, metres
-    far: float = 80.0
-    margin: float = 0.03  # overlap rule: dilation as a fraction of the image width
-
-    def __post_init__(self):
-        if self.rule not in ("overlap", "paper", "full"):
-            raise ValueError(f"unknown region rule '{self.rule}' (overlap, paper or full)")
-        if not 0 < self.fraction <= 1:
-            raise ValueError("region fraction must be in (0, 1]")
-        if not 0 < self.near < self.far:
-            raise ValueError("need 0 < near < far")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+from .config import RegionConfig
 
 
 def pair_regions(

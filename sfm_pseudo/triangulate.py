@@ -34,7 +34,6 @@ Output `OUT/<scene>/pseudo_depth.h5`, format `sfm-pseudo/pseudo-depth@1` (docs/f
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import h5py
@@ -51,8 +50,9 @@ from .cache import (
     pseudo_depth_path,
     write_cache,
 )
-from .calibrate import CalibrateConfig, load_calibration
 from .calibrate import calibrate as run_calibration
+from .calibrate import load_calibration
+from .config import CalibrateConfig, TriangulateConfig
 from .errors import CacheError
 from .manifest import Manifest, load_manifest
 from .tracks import (
@@ -67,60 +67,6 @@ from .tracks import (
     rotate_cameras,
     triangulate_tracks,
 )
-
-ALGORITHM = 3  # bump when results change for the same config (part of the cache key)
-
-
-@dataclass(frozen=True)
-class TriangulateConfig:
-    method: str = "midpoint"  # two-view triangulator when tracks=False: midpoint | dlt
-    tracks: bool = True  # multi-view tracks over pairs and frames
-    calibrate: bool = True  # correct the rig's rotations from the scene (calibrate stage)
-    gamma: float | None = None  # epipolar gate, original px, both images; None = adaptive per pair
-    max_reproj: float | None = None  # reprojection gate, px, every view; None = adaptive
-    gate_sigmas: float = 3.0  # adaptive gates: this many robust sigmas of the residuals...
-    gate_floor: float = 1.0  # ...but at least this many px
-    min_depth: float = 0.5
-    max_depth: float = 200.0
-    min_angle: float = 0.25  # degrees
-    pixel_sigma: float = 0.5  # px, matching noise assumed for sigma
-    max_rel_sigma: float | None = None  # reject sigma / depth above this
-
-    def __post_init__(self):
-        if self.method not in geo.TRIANGULATORS:
-            raise ValueError(f"unknown triangulation method '{self.method}' (midpoint or dlt)")
-        for name in ("gamma", "max_reproj", "max_rel_sigma"):
-            value = getattr(self, name)
-            if value is not None and not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {value}")
-        for name in ("gate_sigmas", "gate_floor", "pixel_sigma"):
-            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
-        # matching noise of 100 px is no match; beyond, sigmas overflow to inf
-        if self.pixel_sigma > 100:
-            raise ValueError(f"pixel_sigma must be at most 100 px, got {self.pixel_sigma}")
-        if not (np.isfinite(self.min_angle) and self.min_angle >= 0):
-            raise ValueError(f"min_angle must be a finite number >= 0, got {self.min_angle}")
-        if not (np.isfinite(self.max_depth) and 0 <= self.min_depth < self.max_depth):
-            raise ValueError("need 0 <= min_depth < max_depth, both finite")
-
-    def to_dict(self) -> dict:
-        return {**asdict(self), "algorithm": ALGORITHM}
-
-
-PRESETS = {
-    # SurroundDepth: the given calibration, gamma 1 px, each pair on its own, 0 < z < 200 m.
-    "paper": TriangulateConfig(
-        tracks=False,
-        calibrate=False,
-        gamma=1.0,
-        min_depth=1e-6,
-        max_depth=200.0,
-        max_reproj=1e9,
-        min_angle=0.0,
-    ),
-    "default": TriangulateConfig(),
-}
 
 
 def triangulate(

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from calib_util import aligned_errors_deg, depth_errors, rig_scene
-from sfm_pseudo.calibrate import CalibrateConfig, solve
+from sfm_pseudo.calibrate import solve
+from sfm_pseudo.config import CalibrateConfig
 from sfm_pseudo.tracks import (
     SPATIAL,
     SceneGraph,

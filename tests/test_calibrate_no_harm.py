@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_util import depth_errors, rig_scene, stereo
-from sfm_pseudo.calibrate import CalibrateConfig, solve
+from sfm_pseudo.calibrate import solve
 from sfm_pseudo.calibration_evidence import (
     common_rotation,
     distinct_positions,
@@ -17,6 +17,7 @@ from sfm_pseudo.calibration_evidence import (
     positions,
     temporal_baselines,
 )
+from sfm_pseudo.config import CalibrateConfig
 from sfm_pseudo.synthetic import SURROUND
 from sfm_pseudo.tracks import SPATIAL, TEMPORAL, _fundamental, connected_tracks
 

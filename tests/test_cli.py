@@ -101,14 +101,14 @@ def test_demo_runs_every_stage(tmp_path):
     assert res.output.count("CAM_") >= 6 and "demo:" in res.output
 
 
+HEAVY = ("numpy", "cv2", "h5py", "scipy", "torch", "pycolmap")
+
+
 def test_the_command_line_imports_no_heavy_module_it_does_not_use():
-    """--help and option parsing pay for no solver or network (issue 32: --help took 0.87 s, 0.45 s
-    of it scipy.optimize): torch, scipy.optimize and scipy.sparse load in the verbs that use
-    them."""
-    code = (
-        "import sys, cli; print(' '.join(m for m in ('torch', 'scipy.optimize', 'scipy.sparse') "
-        "if m in sys.modules))"
-    )
+    """--help and option parsing pay for no array, image, cache, solver or network library (issue
+    32: --help took 0.87 s, 0.45 s of it scipy.optimize): the options and presets come from
+    sfm_pseudo.config and depth_train.config, and each verb imports its stage when it runs."""
+    code = f"import sys, cli; print(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
     loaded = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
     )

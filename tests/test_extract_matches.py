@@ -13,7 +13,8 @@ from click.testing import CliRunner
 from cli import main
 from golden_util import check_golden
 from sfm_pseudo.cache import MATCHES_FORMAT, read_pair_matches
-from sfm_pseudo.extract_matches import PRESETS, extract_matches, scene_regions
+from sfm_pseudo.config import EXTRACT_PRESETS as PRESETS
+from sfm_pseudo.extract_matches import extract_matches, scene_regions
 from sfm_pseudo.gt import true_correspondences
 from sfm_pseudo.manifest import load_manifest
 

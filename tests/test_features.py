@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sfm_pseudo.features import CROP_ALIGN, SiftConfig, detect, mask_crops
+from sfm_pseudo.config import SiftConfig
+from sfm_pseudo.features import CROP_ALIGN, detect, mask_crops
 from sfm_pseudo.images import read_image
 from sfm_pseudo.manifest import load_manifest
 

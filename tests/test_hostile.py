@@ -136,9 +136,9 @@ def test_a_listener_that_is_no_dask_scheduler_times_out(tmp_path):
 
 
 def test_chunks_of_a_stage_that_does_not_split(scene, tmp_path):
+    from sfm_pseudo.config import TriangulateConfig
     from sfm_pseudo.errors import InputError
     from sfm_pseudo.run import run_stage
-    from sfm_pseudo.triangulate import TriangulateConfig
 
     with pytest.raises(InputError, match="--chunk-frames"):
         run_stage("triangulate", [scene], tmp_path / "out", TriangulateConfig(), chunk_frames=2)

@@ -417,7 +417,8 @@ def test_a_pair_without_baseline_is_a_warning_not_a_runtime_warning(scene, tmp_p
     "done" with nothing in it; `frames: []` too."""
     import warnings
 
-    from sfm_pseudo.extract_matches import PRESETS, extract_matches
+    from sfm_pseudo.config import EXTRACT_PRESETS as PRESETS
+    from sfm_pseudo.extract_matches import extract_matches
     from sfm_pseudo.run import RunOptions, run_stage
 
     doc = json.loads(scene.read_text())

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from sfm_pseudo.features import SiftConfig, detect
+from sfm_pseudo.config import MatchConfig, SiftConfig
+from sfm_pseudo.features import detect
 from sfm_pseudo.images import read_image
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.matching import MatchConfig, match_descriptors, two_nearest
+from sfm_pseudo.matching import match_descriptors, two_nearest
 
 
 def _unit(x):

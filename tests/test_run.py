@@ -18,13 +18,11 @@ from conftest import REPO
 from depth_train.config import TrainConfig
 from sfm_pseudo import __version__
 from sfm_pseudo.cache import MATCHES_FORMAT, matches_path, open_cache
-from sfm_pseudo.calibrate import CalibrateConfig
+from sfm_pseudo.config import CalibrateConfig, ExtractConfig, TriangulateConfig
 from sfm_pseudo.errors import CacheError
-from sfm_pseudo.extract_matches import ExtractConfig
 from sfm_pseudo.manifest import load_manifest
 from sfm_pseudo.options import ConfigOption, get_field
 from sfm_pseudo.run import RunOptions, run_stage
-from sfm_pseudo.triangulate import TriangulateConfig
 
 # The everyday options of each verb; every other field is reached with --set FIELD=VALUE
 # (test_every_field_is_reachable_with_set), train's through --config and --set as well.

@@ -173,7 +173,8 @@ def test_frame_chunks_merge_into_the_unchunked_cache(tmp_path):
     # A chunk left over from an interrupted run is reused, a missing one redone, then merged.
     again = tmp_path / "again"
     from sfm_pseudo.cache import chunk_path
-    from sfm_pseudo.extract_matches import ExtractConfig, extract_matches
+    from sfm_pseudo.config import ExtractConfig
+    from sfm_pseudo.extract_matches import extract_matches
 
     for k in (0, 2):
         extract_matches(scene, again, ExtractConfig(), chunk=(k, 2))

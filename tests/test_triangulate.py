@@ -13,10 +13,11 @@ from cli import main
 from conftest import write_variant
 from sfm_pseudo.cache import PSEUDO_DEPTH_FIELDS as FIELDS
 from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, TRACK_FIELDS
-from sfm_pseudo.evaluate_pseudo import EvalConfig, evaluate_pseudo, gt_at, metrics
+from sfm_pseudo.config import EvalConfig, TriangulateConfig
+from sfm_pseudo.evaluate_pseudo import evaluate_pseudo, gt_at, metrics
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.triangulate import TriangulateConfig, triangulate
+from sfm_pseudo.triangulate import triangulate
 
 
 @pytest.fixture(scope="module")

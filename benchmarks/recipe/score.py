@@ -11,10 +11,10 @@ from depth_train.data import DataConfig, SurroundDataset
 from depth_train.evaluate import evaluate, predict
 from depth_train.losses import translation_ratio
 from depth_train.train import model_from_checkpoint
+from sfm_pseudo.config import RegionConfig
 from sfm_pseudo.extract_matches import scene_regions
 from sfm_pseudo.gt import gt_depth_image
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.regions import RegionConfig
 
 from .report import by_depth_range
 

@@ -1,0 +1,348 @@
+"""The options of every pipeline stage, and its named presets.
+
+Frozen dataclasses a user sets from files (`--config FILE`, `--set FIELD=VALUE`) or from Python;
+each checks its own fields. Pixel thresholds are in pixels of the original image (the size the
+manifest declares), whatever the working resolution. The stage modules take these
+(`extract_matches(..., cfg=ExtractConfig())`); this module imports nothing heavy, so that the
+command line can show them before numpy's solvers, OpenCV or h5py load.
+
+    from sfm_pseudo.config import EXTRACT_PRESETS, TRIANGULATE_PRESETS
+    cfg = dataclasses.replace(EXTRACT_PRESETS["overlap"], temporal=False)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+# Bump when a stage's results change for the same inputs and config: part of its cache key, so
+# that a cache written by the older code is recomputed, not reused.
+EXTRACT_ALGORITHM = 1
+TRIANGULATE_ALGORITHM = 3
+CALIBRATE_ALGORITHM = 5
+
+TRIANGULATION_METHODS = ("midpoint", "dlt")  # geometry.TRIANGULATORS holds their functions
+# the largest bound a fit may have (a file could hold any: load_calibration checks it)
+MAX_ROTATION_DEG = 30.0
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+@dataclass(frozen=True)
+class SiftConfig:
+    """SIFT keypoints and descriptors.
+
+    Args:
+        backend: "opencv" (cv2.SIFT) or "colmap" (pycolmap's SIFT).
+        contrast_threshold: OpenCV's contrastThreshold, >= 0 (COLMAP: peak_threshold = this / 3);
+            lower keeps fainter keypoints.
+        edge_threshold: OpenCV's edgeThreshold, > 0: keypoints on edges with a principal
+            curvature ratio above this are dropped.
+        max_features: cap on keypoints per image, 0 = none (a cap starves the overlap regions).
+        precise_upscale: OpenCV's enable_precise_upscale (exact 2x upsampling of octave -1).
+        scale: working resolution as a fraction of the original image, in (0, 1]; keypoints are
+            stored in original pixels either way.
+        crops: detect on crops of the region mask's parts instead of the whole image
+            (features.mask_crops).
+    """
+
+    backend: str = "opencv"
+    contrast_threshold: float = 0.01
+    edge_threshold: float = 8.0
+    max_features: int = 0
+    precise_upscale: bool = True
+    scale: float = 1.0
+    crops: bool = True
+
+    def __post_init__(self):
+        if self.backend not in ("opencv", "colmap"):
+            raise ValueError(f"unknown SIFT backend '{self.backend}' (opencv or colmap)")
+        if not 0 < self.scale <= 1:
+            raise ValueError("scale must be in (0, 1]")
+        if not (_finite(self.contrast_threshold) and self.contrast_threshold >= 0):
+            raise ValueError(
+                f"contrast_threshold must be a finite number >= 0, got {self.contrast_threshold}"
+            )
+        if not (_finite(self.edge_threshold) and self.edge_threshold > 0):
+            raise ValueError(
+                f"edge_threshold must be a finite number > 0, got {self.edge_threshold}"
+            )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Descriptor matching and the epipolar filter.
+
+    Args:
+        ratio: Lowe's ratio test, in (0, 1]: nearest / second-nearest descriptor distance.
+        mutual: keep a match only if each keypoint is the other's nearest neighbour.
+        matcher: "auto", "brute" (exact) or "flann" (OpenCV's kd-trees, approximate).
+        flann_above: with "auto", FLANN when n_a x n_b candidate pairs exceed this (20k x 20k).
+        gamma: epipolar threshold, px, > 0: a match farther than this from its epipolar line in
+            either image is dropped (the paper's gamma).
+        guided_band: px, >= gamma or 0: compare only keypoints this close to each other's
+            epipolar line (0 = every keypoint of the region).
+    """
+
+    ratio: float = 0.75
+    mutual: bool = True
+    matcher: str = "auto"
+    flann_above: int = 400_000_000
+    gamma: float = 1.0
+    guided_band: float = 16.0
+
+    def __post_init__(self):
+        if self.matcher not in ("auto", "brute", "flann"):
+            raise ValueError(f"unknown matcher '{self.matcher}' (auto, brute or flann)")
+        if not 0 < self.ratio <= 1:
+            raise ValueError("ratio must be in (0, 1]")
+        if not (_finite(self.gamma) and self.gamma > 0):
+            raise ValueError("gamma must be a finite number > 0")
+        if not (_finite(self.guided_band) and self.guided_band >= 0):
+            raise ValueError("guided_band must be >= 0 (0 = unguided)")
+        if 0 < self.guided_band < self.gamma:
+            raise ValueError(
+                f"guided_band ({self.guided_band}) must not be below gamma ({self.gamma}): "
+                "matches between the two would be lost"
+            )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class RegionConfig:
+    """Where two neighbouring cameras are searched for matches.
+
+    Args:
+        rule: "overlap" (where the calibrated frusta overlap), "paper" (the left and right
+            image fractions, SurroundDepth's) or "full" (the whole images).
+        fraction: paper rule: the width fraction of each image, in (0, 1].
+        near: overlap rule: the near end of the frustum depth range, m, > 0.
+        far: overlap rule: the far end, m, > near.
+        margin: overlap rule: dilation of the region, as a fraction of the image width.
+    """
+
+    rule: str = "overlap"
+    fraction: float = 0.33
+    near: float = 2.0
+    far: float = 80.0
+    margin: float = 0.03
+
+    def __post_init__(self):
+        if self.rule not in ("overlap", "paper", "full"):
+            raise ValueError(f"unknown region rule '{self.rule}' (overlap, paper or full)")
+        if not 0 < self.fraction <= 1:
+            raise ValueError("region fraction must be in (0, 1]")
+        if not 0 < self.near < self.far:
+            raise ValueError("need 0 < near < far")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    """Stage extract-matches.
+
+    Args:
+        sift: the keypoints (SiftConfig).
+        region: where pairs are searched (RegionConfig).
+        match: matching and the epipolar filter (MatchConfig).
+        use_world_poses: each camera's per-frame world pose for F when the manifest has them,
+            else the rig calibration.
+        temporal: also match each camera with itself in the next frame (needs world poses):
+            the scene calibration's depth check and the multi-view tracks.
+    """
+
+    sift: SiftConfig = field(default_factory=SiftConfig)
+    region: RegionConfig = field(default_factory=RegionConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    use_world_poses: bool = True
+    temporal: bool = True
+
+    def to_dict(self) -> dict:
+        """The cache key: every field (asdict, so a new one cannot be left out) and the
+        algorithm's version."""
+        return {**asdict(self), "algorithm": EXTRACT_ALGORITHM}
+
+
+@dataclass(frozen=True)
+class TriangulateConfig:
+    """Stage triangulate.
+
+    Args:
+        method: the two-view triangulator when tracks is False: "midpoint" or "dlt".
+        tracks: triangulate multi-view tracks over pairs and frames (else each pair alone).
+        calibrate: correct the rig's rotations from the scene first (stage calibrate).
+        gamma: epipolar gate, px, both images; None = adaptive per pair (gate_sigmas).
+        max_reproj: reprojection gate, px, every view; None = adaptive.
+        gate_sigmas: adaptive gates: this many robust sigmas of a pair's residuals...
+        gate_floor: ...but at least this many px.
+        min_depth: nearest depth kept, m.
+        max_depth: farthest depth kept, m.
+        min_angle: smallest triangulation angle kept, degrees.
+        pixel_sigma: matching noise assumed for each point's depth sigma, px, in (0, 100].
+        max_rel_sigma: drop points whose sigma / depth is above this; None = keep them.
+    """
+
+    method: str = "midpoint"
+    tracks: bool = True
+    calibrate: bool = True
+    gamma: float | None = None
+    max_reproj: float | None = None
+    gate_sigmas: float = 3.0
+    gate_floor: float = 1.0
+    min_depth: float = 0.5
+    max_depth: float = 200.0
+    min_angle: float = 0.25
+    pixel_sigma: float = 0.5
+    max_rel_sigma: float | None = None
+
+    def __post_init__(self):
+        if self.method not in TRIANGULATION_METHODS:
+            raise ValueError(f"unknown triangulation method '{self.method}' (midpoint or dlt)")
+        for name in ("gamma", "max_reproj", "max_rel_sigma"):
+            value = getattr(self, name)
+            if value is not None and not (_finite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        for name in ("gate_sigmas", "gate_floor", "pixel_sigma"):
+            if not (_finite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
+        # matching noise of 100 px is no match; beyond, sigmas overflow to inf
+        if self.pixel_sigma > 100:
+            raise ValueError(f"pixel_sigma must be at most 100 px, got {self.pixel_sigma}")
+        if not (_finite(self.min_angle) and self.min_angle >= 0):
+            raise ValueError(f"min_angle must be a finite number >= 0, got {self.min_angle}")
+        if not (_finite(self.max_depth) and 0 <= self.min_depth < self.max_depth):
+            raise ValueError("need 0 <= min_depth < max_depth, both finite")
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "algorithm": TRIANGULATE_ALGORITHM}
+
+
+@dataclass(frozen=True)
+class CalibrateConfig:
+    """Stage calibrate: the rig's rotations as the scene measures them (docs/pipeline.md).
+
+    Args:
+        max_rotation_deg: bound on each camera's correction, degrees, in (0, 30].
+        prior_deg: 1-sigma prior on each correction, degrees (weak: it fixes only what the
+            scene does not observe).
+        loss_scales: Cauchy scale of each round of the fit, px, coarse to fine.
+        holdout: fraction of the tracks kept out of the fit to verify it, in (0, 1).
+        min_gain: applied only if it lowers the held-out residual spread by this fraction.
+        max_edges: matches in the fit (a random subset beyond that).
+        min_edges: fewer matches: no correction.
+        max_tracks: multi-view tracks in the reprojection refinement.
+        observable_deg: correct the directions the scene measures to this 1-sigma, degrees...
+        significance: ...and, with one frame, the others whose fitted change exceeds this
+            many sigma.
+        min_pair_matches: a pair with fewer matches is warned of as barely overlapping.
+        neutral_ratio: depth-neutral: a direction that moves depth by at most this fraction of
+            what 1 px along the epipolar line does.
+        neutral_tolerance: ...and that, applied, moves the held-out depths by at most this many
+            noise sigmas.
+        chi2_quantile: the correction must be significant at this level against the matching
+            noise, in (0, 1).
+        worse_factor: a pair whose residual spread grows by this factor under the correction
+            is flagged and its points dropped, >= 1.
+        seed: the random subset of the fit and the held-out split.
+    """
+
+    max_rotation_deg: float = 3.0
+    prior_deg: float = 1.0
+    loss_scales: tuple[float, ...] = (3.0, 1.0)
+    holdout: float = 0.2
+    min_gain: float = 0.1
+    max_edges: int = 20000
+    min_edges: int = 50
+    max_tracks: int = 1000
+    observable_deg: float = 0.05
+    significance: float = 3.0
+    min_pair_matches: int = 15
+    neutral_ratio: float = 0.1
+    neutral_tolerance: float = 0.5
+    chi2_quantile: float = 0.999
+    worse_factor: float = 1.25
+    seed: int = 0
+
+    def __post_init__(self):
+        checks = {
+            "max_rotation_deg": 0 < self.max_rotation_deg <= MAX_ROTATION_DEG,
+            "prior_deg": self.prior_deg > 0,
+            "observable_deg": self.observable_deg > 0,
+            "significance": self.significance >= 0,
+            "holdout": 0 < self.holdout < 1,
+            "min_gain": 0 <= self.min_gain < 1,
+            "max_edges": self.max_edges >= self.min_edges > 0,
+            "neutral_ratio": 0 <= self.neutral_ratio <= 1,
+            "neutral_tolerance": self.neutral_tolerance >= 0,
+            "chi2_quantile": 0 < self.chi2_quantile < 1,
+            "worse_factor": self.worse_factor >= 1,
+            "loss_scales": len(self.loss_scales) > 0 and all(s > 0 for s in self.loss_scales),
+        }
+        for name, ok in checks.items():
+            value = getattr(self, name)
+            if not ok or (isinstance(value, float) and not math.isfinite(value)):
+                raise ValueError(f"calibrate: invalid {name} = {value}")
+
+    def to_dict(self) -> dict:
+        return {
+            **asdict(self),
+            "loss_scales": list(self.loss_scales),
+            "algorithm": CALIBRATE_ALGORITHM,
+        }
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Stage evaluate-pseudo: pseudo depths against ground truth.
+
+    Args:
+        window_radius: LiDAR ground truth: the median of the valid depths within this many px
+            of each point (0: the pixel itself; dense ground truth always uses the pixel).
+        max_depth: ground truth beyond this many m is not scored.
+        pictures: also write the PNGs (error maps, calibration residuals).
+    """
+
+    window_radius: int = 2
+    max_depth: float = 200.0
+    pictures: bool = True
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+EXTRACT_PRESETS = {
+    # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8) at full resolution, fixed thirds,
+    # one-way ratio test 0.75 over the whole region, gamma 1 px in both images.
+    "paper": ExtractConfig(
+        sift=SiftConfig(precise_upscale=False, crops=False),
+        region=RegionConfig(rule="paper", fraction=0.33),
+        match=MatchConfig(mutual=False, guided_band=0.0),
+        temporal=False,
+    ),
+    # Calibrated overlap regions, guided mutual matching, SIFT on crops, temporal matches for the
+    # scene calibration and the multi-view tracks.
+    "overlap": ExtractConfig(),
+}
+
+TRIANGULATE_PRESETS = {
+    # SurroundDepth: the given calibration, gamma 1 px, each pair on its own, 0 < z < 200 m.
+    "paper": TriangulateConfig(
+        tracks=False,
+        calibrate=False,
+        gamma=1.0,
+        min_depth=1e-6,
+        max_depth=200.0,
+        max_reproj=1e9,
+        min_angle=0.0,
+    ),
+    "default": TriangulateConfig(),
+}
