@@ -30,6 +30,7 @@ from .cache import (
     read_pseudo_depth,
 )
 from .calibrate import load_rotations
+from .camera_models import Lens, opencv_coefficients
 from .errors import InputError
 from .geometry import relative_pose
 from .manifest import Manifest, load_manifest
@@ -97,14 +98,10 @@ def export_colmap(manifest_path: Path, out_dir: Path) -> tuple[str, Path, dict]:
     ids = {name: c + 1 for c, name in enumerate(m.ring)}
     for name, cid in ids.items():
         cam = m.cameras[name]
-        K = cam.K
+        model, params = colmap_params(cam.lens, f"cameras.{name}")
         rec.add_camera(
             pycolmap.Camera(
-                model="PINHOLE",
-                width=cam.width,
-                height=cam.height,
-                camera_id=cid,
-                params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5],
+                model=model, width=cam.width, height=cam.height, camera_id=cid, params=params
             )
         )
     ref = m.ring[0]
@@ -220,3 +217,19 @@ def _add_frames(
                     point_of_track[tid], pycolmap.TrackElement(image.image_id, int(k))
                 )
                 stats["observations"] += 1
+
+
+def colmap_params(lens: Lens, where: str = "camera") -> tuple[str, list[float]]:
+    """COLMAP's model name and params of a lens: the same model, its principal point +0.5 px
+    (COLMAP's pixel centres); SIMPLE_RADIAL and RADIAL, which have one focal length, become
+    OPENCV where fx != fy. ValueError for a skewed K, which COLMAP's models cannot hold."""
+    K = lens.K
+    if K[0, 1] != 0:
+        raise ValueError(f"{where}.K: a skew of {K[0, 1]:g} px, which COLMAP's cameras do not have")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5
+    coeffs = [float(c) for c in lens.coeffs]
+    if lens.model in ("SIMPLE_RADIAL", "RADIAL") and fx == fy:
+        return lens.model, [fx, cx, cy, *coeffs]
+    if lens.model in ("SIMPLE_RADIAL", "RADIAL"):
+        return "OPENCV", [fx, fy, cx, cy, *opencv_coefficients(lens.model, lens.coeffs)[:4]]
+    return lens.model, [fx, fy, cx, cy, *coeffs]

@@ -23,13 +23,15 @@ from typing import Any
 import numpy as np
 
 from . import geometry as geo
+from .camera_models import MODELS, Lens, check_lens
 from .errors import InputError, ManifestError
 from .gt import check_depth_file
 from .images import image_size
 
 FORMAT = "sfm-pseudo/manifest@1"
 LIDAR_FORMATS = ("dgp-npz", "nuscenes-bin", "npy")
-DISTORTION_MODELS = ("OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE", "SIMPLE_RADIAL", "RADIAL")
+# COLMAP's model names (camera_models.MODELS); PINHOLE is a null distortion
+DISTORTION_MODELS = tuple(name for name in MODELS if name != "PINHOLE")
 ROTATION_TOL = 1e-4
 
 
@@ -48,6 +50,18 @@ class Camera:
     rig_from_cam: np.ndarray  # (4, 4) float64
     distortion: Distortion | None = None
     mask: Path | None = None  # absolute path of the occlusion mask PNG (255 = valid)
+
+    @property
+    def lens(self) -> Lens:
+        """K and the lens model (camera_models.Lens): raw pixels <-> rays."""
+        d = self.distortion
+        return Lens(
+            K=self.K,
+            width=self.width,
+            height=self.height,
+            model=d.model if d else "PINHOLE",
+            coeffs=d.coeffs if d else np.zeros(0),
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -315,17 +329,22 @@ class _Reader:
                 self.fail(f"{w}.{key}", "must be positive")
         dist = self.get(c, "distortion", w, dict, required=False)
         mask = self.get(c, "mask", w, str, required=False)
+        K = self.intrinsics(self.get(c, "K", w, list), f"{w}.K", (width, height))
         return Camera(
             name=name,
             width=width,
             height=height,
-            K=self.intrinsics(self.get(c, "K", w, list), f"{w}.K", (width, height)),
+            K=K,
             rig_from_cam=self.rigid(self.get(c, "T_rig_from_cam", w, list), f"{w}.T_rig_from_cam"),
-            distortion=None if dist is None else self.distortion(dist, f"{w}.distortion"),
+            distortion=None
+            if dist is None
+            else self.distortion(dist, f"{w}.distortion", K, (width, height)),
             mask=None if mask is None else self.file_path(mask, f"{w}.mask"),
         )
 
-    def distortion(self, d: dict, where: str) -> Distortion:
+    def distortion(self, d: dict, where: str, K: np.ndarray, size: tuple[int, int]) -> Distortion:
+        """A lens model: a known name, its number of finite coefficients, and a mapping that
+        stays monotonic out to the image's corners (camera_models.check_lens)."""
         model = self.get(d, "model", where, str)
         if model not in DISTORTION_MODELS:
             self.fail(
@@ -337,7 +356,11 @@ class _Reader:
             for x in coeffs
         ):
             self.fail(f"{where}.coeffs", "coefficients must be finite numbers")
-        return Distortion(model, np.asarray(coeffs, dtype=np.float64))
+        coeffs = np.asarray(coeffs, dtype=np.float64)
+        problem = check_lens(model, coeffs, K, *size)
+        if problem:
+            self.fail(f"{where}.coeffs", problem)
+        return Distortion(model, coeffs)
 
     def ring(self, ring: list, cameras: dict) -> tuple[str, ...]:
         if len(ring) < 2:

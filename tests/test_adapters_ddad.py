@@ -156,3 +156,16 @@ def test_vfdepth_mask_sets_are_picked_by_the_scene_index(realdata, tmp_path):
     )
     with pytest.raises(InputError, match="not a plain dict|fractions"):
         convert_ddad(scene, tmp_path / "out3", masks=bad)
+
+
+def test_ddad_distortion_uses_colmaps_models():
+    """DDAD's (k1, k2, p1, p2, k3): COLMAP's OPENCV has no k3, FULL_OPENCV has it (k4-k6 = 0)."""
+    from sfm_pseudo.adapters.ddad import _distortion
+    from sfm_pseudo.camera_models import MODELS
+
+    assert _distortion({"fx": 1000.0, "k1": 0.0}) is None
+    d = _distortion({"k1": -0.1, "p2": 1e-3})
+    assert d == {"model": "OPENCV", "coeffs": [-0.1, 0.0, 0.0, 1e-3]}
+    d = _distortion({"k1": -0.1, "k3": 0.02})
+    assert d["model"] == "FULL_OPENCV" and len(d["coeffs"]) == len(MODELS["FULL_OPENCV"])
+    assert d["coeffs"][4] == 0.02 and d["coeffs"][5:] == [0.0, 0.0, 0.0]

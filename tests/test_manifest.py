@@ -163,6 +163,27 @@ BAD = [
     ),
     ("type", _set(["frames"], {}), "frames", "expected a list"),
     (
+        "distortion model",
+        _set(["cameras", "CAM_FRONT_LEFT", "distortion"], {"model": "KB", "coeffs": [0.1]}),
+        "cameras.CAM_FRONT_LEFT.distortion.model",
+        "unknown model 'KB'",
+    ),
+    (
+        "distortion coefficients",
+        _set(["cameras", "CAM_FRONT_LEFT", "distortion"], {"model": "OPENCV", "coeffs": [0.1]}),
+        "cameras.CAM_FRONT_LEFT.distortion.coeffs",
+        "OPENCV takes 4 coefficients (k1, k2, p1, p2), got 1",
+    ),
+    (
+        "distortion folds",
+        _set(
+            ["cameras", "CAM_FRONT_LEFT", "distortion"],
+            {"model": "OPENCV", "coeffs": [-2.0, 0.0, 0.0, 0.0]},
+        ),
+        "cameras.CAM_FRONT_LEFT.distortion.coeffs",
+        "not monotonic over the image",
+    ),
+    (
         "lidar format",
         _set(["frames", 0, "lidar"], {"path": "x.bin", "format": "las"}),
         "frames[0].lidar.format",
@@ -252,3 +273,13 @@ def test_cli_refuses_an_escaping_scene_name_and_writes_nothing(pair_scene, tmp_p
 )
 def test_real_scene_names_are_accepted(pair_scene, tmp_path, name):
     assert load_manifest(write_variant(pair_scene, tmp_path, _set(["scene"], name))).scene == name
+
+
+def test_a_lens_model_is_loaded_with_its_coefficients(pair_scene, tmp_path):
+    lens = {"model": "OPENCV_FISHEYE", "coeffs": [0.05, 0.01, 0.0, 0.0]}
+    path = write_variant(
+        pair_scene, tmp_path, _set(["cameras", "CAM_BACK_LEFT", "distortion"], lens)
+    )
+    cam = load_manifest(path).cameras["CAM_BACK_LEFT"]
+    assert cam.lens.model == "OPENCV_FISHEYE" and list(cam.lens.coeffs) == lens["coeffs"]
+    assert load_manifest(pair_scene).cameras["CAM_BACK_LEFT"].lens.is_pinhole

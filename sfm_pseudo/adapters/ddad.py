@@ -223,10 +223,14 @@ def _frame(sample: dict, data: dict, extr: dict, sizes: dict, scene_file: Path, 
 
 
 def _distortion(c: dict):
-    """OpenCV-order coefficients (k1, k2, p1, p2, k3) when the calibration gives any; else
-    pinhole."""
+    """COLMAP's OPENCV (k1, k2, p1, p2) when the calibration gives any coefficient, FULL_OPENCV
+    (k4 = k5 = k6 = 0) when it has a k3; else pinhole."""
     coeffs = [float(c.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3")]
-    return {"model": "OPENCV", "coeffs": coeffs} if any(coeffs) else None
+    if not any(coeffs):
+        return None
+    if coeffs[4] == 0:
+        return {"model": "OPENCV", "coeffs": coeffs[:4]}
+    return {"model": "FULL_OPENCV", "coeffs": coeffs + [0.0, 0.0, 0.0]}
 
 
 # VFDepth's {DDAD scene index: mask set}, beside the set folders 0/, 1/, ...
