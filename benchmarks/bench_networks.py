@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
 from depth_train.networks import ModelConfig, SurroundDepthModel  # noqa: E402
 
 VARIANTS = (
@@ -107,53 +108,60 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=4)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    print(
-        f"machine: {platform.machine()}, {os.cpu_count()} cores ({args.threads} torch threads), "
-        f"torch {torch.__version__}, 6 views, batch 1, best of {args.repeat} interleaved rounds"
-    )
-    print(
-        f"{'size':>8} | {'precision':>9} | {'model':<22} | {'forward s':>9} | {'x baseline':>10} | "
-        f"{'depth params M':>14}"
-    )
-    for H, W in ((192, 320), (384, 640)):
-        for precision in ("fp32", "bf16"):
-            models = {
-                name: SurroundDepthModel(
-                    ModelConfig(height=H, width=W, precision=precision, **kw)
-                ).eval()
-                for name, kw in VARIANTS
-            }
-            times = interleaved(models, torch.rand(1, 6, 3, H, W), args.repeat)
-            base = times[VARIANTS[0][0]]
+    with tee_markdown(args.markdown, "Depth network speed and memory"):
+        torch.set_num_threads(args.threads)
+        print(
+            f"machine: {platform.machine()}, {os.cpu_count()} cores ({args.threads} torch "
+            "threads), "
+            f"torch {torch.__version__}, 6 views, batch 1, best of {args.repeat} interleaved rounds"
+        )
+        print(
+            f"{'size':>8} | {'precision':>9} | {'model':<22} | {'forward s':>9} | "
+            f"{'x baseline':>10} | "
+            f"{'depth params M':>14}"
+        )
+        for H, W in ((192, 320), (384, 640)):
+            for precision in ("fp32", "bf16"):
+                models = {
+                    name: SurroundDepthModel(
+                        ModelConfig(height=H, width=W, precision=precision, **kw)
+                    ).eval()
+                    for name, kw in VARIANTS
+                }
+                times = interleaved(models, torch.rand(1, 6, 3, H, W), args.repeat)
+                base = times[VARIANTS[0][0]]
+                for name, t in times.items():
+                    print(
+                        f"{W}x{H:<4} | {precision:>9} | {name:<22} | {t:9.3f} | {t / base:10.2f} | "
+                        f"{depth_params(models[name]):14.1f}"
+                    )
+        print(
+            f"\n{'encoders':>9} | {'params M':>8} | {'Adam':<10} | {'step ms':>7} | {'x fused':>7}"
+        )
+        for depth in (18, 34):  # at the training benchmarks' 160x96, CVT depth 1
+            model = SurroundDepthModel(
+                ModelConfig(
+                    height=96, width=160, cvt_depth=1, encoder_depth=depth, pose_encoder_depth=depth
+                )
+            )
+            n = sum(p.numel() for p in model.parameters()) / 1e6
+            times = adam_steps(model, args.repeat)
             for name, t in times.items():
                 print(
-                    f"{W}x{H:<4} | {precision:>9} | {name:<22} | {t:9.3f} | {t / base:10.2f} | "
-                    f"{depth_params(models[name]):14.1f}"
+                    f"ResNet-{depth:<2} | {n:8.1f} | {name:<10} | {t * 1000:7.1f} | "
+                    f"{t / times['fused']:7.2f}"
                 )
-    print(f"\n{'encoders':>9} | {'params M':>8} | {'Adam':<10} | {'step ms':>7} | {'x fused':>7}")
-    for depth in (18, 34):  # at the training benchmarks' 160x96, CVT depth 1
-        model = SurroundDepthModel(
-            ModelConfig(
-                height=96, width=160, cvt_depth=1, encoder_depth=depth, pose_encoder_depth=depth
-            )
-        )
-        n = sum(p.numel() for p in model.parameters()) / 1e6
-        times = adam_steps(model, args.repeat)
-        for name, t in times.items():
-            print(
-                f"ResNet-{depth:<2} | {n:8.1f} | {name:<10} | {t * 1000:7.1f} | "
-                f"{t / times['fused']:7.2f}"
-            )
-    print(f"\n{'size':>8} | {'SSIM 3x3 means':<14} | {'fwd+bwd ms':>10} | {'x conv':>6}")
-    for (H, W), times in box_means(args.repeat).items():
-        for name, t in times.items():
-            print(
-                f"{W}x{H:<4} | {name:<14} | {t * 1000:10.1f} | {t / times['depthwise conv']:6.2f}"
-            )
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"peak resident memory of the run: {peak:.0f} MB")
+        print(f"\n{'size':>8} | {'SSIM 3x3 means':<14} | {'fwd+bwd ms':>10} | {'x conv':>6}")
+        for (H, W), times in box_means(args.repeat).items():
+            for name, t in times.items():
+                print(
+                    f"{W}x{H:<4} | {name:<14} | {t * 1000:10.1f} | "
+                    f"{t / times['depthwise conv']:6.2f}"
+                )
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(f"peak resident memory of the run: {peak:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
 from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE
 from sfm_pseudo.config import EvalConfig
@@ -62,60 +63,66 @@ ROWS = [
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--realdata", type=Path, default=None)
+    ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
-    if args.realdata:
-        os.environ["SFM_PSEUDO_REALDATA"] = str(args.realdata.resolve())
-    manifest = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
-    print(
-        f"machine: {platform.machine()}, {os.cpu_count()} cores; DDAD scene_02, 18 images, LiDAR r "
-        "= 2 window"
-    )
-    with tempfile.TemporaryDirectory() as tmp:
-        outs = {}
-        for preset in ("paper", "overlap"):
-            t0 = time.perf_counter()
-            outs[preset] = Path(tmp) / preset
-            extract_matches(manifest, outs[preset], EXTRACT[preset])
-            print(f"extract-matches --preset {preset}: {time.perf_counter() - t0:.1f} s")
-        head = (
-            f"{'recipe':<32} | {'points':>6} | {'scored':>6} | {'med absrel':>10} | "
-            f"{'mean absrel':>11} | "
-            f"{'d<1.25':>6} | {'>10%':>6} | {'x points':>8}"
-        )
-        print("\n" + head + "\n" + "-" * len(head))
-        base = None
-        quartiles = {}
-        for name, preset, cfg in ROWS:
-            _, _, stats = triangulate(manifest, outs[preset], cfg, overwrite=True)
-            _, path, s = evaluate_pseudo(manifest, outs[preset], EvalConfig(pictures=False))
-            base = base or s["points"]
-            import json
-
-            quartiles[name] = json.loads(path.read_text())["sigma_quartiles"]
-            print(
-                f"{name:<32} | {s['points']:6d} | {s['scored']:6d} | {s['median_abs_rel']:10.3f} | "
-                f"{s['mean_abs_rel']:11.3f} | {s['delta_1_25']:6.3f} | "
-                f"{s['frac_abs_rel_gt_0_1']:6.3f} | "
-                f"{s['points'] / base:7.2f}x"
-            )
-            if stats.get("calibration"):
-                c = stats["calibration"]
-                print(
-                    f"{'':<32}   (calibration applied: {c['applied']}, largest correction "
-                    f"{c['max_correction_deg']:.3f} deg, held-out spread {c['held_out_spread_px']} "
-                    "px)"
-                )
+    with tee_markdown(args.markdown, "Pseudo depth on the DDAD sample"):
+        if args.realdata:
+            os.environ["SFM_PSEUDO_REALDATA"] = str(args.realdata.resolve())
+        manifest = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
         print(
-            "\nsigma quartiles of 'ours (default)' (sigma / depth predicted; median abs rel "
-            "measured)"
+            f"machine: {platform.machine()}, {os.cpu_count()} cores; DDAD scene_02, 18 images, "
+            "LiDAR r "
+            "= 2 window"
         )
-        print(f"{'quartile':>8} | {'points':>6} | {'pred. sigma/z':>13} | {'med absrel':>10}")
-        for q in quartiles["ours (default)"]:
-            print(
-                f"{q['quartile']:>8} | {q['points']:6d} | {q['median_predicted_rel_sigma']:13.4f} "
-                "| "
-                f"{q['median_abs_rel']:10.3f}"
+        with tempfile.TemporaryDirectory() as tmp:
+            outs = {}
+            for preset in ("paper", "overlap"):
+                t0 = time.perf_counter()
+                outs[preset] = Path(tmp) / preset
+                extract_matches(manifest, outs[preset], EXTRACT[preset])
+                print(f"extract-matches --preset {preset}: {time.perf_counter() - t0:.1f} s")
+            head = (
+                f"{'recipe':<32} | {'points':>6} | {'scored':>6} | {'med absrel':>10} | "
+                f"{'mean absrel':>11} | "
+                f"{'d<1.25':>6} | {'>10%':>6} | {'x points':>8}"
             )
+            print("\n" + head + "\n" + "-" * len(head))
+            base = None
+            quartiles = {}
+            for name, preset, cfg in ROWS:
+                _, _, stats = triangulate(manifest, outs[preset], cfg, overwrite=True)
+                _, path, s = evaluate_pseudo(manifest, outs[preset], EvalConfig(pictures=False))
+                base = base or s["points"]
+                import json
+
+                quartiles[name] = json.loads(path.read_text())["sigma_quartiles"]
+                print(
+                    f"{name:<32} | {s['points']:6d} | {s['scored']:6d} | "
+                    f"{s['median_abs_rel']:10.3f} | "
+                    f"{s['mean_abs_rel']:11.3f} | {s['delta_1_25']:6.3f} | "
+                    f"{s['frac_abs_rel_gt_0_1']:6.3f} | "
+                    f"{s['points'] / base:7.2f}x"
+                )
+                if stats.get("calibration"):
+                    c = stats["calibration"]
+                    print(
+                        f"{'':<32}   (calibration applied: {c['applied']}, largest correction "
+                        f"{c['max_correction_deg']:.3f} deg, held-out spread "
+                        f"{c['held_out_spread_px']} "
+                        "px)"
+                    )
+            print(
+                "\nsigma quartiles of 'ours (default)' (sigma / depth predicted; median abs rel "
+                "measured)"
+            )
+            print(f"{'quartile':>8} | {'points':>6} | {'pred. sigma/z':>13} | {'med absrel':>10}")
+            for q in quartiles["ours (default)"]:
+                print(
+                    f"{q['quartile']:>8} | {q['points']:6d} | "
+                    f"{q['median_predicted_rel_sigma']:13.4f} "
+                    "| "
+                    f"{q['median_abs_rel']:10.3f}"
+                )
 
 
 if __name__ == "__main__":

@@ -12,7 +12,9 @@ import argparse
 import os
 import platform
 import time
+from pathlib import Path
 
+from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
 from sfm_pseudo.synthetic import (
     SURROUND,
     intrinsics,
@@ -47,20 +49,24 @@ def time_sample(width: int, height: int, repeat: int) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
-    print(
-        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, python "
-        f"{platform.python_version()}"
-    )
-    print(
-        f"{'size':>10} | {'world build s':>13} | {'6 images s':>10} | {'per image s':>11} | "
-        f"{'Mpix/s':>6}"
-    )
-    for w, h in [(320, 192), (640, 384), (1936, 1216)]:
-        t_world, t = time_sample(w, h, args.repeat if w < 1000 else 1)
+    with tee_markdown(args.markdown, "Synthetic renderer speed"):
         print(
-            f"{w}x{h:<5} | {t_world:13.3f} | {t:10.3f} | {t / 6:11.3f} | {6 * w * h / t / 1e6:6.2f}"
+            f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+            "python "
+            f"{platform.python_version()}"
         )
+        print(
+            f"{'size':>10} | {'world build s':>13} | {'6 images s':>10} | {'per image s':>11} | "
+            f"{'Mpix/s':>6}"
+        )
+        for w, h in [(320, 192), (640, 384), (1936, 1216)]:
+            t_world, t = time_sample(w, h, args.repeat if w < 1000 else 1)
+            print(
+                f"{w}x{h:<5} | {t_world:13.3f} | {t:10.3f} | {t / 6:11.3f} | "
+                f"{6 * w * h / t / 1e6:6.2f}"
+            )
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
 from sfm_pseudo.config import ExtractConfig, TriangulateConfig
 from sfm_pseudo.run import RunOptions, run_stage
 from sfm_pseudo.synthetic import make_synthetic
@@ -57,85 +58,92 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full-res-scenes", type=int, default=2)
     ap.add_argument("--skip-full-res", action="store_true")
+    ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
-    print(
-        f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}"
-    )
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        small = make_synthetic(tmp / "small", cameras=6, frames=3, size=(640, 384), seed=0)
-        tiny = make_synthetic(tmp / "tiny", cameras=2, frames=1, size=(160, 96), seed=0)
-        configs = [
-            ("loky -j 1", {"jobs": 1}),
-            ("loky -j 2", {"jobs": 2}),
-            ("dask LocalCluster, 2 workers", {"jobs": 2, "backend": "dask"}),
-        ]
-        sizes = [("640x384", small, 4)]
-        if not args.skip_full_res:
-            sizes.append(
-                (
-                    "1936x1216",
-                    make_synthetic(tmp / "full", cameras=6, frames=2, size=(1936, 1216), seed=0),
-                    args.full_res_scenes,
-                )
-            )
-        print("\nthroughput, extract-matches + triangulate (defaults)")
+    with tee_markdown(args.markdown, "Pipeline throughput by backend"):
         print(
-            f"{'size':>9} | {'scenes':>6} | {'backend':<28} | {'wall s':>7} | {'images/s':>8} | "
-            f"{'x -j 1':>6} | "
-            f"{'core-s/image':>12}"
+            f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
+            f"{platform.python_version()}"
         )
-        per_image = {}
-        for label, manifest, n in sizes:
-            scenes = copies(manifest, n, tmp, f"t{label}")
-            base = None
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            small = make_synthetic(tmp / "small", cameras=6, frames=3, size=(640, 384), seed=0)
+            tiny = make_synthetic(tmp / "tiny", cameras=2, frames=1, size=(160, 96), seed=0)
+            configs = [
+                ("loky -j 1", {"jobs": 1}),
+                ("loky -j 2", {"jobs": 2}),
+                ("dask LocalCluster, 2 workers", {"jobs": 2, "backend": "dask"}),
+            ]
+            sizes = [("640x384", small, 4)]
+            if not args.skip_full_res:
+                sizes.append(
+                    (
+                        "1936x1216",
+                        make_synthetic(
+                            tmp / "full", cameras=6, frames=2, size=(1936, 1216), seed=0
+                        ),
+                        args.full_res_scenes,
+                    )
+                )
+            print("\nthroughput, extract-matches + triangulate (defaults)")
+            print(
+                f"{'size':>9} | {'scenes':>6} | {'backend':<28} | {'wall s':>7} | {'images/s':>8} "
+                "| "
+                f"{'x -j 1':>6} | "
+                f"{'core-s/image':>12}"
+            )
+            per_image = {}
+            for label, manifest, n in sizes:
+                scenes = copies(manifest, n, tmp, f"t{label}")
+                base = None
+                for name, kw in configs:
+                    wall, _, images = pipeline(
+                        scenes, tmp / f"out_{label}_{name.split()[0]}{kw['jobs']}", **kw
+                    )
+                    base = base or wall
+                    core_s = wall * (os.cpu_count() or 1) / images  # every core was in use
+                    per_image.setdefault(label, core_s)
+                    per_image[label] = min(per_image[label], core_s)
+                    print(
+                        f"{label:>9} | {n:6d} | {name:<28} | {wall:7.1f} | {images / wall:8.2f} | "
+                        f"{base / wall:5.2f}x | "
+                        f"{core_s:12.2f}"
+                    )
+            print(
+                "\nfixed overhead per run: one 2-camera 160x96 frame (wall minus the scene's own "
+                "time)"
+            )
+            print(f"{'backend':<28} | {'wall s':>7} | {'scene s':>7} | {'overhead s':>10}")
             for name, kw in configs:
-                wall, _, images = pipeline(
-                    scenes, tmp / f"out_{label}_{name.split()[0]}{kw['jobs']}", **kw
+                wall, own, _ = pipeline(
+                    copies(tiny, 1, tmp, f"o{name.split()[0]}{kw['jobs']}"),
+                    tmp / f"over_{name.split()[0]}{kw['jobs']}",
+                    **kw,
                 )
-                base = base or wall
-                core_s = wall * (os.cpu_count() or 1) / images  # every core was in use
-                per_image.setdefault(label, core_s)
-                per_image[label] = min(per_image[label], core_s)
+                print(f"{name:<28} | {wall:7.2f} | {own:7.2f} | {wall - own:10.2f}")
+            print("\nscaling with the number of scenes (640x384, loky -j 2)")
+            print(f"{'scenes':>6} | {'wall s':>7} | {'s/scene':>7} | {'vs 1 scene':>10}")
+            first = None
+            for n in (1, 4, 16):
+                wall, _, _ = pipeline(copies(small, n, tmp, f"s{n}"), tmp / f"scale{n}", jobs=2)
+                first = first or wall
+                print(f"{n:6d} | {wall:7.1f} | {wall / n:7.2f} | {wall / n / first:9.2f}x")
+            full = per_image.get("1936x1216")
+            if full:
                 print(
-                    f"{label:>9} | {n:6d} | {name:<28} | {wall:7.1f} | {images / wall:8.2f} | "
-                    f"{base / wall:5.2f}x | "
-                    f"{core_s:12.2f}"
+                    "\nestimate for a full training set, from the 1936x1216 core-seconds per image "
+                    f"({full:.2f}, this CPU, best backend)"
                 )
-        print(
-            "\nfixed overhead per run: one 2-camera 160x96 frame (wall minus the scene's own time)"
-        )
-        print(f"{'backend':<28} | {'wall s':>7} | {'scene s':>7} | {'overhead s':>10}")
-        for name, kw in configs:
-            wall, own, _ = pipeline(
-                copies(tiny, 1, tmp, f"o{name.split()[0]}{kw['jobs']}"),
-                tmp / f"over_{name.split()[0]}{kw['jobs']}",
-                **kw,
-            )
-            print(f"{name:<28} | {wall:7.2f} | {own:7.2f} | {wall - own:10.2f}")
-        print("\nscaling with the number of scenes (640x384, loky -j 2)")
-        print(f"{'scenes':>6} | {'wall s':>7} | {'s/scene':>7} | {'vs 1 scene':>10}")
-        first = None
-        for n in (1, 4, 16):
-            wall, _, _ = pipeline(copies(small, n, tmp, f"s{n}"), tmp / f"scale{n}", jobs=2)
-            first = first or wall
-            print(f"{n:6d} | {wall:7.1f} | {wall / n:7.2f} | {wall / n / first:9.2f}x")
-        full = per_image.get("1936x1216")
-        if full:
-            print(
-                "\nestimate for a full training set, from the 1936x1216 core-seconds per image "
-                f"({full:.2f}, this CPU, best backend)"
-            )
-            print(
-                f"{'dataset':<40} | {'images':>7} | {'core-hours':>10} | {'64 cores':>8} | "
-                f"{'256 cores':>9}"
-            )
-            for name, (images, pixels) in DATASETS.items():
-                hours = images * full * pixels / 3600
                 print(
-                    f"{name:<40} | {images:7d} | {hours:10.0f} | {hours / 64:7.1f}h | "
-                    f"{hours / 256:8.1f}h"
+                    f"{'dataset':<40} | {'images':>7} | {'core-hours':>10} | {'64 cores':>8} | "
+                    f"{'256 cores':>9}"
                 )
+                for name, (images, pixels) in DATASETS.items():
+                    hours = images * full * pixels / 3600
+                    print(
+                        f"{name:<40} | {images:7d} | {hours:10.0f} | {hours / 64:7.1f}h | "
+                        f"{hours / 256:8.1f}h"
+                    )
 
 
 if __name__ == "__main__":

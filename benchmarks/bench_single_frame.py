@@ -36,6 +36,7 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
 from sfm_pseudo.cache import MATCHES_FORMAT, matches_path, open_cache  # noqa: E402
 from sfm_pseudo.calibrate import calibrate
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
@@ -87,93 +88,103 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1, help="miscalibration seed")
     ap.add_argument("--deg", type=float, default=0.3)
     ap.add_argument("--size", default="640x384")
+    ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
-    size = tuple(int(v) for v in args.size.split("x"))
-    print(
-        f"machine: {platform.machine()}, {os.cpu_count()} cores; street {args.street}, 1 frame, "
-        f"{size[0]}x{size[1]}, {args.deg} deg (seed {args.seed})"
-    )
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        mc = Miscalibration(rotation_deg=args.deg, noise=2.0, gain=0.2, seed=args.seed)
-        manifest = make_synthetic(
-            tmp / "scene", cameras=6, frames=1, size=size, seed=args.street, miscalib=mc
-        )
-        out = tmp / "out"
-        extract_matches(manifest, out, EXTRACT["overlap"])
-        m = load_manifest(manifest, check_images=False)
-        # Every direction counted as observed: the unconstrained fit of the scene's matches.
-        _, free_path, _ = calibrate(manifest, out, CalibrateConfig(observable_deg=180.0))
-        x_free = np.array(
-            [json.loads(free_path.read_text())["cameras"][n]["rotvec"] for n in m.ring]
-        )
-        C = len(m.ring)
-        truth = read_truth(manifest)["T_rig_from_cam"]
-        x_true = np.array(
-            [
-                Rotation.from_matrix(
-                    m.cameras[n].rig_from_cam[:3, :3].T @ truth[n][:3, :3]
-                ).as_rotvec()
-                for n in m.ring
-            ]
-        )
-        what = WhatIf(manifest, out)
-        x_ours = (
-            np.array([what.doc["cameras"][n]["rotvec"] for n in m.ring])
-            if what.doc["applied"]
-            else 0 * x_true
-        )
-        with open_cache(matches_path(out, m.scene), MATCHES_FORMAT) as mf:
-            g = load_graph(mf, m, use_world_poses=matches_config(mf).get("use_world_poses", True))
-            band = matches_config(mf)["match"].get("guided_band") or np.inf
-        poses = rotate_cameras(g.world_from_cam, g.camera, Rotation.from_rotvec(x_true).as_matrix())
-        spatial = g.edges[
-            (g.kind == SPATIAL)
-            & (epipolar_residuals(g, poses).max(1) <= 3.0)
-            & np.all(epipolar_residuals(g, g.world_from_cam) <= band, 1)
-        ]
-        sampson = SampsonResiduals(g, spatial)
-        J = sampson.jacobian(poses, C)
-        spread = robust_spread(np.abs(sampson(poses)))
-        info, basis = np.linalg.eigh(J.T @ J)
-        sigma = spread / np.sqrt(np.maximum(info, 1e-30))  # radians
-        rows = [
-            ("true calibration", x_true),
-            ("given calibration", 0 * x_true),
-            ("scene calibration (ours)", x_ours),
-            ("free fit: every direction corrected", x_free),
-        ]
-        for k in (1, 2, 3):
-            weak = basis[:, :k]
-            rows.append(
-                (
-                    f"truth but the {k} weakest left as given",
-                    x_true - (weak @ (weak.T @ x_true.ravel())).reshape(C, 3),
-                )
-            )
-        print(f"\n{len(spatial)} spatial matches, Sampson spread at the truth {spread:.3f} px\n")
-        print(f"{'calibration':<40} | {'points':>6} | {'median abs rel':>14} | {'p95':>7}")
-        for name, x in rows:
-            s = what.depth(x)
-            print(
-                f"{name:<40} | {s['points']:6d} | {s['median_abs_rel']:14.4f} | "
-                f"{s['p95_abs_rel']:7.4f}"
-            )
+    with tee_markdown(args.markdown, "What one frame observes of a rig"):
+        size = tuple(int(v) for v in args.size.split("x"))
         print(
-            f"\n{'direction':>9} | {'1-sigma deg':>11} | {'truth deg':>9} | {'ours deg':>8} | "
-            f"{'ours - truth':>12} | "
-            f"{'median abs rel, truth + 1 sigma':>31}"
+            f"machine: {platform.machine()}, {os.cpu_count()} cores; street {args.street}, 1 "
+            "frame, "
+            f"{size[0]}x{size[1]}, {args.deg} deg (seed {args.seed})"
         )
-        for k in range(3 * C):
-            s = what.depth(x_true + (basis[:, k] * sigma[k]).reshape(C, 3))
-            t, o = (
-                np.degrees(basis[:, k] @ x_true.ravel()),
-                np.degrees(basis[:, k] @ np.ravel(x_ours)),
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            mc = Miscalibration(rotation_deg=args.deg, noise=2.0, gain=0.2, seed=args.seed)
+            manifest = make_synthetic(
+                tmp / "scene", cameras=6, frames=1, size=size, seed=args.street, miscalib=mc
             )
+            out = tmp / "out"
+            extract_matches(manifest, out, EXTRACT["overlap"])
+            m = load_manifest(manifest, check_images=False)
+            # Every direction counted as observed: the unconstrained fit of the scene's matches.
+            _, free_path, _ = calibrate(manifest, out, CalibrateConfig(observable_deg=180.0))
+            x_free = np.array(
+                [json.loads(free_path.read_text())["cameras"][n]["rotvec"] for n in m.ring]
+            )
+            C = len(m.ring)
+            truth = read_truth(manifest)["T_rig_from_cam"]
+            x_true = np.array(
+                [
+                    Rotation.from_matrix(
+                        m.cameras[n].rig_from_cam[:3, :3].T @ truth[n][:3, :3]
+                    ).as_rotvec()
+                    for n in m.ring
+                ]
+            )
+            what = WhatIf(manifest, out)
+            x_ours = (
+                np.array([what.doc["cameras"][n]["rotvec"] for n in m.ring])
+                if what.doc["applied"]
+                else 0 * x_true
+            )
+            with open_cache(matches_path(out, m.scene), MATCHES_FORMAT) as mf:
+                g = load_graph(
+                    mf, m, use_world_poses=matches_config(mf).get("use_world_poses", True)
+                )
+                band = matches_config(mf)["match"].get("guided_band") or np.inf
+            poses = rotate_cameras(
+                g.world_from_cam, g.camera, Rotation.from_rotvec(x_true).as_matrix()
+            )
+            spatial = g.edges[
+                (g.kind == SPATIAL)
+                & (epipolar_residuals(g, poses).max(1) <= 3.0)
+                & np.all(epipolar_residuals(g, g.world_from_cam) <= band, 1)
+            ]
+            sampson = SampsonResiduals(g, spatial)
+            J = sampson.jacobian(poses, C)
+            spread = robust_spread(np.abs(sampson(poses)))
+            info, basis = np.linalg.eigh(J.T @ J)
+            sigma = spread / np.sqrt(np.maximum(info, 1e-30))  # radians
+            rows = [
+                ("true calibration", x_true),
+                ("given calibration", 0 * x_true),
+                ("scene calibration (ours)", x_ours),
+                ("free fit: every direction corrected", x_free),
+            ]
+            for k in (1, 2, 3):
+                weak = basis[:, :k]
+                rows.append(
+                    (
+                        f"truth but the {k} weakest left as given",
+                        x_true - (weak @ (weak.T @ x_true.ravel())).reshape(C, 3),
+                    )
+                )
             print(
-                f"{k:9d} | {np.degrees(sigma[k]):11.4f} | {t:9.4f} | {o:8.4f} | {o - t:12.4f} | "
-                f"{s['median_abs_rel']:31.4f}"
+                f"\n{len(spatial)} spatial matches, Sampson spread at the truth {spread:.3f} px\n"
             )
+            print(f"{'calibration':<40} | {'points':>6} | {'median abs rel':>14} | {'p95':>7}")
+            for name, x in rows:
+                s = what.depth(x)
+                print(
+                    f"{name:<40} | {s['points']:6d} | {s['median_abs_rel']:14.4f} | "
+                    f"{s['p95_abs_rel']:7.4f}"
+                )
+            print(
+                f"\n{'direction':>9} | {'1-sigma deg':>11} | {'truth deg':>9} | {'ours deg':>8} | "
+                f"{'ours - truth':>12} | "
+                f"{'median abs rel, truth + 1 sigma':>31}"
+            )
+            for k in range(3 * C):
+                s = what.depth(x_true + (basis[:, k] * sigma[k]).reshape(C, 3))
+                t, o = (
+                    np.degrees(basis[:, k] @ x_true.ravel()),
+                    np.degrees(basis[:, k] @ np.ravel(x_ours)),
+                )
+                print(
+                    f"{k:9d} | {np.degrees(sigma[k]):11.4f} | {t:9.4f} | {o:8.4f} | {o - t:12.4f} "
+                    "| "
+                    f"{s['median_abs_rel']:31.4f}"
+                )
 
 
 if __name__ == "__main__":

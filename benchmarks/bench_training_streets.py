@@ -33,6 +33,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from bench_training_recipe import scenes  # noqa: E402
 
+from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
 from depth_train.config import ModelConfig, TrainConfig  # noqa: E402
 from depth_train.evaluate import evaluate  # noqa: E402
 from depth_train.train import Trainer, model_from_checkpoint  # noqa: E402
@@ -92,54 +93,60 @@ def main() -> None:
     ap.add_argument(
         "--out", type=Path, default=None, help="JSON of the rows, written as they finish"
     )
+    ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
-    for streets, _ in args.sets:
-        if set(streets) & set(args.held_out):
-            ap.error(
-                f"--sets {streets}: {sorted(set(streets) & set(args.held_out))} is also held out"
-            )
-    print(
-        f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}; "
-        "160x96, ResNet-34 "
-        f"(random init), CVT depth 1, {args.epochs} epochs, track weight {args.track_weight}, seed "
-        f"{args.seed}"
-    )
-    model = ModelConfig(height=96, width=160, cvt_depth=1, encoder_depth=34, pose_encoder_depth=34)
-    rows = []
-    for streets, frames in args.sets:
-        with tempfile.TemporaryDirectory() as tmp:
-            tmp = Path(tmp)
-            train, pseudo, held = scenes(tmp, frames, streets, args.held_out)
-            cfg = TrainConfig(
-                model=model,
-                stage="pretrain",
-                epochs=args.epochs,
-                seed=args.seed,
-                save_every=10**6,
-                lr_step=max(1, round(0.75 * args.epochs)),
-                track_weight=args.track_weight,
-            )
-            t0 = time.perf_counter()
-            Trainer(cfg, train, pseudo_dir=pseudo, run=tmp / "run").train(progress=False)
-            seconds = time.perf_counter() - t0
-            net = model_from_checkpoint(tmp / "run" / "checkpoints" / "last.pt")
-            row = {
-                "streets": streets,
-                "frames": frames,
-                "steps": args.epochs * len(streets) * (frames - 2),
-                "seconds": round(seconds, 1),
-                "held_out": {s: scale_row(net, m) for s, m in zip(args.held_out, held)},
-                "train": {s: scale_row(net, m) for s, m in zip(streets, train)},
-            }
-        rows.append(row)
-        print(f"  {len(streets)} streets x {frames} frames: {seconds:.0f} s", flush=True)
-        if args.out:
-            args.out.write_text(
-                json.dumps(
-                    {"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=1
+    with tee_markdown(args.markdown, "Training streets and the learned scale"):
+        for streets, _ in args.sets:
+            if set(streets) & set(args.held_out):
+                ap.error(
+                    f"--sets {streets}: {sorted(set(streets) & set(args.held_out))} is also held "
+                    "out"
                 )
-            )
-    print_table(rows, args.held_out)
+        print(
+            f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}; "
+            "160x96, ResNet-34 "
+            f"(random init), CVT depth 1, {args.epochs} epochs, track weight {args.track_weight}, "
+            "seed "
+            f"{args.seed}"
+        )
+        model = ModelConfig(
+            height=96, width=160, cvt_depth=1, encoder_depth=34, pose_encoder_depth=34
+        )
+        rows = []
+        for streets, frames in args.sets:
+            with tempfile.TemporaryDirectory() as tmp:
+                tmp = Path(tmp)
+                train, pseudo, held = scenes(tmp, frames, streets, args.held_out)
+                cfg = TrainConfig(
+                    model=model,
+                    stage="pretrain",
+                    epochs=args.epochs,
+                    seed=args.seed,
+                    save_every=10**6,
+                    lr_step=max(1, round(0.75 * args.epochs)),
+                    track_weight=args.track_weight,
+                )
+                t0 = time.perf_counter()
+                Trainer(cfg, train, pseudo_dir=pseudo, run=tmp / "run").train(progress=False)
+                seconds = time.perf_counter() - t0
+                net = model_from_checkpoint(tmp / "run" / "checkpoints" / "last.pt")
+                row = {
+                    "streets": streets,
+                    "frames": frames,
+                    "steps": args.epochs * len(streets) * (frames - 2),
+                    "seconds": round(seconds, 1),
+                    "held_out": {s: scale_row(net, m) for s, m in zip(args.held_out, held)},
+                    "train": {s: scale_row(net, m) for s, m in zip(streets, train)},
+                }
+            rows.append(row)
+            print(f"  {len(streets)} streets x {frames} frames: {seconds:.0f} s", flush=True)
+            if args.out:
+                args.out.write_text(
+                    json.dumps(
+                        {"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=1
+                    )
+                )
+        print_table(rows, args.held_out)
 
 
 def print_table(rows: list[dict], held_out: list[int]) -> None:

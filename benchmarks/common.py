@@ -3,7 +3,9 @@ says which command, commit and date produced them."""
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import io
 import os
 import platform
 import subprocess
@@ -68,3 +70,30 @@ def replace_block(path: Path, name: str, text: str) -> Path:
     _, tail = rest.split(end, 1)
     path.write_text(f"{head}{start}\n{text.rstrip()}\n{end}{tail}")
     return path
+
+
+MARKDOWN_HELP = "also write what this prints to FILE (markdown, stamped)"
+
+
+@contextlib.contextmanager
+def tee_markdown(path: Path | None, title: str):
+    """Print as usual and, with a path, write what was printed to it at the end (stamped by
+    write_markdown, the tables in a code block): the results of a script that prints its
+    tables, kept in benchmarks/results/ by the script itself."""
+    if path is None:
+        yield
+        return
+    buffer, outer = io.StringIO(), sys.stdout
+
+    class _Tee(io.TextIOBase):
+        def write(self, text: str) -> int:
+            buffer.write(text)
+            return outer.write(text)
+
+        def flush(self) -> None:
+            outer.flush()
+
+    with contextlib.redirect_stdout(_Tee()):
+        yield
+    write_markdown(path, title, "```\n" + buffer.getvalue().strip("\n") + "\n```\n")
+    print(f"wrote {path}")

@@ -55,3 +55,20 @@ def test_benchmark_answers_help(script, answers):
     code, out, error = answers[str(script)]
     assert code == 0, error or out[-2000:]
     assert "usage:" in out
+
+
+def test_tee_markdown_prints_and_writes_the_stamped_record(tmp_path, capsys):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        from common import tee_markdown
+    finally:
+        sys.path.remove(str(REPO / "benchmarks"))
+    with tee_markdown(tmp_path / "r.md", "A table"):
+        print("a | b\n1 | 2")
+    assert "a | b\n1 | 2" in capsys.readouterr().out
+    text = (tmp_path / "r.md").read_text()
+    assert text.startswith("# A table\n") and "Machine:" in text
+    assert "```\na | b\n1 | 2\n```" in text
+    with tee_markdown(None, "nothing written"):
+        print("only printed")
+    assert capsys.readouterr().out == "only printed\n"
