@@ -35,6 +35,7 @@ from sfm_pseudo.options import (
     Both,
     FiniteRange,
     ImageSize,
+    LensModel,
     assignments,
     config_option,
     configure,
@@ -90,6 +91,21 @@ def main():
         # KeyboardInterrupt: handles_errors says it
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, _terminate)
+
+
+def _check_synthetic_lens(distortion, rig, size) -> None:
+    """--distortion must stay monotonic over every camera's image at its K."""
+    import numpy as np
+
+    from sfm_pseudo.camera_models import FISHEYE, check_lens
+    from sfm_pseudo.synthetic import intrinsics
+
+    model, coeffs = distortion
+    for spec in rig:
+        K = intrinsics(spec, *size, fisheye=model in FISHEYE)
+        problem = check_lens(model, np.array(coeffs, float), K, *size)
+        if problem:
+            raise click.BadParameter(f"camera {spec.name}: {problem}", param_hint="'--distortion'")
 
 
 @main.command("make-synthetic")
@@ -164,6 +180,20 @@ def main():
     help="Seed of the drawn errors (axes, gains, offsets, noise).",
 )
 @click.option(
+    "--distortion",
+    type=LensModel(),
+    default=None,
+    metavar="MODEL:C1,C2,...",
+    help="Render through this lens, e.g. OPENCV:-0.3,0.1,0.001,0.001 (COLMAP's model names).",
+)
+@click.option(
+    "--hfov",
+    type=FiniteRange(10, 250),
+    default=None,
+    metavar="DEG",
+    help="Every camera's horizontal field of view (default: the rig's own).",
+)
+@click.option(
     "--overwrite",
     is_flag=True,
     help="Replace files in OUT that an earlier make-synthetic did not write, or that were edited "
@@ -182,11 +212,21 @@ def make_synthetic_cmd(
     gain,
     trigger_ms,
     miscalib_seed,
+    distortion,
+    hfov,
     overwrite,
 ):
     """Render a synthetic street scene with exact GT depth into OUT (writes OUT/manifest.json)."""
+    import dataclasses
+
     from sfm_pseudo.run import prepare_out
-    from sfm_pseudo.synthetic import Miscalibration, make_synthetic
+    from sfm_pseudo.synthetic import Miscalibration, make_synthetic, ring_rig
+
+    rig = ring_rig(cameras)
+    if hfov is not None:
+        rig = tuple(dataclasses.replace(spec, hfov_deg=hfov) for spec in rig)
+    if distortion is not None:
+        _check_synthetic_lens(distortion, rig, size)
 
     errors = None
     if miscalib or pixel_noise or gain or trigger_ms:
@@ -206,6 +246,8 @@ def make_synthetic_cmd(
         masks=not no_masks,
         miscalib=errors,
         overwrite=overwrite,
+        rig=rig,
+        distortion=distortion,
     )
     click.echo(
         f"wrote {path} ({cameras} cameras x {frames} frames at {size[0]}x{size[1]})"

@@ -73,7 +73,9 @@ class Lens:
 
     @property
     def is_pinhole(self) -> bool:
-        return self.model == "PINHOLE" or not np.any(self.coeffs)
+        """A pinhole: the model, or a radial-tangential one without distortion (a fisheye
+        without coefficients is equidistant, not a pinhole)."""
+        return self.model == "PINHOLE" or (self.model not in FISHEYE and not np.any(self.coeffs))
 
     @property
     def max_angle(self) -> float:

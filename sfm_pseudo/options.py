@@ -64,6 +64,38 @@ class ImageSize(click.ParamType):
         return w, h
 
 
+class LensModel(click.ParamType):
+    """MODEL:C1,C2,... -> (model, coefficients): a lens model of camera_models.MODELS with its
+    number of finite coefficients (whether it is monotonic over the image depends on K: checked
+    where the camera is made)."""
+
+    name = "lens"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        from .camera_models import MODELS
+
+        model, _, text = str(value).partition(":")
+        if model not in MODELS:
+            self.fail(
+                f"{value!r}: unknown model '{model}' (one of {', '.join(MODELS)})", param, ctx
+            )
+        try:
+            coeffs = tuple(float(c) for c in text.split(",")) if text else ()
+        except ValueError:
+            self.fail(f"{value!r}: coefficients are numbers separated by commas", param, ctx)
+        names = MODELS[model]
+        if len(coeffs) != len(names) or not all(math.isfinite(c) for c in coeffs):
+            self.fail(
+                f"{value!r}: {model} takes {len(names)} finite coefficients "
+                f"({', '.join(names) or 'none'})",
+                param,
+                ctx,
+            )
+        return model, coeffs
+
+
 def assignments(items: tuple[str, ...] | list[str], option: str = "--set") -> dict[str, Any]:
     """`FIELD=VALUE` items (dotted fields: model.encoder_depth=18) as a nested dict; VALUE is
     JSON (18, 1e-4, true, null, [0, 1]) or else a plain string (cuda:1). InputError naming the

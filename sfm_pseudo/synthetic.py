@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from .atomic import atomic_path, write_json
+from .camera_models import FISHEYE, Lens
 from .geometry import rotation_matrices
 from .manifest import manifest_dict
 from .owned import check_replaceable, claim, record
@@ -95,9 +96,12 @@ def stereo_rig(baseline: float, *, hfov: float = 70.0) -> tuple[CameraSpec, Came
     )
 
 
-def intrinsics(spec: CameraSpec, width: int, height: int) -> np.ndarray:
-    """Pinhole K with square pixels and the principal point at the image centre."""
-    f = (width / 2) / np.tan(np.radians(spec.hfov_deg) / 2)
+def intrinsics(spec: CameraSpec, width: int, height: int, *, fisheye: bool = False) -> np.ndarray:
+    """K with square pixels and the principal point at the image centre, whose image width spans
+    hfov_deg: through a pinhole (tan), or an equidistant fisheye (the angle), which reaches
+    beyond 180 degrees."""
+    half = np.radians(spec.hfov_deg) / 2
+    f = (width / 2) / (half if fisheye else np.tan(half))
     return np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
 
 
@@ -198,12 +202,15 @@ def _intersect(
     hi: np.ndarray,
     cam_from_frame: np.ndarray | None = None,
     K: np.ndarray | None = None,
+    lens: Lens | None = None,
 ):
-    """Nearest ray/box hits (slab method) for a grid of rays (H, W, 3), z_cam = 1 so t = depth.
+    """Nearest ray/box hits (slab method) for a grid of rays (H, W, 3): t in units of the
+    rays' length (z_cam = 1: t = depth; unit rays: t = range).
 
     When the camera (cam_from_frame, K) is given, each box is only tested against the pixels
-    inside the bounding rectangle of its projected corners, which is what keeps the renderer
-    fast. Returns t (H, W) (inf where nothing is hit), box index (H, W) and hit axis (H, W).
+    inside the bounding rectangle of its image, which is what keeps the renderer fast (through
+    `lens` when the camera has one). Returns t (H, W) (inf where nothing is hit), box index
+    (H, W) and hit axis (H, W).
     """
     H, W = rays.shape[:2]
     inv = 1.0 / np.where(np.abs(rays) < 1e-12, 1e-12, rays)
@@ -211,7 +218,7 @@ def _intersect(
     best_box = np.full((H, W), -1)
     best_axis = np.zeros((H, W), dtype=np.int64)
     for b in range(len(lo)):
-        win = _window(lo[b], hi[b], cam_from_frame, K, W, H)
+        win = _window(lo[b], hi[b], cam_from_frame, K, W, H, lens)
         if win is None:
             continue
         t1 = (lo[b] - origin) * inv[win]
@@ -227,23 +234,48 @@ def _intersect(
     return best_t, best_box, best_axis
 
 
-def _window(lo, hi, cam_from_frame, K, W, H):
-    """Slice of the pixels a box can cover; None when it is behind the camera or off-image."""
+def _window(lo, hi, cam_from_frame, K, W, H, lens: Lens | None = None):
+    """Slice of the pixels a box can cover; None when it is behind the camera or off-image.
+
+    Through a pinhole the box's image is bounded by its projected corners; through a lens its
+    edges bend, so points along every edge are projected and the rectangle gets 2 px more."""
     full = (slice(0, H), slice(0, W))
     if cam_from_frame is None:
         return full
     corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T
     X = corners @ cam_from_frame[:3, :3].T + cam_from_frame[:3, 3]
-    if np.all(X[:, 2] <= 0):
+    fisheye = lens is not None and lens.model in FISHEYE
+    if not fisheye and np.all(X[:, 2] <= 0):
         return None
-    if np.any(X[:, 2] < 0.05):
-        return full
-    uv = (X / X[:, 2:]) @ K.T
-    u0, v0 = np.floor(uv[:, :2].min(0)).astype(int) - 1
-    u1, v1 = np.ceil(uv[:, :2].max(0)).astype(int) + 2
+    if lens is not None and not lens.is_pinhole:
+        uv, margin = _lens_outline(lo, hi, cam_from_frame, lens), 2
+        if uv is None:
+            return full
+    else:
+        if np.any(X[:, 2] < 0.05):
+            return full
+        uv, margin = (X / X[:, 2:]) @ K.T, 0
+    u0, v0 = np.floor(uv[:, :2].min(0)).astype(int) - 1 - margin
+    u1, v1 = np.ceil(uv[:, :2].max(0)).astype(int) + 2 + margin
     if u1 <= 0 or v1 <= 0 or u0 >= W or v0 >= H:
         return None
     return slice(max(v0, 0), min(v1, H)), slice(max(u0, 0), min(u1, W))
+
+
+# the 12 edges of a box as (corner, corner) indices of the meshgrid order (bits: x, y, z)
+_BOX_EDGES = [(a, a | bit) for bit in (4, 2, 1) for a in range(8) if not a & bit]
+_EDGE_SAMPLES = np.linspace(0.0, 1.0, 33)
+
+
+def _lens_outline(lo, hi, cam_from_frame, lens: Lens) -> np.ndarray | None:
+    """Pixels (M, 2) of points along a box's edges through a lens; None when one of them lies
+    outside the lens's field (the box is then tested against every pixel)."""
+    corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T
+    a, b = (corners[[e[k] for e in _BOX_EDGES]] for k in (0, 1))
+    pts = (a[:, None] + _EDGE_SAMPLES[None, :, None] * (b - a)[:, None]).reshape(-1, 3)
+    X = pts @ cam_from_frame[:3, :3].T + cam_from_frame[:3, 3]
+    uv, valid = lens.project(X)
+    return uv if valid.all() and np.isfinite(uv).all() else None
 
 
 _OTHER_AXES = np.array([[1, 2], [0, 2], [0, 1]])
@@ -285,17 +317,25 @@ def render(
     height: int,
     *,
     world_from_rig: np.ndarray | None = None,
+    lens: Lens | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Ray-cast one image.
+    """Ray-cast one image, through `lens` (its K is K) when given: each raw pixel's own ray.
 
-    Returns rgb (H, W, 3) uint8, depth (H, W) float32 (z, metres, 0 where nothing or the ego
-    body is hit) and ego (H, W) bool (pixels that see the ego body, when world_from_rig is given).
+    Returns rgb (H, W, 3) uint8, depth (H, W) float32 (z along the optical axis, metres; 0
+    where nothing or the ego body is hit, and for rays at 90 degrees or more from the axis) and
+    ego (H, W) bool (pixels that see the ego body, when world_from_rig is given).
     """
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    rays_cam = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    if lens is None or lens.is_pinhole:
+        lens = None
+        rays_cam = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T  # z = 1
+    else:  # unit rays: t is the range
+        rays_cam = lens.unproject(np.stack([u.ravel(), v.ravel()], 1)).reshape(height, width, 3)
     R, origin = world_from_cam[:3, :3], world_from_cam[:3, 3]
     grid = rays_cam @ R.T
-    t, box, axis = _intersect(origin, grid, world.lo, world.hi, np.linalg.inv(world_from_cam), K)
+    t, box, axis = _intersect(
+        origin, grid, world.lo, world.hi, np.linalg.inv(world_from_cam), K, lens
+    )
     t, box, axis = t.ravel(), box.ravel(), axis.ravel()
     rays = grid.reshape(-1, 3)
     ego = np.zeros(len(rays), dtype=bool)
@@ -330,7 +370,8 @@ def render(
         rgb[idx] = world.color[b] * (shade * np.clip(0.6 + 0.12 * tex, 0.05, 1.2))[:, None]
     rgb[ego] = (0.12, 0.12, 0.13)
     img = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8).reshape(height, width, 3)
-    depth = np.where(hit, t, 0.0).astype(np.float32).reshape(shape)
+    z = rays_cam[..., 2].ravel()
+    depth = np.where(hit & (z > 0), t * z, 0.0).astype(np.float32).reshape(shape)
     return img, depth, ego.reshape(shape)
 
 
@@ -426,11 +467,15 @@ def make_synthetic(
     overwrite: bool = False,
     rig: tuple[CameraSpec, ...] | None = None,
     ring_closed: bool | None = None,
+    distortion: tuple[str, tuple[float, ...]] | None = None,
 ) -> Path:
     """Render a scene into `out` and return the path of its manifest (and OUT/truth.json).
 
     rig: the cameras (default ring_rig(cameras)); ring_closed: whether the last camera's pair
-    with the first is a ring pair (default: with more than two cameras).
+    with the first is a ring pair (default: with more than two cameras). distortion: (model,
+    coefficients) of a lens (camera_models.MODELS) for every camera: the raw images and their
+    ground-truth depths are rendered through it, pixel by pixel, and the manifest holds it; a
+    fisheye's K spans the camera's hfov_deg by angle (equidistant), any other's by tangent.
 
     A file already at one of the scene's paths is replaced only when an earlier make-synthetic
     wrote it and nobody changed it since (the ledger of `out`, sfm_pseudo.owned), or with
@@ -439,11 +484,17 @@ def make_synthetic(
     width, height = size
     specs = tuple(rig) if rig is not None else ring_rig(cameras)
     cameras = len(specs)
+    model, coeffs = distortion or ("PINHOLE", ())
+    Ks = {s.name: intrinsics(s, width, height, fisheye=model in FISHEYE) for s in specs}
+    # checked (ValueError) before anything is written
+    lenses = {
+        n: Lens(K=K, width=width, height=height, model=model, coeffs=np.asarray(coeffs, float))
+        for n, K in Ks.items()
+    }
     files = _scene_files(out, [s.name for s in specs], frames, masks)
     check_replaceable(files, out, overwrite=overwrite)
     claim(files, out)  # ours from now: a render that is interrupted can be run again
     world = make_world(seed)
-    Ks = {s.name: intrinsics(s, width, height) for s in specs}
     rigs = {s.name: rig_from_cam(s) for s in specs}
     errors = (miscalib or Miscalibration()).draw([s.name for s in specs])
     rng = np.random.default_rng(20_000 + (miscalib.seed if miscalib else 0))
@@ -456,7 +507,13 @@ def make_synthetic(
             # the rig when this camera fired
             wr_c = world_from_rig(t + errors[s.name]["trigger_s"] / FRAME_DT)
             img, depth, ego = render(
-                world, Ks[s.name], wr_c @ rigs[s.name], width, height, world_from_rig=wr_c
+                world,
+                Ks[s.name],
+                wr_c @ rigs[s.name],
+                width,
+                height,
+                world_from_rig=wr_c,
+                lens=lenses[s.name],
             )
             img = _degrade(img, errors[s.name]["gain"], miscalib.noise if miscalib else 0.0, rng)
             images[s.name] = _write_png(out / "rgb" / s.name / f"{fid}.png", img[..., ::-1])
@@ -479,7 +536,9 @@ def make_synthetic(
             "width": width,
             "height": height,
             "K": Ks[s.name],
-            "distortion": None,
+            "distortion": None
+            if model == "PINHOLE"
+            else {"model": model, "coeffs": [float(c) for c in coeffs]},
             "T_rig_from_cam": stated,
         }
         if masks:

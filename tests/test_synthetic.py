@@ -93,3 +93,114 @@ def test_surround_rig_matches_the_brief():
         overlap = fovs[k] / 2 + fovs[n] / 2 - abs(gap)
         assert 10 <= overlap <= 25
     assert len(set(fovs)) > 1  # front and side focal lengths differ
+
+
+# --- rendering through a lens ----------------------------------------------------------------
+
+
+def _through_lens(model: str, coeffs, hfov: float = 82.0, size=(320, 192), zoom: int = 3):
+    """One camera of the surround rig rendered through a lens and as a pinhole of the same hfov,
+    at the same pose (zoom x the size): (lens, rgb, depth, pinhole K, rgb, depth)."""
+    from sfm_pseudo.camera_models import FISHEYE, Lens
+    from sfm_pseudo.synthetic import CameraSpec, intrinsics, render, rig_from_cam, world_from_rig
+
+    world = make_world(3)
+    spec = CameraSpec("CAM", 60.0, hfov, (0.9, 0.7, 1.55))
+    pose = world_from_rig(1) @ rig_from_cam(spec)
+    K = intrinsics(spec, *size, fisheye=model in FISHEYE)
+    lens = Lens(K=K, width=size[0], height=size[1], model=model, coeffs=np.array(coeffs))
+    rgb, depth, _ = render(world, K, pose, *size, lens=lens)
+    wide = CameraSpec("CAM", 60.0, min(hfov, 150.0), (0, 0, 0))
+    K0 = intrinsics(wide, zoom * size[0], zoom * size[1])
+    rgb0, depth0, _ = render(world, K0, pose, zoom * size[0], zoom * size[1])
+    return lens, rgb, depth, K0, rgb0, depth0
+
+
+def _seen_by_the_pinhole(lens, depth, K0, shape0):
+    """Each valid pixel of the lens image, moved to its 3D point and projected into the pinhole
+    image: (lens pixel rows, cols, pinhole rows, cols, z)."""
+    v, u = np.nonzero(depth > 0)
+    rays = lens.unproject(np.stack([u, v], 1).astype(float))
+    X = rays * (depth[v, u] / rays[:, 2])[:, None]
+    uv0 = (X / X[:, 2:]) @ K0.T
+    r0, c0 = np.round(uv0[:, 1]).astype(int), np.round(uv0[:, 0]).astype(int)
+    inside = (r0 >= 0) & (r0 < shape0[0]) & (c0 >= 0) & (c0 < shape0[1])
+    return v[inside], u[inside], r0[inside], c0[inside], X[inside, 2]
+
+
+def test_a_lens_render_sees_what_a_pinhole_sees_at_the_same_rays():
+    """Barrel distortion (the issue's OPENCV lens): every pixel's depth, moved to 3D through
+    the lens and projected into a pinhole render of the same pose, meets the pinhole's depth
+    and colour there (an independent path: the pinhole's rays are K^-1 of its pixels)."""
+    lens, rgb, depth, K0, rgb0, depth0 = _through_lens("OPENCV", [-0.3, 0.1, 1e-3, 1e-3])
+    v, u, r0, c0, z = _seen_by_the_pinhole(lens, depth, K0, depth0.shape)
+    assert len(z) > 0.5 * depth.size
+    ok = depth0[r0, c0] > 0
+    rel = np.abs(depth0[r0, c0][ok] / z[ok] - 1)
+    assert np.median(rel) < 0.005 and np.mean(rel < 0.02) > 0.95  # edges round differently
+    # colours at the same texture footprint: the pinhole at the lens's K and size, near the
+    # centre, where the lens scales the image by less than 3%
+    lens, rgb, depth, K0, rgb0, depth0 = _through_lens("OPENCV", [-0.3, 0.1, 1e-3, 1e-3], zoom=1)
+    v, u, r0, c0, z = _seen_by_the_pinhole(lens, depth, K0, depth0.shape)
+    centre = np.hypot(u - K0[0, 2], v - K0[1, 2]) < 0.2 * K0[0, 0]
+    diff = np.abs(rgb[v, u].astype(int) - rgb0[r0, c0].astype(int)).mean(1)[centre]
+    assert centre.sum() > 1000 and np.median(diff) < 4  # grey levels
+
+
+def test_barrel_distortion_shows_more_than_the_pinhole_of_its_k():
+    lens, _, depth, _, _, _ = _through_lens("OPENCV", [-0.3, 0.1, 1e-3, 1e-3])
+    edge = lens.unproject(np.array([[-0.5, 95.5]]))[0]
+    assert np.degrees(np.arctan2(-edge[0], edge[2])) > 41 + 5  # hfov 82: 41 deg through K
+
+
+def test_a_190_degree_fisheye_sees_behind_its_image_plane():
+    """Kannala-Brandt at 190 degrees: rays past 90 degrees from the axis see the street (no
+    z-depth: 0 there), and within 90 degrees the depths agree with a pinhole render."""
+    lens, rgb, depth, K0, rgb0, depth0 = _through_lens(
+        "OPENCV_FISHEYE", [0.05, 0.01, 0.0, 0.0], hfov=190.0, size=(256, 256)
+    )
+    v, u = np.mgrid[: depth.shape[0], : depth.shape[1]]
+    rays = lens.unproject(np.stack([u.ravel(), v.ravel()], 1).astype(float))
+    behind = (rays[:, 2] <= 0).reshape(depth.shape)
+    assert behind.mean() > 0.05
+    assert (depth[behind] == 0).all()
+    assert rgb[behind].std() > 10  # not one flat colour: the street beyond 90 degrees
+    v, u, r0, c0, z = _seen_by_the_pinhole(lens, depth, K0, depth0.shape)
+    ok = depth0[r0, c0] > 0
+    assert ok.sum() > 1000
+    assert np.median(np.abs(depth0[r0, c0][ok] / z[ok] - 1)) < 0.005
+
+
+def test_make_synthetic_writes_the_lens_into_the_manifest(tmp_path):
+    from click.testing import CliRunner
+
+    from cli import main
+
+    res = CliRunner().invoke(
+        main,
+        [
+            "make-synthetic",
+            str(tmp_path / "s"),
+            "--cameras",
+            "4",
+            "--frames",
+            "1",
+            "--size",
+            "160x128",
+            "--hfov",
+            "190",
+            "--distortion",
+            "OPENCV_FISHEYE:0,0,0,0",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    m = load_manifest(tmp_path / "s" / "manifest.json")
+    lens = m.cameras[m.ring[0]].lens
+    assert lens.model == "OPENCV_FISHEYE" and list(lens.coeffs) == [0.0, 0.0, 0.0, 0.0]
+    assert not lens.is_pinhole  # equidistant: the image's edge is 95 degrees from the axis
+    assert lens.unproject(np.array([[-0.5, 63.5]]))[0] @ [0, 0, 1] < 0
+    bad = CliRunner().invoke(
+        main, ["make-synthetic", str(tmp_path / "t"), "--distortion", "OPENCV:-2,0,0,0"]
+    )
+    assert bad.exit_code == 2 and "not monotonic over the image" in bad.output
+    assert not (tmp_path / "t" / "manifest.json").exists()
