@@ -45,6 +45,7 @@ from sfm_pseudo.cache import (
     open_cache,
     pseudo_depth_path,
 )
+from sfm_pseudo.errors import InputError
 from sfm_pseudo.geometry import relative_pose, scale_intrinsics
 from sfm_pseudo.images import read_image, read_mask
 from sfm_pseudo.manifest import Manifest, load_manifest
@@ -62,6 +63,19 @@ class DataConfig:
     image_cache: int = 1024
 
 
+def require_pinhole(m: Manifest) -> None:
+    """InputError naming the camera whose lens is not a pinhole: the networks and their losses
+    take pinhole images (the pipeline works through lenses; training does not yet)."""
+    for name in m.ring:
+        if not m.cameras[name].lens.is_pinhole:
+            raise InputError(
+                m.file,
+                f"cameras.{name}.distortion",
+                f"{m.cameras[name].lens.model}: depth_train takes pinhole images; undistort "
+                "them (and the pseudo depths' uv) to train, evaluate or predict",
+            )
+
+
 class SurroundDataset(torch.utils.data.Dataset):
     def __init__(
         self,
@@ -75,6 +89,8 @@ class SurroundDataset(torch.utils.data.Dataset):
         self.cfg, self.seed = cfg, seed
         self.epoch = 0  # set by the trainer: augmentation is drawn per (seed, epoch, sample)
         self.scenes: list[Manifest] = [load_manifest(p, check_images=False) for p in manifests]
+        for m in self.scenes:
+            require_pinhole(m)
         self.pseudo = [
             None if pseudo_dir is None else pseudo_depth_path(pseudo_dir, m.scene)
             for m in self.scenes

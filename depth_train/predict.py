@@ -32,7 +32,7 @@ from sfm_pseudo.lock import output_lock
 from sfm_pseudo.manifest import Frame, Manifest
 from sfm_pseudo.owned import check_replaceable, claim, record
 
-from .data import network_input
+from .data import network_input, require_pinhole
 
 KITTI_SCALE = 256.0  # depth PNG units per metre
 COLOR_MAX_DEPTH = 80.0  # m: the far end of the colour scale
@@ -43,6 +43,7 @@ def predict_frames(
 ) -> np.ndarray:
     """Metric depth (F, N, H, W) float32 of every ring camera of `frames` (one forward pass of
     the batch), resized to the original image size."""
+    require_pinhole(manifest)
     cfg = model.cfg
     cams = [manifest.cameras[c] for c in manifest.ring]
     x = torch.stack(

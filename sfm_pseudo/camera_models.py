@@ -43,6 +43,8 @@ MODELS: dict[str, tuple[str, ...]] = {
     "OPENCV_FISHEYE": ("k1", "k2", "k3", "k4"),
 }
 FISHEYE = ("OPENCV_FISHEYE",)
+# rays at least this far from the optical axis have no ideal-pinhole pixel (Lens.to_ideal)
+MAX_IDEAL_DEG = 80.0
 _NEWTON_STEPS = 8
 
 
@@ -91,6 +93,39 @@ class Lens:
     def unproject(self, uv: np.ndarray) -> np.ndarray:
         """Unit rays (N, 3) of raw pixels (N, 2)."""
         return unproject(self.model, self.coeffs, self.K, uv)
+
+    def points_at_depth(self, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Camera-frame points (N, 3) at raw pixels uv (N, 2) with depths z (N,) along the
+        optical axis."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if self.is_pinhole:
+            rays = np.linalg.solve(self.K, np.c_[uv, np.ones(len(uv))].T).T
+        else:
+            rays = self.unproject(uv)
+            rays = rays / rays[:, 2:3]
+        return rays * np.asarray(z, dtype=np.float64).reshape(-1, 1)
+
+    def to_ideal(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) of an ideal pinhole with the same K that see the rays of raw pixels uv
+        (N, 2): the unit of every geometric threshold of the pipeline. NaN for rays
+        MAX_IDEAL_DEG or more from the axis, where a pinhole's pixels run off to infinity. A
+        pinhole's pixels are returned as they are."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if self.is_pinhole:
+            return uv.copy()
+        rays = self.unproject(uv)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = _to_pixels(self.K, rays[:, :2] / rays[:, 2:3])
+        out[rays[:, 2] <= math.cos(math.radians(MAX_IDEAL_DEG))] = np.nan
+        return out
+
+    def from_ideal(self, uv: np.ndarray) -> np.ndarray:
+        """Raw pixels (N, 2) of ideal-pinhole pixels (N, 2): the inverse of to_ideal."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if self.is_pinhole:
+            return uv.copy()
+        xy = _to_normalized(self.K, uv)
+        return self.project(np.concatenate([xy, np.ones((len(xy), 1))], 1))[0]
 
 
 def check_lens(

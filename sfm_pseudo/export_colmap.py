@@ -192,11 +192,11 @@ def _add_frames(
             )
             image.frame_id = t + 1
             pending.append(
-                (image, pts, _world_from_cam(m, frame, name, rig_from_cam), m.cameras[name].K)
+                (image, pts, _world_from_cam(m, frame, name, rig_from_cam), m.cameras[name].lens)
             )
         rec.add_frame(fr)
         stats["frames"] += 1
-        for image, pts, pose, K in pending:
+        for image, pts, pose, lens in pending:
             rec.add_image(image)
             stats["images"] += 1
             track = pts.get("track", np.full(len(pts["uv"]), -1))
@@ -204,11 +204,8 @@ def _add_frames(
             for k in np.flatnonzero(track >= 0):
                 tid = int(track[k])
                 if tid not in point_of_track:
-                    ray = (
-                        np.linalg.solve(K, [pts["uv"][k][0], pts["uv"][k][1], 1.0])
-                        * pts["depth"][k]
-                    )
-                    xyz = pose[:3, :3] @ ray + pose[:3, 3]
+                    point = lens.points_at_depth(pts["uv"][k], pts["depth"][k])[0]
+                    xyz = pose[:3, :3] @ point + pose[:3, 3]
                     point_of_track[tid] = rec.add_point3D(
                         xyz, pycolmap.Track(), np.zeros(3, np.uint8)
                     )

@@ -10,6 +10,7 @@ in the next frame: triangulate uses these to correct the calibration.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import time
@@ -27,9 +28,10 @@ from .cache import (
     temporal_key,
     write_cache,
 )
+from .camera_models import Lens
 from .config import ExtractConfig, RegionConfig
-from .errors import CacheError, InputError
-from .features import decode_reduction, detect
+from .errors import CacheError
+from .features import Features, decode_reduction, detect
 from .geometry import fundamental_matrix, nearest_pixel, relative_pose
 from .images import read_image, read_mask
 from .manifest import Manifest, load_manifest
@@ -53,13 +55,6 @@ def extract_matches(
     merge_chunks to join (the temporal matches of the chunk's last frame look one frame ahead).
     """
     m = load_manifest(manifest_path, check_images=False)
-    for name in m.ring:
-        if m.cameras[name].distortion is not None:
-            raise InputError(
-                m.file,
-                f"cameras.{name}.distortion",
-                "lens distortion is not supported yet: undistort the images to pinhole first",
-            )
     path = matches_path(out_dir, m.scene)
     config = cfg.to_dict()
     if not overwrite and is_current(
@@ -176,7 +171,9 @@ def scene_regions(
     for src, dst in m.pairs():
         a, b = m.cameras[src], m.cameras[dst]
         T = relative_pose(a.rig_from_cam, b.rig_from_cam)
-        out[(src, dst)] = pair_regions(a.K, (a.width, a.height), b.K, (b.width, b.height), T, cfg)
+        out[(src, dst)] = pair_regions(
+            a.K, (a.width, a.height), b.K, (b.width, b.height), T, cfg, lenses=(a.lens, b.lens)
+        )
     return out
 
 
@@ -219,11 +216,13 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
         sec["io"] += time.perf_counter() - t
         t = time.perf_counter()
         # once, all regions
-        feats[name] = detect(gray, masks[name], cfg.sift, full_size=(cam.width, cam.height))
+        raw = detect(gray, masks[name], cfg.sift, full_size=(cam.width, cam.height))
         sec["sift"] += time.perf_counter() - t
         g = f.create_group(f"{frame.id}/{name}")
         g.attrs.update(width=cam.width, height=cam.height)
-        g.create_dataset("keypoints", data=feats[name].uv)
+        g.create_dataset("keypoints", data=raw.uv)  # raw image pixels
+        # the geometry (guidance, epipolar filter) in pixels of an ideal pinhole with the same K
+        feats[name] = raw if cam.lens.is_pinhole else _ideal(raw, cam.lens)
         g.create_dataset("scales", data=feats[name].scale)
         g.create_dataset("orientations", data=feats[name].orientation)
         stats["images"] += 1
@@ -303,8 +302,9 @@ def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfi
     t = time.perf_counter()
     T = m.cam_from_cam(frame, src=src, dst=dst, use_world_poses=cfg.use_world_poses)
     F = fundamental_matrix(m.cameras[src].K, m.cameras[dst].K, T)
-    ia = np.flatnonzero(_inside(masks[0], a.uv))
-    ib = np.flatnonzero(_inside(masks[1], b.uv))
+    lens_a, lens_b = m.cameras[src].lens, m.cameras[dst].lens
+    ia = np.flatnonzero(_inside(masks[0], a.uv, lens_a))
+    ib = np.flatnonzero(_inside(masks[1], b.uv, lens_b))
     local, ratio = match_descriptors(
         a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib], **_guidance(F, cfg)
     )
@@ -338,5 +338,17 @@ def _guidance(F: np.ndarray, cfg: ExtractConfig) -> dict:
     return {"F": F, "band": cfg.match.guided_band}
 
 
-def _inside(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    return mask[nearest_pixel(uv, mask.shape)]
+def _inside(mask: np.ndarray, uv: np.ndarray, lens: Lens | None = None) -> np.ndarray:
+    """(N,) whether keypoints at uv (ideal-pinhole pixels of `lens`; raw without one) fall in
+    the raw-pixel mask; a keypoint without an ideal pixel is outside."""
+    if lens is None or lens.is_pinhole:
+        return mask[nearest_pixel(uv, mask.shape)]
+    ok = np.isfinite(uv).all(1)
+    raw = lens.from_ideal(np.where(ok[:, None], uv, 0.0))
+    return ok & mask[nearest_pixel(raw, mask.shape)]
+
+
+def _ideal(raw: Features, lens: Lens) -> Features:
+    """The keypoints in ideal-pinhole pixels of the lens (NaN past camera_models.MAX_IDEAL_DEG:
+    never matched)."""
+    return dataclasses.replace(raw, uv=lens.to_ideal(raw.uv).astype(np.float32))

@@ -54,7 +54,12 @@ def lidar_depth_image(frame: Frame, camera: Camera, *, min_z: float = 0.1) -> np
     pts = load_points(frame.lidar.path, frame.lidar.format)
     X = geo.transform_points(cam_from_lidar(frame, camera), pts)
     X = X[X[:, 2] > min_z]
-    uv, z = geo.project(camera.K, X)
+    if camera.lens.is_pinhole:
+        uv, z = geo.project(camera.K, X)
+    else:  # through the lens: the raw image's pixels
+        uv, seen = camera.lens.project(X)
+        X, uv = X[seen], uv[seen]
+        z = X[:, 2]
     u, v = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
     ok = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
     depth = np.full(camera.height * camera.width, np.inf)

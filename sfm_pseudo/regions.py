@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from . import geometry as geo
+from .camera_models import Lens
 from .config import RegionConfig
 
 
@@ -25,8 +26,10 @@ def pair_regions(
     size_j: tuple[int, int],
     cam_j_from_cam_i: np.ndarray,
     cfg: RegionConfig,
+    lenses: tuple[Lens, Lens] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Masks (H_i, W_i) and (H_j, W_j), bool, of the parts of images i and j to match."""
+    """Masks (H_i, W_i) and (H_j, W_j), bool, of the parts of images i and j to match (in raw
+    pixels: through the cameras' `lenses` when they have any)."""
     if cfg.rule == "full":
         return np.ones(size_i[::-1], bool), np.ones(size_j[::-1], bool)
     if cfg.rule == "paper":
@@ -34,6 +37,12 @@ def pair_regions(
         mi[:, : int(round(cfg.fraction * size_i[0]))] = True
         mj[:, size_j[0] - int(round(cfg.fraction * size_j[0])) :] = True
         return mi, mj
+    if lenses is not None and not all(lens.is_pinhole for lens in lenses):
+        i_from_j = geo.invert_pose(cam_j_from_cam_i)
+        return (
+            lens_frustum_projection(lenses[1], lenses[0], i_from_j, cfg),
+            lens_frustum_projection(lenses[0], lenses[1], cam_j_from_cam_i, cfg),
+        )
     mi = frustum_projection(K_j, size_j, K_i, size_i, geo.invert_pose(cam_j_from_cam_i), cfg)
     mj = frustum_projection(K_i, size_i, K_j, size_j, cam_j_from_cam_i, cfg)
     return mi, mj
@@ -68,11 +77,39 @@ def frustum_projection(
     if front.sum() < 3:
         return mask.astype(bool)
     uv, _ = geo.project(K_dst, X_dst[front])
+    return _filled_hull(uv, (W, H), cfg.margin)
+
+
+def lens_frustum_projection(
+    src: Lens, dst: Lens, dst_from_src: np.ndarray, cfg: RegionConfig, samples: int = 24
+) -> np.ndarray:
+    """frustum_projection through lenses: the rays of src's image border (and its centre lines,
+    which a fisheye's periphery bends) between near and far metres along each ray, projected
+    through dst's lens, filled and dilated. Only the points dst's lens sees count."""
+    w, h = src.width, src.height
+    t = np.linspace(0, 1, samples)
+    lines = [np.c_[t * (w - 1), np.full_like(t, y)] for y in (0, (h - 1) / 2, h - 1)] + [
+        np.c_[np.full_like(t, x), t * (h - 1)] for x in (0, (w - 1) / 2, w - 1)
+    ]
+    rays = src.unproject(np.concatenate(lines))
+    ranges = np.geomspace(cfg.near, cfg.far, samples)
+    X = geo.transform_points(dst_from_src, (rays[:, None] * ranges[None, :, None]).reshape(-1, 3))
+    uv, seen = dst.project(X)
+    mask = np.zeros((dst.height, dst.width), bool)
+    if seen.sum() < 3:
+        return mask
+    return _filled_hull(uv[seen], (dst.width, dst.height), cfg.margin)
+
+
+def _filled_hull(uv: np.ndarray, size: tuple[int, int], margin: float) -> np.ndarray:
+    """Mask (H, W) of the convex hull of the pixels uv (M, 2), dilated by margin x W."""
+    W, H = size
+    mask = np.zeros((H, W), np.uint8)
     lim = 4.0 * max(W, H)  # far-off projections only need to pull the hull past the border
     uv = np.clip(uv, -lim, lim)
     # Dilating a convex polygon by a disc = the hull of its vertices shifted around the disc;
     # exact up to the 32-gon, and far cheaper than a morphological dilation of the mask.
-    r = cfg.margin * W
+    r = margin * W
     ring = r * np.stack(
         [
             np.cos(np.linspace(0, 2 * np.pi, 32, endpoint=False)),

@@ -98,8 +98,9 @@ def diagnose(out_dir: Path, m: Manifest) -> dict | None:
         if len(e) > MAX_POINTS:
             e = e[np.sort(rng.choice(len(e), MAX_POINTS, replace=False))]
         H = m.cameras[b].height
-        row = (g.uv[e[:, 1], 1] - m.cameras[b].K[1, 2]) / H
-        entry, samples = {}, {"row": g.uv[e[:, 1], 1], "column": g.uv[e[:, 1], 0]}
+        raw = g.raw_uv[e[:, 1]]  # rows of the raw image: rolling shutter reads those
+        row = (raw[:, 1] - m.cameras[b].K[1, 2]) / H
+        entry, samples = {}, {"row": raw[:, 1], "column": raw[:, 0]}
         for name, p in poses.items():
             r = signed_residuals(g, e, p)
             with np.errstate(divide="ignore", invalid="ignore"):

@@ -255,8 +255,9 @@ def _window(lo, hi, cam_from_frame, K, W, H, lens: Lens | None = None):
         if np.any(X[:, 2] < 0.05):
             return full
         uv, margin = (X / X[:, 2:]) @ K.T, 0
-    u0, v0 = np.floor(uv[:, :2].min(0)).astype(int) - 1 - margin
-    u1, v1 = np.ceil(uv[:, :2].max(0)).astype(int) + 2 + margin
+    uv = np.clip(uv[:, :2], -1e7, 1e7)  # a lens's rim runs off towards infinity
+    u0, v0 = np.floor(uv.min(0)).astype(int) - 1 - margin
+    u1, v1 = np.ceil(uv.max(0)).astype(int) + 2 + margin
     if u1 <= 0 or v1 <= 0 or u0 >= W or v0 >= H:
         return None
     return slice(max(v0, 0), min(v1, H)), slice(max(u0, 0), min(u1, W))

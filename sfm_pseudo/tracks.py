@@ -34,7 +34,9 @@ class SceneGraph:
     Images: frame (I,) frame index, camera (I,) ring index, K (I, 3, 3), world_from_cam
     (I, 4, 4) as the manifest states it (per-frame world poses where it has them, else the
     static rig calibration with the rig as the world of that frame).
-    Nodes: image (M,), uv (M, 2) float64 original pixels. Edges: nodes (E, 2), kind (E,)
+    Nodes: image (M,), uv (M, 2) float64 pixels of an ideal pinhole with the image's K (the
+    geometry's unit: the raw pixels themselves for a pinhole; camera_models.Lens.to_ideal),
+    uv_raw (M, 2) the raw image pixels (None: uv). Edges: nodes (E, 2), kind (E,)
     SPATIAL | TEMPORAL, group (E,) ring pair index for spatial edges, ring index of the
     camera for temporal ones.
     """
@@ -50,6 +52,12 @@ class SceneGraph:
     group: np.ndarray
     frame_ids: tuple[str, ...]
     ring: tuple[str, ...]
+    uv_raw: np.ndarray | None = None
+
+    @property
+    def raw_uv(self) -> np.ndarray:
+        """(M, 2) the nodes' raw image pixels."""
+        return self.uv if self.uv_raw is None else self.uv_raw
 
     @property
     def n_images(self) -> int:
@@ -97,6 +105,7 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
     ring_index = {name: i for i, name in enumerate(m.ring)}
     frame_ids = [fr.id for fr in m.frames]
     frames, cams, Ks, poses, offsets, counts, uvs, local = [], [], [], [], {}, {}, [], {}
+    raws = []
     n = 0
     for t, fr in enumerate(m.frames):
         for name in m.ring:
@@ -113,6 +122,9 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
             # A keypoint location is one node: SIFT gives a blob two orientations at the same
             # spot, and two nodes there would split its track or make it a contradiction.
             uv, local[(t, name)] = np.unique(uv, axis=0, return_inverse=True)
+            local[(t, name)] = local[(t, name)].ravel()
+            raws.append(uv)
+            uv = cam.lens.to_ideal(uv)
             counts[(t, name)] = len(local[(t, name)])
             offsets[(t, name)] = n
             n += len(uv)
@@ -184,6 +196,9 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
         group=group,
         frame_ids=tuple(frame_ids),
         ring=tuple(m.ring),
+        uv_raw=None
+        if all(m.cameras[n].lens.is_pinhole for n in m.ring)
+        else cat(raws, (0, 2), np.float64),
     )
 
 

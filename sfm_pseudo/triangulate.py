@@ -326,7 +326,8 @@ def _fill(f: h5py.File, g: SceneGraph, m: Manifest, points: dict, stats: dict) -
         grp.attrs.update(width=cam.width, height=cam.height)
         rows = order[bounds[i] : bounds[i + 1]]
         for field, dt in dtypes.items():
-            data = g.uv[points["node"][rows]] if field == "uv" else points[field][rows]
+            # uv in the raw image's pixels (the geometry ran in ideal-pinhole ones)
+            data = g.raw_uv[points["node"][rows]] if field == "uv" else points[field][rows]
             grp.create_dataset(
                 field, data=np.asarray(data).astype(dt).reshape((-1, 2) if field == "uv" else (-1,))
             )

@@ -179,3 +179,28 @@ def test_export_colmap_refuses_a_skewed_camera():
     skewed[0, 1] = 0.3
     with pytest.raises(ValueError, match="cameras.CAM_X.K: a skew of 0.3 px"):
         colmap_params(Lens(K=skewed, width=W, height=H), "cameras.CAM_X")
+
+
+@pytest.mark.parametrize("model", LENSES)
+def test_ideal_pinhole_pixels_see_the_same_rays(model):
+    """to_ideal: the pixel of a pinhole with the same K on the raw pixel's ray; from_ideal its
+    inverse; the identity for a pinhole."""
+    lens = Lens(K=K, width=W, height=H, model=model, coeffs=np.array(LENSES[model]))
+    uv = _pixels(2000)
+    ideal = lens.to_ideal(uv)
+    rays = np.concatenate([np.linalg.solve(K, np.c_[ideal, np.ones(len(ideal))].T).T], 1)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    assert np.abs(rays - lens.unproject(uv)).max() < 1e-9
+    assert np.abs(lens.from_ideal(ideal) - uv).max() < 1e-6
+    if model == "PINHOLE":
+        assert np.array_equal(ideal, uv)
+
+
+def test_rays_past_80_degrees_have_no_ideal_pixel():
+    f = 320 / np.radians(95)
+    Kf = np.array([[f, 0, 319.5], [0, f, 319.5], [0, 0, 1]])
+    lens = Lens(K=Kf, width=640, height=640, model="OPENCV_FISHEYE", coeffs=np.zeros(4))
+    at = np.array([[319.5 + f * np.radians(a), 319.5] for a in (79.0, 81.0, 93.0)])
+    ideal = lens.to_ideal(at)
+    assert np.isfinite(ideal[0]).all() and np.isnan(ideal[1:]).all()
+    assert ideal[0, 0] == pytest.approx(319.5 + f * np.tan(np.radians(79.0)))

@@ -1,0 +1,306 @@
+"""Lenses through the pipeline (issue 33): pseudo depth on raw images against the same scene as
+pinholes, in one run.
+
+Rows:
+- DDAD scene_02 re-rendered through a known lens (OPENCV k1 -0.3, k2 0.1, p1 p2 1e-3; then
+  OPENCV_FISHEYE 0.05, 0.01, 0, 0): each camera's focal length scaled up just enough that every
+  distorted pixel sees content (principal point kept), against the control: the same images
+  as pinholes with that same zoomed K. LiDAR ground truth, projected through the lens.
+- A synthetic street seen by a 4-camera ring of 190-degree fisheyes, against a 6-camera
+  pinhole ring of the same street, and against the fisheye images undistorted to 120-degree
+  pinholes (points per overlap: what undistorting first costs).
+
+    .venv/bin/python benchmarks/bench_lens.py [--realdata ../shared/realdata]
+        [--markdown benchmarks/results/lens.md]
+
+The targets: against the control, at least 95% of the points at a median abs rel within 1.1x;
+the fisheye ring's error within 1.5x of the pinhole ring's, and more points per overlap than
+the undistorted images give.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common import MARKDOWN_HELP, REPO, machine, tee_markdown  # noqa: E402
+from sfm_pseudo.camera_models import Lens  # noqa: E402
+from sfm_pseudo.config import EvalConfig  # noqa: E402
+from sfm_pseudo.evaluate_pseudo import evaluate_pseudo  # noqa: E402
+from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
+from sfm_pseudo.images import read_image  # noqa: E402
+from sfm_pseudo.manifest import load_manifest  # noqa: E402
+from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
+from sfm_pseudo.triangulate import triangulate  # noqa: E402
+
+DDAD = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
+DDAD_LENSES = {
+    "OPENCV": (-0.3, 0.1, 1e-3, 1e-3),
+    "OPENCV_FISHEYE": (0.05, 0.01, 0.0, 0.0),
+}
+
+
+def view_map(src: Lens, dst: Lens) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """cv2.remap maps (H, W) float32 of dst's pixels into src's image, and whether each pixel's
+    ray is seen by src."""
+    v, u = np.mgrid[: dst.height, : dst.width].astype(np.float64)
+    rays = dst.unproject(np.stack([u.ravel(), v.ravel()], 1))
+    uv, seen = src.project(rays)
+    inside = seen & (uv[:, 0] >= -0.5) & (uv[:, 0] <= src.width - 0.5)
+    inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] <= src.height - 0.5)
+    uv = np.where(inside[:, None], uv, -1000.0).astype(np.float32)
+    shape = (dst.height, dst.width)
+    return uv[:, 0].reshape(shape), uv[:, 1].reshape(shape), inside.reshape(shape)
+
+
+def zoomed(lens_of, K: np.ndarray, width: int, height: int) -> Lens:
+    """The lens lens_of(K') with K' = K with focal lengths scaled by the smallest s in [1, 3]
+    for which every pixel of its image sees the pinhole image (K, width, height)."""
+    src = Lens(K=K, width=width, height=height)
+    border = np.concatenate(
+        [
+            np.c_[np.arange(width), np.zeros(width)],
+            np.c_[np.arange(width), np.full(width, height - 1)],
+            np.c_[np.zeros(height), np.arange(height)],
+            np.c_[np.full(height, width - 1), np.arange(height)],
+        ]
+    ).astype(np.float64)
+
+    def fits(s: float) -> bool:
+        lens = lens_of(_scaled(K, s))
+        uv, seen = src.project(lens.unproject(border))
+        return bool(seen.all()) and bool(np.all((uv >= -0.5) & (uv <= [width - 0.5, height - 0.5])))
+
+    lo, hi = 1.0, 3.0
+    if fits(lo):
+        return lens_of(_scaled(K, lo))
+    for _ in range(30):
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if fits(mid) else (mid, hi)
+    return lens_of(_scaled(K, hi))
+
+
+def _scaled(K: np.ndarray, s: float) -> np.ndarray:
+    out = K.copy()
+    out[0, 0] *= s
+    out[1, 1] *= s
+    out[0, 1] *= s
+    return out
+
+
+def remapped_scene(manifest: Path, out: Path, lens_for) -> tuple[Path, dict[str, float]]:
+    """A copy of a scene seen through other cameras: lens_for(camera) -> Lens of the new view
+    (same pose); images bilinear, masks and dense depths nearest, LiDAR as it is. Returns the
+    new manifest and each camera's focal length over the original's."""
+    doc = json.loads(Path(manifest).read_text())
+    m = load_manifest(manifest)
+    out.mkdir(parents=True, exist_ok=True)
+    zoom = {}
+    for name in m.ring:
+        cam = m.cameras[name]
+        lens = lens_for(cam)
+        zoom[name] = float(lens.K[0, 0] / cam.K[0, 0])
+        mx, my, seen = view_map(cam.lens, lens)
+        cdoc = doc["cameras"][name]
+        cdoc.update(
+            K=lens.K.tolist(),
+            width=lens.width,
+            height=lens.height,
+            distortion=None
+            if lens.is_pinhole
+            else {"model": lens.model, "coeffs": [float(c) for c in lens.coeffs]},
+        )
+        mask = np.where(seen, 255, 0).astype(np.uint8)
+        if cam.mask is not None:
+            old = cv2.imread(str(cam.mask), cv2.IMREAD_GRAYSCALE)
+            mask &= cv2.remap(old, mx, my, cv2.INTER_NEAREST, borderValue=0)
+        cv2.imwrite(str(out / f"mask_{name}.png"), mask)
+        cdoc["mask"] = f"mask_{name}.png"
+        for i, frame in enumerate(m.frames):
+            img = read_image(frame.images[name])[..., ::-1]
+            path = out / f"{frame.id}_{name}.png"
+            cv2.imwrite(str(path), cv2.remap(img, mx, my, cv2.INTER_LINEAR))
+            doc["frames"][i]["images"][name] = path.name
+            if name in frame.depth:
+                d = np.load(frame.depth[name])
+                d = cv2.remap(d, mx, my, cv2.INTER_NEAREST, borderValue=0)
+                np.save(out / f"{frame.id}_{name}.npy", d)
+                doc["frames"][i]["depth"][name] = f"{frame.id}_{name}.npy"
+            if frame.lidar is not None:  # the scene's own LiDAR, linked beside the images
+                link = out / f"lidar_{frame.id}{frame.lidar.path.suffix}"
+                if not link.exists():
+                    link.symlink_to(frame.lidar.path.resolve())
+                doc["frames"][i]["lidar"]["path"] = link.name
+    doc["scene"] = out.name
+    doc.pop("image_root", None)
+    path = out / "manifest.json"
+    path.write_text(json.dumps(doc))
+    return path, zoom
+
+
+def pseudo_depth(manifest: Path, out: Path) -> dict:
+    """extract-matches + triangulate with the defaults, scored: points, median abs rel, the
+    two-view points of every pair, all points over the ring's pairs, seconds."""
+    t0 = time.perf_counter()
+    extract_matches(manifest, out)
+    triangulate(manifest, out)
+    seconds = time.perf_counter() - t0
+    _, path, metrics = evaluate_pseudo(manifest, out, EvalConfig(pictures=False))
+    pairs = json.loads(path.read_text()).get("pairs", {})
+    per_pair = {k: v["points"] for k, v in pairs.items() if k != "multi-view"}
+    n_pairs = len(load_manifest(manifest, check_images=False).pairs())
+    return {
+        "points": metrics["points"],
+        "median_abs_rel": metrics["median_abs_rel"],
+        "pairs": per_pair,
+        "points_per_overlap": metrics["points"] / n_pairs,
+        "seconds": seconds,
+    }
+
+
+def ddad_rows(tmp: Path) -> list[dict]:
+    rows = []
+    for model, coeffs in DDAD_LENSES.items():
+        lenses = {}
+
+        def distorted(cam, model=model, coeffs=coeffs):
+            lens = zoomed(
+                lambda K2: Lens(
+                    K=K2, width=cam.width, height=cam.height, model=model, coeffs=np.array(coeffs)
+                ),
+                cam.K,
+                cam.width,
+                cam.height,
+            )
+            lenses[cam.name] = lens
+            return lens
+
+        scene, zoom = remapped_scene(DDAD, tmp / f"ddad_{model}", distorted)
+        control, _ = remapped_scene(
+            DDAD,
+            tmp / f"ddad_{model}_control",
+            lambda cam: Lens(K=lenses[cam.name].K, width=cam.width, height=cam.height),
+        )
+        ours = pseudo_depth(scene, tmp / f"out_{model}")
+        ref = pseudo_depth(control, tmp / f"out_{model}_control")
+        rows.append(
+            {
+                "scene": f"DDAD scene_02 through {model} {list(coeffs)}",
+                "ours": ours,
+                "control": ref,
+                "zoom": zoom,
+            }
+        )
+        print(
+            f"  {rows[-1]['scene']}: {ours['points']} @ {ours['median_abs_rel']:.4f} against "
+            f"the control's {ref['points']} @ {ref['median_abs_rel']:.4f}",
+            flush=True,
+        )
+    return rows
+
+
+def fisheye_rows(tmp: Path, size: int) -> list[dict]:
+    """A 190-degree 4-camera fisheye ring, a 6-camera pinhole ring of the same street, and the
+    fisheye images undistorted to 120-degree pinholes."""
+    from sfm_pseudo.synthetic import SURROUND, CameraSpec
+
+    ring = tuple(
+        CameraSpec(
+            f"CAM_{k}",
+            90.0 * k,
+            190.0,
+            (2.3 * np.cos(np.radians(90 * k)), 0.95 * np.sin(np.radians(90 * k)), 1.55),
+        )
+        for k in range(4)
+    )
+    fish = make_synthetic(
+        tmp / "fish",
+        rig=ring,
+        frames=3,
+        size=(size, size),
+        seed=4,
+        distortion=("OPENCV_FISHEYE", (0.0, 0.0, 0.0, 0.0)),
+    )
+    pin = make_synthetic(tmp / "pin", rig=SURROUND, frames=3, size=(640, 384), seed=4)
+    f120 = (size / 2) / np.tan(np.radians(60))
+    K120 = np.array([[f120, 0, (size - 1) / 2], [0, f120, (size - 1) / 2], [0, 0, 1]])
+    flat, _ = remapped_scene(
+        fish, tmp / "fish_undistorted", lambda cam: Lens(K=K120, width=size, height=size)
+    )
+    rows = []
+    for name, manifest in (
+        ("4 x 190-degree fisheyes", fish),
+        ("6 pinholes (the surround rig)", pin),
+        ("4 fisheyes undistorted to 120-degree pinholes", flat),
+    ):
+        r = pseudo_depth(manifest, tmp / f"out_{manifest.parent.name}")
+        rows.append({"scene": f"synthetic street: {name}", "ours": r})
+        print(
+            f"  {rows[-1]['scene']}: {r['points']} @ {r['median_abs_rel']:.4f}, "
+            f"{r['points_per_overlap']:.0f} points per overlap",
+            flush=True,
+        )
+    return rows
+
+
+def table(ddad: list[dict], fish: list[dict]) -> str:
+    lines = [
+        "| scene | points | median abs rel | control | points / control | error / control |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in ddad:
+        o, c = r["ours"], r["control"]
+        lines.append(
+            f"| {r['scene']} (zoom {min(r['zoom'].values()):.2f}-"
+            f"{max(r['zoom'].values()):.2f}) | {o['points']:,} | "
+            f"{o['median_abs_rel']:.4f} | {c['points']:,} @ {c['median_abs_rel']:.4f} | "
+            f"{o['points'] / c['points']:.2f} | "
+            f"{o['median_abs_rel'] / c['median_abs_rel']:.2f} |"
+        )
+    if fish:
+        lines += [
+            "",
+            "| synthetic rig | points | median abs rel | points per overlap | s |",
+            "|---|---|---|---|---|",
+        ]
+        for r in fish:
+            o = r["ours"]
+            lines.append(
+                f"| {r['scene']} | {o['points']:,} | {o['median_abs_rel']:.4f} | "
+                f"{np.mean(list(o['pairs'].values())):.0f} | {o['seconds']:.1f} |"
+            )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--realdata",
+        type=Path,
+        default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
+    )
+    ap.add_argument("--skip-ddad", action="store_true", help="only the synthetic rows")
+    ap.add_argument("--fisheye-size", type=int, default=640, help="fisheye images, px square")
+    ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
+    args = ap.parse_args()
+    with tee_markdown(args.markdown, "Lenses through the pipeline"):
+        print(f"machine: {machine()}")
+        os.environ.setdefault("SFM_PSEUDO_REALDATA", str(args.realdata.resolve()))
+        with tempfile.TemporaryDirectory() as tmp:
+            ddad = [] if args.skip_ddad else ddad_rows(Path(tmp))
+            fish = fisheye_rows(Path(tmp), args.fisheye_size)
+        print("\n" + table(ddad, fish))
+
+
+if __name__ == "__main__":
+    main()

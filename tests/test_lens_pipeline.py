@@ -1,0 +1,109 @@
+"""The pipeline on raw images through a lens: SIFT on the distorted images, the geometry in
+pixels of an ideal pinhole with the same K, pseudo depths stored at raw pixels with z depth,
+scored against the ground truth rendered through the same lens; a pinhole rig of the same
+street is the reference."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from sfm_pseudo.cache import pseudo_depth_path
+from sfm_pseudo.config import EvalConfig
+from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.synthetic import make_synthetic
+from sfm_pseudo.triangulate import triangulate
+
+LENSES = {
+    "pinhole": None,
+    "OPENCV": ("OPENCV", (-0.3, 0.1, 1e-3, 1e-3)),  # the issue's re-distorted DDAD lens
+    "OPENCV_FISHEYE": ("OPENCV_FISHEYE", (0.05, 0.01, 0.0, 0.0)),
+}
+
+
+@pytest.fixture(scope="module")
+def scored(tmp_path_factory) -> dict:
+    """Per lens: (manifest, output folder, scene metrics) of one street, 6 cameras, 2 frames."""
+    out = {}
+    for name, lens in LENSES.items():
+        root = tmp_path_factory.mktemp(name)
+        manifest = make_synthetic(
+            root / "scene", frames=2, size=(480, 288), seed=2, distortion=lens
+        )
+        extract_matches(manifest, root / "out")
+        triangulate(manifest, root / "out")
+        _, _, metrics = evaluate_pseudo(manifest, root / "out", EvalConfig(pictures=False))
+        out[name] = (manifest, root / "out", metrics)
+    return out
+
+
+@pytest.mark.parametrize("lens", ["OPENCV", "OPENCV_FISHEYE"])
+def test_pseudo_depth_through_a_lens_is_as_good_as_through_a_pinhole(scored, lens):
+    pin, ours = scored["pinhole"][2], scored[lens][2]
+    assert ours["points"] >= 0.9 * pin["points"]
+    assert ours["median_abs_rel"] <= max(1.5 * pin["median_abs_rel"], 0.002)
+
+
+def test_pseudo_depth_uv_are_raw_pixels_with_z_depth(scored):
+    """A stored point's (uv, depth), through the lens, lands on the surface the ground truth
+    has at that raw pixel: uv are raw pixels, depth is z along the optical axis."""
+    manifest, out, _ = scored["OPENCV"]
+    m = load_manifest(manifest)
+    frame = m.frames[0]
+    cam = m.cameras[m.ring[1]]
+    with h5py.File(pseudo_depth_path(out, m.scene), "r") as f:
+        g = f[f"{frame.id}/{cam.name}"]
+        uv, depth = g["uv"][()].astype(float), g["depth"][()].astype(float)
+    gt = np.load(frame.depth[cam.name])
+    r, c = np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)
+    ok = gt[r, c] > 0
+    assert ok.sum() > 100
+    assert np.median(np.abs(depth[ok] / gt[r, c][ok] - 1)) < 0.005
+    # far from the centre, where the ideal-pinhole pixel and the raw pixel are far apart
+    far = ok & (np.hypot(uv[:, 0] - cam.K[0, 2], uv[:, 1] - cam.K[1, 2]) > 0.6 * cam.K[0, 0])
+    assert far.sum() > 20
+    assert np.median(np.abs(depth[far] / gt[r, c][far] - 1)) < 0.01
+
+
+def test_training_refuses_a_lens_with_the_camera_named(scored):
+    from depth_train.data import SurroundDataset
+    from sfm_pseudo.errors import InputError
+
+    manifest, out, _ = scored["OPENCV"]
+    with pytest.raises(InputError, match=r"cameras\.CAM_FRONT\.distortion: OPENCV: depth_train"):
+        SurroundDataset([manifest], pseudo_dir=out)
+
+
+def test_lidar_ground_truth_is_projected_through_the_lens(scored, tmp_path):
+    """LiDAR returns placed on the rendered surfaces at known raw pixels come back at those
+    pixels, with their z, when the LiDAR is rasterised into the lens camera."""
+    from conftest import write_variant
+    from sfm_pseudo.lidar import lidar_depth_image
+
+    manifest, _, _ = scored["OPENCV"]
+    m = load_manifest(manifest)
+    frame, cam = m.frames[0], m.cameras[m.ring[2]]
+    gt = np.load(frame.depth[cam.name])
+    v, u = np.nonzero(gt > 0)
+    pick = np.arange(0, len(u), 53)
+    v, u = v[pick], u[pick]
+    uv = np.stack([u + 0.25, v + 0.25], 1)  # rasterised at floor(u), floor(v)
+    X = cam.lens.points_at_depth(uv, gt[v, u])
+    world = frame.world_from_camera(cam)
+    np.save(manifest.parent / "lidar_test.npy", X @ world[:3, :3].T + world[:3, 3])
+
+    def edit(doc):
+        doc["frames"][0]["lidar"] = {
+            "path": "lidar_test.npy",
+            "format": "npy",
+            "T_world_from_lidar": np.eye(4).tolist(),
+        }
+
+    m2 = load_manifest(write_variant(manifest, tmp_path, edit))
+    depth = lidar_depth_image(m2.frames[0], m2.cameras[cam.name])
+    hit = depth[v, u] > 0
+    assert hit.mean() > 0.99
+    np.testing.assert_allclose(depth[v, u][hit], gt[v, u][hit], rtol=1e-5)
