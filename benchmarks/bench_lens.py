@@ -277,7 +277,7 @@ def table(ddad: list[dict], fish: list[dict]) -> str:
             o = r["ours"]
             lines.append(
                 f"| {r['scene']} | {o['points']:,} | {o['median_abs_rel']:.4f} | "
-                f"{np.mean(list(o['pairs'].values())):.0f} | {o['seconds']:.1f} |"
+                f"{o['points_per_overlap']:.0f} | {o['seconds']:.1f} |"
             )
     return "\n".join(lines)
 
