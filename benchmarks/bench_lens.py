@@ -11,7 +11,7 @@ Rows:
   pinholes (points per overlap: what undistorting first costs).
 
     .venv/bin/python benchmarks/bench_lens.py [--realdata ../shared/realdata]
-        [--markdown benchmarks/results/lens.md]
+        [--markdown benchmarks/results/lens.md] [--readme README.md]
 
 The targets: against the control, at least 95% of the points at a median abs rel within 1.1x;
 the fisheye ring's error within 1.5x of the pinhole ring's, and more points per overlap than
@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import MARKDOWN_HELP, REPO, machine, tee_markdown  # noqa: E402
+from common import MARKDOWN_HELP, REPO, machine, replace_block, tee_markdown  # noqa: E402
 from sfm_pseudo.camera_models import Lens  # noqa: E402
 from sfm_pseudo.config import EvalConfig  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo  # noqa: E402
@@ -292,6 +292,7 @@ def main() -> None:
     ap.add_argument("--skip-ddad", action="store_true", help="only the synthetic rows")
     ap.add_argument("--fisheye-size", type=int, default=640, help="fisheye images, px square")
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
+    ap.add_argument("--readme", type=Path, default=None, help="fill this file's generated block")
     args = ap.parse_args()
     with tee_markdown(args.markdown, "Lenses through the pipeline"):
         print(f"machine: {machine()}")
@@ -299,7 +300,11 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             ddad = [] if args.skip_ddad else ddad_rows(Path(tmp))
             fish = fisheye_rows(Path(tmp), args.fisheye_size)
-        print("\n" + table(ddad, fish))
+        text = table(ddad, fish)
+        print("\n" + text)
+        if args.readme:
+            command = "`.venv/bin/python benchmarks/bench_lens.py --readme README.md`"
+            replace_block(args.readme, "benchmarks/bench_lens.py", f"{command}:\n\n{text}")
 
 
 if __name__ == "__main__":
