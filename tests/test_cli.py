@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 from click.testing import CliRunner
 
 from cli import main
@@ -113,3 +114,18 @@ def test_the_command_line_imports_no_heavy_module_it_does_not_use():
         [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
     )
     assert loaded.stdout.strip() == ""
+
+
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        ("KB:0.1", "unknown model 'KB'"),
+        ("OPENCV:-0.3,0.1", "OPENCV takes 4 finite coefficients (k1, k2, p1, p2)"),
+        ("OPENCV_FISHEYE:0.1,x,0,0", "coefficients are numbers separated by commas"),
+        ("OPENCV:nan,0,0,0", "takes 4 finite coefficients"),
+    ],
+)
+def test_make_synthetic_refuses_a_bad_lens_before_rendering(value, message, tmp_path):
+    res = CliRunner().invoke(main, ["make-synthetic", str(tmp_path / "s"), "--distortion", value])
+    assert res.exit_code == 2 and message in res.output
+    assert not (tmp_path / "s").exists()
