@@ -565,6 +565,42 @@ def export_colmap_cmd(manifests, out):
         )
 
 
+@main.command("undistort")
+@click.argument(
+    "manifests", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path)
+)
+@click.option(
+    "--pseudo",
+    type=click.Path(file_okay=False, exists=True, path_type=Path),
+    default=None,
+    help="The folder that triangulate wrote: its pseudo depths go into the views.",
+)
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Views folder: OUT/<scene>/manifest.json, its images and pseudo depths.",
+)
+@click.option(
+    "--hfov",
+    type=FiniteRange(1, 120),
+    default=None,
+    metavar="DEG",
+    help="Field of view of each pinhole view (default: the lens's own, at most 120).",
+)
+@handles_errors
+def undistort_cmd(manifests, pseudo, out, hfov):
+    """Pinhole views of lens cameras, with their pseudo depths, to train on (depth_train)."""
+    from sfm_pseudo.run import check_writable, load_manifests
+    from sfm_pseudo.undistort import undistort
+
+    load_manifests(manifests)
+    check_writable(out, "--out")
+    for path in manifests:
+        views = undistort(path, pseudo, out, hfov_deg=hfov)
+        click.echo(f"undistort: {views}")
+
+
 @main.command("evaluate-pseudo")
 @_scene_options(cluster=False)
 @config_option(

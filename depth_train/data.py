@@ -71,8 +71,9 @@ def require_pinhole(m: Manifest) -> None:
             raise InputError(
                 m.file,
                 f"cameras.{name}.distortion",
-                f"{m.cameras[name].lens.model}: depth_train takes pinhole images; undistort "
-                "them (and the pseudo depths' uv) to train, evaluate or predict",
+                f"{m.cameras[name].lens.model}: depth_train takes pinhole images; make "
+                "pinhole views with `sfm-pseudo undistort MANIFEST --pseudo OUT --out VIEWS` "
+                "and train, evaluate or predict on those",
             )
 
 

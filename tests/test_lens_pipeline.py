@@ -5,6 +5,8 @@ street is the reference."""
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -30,8 +32,10 @@ def scored(tmp_path_factory) -> dict:
     out = {}
     for name, lens in LENSES.items():
         root = tmp_path_factory.mktemp(name)
+        # three frames of the OPENCV street: a training sample (t - 1, t, t + 1) of its views
+        frames = 3 if name == "OPENCV" else 2
         manifest = make_synthetic(
-            root / "scene", frames=2, size=(480, 288), seed=2, distortion=lens
+            root / "scene", frames=frames, size=(480, 288), seed=2, distortion=lens
         )
         extract_matches(manifest, root / "out")
         triangulate(manifest, root / "out")
@@ -107,3 +111,61 @@ def test_lidar_ground_truth_is_projected_through_the_lens(scored, tmp_path):
     hit = depth[v, u] > 0
     assert hit.mean() > 0.99
     np.testing.assert_allclose(depth[v, u][hit], gt[v, u][hit], rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def views(scored, tmp_path_factory):
+    """`sfm-pseudo undistort` of the OPENCV scene, with its pseudo depths."""
+    from click.testing import CliRunner
+
+    from cli import main
+
+    manifest, out, _ = scored["OPENCV"]
+    folder = tmp_path_factory.mktemp("views")
+    res = CliRunner().invoke(
+        main, ["undistort", str(manifest), "--pseudo", str(out), "--out", str(folder)]
+    )
+    assert res.exit_code == 0, res.output
+    m = load_manifest(manifest)
+    return m, load_manifest(folder / m.scene / "manifest.json"), folder
+
+
+def test_undistorted_views_are_the_pinholes_a_renderer_draws_there(views):
+    """Each view's ground truth (remapped from the lens) is what a pinhole render at the view's
+    K and the camera's pose draws: the same rays, the same z."""
+    from sfm_pseudo.synthetic import SURROUND, make_world, render, rig_from_cam, world_from_rig
+
+    lens_m, view_m, _ = views
+    spec = SURROUND[1]
+    cam = view_m.cameras[spec.name]
+    assert cam.lens.is_pinhole and cam.distortion is None
+    _, depth, _ = render(
+        make_world(2), cam.K, world_from_rig(0) @ rig_from_cam(spec), cam.width, cam.height
+    )
+    view_gt = np.load(view_m.frames[0].depth[spec.name])
+    both = (depth > 0) & (view_gt > 0)
+    assert both.mean() > 0.5
+    assert np.median(np.abs(view_gt[both] / depth[both] - 1)) < 0.005
+
+
+def test_pseudo_depths_are_mapped_into_the_views(views):
+    from depth_train.data import SurroundDataset
+
+    lens_m, view_m, folder = views
+    with h5py.File(pseudo_depth_path(folder, view_m.scene), "r") as f:
+        frame = view_m.frames[1]
+        n_kept, rel = 0, []
+        for name in view_m.ring:
+            g = f[f"{frame.id}/{name}"]
+            uv, z = g["uv"][()].astype(float), g["depth"][()].astype(float)
+            gt = np.load(frame.depth[name])
+            r, c = np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)
+            ok = gt[r, c] > 0
+            rel.append(np.abs(z[ok] / gt[r, c][ok] - 1))
+            n_kept += len(z)
+        stats = json.loads(f.attrs["stats"])
+    assert stats["dropped"] <= 0.05 * (stats["points"] + stats["dropped"])
+    assert n_kept > 1000 and np.median(np.concatenate(rel)) < 0.005
+    # the views train: no lens refused, the pseudo depths of the middle frame in the sample
+    sample = SurroundDataset([folder / view_m.scene / "manifest.json"], pseudo_dir=folder)[0]
+    assert sample["pseudo_weight"].sum() > 100

@@ -1,0 +1,209 @@
+"""Stage `undistort`: pinhole views of a scene whose cameras have lenses, for depth_train.
+
+The pipeline matches and triangulates on the raw images (camera_models); the networks and
+their photometric losses take pinhole images. Rather than warping through every lens model in
+the losses at every step, this stage pays once: each lens camera is re-rendered as an ideal
+pinhole with the same centre and orientation and the same image size (horizontal field of view
+`hfov_deg`: by default the lens's own, at most 120 degrees). It writes into VIEWS/<scene>/:
+
+    manifest.json                 the scene with pinhole views (a pinhole camera is kept)
+    views/<frame>_<camera>.png    each lens image, bilinear
+    views/mask_<camera>.png       the pixels the lens sees (and its occlusion mask)
+    views/<frame>_<camera>.npy    dense ground truth, nearest (z is the same: the same
+                                  orientation)
+    pseudo_depth.h5               the pseudo depths at their view pixels (uv of the same rays;
+                                  z unchanged; points outside a view dropped)
+    calibration.json              the scene calibration, made for the new manifest
+
+Train, evaluate and predict on VIEWS/<scene>/manifest.json with `--pseudo VIEWS`; LiDAR ground
+truth is projected into the views as into any pinhole camera.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+
+from .atomic import write_json
+from .cache import (
+    PSEUDO_DEPTH_FORMAT,
+    calibration_path,
+    open_cache,
+    pseudo_depth_path,
+    write_cache,
+)
+from .camera_models import Lens
+from .errors import InputError
+from .images import read_image, read_mask
+from .manifest import Camera, Manifest, load_manifest
+
+MAX_VIEW_HFOV_DEG = 120.0  # beyond, a pinhole's pixels stretch too far towards its edges
+
+
+def view_lens(cam: Camera, hfov_deg: float | None = None) -> Lens:
+    """The pinhole view of a camera: its size and principal point, square pixels, a focal
+    length that spans hfov_deg across the width (default: the lens's own horizontal field, at
+    most MAX_VIEW_HFOV_DEG)."""
+    if hfov_deg is None:
+        cy = cam.K[1, 2]
+        ends = cam.lens.unproject(np.array([[-0.5, cy], [cam.width - 0.5, cy]]))
+        hfov_deg = math.degrees(sum(math.atan2(abs(r[0]), r[2]) for r in ends))
+        hfov_deg = min(hfov_deg, MAX_VIEW_HFOV_DEG)
+    if not 1.0 <= hfov_deg <= MAX_VIEW_HFOV_DEG:
+        raise ValueError(f"hfov_deg must be in [1, {MAX_VIEW_HFOV_DEG:g}], got {hfov_deg}")
+    f = (cam.width / 2) / math.tan(math.radians(hfov_deg) / 2)
+    K = np.array([[f, 0.0, cam.K[0, 2]], [0.0, f, cam.K[1, 2]], [0.0, 0.0, 1.0]])
+    return Lens(K=K, width=cam.width, height=cam.height)
+
+
+def view_map(src: Lens, dst: Lens) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """cv2.remap maps (H, W) float32 from dst's pixels into src's image, and whether src sees
+    each dst pixel's ray (H, W) bool."""
+    v, u = np.mgrid[: dst.height, : dst.width].astype(np.float64)
+    rays = dst.unproject(np.stack([u.ravel(), v.ravel()], 1))
+    uv, seen = src.project(rays)
+    inside = seen & np.all((uv >= -0.5) & (uv <= [src.width - 0.5, src.height - 0.5]), axis=1)
+    uv = np.where(inside[:, None], uv, -1000.0).astype(np.float32)
+    shape = (dst.height, dst.width)
+    return uv[:, 0].reshape(shape), uv[:, 1].reshape(shape), inside.reshape(shape)
+
+
+def undistort(
+    manifest_path: Path, pseudo_dir: Path | None, views_dir: Path, *, hfov_deg: float | None = None
+) -> Path:
+    """Write the pinhole views of a scene into views_dir/<scene>/ (see the module docstring);
+    return the path of their manifest. pseudo_dir: the pipeline's output folder whose pseudo depths
+    and calibration are mapped into the views (None: only the images)."""
+    m = load_manifest(manifest_path)
+    root = Path(views_dir) / m.scene
+    (root / "views").mkdir(parents=True, exist_ok=True)
+    doc = json.loads(Path(manifest_path).read_text())
+    doc["image_root"] = str(root.resolve())
+    lenses = {}
+    for name in m.ring:
+        cam = m.cameras[name]
+        view = cam.lens if cam.lens.is_pinhole else view_lens(cam, hfov_deg)
+        lenses[name] = view
+        _camera_files(m, cam, view, root / "views", doc)
+    _absolute_paths(m, doc)
+    path = write_json(root / "manifest.json", doc)
+    views = load_manifest(path)
+    if pseudo_dir is not None:
+        _map_pseudo_depth(m, views, lenses, Path(pseudo_dir), Path(views_dir))
+        _copy_calibration(m, views, Path(pseudo_dir), Path(views_dir))
+    return path
+
+
+def _camera_files(m: Manifest, cam: Camera, view: Lens, folder: Path, doc: dict) -> None:
+    """A lens camera's view images, mask and dense depths, and its entry in doc."""
+    if cam.lens.is_pinhole:
+        return
+    mx, my, seen = view_map(cam.lens, view)
+    entry = doc["cameras"][cam.name]
+    entry.update(K=view.K.tolist(), distortion=None)
+    mask = np.where(seen, 255, 0).astype(np.uint8)
+    if cam.mask is not None:
+        old = read_mask(cam.mask, size=(cam.width, cam.height)).astype(np.uint8) * 255
+        mask &= cv2.remap(old, mx, my, cv2.INTER_NEAREST, borderValue=0)
+    cv2.imwrite(str(folder / f"mask_{cam.name}.png"), mask)
+    entry["mask"] = f"views/mask_{cam.name}.png"
+    for i, frame in enumerate(m.frames):
+        if cam.name not in frame.images:
+            continue
+        img = read_image(frame.images[cam.name])[..., ::-1]
+        cv2.imwrite(
+            str(folder / f"{frame.id}_{cam.name}.png"), cv2.remap(img, mx, my, cv2.INTER_LINEAR)
+        )
+        doc["frames"][i]["images"][cam.name] = f"views/{frame.id}_{cam.name}.png"
+        if cam.name in frame.depth:
+            depth = cv2.remap(np.load(frame.depth[cam.name]), mx, my, cv2.INTER_NEAREST)
+            np.save(folder / f"{frame.id}_{cam.name}.npy", depth)
+            doc["frames"][i]["depth"][cam.name] = f"views/{frame.id}_{cam.name}.npy"
+
+
+def _absolute_paths(m: Manifest, doc: dict) -> None:
+    """The files the views do not replace (pinhole cameras' images and masks, LiDAR, dense
+    depths) by absolute path: the views' image_root is another folder."""
+    for name, entry in doc["cameras"].items():
+        cam = m.cameras.get(name)
+        if (
+            cam is not None
+            and cam.mask is not None
+            and not str(entry.get("mask", "")).startswith("views/")
+        ):
+            entry["mask"] = str(cam.mask)
+    for i, frame in enumerate(m.frames):
+        fdoc = doc["frames"][i]
+        for key, files in (("images", frame.images), ("depth", frame.depth)):
+            for name, p in files.items():
+                if not str(fdoc[key][name]).startswith("views/"):
+                    fdoc[key][name] = str(p)
+        if frame.lidar is not None:
+            fdoc["lidar"]["path"] = str(frame.lidar.path)
+
+
+def _map_pseudo_depth(
+    m: Manifest, views: Manifest, lenses: dict[str, Lens], pseudo_dir: Path, views_dir: Path
+) -> None:
+    """pseudo_depth.h5 of the views: each point's ray into its view's pixels, z unchanged."""
+    src = pseudo_depth_path(pseudo_dir, m.scene)
+    if not src.is_file():
+        raise InputError(src, "", "no pseudo depths to map: run triangulate first")
+    with open_cache(src, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
+        config = json.loads(f.attrs["config"]) if "config" in f.attrs else {}
+        kept = {"points": 0, "dropped": 0}
+
+        def fill(out: h5py.File) -> dict:
+            for frame in m.frames:
+                for name in m.ring:
+                    key = f"{frame.id}/{name}"
+                    if key in f:
+                        _map_image(
+                            f[key], out.create_group(key), m.cameras[name], lenses[name], kept
+                        )
+            return kept
+
+        write_cache(
+            pseudo_depth_path(views_dir, views.scene),
+            fmt=PSEUDO_DEPTH_FORMAT,
+            config={**config, "undistorted_from": m.sha256},
+            manifest_sha256=views.sha256,
+            scene=views.scene,
+            fill=fill,
+        )
+
+
+def _map_image(src: h5py.Group, dst: h5py.Group, cam: Camera, view: Lens, kept: dict) -> None:
+    uv = src["uv"][()].astype(np.float64)
+    if cam.lens.is_pinhole:
+        keep, new_uv = np.ones(len(uv), bool), uv
+    else:
+        rays = cam.lens.unproject(uv)
+        front = rays[:, 2] > 1e-6
+        with np.errstate(divide="ignore", invalid="ignore"):
+            new_uv = (rays[:, :2] / rays[:, 2:3]) * np.diag(view.K)[:2] + view.K[:2, 2]
+        keep = front & np.all(
+            (new_uv >= -0.5) & (new_uv <= [view.width - 0.5, view.height - 0.5]), axis=1
+        )
+    dst.attrs.update(dict(src.attrs))
+    for name in src:
+        data = new_uv if name == "uv" else src[name][()]
+        dst.create_dataset(name, data=np.asarray(data)[keep].astype(src[name].dtype))
+    kept["points"] += int(keep.sum())
+    kept["dropped"] += int((~keep).sum())
+
+
+def _copy_calibration(m: Manifest, views: Manifest, pseudo_dir: Path, views_dir: Path) -> None:
+    """The scene calibration for the views: the same rotations (the views keep each camera's
+    orientation), made for their manifest."""
+    src = calibration_path(pseudo_dir, m.scene)
+    if not src.is_file():
+        return
+    doc = json.loads(src.read_text())
+    doc.update(scene=views.scene, manifest_sha256=views.sha256)
+    write_json(calibration_path(views_dir, views.scene), doc)
