@@ -6,9 +6,10 @@ Rows:
   OPENCV_FISHEYE 0.05, 0.01, 0, 0): each camera's focal length scaled up just enough that every
   distorted pixel sees content (principal point kept), against the control: the same images
   as pinholes with that same zoomed K. LiDAR ground truth, projected through the lens.
-- A synthetic street seen by a 4-camera ring of 190-degree fisheyes, against a 6-camera
-  pinhole ring of the same street, and against the fisheye images undistorted to 120-degree
-  pinholes (points per overlap: what undistorting first costs).
+- A synthetic street seen by a 4-camera ring of 190-degree fisheyes (at 640 px and at 1280 px,
+  whose angular resolution matches the pinholes'), against a 6-camera pinhole ring of the same
+  street, and against the fisheye images undistorted to 120-degree pinholes (points per
+  overlap: what undistorting first costs).
 
     .venv/bin/python benchmarks/bench_lens.py [--realdata ../shared/realdata]
         [--markdown benchmarks/results/lens.md] [--readme README.md]
@@ -42,25 +43,13 @@ from sfm_pseudo.images import read_image  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
+from sfm_pseudo.undistort import undistort, view_map  # noqa: E402
 
 DDAD = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
 DDAD_LENSES = {
     "OPENCV": (-0.3, 0.1, 1e-3, 1e-3),
     "OPENCV_FISHEYE": (0.05, 0.01, 0.0, 0.0),
 }
-
-
-def view_map(src: Lens, dst: Lens) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """cv2.remap maps (H, W) float32 of dst's pixels into src's image, and whether each pixel's
-    ray is seen by src."""
-    v, u = np.mgrid[: dst.height, : dst.width].astype(np.float64)
-    rays = dst.unproject(np.stack([u.ravel(), v.ravel()], 1))
-    uv, seen = src.project(rays)
-    inside = seen & (uv[:, 0] >= -0.5) & (uv[:, 0] <= src.width - 0.5)
-    inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] <= src.height - 0.5)
-    uv = np.where(inside[:, None], uv, -1000.0).astype(np.float32)
-    shape = (dst.height, dst.width)
-    return uv[:, 0].reshape(shape), uv[:, 1].reshape(shape), inside.reshape(shape)
 
 
 def zoomed(lens_of, K: np.ndarray, width: int, height: int) -> Lens:
@@ -209,9 +198,10 @@ def ddad_rows(tmp: Path) -> list[dict]:
     return rows
 
 
-def fisheye_rows(tmp: Path, size: int) -> list[dict]:
-    """A 190-degree 4-camera fisheye ring, a 6-camera pinhole ring of the same street, and the
-    fisheye images undistorted to 120-degree pinholes."""
+def fisheye_rows(tmp: Path, sizes: list[int]) -> list[dict]:
+    """A 6-camera pinhole ring of a street; a 4-camera ring of 190-degree fisheyes of the same
+    street at each size (px square); and those images undistorted to 120-degree pinholes
+    (`sfm-pseudo undistort --hfov 120`)."""
     from sfm_pseudo.synthetic import SURROUND, CameraSpec
 
     ring = tuple(
@@ -223,27 +213,27 @@ def fisheye_rows(tmp: Path, size: int) -> list[dict]:
         )
         for k in range(4)
     )
-    fish = make_synthetic(
-        tmp / "fish",
-        rig=ring,
-        frames=3,
-        size=(size, size),
-        seed=4,
-        distortion=("OPENCV_FISHEYE", (0.0, 0.0, 0.0, 0.0)),
-    )
     pin = make_synthetic(tmp / "pin", rig=SURROUND, frames=3, size=(640, 384), seed=4)
-    f120 = (size / 2) / np.tan(np.radians(60))
-    K120 = np.array([[f120, 0, (size - 1) / 2], [0, f120, (size - 1) / 2], [0, 0, 1]])
-    flat, _ = remapped_scene(
-        fish, tmp / "fish_undistorted", lambda cam: Lens(K=K120, width=size, height=size)
-    )
+    f_pin = [c.K[0, 0] for c in load_manifest(pin, check_images=False).cameras.values()]
+    scenes = [(f"6 pinholes (the surround rig, f {min(f_pin):.0f}-{max(f_pin):.0f} px)", pin)]
+    for size in sizes:
+        fish = make_synthetic(
+            tmp / f"fish{size}",
+            rig=ring,
+            frames=3,
+            size=(size, size),
+            seed=4,
+            distortion=("OPENCV_FISHEYE", (0.0, 0.0, 0.0, 0.0)),
+        )
+        f = load_manifest(fish, check_images=False).cameras["CAM_0"].K[0, 0]
+        flat = undistort(fish, None, tmp / f"flat{size}", hfov_deg=120.0)
+        scenes += [
+            (f"4 x 190-degree fisheyes, {size} px (f {f:.0f} px/rad)", fish),
+            (f"the same undistorted to 120-degree pinholes, {size} px", flat),
+        ]
     rows = []
-    for name, manifest in (
-        ("4 x 190-degree fisheyes", fish),
-        ("6 pinholes (the surround rig)", pin),
-        ("4 fisheyes undistorted to 120-degree pinholes", flat),
-    ):
-        r = pseudo_depth(manifest, tmp / f"out_{manifest.parent.name}")
+    for k, (name, manifest) in enumerate(scenes):
+        r = pseudo_depth(manifest, tmp / f"out_{k}")
         rows.append({"scene": f"synthetic street: {name}", "ours": r})
         print(
             f"  {rows[-1]['scene']}: {r['points']} @ {r['median_abs_rel']:.4f}, "
@@ -290,7 +280,14 @@ def main() -> None:
         default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
     )
     ap.add_argument("--skip-ddad", action="store_true", help="only the synthetic rows")
-    ap.add_argument("--fisheye-size", type=int, default=640, help="fisheye images, px square")
+    ap.add_argument(
+        "--fisheye-sizes",
+        type=int,
+        nargs="+",
+        default=[640, 1280],
+        metavar="PX",
+        help="fisheye images, px square",
+    )
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     ap.add_argument("--readme", type=Path, default=None, help="fill this file's generated block")
     args = ap.parse_args()
@@ -299,7 +296,7 @@ def main() -> None:
         os.environ.setdefault("SFM_PSEUDO_REALDATA", str(args.realdata.resolve()))
         with tempfile.TemporaryDirectory() as tmp:
             ddad = [] if args.skip_ddad else ddad_rows(Path(tmp))
-            fish = fisheye_rows(Path(tmp), args.fisheye_size)
+            fish = fisheye_rows(Path(tmp), args.fisheye_sizes)
         text = table(ddad, fish)
         print("\n" + text)
         if args.readme:
