@@ -323,7 +323,7 @@ def _fill(f: h5py.File, g: SceneGraph, m: Manifest, points: dict, stats: dict) -
         name = m.ring[g.camera[i]]
         cam = m.cameras[name]
         grp = f.create_group(image_key(g.frame_ids[g.frame[i]], name))
-        grp.attrs.update(width=cam.width, height=cam.height)
+        grp.attrs.update(_camera_attrs(cam))
         rows = order[bounds[i] : bounds[i + 1]]
         for field, dt in dtypes.items():
             # uv in the raw image's pixels (the geometry ran in ideal-pinhole ones)
@@ -337,8 +337,20 @@ def _fill(f: h5py.File, g: SceneGraph, m: Manifest, points: dict, stats: dict) -
         for name in m.ring:
             if name in frame.images and image_key(frame.id, name) not in f:
                 grp = f.create_group(image_key(frame.id, name))
-                grp.attrs.update(width=m.cameras[name].width, height=m.cameras[name].height)
+                grp.attrs.update(_camera_attrs(m.cameras[name]))
                 for field, dt in dtypes.items():
                     grp.create_dataset(field, data=np.zeros((0, 2) if field == "uv" else (0,), dt))
                 stats["images"] += 1
     return stats
+
+
+def _camera_attrs(cam) -> dict:
+    """An image group's attrs: the camera its uv are pixels of (size, K, lens), so that a
+    reader needs no manifest to use them."""
+    return {
+        "width": cam.width,
+        "height": cam.height,
+        "K": cam.K,
+        "model": cam.lens.model,
+        "coeffs": np.asarray(cam.lens.coeffs, np.float64),
+    }

@@ -191,6 +191,7 @@ def _map_image(src: h5py.Group, dst: h5py.Group, cam: Camera, view: Lens, kept: 
             (new_uv >= -0.5) & (new_uv <= [view.width - 0.5, view.height - 0.5]), axis=1
         )
     dst.attrs.update(dict(src.attrs))
+    dst.attrs.update(K=view.K, model=view.model, coeffs=np.asarray(view.coeffs, np.float64))
     for name in src:
         data = new_uv if name == "uv" else src[name][()]
         dst.create_dataset(name, data=np.asarray(data)[keep].astype(src[name].dtype))

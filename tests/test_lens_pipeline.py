@@ -165,7 +165,22 @@ def test_pseudo_depths_are_mapped_into_the_views(views):
             n_kept += len(z)
         stats = json.loads(f.attrs["stats"])
     assert stats["dropped"] <= 0.05 * (stats["points"] + stats["dropped"])
+    with h5py.File(pseudo_depth_path(folder, view_m.scene), "r") as f:
+        attrs = f[f"{frame.id}/{view_m.ring[0]}"].attrs
+        assert attrs["model"] == "PINHOLE" and len(attrs["coeffs"]) == 0
+        np.testing.assert_array_equal(attrs["K"], view_m.cameras[view_m.ring[0]].K)
     assert n_kept > 1000 and np.median(np.concatenate(rel)) < 0.005
     # the views train: no lens refused, the pseudo depths of the middle frame in the sample
     sample = SurroundDataset([folder / view_m.scene / "manifest.json"], pseudo_dir=folder)[0]
     assert sample["pseudo_weight"].sum() > 100
+
+
+def test_the_pseudo_depth_cache_holds_its_cameras_lens(scored):
+    for name, lens in LENSES.items():
+        manifest, out, _ = scored[name]
+        m = load_manifest(manifest)
+        with h5py.File(pseudo_depth_path(out, m.scene), "r") as f:
+            attrs = f[f"{m.frames[0].id}/{m.ring[0]}"].attrs
+            assert attrs["model"] == (lens[0] if lens else "PINHOLE")
+            assert list(attrs["coeffs"]) == (list(lens[1]) if lens else [])
+            np.testing.assert_array_equal(attrs["K"], m.cameras[m.ring[0]].K)
