@@ -283,3 +283,12 @@ def test_a_lens_model_is_loaded_with_its_coefficients(pair_scene, tmp_path):
     cam = load_manifest(path).cameras["CAM_BACK_LEFT"]
     assert cam.lens.model == "OPENCV_FISHEYE" and list(cam.lens.coeffs) == lens["coeffs"]
     assert load_manifest(pair_scene).cameras["CAM_BACK_LEFT"].lens.is_pinhole
+
+
+def test_the_schema_names_the_lens_models_the_loader_takes():
+    from conftest import REPO
+    from sfm_pseudo.manifest import DISTORTION_MODELS
+
+    schema = json.loads((REPO / "data_manifests" / "manifest.schema.json").read_text())
+    lens = schema["$defs"]["camera"]["properties"]["distortion"]["oneOf"][1]
+    assert set(lens["properties"]["model"]["enum"]) == set(DISTORTION_MODELS)
