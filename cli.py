@@ -102,7 +102,12 @@ def _check_synthetic_lens(distortion, rig, size) -> None:
 
     model, coeffs = distortion
     for spec in rig:
-        K = intrinsics(spec, *size, fisheye=model in FISHEYE)
+        try:
+            K = intrinsics(
+                spec, *size, fisheye=model in FISHEYE, xi=coeffs[0] if model == "MEI" else 0.0
+            )
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="'--distortion'") from None
         problem = check_lens(model, np.array(coeffs, float), K, *size)
         if problem:
             raise click.BadParameter(f"camera {spec.name}: {problem}", param_hint="'--distortion'")
@@ -184,7 +189,7 @@ def _check_synthetic_lens(distortion, rig, size) -> None:
     type=LensModel(),
     default=None,
     metavar="MODEL:C1,C2,...",
-    help="Render through this lens, e.g. OPENCV:-0.3,0.1,0.001,0.001 (COLMAP's model names).",
+    help="Render through this lens, e.g. OPENCV:-0.3,0.1,0.001,0.001 (models: docs/formats.md).",
 )
 @click.option(
     "--hfov",

@@ -11,6 +11,9 @@ camera frame; `project` maps rays (or any points: only their direction counts) t
     OPENCV           k1 k2 p1 p2                OpenCV's radial-tangential model
     FULL_OPENCV      k1 k2 p1 p2 k3 k4 k5 k6    ... with the rational radial term
     OPENCV_FISHEYE   k1 k2 k3 k4                Kannala-Brandt, OpenCV's cv2.fisheye
+    MEI              xi k1 k2 p1 p2             the unified model (Mei; OpenCV's cv2.omnidir):
+                                                the unit sphere seen from xi behind its centre,
+                                                then radial-tangential; not one of COLMAP's
 
 The radial-tangential models see only points in front of the camera (z > 0). The fisheye model
 works on the angle theta to the optical axis, so it covers fields of view beyond 180 degrees:
@@ -41,7 +44,10 @@ MODELS: dict[str, tuple[str, ...]] = {
     "OPENCV": ("k1", "k2", "p1", "p2"),
     "FULL_OPENCV": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
     "OPENCV_FISHEYE": ("k1", "k2", "k3", "k4"),
+    "MEI": ("xi", "k1", "k2", "p1", "p2"),
 }
+# models COLMAP has no camera of (export-colmap refuses them)
+NOT_IN_COLMAP = ("MEI",)
 FISHEYE = ("OPENCV_FISHEYE",)
 # rays at least this far from the optical axis have no ideal-pinhole pixel (Lens.to_ideal)
 MAX_IDEAL_DEG = 80.0
@@ -181,6 +187,8 @@ def unproject(model: str, coeffs: np.ndarray, K: np.ndarray, uv: np.ndarray) -> 
         xy = xd
     else:
         xy = _undistort_radtan(model, coeffs, K, xd)
+    if model == "MEI":
+        return _mei_rays(coeffs[0], xy)
     rays = np.concatenate([xy, np.ones((len(xy), 1))], 1)
     return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
@@ -190,6 +198,7 @@ def opencv_coefficients(model: str, coeffs: np.ndarray) -> np.ndarray:
     radial-tangential model."""
     c = dict(zip(MODELS[model], np.asarray(coeffs, dtype=np.float64)))
     c.setdefault("k1", c.pop("k", 0.0))
+    c.pop("xi", None)  # MEI: the radial-tangential part after the sphere
     return np.array([c.get(k, 0.0) for k in MODELS["FULL_OPENCV"]])
 
 
@@ -210,6 +219,13 @@ def _distort_rays(model: str, coeffs: np.ndarray, p: np.ndarray) -> tuple[np.nda
         scale = np.divide(theta_d, r_xy, out=np.zeros_like(r_xy), where=r_xy > 0)
         scale = np.where(r_xy > 0, scale, 1.0 / np.maximum(p[:, 2], 1e-300))
         return p[:, :2] * scale[:, None], valid & (np.linalg.norm(p, axis=1) > 0)
+    if model == "MEI":  # the unit sphere, projected from xi behind its centre
+        s = p / np.maximum(np.linalg.norm(p, axis=1, keepdims=True), 1e-300)
+        denom = s[:, 2] + coeffs[0]
+        valid &= denom > 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = s[:, :2] / denom[:, None]
+        return _radtan(opencv_coefficients(model, coeffs), xy), valid
     valid &= p[:, 2] > 0
     with np.errstate(divide="ignore", invalid="ignore"):
         xy = p[:, :2] / p[:, 2:3]
@@ -283,6 +299,15 @@ def _fisheye_rays(coeffs: np.ndarray, xd: np.ndarray) -> np.ndarray:
     return np.concatenate([direction * np.sin(theta)[:, None], np.cos(theta)[:, None]], 1)
 
 
+def _mei_rays(xi: float, m: np.ndarray) -> np.ndarray:
+    """Unit rays (N, 3) of undistorted MEI coordinates (N, 2): the point of the unit sphere
+    that projects to m from xi behind its centre (the larger root)."""
+    r2 = np.sum(m * m, axis=1)
+    lam = (xi + np.sqrt(np.maximum(1 + (1 - xi * xi) * r2, 0.0))) / (r2 + 1)
+    rays = np.concatenate([lam[:, None] * m, (lam - xi)[:, None]], 1)
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
 def _monotonic_angle(model: str, coeffs: np.ndarray) -> float:
     """The angle to the axis (radians) up to which the distorted radius grows with the angle:
     for the fisheye model at most pi, for the radial-tangential ones below pi / 2."""
@@ -296,9 +321,11 @@ def _fold(model: str, coeffs: tuple[float, ...]) -> tuple[float, bool]:
     c = np.array(coeffs)
     if model == "PINHOLE" or not np.any(c):
         return (math.pi if model in FISHEYE else math.pi / 2 - 1e-9), False
-    top = math.pi if model in FISHEYE else math.atan(1e4)  # radial-tangential: r up to 1e4
+    # radial-tangential: r up to 1e4; MEI: up to where the sphere's rim is (acos(-xi))
+    top = math.pi if model in FISHEYE or model == "MEI" else math.atan(1e4)
     theta = np.linspace(0, top, 200_001)
-    falling = np.flatnonzero(np.diff(_distorted_radius_grid(model, c, theta)) <= 0)
+    with np.errstate(invalid="ignore"):  # -inf past a rim: the first step onto it falls
+        falling = np.flatnonzero(np.diff(_distorted_radius_grid(model, c, theta)) <= 0)
     return (float(theta[falling[0]]), True) if len(falling) else (float(top), False)
 
 
@@ -310,7 +337,12 @@ def _distorted_radius_grid(model: str, coeffs: np.ndarray, theta: np.ndarray) ->
         t2 = theta * theta
         return theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
     k1, k2, _, _, k3, k4, k5, k6 = opencv_coefficients(model, coeffs)
-    r = np.tan(theta)
+    if model == "MEI":
+        denom = np.cos(theta) + coeffs[0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(denom > 1e-12, np.sin(theta) / denom, np.inf)
+    else:
+        r = np.tan(theta)
     r2 = r * r
     with np.errstate(over="ignore", invalid="ignore"):
         radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))

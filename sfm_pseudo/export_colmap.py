@@ -30,7 +30,7 @@ from .cache import (
     read_pseudo_depth,
 )
 from .calibrate import load_rotations
-from .camera_models import Lens, opencv_coefficients
+from .camera_models import NOT_IN_COLMAP, Lens, opencv_coefficients
 from .errors import InputError
 from .geometry import relative_pose
 from .manifest import Manifest, load_manifest
@@ -221,6 +221,8 @@ def colmap_params(lens: Lens, where: str = "camera") -> tuple[str, list[float]]:
     (COLMAP's pixel centres); SIMPLE_RADIAL and RADIAL, which have one focal length, become
     OPENCV where fx != fy. ValueError for a skewed K, which COLMAP's models cannot hold."""
     K = lens.K
+    if lens.model in NOT_IN_COLMAP:
+        raise ValueError(f"{where}.distortion: COLMAP has no {lens.model} camera model")
     if K[0, 1] != 0:
         raise ValueError(f"{where}.K: a skew of {K[0, 1]:g} px, which COLMAP's cameras do not have")
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5

@@ -96,12 +96,22 @@ def stereo_rig(baseline: float, *, hfov: float = 70.0) -> tuple[CameraSpec, Came
     )
 
 
-def intrinsics(spec: CameraSpec, width: int, height: int, *, fisheye: bool = False) -> np.ndarray:
+def intrinsics(
+    spec: CameraSpec, width: int, height: int, *, fisheye: bool = False, xi: float = 0.0
+) -> np.ndarray:
     """K with square pixels and the principal point at the image centre, whose image width spans
-    hfov_deg: through a pinhole (tan), or an equidistant fisheye (the angle), which reaches
-    beyond 180 degrees."""
+    hfov_deg: through a pinhole (tan), an equidistant fisheye (the angle) or the unified model
+    of parameter xi (sin / (cos + xi)); the last two reach beyond 180 degrees."""
     half = np.radians(spec.hfov_deg) / 2
-    f = (width / 2) / (half if fisheye else np.tan(half))
+    if fisheye:
+        radius = half
+    elif xi:
+        radius = np.sin(half) / (np.cos(half) + xi)
+    else:
+        radius = np.tan(half)
+    if not radius > 0:
+        raise ValueError(f"camera {spec.name}: hfov {spec.hfov_deg:g} deg is beyond this lens")
+    f = (width / 2) / radius
     return np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
 
 
@@ -486,7 +496,8 @@ def make_synthetic(
     specs = tuple(rig) if rig is not None else ring_rig(cameras)
     cameras = len(specs)
     model, coeffs = distortion or ("PINHOLE", ())
-    Ks = {s.name: intrinsics(s, width, height, fisheye=model in FISHEYE) for s in specs}
+    xi = float(coeffs[0]) if model == "MEI" else 0.0
+    Ks = {s.name: intrinsics(s, width, height, fisheye=model in FISHEYE, xi=xi) for s in specs}
     # checked (ValueError) before anything is written
     lenses = {
         n: Lens(K=K, width=width, height=height, model=model, coeffs=np.asarray(coeffs, float))

@@ -21,7 +21,9 @@ LENSES = {
     "OPENCV": [-0.3, 0.1, 1e-3, 1e-3],  # the issue's lens
     "FULL_OPENCV": [-0.3, 0.1, 1e-3, 1e-3, 0.01, 0.02, 0.0, 0.001],
     "OPENCV_FISHEYE": [0.05, 0.01, 0.0, 0.0],
+    "MEI": [0.8, -0.1, 0.02, 1e-3, 1e-3],  # xi, k1, k2, p1, p2
 }
+IN_COLMAP = [name for name in LENSES if name != "MEI"]
 
 
 def _pixels(n: int = 20000, seed: int = 0) -> np.ndarray:
@@ -43,7 +45,8 @@ def _points(n: int = 2000, max_deg: float = 60.0, seed: int = 1) -> np.ndarray:
 
 def test_the_models_are_colmaps_names():
     assert set(LENSES) == set(MODELS)
-    assert all(name in pycolmap.CameraModelId.__members__ for name in MODELS)
+    assert all(name in pycolmap.CameraModelId.__members__ for name in IN_COLMAP)
+    assert "MEI" not in pycolmap.CameraModelId.__members__
 
 
 @pytest.mark.parametrize("model", LENSES)
@@ -91,7 +94,7 @@ def test_fisheye_is_opencvs_fisheye_within_its_range():
     assert np.abs(project("OPENCV_FISHEYE", c, K, p)[0] - ref.reshape(-1, 2)).max() < 1e-8
 
 
-@pytest.mark.parametrize("model", LENSES)
+@pytest.mark.parametrize("model", IN_COLMAP)
 def test_project_is_pycolmaps_camera(model):
     """COLMAP's pixel centres are at +0.5 (its image origin is the corner of the first pixel)."""
     c = list(LENSES[model])
@@ -153,7 +156,7 @@ def test_a_fold_outside_the_image_is_accepted():
     assert check_lens("OPENCV", np.array([-0.6, 0.0, 0.0, 0.0]), small, 320, 240) is None
 
 
-@pytest.mark.parametrize("model", LENSES)
+@pytest.mark.parametrize("model", IN_COLMAP)
 @pytest.mark.parametrize("fy", [500.0, 510.0], ids=["fx=fy", "fx!=fy"])
 def test_export_colmap_camera_reads_back_and_projects_as_ours(model, fy, tmp_path):
     """export-colmap's camera, written as a COLMAP model and read back with pycolmap, projects
@@ -170,6 +173,31 @@ def test_export_colmap_camera_reads_back_and_projects_as_ours(model, fy, tmp_pat
     assert cam.model.name == name
     p = _points()
     assert np.abs(cam.img_from_cam(p) - 0.5 - lens.project(p)[0]).max() < 1e-8
+
+
+def test_mei_is_opencvs_omnidir():
+    c = np.array(LENSES["MEI"])
+    p = _points(max_deg=85)
+    ref, _ = cv2.omnidir.projectPoints(
+        p.reshape(1, -1, 3), np.zeros((1, 3)), np.zeros((1, 3)), K, float(c[0]), c[1:].reshape(1, 4)
+    )
+    assert np.abs(project("MEI", c, K, p)[0] - ref.reshape(-1, 2)).max() < 1e-8
+
+
+def test_mei_with_xi_above_one_sees_behind_its_image_plane():
+    lens = Lens(K=K, width=W, height=H, model="MEI", coeffs=np.array([1.5, 0.0, 0.0, 0.0, 0.0]))
+    behind = np.array([[1.0, 0.0, -0.2]]) / np.hypot(1.0, 0.2)  # 101 degrees from the axis
+    uv, valid = lens.project(behind)
+    assert valid.all()
+    assert np.allclose(lens.unproject(uv), behind, atol=1e-12)
+
+
+def test_export_colmap_refuses_a_model_colmap_does_not_have():
+    from sfm_pseudo.export_colmap import colmap_params
+
+    lens = Lens(K=K, width=W, height=H, model="MEI", coeffs=np.array(LENSES["MEI"]))
+    with pytest.raises(ValueError, match="cameras.CAM_X.distortion: COLMAP has no MEI"):
+        colmap_params(lens, "cameras.CAM_X")
 
 
 def test_export_colmap_refuses_a_skewed_camera():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from sfm_pseudo import geometry as geo
 from sfm_pseudo.gt import true_correspondences
@@ -107,7 +108,7 @@ def _through_lens(model: str, coeffs, hfov: float = 82.0, size=(320, 192), zoom:
     world = make_world(3)
     spec = CameraSpec("CAM", 60.0, hfov, (0.9, 0.7, 1.55))
     pose = world_from_rig(1) @ rig_from_cam(spec)
-    K = intrinsics(spec, *size, fisheye=model in FISHEYE)
+    K = intrinsics(spec, *size, fisheye=model in FISHEYE, xi=coeffs[0] if model == "MEI" else 0.0)
     lens = Lens(K=K, width=size[0], height=size[1], model=model, coeffs=np.array(coeffs))
     rgb, depth, _ = render(world, K, pose, *size, lens=lens)
     wide = CameraSpec("CAM", 60.0, min(hfov, 150.0), (0, 0, 0))
@@ -153,12 +154,15 @@ def test_barrel_distortion_shows_more_than_the_pinhole_of_its_k():
     assert np.degrees(np.arctan2(-edge[0], edge[2])) > 41 + 5  # hfov 82: 41 deg through K
 
 
-def test_a_190_degree_fisheye_sees_behind_its_image_plane():
-    """Kannala-Brandt at 190 degrees: rays past 90 degrees from the axis see the street (no
-    z-depth: 0 there), and within 90 degrees the depths agree with a pinhole render."""
-    lens, rgb, depth, K0, rgb0, depth0 = _through_lens(
-        "OPENCV_FISHEYE", [0.05, 0.01, 0.0, 0.0], hfov=190.0, size=(256, 256)
-    )
+@pytest.mark.parametrize(
+    "model, coeffs",
+    [("OPENCV_FISHEYE", [0.05, 0.01, 0.0, 0.0]), ("MEI", [1.2, -0.05, 0.0, 0.0, 0.0])],
+)
+def test_a_190_degree_fisheye_sees_behind_its_image_plane(model, coeffs):
+    """Kannala-Brandt and the unified model at 190 degrees: rays past 90 degrees from the axis
+    see the street (no z-depth: 0 there), and within 90 degrees the depths agree with a pinhole
+    render."""
+    lens, rgb, depth, K0, rgb0, depth0 = _through_lens(model, coeffs, hfov=190.0, size=(256, 256))
     v, u = np.mgrid[: depth.shape[0], : depth.shape[1]]
     rays = lens.unproject(np.stack([u.ravel(), v.ravel()], 1).astype(float))
     behind = (rays[:, 2] <= 0).reshape(depth.shape)
