@@ -1,9 +1,9 @@
 """Every verb, given hostile input: exit 2, exactly one error line, no traceback, and nothing
 written (the folder tree is the same before and after).
 
-The README promises this for bad arguments and bad input; each case here is one of the
-findings of the hostile-user review (issue 14) that used to give a traceback, exit 0 or 1, or
-partial output.
+docs/pipeline.md ("What the tool deletes, replaces and checks") promises this for bad
+arguments and bad input; each case here is one of the findings of the hostile-user review
+(issue 14) that used to give a traceback, exit 0 or 1, or partial output.
 """
 
 from __future__ import annotations
