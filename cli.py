@@ -910,16 +910,19 @@ def train_cmd(ctx, stage, manifests, pseudo, run, init, preset, config_file, set
     )
 
 
-@main.command("predict")
-@click.argument(
-    "manifests", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path)
-)
-@click.option(
+_checkpoint_option = click.option(
     "--checkpoint",
     required=True,
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="A checkpoint written by train.",
 )
+
+
+@main.command("predict")
+@click.argument(
+    "manifests", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path)
+)
+@_checkpoint_option
 @click.option(
     "--out",
     required=True,
@@ -997,12 +1000,7 @@ def compose_train_config(
 
 
 @main.command("evaluate")
-@click.option(
-    "--checkpoint",
-    required=True,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="A checkpoint written by train.",
-)
+@_checkpoint_option
 @click.option(
     "--manifests",
     multiple=True,

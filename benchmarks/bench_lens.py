@@ -31,7 +31,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import MARKDOWN_HELP, REPO, machine, replace_block, tee_markdown  # noqa: E402
@@ -39,11 +38,10 @@ from sfm_pseudo.camera_models import Lens  # noqa: E402
 from sfm_pseudo.config import EvalConfig  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
-from sfm_pseudo.images import read_image  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
-from sfm_pseudo.undistort import undistort, view_map  # noqa: E402
+from sfm_pseudo.undistort import remap_scene, undistort  # noqa: E402
 
 DDAD = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
 DDAD_LENSES = {
@@ -87,56 +85,6 @@ def _scaled(K: np.ndarray, s: float) -> np.ndarray:
     return out
 
 
-def remapped_scene(manifest: Path, out: Path, lens_for) -> tuple[Path, dict[str, float]]:
-    """A copy of a scene seen through other cameras: lens_for(camera) -> Lens of the new view
-    (same pose); images bilinear, masks and dense depths nearest, LiDAR as it is. Returns the
-    new manifest and each camera's focal length over the original's."""
-    doc = json.loads(Path(manifest).read_text())
-    m = load_manifest(manifest)
-    out.mkdir(parents=True, exist_ok=True)
-    zoom = {}
-    for name in m.ring:
-        cam = m.cameras[name]
-        lens = lens_for(cam)
-        zoom[name] = float(lens.K[0, 0] / cam.K[0, 0])
-        mx, my, seen = view_map(cam.lens, lens)
-        cdoc = doc["cameras"][name]
-        cdoc.update(
-            K=lens.K.tolist(),
-            width=lens.width,
-            height=lens.height,
-            distortion=None
-            if lens.is_pinhole
-            else {"model": lens.model, "coeffs": [float(c) for c in lens.coeffs]},
-        )
-        mask = np.where(seen, 255, 0).astype(np.uint8)
-        if cam.mask is not None:
-            old = cv2.imread(str(cam.mask), cv2.IMREAD_GRAYSCALE)
-            mask &= cv2.remap(old, mx, my, cv2.INTER_NEAREST, borderValue=0)
-        cv2.imwrite(str(out / f"mask_{name}.png"), mask)
-        cdoc["mask"] = f"mask_{name}.png"
-        for i, frame in enumerate(m.frames):
-            img = read_image(frame.images[name])[..., ::-1]
-            path = out / f"{frame.id}_{name}.png"
-            cv2.imwrite(str(path), cv2.remap(img, mx, my, cv2.INTER_LINEAR))
-            doc["frames"][i]["images"][name] = path.name
-            if name in frame.depth:
-                d = np.load(frame.depth[name])
-                d = cv2.remap(d, mx, my, cv2.INTER_NEAREST, borderValue=0)
-                np.save(out / f"{frame.id}_{name}.npy", d)
-                doc["frames"][i]["depth"][name] = f"{frame.id}_{name}.npy"
-            if frame.lidar is not None:  # the scene's own LiDAR, linked beside the images
-                link = out / f"lidar_{frame.id}{frame.lidar.path.suffix}"
-                if not link.exists():
-                    link.symlink_to(frame.lidar.path.resolve())
-                doc["frames"][i]["lidar"]["path"] = link.name
-    doc["scene"] = out.name
-    doc.pop("image_root", None)
-    path = out / "manifest.json"
-    path.write_text(json.dumps(doc))
-    return path, zoom
-
-
 def pseudo_depth(manifest: Path, out: Path) -> dict:
     """extract-matches + triangulate with the defaults, scored: points, median abs rel, the
     two-view points of every pair, all points over the ring's pairs, seconds."""
@@ -160,22 +108,21 @@ def pseudo_depth(manifest: Path, out: Path) -> dict:
 def ddad_rows(tmp: Path) -> list[dict]:
     rows = []
     for model, coeffs in DDAD_LENSES.items():
-        lenses = {}
-
-        def distorted(cam, model=model, coeffs=coeffs):
-            lens = zoomed(
-                lambda K2: Lens(
+        cams = load_manifest(DDAD, check_images=False).cameras.values()
+        lenses = {
+            cam.name: zoomed(
+                lambda K2, cam=cam: Lens(
                     K=K2, width=cam.width, height=cam.height, model=model, coeffs=np.array(coeffs)
                 ),
                 cam.K,
                 cam.width,
                 cam.height,
             )
-            lenses[cam.name] = lens
-            return lens
-
-        scene, zoom = remapped_scene(DDAD, tmp / f"ddad_{model}", distorted)
-        control, _ = remapped_scene(
+            for cam in cams
+        }
+        zoom = {cam.name: float(lenses[cam.name].K[0, 0] / cam.K[0, 0]) for cam in cams}
+        scene = remap_scene(DDAD, tmp / f"ddad_{model}", lambda cam: lenses[cam.name])
+        control = remap_scene(
             DDAD,
             tmp / f"ddad_{model}_control",
             lambda cam: Lens(K=lenses[cam.name].K, width=cam.width, height=cam.height),

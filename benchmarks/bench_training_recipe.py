@@ -23,7 +23,7 @@ overlaps, by range of true depth). --markdown FILE writes them, stamped, to
 benchmarks/results/.
 
     .venv/bin/python benchmarks/bench_training_recipe.py --rows "pretrain*" "track: *" \
-        --seeds 0 1 2 --work /tmp/recipe --out /tmp/recipe/seed012.json \
+        --seeds 0 1 2 --work WORK --out WORK/seed012.json \
         --markdown benchmarks/results/training_recipe.md
 
 Rows are written to --out as they finish, so a run that is stopped keeps what it has; with --work

@@ -194,7 +194,7 @@ def detection_masks(m: Manifest, regions: dict) -> dict[str, np.ndarray]:
 
 def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stats: dict) -> dict:
     sec = stats["seconds"]
-    feats = {}
+    feats, raw_uv = {}, {}
     for name in m.ring:
         if name not in frame.images:
             continue
@@ -223,6 +223,7 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
         g.create_dataset("keypoints", data=raw.uv)  # raw image pixels
         # the geometry (guidance, epipolar filter) in pixels of an ideal pinhole with the same K
         feats[name] = raw if cam.lens.is_pinhole else _ideal(raw, cam.lens)
+        raw_uv[name] = raw.uv  # where the region masks are
         g.create_dataset("scales", data=feats[name].scale)
         g.create_dataset("orientations", data=feats[name].orientation)
         stats["images"] += 1
@@ -238,6 +239,7 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
             src,
             dst,
             feats,
+            raw_uv,
             regions[(src, dst)],
             cfg,
             stats,
@@ -296,15 +298,17 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         stats["temporal_matches"] += len(matches)
 
 
-def _match_pair(g, m: Manifest, frame, src, dst, feats, masks, cfg: ExtractConfig, stats) -> tuple:
+def _match_pair(
+    g, m: Manifest, frame, src, dst, feats, raw_uv, masks, cfg: ExtractConfig, stats
+) -> tuple:
     sec = stats["seconds"]
     a, b = feats[src], feats[dst]
     t = time.perf_counter()
     T = m.cam_from_cam(frame, src=src, dst=dst, use_world_poses=cfg.use_world_poses)
     F = fundamental_matrix(m.cameras[src].K, m.cameras[dst].K, T)
-    lens_a, lens_b = m.cameras[src].lens, m.cameras[dst].lens
-    ia = np.flatnonzero(_inside(masks[0], a.uv, lens_a))
-    ib = np.flatnonzero(_inside(masks[1], b.uv, lens_b))
+    # in the pair's regions (raw pixels), with an ideal-pinhole pixel (past 80 degrees: none)
+    ia = np.flatnonzero(_inside(masks[0], raw_uv[src]) & np.isfinite(a.uv).all(1))
+    ib = np.flatnonzero(_inside(masks[1], raw_uv[dst]) & np.isfinite(b.uv).all(1))
     local, ratio = match_descriptors(
         a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib], **_guidance(F, cfg)
     )
@@ -338,14 +342,8 @@ def _guidance(F: np.ndarray, cfg: ExtractConfig) -> dict:
     return {"F": F, "band": cfg.match.guided_band}
 
 
-def _inside(mask: np.ndarray, uv: np.ndarray, lens: Lens | None = None) -> np.ndarray:
-    """(N,) whether keypoints at uv (ideal-pinhole pixels of `lens`; raw without one) fall in
-    the raw-pixel mask; a keypoint without an ideal pixel is outside."""
-    if lens is None or lens.is_pinhole:
-        return mask[nearest_pixel(uv, mask.shape)]
-    ok = np.isfinite(uv).all(1)
-    raw = lens.from_ideal(np.where(ok[:, None], uv, 0.0))
-    return ok & mask[nearest_pixel(raw, mask.shape)]
+def _inside(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    return mask[nearest_pixel(uv, mask.shape)]
 
 
 def _ideal(raw: Features, lens: Lens) -> Features:

@@ -11,6 +11,7 @@ Every fault is reported as a ManifestError naming the file, the JSON path and th
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -51,9 +52,10 @@ class Camera:
     distortion: Distortion | None = None
     mask: Path | None = None  # absolute path of the occlusion mask PNG (255 = valid)
 
-    @property
+    @functools.cached_property
     def lens(self) -> Lens:
-        """K and the lens model (camera_models.Lens): raw pixels <-> rays."""
+        """K and the lens model (camera_models.Lens): raw pixels <-> rays. Made once per camera
+        (the hot paths ask for it per image)."""
         d = self.distortion
         return Lens(
             K=self.K,

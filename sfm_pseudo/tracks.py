@@ -122,7 +122,6 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
             # A keypoint location is one node: SIFT gives a blob two orientations at the same
             # spot, and two nodes there would split its track or make it a contradiction.
             uv, local[(t, name)] = np.unique(uv, axis=0, return_inverse=True)
-            local[(t, name)] = local[(t, name)].ravel()
             raws.append(uv)
             uv = cam.lens.to_ideal(uv)
             counts[(t, name)] = len(local[(t, name)])

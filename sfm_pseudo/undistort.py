@@ -80,32 +80,49 @@ def undistort(
     return the path of their manifest. pseudo_dir: the pipeline's output folder whose pseudo depths
     and calibration are mapped into the views (None: only the images)."""
     m = load_manifest(manifest_path)
-    root = Path(views_dir) / m.scene
-    (root / "views").mkdir(parents=True, exist_ok=True)
-    doc = json.loads(Path(manifest_path).read_text())
-    doc["image_root"] = str(root.resolve())
-    lenses = {}
-    for name in m.ring:
-        cam = m.cameras[name]
-        view = cam.lens if cam.lens.is_pinhole else view_lens(cam, hfov_deg)
-        lenses[name] = view
-        _camera_files(m, cam, view, root / "views", doc)
-    _absolute_paths(m, doc)
-    path = write_json(root / "manifest.json", doc)
-    views = load_manifest(path)
+    lenses = {
+        name: cam.lens if cam.lens.is_pinhole else view_lens(cam, hfov_deg)
+        for name, cam in m.cameras.items()
+        if name in m.ring
+    }
+    path = remap_scene(manifest_path, Path(views_dir) / m.scene, lambda cam: lenses[cam.name])
     if pseudo_dir is not None:
+        views = load_manifest(path)
         _map_pseudo_depth(m, views, lenses, Path(pseudo_dir), Path(views_dir))
         _copy_calibration(m, views, Path(pseudo_dir), Path(views_dir))
     return path
 
 
+def remap_scene(manifest_path: Path, root: Path, lens_for) -> Path:
+    """The scene seen through other cameras at the same poses, written to root/manifest.json
+    and root/views/: lens_for(camera) -> the Lens of its new view (the camera's own lens: kept
+    as it is). Images bilinear, masks (with the pixels the old lens sees) and dense depths
+    nearest; every file not remapped stays where it is, by absolute path."""
+    m = load_manifest(manifest_path)
+    (root / "views").mkdir(parents=True, exist_ok=True)
+    doc = json.loads(Path(manifest_path).read_text())
+    doc["image_root"] = str(Path(root).resolve())
+    _absolute_paths(m, doc)
+    for name in m.ring:
+        cam = m.cameras[name]
+        view = lens_for(cam)
+        if view is not cam.lens:
+            _camera_files(m, cam, view, root / "views", doc)
+    return write_json(root / "manifest.json", doc)
+
+
 def _camera_files(m: Manifest, cam: Camera, view: Lens, folder: Path, doc: dict) -> None:
-    """A lens camera's view images, mask and dense depths, and its entry in doc."""
-    if cam.lens.is_pinhole:
-        return
+    """A camera's view images, mask and dense depths, and its entry in doc."""
     mx, my, seen = view_map(cam.lens, view)
     entry = doc["cameras"][cam.name]
-    entry.update(K=view.K.tolist(), distortion=None)
+    entry.update(
+        K=view.K.tolist(),
+        width=view.width,
+        height=view.height,
+        distortion=None
+        if view.model == "PINHOLE"
+        else {"model": view.model, "coeffs": [float(c) for c in view.coeffs]},
+    )
     mask = np.where(seen, 255, 0).astype(np.uint8)
     if cam.mask is not None:
         old = read_mask(cam.mask, size=(cam.width, cam.height)).astype(np.uint8) * 255
@@ -127,22 +144,16 @@ def _camera_files(m: Manifest, cam: Camera, view: Lens, folder: Path, doc: dict)
 
 
 def _absolute_paths(m: Manifest, doc: dict) -> None:
-    """The files the views do not replace (pinhole cameras' images and masks, LiDAR, dense
-    depths) by absolute path: the views' image_root is another folder."""
-    for name, entry in doc["cameras"].items():
-        cam = m.cameras.get(name)
-        if (
-            cam is not None
-            and cam.mask is not None
-            and not str(entry.get("mask", "")).startswith("views/")
-        ):
-            entry["mask"] = str(cam.mask)
+    """Every file of the scene by absolute path (masks, images, dense depths, LiDAR): the new
+    manifest's image_root is another folder."""
+    for name, cam in m.cameras.items():
+        if cam.mask is not None:
+            doc["cameras"][name]["mask"] = str(cam.mask)
     for i, frame in enumerate(m.frames):
         fdoc = doc["frames"][i]
         for key, files in (("images", frame.images), ("depth", frame.depth)):
             for name, p in files.items():
-                if not str(fdoc[key][name]).startswith("views/"):
-                    fdoc[key][name] = str(p)
+                fdoc[key][name] = str(p)
         if frame.lidar is not None:
             fdoc["lidar"]["path"] = str(frame.lidar.path)
 
@@ -182,14 +193,9 @@ def _map_image(src: h5py.Group, dst: h5py.Group, cam: Camera, view: Lens, kept: 
     uv = src["uv"][()].astype(np.float64)
     if cam.lens.is_pinhole:
         keep, new_uv = np.ones(len(uv), bool), uv
-    else:
-        rays = cam.lens.unproject(uv)
-        front = rays[:, 2] > 1e-6
-        with np.errstate(divide="ignore", invalid="ignore"):
-            new_uv = (rays[:, :2] / rays[:, 2:3]) * np.diag(view.K)[:2] + view.K[:2, 2]
-        keep = front & np.all(
-            (new_uv >= -0.5) & (new_uv <= [view.width - 0.5, view.height - 0.5]), axis=1
-        )
+    else:  # the same ray, in the view's pixels
+        new_uv, keep = view.project(cam.lens.unproject(uv))
+        keep &= np.all((new_uv >= -0.5) & (new_uv <= [view.width - 0.5, view.height - 0.5]), 1)
     dst.attrs.update(dict(src.attrs))
     dst.attrs.update(K=view.K, model=view.model, coeffs=np.asarray(view.coeffs, np.float64))
     for name in src:

@@ -29,14 +29,12 @@ LENSES = {
 
 @pytest.fixture(scope="module")
 def scored(tmp_path_factory) -> dict:
-    """Per lens: (manifest, output folder, scene metrics) of one street, 6 cameras, 2 frames."""
+    """Per lens: (manifest, output folder, scene metrics) of one street, 6 cameras, 3 frames."""
     out = {}
     for name, lens in LENSES.items():
         root = tmp_path_factory.mktemp(name)
-        # three frames of the OPENCV street: a training sample (t - 1, t, t + 1) of its views
-        frames = 3 if name == "OPENCV" else 2
         manifest = make_synthetic(
-            root / "scene", frames=frames, size=(480, 288), seed=2, distortion=lens
+            root / "scene", frames=3, size=(480, 288), seed=2, distortion=lens
         )
         extract_matches(manifest, root / "out")
         triangulate(manifest, root / "out")
@@ -48,9 +46,11 @@ def scored(tmp_path_factory) -> dict:
 @pytest.mark.parametrize("lens", ["OPENCV", "OPENCV_FISHEYE", "MEI"])
 def test_pseudo_depth_through_a_lens_is_as_good_as_through_a_pinhole(scored, lens):
     pin, ours = scored["pinhole"][2], scored[lens][2]
-    # a lens that compresses its periphery (the fisheyes) has fewer pixels there to match
-    assert ours["points"] >= 0.8 * pin["points"]
-    assert ours["median_abs_rel"] <= max(1.5 * pin["median_abs_rel"], 0.002)
+    # measured at 480x288: OPENCV 1.55x the pinhole's points at 1.26x its error, the fisheye
+    # 0.94x at 1.02x, MEI 0.95x at 1.20x (a lens that compresses its periphery has fewer
+    # pixels there to match)
+    assert ours["points"] >= 0.85 * pin["points"]
+    assert ours["median_abs_rel"] <= 1.5 * pin["median_abs_rel"]
 
 
 def test_pseudo_depth_uv_are_raw_pixels_with_z_depth(scored):
