@@ -436,6 +436,11 @@ def _extract_options(fn):
                 field="temporal",
                 help="Match each camera with its next frame.",
             ),
+            opt(
+                "--motion/--no-motion",
+                field="motion",
+                help="With temporal: whole images, for motion stereo points.",
+            ),
         ]
     ):
         fn = o(fn)

@@ -7,7 +7,8 @@ run instead: COLMAP through pycolmap with the known frame poses and the stated r
 (`apply_rig_config`), its own SIFT and exhaustive matching, `triangulate_points` with
 `ba_refine_sensor_from_rig`. Both are scored against the rendered depth: every COLMAP
 observation's z in its camera against the ground truth at its keypoint, every pseudo point of
-ours the same way. The clean rig (our default on the true calibration) is the reference.
+ours the same way. The clean rig (our default on the true calibration) is the reference. Ours
+runs twice: the default (with motion stereo points) and the rig's points only (--no-motion).
 
     .venv/bin/python benchmarks/bench_colmap_rig.py [--seeds 1 2 3] [--markdown FILE]
 """
@@ -26,8 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
-from sfm_pseudo.config import EvalConfig  # noqa: E402
-from sfm_pseudo.evaluate_pseudo import evaluate_pseudo  # noqa: E402
+from sfm_pseudo.config import ExtractConfig, TriangulateConfig  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic  # noqa: E402
@@ -105,15 +105,35 @@ def colmap_rig_ba(manifest: Path, work: Path) -> dict:
     return {**_score_colmap(result, m, root), "seconds": seconds}
 
 
+# What sees a 3D point: two cameras at one time (the rig), two cameras only at different times,
+# or one camera over frames (motion stereo).
+KINDS = ("rig", "cross-time", "one camera")
+
+
+def _kind(frames: np.ndarray, cameras: np.ndarray) -> int:
+    """KINDS index of a track from its views' frame and camera indices."""
+    if len(np.unique(frames * 1000 + cameras)) > len(np.unique(frames)):
+        return 0
+    return 1 if len(np.unique(cameras)) > 1 else 2
+
+
 def _score_colmap(rec, m, root: Path) -> dict:
     """Every observation's z in its camera against the rendered depth at its keypoint."""
     by_name = {
-        fr.images[c].relative_to(root).as_posix(): (fr, c) for fr in m.frames for c in m.ring
+        fr.images[c].relative_to(root).as_posix(): (t, fr, k)
+        for t, fr in enumerate(m.frames)
+        for k, c in enumerate(m.ring)
     }
-    depth_maps, rel, observations = {}, [], 0
+    kind = {
+        pid: _kind(
+            *np.array([by_name[rec.images[e.image_id].name][::2] for e in p.track.elements]).T
+        )
+        for pid, p in rec.points3D.items()
+    }
+    depth_maps, rel, kinds, observations = {}, [], [], 0
     for image_id, image in rec.images.items():
-        fr, c = by_name[image.name]
-        gt = depth_maps.setdefault(image.name, np.load(fr.depth[c]))
+        _, fr, k = by_name[image.name]
+        gt = depth_maps.setdefault(image.name, np.load(fr.depth[m.ring[k]]))
         cam_from_world = image.cam_from_world().matrix()
         ids = [p.point3D_id for p in image.points2D if p.has_point3D()]
         if not ids:
@@ -125,49 +145,91 @@ def _score_colmap(rec, m, root: Path) -> dict:
         col = np.clip(np.round(uv[:, 0]).astype(int), 0, gt.shape[1] - 1)
         ok = gt[r, col] > 0
         rel.append(np.abs(z[ok] / gt[r, col][ok] - 1))
+        kinds.append(np.array([kind[i] for i in ids])[ok])
         observations += len(ids)
-    rel = np.concatenate(rel) if rel else np.zeros(0)
     return {
         "points": rec.num_points3D(),
         "observations": observations,
-        "median_abs_rel": float(np.median(rel)) if rel.size else float("nan"),
+        **_by_kind(rel, kinds),
     }
 
 
-def ours(manifest: Path, out: Path) -> dict:
-    """Our default, scored as COLMAP is: observations (a pseudo point of an image), 3D points
-    (a track, or the pair of a two-view point) and the observations' median abs rel."""
+def _by_kind(rel: list, kinds: list) -> dict:
+    """The median abs rel of all scored observations, and per KINDS (count, median)."""
+    rel = np.concatenate(rel) if rel else np.zeros(0)
+    kinds = np.concatenate(kinds) if kinds else np.zeros(0, int)
+    med = lambda x: float(np.median(x)) if x.size else float("nan")  # noqa: E731
+    return {
+        "median_abs_rel": med(rel),
+        "kinds": {
+            name: (int((kinds == i).sum()), med(rel[kinds == i])) for i, name in enumerate(KINDS)
+        },
+    }
+
+
+def ours(manifest: Path, out: Path, *, motion: bool = True) -> dict:
+    """Our default (motion=False: the rig's points only, without motion stereo), scored as
+    COLMAP is: observations (a pseudo point of an image), 3D points (a track) and the
+    observations' median abs rel against the rendered depth at their pixel."""
     import h5py
 
     from sfm_pseudo.cache import pseudo_depth_path
 
     t0 = time.perf_counter()
-    extract_matches(manifest, out)
-    triangulate(manifest, out)
+    extract_matches(manifest, out, ExtractConfig(motion=motion))
+    triangulate(manifest, out, TriangulateConfig(motion_points=motion))
     seconds = time.perf_counter() - t0
-    metrics = evaluate_pseudo(manifest, out, EvalConfig(pictures=False))[2]
     m = load_manifest(manifest, check_images=False)
+    track, frame, camera, rel = [], [], [], []
     with h5py.File(pseudo_depth_path(out, m.scene), "r") as f:
-        tracks = np.concatenate([f[f"{fr.id}/{c}/track"][()] for fr in m.frames for c in m.ring])
-    points = len(np.unique(tracks[tracks >= 0])) + int((tracks < 0).sum()) // 2
+        for t, fr in enumerate(m.frames):
+            for k, c in enumerate(m.ring):
+                g = f[f"{fr.id}/{c}"]
+                gt = np.load(fr.depth[c])
+                uv, z = g["uv"][()], g["depth"][()]
+                r = np.clip(np.round(uv[:, 1]).astype(int), 0, gt.shape[0] - 1)
+                col = np.clip(np.round(uv[:, 0]).astype(int), 0, gt.shape[1] - 1)
+                truth = gt[r, col]
+                rel.append(np.where(truth > 0, np.abs(z / np.where(truth > 0, truth, 1) - 1), -1))
+                track.append(g["track"][()])
+                frame.append(np.full(len(z), t))
+                camera.append(np.full(len(z), k))
+    track, frame, camera, rel = map(np.concatenate, (track, frame, camera, rel))
+    order = np.argsort(track, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(track[order]) != 0])
+    kind_of = np.array(
+        [
+            _kind(frame[order][a:b], camera[order][a:b])
+            for a, b in zip(starts, np.r_[starts[1:], len(order)])
+        ]
+    )
+    kinds = kind_of[np.searchsorted(track[order][starts], track)]
+    scored = rel >= 0
     return {
-        "observations": metrics["points"],
-        "points": points,
-        "median_abs_rel": metrics["median_abs_rel"],
+        "observations": len(track),
+        "points": len(starts),
+        **_by_kind([rel[scored]], [kinds[scored]]),
         "seconds": seconds,
     }
 
 
-def row(seed: int, a: dict, b: dict, ref: dict) -> str:
+def _cell(r: dict) -> str:
+    return f"{r['points']:,}, {r['observations']:,} @ {r['median_abs_rel']:.4f}"
+
+
+def row(label: str, a: dict, b: dict, ref: dict) -> str:
     """A table line: ours and COLMAP's (3D points, observations @ error), and the ratios."""
     return (
-        f"| 0.3 deg, seed {seed} | {a['points']:,}, {a['observations']:,} @ "
-        f"{a['median_abs_rel']:.4f} | {b['points']:,}, {b['observations']:,} @ "
-        f"{b['median_abs_rel']:.4f} | {a['observations'] / b['observations']:.2f} | "
+        f"| {label} | {_cell(a)} | {_cell(b)} | {a['observations'] / b['observations']:.2f} | "
         f"{a['median_abs_rel'] / b['median_abs_rel']:.2f} | "
         f"{a['observations'] / ref['observations']:.2f}, "
         f"{a['median_abs_rel'] / ref['median_abs_rel']:.2f} |"
     )
+
+
+def kinds_row(label: str, r: dict) -> str:
+    """Observations @ median abs rel per KINDS."""
+    return f"| {label} | " + " | ".join(f"{n:,} @ {e:.4f}" for n, e in r["kinds"].values()) + " |"
 
 
 def main() -> None:
@@ -180,33 +242,36 @@ def main() -> None:
     with tee_markdown(args.markdown, title), tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         clean = make_synthetic(tmp / "clean", frames=4, seed=args.street, rig=SURROUND)
-        ref = ours(clean, tmp / "clean_out")
-        print(
-            f"clean rig, ours: {ref['points']} points, {ref['observations']} observations @ "
-            f"{ref['median_abs_rel']:.4f}",
-            flush=True,
-        )
+        refs = {motion: ours(clean, tmp / f"clean_{motion}", motion=motion) for motion in (1, 0)}
+        for motion, ref in refs.items():
+            print(f"clean rig, ours{'' if motion else ' (rig only)'}: {_cell(ref)}", flush=True)
         lines = [
             "| draw | ours: 3D points, observations @ median abs rel | COLMAP rig BA: 3D "
             "points, observations @ median abs rel | observations ours / COLMAP | error ours / "
             "COLMAP | ours / clean: observations, error |",
             "|---|---|---|---|---|---|",
         ]
+        kinds = [
+            "| draw, method | " + " | ".join(f"{k}: observations @ error" for k in KINDS) + " |",
+            "|---|---|---|---|",
+        ]
         for seed in args.seeds:
             mc = Miscalibration(rotation_deg=0.3, seed=seed, noise=2.0, gain=0.2)
             scene = make_synthetic(
                 tmp / f"m{seed}", frames=4, seed=args.street, rig=SURROUND, miscalib=mc
             )
-            a = ours(scene, tmp / f"m{seed}_out")
             b = colmap_rig_ba(scene, tmp / f"m{seed}_colmap")
-            print(
-                f"  seed {seed}: ours {a['points']} points, {a['observations']} observations @ "
-                f"{a['median_abs_rel']:.4f} ({a['seconds']:.0f} s); COLMAP {b['points']}, "
-                f"{b['observations']} @ {b['median_abs_rel']:.4f} ({b['seconds']:.0f} s)",
-                flush=True,
-            )
-            lines.append(row(seed, a, b, ref))
+            print(f"  seed {seed}: COLMAP {_cell(b)} ({b['seconds']:.0f} s)", flush=True)
+            for motion, name in ((1, "default"), (0, "rig only (--no-motion)")):
+                a = ours(scene, tmp / f"m{seed}_out{motion}", motion=bool(motion))
+                print(f"  seed {seed}: ours, {name} {_cell(a)} ({a['seconds']:.0f} s)", flush=True)
+                lines.append(row(f"0.3 deg, seed {seed}, ours {name}", a, b, refs[motion]))
+                kinds.append(kinds_row(f"seed {seed}, ours {name}", a))
+            kinds.append(kinds_row(f"seed {seed}, COLMAP", b))
         print("\n" + "\n".join(lines))
+        print("\nBy what sees a point (rig: two cameras at one time; cross-time: two cameras at")
+        print("different times only; one camera: over frames, motion stereo):\n")
+        print("\n".join(kinds))
 
 
 if __name__ == "__main__":

@@ -6,7 +6,8 @@ with ours, and how well sigma predicts the error.
 Scene_02: 3 frames x 6 cameras at 1936x1216 (a correspondence counts once in each of its two
 images). Targets (issue 4): at least 2x the points of the paper recipe at gamma 1 px with a
 median abs rel <= 0.08; a sigma that predicts the error (median abs rel of the lowest and the
-highest sigma quartile).
+highest sigma quartile). The default keeps motion stereo points (one camera over frames) beside
+the rig's; "rig's points only" drops them from the same matches.
 """
 
 from __future__ import annotations
@@ -51,7 +52,17 @@ ROWS = [
         "overlap",
         dataclasses.replace(TRIANGULATE["default"], tracks=False),
     ),
+    (
+        "ours, rig's points only",
+        "overlap",
+        dataclasses.replace(TRIANGULATE["default"], motion_points=False),
+    ),
     ("ours (default)", "overlap", TRIANGULATE["default"]),
+    (
+        "ours, motion sigma/z <= 0.05",
+        "overlap",
+        dataclasses.replace(TRIANGULATE["default"], motion_max_rel_sigma=0.05),
+    ),
     (
         "ours + sigma/z <= 0.05",
         "overlap",

@@ -109,7 +109,9 @@ def calibrate(
             path, fmt=CALIBRATION_FORMAT, config=config, manifest_sha256=m.sha256
         ):
             return "skipped", path, json.loads(path.read_text())["summary"]
-        g = load_graph(mf, m, use_world_poses=match_cfg.get("use_world_poses", True))
+        # the rig's evidence: motion stereo's one-camera matches say nothing of the rig's
+        # relative rotations, and would outweigh the matches that do
+        g = load_graph(mf, m, use_world_poses=match_cfg.get("use_world_poses", True), motion=False)
     t0 = time.perf_counter()
     band = match_cfg["match"].get("guided_band", 0.0)
     doc = solve(g, m, cfg, band=band or None)

@@ -158,6 +158,8 @@ class ExtractConfig:
             else the rig calibration.
         temporal: also match each camera with itself in the next frame (needs world poses):
             the scene calibration's depth check and the multi-view tracks.
+        motion: with temporal, SIFT over each whole image (not only its overlaps) and every
+            keypoint matched over time: the motion stereo points (TriangulateConfig.motion_points).
     """
 
     sift: SiftConfig = field(default_factory=SiftConfig)
@@ -165,6 +167,7 @@ class ExtractConfig:
     match: MatchConfig = field(default_factory=MatchConfig)
     use_world_poses: bool = True
     temporal: bool = True
+    motion: bool = True
 
     def to_dict(self) -> dict:
         """The cache key: every field (asdict, so a new one cannot be left out) and the
@@ -189,6 +192,10 @@ class TriangulateConfig:
         min_angle: smallest triangulation angle kept, degrees.
         pixel_sigma: matching noise assumed for each point's depth sigma, px, in (0, 100].
         max_rel_sigma: drop points whose sigma / depth is above this; None = keep them.
+        motion_points: keep tracks seen by one camera over frames (motion stereo: the world
+            poses give the baseline; an object that moves gets a wrong depth)...
+        motion_max_rel_sigma: ...when their sigma / depth is at most this, in (0, 1]: their
+            angles are often smaller than the rig's (benchmarks/bench_colmap_rig.py sweeps it).
     """
 
     method: str = "midpoint"
@@ -203,6 +210,8 @@ class TriangulateConfig:
     min_angle: float = 0.25
     pixel_sigma: float = 0.5
     max_rel_sigma: float | None = None
+    motion_points: bool = True
+    motion_max_rel_sigma: float = 0.02
 
     def __post_init__(self):
         if self.method not in TRIANGULATION_METHODS:
@@ -217,6 +226,10 @@ class TriangulateConfig:
         # matching noise of 100 px is no match; beyond, sigmas overflow to inf
         if self.pixel_sigma > 100:
             raise ValueError(f"pixel_sigma must be at most 100 px, got {self.pixel_sigma}")
+        if not (_finite(self.motion_max_rel_sigma) and 0 < self.motion_max_rel_sigma <= 1):
+            raise ValueError(
+                f"motion_max_rel_sigma must be in (0, 1], got {self.motion_max_rel_sigma}"
+            )
         if not (_finite(self.min_angle) and self.min_angle >= 0):
             raise ValueError(f"min_angle must be a finite number >= 0, got {self.min_angle}")
         if not (_finite(self.max_depth) and 0 <= self.min_depth < self.max_depth):

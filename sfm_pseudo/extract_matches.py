@@ -5,7 +5,9 @@ epipolar filter for every ring pair of every frame, into OUT/<scene>/matches.h5
 Every ratio-test match is stored with its distances, so later stages can re-threshold gamma
 without matching again (up to the guided band, 16 px by default, when matching is guided). With
 `temporal` (default, when the manifest has world poses) each camera is also matched with itself
-in the next frame: triangulate uses these to correct the calibration.
+in the next frame: triangulate uses these to correct the calibration and to extend tracks. With
+`motion` as well (default) SIFT covers each camera's whole image, not only its overlaps, and
+every keypoint is matched over time: the motion stereo points of triangulate.
 """
 
 from __future__ import annotations
@@ -96,7 +98,7 @@ def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict
     """Frames [start, stop) of the scene into f, with the temporal matches of each into the next."""
     t = time.perf_counter()
     regions = scene_regions(m, cfg.region)
-    masks = detection_masks(m, regions)
+    masks = detection_masks(m, regions, whole=motion_stereo(m, cfg))
     stats["seconds"]["io"] += time.perf_counter() - t
     prev = None
     last = min(stop + 1 if cfg.temporal else stop, len(m.frames))
@@ -177,12 +179,23 @@ def scene_regions(
     return out
 
 
-def detection_masks(m: Manifest, regions: dict) -> dict[str, np.ndarray]:
-    """Per camera: the union of the regions of its pairs, within its occlusion mask (static)."""
+def motion_stereo(m: Manifest, cfg: ExtractConfig) -> bool:
+    """Whether every keypoint is matched over time (cfg.motion, temporal, and world poses)."""
+    return (
+        cfg.motion
+        and cfg.temporal
+        and len(m.frames) > 1
+        and any(fr.world_from_camera(m.cameras[m.ring[0]]) is not None for fr in m.frames)
+    )
+
+
+def detection_masks(m: Manifest, regions: dict, *, whole: bool = False) -> dict[str, np.ndarray]:
+    """Per camera: the union of the regions of its pairs (whole: the image), within its
+    occlusion mask (static)."""
     out = {}
     for name in m.ring:
         cam = m.cameras[name]
-        union = np.zeros((cam.height, cam.width), bool)
+        union = np.full((cam.height, cam.width), whole)
         for (src, dst), (ms, md) in regions.items():
             if name in (src, dst):
                 union |= ms if src == name else md
@@ -260,11 +273,15 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
     """Each camera at frame t against itself at t+1: /<t>/temporal/<camera> (same datasets as a
     pair, attrs next = the next frame id and cam_next_from_cam). Needs world poses.
 
-    Only keypoints that found a spatial partner (within TEMPORAL_QUERY_PX of its epipolar line)
-    are queried, from t into all of t+1 and from t+1 into all of t: those are the points whose
-    depths the temporal stereo must check, at a fraction of the cost of matching everything.
-    Guided, as the spatial pairs are, by the F of the world poses.
+    The keypoints that found a spatial partner (within TEMPORAL_QUERY_PX of its epipolar line)
+    are the points whose depths the temporal stereo must check: `tracked` flags their matches,
+    the calibration's temporal evidence. With motion stereo (motion_stereo) every keypoint of t
+    is matched with every one of t+1; otherwise only those are queried, from t into all of t+1
+    and from t+1 into all of t, at a fraction of the cost of matching everything (the same
+    matches: mutual against all of both). Guided, as the spatial pairs are, by the F of the
+    world poses.
     """
+    every = motion_stereo(m, cfg)
     (f0, feats0), (f1, feats1) = prev, cur
     sec = stats["seconds"]
     for name in m.ring:
@@ -276,15 +293,12 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         t = time.perf_counter()
         T = relative_pose(w0, w1)
         F = fundamental_matrix(cam.K, cam.K, T)
-        fwd, r_fwd = match_queries(
-            a.descriptors, b.descriptors, qa, cfg.match, uv_a=a.uv, uv_b=b.uv, **_guidance(F, cfg)
-        )
-        bwd, r_bwd = match_queries(
-            b.descriptors, a.descriptors, qb, cfg.match, uv_a=b.uv, uv_b=a.uv, **_guidance(F.T, cfg)
-        )
-        both = np.concatenate([fwd, bwd[:, ::-1]])
-        matches, first = np.unique(both, axis=0, return_index=True)
-        ratio = np.concatenate([r_fwd, r_bwd])[first]
+        if every:
+            matches, ratio = _match_all(a, b, F, cfg)
+            tracked = np.isin(matches[:, 0], qa) | np.isin(matches[:, 1], qb)
+        else:
+            matches, ratio = _match_both_ways(a, b, qa, qb, F, cfg)
+            tracked = np.ones(len(matches), bool)
         sec["matching"] += time.perf_counter() - t
         F, epi = calibrated_epipolar_distances(
             cam.K, cam.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]]
@@ -295,7 +309,32 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         g.create_dataset("ratio", data=ratio.astype(np.float32))
         g.create_dataset("epipolar", data=epi)
         g.create_dataset("inlier", data=np.all(epi <= cfg.match.gamma, axis=1))
+        g.create_dataset("tracked", data=tracked)
         stats["temporal_matches"] += len(matches)
+
+
+def _match_all(a: Features, b: Features, F: np.ndarray, cfg: ExtractConfig) -> tuple:
+    """Mutual matches (M, 2) of every keypoint with an ideal pixel, and their ratios (M,)."""
+    ia, ib = np.flatnonzero(np.isfinite(a.uv).all(1)), np.flatnonzero(np.isfinite(b.uv).all(1))
+    local, ratio = match_descriptors(
+        a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib], **_guidance(F, cfg)
+    )
+    if not len(local):
+        return np.zeros((0, 2), np.int64), ratio
+    return np.stack([ia[local[:, 0]], ib[local[:, 1]]], 1), ratio
+
+
+def _match_both_ways(a: Features, b: Features, qa, qb, F: np.ndarray, cfg: ExtractConfig):
+    """The matches of the queries qa of a into b and qb of b into a, joined: (M, 2), (M,)."""
+    fwd, r_fwd = match_queries(
+        a.descriptors, b.descriptors, qa, cfg.match, uv_a=a.uv, uv_b=b.uv, **_guidance(F, cfg)
+    )
+    bwd, r_bwd = match_queries(
+        b.descriptors, a.descriptors, qb, cfg.match, uv_a=b.uv, uv_b=a.uv, **_guidance(F.T, cfg)
+    )
+    both = np.concatenate([fwd, bwd[:, ::-1]])
+    matches, first = np.unique(both, axis=0, return_index=True)
+    return matches, np.concatenate([r_fwd, r_bwd])[first]
 
 
 def _match_pair(

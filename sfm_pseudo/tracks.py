@@ -87,11 +87,14 @@ def matches_config(mf: h5py.File) -> dict:
     return cfg
 
 
-def load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> SceneGraph:
+def load_graph(
+    mf: h5py.File, m: Manifest, *, use_world_poses: bool = True, motion: bool = True
+) -> SceneGraph:
     """Read every keypoint and match of an open matches.h5 into a SceneGraph; a broken layout is
-    a CacheError naming the file and the group."""
+    a CacheError naming the file and the group. motion=False: of the temporal matches only the
+    `tracked` ones (a keypoint with a spatial partner), not the motion stereo's others."""
     try:
-        return _load_graph(mf, m, use_world_poses=use_world_poses)
+        return _load_graph(mf, m, use_world_poses=use_world_poses, motion=motion)
     except (KeyError, ValueError, IndexError, TypeError) as exc:
         raise CacheError(
             mf.filename,
@@ -101,7 +104,9 @@ def load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> S
         ) from None
 
 
-def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> SceneGraph:
+def _load_graph(
+    mf: h5py.File, m: Manifest, *, use_world_poses: bool = True, motion: bool = True
+) -> SceneGraph:
     ring_index = {name: i for i, name in enumerate(m.ring)}
     frame_ids = [fr.id for fr in m.frames]
     frames, cams, Ks, poses, offsets, counts, uvs, local = [], [], [], [], {}, {}, [], {}
@@ -162,6 +167,8 @@ def _load_graph(mf: h5py.File, m: Manifest, *, use_world_poses: bool = True) -> 
             if (t, name) not in offsets or (t1, name) not in offsets:
                 continue
             idx = _indices(mf, key, counts[(t, name)], counts[(t1, name)])
+            if not motion and "tracked" in mf[key]:
+                idx = idx[mf[key]["tracked"][()].astype(bool)]
             edges.append(
                 np.stack(
                     [

@@ -15,8 +15,10 @@ Default flow for one scene:
    seen by camera i and its neighbour at t and again at t+1 is one track), each triangulated
    from all its views with sigma from all of them; each image gets the track's depth in that
    image. Views whose reprojection error exceeds the gate (adaptive like gamma) are dropped
-   and the track re-triangulated; a track that still disagrees is rejected. A track needs two
-   cameras (a spatial baseline); temporal views refine it, they never make a point alone.
+   and the track re-triangulated; a track that still disagrees is rejected. A track seen by
+   one camera only (`motion_points`: motion stereo, the baseline of the world poses) is kept
+   when its sigma / depth is at most `motion_max_rel_sigma`; its depth is wrong where the
+   object moved between the frames, which no check here sees (docs/pipeline.md).
    `tracks=False` triangulates each ring pair's matches on their own (the paper).
 4. A point is kept when it lies in front of its cameras with a depth in [min_depth,
    max_depth], reprojects within the gate in every view and has a triangulation angle of at
@@ -29,7 +31,8 @@ Output `OUT/<scene>/pseudo_depth.h5`, format `sfm-pseudo/pseudo-depth@1` (docs/f
         track (N,) int32   scene-wide track id (tracks=True); the same id in every image of it
         views (N,) uint8   number of views the point was triangulated from
 
-`partner` is the ring index of the other camera for a two-view point, -1 for more views.
+`partner` is the ring index of the other camera for a two-view point (its own for a motion
+stereo point), -1 for more views.
 """
 
 from __future__ import annotations
@@ -187,8 +190,12 @@ def _track_points(
         )
         if cfg.max_rel_sigma is not None:
             obs_bad |= ~(pts.sigma <= cfg.max_rel_sigma * pts.depth)
+        motion = pts.cameras < 2
+        obs_bad |= motion[pts.track] & ~(pts.sigma <= cfg.motion_max_rel_sigma * pts.depth)
     np.logical_or.at(bad, pts.track, obs_bad)
-    bad |= (pts.cameras < 2) | ~(pts.angle >= cfg.min_angle) | ~np.all(np.isfinite(pts.X), 1)
+    if not cfg.motion_points:
+        bad |= motion
+    bad |= ~(pts.angle >= cfg.min_angle) | ~np.all(np.isfinite(pts.X), 1)
     ok = ~bad[pts.track]
     reproj = np.zeros(T)
     np.maximum.at(reproj, pts.track, pts.error)
@@ -200,6 +207,7 @@ def _track_points(
         reproj_gate_px=float(gate),
         tracks=int((~bad).sum()),
         multi_view_tracks=int(((~bad) & (pts.views > 2)).sum()),
+        motion_tracks=int(((~bad) & motion).sum()),
     )
     return {
         "node": node,

@@ -34,6 +34,7 @@ OPTIONS = {
         "match.gamma",
         "match.guided_band",
         "temporal",
+        "motion",
     },
     (TriangulateConfig, "cfg"): {"calibrate", "tracks", "gamma", "min_depth", "max_depth"},
     (CalibrateConfig, "calibration"): set(),

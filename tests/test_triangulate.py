@@ -58,7 +58,8 @@ def test_surround_every_camera_gets_both_neighbours(surround_scene, surround_pse
             for i, cam in enumerate(m.ring):
                 g = f[f"{fr.id}/{cam}"]
                 partners = set(g["partner"][()].tolist())
-                assert partners - {-1} == {(i - 1) % 6, (i + 1) % 6}, (fr.id, cam, partners)
+                # its neighbours, and itself for the two-view points of motion stereo
+                assert partners - {-1, i} == {(i - 1) % 6, (i + 1) % 6}, (fr.id, cam, partners)
                 # partner -1 marks the points of tracks with more than two views, and only those.
                 np.testing.assert_array_equal(g["partner"][()] == -1, g["views"][()] > 2)
 
@@ -129,7 +130,9 @@ def test_scene_calibration_recovers_a_yaw_error(pair_scene, tmp_path):
     extract_matches(bad, tmp_path)
     err = {}
     for on in (False, True):
-        triangulate(bad, tmp_path, TriangulateConfig(calibrate=on), overwrite=True)
+        # the rig's points: motion stereo's are not moved by the rig's rotations
+        cfg = TriangulateConfig(calibrate=on, motion_points=False)
+        triangulate(bad, tmp_path, cfg, overwrite=True)
         err[on] = evaluate_pseudo(bad, tmp_path, EvalConfig(pictures=False))[2]["median_abs_rel"]
     assert err[False] > 0.01  # the error is real
     assert err[True] < 0.25 * err[False] and err[True] < 0.005

@@ -1,0 +1,168 @@
+"""Motion stereo: points seen by one camera over frames, triangulated with the world poses.
+
+Truth: the rendered depth of the synthetic surround scene; a car standing still (every frame
+the same images and pose) has no baseline and must make none of them; the rig's own points
+must be the same with and without them."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import write_variant
+from sfm_pseudo.config import EXTRACT_PRESETS, ExtractConfig, RegionConfig, TriangulateConfig
+from sfm_pseudo.evaluate_pseudo import gt_at
+from sfm_pseudo.extract_matches import (
+    detection_masks,
+    extract_matches,
+    motion_stereo,
+    scene_regions,
+)
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.triangulate import triangulate
+
+
+def _observations(out, m) -> dict:
+    """Per image (frame, camera): track, depth, uv; and per track the number of cameras."""
+    obs, cams_of = {}, {}
+    with h5py.File(out / m.scene / "pseudo_depth.h5") as f:
+        for fr in m.frames:
+            for name in m.ring:
+                g = f[f"{fr.id}/{name}"]
+                obs[(fr.id, name)] = {k: g[k][()] for k in ("track", "depth", "uv")}
+                for t in np.unique(g["track"][()]):
+                    cams_of.setdefault(int(t), set()).add(name)
+    return obs, {t: len(c) for t, c in cams_of.items()}
+
+
+@pytest.fixture(scope="module")
+def rig_only(surround_scene, surround_pseudo, tmp_path_factory):
+    """The default matches of the surround scene, triangulated without motion points."""
+    out = tmp_path_factory.mktemp("rig_only")
+    scene = load_manifest(surround_scene).scene
+    (out / scene).mkdir()
+    for name in ("matches.h5", "calibration.json"):
+        (out / scene / name).write_bytes((surround_pseudo / scene / name).read_bytes())
+    triangulate(surround_scene, out, TriangulateConfig(motion_points=False))
+    return out
+
+
+def test_motion_points_cover_the_middles_at_the_rendered_depth(surround_scene, surround_pseudo):
+    m = load_manifest(surround_scene)
+    obs, n_cams = _observations(surround_pseudo, m)
+    overlap = detection_masks(m, scene_regions(m, RegionConfig()))
+    rel, outside, total = [], 0, 0
+    for (fid, name), o in obs.items():
+        motion = np.array([n_cams[int(t)] == 1 for t in o["track"]], bool)
+        fr = next(fr for fr in m.frames if fr.id == fid)
+        gt = gt_at(np.load(fr.depth[name]), o["uv"][motion], 0)
+        ok = np.isfinite(gt) & (gt > 0)
+        rel.append(np.abs(o["depth"][motion][ok] / gt[ok] - 1))
+        px = np.round(o["uv"][motion]).astype(int)
+        inside = overlap[name][px[:, 1].clip(0, 383), px[:, 0].clip(0, 639)]
+        outside += int((~inside).sum())
+        total += int(motion.sum())
+    rel = np.concatenate(rel)
+    assert total >= 2000
+    assert outside >= 0.3 * total  # where no neighbour sees: what the rig alone cannot give
+    assert np.median(rel) <= 0.005
+    assert np.mean(rel > 0.1) <= 0.01
+
+
+def test_motion_points_add_and_never_change_the_rigs(surround_scene, surround_pseudo, rig_only):
+    m = load_manifest(surround_scene)
+    full, n_full = _observations(surround_pseudo, m)
+    rig, n_rig = _observations(rig_only, m)
+    assert all(n >= 2 for n in n_rig.values())
+    gained = 0
+    for key, o in full.items():
+        spatial = np.array([n_full[int(t)] >= 2 for t in o["track"]], bool)
+        order = np.lexsort(o["uv"][spatial].T)
+        mine = np.lexsort(rig[key]["uv"].T)
+        np.testing.assert_array_equal(o["uv"][spatial][order], rig[key]["uv"][mine])
+        np.testing.assert_array_equal(o["depth"][spatial][order], rig[key]["depth"][mine])
+        gained += int((~spatial).sum())
+    assert gained > 0
+
+
+def test_a_car_standing_still_makes_no_motion_points(surround_scene, tmp_path):
+    def stand(doc):
+        first = doc["frames"][0]
+        for fr in doc["frames"][1:]:
+            for k, v in first.items():
+                if k not in ("id", "timestamp"):
+                    fr[k] = v
+
+    manifest = write_variant(surround_scene, tmp_path, stand)
+    extract_matches(manifest, tmp_path / "out")
+    _, _, stats = triangulate(manifest, tmp_path / "out")
+    m = load_manifest(manifest)
+    obs, n_cams = _observations(tmp_path / "out", m)
+    assert stats["motion_tracks"] == 0
+    assert min(n_cams.values()) >= 2
+    assert stats["tracks"] >= 1000  # the rig's points stand
+
+
+def test_motion_stereo_needs_temporal_matches_and_world_poses(surround_scene, tmp_path):
+    m = load_manifest(surround_scene)
+    assert motion_stereo(m, ExtractConfig())
+    assert not motion_stereo(m, ExtractConfig(motion=False))
+    assert not motion_stereo(m, ExtractConfig(temporal=False))
+    assert not motion_stereo(m, EXTRACT_PRESETS["paper"])
+
+    def one_frame(doc):
+        doc["frames"] = doc["frames"][:1]
+
+    assert not motion_stereo(
+        load_manifest(write_variant(surround_scene, tmp_path, one_frame)), ExtractConfig()
+    )
+
+    def no_poses(doc):
+        for fr in doc["frames"]:
+            fr.pop("T_world_from_rig", None)
+            fr.pop("T_world_from_cam", None)
+
+    assert not motion_stereo(
+        load_manifest(write_variant(surround_scene, tmp_path, no_poses, "np.json")), ExtractConfig()
+    )
+
+
+def test_whole_image_detection_is_the_occlusion_mask(surround_scene):
+    m = load_manifest(surround_scene)
+    regions = scene_regions(m, RegionConfig())
+    overlap, whole = detection_masks(m, regions), detection_masks(m, regions, whole=True)
+    for name in m.ring:
+        assert whole[name].sum() > overlap[name].sum()
+        assert np.all(whole[name] >= overlap[name])  # a superset, within the same mask
+
+
+def test_calibration_reads_only_the_rigs_temporal_evidence(surround_scene, surround_pseudo):
+    from sfm_pseudo.tracks import TEMPORAL, load_graph
+
+    m = load_manifest(surround_scene)
+    with h5py.File(surround_pseudo / m.scene / "matches.h5") as mf:
+        every, rig = load_graph(mf, m), load_graph(mf, m, motion=False)
+        tracked = sum(int(g["tracked"][()].sum()) for g in _temporal_groups(mf))
+        total = sum(len(g["tracked"]) for g in _temporal_groups(mf))
+    assert (rig.kind == TEMPORAL).sum() <= tracked < total
+    assert (every.kind == TEMPORAL).sum() > (rig.kind == TEMPORAL).sum()
+    assert ((every.kind != TEMPORAL).sum()) == ((rig.kind != TEMPORAL).sum())
+    cal = json.loads((surround_pseudo / m.scene / "calibration.json").read_text())
+    assert cal["evidence"]["temporal_matches"] == int((rig.kind == TEMPORAL).sum())
+
+
+def _temporal_groups(mf):
+    for fid in mf:
+        if isinstance(mf[fid], h5py.Group) and "temporal" in mf[fid]:
+            yield from (mf[fid]["temporal"][c] for c in mf[fid]["temporal"])
+
+
+def test_motion_sigma_bound_is_checked():
+    for bad in (0.0, -0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="motion_max_rel_sigma"):
+            TriangulateConfig(motion_max_rel_sigma=bad)
+    assert dataclasses.replace(TriangulateConfig(), motion_max_rel_sigma=1.0)
