@@ -20,6 +20,7 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -167,17 +168,19 @@ def _by_kind(rel: list, kinds: list) -> dict:
     }
 
 
-def ours(manifest: Path, out: Path, *, motion: bool = True) -> dict:
-    """Our default (motion=False: the rig's points only, without motion stereo), scored as
-    COLMAP is: observations (a pseudo point of an image), 3D points (a track) and the
-    observations' median abs rel against the rendered depth at their pixel."""
+def ours(manifest: Path, out: Path, *, motion: bool = True, cap: float | None = None) -> dict:
+    """Our default (motion=False: the rig's points only, without motion stereo; cap: another
+    motion_max_rel_sigma), scored as COLMAP is: observations (a pseudo point of an image), 3D
+    points (a track) and the observations' median abs rel against the rendered depth at their
+    pixel. Matches and calibration already in `out` for the same config are reused."""
     import h5py
 
     from sfm_pseudo.cache import pseudo_depth_path
 
     t0 = time.perf_counter()
     extract_matches(manifest, out, ExtractConfig(motion=motion))
-    triangulate(manifest, out, TriangulateConfig(motion_points=motion))
+    tri = TriangulateConfig(motion_points=motion)
+    triangulate(manifest, out, tri if cap is None else replace(tri, motion_max_rel_sigma=cap))
     seconds = time.perf_counter() - t0
     m = load_manifest(manifest, check_images=False)
     track, frame, camera, rel = [], [], [], []
@@ -236,6 +239,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--street", type=int, default=5, help="world seed (bench_calibration's 5)")
+    ap.add_argument(
+        "--caps",
+        type=float,
+        nargs="*",
+        default=[0.01, 0.03, 0.05],
+        help="other motion_max_rel_sigma values to triangulate the default's matches with",
+    )
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
     title = "Scene calibration against COLMAP's rig BA"
@@ -250,6 +260,11 @@ def main() -> None:
             "points, observations @ median abs rel | observations ours / COLMAP | error ours / "
             "COLMAP | ours / clean: observations, error |",
             "|---|---|---|---|---|---|",
+        ]
+        sweep = [
+            "| seed | motion_max_rel_sigma | ours: 3D points, observations @ median abs rel | "
+            "observations ours / COLMAP | error ours / COLMAP |",
+            "|---|---|---|---|---|",
         ]
         kinds = [
             "| draw, method | " + " | ".join(f"{k}: observations @ error" for k in KINDS) + " |",
@@ -268,10 +283,19 @@ def main() -> None:
                 lines.append(row(f"0.3 deg, seed {seed}, ours {name}", a, b, refs[motion]))
                 kinds.append(kinds_row(f"seed {seed}, ours {name}", a))
             kinds.append(kinds_row(f"seed {seed}, COLMAP", b))
+            for cap in args.caps:
+                a = ours(scene, tmp / f"m{seed}_out1", cap=cap)
+                sweep.append(
+                    f"| {seed} | {cap:g} | {_cell(a)} | {a['observations'] / b['observations']:.2f}"
+                    f" | {a['median_abs_rel'] / b['median_abs_rel']:.2f} |"
+                )
         print("\n" + "\n".join(lines))
         print("\nBy what sees a point (rig: two cameras at one time; cross-time: two cameras at")
         print("different times only; one camera: over frames, motion stereo):\n")
         print("\n".join(kinds))
+        if args.caps:
+            print("\nThe motion stereo bound (default 0.02) against COLMAP, on the same matches:\n")
+            print("\n".join(sweep))
 
 
 if __name__ == "__main__":

@@ -82,6 +82,7 @@ def evaluate_pseudo(
     rows = []  # (pair key, camera, depth, gt, sigma)
     source = None
     with open_cache(src, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
+        motion = motion_tracks(f, m)
         images = 0
         samples = []
         for frame in m.frames:
@@ -97,11 +98,16 @@ def evaluate_pseudo(
                     continue
                 gt_img = np.where(gt_img <= cfg.max_depth, gt_img, 0)
                 gt = gt_at(gt_img, pts["uv"], cfg.window_radius if kind == "lidar" else 0)
-                keys = [
-                    pair_of.get(frozenset((name, m.ring[p])), "?") if p >= 0 else MULTI_VIEW
-                    for p in pts["partner"]
-                ]
-                rows.append((np.array(keys, dtype=object), name, pts["depth"], gt, pts["sigma"]))
+                keys = np.array(
+                    [
+                        pair_of.get(frozenset((name, m.ring[p])), "?") if p >= 0 else MULTI_VIEW
+                        for p in pts["partner"]
+                    ],
+                    dtype=object,
+                )
+                if "track" in pts:
+                    keys[np.isin(pts["track"], motion)] = MOTION
+                rows.append((keys, name, pts["depth"], gt, pts["sigma"]))
                 if len(samples) < len(m.ring):
                     samples.append((frame, name, pts, gt))
     report = _report(m, rows, images, source, cfg)
@@ -116,7 +122,29 @@ def evaluate_pseudo(
     return "done", out, report["scene_metrics"]
 
 
-MULTI_VIEW = "multi-view"  # points of tracks with more than two views (partner -1)
+MULTI_VIEW = "multi-view"  # points of the rig's tracks with more than two views (partner -1)
+MOTION = "motion stereo"  # points of tracks that no two cameras see at one time
+
+
+def motion_tracks(f, m) -> np.ndarray:
+    """The ids of the tracks of an open pseudo_depth.h5 that no two cameras see at one frame
+    (triangulate's motion stereo points)."""
+    ids, rig = [], []
+    for frame in m.frames:
+        seen = [
+            np.unique(f[f"{frame.id}/{name}/track"][()])
+            for name in m.ring
+            if f"{frame.id}/{name}/track" in f
+        ]
+        if not seen:
+            continue
+        track, count = np.unique(np.concatenate(seen), return_counts=True)
+        ids.append(track)
+        rig.append(track[count > 1])
+    if not ids:
+        return np.zeros(0, np.int64)
+    every = np.unique(np.concatenate(ids))
+    return every[~np.isin(every, np.concatenate(rig)) & (every >= 0)]
 
 
 def calibration_health(out_dir: Path, m) -> dict | None:
@@ -177,10 +205,9 @@ def _report(m, rows, images, source, cfg) -> dict:
         )
         for a, b in m.pairs()
     }
-    if np.any(keys == MULTI_VIEW):
-        pairs[MULTI_VIEW] = metrics(
-            depth[keys == MULTI_VIEW], gt[keys == MULTI_VIEW], images=images
-        )
+    for key in (MULTI_VIEW, MOTION):
+        if np.any(keys == key):
+            pairs[key] = metrics(depth[keys == key], gt[keys == key], images=images)
     cameras = {c: metrics(depth[cams == c], gt[cams == c], images=len(m.frames)) for c in m.ring}
     return {
         "scene": m.scene,

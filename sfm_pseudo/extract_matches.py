@@ -30,6 +30,7 @@ from .cache import (
     temporal_key,
     write_cache,
 )
+from .calibration_evidence import SAME_PLACE
 from .camera_models import Lens
 from .config import ExtractConfig, RegionConfig
 from .errors import CacheError
@@ -179,6 +180,13 @@ def scene_regions(
     return out
 
 
+def rig_baseline(m: Manifest) -> float:
+    """Median distance (m) between the centres of the ring pairs' cameras (0 without pairs)."""
+    c = {n: m.cameras[n].rig_from_cam[:3, 3] for n in m.ring}
+    d = [np.linalg.norm(c[a] - c[b]) for a, b in m.pairs()]
+    return float(np.median(d)) if d else 0.0
+
+
 def motion_stereo(m: Manifest, cfg: ExtractConfig) -> bool:
     """Whether every keypoint is matched over time (cfg.motion, temporal, and world poses)."""
     return (
@@ -273,6 +281,9 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
     """Each camera at frame t against itself at t+1: /<t>/temporal/<camera> (same datasets as a
     pair, attrs next = the next frame id and cam_next_from_cam). Needs world poses.
 
+    A camera that moved less than SAME_PLACE of the rig's baseline is matched as without
+    motion stereo (calibration_evidence: such matches say nothing of depth).
+
     The keypoints that found a spatial partner (within TEMPORAL_QUERY_PX of its epipolar line)
     are the points whose depths the temporal stereo must check: `tracked` flags their matches,
     the calibration's temporal evidence. With motion stereo (motion_stereo) every keypoint of t
@@ -282,6 +293,7 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
     world poses.
     """
     every = motion_stereo(m, cfg)
+    still = SAME_PLACE * rig_baseline(m)
     (f0, feats0), (f1, feats1) = prev, cur
     sec = stats["seconds"]
     for name in m.ring:
@@ -293,7 +305,9 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         t = time.perf_counter()
         T = relative_pose(w0, w1)
         F = fundamental_matrix(cam.K, cam.K, T)
-        if every:
+        # A camera that did not move has no baseline to triangulate from: all its matches
+        # would give is tracks chained through the whole standing sequence.
+        if every and np.linalg.norm(T[:3, 3]) > still:
             matches, ratio = _match_all(a, b, F, cfg)
             tracked = np.isin(matches[:, 0], qa) | np.isin(matches[:, 1], qb)
         else:

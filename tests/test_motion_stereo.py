@@ -105,6 +105,10 @@ def test_a_car_standing_still_makes_no_motion_points(surround_scene, tmp_path):
     assert stats["motion_tracks"] == 0
     assert min(n_cams.values()) >= 2
     assert stats["tracks"] >= 1000  # the rig's points stand
+    # no baseline, no motion stereo matching: only the rig's keypoints are matched over time
+    with h5py.File(tmp_path / "out" / m.scene / "matches.h5") as mf:
+        groups = list(_temporal_groups(mf))
+        assert groups and all(g["tracked"][()].all() for g in groups)
 
 
 def test_motion_stereo_needs_temporal_matches_and_world_poses(surround_scene, tmp_path):
@@ -166,3 +170,26 @@ def test_motion_sigma_bound_is_checked():
         with pytest.raises(ValueError, match="motion_max_rel_sigma"):
             TriangulateConfig(motion_max_rel_sigma=bad)
     assert dataclasses.replace(TriangulateConfig(), motion_max_rel_sigma=1.0)
+
+
+def test_evaluate_pseudo_scores_motion_points_apart(surround_scene, surround_pseudo, tmp_path):
+    import shutil
+
+    from sfm_pseudo.config import EvalConfig
+    from sfm_pseudo.evaluate_pseudo import MOTION, MULTI_VIEW, evaluate_pseudo
+
+    m = load_manifest(surround_scene)
+    out = tmp_path / "out"
+    shutil.copytree(surround_pseudo / m.scene, out / m.scene)
+    _, path, _ = evaluate_pseudo(surround_scene, out, EvalConfig(pictures=False))
+    pairs = json.loads(path.read_text())["pairs"]
+    obs, _ = _observations(out, m)
+    rig = set()  # tracks that two cameras see at one frame
+    for fr in m.frames:
+        seen = [set(o["track"].tolist()) for (fid, _), o in obs.items() if fid == fr.id]
+        rig |= {t for i, a in enumerate(seen) for b in seen[i + 1 :] for t in a & b}
+    motion = sum(sum(int(t) not in rig for t in o["track"]) for o in obs.values())
+    assert pairs[MOTION]["points"] == motion > 0
+    total = sum(len(o["track"]) for o in obs.values())
+    two_view = sum(v["points"] for k, v in pairs.items() if k not in (MOTION, MULTI_VIEW))
+    assert two_view + pairs[MULTI_VIEW]["points"] + motion == total
