@@ -8,8 +8,9 @@ Rows:
   as pinholes with that same zoomed K. LiDAR ground truth, projected through the lens.
 - A synthetic street seen by a 4-camera ring of 190-degree fisheyes (at 640 px and at 1280 px,
   whose angular resolution matches the pinholes'), against a 6-camera pinhole ring of the same
-  street, and against the fisheye images undistorted to 120-degree pinholes (points per
-  overlap: what undistorting first costs).
+  street, and against the fisheye images undistorted to 120-degree pinholes (the rig's points
+  per overlap, motion stereo's left out: what undistorting first costs). Points: all of the
+  default's (motion stereo included); "the rig's": the same matches without motion stereo.
 
     .venv/bin/python benchmarks/bench_lens.py [--realdata ../shared/realdata]
         [--markdown benchmarks/results/lens.md] [--readme README.md]
@@ -24,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -35,8 +37,8 @@ import numpy as np  # noqa: E402
 
 from common import MARKDOWN_HELP, REPO, machine, replace_block, tee_markdown  # noqa: E402
 from sfm_pseudo.camera_models import Lens  # noqa: E402
-from sfm_pseudo.config import EvalConfig  # noqa: E402
-from sfm_pseudo.evaluate_pseudo import evaluate_pseudo  # noqa: E402
+from sfm_pseudo.config import EvalConfig, TriangulateConfig  # noqa: E402
+from sfm_pseudo.evaluate_pseudo import MOTION, MULTI_VIEW, evaluate_pseudo  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
@@ -87,20 +89,27 @@ def _scaled(K: np.ndarray, s: float) -> np.ndarray:
 
 def pseudo_depth(manifest: Path, out: Path) -> dict:
     """extract-matches + triangulate with the defaults, scored: points, median abs rel, the
-    two-view points of every pair, all points over the ring's pairs, seconds."""
+    two-view points of every pair, seconds; and the rig's points alone (the same matches
+    triangulated without motion stereo): points, median abs rel, points over the ring's pairs."""
     t0 = time.perf_counter()
     extract_matches(manifest, out)
     triangulate(manifest, out)
     seconds = time.perf_counter() - t0
     _, path, metrics = evaluate_pseudo(manifest, out, EvalConfig(pictures=False))
     pairs = json.loads(path.read_text()).get("pairs", {})
-    per_pair = {k: v["points"] for k, v in pairs.items() if k != "multi-view"}
+    per_pair = {k: v["points"] for k, v in pairs.items() if k not in (MULTI_VIEW, MOTION)}
+    rig_out = out.parent / f"{out.name}_rig"
+    shutil.copytree(out, rig_out)
+    triangulate(manifest, rig_out, TriangulateConfig(motion_points=False), overwrite=True)
+    rig = evaluate_pseudo(manifest, rig_out, EvalConfig(pictures=False))[2]
     n_pairs = len(load_manifest(manifest, check_images=False).pairs())
     return {
         "points": metrics["points"],
         "median_abs_rel": metrics["median_abs_rel"],
         "pairs": per_pair,
-        "points_per_overlap": metrics["points"] / n_pairs,
+        "rig_points": rig["points"],
+        "rig_median_abs_rel": rig["median_abs_rel"],
+        "points_per_overlap": rig["points"] / n_pairs,
         "seconds": seconds,
     }
 
@@ -183,7 +192,8 @@ def fisheye_rows(tmp: Path, sizes: list[int]) -> list[dict]:
         r = pseudo_depth(manifest, tmp / f"out_{k}")
         rows.append({"scene": f"synthetic street: {name}", "ours": r})
         print(
-            f"  {rows[-1]['scene']}: {r['points']} @ {r['median_abs_rel']:.4f}, "
+            f"  {rows[-1]['scene']}: {r['points']} @ {r['median_abs_rel']:.4f}; the rig's "
+            f"{r['rig_points']} @ {r['rig_median_abs_rel']:.4f}, "
             f"{r['points_per_overlap']:.0f} points per overlap",
             flush=True,
         )
@@ -207,13 +217,15 @@ def table(ddad: list[dict], fish: list[dict]) -> str:
     if fish:
         lines += [
             "",
-            "| synthetic rig | points | median abs rel | points per overlap | s |",
-            "|---|---|---|---|---|",
+            "| synthetic rig | points | median abs rel | the rig's points | their median abs "
+            "rel | the rig's points per overlap | s |",
+            "|---|---|---|---|---|---|---|",
         ]
         for r in fish:
             o = r["ours"]
             lines.append(
                 f"| {r['scene']} | {o['points']:,} | {o['median_abs_rel']:.4f} | "
+                f"{o['rig_points']:,} | {o['rig_median_abs_rel']:.4f} | "
                 f"{o['points_per_overlap']:.0f} | {o['seconds']:.1f} |"
             )
     return "\n".join(lines)

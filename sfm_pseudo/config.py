@@ -342,7 +342,7 @@ EXTRACT_PRESETS = {
         temporal=False,
     ),
     # Calibrated overlap regions, guided mutual matching, SIFT on crops, temporal matches for the
-    # scene calibration and the multi-view tracks.
+    # scene calibration and the multi-view tracks, and over whole images for motion stereo.
     "overlap": ExtractConfig(),
 }
 
