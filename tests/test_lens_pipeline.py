@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from sfm_pseudo.cache import pseudo_depth_path
-from sfm_pseudo.config import EvalConfig
+from sfm_pseudo.config import EvalConfig, ExtractConfig
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import load_manifest
@@ -29,14 +29,15 @@ LENSES = {
 
 @pytest.fixture(scope="module")
 def scored(tmp_path_factory) -> dict:
-    """Per lens: (manifest, output folder, scene metrics) of one street, 6 cameras, 3 frames."""
+    """Per lens: (manifest, output folder, scene metrics) of one street, 6 cameras, 3 frames:
+    the rig's points (motion stereo through a lens: test_motion_points_through_a_lens)."""
     out = {}
     for name, lens in LENSES.items():
         root = tmp_path_factory.mktemp(name)
         manifest = make_synthetic(
             root / "scene", frames=3, size=(480, 288), seed=2, distortion=lens
         )
-        extract_matches(manifest, root / "out")
+        extract_matches(manifest, root / "out", ExtractConfig(motion=False))
         triangulate(manifest, root / "out")
         _, _, metrics = evaluate_pseudo(manifest, root / "out", EvalConfig(pictures=False))
         out[name] = (manifest, root / "out", metrics)
@@ -72,6 +73,33 @@ def test_pseudo_depth_uv_are_raw_pixels_with_z_depth(scored):
     far = ok & (np.hypot(uv[:, 0] - cam.K[0, 2], uv[:, 1] - cam.K[1, 2]) > 0.6 * cam.K[0, 0])
     assert far.sum() > 20
     assert np.median(np.abs(depth[far] / gt[r, c][far] - 1)) < 0.01
+
+
+def test_motion_points_through_a_lens(scored, tmp_path):
+    """Motion stereo on the raw images of a lens: its points, at raw pixels with z depth, land
+    on the surface the ground truth has there, beside the rig's."""
+    from sfm_pseudo.evaluate_pseudo import motion_tracks
+
+    manifest = scored["OPENCV"][0]
+    extract_matches(manifest, tmp_path)
+    _, _, stats = triangulate(manifest, tmp_path)
+    assert stats["motion_tracks"] > 500
+    m = load_manifest(manifest)
+    rel = []
+    with h5py.File(pseudo_depth_path(tmp_path, m.scene), "r") as f:
+        motion = motion_tracks(f, m)
+        for frame in m.frames:
+            for name in m.ring:
+                g = f[f"{frame.id}/{name}"]
+                mine = np.isin(g["track"][()], motion)
+                uv, z = g["uv"][()][mine].astype(float), g["depth"][()][mine].astype(float)
+                gt = np.load(frame.depth[name])
+                v, u = np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)
+                ok = gt[v, u] > 0
+                rel.append(np.abs(z[ok] / gt[v, u][ok] - 1))
+    rel = np.concatenate(rel)
+    assert len(rel) > 1000
+    assert np.median(rel) < 0.005 and np.mean(rel > 0.1) < 0.01
 
 
 def test_training_refuses_a_lens_with_the_camera_named(scored):
