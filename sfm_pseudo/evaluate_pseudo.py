@@ -79,10 +79,10 @@ def evaluate_pseudo(
     src = pseudo_depth_path(out_dir, m.scene)
     pairs = m.pairs()
     pair_of = {frozenset(p): f"{p[0]}-{p[1]}" for p in pairs}
-    rows = []  # (pair key, camera, depth, gt, sigma)
+    rows = []  # (pair key, camera, depth, gt, sigma, track) of the images with ground truth
+    seen = []  # (track, ring index) of every image
     source = None
     with open_cache(src, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
-        motion = motion_tracks(f, m)
         images = 0
         samples = []
         for frame in m.frames:
@@ -91,6 +91,10 @@ def evaluate_pseudo(
                     continue
                 cam = m.cameras[name]
                 pts = read_pseudo_depth(f, frame.id, name, size=(cam.width, cam.height))
+                track = pts.get("track")
+                seen.append(
+                    (track, None if track is None else np.full(len(track), m.ring.index(name)))
+                )
                 gt_img, kind = gt_depth_image(frame, m.cameras[name])
                 source = source or kind
                 images += 1
@@ -105,11 +109,13 @@ def evaluate_pseudo(
                     ],
                     dtype=object,
                 )
-                if "track" in pts:
-                    keys[np.isin(pts["track"], motion)] = MOTION
-                rows.append((keys, name, pts["depth"], gt, pts["sigma"]))
+                rows.append((keys, name, pts["depth"], gt, pts["sigma"], track))
                 if len(samples) < len(m.ring):
                     samples.append((frame, name, pts, gt))
+    if seen and all(t is not None for t, _ in seen):  # tracks=True: which are motion stereo's
+        motion = one_camera_tracks(*(np.concatenate(x) for x in zip(*seen)))
+        for r in rows:
+            r[0][np.isin(r[5], motion)] = MOTION
     report = _report(m, rows, images, source, cfg)
     report["calibration"] = calibration_health(out_dir, m)
     diagnosis = diagnose(out_dir, m)
@@ -123,28 +129,16 @@ def evaluate_pseudo(
 
 
 MULTI_VIEW = "multi-view"  # points of the rig's tracks with more than two views (partner -1)
-MOTION = "motion stereo"  # points of tracks that no two cameras see at one time
+MOTION = "motion stereo"  # points of tracks that one camera sees over frames
 
 
-def motion_tracks(f, m) -> np.ndarray:
-    """The ids of the tracks of an open pseudo_depth.h5 that no two cameras see at one frame
-    (triangulate's motion stereo points)."""
-    ids, rig = [], []
-    for frame in m.frames:
-        seen = [
-            np.unique(f[f"{frame.id}/{name}/track"][()])
-            for name in m.ring
-            if f"{frame.id}/{name}/track" in f
-        ]
-        if not seen:
-            continue
-        track, count = np.unique(np.concatenate(seen), return_counts=True)
-        ids.append(track)
-        rig.append(track[count > 1])
-    if not ids:
-        return np.zeros(0, np.int64)
-    every = np.unique(np.concatenate(ids))
-    return every[~np.isin(every, np.concatenate(rig)) & (every >= 0)]
+def one_camera_tracks(track: np.ndarray, camera: np.ndarray) -> np.ndarray:
+    """The ids among track (N,) whose observations all come from one camera (N,): the motion
+    stereo points, as triangulate counts them (TrackPoints.cameras < 2)."""
+    valid = track >= 0
+    pairs = np.unique(np.stack([track[valid], camera[valid]], 1), axis=0)
+    ids, n = np.unique(pairs[:, 0], return_counts=True)
+    return ids[n == 1]
 
 
 def calibration_health(out_dir: Path, m) -> dict | None:

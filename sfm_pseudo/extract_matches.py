@@ -99,7 +99,8 @@ def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict
     """Frames [start, stop) of the scene into f, with the temporal matches of each into the next."""
     t = time.perf_counter()
     regions = scene_regions(m, cfg.region)
-    masks = detection_masks(m, regions, whole=motion_stereo(m, cfg))
+    motion = SAME_PLACE * rig_baseline(m) if motion_stereo(m, cfg) else None
+    masks = detection_masks(m, regions, whole=motion is not None)
     stats["seconds"]["io"] += time.perf_counter() - t
     prev = None
     last = min(stop + 1 if cfg.temporal else stop, len(m.frames))
@@ -115,7 +116,7 @@ def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict
             ) as scratch:
                 feats = _match_frame(scratch, m, frame, regions, masks, cfg, aside)
         if cfg.temporal and prev is not None:
-            _match_temporal(f, m, prev, (frame, feats), masks, cfg, stats)
+            _match_temporal(f, m, prev, (frame, feats), cfg, stats, motion)
         prev = (frame, feats)
     return stats
 
@@ -277,12 +278,14 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
     }
 
 
-def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats: dict) -> None:
+def _match_temporal(
+    f, m: Manifest, prev, cur, cfg: ExtractConfig, stats: dict, motion: float | None
+) -> None:
     """Each camera at frame t against itself at t+1: /<t>/temporal/<camera> (same datasets as a
     pair, attrs next = the next frame id and cam_next_from_cam). Needs world poses.
 
-    A camera that moved less than SAME_PLACE of the rig's baseline is matched as without
-    motion stereo (calibration_evidence: such matches say nothing of depth).
+    motion: with motion stereo, the distance (m) a camera must have moved for it (below, its
+    matches say nothing of depth: calibration_evidence.SAME_PLACE); None without.
 
     The keypoints that found a spatial partner (within TEMPORAL_QUERY_PX of its epipolar line)
     are the points whose depths the temporal stereo must check: `tracked` flags their matches,
@@ -292,8 +295,6 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
     matches: mutual against all of both). Guided, as the spatial pairs are, by the F of the
     world poses.
     """
-    every = motion_stereo(m, cfg)
-    still = SAME_PLACE * rig_baseline(m)
     (f0, feats0), (f1, feats1) = prev, cur
     sec = stats["seconds"]
     for name in m.ring:
@@ -307,8 +308,9 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         F = fundamental_matrix(cam.K, cam.K, T)
         # A camera that did not move has no baseline to triangulate from: all its matches
         # would give is tracks chained through the whole standing sequence.
-        if every and np.linalg.norm(T[:3, 3]) > still:
-            matches, ratio = _match_all(a, b, F, cfg)
+        if motion is not None and np.linalg.norm(T[:3, 3]) > motion:
+            every = lambda x: np.flatnonzero(np.isfinite(x.uv).all(1))  # noqa: E731
+            matches, ratio = _match_subsets(a, b, every(a), every(b), F, cfg)
             tracked = np.isin(matches[:, 0], qa) | np.isin(matches[:, 1], qb)
         else:
             matches, ratio = _match_both_ways(a, b, qa, qb, F, cfg)
@@ -327,9 +329,9 @@ def _match_temporal(f, m: Manifest, prev, cur, masks, cfg: ExtractConfig, stats:
         stats["temporal_matches"] += len(matches)
 
 
-def _match_all(a: Features, b: Features, F: np.ndarray, cfg: ExtractConfig) -> tuple:
-    """Mutual matches (M, 2) of every keypoint with an ideal pixel, and their ratios (M,)."""
-    ia, ib = np.flatnonzero(np.isfinite(a.uv).all(1)), np.flatnonzero(np.isfinite(b.uv).all(1))
+def _match_subsets(a: Features, b: Features, ia, ib, F: np.ndarray, cfg: ExtractConfig) -> tuple:
+    """Mutual matches (M, 2) into a and b among the keypoints ia of a and ib of b, and their
+    ratios (M,)."""
     local, ratio = match_descriptors(
         a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib], **_guidance(F, cfg)
     )
@@ -362,14 +364,7 @@ def _match_pair(
     # in the pair's regions (raw pixels), with an ideal-pinhole pixel (past 80 degrees: none)
     ia = np.flatnonzero(_inside(masks[0], raw_uv[src]) & np.isfinite(a.uv).all(1))
     ib = np.flatnonzero(_inside(masks[1], raw_uv[dst]) & np.isfinite(b.uv).all(1))
-    local, ratio = match_descriptors(
-        a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib], **_guidance(F, cfg)
-    )
-    matches = (
-        np.stack([ia[local[:, 0]], ib[local[:, 1]]], 1)
-        if len(local)
-        else np.zeros((0, 2), np.int64)
-    )
+    matches, ratio = _match_subsets(a, b, ia, ib, F, cfg)
     sec["matching"] += time.perf_counter() - t
     t = time.perf_counter()
     F, epi = calibrated_epipolar_distances(

@@ -78,25 +78,29 @@ def test_pseudo_depth_uv_are_raw_pixels_with_z_depth(scored):
 def test_motion_points_through_a_lens(scored, tmp_path):
     """Motion stereo on the raw images of a lens: its points, at raw pixels with z depth, land
     on the surface the ground truth has there, beside the rig's."""
-    from sfm_pseudo.evaluate_pseudo import motion_tracks
+    from sfm_pseudo.evaluate_pseudo import one_camera_tracks
 
     manifest = scored["OPENCV"][0]
     extract_matches(manifest, tmp_path)
     _, _, stats = triangulate(manifest, tmp_path)
     assert stats["motion_tracks"] > 500
     m = load_manifest(manifest)
-    rel = []
     with h5py.File(pseudo_depth_path(tmp_path, m.scene), "r") as f:
-        motion = motion_tracks(f, m)
-        for frame in m.frames:
-            for name in m.ring:
-                g = f[f"{frame.id}/{name}"]
-                mine = np.isin(g["track"][()], motion)
-                uv, z = g["uv"][()][mine].astype(float), g["depth"][()][mine].astype(float)
-                gt = np.load(frame.depth[name])
-                v, u = np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)
-                ok = gt[v, u] > 0
-                rel.append(np.abs(z[ok] / gt[v, u][ok] - 1))
+        images = [(fr, c, f[f"{fr.id}/{name}"]) for fr in m.frames for c, name in enumerate(m.ring)]
+        points = [(fr, c, {k: g[k][()] for k in ("track", "uv", "depth")}) for fr, c, g in images]
+    motion = one_camera_tracks(
+        np.concatenate([p["track"] for _, _, p in points]),
+        np.concatenate([np.full(len(p["track"]), c) for _, c, p in points]),
+    )
+    assert len(motion) == stats["motion_tracks"]
+    rel = []
+    for fr, c, p in points:
+        mine = np.isin(p["track"], motion)
+        uv, z = p["uv"][mine].astype(float), p["depth"][mine].astype(float)
+        gt = np.load(fr.depth[m.ring[c]])
+        v, u = np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)
+        ok = gt[v, u] > 0
+        rel.append(np.abs(z[ok] / gt[v, u][ok] - 1))
     rel = np.concatenate(rel)
     assert len(rel) > 1000
     assert np.median(rel) < 0.005 and np.mean(rel > 0.1) < 0.01

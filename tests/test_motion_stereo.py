@@ -169,7 +169,9 @@ def test_motion_sigma_bound_is_checked():
     for bad in (0.0, -0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match="motion_max_rel_sigma"):
             TriangulateConfig(motion_max_rel_sigma=bad)
-    assert dataclasses.replace(TriangulateConfig(), motion_max_rel_sigma=1.0)
+    assert (
+        dataclasses.replace(TriangulateConfig(), motion_max_rel_sigma=1.0).motion_max_rel_sigma == 1
+    )
 
 
 def test_evaluate_pseudo_scores_motion_points_apart(surround_scene, surround_pseudo, tmp_path):
@@ -183,12 +185,10 @@ def test_evaluate_pseudo_scores_motion_points_apart(surround_scene, surround_pse
     shutil.copytree(surround_pseudo / m.scene, out / m.scene)
     _, path, _ = evaluate_pseudo(surround_scene, out, EvalConfig(pictures=False))
     pairs = json.loads(path.read_text())["pairs"]
-    obs, _ = _observations(out, m)
-    rig = set()  # tracks that two cameras see at one frame
-    for fr in m.frames:
-        seen = [set(o["track"].tolist()) for (fid, _), o in obs.items() if fid == fr.id]
-        rig |= {t for i, a in enumerate(seen) for b in seen[i + 1 :] for t in a & b}
-    motion = sum(sum(int(t) not in rig for t in o["track"]) for o in obs.values())
+    obs, n_cams = _observations(out, m)
+    motion = sum(sum(n_cams[int(t)] == 1 for t in o["track"]) for o in obs.values())
+    with h5py.File(out / m.scene / "pseudo_depth.h5") as f:
+        assert sum(v == 1 for v in n_cams.values()) == json.loads(f.attrs["stats"])["motion_tracks"]
     assert pairs[MOTION]["points"] == motion > 0
     total = sum(len(o["track"]) for o in obs.values())
     two_view = sum(v["points"] for k, v in pairs.items() if k not in (MOTION, MULTI_VIEW))
