@@ -35,11 +35,24 @@ def pytest_configure(config):
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
 
 
-# The module that takes longest (a third of the suite) starts first, on a worker of its own, so
-# that no worker is left with it at the end. The rest keep their order: setup.cfg turns off
-# xdist's reordering by number of tests, which sends a long module of few tests last. Each
-# worker takes the next module as it gets free.
-SLOW_FIRST = ("test_train.py",)
+# The modules that take longest start first, longest first (test_train.py is a quarter of the
+# suite), so that no worker is left with one of them at the end while the other idles. The rest
+# keep their order: setup.cfg turns off xdist's reordering by number of tests, which sends a long
+# module of few tests last. Each worker takes the next module as it gets free. (Measured with
+# `pytest --durations=0`, summed per file.)
+SLOW_FIRST = (
+    "test_train.py",
+    "test_scale_out.py",
+    "test_train_runs.py",
+    "test_lens_pipeline.py",
+    "test_distributed.py",
+    "test_networks.py",
+    "test_triangulate.py",
+    "test_run.py",
+    "test_bad_input.py",
+    "test_hostile_runs.py",
+    "test_basin.py",
+)
 
 
 def pytest_collection_modifyitems(items):

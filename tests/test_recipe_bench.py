@@ -319,6 +319,15 @@ def test_script_tables_of_merged_runs_and_markdown(tmp_path):
         (["--pseudo-keep", "0"], "--pseudo-keep 0: a share"),
     ],
 )
-def test_script_refuses_bad_options_before_training(args, message):
-    proc = _script(*args)
-    assert proc.returncode == 2 and message in proc.stderr
+def test_script_refuses_bad_options_before_training(args, message, capsys, monkeypatch):
+    """parse_args, which main runs first, exits 2 with the option named (in this process: the
+    script's own process is run by the test above)."""
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))  # as when run as a script
+    spec = importlib.util.spec_from_file_location(
+        "bench_training_recipe", REPO / "benchmarks" / "bench_training_recipe.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    with pytest.raises(SystemExit) as stop:
+        script.parse_args(args)
+    assert stop.value.code == 2 and message in capsys.readouterr().err
