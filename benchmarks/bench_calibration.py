@@ -13,9 +13,12 @@ with pixel noise of 2 grey levels and exposure gains of +-20%, drawn from each s
 Per scene and recipe: points, median and p95 abs rel. Per scene: whether calibrate applied a
 correction and which part (all of it, or its depth-neutral part when no check sees depth), the
 rotation error of each camera after calibration, absolute (against the truth) and gauge-free
-(after the best common rotation of the rig), and the clean scene of the same rig and frames as
-the reference. The targets of issue 30 close the output. The real rigs are
-benchmarks/bench_calibration_real.py.
+(after the best common rotation of the rig), the common error as roll, pitch and yaw of the rig
+(a straight drive cannot see its roll about the direction of travel), and the clean scene of
+the same rig and frames as the reference. For a known pitch (the stereo rows), also the fit's
+candidate correction, applied or not, and what the opt-in
+`--set calibration.neutral_tolerance=1.5` gives. The targets of issue 30 close the output. The
+real rigs are benchmarks/bench_calibration_real.py.
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import shutil
 import sys
 import tempfile
 import time
@@ -40,9 +45,10 @@ from sfm_pseudo.cache import calibration_path  # noqa: E402
 from sfm_pseudo.calibrate import calibrate  # noqa: E402
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
 from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE
-from sfm_pseudo.config import EvalConfig
+from sfm_pseudo.config import CalibrateConfig, EvalConfig
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
+from sfm_pseudo.geometry import rotation_matrices
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic, read_truth, stereo_rig
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
@@ -102,13 +108,22 @@ def scenes(streets: list[int], seeds: list[int]) -> list[dict]:
     return out
 
 
-def rotation_errors(manifest: Path, out: Path) -> tuple[np.ndarray, np.ndarray]:
+def rotation_errors(
+    manifest: Path, out: Path, *, candidate: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(absolute, gauge-free) rotation error per camera, degrees, of calibration.json's
-    T_rig_from_cam."""
+    T_rig_from_cam (with `candidate`: of its correction `rotvec` applied to the given
+    calibration, whether or not the no-harm rule applied it), and the common error (the best
+    rotation of the whole rig that the estimate carries) as a rotation vector in the rig frame,
+    degrees (roll about x forward, pitch about y left, yaw about z up)."""
     m = load_manifest(manifest, check_images=False)
     truth = read_truth(manifest)["T_rig_from_cam"]
     doc = json.loads(calibration_path(out, m.scene).read_text())
-    est = {n: np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring}
+    if candidate:
+        R = rotation_matrices(np.array([doc["cameras"][n]["rotvec"] for n in m.ring]))
+        est = {n: m.cameras[n].rig_from_cam[:3, :3] @ R[c] for c, n in enumerate(m.ring)}
+    else:
+        est = {n: np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring}
     true = {n: np.array(truth[n])[:3, :3] for n in m.ring}
     absolute = np.array(
         [np.degrees(Rotation.from_matrix(true[n].T @ est[n]).magnitude()) for n in m.ring]
@@ -117,7 +132,8 @@ def rotation_errors(manifest: Path, out: Path) -> tuple[np.ndarray, np.ndarray]:
     free = np.array(
         [np.degrees(Rotation.from_matrix(true[n].T @ G @ est[n]).magnitude()) for n in m.ring]
     )
-    return absolute, free
+    common = np.degrees(Rotation.from_matrix(G).inv().as_rotvec())
+    return absolute, free, common
 
 
 def run_scene(tmp: Path, s: dict, size) -> dict:
@@ -152,9 +168,12 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
     )
     triangulate(manifest, root / "ours")
     row["ours"] = evaluate_pseudo(manifest, root / "ours", EvalConfig(pictures=False))[2]
-    row["abs_err_deg"], row["free_err_deg"] = (
+    row["abs_err_deg"], row["free_err_deg"], row["common_err_deg"] = (
         e.tolist() for e in rotation_errors(manifest, root / "ours")
     )
+    row["candidate_free_err_deg"] = rotation_errors(manifest, root / "ours", candidate=True)[
+        1
+    ].tolist()
     triangulate(
         manifest,
         root / "ours",
@@ -162,6 +181,12 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
         overwrite=True,
     )
     row["given"] = evaluate_pseudo(manifest, root / "ours", EvalConfig(pictures=False))[2]
+    if s["error"] and s["error"][1] is not None:  # a known pitch: what the user's opt-in gives
+        shutil.copytree(root / "ours", root / "tolerant", ignore=_only_matches)
+        triangulate(manifest, root / "tolerant", calibration=CalibrateConfig(neutral_tolerance=1.5))
+        row["tolerant"] = evaluate_pseudo(manifest, root / "tolerant", EvalConfig(pictures=False))[
+            2
+        ]
     # unguided: triangulate re-gates at paper_gamma
     extract_matches(manifest, root / "paper", EXTRACT["paper"])
     triangulate(
@@ -169,6 +194,11 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
     )
     row["paper"] = evaluate_pseudo(manifest, root / "paper", EvalConfig(pictures=False))[2]
     return row
+
+
+def _only_matches(folder: str, names: list[str]) -> list[str]:
+    """shutil.copytree's ignore: every file of a scene's folder but matches.h5."""
+    return [n for n in names if n != "matches.h5" and not os.path.isdir(os.path.join(folder, n))]
 
 
 def label(r: dict) -> str:
@@ -187,8 +217,11 @@ def tables(rows: list[dict]) -> str:
         for name, key in (
             ("default", "ours"),
             ("--no-calibrate", "given"),
+            ("--set calibration.neutral_tolerance=1.5", "tolerant"),
             (f"paper, gamma {r['paper_gamma']:g}", "paper"),
         ):
+            if key not in r:
+                continue
             s = r[key]
             med, p95 = s.get("median_abs_rel", np.nan), s.get("p95_abs_rel", np.nan)
             lines.append(
@@ -198,16 +231,18 @@ def tables(rows: list[dict]) -> str:
     lines += [
         "",
         "| scene | applied | part | check sees depth | rotation error deg, absolute (max, mean) | "
-        "gauge-free (max, mean) | calibrate s / extract-matches s |",
-        "|---|---|---|---|---|---|---|",
+        "gauge-free (max, mean) | the common error: roll, pitch, yaw deg | calibrate s / "
+        "extract-matches s |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         a, f = np.array(r["abs_err_deg"]), np.array(r["free_err_deg"])
+        common = ", ".join(f"{v:+.3f}" for v in r.get("common_err_deg", [np.nan] * 3))
         lines.append(
             f"| {label(r)} | {r['applied']} | {r['part'] or '-'} | {r['sees_depth']} | "
             f"{a.max():.3f}, "
-            f"{a.mean():.3f} | {f.max():.3f}, {f.mean():.3f} | {r['calibrate_s']:.2f} / "
-            f"{r['extract_s']:.1f} |"
+            f"{a.mean():.3f} | {f.max():.3f}, {f.mean():.3f} | {common} | "
+            f"{r['calibrate_s']:.2f} / {r['extract_s']:.1f} |"
         )
     return "\n".join(lines)
 
@@ -255,6 +290,21 @@ def targets(rows: list[dict]) -> str:
         lambda r: max(r["free_err_deg"]) <= 0.03,
         lambda r: max(r["free_err_deg"]),
     )
+    if all("tolerant" in r for r in pitch):
+        out.append(
+            "- stereo, 0.2 deg pitch, with --set calibration.neutral_tolerance=1.5: error "
+            + ", ".join(f"{ratio(r, 'tolerant', 'given'):.2f}x" for r in pitch)
+            + " of --no-calibrate's, points "
+            + ", ".join(f"{ratio(r, 'tolerant', 'given', 'points'):.2f}x" for r in pitch)
+        )
+    if all("candidate_free_err_deg" in r for r in pitch):
+        line(
+            "stereo, 0.2 deg pitch: the fit's candidate (calibration.json's rotvec, applied or "
+            "refused) recovers it to 0.03 deg (gauge-free, max)",
+            pitch,
+            lambda r: max(r["candidate_free_err_deg"]) <= 0.03,
+            lambda r: max(r["candidate_free_err_deg"]),
+        )
     mis4 = [r for r in rows if r["frames"] == 4 and r["error"]]
     line(
         "four frames, 0.3 deg: >= 90% of the clean scene's points at <= 1.5x its error",
@@ -275,6 +325,17 @@ def targets(rows: list[dict]) -> str:
         lambda r: max(r["abs_err_deg"]) <= 0.03,
         lambda r: max(r["abs_err_deg"]),
     )
+    if mis4 and all("common_err_deg" in r for r in mis4):
+        # A straight drive's temporal pairs see no turn about the direction of travel; only the
+        # ring's baselines do, weakly, and such a turn of the whole rig barely moves depth.
+        roll = np.array([abs(r["common_err_deg"][0]) for r in mis4])
+        rest = np.array([np.hypot(*r["common_err_deg"][1:]) for r in mis4])
+        out.append(
+            "- four frames, 0.3 deg: the common error, a turn of the whole rig: about the "
+            f"direction of travel (roll) {roll.mean():.3f} deg on average (worst "
+            f"{roll.max():.3f}), about the other two axes {rest.mean():.3f} (worst "
+            f"{rest.max():.3f})"
+        )
     return "\n".join(out)
 
 
@@ -342,15 +403,17 @@ def summary(rows: list[dict], args) -> str:
         "rel, "
         "the median over the draws):",
         "",
-        "| synthetic scene | draws | default | --no-calibrate | paper recipe | applied |",
-        "|---|---|---|---|---|---|",
+        "| synthetic scene | draws | default | --no-calibrate | paper recipe | applied | "
+        "`--set calibration.neutral_tolerance=1.5` |",
+        "|---|---|---|---|---|---|---|",
     ]
     for scene, rs in kinds.items():
         cell = {k: _cell([r[k] for r in rs]) for k in ("ours", "given", "paper")}
         applied = ", ".join(sorted({(r["part"] or "refused") for r in rs}))
+        tolerant = _cell([r["tolerant"] for r in rs]) if all("tolerant" in r for r in rs) else ""
         lines.append(
             f"| {scene} | {len(rs)} | {cell['ours']} | {cell['given']} | {cell['paper']} | "
-            f"{applied} |"
+            f"{applied} | {tolerant} |"
         )
     return "\n".join(lines)
 

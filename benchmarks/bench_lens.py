@@ -6,11 +6,14 @@ Rows:
   OPENCV_FISHEYE 0.05, 0.01, 0, 0): each camera's focal length scaled up just enough that every
   distorted pixel sees content (principal point kept), against the control: the same images
   as pinholes with that same zoomed K. LiDAR ground truth, projected through the lens.
-- A synthetic street seen by a 4-camera ring of 190-degree fisheyes (at 640 px and at 1280 px,
-  whose angular resolution matches the pinholes'), against a 6-camera pinhole ring of the same
-  street, and against the fisheye images undistorted to 120-degree pinholes (the rig's points
-  per overlap, motion stereo's left out: what undistorting first costs). Points: all of the
-  default's (motion stereo included); "the rig's": the same matches without motion stereo.
+- A synthetic street seen by a 4-camera ring of 190-degree fisheyes (at 640 px and at 1280 px),
+  against a 6-camera pinhole ring of the same street, and against the fisheye images
+  undistorted to 120-degree pinholes (the rig's points per overlap, motion stereo's left out:
+  what undistorting first costs). Points: all of the default's (motion stereo included); "the
+  rig's": the same matches without motion stereo. Beside the protocol's score (dense GT at the
+  nearest pixel), the rig's points are scored with the GT at their sub-pixel uv, and the lens's
+  radial resolution at them is given in px per degree: what bounds a match's precision, and
+  what differs most between a pinhole's edges and a fisheye's.
 
     .venv/bin/python benchmarks/bench_lens.py [--realdata ../shared/realdata]
         [--markdown benchmarks/results/lens.md] [--readme README.md]
@@ -102,6 +105,7 @@ def pseudo_depth(manifest: Path, out: Path) -> dict:
     shutil.copytree(out, rig_out)
     triangulate(manifest, rig_out, TriangulateConfig(motion_points=False), overwrite=True)
     rig = evaluate_pseudo(manifest, rig_out, EvalConfig(pictures=False))[2]
+    subpixel, px_per_deg = rig_point_diagnostics(manifest, rig_out)
     n_pairs = len(load_manifest(manifest, check_images=False).pairs())
     return {
         "points": metrics["points"],
@@ -110,8 +114,62 @@ def pseudo_depth(manifest: Path, out: Path) -> dict:
         "rig_points": rig["points"],
         "rig_median_abs_rel": rig["median_abs_rel"],
         "points_per_overlap": rig["points"] / n_pairs,
+        "rig_median_abs_rel_subpixel": subpixel,
+        "rig_px_per_deg": px_per_deg,
         "seconds": seconds,
     }
+
+
+def rig_point_diagnostics(manifest: Path, out: Path) -> tuple[float, float]:
+    """Two diagnostics of a dense-GT scene's points, beside the protocol's score: the median abs
+    rel with the ground truth read at each point's sub-pixel uv (bilinear where the four pixels
+    around it agree within 5%, else the protocol's nearest pixel: the protocol's rounding alone
+    costs up to half a pixel of depth gradient, most where a lens compresses its periphery),
+    and the lens's median radial resolution at the points, px per degree off the axis (the
+    angular resolution that bounds a match's precision: a pinhole's grows as 1/cos^2 towards
+    its edges, an equidistant fisheye's stays f)."""
+    import h5py
+    from scipy.ndimage import map_coordinates
+
+    from sfm_pseudo.cache import pseudo_depth_path
+    from sfm_pseudo.geometry import nearest_pixel
+
+    m = load_manifest(manifest, check_images=False)
+    rel, res = [], []
+    with h5py.File(pseudo_depth_path(out, m.scene), "r") as f:
+        for frame in m.frames:
+            for name in m.ring:
+                g = f[f"{frame.id}/{name}"]
+                uv, z = g["uv"][()].astype(float), g["depth"][()].astype(float)
+                res.append(_radial_px_per_deg(m.cameras[name].lens, uv))
+                if not frame.depth:  # LiDAR: the protocol's score alone
+                    continue
+                gt = np.load(frame.depth[name])
+                h, w = gt.shape
+                u0 = np.clip(np.floor(uv[:, 0]).astype(int), 0, w - 2)
+                v0 = np.clip(np.floor(uv[:, 1]).astype(int), 0, h - 2)
+                corners = np.stack([gt[v0, u0], gt[v0, u0 + 1], gt[v0 + 1, u0], gt[v0 + 1, u0 + 1]])
+                smooth = (corners.min(0) > 0) & (corners.max(0) < 1.05 * corners.min(0))
+                near = gt[nearest_pixel(uv, gt.shape)]
+                bilinear = map_coordinates(gt, [uv[:, 1], uv[:, 0]], order=1, mode="nearest")
+                truth = np.where(smooth, bilinear, near)
+                ok = truth > 0
+                rel.append(np.abs(z[ok] / truth[ok] - 1))
+    subpixel = float(np.median(np.concatenate(rel))) if rel else float("nan")
+    return subpixel, float(np.median(np.concatenate(res)))
+
+
+def _radial_px_per_deg(lens: Lens, uv: np.ndarray, step_deg: float = 0.01) -> np.ndarray:
+    """Pixels (N,) that a ray moves on the image when it turns step_deg away from the axis, per
+    degree: the lens's radial resolution at raw pixels uv (N, 2)."""
+    rays = lens.unproject(uv)
+    theta = np.arccos(np.clip(rays[:, 2], -1.0, 1.0))
+    phi = np.arctan2(rays[:, 1], rays[:, 0])
+    turned = theta + np.radians(step_deg)
+    moved = np.stack(
+        [np.sin(turned) * np.cos(phi), np.sin(turned) * np.sin(phi), np.cos(turned)], 1
+    )
+    return np.linalg.norm(lens.project(moved)[0] - uv, axis=1) / step_deg
 
 
 def ddad_rows(tmp: Path) -> list[dict]:
@@ -193,8 +251,10 @@ def fisheye_rows(tmp: Path, sizes: list[int]) -> list[dict]:
         rows.append({"scene": f"synthetic street: {name}", "ours": r})
         print(
             f"  {rows[-1]['scene']}: {r['points']} @ {r['median_abs_rel']:.4f}; the rig's "
-            f"{r['rig_points']} @ {r['rig_median_abs_rel']:.4f}, "
-            f"{r['points_per_overlap']:.0f} points per overlap",
+            f"{r['rig_points']} @ {r['rig_median_abs_rel']:.4f} ("
+            f"{r['rig_median_abs_rel_subpixel']:.4f} with GT at the sub-pixel uv), "
+            f"{r['rig_px_per_deg']:.1f} px/degree, {r['points_per_overlap']:.0f} points per "
+            "overlap",
             flush=True,
         )
     return rows
@@ -218,14 +278,16 @@ def table(ddad: list[dict], fish: list[dict]) -> str:
         lines += [
             "",
             "| synthetic rig | points | median abs rel | the rig's points | their median abs "
-            "rel | the rig's points per overlap | s |",
-            "|---|---|---|---|---|---|---|",
+            "rel | the same, GT at the sub-pixel uv | radial px / degree at them | the rig's "
+            "points per overlap | s |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in fish:
             o = r["ours"]
             lines.append(
                 f"| {r['scene']} | {o['points']:,} | {o['median_abs_rel']:.4f} | "
                 f"{o['rig_points']:,} | {o['rig_median_abs_rel']:.4f} | "
+                f"{o['rig_median_abs_rel_subpixel']:.4f} | {o['rig_px_per_deg']:.1f} | "
                 f"{o['points_per_overlap']:.0f} | {o['seconds']:.1f} |"
             )
     return "\n".join(lines)

@@ -548,6 +548,17 @@ def _depth_neutral(
     # full fit is one the depths and residuals barely see (a stereo rig's common roll, which
     # tilts both epipolar lines and can mimic a pitch where the matches sit on one side).
     part, whole = np.degrees(np.linalg.norm(xn)), np.degrees(np.linalg.norm(x))  # over all cameras
+    if part > 1.5 * whole + 0.05:
+        # The penalised fit wandered along a weak direction. The other candidate is the fit
+        # itself along the directions that it measures well and moves by `significance` sigma
+        # (a stereo pair's relative pitch, which its vertical offsets give to 1e-3 degrees);
+        # the held-out depths judge it as they would have judged the first.
+        along = B.T @ x.ravel()
+        strong = np.abs(along) >= cfg.significance * std[np.degrees(std) <= cfg.observable_deg]
+        xn = (B[:, strong] @ along[strong]).reshape(C, 3)
+        moved, noise_depth = _depth_change(g, test if len(test) >= cfg.min_edges else inl, xn, cfg)
+        part = np.degrees(np.linalg.norm(xn))
+        out["candidate"] = "the fit along its well-measured directions"
     out.update(
         directions=3 * C,
         line_depth_per_px=s,

@@ -4,6 +4,8 @@ depths."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -227,3 +229,55 @@ def test_a_standing_rig_has_no_trigger_model():
     g, m, truth = rig_scene(None, frames=3, speed=0.003, seed=2)
     ex = solve(g, m, CalibrateConfig())["explained"]
     assert "trigger offsets" not in ex["models"] and ex["trigger offsets"].startswith("not fitted")
+
+
+def test_a_rendered_stereo_pitch_is_found_and_applied_only_when_the_user_allows_it(tmp_path):
+    """On rendered images the penalised depth-neutral fit of a 0.2 degree stereo pitch wanders
+    along the weak common turn; the candidate is then the fit along its well-measured
+    directions: the pitch itself. It moves the held-out depths by about one noise sigma, more
+    than the default's half, so it is refused and said so; neutral_tolerance=1.5 applies it, and
+    the depths get better than with the given calibration."""
+    from sfm_pseudo.calibrate import calibrate
+    from sfm_pseudo.config import EvalConfig
+    from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
+    from sfm_pseudo.extract_matches import extract_matches
+    from sfm_pseudo.manifest import load_manifest
+    from sfm_pseudo.synthetic import Miscalibration, make_synthetic, read_truth, stereo_rig
+    from sfm_pseudo.triangulate import triangulate
+
+    manifest = make_synthetic(
+        tmp_path / "scene",
+        frames=1,
+        size=(480, 288),
+        seed=5,
+        miscalib=Miscalibration(rotation_deg=0.2, axis=(1.0, 0.0, 0.0), seed=4, noise=2.0),
+        rig=stereo_rig(0.3),
+        ring_closed=False,
+    )
+    m = load_manifest(manifest, check_images=False)
+    truth = read_truth(manifest)["T_rig_from_cam"]
+
+    def relative(R: dict) -> Rotation:
+        return R["LEFT"].inv() * R["RIGHT"]
+
+    true = relative({n: Rotation.from_matrix(np.array(truth[n])[:3, :3]) for n in m.ring})
+    docs, scores = {}, {}
+    for name, tolerance in (("default", 0.5), ("tolerant", 1.5)):
+        out = tmp_path / name
+        extract_matches(manifest, out)
+        cfg = CalibrateConfig(neutral_tolerance=tolerance)
+        docs[name] = doc = json.loads(calibrate(manifest, out, cfg)[1].read_text())
+        triangulate(manifest, out, calibration=cfg)
+        scores[name] = evaluate_pseudo(manifest, out, EvalConfig(pictures=False))[2]
+        assert doc["decision"]["candidate"] == "the fit along its well-measured directions"
+        # the candidate's relative turn (applied or not) is the true one
+        candidate = {
+            n: Rotation.from_matrix(m.cameras[n].rig_from_cam[:3, :3])
+            * Rotation.from_rotvec(doc["cameras"][n]["rotvec"])
+            for n in m.ring
+        }
+        assert np.degrees((true.inv() * relative(candidate)).magnitude()) < 0.01
+        assert 0.5 < doc["decision"]["depth_moved_sigma"] < 1.5
+        assert doc["applied"] == (name == "tolerant")
+    assert "moved the held-out depths" in " ".join(docs["default"]["warnings"])
+    assert scores["tolerant"]["median_abs_rel"] < 0.5 * scores["default"]["median_abs_rel"]
