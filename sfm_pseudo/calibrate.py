@@ -503,7 +503,8 @@ def _depth_neutral(
     What is left turns matches across their epipolar lines and leaves depths where they were
     (a stereo pair's relative pitch). The outcome is checked on the held-out matches:
     re-triangulated, their depths must move by at most `neutral_tolerance` times the depth
-    noise of their matching error."""
+    noise of their matching error. Should the penalised fit outgrow the full fit x, the part
+    judged is x itself along the well-measured directions it moves significantly."""
     C = x.shape[0]
     zero = np.zeros_like(x)
     scale = cfg.loss_scales[-1]
