@@ -108,32 +108,39 @@ def scenes(streets: list[int], seeds: list[int]) -> list[dict]:
     return out
 
 
-def rotation_errors(
-    manifest: Path, out: Path, *, candidate: bool = False
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(absolute, gauge-free) rotation error per camera, degrees, of calibration.json's
-    T_rig_from_cam (with `candidate`: of its correction `rotvec` applied to the given
-    calibration, whether or not the no-harm rule applied it), and the common error (the best
-    rotation of the whole rig that the estimate carries) as a rotation vector in the rig frame,
-    degrees (roll about x forward, pitch about y left, yaw about z up)."""
+def rotation_errors(manifest: Path, out: Path) -> dict[str, list]:
+    """Rotation errors per camera, degrees, against the truth: `abs_err_deg` and `free_err_deg`
+    (gauge-free: after the best common rotation of the rig) of calibration.json's
+    T_rig_from_cam; `common_err_deg`, that common rotation as a rotation vector in the rig
+    frame (roll about x forward, pitch about y left, yaw about z up); and
+    `candidate_free_err_deg`, the gauge-free error of its correction `rotvec` applied to the
+    given calibration whether or not the no-harm rule applied it."""
     m = load_manifest(manifest, check_images=False)
     truth = read_truth(manifest)["T_rig_from_cam"]
     doc = json.loads(calibration_path(out, m.scene).read_text())
-    if candidate:
-        R = rotation_matrices(np.array([doc["cameras"][n]["rotvec"] for n in m.ring]))
-        est = {n: m.cameras[n].rig_from_cam[:3, :3] @ R[c] for c, n in enumerate(m.ring)}
-    else:
-        est = {n: np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring}
-    true = {n: np.array(truth[n])[:3, :3] for n in m.ring}
+    true = [np.array(truth[n])[:3, :3] for n in m.ring]
+    applied = [np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring]
+    R = rotation_matrices(np.array([doc["cameras"][n]["rotvec"] for n in m.ring]))
+    candidate = [m.cameras[n].rig_from_cam[:3, :3] @ R[c] for c, n in enumerate(m.ring)]
+    absolute, free, common = _errors(true, applied)
+    return {
+        "abs_err_deg": absolute.tolist(),
+        "free_err_deg": free.tolist(),
+        "common_err_deg": common.tolist(),
+        "candidate_free_err_deg": _errors(true, candidate)[1].tolist(),
+    }
+
+
+def _errors(true: list, est: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(absolute (C,), gauge-free (C,), the common error's rotation vector (3,)), degrees."""
     absolute = np.array(
-        [np.degrees(Rotation.from_matrix(true[n].T @ est[n]).magnitude()) for n in m.ring]
+        [np.degrees(Rotation.from_matrix(t.T @ e).magnitude()) for t, e in zip(true, est)]
     )
-    G = Rotation.from_matrix([true[n] @ est[n].T for n in m.ring]).mean().as_matrix()
+    G = Rotation.from_matrix([t @ e.T for t, e in zip(true, est)]).mean().as_matrix()
     free = np.array(
-        [np.degrees(Rotation.from_matrix(true[n].T @ G @ est[n]).magnitude()) for n in m.ring]
+        [np.degrees(Rotation.from_matrix(t.T @ G @ e).magnitude()) for t, e in zip(true, est)]
     )
-    common = np.degrees(Rotation.from_matrix(G).inv().as_rotvec())
-    return absolute, free, common
+    return absolute, free, np.degrees(Rotation.from_matrix(G).inv().as_rotvec())
 
 
 def run_scene(tmp: Path, s: dict, size) -> dict:
@@ -168,12 +175,7 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
     )
     triangulate(manifest, root / "ours")
     row["ours"] = evaluate_pseudo(manifest, root / "ours", EvalConfig(pictures=False))[2]
-    row["abs_err_deg"], row["free_err_deg"], row["common_err_deg"] = (
-        e.tolist() for e in rotation_errors(manifest, root / "ours")
-    )
-    row["candidate_free_err_deg"] = rotation_errors(manifest, root / "ours", candidate=True)[
-        1
-    ].tolist()
+    row.update(rotation_errors(manifest, root / "ours"))
     triangulate(
         manifest,
         root / "ours",

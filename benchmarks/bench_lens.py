@@ -132,7 +132,7 @@ def rig_point_diagnostics(manifest: Path, out: Path) -> tuple[float, float]:
     from scipy.ndimage import map_coordinates
 
     from sfm_pseudo.cache import pseudo_depth_path
-    from sfm_pseudo.geometry import nearest_pixel
+    from sfm_pseudo.evaluate_pseudo import gt_at
 
     m = load_manifest(manifest, check_images=False)
     rel, res = [], []
@@ -150,7 +150,7 @@ def rig_point_diagnostics(manifest: Path, out: Path) -> tuple[float, float]:
                 v0 = np.clip(np.floor(uv[:, 1]).astype(int), 0, h - 2)
                 corners = np.stack([gt[v0, u0], gt[v0, u0 + 1], gt[v0 + 1, u0], gt[v0 + 1, u0 + 1]])
                 smooth = (corners.min(0) > 0) & (corners.max(0) < 1.05 * corners.min(0))
-                near = gt[nearest_pixel(uv, gt.shape)]
+                near = gt_at(gt, uv, 0)  # the protocol's value
                 bilinear = map_coordinates(gt, [uv[:, 1], uv[:, 0]], order=1, mode="nearest")
                 truth = np.where(smooth, bilinear, near)
                 ok = truth > 0

@@ -527,7 +527,8 @@ def _depth_neutral(
     # camera's roll and pitch move its matches, which sit at the image's side, nearly alike, and
     # their weakly measured difference would otherwise take degrees of roll that move no depth.
     basis, std, _ = directions
-    B = basis[:, np.degrees(std) <= cfg.observable_deg]
+    measured = np.degrees(std) <= cfg.observable_deg
+    B = basis[:, measured]
     if B.shape[1] == 0:
         return zero, out
     xn = np.zeros(3 * C)
@@ -555,7 +556,7 @@ def _depth_neutral(
         # (a stereo pair's relative pitch, which its vertical offsets give to 1e-3 degrees);
         # the held-out depths judge it as they would have judged the first.
         along = B.T @ x.ravel()
-        strong = np.abs(along) >= cfg.significance * std[np.degrees(std) <= cfg.observable_deg]
+        strong = np.abs(along) >= cfg.significance * std[measured]
         xn = (B[:, strong] @ along[strong]).reshape(C, 3)
         moved, noise_depth = _depth_change(g, test if len(test) >= cfg.min_edges else inl, xn, cfg)
         part = np.degrees(np.linalg.norm(xn))

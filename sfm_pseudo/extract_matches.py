@@ -309,8 +309,9 @@ def _match_temporal(
         # A camera that did not move has no baseline to triangulate from: all its matches
         # would give is tracks chained through the whole standing sequence.
         if motion is not None and np.linalg.norm(T[:3, 3]) > motion:
-            every = lambda x: np.flatnonzero(np.isfinite(x.uv).all(1))  # noqa: E731
-            matches, ratio = _match_subsets(a, b, every(a), every(b), F, cfg)
+            matches, ratio = _match_subsets(
+                a, b, np.flatnonzero(_matchable(a)), np.flatnonzero(_matchable(b)), F, cfg
+            )
             tracked = np.isin(matches[:, 0], qa) | np.isin(matches[:, 1], qb)
         else:
             matches, ratio = _match_both_ways(a, b, qa, qb, F, cfg)
@@ -362,8 +363,8 @@ def _match_pair(
     T = m.cam_from_cam(frame, src=src, dst=dst, use_world_poses=cfg.use_world_poses)
     F = fundamental_matrix(m.cameras[src].K, m.cameras[dst].K, T)
     # in the pair's regions (raw pixels), with an ideal-pinhole pixel (past 80 degrees: none)
-    ia = np.flatnonzero(_inside(masks[0], raw_uv[src]) & np.isfinite(a.uv).all(1))
-    ib = np.flatnonzero(_inside(masks[1], raw_uv[dst]) & np.isfinite(b.uv).all(1))
+    ia = np.flatnonzero(_inside(masks[0], raw_uv[src]) & _matchable(a))
+    ib = np.flatnonzero(_inside(masks[1], raw_uv[dst]) & _matchable(b))
     matches, ratio = _match_subsets(a, b, ia, ib, F, cfg)
     sec["matching"] += time.perf_counter() - t
     t = time.perf_counter()
@@ -388,6 +389,12 @@ def _guidance(F: np.ndarray, cfg: ExtractConfig) -> dict:
     if cfg.match.guided_band <= 0:
         return {}
     return {"F": F, "band": cfg.match.guided_band}
+
+
+def _matchable(feats: Features) -> np.ndarray:
+    """(N,) bool: the keypoints with an ideal-pinhole pixel (past MAX_IDEAL_DEG a lens's have
+    none, NaN)."""
+    return np.isfinite(feats.uv).all(1)
 
 
 def _inside(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -78,7 +78,7 @@ def test_pseudo_depth_uv_are_raw_pixels_with_z_depth(scored):
 def test_motion_points_through_a_lens(scored, tmp_path):
     """Motion stereo on the raw images of a lens: its points, at raw pixels with z depth, land
     on the surface the ground truth has there, beside the rig's."""
-    from sfm_pseudo.evaluate_pseudo import one_camera_tracks
+    from sfm_pseudo.evaluate_pseudo import gt_at, one_camera_tracks
 
     manifest = scored["OPENCV"][0]
     extract_matches(manifest, tmp_path)
@@ -97,10 +97,9 @@ def test_motion_points_through_a_lens(scored, tmp_path):
     for fr, c, p in points:
         mine = np.isin(p["track"], motion)
         uv, z = p["uv"][mine].astype(float), p["depth"][mine].astype(float)
-        gt = np.load(fr.depth[m.ring[c]])
-        v, u = np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)
-        ok = gt[v, u] > 0
-        rel.append(np.abs(z[ok] / gt[v, u][ok] - 1))
+        gt = gt_at(np.load(fr.depth[m.ring[c]]), uv, 0)  # the protocol's nearest pixel
+        ok = gt > 0
+        rel.append(np.abs(z[ok] / gt[ok] - 1))
     rel = np.concatenate(rel)
     assert len(rel) > 1000
     assert np.median(rel) < 0.005 and np.mean(rel > 0.1) < 0.01
