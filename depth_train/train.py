@@ -68,7 +68,9 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
-    torch.use_deterministic_algorithms(True, warn_only=True)
+    # = use_deterministic_algorithms(True, warn_only=True), which also imports torch._inductor
+    # to set a compiler flag this package never uses: 2.6 s of every train command's start
+    torch.set_deterministic_debug_mode("warn")
 
 
 class Trainer:

@@ -223,7 +223,8 @@ def _intersect(
     (H, W) and hit axis (H, W).
     """
     H, W = rays.shape[:2]
-    inv = 1.0 / np.where(np.abs(rays) < 1e-12, 1e-12, rays)
+    # one (H, W) plane per axis: max/min over a trailing axis of 3 is numpy's slow reduce
+    inv = [1.0 / np.where(np.abs(rays[..., k]) < 1e-12, 1e-12, rays[..., k]) for k in range(3)]
     best_t = np.full((H, W), np.inf)
     best_box = np.full((H, W), -1)
     best_axis = np.zeros((H, W), dtype=np.int64)
@@ -231,16 +232,20 @@ def _intersect(
         win = _window(lo[b], hi[b], cam_from_frame, K, W, H, lens)
         if win is None:
             continue
-        t1 = (lo[b] - origin) * inv[win]
-        t2 = (hi[b] - origin) * inv[win]
-        tmin = np.minimum(t1, t2)
-        near = tmin.max(axis=-1)
-        far = np.maximum(t1, t2).min(axis=-1)
+        t1 = [(lo[b][k] - origin[k]) * inv[k][win] for k in range(3)]
+        t2 = [(hi[b][k] - origin[k]) * inv[k][win] for k in range(3)]
+        tmin = [np.minimum(a, c) for a, c in zip(t1, t2)]
+        near = np.maximum(np.maximum(tmin[0], tmin[1]), tmin[2])
+        far = np.minimum(
+            np.minimum(np.maximum(t1[0], t2[0]), np.maximum(t1[1], t2[1])), np.maximum(t1[2], t2[2])
+        )
         hit = (near <= far) & (near > 1e-6) & (near < best_t[win])
         if hit.any():
             best_t[win][hit] = near[hit]
             best_box[win][hit] = b
-            best_axis[win][hit] = tmin[hit].argmax(axis=-1)
+            # the slab that entered last, the first of equals (as argmax)
+            x, y, z = (t[hit] for t in tmin)
+            best_axis[win][hit] = np.where((x >= y) & (x >= z), 0, np.where(y >= z, 1, 2))
     return best_t, best_box, best_axis
 
 
@@ -307,12 +312,13 @@ def _texture(
     value = np.zeros(len(points), dtype=np.float32)
     for k, (texel, gain) in enumerate(zip(TEXEL_M, OCTAVE_GAIN)):
         c, s = np.cos(0.7 * k), np.sin(0.7 * k)
-        uv = (st @ np.array([[c, -s], [s, c]])) / texel
-        uv = np.mod(uv, TILE) + 2.0
+        # (st @ [[c, -s], [s, c]]) / texel, one coordinate at a time
+        mu = np.mod((st[:, 0] * c + st[:, 1] * s) / texel, TILE) + 2.0
+        mv = np.mod((st[:, 0] * -s + st[:, 1] * c) / texel, TILE) + 2.0
         sample = cv2.remap(
             world.tile,
-            uv[:, 0].astype(np.float32).reshape(shape),
-            uv[:, 1].astype(np.float32).reshape(shape),
+            mu.astype(np.float32).reshape(shape),
+            mv.astype(np.float32).reshape(shape),
             cv2.INTER_LINEAR,
         ).ravel()
         weight = np.clip((texel / footprint - 0.35) / 0.35, 0.0, 1.0).astype(np.float32)
