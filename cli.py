@@ -441,6 +441,11 @@ def _extract_options(fn):
                 field="motion",
                 help="With temporal: whole images, for motion stereo points.",
             ),
+            opt(
+                "--cross-time/--no-cross-time",
+                field="cross_time",
+                help="With motion: each pair also across frames (i at t, i+1 at t+1).",
+            ),
         ]
     ):
         fn = o(fn)

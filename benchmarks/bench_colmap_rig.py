@@ -8,7 +8,9 @@ run instead: COLMAP through pycolmap with the known frame poses and the stated r
 `ba_refine_sensor_from_rig`. Both are scored against the rendered depth: every COLMAP
 observation's z in its camera against the ground truth at its keypoint, every pseudo point of
 ours the same way. The clean rig (our default on the true calibration) is the reference. Ours
-runs twice: the default (with motion stereo points) and the rig's points only (--no-motion).
+runs twice: the default (with motion stereo points and the pairs across time) and the rig's
+points only (--no-motion). Then where COLMAP's rig pairs and our own true matches are lost in
+our stages (detection, matching, the gates and track rules).
 
     .venv/bin/python benchmarks/bench_colmap_rig.py [--seeds 1 2 3] [--markdown FILE]
 """
@@ -168,6 +170,123 @@ def _by_kind(rel: list, kinds: list) -> dict:
     }
 
 
+def _near(a: np.ndarray, b: np.ndarray, px: float) -> np.ndarray:
+    """(len(a),) bool: a point of b within px of each point of a."""
+    from scipy.spatial import cKDTree
+
+    if not len(a) or not len(b):
+        return np.zeros(len(a), bool)
+    return cKDTree(b).query(a, distance_upper_bound=px)[0] <= px
+
+
+def colmap_pairs_in_ours(sparse: Path, manifest: Path, out: Path) -> dict:
+    """COLMAP's same-time neighbour pairs (two observations of one of its 3D points by ring
+    neighbours at one frame), followed through our stages: a keypoint of ours at both (< 1 px),
+    our match between them, both among our pseudo points (< 0.01 px). What is left is where
+    we lose what COLMAP keeps."""
+    import h5py
+    import pycolmap
+
+    from sfm_pseudo.cache import matches_path, pair_key, pseudo_depth_path
+
+    m = load_manifest(manifest, check_images=False)
+    rec = pycolmap.Reconstruction(str(sparse))
+    root = m.image_root
+    by_name = {
+        fr.images[c].relative_to(root).as_posix(): (t, c)
+        for t, fr in enumerate(m.frames)
+        for c in m.ring
+    }
+    obs = {}  # (t, camera) -> uv (N, 2) and 3D point ids (N,)
+    for image in rec.images.values():
+        kept = [p for p in image.points2D if p.has_point3D()]
+        obs[by_name[image.name]] = (
+            np.array([p.xy for p in kept]).reshape(-1, 2) - 0.5,
+            np.array([p.point3D_id for p in kept], np.int64),
+        )
+    n = {"pairs": 0, "keypoints": 0, "matched": 0, "kept": 0}
+    with (
+        h5py.File(matches_path(out, m.scene)) as mf,
+        h5py.File(pseudo_depth_path(out, m.scene)) as pf,
+    ):
+        for t, fr in enumerate(m.frames):
+            for k, (a, b) in enumerate(m.pairs()):
+                if (t, a) not in obs or (t, b) not in obs:
+                    continue
+                (ua, pa), (ub, pb) = obs[(t, a)], obs[(t, b)]
+                _, xa, xb = np.intersect1d(pa, pb, return_indices=True)
+                ua, ub = ua[xa], ub[xb]
+                kpa, kpb = (mf[f"{fr.id}/{c}/keypoints"][()] for c in (a, b))
+                has = _near(ua, kpa, 1.0) & _near(ub, kpb, 1.0)
+                idx = mf[pair_key(fr.id, k)]["matches"][()] if pair_key(fr.id, k) in mf else []
+                # ours: a match whose ends lie within 1 px of COLMAP's two observations
+                ends = (
+                    np.concatenate([kpa[idx[:, 0]], kpb[idx[:, 1]]], 1)
+                    if len(idx)
+                    else np.zeros((0, 4))
+                )
+                matched = has & _near(np.concatenate([ua, ub], 1), ends, np.sqrt(2.0))
+                pa_uv, pb_uv = (pf[f"{fr.id}/{c}/uv"][()] for c in (a, b))
+                kept = matched & _near(ua, pa_uv, 1.0) & _near(ub, pb_uv, 1.0)
+                for key, v in zip(n, (len(ua), has.sum(), matched.sum(), kept.sum())):
+                    n[key] += int(v)
+    return n
+
+
+def true_matches_in_ours(manifest: Path, truth: Path, out: Path) -> dict:
+    """Our own matches that are true (the rendered depth at one end, carried by the true rig
+    `truth` into the other image, lands within 1.5 px), spatial and temporal, followed through
+    triangulate: the epipolar gate, a track without two keypoints of one image, both ends
+    among the pseudo points. {kind: (true, gated, in a track, kept)}."""
+    import h5py
+
+    from sfm_pseudo.cache import calibration_path, matches_path, pseudo_depth_path
+    from sfm_pseudo.calibrate import load_calibration
+    from sfm_pseudo.tracks import SPATIAL, TEMPORAL, connected_tracks, load_graph, rotate_cameras
+    from sfm_pseudo.triangulate import gate_matches
+
+    m, mt = load_manifest(manifest, check_images=False), load_manifest(truth, check_images=False)
+    with h5py.File(matches_path(out, m.scene)) as mf:
+        g = load_graph(mf, m)
+    cam = lambda i, mm: mm.cameras[m.ring[g.camera[i]]]  # noqa: E731
+    true_pose = np.array(
+        [mt.frames[g.frame[i]].world_from_camera(cam(i, mt)) for i in range(g.n_images)]
+    )
+    a, b = g.edges.T
+    depth = np.zeros(len(a))
+    for i in range(g.n_images):
+        gt = np.load(m.frames[g.frame[i]].depth[m.ring[g.camera[i]]])
+        sel = g.image[a] == i
+        r, c = (
+            np.clip(np.round(g.uv[a[sel], k]).astype(int), 0, gt.shape[1 - k] - 1) for k in (1, 0)
+        )
+        depth[sel] = gt[r, c]
+    ia, ib = g.image[a], g.image[b]
+    rays = np.einsum("nij,nj->ni", np.linalg.inv(g.K[ia]), np.c_[g.uv[a], np.ones(len(a))])
+    world = np.einsum("nij,nj->ni", true_pose[ia, :3, :3], rays * depth[:, None])
+    world += true_pose[ia, :3, 3]
+    b_from_world = np.linalg.inv(true_pose[ib])
+    X = np.einsum("nij,nj->ni", b_from_world[:, :3, :3], world) + b_from_world[:, :3, 3]
+    x = np.einsum("nij,nj->ni", g.K[ib], X)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        true = (depth > 0) & (np.linalg.norm(x[:, :2] / x[:, 2:] - g.uv[b], axis=1) < 1.5)
+    rotations, _ = load_calibration(calibration_path(out, m.scene), m)
+    poses = rotate_cameras(g.world_from_cam, g.camera, rotations)
+    keep, _ = gate_matches(g, m, poses, TriangulateConfig(), np.inf)
+    tracked = keep & (connected_tracks(g, keep)[a] >= 0)
+    kept_node = np.zeros(len(g.uv), bool)
+    with h5py.File(pseudo_depth_path(out, m.scene)) as pf:
+        for i in range(g.n_images):
+            nodes = np.flatnonzero(g.image == i)
+            uv = pf[f"{m.frames[g.frame[i]].id}/{m.ring[g.camera[i]]}/uv"][()]
+            kept_node[nodes] = _near(g.raw_uv[nodes], uv, 0.01)
+    kept = tracked & kept_node[a] & kept_node[b]
+    return {
+        name: tuple(int((true & (g.kind == kind) & s).sum()) for s in (True, keep, tracked, kept))
+        for kind, name in ((SPATIAL, "spatial"), (TEMPORAL, "temporal"))
+    }
+
+
 def ours(manifest: Path, out: Path, *, motion: bool = True, cap: float | None = None) -> dict:
     """Our default (motion=False: the rig's points only, without motion stereo; cap: another
     motion_max_rel_sigma), scored as COLMAP is: observations (a pseudo point of an image), 3D
@@ -266,6 +385,16 @@ def main() -> None:
             "observations ours / COLMAP | error ours / COLMAP |",
             "|---|---|---|---|---|",
         ]
+        funnel = [
+            "| seed | COLMAP's same-time neighbour pairs | ours: a keypoint at both | our match "
+            "| among our pseudo points |",
+            "|---|---|---|---|---|",
+        ]
+        truths = [
+            "| seed, matches | true | pass the epipolar gate | in a track | among our pseudo "
+            "points |",
+            "|---|---|---|---|---|",
+        ]
         kinds = [
             "| draw, method | " + " | ".join(f"{k}: observations @ error" for k in KINDS) + " |",
             "|---|---|---|---|",
@@ -283,6 +412,24 @@ def main() -> None:
                 lines.append(row(f"0.3 deg, seed {seed}, ours {name}", a, b, refs[motion]))
                 kinds.append(kinds_row(f"seed {seed}, ours {name}", a))
             kinds.append(kinds_row(f"seed {seed}, COLMAP", b))
+            for kind, (n_true, *after) in true_matches_in_ours(
+                scene, clean, tmp / f"m{seed}_out1"
+            ).items():
+                truths.append(
+                    f"| {seed}, {kind} | {n_true:,} | "
+                    + " | ".join(f"{v:,} ({v / max(n_true, 1):.2f})" for v in after)
+                    + " |"
+                )
+            n = colmap_pairs_in_ours(
+                tmp / f"m{seed}_colmap" / "sparse", scene, tmp / f"m{seed}_out1"
+            )
+            funnel.append(
+                f"| {seed} | {n['pairs']:,} | "
+                + " | ".join(
+                    f"{n[k]:,} ({n[k] / n['pairs']:.2f})" for k in ("keypoints", "matched", "kept")
+                )
+                + " |"
+            )
             for cap in args.caps:
                 a = ours(scene, tmp / f"m{seed}_out1", cap=cap)
                 sweep.append(
@@ -293,6 +440,12 @@ def main() -> None:
         print("\nBy what sees a point (rig: two cameras at one time; cross-time: two cameras at")
         print("different times only; one camera: over frames, motion stereo):\n")
         print("\n".join(kinds))
+        print("\nCOLMAP's rig pairs through our stages (keypoints: detection; match: the ratio")
+        print("test, mutual, in the guided band; pseudo points: the gates and track rules):\n")
+        print("\n".join(funnel))
+        print("\nOur own true matches (the rendered depth through the true rig, < 1.5 px) through")
+        print("triangulate (temporal: kept ones are bounded by motion_max_rel_sigma):\n")
+        print("\n".join(truths))
         if args.caps:
             print("\nThe motion stereo bound (default 0.02) against COLMAP, on the same matches:\n")
             print("\n".join(sweep))

@@ -6,7 +6,8 @@ Rows:
   OPENCV_FISHEYE 0.05, 0.01, 0, 0): each camera's focal length scaled up just enough that every
   distorted pixel sees content (principal point kept), against the control: the same images
   as pinholes with that same zoomed K. LiDAR ground truth, projected through the lens.
-- A synthetic street seen by a 4-camera ring of 190-degree fisheyes (at 640 px and at 1280 px),
+- A synthetic street seen by a 4-camera ring of 190-degree fisheyes (at 640, 1280 and 1920 px:
+  1920 px has the pinholes' angular resolution, about 10 px per degree),
   against a 6-camera pinhole ring of the same street, and against the fisheye images
   undistorted to 120-degree pinholes (the rig's points per overlap, motion stereo's left out:
   what undistorting first costs). Points: all of the default's (motion stereo included); "the
@@ -41,7 +42,7 @@ import numpy as np  # noqa: E402
 from common import MARKDOWN_HELP, REPO, machine, replace_block, tee_markdown  # noqa: E402
 from sfm_pseudo.camera_models import Lens  # noqa: E402
 from sfm_pseudo.config import EvalConfig, TriangulateConfig  # noqa: E402
-from sfm_pseudo.evaluate_pseudo import MOTION, MULTI_VIEW, evaluate_pseudo  # noqa: E402
+from sfm_pseudo.evaluate_pseudo import ACROSS, MOTION, MULTI_VIEW, evaluate_pseudo  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
@@ -100,7 +101,7 @@ def pseudo_depth(manifest: Path, out: Path) -> dict:
     seconds = time.perf_counter() - t0
     _, path, metrics = evaluate_pseudo(manifest, out, EvalConfig(pictures=False))
     pairs = json.loads(path.read_text()).get("pairs", {})
-    per_pair = {k: v["points"] for k, v in pairs.items() if k not in (MULTI_VIEW, MOTION)}
+    per_pair = {k: v["points"] for k, v in pairs.items() if k not in (MULTI_VIEW, MOTION, ACROSS)}
     rig_out = out.parent / f"{out.name}_rig"
     shutil.copytree(out, rig_out)
     triangulate(manifest, rig_out, TriangulateConfig(motion_points=False), overwrite=True)
@@ -290,7 +291,27 @@ def table(ddad: list[dict], fish: list[dict]) -> str:
                 f"{o['rig_median_abs_rel_subpixel']:.4f} | {o['rig_px_per_deg']:.1f} | "
                 f"{o['points_per_overlap']:.0f} | {o['seconds']:.1f} |"
             )
+        lines += ["", "Targets (issue 33):", *fisheye_targets(fish)]
     return "\n".join(lines)
+
+
+def fisheye_targets(fish: list[dict]) -> list[str]:
+    """Per fisheye size: its error against the pinhole ring's (all points; the rig's), at what
+    angular resolution, and its points per overlap against its undistorted images'."""
+    pin = fish[0]["ours"]
+    out = []
+    for r, flat in zip(fish[1::2], fish[2::2]):
+        o, u = r["ours"], flat["ours"]
+        out.append(
+            f"- {r['scene'].split(': ')[1]}: error "
+            f"{o['median_abs_rel'] / pin['median_abs_rel']:.2f}x the pinhole ring's "
+            "(target <= 1.5x; the rig's points "
+            f"{o['rig_median_abs_rel'] / pin['rig_median_abs_rel']:.2f}x) at "
+            f"{o['rig_px_per_deg']:.1f} px/degree against {pin['rig_px_per_deg']:.1f}; "
+            f"{o['points_per_overlap']:.0f} points per overlap against the undistorted images' "
+            f"{u['points_per_overlap']:.0f}"
+        )
+    return out
 
 
 def main() -> None:
@@ -305,7 +326,7 @@ def main() -> None:
         "--fisheye-sizes",
         type=int,
         nargs="+",
-        default=[640, 1280],
+        default=[640, 1280, 1920],
         metavar="PX",
         help="fisheye images, px square",
     )

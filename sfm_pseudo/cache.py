@@ -66,6 +66,12 @@ def temporal_key(frame_id: str, camera: str) -> str:
     return f"{frame_id}/temporal/{camera}"
 
 
+def cross_key(frame_id: str, k: int, flip: bool) -> str:
+    """Group of the matches of ring pair k across time: its src at this frame against its dst at
+    the next (flip: its dst here against its src there)."""
+    return f"{frame_id}/cross/{k}{'r' if flip else ''}"
+
+
 def same_release(version) -> bool:
     """Caches are reused across patch releases only: a new minor version may change results."""
     if not isinstance(version, str):

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 # Bump when a stage's results change for the same inputs and config: part of its cache key, so
 # that a cache written by the older code is recomputed, not reused.
 EXTRACT_ALGORITHM = 1
-TRIANGULATE_ALGORITHM = 3
+TRIANGULATE_ALGORITHM = 4
 CALIBRATE_ALGORITHM = 6
 
 TRIANGULATION_METHODS = ("midpoint", "dlt")  # geometry.TRIANGULATORS holds their functions
@@ -160,6 +160,9 @@ class ExtractConfig:
             the scene calibration's depth check and the multi-view tracks.
         motion: with temporal, SIFT over each whole image (not only its overlaps) and every
             keypoint matched over time: the motion stereo points (TriangulateConfig.motion_points).
+        cross_time: with motion, each ring pair also matched across time (camera i at t with
+            its neighbour at t+1, and the other way round): the points two cameras see at
+            different times only, and longer tracks.
     """
 
     sift: SiftConfig = field(default_factory=SiftConfig)
@@ -168,6 +171,7 @@ class ExtractConfig:
     use_world_poses: bool = True
     temporal: bool = True
     motion: bool = True
+    cross_time: bool = True
 
     def to_dict(self) -> dict:
         """The cache key: every field (asdict, so a new one cannot be left out) and the
@@ -192,8 +196,9 @@ class TriangulateConfig:
         min_angle: smallest triangulation angle kept, degrees.
         pixel_sigma: matching noise assumed for each point's depth sigma, px, in (0, 100].
         max_rel_sigma: drop points whose sigma / depth is above this; None = keep them.
-        motion_points: keep tracks seen by one camera over frames (motion stereo: the world
-            poses give the baseline; an object that moves gets a wrong depth)...
+        motion_points: keep the tracks whose depth rests on the world poses alone: seen by
+            one camera over frames (motion stereo) or by two cameras only at different times
+            (ExtractConfig.cross_time); an object that moves gets a wrong depth...
         motion_max_rel_sigma: ...when their sigma / depth is at most this, in (0, 1]: their
             angles are often smaller than the rig's (benchmarks/bench_colmap_rig.py sweeps it).
     """

@@ -26,6 +26,7 @@ from .errors import CacheError
 from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
 from .residual_diagnosis import diagnose, json_part, save_residual_picture
+from .tracks import rig_seen_tracks
 
 
 def gt_at(gt: np.ndarray, uv: np.ndarray, radius: int) -> np.ndarray:
@@ -93,7 +94,11 @@ def evaluate_pseudo(
                 pts = read_pseudo_depth(f, frame.id, name, size=(cam.width, cam.height))
                 track = pts.get("track")
                 seen.append(
-                    (track, None if track is None else np.full(len(track), m.ring.index(name)))
+                    (
+                        track,
+                        None if track is None else np.full(len(track), m.ring.index(name)),
+                        None if track is None else np.full(len(track), m.frames.index(frame)),
+                    )
                 )
                 gt_img, kind = gt_depth_image(frame, m.cameras[name])
                 source = source or kind
@@ -112,9 +117,12 @@ def evaluate_pseudo(
                 rows.append((keys, name, pts["depth"], gt, pts["sigma"], track))
                 if len(samples) < len(m.ring):
                     samples.append((frame, name, pts, gt))
-    if seen and all(t is not None for t, _ in seen):  # tracks=True: which are motion stereo's
-        motion = one_camera_tracks(*(np.concatenate(x) for x in zip(*seen)))
+    if seen and all(t is not None for t, _, _ in seen):  # tracks=True: which rest on the poses
+        track, camera, frame = (np.concatenate(x) for x in zip(*seen))
+        motion = one_camera_tracks(track, camera)
+        rig = rig_seen_tracks(track, frame, camera)
         for r in rows:
+            r[0][~np.isin(r[5], rig)] = ACROSS
             r[0][np.isin(r[5], motion)] = MOTION
     report = _report(m, rows, images, source, cfg)
     report["calibration"] = calibration_health(out_dir, m)
@@ -130,6 +138,7 @@ def evaluate_pseudo(
 
 MULTI_VIEW = "multi-view"  # points of the rig's tracks with more than two views (partner -1)
 MOTION = "motion stereo"  # points of tracks that one camera sees over frames
+ACROSS = "across time"  # points of tracks that two or more cameras see, never two at one frame
 
 
 def one_camera_tracks(track: np.ndarray, camera: np.ndarray) -> np.ndarray:
@@ -199,7 +208,7 @@ def _report(m, rows, images, source, cfg) -> dict:
         )
         for a, b in m.pairs()
     }
-    for key in (MULTI_VIEW, MOTION):
+    for key in (MULTI_VIEW, MOTION, ACROSS):
         if np.any(keys == key):
             pairs[key] = metrics(depth[keys == key], gt[keys == key], images=images)
     cameras = {c: metrics(depth[cams == c], gt[cams == c], images=len(m.frames)) for c in m.ring}

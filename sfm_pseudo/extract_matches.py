@@ -24,6 +24,7 @@ import numpy as np
 from .cache import (
     MATCHES_FORMAT,
     chunk_path,
+    cross_key,
     is_current,
     matches_path,
     pair_key,
@@ -80,6 +81,7 @@ def extract_matches(
         "matches": 0,
         "inliers": 0,
         "temporal_matches": 0,
+        "cross_matches": 0,
         "seconds": {"io": 0.0, "sift": 0.0, "matching": 0.0, "filtering": 0.0},
     }
     t0 = time.perf_counter()
@@ -117,6 +119,8 @@ def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict
                 feats = _match_frame(scratch, m, frame, regions, masks, cfg, aside)
         if cfg.temporal and prev is not None:
             _match_temporal(f, m, prev, (frame, feats), cfg, stats, motion)
+            if motion is not None and cfg.cross_time:
+                _match_cross(f, m, prev, (frame, feats), cfg, stats, motion)
         prev = (frame, feats)
     return stats
 
@@ -273,6 +277,7 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
         name: (
             feats[name],
             np.unique(np.concatenate(matched[name])) if matched[name] else np.zeros(0, np.int64),
+            raw_uv[name],
         )
         for name in feats
     }
@@ -302,7 +307,7 @@ def _match_temporal(
         w0, w1 = f0.world_from_camera(cam), f1.world_from_camera(cam)
         if w0 is None or w1 is None or name not in feats0 or name not in feats1:
             continue
-        (a, qa), (b, qb) = feats0[name], feats1[name]
+        (a, qa, _), (b, qb, _) = feats0[name], feats1[name]
         t = time.perf_counter()
         T = relative_pose(w0, w1)
         F = fundamental_matrix(cam.K, cam.K, T)
@@ -328,6 +333,50 @@ def _match_temporal(
         g.create_dataset("inlier", data=np.all(epi <= cfg.match.gamma, axis=1))
         g.create_dataset("tracked", data=tracked)
         stats["temporal_matches"] += len(matches)
+
+
+def _match_cross(f, m: Manifest, prev, cur, cfg: ExtractConfig, stats: dict, motion: float) -> None:
+    """Each ring pair across time, both ways: src at t against dst at t+1 (/<t>/cross/<k>) and
+    dst at t against src at t+1 (/<t>/cross/<k>r), datasets as for a pair, attrs src, dst, next
+    and cam_dst_from_cam_src (the world poses). In the two images' overlap regions and guided
+    by the F, both of the world poses. Only where the camera moved more than `motion` m: else
+    it is the pair at t again."""
+    (f0, feats0), (f1, feats1) = prev, cur
+    sec = stats["seconds"]
+    for k, (src, dst) in enumerate(m.pairs()):
+        for flip, (x, y) in enumerate(((src, dst), (dst, src))):
+            cx, cy = m.cameras[x], m.cameras[y]
+            w0, w1 = f0.world_from_camera(cx), f1.world_from_camera(cy)
+            if w0 is None or w1 is None or x not in feats0 or y not in feats1:
+                continue
+            if np.linalg.norm(f1.world_from_camera(cx)[:3, 3] - w0[:3, 3]) <= motion:
+                continue
+            (a, _, raw_a), (b, _, raw_b) = feats0[x], feats1[y]
+            t = time.perf_counter()
+            T = relative_pose(w0, w1)
+            mask_x, mask_y = pair_regions(
+                cx.K,
+                (cx.width, cx.height),
+                cy.K,
+                (cy.width, cy.height),
+                T,
+                cfg.region,
+                lenses=(cx.lens, cy.lens),
+            )
+            ia = np.flatnonzero(_inside(mask_x, raw_a) & _matchable(a))
+            ib = np.flatnonzero(_inside(mask_y, raw_b) & _matchable(b))
+            matches, ratio = _match_subsets(a, b, ia, ib, fundamental_matrix(cx.K, cy.K, T), cfg)
+            sec["matching"] += time.perf_counter() - t
+            F, epi = calibrated_epipolar_distances(
+                cx.K, cy.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]]
+            )
+            g = f.create_group(cross_key(f0.id, k, bool(flip)))
+            g.attrs.update(src=x, dst=y, next=f1.id, F=F, cam_dst_from_cam_src=T)
+            g.create_dataset("matches", data=matches.astype(np.int32))
+            g.create_dataset("ratio", data=ratio.astype(np.float32))
+            g.create_dataset("epipolar", data=epi)
+            g.create_dataset("inlier", data=np.all(epi <= cfg.match.gamma, axis=1))
+            stats["cross_matches"] += len(matches)
 
 
 def _match_subsets(a: Features, b: Features, ia, ib, F: np.ndarray, cfg: ExtractConfig) -> tuple:

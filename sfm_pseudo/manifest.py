@@ -504,7 +504,7 @@ SCENE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]{0,199}")
 # "<frame>/pairs/<k>", "<frame>/temporal/<camera>"): one plain name each, and no camera named as the
 # groups beside it.
 PLAIN_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:+-]{0,199}")
-RESERVED_CAMERAS = ("pairs", "temporal")
+RESERVED_CAMERAS = ("pairs", "temporal", "cross")
 MIN_FOV_DEG, MAX_FOV_DEG = 0.01, 179.0  # a focal length outside this field of view is no camera
 
 

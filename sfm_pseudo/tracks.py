@@ -19,12 +19,12 @@ from dataclasses import dataclass
 import h5py
 import numpy as np
 
-from .cache import pair_key, temporal_key
+from .cache import cross_key, pair_key, temporal_key
 from .errors import CacheError
 from .geometry import relative_pose, skew
 from .manifest import Manifest
 
-SPATIAL, TEMPORAL = 0, 1
+SPATIAL, TEMPORAL, CROSS = 0, 1, 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,8 +37,8 @@ class SceneGraph:
     Nodes: image (M,), uv (M, 2) float64 pixels of an ideal pinhole with the image's K (the
     geometry's unit: the raw pixels themselves for a pinhole; camera_models.Lens.to_ideal),
     uv_raw (M, 2) the raw image pixels (None: uv). Edges: nodes (E, 2), kind (E,)
-    SPATIAL | TEMPORAL, group (E,) ring pair index for spatial edges, ring index of the
-    camera for temporal ones.
+    SPATIAL | TEMPORAL | CROSS, group (E,) ring pair index k for spatial edges, ring index of
+    the camera for temporal ones, 2 k (+1 the other way round) for a pair across time.
     """
 
     frame: np.ndarray
@@ -92,7 +92,8 @@ def load_graph(
 ) -> SceneGraph:
     """Read every keypoint and match of an open matches.h5 into a SceneGraph; a broken layout is
     a CacheError naming the file and the group. motion=False: of the temporal matches only the
-    `tracked` ones (a keypoint with a spatial partner), not the motion stereo's others."""
+    `tracked` ones (a keypoint with a spatial partner), not the motion stereo's others, and
+    none of the pairs across time (the graph as without motion stereo)."""
     try:
         return _load_graph(mf, m, use_world_poses=use_world_poses, motion=motion)
     except (KeyError, ValueError, IndexError, TypeError) as exc:
@@ -180,6 +181,27 @@ def _load_graph(
             )
             kind.append(np.full(len(idx), TEMPORAL))
             group.append(np.full(len(idx), ring_index[name]))
+        for k in range(len(m.pairs()) if motion else 0):
+            for flip in (False, True):
+                key = cross_key(fid, k, flip)
+                if key not in mf:
+                    continue
+                x, y = str(mf[key].attrs["src"]), str(mf[key].attrs["dst"])
+                t1 = frame_ids.index(str(mf[key].attrs["next"]))
+                if (t, x) not in offsets or (t1, y) not in offsets:
+                    continue
+                idx = _indices(mf, key, counts[(t, x)], counts[(t1, y)])
+                edges.append(
+                    np.stack(
+                        [
+                            local[(t, x)][idx[:, 0]] + offsets[(t, x)],
+                            local[(t1, y)][idx[:, 1]] + offsets[(t1, y)],
+                        ],
+                        1,
+                    )
+                )
+                kind.append(np.full(len(idx), CROSS))
+                group.append(np.full(len(idx), 2 * k + flip))
     cat = lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt)
     edges, kind, group = (
         cat(edges, (0, 2), np.int64),
@@ -376,6 +398,15 @@ def connected_tracks(g: SceneGraph, keep: np.ndarray) -> np.ndarray:
     valid = label >= 0
     _, label[valid] = np.unique(label[valid], return_inverse=True)
     return label
+
+
+def rig_seen_tracks(track: np.ndarray, frame: np.ndarray, camera: np.ndarray) -> np.ndarray:
+    """The ids among track (N,) with observations by two cameras at one frame (frame, camera
+    (N,)): the tracks whose depth the rig measures, not the world poses alone."""
+    valid = track >= 0
+    views = np.unique(np.stack([track[valid], frame[valid], camera[valid]], 1), axis=0)
+    shots, counts = np.unique(views[:, :2], axis=0, return_counts=True)
+    return np.unique(shots[counts > 1, 0])
 
 
 @dataclass(frozen=True, eq=False)

@@ -15,10 +15,11 @@ Default flow for one scene:
    seen by camera i and its neighbour at t and again at t+1 is one track), each triangulated
    from all its views with sigma from all of them; each image gets the track's depth in that
    image. Views whose reprojection error exceeds the gate (adaptive like gamma) are dropped
-   and the track re-triangulated; a track that still disagrees is rejected. A track seen by
-   one camera only (`motion_points`: motion stereo, the baseline of the world poses) is kept
-   when its sigma / depth is at most `motion_max_rel_sigma`; its depth is wrong where the
-   object moved between the frames, which no check here sees (docs/pipeline.md).
+   and the track re-triangulated; a track that still disagrees is rejected. A track whose
+   depth rests on the world poses alone (`motion_points`: seen by one camera only, motion
+   stereo, or by two cameras only at different times, the pairs across time) is kept when its
+   sigma / depth is at most `motion_max_rel_sigma`; its depth is wrong where the object moved
+   between the frames, which no check here sees (docs/pipeline.md).
    `tracks=False` triangulates each ring pair's matches on their own (the paper).
 4. A point is kept when it lies in front of its cameras with a depth in [min_depth,
    max_depth], reprojects within the gate in every view and has a triangulation angle of at
@@ -59,6 +60,7 @@ from .config import CalibrateConfig, TriangulateConfig
 from .errors import CacheError
 from .manifest import Manifest, load_manifest
 from .tracks import (
+    CROSS,
     SPATIAL,
     TEMPORAL,
     SceneGraph,
@@ -66,6 +68,7 @@ from .tracks import (
     epipolar_residuals,
     load_graph,
     matches_config,
+    rig_seen_tracks,
     robust_spread,
     rotate_cameras,
     triangulate_tracks,
@@ -116,7 +119,9 @@ def triangulate(
     keep, stats["gates"] = gate_matches(g, m, poses, cfg, band or np.inf)
     # pairs that fit worse under the correction (calibration.json says which)
     if config.get("dropped_pairs"):
-        keep &= ~((g.kind == SPATIAL) & np.isin(g.group, config["dropped_pairs"]))
+        dropped = config["dropped_pairs"]
+        keep &= ~((g.kind == SPATIAL) & np.isin(g.group, dropped))
+        keep &= ~((g.kind == CROSS) & np.isin(g.group // 2, dropped))
         stats["dropped_pairs"] = config["dropped_pairs"]
     points = (
         _track_points(g, poses, keep, cfg, stats)
@@ -144,6 +149,11 @@ def gate_matches(
     report = {}
     groups = [(f"pair {k}", SPATIAL, k) for k in range(len(m.pairs()))]
     groups += [(f"temporal {name}", TEMPORAL, c) for c, name in enumerate(m.ring)]
+    groups += [
+        (f"cross {k}{'r' * flip}", CROSS, 2 * k + flip)
+        for k in range(len(m.pairs()))
+        for flip in (0, 1)
+    ]
     for label, kind, group in groups:
         sel = (g.kind == kind) & (g.group == group)
         if not sel.any():
@@ -191,10 +201,12 @@ def _track_points(
         if cfg.max_rel_sigma is not None:
             obs_bad |= ~(pts.sigma <= cfg.max_rel_sigma * pts.depth)
         motion = pts.cameras < 2
-        obs_bad |= motion[pts.track] & ~(pts.sigma <= cfg.motion_max_rel_sigma * pts.depth)
+        # depths that rest on the world poses alone (no two cameras at one time): the bound
+        posed = ~_rig_seen(g, pts)
+        obs_bad |= posed[pts.track] & ~(pts.sigma <= cfg.motion_max_rel_sigma * pts.depth)
     np.logical_or.at(bad, pts.track, obs_bad)
     if not cfg.motion_points:
-        bad |= motion
+        bad |= posed
     bad |= ~(pts.angle >= cfg.min_angle) | ~np.all(np.isfinite(pts.X), 1)
     ok = ~bad[pts.track]
     reproj = np.zeros(T)
@@ -208,6 +220,7 @@ def _track_points(
         tracks=int((~bad).sum()),
         multi_view_tracks=int(((~bad) & (pts.views > 2)).sum()),
         motion_tracks=int(((~bad) & motion).sum()),
+        cross_time_tracks=int(((~bad) & posed & ~motion).sum()),
     )
     return {
         "node": node,
@@ -219,6 +232,14 @@ def _track_points(
         "track": ids[pts.track][ok],
         "views": pts.views[pts.track][ok],
     }
+
+
+def _rig_seen(g: SceneGraph, pts) -> np.ndarray:
+    """(T,) bool: the track has two views by different cameras at one frame."""
+    img = g.image[pts.node]
+    out = np.zeros(len(pts.X), bool)
+    out[rig_seen_tracks(pts.track, g.frame[img], g.camera[img])] = True
+    return out
 
 
 def _renumber(track: np.ndarray) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 Truth: the rendered depth of the synthetic surround scene; a car standing still (every frame
 the same images and pose) has no baseline and must make none of them; the rig's own points
-must be the same with and without them."""
+must be the same with and without them. The pairs across time (camera i at t, its neighbour at
+t+1) add tracks that rest on the world poses too."""
 
 from __future__ import annotations
 
@@ -40,13 +41,22 @@ def _observations(out, m) -> dict:
 
 
 @pytest.fixture(scope="module")
-def rig_only(surround_scene, surround_pseudo, tmp_path_factory):
-    """The default matches of the surround scene, triangulated without motion points."""
+def no_cross(surround_scene, tmp_path_factory):
+    """The surround scene with motion stereo but without the pairs across time: its output."""
+    out = tmp_path_factory.mktemp("no_cross")
+    extract_matches(surround_scene, out, ExtractConfig(cross_time=False))
+    triangulate(surround_scene, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def rig_only(surround_scene, no_cross, tmp_path_factory):
+    """The same matches, triangulated without motion points."""
     out = tmp_path_factory.mktemp("rig_only")
     scene = load_manifest(surround_scene).scene
     (out / scene).mkdir()
     for name in ("matches.h5", "calibration.json"):
-        (out / scene / name).write_bytes((surround_pseudo / scene / name).read_bytes())
+        (out / scene / name).write_bytes((no_cross / scene / name).read_bytes())
     triangulate(surround_scene, out, TriangulateConfig(motion_points=False))
     return out
 
@@ -73,9 +83,9 @@ def test_motion_points_cover_the_middles_at_the_rendered_depth(surround_scene, s
     assert np.mean(rel > 0.1) <= 0.01
 
 
-def test_motion_points_add_and_never_change_the_rigs(surround_scene, surround_pseudo, rig_only):
+def test_motion_points_add_and_never_change_the_rigs(surround_scene, no_cross, rig_only):
     m = load_manifest(surround_scene)
-    full, n_full = _observations(surround_pseudo, m)
+    full, n_full = _observations(no_cross, m)
     rig, n_rig = _observations(rig_only, m)
     assert all(n >= 2 for n in n_rig.values())
     gained = 0
@@ -87,6 +97,46 @@ def test_motion_points_add_and_never_change_the_rigs(surround_scene, surround_ps
         np.testing.assert_array_equal(o["depth"][spatial][order], rig[key]["depth"][mine])
         gained += int((~spatial).sum())
     assert gained > 0
+
+
+def test_pairs_across_time_add_points_at_the_rendered_depth(
+    surround_scene, surround_pseudo, no_cross
+):
+    """Camera i at t against its neighbour at t+1: tracks that two cameras see only at
+    different times, at the rendered depth and within the motion points' sigma bound, and more
+    points than without them at no worse an error."""
+    m = load_manifest(surround_scene)
+    with h5py.File(surround_pseudo / m.scene / "matches.h5") as mf:
+        cross = [f"{fr.id}/cross/{k}{r}" for fr in m.frames[:-1] for k in range(6) for r in "r"]
+        assert all(len(mf[key]["matches"]) >= 20 for key in cross), cross
+        assert not any("cross" in mf[fr.id] for fr in m.frames[-1:])  # no next frame
+    scores = {}
+    for name, out in (("cross", surround_pseudo), ("none", no_cross)):
+        obs, _ = _observations(out, m)
+        frames_of, rel, sigma = {}, [], []
+        with h5py.File(out / m.scene / "pseudo_depth.h5") as f:
+            for (fid, cam), o in obs.items():
+                fr = next(fr for fr in m.frames if fr.id == fid)
+                gt = gt_at(np.load(fr.depth[cam]), o["uv"], 0)
+                rel.append(np.abs(o["depth"] / np.where(gt > 0, gt, np.nan) - 1))
+                sigma.append(f[f"{fid}/{cam}/sigma"][()] / o["depth"])
+                for t in o["track"]:
+                    frames_of.setdefault(int(t), set()).add((fid, cam))
+        tracks = np.concatenate([o["track"] for o in obs.values()])
+        rel, sigma = np.concatenate(rel), np.concatenate(sigma)
+        # two cameras, never at one frame
+        only_across = np.array(
+            [
+                len({c for _, c in v}) == 2 and len({f for f, _ in v}) == len(v)
+                for v in (frames_of[int(t)] for t in tracks)
+            ]
+        )
+        scores[name] = (len(rel), np.nanmedian(rel), only_across, rel, sigma)
+    n, med, across, rel, sigma = scores["cross"]
+    assert across.sum() >= 300
+    assert np.nanmedian(rel[across]) <= 0.005
+    assert np.all(sigma[across] <= TriangulateConfig().motion_max_rel_sigma + 1e-6)
+    assert n >= 1.03 * scores["none"][0] and med <= 1.1 * scores["none"][1]
 
 
 def test_a_car_standing_still_makes_no_motion_points(surround_scene, tmp_path):
@@ -109,6 +159,7 @@ def test_a_car_standing_still_makes_no_motion_points(surround_scene, tmp_path):
     with h5py.File(tmp_path / "out" / m.scene / "matches.h5") as mf:
         groups = list(_temporal_groups(mf))
         assert groups and all(g["tracked"][()].all() for g in groups)
+        assert not any("cross" in mf[fr.id] for fr in m.frames)  # the pairs at t again
 
 
 def test_motion_stereo_needs_temporal_matches_and_world_poses(surround_scene, tmp_path):
@@ -144,8 +195,8 @@ def test_whole_image_detection_is_the_occlusion_mask(surround_scene):
         assert np.all(whole[name] >= overlap[name])  # a superset, within the same mask
 
 
-def test_calibration_reads_only_the_rigs_temporal_evidence(surround_scene, surround_pseudo):
-    from sfm_pseudo.tracks import TEMPORAL, load_graph
+def test_calibration_reads_only_the_rigs_evidence(surround_scene, surround_pseudo):
+    from sfm_pseudo.tracks import CROSS, SPATIAL, TEMPORAL, load_graph
 
     m = load_manifest(surround_scene)
     with h5py.File(surround_pseudo / m.scene / "matches.h5") as mf:
@@ -154,7 +205,9 @@ def test_calibration_reads_only_the_rigs_temporal_evidence(surround_scene, surro
         total = sum(len(g["tracked"]) for g in _temporal_groups(mf))
     assert (rig.kind == TEMPORAL).sum() <= tracked < total
     assert (every.kind == TEMPORAL).sum() > (rig.kind == TEMPORAL).sum()
-    assert ((every.kind != TEMPORAL).sum()) == ((rig.kind != TEMPORAL).sum())
+    assert ((every.kind == SPATIAL).sum()) == ((rig.kind == SPATIAL).sum())
+    # the pairs across time rest on the world poses: not the calibration's evidence
+    assert (every.kind == CROSS).sum() > 0 == (rig.kind == CROSS).sum()
     cal = json.loads((surround_pseudo / m.scene / "calibration.json").read_text())
     assert cal["evidence"]["temporal_matches"] == int((rig.kind == TEMPORAL).sum())
 
@@ -178,7 +231,7 @@ def test_evaluate_pseudo_scores_motion_points_apart(surround_scene, surround_pse
     import shutil
 
     from sfm_pseudo.config import EvalConfig
-    from sfm_pseudo.evaluate_pseudo import MOTION, MULTI_VIEW, evaluate_pseudo
+    from sfm_pseudo.evaluate_pseudo import ACROSS, MOTION, MULTI_VIEW, evaluate_pseudo
 
     m = load_manifest(surround_scene)
     out = tmp_path / "out"
@@ -191,5 +244,6 @@ def test_evaluate_pseudo_scores_motion_points_apart(surround_scene, surround_pse
         assert sum(v == 1 for v in n_cams.values()) == json.loads(f.attrs["stats"])["motion_tracks"]
     assert pairs[MOTION]["points"] == motion > 0
     total = sum(len(o["track"]) for o in obs.values())
-    two_view = sum(v["points"] for k, v in pairs.items() if k not in (MOTION, MULTI_VIEW))
-    assert two_view + pairs[MULTI_VIEW]["points"] + motion == total
+    two_view = sum(v["points"] for k, v in pairs.items() if k not in (MOTION, MULTI_VIEW, ACROSS))
+    assert pairs[ACROSS]["points"] > 0  # the pairs across time: apart from the rig's pairs
+    assert two_view + pairs[MULTI_VIEW]["points"] + motion + pairs[ACROSS]["points"] == total

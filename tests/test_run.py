@@ -35,6 +35,7 @@ OPTIONS = {
         "match.guided_band",
         "temporal",
         "motion",
+        "cross_time",
     },
     (TriangulateConfig, "cfg"): {"calibrate", "tracks", "gamma", "min_depth", "max_depth"},
     (CalibrateConfig, "calibration"): set(),

@@ -55,11 +55,12 @@ def test_surround_every_camera_gets_both_neighbours(surround_scene, surround_pse
     _assert_accuracy(json.loads(report_path.read_text()))
     with h5py.File(surround_pseudo / m.scene / "pseudo_depth.h5") as f:
         for fr in m.frames:
+            tracks = {cam: set(f[f"{fr.id}/{cam}/track"][()].tolist()) for cam in m.ring}
             for i, cam in enumerate(m.ring):
                 g = f[f"{fr.id}/{cam}"]
-                partners = set(g["partner"][()].tolist())
-                # its neighbours, and itself for the two-view points of motion stereo
-                assert partners - {-1, i} == {(i - 1) % 6, (i + 1) % 6}, (fr.id, cam, partners)
+                # its tracks reach both neighbours at this frame, and no other camera
+                shared = {j for j, c in enumerate(m.ring) if j != i and tracks[cam] & tracks[c]}
+                assert shared == {(i - 1) % 6, (i + 1) % 6}, (fr.id, cam, shared)
                 # partner -1 marks the points of tracks with more than two views, and only those.
                 np.testing.assert_array_equal(g["partner"][()] == -1, g["views"][()] > 2)
 
