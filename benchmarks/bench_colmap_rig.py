@@ -235,14 +235,21 @@ def colmap_pairs_in_ours(sparse: Path, manifest: Path, out: Path) -> dict:
 
 def true_matches_in_ours(manifest: Path, truth: Path, out: Path) -> dict:
     """Our own matches that are true (the rendered depth at one end, carried by the true rig
-    `truth` into the other image, lands within 1.5 px), spatial and temporal, followed through
-    triangulate: the epipolar gate, a track without two keypoints of one image, both ends
-    among the pseudo points. {kind: (true, gated, in a track, kept)}."""
+    `truth` into the other image, lands within 1.5 px), spatial, temporal and across time,
+    followed through triangulate: the epipolar gate, a track without two keypoints of one
+    image, both ends among the pseudo points. {kind: (true, gated, in a track, kept)}."""
     import h5py
 
     from sfm_pseudo.cache import calibration_path, matches_path, pseudo_depth_path
     from sfm_pseudo.calibrate import load_calibration
-    from sfm_pseudo.tracks import SPATIAL, TEMPORAL, connected_tracks, load_graph, rotate_cameras
+    from sfm_pseudo.tracks import (
+        CROSS,
+        SPATIAL,
+        TEMPORAL,
+        connected_tracks,
+        load_graph,
+        rotate_cameras,
+    )
     from sfm_pseudo.triangulate import gate_matches
 
     m, mt = load_manifest(manifest, check_images=False), load_manifest(truth, check_images=False)
@@ -283,7 +290,7 @@ def true_matches_in_ours(manifest: Path, truth: Path, out: Path) -> dict:
     kept = tracked & kept_node[a] & kept_node[b]
     return {
         name: tuple(int((true & (g.kind == kind) & s).sum()) for s in (True, keep, tracked, kept))
-        for kind, name in ((SPATIAL, "spatial"), (TEMPORAL, "temporal"))
+        for kind, name in ((SPATIAL, "spatial"), (TEMPORAL, "temporal"), (CROSS, "across time"))
     }
 
 
@@ -444,7 +451,8 @@ def main() -> None:
         print("test, mutual, in the guided band; pseudo points: the gates and track rules):\n")
         print("\n".join(funnel))
         print("\nOur own true matches (the rendered depth through the true rig, < 1.5 px) through")
-        print("triangulate (temporal: kept ones are bounded by motion_max_rel_sigma):\n")
+        print("triangulate (temporal, across time: bounded by motion_max_rel_sigma where no two")
+        print("cameras see the point at one frame):\n")
         print("\n".join(truths))
         if args.caps:
             print("\nThe motion stereo bound (default 0.02) against COLMAP, on the same matches:\n")
