@@ -8,9 +8,10 @@ run instead: COLMAP through pycolmap with the known frame poses and the stated r
 `ba_refine_sensor_from_rig`. Both are scored against the rendered depth: every COLMAP
 observation's z in its camera against the ground truth at its keypoint, every pseudo point of
 ours the same way. The clean rig (our default on the true calibration) is the reference. Ours
-runs twice: the default (with motion stereo points and the pairs across time) and the rig's
-points only (--no-motion). Then where COLMAP's rig pairs and our own true matches are lost in
-our stages (detection, matching, the gates and track rules).
+runs three times: the default (with motion stereo points and the pairs across time), the rig's
+points only (--no-motion), and the default on COLMAP's own SIFT (--features colmap). Then
+where COLMAP's rig pairs and our own true matches are lost in our stages (detection,
+matching, the gates and track rules), and the motion stereo bound swept for both SIFTs.
 
     .venv/bin/python benchmarks/bench_colmap_rig.py [--seeds 1 2 3] [--markdown FILE]
 """
@@ -30,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
-from sfm_pseudo.config import ExtractConfig, TriangulateConfig  # noqa: E402
+from sfm_pseudo.config import ExtractConfig, SiftConfig, TriangulateConfig  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic  # noqa: E402
@@ -107,6 +108,13 @@ def colmap_rig_ba(manifest: Path, work: Path) -> dict:
     seconds = time.perf_counter() - t0
     return {**_score_colmap(result, m, root), "seconds": seconds}
 
+
+# Ours: (motion stereo, SIFT backend, label); the clean reference is the first two's (by motion).
+VARIANTS = (
+    (1, "opencv", "default"),
+    (0, "opencv", "rig only (--no-motion)"),
+    (1, "colmap", "--features colmap"),
+)
 
 # What sees a 3D point: two cameras at one time (the rig), two cameras only at different times,
 # or one camera over frames (motion stereo).
@@ -294,17 +302,25 @@ def true_matches_in_ours(manifest: Path, truth: Path, out: Path) -> dict:
     }
 
 
-def ours(manifest: Path, out: Path, *, motion: bool = True, cap: float | None = None) -> dict:
+def ours(
+    manifest: Path,
+    out: Path,
+    *,
+    motion: bool = True,
+    cap: float | None = None,
+    features: str = "opencv",
+) -> dict:
     """Our default (motion=False: the rig's points only, without motion stereo; cap: another
-    motion_max_rel_sigma), scored as COLMAP is: observations (a pseudo point of an image), 3D
-    points (a track) and the observations' median abs rel against the rendered depth at their
-    pixel. Matches and calibration already in `out` for the same config are reused."""
+    motion_max_rel_sigma; features: the SIFT backend), scored as COLMAP is: observations (a
+    pseudo point of an image), 3D points (a track) and the observations' median abs rel against
+    the rendered depth at their pixel. Matches and calibration already in `out` for the same
+    config are reused."""
     import h5py
 
     from sfm_pseudo.cache import pseudo_depth_path
 
     t0 = time.perf_counter()
-    extract_matches(manifest, out, ExtractConfig(motion=motion))
+    extract_matches(manifest, out, ExtractConfig(sift=SiftConfig(backend=features), motion=motion))
     tri = TriangulateConfig(motion_points=motion)
     triangulate(manifest, out, tri if cap is None else replace(tri, motion_max_rel_sigma=cap))
     seconds = time.perf_counter() - t0
@@ -369,7 +385,7 @@ def main() -> None:
         "--caps",
         type=float,
         nargs="*",
-        default=[0.01, 0.03, 0.05],
+        default=[0.01, 0.03, 0.035, 0.05],
         help="other motion_max_rel_sigma values to triangulate the default's matches with",
     )
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
@@ -388,9 +404,9 @@ def main() -> None:
             "|---|---|---|---|---|---|",
         ]
         sweep = [
-            "| seed | motion_max_rel_sigma | ours: 3D points, observations @ median abs rel | "
-            "observations ours / COLMAP | error ours / COLMAP |",
-            "|---|---|---|---|---|",
+            "| seed | --features | motion_max_rel_sigma | ours: 3D points, observations @ median "
+            "abs rel | observations ours / COLMAP | error ours / COLMAP |",
+            "|---|---|---|---|---|---|",
         ]
         funnel = [
             "| seed | COLMAP's same-time neighbour pairs | ours: a keypoint at both | our match "
@@ -413,14 +429,19 @@ def main() -> None:
             )
             b = colmap_rig_ba(scene, tmp / f"m{seed}_colmap")
             print(f"  seed {seed}: COLMAP {_cell(b)} ({b['seconds']:.0f} s)", flush=True)
-            for motion, name in ((1, "default"), (0, "rig only (--no-motion)")):
-                a = ours(scene, tmp / f"m{seed}_out{motion}", motion=bool(motion))
+            for motion, features, name in VARIANTS:
+                a = ours(
+                    scene,
+                    tmp / f"m{seed}_out{motion}{features}",
+                    motion=bool(motion),
+                    features=features,
+                )
                 print(f"  seed {seed}: ours, {name} {_cell(a)} ({a['seconds']:.0f} s)", flush=True)
                 lines.append(row(f"0.3 deg, seed {seed}, ours {name}", a, b, refs[motion]))
                 kinds.append(kinds_row(f"seed {seed}, ours {name}", a))
             kinds.append(kinds_row(f"seed {seed}, COLMAP", b))
             for kind, (n_true, *after) in true_matches_in_ours(
-                scene, clean, tmp / f"m{seed}_out1"
+                scene, clean, tmp / f"m{seed}_out1opencv"
             ).items():
                 truths.append(
                     f"| {seed}, {kind} | {n_true:,} | "
@@ -428,7 +449,7 @@ def main() -> None:
                     + " |"
                 )
             n = colmap_pairs_in_ours(
-                tmp / f"m{seed}_colmap" / "sparse", scene, tmp / f"m{seed}_out1"
+                tmp / f"m{seed}_colmap" / "sparse", scene, tmp / f"m{seed}_out1opencv"
             )
             funnel.append(
                 f"| {seed} | {n['pairs']:,} | "
@@ -437,12 +458,14 @@ def main() -> None:
                 )
                 + " |"
             )
-            for cap in args.caps:
-                a = ours(scene, tmp / f"m{seed}_out1", cap=cap)
-                sweep.append(
-                    f"| {seed} | {cap:g} | {_cell(a)} | {a['observations'] / b['observations']:.2f}"
-                    f" | {a['median_abs_rel'] / b['median_abs_rel']:.2f} |"
-                )
+            for features in ("opencv", "colmap"):
+                for cap in args.caps:
+                    a = ours(scene, tmp / f"m{seed}_out1{features}", cap=cap, features=features)
+                    sweep.append(
+                        f"| {seed} | {features} | {cap:g} | {_cell(a)} | "
+                        f"{a['observations'] / b['observations']:.2f} | "
+                        f"{a['median_abs_rel'] / b['median_abs_rel']:.2f} |"
+                    )
         print("\n" + "\n".join(lines))
         print("\nBy what sees a point (rig: two cameras at one time; cross-time: two cameras at")
         print("different times only; one camera: over frames, motion stereo):\n")
