@@ -7,7 +7,8 @@ Scene_02: 3 frames x 6 cameras at 1936x1216 (a correspondence counts once in eac
 images). Targets (issue 4): at least 2x the points of the paper recipe at gamma 1 px with a
 median abs rel <= 0.08; a sigma that predicts the error (median abs rel of the lowest and the
 highest sigma quartile). The default keeps motion stereo points (one camera over frames) beside
-the rig's; "rig's points only" drops them from the same matches.
+the rig's; "rig's points only" drops them from the same matches. Two more extractions: without
+the pairs across time (--no-cross-time), and on COLMAP's SIFT (--features colmap).
 """
 
 from __future__ import annotations
@@ -58,6 +59,8 @@ ROWS = [
         dataclasses.replace(TRIANGULATE["default"], motion_points=False),
     ),
     ("ours (default)", "overlap", TRIANGULATE["default"]),
+    ("ours, --no-cross-time", "no_cross", TRIANGULATE["default"]),
+    ("ours, --features colmap", "colmap_sift", TRIANGULATE["default"]),
     (
         "ours, motion sigma/z <= 0.05",
         "overlap",
@@ -69,6 +72,17 @@ ROWS = [
         dataclasses.replace(TRIANGULATE["default"], max_rel_sigma=0.05),
     ),
 ]
+
+
+overlap = EXTRACT["overlap"]
+EXTRACTIONS = {  # what the rows' matches come from
+    "paper": EXTRACT["paper"],
+    "overlap": overlap,
+    "no_cross": dataclasses.replace(overlap, cross_time=False),
+    "colmap_sift": dataclasses.replace(
+        overlap, sift=dataclasses.replace(overlap.sift, backend="colmap")
+    ),
+}
 
 
 def main() -> None:
@@ -87,11 +101,11 @@ def main() -> None:
         )
         with tempfile.TemporaryDirectory() as tmp:
             outs = {}
-            for preset in ("paper", "overlap"):
+            for preset, cfg in EXTRACTIONS.items():
                 t0 = time.perf_counter()
                 outs[preset] = Path(tmp) / preset
-                extract_matches(manifest, outs[preset], EXTRACT[preset])
-                print(f"extract-matches --preset {preset}: {time.perf_counter() - t0:.1f} s")
+                extract_matches(manifest, outs[preset], cfg)
+                print(f"extract-matches {preset}: {time.perf_counter() - t0:.1f} s")
             head = (
                 f"{'recipe':<32} | {'points':>6} | {'scored':>6} | {'med absrel':>10} | "
                 f"{'mean absrel':>11} | "
@@ -109,8 +123,8 @@ def main() -> None:
                 quartiles[name] = json.loads(path.read_text())["sigma_quartiles"]
                 print(
                     f"{name:<32} | {s['points']:6d} | {s['scored']:6d} | "
-                    f"{s['median_abs_rel']:10.3f} | "
-                    f"{s['mean_abs_rel']:11.3f} | {s['delta_1_25']:6.3f} | "
+                    f"{s['median_abs_rel']:10.4f} | "
+                    f"{s['mean_abs_rel']:11.4f} | {s['delta_1_25']:6.3f} | "
                     f"{s['frac_abs_rel_gt_0_1']:6.3f} | "
                     f"{s['points'] / base:7.2f}x"
                 )
