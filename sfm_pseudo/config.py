@@ -46,6 +46,9 @@ class SiftConfig:
             stored in original pixels either way.
         crops: detect on crops of the region mask's parts instead of the whole image
             (features.mask_crops).
+        root: RootSIFT descriptors for the opencv backend (the square root of the
+            L1-normalised descriptor, whose Euclidean distances are Hellinger distances of the
+            original; Arandjelovic and Zisserman 2012); COLMAP's SIFT always gives them.
     """
 
     backend: str = "opencv"
@@ -55,6 +58,7 @@ class SiftConfig:
     precise_upscale: bool = True
     scale: float = 1.0
     crops: bool = True
+    root: bool = False
 
     def __post_init__(self):
         if self.backend not in ("opencv", "colmap"):

@@ -134,6 +134,8 @@ def _opencv(img, mask, cfg: SiftConfig):
     kps, desc = sift.detectAndCompute(img, None if mask is None else mask.astype(np.uint8) * 255)
     if desc is None or not kps:
         return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128))
+    if cfg.root:  # Hellinger: L1-normalise, then the square root (unit L2 norm by construction)
+        desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))
     uv = cv2.KeyPoint_convert(kps)  # (N, 2) without a Python loop over the keypoints
     # OpenCV exposes size and angle only per KeyPoint object: ~1 us each, <1% of detection.
     size = np.array([k.size for k in kps], dtype=np.float32)

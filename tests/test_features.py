@@ -75,3 +75,18 @@ def test_crops_give_the_keypoints_of_the_whole_image_away_from_the_crop_border(p
     a, b = np.array(hits).T
     np.testing.assert_allclose(crop.descriptors[b], full.descriptors[a], atol=1e-6)
     np.testing.assert_allclose(crop.scale[b], full.scale[a], rtol=1e-6)
+
+
+def test_root_sift_distances_are_hellinger_distances_of_the_plain_descriptors(pair_scene):
+    """RootSIFT (sift.root): same keypoints; the squared distance of two descriptors is the
+    twice the squared Hellinger distance of the L1-normalised plain ones, 2 - 2 sum sqrt(p q)."""
+    m = load_manifest(pair_scene)
+    gray = read_image(m.frames[0].images[m.ring[0]], grayscale=True)
+    plain, root = (detect(gray, None, SiftConfig(root=r)) for r in (False, True))
+    np.testing.assert_array_equal(plain.uv, root.uv)
+    np.testing.assert_allclose(np.linalg.norm(root.descriptors, axis=1), 1, atol=1e-5)
+    p = plain.descriptors[:50] / plain.descriptors[:50].sum(1, keepdims=True)
+    q = plain.descriptors[50:100] / plain.descriptors[50:100].sum(1, keepdims=True)
+    hellinger = 2 - 2 * np.sqrt(p[:, None] * q[None]).sum(-1)
+    d2 = ((root.descriptors[:50, None] - root.descriptors[None, 50:100]) ** 2).sum(-1)
+    np.testing.assert_allclose(d2, hellinger, atol=1e-4)
