@@ -144,22 +144,21 @@ def _load_graph(
         else np.zeros(0, np.int64)
     )
     edges, kind, group = [], [], []
+
+    def add(idx: np.ndarray, a: tuple, b: tuple, edge_kind: int, edge_group: int) -> None:
+        """Matches idx (M, 2) between images a and b ((frame, camera) keys) as edges."""
+        edges.append(
+            np.stack([local[a][idx[:, 0]] + offsets[a], local[b][idx[:, 1]] + offsets[b]], 1)
+        )
+        kind.append(np.full(len(idx), edge_kind))
+        group.append(np.full(len(idx), edge_group))
+
     for t, fid in enumerate(frame_ids):
         for k, (src, dst) in enumerate(m.pairs()):
             key = pair_key(fid, k)
             if key in mf and (t, src) in offsets and (t, dst) in offsets:
                 idx = _indices(mf, key, counts[(t, src)], counts[(t, dst)])
-                edges.append(
-                    np.stack(
-                        [
-                            local[(t, src)][idx[:, 0]] + offsets[(t, src)],
-                            local[(t, dst)][idx[:, 1]] + offsets[(t, dst)],
-                        ],
-                        1,
-                    )
-                )
-                kind.append(np.full(len(idx), SPATIAL))
-                group.append(np.full(len(idx), k))
+                add(idx, (t, src), (t, dst), SPATIAL, k)
         for name in m.ring:
             key = temporal_key(fid, name)
             if key not in mf:
@@ -170,17 +169,7 @@ def _load_graph(
             idx = _indices(mf, key, counts[(t, name)], counts[(t1, name)])
             if not motion and "tracked" in mf[key]:
                 idx = idx[mf[key]["tracked"][()].astype(bool)]
-            edges.append(
-                np.stack(
-                    [
-                        local[(t, name)][idx[:, 0]] + offsets[(t, name)],
-                        local[(t1, name)][idx[:, 1]] + offsets[(t1, name)],
-                    ],
-                    1,
-                )
-            )
-            kind.append(np.full(len(idx), TEMPORAL))
-            group.append(np.full(len(idx), ring_index[name]))
+            add(idx, (t, name), (t1, name), TEMPORAL, ring_index[name])
         for k in range(len(m.pairs()) if motion else 0):
             for flip in (False, True):
                 key = cross_key(fid, k, flip)
@@ -188,20 +177,9 @@ def _load_graph(
                     continue
                 x, y = str(mf[key].attrs["src"]), str(mf[key].attrs["dst"])
                 t1 = frame_ids.index(str(mf[key].attrs["next"]))
-                if (t, x) not in offsets or (t1, y) not in offsets:
-                    continue
-                idx = _indices(mf, key, counts[(t, x)], counts[(t1, y)])
-                edges.append(
-                    np.stack(
-                        [
-                            local[(t, x)][idx[:, 0]] + offsets[(t, x)],
-                            local[(t1, y)][idx[:, 1]] + offsets[(t1, y)],
-                        ],
-                        1,
-                    )
-                )
-                kind.append(np.full(len(idx), CROSS))
-                group.append(np.full(len(idx), 2 * k + flip))
+                if (t, x) in offsets and (t1, y) in offsets:
+                    idx = _indices(mf, key, counts[(t, x)], counts[(t1, y)])
+                    add(idx, (t, x), (t1, y), CROSS, 2 * k + flip)
     cat = lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt)
     edges, kind, group = (
         cat(edges, (0, 2), np.int64),
