@@ -107,7 +107,9 @@ def test_pairs_across_time_add_points_at_the_rendered_depth(
     points than without them at no worse an error."""
     m = load_manifest(surround_scene)
     with h5py.File(surround_pseudo / m.scene / "matches.h5") as mf:
-        cross = [f"{fr.id}/cross/{k}{r}" for fr in m.frames[:-1] for k in range(6) for r in "r"]
+        cross = [
+            f"{fr.id}/cross/{k}{r}" for fr in m.frames[:-1] for k in range(6) for r in ("", "r")
+        ]
         assert all(len(mf[key]["matches"]) >= 20 for key in cross), cross
         assert not any("cross" in mf[fr.id] for fr in m.frames[-1:])  # no next frame
     scores = {}
