@@ -68,8 +68,9 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
-    # = use_deterministic_algorithms(True, warn_only=True), which also imports torch._inductor
-    # to set a compiler flag this package never uses: 2.6 s of every train command's start
+    # = use_deterministic_algorithms(True, warn_only=True) without its import of torch._inductor
+    # (for a compiler flag this package never uses); Adam's first step still imports
+    # torch._dynamo, so a train command starts about 0.5 s sooner, not the import's 2.6 s
     torch.set_deterministic_debug_mode("warn")
 
 

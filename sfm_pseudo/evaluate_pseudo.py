@@ -86,7 +86,7 @@ def evaluate_pseudo(
     with open_cache(src, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
         images = 0
         samples = []
-        for frame in m.frames:
+        for t, frame in enumerate(m.frames):
             for name in m.ring:
                 if f"{frame.id}/{name}" not in f:
                     continue
@@ -97,7 +97,7 @@ def evaluate_pseudo(
                     (
                         track,
                         None if track is None else np.full(len(track), m.ring.index(name)),
-                        None if track is None else np.full(len(track), m.frames.index(frame)),
+                        None if track is None else np.full(len(track), t),
                     )
                 )
                 gt_img, kind = gt_depth_image(frame, m.cameras[name])

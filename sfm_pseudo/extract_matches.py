@@ -327,10 +327,7 @@ def _match_temporal(
         )
         g = f.create_group(temporal_key(f0.id, name))
         g.attrs.update(camera=name, next=f1.id, F=F, cam_next_from_cam=T)
-        g.create_dataset("matches", data=matches.astype(np.int32))
-        g.create_dataset("ratio", data=ratio.astype(np.float32))
-        g.create_dataset("epipolar", data=epi)
-        g.create_dataset("inlier", data=np.all(epi <= cfg.match.gamma, axis=1))
+        _store(g, matches, ratio, epi, cfg)
         g.create_dataset("tracked", data=tracked)
         stats["temporal_matches"] += len(matches)
 
@@ -372,10 +369,7 @@ def _match_cross(f, m: Manifest, prev, cur, cfg: ExtractConfig, stats: dict, mot
             )
             g = f.create_group(cross_key(f0.id, k, bool(flip)))
             g.attrs.update(src=x, dst=y, next=f1.id, F=F, cam_dst_from_cam_src=T)
-            g.create_dataset("matches", data=matches.astype(np.int32))
-            g.create_dataset("ratio", data=ratio.astype(np.float32))
-            g.create_dataset("epipolar", data=epi)
-            g.create_dataset("inlier", data=np.all(epi <= cfg.match.gamma, axis=1))
+            _store(g, matches, ratio, epi, cfg)
             stats["cross_matches"] += len(matches)
 
 
@@ -420,17 +414,24 @@ def _match_pair(
     F, epi = calibrated_epipolar_distances(
         m.cameras[src].K, m.cameras[dst].K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]]
     )
-    inlier = np.all(epi <= cfg.match.gamma, axis=1)
     sec["filtering"] += time.perf_counter() - t
     g.attrs.update(src=src, dst=dst, F=F, cam_dst_from_cam_src=T, candidates=[len(ia), len(ib)])
-    g.create_dataset("matches", data=matches.astype(np.int32))
-    g.create_dataset("ratio", data=ratio.astype(np.float32))
-    g.create_dataset("epipolar", data=epi)
-    g.create_dataset("inlier", data=inlier)
+    inlier = _store(g, matches, ratio, epi, cfg)
     stats["matches"] += len(matches)
     stats["inliers"] += int(inlier.sum())
     loose = np.all(epi <= TEMPORAL_QUERY_PX / cfg.sift.scale, axis=1)
     return matches[loose, 0], matches[loose, 1]
+
+
+def _store(g, matches: np.ndarray, ratio: np.ndarray, epi: np.ndarray, cfg: ExtractConfig):
+    """A match group's datasets (docs/formats.md): matches (M, 2), ratio (M,), epipolar (M, 2)
+    and inlier (M,), both distances within gamma. Returns inlier."""
+    inlier = np.all(epi <= cfg.match.gamma, axis=1)
+    g.create_dataset("matches", data=matches.astype(np.int32))
+    g.create_dataset("ratio", data=ratio.astype(np.float32))
+    g.create_dataset("epipolar", data=epi)
+    g.create_dataset("inlier", data=inlier)
+    return inlier
 
 
 def _guidance(F: np.ndarray, cfg: ExtractConfig) -> dict:

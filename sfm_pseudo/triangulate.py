@@ -122,7 +122,7 @@ def triangulate(
         dropped = config["dropped_pairs"]
         keep &= ~((g.kind == SPATIAL) & np.isin(g.group, dropped))
         keep &= ~((g.kind == CROSS) & np.isin(g.group // 2, dropped))
-        stats["dropped_pairs"] = config["dropped_pairs"]
+        stats["dropped_pairs"] = dropped
     points = (
         _track_points(g, poses, keep, cfg, stats)
         if cfg.tracks

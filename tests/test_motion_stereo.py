@@ -41,10 +41,20 @@ def _observations(out, m) -> dict:
 
 
 @pytest.fixture(scope="module")
-def no_cross(surround_scene, tmp_path_factory):
-    """The surround scene with motion stereo but without the pairs across time: its output."""
+def no_cross(surround_scene, surround_pseudo, tmp_path_factory):
+    """The surround scene with motion stereo but without the pairs across time: its output.
+    The default's matches less their cross groups are what --no-cross-time writes (those
+    groups are matched last, from the same features, and touch nothing else), at a fraction
+    of an extraction's time."""
     out = tmp_path_factory.mktemp("no_cross")
-    extract_matches(surround_scene, out, ExtractConfig(cross_time=False))
+    scene = load_manifest(surround_scene).scene
+    (out / scene).mkdir()
+    for name in ("matches.h5", "calibration.json"):
+        (out / scene / name).write_bytes((surround_pseudo / scene / name).read_bytes())
+    with h5py.File(out / scene / "matches.h5", "r+") as mf:
+        for fid in list(mf):
+            if isinstance(mf[fid], h5py.Group) and "cross" in mf[fid]:
+                del mf[fid]["cross"]
     triangulate(surround_scene, out)
     return out
 
