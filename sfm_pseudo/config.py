@@ -48,7 +48,8 @@ class SiftConfig:
             (features.mask_crops).
         root: RootSIFT descriptors for the opencv backend (the square root of the
             L1-normalised descriptor, whose Euclidean distances are Hellinger distances of the
-            original; Arandjelovic and Zisserman 2012); COLMAP's SIFT always gives them.
+            original; Arandjelovic and Zisserman 2012); COLMAP's SIFT always gives them. False
+            gives OpenCV's plain descriptors (the paper preset).
     """
 
     backend: str = "opencv"
@@ -58,7 +59,7 @@ class SiftConfig:
     precise_upscale: bool = True
     scale: float = 1.0
     crops: bool = True
-    root: bool = False
+    root: bool = True
 
     def __post_init__(self):
         if self.backend not in ("opencv", "colmap"):
@@ -342,10 +343,11 @@ class EvalConfig:
 
 
 EXTRACT_PRESETS = {
-    # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8) at full resolution, fixed thirds,
-    # one-way ratio test 0.75 over the whole region, gamma 1 px in both images.
+    # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8, OpenCV's descriptors) at full
+    # resolution, fixed thirds, one-way ratio test 0.75 over the whole region, gamma 1 px in both
+    # images.
     "paper": ExtractConfig(
-        sift=SiftConfig(precise_upscale=False, crops=False),
+        sift=SiftConfig(precise_upscale=False, crops=False, root=False),
         region=RegionConfig(rule="paper", fraction=0.33),
         match=MatchConfig(mutual=False, guided_band=0.0),
         temporal=False,

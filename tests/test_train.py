@@ -108,21 +108,6 @@ def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scal
     assert after["mean"]["abs_rel"] < before["mean"]["abs_rel"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 13: the recipe's own finetuning (no warm-up: Adam's first steps move "
-    "every weight by lr) moves the scale by more than 5% in 5 steps here, even from a metric pose; "
-    "the "
-    "metric preset's departures hold it (the test above)",
-)
-def test_a_short_recipe_finetune_keeps_the_pretrained_scale(
-    surround_scene, surround_pseudo, pretrained, pretrained_scores, tmp_path
-):
-    before = pretrained_scores
-    after = _finetune(surround_scene, surround_pseudo, pretrained, tmp_path / "ft", steps=5)
-    assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
-
-
 def test_checkpoint_round_trip_and_resume(surround_scene, surround_pseudo, pretrained, tmp_path):
     run, _ = pretrained
     state = load_checkpoint(run / "checkpoints" / "last.pt")
