@@ -153,9 +153,14 @@ def _colmap(img, mask, cfg: SiftConfig):
     opts.sift.edge_threshold = cfg.edge_threshold
     opts.sift.max_num_features = cfg.max_features or 1_000_000
     opts.max_image_size = max(img.shape) * 2
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        sift = pycolmap.Sift(options=opts, device=pycolmap.Device.cpu)
+    level = pycolmap.logging.minloglevel  # glog's INFO line per image would drown the progress bar
+    try:
+        pycolmap.logging.minloglevel = max(level, pycolmap.logging.WARNING.value)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            sift = pycolmap.Sift(options=opts, device=pycolmap.Device.cpu)
+    finally:
+        pycolmap.logging.minloglevel = level
     kp, desc = sift.extract(np.ascontiguousarray(img))
     uv = kp[:, :2] - 0.5  # COLMAP: (0.5, 0.5) is the centre of the top-left pixel
     if mask is not None and len(uv):

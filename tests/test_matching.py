@@ -84,6 +84,19 @@ def test_colmap_and_opencv_keypoints_share_the_pixel_convention(pair_scene):
     assert np.all(np.abs(np.median(offset, axis=0)) < 0.15)
 
 
+def test_colmap_sift_keeps_glog_quiet_and_restores_its_level(capfd):
+    """pycolmap's SIFT logs an INFO line per extractor it makes (to fd 2, past Python's
+    streams); detect silences it for that call only."""
+    import pycolmap
+
+    img = (np.random.default_rng(0).random((96, 128)) * 255).astype(np.uint8)
+    before = pycolmap.logging.minloglevel
+    capfd.readouterr()
+    assert len(detect(img, None, SiftConfig(backend="colmap"))) > 0
+    assert "Creating SIFT" not in capfd.readouterr().err
+    assert pycolmap.logging.minloglevel == before
+
+
 def test_downscaled_keypoints_are_in_original_pixels(pair_scene):
     """Detecting at scale 0.5 equals detecting on the half-size image, with each keypoint
     mapped back by u = (u_half + 0.5) * 2 - 0.5 (pixel-centre convention)."""
