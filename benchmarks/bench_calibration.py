@@ -17,7 +17,7 @@ rotation error of each camera after calibration, absolute (against the truth) an
 (a straight drive cannot see its roll about the direction of travel), and the clean scene of
 the same rig and frames as the reference. For a known pitch (the stereo rows), also the fit's
 candidate correction, applied or not, and what the opt-in
-`--set calibration.neutral_tolerance=1.5` gives. The targets of issue 30 close the output. The
+`--set calibration.neutral_tolerance=5` gives. The targets of issue 30 close the output. The
 real rigs are benchmarks/bench_calibration_real.py.
 """
 
@@ -60,6 +60,8 @@ RIGS = {
     "stereo 0.5 m": (stereo_rig(0.5), False),
 }
 NOISY = dict(noise=2.0, gain=0.2)
+# the opt-in of the stereo pitch rows: its depth-neutral part moves the depths 3-4 noise sigma
+TOLERANT = 5.0
 # rig, frames, error (degrees, axis or None = random), miscalibration seed base, paper gamma
 SCENES = [
     ("ring", 4, None, 1, 1.0),
@@ -185,7 +187,9 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
     row["given"] = evaluate_pseudo(manifest, root / "ours", EvalConfig(pictures=False))[2]
     if s["error"] and s["error"][1] is not None:  # a known pitch: what the user's opt-in gives
         shutil.copytree(root / "ours", root / "tolerant", ignore=_only_matches)
-        triangulate(manifest, root / "tolerant", calibration=CalibrateConfig(neutral_tolerance=1.5))
+        triangulate(
+            manifest, root / "tolerant", calibration=CalibrateConfig(neutral_tolerance=TOLERANT)
+        )
         row["tolerant"] = evaluate_pseudo(manifest, root / "tolerant", EvalConfig(pictures=False))[
             2
         ]
@@ -219,7 +223,7 @@ def tables(rows: list[dict]) -> str:
         for name, key in (
             ("default", "ours"),
             ("--no-calibrate", "given"),
-            ("--set calibration.neutral_tolerance=1.5", "tolerant"),
+            (f"--set calibration.neutral_tolerance={TOLERANT:g}", "tolerant"),
             (f"paper, gamma {r['paper_gamma']:g}", "paper"),
         ):
             if key not in r:
@@ -294,7 +298,8 @@ def targets(rows: list[dict]) -> str:
     )
     if all("tolerant" in r for r in pitch):
         out.append(
-            "- stereo, 0.2 deg pitch, with --set calibration.neutral_tolerance=1.5: error "
+            "- stereo, 0.2 deg pitch, with --set "
+            f"calibration.neutral_tolerance={TOLERANT:g}: error "
             + ", ".join(f"{ratio(r, 'tolerant', 'given'):.2f}x" for r in pitch)
             + " of --no-calibrate's, points "
             + ", ".join(f"{ratio(r, 'tolerant', 'given', 'points'):.2f}x" for r in pitch)
@@ -406,7 +411,7 @@ def summary(rows: list[dict], args) -> str:
         "the median over the draws):",
         "",
         "| synthetic scene | draws | default | --no-calibrate | paper recipe | applied | "
-        "`--set calibration.neutral_tolerance=1.5` |",
+        f"`--set calibration.neutral_tolerance={TOLERANT:g}` |",
         "|---|---|---|---|---|---|---|",
     ]
     for scene, rs in kinds.items():

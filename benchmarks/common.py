@@ -30,14 +30,18 @@ def machine() -> str:
     return f"{cpu}, {cores} cores, Python {platform.python_version()}"
 
 
+OUTPUTS = (":(exclude)benchmarks/results", ":(exclude)README.md")
+
+
 def write_markdown(path: Path, title: str, body: str) -> Path:
     """path <- '# title', the command line that ran (this process's), the commit, the date and
     the machine, then body."""
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO
     ).stdout
+    # what the benchmarks themselves write (results, README blocks) is not a change to the code
     dirty = subprocess.run(
-        ["git", "status", "--porcelain", "--untracked-files=no"],
+        ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", *OUTPUTS],
         capture_output=True,
         text=True,
         cwd=REPO,

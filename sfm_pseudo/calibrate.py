@@ -208,9 +208,9 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     With held-out tracks seen from three positions or more (a moving rig over several frames),
     their reprojection must drop by `min_gain`. Without them (one frame, a two-camera rig, a car
     standing still) only the depth-neutral part of the correction may be applied, and only when
-    re-triangulating the held-out matches shows their depths within `neutral_tolerance` noise
-    sigma of where they were. Either way the correction must be significant against the
-    matching noise (`chi2_quantile`) and inside its bound."""
+    re-triangulating the held-out matches shows each ring pair's depths within
+    `neutral_tolerance` noise sigma of where they were. Either way the correction must be
+    significant against the matching noise (`chi2_quantile`) and inside its bound."""
     C = len(m.ring)
     keep = (
         np.ones(len(g.edges), bool)
@@ -416,8 +416,9 @@ def _why(bound, gained, significant, before, after, decision, cfg) -> str:
         )
     if not decision.get("depth_unchanged", True):
         return (
-            "its depth-neutral part moved the held-out depths by "
-            f"{decision['depth_moved_sigma']:.2f} noise sigma "
+            "its depth-neutral part moved the held-out depths"
+            + (f" of {decision['depth_moved_group']}" if decision.get("depth_moved_group") else "")
+            + f" by {decision['depth_moved_sigma'] or float('inf'):.2f} noise sigma "
             f"(at most {cfg.neutral_tolerance:g})"
         )
     if not significant:
@@ -502,9 +503,10 @@ def _depth_neutral(
     (log depth s, the median sensitivity) costs as much as 1 / neutral_ratio pixels of residual.
     What is left turns matches across their epipolar lines and leaves depths where they were
     (a stereo pair's relative pitch). The outcome is checked on the held-out matches:
-    re-triangulated, their depths must move by at most `neutral_tolerance` times the depth
-    noise of their matching error. Should the penalised fit outgrow the full fit x, the part
-    judged is x itself along the well-measured directions it moves significantly."""
+    re-triangulated, no ring pair's depths may move by more than `neutral_tolerance` times the
+    depth noise of the matching error (`_depth_change`). Should the penalised fit outgrow the
+    full fit x, the part judged is x itself along the well-measured directions it moves
+    significantly."""
     C = x.shape[0]
     zero = np.zeros_like(x)
     scale = cfg.loss_scales[-1]
@@ -545,7 +547,8 @@ def _depth_neutral(
         b = (J * w[:, None]).T @ (J @ xn - r) + mu * D[use].T @ (D[use] @ xn - d[use])
         xn = B @ np.linalg.solve(B.T @ A @ B, B.T @ b)
     xn = xn.reshape(C, 3)
-    moved, noise_depth = _depth_change(g, test if len(test) >= cfg.min_edges else inl, xn, cfg)
+    judged = test if len(test) >= cfg.min_edges else inl
+    moved, group = _depth_change(g, judged, xn, cfg)
     # A part of the correction is no larger than the correction: a turn that grows beyond the
     # full fit is one the depths and residuals barely see (a stereo rig's common roll, which
     # tilts both epipolar lines and can mimic a pitch where the matches sit on one side).
@@ -558,14 +561,15 @@ def _depth_neutral(
         along = B.T @ x.ravel()
         strong = np.abs(along) >= cfg.significance * std[measured]
         xn = (B[:, strong] @ along[strong]).reshape(C, 3)
-        moved, noise_depth = _depth_change(g, test if len(test) >= cfg.min_edges else inl, xn, cfg)
+        moved, group = _depth_change(g, judged, xn, cfg)
         part = np.degrees(np.linalg.norm(xn))
         out["candidate"] = "the fit along its well-measured directions"
     out.update(
         directions=3 * C,
         line_depth_per_px=s,
-        depth_moved_sigma=float(moved / noise_depth) if noise_depth > 0 else None,
-        depth_unchanged=bool(moved <= cfg.neutral_tolerance * noise_depth),
+        depth_moved_sigma=moved if np.isfinite(moved) else None,
+        depth_moved_group=group,
+        depth_unchanged=bool(moved <= cfg.neutral_tolerance),
         within_fit=bool(part <= 1.5 * whole + 0.05),
     )
     return xn, out
@@ -573,19 +577,49 @@ def _depth_neutral(
 
 def _depth_change(
     g: SceneGraph, edges: np.ndarray, x: np.ndarray, cfg: CalibrateConfig
-) -> tuple[float, float]:
-    """(median |change of log depth| of `edges` under x, median depth noise: the sensitivity of
-    each times the matching noise of the corrected residuals)."""
+) -> tuple[float, str | None]:
+    """(the largest move of one match group's depths under x, in noise sigma; that group).
+
+    A group's move is the median |change of log depth| of its `edges` (a ring pair's, a
+    camera's temporal ones) over its depth noise: its median sensitivity times the matching
+    noise of all the corrected residuals. Per group, because a turn that moves one pair's depths
+    and leaves the others' is not depth-neutral, and a median over every match does not see it
+    (PandaSet: the back camera's depths moved 5% while the median over all held-out matches
+    moved 0.007 sigma). Groups under min_pair_matches are judged with the rest as one."""
     poses = _poses(g, x)
-    z0, z1 = edge_depths(g, edges, g.world_from_cam), edge_depths(g, edges, poses)
+    z0, z1 = (edge_depths(g, edges, w, on_lines=False) for w in (g.world_from_cam, poses))
     sens = depth_sensitivity(g, edges, poses)
     noise = robust_spread(np.abs(SampsonResiduals(g, edges)(poses)))
     with np.errstate(invalid="ignore", divide="ignore"):
         d = np.abs(np.log(z1) - np.log(z0))
     ok = np.isfinite(d) & np.isfinite(sens)
     if not ok.any():
-        return float("inf"), 0.0
-    return float(np.median(d[ok])), float(np.median(sens[ok]) * noise)
+        return float("inf"), None
+    C = len(g.ring)
+    ca, cb = (g.camera[g.image[edges[:, i]]] for i in (0, 1))
+    # a ring pair's key is its first camera (manifest.pairs), a camera's temporal matches C + it
+    first = np.where(cb == (ca + 1) % C, ca, cb) if C > 2 else np.zeros_like(ca)
+    key = np.where(ca == cb, C + ca, first)[ok]
+    d, sens = d[ok], sens[ok]
+    groups, count = np.unique(key, return_counts=True)
+    key = np.where(np.isin(key, groups[count < cfg.min_pair_matches]), -1, key)  # small: as one
+    worst, which = 0.0, None
+    for k in np.unique(key):
+        sel = key == k
+        noise_depth = float(np.median(sens[sel]) * noise)
+        moved = float(np.median(d[sel])) / noise_depth if noise_depth > 0 else float("inf")
+        if moved >= worst:
+            worst, which = moved, None if k < 0 else _group_name(g, int(k))
+    return worst, which
+
+
+def _group_name(g: SceneGraph, key: int) -> str:
+    """'pair K (CAM_A-CAM_B)' for a ring pair (K its first camera, as in manifest.pairs),
+    'CAM over frames' for a camera's temporal matches (key C + camera)."""
+    C = len(g.ring)
+    if key >= C:
+        return f"{g.ring[key - C]} over frames"
+    return f"pair {key} ({g.ring[key]}-{g.ring[(key + 1) % C]})"
 
 
 def _objective(

@@ -66,7 +66,9 @@ def distinct_positions(g: SceneGraph, track_of_node: np.ndarray, pos: np.ndarray
     return np.bincount(key // P, minlength=T)
 
 
-def edge_depths(g: SceneGraph, edges: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
+def edge_depths(
+    g: SceneGraph, edges: np.ndarray, world_from_cam: np.ndarray, *, on_lines: bool = True
+) -> np.ndarray:
     """(E,) depth z in image a of each edge's point: both keypoints moved onto their epipolar
     lines first (the first-order optimal correction, as cv2.correctMatches but batched over
     pairs), then the midpoint of the now intersecting rays. So the depth depends on where the
@@ -74,7 +76,9 @@ def edge_depths(g: SceneGraph, edges: np.ndarray, world_from_cam: np.ndarray) ->
     tilt the plane of two nearly parallel rays and move a far point's midpoint a long way.
     NaN when the rays are parallel or the point is behind either camera."""
     ia, ib = g.image[edges[:, 0]], g.image[edges[:, 1]]
-    ua, ub = _on_lines(g, edges, world_from_cam)
+    ua, ub = (
+        _on_lines(g, edges, world_from_cam) if on_lines else (g.uv[edges[:, 0]], g.uv[edges[:, 1]])
+    )
     da, db = _rays(g, ia, ua, world_from_cam), _rays(g, ib, ub, world_from_cam)
     ca, cb = world_from_cam[ia, :3, 3], world_from_cam[ib, :3, 3]
     # Closest points ca + s da, cb + t db: the 2x2 normal equations of the midpoint.

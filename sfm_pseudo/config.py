@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 # that a cache written by the older code is recomputed, not reused.
 EXTRACT_ALGORITHM = 1
 TRIANGULATE_ALGORITHM = 4
-CALIBRATE_ALGORITHM = 6
+CALIBRATE_ALGORITHM = 7
 
 TRIANGULATION_METHODS = ("midpoint", "dlt")  # geometry.TRIANGULATORS holds their functions
 # the largest bound a fit may have (a file could hold any: load_calibration checks it)
@@ -269,8 +269,8 @@ class CalibrateConfig:
         min_pair_matches: a pair with fewer matches is warned of as barely overlapping.
         neutral_ratio: depth-neutral: a direction that moves depth by at most this fraction of
             what 1 px along the epipolar line does.
-        neutral_tolerance: ...and that, applied, moves the held-out depths by at most this many
-            noise sigmas.
+        neutral_tolerance: ...and that, applied, moves the held-out depths of every ring pair
+            by at most this many noise sigmas (the median of each pair's).
         chi2_quantile: the correction must be significant at this level against the matching
             noise, in (0, 1).
         worse_factor: a pair whose residual spread grows by this factor under the correction

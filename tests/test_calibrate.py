@@ -140,7 +140,9 @@ def test_one_frame_applies_only_the_depth_neutral_part(magnitude, seed):
 def test_frames_without_temporal_matches_calibrate_as_one_frame_and_say_so():
     """Matches made with --no-temporal: several frames of the same spatial ring observe what one
     frame does (no track is seen from three positions), so the one-frame rule applies, and the
-    document says why."""
+    document says why. Here the depth-neutral part would move the depths that triangulate
+    gives one pair (the raw rays meet elsewhere once their offset is gone) by 1.5 noise sigma,
+    so it is refused."""
     import dataclasses
 
     g, m, truth = rig_scene(_errors(1.0, 4), frames=3, seed=4)
@@ -148,11 +150,9 @@ def test_frames_without_temporal_matches_calibrate_as_one_frame_and_say_so():
     g = dataclasses.replace(g, edges=g.edges[spatial], kind=g.kind[spatial], group=g.group[spatial])
     doc = solve(g, m, CalibrateConfig())
     assert any("no temporal matches" in w for w in doc["warnings"])
-    assert (
-        doc["applied"] and doc["fit"]["spatial_only"] and doc["summary"]["part"] == "depth-neutral"
-    )
-    err = depth_errors(g, m, truth, doc)
-    assert err["applied"] <= 1.02 * err["given"]
+    assert doc["fit"]["spatial_only"] and doc["decision"]["part"] == "depth-neutral"
+    assert not doc["applied"] and doc["decision"]["depth_moved_sigma"] > 0.5
+    assert any("moved the held-out depths of pair" in w for w in doc["warnings"])
 
 
 def test_a_correction_that_does_not_generalise_is_refused():

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_util import depth_errors, rig_scene, stereo
-from sfm_pseudo.calibrate import solve
+from sfm_pseudo.calibrate import _depth_change, _poses, solve
 from sfm_pseudo.calibration_evidence import (
     common_rotation,
     distinct_positions,
@@ -75,16 +75,17 @@ def test_a_harmful_correction_is_refused():
 
 def test_a_standing_car_calibrates_as_one_frame():
     """Three frames 3 mm apart: the temporal matches have no baseline, are left out and said
-    so; tracks seen twice from one place do not count as a depth check."""
+    so; tracks seen twice from one place do not count as a depth check. The depth-neutral part
+    is judged as one frame's: here it would move pair 3's triangulated depths by 1.1 noise sigma,
+    so the given calibration is kept."""
     rng = np.random.default_rng(5)
     err = np.vstack([np.zeros(3), rng.normal(0, 0.17, (5, 3))])
     g, m, truth = rig_scene(err, frames=3, speed=0.003, seed=5)
     doc = solve(g, m, CalibrateConfig())
     assert doc["evidence"]["temporal_without_baseline"] == doc["evidence"]["temporal_matches"] > 0
     assert any("moved 3 mm" in w and "left out of the calibration" in w for w in doc["warnings"])
-    assert not doc["decision"]["sees_depth"] and doc["summary"]["part"] == "depth-neutral"
-    err = depth_errors(g, m, truth, doc)
-    assert err["applied"] <= 1.02 * err["given"]
+    assert not doc["decision"]["sees_depth"] and doc["decision"]["part"] == "depth-neutral"
+    assert not doc["applied"] and doc["decision"]["depth_moved_group"].startswith("pair 3 ")
 
 
 def test_a_moving_rig_sees_depth_and_corrects_everything():
@@ -96,6 +97,27 @@ def test_a_moving_rig_sees_depth_and_corrects_everything():
     assert doc["decision"]["chi2"] > doc["decision"]["chi2_threshold"]
     err = depth_errors(g, m, truth, doc)
     assert err["applied"] < 0.5 * err["given"]
+
+
+def test_a_turn_that_moves_one_pair_of_depths_is_not_depth_neutral():
+    """The depth check judges each ring pair: a yaw of camera 3 slides the matches of pairs 2
+    and 3 along their epipolar lines (their depths move) and leaves the other four pairs' where
+    they were, so the median over every match barely moves, but the check names the pair."""
+    g, m, _ = rig_scene(None, frames=1, seed=3)
+    edges = g.edges[g.kind == SPATIAL]
+    x = np.zeros((len(m.ring), 3))
+    assert _depth_change(g, edges, x, CalibrateConfig())[0] == 0.0
+    x[3, 1] = np.radians(0.2)  # about camera 3's y axis (down): a yaw
+    moved, group = _depth_change(g, edges, x, CalibrateConfig())
+    assert group in (f"pair {k} ({m.pairs()[k][0]}-{m.pairs()[k][1]})" for k in (2, 3))
+    assert moved > 3 * CalibrateConfig().neutral_tolerance
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = np.abs(
+            np.log(edge_depths(g, edges, _poses(g, x)) / edge_depths(g, edges, g.world_from_cam))
+        )
+    camera = g.camera[g.image[edges]]
+    touched = np.any(camera == 3, axis=1)
+    assert np.nanmedian(d) < 0.1 * np.nanmedian(d[touched])  # what one median over all would see
 
 
 def test_positions_join_images_taken_from_one_place():
@@ -234,9 +256,10 @@ def test_a_standing_rig_has_no_trigger_model():
 def test_a_rendered_stereo_pitch_is_found_and_applied_only_when_the_user_allows_it(tmp_path):
     """On rendered images the penalised depth-neutral fit of a 0.2 degree stereo pitch wanders
     along the weak common turn; the candidate is then the fit along its well-measured
-    directions: the pitch itself. It moves the held-out depths by about one noise sigma, more
-    than the default's half, so it is refused and said so; neutral_tolerance=1.5 applies it, and
-    the depths get better than with the given calibration."""
+    directions: the pitch itself. It moves the held-out depths that triangulate gives (the raw
+    rays, which meet elsewhere once the pitch's vertical offset is gone) by 3-4 noise sigma,
+    more than the default's half, so it is refused and said so; neutral_tolerance=5 applies it,
+    and the depths get better than with the given calibration."""
     from sfm_pseudo.calibrate import calibrate
     from sfm_pseudo.config import EvalConfig
     from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
@@ -262,7 +285,7 @@ def test_a_rendered_stereo_pitch_is_found_and_applied_only_when_the_user_allows_
 
     true = relative({n: Rotation.from_matrix(np.array(truth[n])[:3, :3]) for n in m.ring})
     docs, scores = {}, {}
-    for name, tolerance in (("default", 0.5), ("tolerant", 1.5)):
+    for name, tolerance in (("default", 0.5), ("tolerant", 5.0)):
         out = tmp_path / name
         extract_matches(manifest, out)
         cfg = CalibrateConfig(neutral_tolerance=tolerance)
@@ -277,7 +300,7 @@ def test_a_rendered_stereo_pitch_is_found_and_applied_only_when_the_user_allows_
             for n in m.ring
         }
         assert np.degrees((true.inv() * relative(candidate)).magnitude()) < 0.01
-        assert 0.5 < doc["decision"]["depth_moved_sigma"] < 1.5
+        assert 0.5 < doc["decision"]["depth_moved_sigma"] < 5.0
         assert doc["applied"] == (name == "tolerant")
     assert "moved the held-out depths" in " ".join(docs["default"]["warnings"])
     assert scores["tolerant"]["median_abs_rel"] < 0.5 * scores["default"]["median_abs_rel"]
