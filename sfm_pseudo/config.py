@@ -48,8 +48,7 @@ class SiftConfig:
             (features.mask_crops).
         root: RootSIFT descriptors for the opencv backend (the square root of the
             L1-normalised descriptor, whose Euclidean distances are Hellinger distances of the
-            original; Arandjelovic and Zisserman 2012); COLMAP's SIFT always gives them. False
-            gives OpenCV's plain descriptors (the paper preset).
+            original; Arandjelovic and Zisserman 2012); COLMAP's SIFT always gives them.
     """
 
     backend: str = "opencv"
@@ -59,7 +58,7 @@ class SiftConfig:
     precise_upscale: bool = True
     scale: float = 1.0
     crops: bool = True
-    root: bool = True
+    root: bool = False
 
     def __post_init__(self):
         if self.backend not in ("opencv", "colmap"):
