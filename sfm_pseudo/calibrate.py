@@ -244,7 +244,7 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
             track >= 0, np.append(~held_of_track, False)[np.where(track >= 0, track, T)], False
         )
         rotvec, fit_info["tracks"] = _refine_tracks(
-            g, np.where(fit_tracks, track, -1), rotvec, cfg, rng, pos, directions
+            g, np.where(fit_tracks, track, -1), rotvec, cfg, rng, pos
         )
     else:
         warnings.append(f"only {len(fit)} consistent matches: calibration not corrected")
@@ -796,17 +796,10 @@ def _refine_tracks(
     cfg: CalibrateConfig,
     rng: np.random.Generator,
     pos: np.ndarray,
-    directions: tuple | None = None,
 ) -> tuple[np.ndarray, dict]:
     """From the Sampson fit, the reprojection bundle adjustment over the multi-view tracks (3+
     positions, angle >= 1 degree): the trifocal consistency that pairwise epipolar errors see
-    only in part. Returns the corrections unchanged when there are too few such tracks.
-
-    It moves only along the directions the Sampson fit measures (`directions`: its principal
-    directions and which are observed); the others stay at the given calibration, as in the
-    fit. Free, it walked along them: on the DDAD sample through a fisheye lens it turned the
-    fit's 0.2-0.4 degrees a camera into 1.4-3.3 (a common turn the tracks barely see) at the
-    same held-out spread, and met the 3-degree bound."""
+    only in part. Returns the corrections unchanged when there are too few such tracks."""
     # here, not above: a 0.45 s import every command (--help too) paid
     from scipy.optimize import least_squares
 
@@ -826,26 +819,19 @@ def _refine_tracks(
     prior = 1.0 / np.radians(cfg.prior_deg)
     lim = np.radians(cfg.max_rotation_deg)
     scale = cfg.loss_scales[-1]
-    B = np.eye(3 * C) if directions is None else directions[0][:, directions[2]]
-    base = rotvec.ravel() - B @ (B.T @ rotvec.ravel())  # what lies outside the span: kept
-
-    def fun(y):
-        p = base + B @ y
-        return np.concatenate([problem.residuals(p.reshape(C, 3)), scale * prior * p])
-
     sol = least_squares(
-        fun,
-        B.T @ rotvec.ravel(),
+        lambda p: np.concatenate([problem.residuals(p.reshape(C, 3)), scale * prior * p]),
+        rotvec.ravel(),
         loss="cauchy",
         f_scale=scale,
+        bounds=(-lim, lim),
         x_scale=1e-3,
         diff_step=1e-5,
         max_nfev=30,
         ftol=1e-8,
         xtol=1e-8,
     )
-    x = np.clip(base + B @ sol.x, -lim, lim)
-    return x.reshape(C, 3), {"tracks": int(len(ids)), "evaluations": int(sol.nfev)}
+    return sol.x.reshape(C, 3), {"tracks": int(len(ids)), "evaluations": int(sol.nfev)}
 
 
 def _pair_health(

@@ -251,27 +251,3 @@ def test_a_fit_to_pure_mismatches_is_refused_by_the_held_out_matches(seed):
     )
     assert fitted.max() > 0.5  # it did move
     assert not doc["applied"] and any("correction refused" in w for w in doc["warnings"])
-
-
-def test_the_track_refinement_moves_only_what_the_fit_measures():
-    """The multi-view refinement keeps the directions the Sampson fit leaves unmeasured at the
-    given calibration (free, it walked 1.6 degrees along one on a real scene), and still moves
-    along the others."""
-    from sfm_pseudo.calibrate import _fit, _refine_tracks
-    from sfm_pseudo.calibration_evidence import positions
-    from sfm_pseudo.tracks import connected_tracks
-
-    g, m, _ = rig_scene(_errors(0.3, 1), frames=4, seed=1)
-    cfg = CalibrateConfig()
-    x, _, (basis, std, observed) = _fit(g, g.edges, cfg)
-    held = observed.copy()
-    held[np.argsort(std)[-3:]] = False  # hold the three weakest, whatever the fit measured
-    track = connected_tracks(g, np.ones(len(g.edges), bool))
-    rng = np.random.default_rng(0)
-    out, info = _refine_tracks(
-        g, track, x, cfg, rng, positions(g, tolerance=0.05), (basis, std, held)
-    )
-    assert info["tracks"] >= cfg.min_edges // 2
-    weak, rest = basis[:, ~held], basis[:, held]
-    np.testing.assert_allclose(weak.T @ out.ravel(), weak.T @ x.ravel(), atol=1e-12)
-    assert np.abs(rest.T @ (out - x).ravel()).max() > 1e-6
