@@ -567,7 +567,7 @@ def _depth_neutral(
     out.update(
         directions=3 * C,
         line_depth_per_px=s,
-        depth_moved_sigma=moved if np.isfinite(moved) else None,
+        depth_moved_sigma=_num(moved),
         depth_moved_group=group,
         depth_unchanged=bool(moved <= cfg.neutral_tolerance),
         within_fit=bool(part <= 1.5 * whole + 0.05),

@@ -74,6 +74,7 @@ def edge_depths(
     pairs), then the midpoint of the now intersecting rays. So the depth depends on where the
     match sits along its lines only: an offset across them, which a miscalibration adds, would
     tilt the plane of two nearly parallel rays and move a far point's midpoint a long way.
+    on_lines=False: the midpoint of the raw keypoints' rays, the depth triangulate gives.
     NaN when the rays are parallel or the point is behind either camera."""
     ia, ib = g.image[edges[:, 0]], g.image[edges[:, 1]]
     ua, ub = (
