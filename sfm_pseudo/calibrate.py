@@ -11,7 +11,8 @@ small rotation, in a robust bundle adjustment in which
 - the 3D points are free and eliminated: first a robust least squares of the Sampson errors
   of every spatial and temporal match of a consistent track (smooth in the poses), then the
   reprojection bundle adjustment of the multi-view tracks, each re-triangulated in closed form
-  at every step (3 unknowns a camera for the solver),
+  at every step (3 unknowns a camera for the solver); along a direction that pairs and tracks
+  together barely measure, its move is kept only if the held-out tracks prefer it,
 - a weak prior (`prior_deg`) on each correction fixes what the data cannot observe, and only
   the directions along which the fitted change is significant (`significance` sigma) are
   corrected: with one frame, a camera turning so that its points slide along their nearly
@@ -236,6 +237,10 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
             "no temporal matches (extract-matches --no-temporal, the paper preset, or a manifest "
             "without world poses): calibrated from the spatial ring alone, as for one frame"
         )
+    held_tracks = np.where(
+        track >= 0, np.append(held_of_track, False)[np.where(track >= 0, track, T)], False
+    )
+    check = _HeldOut(g, np.where(held_tracks, track, -1), g.edges[test], cfg.min_edges, pos)
     rotvec, fit_info, directions = identity, {"rounds": []}, None
     enough = len(fit) >= cfg.min_edges
     if enough:
@@ -244,14 +249,10 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
             track >= 0, np.append(~held_of_track, False)[np.where(track >= 0, track, T)], False
         )
         rotvec, fit_info["tracks"] = _refine_tracks(
-            g, np.where(fit_tracks, track, -1), rotvec, cfg, rng, pos
+            g, np.where(fit_tracks, track, -1), rotvec, cfg, rng, pos, directions, check
         )
     else:
         warnings.append(f"only {len(fit)} consistent matches: calibration not corrected")
-    held_tracks = np.where(
-        track >= 0, np.append(held_of_track, False)[np.where(track >= 0, track, T)], False
-    )
-    check = _HeldOut(g, np.where(held_tracks, track, -1), g.edges[test], cfg.min_edges, pos)
     fitted = rotvec
     decision = {"sees_depth": check.sees_depth, "part": "all"}
     if enough and not check.sees_depth:
@@ -477,6 +478,24 @@ class _HeldOut:
 
     def spread(self, rotvec: np.ndarray) -> float:
         return self.spread_of(_poses(self.g, rotvec))
+
+    def preference(self, a: np.ndarray, b: np.ndarray) -> float:
+        """Sign test, as a z-score, that correction a reprojects the held-out tracks better
+        than b (each track's RMS error; ties left out). NaN without held-out tracks."""
+        if self.track is None:
+            return float("nan")
+        ea, eb = (self._track_errors(_poses(self.g, x)) for x in (a, b))
+        both = np.isfinite(ea) & np.isfinite(eb)
+        d = ea[both] - eb[both]
+        d = d[d != 0]
+        if not len(d):
+            return 0.0
+        return float(((d < 0).sum() - len(d) / 2) / np.sqrt(len(d) / 4))
+
+    def _track_errors(self, poses: np.ndarray) -> np.ndarray:
+        pts = triangulate_tracks(self.g, self.track, poses)
+        e2 = np.where(pts.depth > 0, pts.error**2, np.inf)
+        return np.sqrt(np.bincount(pts.track, e2, len(pts.X)) / np.maximum(pts.views, 1))
 
     def spread_of(self, poses: np.ndarray) -> float:
         if self.track is not None:
@@ -780,6 +799,24 @@ class _TrackProblem:
         b = np.add.reduceat(np.einsum("oij,oj->oi", P, self.c), self.starts, axis=0)
         return solve_normal(A, b), Rw
 
+    def information(self, rotvec: np.ndarray, scale: float) -> np.ndarray:
+        """(3C, 3C) Gauss-Newton information of the corrections, rad^-2: J^T W J over the
+        residuals' robust spread squared, W the Cauchy weights at `scale` px (forward
+        differences, as the adjustment's own Jacobian)."""
+        x = rotvec.ravel()
+        r = self.residuals(rotvec)
+        step = 1e-5
+        J = np.stack(
+            [
+                (self.residuals((x + step * e).reshape(rotvec.shape)) - r) / step
+                for e in np.eye(len(x))
+            ],
+            1,
+        )
+        ok = np.isfinite(r) & np.isfinite(J).all(1)
+        w = 1.0 / (1.0 + (r[ok] / scale) ** 2)
+        return (J[ok] * w[:, None]).T @ J[ok] / robust_spread(np.abs(r[ok])) ** 2
+
     def residuals(self, rotvec: np.ndarray) -> np.ndarray:
         X, Rw = self.points(rotvec)
         Xc = np.einsum("oji,oj->oi", Rw, X[self.track] - self.c)
@@ -796,13 +833,18 @@ def _refine_tracks(
     cfg: CalibrateConfig,
     rng: np.random.Generator,
     pos: np.ndarray,
+    directions: tuple,
+    check: _HeldOut,
 ) -> tuple[np.ndarray, dict]:
     """From the Sampson fit, the reprojection bundle adjustment over the multi-view tracks (3+
     positions, angle >= 1 degree): the trifocal consistency that pairwise epipolar errors see
-    only in part. Returns the corrections unchanged when there are too few such tracks."""
-    # here, not above: a 0.45 s import every command (--help too) paid
-    from scipy.optimize import least_squares
+    only in part. Returns the corrections unchanged when there are too few such tracks.
 
+    Along a direction that the pairs and the tracks together measure only to worse than
+    `observable_deg`, the adjustment can walk far on what the rotation model lacks (timing,
+    rolling shutter): on DDAD it turned 0.4 degrees a camera into 1.4, one common turn, at the
+    same held-out spread. Such directions keep the adjustment's move only when the held-out
+    tracks prefer it (a sign test at `chi2_quantile`); otherwise they stay at the fit."""
     C = rotvec.shape[0]
     pts = triangulate_tracks(g, track, _poses(g, rotvec))
     good = (distinct_positions(g, track, pos) >= 3) & (pts.angle >= 1.0) & (pts.cameras >= 2)
@@ -816,22 +858,61 @@ def _refine_tracks(
     lut = np.full(len(pts.X) + 1, -1)
     lut[ids] = np.arange(len(ids))
     problem = _TrackProblem(g, np.where(track >= 0, lut[track], -1), rotvec)
+    full, nfev = _adjust(problem, rotvec, np.eye(3 * C), cfg)
+    info = {"tracks": int(len(ids)), "evaluations": nfev}
+    basis, std, _ = directions
+    sampson = (basis / std**2) @ basis.T
+    sigma, axes = _joint_directions(sampson + problem.information(rotvec, cfg.loss_scales[-1]))
+    weak = np.degrees(sigma) > cfg.observable_deg
+    info["weak_sigma_deg"] = [float(v) for v in np.degrees(sigma[weak])]
+    if not weak.any():
+        return full, info
+    held, nfev = _adjust(problem, rotvec, axes[:, ~weak], cfg)
+    info["evaluations"] += nfev
+    info["weak_move_deg"] = [float(v) for v in np.degrees(axes[:, weak].T @ (full - held).ravel())]
+    z = check.preference(full, held)
+    info["weak_preferred_z"] = _num(z)
+    from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
+
+    keep = bool(np.isfinite(z) and z > ndtri(cfg.chi2_quantile))
+    info["weak_part"] = "adjusted" if keep else "held at the fit"
+    return (full if keep else held), info
+
+
+def _adjust(
+    problem: _TrackProblem, x0: np.ndarray, basis: np.ndarray, cfg: CalibrateConfig
+) -> tuple[np.ndarray, int]:
+    """The robust reprojection adjustment from x0 (C, 3) within the span of basis (3C, k)."""
+    # here, not above: a 0.45 s import every command (--help too) paid
+    from scipy.optimize import least_squares
+
+    C = x0.shape[0]
     prior = 1.0 / np.radians(cfg.prior_deg)
     lim = np.radians(cfg.max_rotation_deg)
     scale = cfg.loss_scales[-1]
+
+    def fun(y):
+        p = x0.ravel() + basis @ y
+        return np.concatenate([problem.residuals(p.reshape(C, 3)), scale * prior * p])
+
     sol = least_squares(
-        lambda p: np.concatenate([problem.residuals(p.reshape(C, 3)), scale * prior * p]),
-        rotvec.ravel(),
+        fun,
+        np.zeros(basis.shape[1]),
         loss="cauchy",
         f_scale=scale,
-        bounds=(-lim, lim),
         x_scale=1e-3,
         diff_step=1e-5,
         max_nfev=30,
         ftol=1e-8,
         xtol=1e-8,
     )
-    return sol.x.reshape(C, 3), {"tracks": int(len(ids)), "evaluations": int(sol.nfev)}
+    return np.clip(x0.ravel() + basis @ sol.x, -lim, lim).reshape(C, 3), int(sol.nfev)
+
+
+def _joint_directions(information: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(1-sigma (3C,) rad, principal directions (3C, 3C)) of an information matrix."""
+    value, axes = np.linalg.eigh(information)
+    return 1.0 / np.sqrt(np.maximum(value, 1e-30)), axes
 
 
 def _pair_health(

@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 # that a cache written by the older code is recomputed, not reused.
 EXTRACT_ALGORITHM = 1
 TRIANGULATE_ALGORITHM = 4
-CALIBRATE_ALGORITHM = 7
+CALIBRATE_ALGORITHM = 8
 
 TRIANGULATION_METHODS = ("midpoint", "dlt")  # geometry.TRIANGULATORS holds their functions
 # the largest bound a fit may have (a file could hold any: load_calibration checks it)
@@ -271,7 +271,8 @@ class CalibrateConfig:
         neutral_tolerance: ...and that, applied, moves the held-out depths of every ring pair
             by at most this many noise sigmas (the median of each pair's).
         chi2_quantile: the correction must be significant at this level against the matching
-            noise, in (0, 1).
+            noise, and a move along a direction the scene barely measures must be preferred
+            by the held-out tracks at this level, in (0, 1).
         worse_factor: a pair whose residual spread grows by this factor under the correction
             is flagged and its points dropped, >= 1.
         seed: the random subset of the fit and the held-out split.

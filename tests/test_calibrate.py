@@ -251,3 +251,62 @@ def test_a_fit_to_pure_mismatches_is_refused_by_the_held_out_matches(seed):
     )
     assert fitted.max() > 0.5  # it did move
     assert not doc["applied"] and any("correction refused" in w for w in doc["warnings"])
+
+
+def _common_deg(doc: dict, m) -> float:
+    """The applied corrections' common turn of the rig (degrees): the truth here is none."""
+    from scipy.spatial.transform import Rotation
+
+    R = [
+        np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] @ m.cameras[n].rig_from_cam[:3, :3].T
+        for n in m.ring
+    ]
+    return float(np.degrees(Rotation.from_matrix(R).mean().magnitude()))
+
+
+def test_a_model_error_does_not_walk_a_weakly_measured_direction(monkeypatch):
+    """Exact rotations, cameras that fire 0.1-0.2 frame periods off their stated times: the
+    rotations cannot express that, and the track adjustment, free, absorbs it along the one
+    direction the scene barely measures (a common turn of the rig). The held-out tracks do not
+    prefer that move, so it stays at the Sampson fit; forced (a check that always prefers it),
+    the common turn is four times larger."""
+    from sfm_pseudo import calibrate
+
+    trigger = np.array([0.0, 0.2, -0.1, 0.15, 0.05, -0.2])
+    g, m, truth = rig_scene(None, frames=4, seed=0, trigger=trigger)
+    doc = solve(g, m, CalibrateConfig())
+    tracks = doc["fit"]["tracks"]
+    assert tracks["weak_part"] == "held at the fit" and len(tracks["weak_sigma_deg"]) == 1
+    assert tracks["weak_sigma_deg"][0] > CalibrateConfig().observable_deg
+    assert abs(tracks["weak_preferred_z"]) < 3.09 and abs(tracks["weak_move_deg"][0]) > 0.5
+    held = _common_deg(doc, m)
+    monkeypatch.setattr(calibrate._HeldOut, "preference", lambda self, a, b: 1e9)
+    forced = solve(g, m, CalibrateConfig())
+    assert forced["fit"]["tracks"]["weak_part"] == "adjusted"
+    assert held < 0.2 and _common_deg(forced, m) > 3 * held
+
+
+def test_the_held_out_preference_is_a_sign_test_of_the_tracks_errors():
+    """The true correction against a 0.3-degree wrong one: nearly every held-out track prefers
+    it (z near sqrt(n), n the tracks seen from three positions); a correction against itself is
+    no preference; without multi-view tracks there is nothing to test."""
+    from sfm_pseudo.calibrate import _HeldOut
+    from sfm_pseudo.calibration_evidence import positions
+
+    errors = _errors(0.3, 3)
+    g, m, truth = rig_scene(errors, frames=4, seed=3, outliers=0.0)
+    track = connected_tracks(g, np.ones(len(g.edges), bool))
+    pos = positions(g, tolerance=0.05)
+    check = _HeldOut(g, track, g.edges[:0], 50, pos)
+    true = -np.radians(errors)  # the correction undoes the rotation error (small angles)
+    wrong = true + np.radians(_errors(0.3, 9))
+    z = check.preference(true, wrong)
+    n = int(check.track.max()) + 1  # the tracks seen from 3+ positions
+    assert z > 0.8 * np.sqrt(n)
+    assert check.preference(wrong, true) == pytest.approx(-z)
+    assert check.preference(true, true) == 0.0
+    one = rig_scene(errors, frames=1, seed=3)[0]
+    lonely = _HeldOut(
+        one, connected_tracks(one, np.ones(len(one.edges), bool)), one.edges, 10**9, pos
+    )
+    assert np.isnan(lonely.preference(true, wrong))
