@@ -9,7 +9,7 @@ median abs rel <= 0.08; a sigma that predicts the error (median abs rel of the l
 highest sigma quartile). The default keeps motion stereo points (one camera over frames) beside
 the rig's; "rig's points only" drops them from the same matches. Two more extractions: without
 the pairs across time (--no-cross-time), on COLMAP's SIFT (--features colmap), and with
-RootSIFT descriptors on OpenCV's (--set sift.root=true).
+OpenCV's plain SIFT descriptors instead of the default RootSIFT (--set sift.root=false).
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ ROWS = [
     ("ours (default)", "overlap", TRIANGULATE["default"]),
     ("ours, --no-cross-time", "no_cross", TRIANGULATE["default"]),
     ("ours, --features colmap", "colmap_sift", TRIANGULATE["default"]),
-    ("ours, --set sift.root=true", "root_sift", TRIANGULATE["default"]),
+    ("ours, --set sift.root=false", "plain_sift", TRIANGULATE["default"]),
     (
         "ours, motion sigma/z <= 0.05",
         "overlap",
@@ -84,7 +84,7 @@ EXTRACTIONS = {  # what the rows' matches come from
     "colmap_sift": dataclasses.replace(
         overlap, sift=dataclasses.replace(overlap.sift, backend="colmap")
     ),
-    "root_sift": dataclasses.replace(overlap, sift=dataclasses.replace(overlap.sift, root=True)),
+    "plain_sift": dataclasses.replace(overlap, sift=dataclasses.replace(overlap.sift, root=False)),
 }
 
 

@@ -48,7 +48,8 @@ class SiftConfig:
             (features.mask_crops).
         root: RootSIFT descriptors for the opencv backend (the square root of the
             L1-normalised descriptor, whose Euclidean distances are Hellinger distances of the
-            original; Arandjelovic and Zisserman 2012); COLMAP's SIFT always gives them.
+            original; Arandjelovic and Zisserman 2012); COLMAP's SIFT always gives them. False
+            gives OpenCV's plain descriptors (the paper preset).
     """
 
     backend: str = "opencv"
@@ -58,7 +59,7 @@ class SiftConfig:
     precise_upscale: bool = True
     scale: float = 1.0
     crops: bool = True
-    root: bool = False
+    root: bool = True
 
     def __post_init__(self):
         if self.backend not in ("opencv", "colmap"):
