@@ -22,7 +22,8 @@ small rotation, in a robust bundle adjustment in which
 Why not pycolmap's bundle adjuster (measured side by side on the same correspondences,
 benchmarks/bench_calibration_ba.py): `refine_sensor_from_rig` refines rotation and translation
 together, and a fixed metric baseline is not expressible there. Over 4 frames it recovers the
-rotations as well as this solver (0.012-0.015 against 0.008-0.015 degrees), 1.2-2.6x faster,
+rotations better than this solver (0.012-0.015 against 0.022-0.027 degrees: this one holds the
+direction those rigs barely measure unless held-out tracks confirm the move), 1.2-2.6x faster,
 but moves the camera centres by 2-6 mm, a 0.2-0.6% error of a 1 m baseline, i.e. of the
 metric scale; with one frame the translations are unconstrained (its linear solver fails and
 the centres move by metres).
@@ -858,18 +859,24 @@ def _refine_tracks(
     lut = np.full(len(pts.X) + 1, -1)
     lut[ids] = np.arange(len(ids))
     problem = _TrackProblem(g, np.where(track >= 0, lut[track], -1), rotvec)
-    full, nfev = _adjust(problem, rotvec, np.eye(3 * C), cfg)
-    info = {"tracks": int(len(ids)), "evaluations": nfev}
+    # A camera no such track sees keeps the fit's correction: the adjustment has nothing of
+    # its own to say of it (free, the weak prior alone would pull it back to the given one).
+    free = np.repeat(np.bincount(problem.cam, minlength=C) > 0, 3)
+    own = np.eye(3 * C)[:, free]
+    full, nfev = _adjust(problem, rotvec, own, cfg)
+    info = {"tracks": int(len(ids)), "evaluations": nfev, "cameras": int(free.sum() // 3)}
     basis, std, _ = directions
-    sampson = (basis / std**2) @ basis.T
-    sigma, axes = _joint_directions(sampson + problem.information(rotvec, cfg.loss_scales[-1]))
+    joint = (basis / std**2) @ basis.T + problem.information(rotvec, cfg.loss_scales[-1])
+    sigma, axes = _joint_directions(joint[np.ix_(free, free)])
     weak = np.degrees(sigma) > cfg.observable_deg
     info["weak_sigma_deg"] = [float(v) for v in np.degrees(sigma[weak])]
     if not weak.any():
         return full, info
-    held, nfev = _adjust(problem, rotvec, axes[:, ~weak], cfg)
+    held, nfev = _adjust(problem, rotvec, own @ axes[:, ~weak], cfg)
     info["evaluations"] += nfev
-    info["weak_move_deg"] = [float(v) for v in np.degrees(axes[:, weak].T @ (full - held).ravel())]
+    info["weak_move_deg"] = [
+        float(v) for v in np.degrees(axes[:, weak].T @ (full - held).ravel()[free])
+    ]
     z = check.preference(full, held)
     info["weak_preferred_z"] = _num(z)
     from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import

@@ -310,3 +310,24 @@ def test_the_held_out_preference_is_a_sign_test_of_the_tracks_errors():
         one, connected_tracks(one, np.ones(len(one.edges), bool)), one.edges, 10**9, pos
     )
     assert np.isnan(lonely.preference(true, wrong))
+
+
+def test_a_camera_no_multi_view_track_sees_keeps_the_fits_correction():
+    """The track adjustment refines the cameras its tracks see; one they do not see (here:
+    camera 5's observations taken out of every track) keeps the Sampson fit's correction
+    exactly, rather than the weak prior pulling it back to the given calibration."""
+    from sfm_pseudo.calibrate import _fit, _HeldOut, _refine_tracks
+    from sfm_pseudo.calibration_evidence import positions
+
+    g, m, truth = rig_scene(_errors(0.5, 5), frames=4, seed=5, outliers=0.0)
+    cfg = CalibrateConfig()
+    track = connected_tracks(g, np.ones(len(g.edges), bool))
+    pos = positions(g, tolerance=0.05)
+    x, _, directions = _fit(g, g.edges, cfg)
+    check = _HeldOut(g, track, g.edges[:0], cfg.min_edges, pos)
+    unseen = np.where(g.camera[g.image] == 5, -1, track)
+    out, info = _refine_tracks(g, unseen, x, cfg, np.random.default_rng(0), pos, directions, check)
+    assert info["cameras"] == 5
+    np.testing.assert_array_equal(out[5], x[5])
+    assert np.degrees(np.linalg.norm(x[5])) > 0.3  # a correction to keep, not the given one
+    assert np.degrees(np.abs(out[:5] - x[:5]).max()) > 1e-3  # the others were refined
