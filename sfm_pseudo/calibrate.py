@@ -290,6 +290,11 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
             f"{_why(bound, gained, significant, before, after, decision, cfg)}; "
             "the given calibration is kept"
         )
+    for c in fit_info.get("tracks", {}).get("unseen_cameras", []):
+        warnings.append(
+            f"{m.ring[c]}: no track seen from three positions or more reaches it, so no check "
+            "sees its depth: its correction is not applied"
+        )
     weak = fit_info.get("unobserved_sigma_deg", [])
     if fit_info.get("spatial_only") and weak and check.sees_depth:
         spread = f"{min(weak):.2f}" + (f"-{max(weak):.2f}" if max(weak) > min(weak) + 0.005 else "")
@@ -859,12 +864,18 @@ def _refine_tracks(
     lut = np.full(len(pts.X) + 1, -1)
     lut[ids] = np.arange(len(ids))
     problem = _TrackProblem(g, np.where(track >= 0, lut[track], -1), rotvec)
-    # A camera no such track sees keeps the fit's correction: the adjustment has nothing of
-    # its own to say of it (free, the weak prior alone would pull it back to the given one).
-    free = np.repeat(np.bincount(problem.cam, minlength=C) > 0, 3)
+    # The adjustment moves the cameras its tracks see. One they do not see is seen by no
+    # held-out track either: no check sees its depth, so it keeps the given calibration.
+    seen = np.bincount(problem.cam, minlength=C) > 0
+    free = np.repeat(seen, 3)
     own = np.eye(3 * C)[:, free]
+    rotvec = np.where(seen[:, None], rotvec, 0.0)
     full, nfev = _adjust(problem, rotvec, own, cfg)
-    info = {"tracks": int(len(ids)), "evaluations": nfev, "cameras": int(free.sum() // 3)}
+    info = {
+        "tracks": int(len(ids)),
+        "evaluations": nfev,
+        "unseen_cameras": [int(c) for c in np.flatnonzero(~seen)],
+    }
     basis, std, _ = directions
     joint = (basis / std**2) @ basis.T + problem.information(rotvec, cfg.loss_scales[-1])
     sigma, axes = _joint_directions(joint[np.ix_(free, free)])

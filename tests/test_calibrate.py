@@ -312,10 +312,11 @@ def test_the_held_out_preference_is_a_sign_test_of_the_tracks_errors():
     assert np.isnan(lonely.preference(true, wrong))
 
 
-def test_a_camera_no_multi_view_track_sees_keeps_the_fits_correction():
-    """The track adjustment refines the cameras its tracks see; one they do not see (here:
-    camera 5's observations taken out of every track) keeps the Sampson fit's correction
-    exactly, rather than the weak prior pulling it back to the given calibration."""
+def test_a_camera_no_multi_view_track_sees_keeps_the_given_calibration():
+    """The track adjustment refines the cameras its tracks see. One they do not see (here:
+    camera 5's observations taken out of every track) is seen by no held-out track either, so
+    no check sees its depth: it keeps the given calibration, whatever the Sampson fit said, and
+    the others are refined all the same."""
     from sfm_pseudo.calibrate import _fit, _HeldOut, _refine_tracks
     from sfm_pseudo.calibration_evidence import positions
 
@@ -327,7 +328,7 @@ def test_a_camera_no_multi_view_track_sees_keeps_the_fits_correction():
     check = _HeldOut(g, track, g.edges[:0], cfg.min_edges, pos)
     unseen = np.where(g.camera[g.image] == 5, -1, track)
     out, info = _refine_tracks(g, unseen, x, cfg, np.random.default_rng(0), pos, directions, check)
-    assert info["cameras"] == 5
-    np.testing.assert_array_equal(out[5], x[5])
-    assert np.degrees(np.linalg.norm(x[5])) > 0.3  # a correction to keep, not the given one
+    assert info["unseen_cameras"] == [5]
+    assert np.degrees(np.linalg.norm(x[5])) > 0.3  # the fit did correct it
+    np.testing.assert_array_equal(out[5], 0.0)
     assert np.degrees(np.abs(out[:5] - x[:5]).max()) > 1e-3  # the others were refined
