@@ -290,10 +290,11 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
             f"{_why(bound, gained, significant, before, after, decision, cfg)}; "
             "the given calibration is kept"
         )
-    for c in fit_info.get("tracks", {}).get("unseen_cameras", []):
+    unseen = fit_info.get("tracks", {})
+    for c, deg in zip(unseen.get("unseen_cameras", []), unseen.get("unseen_fit_deg", [])):
         warnings.append(
             f"{m.ring[c]}: no track seen from three positions or more reaches it, so no check "
-            "sees its depth: its correction is not applied"
+            f"sees its depth: its fitted correction ({deg:.2f} deg) is not applied"
         )
     weak = fit_info.get("unobserved_sigma_deg", [])
     if fit_info.get("spatial_only") and weak and check.sees_depth:
@@ -869,13 +870,15 @@ def _refine_tracks(
     seen = np.bincount(problem.cam, minlength=C) > 0
     free = np.repeat(seen, 3)
     own = np.eye(3 * C)[:, free]
-    rotvec = np.where(seen[:, None], rotvec, 0.0)
-    full, nfev = _adjust(problem, rotvec, own, cfg)
     info = {
         "tracks": int(len(ids)),
-        "evaluations": nfev,
         "unseen_cameras": [int(c) for c in np.flatnonzero(~seen)],
+        "unseen_fit_deg": [
+            float(np.degrees(np.linalg.norm(rotvec[c]))) for c in np.flatnonzero(~seen)
+        ],
     }
+    rotvec = np.where(seen[:, None], rotvec, 0.0)
+    full, info["evaluations"] = _adjust(problem, rotvec, own, cfg)
     basis, std, _ = directions
     joint = (basis / std**2) @ basis.T + problem.information(rotvec, cfg.loss_scales[-1])
     sigma, axes = _joint_directions(joint[np.ix_(free, free)])

@@ -329,6 +329,7 @@ def test_a_camera_no_multi_view_track_sees_keeps_the_given_calibration():
     unseen = np.where(g.camera[g.image] == 5, -1, track)
     out, info = _refine_tracks(g, unseen, x, cfg, np.random.default_rng(0), pos, directions, check)
     assert info["unseen_cameras"] == [5]
-    assert np.degrees(np.linalg.norm(x[5])) > 0.3  # the fit did correct it
+    assert info["unseen_fit_deg"][0] == pytest.approx(np.degrees(np.linalg.norm(x[5])))
+    assert info["unseen_fit_deg"][0] > 0.3  # the fit did correct it
     np.testing.assert_array_equal(out[5], 0.0)
     assert np.degrees(np.abs(out[:5] - x[:5]).max()) > 1e-3  # the others were refined
