@@ -290,8 +290,8 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
             f"{_why(bound, gained, significant, before, after, decision, cfg)}; "
             "the given calibration is kept"
         )
-    unseen = fit_info.get("tracks", {})
-    for c, deg in zip(unseen.get("unseen_cameras", []), unseen.get("unseen_fit_deg", [])):
+    refined = fit_info.get("tracks", {})
+    for c, deg in zip(refined.get("unseen_cameras", []), refined.get("unseen_fit_deg", [])):
         warnings.append(
             f"{m.ring[c]}: no track seen from three positions or more reaches it, so no check "
             f"sees its depth: its fitted correction ({deg:.2f} deg) is not applied"
@@ -852,6 +852,8 @@ def _refine_tracks(
     rolling shutter): on DDAD it turned 0.4 degrees a camera into 1.4, one common turn, at the
     same held-out spread. Such directions keep the adjustment's move only when the held-out
     tracks prefer it (a sign test at `chi2_quantile`); otherwise they stay at the fit."""
+    from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
+
     C = rotvec.shape[0]
     pts = triangulate_tracks(g, track, _poses(g, rotvec))
     good = (distinct_positions(g, track, pos) >= 3) & (pts.angle >= 1.0) & (pts.cameras >= 2)
@@ -881,7 +883,8 @@ def _refine_tracks(
     full, info["evaluations"] = _adjust(problem, rotvec, own, cfg)
     basis, std, _ = directions
     joint = (basis / std**2) @ basis.T + problem.information(rotvec, cfg.loss_scales[-1])
-    sigma, axes = _joint_directions(joint[np.ix_(free, free)])
+    value, axes = np.linalg.eigh(joint[np.ix_(free, free)])
+    sigma = 1.0 / np.sqrt(np.maximum(value, 1e-30))  # rad, along each principal direction
     weak = np.degrees(sigma) > cfg.observable_deg
     info["weak_sigma_deg"] = [float(v) for v in np.degrees(sigma[weak])]
     if not weak.any():
@@ -893,8 +896,6 @@ def _refine_tracks(
     ]
     z = check.preference(full, held)
     info["weak_preferred_z"] = _num(z)
-    from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
-
     keep = bool(np.isfinite(z) and z > ndtri(cfg.chi2_quantile))
     info["weak_part"] = "adjusted" if keep else "held at the fit"
     return (full if keep else held), info
@@ -928,12 +929,6 @@ def _adjust(
         xtol=1e-8,
     )
     return np.clip(x0.ravel() + basis @ sol.x, -lim, lim).reshape(C, 3), int(sol.nfev)
-
-
-def _joint_directions(information: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(1-sigma (3C,) rad, principal directions (3C, 3C)) of an information matrix."""
-    value, axes = np.linalg.eigh(information)
-    return 1.0 / np.sqrt(np.maximum(value, 1e-30)), axes
 
 
 def _pair_health(
