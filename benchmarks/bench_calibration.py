@@ -114,7 +114,9 @@ def rotation_errors(manifest: Path, out: Path) -> dict[str, list]:
     """Rotation errors per camera, degrees, against the truth: `abs_err_deg` and `free_err_deg`
     (gauge-free: after the best common rotation of the rig) of calibration.json's
     T_rig_from_cam; `common_err_deg`, that common rotation as a rotation vector in the rig
-    frame (roll about x forward, pitch about y left, yaw about z up); and
+    frame (roll about x forward, pitch about y left, yaw about z up); `abs_err_but_roll_deg`,
+    the absolute error once the common roll is taken out (the direction a straight drive
+    does not measure and no depth depends on: colmap_rig.md); and
     `candidate_free_err_deg`, the gauge-free error of its correction `rotvec` applied to the
     given calibration whether or not the no-harm rule applied it."""
     m = load_manifest(manifest, check_images=False)
@@ -124,16 +126,20 @@ def rotation_errors(manifest: Path, out: Path) -> dict[str, list]:
     applied = [np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring]
     R = rotation_matrices(np.array([doc["cameras"][n]["rotvec"] for n in m.ring]))
     candidate = [m.cameras[n].rig_from_cam[:3, :3] @ R[c] for c, n in enumerate(m.ring)]
-    absolute, free, common = _errors(true, applied)
+    absolute, free, common = rotation_error_parts(true, applied)
+    roll = Rotation.from_rotvec([np.radians(common[0]), 0.0, 0.0]).as_matrix()
     return {
         "abs_err_deg": absolute.tolist(),
+        "abs_err_but_roll_deg": rotation_error_parts(true, [roll.T @ e for e in applied])[
+            0
+        ].tolist(),
         "free_err_deg": free.tolist(),
         "common_err_deg": common.tolist(),
-        "candidate_free_err_deg": _errors(true, candidate)[1].tolist(),
+        "candidate_free_err_deg": rotation_error_parts(true, candidate)[1].tolist(),
     }
 
 
-def _errors(true: list, est: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def rotation_error_parts(true: list, est: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(absolute (C,), gauge-free (C,), the common error's rotation vector (3,)), degrees."""
     absolute = np.array(
         [np.degrees(Rotation.from_matrix(t.T @ e).magnitude()) for t, e in zip(true, est)]
@@ -331,6 +337,12 @@ def targets(rows: list[dict]) -> str:
         mis4,
         lambda r: max(r["abs_err_deg"]) <= 0.03,
         lambda r: max(r["abs_err_deg"]),
+    )
+    line(
+        "four frames, 0.3 deg: the same, the common roll about the direction of travel taken out",
+        [r for r in mis4 if "abs_err_but_roll_deg" in r],
+        lambda r: max(r["abs_err_but_roll_deg"]) <= 0.03,
+        lambda r: max(r["abs_err_but_roll_deg"]),
     )
     if mis4 and all("common_err_deg" in r for r in mis4):
         # A straight drive's temporal pairs see no turn about the direction of travel; only the

@@ -13,12 +13,18 @@ points only (--no-motion), and the default on COLMAP's own SIFT (--features colm
 where COLMAP's rig pairs and our own true matches are lost in our stages (detection,
 matching, the gates and track rules), and the motion stereo bound swept for both SIFTs.
 
+The rotations: each camera's error against the truth, absolute and after the best common
+rotation of the rig, ours and COLMAP's; and what a common error costs the depth, on the clean
+scene with its whole rig turned by 0.3 degrees about each of its axes (--no-calibrate, and the
+default that calibrates it).
+
     .venv/bin/python benchmarks/bench_colmap_rig.py [--seeds 1 2 3] [--markdown FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import tempfile
@@ -29,12 +35,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
+from bench_calibration import rotation_error_parts, rotation_errors  # noqa: E402
 
 from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
 from sfm_pseudo.config import ExtractConfig, SiftConfig, TriangulateConfig  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
-from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic  # noqa: E402
+from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic, read_truth  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
 
 
@@ -107,6 +114,61 @@ def colmap_rig_ba(manifest: Path, work: Path) -> dict:
     result = pycolmap.triangulate_points(rec, db, root, work / "sparse", options=options)
     seconds = time.perf_counter() - t0
     return {**_score_colmap(result, m, root), "seconds": seconds}
+
+
+def colmap_rotations(sparse: Path, manifest: Path) -> list[np.ndarray]:
+    """COLMAP's refined rig as our T_rig_from_cam rotations (3, 3) in ring order. Its rig frame
+    is the reference camera (the ring's first), whose stated calibration it keeps."""
+    import pycolmap
+
+    m = load_manifest(manifest, check_images=False)
+    rec = pycolmap.Reconstruction(str(sparse))
+    rig = next(iter(rec.rigs.values()))
+    camera_of = {
+        fr.images[c].relative_to(m.image_root).as_posix(): c for fr in m.frames for c in m.ring
+    }
+    camera_id = {camera_of[im.name]: im.camera_id for im in rec.images.values()}
+    rig_from_ref = m.cameras[m.ring[0]].rig_from_cam[:3, :3]
+    out = [rig_from_ref]
+    for c in m.ring[1:]:
+        sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id[c])
+        out.append(rig_from_ref @ rig.sensor_from_rig(sensor).rotation.matrix().T)
+    return out
+
+
+def truth_rotations(manifest: Path) -> list[np.ndarray]:
+    m = load_manifest(manifest, check_images=False)
+    truth = read_truth(manifest)["T_rig_from_cam"]
+    return [np.array(truth[c])[:3, :3] for c in m.ring]
+
+
+def rotation_row(label: str, absolute, free, common) -> str:
+    """A table line: absolute and gauge-free errors (max, mean) and the common error, deg."""
+    return (
+        f"| {label} | {np.max(absolute):.4f}, {np.mean(absolute):.4f} | "
+        f"{np.max(free):.4f}, {np.mean(free):.4f} | "
+        + ", ".join(f"{v:+.4f}" for v in common)
+        + " |"
+    )
+
+
+AXES = ("roll", "pitch", "yaw")  # about the rig's x (forward), y (left), z (up)
+
+
+def turned(manifest: Path, axis: int, degrees: float) -> Path:
+    """The manifest with its whole rig turned by `degrees` about one rig axis (every camera
+    about its own centre: T_rig_from_cam = [Q R | t]), written beside it."""
+    from scipy.spatial.transform import Rotation
+
+    doc = json.loads(manifest.read_text())
+    Q = Rotation.from_rotvec(np.radians(degrees) * np.eye(3)[axis]).as_matrix()
+    for cam in doc["cameras"].values():
+        T = np.array(cam["T_rig_from_cam"])
+        T[:3, :3] = Q @ T[:3, :3]
+        cam["T_rig_from_cam"] = T.tolist()
+    path = manifest.with_name(f"manifest_{AXES[axis]}.json")
+    path.write_text(json.dumps(doc))
+    return path
 
 
 # Ours: (motion stereo, SIFT backend, label); the clean reference is the first two's (by motion).
@@ -309,19 +371,20 @@ def ours(
     motion: bool = True,
     cap: float | None = None,
     features: str = "opencv",
+    calibrate: bool = True,
 ) -> dict:
     """Our default (motion=False: the rig's points only, without motion stereo; cap: another
-    motion_max_rel_sigma; features: the SIFT backend), scored as COLMAP is: observations (a
-    pseudo point of an image), 3D points (a track) and the observations' median abs rel against
-    the rendered depth at their pixel. Matches and calibration already in `out` for the same
-    config are reused."""
+    motion_max_rel_sigma; features: the SIFT backend; calibrate=False: --no-calibrate), scored
+    as COLMAP is: observations (a pseudo point of an image), 3D points (a track) and the
+    observations' median abs rel against the rendered depth at their pixel. Matches and
+    calibration already in `out` for the same config are reused."""
     import h5py
 
     from sfm_pseudo.cache import pseudo_depth_path
 
     t0 = time.perf_counter()
     extract_matches(manifest, out, ExtractConfig(sift=SiftConfig(backend=features), motion=motion))
-    tri = TriangulateConfig(motion_points=motion)
+    tri = TriangulateConfig(motion_points=motion, calibrate=calibrate)
     triangulate(manifest, out, tri if cap is None else replace(tri, motion_max_rel_sigma=cap))
     seconds = time.perf_counter() - t0
     m = load_manifest(manifest, check_images=False)
@@ -418,6 +481,11 @@ def main() -> None:
             "points |",
             "|---|---|---|---|---|",
         ]
+        rotations = [
+            "| draw, method | absolute error, max, mean deg | gauge-free, max, mean | the "
+            "common error: roll, pitch, yaw deg |",
+            "|---|---|---|---|",
+        ]
         kinds = [
             "| draw, method | " + " | ".join(f"{k}: observations @ error" for k in KINDS) + " |",
             "|---|---|---|---|",
@@ -440,6 +508,20 @@ def main() -> None:
                 lines.append(row(f"0.3 deg, seed {seed}, ours {name}", a, b, refs[motion]))
                 kinds.append(kinds_row(f"seed {seed}, ours {name}", a))
             kinds.append(kinds_row(f"seed {seed}, COLMAP", b))
+            true = truth_rotations(scene)
+            e = rotation_errors(scene, tmp / f"m{seed}_out1opencv")
+            rotations.append(
+                rotation_row(
+                    f"seed {seed}, ours default",
+                    e["abs_err_deg"],
+                    e["free_err_deg"],
+                    e["common_err_deg"],
+                )
+            )
+            colmap = colmap_rotations(tmp / f"m{seed}_colmap" / "sparse", scene)
+            rotations.append(
+                rotation_row(f"seed {seed}, COLMAP", *rotation_error_parts(true, colmap))
+            )
             for kind, (n_true, *after) in true_matches_in_ours(
                 scene, clean, tmp / f"m{seed}_out1opencv"
             ).items():
@@ -466,7 +548,41 @@ def main() -> None:
                         f"{a['observations'] / b['observations']:.2f} | "
                         f"{a['median_abs_rel'] / b['median_abs_rel']:.2f} |"
                     )
+        common = [
+            "| the clean rig turned by 0.3 deg about | --no-calibrate: observations @ median abs "
+            "rel | error / clean | default | error / clean | the default's absolute rotation "
+            "error, max deg |",
+            "|---|---|---|---|---|---|",
+        ]
+        ref = refs[1]
+        for axis, name in enumerate(AXES):
+            manifest = turned(clean, axis, 0.3)
+            given = ours(manifest, tmp / f"turned_{name}_given", calibrate=False)
+            shutil.copytree(  # the same matches
+                tmp / f"turned_{name}_given",
+                tmp / f"turned_{name}",
+                ignore=shutil.ignore_patterns("pseudo_depth.h5"),
+            )
+            fixed = ours(manifest, tmp / f"turned_{name}")
+            e = rotation_errors(manifest, tmp / f"turned_{name}")
+            common.append(
+                f"| {name} | {given['observations']:,} @ {given['median_abs_rel']:.5f} | "
+                f"{given['median_abs_rel'] / ref['median_abs_rel']:.2f} | "
+                f"{fixed['observations']:,} @ {fixed['median_abs_rel']:.5f} | "
+                f"{fixed['median_abs_rel'] / ref['median_abs_rel']:.2f} | "
+                f"{max(e['abs_err_deg']):.4f} |"
+            )
+            print(common[-1], flush=True)
         print("\n" + "\n".join(lines))
+        print("\nThe rotations against the truth (gauge-free: after the best common rotation of")
+        print("the rig; COLMAP's reference camera, the first, is held at its stated, here exact,")
+        print("calibration):\n")
+        print("\n".join(rotations))
+        print(
+            "\nWhat a common error costs the depth (the clean rig: "
+            f"{ref['observations']:,} @ {ref['median_abs_rel']:.5f}):\n"
+        )
+        print("\n".join(common))
         print("\nBy what sees a point (rig: two cameras at one time; cross-time: two cameras at")
         print("different times only; one camera: over frames, motion stereo):\n")
         print("\n".join(kinds))

@@ -262,7 +262,9 @@ class CalibrateConfig:
         min_gain: applied only if it lowers the held-out residual spread by this fraction.
         max_edges: matches in the fit (a random subset beyond that).
         min_edges: fewer matches: no correction.
-        max_tracks: multi-view tracks in the reprojection refinement.
+        max_tracks: multi-view tracks in the reprojection refinement (a random subset beyond
+            that; a subset of 1000 left 15-25% more relative rotation error on the rendered
+            4-frame rings, benchmarks/results/colmap_rig.md).
         observable_deg: correct the directions the scene measures to this 1-sigma, degrees...
         significance: ...and, with one frame, the others whose fitted change exceeds this
             many sigma.
@@ -286,7 +288,7 @@ class CalibrateConfig:
     min_gain: float = 0.1
     max_edges: int = 20000
     min_edges: int = 50
-    max_tracks: int = 1000
+    max_tracks: int = 20000
     observable_deg: float = 0.05
     significance: float = 3.0
     min_pair_matches: int = 15
