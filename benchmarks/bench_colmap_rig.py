@@ -137,6 +137,7 @@ def colmap_rotations(sparse: Path, manifest: Path) -> list[np.ndarray]:
 
 
 def truth_rotations(manifest: Path) -> list[np.ndarray]:
+    """The rendered rig's true T_rig_from_cam rotations (3, 3) in ring order."""
     m = load_manifest(manifest, check_images=False)
     truth = read_truth(manifest)["T_rig_from_cam"]
     return [np.array(truth[c])[:3, :3] for c in m.ring]

@@ -263,8 +263,8 @@ class CalibrateConfig:
         max_edges: matches in the fit (a random subset beyond that).
         min_edges: fewer matches: no correction.
         max_tracks: multi-view tracks in the reprojection refinement (a random subset beyond
-            that; a subset of 1000 left 15-25% more relative rotation error on the rendered
-            4-frame rings, benchmarks/results/colmap_rig.md).
+            that; a subset of 1000 left 17-24% more relative rotation error on the rendered
+            4-frame rings, benchmarks/results/calibration.md).
         observable_deg: correct the directions the scene measures to this 1-sigma, degrees...
         significance: ...and, with one frame, the others whose fitted change exceeds this
             many sigma.
