@@ -120,23 +120,27 @@ def rotation_errors(manifest: Path, out: Path) -> dict[str, list]:
     `candidate_free_err_deg`, the gauge-free error of its correction `rotvec` applied to the
     given calibration whether or not the no-harm rule applied it."""
     m = load_manifest(manifest, check_images=False)
-    truth = read_truth(manifest)["T_rig_from_cam"]
     doc = json.loads(calibration_path(out, m.scene).read_text())
-    true = [np.array(truth[n])[:3, :3] for n in m.ring]
+    true = true_rotations(manifest)
     applied = [np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring]
     R = rotation_matrices(np.array([doc["cameras"][n]["rotvec"] for n in m.ring]))
     candidate = [m.cameras[n].rig_from_cam[:3, :3] @ R[c] for c, n in enumerate(m.ring)]
     absolute, free, common = rotation_error_parts(true, applied)
     roll = Rotation.from_rotvec([np.radians(common[0]), 0.0, 0.0]).as_matrix()
+    but_roll = rotation_error_parts(true, [roll.T @ e for e in applied])[0]
     return {
         "abs_err_deg": absolute.tolist(),
-        "abs_err_but_roll_deg": rotation_error_parts(true, [roll.T @ e for e in applied])[
-            0
-        ].tolist(),
+        "abs_err_but_roll_deg": but_roll.tolist(),
         "free_err_deg": free.tolist(),
         "common_err_deg": common.tolist(),
         "candidate_free_err_deg": rotation_error_parts(true, candidate)[1].tolist(),
     }
+
+
+def true_rotations(manifest: Path) -> list[np.ndarray]:
+    """The rendered rig's true T_rig_from_cam rotations (3, 3) in ring order."""
+    truth = read_truth(manifest)["T_rig_from_cam"]
+    return [np.array(truth[n])[:3, :3] for n in load_manifest(manifest, check_images=False).ring]
 
 
 def rotation_error_parts(true: list, est: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

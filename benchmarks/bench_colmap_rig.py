@@ -35,13 +35,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
-from bench_calibration import rotation_error_parts, rotation_errors  # noqa: E402
+from bench_calibration import rotation_error_parts, rotation_errors, true_rotations  # noqa: E402
 
 from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
 from sfm_pseudo.config import ExtractConfig, SiftConfig, TriangulateConfig  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
-from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic, read_truth  # noqa: E402
+from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
 
 
@@ -134,13 +134,6 @@ def colmap_rotations(sparse: Path, manifest: Path) -> list[np.ndarray]:
         sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id[c])
         out.append(rig_from_ref @ rig.sensor_from_rig(sensor).rotation.matrix().T)
     return out
-
-
-def truth_rotations(manifest: Path) -> list[np.ndarray]:
-    """The rendered rig's true T_rig_from_cam rotations (3, 3) in ring order."""
-    m = load_manifest(manifest, check_images=False)
-    truth = read_truth(manifest)["T_rig_from_cam"]
-    return [np.array(truth[c])[:3, :3] for c in m.ring]
 
 
 def rotation_row(label: str, absolute, free, common) -> str:
@@ -509,7 +502,7 @@ def main() -> None:
                 lines.append(row(f"0.3 deg, seed {seed}, ours {name}", a, b, refs[motion]))
                 kinds.append(kinds_row(f"seed {seed}, ours {name}", a))
             kinds.append(kinds_row(f"seed {seed}, COLMAP", b))
-            true = truth_rotations(scene)
+            true = true_rotations(scene)
             e = rotation_errors(scene, tmp / f"m{seed}_out1opencv")
             rotations.append(
                 rotation_row(
