@@ -28,9 +28,10 @@ but moves the camera centres by 2-6 mm, a 0.2-0.6% error of a 1 m baseline, i.e.
 metric scale; with one frame the translations are unconstrained (its linear solver fails and
 the centres move by metres).
 
-The correction is checked on tracks held out of the fit: it is applied only when it lowers
-their residual spread by `min_gain` (10%); otherwise the scene keeps the given calibration and
-the file says so.
+The correction is checked on tracks held out of the fit: it is applied only when they prefer it
+to the given calibration, by a paired sign test at `chi2_quantile` (more of them reproject
+better than noise would make); otherwise the scene keeps the given calibration and the file
+says so.
 
 Output OUT/<scene>/calibration.json (`sfm-pseudo/calibration@1`): per camera the rotation
 (rotvec, radians, camera frame: T_rig_from_cam' = T_rig_from_cam [R | 0]) and its angle in
@@ -208,11 +209,15 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
 
     The no-harm rule: a correction is applied only when a check that sees depth confirms it.
     With held-out tracks seen from three positions or more (a moving rig over several frames),
-    their reprojection must drop by `min_gain`. Without them (one frame, a two-camera rig, a car
+    more of them must reproject better under it than under the given calibration than noise
+    explains (a sign test at `chi2_quantile`). Without them (one frame, a two-camera rig, a car
     standing still) only the depth-neutral part of the correction may be applied, and only when
     re-triangulating the held-out matches shows each ring pair's depths within
-    `neutral_tolerance` noise sigma of where they were. Either way the correction must be
+    `neutral_tolerance` noise sigma of where they were, and the held-out matches' Sampson
+    errors prefer it by the same sign test. Either way the correction must be
     significant against the matching noise (`chi2_quantile`) and inside its bound."""
+    from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
+
     C = len(m.ring)
     keep = (
         np.ones(len(g.edges), bool)
@@ -271,8 +276,14 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         max(np.degrees(np.linalg.norm(x, axis=1)).max(initial=0) for x in (fitted, rotvec))
         >= 0.999 * cfg.max_rotation_deg
     )
-    # Noise alone moves the held-out spread by a few percent (pure mismatches: up to 7%).
-    gained = bool(np.isfinite(after) and after <= (1 - cfg.min_gain) * before)
+    # A paired sign test, not a drop of the spread: the spread of a scene's residuals is
+    # diluted by its matching noise, so a fixed relative gain refuses real corrections as the
+    # noise grows (a whole rig turned 0.3 deg in pitch at 0.3 px: 8-10%), where each held-out
+    # track still sees the difference.
+    preferred = check.preference(rotvec, identity) if enough else float("nan")
+    decision["held_out_z"] = _num(preferred)
+    decision["held_out_z_threshold"] = float(ndtri(cfg.chi2_quantile))
+    gained = bool(np.isfinite(preferred) and preferred > decision["held_out_z_threshold"])
     significant = _significant(fitted, directions, cfg, decision)
     applied = bool(
         enough
@@ -441,8 +452,9 @@ def _why(bound, gained, significant, before, after, decision, cfg) -> str:
         )
     )
     return (
-        f"{what}held-out residual spread {after:.3f} px is not {cfg.min_gain:.0%} below "
-        f"{before:.3f} px"
+        f"{what}the held-out {'tracks' if decision['sees_depth'] else 'matches'} do not prefer it "
+        f"(sign test z = {decision['held_out_z'] or 0.0:.1f}, needs "
+        f"{decision['held_out_z_threshold']:.2f}; residual spread {before:.3f} -> {after:.3f} px)"
     )
 
 
@@ -487,19 +499,20 @@ class _HeldOut:
         return self.spread_of(_poses(self.g, rotvec))
 
     def preference(self, a: np.ndarray, b: np.ndarray) -> float:
-        """Sign test, as a z-score, that correction a reprojects the held-out tracks better
-        than b (each track's RMS error; ties left out). NaN without held-out tracks."""
-        if self.track is None:
-            return float("nan")
-        ea, eb = (self._track_errors(_poses(self.g, x)) for x in (a, b))
+        """Sign test, as a z-score, that correction a fits what was held out better than b:
+        each held-out track's RMS reprojection error or, without such tracks, each held-out
+        spatial match's Sampson error (ties left out). NaN with nothing held out."""
+        ea, eb = (self._errors(_poses(self.g, x)) for x in (a, b))
         both = np.isfinite(ea) & np.isfinite(eb)
         d = ea[both] - eb[both]
         d = d[d != 0]
         if not len(d):
-            return 0.0
+            return 0.0 if both.any() else float("nan")
         return float(((d < 0).sum() - len(d) / 2) / np.sqrt(len(d) / 4))
 
-    def _track_errors(self, poses: np.ndarray) -> np.ndarray:
+    def _errors(self, poses: np.ndarray) -> np.ndarray:
+        if self.track is None:
+            return np.abs(SampsonResiduals(self.g, self.spatial)(poses))
         pts = triangulate_tracks(self.g, self.track, poses)
         e2 = np.where(pts.depth > 0, pts.error**2, np.inf)
         return np.sqrt(np.bincount(pts.track, e2, len(pts.X)) / np.maximum(pts.views, 1))
@@ -894,7 +907,8 @@ def _refine_tracks(
     info["weak_move_deg"] = [
         float(v) for v in np.degrees(axes[:, weak].T @ (full - held).ravel()[free])
     ]
-    z = check.preference(full, held)
+    # only tracks see a weak direction's depth: the matches' Sampson errors are blind to it
+    z = check.preference(full, held) if check.sees_depth else float("nan")
     info["weak_preferred_z"] = _num(z)
     keep = bool(np.isfinite(z) and z > ndtri(cfg.chi2_quantile))
     info["weak_part"] = "adjusted" if keep else "held at the fit"

@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 # that a cache written by the older code is recomputed, not reused.
 EXTRACT_ALGORITHM = 1
 TRIANGULATE_ALGORITHM = 4
-CALIBRATE_ALGORITHM = 9
+CALIBRATE_ALGORITHM = 10
 
 TRIANGULATION_METHODS = ("midpoint", "dlt")  # geometry.TRIANGULATORS holds their functions
 # the largest bound a fit may have (a file could hold any: load_calibration checks it)
@@ -259,7 +259,6 @@ class CalibrateConfig:
             scene does not observe).
         loss_scales: Cauchy scale of each round of the fit, px, coarse to fine.
         holdout: fraction of the tracks kept out of the fit to verify it, in (0, 1).
-        min_gain: applied only if it lowers the held-out residual spread by this fraction.
         max_edges: matches in the fit (a random subset beyond that).
         min_edges: fewer matches: no correction.
         max_tracks: multi-view tracks in the reprojection refinement (a random subset beyond
@@ -274,8 +273,9 @@ class CalibrateConfig:
         neutral_tolerance: ...and that, applied, moves the held-out depths of every ring pair
             by at most this many noise sigmas (the median of each pair's).
         chi2_quantile: the correction must be significant at this level against the matching
-            noise, and a move along a direction the scene barely measures must be preferred
-            by the held-out tracks at this level, in (0, 1).
+            noise and preferred at this level by what was held out (a sign test over the
+            held-out tracks, or matches), and so must a move along a direction the scene
+            barely measures, in (0, 1).
         worse_factor: a pair whose residual spread grows by this factor under the correction
             is flagged and its points dropped, >= 1.
         seed: the random subset of the fit and the held-out split.
@@ -285,7 +285,6 @@ class CalibrateConfig:
     prior_deg: float = 1.0
     loss_scales: tuple[float, ...] = (3.0, 1.0)
     holdout: float = 0.2
-    min_gain: float = 0.1
     max_edges: int = 20000
     min_edges: int = 50
     max_tracks: int = 20000
@@ -305,7 +304,6 @@ class CalibrateConfig:
             "observable_deg": self.observable_deg > 0,
             "significance": self.significance >= 0,
             "holdout": 0 < self.holdout < 1,
-            "min_gain": 0 <= self.min_gain < 1,
             "max_edges": self.max_edges >= self.min_edges > 0,
             "neutral_ratio": 0 <= self.neutral_ratio <= 1,
             "neutral_tolerance": self.neutral_tolerance >= 0,

@@ -195,15 +195,19 @@ def aligned_errors_deg(refined: dict[str, np.ndarray], true: dict[str, np.ndarra
     )
 
 
-def depth_errors(g: SceneGraph, m: Manifest, truth: dict, doc: dict) -> dict[str, float]:
-    """Median abs rel against the true depths of the true spatial matches, triangulated
+def depth_errors(
+    g: SceneGraph, m: Manifest, truth: dict, doc: dict, *, kind: int = SPATIAL
+) -> dict[str, float]:
+    """Median abs rel against the true depths of the true matches of `kind` (SPATIAL: the ring's
+    pairs, which a turn of the whole rig barely moves; TEMPORAL: a camera's frame-to-frame
+    pairs, whose world poses carry such a turn), triangulated
     (calibration_evidence.edge_depths) under the given calibration, under the correction the
     document applies and under the full fitted correction."""
     from sfm_pseudo.calibration_evidence import edge_depths
     from sfm_pseudo.geometry import rotation_matrices
     from sfm_pseudo.tracks import rotate_cameras
 
-    e = g.edges[g.kind == SPATIAL]
+    e = g.edges[g.kind == kind]
     pn = truth["point_of_node"]
     e = e[pn[e[:, 0]] == pn[e[:, 1]]]
     img = g.image[e[:, 0]]

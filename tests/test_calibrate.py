@@ -118,6 +118,48 @@ def test_calibration_recovers_a_known_miscalibration_over_four_frames(magnitude,
     assert doc["held_out"]["spread_after_px"] < doc["held_out"]["spread_before_px"]
 
 
+@pytest.mark.parametrize("axis", [1, 2])
+def test_a_turn_of_the_whole_rig_is_corrected_where_depth_sees_it(axis):
+    """The stated rig turned as a whole by 0.3 degrees in pitch (rig y) or yaw (rig z), at 0.3 px
+    of matching noise. The ring's relative rotations are right, so the held-out residual spread
+    drops only 3-10% (0.467 -> 0.452 px for the yaw): the noise floor dilutes it. The held-out
+    tracks still prefer the correction one by one (sign test z 4-6), so it is applied: every
+    camera recovers its absolute rotation, and the temporal pairs' depths are the true
+    calibration's."""
+    from scipy.spatial.transform import Rotation
+
+    from sfm_pseudo.synthetic import SURROUND, rig_from_cam
+    from sfm_pseudo.tracks import TEMPORAL
+
+    turn = np.zeros(3)
+    turn[axis] = 0.3
+    errors = np.array([rig_from_cam(s)[:3, :3].T @ turn for s in SURROUND])  # camera frames
+    g, m, truth = rig_scene(errors, frames=4, seed=0)
+    doc = solve(g, m, CalibrateConfig())
+    assert (
+        doc["applied"] and doc["decision"]["held_out_z"] > doc["decision"]["held_out_z_threshold"]
+    )
+    spread = doc["held_out"]
+    assert spread["spread_after_px"] > 0.85 * spread["spread_before_px"]  # a 10% rule refuses
+    absolute = [
+        np.degrees(
+            Rotation.from_matrix(truth["T_rig_from_cam"][n][:3, :3].T @ r[:3, :3]).magnitude()
+        )
+        for n, r in _refined(doc).items()
+    ]
+    assert max(absolute) < 0.05
+    true = {
+        "cameras": {
+            n: {"rotvec": list(-np.radians(e)), "fitted_rotvec": [0] * 3}
+            for n, e in zip(m.ring, errors)
+        },
+        "applied": True,
+    }
+    err = depth_errors(g, m, truth, doc, kind=TEMPORAL)
+    assert err["applied"] < err["given"]
+    assert err["applied"] <= 1.01 * depth_errors(g, m, truth, true, kind=TEMPORAL)["applied"]
+
+
 @pytest.mark.parametrize("magnitude,seed", [(0.3, 4), (1.0, 5)])
 def test_one_frame_applies_only_the_depth_neutral_part(magnitude, seed):
     """One frame has no check that sees depth: the part of the correction that turns matches
@@ -289,7 +331,8 @@ def test_a_model_error_does_not_walk_a_weakly_measured_direction(monkeypatch):
 def test_the_held_out_preference_is_a_sign_test_of_the_tracks_errors():
     """The true correction against a 0.3-degree wrong one: nearly every held-out track prefers
     it (z near sqrt(n), n the tracks seen from three positions); a correction against itself is
-    no preference; without multi-view tracks there is nothing to test."""
+    no preference; without multi-view tracks the held-out matches' Sampson errors are tested
+    the same way, and nearly every one of them prefers the true correction too."""
     from sfm_pseudo.calibrate import _HeldOut
     from sfm_pseudo.calibration_evidence import positions
 
@@ -309,7 +352,12 @@ def test_the_held_out_preference_is_a_sign_test_of_the_tracks_errors():
     lonely = _HeldOut(
         one, connected_tracks(one, np.ones(len(one.edges), bool)), one.edges, 10**9, pos
     )
-    assert np.isnan(lonely.preference(true, wrong))
+    assert not lonely.sees_depth
+    inliers = rig_scene(errors, frames=1, seed=3, outliers=0.0)[0]
+    clean = _HeldOut(inliers, np.full(len(inliers.uv), -1), inliers.edges, 10**9, pos)
+    assert clean.preference(true, wrong) > 0.8 * np.sqrt(len(inliers.edges))
+    assert clean.preference(wrong, true) == pytest.approx(-clean.preference(true, wrong))
+    assert lonely.preference(true, wrong) > 0  # 10% of its matches are wrong partners
 
 
 def test_a_camera_no_multi_view_track_sees_keeps_the_given_calibration():
