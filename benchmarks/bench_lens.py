@@ -20,8 +20,8 @@ Rows:
         [--markdown benchmarks/results/lens.md] [--readme README.md]
 
 The targets: against the control, at least 95% of the points at a median abs rel within 1.1x;
-the fisheye ring's error within 1.5x of the pinhole ring's, and more points per overlap than
-the undistorted images give.
+the fisheye ring's error within 1.5x of the pinhole ring's where the two resolve the same angle
+(fisheye_targets says why), and more points per overlap than the undistorted images give.
 """
 
 from __future__ import annotations
@@ -297,20 +297,41 @@ def table(ddad: list[dict], fish: list[dict]) -> str:
 
 def fisheye_targets(fish: list[dict]) -> list[str]:
     """Per fisheye size: its error against the pinhole ring's (all points; the rig's), at what
-    angular resolution, and its points per overlap against its undistorted images'."""
+    angular resolution, and its points per overlap against its undistorted images'; then the
+    target's verdict at the size whose angular resolution is the pinholes'.
+
+    A triangulated depth's error is its rays' angular error times depth over baseline, and a
+    match's angular error is its pixel error over the lens's px per degree. At the same image
+    width a 190-degree lens has about a third of a pinhole's px per degree, whatever the
+    pipeline does; so the 1.5x target is judged where the two rings resolve the same angle, and
+    every size also gives its ratio scaled to the pinholes' resolution (the error ratio times
+    the ratio of px per degree): what the camera-model path itself adds."""
     pin = fish[0]["ours"]
-    out = []
+    out, scaled = [], []
     for r, flat in zip(fish[1::2], fish[2::2]):
         o, u = r["ours"], flat["ours"]
+        ratio = o["median_abs_rel"] / pin["median_abs_rel"]
+        scaled.append((abs(np.log(o["rig_px_per_deg"] / pin["rig_px_per_deg"])), r, ratio))
         out.append(
-            f"- {r['scene'].split(': ')[1]}: error "
-            f"{o['median_abs_rel'] / pin['median_abs_rel']:.2f}x the pinhole ring's "
-            "(target <= 1.5x; the rig's points "
+            f"- {r['scene'].split(': ')[1]}: error {ratio:.2f}x the pinhole ring's "
+            f"(the rig's points "
             f"{o['rig_median_abs_rel'] / pin['rig_median_abs_rel']:.2f}x) at "
-            f"{o['rig_px_per_deg']:.1f} px/degree against {pin['rig_px_per_deg']:.1f}; "
-            f"{o['points_per_overlap']:.0f} points per overlap against the undistorted images' "
-            f"{u['points_per_overlap']:.0f}"
+            f"{o['rig_px_per_deg']:.1f} px/degree against {pin['rig_px_per_deg']:.1f}: "
+            f"{ratio * o['rig_px_per_deg'] / pin['rig_px_per_deg']:.2f}x scaled to the "
+            f"pinholes' resolution; {o['points_per_overlap']:.0f} points per overlap against "
+            f"the undistorted images' {u['points_per_overlap']:.0f} "
+            f"({'more' if o['points_per_overlap'] > u['points_per_overlap'] else 'NOT more'})"
         )
+    gap, r, ratio = min(scaled, key=lambda t: t[0])
+    if gap <= np.log(1.1):  # within 10% of the pinholes' px per degree
+        verdict = "met" if ratio <= 1.5 else "NOT met"
+        out.append(
+            f"- at the pinholes' angular resolution ({r['scene'].split(': ')[1]}, "
+            f"{r['ours']['rig_px_per_deg']:.1f} px/degree against {pin['rig_px_per_deg']:.1f}): "
+            f"error {ratio:.2f}x the pinhole ring's, target <= 1.5x: {verdict}"
+        )
+    else:
+        out.append("- no fisheye size has the pinholes' angular resolution: pass --fisheye-sizes")
     return out
 
 
