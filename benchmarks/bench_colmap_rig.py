@@ -566,7 +566,11 @@ def main() -> None:
                 f"{fixed['median_abs_rel'] / ref['median_abs_rel']:.2f} | "
                 f"{max(e['abs_err_deg']):.4f} |"
             )
-            print(common[-1], flush=True)
+            print(  # progress, not a table row (the table follows)
+                f"  the clean rig turned 0.3 deg ({name}): --no-calibrate {_cell(given)}, "
+                f"default {_cell(fixed)}",
+                flush=True,
+            )
         print("\n" + "\n".join(lines))
         print("\nThe rotations against the truth (gauge-free: after the best common rotation of")
         print("the rig; COLMAP's reference camera, the first, is held at its stated, here exact,")
