@@ -188,6 +188,18 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
     triangulate(manifest, root / "ours")
     row["ours"] = evaluate_pseudo(manifest, root / "ours", EvalConfig(pictures=False))[2]
     row.update(rotation_errors(manifest, root / "ours"))
+    if s["frames"] > 1 and s["error"]:  # COLMAP's gauge: the first camera, right here, is held
+        row["reference_camera"] = load_manifest(manifest, check_images=False).ring[0]
+        shutil.copytree(root / "ours", root / "reference", ignore=_only_matches)
+        triangulate(
+            manifest,
+            root / "reference",
+            calibration=CalibrateConfig(reference_camera=row["reference_camera"]),
+        )
+        row["reference"] = evaluate_pseudo(
+            manifest, root / "reference", EvalConfig(pictures=False)
+        )[2]
+        row["reference_errors"] = rotation_errors(manifest, root / "reference")
     triangulate(
         manifest,
         root / "ours",
@@ -234,6 +246,7 @@ def tables(rows: list[dict]) -> str:
             ("default", "ours"),
             ("--no-calibrate", "given"),
             (f"--set calibration.neutral_tolerance={TOLERANT:g}", "tolerant"),
+            (f"--set calibration.reference_camera={r.get('reference_camera')}", "reference"),
             (f"paper, gamma {r['paper_gamma']:g}", "paper"),
         ):
             if key not in r:
@@ -260,6 +273,14 @@ def tables(rows: list[dict]) -> str:
             f"{a.mean():.3f} | {f.max():.3f}, {f.mean():.3f} | {common} | "
             f"{r['calibrate_s']:.2f} / {r['extract_s']:.1f} |"
         )
+        if "reference_errors" in r:
+            e = r["reference_errors"]
+            a, f = np.array(e["abs_err_deg"]), np.array(e["free_err_deg"])
+            common = ", ".join(f"{v:+.3f}" for v in e["common_err_deg"])
+            lines.append(
+                f"| {label(r)}, reference {r['reference_camera']} | | | | {a.max():.3f}, "
+                f"{a.mean():.3f} | {f.max():.3f}, {f.mean():.3f} | {common} | |"
+            )
     return "\n".join(lines)
 
 
@@ -358,6 +379,22 @@ def targets(rows: list[dict]) -> str:
             f"direction of travel (roll) {roll.mean():.3f} deg on average (worst "
             f"{roll.max():.3f}), about the other two axes {rest.mean():.3f} (worst "
             f"{rest.max():.3f})"
+        )
+    held = [r for r in mis4 if "reference_errors" in r]
+    line(
+        "four frames, 0.3 deg, with --set calibration.reference_camera=<the first camera> "
+        "(held at its calibration, as COLMAP holds its reference sensor; the miscalibration "
+        "leaves it right): absolute rotation error <= 0.03 deg per camera",
+        held,
+        lambda r: max(r["reference_errors"]["abs_err_deg"]) <= 0.03,
+        lambda r: max(r["reference_errors"]["abs_err_deg"]),
+    )
+    if held:
+        out.append(
+            "- four frames, 0.3 deg, with the reference camera: error "
+            + ", ".join(f"{ratio(r, 'reference', 'ours'):.3f}x" for r in held)
+            + " the default's, points "
+            + ", ".join(f"{ratio(r, 'reference', 'ours', 'points'):.3f}x" for r in held)
         )
     return "\n".join(out)
 

@@ -73,7 +73,7 @@ from .calibration_evidence import (
 )
 from .calibration_models import compare_models
 from .config import MAX_ROTATION_DEG, CalibrateConfig
-from .errors import CacheError
+from .errors import CacheError, InputError
 from .geometry import rotation_matrices
 from .manifest import Manifest, load_manifest
 from .tracks import (
@@ -219,6 +219,7 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
 
     C = len(m.ring)
+    reference = _reference(m, cfg)
     keep = (
         np.ones(len(g.edges), bool)
         if band is None
@@ -250,12 +251,12 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     rotvec, fit_info, directions = identity, {"rounds": []}, None
     enough = len(fit) >= cfg.min_edges
     if enough:
-        rotvec, fit_info, directions = _fit(g, g.edges[fit], cfg)
+        rotvec, fit_info, directions = _fit(g, g.edges[fit], cfg, held=reference)
         fit_tracks = np.where(
             track >= 0, np.append(~held_of_track, False)[np.where(track >= 0, track, T)], False
         )
         rotvec, fit_info["tracks"] = _refine_tracks(
-            g, np.where(fit_tracks, track, -1), rotvec, cfg, rng, pos, directions, check
+            g, np.where(fit_tracks, track, -1), rotvec, cfg, rng, pos, directions, check, reference
         )
     else:
         warnings.append(f"only {len(fit)} consistent matches: calibration not corrected")
@@ -709,8 +710,11 @@ def _fit_in(
     return np.clip(basis @ sol.x, -lim, lim).reshape(C, 3)
 
 
-def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.ndarray, dict, tuple]:
-    """Robust least squares of the Sampson errors of `edges` over 3 rotation parameters a camera.
+def _fit(
+    g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig, *, held: np.ndarray | None = None
+) -> tuple[np.ndarray, dict, tuple]:
+    """Robust least squares of the Sampson errors of `edges` over 3 rotation parameters a camera
+    (but the cameras `held` (C,) bool, which keep the given calibration).
 
     The Sampson error is the reprojection error of the optimal two-view point to first order,
     so minimising it over every spatial and temporal match of a track is the bundle adjustment
@@ -722,15 +726,16 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
 
     C = int(g.camera.max()) + 1
     lim = np.radians(cfg.max_rotation_deg)
-    x = np.zeros(3 * C)
+    free = np.eye(3 * C)[:, ~np.repeat(np.zeros(C, bool) if held is None else held, 3)]
+    y = np.zeros(free.shape[1])
     rounds = []
     sampson = SampsonResiduals(g, edges)
     for scale in cfg.loss_scales:
         fun, jac = _objective(g, sampson, cfg, scale, C)
         sol = least_squares(
-            fun,
-            x,
-            jac=jac,
+            lambda y: fun(free @ y),
+            y,
+            jac=lambda y: jac(free @ y) @ free,
             loss="cauchy",
             f_scale=scale,
             bounds=(-lim, lim),
@@ -739,7 +744,7 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
             ftol=1e-6,
             xtol=1e-6,
         )
-        x = sol.x
+        y = sol.x
         r = sol.fun[: -3 * C]
         rounds.append(
             {
@@ -757,7 +762,8 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
     # bias depth: fitted freely they follow the noise, so they move only when the fitted change
     # exceeds `significance` sigma (and then only what is depth-neutral is applied: solve()).
     J = sol.jac[: -3 * C]
-    info, basis = np.linalg.eigh(J.T @ J)
+    info, axes = np.linalg.eigh(J.T @ J)
+    basis, x = free @ axes, free @ y  # (3C, k): the held cameras' rows are zero
     std = robust_spread(np.abs(r)) / np.sqrt(np.maximum(info, 1e-30))
     std_deg = np.degrees(std)
     observed = std_deg <= cfg.observable_deg
@@ -779,6 +785,19 @@ def _fit(g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig) -> tuple[np.nda
         },
         (basis, std, observed),
     )
+
+
+def _reference(m: Manifest, cfg: CalibrateConfig) -> np.ndarray:
+    """(C,) bool: the cameras that keep the given calibration (`reference_camera`). InputError
+    naming the manifest and the field when the name is not one of its ring's cameras."""
+    held = np.array([name == cfg.reference_camera for name in m.ring])
+    if cfg.reference_camera and not held.any():
+        raise InputError(
+            m.file,
+            "calibration.reference_camera",
+            f"'{cfg.reference_camera}' is not a camera of the ring ({', '.join(m.ring)})",
+        )
+    return held
 
 
 class _TrackProblem:
@@ -855,6 +874,7 @@ def _refine_tracks(
     pos: np.ndarray,
     directions: tuple,
     check: _HeldOut,
+    held: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
     """From the Sampson fit, the reprojection bundle adjustment over the multi-view tracks (3+
     positions, angle >= 1 degree): the trifocal consistency that pairwise epipolar errors see
@@ -883,7 +903,7 @@ def _refine_tracks(
     # The adjustment moves the cameras its tracks see. One they do not see is seen by no
     # held-out track either: no check sees its depth, so it keeps the given calibration.
     seen = np.bincount(problem.cam, minlength=C) > 0
-    free = np.repeat(seen, 3)
+    free = np.repeat(seen & ~(np.zeros(C, bool) if held is None else held), 3)
     own = np.eye(3 * C)[:, free]
     info = {
         "tracks": int(len(ids)),

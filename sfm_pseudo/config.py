@@ -278,6 +278,11 @@ class CalibrateConfig:
             barely measures, in (0, 1).
         worse_factor: a pair whose residual spread grows by this factor under the correction
             is flagged and its points dropped, >= 1.
+        reference_camera: hold this camera at its given calibration, as COLMAP's rig
+            adjustment holds its reference sensor: the others are corrected relative to it, and
+            the rig's common rotation (its roll about a straight drive's direction of travel is
+            barely measured, and no depth depends on it) is the reference's. Empty: no camera
+            is assumed right.
         seed: the random subset of the fit and the held-out split.
     """
 
@@ -295,6 +300,7 @@ class CalibrateConfig:
     neutral_tolerance: float = 0.5
     chi2_quantile: float = 0.999
     worse_factor: float = 1.25
+    reference_camera: str = ""
     seed: int = 0
 
     def __post_init__(self):

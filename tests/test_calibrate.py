@@ -160,6 +160,42 @@ def test_a_turn_of_the_whole_rig_is_corrected_where_depth_sees_it(axis):
     assert err["applied"] <= 1.01 * depth_errors(g, m, truth, true, kind=TEMPORAL)["applied"]
 
 
+def test_a_reference_camera_fixes_the_rig_s_common_rotation():
+    """Camera 0 is right (_errors). Without a reference the solver assumes no camera is, and a
+    straight drive barely measures the rig's common roll: the absolute error is that roll
+    (0.11 deg here) though the gauge-free one is 0.01. Held as the reference, as COLMAP holds
+    its reference sensor, camera 0 keeps its calibration exactly, the others are corrected
+    relative to it, and the absolute error is the gauge-free one."""
+    from scipy.spatial.transform import Rotation
+
+    g, m, truth = rig_scene(_errors(0.3, 1), frames=4, seed=1)
+    docs = {ref: solve(g, m, CalibrateConfig(reference_camera=ref)) for ref in ("", m.ring[0])}
+    absolute, free = {}, {}
+    for ref, doc in docs.items():
+        assert doc["applied"]
+        refined = _refined(doc)
+        absolute[ref] = max(
+            np.degrees(
+                Rotation.from_matrix(truth["T_rig_from_cam"][n][:3, :3].T @ T[:3, :3]).magnitude()
+            )
+            for n, T in refined.items()
+        )
+        free[ref] = aligned_errors_deg(refined, truth["T_rig_from_cam"]).max()
+    assert docs[m.ring[0]]["cameras"][m.ring[0]]["rotvec"] == [0.0, 0.0, 0.0]
+    assert absolute[""] > 0.08 and absolute[m.ring[0]] < 0.03
+    assert free[m.ring[0]] < 0.015 and free[""] < 0.015
+
+
+def test_a_reference_camera_not_in_the_ring_is_refused_naming_the_field():
+    from sfm_pseudo.errors import InputError
+
+    g, m, _ = rig_scene(None, frames=1, seed=3, n_points=600)
+    with pytest.raises(
+        InputError, match="calibration.reference_camera: 'CAM_NOSE' is not a camera"
+    ):
+        solve(g, m, CalibrateConfig(reference_camera="CAM_NOSE"))
+
+
 @pytest.mark.parametrize("magnitude,seed", [(0.3, 4), (1.0, 5)])
 def test_one_frame_applies_only_the_depth_neutral_part(magnitude, seed):
     """One frame has no check that sees depth: the part of the correction that turns matches
