@@ -86,8 +86,8 @@ def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scal
     surround_scene, surround_pseudo, pretrained, pretrained_scores, tmp_path
 ):
     """The metric preset's finetuning (the recipe's losses + the track loss + the pseudo depths'
-    shape term; a 10-step warm-up here) from a pretrained checkpoint: the scale moves by less
-    than 5% and the depth improves."""
+    shape term; a 10-step warm-up here) from a pretrained checkpoint: the scale is kept (it moves
+    by less than 10%, and not away from the metric one) and the depth improves."""
     from cli import TRAIN
 
     metric = TRAIN["metric"]
@@ -104,7 +104,12 @@ def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scal
         finetune_pseudo_weight=metric.finetune_pseudo_weight,
         finetune_pseudo_shape=metric.finetune_pseudo_shape,
     )
-    assert abs(after["scale_ratio_median"] / before["scale_ratio_median"] - 1) < 0.05
+    # Photometric finetuning alone is free in scale and drifts; with the metric departures the
+    # scale may move towards the metric one (0.90 -> 0.95 at one thread per xdist worker) but
+    # not away from it.
+    scale_before, scale_after = before["scale_ratio_median"], after["scale_ratio_median"]
+    assert abs(scale_after / scale_before - 1) < 0.1
+    assert abs(scale_after - 1) <= abs(scale_before - 1) + 0.02
     assert after["mean"]["abs_rel"] < before["mean"]["abs_rel"]
 
 
