@@ -42,6 +42,9 @@ class SiftConfig:
             curvature ratio above this are dropped.
         max_features: cap on keypoints per image, 0 = none (a cap starves the overlap regions).
         precise_upscale: OpenCV's enable_precise_upscale (exact 2x upsampling of octave -1).
+        sigma: the opencv backend's blur of its first scale level (OpenCV's sigma, Lowe's
+            1.6), > 0; lower keeps finer structure in the first octave. COLMAP's SIFT has its
+            own (VLFeat's) and ignores it.
         scale: working resolution as a fraction of the original image, in (0, 1]; keypoints are
             stored in original pixels either way.
         crops: detect on crops of the region mask's parts instead of the whole image
@@ -57,6 +60,7 @@ class SiftConfig:
     edge_threshold: float = 8.0
     max_features: int = 0
     precise_upscale: bool = True
+    sigma: float = 1.6
     scale: float = 1.0
     crops: bool = True
     root: bool = True
@@ -70,6 +74,8 @@ class SiftConfig:
             raise ValueError(
                 f"contrast_threshold must be a finite number >= 0, got {self.contrast_threshold}"
             )
+        if not (_finite(self.sigma) and self.sigma > 0):
+            raise ValueError(f"sigma must be a finite number > 0, got {self.sigma}")
         if not (_finite(self.edge_threshold) and self.edge_threshold > 0):
             raise ValueError(
                 f"edge_threshold must be a finite number > 0, got {self.edge_threshold}"

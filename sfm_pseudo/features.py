@@ -129,6 +129,7 @@ def _opencv(img, mask, cfg: SiftConfig):
         nfeatures=cfg.max_features,
         contrastThreshold=cfg.contrast_threshold,
         edgeThreshold=cfg.edge_threshold,
+        sigma=cfg.sigma,
         enable_precise_upscale=cfg.precise_upscale,
     )
     kps, desc = sift.detectAndCompute(img, None if mask is None else mask.astype(np.uint8) * 255)

@@ -217,6 +217,8 @@ NON_FINITE = [
     ("extract-matches", "--set", "sift.contrast_threshold=NaN"),
     ("extract-matches", "--set", "sift.contrast_threshold=-0.01"),
     ("extract-matches", "--set", "sift.edge_threshold=-1"),
+    ("extract-matches", "--set", "sift.sigma=0"),
+    ("extract-matches", "--set", "sift.sigma=NaN"),
     ("extract-matches", "--timeout", "nan"),
     ("calibrate", "--set", "prior_deg=NaN"),
     ("triangulate", "--set", "calibration.prior_deg=-1"),

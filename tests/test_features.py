@@ -90,3 +90,25 @@ def test_root_sift_distances_are_hellinger_distances_of_the_plain_descriptors(pa
     hellinger = 2 - 2 * np.sqrt(p[:, None] * q[None]).sum(-1)
     d2 = ((root.descriptors[:50, None] - root.descriptors[None, 50:100]) ** 2).sum(-1)
     np.testing.assert_allclose(d2, hellinger, atol=1e-4)
+
+
+def test_sigma_is_opencv_s_first_level_blur(pair_scene):
+    """sift.sigma reaches OpenCV: the keypoints are those of cv2.SIFT_create(sigma=...) on the
+    same image, and a lower sigma keeps finer structure (more keypoints, of smaller size)."""
+    import cv2
+
+    m = load_manifest(pair_scene)
+    gray = read_image(m.frames[0].images[m.ring[0]], grayscale=True)
+    fine, lowe = (detect(gray, None, SiftConfig(sigma=s)) for s in (1.3, 1.6))
+    cfg = SiftConfig()
+    sift = cv2.SIFT_create(
+        contrastThreshold=cfg.contrast_threshold,
+        edgeThreshold=cfg.edge_threshold,
+        sigma=1.3,
+        enable_precise_upscale=cfg.precise_upscale,
+    )
+    reference = cv2.KeyPoint_convert(sift.detect(gray, None))
+    order = lambda uv: uv[np.lexsort(uv.T)]  # noqa: E731
+    np.testing.assert_allclose(order(fine.uv), order(reference), atol=1e-4)
+    assert len(fine) > 1.1 * len(lowe)
+    assert np.median(fine.scale) < np.median(lowe.scale)
