@@ -10,7 +10,8 @@ for the rendered rigs of bench_calibration, LiDAR for the real frames). Ratios a
 sigma 1.6 on the same scene.
 
     .venv/bin/python benchmarks/bench_sift_sigma.py [--sigmas 1.6 1.4] [--seeds 1 2 3]
-        [--scenes rendered ddad pandaset] [--markdown benchmarks/results/sift_sigma.md]
+        [--scenes rendered ddad pandaset] [--realdata ../shared/realdata]
+        [--markdown benchmarks/results/sift_sigma.md]
 """
 
 from __future__ import annotations
@@ -28,16 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_calibration import RIGS, scenes  # noqa: E402
 from bench_calibration_real import manifests  # noqa: E402
 
-from common import MARKDOWN_HELP, machine, tee_markdown  # noqa: E402
+from common import MARKDOWN_HELP, REPO, machine, tee_markdown  # noqa: E402
 from sfm_pseudo.config import EXTRACT_PRESETS, EvalConfig  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
-
-REALDATA = Path(
-    os.environ.get("SFM_PSEUDO_REALDATA", Path(__file__).parents[2] / "shared/realdata")
-)
 
 
 def rendered(tmp: Path, seeds: list[int], size=(640, 384)) -> dict[str, Path]:
@@ -81,6 +78,11 @@ def main() -> None:
         default=["rendered", "ddad", "pandaset"],
         choices=["rendered", "ddad", "pandaset"],
     )
+    ap.add_argument(
+        "--realdata",
+        type=Path,
+        default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
+    )
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
     ref = args.sigmas[0]
@@ -96,10 +98,10 @@ def main() -> None:
             tmp = Path(tmp)
             todo = rendered(tmp, args.seeds) if "rendered" in args.scenes else {}
             real = [s for s in args.scenes if s != "rendered"]
-            if real and REALDATA.is_dir():
-                todo.update({k: v for k, (v, _) in manifests(REALDATA, tmp, real).items()})
+            if real and args.realdata.is_dir():
+                todo.update({k: v for k, (v, _) in manifests(args.realdata, tmp, real).items()})
             elif real:
-                print(f"  real data not found at {REALDATA}: {', '.join(real)} skipped")
+                print(f"  real data not found at {args.realdata}: {', '.join(real)} skipped")
             for i, (name, manifest) in enumerate(todo.items()):
                 first = None
                 for sigma in args.sigmas:
