@@ -155,15 +155,10 @@ def rotation_error_parts(true: list, est: list) -> tuple[np.ndarray, np.ndarray,
     return absolute, free, np.degrees(Rotation.from_matrix(G).inv().as_rotvec())
 
 
-def run_scene(tmp: Path, s: dict, size) -> dict:
+def make_scene(root: Path, s: dict, size) -> Path:
+    """Render one of scenes()'s rows into root: its manifest."""
     rig, closed = RIGS[s["rig"]]
-    root = (
-        tmp
-        / f"street{s['street']}"
-        / s["scene"].replace(" ", "_").replace(",", "")
-        / f"m{s['seed']}"
-    )
-    manifest = make_synthetic(
+    return make_synthetic(
         root,
         frames=s["frames"],
         size=size,
@@ -172,6 +167,16 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
         rig=rig,
         ring_closed=closed,
     )
+
+
+def run_scene(tmp: Path, s: dict, size) -> dict:
+    root = (
+        tmp
+        / f"street{s['street']}"
+        / s["scene"].replace(" ", "_").replace(",", "")
+        / f"m{s['seed']}"
+    )
+    manifest = make_scene(root, s, size)
     row = {k: v for k, v in s.items() if k != "miscalib"}
     t0 = time.perf_counter()
     extract_matches(manifest, root / "ours", EXTRACT["overlap"])

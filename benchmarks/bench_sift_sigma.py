@@ -26,14 +26,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_calibration import RIGS, scenes  # noqa: E402
+from bench_calibration import make_scene, scenes  # noqa: E402
 from bench_calibration_real import manifests  # noqa: E402
 
 from common import MARKDOWN_HELP, REPO, machine, tee_markdown  # noqa: E402
 from sfm_pseudo.config import EXTRACT_PRESETS, EvalConfig  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
-from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
 
 
@@ -41,18 +40,8 @@ def rendered(tmp: Path, seeds: list[int], size=(640, 384)) -> dict[str, Path]:
     """bench_calibration's rendered scenes (street 5), by its row names."""
     out = {}
     for s in scenes([5], seeds):
-        rig, closed = RIGS[s["rig"]]
         name = f"{s['scene']}" + (f", seed {s['seed']}" if s["error"] else "")
-        root = tmp / name.replace(" ", "_").replace(",", "")
-        out[name] = make_synthetic(
-            root,
-            frames=s["frames"],
-            size=size,
-            seed=s["street"],
-            miscalib=s["miscalib"],
-            rig=rig,
-            ring_closed=closed,
-        )
+        out[name] = make_scene(tmp / name.replace(" ", "_").replace(",", ""), s, size)
     return out
 
 
