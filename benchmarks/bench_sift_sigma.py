@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_calibration import make_scene, scenes  # noqa: E402
+from bench_calibration import label, make_scene, scenes  # noqa: E402
 from bench_calibration_real import manifests  # noqa: E402
 
 from common import MARKDOWN_HELP, REPO, machine, tee_markdown  # noqa: E402
@@ -37,11 +37,10 @@ from sfm_pseudo.triangulate import triangulate  # noqa: E402
 
 
 def rendered(tmp: Path, seeds: list[int], size=(640, 384)) -> dict[str, Path]:
-    """bench_calibration's rendered scenes (street 5), by its row names."""
+    """bench_calibration's rendered scenes (street 5), by its row labels."""
     out = {}
     for s in scenes([5], seeds):
-        name = f"{s['scene']}" + (f", seed {s['seed']}" if s["error"] else "")
-        out[name] = make_scene(tmp / name.replace(" ", "_").replace(",", ""), s, size)
+        out[label(s)] = make_scene(tmp / label(s).replace(" ", "_").replace(",", ""), s, size)
     return out
 
 
@@ -92,12 +91,12 @@ def main() -> None:
             elif real:
                 print(f"  real data not found at {args.realdata}: {', '.join(real)} skipped")
             for i, (name, manifest) in enumerate(todo.items()):
-                first = None
+                base = None  # the first sigma's: the reference of the ratios
                 for sigma in args.sigmas:
                     r = run(manifest, tmp / f"out{i}_{sigma:g}", sigma)
-                    first = first or r
-                    p = r["points"] / max(first["points"], 1)
-                    e = r["median_abs_rel"] / first["median_abs_rel"]
+                    base = base or r
+                    p = r["points"] / max(base["points"], 1)
+                    e = r["median_abs_rel"] / base["median_abs_rel"]
                     if sigma != ref:
                         ratios[sigma].append((name, p, e))
                     print(

@@ -251,7 +251,7 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     rotvec, fit_info, directions = identity, {"rounds": []}, None
     enough = len(fit) >= cfg.min_edges
     if enough:
-        rotvec, fit_info, directions = _fit(g, g.edges[fit], cfg, held=reference)
+        rotvec, fit_info, directions = _fit(g, g.edges[fit], cfg, reference=reference)
         fit_tracks = np.where(
             track >= 0, np.append(~held_of_track, False)[np.where(track >= 0, track, T)], False
         )
@@ -711,10 +711,10 @@ def _fit_in(
 
 
 def _fit(
-    g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig, *, held: np.ndarray | None = None
+    g: SceneGraph, edges: np.ndarray, cfg: CalibrateConfig, *, reference: np.ndarray | None = None
 ) -> tuple[np.ndarray, dict, tuple]:
     """Robust least squares of the Sampson errors of `edges` over 3 rotation parameters a camera
-    (but the cameras `held` (C,) bool, which keep the given calibration).
+    (but the cameras `reference` (C,) bool, which keep the given calibration).
 
     The Sampson error is the reprojection error of the optimal two-view point to first order,
     so minimising it over every spatial and temporal match of a track is the bundle adjustment
@@ -726,7 +726,7 @@ def _fit(
 
     C = int(g.camera.max()) + 1
     lim = np.radians(cfg.max_rotation_deg)
-    free = np.eye(3 * C)[:, ~np.repeat(np.zeros(C, bool) if held is None else held, 3)]
+    free = np.eye(3 * C)[:, ~np.repeat(np.zeros(C, bool) if reference is None else reference, 3)]
     y = np.zeros(free.shape[1])
     rounds = []
     sampson = SampsonResiduals(g, edges)
@@ -874,11 +874,12 @@ def _refine_tracks(
     pos: np.ndarray,
     directions: tuple,
     check: _HeldOut,
-    held: np.ndarray | None = None,
+    reference: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
     """From the Sampson fit, the reprojection bundle adjustment over the multi-view tracks (3+
     positions, angle >= 1 degree): the trifocal consistency that pairwise epipolar errors see
-    only in part. Returns the corrections unchanged when there are too few such tracks.
+    only in part; the `reference` cameras (C,) bool keep the given calibration. Returns the
+    corrections unchanged when there are too few such tracks.
 
     Along a direction that the pairs and the tracks together measure only to worse than
     `observable_deg`, the adjustment can walk far on what the rotation model lacks (timing,
@@ -903,7 +904,7 @@ def _refine_tracks(
     # The adjustment moves the cameras its tracks see. One they do not see is seen by no
     # held-out track either: no check sees its depth, so it keeps the given calibration.
     seen = np.bincount(problem.cam, minlength=C) > 0
-    free = np.repeat(seen & ~(np.zeros(C, bool) if held is None else held), 3)
+    free = np.repeat(seen & ~(np.zeros(C, bool) if reference is None else reference), 3)
     own = np.eye(3 * C)[:, free]
     info = {
         "tracks": int(len(ids)),
