@@ -40,6 +40,18 @@ def _observations(out, m) -> dict:
     return obs, {t: len(c) for t, c in cams_of.items()}
 
 
+def _rig_seen(obs: dict) -> set[int]:
+    """The tracks that two cameras see at one time (their depth rests on the rig's baseline):
+    a track that two cameras see only at different times rests on the world poses, as one
+    camera's over frames does (a keypoint whose same-time partner the gates dropped leaves
+    one)."""
+    cams: dict = {}
+    for (fid, name), o in obs.items():
+        for t in np.unique(o["track"]):
+            cams.setdefault((int(t), fid), set()).add(name)
+    return {t for (t, _), c in cams.items() if len(c) >= 2}
+
+
 @pytest.fixture(scope="module")
 def no_cross(surround_scene, surround_pseudo, tmp_path_factory):
     """The surround scene with motion stereo but without the pairs across time: its output.
@@ -94,13 +106,16 @@ def test_motion_points_cover_the_middles_at_the_rendered_depth(surround_scene, s
 
 
 def test_motion_points_add_and_never_change_the_rigs(surround_scene, no_cross, rig_only):
+    """--set motion_points=false keeps exactly the tracks two cameras see at one time, and the
+    motion points leave those tracks' observations and depths as they were."""
     m = load_manifest(surround_scene)
-    full, n_full = _observations(no_cross, m)
-    rig, n_rig = _observations(rig_only, m)
-    assert all(n >= 2 for n in n_rig.values())
+    full, _ = _observations(no_cross, m)
+    rig, _ = _observations(rig_only, m)
+    assert set(np.concatenate([o["track"] for o in rig.values()]).tolist()) == _rig_seen(rig)
+    seen = _rig_seen(full)
     gained = 0
     for key, o in full.items():
-        spatial = np.array([n_full[int(t)] >= 2 for t in o["track"]], bool)
+        spatial = np.isin(o["track"], list(seen))
         order = np.lexsort(o["uv"][spatial].T)
         mine = np.lexsort(rig[key]["uv"].T)
         np.testing.assert_array_equal(o["uv"][spatial][order], rig[key]["uv"][mine])
