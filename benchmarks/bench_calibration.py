@@ -195,7 +195,7 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
     row.update(rotation_errors(manifest, root / "ours"))
     if s["frames"] > 1 and s["error"]:  # COLMAP's gauge: the first camera, right here, is held
         row["reference_camera"] = load_manifest(manifest, check_images=False).ring[0]
-        shutil.copytree(root / "ours", root / "reference", ignore=_only_matches)
+        shutil.copytree(root / "ours", root / "reference", ignore=only_matches)
         triangulate(
             manifest,
             root / "reference",
@@ -213,7 +213,7 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
     )
     row["given"] = evaluate_pseudo(manifest, root / "ours", EvalConfig(pictures=False))[2]
     if s["error"] and s["error"][1] is not None:  # a known pitch: what the user's opt-in gives
-        shutil.copytree(root / "ours", root / "tolerant", ignore=_only_matches)
+        shutil.copytree(root / "ours", root / "tolerant", ignore=only_matches)
         triangulate(
             manifest, root / "tolerant", calibration=CalibrateConfig(neutral_tolerance=TOLERANT)
         )
@@ -229,7 +229,7 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
     return row
 
 
-def _only_matches(folder: str, names: list[str]) -> list[str]:
+def only_matches(folder: str, names: list[str]) -> list[str]:
     """shutil.copytree's ignore: every file of a scene's folder but matches.h5."""
     return [n for n in names if n != "matches.h5" and not os.path.isdir(os.path.join(folder, n))]
 

@@ -4,11 +4,15 @@ no-harm rule), the given calibration (--no-calibrate) and the paper recipe, side
     .venv/bin/python benchmarks/bench_calibration_real.py [--realdata ../shared/realdata]
                      [--scenes ddad pandaset] [--markdown benchmarks/results/calibration_real.md]
 
-Scenes: the DDAD sample's scene_02 (6 cameras, 3 frames, a moving car) and PandaSet sequence
-002 frames 00-09 (6 cameras, a car standing still; converted with `convert pandaset`, which
-needs pandas). Per scene and recipe: points, median and p95 abs rel against LiDAR; and what
-calibrate decided (applied, which part, whether a check saw depth), how much of the fitted
-correction is one rotation of the whole rig, and calibrate's share of extract-matches' time.
+Scenes: the DDAD sample's scene_02 (6 cameras, 3 frames, a moving car), each of its frames
+alone (`ddad-frames`: one frame of a real rig, where no check sees depth) and PandaSet
+sequence 002 frames 00-09 (6 cameras, a car standing still; converted with `convert
+pandaset`, which needs pandas). Per scene and recipe: points, median and p95 abs rel against
+LiDAR; and what calibrate decided (applied, which part, whether a check saw depth), how much
+of the fitted correction is one rotation of the whole rig, and calibrate's share of
+extract-matches' time. Where no check sees depth, also the opt-in that bench_calibration's
+stereo rows use (`--set calibration.neutral_tolerance=5`): what the no-harm rule refuses, on
+real rigs.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -26,16 +31,23 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
+from bench_calibration import only_matches  # noqa: E402
+
 from common import machine, replace_block, write_markdown  # noqa: E402
 from sfm_pseudo.cache import calibration_path  # noqa: E402
 from sfm_pseudo.calibrate import calibrate  # noqa: E402
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
 from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE
-from sfm_pseudo.config import EvalConfig
+from sfm_pseudo.config import CalibrateConfig, EvalConfig
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
+
+# bench_calibration's opt-in for a stereo pitch (its TOLERANT): the depth-neutral part may move
+# the held-out depths 5 noise sigma
+TOLERANT = 5.0
+TOLERANT_RECIPE = f"--set calibration.neutral_tolerance={TOLERANT:g}"
 
 
 def manifests(realdata: Path, tmp: Path, scenes: list[str]) -> dict[str, tuple[Path, float]]:
@@ -46,6 +58,8 @@ def manifests(realdata: Path, tmp: Path, scenes: list[str]) -> dict[str, tuple[P
             REPO / "data_manifests" / "ddad_sample" / "scene_02.json",
             1.0,
         )
+    if "ddad-frames" in scenes:
+        out.update(_single_frames(REPO / "data_manifests" / "ddad_sample" / "scene_02.json", tmp))
     if "pandaset" in scenes:
         from sfm_pseudo.adapters.pandaset import convert_pandaset
 
@@ -54,8 +68,23 @@ def manifests(realdata: Path, tmp: Path, scenes: list[str]) -> dict[str, tuple[P
     return out
 
 
+def _single_frames(manifest: Path, tmp: Path) -> dict[str, tuple[Path, float]]:
+    """One manifest per frame of a scene, in tmp (its image_root made absolute)."""
+    doc = json.loads(manifest.read_text())
+    root = load_manifest(manifest, check_images=False).image_root
+    out = {}
+    for k, frame in enumerate(doc["frames"]):
+        path = tmp / "manifests" / f"{doc['scene']}_frame{k}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        one = dict(doc, scene=f"{doc['scene']}_frame{k}", image_root=str(root), frames=[frame])
+        path.write_text(json.dumps(one))
+        out[f"DDAD {doc['scene']} frame {k} alone (1 frame)"] = (path, 1.0)
+    return out
+
+
 def run_scene(name: str, manifest: Path, paper_gamma: float, tmp: Path) -> dict:
-    ours, paper = tmp / name.split()[0] / "ours", tmp / name.split()[0] / "paper"
+    folder = tmp / name.replace(" ", "_").replace("(", "").replace(")", "")
+    ours, paper = folder / "ours", folder / "paper"
     t0 = time.perf_counter()
     extract_matches(manifest, ours, EXTRACT["overlap"])
     extract_s = time.perf_counter() - t0
@@ -72,6 +101,11 @@ def run_scene(name: str, manifest: Path, paper_gamma: float, tmp: Path) -> dict:
         manifest, ours, dataclasses.replace(TRIANGULATE["default"], calibrate=False), overwrite=True
     )
     rows["--no-calibrate"] = evaluate_pseudo(manifest, ours, EvalConfig(pictures=False))[2]
+    if not doc["decision"]["sees_depth"]:
+        tolerant = folder / "tolerant"
+        shutil.copytree(ours, tolerant, ignore=only_matches)
+        triangulate(manifest, tolerant, calibration=CalibrateConfig(neutral_tolerance=TOLERANT))
+        rows[TOLERANT_RECIPE] = evaluate_pseudo(manifest, tolerant, EvalConfig(pictures=False))[2]
     extract_matches(manifest, paper, EXTRACT["paper"])
     triangulate(manifest, paper, dataclasses.replace(TRIANGULATE["paper"], gamma=paper_gamma))
     rows[f"paper, gamma {paper_gamma:g}"] = evaluate_pseudo(
@@ -157,7 +191,10 @@ def main() -> None:
         default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
     )
     ap.add_argument(
-        "--scenes", nargs="+", default=["ddad", "pandaset"], choices=["ddad", "pandaset"]
+        "--scenes",
+        nargs="+",
+        default=["ddad", "ddad-frames", "pandaset"],
+        choices=["ddad", "ddad-frames", "pandaset"],
     )
     ap.add_argument("--markdown", type=Path, default=None, help="also write the tables here")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the results")
@@ -199,11 +236,23 @@ def summary(results: list[dict], args) -> str:
         "",
         "| real scene | default | --no-calibrate | paper recipe | calibration | one rig rotation "
         "in the fit | "
-        "explained by (held-out spread, px) |",
-        "|---|---|---|---|---|---|---|",
+        f"explained by (held-out spread, px) | no check sees depth: `{TOLERANT_RECIPE}` |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
-        cells = [f"{s['points']:,} @ {s['median_abs_rel']:.4f}" for s in r["rows"].values()]
+        rows = r["rows"]
+        paper = next(v for k, v in rows.items() if k.startswith("paper"))
+        cells = [
+            f"{s['points']:,} @ {s['median_abs_rel']:.4f}"
+            for s in (rows["default"], rows["--no-calibrate"], paper)
+        ]
+        opt_in = rows.get(TOLERANT_RECIPE)
+        tolerant = (
+            "-"
+            if opt_in is None
+            else f"{opt_in['points']:,} @ {opt_in['median_abs_rel']:.4f} "
+            f"({opt_in['median_abs_rel'] / rows['--no-calibrate']['median_abs_rel']:.2f}x)"
+        )
         e = r["explained"]
         what = (
             ("applied" if r["part"] == "all" else f"{r['part']} part applied")
@@ -222,7 +271,7 @@ def summary(results: list[dict], args) -> str:
         common = f"{e['share']:.0%} ({e['common_deg']:.2f} deg)"
         lines.append(
             f"| {r['scene']} | {' | '.join(cells)} | {what} | {common} | {verdict} (on "
-            f"{e.get('measured_on')}) |"
+            f"{e.get('measured_on')}) | {tolerant} |"
         )
     return "\n".join(lines)
 
