@@ -42,9 +42,12 @@ class SiftConfig:
             curvature ratio above this are dropped.
         max_features: cap on keypoints per image, 0 = none (a cap starves the overlap regions).
         precise_upscale: OpenCV's enable_precise_upscale (exact 2x upsampling of octave -1).
-        sigma: the opencv backend's blur of its first scale level (OpenCV's sigma, Lowe's
-            1.6), > 0; lower keeps finer structure in the first octave. COLMAP's SIFT has its
-            own (VLFeat's) and ignores it.
+        sigma: the opencv backend's blur of its first scale level (OpenCV's sigma), > 0;
+            lower keeps finer structure in the first octave, and more of it matches. 1.4, not
+            Lowe's 1.6 (the paper preset's): 13-21% more points at 0.97-1.00x the error on
+            rendered rigs, 1-3% more on DDAD and PandaSet at the same error
+            (benchmarks/results/sift_sigma.md). COLMAP's SIFT has its own (VLFeat's) and
+            ignores it.
         scale: working resolution as a fraction of the original image, in (0, 1]; keypoints are
             stored in original pixels either way.
         crops: detect on crops of the region mask's parts instead of the whole image
@@ -60,7 +63,7 @@ class SiftConfig:
     edge_threshold: float = 8.0
     max_features: int = 0
     precise_upscale: bool = True
-    sigma: float = 1.6
+    sigma: float = 1.4
     scale: float = 1.0
     crops: bool = True
     root: bool = True
@@ -356,11 +359,11 @@ class EvalConfig:
 
 
 EXTRACT_PRESETS = {
-    # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8, OpenCV's descriptors) at full
-    # resolution, fixed thirds, one-way ratio test 0.75 over the whole region, gamma 1 px in both
-    # images.
+    # SurroundDepth's recipe: plain SIFT (contrast 0.01, edge 8, sigma 1.6, OpenCV's descriptors)
+    # at full resolution, fixed thirds, one-way ratio test 0.75 over the whole region, gamma 1 px
+    # in both images.
     "paper": ExtractConfig(
-        sift=SiftConfig(precise_upscale=False, crops=False, root=False),
+        sift=SiftConfig(precise_upscale=False, crops=False, root=False, sigma=1.6),
         region=RegionConfig(rule="paper", fraction=0.33),
         match=MatchConfig(mutual=False, guided_band=0.0),
         temporal=False,

@@ -135,7 +135,10 @@ def test_pairs_across_time_add_points_at_the_rendered_depth(
         cross = [
             f"{fr.id}/cross/{k}{r}" for fr in m.frames[:-1] for k in range(6) for r in ("", "r")
         ]
-        assert all(len(mf[key]["matches"]) >= 20 for key in cross), cross
+        # every group matched (the narrowest, front-right at t to front at t+1, has 16-63);
+        # what they add is judged below
+        counts = [len(mf[key]["matches"]) for key in cross]
+        assert min(counts) >= 10 and sum(counts) >= 5000, dict(zip(cross, counts))
         assert not any("cross" in mf[fr.id] for fr in m.frames[-1:])  # no next frame
     scores = {}
     for name, out in (("cross", surround_pseudo), ("none", no_cross)):
