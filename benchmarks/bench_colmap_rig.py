@@ -19,6 +19,7 @@ scene with its whole rig turned by 0.3 degrees about each of its axes (--no-cali
 default that calibrates it).
 
     .venv/bin/python benchmarks/bench_colmap_rig.py [--seeds 1 2 3] [--markdown FILE]
+        [--readme README.md]
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 from bench_calibration import rotation_error_parts, rotation_errors, true_rotations  # noqa: E402
 
-from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
+from common import MARKDOWN_HELP, replace_block, tee_markdown  # noqa: E402
 from sfm_pseudo.config import ExtractConfig, SiftConfig, TriangulateConfig  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
@@ -446,8 +447,12 @@ def main() -> None:
         help="other motion_max_rel_sigma values to triangulate the default's matches with",
     )
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
+    ap.add_argument(
+        "--readme", type=Path, default=None, help="fill this document's generated summary block"
+    )
     args = ap.parse_args()
     title = "Scene calibration against COLMAP's rig BA"
+    headline = []  # (seed, ours default, COLMAP)
     with tee_markdown(args.markdown, title), tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         clean = make_synthetic(tmp / "clean", frames=4, seed=args.street, rig=SURROUND)
@@ -500,6 +505,8 @@ def main() -> None:
                 )
                 print(f"  seed {seed}: ours, {name} {_cell(a)} ({a['seconds']:.0f} s)", flush=True)
                 lines.append(row(f"0.3 deg, seed {seed}, ours {name}", a, b, refs[motion]))
+                if name == "default":
+                    headline.append((seed, a, b))
                 kinds.append(kinds_row(f"seed {seed}, ours {name}", a))
             kinds.append(kinds_row(f"seed {seed}, COLMAP", b))
             true = true_rotations(scene)
@@ -594,6 +601,39 @@ def main() -> None:
         if args.caps:
             print("\nThe motion stereo bound (default 0.02) against COLMAP, on the same matches:\n")
             print("\n".join(sweep))
+        print("\n" + summary(headline))
+    if args.readme:
+        replace_block(args.readme, "benchmarks/bench_colmap_rig.py", summary(headline))
+
+
+def summary(headline: list[tuple[int, dict, dict]]) -> str:
+    """The README's table: ours (default) against COLMAP's rig BA per draw, and the target of
+    issue 30 (at least COLMAP's points at no higher median error), counted in 3D points and in
+    observations (COLMAP's tracks are longer: it sees each point in more images)."""
+    lines = [
+        "`.venv/bin/python benchmarks/bench_colmap_rig.py --readme README.md` (the rendered "
+        "4-frame ring, 0.3 deg miscalibration, dense ground truth; COLMAP: pycolmap's "
+        "`triangulate_points` with the known frame poses and `ba_refine_sensor_from_rig`):",
+        "",
+        "| draw | ours (default): 3D points, observations @ median abs rel | COLMAP rig BA | "
+        "3D points ours / COLMAP | observations ours / COLMAP | error ours / COLMAP |",
+        "|---|---|---|---|---|---|",
+    ]
+    for seed, a, b in headline:
+        lines.append(
+            f"| seed {seed} | {_cell(a)} | {_cell(b)} | {a['points'] / b['points']:.2f} | "
+            f"{a['observations'] / b['observations']:.2f} | "
+            f"{a['median_abs_rel'] / b['median_abs_rel']:.2f} |"
+        )
+    lower = [a["median_abs_rel"] <= b["median_abs_rel"] for _, a, b in headline]
+    for what in ("points", "observations"):
+        met = sum(ok and a[what] >= b[what] for ok, (_, a, b) in zip(lower, headline))
+        name = "3D points" if what == "points" else what
+        lines.append(
+            f"{'' if what == 'points' else chr(10)}- at least COLMAP's {name} at no higher median "
+            f"error: {met} of {len(headline)} draws"
+        )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
