@@ -626,12 +626,11 @@ def summary(headline: list[tuple[int, dict, dict]]) -> str:
             f"{a['median_abs_rel'] / b['median_abs_rel']:.2f} |"
         )
     lower = [a["median_abs_rel"] <= b["median_abs_rel"] for _, a, b in headline]
-    for what in ("points", "observations"):
+    lines.append("")
+    for what, name in (("points", "3D points"), ("observations", "observations")):
         met = sum(ok and a[what] >= b[what] for ok, (_, a, b) in zip(lower, headline))
-        name = "3D points" if what == "points" else what
         lines.append(
-            f"{'' if what == 'points' else chr(10)}- at least COLMAP's {name} at no higher median "
-            f"error: {met} of {len(headline)} draws"
+            f"- at least COLMAP's {name} at no higher median error: {met} of {len(headline)} draws"
         )
     return "\n".join(lines)
 
