@@ -2,7 +2,8 @@
 no-harm rule), the given calibration (--no-calibrate) and the paper recipe, side by side.
 
     .venv/bin/python benchmarks/bench_calibration_real.py [--realdata ../shared/realdata]
-                     [--scenes ddad pandaset] [--markdown benchmarks/results/calibration_real.md]
+                     [--scenes ddad ddad-frames pandaset]
+                     [--markdown benchmarks/results/calibration_real.md]
 
 Scenes: the DDAD sample's scene_02 (6 cameras, 3 frames, a moving car), each of its frames
 alone (`ddad-frames`: one frame of a real rig, where no check sees depth) and PandaSet
@@ -31,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from bench_calibration import only_matches  # noqa: E402
+from bench_calibration import TOLERANT, only_matches  # noqa: E402
 
 from common import machine, replace_block, write_markdown  # noqa: E402
 from sfm_pseudo.cache import calibration_path  # noqa: E402
@@ -44,9 +45,7 @@ from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.manifest import load_manifest  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
 
-# bench_calibration's opt-in for a stereo pitch (its TOLERANT): the depth-neutral part may move
-# the held-out depths 5 noise sigma
-TOLERANT = 5.0
+# bench_calibration's opt-in for a stereo pitch, here wherever no check sees depth
 TOLERANT_RECIPE = f"--set calibration.neutral_tolerance={TOLERANT:g}"
 
 
