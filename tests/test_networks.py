@@ -29,11 +29,12 @@ def _rigs(B=1):
 
 @pytest.mark.parametrize("H,W", [(192, 320), (384, 640)])
 def test_shapes_at_every_scale(H, W):
-    model = SurroundDepthModel(ModelConfig(height=H, width=W, cvt_depth=1)).eval()
+    # two views: the shapes of each view's maps do not depend on how many there are
+    model = SurroundDepthModel(ModelConfig(num_views=2, height=H, width=W, cvt_depth=1)).eval()
     with torch.no_grad():
-        out = model(torch.rand(1, 6, 3, H, W))
+        out = model(torch.rand(1, 2, 3, H, W))
     for s in (0, 1, 2, 3):
-        assert out[s].shape == (1, 6, 1, H // 2**s, W // 2**s)
+        assert out[s].shape == (1, 2, 1, H // 2**s, W // 2**s)
         assert torch.all((out[s] > 0) & (out[s] < 1))
 
 
@@ -198,12 +199,22 @@ def test_patch_expand_equals_depthwise_transposed_conv():
 
 def test_bf16_autocast_agrees_with_fp32_and_keeps_float32_outputs():
     """Same weights, bf16 convolutions and attention: float32 disparities within a few percent
-    of the fp32 ones; the heads and the pose algebra stay float32 (joint pose exact)."""
-    cfg = ModelConfig(height=64, width=96, cvt_depth=2, focal_scale=None)
+    of the fp32 ones; the heads and the pose algebra stay float32 (joint pose exact). Two views
+    and ResNet-18 encoders: bf16 convolutions run ~16x slower than fp32 on a CPU without bf16
+    instructions, and the number of views changes none of the precision paths."""
+    cfg = ModelConfig(
+        num_views=2,
+        height=64,
+        width=96,
+        cvt_depth=2,
+        focal_scale=None,
+        encoder_depth=18,
+        pose_encoder_depth=18,
+    )
     fp32 = SurroundDepthModel(cfg).eval()
     bf16 = SurroundDepthModel(ModelConfig(**{**cfg.to_dict(), "precision": "bf16"})).eval()
     bf16.load_state_dict(fp32.state_dict())
-    x, T = torch.rand(1, 6, 3, 64, 96), _rigs()
+    x, T = torch.rand(1, 2, 3, 64, 96), _rigs()[:, [0, 3]]
     with torch.no_grad():
         a, b = fp32(x), bf16(x)
         for s in a:
