@@ -50,8 +50,13 @@ def gt_at(gt: np.ndarray, uv: np.ndarray, radius: int) -> np.ndarray:
     return out
 
 
-def metrics(pred: np.ndarray, gt: np.ndarray, *, images: int = 0) -> dict:
-    """Point-wise errors of pred against gt (NaN = unscored)."""
+def metrics(
+    pred: np.ndarray, gt: np.ndarray, *, images: int = 0, sigma: np.ndarray | None = None
+) -> dict:
+    """Point-wise errors of pred (N,) against gt (N,) (NaN = unscored). With the points' depth
+    sigma (N,), also error_over_sigma: the median of abs rel / (sigma / pred), how honest the
+    sigma is (0.674, the median of |N(0, 1)|, where sigma is the error's standard deviation;
+    below it, sigma overstates the error)."""
     scored = np.isfinite(gt) & (gt > 0)
     p, g = pred[scored], gt[scored]
     out = {"points": int(len(pred)), "scored": int(scored.sum())}
@@ -68,6 +73,11 @@ def metrics(pred: np.ndarray, gt: np.ndarray, *, images: int = 0) -> dict:
         delta_1_25=float(np.mean(np.maximum(p / g, g / p) < 1.25)),
         frac_abs_rel_gt_0_1=float(np.mean(rel > 0.1)),
     )
+    if sigma is not None:
+        rel_sigma = sigma[scored] / p
+        has = rel_sigma > 0
+        if has.any():
+            out["error_over_sigma"] = float(np.median(rel[has] / rel_sigma[has]))
     return out
 
 
@@ -202,21 +212,20 @@ def _report(m, rows, images, source, cfg) -> dict:
     gt = np.concatenate([r[3] for r in rows])
     sigma = np.concatenate([r[4] for r in rows]).astype(np.float64)
     per_image = images / max(len(m.frames), 1)
-    pairs = {
-        f"{a}-{b}": metrics(
-            depth[keys == f"{a}-{b}"], gt[keys == f"{a}-{b}"], images=2 * len(m.frames)
-        )
-        for a, b in m.pairs()
-    }
+
+    def scored(sel: np.ndarray, images: int) -> dict:
+        return metrics(depth[sel], gt[sel], images=images, sigma=sigma[sel])
+
+    pairs = {f"{a}-{b}": scored(keys == f"{a}-{b}", 2 * len(m.frames)) for a, b in m.pairs()}
     for key in (MULTI_VIEW, MOTION, ACROSS):
         if np.any(keys == key):
-            pairs[key] = metrics(depth[keys == key], gt[keys == key], images=images)
-    cameras = {c: metrics(depth[cams == c], gt[cams == c], images=len(m.frames)) for c in m.ring}
+            pairs[key] = scored(keys == key, images)
+    cameras = {c: scored(cams == c, len(m.frames)) for c in m.ring}
     return {
         "scene": m.scene,
         "source": source,
         "config": cfg.to_dict(),
-        "scene_metrics": metrics(depth, gt, images=images),
+        "scene_metrics": scored(np.ones(len(depth), bool), images),
         "images": images,
         "cameras_per_frame": per_image,
         "pairs": pairs,
@@ -274,6 +283,7 @@ COLUMNS = [
     ("delta_1_25", "d<1.25", "{:.4f}"),
     ("frac_abs_rel_gt_0_1", ">10%", "{:.4f}"),
     ("points_per_image", "pts/img", "{:.1f}"),
+    ("error_over_sigma", "err/sigma", "{:.3f}"),  # 0.674 where sigma is honest
 ]
 
 

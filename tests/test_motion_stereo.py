@@ -276,4 +276,7 @@ def test_evaluate_pseudo_scores_motion_points_apart(surround_scene, surround_pse
     total = sum(len(o["track"]) for o in obs.values())
     two_view = sum(v["points"] for k, v in pairs.items() if k not in (MOTION, MULTI_VIEW, ACROSS))
     assert pairs[ACROSS]["points"] > 0  # the pairs across time: apart from the rig's pairs
+    # how honest each kind's sigma is: the rendered scene's matches are better than the 0.5 px
+    # that sigma assumes
+    assert all(0 < pairs[k]["error_over_sigma"] < 0.674 for k in (MULTI_VIEW, MOTION, ACROSS))
     assert two_view + pairs[MULTI_VIEW]["points"] + motion + pairs[ACROSS]["points"] == total

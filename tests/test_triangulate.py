@@ -165,6 +165,24 @@ def test_metrics_reference():
     np.testing.assert_allclose(m["rmse"], np.sqrt(5 / 3))
     np.testing.assert_allclose(m["delta_1_25"], 2 / 3)  # 10 / 8 = 1.25 is not < 1.25
     np.testing.assert_allclose(m["frac_abs_rel_gt_0_1"], 1 / 3)  # 0.2 only; 0.1 is not > 0.1
+    assert "error_over_sigma" not in m
+    # abs rel 0, 0.1, 0.2 against sigma / depth 0.1 (1 / 10), 0.2 (2.2 / 11), 0.1 (0.8 / 8)
+    m = metrics(pred, gt, sigma=np.array([1.0, 2.2, 0.8, 1.0]))
+    np.testing.assert_allclose(m["error_over_sigma"], 0.5)  # of 0, 0.5, 2
+
+
+def test_error_over_sigma_is_the_median_of_a_half_normal_where_sigma_is_honest():
+    """Depth errors drawn with the stated sigma: 0.674 (the median of |N(0, 1)|); sigma
+    stated 3x too large: a third of it."""
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(5, 50, 20_000)
+    sigma = gt * rng.uniform(0.005, 0.05, len(gt))
+    pred = gt + sigma * rng.standard_normal(len(gt))
+    # sigma of the depth, rel sigma = sigma / pred; abs rel = |pred - gt| / gt
+    honest = metrics(pred, gt, sigma=sigma * pred / gt)["error_over_sigma"]
+    assert honest == pytest.approx(0.674, abs=0.02)
+    overstated = metrics(pred, gt, sigma=3 * sigma * pred / gt)["error_over_sigma"]
+    assert overstated == pytest.approx(honest / 3, rel=1e-9)
 
 
 def test_cli_chain_and_table(pair_scene, tmp_path):

@@ -1,0 +1,143 @@
+"""How honest the pseudo points' depth sigma is, by what sees a point, on rendered and real rigs;
+and what the motion stereo bound (`motion_max_rel_sigma`) means on each.
+
+    .venv/bin/python benchmarks/bench_sigma_honesty.py [--realdata ../shared/realdata]
+                     [--seeds 1 2 3] [--markdown benchmarks/results/sigma_honesty.md]
+
+Scenes: bench_colmap_rig's (street 5, 4 frames, the clean rig and the rig turned by 0.3 deg per
+camera, one draw a seed), the DDAD sample's scene_02 and PandaSet 002 frames 00-09 (when the
+real data is there). Each goes through the defaults (extract-matches, triangulate) and is
+scored by evaluate-pseudo. Per kind of point (the rig: two cameras at one time; motion stereo:
+one camera over frames; across time: two cameras, never at one time): points, median abs rel,
+median sigma / depth and error_over_sigma (the median of abs rel / (sigma / depth): 0.674
+where sigma is the error's standard deviation). A motion point at the bound has a median error
+of about bound x its kind's error_over_sigma; the last columns give that error against the
+rig's, and the bound at which it would equal the rig's median error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from common import MARKDOWN_HELP, write_markdown  # noqa: E402
+from sfm_pseudo.config import EvalConfig, TriangulateConfig  # noqa: E402
+from sfm_pseudo.evaluate_pseudo import ACROSS, MOTION, evaluate_pseudo  # noqa: E402
+from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
+from sfm_pseudo.triangulate import triangulate  # noqa: E402
+
+BOUND = TriangulateConfig().motion_max_rel_sigma
+
+
+def scenes(args, tmp: Path) -> dict[str, Path]:
+    from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic
+
+    out = {
+        "rendered, clean rig, 4 frames": make_synthetic(
+            tmp / "clean", frames=4, seed=args.street, rig=SURROUND
+        )
+    }
+    for seed in args.seeds:
+        mc = Miscalibration(rotation_deg=0.3, seed=seed, noise=2.0, gain=0.2)
+        out[f"rendered, 0.3 deg, 4 frames, seed {seed}"] = make_synthetic(
+            tmp / f"m{seed}", frames=4, seed=args.street, rig=SURROUND, miscalib=mc
+        )
+    ddad = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
+    if (args.realdata / "ddad_dgp_testscene").is_dir():
+        out["DDAD scene_02 (3 frames, moving)"] = ddad
+    else:
+        print(f"DDAD skipped: no {args.realdata / 'ddad_dgp_testscene'}")
+    if (args.realdata / "pandaset_002_head").is_dir():
+        from sfm_pseudo.adapters.pandaset import convert_pandaset
+
+        (path,) = convert_pandaset(args.realdata / "pandaset_002_head", tmp / "manifests")
+        out["PandaSet 002 frames 00-09 (standing)"] = path
+    else:
+        print(f"PandaSet skipped: no {args.realdata / 'pandaset_002_head'}")
+    return out
+
+
+def kinds(report: dict) -> dict[str, dict]:
+    """The scene's rows by what sees a point: the rig (its pairs' two-view points and its
+    multi-view tracks, pooled by their points), motion stereo and across time."""
+    pairs = report["pairs"]
+    rig_rows = [v for k, v in pairs.items() if k not in (MOTION, ACROSS) and v.get("scored")]
+    out = {}
+    if rig_rows:
+        n = sum(r["scored"] for r in rig_rows)
+        # a points-weighted mean of the rows' medians (the pooled median is not in the report)
+        out["rig"] = {
+            "points": n,
+            **{
+                key: sum(r[key] * r["scored"] for r in rig_rows) / n
+                for key in ("median_abs_rel", "error_over_sigma")
+            },
+        }
+    for key in (MOTION, ACROSS):
+        if pairs.get(key, {}).get("scored"):
+            out[key] = {"points": pairs[key]["scored"], **pairs[key]}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--realdata",
+        type=Path,
+        default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
+    )
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--street", type=int, default=5, help="world seed (bench_calibration's 5)")
+    ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
+    args = ap.parse_args()
+    lines = [
+        f"| scene | kind | points | median abs rel | error_over_sigma | a motion point at the "
+        f"bound ({BOUND:g}): median error, / the rig's | the bound where it is the rig's |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name, manifest in scenes(args, tmp).items():
+            out = tmp / "out" / name.replace(" ", "_").replace(",", "").replace("(", "")
+            extract_matches(manifest, out)
+            triangulate(manifest, out)
+            _, path, _ = evaluate_pseudo(manifest, out, EvalConfig(pictures=False))
+            rows = kinds(json.loads(path.read_text()))
+            rig_error = rows.get("rig", {}).get("median_abs_rel")
+            for kind, r in rows.items():
+                at_bound = BOUND * r["error_over_sigma"]
+                extra = (
+                    f"{at_bound:.4f}, {at_bound / rig_error:.2f}x | "
+                    f"{rig_error / r['error_over_sigma']:.4f}"
+                    if kind == MOTION and rig_error
+                    else " | "
+                )
+                line = (
+                    f"| {name} | {kind} | {r['points']:,} | {r['median_abs_rel']:.4f} | "
+                    f"{r['error_over_sigma']:.3f} | {extra} |"
+                )
+                lines.append(line)
+                print(line, flush=True)
+    body = (
+        "error_over_sigma: the median of abs rel / (sigma / depth), 0.674 where sigma "
+        "(computed from pixel_sigma, 0.5 px) is the error's standard deviation. The rig row "
+        "pools the ring pairs and multi-view tracks (a points-weighted mean of their medians).\n\n"
+        + "\n".join(lines)
+        + "\n"
+    )
+    print()
+    if args.markdown:
+        write_markdown(args.markdown, "How honest the pseudo depths' sigma is", body)
+        print(f"wrote {args.markdown}")
+
+
+if __name__ == "__main__":
+    main()
