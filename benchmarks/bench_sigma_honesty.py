@@ -8,7 +8,8 @@ Scenes: bench_colmap_rig's (street 5, 4 frames, the clean rig and the rig turned
 camera, one draw a seed), the DDAD sample's scene_02 and PandaSet 002 frames 00-09 (when the
 real data is there). Each goes through the defaults (extract-matches, triangulate) and is
 scored by evaluate-pseudo. Per kind of point (the rig: two cameras at one time; motion stereo:
-one camera over frames; across time: two cameras, never at one time): points, median abs rel,
+one camera over frames; across time: two cameras, never at one time): the points that the
+ground truth scores, median abs rel,
 median sigma / depth and error_over_sigma (the median of abs rel / (sigma / depth): 0.674
 where sigma is the error's standard deviation). A motion point at the bound has a median error
 of about bound x its kind's error_over_sigma; the last columns give that error against the
@@ -83,7 +84,7 @@ def kinds(report: dict) -> dict[str, dict]:
         }
     for key in (MOTION, ACROSS):
         if pairs.get(key, {}).get("scored"):
-            out[key] = {"points": pairs[key]["scored"], **pairs[key]}
+            out[key] = {**pairs[key], "points": pairs[key]["scored"]}
     return out
 
 
@@ -99,7 +100,7 @@ def main() -> None:
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
     lines = [
-        f"| scene | kind | points | median abs rel | error_over_sigma | a motion point at the "
+        f"| scene | kind | scored points | median abs rel | error_over_sigma | a motion point at the "
         f"bound ({BOUND:g}): median error, / the rig's | the bound where it is the rig's |",
         "|---|---|---|---|---|---|---|",
     ]
