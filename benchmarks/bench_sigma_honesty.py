@@ -100,8 +100,8 @@ def main() -> None:
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
     lines = [
-        f"| scene | kind | scored points | median abs rel | error_over_sigma | a motion point at the "
-        f"bound ({BOUND:g}): median error, / the rig's | the bound where it is the rig's |",
+        "| scene | kind | scored points | median abs rel | error_over_sigma | a motion point at "
+        f"the bound ({BOUND:g}): median error, / the rig's | the bound where it is the rig's |",
         "|---|---|---|---|---|---|---|",
     ]
     with tempfile.TemporaryDirectory() as tmp:
