@@ -46,12 +46,13 @@ def pytest_configure(config):
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
 
 
-# The modules that take longest start first, longest first (test_train.py is a quarter of the
-# suite), so that no worker is left with one of them at the end while the other idles. The rest
-# keep their order: setup.cfg turns off xdist's reordering by number of tests, which sends a long
-# module of few tests last. Each worker takes the next module as it gets free. (Measured with
-# `pytest --durations=0`, summed per file.)
+# The modules that take longest start first, longest first, so that no worker is left with one
+# of them at the end while the other idles. The rest keep their order: setup.cfg turns off
+# xdist's reordering by number of tests, which sends a long module of few tests last. Each
+# worker takes the next module as it gets free. (Measured with `pytest --durations=0`, summed
+# per file.)
 SLOW_FIRST = (
+    "test_train_convergence.py",  # `pytest -m slow` only
     "test_train.py",
     "test_scale_out.py",
     "test_train_runs.py",

@@ -22,7 +22,7 @@ def test_an_untrained_network_can_start_at_the_median_pseudo_depth(
     surround_scene, surround_pseudo, tmp_path
 ):
     """The metric preset's start: the first step's median pred / pseudo depth is near 1, where the
-    recipe's disparity 0.5 starts at 0.024 (the pretrained fixture of test_train.py)."""
+    recipe's disparity 0.5 starts at 0.022 (the pretrained fixture of test_train_convergence.py)."""
     cfg = TrainConfig(
         stage="pretrain", epochs=1, model=SMALL, save_every=1, init_depth_from_pseudo=True
     )
