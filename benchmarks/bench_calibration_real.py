@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import shutil
 import sys
 import tempfile
@@ -34,7 +33,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from bench_calibration import TOLERANT, only_matches  # noqa: E402
 
-from common import machine, replace_block, write_markdown  # noqa: E402
+from common import add_realdata_argument, machine, replace_block, write_markdown  # noqa: E402
 from sfm_pseudo.cache import calibration_path  # noqa: E402
 from sfm_pseudo.calibrate import calibrate  # noqa: E402
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
@@ -184,11 +183,7 @@ def table(results: list[dict]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument(
-        "--realdata",
-        type=Path,
-        default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
-    )
+    add_realdata_argument(ap)
     ap.add_argument(
         "--scenes",
         nargs="+",

@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from common import MARKDOWN_HELP, REPO, machine, replace_block, tee_markdown  # noqa: E402
+from common import MARKDOWN_HELP, REPO, add_realdata_argument, machine, replace_block, tee_markdown  # noqa: E402
 from sfm_pseudo.camera_models import Lens  # noqa: E402
 from sfm_pseudo.config import EvalConfig, TriangulateConfig  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import ACROSS, MOTION, MULTI_VIEW, evaluate_pseudo  # noqa: E402
@@ -337,11 +337,7 @@ def fisheye_targets(fish: list[dict]) -> list[str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument(
-        "--realdata",
-        type=Path,
-        default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
-    )
+    add_realdata_argument(ap)
     ap.add_argument("--skip-ddad", action="store_true", help="only the synthetic rows")
     ap.add_argument(
         "--fisheye-sizes",

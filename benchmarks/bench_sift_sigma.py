@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 import tempfile
 import time
@@ -29,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_calibration import label, make_scene, scenes  # noqa: E402
 from bench_calibration_real import manifests  # noqa: E402
 
-from common import MARKDOWN_HELP, REPO, machine, tee_markdown  # noqa: E402
+from common import MARKDOWN_HELP, add_realdata_argument, machine, tee_markdown  # noqa: E402
 from sfm_pseudo.config import EXTRACT_PRESETS, EvalConfig  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
@@ -66,11 +65,7 @@ def main() -> None:
         default=["rendered", "ddad", "pandaset"],
         choices=["rendered", "ddad", "pandaset"],
     )
-    ap.add_argument(
-        "--realdata",
-        type=Path,
-        default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
-    )
+    add_realdata_argument(ap)
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
     ref = args.sigmas[0]

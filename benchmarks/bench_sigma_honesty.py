@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 from pathlib import Path
@@ -29,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from common import MARKDOWN_HELP, write_markdown  # noqa: E402
+from common import MARKDOWN_HELP, add_realdata_argument, write_markdown  # noqa: E402
 from sfm_pseudo.config import EvalConfig, TriangulateConfig  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import ACROSS, MOTION, evaluate_pseudo  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
@@ -90,11 +89,7 @@ def kinds(report: dict) -> dict[str, dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument(
-        "--realdata",
-        type=Path,
-        default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
-    )
+    add_realdata_argument(ap)
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--street", type=int, default=5, help="world seed (bench_calibration's 5)")
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)

@@ -101,3 +101,14 @@ def tee_markdown(path: Path | None, title: str):
         yield
     write_markdown(path, title, "```\n" + buffer.getvalue().strip("\n") + "\n```\n")
     print(f"wrote {path}")
+
+
+def add_realdata_argument(ap) -> None:
+    """--realdata DIR on an argparse parser: the folder of the shared real data
+    ($SFM_PSEUDO_REALDATA, else ../shared/realdata beside the repository)."""
+    ap.add_argument(
+        "--realdata",
+        type=Path,
+        default=Path(os.environ.get("SFM_PSEUDO_REALDATA", REPO.parent / "shared" / "realdata")),
+        help="the shared real data (default: $SFM_PSEUDO_REALDATA, else ../shared/realdata)",
+    )
