@@ -30,7 +30,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from common import MARKDOWN_HELP, add_realdata_argument, write_markdown  # noqa: E402
 from sfm_pseudo.config import EvalConfig, TriangulateConfig  # noqa: E402
-from sfm_pseudo.evaluate_pseudo import ACROSS, MOTION, evaluate_pseudo  # noqa: E402
+from sfm_pseudo.evaluate_pseudo import MOTION, RIG, evaluate_pseudo  # noqa: E402
 from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
 from sfm_pseudo.triangulate import triangulate  # noqa: E402
 
@@ -65,28 +65,6 @@ def scenes(args, tmp: Path) -> dict[str, Path]:
     return out
 
 
-def kinds(report: dict) -> dict[str, dict]:
-    """The scene's rows by what sees a point: the rig (its pairs' two-view points and its
-    multi-view tracks, pooled by their points), motion stereo and across time."""
-    pairs = report["pairs"]
-    rig_rows = [v for k, v in pairs.items() if k not in (MOTION, ACROSS) and v.get("scored")]
-    out = {}
-    if rig_rows:
-        n = sum(r["scored"] for r in rig_rows)
-        # a points-weighted mean of the rows' medians (the pooled median is not in the report)
-        out["rig"] = {
-            "points": n,
-            **{
-                key: sum(r[key] * r["scored"] for r in rig_rows) / n
-                for key in ("median_abs_rel", "error_over_sigma")
-            },
-        }
-    for key in (MOTION, ACROSS):
-        if pairs.get(key, {}).get("scored"):
-            out[key] = {**pairs[key], "points": pairs[key]["scored"]}
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_realdata_argument(ap)
@@ -106,9 +84,11 @@ def main() -> None:
             extract_matches(manifest, out)
             triangulate(manifest, out)
             _, path, _ = evaluate_pseudo(manifest, out, EvalConfig(pictures=False))
-            rows = kinds(json.loads(path.read_text()))
-            rig_error = rows.get("rig", {}).get("median_abs_rel")
+            rows = json.loads(path.read_text())["kinds"]
+            rig_error = rows.get(RIG, {}).get("median_abs_rel")
             for kind, r in rows.items():
+                if "error_over_sigma" not in r:  # nothing of this kind scored
+                    continue
                 at_bound = BOUND * r["error_over_sigma"]
                 extra = (
                     f"{at_bound:.4f}, {at_bound / rig_error:.2f}x | "
@@ -117,17 +97,16 @@ def main() -> None:
                     else " | "
                 )
                 line = (
-                    f"| {name} | {kind} | {r['points']:,} | {r['median_abs_rel']:.4f} | "
+                    f"| {name} | {kind} | {r['scored']:,} | {r['median_abs_rel']:.4f} | "
                     f"{r['error_over_sigma']:.3f} | {extra} |"
                 )
                 lines.append(line)
                 print(line, flush=True)
     body = (
         "error_over_sigma: the median of abs rel / (sigma / depth), 0.674 where sigma "
-        "(computed from pixel_sigma, 0.5 px) is the error's standard deviation. The rig row "
-        "pools the ring pairs and multi-view tracks (a points-weighted mean of their medians).\n\n"
-        + "\n".join(lines)
-        + "\n"
+        "(computed from pixel_sigma, 0.5 px) is the error's standard deviation. The kinds are "
+        "pseudo_eval.json's `kinds`: the rig's points (its pairs' and multi-view tracks'), "
+        "motion stereo, across time.\n\n" + "\n".join(lines) + "\n"
     )
     print()
     if args.markdown:

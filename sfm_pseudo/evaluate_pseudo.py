@@ -147,6 +147,7 @@ def evaluate_pseudo(
 
 
 MULTI_VIEW = "multi-view"  # points of the rig's tracks with more than two views (partner -1)
+RIG = "rig"  # points of tracks that two cameras see at one frame: the pairs' and multi-view
 MOTION = "motion stereo"  # points of tracks that one camera sees over frames
 ACROSS = "across time"  # points of tracks that two or more cameras see, never two at one frame
 
@@ -204,6 +205,7 @@ def _report(m, rows, images, source, cfg) -> dict:
             "scene_metrics": {"points": 0},
             "pairs": {},
             "cameras": {},
+            "kinds": {},
             "sigma_quartiles": [],
         }
     keys = np.concatenate([r[0] for r in rows])
@@ -221,6 +223,10 @@ def _report(m, rows, images, source, cfg) -> dict:
         if np.any(keys == key):
             pairs[key] = scored(keys == key, images)
     cameras = {c: scored(cams == c, len(m.frames)) for c in m.ring}
+    # by what sees a point: the rig's (its pairs' and multi-view points, pooled) and the two
+    # kinds that rest on the world poses
+    kinds = {RIG: scored(~np.isin(keys, [MOTION, ACROSS]), images)}
+    kinds.update({k: pairs[k] for k in (MOTION, ACROSS) if k in pairs})
     return {
         "scene": m.scene,
         "source": source,
@@ -230,6 +236,7 @@ def _report(m, rows, images, source, cfg) -> dict:
         "cameras_per_frame": per_image,
         "pairs": pairs,
         "cameras": cameras,
+        "kinds": kinds,
         "sigma_quartiles": sigma_quartiles(depth, gt, sigma),
     }
 

@@ -261,7 +261,7 @@ def test_evaluate_pseudo_scores_motion_points_apart(surround_scene, surround_pse
     import shutil
 
     from sfm_pseudo.config import EvalConfig
-    from sfm_pseudo.evaluate_pseudo import ACROSS, MOTION, MULTI_VIEW, evaluate_pseudo
+    from sfm_pseudo.evaluate_pseudo import ACROSS, MOTION, MULTI_VIEW, RIG, evaluate_pseudo
 
     m = load_manifest(surround_scene)
     out = tmp_path / "out"
@@ -279,4 +279,12 @@ def test_evaluate_pseudo_scores_motion_points_apart(surround_scene, surround_pse
     # how honest each kind's sigma is: the rendered scene's matches are better than the 0.5 px
     # that sigma assumes
     assert all(0 < pairs[k]["error_over_sigma"] < 0.674 for k in (MULTI_VIEW, MOTION, ACROSS))
+    # the kinds: the rig's points pooled, then the two that rest on the poses; all of the scene's
+    kinds = json.loads(path.read_text())["kinds"]
+    assert list(kinds) == [RIG, MOTION, ACROSS]
+    assert kinds[RIG]["points"] == two_view + pairs[MULTI_VIEW]["points"]
+    assert sum(k["points"] for k in kinds.values()) == total
+    rig_median = kinds[RIG]["median_abs_rel"]
+    rows = [pairs[k]["median_abs_rel"] for k in pairs if k not in (MOTION, ACROSS)]
+    assert min(rows) <= rig_median <= max(rows)
     assert two_view + pairs[MULTI_VIEW]["points"] + motion + pairs[ACROSS]["points"] == total
