@@ -52,6 +52,13 @@ def _rigid(pycolmap, T: np.ndarray):
     )
 
 
+def miscalibrated_ring(folder: Path, *, seed: int, street: int) -> Path:
+    """The benchmark's scene: the surround ring over 4 frames of street `street`, each camera
+    turned by 0.3 deg (draw `seed`); its manifest."""
+    mc = Miscalibration(rotation_deg=0.3, seed=seed, noise=2.0, gain=0.2)
+    return make_synthetic(folder, frames=4, seed=street, rig=SURROUND, miscalib=mc)
+
+
 def colmap_rig_ba(manifest: Path, work: Path) -> dict:
     """COLMAP with the known frame poses and the stated rig, sensor_from_rig refined by its
     bundle adjustment: points, observations, median abs rel of the observations' z, seconds."""
@@ -490,10 +497,7 @@ def main() -> None:
             "|---|---|---|---|",
         ]
         for seed in args.seeds:
-            mc = Miscalibration(rotation_deg=0.3, seed=seed, noise=2.0, gain=0.2)
-            scene = make_synthetic(
-                tmp / f"m{seed}", frames=4, seed=args.street, rig=SURROUND, miscalib=mc
-            )
+            scene = miscalibrated_ring(tmp / f"m{seed}", seed=seed, street=args.street)
             b = colmap_rig_ba(scene, tmp / f"m{seed}_colmap")
             print(f"  seed {seed}: COLMAP {_cell(b)} ({b['seconds']:.0f} s)", flush=True)
             for motion, features, name in VARIANTS:

@@ -6,13 +6,12 @@ and what the motion stereo bound (`motion_max_rel_sigma`) means on each.
 
 Scenes: bench_colmap_rig's (street 5, 4 frames, the clean rig and the rig turned by 0.3 deg per
 camera, one draw a seed), the DDAD sample's scene_02 and PandaSet 002 frames 00-09 (when the
-real data is there). Each goes through the defaults (extract-matches, triangulate) and is
-scored by evaluate-pseudo. Per kind of point (the rig: two cameras at one time; motion stereo:
-one camera over frames; across time: two cameras, never at one time): the points that the
-ground truth scores, median abs rel,
-median sigma / depth and error_over_sigma (the median of abs rel / (sigma / depth): 0.674
-where sigma is the error's standard deviation). A motion point at the bound has a median error
-of about bound x its kind's error_over_sigma; the last columns give that error against the
+real data is there). Each goes through the defaults (extract-matches, triangulate) and is scored
+by evaluate-pseudo. Per kind of point (the rig: two cameras at one time; motion stereo: one
+camera over frames; across time: two cameras, never at one time): the points that the ground
+truth scores, median abs rel and error_over_sigma (the median of abs rel / (sigma / depth):
+0.674 where sigma is the error's standard deviation). A motion point at the bound has a median
+error of about bound x its kind's error_over_sigma; the last columns give that error against the
 rig's, and the bound at which it would equal the rig's median error.
 """
 
@@ -28,6 +27,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
+from bench_calibration_real import manifests  # noqa: E402
+from bench_colmap_rig import miscalibrated_ring  # noqa: E402
+
 from common import MARKDOWN_HELP, add_realdata_argument, write_markdown  # noqa: E402
 from sfm_pseudo.config import EvalConfig, TriangulateConfig  # noqa: E402
 from sfm_pseudo.evaluate_pseudo import MOTION, RIG, evaluate_pseudo  # noqa: E402
@@ -38,7 +40,9 @@ BOUND = TriangulateConfig().motion_max_rel_sigma
 
 
 def scenes(args, tmp: Path) -> dict[str, Path]:
-    from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic
+    """name -> manifest: bench_colmap_rig's clean ring and its miscalibrated draws, then the
+    real rigs of bench_calibration_real that are present."""
+    from sfm_pseudo.synthetic import SURROUND, make_synthetic
 
     out = {
         "rendered, clean rig, 4 frames": make_synthetic(
@@ -46,22 +50,16 @@ def scenes(args, tmp: Path) -> dict[str, Path]:
         )
     }
     for seed in args.seeds:
-        mc = Miscalibration(rotation_deg=0.3, seed=seed, noise=2.0, gain=0.2)
-        out[f"rendered, 0.3 deg, 4 frames, seed {seed}"] = make_synthetic(
-            tmp / f"m{seed}", frames=4, seed=args.street, rig=SURROUND, miscalib=mc
+        out[f"rendered, 0.3 deg, 4 frames, seed {seed}"] = miscalibrated_ring(
+            tmp / f"m{seed}", seed=seed, street=args.street
         )
-    ddad = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
-    if (args.realdata / "ddad_dgp_testscene").is_dir():
-        out["DDAD scene_02 (3 frames, moving)"] = ddad
-    else:
-        print(f"DDAD skipped: no {args.realdata / 'ddad_dgp_testscene'}")
-    if (args.realdata / "pandaset_002_head").is_dir():
-        from sfm_pseudo.adapters.pandaset import convert_pandaset
-
-        (path,) = convert_pandaset(args.realdata / "pandaset_002_head", tmp / "manifests")
-        out["PandaSet 002 frames 00-09 (standing)"] = path
-    else:
-        print(f"PandaSet skipped: no {args.realdata / 'pandaset_002_head'}")
+    present = []
+    for name, folder in (("ddad", "ddad_dgp_testscene"), ("pandaset", "pandaset_002_head")):
+        if (args.realdata / folder).is_dir():
+            present.append(name)
+        else:
+            print(f"{name} skipped: no {args.realdata / folder}")
+    out.update({name: path for name, (path, _) in manifests(args.realdata, tmp, present).items()})
     return out
 
 

@@ -215,23 +215,23 @@ def _report(m, rows, images, source, cfg) -> dict:
     sigma = np.concatenate([r[4] for r in rows]).astype(np.float64)
     per_image = images / max(len(m.frames), 1)
 
-    def scored(sel: np.ndarray, images: int) -> dict:
+    def metrics_of(sel: np.ndarray, images: int) -> dict:
         return metrics(depth[sel], gt[sel], images=images, sigma=sigma[sel])
 
-    pairs = {f"{a}-{b}": scored(keys == f"{a}-{b}", 2 * len(m.frames)) for a, b in m.pairs()}
+    pairs = {f"{a}-{b}": metrics_of(keys == f"{a}-{b}", 2 * len(m.frames)) for a, b in m.pairs()}
     for key in (MULTI_VIEW, MOTION, ACROSS):
         if np.any(keys == key):
-            pairs[key] = scored(keys == key, images)
-    cameras = {c: scored(cams == c, len(m.frames)) for c in m.ring}
+            pairs[key] = metrics_of(keys == key, images)
+    cameras = {c: metrics_of(cams == c, len(m.frames)) for c in m.ring}
     # by what sees a point: the rig's (its pairs' and multi-view points, pooled) and the two
     # kinds that rest on the world poses
-    kinds = {RIG: scored(~np.isin(keys, [MOTION, ACROSS]), images)}
+    kinds = {RIG: metrics_of(~np.isin(keys, [MOTION, ACROSS]), images)}
     kinds.update({k: pairs[k] for k in (MOTION, ACROSS) if k in pairs})
     return {
         "scene": m.scene,
         "source": source,
         "config": cfg.to_dict(),
-        "scene_metrics": scored(np.ones(len(depth), bool), images),
+        "scene_metrics": metrics_of(np.ones(len(depth), bool), images),
         "images": images,
         "cameras_per_frame": per_image,
         "pairs": pairs,
