@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import re
 from pathlib import Path
 from typing import Callable
 
@@ -61,9 +62,24 @@ def pair_key(frame_id: str, k: int) -> str:
     return f"{frame_id}/pairs/{k}"
 
 
-def temporal_key(frame_id: str, camera: str) -> str:
-    """Group of the matches of a camera at one frame with itself at the next."""
-    return f"{frame_id}/temporal/{camera}"
+def temporal_key(frame_id: str, camera: str, gap: int = 1) -> str:
+    """Group of the matches of a camera at one frame with itself `gap` frames later:
+    <frame>/temporal/<camera> for the next frame, <frame>/temporal<gap>/<camera> beyond it."""
+    return f"{frame_id}/{temporal_group(gap)}/{camera}"
+
+
+def temporal_group(gap: int) -> str:
+    """Name of the frame-level group of the temporal matches `gap` frames ahead."""
+    return "temporal" if gap == 1 else f"temporal{gap}"
+
+
+def temporal_gap(group: str) -> int | None:
+    """The gap of a frame-level group named by temporal_group, None for any other group."""
+    found = TEMPORAL_GROUP.fullmatch(group)
+    return None if found is None else int(found.group(1) or 1)
+
+
+TEMPORAL_GROUP = re.compile(r"temporal([2-9]|[1-9][0-9]+)?")
 
 
 def cross_key(frame_id: str, k: int, flip: bool) -> str:

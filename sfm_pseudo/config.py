@@ -172,6 +172,10 @@ class ExtractConfig:
             else the rig calibration.
         temporal: also match each camera with itself in the next frame (needs world poses):
             the scene calibration's depth check and the multi-view tracks.
+        temporal_window: with temporal, each camera is matched with itself in each of the
+            next this many frames, >= 1 (COLMAP's sequential matching with this overlap): a
+            point that one frame misses still joins its track, and the longer baseline gives
+            its motion stereo depth a smaller sigma (benchmarks/bench_colmap_rig.py).
         motion: with temporal, SIFT over each whole image (not only its overlaps) and every
             keypoint matched over time: the motion stereo points (TriangulateConfig.motion_points).
         cross_time: with motion, each ring pair also matched across time (camera i at t with
@@ -184,8 +188,15 @@ class ExtractConfig:
     match: MatchConfig = field(default_factory=MatchConfig)
     use_world_poses: bool = True
     temporal: bool = True
+    temporal_window: int = 2
     motion: bool = True
     cross_time: bool = True
+
+    def __post_init__(self):
+        if isinstance(self.temporal_window, bool) or not (
+            isinstance(self.temporal_window, int) and self.temporal_window >= 1
+        ):
+            raise ValueError(f"temporal_window must be an integer >= 1, got {self.temporal_window}")
 
     def to_dict(self) -> dict:
         """The cache key: every field (asdict, so a new one cannot be left out) and the
@@ -209,12 +220,14 @@ class TriangulateConfig:
         max_depth: farthest depth kept, m.
         min_angle: smallest triangulation angle kept, degrees.
         pixel_sigma: matching noise assumed for each point's depth sigma, px, in (0, 100].
-        max_rel_sigma: drop points whose sigma / depth is above this; None = keep them.
+        max_rel_sigma: drop the depths whose sigma / depth is above this (each image of a
+            track on its own); None = keep them.
         motion_points: keep the tracks whose depth rests on the world poses alone: seen by
             one camera over frames (motion stereo) or by two cameras only at different times
             (ExtractConfig.cross_time); an object that moves gets a wrong depth...
-        motion_max_rel_sigma: ...when their sigma / depth is at most this, in (0, 1]: their
-            angles are often smaller than the rig's (benchmarks/bench_colmap_rig.py sweeps it).
+        motion_max_rel_sigma: ...in each image where their sigma / depth is at most this, in
+            (0, 1]: their angles are often smaller than the rig's
+            (benchmarks/bench_colmap_rig.py sweeps it).
     """
 
     method: str = "midpoint"

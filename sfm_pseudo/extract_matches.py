@@ -5,7 +5,8 @@ epipolar filter for every ring pair of every frame, into OUT/<scene>/matches.h5
 Every ratio-test match is stored with its distances, so later stages can re-threshold gamma
 without matching again (up to the guided band, 16 px by default, when matching is guided). With
 `temporal` (default, when the manifest has world poses) each camera is also matched with itself
-in the next frame: triangulate uses these to correct the calibration and to extend tracks. With
+in the next `temporal_window` frames (default 2): triangulate uses these to correct the
+calibration and to extend tracks. With
 `motion` as well (default) SIFT covers each camera's whole image, not only its overlaps, and
 every keypoint is matched over time: the motion stereo points of triangulate.
 """
@@ -56,7 +57,8 @@ def extract_matches(
     """Match one scene. Returns (status 'done' | 'skipped', path of matches.h5, stats).
 
     chunk = (k, n): only frames [k n, (k + 1) n), into OUT/<scene>/matches.chunks/<k>.h5, for
-    merge_chunks to join (the temporal matches of the chunk's last frame look one frame ahead).
+    merge_chunks to join (the temporal matches of the chunk's last frames look up to
+    temporal_window frames into the next chunk).
     """
     m = load_manifest(manifest_path, check_images=False)
     path = matches_path(out_dir, m.scene)
@@ -98,30 +100,35 @@ def extract_matches(
 
 
 def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict) -> dict:
-    """Frames [start, stop) of the scene into f, with the temporal matches of each into the next."""
+    """Frames [start, stop) of the scene into f, with the temporal matches of each into the
+    next temporal_window frames."""
     t = time.perf_counter()
     regions = scene_regions(m, cfg.region)
     motion = SAME_PLACE * rig_baseline(m) if motion_stereo(m, cfg) else None
     masks = detection_masks(m, regions, whole=motion is not None)
     stats["seconds"]["io"] += time.perf_counter() - t
-    prev = None
-    last = min(stop + 1 if cfg.temporal else stop, len(m.frames))
+    window = cfg.temporal_window if cfg.temporal else 0
+    recent = []  # (index, (frame, features)) of the last `window` frames
+    last = min(stop + window, len(m.frames))
     for i in range(start, last):
         frame = m.frames[i]
         if i < stop:
             # camera -> (features, matched kps)
             feats = _match_frame(f, m, frame, regions, masks, cfg, stats)
-        else:  # the next chunk's first frame, matched here only as the temporal partner of the last
+        else:  # the next chunk's first frames, matched here only as temporal partners of ours
             aside = {**stats, "seconds": stats["seconds"]}  # its time counts, its counts do not
             with h5py.File(
                 f"aside-{id(aside)}", "w", driver="core", backing_store=False
             ) as scratch:
                 feats = _match_frame(scratch, m, frame, regions, masks, cfg, aside)
-        if cfg.temporal and prev is not None:
-            _match_temporal(f, m, prev, (frame, feats), cfg, stats, motion)
-            if motion is not None and cfg.cross_time:
-                _match_cross(f, m, prev, (frame, feats), cfg, stats, motion)
-        prev = (frame, feats)
+        for j, earlier in recent:
+            if j >= stop:  # both frames in the next chunk: its own matches
+                continue
+            _match_temporal(f, m, earlier, (frame, feats), cfg, stats, motion, gap=i - j)
+            if i - j == 1 and motion is not None and cfg.cross_time:
+                _match_cross(f, m, earlier, (frame, feats), cfg, stats, motion)
+        if window:
+            recent = [*recent, (i, (frame, feats))][-window:]
     return stats
 
 
@@ -284,10 +291,11 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
 
 
 def _match_temporal(
-    f, m: Manifest, prev, cur, cfg: ExtractConfig, stats: dict, motion: float | None
+    f, m: Manifest, prev, cur, cfg: ExtractConfig, stats: dict, motion: float | None, *, gap: int
 ) -> None:
-    """Each camera at frame t against itself at t+1: /<t>/temporal/<camera> (same datasets as a
-    pair, attrs next = the next frame id and cam_next_from_cam). Needs world poses.
+    """Each camera at frame t against itself at t+gap: /<t>/temporal/<camera> for the next frame,
+    /<t>/temporal<gap>/<camera> beyond it (same datasets as a pair, attrs next = the later frame
+    id and cam_next_from_cam). Needs world poses.
 
     motion: with motion stereo, the distance (m) a camera must have moved for it (below, its
     matches say nothing of depth: calibration_evidence.SAME_PLACE); None without.
@@ -325,7 +333,7 @@ def _match_temporal(
         F, epi = calibrated_epipolar_distances(
             cam.K, cam.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]]
         )
-        g = f.create_group(temporal_key(f0.id, name))
+        g = f.create_group(temporal_key(f0.id, name, gap))
         g.attrs.update(camera=name, next=f1.id, F=F, cam_next_from_cam=T)
         _store(g, matches, ratio, epi, cfg)
         g.create_dataset("tracked", data=tracked)

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from . import geometry as geo
+from .cache import temporal_gap
 from .camera_models import MODELS, Lens, check_lens
 from .errors import InputError, ManifestError
 from .gt import check_depth_file
@@ -501,8 +502,8 @@ _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 SCENE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]{0,199}")
 # Camera names and frame ids name HDF5 groups (OUT/<scene>/*.h5: "<frame>/<camera>",
-# "<frame>/pairs/<k>", "<frame>/temporal/<camera>"): one plain name each, and no camera named as the
-# groups beside it.
+# "<frame>/pairs/<k>", "<frame>/temporal/<camera>", "<frame>/temporal2/<camera>"): one plain name
+# each, and no camera named as the groups beside it.
 PLAIN_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:+-]{0,199}")
 RESERVED_CAMERAS = ("pairs", "temporal", "cross")
 MIN_FOV_DEG, MAX_FOV_DEG = 0.01, 179.0  # a focal length outside this field of view is no camera
@@ -516,7 +517,7 @@ def name_problem(name: str, what: str) -> str | None:
             "starting "
             "with '.', ':' or '-'; 1-200 characters): it names a group in the caches"
         )
-    if what == "camera name" and name in RESERVED_CAMERAS:
+    if what == "camera name" and (name in RESERVED_CAMERAS or temporal_gap(name)):
         return (
             f"camera name '{name}' is reserved (the caches hold a group of that name beside the "
             "cameras)"

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import h5py
 import numpy as np
 
-from .cache import cross_key, pair_key, temporal_key
+from .cache import cross_key, pair_key, temporal_gap, temporal_key
 from .errors import CacheError
 from .geometry import relative_pose, skew
 from .manifest import Manifest
@@ -38,7 +38,8 @@ class SceneGraph:
     geometry's unit: the raw pixels themselves for a pinhole; camera_models.Lens.to_ideal),
     uv_raw (M, 2) the raw image pixels (None: uv). Edges: nodes (E, 2), kind (E,)
     SPATIAL | TEMPORAL | CROSS, group (E,) ring pair index k for spatial edges, ring index of
-    the camera for temporal ones, 2 k (+1 the other way round) for a pair across time.
+    the camera for temporal ones (any frame gap), 2 k (+1 the other way round) for a pair
+    across time.
     """
 
     frame: np.ndarray
@@ -159,8 +160,9 @@ def _load_graph(
             if key in mf and (t, src) in offsets and (t, dst) in offsets:
                 idx = _indices(mf, key, counts[(t, src)], counts[(t, dst)])
                 add(idx, (t, src), (t, dst), SPATIAL, k)
-        for name in m.ring:
-            key = temporal_key(fid, name)
+        gaps = sorted(g for g in map(temporal_gap, mf[fid]) if g) if fid in mf else []
+        for gap, name in ((gap, name) for gap in gaps for name in m.ring):
+            key = temporal_key(fid, name, gap)
             if key not in mf:
                 continue
             t1 = frame_ids.index(str(mf[key].attrs["next"]))

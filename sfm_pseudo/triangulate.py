@@ -17,13 +17,14 @@ Default flow for one scene:
    image. Views whose reprojection error exceeds the gate (adaptive like gamma) are dropped
    and the track re-triangulated; a track that still disagrees is rejected. A track whose
    depth rests on the world poses alone (`motion_points`: seen by one camera only, motion
-   stereo, or by two cameras only at different times, the pairs across time) is kept when its
-   sigma / depth is at most `motion_max_rel_sigma`; its depth is wrong where the object moved
-   between the frames, which no check here sees (docs/pipeline.md).
+   stereo, or by two cameras only at different times, the pairs across time) keeps its depth in
+   each image where its sigma / depth is at most `motion_max_rel_sigma`; its depth is wrong
+   where the object moved between the frames, which no check here sees (docs/pipeline.md).
    `tracks=False` triangulates each ring pair's matches on their own (the paper).
 4. A point is kept when it lies in front of its cameras with a depth in [min_depth,
    max_depth], reprojects within the gate in every view and has a triangulation angle of at
-   least `min_angle` degrees (optionally sigma / depth <= max_rel_sigma).
+   least `min_angle` degrees (optionally sigma / depth <= max_rel_sigma, in each image it is
+   written to).
 
 Output `OUT/<scene>/pseudo_depth.h5`, format `sfm-pseudo/pseudo-depth@1` (docs/formats.md):
 
@@ -198,23 +199,30 @@ def _track_points(
         obs_bad = (
             ~(pts.error <= gate) | ~(pts.depth >= cfg.min_depth) | ~(pts.depth <= cfg.max_depth)
         )
+        # The sigma bounds hold for each depth written: a track keeps the views that meet
+        # them (its point is seen from farther there, the same sigma a smaller share of the
+        # depth) and is dropped where none does. Depths that rest on the world poses alone
+        # (no two cameras at one time) are held to motion_max_rel_sigma.
+        posed = ~_rig_seen(g, pts.node, pts.track, T)
+        loose = posed[pts.track] & ~(pts.sigma <= cfg.motion_max_rel_sigma * pts.depth)
         if cfg.max_rel_sigma is not None:
-            obs_bad |= ~(pts.sigma <= cfg.max_rel_sigma * pts.depth)
-        motion = pts.cameras < 2
-        # depths that rest on the world poses alone (no two cameras at one time): the bound
-        posed = ~_rig_seen(g, pts)
-        obs_bad |= posed[pts.track] & ~(pts.sigma <= cfg.motion_max_rel_sigma * pts.depth)
+            loose |= ~(pts.sigma <= cfg.max_rel_sigma * pts.depth)
     np.logical_or.at(bad, pts.track, obs_bad)
+    bad |= np.bincount(pts.track[~loose], minlength=T) == 0
     if not cfg.motion_points:
         bad |= posed
     bad |= ~(pts.angle >= cfg.min_angle) | ~np.all(np.isfinite(pts.X), 1)
-    ok = ~bad[pts.track]
+    ok = ~bad[pts.track] & ~loose
     reproj = np.zeros(T)
     np.maximum.at(reproj, pts.track, pts.error)
     ids = _renumber(np.where(bad, -1, np.arange(T)))
     node = pts.node[ok]
     two_view = (pts.views[pts.track] == 2)[ok]
     other = _other_camera(pts, g)[ok]
+    # the kinds as the written depths show them (evaluate-pseudo reads those)
+    posed = ~_rig_seen(g, node, pts.track[ok], T)
+    cameras = np.unique(pts.track[ok] * 64 + g.camera[g.image[node]]) // 64
+    motion = np.bincount(cameras, minlength=T) == 1
     stats.update(
         reproj_gate_px=float(gate),
         tracks=int((~bad).sum()),
@@ -234,11 +242,12 @@ def _track_points(
     }
 
 
-def _rig_seen(g: SceneGraph, pts) -> np.ndarray:
-    """(T,) bool: the track has two views by different cameras at one frame."""
-    img = g.image[pts.node]
-    out = np.zeros(len(pts.X), bool)
-    out[rig_seen_tracks(pts.track, g.frame[img], g.camera[img])] = True
+def _rig_seen(g: SceneGraph, node: np.ndarray, track: np.ndarray, T: int) -> np.ndarray:
+    """(T,) bool: among the views (node, track) of T tracks, two by different cameras at one
+    frame."""
+    img = g.image[node]
+    out = np.zeros(T, bool)
+    out[rig_seen_tracks(track, g.frame[img], g.camera[img])] = True
     return out
 
 

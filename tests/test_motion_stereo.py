@@ -243,9 +243,13 @@ def test_calibration_reads_only_the_rigs_evidence(surround_scene, surround_pseud
 
 
 def _temporal_groups(mf):
+    """Every camera's matches with itself at a later frame, whatever the gap."""
+    from sfm_pseudo.cache import temporal_gap
+
     for fid in mf:
-        if isinstance(mf[fid], h5py.Group) and "temporal" in mf[fid]:
-            yield from (mf[fid]["temporal"][c] for c in mf[fid]["temporal"])
+        if isinstance(mf[fid], h5py.Group):
+            for group in filter(temporal_gap, mf[fid]):
+                yield from (mf[fid][group][c] for c in mf[fid][group])
 
 
 def test_motion_sigma_bound_is_checked():
@@ -288,3 +292,90 @@ def test_evaluate_pseudo_scores_motion_points_apart(surround_scene, surround_pse
     rows = [pairs[k]["median_abs_rel"] for k in pairs if k not in (MOTION, ACROSS)]
     assert min(rows) <= rig_median <= max(rows)
     assert two_view + pairs[MULTI_VIEW]["points"] + motion + pairs[ACROSS]["points"] == total
+
+
+@pytest.fixture(scope="module")
+def next_frame_only(surround_scene, surround_pseudo, tmp_path_factory):
+    """The default's matches less the groups two frames ahead (what --set temporal_window=1
+    writes: each gap is matched on its own), triangulated."""
+    out = tmp_path_factory.mktemp("next_frame_only")
+    scene = load_manifest(surround_scene).scene
+    (out / scene).mkdir()
+    (out / scene / "matches.h5").write_bytes((surround_pseudo / scene / "matches.h5").read_bytes())
+    with h5py.File(out / scene / "matches.h5", "r+") as mf:
+        for fid in list(mf):
+            if isinstance(mf[fid], h5py.Group) and "temporal2" in mf[fid]:
+                del mf[fid]["temporal2"]
+    triangulate(surround_scene, out)
+    return out
+
+
+def test_each_camera_is_matched_two_frames_ahead_at_the_rendered_depth(
+    surround_scene, surround_pseudo
+):
+    """temporal_window=2 (default): frame t against t+2 too, true matches (the rendered depth at
+    t carried by the world poses lands on the keypoint at t+2), loaded as temporal edges."""
+    from sfm_pseudo.cache import temporal_key
+    from sfm_pseudo.geometry import relative_pose
+    from sfm_pseudo.gt import true_correspondences
+    from sfm_pseudo.tracks import TEMPORAL, load_graph
+
+    m = load_manifest(surround_scene)
+    f0, f2 = m.frames[0], m.frames[2]
+    with h5py.File(surround_pseudo / m.scene / "matches.h5") as mf:
+        assert not any("temporal2" in mf[fr.id] for fr in m.frames[1:])  # no frame 3
+        for name in m.ring:
+            g, cam = mf[temporal_key(f0.id, name, 2)], m.cameras[name]
+            assert g.attrs["next"] == f2.id
+            idx = g["matches"][()][g["inlier"][()]]
+            uv0 = mf[f"{f0.id}/{name}/keypoints"][()][idx[:, 0]]
+            uv2 = mf[f"{f2.id}/{name}/keypoints"][()][idx[:, 1]]
+            T = relative_pose(f0.world_from_camera(cam), f2.world_from_camera(cam))
+            _, there, visible = true_correspondences(
+                cam.K, cam.K, T, np.load(f0.depth[name]), np.load(f2.depth[name]), uv_i=uv0
+            )
+            true = visible & (np.linalg.norm(there - uv2, axis=1) < 1.5)
+            assert len(idx) >= 300 and true.mean() >= 0.9, (name, len(idx), true.mean())
+        graph = load_graph(mf, m)
+    far = (graph.kind == TEMPORAL) & (np.ptp(graph.frame[graph.image[graph.edges]], 1) == 2)
+    assert set(graph.camera[graph.image[graph.edges[far, 0]]]) == set(range(len(m.ring)))
+
+
+def test_matches_two_frames_ahead_add_points_at_no_worse_error(
+    surround_scene, surround_pseudo, next_frame_only
+):
+    scores = {}
+    for name, out in (("window 2", surround_pseudo), ("window 1", next_frame_only)):
+        m = load_manifest(surround_scene)
+        obs, _ = _observations(out, m)
+        rel = []
+        for (fid, cam), o in obs.items():
+            fr = next(fr for fr in m.frames if fr.id == fid)
+            gt = gt_at(np.load(fr.depth[cam]), o["uv"], 0)
+            rel.append(np.abs(o["depth"] / np.where(gt > 0, gt, np.nan) - 1))
+        rel = np.concatenate(rel)
+        scores[name] = (len(rel), np.nanmedian(rel))
+    (n, med), (n1, med1) = scores["window 2"], scores["window 1"]
+    assert n >= 1.03 * n1 and med <= 1.1 * med1, scores
+
+
+def test_the_motion_bound_holds_for_each_depth_written(surround_scene, surround_pseudo):
+    """A track whose depth rests on the world poses keeps the images where its sigma / depth
+    meets motion_max_rel_sigma and only those; the rig's tracks keep every view."""
+    m = load_manifest(surround_scene)
+    obs, _ = _observations(surround_pseudo, m)
+    seen = _rig_seen(obs)
+    parts = {k: [] for k in ("track", "sigma", "depth", "views", "rel")}
+    with h5py.File(surround_pseudo / m.scene / "pseudo_depth.h5") as f:
+        for (fid, cam), o in obs.items():
+            fr = next(fr for fr in m.frames if fr.id == fid)
+            for k in ("track", "sigma", "depth", "views"):
+                parts[k].append(f[f"{fid}/{cam}/{k}"][()])
+            gt = gt_at(np.load(fr.depth[cam]), o["uv"], 0)
+            parts["rel"].append(np.abs(o["depth"] / np.where(gt > 0, gt, np.nan) - 1))
+    track, sigma, depth, views, rel = (np.concatenate(parts[k]) for k in parts)
+    posed = ~np.isin(track, list(seen))
+    assert np.all(sigma[posed] <= TriangulateConfig().motion_max_rel_sigma * depth[posed] + 1e-6)
+    partial = np.bincount(track)[track] < views
+    assert not partial[~posed].any()
+    assert partial.sum() >= 100 and np.nanmedian(rel[partial]) <= 0.005

@@ -168,8 +168,10 @@ def test_frame_chunks_merge_into_the_unchunked_cache(tmp_path):
         (r["status"], r["stats"]["chunks"], r["stats"]["frames"]) for r in report["scenes"]
     ] == [("done", 3, 5)]
     with h5py.File(out / "long" / "matches.h5") as f:
-        # frames 0-3 look one ahead, 1->2 and 3->4 too
+        # frames 0-3 look one ahead, 1->2 and 3->4 too; 0-2 two ahead, 0->2, 1->3 and 2->4
+        # across the borders (temporal_window 2)
         assert all(f"{fr}/temporal" in f for fr in list(f)[:4])
+        assert [f"{fr}/temporal2" in f for fr in list(f)] == [True] * 3 + [False] * 2
     # A chunk left over from an interrupted run is reused, a missing one redone, then merged.
     again = tmp_path / "again"
     from sfm_pseudo.cache import chunk_path
