@@ -292,3 +292,15 @@ def test_the_schema_names_the_lens_models_the_loader_takes():
     schema = json.loads((REPO / "data_manifests" / "manifest.schema.json").read_text())
     lens = schema["$defs"]["camera"]["properties"]["distortion"]["oneOf"][1]
     assert set(lens["properties"]["model"]["enum"]) == set(DISTORTION_MODELS)
+
+
+def test_camera_names_of_the_cache_groups_are_reserved():
+    """A camera named as a frame-level group of matches.h5 (temporal<g> for each gap of
+    temporal_window) would share its path: refused, and only those."""
+    from sfm_pseudo.manifest import name_problem
+
+    for name in ("pairs", "temporal", "cross", "temporal2", "temporal12"):
+        assert "reserved" in name_problem(name, "camera name"), name
+    for name in ("temporal0", "temporal02", "temporal2x", "CAM_temporal2", "cross2"):
+        assert name_problem(name, "camera name") is None, name
+    assert name_problem("temporal2", "frame id") is None  # frames are not beside those groups
