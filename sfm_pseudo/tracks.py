@@ -13,6 +13,7 @@ Everything is vectorised over nodes, edges and tracks; world poses are (I, 4, 4)
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 from dataclasses import dataclass
 
@@ -161,7 +162,7 @@ def _load_graph(
                 idx = _indices(mf, key, counts[(t, src)], counts[(t, dst)])
                 add(idx, (t, src), (t, dst), SPATIAL, k)
         gaps = sorted(g for g in map(temporal_gap, mf[fid]) if g) if fid in mf else []
-        for gap, name in ((gap, name) for gap in gaps for name in m.ring):
+        for gap, name in itertools.product(gaps, m.ring):
             key = temporal_key(fid, name, gap)
             if key not in mf:
                 continue
