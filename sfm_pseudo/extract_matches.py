@@ -306,18 +306,22 @@ def _match_temporal(
     is matched with every one of t+1; otherwise only those are queried, from t into all of t+1
     and from t+1 into all of t, at a fraction of the cost of matching everything (the same
     matches: mutual against all of both). Guided, as the spatial pairs are, by the F of the
-    world poses.
+    world poses. Beyond the next frame (gap > 1) a camera that stood still is not matched: its
+    matches give no depth, and the next frame's already chain its tracks.
     """
     (f0, feats0), (f1, feats1) = prev, cur
     sec = stats["seconds"]
+    still = SAME_PLACE * rig_baseline(m)
     for name in m.ring:
         cam = m.cameras[name]
         w0, w1 = f0.world_from_camera(cam), f1.world_from_camera(cam)
         if w0 is None or w1 is None or name not in feats0 or name not in feats1:
             continue
+        T = relative_pose(w0, w1)
+        if gap > 1 and not np.linalg.norm(T[:3, 3]) > still:
+            continue
         (a, qa, _), (b, qb, _) = feats0[name], feats1[name]
         t = time.perf_counter()
-        T = relative_pose(w0, w1)
         F = fundamental_matrix(cam.K, cam.K, T)
         # A camera that did not move has no baseline to triangulate from: all its matches
         # would give is tracks chained through the whole standing sequence.

@@ -185,10 +185,12 @@ def test_a_car_standing_still_makes_no_motion_points(surround_scene, tmp_path):
     assert stats["motion_tracks"] == 0
     assert min(n_cams.values()) >= 2
     assert stats["tracks"] >= 1000  # the rig's points stand
-    # no baseline, no motion stereo matching: only the rig's keypoints are matched over time
+    # no baseline, no motion stereo matching: only the rig's keypoints are matched over time,
+    # with the next frame only (what the frame after would add is the same chain again)
     with h5py.File(tmp_path / "out" / m.scene / "matches.h5") as mf:
         groups = list(_temporal_groups(mf))
         assert groups and all(g["tracked"][()].all() for g in groups)
+        assert all(g.parent.name.endswith("/temporal") for g in groups)
         assert not any("cross" in mf[fr.id] for fr in m.frames)  # the pairs at t again
 
 
