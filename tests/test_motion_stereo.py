@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -59,15 +60,21 @@ def no_cross(surround_scene, surround_pseudo, tmp_path_factory):
     groups are matched last, from the same features, and touch nothing else), at a fraction
     of an extraction's time."""
     out = tmp_path_factory.mktemp("no_cross")
-    scene = load_manifest(surround_scene).scene
+    return _triangulated_without("cross", surround_scene, surround_pseudo, out, calibration=True)
+
+
+def _triangulated_without(group: str, manifest, pseudo, out, *, calibration: bool = False) -> Path:
+    """The matches of `pseudo` less every frame's `group` (and its calibration.json, if asked),
+    triangulated into `out`: the output folder."""
+    scene = load_manifest(manifest).scene
     (out / scene).mkdir()
-    for name in ("matches.h5", "calibration.json"):
-        (out / scene / name).write_bytes((surround_pseudo / scene / name).read_bytes())
+    for name in ("matches.h5", "calibration.json") if calibration else ("matches.h5",):
+        (out / scene / name).write_bytes((pseudo / scene / name).read_bytes())
     with h5py.File(out / scene / "matches.h5", "r+") as mf:
         for fid in list(mf):
-            if isinstance(mf[fid], h5py.Group) and "cross" in mf[fid]:
-                del mf[fid]["cross"]
-    triangulate(surround_scene, out)
+            if isinstance(mf[fid], h5py.Group) and group in mf[fid]:
+                del mf[fid][group]
+    triangulate(manifest, out)
     return out
 
 
@@ -301,15 +308,7 @@ def next_frame_only(surround_scene, surround_pseudo, tmp_path_factory):
     """The default's matches less the groups two frames ahead (what --set temporal_window=1
     writes: each gap is matched on its own), triangulated."""
     out = tmp_path_factory.mktemp("next_frame_only")
-    scene = load_manifest(surround_scene).scene
-    (out / scene).mkdir()
-    (out / scene / "matches.h5").write_bytes((surround_pseudo / scene / "matches.h5").read_bytes())
-    with h5py.File(out / scene / "matches.h5", "r+") as mf:
-        for fid in list(mf):
-            if isinstance(mf[fid], h5py.Group) and "temporal2" in mf[fid]:
-                del mf[fid]["temporal2"]
-    triangulate(surround_scene, out)
-    return out
+    return _triangulated_without("temporal2", surround_scene, surround_pseudo, out)
 
 
 def test_each_camera_is_matched_two_frames_ahead_at_the_rendered_depth(
