@@ -44,8 +44,8 @@ class SiftConfig:
         precise_upscale: OpenCV's enable_precise_upscale (exact 2x upsampling of octave -1).
         sigma: the opencv backend's blur of its first scale level (OpenCV's sigma), > 0;
             lower keeps finer structure in the first octave, and more of it matches. 1.4, not
-            Lowe's 1.6 (the paper preset's): 13-21% more points at 0.97-1.00x the error on
-            rendered rigs, 1-3% more on DDAD and PandaSet at the same error
+            Lowe's 1.6 (the paper preset's): 13-22% more points at 0.97-1.00x the error on
+            rendered rigs, 2-3% more on DDAD and PandaSet at no higher error
             (benchmarks/results/sift_sigma.md). COLMAP's SIFT has its own (VLFeat's) and
             ignores it.
         scale: working resolution as a fraction of the original image, in (0, 1]; keypoints are
