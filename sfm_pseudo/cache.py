@@ -62,6 +62,10 @@ def pair_key(frame_id: str, k: int) -> str:
     return f"{frame_id}/pairs/{k}"
 
 
+# the frame-level groups of the temporal matches: "temporal" (the next frame), "temporal<gap>"
+TEMPORAL_GROUP = re.compile(r"temporal([2-9]|[1-9][0-9]+)?")
+
+
 def temporal_key(frame_id: str, camera: str, gap: int = 1) -> str:
     """Group of the matches of a camera at one frame with itself `gap` frames later:
     <frame>/temporal/<camera> for the next frame, <frame>/temporal<gap>/<camera> beyond it."""
@@ -77,9 +81,6 @@ def temporal_gap(group: str) -> int | None:
     """The gap of a frame-level group named by temporal_group, None for any other group."""
     found = TEMPORAL_GROUP.fullmatch(group)
     return None if found is None else int(found.group(1) or 1)
-
-
-TEMPORAL_GROUP = re.compile(r"temporal([2-9]|[1-9][0-9]+)?")
 
 
 def cross_key(frame_id: str, k: int, flip: bool) -> str:

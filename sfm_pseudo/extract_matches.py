@@ -104,7 +104,8 @@ def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict
     next temporal_window frames."""
     t = time.perf_counter()
     regions = scene_regions(m, cfg.region)
-    motion = SAME_PLACE * rig_baseline(m) if motion_stereo(m, cfg) else None
+    still = SAME_PLACE * rig_baseline(m)  # a camera that moved less stood still
+    motion = still if motion_stereo(m, cfg) else None
     masks = detection_masks(m, regions, whole=motion is not None)
     stats["seconds"]["io"] += time.perf_counter() - t
     window = cfg.temporal_window if cfg.temporal else 0
@@ -124,7 +125,9 @@ def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict
         for j, earlier in recent:
             if j >= stop:  # both frames in the next chunk: its own matches
                 continue
-            _match_temporal(f, m, earlier, (frame, feats), cfg, stats, motion, gap=i - j)
+            _match_temporal(
+                f, m, earlier, (frame, feats), cfg, stats, motion, gap=i - j, still=still
+            )
             if i - j == 1 and motion is not None and cfg.cross_time:
                 _match_cross(f, m, earlier, (frame, feats), cfg, stats, motion)
         if window:
@@ -291,7 +294,16 @@ def _match_frame(f, m: Manifest, frame, regions, masks, cfg: ExtractConfig, stat
 
 
 def _match_temporal(
-    f, m: Manifest, prev, cur, cfg: ExtractConfig, stats: dict, motion: float | None, *, gap: int
+    f,
+    m: Manifest,
+    prev,
+    cur,
+    cfg: ExtractConfig,
+    stats: dict,
+    motion: float | None,
+    *,
+    gap: int,
+    still: float,
 ) -> None:
     """Each camera at frame t against itself at t+gap: /<t>/temporal/<camera> for the next frame,
     /<t>/temporal<gap>/<camera> beyond it (same datasets as a pair, attrs next = the later frame
@@ -306,12 +318,11 @@ def _match_temporal(
     is matched with every one of t+1; otherwise only those are queried, from t into all of t+1
     and from t+1 into all of t, at a fraction of the cost of matching everything (the same
     matches: mutual against all of both). Guided, as the spatial pairs are, by the F of the
-    world poses. Beyond the next frame (gap > 1) a camera that stood still is not matched: its
-    matches give no depth, and the next frame's already chain its tracks.
+    world poses. Beyond the next frame (gap > 1) a camera that moved at most `still` m is not
+    matched: its matches give no depth, and the next frame's already chain its tracks.
     """
     (f0, feats0), (f1, feats1) = prev, cur
     sec = stats["seconds"]
-    still = SAME_PLACE * rig_baseline(m)
     for name in m.ring:
         cam = m.cameras[name]
         w0, w1 = f0.world_from_camera(cam), f1.world_from_camera(cam)

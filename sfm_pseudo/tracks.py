@@ -465,8 +465,7 @@ def triangulate_tracks(
     half = np.degrees(np.arccos(np.clip(np.sum(u * mean[track], 1), -1, 1)))
     angle = 2 * np.maximum.reduceat(half, starts) if T else np.zeros(0)
     views = np.diff(np.append(starts, len(node)))
-    cam_pair = np.unique(track * 64 + g.camera[img])
-    cameras = np.bincount(cam_pair // 64, minlength=T)
+    cameras = cameras_per_track(track, g.camera[img], T)
     return TrackPoints(
         X=X,
         angle=angle,
@@ -478,6 +477,13 @@ def triangulate_tracks(
         sigma=sigma,
         error=np.linalg.norm(residual, axis=1),
     )
+
+
+def cameras_per_track(track: np.ndarray, camera: np.ndarray, T: int) -> np.ndarray:
+    """(T,) the number of distinct cameras among the views (track (N,), camera (N,)) of T
+    tracks."""
+    pairs = np.unique(np.stack([track, camera], 1), axis=0)
+    return np.bincount(pairs[:, 0], minlength=T)
 
 
 def robust_spread(d: np.ndarray, *, sigmas: float = 3.0, iterations: int = 8) -> float:

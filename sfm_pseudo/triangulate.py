@@ -65,6 +65,7 @@ from .tracks import (
     SPATIAL,
     TEMPORAL,
     SceneGraph,
+    cameras_per_track,
     connected_tracks,
     epipolar_residuals,
     load_graph,
@@ -219,16 +220,16 @@ def _track_points(
     node = pts.node[ok]
     two_view = (pts.views[pts.track] == 2)[ok]
     other = _other_camera(pts, g)[ok]
-    # the kinds as the written depths show them (evaluate-pseudo reads those)
-    posed = ~_rig_seen(g, node, pts.track[ok], T)
-    cameras = np.unique(pts.track[ok] * 64 + g.camera[g.image[node]]) // 64
-    motion = np.bincount(cameras, minlength=T) == 1
+    # the kinds as the written depths show them (evaluate-pseudo reads those): a bound can
+    # take all of a camera's views, or (max_rel_sigma) the rig's
+    written_posed = ~_rig_seen(g, node, pts.track[ok], T)
+    motion = cameras_per_track(pts.track[ok], g.camera[g.image[node]], T) == 1
     stats.update(
         reproj_gate_px=float(gate),
         tracks=int((~bad).sum()),
         multi_view_tracks=int(((~bad) & (pts.views > 2)).sum()),
         motion_tracks=int(((~bad) & motion).sum()),
-        cross_time_tracks=int(((~bad) & posed & ~motion).sum()),
+        cross_time_tracks=int(((~bad) & written_posed & ~motion).sum()),
     )
     return {
         "node": node,

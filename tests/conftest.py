@@ -25,6 +25,18 @@ def small_model():
     )
 
 
+def pretrain(scene: Path, pseudo: Path, run: Path, **fields) -> list:
+    """Pretrain small_model() on a scene's pseudo depths with the track loss (weight 10), lr 4e-4
+    decayed x0.1 after 50 steps, and `fields` of TrainConfig: the loss history (checkpoints in
+    run)."""
+    from depth_train.train import TrainConfig, Trainer
+
+    cfg = TrainConfig(
+        stage="pretrain", lr=4e-4, lr_step=50, model=small_model(), track_weight=10.0, **fields
+    )
+    return Trainer(cfg, [scene], pseudo_dir=pseudo, run=run).train(progress=False)
+
+
 # The thread pools that read their size from the environment when their library loads
 POOLS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
 

@@ -12,7 +12,7 @@ import torch
 from click.testing import CliRunner
 
 from cli import main
-from conftest import small_model
+from conftest import pretrain, small_model
 from depth_train.evaluate import depth_metrics
 from depth_train.train import TrainConfig, Trainer, load_checkpoint, model_from_checkpoint
 from sfm_pseudo.errors import InputError
@@ -27,18 +27,9 @@ def pretrained(surround_scene, surround_pseudo, tmp_path_factory):
     test_train_convergence.py) with the track loss, ResNet-18 for speed, a checkpoint every 10
     steps."""
     run = tmp_path_factory.mktemp("run")
-    cfg = TrainConfig(
-        stage="pretrain",
-        epochs=20,
-        lr=4e-4,
-        lr_step=50,
-        save_every=10,
-        model=SMALL,
-        track_weight=10.0,
-        init_depth_from_pseudo=True,
+    history = pretrain(
+        surround_scene, surround_pseudo, run, epochs=20, save_every=10, init_depth_from_pseudo=True
     )
-    trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
-    history = trainer.train(progress=False)
     return run, history
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import small_model
+from conftest import pretrain, small_model
 from depth_train.evaluate import evaluate
 from depth_train.train import TrainConfig, Trainer, model_from_checkpoint
 
@@ -26,18 +26,7 @@ def pretrained(surround_scene, surround_pseudo, tmp_path_factory):
     pose metric (the metric preset's departure), ResNet-18 for speed, lr 4e-4 decayed x0.1
     after 50 steps, a checkpoint every 35 steps."""
     run = tmp_path_factory.mktemp("run")
-    cfg = TrainConfig(
-        stage="pretrain",
-        epochs=70,
-        lr=4e-4,
-        lr_step=50,
-        save_every=35,
-        model=SMALL,
-        track_weight=10.0,
-    )
-    trainer = Trainer(cfg, [surround_scene], pseudo_dir=surround_pseudo, run=run)
-    history = trainer.train(progress=False)
-    return run, history
+    return run, pretrain(surround_scene, surround_pseudo, run, epochs=70, save_every=35)
 
 
 @pytest.fixture(scope="module")

@@ -236,3 +236,11 @@ def test_gamma_above_the_guided_band_of_the_matches_is_refused(pair_scene, tmp_p
         main, ["triangulate", str(pair_scene), "--out", str(tmp_path), "-j", "1", "--gamma", "3"]
     )
     assert res.exit_code == 0, res.output
+
+
+def test_cameras_per_track_counts_distinct_cameras():
+    from sfm_pseudo.tracks import cameras_per_track
+
+    track = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2])
+    camera = np.array([3, 3, 70, 1, 2, 5, 5, 5, 5])  # a camera index beyond 64 too
+    np.testing.assert_array_equal(cameras_per_track(track, camera, 4), [2, 2, 1, 0])
