@@ -76,12 +76,12 @@ def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scal
 ):
     """The metric preset's finetuning (the recipe's losses + the track loss + the pseudo depths'
     shape term; a 10-step warm-up here) from a pretrained checkpoint: the scale is kept (it moves
-    by less than 10%, and not away from the metric one) and the depth improves."""
+    by less than 10%), the depth stays metric to 5% and improves."""
     from cli import TRAIN
 
     metric = TRAIN["metric"]
     # the term is exercised
-    assert metric.finetune_pseudo_shape and metric.finetune_pseudo_weight > 0
+    assert metric.finetune_pseudo_weight > 0 and metric.finetune_pseudo_shape
     before = pretrained_scores
     after = _finetune(
         surround_scene,
@@ -93,10 +93,12 @@ def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scal
         finetune_pseudo_weight=metric.finetune_pseudo_weight,
         finetune_pseudo_shape=metric.finetune_pseudo_shape,
     )
-    # Photometric finetuning alone is free in scale and drifts; with the metric departures the
-    # scale may move towards the metric one (0.90 -> 0.95 at one thread per xdist worker) but
-    # not away from it.
+    # Photometric finetuning alone is free in scale and drifts. These 20 steps do not move the
+    # scale towards 1 from wherever it starts: they settle near one scale of their own, 0.964 from
+    # a pretrained 0.932 (pseudo depths of next-frame matches only) and 0.967 from 1.013 (the
+    # default temporal window of 2; one thread each). So the bound is on the scale
+    # itself, not on its distance from 1 growing.
     scale_before, scale_after = before["scale_ratio_median"], after["scale_ratio_median"]
     assert abs(scale_after / scale_before - 1) < 0.1
-    assert abs(scale_after - 1) <= abs(scale_before - 1) + 0.02
+    assert abs(scale_after - 1) < 0.05
     assert after["mean"]["abs_rel"] < before["mean"]["abs_rel"]
