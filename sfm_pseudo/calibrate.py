@@ -303,10 +303,18 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
             "the given calibration is kept"
         )
     refined = fit_info.get("tracks", {})
-    for c, deg in zip(refined.get("unseen_cameras", []), refined.get("unseen_fit_deg", [])):
+    for c, deg, n in zip(
+        refined.get("unseen_cameras", []),
+        refined.get("unseen_fit_deg", []),
+        refined.get("unseen_misfit_tracks", []),
+    ):
         warnings.append(
-            f"{m.ring[c]}: no track seen from three positions or more reaches it, so no check "
-            f"sees its depth: its fitted correction ({deg:.2f} deg) is not applied"
+            f"{m.ring[c]}: the {n} tracks seen from three positions or more that reach it "
+            f"reproject over {4 * cfg.loss_scales[-1]:g} px under its fitted correction "
+            f"({deg:.2f} deg): they contradict it, and it is not applied"
+            if n
+            else f"{m.ring[c]}: no track seen from three positions or more reaches it, so no "
+            f"check sees its depth: its fitted correction ({deg:.2f} deg) is not applied"
         )
     weak = fit_info.get("unobserved_sigma_deg", [])
     if fit_info.get("spatial_only") and weak and check.sees_depth:
@@ -891,9 +899,9 @@ def _refine_tracks(
     C = rotvec.shape[0]
     pts = triangulate_tracks(g, track, _poses(g, rotvec))
     good = (distinct_positions(g, track, pos) >= 3) & (pts.angle >= 1.0) & (pts.cameras >= 2)
-    ok = np.zeros(len(pts.X), bool)
-    np.logical_or.at(ok, pts.track, pts.error > 4 * cfg.loss_scales[-1])
-    ids = np.flatnonzero(good & ~ok)
+    misfit = np.zeros(len(pts.X), bool)
+    np.logical_or.at(misfit, pts.track, pts.error > 4 * cfg.loss_scales[-1])
+    ids = np.flatnonzero(good & ~misfit)
     if len(ids) < cfg.min_edges // 2:
         return rotvec, {"tracks": int(len(ids))}
     if len(ids) > cfg.max_tracks:
@@ -906,12 +914,20 @@ def _refine_tracks(
     seen = np.bincount(problem.cam, minlength=C) > 0
     free = np.repeat(seen & ~(np.zeros(C, bool) if reference is None else reference), 3)
     own = np.eye(3 * C)[:, free]
+    # An unseen camera may still be reached by such tracks, each of them off by over 4 px
+    # under the fit: then the tracks contradict its fitted correction (DDAD's CAMERA_06).
+    rejected = good[pts.track] & misfit[pts.track]
+    cam_of_obs = g.camera[g.image[pts.node]]
+    misfits = [
+        int(len(np.unique(pts.track[rejected & (cam_of_obs == c)]))) for c in np.flatnonzero(~seen)
+    ]
     info = {
         "tracks": int(len(ids)),
         "unseen_cameras": [int(c) for c in np.flatnonzero(~seen)],
         "unseen_fit_deg": [
             float(np.degrees(np.linalg.norm(rotvec[c]))) for c in np.flatnonzero(~seen)
         ],
+        "unseen_misfit_tracks": misfits,
     }
     rotvec = np.where(seen[:, None], rotvec, 0.0)
     full, info["evaluations"] = _adjust(problem, rotvec, own, cfg)

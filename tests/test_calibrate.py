@@ -400,9 +400,9 @@ def test_a_camera_no_multi_view_track_sees_keeps_the_given_calibration():
     """The track adjustment refines the cameras its tracks see. One they do not see (here:
     camera 5's observations taken out of every track) is seen by no held-out track either, so
     no check sees its depth: it keeps the given calibration, whatever the Sampson fit said, and
-    the others are refined all the same."""
+    the others are refined all the same. So does one whose tracks all contradict its fit."""
     from sfm_pseudo.calibrate import _fit, _HeldOut, _refine_tracks
-    from sfm_pseudo.calibration_evidence import positions
+    from sfm_pseudo.calibration_evidence import distinct_positions, positions
 
     g, m, truth = rig_scene(_errors(0.5, 5), frames=4, seed=5, outliers=0.0)
     cfg = CalibrateConfig()
@@ -417,3 +417,17 @@ def test_a_camera_no_multi_view_track_sees_keeps_the_given_calibration():
     assert info["unseen_fit_deg"][0] > 0.3  # the fit did correct it
     np.testing.assert_array_equal(out[5], 0.0)
     assert np.degrees(np.abs(out[:5] - x[:5]).max()) > 1e-3  # the others were refined
+    assert info["unseen_misfit_tracks"] == [0]  # none reaches it
+    # Tracks that reach it but reproject over 4 px under its fitted correction contradict the
+    # fit: it is unseen all the same, and the report counts them (DDAD's CAMERA_06: 335).
+    wrong = x.copy()
+    wrong[5] += np.radians([0.0, 1.5, 0.0])
+    out, info = _refine_tracks(
+        g, track, wrong, cfg, np.random.default_rng(0), pos, directions, check
+    )
+    assert info["unseen_cameras"] == [5]
+    reaching = (distinct_positions(g, track, pos) >= 3) & np.isin(
+        np.arange(int(track.max()) + 1), track[g.camera[g.image] == 5]
+    )
+    assert 0.5 * reaching.sum() < info["unseen_misfit_tracks"][0] <= reaching.sum()
+    np.testing.assert_array_equal(out[5], 0.0)
