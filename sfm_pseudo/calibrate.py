@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -216,9 +217,6 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     `neutral_tolerance` noise sigma of where they were, and the held-out matches' Sampson
     errors prefer it by the same sign test. Either way the correction must be
     significant against the matching noise (`chi2_quantile`) and inside its bound."""
-    from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
-
-    C = len(m.ring)
     reference = _reference(m, cfg)
     keep = (
         np.ones(len(g.edges), bool)
@@ -228,50 +226,103 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     warnings: list[str] = []
     evidence, keep = _evidence(g, keep, warnings)
     pos = positions(g, tolerance=evidence["same_place_m"])
-    track = connected_tracks(g, keep)
-    T = int(track.max()) + 1 if track.size and track.max() >= 0 else 0
-    edge_track = np.where(keep, track[g.edges[:, 0]], -1)  # both ends share it (or it is -1)
     rng = np.random.default_rng(cfg.seed)
-    held_of_track = rng.random(T) < cfg.holdout
-    held = np.append(held_of_track, False)[edge_track]  # -1 -> the appended False
-    fit = np.flatnonzero((edge_track >= 0) & ~held)
-    if len(fit) > cfg.max_edges:
-        fit = np.sort(rng.choice(fit, cfg.max_edges, replace=False))
-    test = np.flatnonzero((edge_track >= 0) & held & (g.kind == SPATIAL))
-    identity = np.zeros((C, 3))
+    split = _split(g, keep, cfg, rng)
     if len(g.frame_ids) > 1 and not (g.kind == TEMPORAL).any():
         warnings.append(
             "no temporal matches (extract-matches --no-temporal, the paper preset, or a manifest "
             "without world poses): calibrated from the spatial ring alone, as for one frame"
         )
-    held_tracks = np.where(
-        track >= 0, np.append(held_of_track, False)[np.where(track >= 0, track, T)], False
-    )
-    check = _HeldOut(g, np.where(held_tracks, track, -1), g.edges[test], cfg.min_edges, pos)
-    rotvec, fit_info, directions = identity, {"rounds": []}, None
-    enough = len(fit) >= cfg.min_edges
+    check = _HeldOut(g, split.held_track, g.edges[split.test], cfg.min_edges, pos)
+    fitted, fit_info, directions = np.zeros((len(m.ring), 3)), {"rounds": []}, None
+    enough = len(split.fit) >= cfg.min_edges
     if enough:
-        rotvec, fit_info, directions = _fit(g, g.edges[fit], cfg, reference=reference)
-        fit_tracks = np.where(
-            track >= 0, np.append(~held_of_track, False)[np.where(track >= 0, track, T)], False
-        )
-        rotvec, fit_info["tracks"] = _refine_tracks(
-            g, np.where(fit_tracks, track, -1), rotvec, cfg, rng, pos, directions, check, reference
+        fitted, fit_info, directions = _fit(g, g.edges[split.fit], cfg, reference=reference)
+        fitted, fit_info["tracks"] = _refine_tracks(
+            g, split.fit_track, fitted, cfg, rng, pos, directions, check, reference
         )
     else:
-        warnings.append(f"only {len(fit)} consistent matches: calibration not corrected")
-    fitted = rotvec
-    decision = {"sees_depth": check.sees_depth, "part": "all"}
+        warnings.append(f"only {len(split.fit)} consistent matches: calibration not corrected")
+    rotvec, decision, applied, spread = _decide(
+        g, m, cfg, band, split, check, fitted, directions, warnings
+    )
+    warnings += _fit_warnings(m, cfg, fit_info, check)
+    pairs = _pair_health(g, m, rotvec if applied else 0 * rotvec, band, cfg, warnings)
+    return _document(
+        g,
+        m,
+        cfg,
+        split=split,
+        check=check,
+        corrections=(rotvec, fitted),
+        applied=applied,
+        spread=spread,
+        report={"pairs": pairs, "decision": decision, "evidence": evidence, "fit": fit_info},
+        warnings=warnings,
+    )
+
+
+@dataclass(frozen=True)
+class _Split:
+    """The matches that fit the correction and the held-out tracks that check it. fit: (F,)
+    edge indices (every kind, `max_edges` at most); test: (E,) spatial edge indices of the
+    held-out tracks; fit_track, held_track: (N,) each node's track, -1 outside that side."""
+
+    fit: np.ndarray
+    test: np.ndarray
+    fit_track: np.ndarray
+    held_track: np.ndarray
+
+
+def _split(g: SceneGraph, keep: np.ndarray, cfg: CalibrateConfig, rng) -> _Split:
+    """Hold out a random `holdout` share of the tracks of the `keep` (E,) bool matches."""
+    track = connected_tracks(g, keep)
+    T = int(track.max()) + 1 if track.size and track.max() >= 0 else 0
+    edge_track = np.where(keep, track[g.edges[:, 0]], -1)  # both ends share it (or it is -1)
+    held_of_track = np.append(rng.random(T) < cfg.holdout, False)  # -1 -> the appended False
+    held = held_of_track[edge_track]
+    fit = np.flatnonzero((edge_track >= 0) & ~held)
+    if len(fit) > cfg.max_edges:
+        fit = np.sort(rng.choice(fit, cfg.max_edges, replace=False))
+    held_node = held_of_track[track]
+    return _Split(
+        fit=fit,
+        test=np.flatnonzero((edge_track >= 0) & held & (g.kind == SPATIAL)),
+        fit_track=np.where((track >= 0) & ~held_node, track, -1),
+        held_track=np.where(held_node, track, -1),
+    )
+
+
+def _decide(
+    g: SceneGraph,
+    m: Manifest,
+    cfg: CalibrateConfig,
+    band: float | None,
+    split: _Split,
+    check: _HeldOut,
+    fitted: np.ndarray,
+    directions: tuple | None,
+    warnings: list[str],
+) -> tuple[np.ndarray, dict, bool, list]:
+    """The correction (C, 3) (the fitted one, or its depth-neutral part when no check sees
+    depth; `directions` None: too few matches to fit), the decision's tests, whether it is
+    applied, and the held-out spread (px) under the given calibration and under it."""
+    from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
+
+    identity = np.zeros_like(fitted)
+    enough = directions is not None
+    rotvec, decision = fitted, {"sees_depth": check.sees_depth, "part": "all"}
     if enough and not check.sees_depth:
-        rotvec, decision = _depth_neutral(g, g.edges[fit], g.edges[test], fitted, directions, cfg)
+        rotvec, decision = _depth_neutral(
+            g, g.edges[split.fit], g.edges[split.test], fitted, directions, cfg
+        )
         # Without a depth check a pair that the given calibration fits better is evidence
         # against the correction itself, not a pair to drop.
-        worse = [
+        decision["pairs_worse"] = [
             k
             for k, p in _pair_health(g, m, rotvec, band, cfg, []).items()
             if k.isdigit() and p["worse"]
         ]
-        decision["pairs_worse"] = worse
     before, after = check.spread(identity), check.spread(rotvec)
     bound = (
         max(np.degrees(np.linalg.norm(x, axis=1)).max(initial=0) for x in (fitted, rotvec))
@@ -302,13 +353,20 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
             f"{_why(bound, gained, significant, before, after, decision, cfg)}; "
             "the given calibration is kept"
         )
+    return rotvec, decision, applied, [_num(before), _num(after)]
+
+
+def _fit_warnings(m: Manifest, cfg: CalibrateConfig, fit_info: dict, check: _HeldOut) -> list:
+    """What the fit leaves at the given calibration: the cameras no multi-view track confirms,
+    and the directions only the spatial ring measures, too weakly."""
+    out = []
     refined = fit_info.get("tracks", {})
     for c, deg, n in zip(
         refined.get("unseen_cameras", []),
         refined.get("unseen_fit_deg", []),
         refined.get("unseen_misfit_tracks", []),
     ):
-        warnings.append(
+        out.append(
             f"{m.ring[c]}: the {n} tracks seen from three positions or more that reach it "
             f"reproject over {4 * cfg.loss_scales[-1]:g} px under its fitted correction "
             f"({deg:.2f} deg): they contradict it, and it is not applied"
@@ -319,15 +377,32 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     weak = fit_info.get("unobserved_sigma_deg", [])
     if fit_info.get("spatial_only") and weak and check.sees_depth:
         spread = f"{min(weak):.2f}" + (f"-{max(weak):.2f}" if max(weak) > min(weak) + 0.005 else "")
-        warnings.append(
+        out.append(
             f"{len(weak)} direction(s) of the correction are measured only to {spread} deg "
-            "(1-sigma) "
-            "and stay at the given calibration"
+            "(1-sigma) and stay at the given calibration"
         )
-    used = rotvec if applied else identity
-    pairs = _pair_health(g, m, used, band, cfg, warnings)
-    cameras = {}
+    return out
+
+
+def _document(
+    g: SceneGraph,
+    m: Manifest,
+    cfg: CalibrateConfig,
+    *,
+    split: _Split,
+    check: _HeldOut,
+    corrections: tuple[np.ndarray, np.ndarray],
+    applied: bool,
+    spread: list,
+    report: dict,
+    warnings: list[str],
+) -> dict:
+    """The calibration.json body (docs/formats.md): the correction (C, 3) and the fitted one,
+    what they explain, and the `report`'s pairs, decision, evidence and fit."""
+    rotvec, fitted = corrections
+    before, after = spread
     R = rotation_matrices(rotvec)
+    cameras = {}
     for c, name in enumerate(m.ring):
         refined = m.cameras[name].rig_from_cam.copy()
         refined[:3, :3] = refined[:3, :3] @ R[c]
@@ -339,12 +414,12 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         }
     rigs = np.stack([m.cameras[n].rig_from_cam for n in m.ring])
     explained = common_rotation(fitted, rigs)
-    if enough:
+    if len(split.fit) >= cfg.min_edges:
         explained.update(
             compare_models(
                 g,
                 rigs,
-                g.edges[fit],
+                g.edges[split.fit],
                 check,
                 fitted,
                 loss_scale=cfg.loss_scales[-1],
@@ -353,27 +428,27 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         )
     summary = {
         "applied": applied,
-        "part": decision["part"] if applied else None,
-        "matches_fit": int(len(fit)),
-        "matches_held_out": int(len(test)),
-        "held_out_spread_px": [_num(before), _num(after)],
+        "part": report["decision"]["part"] if applied else None,
+        "matches_fit": int(len(split.fit)),
+        "matches_held_out": int(len(split.test)),
+        "held_out_spread_px": [before, after],
         "max_correction_deg": float(max((c["degrees"] for c in cameras.values()), default=0.0)),
         "warnings": len(warnings),
     }
     return {
         "applied": applied,
         "cameras": cameras,
-        "pairs": pairs,
+        "pairs": report["pairs"],
         "held_out": {
-            "matches": int(len(test)),
+            "matches": int(len(split.test)),
             "measured_on": check.kind,
-            "spread_before_px": _num(before),
-            "spread_after_px": _num(after),
+            "spread_before_px": before,
+            "spread_after_px": after,
         },
-        "decision": decision,
-        "evidence": evidence,
+        "decision": report["decision"],
+        "evidence": report["evidence"],
         "explained": explained,
-        "fit": fit_info,
+        "fit": report["fit"],
         "warnings": warnings,
         "summary": summary,
     }
