@@ -71,7 +71,7 @@ def _finetune(scene, pseudo, pretrained, run, steps: int = 20, **extra) -> dict:
     return evaluate(model_from_checkpoint(run / "checkpoints" / "last.pt"), [scene], max_depth=80)
 
 
-def test_a_short_finetune_with_the_metric_departures_keeps_and_improves_the_scale(
+def test_a_short_finetune_with_the_metric_departures_keeps_the_scale_and_improves_the_depth(
     surround_scene, surround_pseudo, pretrained, pretrained_scores, tmp_path
 ):
     """The metric preset's finetuning (the recipe's losses + the track loss + the pseudo depths'
