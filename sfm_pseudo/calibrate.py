@@ -255,6 +255,7 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         split=split,
         check=check,
         corrections=(rotvec, fitted),
+        fitted_from=g.edges[split.fit] if enough else None,
         applied=applied,
         spread=spread,
         report={"pairs": pairs, "decision": decision, "evidence": evidence, "fit": fit_info},
@@ -392,13 +393,15 @@ def _document(
     split: _Split,
     check: _HeldOut,
     corrections: tuple[np.ndarray, np.ndarray],
+    fitted_from: np.ndarray | None,
     applied: bool,
     spread: list,
     report: dict,
     warnings: list[str],
 ) -> dict:
     """The calibration.json body (docs/formats.md): the correction (C, 3) and the fitted one,
-    what they explain, and the `report`'s pairs, decision, evidence and fit."""
+    what they explain (the models compared on the matches they were `fitted_from` (F, 2),
+    None: too few to fit), and the `report`'s pairs, decision, evidence and fit."""
     rotvec, fitted = corrections
     before, after = spread
     R = rotation_matrices(rotvec)
@@ -414,12 +417,12 @@ def _document(
         }
     rigs = np.stack([m.cameras[n].rig_from_cam for n in m.ring])
     explained = common_rotation(fitted, rigs)
-    if len(split.fit) >= cfg.min_edges:
+    if fitted_from is not None:
         explained.update(
             compare_models(
                 g,
                 rigs,
-                g.edges[split.fit],
+                fitted_from,
                 check,
                 fitted,
                 loss_scale=cfg.loss_scales[-1],
@@ -991,18 +994,15 @@ def _refine_tracks(
     own = np.eye(3 * C)[:, free]
     # An unseen camera may still be reached by such tracks, each of them off by over 4 px
     # under the fit: then the tracks contradict its fitted correction (DDAD's CAMERA_06).
-    rejected = good[pts.track] & misfit[pts.track]
-    cam_of_obs = g.camera[g.image[pts.node]]
-    misfits = [
-        int(len(np.unique(pts.track[rejected & (cam_of_obs == c)]))) for c in np.flatnonzero(~seen)
-    ]
+    rejected = (good & misfit)[pts.track]
+    reach = np.unique(np.stack([pts.track, g.camera[g.image[pts.node]]], 1)[rejected], axis=0)
+    misfits = np.bincount(reach[:, 1], minlength=C)  # (C,) rejected tracks that reach each
+    unseen = np.flatnonzero(~seen)
     info = {
         "tracks": int(len(ids)),
-        "unseen_cameras": [int(c) for c in np.flatnonzero(~seen)],
-        "unseen_fit_deg": [
-            float(np.degrees(np.linalg.norm(rotvec[c]))) for c in np.flatnonzero(~seen)
-        ],
-        "unseen_misfit_tracks": misfits,
+        "unseen_cameras": unseen.tolist(),
+        "unseen_fit_deg": np.degrees(np.linalg.norm(rotvec[unseen], axis=1)).tolist(),
+        "unseen_misfit_tracks": misfits[unseen].tolist(),
     }
     rotvec = np.where(seen[:, None], rotvec, 0.0)
     full, info["evaluations"] = _adjust(problem, rotvec, own, cfg)
