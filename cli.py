@@ -434,7 +434,7 @@ def _extract_options(fn):
             opt(
                 "--temporal/--no-temporal",
                 field="temporal",
-                help="Match each camera with its next frame.",
+                help="Match each camera with itself in the next frames (temporal_window, 2).",
             ),
             opt(
                 "--motion/--no-motion",

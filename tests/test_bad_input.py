@@ -118,7 +118,8 @@ def test_cache_of_another_format_is_redone_or_refused(pair_scene, tmp_path):
 def test_full_disk_fails_the_scene_and_keeps_earlier_caches(pair_scene, tmp_path, monkeypatch):
     second, _ = _copy_scene(pair_scene, tmp_path, "second")
     out = tmp_path / "out"
-    assert _run("extract-matches", pair_scene, "--out", out, "-j", "1").exit_code == 0
+    rig_only = ("--no-motion",)  # the write is checked, not what is matched: half the time
+    assert _run("extract-matches", pair_scene, "--out", out, "-j", "1", *rig_only).exit_code == 0
     first_cache = out / load_manifest(pair_scene).scene / "matches.h5"
     before = first_cache.read_bytes()
     import sfm_pseudo.atomic as atomic
@@ -133,7 +134,9 @@ def test_full_disk_fails_the_scene_and_keeps_earlier_caches(pair_scene, tmp_path
     monkeypatch.setattr(atomic.os, "fsync", full_disk)
     # so that the patched fsync is the one that runs
     monkeypatch.setenv("SFM_PSEUDO_IN_PROCESS", "1")
-    res = _run("extract-matches", pair_scene, second, "--out", out, "-j", "1", "--overwrite")
+    res = _run(
+        "extract-matches", pair_scene, second, "--out", out, "-j", "1", "--overwrite", *rig_only
+    )
     monkeypatch.setattr(atomic.os, "fsync", real_fsync)
     assert res.exit_code == 1
     report = json.loads((out / "extract_matches_report.json").read_text())
