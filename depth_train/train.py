@@ -725,8 +725,10 @@ class _Forward(nn.Module):
 def load_checkpoint(path: Path) -> dict:
     """A checkpoint written by Trainer.save; InputError naming the file when it is missing,
     unreadable (truncated, corrupt) or not one of ours."""
+    # weights_only: torch's unpickler builds tensors and plain containers only, so a crafted
+    # .pt cannot run code (what save() writes needs nothing more: state dicts, a config dict)
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise InputError(path, "", "checkpoint not found") from None
     # torch raises RuntimeError, pickle errors, EOFError, ... for bad files

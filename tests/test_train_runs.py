@@ -99,7 +99,7 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(
     # A checkpoint from before an option existed had that option's default: it resumes, unless
     # the option is now set to something else.
     last = tmp_path / "r" / "checkpoints" / "last.pt"
-    state = torch.load(last, weights_only=False)
+    state = torch.load(last, weights_only=True)
     del state["config"]["track_weight"], state["config"]["model"]["precision"]
     torch.save(state, last)
     assert (

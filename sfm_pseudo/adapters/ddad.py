@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import safe_pickle
 from ..errors import InputError
 from ..manifest import manifest_dict
 from .common import (
@@ -267,17 +268,7 @@ def _mask_folder(masks: Path | None, scene_dir: Path) -> Path | None:
 
 def _read_mask_sets(path: Path) -> dict[int, int]:
     """The pickled {scene index: set} dict, read without running code: plain containers only."""
-    import pickle
-
-    class Plain(pickle.Unpickler):
-        def find_class(self, module, name):
-            raise pickle.UnpicklingError(f"holds a {module}.{name}, not a plain dict of integers")
-
-    try:
-        with open(path, "rb") as f:
-            sets = Plain(f).load()
-    except (OSError, pickle.UnpicklingError, EOFError, ValueError) as exc:
-        raise InputError(path, "", f"not a readable pickled dict ({exc})") from None
+    sets = safe_pickle.load(path, what="a plain dict of integers")
     if not isinstance(sets, dict) or not all(
         isinstance(k, int) and isinstance(v, int) for k, v in sets.items()
     ):

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .. import safe_pickle
 from ..atomic import atomic_path
 from ..errors import InputError
 from ..manifest import manifest_dict
@@ -192,10 +193,13 @@ def _write_points(pkl: Path, npy: Path) -> None:
         raise InputError(
             pkl, "", "reading PandaSet's LiDAR needs pandas: pip install 'sfm-pseudo[pandaset]'"
         ) from None
+    # PandaSet ships pickles: read without running code, pandas' own classes only (safe_pickle)
+    df = safe_pickle.load(pkl, safe_pickle.DATAFRAME_CLASSES, what="a PandaSet LiDAR DataFrame")
     try:
-        df = pd.read_pickle(pkl)
+        if not isinstance(df, pd.DataFrame):
+            raise TypeError(f"holds a {type(df).__name__}, not a DataFrame")
         pts = df[["x", "y", "z"]].to_numpy(np.float32)
-    except Exception as exc:  # pandas raises many kinds for a file that is not its pickle
+    except Exception as exc:  # pandas raises many kinds for a frame without those columns
         raise InputError(
             pkl, "x, y, z", f"not a PandaSet LiDAR DataFrame ({type(exc).__name__}: {exc})"
         ) from None
