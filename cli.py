@@ -603,8 +603,11 @@ def export_colmap_cmd(manifests, out):
     metavar="DEG",
     help="Field of view of each pinhole view (default: the lens's own, at most 120).",
 )
+@click.option(
+    "--overwrite", is_flag=True, help="Replace files in OUT/<scene> that undistort did not write."
+)
 @handles_errors
-def undistort_cmd(manifests, pseudo, out, hfov):
+def undistort_cmd(manifests, pseudo, out, hfov, overwrite):
     """Pinhole views of lens cameras, with their pseudo depths, to train on (depth_train)."""
     from sfm_pseudo.run import check_writable, load_manifests
     from sfm_pseudo.undistort import undistort
@@ -612,7 +615,7 @@ def undistort_cmd(manifests, pseudo, out, hfov):
     load_manifests(manifests)
     check_writable(out, "--out")
     for path in manifests:
-        views = undistort(path, pseudo, out, hfov_deg=hfov)
+        views = undistort(path, pseudo, out, hfov_deg=hfov, overwrite=overwrite)
         click.echo(f"undistort: {views}")
 
 

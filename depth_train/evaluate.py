@@ -214,6 +214,8 @@ def evaluate_checkpoint(
     checkpoint, <name>_eval.json). Returns (report, its path)."""
     from sfm_pseudo.atomic import write_json
     from sfm_pseudo.gt import require_ground_truth
+    from sfm_pseudo.lock import output_lock
+    from sfm_pseudo.owned import check_apart, check_replaceable, record
     from sfm_pseudo.run import check_writable
 
     from .train import check_views, model_from_checkpoint
@@ -221,14 +223,17 @@ def evaluate_checkpoint(
     loaded = [load_manifest(m) for m in manifests]
     for m in loaded:
         require_ground_truth(m)
-    check_writable(Path(out).parent if out is not None else Path(checkpoint).parent, "--out")
+    out = Path(out) if out else Path(checkpoint).with_name(Path(checkpoint).stem + "_eval.json")
+    strip_path = out.with_name(out.stem + "_depth.png")
+    check_writable(out.parent, "--out")
+    check_apart([out, strip_path], [*manifests, checkpoint], option="--out")
+    check_replaceable([out, strip_path], out.parent)
     model = model_from_checkpoint(checkpoint)
     check_views(model, loaded, checkpoint, "--manifests")
     report = evaluate(model, manifests, median_scaling=median_scaling, max_depth=max_depth)
-    out = Path(out) if out else Path(checkpoint).with_name(Path(checkpoint).stem + "_eval.json")
-    strip = save_depth_strip(
-        model, manifests[0], out.with_name(out.stem + "_depth.png"), max_depth=min(max_depth, 80)
-    )
-    report["depth_strip"] = str(strip) if strip else None
-    write_json(out, report)
+    with output_lock(out.parent, "evaluate"):
+        check_replaceable([out, strip_path], out.parent)  # again: the folder is ours only now
+        strip = save_depth_strip(model, manifests[0], strip_path, max_depth=min(max_depth, 80))
+        report["depth_strip"] = str(strip) if strip else None
+        record([write_json(out, report), *([strip] if strip else [])], out.parent)
     return report, out

@@ -26,11 +26,12 @@ import torch
 from tqdm import tqdm
 
 from sfm_pseudo.atomic import atomic_path, write_json
+from sfm_pseudo.errors import InputError
 from sfm_pseudo.geometry import scale_intrinsics
 from sfm_pseudo.images import read_image
 from sfm_pseudo.lock import output_lock
 from sfm_pseudo.manifest import Frame, Manifest
-from sfm_pseudo.owned import check_replaceable, claim, record
+from sfm_pseudo.owned import check_apart, check_replaceable, record, remove
 
 from .data import network_input, require_pinhole
 
@@ -83,7 +84,11 @@ def outputs(out: Path, m: Manifest, frame: Frame, *, ply: bool) -> list[Path]:
     files = [
         folder / f"{c}{suffix}" for c in m.ring for suffix in (".npy", "_depth.png", "_color.png")
     ]
-    return files + ([folder / "surround.ply"] if ply else [])
+    return files + ([_ply_path(out, m, frame)] if ply else [])
+
+
+def _ply_path(out: Path, m: Manifest, frame: Frame) -> Path:
+    return Path(out) / m.scene / frame.id / "surround.ply"
 
 
 def write_frame(
@@ -199,17 +204,18 @@ def predict_checkpoint(
 
     loaded = load_manifests([Path(p) for p in manifests])
     check_writable(out, "--out")
+    check_apart([out], [*manifests, checkpoint], option="--out")
     check_device(device)
     model = model_from_checkpoint(checkpoint).to(device)
     check_views(model, loaded, checkpoint, "MANIFESTS")
+    for m in loaded:
+        require_pinhole(m)
     report_path = Path(out) / "predict_report.json"
-    files = [p for m in loaded for fr in m.frames for p in outputs(out, m, fr, ply=ply)] + [
-        report_path
-    ]
-    check_replaceable(files, out, overwrite=overwrite)
+    files = [p for m in loaded for fr in m.frames for p in outputs(out, m, fr, ply=ply)]
     t0, scenes = time.perf_counter(), {}
     with output_lock(out, "predict"):
-        claim(files, out)
+        # under the lock: nothing changes the folder between the check and the writes
+        check_replaceable([*files, report_path], out, overwrite=overwrite)
         bar = tqdm(
             total=sum(len(m.frames) for m in loaded),
             desc="predict",
@@ -219,8 +225,13 @@ def predict_checkpoint(
         for m in loaded:
             medians = []
             for frames in batches(m, batch_size):
-                for frame, depth in zip(frames, predict_frames(model, m, frames, device=device)):
-                    write_frame(
+                depths = predict_frames(model, m, frames, device=device)
+                if not np.isfinite(depths).all():
+                    raise InputError(
+                        checkpoint, "model", "gives NaN or infinite depth: its weights overflow"
+                    )
+                for frame, depth in zip(frames, depths):
+                    written = write_frame(
                         out,
                         m,
                         frame,
@@ -228,6 +239,9 @@ def predict_checkpoint(
                         ply=ply,
                         max_depth=min(model.cfg.max_depth, COLOR_MAX_DEPTH),
                     )
+                    record(written, out)  # each frame's files once they are in place
+                    if not ply:  # an earlier run's cloud would sit beside this run's depths
+                        remove([_ply_path(out, m, frame)], out)
                     medians.append(float(np.median(depth)))
                 bar.update(len(frames))
             scenes[m.scene] = {
@@ -243,6 +257,5 @@ def predict_checkpoint(
             "seconds": round(time.perf_counter() - t0, 3),
             "scenes": scenes,
         }
-        write_json(report_path, report)
-        record(files, out)
+        record([write_json(report_path, report)], out)
     return report

@@ -40,7 +40,15 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from sfm_pseudo.atomic import atomic_copy, atomic_path, is_temporary, remove_temporaries, write_json
+from sfm_pseudo import owned
+from sfm_pseudo.atomic import (
+    TEMP_JOURNAL,
+    atomic_copy,
+    atomic_path,
+    is_temporary,
+    remove_temporaries,
+    write_json,
+)
 from sfm_pseudo.errors import InputError
 from sfm_pseudo.lock import LOCK_NAME, output_lock
 
@@ -521,19 +529,21 @@ class Trainer:
         path = folder / f"epoch_{self.epoch:03d}.pt"
         save_state(state, path)
         atomic_copy(path, folder / "last.pt")
-        # options beside the weights
-        write_json(folder / f"epoch_{self.epoch:03d}.json", self.cfg.to_dict())
-        # last.pt is its own link (or copy): unlinking the others is safe
+        # options beside the weights; both enter the folder's ledger (sfm_pseudo.owned)
+        options = write_json(folder / f"epoch_{self.epoch:03d}.json", self.cfg.to_dict())
+        owned.record([path, options], folder)
         if self.cfg.keep_checkpoints > 0:
-            # only the names save() gives (a user's epoch_0_best.pt beside them stays)
-            saved = sorted(
-                (p for p in folder.glob("epoch_*.pt") if CHECKPOINT_NAME.fullmatch(p.name)),
-                key=lambda p: int(p.stem.removeprefix("epoch_")),
-            )
-            for old in saved[: -self.cfg.keep_checkpoints]:
-                old.unlink()
-                old.with_suffix(".json").unlink(missing_ok=True)
+            self._prune(folder)
         return path
+
+    def _prune(self, folder: Path) -> None:
+        """Remove all but the newest keep_checkpoints of the epochs this run's saves wrote: only
+        the names save() gives and the ledger has unchanged, so a user's epoch_1000.pt or
+        epoch_0_best.pt is neither counted nor removed. last.pt is its own link (or copy)."""
+        named = (p for p in folder.glob("epoch_*.pt") if CHECKPOINT_NAME.fullmatch(p.name))
+        saved = sorted(owned.owned(named, folder), key=lambda p: int(p.stem.removeprefix("epoch_")))
+        for old in saved[: -self.cfg.keep_checkpoints]:
+            owned.remove([old, old.with_suffix(".json")], folder)
 
     def _resume(self) -> bool:
         last = self.run / "checkpoints" / "last.pt"
@@ -608,7 +618,9 @@ def check_run_folder(run: Path) -> None:
 
     run = Path(run)
     check_writable(run, "--run")
-    if not run.exists() or all(p.name == LOCK_NAME or is_temporary(p) for p in run.iterdir()):
+    if not run.exists() or all(
+        p.name in (LOCK_NAME, TEMP_JOURNAL) or is_temporary(p) for p in run.iterdir()
+    ):
         return  # new, or empty but for a run's lock or its temporaries
     try:
         doc = json.loads((run / "config.json").read_text())

@@ -8,6 +8,7 @@ import fcntl
 import json
 import os
 import socket
+import stat
 from pathlib import Path
 from typing import Iterator
 
@@ -30,6 +31,8 @@ def _read(path: Path) -> dict | None:
     """The lock's owner, or None when the file is not a lock this tool wrote (not JSON, not an
     object with a positive integer pid and a host name): such a file is never taken over."""
     try:
+        if not stat.S_ISREG(os.lstat(path).st_mode):  # a FIFO would block the read
+            return None
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
         return None

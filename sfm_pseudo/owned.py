@@ -1,26 +1,35 @@
-"""Which files the tool may replace: those it wrote and can still recognise.
+"""Which files the tool may replace or remove: those it wrote and can still recognise.
 
 Outside its own caches (recognised by their `format`), the tool writes files into folders that
-the user also keeps files in: the manifests of `convert`, the scene of `make-synthetic`. Each
-such folder keeps a ledger, `.sfm-pseudo-files` (JSON), of the files written under it (paths
-relative to it) and the SHA-256 of what was written. A file at a target path may be replaced
-only when the ledger has it unchanged, or claimed by a write that was interrupted (or it
-already holds exactly the new content); anything else, a user's file or a hand-edited
-manifest, is refused before anything is written, unless the user says `--overwrite`.
+the user also keeps files in: the manifests of `convert`, the scene of `make-synthetic`, the
+depths of `predict`, the views of `undistort`, the report of `evaluate`, the checkpoints of
+`train`. Each such folder keeps a ledger, `.sfm-pseudo-files` (JSON), of the files written
+under it (paths relative to it) and the SHA-256 of what was written. The one rule, for every
+verb:
+
+- a file at a target path may be replaced only when the ledger has it unchanged (or it already
+  holds exactly the new bytes); anything else, a user's file or a hand-edited manifest, is
+  refused before anything is written, unless the user says `--overwrite`;
+- a file is removed (`remove`) only when the ledger has it unchanged, never a folder;
+- an entry is written after its file is in place (atomic rename), never as a claim before, so
+  a refused or failed run leaves no entry that would let a later run replace a user's file;
+- a run's outputs may not be its inputs (`check_apart`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import stat
 from pathlib import Path
 from typing import Iterable
 
 from .atomic import write_json
 from .errors import InputError
 
-PENDING = "pending"  # claimed by a write in progress (claim)
 LEDGER = ".sfm-pseudo-files"  # JSON, named without .json: OUT/*.json are the manifests
+LEDGER_FORMAT = "sfm-pseudo/ledger@1"
 
 
 def _digest(path: Path) -> str | None:
@@ -30,17 +39,40 @@ def _digest(path: Path) -> str | None:
         return None
 
 
-def _ledger(root: Path) -> dict[str, str]:
+def read_ledger(root: str | Path) -> dict[str, str]:
+    """{path relative to root: SHA-256} of the files the tool wrote under `root` ({} when it has
+    no ledger); InputError naming the ledger when it is not a regular file (a folder, a FIFO:
+    never opened) or not one this tool wrote."""
+    path = Path(root) / LEDGER
     try:
-        doc = json.loads((root / LEDGER).read_text())
-    except (OSError, ValueError):
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
         return {}
-    files = doc.get("files") if isinstance(doc, dict) else None
-    return {k: v for k, v in files.items() if isinstance(v, str)} if isinstance(files, dict) else {}
+    except OSError as exc:
+        raise InputError(path, "", f"cannot be read ({exc.strerror})") from None
+    if not stat.S_ISREG(mode):
+        raise InputError(path, "", "is not a regular file: the tool's ledger of its files here")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(path, "", f"not a readable ledger ({exc}): move it away") from None
+    if not isinstance(doc, dict) or doc.get("format") != LEDGER_FORMAT:
+        raise InputError(path, "format", f"not {LEDGER_FORMAT}: not a ledger this tool wrote")
+    files = doc.get("files")
+    if not isinstance(files, dict):
+        raise InputError(path, "files", "not an object of paths: not a ledger this tool wrote")
+    return {k: v for k, v in files.items() if isinstance(v, str)}
 
 
 def _key(path: Path, root: Path) -> str:
     return path.relative_to(root).as_posix()
+
+
+def _owned(path: Path, root: Path, ledger: dict[str, str]) -> bool:
+    """Whether `path` is a regular file that the ledger has with its present bytes."""
+    return (
+        path.is_file() and not path.is_symlink() and ledger.get(_key(path, root)) == _digest(path)
+    )
 
 
 def check_replaceable(
@@ -53,14 +85,16 @@ def check_replaceable(
     """InputError naming the first of `paths` (files under `root`) that exists and may not be
     replaced: not recorded unchanged in the ledger of `root`, nor holding already its new bytes
     (`contents`). A folder or other non-file in the way is refused even with `overwrite`."""
-    contents = contents or {}
-    ledger = None if overwrite else _ledger(Path(root))
+    contents, root = contents or {}, Path(root)
+    ledger = read_ledger(root)  # read even with overwrite: the record after the write needs it
+    folders: set[Path] = set()
     for p in map(Path, paths):
+        _check_folders(p.parent, root, folders)
         if p.is_dir() or (p.exists() and not p.is_file()):
             raise InputError(
                 p, "", "is in the way of a file this command writes (not a regular file)"
             )
-        if not p.exists() or overwrite or ledger.get(_key(p, Path(root))) in (PENDING, _digest(p)):
+        if not p.exists() or overwrite or _owned(p, root, ledger):
             continue
         new = contents.get(p)
         if new is not None and p.read_bytes() == new:
@@ -73,21 +107,60 @@ def check_replaceable(
         )
 
 
-def claim(paths: Iterable[str | Path], root: str | Path) -> None:
-    """Enter `paths` in the ledger of `root` as being written (PENDING), before a long write of
-    many files: if it is interrupted, a rerun may replace what it left."""
-    root = Path(root)
-    _write_ledger(root, {**_ledger(root), **{_key(Path(p), root): PENDING for p in paths}})
+def _check_folders(folder: Path, root: Path, seen: set[Path]) -> None:
+    """InputError naming the first of `folder` and its parents up to `root` that exists and is
+    not a folder (a file where the command makes a folder)."""
+    while folder not in seen and folder != root and root in folder.parents:
+        seen.add(folder)
+        if folder.exists() and not folder.is_dir():
+            raise InputError(folder, "", "is a file where this command writes a folder")
+        folder = folder.parent
 
 
 def record(paths: Iterable[str | Path], root: str | Path) -> None:
-    """Add `paths` (files under `root`, as they are now on disk) to the ledger of `root`."""
+    """Add `paths` (files under `root`, as they are now on disk: call it after each write's
+    rename) to the ledger of `root`."""
     root = Path(root)
     digests = {_key(p, root): _digest(p) for p in map(Path, paths)}
-    _write_ledger(root, {**_ledger(root), **{k: d for k, d in digests.items() if d is not None}})
+    new = {k: d for k, d in digests.items() if d is not None}
+    if new:
+        _write_ledger(root, {**read_ledger(root), **new})
+
+
+def owned(paths: Iterable[str | Path], root: str | Path) -> list[Path]:
+    """Those of `paths` that the ledger of `root` has unchanged: what the tool may remove."""
+    root, ledger = Path(root), read_ledger(root)
+    return [p for p in map(Path, paths) if _owned(p, root, ledger)]
+
+
+def remove(paths: Iterable[str | Path], root: str | Path) -> list[Path]:
+    """Unlink those of `paths` that the ledger of `root` has unchanged (never a folder, never a
+    file it does not know) and drop their entries; returns the removed paths."""
+    root = Path(root)
+    gone = owned(paths, root)
+    for p in gone:
+        p.unlink(missing_ok=True)
+    if gone:
+        keys = {_key(p, root) for p in gone}
+        _write_ledger(root, {k: v for k, v in read_ledger(root).items() if k not in keys})
+    return gone
+
+
+def check_apart(
+    outputs: Iterable[str | Path], inputs: Iterable[str | Path], *, option: str
+) -> None:
+    """InputError naming `option` when an output (file or folder) is one of the run's inputs or
+    holds one: the run would replace what it reads, or write beside it under a name it owns."""
+    ins = [Path(p).resolve() for p in inputs]
+    for out in map(lambda p: Path(p).resolve(), outputs):
+        for src in ins:
+            if src == out or out in src.parents:
+                raise InputError(
+                    option,
+                    str(out),
+                    f"holds this run's input {src}: write the output somewhere else",
+                )
 
 
 def _write_ledger(root: Path, files: dict[str, str]) -> None:
-    write_json(
-        root / LEDGER, {"format": "sfm-pseudo/ledger@1", "files": dict(sorted(files.items()))}
-    )
+    write_json(root / LEDGER, {"format": LEDGER_FORMAT, "files": dict(sorted(files.items()))})

@@ -33,8 +33,9 @@ import numpy as np
 from .atomic import atomic_path, write_json
 from .camera_models import FISHEYE, Lens
 from .geometry import rotation_matrices
+from .lock import output_lock
 from .manifest import manifest_dict
-from .owned import check_replaceable, claim, record
+from .owned import check_replaceable, record
 
 # ---------------------------------------------------------------------------------------
 # Rigs
@@ -510,8 +511,44 @@ def make_synthetic(
         for n, K in Ks.items()
     }
     files = _scene_files(out, [s.name for s in specs], frames, masks)
-    check_replaceable(files, out, overwrite=overwrite)
-    claim(files, out)  # ours from now: a render that is interrupted can be run again
+    # one writer at a time (two renders into one folder would mix their scenes); each file
+    # enters the ledger once it is written, so an interrupted render can be run again
+    with output_lock(out, "make-synthetic"):
+        check_replaceable(files, out, overwrite=overwrite)
+        return _render_scene(
+            out,
+            specs,
+            Ks,
+            lenses,
+            frames=frames,
+            seed=seed,
+            masks=masks,
+            scene=scene,
+            miscalib=miscalib,
+            ring_closed=ring_closed,
+            model=model,
+            coeffs=coeffs,
+        )
+
+
+def _render_scene(
+    out: Path,
+    specs,
+    Ks,
+    lenses,
+    *,
+    frames,
+    seed,
+    masks,
+    scene,
+    miscalib,
+    ring_closed,
+    model,
+    coeffs,
+) -> Path:
+    """make_synthetic's render and writes, under its lock; the manifest's path."""
+    width, height = next(iter(lenses.values())).width, next(iter(lenses.values())).height
+    cameras = len(specs)
     world = make_world(seed)
     rigs = {s.name: rig_from_cam(s) for s in specs}
     errors = (miscalib or Miscalibration()).draw([s.name for s in specs])
@@ -537,6 +574,7 @@ def make_synthetic(
             images[s.name] = _write_png(out / "rgb" / s.name / f"{fid}.png", img[..., ::-1])
             depths[s.name] = _write_npy(out / "depth" / s.name / f"{fid}.npy", depth)
             ego_masks.setdefault(s.name, ego)
+            record([images[s.name], depths[s.name]], out)  # ours once in place
         frames_doc.append(
             {
                 "id": fid,
@@ -565,6 +603,7 @@ def make_synthetic(
                 np.where(ego_masks[s.name], 0, 255).astype(np.uint8),
             )
             cams_doc[s.name]["mask"] = path.relative_to(out).as_posix()
+            record([path], out)
     doc = manifest_dict(
         dataset="synthetic",
         scene=scene or f"synthetic_{cameras}cam_seed{seed}",
@@ -585,9 +624,9 @@ def make_synthetic(
             },
         },
     }
-    write_json(out / "truth.json", truth)
+    record([write_json(out / "truth.json", truth)], out)
     path = write_json(out / "manifest.json", doc)
-    record(files, out)
+    record([path], out)
     return path
 
 

@@ -8,7 +8,7 @@ pinhole with the same centre and orientation and the same image size (horizontal
 
     manifest.json                 the scene with pinhole views (a pinhole camera is kept)
     views/<frame>_<camera>.png    each lens image, bilinear
-    views/mask_<camera>.png       the pixels the lens sees (and its occlusion mask)
+    masks/<camera>.png            the pixels the lens sees (and its occlusion mask)
     views/<frame>_<camera>.npy    dense ground truth, nearest (z is the same: the same
                                   orientation)
     pseudo_depth.h5               the pseudo depths at their view pixels (uv of the same rays;
@@ -29,7 +29,7 @@ import cv2
 import h5py
 import numpy as np
 
-from .atomic import write_json
+from .atomic import atomic_path, write_json
 from .cache import (
     PSEUDO_DEPTH_FORMAT,
     calibration_path,
@@ -40,7 +40,9 @@ from .cache import (
 from .camera_models import Lens
 from .errors import InputError
 from .images import read_image, read_mask
+from .lock import output_lock
 from .manifest import Camera, Manifest, load_manifest
+from .owned import check_apart, check_replaceable, record
 
 MAX_VIEW_HFOV_DEG = 120.0  # beyond, a pinhole's pixels stretch too far towards its edges
 
@@ -74,32 +76,73 @@ def view_map(src: Lens, dst: Lens) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def undistort(
-    manifest_path: Path, pseudo_dir: Path | None, views_dir: Path, *, hfov_deg: float | None = None
+    manifest_path: Path,
+    pseudo_dir: Path | None,
+    views_dir: Path,
+    *,
+    hfov_deg: float | None = None,
+    overwrite: bool = False,
 ) -> Path:
     """Write the pinhole views of a scene into views_dir/<scene>/ (see the module docstring);
     return the path of their manifest. pseudo_dir: the pipeline's output folder whose pseudo depths
-    and calibration are mapped into the views (None: only the images)."""
+    and calibration are mapped into the views (None: only the images).
+
+    Everything is checked before the first write (InputError): the inputs exist, the views'
+    folder neither is nor holds an input (the lens manifest, the pipeline's scene folder), and
+    every file there that this stage writes is one an earlier undistort wrote (the folder's
+    ledger, sfm_pseudo.owned) unless `overwrite`. The folder is locked for the run."""
     m = load_manifest(manifest_path)
+    root = Path(views_dir) / m.scene
+    inputs = [Path(manifest_path)]
+    if pseudo_dir is not None:
+        src = pseudo_depth_path(Path(pseudo_dir), m.scene)
+        if not src.is_file():
+            raise InputError(src, "", "no pseudo depths to map: run triangulate first")
+        inputs.append(src.parent)
+    check_apart([root], inputs, option="--out")
     lenses = {
         name: cam.lens if cam.lens.is_pinhole else view_lens(cam, hfov_deg)
         for name, cam in m.cameras.items()
         if name in m.ring
     }
-    path = remap_scene(manifest_path, Path(views_dir) / m.scene, lambda cam: lenses[cam.name])
-    if pseudo_dir is not None:
-        views = load_manifest(path)
-        _map_pseudo_depth(m, views, lenses, Path(pseudo_dir), Path(views_dir))
-        _copy_calibration(m, views, Path(pseudo_dir), Path(views_dir))
+    with output_lock(root, "undistort"):
+        files = scene_files(m, root, lambda cam: lenses[cam.name])
+        if pseudo_dir is not None:
+            files += [pseudo_depth_path(Path(views_dir), m.scene)]
+            files += [calibration_path(Path(views_dir), m.scene)]
+        check_replaceable(files, root, overwrite=overwrite)
+        path = remap_scene(manifest_path, root, lambda cam: lenses[cam.name])
+        if pseudo_dir is not None:
+            views = load_manifest(path)
+            _map_pseudo_depth(m, views, lenses, Path(pseudo_dir), Path(views_dir))
+            _copy_calibration(m, views, Path(pseudo_dir), Path(views_dir))
+            record(files[-2:], root)
     return path
 
 
+def scene_files(m: Manifest, root: Path, lens_for) -> list[Path]:
+    """Every file remap_scene writes under root for the views lens_for(camera) gives."""
+    files = [root / "manifest.json"]
+    for name in m.ring:
+        cam = m.cameras[name]
+        if lens_for(cam) is cam.lens:
+            continue
+        files.append(root / "masks" / f"{name}.png")
+        for frame in m.frames:
+            if name in frame.images:
+                files.append(root / "views" / f"{frame.id}_{name}.png")
+            if name in frame.depth:
+                files.append(root / "views" / f"{frame.id}_{name}.npy")
+    return files
+
+
 def remap_scene(manifest_path: Path, root: Path, lens_for) -> Path:
-    """The scene seen through other cameras at the same poses, written to root/manifest.json
-    and root/views/: lens_for(camera) -> the Lens of its new view (the camera's own lens: kept
-    as it is). Images bilinear, masks (with the pixels the old lens sees) and dense depths
-    nearest; every file not remapped stays where it is, by absolute path."""
+    """The scene seen through other cameras at the same poses, written to root/manifest.json,
+    root/views/ and root/masks/: lens_for(camera) -> the Lens of its new view (the camera's own
+    lens: kept as it is). Images bilinear, masks (with the pixels the old lens sees) and dense
+    depths nearest; every file not remapped stays where it is, by absolute path. Each file is
+    written atomically and entered in root's ledger once in place."""
     m = load_manifest(manifest_path)
-    (root / "views").mkdir(parents=True, exist_ok=True)
     doc = json.loads(Path(manifest_path).read_text())
     doc["image_root"] = str(Path(root).resolve())
     _absolute_paths(m, doc)
@@ -107,12 +150,14 @@ def remap_scene(manifest_path: Path, root: Path, lens_for) -> Path:
         cam = m.cameras[name]
         view = lens_for(cam)
         if view is not cam.lens:
-            _camera_files(m, cam, view, root / "views", doc)
-    return write_json(root / "manifest.json", doc)
+            record(_camera_files(m, cam, view, root, doc), root)
+    path = write_json(root / "manifest.json", doc)
+    record([path], root)
+    return path
 
 
-def _camera_files(m: Manifest, cam: Camera, view: Lens, folder: Path, doc: dict) -> None:
-    """A camera's view images, mask and dense depths, and its entry in doc."""
+def _camera_files(m: Manifest, cam: Camera, view: Lens, root: Path, doc: dict) -> list[Path]:
+    """A camera's view images, mask and dense depths, and its entry in doc; their paths."""
     mx, my, seen = view_map(cam.lens, view)
     entry = doc["cameras"][cam.name]
     entry.update(
@@ -127,20 +172,32 @@ def _camera_files(m: Manifest, cam: Camera, view: Lens, folder: Path, doc: dict)
     if cam.mask is not None:
         old = read_mask(cam.mask, size=(cam.width, cam.height)).astype(np.uint8) * 255
         mask &= cv2.remap(old, mx, my, cv2.INTER_NEAREST, borderValue=0)
-    cv2.imwrite(str(folder / f"mask_{cam.name}.png"), mask)
-    entry["mask"] = f"views/mask_{cam.name}.png"
+    # masks apart from the views: no frame id can name a view as a camera's mask
+    written = [_write_png(root / "masks" / f"{cam.name}.png", mask)]
+    entry["mask"] = f"masks/{cam.name}.png"
     for i, frame in enumerate(m.frames):
         if cam.name not in frame.images:
             continue
         img = read_image(frame.images[cam.name])[..., ::-1]
-        cv2.imwrite(
-            str(folder / f"{frame.id}_{cam.name}.png"), cv2.remap(img, mx, my, cv2.INTER_LINEAR)
-        )
-        doc["frames"][i]["images"][cam.name] = f"views/{frame.id}_{cam.name}.png"
+        name = f"views/{frame.id}_{cam.name}"
+        written.append(_write_png(root / f"{name}.png", cv2.remap(img, mx, my, cv2.INTER_LINEAR)))
+        doc["frames"][i]["images"][cam.name] = f"{name}.png"
         if cam.name in frame.depth:
             depth = cv2.remap(np.load(frame.depth[cam.name]), mx, my, cv2.INTER_NEAREST)
-            np.save(folder / f"{frame.id}_{cam.name}.npy", depth)
-            doc["frames"][i]["depth"][cam.name] = f"views/{frame.id}_{cam.name}.npy"
+            with atomic_path(root / f"{name}.npy") as tmp, open(tmp, "wb") as f:
+                np.save(f, depth)
+            written.append(root / f"{name}.npy")
+            doc["frames"][i]["depth"][cam.name] = f"{name}.npy"
+    return written
+
+
+def _write_png(path: Path, img: np.ndarray) -> Path:
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise OSError(f"PNG encoding failed for {path}")
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.tobytes())
+    return path
 
 
 def _absolute_paths(m: Manifest, doc: dict) -> None:
@@ -163,8 +220,6 @@ def _map_pseudo_depth(
 ) -> None:
     """pseudo_depth.h5 of the views: each point's ray into its view's pixels, z unchanged."""
     src = pseudo_depth_path(pseudo_dir, m.scene)
-    if not src.is_file():
-        raise InputError(src, "", "no pseudo depths to map: run triangulate first")
     with open_cache(src, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
         config = json.loads(f.attrs["config"]) if "config" in f.attrs else {}
         kept = {"points": 0, "dropped": 0}

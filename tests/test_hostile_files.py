@@ -120,13 +120,13 @@ def test_a_run_with_a_damaged_history_is_named(surround_scene, tmp_path):
 
 def test_the_temporary_sweep_removes_only_the_tools_temporaries(pair_scene, tmp_path):
     """It deleted every OUT/*/.*.tmp: a user's .draft.tmp too."""
-    from sfm_pseudo.atomic import is_temporary
+    from sfm_pseudo.atomic import is_temporary, new_temporary
 
     out = tmp_path / "out"
     (out / "proj").mkdir(parents=True)
     (out / "proj" / ".draft.tmp").write_text("mine")
     (out / "proj" / ".matches.h5.x.tmp").write_text("an older release's name: not recognised, kept")
-    ours = out / "proj" / ".matches.h5.sfm-pseudo-killed00.tmp"  # a write that kill -9 interrupted
+    ours = new_temporary(out / "proj" / "matches.h5")  # a write that kill -9 interrupted
     ours.write_text("partial")
     assert is_temporary(ours) and not is_temporary(out / "proj" / ".draft.tmp")
     assert _run("extract-matches", pair_scene, "--out", out).exit_code == 0

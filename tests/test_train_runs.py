@@ -13,6 +13,7 @@ from click.testing import CliRunner
 from cli import main
 from conftest import small_model
 from depth_train.train import TrainConfig, Trainer, load_checkpoint
+from sfm_pseudo.atomic import new_temporary
 from sfm_pseudo.errors import InputError
 
 SMALL = small_model()
@@ -74,7 +75,7 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(
     # A user's checkpoint beside ours, and a temporary that kill -9 left mid-write (issue 31:
     # --keep-checkpoints gave a traceback on epoch_0_best.pt; the temporary stayed for good).
     (tmp_path / "r" / "checkpoints" / "epoch_0_best.pt").write_text("mine")
-    killed = tmp_path / "r" / "checkpoints" / ".epoch_002.pt.sfm-pseudo-k1lled00.tmp"
+    killed = new_temporary(tmp_path / "r" / "checkpoints" / "epoch_002.pt")
     killed.write_text("half a checkpoint")
     # Runtime settings may change; keep_checkpoints=1 then leaves the newest epoch alone.
     longer = dataclasses.replace(cfg, epochs=2, num_workers=0, save_every=2, keep_checkpoints=1)
@@ -82,13 +83,16 @@ def test_a_run_can_be_extended_and_moved_but_not_redefined(
     assert resumed.epoch == 1
     assert [h["epoch"] for h in resumed.train(progress=False)] == [2]
     assert load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")["epoch"] == 2
-    assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == [
+    assert sorted(
+        p.name for p in (tmp_path / "r" / "checkpoints").iterdir() if not p.name.startswith(".")
+    ) == [
         "epoch_002.json",
         "epoch_002.pt",
         "epoch_0_best.pt",
         "last.pt",
     ]
     assert (tmp_path / "r" / "checkpoints" / "epoch_0_best.pt").read_text() == "mine"
+    assert not killed.exists()
     with pytest.raises(InputError, match="lr differ"):
         Trainer(
             dataclasses.replace(longer, lr=1e-3),
