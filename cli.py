@@ -224,7 +224,7 @@ def make_synthetic_cmd(
     """Render a synthetic street scene with exact GT depth into OUT (writes OUT/manifest.json)."""
     import dataclasses
 
-    from sfm_pseudo.run import prepare_out
+    from sfm_pseudo.run import check_writable
     from sfm_pseudo.synthetic import Miscalibration, make_synthetic, ring_rig
 
     rig = ring_rig(cameras)
@@ -242,8 +242,9 @@ def make_synthetic_cmd(
             trigger_ms=trigger_ms,
             seed=miscalib_seed,
         )
+    check_writable(out, "OUT")  # make_synthetic checks the scene before it makes the folder
     path = make_synthetic(
-        prepare_out(out, "OUT"),
+        out,
         cameras=cameras,
         frames=frames,
         size=size,

@@ -164,6 +164,65 @@ def check_lens(
             f"folds back at {reach * K[0, 0]:.0f} px from the principal point, the image "
             f"reaches {corner * K[0, 0]:.0f} px"
         )
+    K = np.asarray(K, np.float64)
+    return _full_model_problem(model, tuple(coeffs.tolist()), tuple(K.ravel()), width, height)
+
+
+LENS_CHECK_GRID = 41  # pixels a side of the grid the full model is checked on (edges included)
+LENS_ROUND_TRIP_PX = 0.05  # a pixel's ray must project back this close to it
+
+
+@functools.lru_cache(maxsize=64)  # every load of a manifest asks again, for each camera
+def _full_model_problem(
+    model: str, coeffs: tuple[float, ...], K: tuple[float, ...], width: int, height: int
+) -> str | None:
+    """Why the full model (tangential terms and the MEI sphere included) fails over the image,
+    or None: every pixel of a grid spanning it has a ray, the ray projects back to that pixel,
+    and (radial-tangential models) the mapping keeps its orientation (a positive Jacobian) over
+    every undistorted point whose image lands in the picture, so no two rays meet at a pixel."""
+    coeffs, K = np.array(coeffs), np.array(K).reshape(3, 3)
+    u, v = np.meshgrid(
+        np.linspace(-0.5, width - 0.5, LENS_CHECK_GRID),
+        np.linspace(-0.5, height - 0.5, LENS_CHECK_GRID),
+    )
+    uv = np.stack([u.ravel(), v.ravel()], 1)
+    with np.errstate(all="ignore"):
+        rays = unproject(model, coeffs, K, uv)
+        back, valid = project(model, coeffs, K, rays)
+        err = np.where(np.all(np.isfinite(back), 1), np.linalg.norm(back - uv, axis=1), np.inf)
+    bad = ~(np.all(np.isfinite(rays), 1) & valid & (err < LENS_ROUND_TRIP_PX))
+    label = f"{model} {list(map(float, coeffs))}"
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        return (
+            f"{label} has no ray that maps back to pixel ({uv[k, 0]:.1f}, {uv[k, 1]:.1f}) "
+            f"(off by {err[k]:.3g} px): the lens folds or overflows over the image"
+        )
+    if model in FISHEYE or model == "PINHOLE":
+        return None  # radial only: the monotonic range above is the whole condition
+    return _fold_inside(model, coeffs, K, uv, width, height, label)
+
+
+def _fold_inside(model, coeffs, K, uv, width, height, label) -> str | None:
+    """Whether the radial-tangential part turns over (Jacobian <= 0) anywhere its image lies in
+    the picture, on a grid over the undistorted points of the image's pixels."""
+    c = opencv_coefficients(model, coeffs)
+    with np.errstate(all="ignore"):
+        xy = _undistort_radtan(model, coeffs, K, _to_normalized(K, uv))
+        lo, hi = xy.min(0), xy.max(0)
+        pad = 0.05 * (hi - lo)
+        gx, gy = np.meshgrid(
+            np.linspace(lo[0] - pad[0], hi[0] + pad[0], 4 * LENS_CHECK_GRID),
+            np.linspace(lo[1] - pad[1], hi[1] + pad[1], 4 * LENS_CHECK_GRID),
+        )
+        grid = np.stack([gx.ravel(), gy.ravel()], 1)
+        pix = _to_pixels(K, _radtan(c, grid))
+        inside = np.all((pix >= -0.5) & (pix <= [width - 0.5, height - 0.5]), 1)
+        det = np.linalg.det(_radtan_jacobian(c, grid[inside]))
+    if len(det) and not np.all(det > 0):
+        k = int(np.flatnonzero(~(det > 0))[0])
+        at = pix[inside][k]
+        return f"{label} folds the image back near pixel ({at[0]:.0f}, {at[1]:.0f})"
     return None
 
 

@@ -48,6 +48,12 @@ def check_export(manifest_path: Path, out_dir: Path) -> Manifest:
     InputError (CacheError) for a pseudo_depth.h5 or calibration.json that is not this scene's
     current one, or a model folder this stage did not write (a user's database.db, sparse/)."""
     m = load_manifest(manifest_path, check_images=False)
+    for name in m.ring:  # a lens COLMAP cannot hold, a skewed K: refused here, by field
+        try:
+            colmap_params(m.cameras[name].lens, f"cameras.{name}")
+        except ValueError as exc:
+            field, _, why = str(exc).partition(": ")
+            raise InputError(m.file, field, why) from None
     with open_cache(pseudo_depth_path(out_dir, m.scene), PSEUDO_DEPTH_FORMAT, manifest=m) as f:
         check_pseudo_depth(f, m)
     cal = calibration_path(out_dir, m.scene)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import struct
 from pathlib import Path
 
@@ -153,10 +154,47 @@ def _check_complete(path: Path) -> None:
 
 
 def read_mask(path: Path, *, size: tuple[int, int]) -> np.ndarray:
-    """Occlusion mask as (H, W) bool, True = valid; checks it has the camera's (width, height)."""
-    mask = read_image(path, grayscale=True)
-    if (mask.shape[1], mask.shape[0]) != tuple(size):
-        raise InputError(
-            path, "", f"mask is {mask.shape[1]}x{mask.shape[0]}, camera is {size[0]}x{size[1]}"
+    """Occlusion mask as (H, W) bool, True = valid; InputError naming the file unless it is one
+    (mask_problem)."""
+    problem = mask_problem(path, size)
+    if problem:
+        raise InputError(path, "", problem)
+    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED) > 127
+
+
+def mask_problem(path: Path, size: tuple[int, int]) -> str | None:
+    """Why `path` is not an occlusion mask of a (width, height) camera, or None: a mask is an
+    8-bit single-channel image of that size holding 0 (masked) and 255 (valid) only, with some
+    valid pixels. A 0/1 mask, a colour image or an all-zero one would mask the whole camera."""
+    path = Path(path)
+    try:
+        stat = path.stat()
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror or exc})"
+    return _mask_problem(str(path), stat.st_mtime_ns, stat.st_size, tuple(size))
+
+
+@functools.lru_cache(maxsize=256)  # every manifest load checks each camera's mask
+def _mask_problem(path: str, _mtime: int, _bytes: int, size: tuple[int, int]) -> str | None:
+    try:
+        _check_complete(Path(path))
+    except InputError as exc:
+        return exc.reason
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        return "not a readable image"
+    if img.ndim != 2 or img.dtype != np.uint8:
+        channels = 1 if img.ndim == 2 else img.shape[2]
+        return (
+            f"a mask is 8-bit single-channel (0 = masked, 255 = valid), this is {channels}-"
+            f"channel {img.dtype}"
         )
-    return mask > 127
+    if (img.shape[1], img.shape[0]) != tuple(size):
+        return f"mask is {img.shape[1]}x{img.shape[0]}, camera is {size[0]}x{size[1]}"
+    counts = np.bincount(img.ravel(), minlength=256)
+    other = np.flatnonzero(counts[1:255]) + 1
+    if len(other):
+        return f"holds {other[0]}, not only 0 (masked) and 255 (valid): a 0/1 mask masks all"
+    if counts[255] == 0:
+        return "masks every pixel (no 255 in it)"
+    return None

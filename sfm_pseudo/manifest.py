@@ -28,7 +28,7 @@ from .cache import temporal_gap
 from .camera_models import MODELS, Lens, check_lens
 from .errors import InputError, ManifestError
 from .gt import check_depth_file
-from .images import image_size
+from .images import image_size, mask_problem
 
 FORMAT = "sfm-pseudo/manifest@1"
 LIDAR_FORMATS = ("dgp-npz", "nuscenes-bin", "npy")
@@ -175,6 +175,12 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
     return out
 
 
+def check_camera(file: str | Path, name: str, doc: dict) -> None:
+    """ManifestError naming `file` and the field unless `doc` is a camera the loader takes (a
+    writer's check before it writes a manifest: its files need not exist yet)."""
+    _Reader(Path(file), strict_paths=False).camera(name, doc)
+
+
 class _Reader:
     """Walks the JSON document, keeping the JSON path of every value for error messages."""
 
@@ -302,6 +308,11 @@ class _Reader:
                     f"frames[{i}].id", f"duplicate frame id '{fr.id}' (also frames[{seen[fr.id]}])"
                 )
             seen[fr.id] = i
+            missing = [c for c in ring if c not in fr.images]
+            if missing:  # the networks take every view of a frame; a pair needs both images
+                self.fail(
+                    f"frames[{i}].images.{missing[0]}", "missing: every ring camera has an image"
+                )
         return Manifest(
             file=self.file.resolve(),
             dataset=self.get(doc, "dataset", "", str),
@@ -348,15 +359,17 @@ class _Reader:
     def distortion(self, d: dict, where: str, K: np.ndarray, size: tuple[int, int]) -> Distortion:
         """A lens model: a known name, its number of finite coefficients, and a mapping that
         stays monotonic out to the image's corners (camera_models.check_lens)."""
+        extra = sorted(set(d) - {"model", "coeffs"})
+        if extra:  # a k3 beside the list would be ignored: the model names every coefficient
+            self.fail(f"{where}.{extra[0]}", "unknown key: a lens is its model and its coeffs")
         model = self.get(d, "model", where, str)
         if model not in DISTORTION_MODELS:
             self.fail(
                 f"{where}.model", f"unknown model '{model}' (one of {', '.join(DISTORTION_MODELS)})"
             )
         coeffs = self.get(d, "coeffs", where, list)
-        if not all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-            for x in coeffs
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in coeffs) or (
+            not all(abs(x) < 1e300 and math.isfinite(x) for x in coeffs)  # a big int: no float
         ):
             self.fail(f"{where}.coeffs", "coefficients must be finite numbers")
         coeffs = np.asarray(coeffs, dtype=np.float64)
@@ -450,6 +463,9 @@ class _Reader:
         for name, cam in m.cameras.items():
             if cam.mask is not None:
                 self.check_size(cam.mask, f"cameras.{name}.mask", cam)
+                problem = mask_problem(cam.mask, (cam.width, cam.height))
+                if problem:
+                    self.fail(f"cameras.{name}.mask", f"{problem} ({cam.mask})")
 
     def check_size(self, p: Path, where: str, c: Camera) -> None:
         """An image (or mask) file that exists, decodes its header, and has camera c's size."""

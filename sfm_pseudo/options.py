@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from typing import Any, Mapping
 
 import click
@@ -64,6 +65,10 @@ class ImageSize(click.ParamType):
         return w, h
 
 
+# nan and inf parse, to be refused as not finite (a clearer message than "not a number")
+NUMBER = re.compile(r"[+-]?((\d+\.?\d*|\.\d+)(e[+-]?\d+)?|nan|inf|infinity)", re.IGNORECASE)
+
+
 class LensModel(click.ParamType):
     """MODEL:C1,C2,... -> (model, coefficients): a lens model of camera_models.MODELS with its
     number of finite coefficients (whether it is monotonic over the image depends on K: checked
@@ -81,10 +86,11 @@ class LensModel(click.ParamType):
             self.fail(
                 f"{value!r}: unknown model '{model}' (one of {', '.join(MODELS)})", param, ctx
             )
-        try:
-            coeffs = tuple(float(c) for c in text.split(",")) if text else ()
-        except ValueError:
+        # a decimal number each, as JSON writes them: Python's float() also takes 1_0 (= 10)
+        numbers = text.split(",") if text else []
+        if not all(NUMBER.fullmatch(c.strip()) for c in numbers):
             self.fail(f"{value!r}: coefficients are numbers separated by commas", param, ctx)
+        coeffs = tuple(float(c) for c in numbers)
         names = MODELS[model]
         if len(coeffs) != len(names) or not all(math.isfinite(c) for c in coeffs):
             self.fail(

@@ -32,9 +32,10 @@ import numpy as np
 
 from .atomic import atomic_path, write_json
 from .camera_models import FISHEYE, Lens
+from .errors import InputError
 from .geometry import rotation_matrices
 from .lock import output_lock
-from .manifest import manifest_dict
+from .manifest import check_camera, manifest_dict
 from .owned import check_replaceable, record
 
 # ---------------------------------------------------------------------------------------
@@ -503,9 +504,7 @@ def make_synthetic(
     specs = tuple(rig) if rig is not None else ring_rig(cameras)
     cameras = len(specs)
     model, coeffs = distortion or ("PINHOLE", ())
-    xi = float(coeffs[0]) if model == "MEI" else 0.0
-    Ks = {s.name: intrinsics(s, width, height, fisheye=model in FISHEYE, xi=xi) for s in specs}
-    # checked (ValueError) before anything is written
+    Ks = _checked_intrinsics(out, specs, size, model, coeffs)
     lenses = {
         n: Lens(K=K, width=width, height=height, model=model, coeffs=np.asarray(coeffs, float))
         for n, K in Ks.items()
@@ -529,6 +528,24 @@ def make_synthetic(
             model=model,
             coeffs=coeffs,
         )
+
+
+def _checked_intrinsics(out: Path, specs, size, model: str, coeffs) -> dict[str, np.ndarray]:
+    """Each camera's K, the camera as the manifest will state it checked by the manifest's own
+    reader (field of view, lens over the image): make-synthetic writes only what every other
+    verb loads. InputError naming the manifest and the field, before anything is written."""
+    xi = float(coeffs[0]) if model == "MEI" else 0.0
+    Ks = {}
+    for s in specs:
+        where = f"cameras.{s.name}.K"
+        try:
+            Ks[s.name] = intrinsics(s, *size, fisheye=model in FISHEYE, xi=xi)
+        except ValueError as exc:
+            raise InputError(out / "manifest.json", where, str(exc)) from None
+        lens = None if model == "PINHOLE" else {"model": model, "coeffs": list(map(float, coeffs))}
+        doc = {"width": size[0], "height": size[1], "K": Ks[s.name].tolist(), "distortion": lens}
+        check_camera(out / "manifest.json", s.name, {**doc, "T_rig_from_cam": np.eye(4).tolist()})
+    return Ks
 
 
 def _render_scene(

@@ -291,3 +291,173 @@ def test_a_second_writer_of_a_synthetic_scene_is_refused_with_the_holders_pid(tm
         with pytest.raises(InputError, match=f"pid {os.getpid()}"):
             _lens_scene(tmp_path)
     assert not (tmp_path / "lens" / "manifest.json").exists()
+
+
+# --- lenses, masks, manifests checked at the door -----------------------------------------
+
+
+@pytest.mark.parametrize(
+    "model, bad, good",
+    [
+        ("OPENCV", (0.0, 0.0, 3.0, 3.0), (0.0, 0.0, 0.01, 0.01)),  # tangential terms fold
+        ("OPENCV", (0.0, 0.0, 0.3, 0.3), (-0.05, 0.0, 0.003, 0.003)),
+        ("SIMPLE_RADIAL", (1e308,), (-0.05,)),  # overflows
+        ("MEI", (-2.0, 0.0, 0.0, 0.0, 0.0), (0.8, -0.1, 0.0, 0.0, 0.0)),  # no valid ray
+    ],
+)
+def test_a_lens_is_checked_with_its_full_model_over_the_image(model, bad, good):
+    """The fold check ignored tangential terms, 1e308 passed, and MEI xi = -2 masked all."""
+    from sfm_pseudo.camera_models import check_lens
+
+    K = np.array([[500.0, 0, 320], [0, 500, 192], [0, 0, 1]])
+    assert check_lens(model, np.array(bad), K, 640, 384)
+    assert check_lens(model, np.array(good), K, 640, 384) is None  # a lens of the same family
+
+
+@pytest.mark.parametrize(
+    "distortion, field",
+    [
+        ({"model": "OPENCV", "coeffs": [-0.05, 0, 0, 0], "k3": 0.1}, "distortion.k3"),
+        ({"model": "SIMPLE_RADIAL", "coeffs": [10**400]}, "distortion.coeffs"),
+        ({"model": "OPENCV", "coeffs": [0, 0, 3, 3]}, "distortion.coeffs"),
+    ],
+)
+def test_a_manifests_lens_is_refused_by_field(pair_scene, tmp_path, distortion, field):
+    """An unknown key was ignored, a big integer raised OverflowError."""
+    from conftest import write_variant
+    from sfm_pseudo.manifest import load_manifest
+
+    def edit(doc):
+        doc["cameras"][doc["ring"][0]]["distortion"] = distortion
+
+    bad = write_variant(pair_scene, tmp_path, edit)
+    with pytest.raises(InputError, match=field.replace(".", r"\.")):
+        load_manifest(bad, check_images=False)
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--hfov", "250"], "hfov 250"),
+        (["--hfov", "179.5"], "field of view"),
+        (["--distortion", "MEI:1e6,0,0,0,0"], "field of view"),
+        (["--distortion", "OPENCV:1_0,0,0,0"], "numbers separated by commas"),
+        (["--distortion", "OPENCV:0,0,3,3"], "folds or overflows"),
+    ],
+)
+def test_make_synthetic_writes_only_what_its_own_loader_takes(tmp_path, args, needle):
+    """--hfov 250 raised ValueError; --hfov 179.5 and MEI:1e6 wrote manifests every other verb
+    refuses; 1_0 parsed as 10."""
+    from click.testing import CliRunner
+
+    from cli import main
+
+    res = CliRunner().invoke(main, ["make-synthetic", str(tmp_path / "s"), *args])
+    assert res.exit_code == 2 and needle in res.output, res.output
+    assert isinstance(res.exception, SystemExit) and not (tmp_path / "s").exists()
+
+
+def _masked(pair_scene: Path, tmp_path: Path, mask: np.ndarray | bytes) -> Path:
+    import cv2
+
+    from conftest import write_variant
+
+    path = tmp_path / "mask.png"
+    if isinstance(mask, bytes):
+        path.write_bytes(mask)
+    else:
+        cv2.imwrite(str(path), mask)
+
+    def edit(doc):
+        doc["cameras"][doc["ring"][0]]["mask"] = str(path)
+
+    return write_variant(pair_scene, tmp_path, edit)
+
+
+@pytest.mark.parametrize(
+    "kind, needle",
+    [
+        ("zero_one", "0/1 mask"),
+        ("rgb", "3-channel"),
+        ("all_zero", "masks every pixel"),
+        ("wrong_size", "declares"),
+        ("not_an_image", "not"),
+        ("sixteen_bit", "uint16"),
+    ],
+)
+def test_a_mask_is_an_8_bit_0_255_image_of_the_cameras_size(pair_scene, tmp_path, kind, needle):
+    """A 0/1, RGB or all-zero mask was accepted and masked the whole camera."""
+    from sfm_pseudo.manifest import load_manifest
+
+    cam = next(iter(load_manifest(pair_scene).cameras.values()))
+    h, w = cam.height, cam.width
+    ok = np.full((h, w), 255, np.uint8)
+    ok[-10:] = 0
+    mask = {
+        "zero_one": (ok // 255),
+        "rgb": np.dstack([ok, ok, ok]),
+        "all_zero": ok * 0,
+        "wrong_size": ok[:-1],
+        "not_an_image": b"not a png",
+        "sixteen_bit": ok.astype(np.uint16) * 257,
+    }[kind]
+    with pytest.raises(InputError, match="mask") as info:
+        load_manifest(_masked(pair_scene, tmp_path, mask))
+    assert needle in str(info.value)
+    load_manifest(_masked(pair_scene, tmp_path, ok))  # the good one loads
+
+
+def test_convert_ddad_refuses_a_missing_an_ambiguous_or_a_bad_mask(realdata, tmp_path):
+    """A camera without a mask was dropped silently, two names for one were resolved silently,
+    and masks of the wrong size passed convert and failed later."""
+    import cv2
+
+    from sfm_pseudo.adapters.ddad import convert_ddad
+
+    names = ["CAMERA_01", "CAMERA_05", "CAMERA_06", "CAMERA_07", "CAMERA_08", "CAMERA_09"]
+    good = np.full((1216, 1936), 255, np.uint8)
+
+    def folder(name, masks):
+        path = tmp_path / name
+        path.mkdir()
+        for file, img in masks.items():
+            cv2.imwrite(str(path / file), img)
+        return path
+
+    full = {f"{n}.png": good for n in names}
+    cases = {
+        "missing": ({k: v for k, v in full.items() if "CAMERA_09" not in k}, "no mask"),
+        "ambiguous": ({**full, "09.png": good}, "two masks"),
+        "small": ({**full, "CAMERA_09.png": good[:100, :100]}, "camera is"),
+    }
+    for case, (masks, needle) in cases.items():
+        with pytest.raises(InputError, match=needle):
+            convert_ddad(realdata / "scene_02", tmp_path / f"out_{case}", masks=folder(case, masks))
+        assert not list((tmp_path / f"out_{case}").glob("*.json"))
+
+
+def test_every_ring_camera_has_an_image_in_every_frame(surround_scene, tmp_path):
+    """A frame missing one ring camera's image passed the manifest check, and predict, evaluate
+    and train failed with KeyError."""
+    from conftest import write_variant
+    from sfm_pseudo.manifest import load_manifest
+
+    def edit(doc):
+        doc["frames"][1]["images"].pop(doc["ring"][2])
+
+    with pytest.raises(InputError, match=r"frames\[1\]\.images\.") as info:
+        load_manifest(write_variant(surround_scene, tmp_path, edit))
+    assert "missing" in str(info.value)
+
+
+def test_export_colmap_refuses_a_lens_colmap_has_not_by_field(tmp_path):
+    """export-colmap on an MEI manifest raised ValueError."""
+    from test_hostile import _refused
+
+    from sfm_pseudo.synthetic import make_synthetic
+
+    manifest = make_synthetic(
+        tmp_path / "mei", cameras=2, frames=1, size=(96, 64),
+        distortion=("MEI", (0.8, 0.0, 0.0, 0.0, 0.0)),
+    )  # fmt: skip
+    _refused(tmp_path, "export-colmap", manifest, "--out", tmp_path / "out", needle="MEI")

@@ -21,6 +21,7 @@ import numpy as np
 
 from .. import safe_pickle
 from ..errors import InputError
+from ..images import mask_problem
 from ..manifest import manifest_dict
 from .common import (
     at,
@@ -151,7 +152,7 @@ def _scene_manifest(
             "distortion": _distortion(c),
             "T_rig_from_cam": extr[name],
         }
-        mask = _mask_for(masks, name)
+        mask = _mask_for(masks, name, tuple(sizes[name]))
         if mask is not None:
             cameras[name]["mask"] = Path(os.path.relpath(mask, scene_dir)).as_posix()
     return manifest_dict(
@@ -276,9 +277,25 @@ def _read_mask_sets(path: Path) -> dict[int, int]:
     return sets
 
 
-def _mask_for(masks: Path | None, camera: str) -> Path | None:
+def _mask_for(masks: Path | None, camera: str, size: tuple[int, int]) -> Path | None:
+    """The camera's mask in `masks` (None without a folder), checked as the manifest will be:
+    exactly one of the names below, an 8-bit 0/255 image of the camera's size. InputError naming
+    the folder or the file when it is missing, ambiguous or not such a mask."""
     if masks is None:
         return None
+    # Ours / DDAD's CAMERA_01.png, vidar's 01.png, VFDepth's CAMERA_01_mask.png.
+    names = (f"{camera}.png", f"{camera.split('_')[-1]}.png", f"{camera}_mask.png")
+    found = [Path(masks) / n for n in names if (Path(masks) / n).is_file()]
+    if not found:
+        raise InputError(masks, camera, f"no mask for this camera (one of {', '.join(names)})")
+    if len(found) > 1:
+        raise InputError(
+            masks, camera, f"two masks for this camera ({', '.join(p.name for p in found)})"
+        )
+    problem = mask_problem(found[0], size)
+    if problem:
+        raise InputError(found[0], "", problem)
+    return found[0].resolve()
     # Ours / DDAD's CAMERA_01.png, vidar's 01.png, VFDepth's CAMERA_01_mask.png.
     for name in (f"{camera}.png", f"{camera.split('_')[-1]}.png", f"{camera}_mask.png"):
         if (Path(masks) / name).is_file():
