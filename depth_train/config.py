@@ -289,8 +289,13 @@ class TrainConfig:
     def from_file(cls, path: Path, base: "TrainConfig | None" = None) -> "TrainConfig":
         """From a JSON file of TrainConfig fields (`--config`), over `base` (default: the
         defaults); InputError naming the file and the field."""
+        from sfm_pseudo.manifest import DuplicateKey, unique_keys
+
         try:
-            return cls.from_dict(json.loads(Path(path).read_text()), base)
+            doc = json.loads(Path(path).read_text(), object_pairs_hook=unique_keys)
+            return cls.from_dict(doc, base)
+        except DuplicateKey as exc:
+            raise InputError(path, exc.args[0], "set twice in one object: say it once") from None
         except OSError as exc:
             raise InputError(path, "", f"cannot read it ({exc.strerror or exc})") from None
         except ValueError as exc:  # JSONDecodeError is one

@@ -52,7 +52,7 @@ from sfm_pseudo.atomic import (
 from sfm_pseudo.errors import InputError
 from sfm_pseudo.lock import LOCK_NAME, output_lock
 
-from .config import TrainConfig
+from .config import ModelConfig, TrainConfig
 from .curves import save_history_plot
 from .data import DataConfig, SurroundDataset
 from .distributed import check_device, init_distributed
@@ -143,6 +143,12 @@ class Trainer:
                     "",
                     f"rings of {views} cameras; the network of the run or of --init "
                     f"takes {mc.num_views} views",
+                )
+            if mc.num_views != ModelConfig.num_views:  # set by the user: never replaced
+                raise InputError(
+                    "model.num_views",
+                    str(mc.num_views),
+                    f"the scenes' rings have {views} cameras: set it to {views} or leave it",
                 )
             mc = dataclasses.replace(mc, num_views=views)
             self.cfg = cfg = dataclasses.replace(cfg, model=mc)

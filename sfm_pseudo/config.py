@@ -73,6 +73,8 @@ class SiftConfig:
             raise ValueError(f"unknown SIFT backend '{self.backend}' (opencv or colmap)")
         if not 0 < self.scale <= 1:
             raise ValueError("scale must be in (0, 1]")
+        if isinstance(self.max_features, bool) or self.max_features < 0:
+            raise ValueError(f"max_features must be >= 0 (0 = no cap), got {self.max_features}")
         if not (_finite(self.contrast_threshold) and self.contrast_threshold >= 0):
             raise ValueError(
                 f"contrast_threshold must be a finite number >= 0, got {self.contrast_threshold}"
@@ -115,6 +117,8 @@ class MatchConfig:
             raise ValueError(f"unknown matcher '{self.matcher}' (auto, brute or flann)")
         if not 0 < self.ratio <= 1:
             raise ValueError("ratio must be in (0, 1]")
+        if self.flann_above < 0:
+            raise ValueError(f"flann_above must be >= 0, got {self.flann_above}")
         if not (_finite(self.gamma) and self.gamma > 0):
             raise ValueError("gamma must be a finite number > 0")
         if not (_finite(self.guided_band) and self.guided_band >= 0):
@@ -337,7 +341,11 @@ class CalibrateConfig:
             "neutral_tolerance": self.neutral_tolerance >= 0,
             "chi2_quantile": 0 < self.chi2_quantile < 1,
             "worse_factor": self.worse_factor >= 1,
-            "loss_scales": len(self.loss_scales) > 0 and all(s > 0 for s in self.loss_scales),
+            "loss_scales": len(self.loss_scales) > 0
+            and all(_finite(s) and s > 0 for s in self.loss_scales),
+            "max_tracks": self.max_tracks > 0,
+            "min_pair_matches": self.min_pair_matches > 0,
+            "seed": 0 <= self.seed < 2**32,  # numpy's seeds
         }
         for name, ok in checks.items():
             value = getattr(self, name)

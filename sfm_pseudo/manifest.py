@@ -143,8 +143,8 @@ def load_manifest(
     except OSError as exc:
         raise ManifestError(path, "", f"cannot read manifest ({exc.strerror})") from None
     try:
-        doc = json.loads(raw, object_pairs_hook=_unique_keys)
-    except _DuplicateKey as exc:
+        doc = json.loads(raw, object_pairs_hook=unique_keys)
+    except DuplicateKey as exc:
         raise ManifestError(
             path,
             "",
@@ -162,15 +162,16 @@ def load_manifest(
     return manifest
 
 
-class _DuplicateKey(ValueError):
-    pass
+class DuplicateKey(ValueError):
+    """A key twice in one JSON object (json keeps only the last: a field would silently go)."""
 
 
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
+def unique_keys(pairs: list[tuple[str, Any]]) -> dict:
+    """json's object_pairs_hook that refuses a key met twice in one object (DuplicateKey)."""
     out = {}
     for key, value in pairs:
         if key in out:
-            raise _DuplicateKey(key)
+            raise DuplicateKey(key)
         out[key] = value
     return out
 

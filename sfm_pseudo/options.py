@@ -146,11 +146,13 @@ def apply_assignments(cfg: Any, values: Mapping[str, Any], where: str = "") -> A
                 )
             out[key] = apply_assignments(current, value, f"{where}{key}.")
             continue
-        out[key] = _typed(value, current, f"{where}{key}")
+        # tuple[float, ...] takes any length; tuple[int, int] keeps its own
+        free = "..." in str(cfg.__dataclass_fields__[key].type)
+        out[key] = _typed(value, current, f"{where}{key}", free_length=free)
     return dataclasses.replace(cfg, **out) if out else cfg
 
 
-def _typed(value: Any, current: Any, name: str) -> Any:
+def _typed(value: Any, current: Any, name: str, *, free_length: bool = False) -> Any:
     number = isinstance(value, (int, float)) and not isinstance(value, bool)
     if current is None:
         ok = value is None or number
@@ -162,15 +164,16 @@ def _typed(value: Any, current: Any, name: str) -> Any:
     elif isinstance(current, int):
         ok = isinstance(value, int) and not isinstance(value, bool)
     elif isinstance(current, tuple):
-        ok = isinstance(value, (list, tuple)) and len(value) == len(current)
+        ok = isinstance(value, (list, tuple)) and (free_length or len(value) == len(current))
         value = tuple(value) if ok else value
     else:
         ok = isinstance(value, type(current))
     if not ok:
+        fixed = isinstance(current, tuple) and not free_length
         raise ValueError(
             f"{name}: expected "
             f"{type(current).__name__ if current is not None else 'a number or null'}"
-            f"{f' of {len(current)} values' if isinstance(current, tuple) else ''}, got {value!r}"
+            f"{f' of {len(current)} values' if fixed else ''}, got {value!r}"
         )
     return value
 

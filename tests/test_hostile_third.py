@@ -461,3 +461,64 @@ def test_export_colmap_refuses_a_lens_colmap_has_not_by_field(tmp_path):
         distortion=("MEI", (0.8, 0.0, 0.0, 0.0, 0.0)),
     )  # fmt: skip
     _refused(tmp_path, "export-colmap", manifest, "--out", tmp_path / "out", needle="MEI")
+
+
+# --- --set and --config meet the options' checks ------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "verb, item, needle",
+    [
+        ("extract-matches", "sift.max_features=-1", "max_features"),
+        ("extract-matches", "match.flann_above=-5", "flann_above"),
+        ("calibrate", "seed=-1", "seed"),
+        ("calibrate", "max_tracks=0", "max_tracks"),
+        ("calibrate", "loss_scales=[1e999]", "loss_scales"),
+        ("triangulate", "calibration.seed=4294967296", "seed"),
+    ],
+)
+def test_set_meets_the_range_its_option_has(pair_scene, tmp_path, verb, item, needle):
+    """--set sift.max_features=-1 passed where --max-features -1 was refused; calibration.seed,
+    max_tracks and an infinite loss_scales failed late inside numpy or scipy."""
+    from test_hostile import _refused
+
+    _refused(tmp_path, verb, pair_scene, "--out", tmp_path / "out", "--set", item, needle=needle)
+
+
+def test_a_tuple_field_of_any_length_takes_any_length():
+    """calibrate --set loss_scales=[4,2,1] said 'expected tuple of 2 values' for a
+    tuple[float, ...] field; a fixed-length field keeps its length."""
+    import dataclasses
+
+    from sfm_pseudo.config import CalibrateConfig
+    from sfm_pseudo.options import apply_assignments
+
+    cfg = apply_assignments(CalibrateConfig(), {"loss_scales": [4, 2, 1]})
+    assert cfg.loss_scales == (4.0, 2.0, 1.0)
+
+    @dataclasses.dataclass(frozen=True)
+    class Fixed:
+        size: tuple[int, int] = (640, 384)
+
+    assert apply_assignments(Fixed(), {"size": [320, 192]}).size == (320, 192)
+    with pytest.raises(ValueError, match="2 values"):
+        apply_assignments(Fixed(), {"size": [1, 2, 3]})
+
+
+def test_a_config_file_with_a_key_twice_is_refused_naming_it(surround_scene, tmp_path):
+    """A duplicate key in a --config JSON was accepted, the last one winning."""
+    from test_hostile import _refused
+
+    config = tmp_path / "c.json"
+    config.write_text('{"lr": 1e-4, "epochs": 2, "lr": 5e-4}')
+    _refused(tmp_path, "train", "--stage", "pretrain", "--manifests", surround_scene,
+             "--run", tmp_path / "run", "--config", config, needle="lr")  # fmt: skip
+
+
+def test_num_views_set_by_the_user_is_never_replaced(surround_scene, surround_pseudo, tmp_path):
+    """--set model.num_views=4 on a six-camera rig was silently replaced by 6."""
+    from test_hostile import _refused
+
+    _refused(tmp_path, "train", "--stage", "pretrain", "--manifests", surround_scene,
+             "--pseudo", surround_pseudo, "--run", tmp_path / "run",
+             "--set", "model.num_views=4", needle="num_views")  # fmt: skip
