@@ -916,10 +916,15 @@ def train_cmd(ctx, stage, manifests, pseudo, run, init, preset, config_file, set
     history = trainer.train()
     if not trainer.dist.is_main:
         return
-    last = history[-1] if history else {"epoch": trainer.epoch}
+    if not history:  # a finished run, rerun: nothing to train, nothing to report of it
+        click.echo(
+            f"train {stage}: already at epoch {trainer.epoch} of {cfg.epochs}, nothing to do "
+            f"(--epochs N to extend it); checkpoints in {run / 'checkpoints'}"
+        )
+        return
     click.echo(
         f"train {stage}: {trainer.epoch} epochs; last epoch "
-        + ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k != "epoch")
+        + ", ".join(f"{k} {v:.4f}" for k, v in history[-1].items() if k != "epoch")
         + f"; checkpoints in {run / 'checkpoints'}"
     )
 

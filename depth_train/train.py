@@ -105,6 +105,7 @@ class Trainer:
                 "needs the pseudo-depth caches (--pseudo DIR)",
             )
         check_run_folder(run)
+        check_run_outputs(run, tensorboard=cfg.tensorboard)
         check_device(cfg.device)
         if cfg.tensorboard:
             check_tensorboard()
@@ -643,6 +644,24 @@ def check_run_folder(run: Path) -> None:
             "sfm-pseudo train): give a new or empty folder",
         )
     read_history(run / "history.json")
+
+
+def check_run_outputs(run: Path, *, tensorboard: bool) -> None:
+    """InputError naming the path, before any step, when something the run writes at its end
+    or on the way is in the way: checkpoints/ or tensorboard/ a file (or unwritable),
+    history.png or config.json a folder."""
+    from sfm_pseudo.run import check_writable
+
+    run = Path(run)
+    folders = [run / "checkpoints"] + ([run / "tensorboard"] if tensorboard else [])
+    for folder in folders:
+        if folder.exists() and not folder.is_dir():
+            raise InputError(folder, "", "is a file where the run writes a folder")
+        if folder.is_dir():
+            check_writable(folder, str(folder))
+    for file in (run / "history.png", run / "history.json", run / "config.json"):
+        if file.exists() and not file.is_file():
+            raise InputError(file, "", "is in the way of a file the run writes (not a file)")
 
 
 def check_tensorboard() -> None:

@@ -7,6 +7,7 @@ one, never a half-written file under the final name.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
@@ -142,11 +143,25 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         os.replace(tmp, path)
     except OSError as exc:
         if exc.filename is None:  # e.g. a full disk: say which file could not be written
-            raise OSError(exc.errno, exc.strerror, str(path)) from None
+            raise _named(exc, path) from None
         raise
     finally:
         tmp.unlink(missing_ok=True)
         _leave(tmp)
+
+
+def _named(exc: OSError, path: Path) -> OSError:
+    """`exc` naming `path`. A writer's own short-write error (numpy: "61440 requested and 10208
+    written") carries no errno: where the disk is full, say so as the OS would."""
+    if exc.errno is None:
+        try:
+            full = os.statvfs(path.parent).f_bavail == 0
+        except OSError:
+            full = False
+        if full:
+            return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        return OSError(errno.EIO, str(exc) or "write failed", str(path))
+    return OSError(exc.errno, exc.strerror, str(path))
 
 
 def atomic_copy(src: str | Path, dst: str | Path) -> Path:

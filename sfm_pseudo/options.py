@@ -270,23 +270,34 @@ def config_option(
     )
 
 
+def _blame(base: Any, flags: dict[str, dict[str, Any]], exc: ValueError) -> str:
+    """The error of options that the dataclass refuses together, naming the one that it refuses
+    alone (--size, not --epochs, --lr, --size), or all of them when none fails alone."""
+    for flag, values in flags.items():
+        try:
+            set_fields(base, values)
+        except ValueError as alone:
+            return f"{flag}: {alone}"
+    return f"{', '.join(flags)}: {exc}"
+
+
 def configure(ctx: click.Context, bases: Mapping[str, Any]) -> dict[str, Any]:
     """Each root config of `bases` with the ConfigOptions the user gave; a value the dataclass
     refuses is a usage error (exit 2) naming the option."""
     given: dict[str, dict[str, Any]] = {}
-    flags: dict[str, list[str]] = {}
+    flags: dict[str, dict[str, dict[str, Any]]] = {}  # root -> flag -> its fields
     for p in ctx.command.params:
         if isinstance(p, ConfigOption) and ctx.params.get(p.name) is not None:
             fields = p.field if isinstance(p.field, tuple) else (p.field,)
             values = ctx.params[p.name] if isinstance(p.field, tuple) else (ctx.params[p.name],)
             given.setdefault(p.root, {}).update(zip(fields, values))
-            flags.setdefault(p.root, []).append(p.opts[0])
+            flags.setdefault(p.root, {})[p.opts[0]] = dict(zip(fields, values))
     out = dict(bases)
     for root, values in given.items():
         try:
             out[root] = set_fields(bases[root], values)
         except ValueError as exc:
-            raise click.UsageError(f"{', '.join(flags[root])}: {exc}") from None
+            raise click.UsageError(_blame(bases[root], flags[root], exc)) from None
     sets = ctx.params.get("sets") or ()
     if sets:
         try:

@@ -119,8 +119,11 @@ def test_evaluate_replaces_neither_its_inputs_nor_a_users_file(
 def test_a_refused_predict_leaves_no_ledger_entry_and_a_later_run_no_stale_cloud(
     surround_scene, checkpoint, tmp_path
 ):
-    """predict marked its targets pending before its checks, and a later run without --ply
-    left the first run's surround.ply beside its depths."""
+    """predict marked its targets pending before its checks (a lens manifest, OUT/<scene> a
+    file), and a later run without --ply left the first run's surround.ply beside its
+    depths."""
+    import json
+
     from conftest import write_variant
     from sfm_pseudo.owned import LEDGER
 
@@ -136,6 +139,15 @@ def test_a_refused_predict_leaves_no_ledger_entry_and_a_later_run_no_stale_cloud
     res = _invoke("predict", lens, "--checkpoint", checkpoint, "--out", out)
     assert res.exit_code == 2 and "distortion" in res.output, res.output
     assert not (out / LEDGER).exists()
+    res = _invoke("predict", lens, "--checkpoint", checkpoint, "--out", tmp_path)
+    assert res.exit_code == 2 and "holds this run's input" in res.output, res.output
+    scene = json.loads(surround_scene.read_text())["scene"]
+    out.mkdir()
+    (out / scene).write_text("a file where predict makes a folder")
+    res = _invoke("predict", surround_scene, "--checkpoint", checkpoint, "--out", out)
+    assert res.exit_code == 2 and "where this command writes a folder" in res.output, res.output
+    assert not (out / LEDGER).exists()
+    (out / scene).unlink()
     one = write_variant(surround_scene, tmp_path, lambda d: d.update(frames=d["frames"][:1]))
     assert _invoke("predict", one, "--checkpoint", checkpoint, "--out", out, "--ply").exit_code == 0
     (ply,) = out.rglob("surround.ply")
@@ -522,3 +534,110 @@ def test_num_views_set_by_the_user_is_never_replaced(surround_scene, surround_ps
     _refused(tmp_path, "train", "--stage", "pretrain", "--manifests", surround_scene,
              "--pseudo", surround_pseudo, "--run", tmp_path / "run",
              "--set", "model.num_views=4", needle="num_views")  # fmt: skip
+
+
+# --- messages: the file and the field, exit 2 up front ------------------------------------
+
+
+def _pandaset_copy(tmp_path: Path, edit) -> Path:
+    """The shared PandaSet sequence as links, with edit(folder) changing some files of it."""
+    from conftest import shared_folder
+
+    src = shared_folder("pandaset_002_head")
+    dst = tmp_path / "002"
+    for path in src.rglob("*"):
+        if path.is_file():
+            (dst / path.relative_to(src)).parent.mkdir(parents=True, exist_ok=True)
+            (dst / path.relative_to(src)).symlink_to(path)
+    edit(dst)
+    return dst
+
+
+def _replace(path: Path, data: bytes) -> None:
+    path.unlink()
+    path.write_bytes(data)
+
+
+def test_convert_pandaset_names_its_source_and_writes_nothing_it_refuses(tmp_path):
+    """SRC a file exited 1; a NaN fx was blamed on the output manifest after the LiDAR files
+    were written; a bad sweep left .npy files outside the ledger, so a rerun was refused."""
+    import json
+
+    pytest.importorskip("pandas")
+    from sfm_pseudo.adapters.pandaset import convert_pandaset
+
+    (tmp_path / "file").write_text("not a folder")
+    with pytest.raises(InputError, match="not a folder"):
+        convert_pandaset(tmp_path / "file", tmp_path / "out")
+
+    def nan_fx(seq):
+        intr = seq / "camera" / "back_camera" / "intrinsics.json"
+        doc = json.loads(intr.read_text())
+        _replace(intr, json.dumps({**doc, "fx": float("nan")}).encode())
+
+    with pytest.raises(InputError, match=r"intrinsics\.json: fx"):
+        convert_pandaset(_pandaset_copy(tmp_path / "a", nan_fx), tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    seq = _pandaset_copy(tmp_path / "b", lambda s: None)
+    sweep = seq / "lidar" / "05.pkl.gz"
+    good = sweep.readlink()
+    _replace(sweep, b"not a pickle")
+    with pytest.raises(InputError, match="05.pkl.gz"):
+        convert_pandaset(seq, tmp_path / "out")
+    assert not list((tmp_path / "out").glob("*.json"))  # no manifest without its LiDAR
+    sweep.unlink()
+    sweep.symlink_to(good)
+    (manifest,) = convert_pandaset(seq, tmp_path / "out")  # the first sweeps are the tool's
+    assert manifest.is_file()
+
+
+@pytest.mark.parametrize("kind", ["history.png", "tensorboard", "checkpoints"])
+def test_train_refuses_what_is_in_the_way_of_its_outputs_before_training(
+    surround_scene, surround_pseudo, tmp_path, kind
+):
+    """An unwritable checkpoints/, a history.png that is a folder or a tensorboard that is a file
+    failed after the training."""
+    from test_hostile import _refused
+
+    run = tmp_path / "run"
+    if kind == "history.png":
+        (run / "history.png").mkdir(parents=True)
+    else:
+        run.mkdir()
+        (run / kind).write_text("a file")
+    (run / "config.json").write_text('{"stage": "pretrain", "model": {}}')  # a run folder
+    _refused(tmp_path, "train", "--stage", "pretrain", "--manifests", surround_scene,
+             "--pseudo", surround_pseudo, "--run", run, "--epochs", "1", "--set",
+             "tensorboard=true", needle=kind)  # fmt: skip
+
+
+def test_a_bad_option_is_blamed_on_itself_alone(surround_scene, tmp_path):
+    """A bad --size was blamed on three options at once."""
+    from test_hostile import _refused
+
+    err = _refused(tmp_path, "train", "--stage", "pretrain", "--manifests", surround_scene,
+                   "--run", tmp_path / "run", "--epochs", "3", "--lr", "1e-4",
+                   "--size", "32x64")  # fmt: skip
+    assert "--size" in err and "--lr" not in err and "--epochs" not in err
+
+
+def test_a_full_disk_in_predict_says_so_naming_the_file(surround_scene, checkpoint, tmp_path):
+    """A full disk in predict said "[Errno None] None"."""
+    import subprocess
+
+    from conftest import write_variant
+
+    small = tmp_path / "small"
+    small.mkdir()
+    if subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(small)], capture_output=True
+    ).returncode:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        one = write_variant(surround_scene, tmp_path, lambda d: d.update(frames=d["frames"][:1]))
+        res = _invoke("predict", one, "--checkpoint", checkpoint, "--out", small / "p")
+        assert res.exit_code == 1 and "No space left on device" in res.output, res.output
+        assert ".npy" in res.output and "None" not in res.output
+        assert not [p for p in small.rglob("*") if p.name.endswith(".tmp")]
+    finally:
+        subprocess.run(["umount", str(small)])

@@ -74,6 +74,14 @@ def test_checkpoint_round_trip_and_resume(surround_scene, surround_pseudo, pretr
         )
 
 
+def _args_of(tmp_path, surround_scene, run):
+    return [
+        "train", "--stage", "finetune", "--manifests", str(surround_scene),
+        "--run", str(tmp_path / "ft"), "--init", str(run / "checkpoints" / "last.pt"),
+        "--epochs", "2", "--size", "96x64", "--set", "model.cvt_depth=1",
+    ]  # fmt: skip
+
+
 def test_finetune_from_pretrained_through_the_cli(surround_scene, pretrained, tmp_path):
     run, _ = pretrained
     res = CliRunner().invoke(
@@ -98,6 +106,9 @@ def test_finetune_from_pretrained_through_the_cli(surround_scene, pretrained, tm
     )
     assert res.exit_code == 0, res.output
     assert "spatial" in res.output
+    # a finished run, rerun: says so (it printed an empty "last epoch ;")
+    again = CliRunner().invoke(main, res_args := _args_of(tmp_path, surround_scene, run))
+    assert again.exit_code == 0 and "nothing to do" in again.output, (res_args, again.output)
     res = CliRunner().invoke(
         main,
         [

@@ -487,7 +487,12 @@ def test_a_new_network_takes_the_rigs_number_of_cameras_and_training_shows_itsel
     assert {"loss/total", "loss/spatial", "scale/translation_ratio"} <= set(tags["scalars"])
     assert [e.step for e in events.Scalars("loss/total")] == [0, 1]  # one sample: a step an epoch
     assert "depth/disparity" in tags["images"]
-    assert (tmp_path / "r" / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    try:  # history.png needs the viz extra (matplotlib); without it the run has none
+        import matplotlib  # noqa: F401
+
+        assert (tmp_path / "r" / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    except ImportError:
+        assert not (tmp_path / "r" / "history.png").exists()
     with pytest.raises(ValueError, match="log_every"):
         TrainConfig(log_every=0)
     with pytest.raises(InputError, match="rings of 2, 6 cameras"):

@@ -16,7 +16,7 @@ from ..owned import check_replaceable, record
 
 
 def write_manifests(
-    out: Path, docs: list[dict], source: Path, *, overwrite: bool = False
+    out: Path, docs: list[dict], source: Path, *, overwrite: bool = False, before=None
 ) -> tuple[list[Path], list[str]]:
     """Write OUT/<scene>.json for every manifest document, all or nothing.
 
@@ -26,8 +26,10 @@ def write_manifests(
 
     Each is written to a hidden file beside its final name (so that its relative image_root
     resolves as it will) and read back with the loader; only when every one passes are they
-    renamed into place. A bad one leaves OUT as it was. Returns (paths, notes): a note names a
-    scene whose image files are absent (tables copied without the images)."""
+    renamed into place. A bad one leaves OUT as it was. `before()`, when given, runs once they
+    all pass and before any is renamed (the files a manifest points to: PandaSet's LiDAR).
+    Returns (paths, notes): a note names a scene whose image files are absent (tables copied
+    without the images)."""
     names = [d.get("scene", "") for d in docs]
     for name in names:
         if scene_name_problem(name):
@@ -56,6 +58,8 @@ def write_manifests(
                     f"{m.image_root} "
                     "(extract-matches needs them)"
                 )
+        if before is not None:
+            before()
         for tmp, final in staged:
             os.replace(tmp, final)
         record(finals, out)

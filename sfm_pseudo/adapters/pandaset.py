@@ -18,6 +18,7 @@ SRC is one sequence folder (holding camera/ and lidar/) or a folder of them. Per
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -53,6 +54,8 @@ def convert_pandaset(
     returns the manifest paths. A file of OUT that this tool did not write is refused (InputError)
     before anything is written, unless `overwrite`."""
     src, out = Path(src).resolve(), Path(out)
+    if not src.is_dir():
+        raise InputError(src, "", "not a folder: give a PandaSet sequence or a folder of them")
     seqs = (
         [src]
         if (src / "camera").is_dir()
@@ -66,10 +69,15 @@ def convert_pandaset(
     scenes = [guarded(s, _sequence, s, out, dataset_root=root, root_var=root_var) for s in seqs]
     clouds = {path: pkl for _, sweeps in scenes for path, pkl in sweeps.items()}
     check_replaceable(list(clouds), out, overwrite=overwrite)
-    for path, pkl in clouds.items():
-        _write_points(pkl, path)
-    record(list(clouds), out)
-    paths, absent = write_manifests(out, [doc for doc, _ in scenes], src, overwrite=overwrite)
+
+    def write_clouds():  # once every manifest passes; each cloud is ours once it is written
+        for path, pkl in clouds.items():
+            _write_points(pkl, path)
+            record([path], out)
+
+    paths, absent = write_manifests(
+        out, [doc for doc, _ in scenes], src, overwrite=overwrite, before=write_clouds
+    )
     if notes is not None:
         notes += absent
     return paths
@@ -162,7 +170,9 @@ def _sequence(
 
 def _camera(d: Path, name: str, first: str, lidar_poses: list, cam_poses: list) -> dict:
     intr = _read_json(d / "intrinsics.json")
-    fx, fy, cx, cy = (float(at(intr, k, d / "intrinsics.json")) for k in ("fx", "fy", "cx", "cy"))
+    fx, fy, cx, cy = (
+        _finite(at(intr, k, d / "intrinsics.json"), d, k) for k in ("fx", "fy", "cx", "cy")
+    )
     img = _image_size(d / f"{first}.jpg")
     rig_from_cam = [np.linalg.inv(w_l) @ w_c for w_l, w_c in zip(lidar_poses, cam_poses)]
     T = np.eye(4)
@@ -175,6 +185,17 @@ def _camera(d: Path, name: str, first: str, lidar_poses: list, cam_poses: list) 
         "distortion": None,
         "T_rig_from_cam": T,
     }
+
+
+def _finite(value, d: Path, key: str) -> float:
+    """A number of intrinsics.json: InputError naming that file (not the manifest it makes)."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError, OverflowError):
+        x = math.nan
+    if not math.isfinite(x):
+        raise InputError(d / "intrinsics.json", key, f"must be a finite number, got {value!r}")
+    return x
 
 
 def _image_size(path: Path) -> tuple[int, int]:
