@@ -897,7 +897,8 @@ def train_cmd(ctx, stage, manifests, pseudo, run, init, preset, config_file, set
 
     from depth_train.train import Trainer
 
-    base = compose_train_config(preset=preset, init=init, config_file=config_file, sets=sets)
+    # preset, --init's network, --config; then configure: the options, then each --set, once
+    base = compose_train_config(preset=preset, init=init, config_file=config_file)
     cfg = dataclasses.replace(configure(ctx, {"cfg": base})["cfg"], stage=stage)
     trainer = Trainer(cfg, list(manifests), pseudo_dir=pseudo, run=run, init=init)
     if stage == "finetune" and init is None and trainer.epoch == 0:

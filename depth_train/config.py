@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from sfm_pseudo.errors import InputError
@@ -305,43 +305,10 @@ class TrainConfig:
     def from_dict(cls, d: dict, base: "TrainConfig | None" = None) -> "TrainConfig":
         """From a run's config.json, or any subset of its fields over `base` (default: the
         defaults; a preset, say): ValueError naming the field that is unknown, of the wrong type
-        or out of range."""
-        base = base if base is not None else cls()
-        out = _typed_fields(cls, d, "")
-        if "model" in out:
-            out["model"] = ModelConfig.from_dict(
-                {**asdict(base.model), **_typed_fields(ModelConfig, out["model"], "model.")}
-            )
-        return replace(base, **out)
+        or out of range. The pipeline's parser (sfm_pseudo.options.apply_assignments)."""
+        from sfm_pseudo.options import apply_assignments
 
-
-def _typed_fields(cls, d, where: str) -> dict:
-    """The fields of dataclass `cls` in `d`, each of its default's type (ints pass for floats,
-    lists for tuples; fields whose default is None or a dataclass are not checked here)."""
-    if not isinstance(d, dict):
-        raise ValueError(
-            f"{where or 'config'}: expected a JSON object of {cls.__name__} fields, got "
-            f"{type(d).__name__}"
-        )
-    defaults = cls() if cls is not ModelConfig else ModelConfig(height=192, width=320)
-    out = {}
-    for key, value in d.items():
-        if key not in cls.__dataclass_fields__:
-            raise ValueError(f"{where}{key}: not a {cls.__name__} field")
-        default = getattr(defaults, key)
-        want = type(default)
-        if default is None or hasattr(default, "__dataclass_fields__"):
-            ok = True
-        elif want is tuple:
-            ok = isinstance(value, (list, tuple))
-        elif want is float:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        else:
-            ok = isinstance(value, want) and (want is bool or not isinstance(value, bool))
-        if not ok:
-            raise ValueError(f"{where}{key}: expected {want.__name__}, got {value!r}")
-        out[key] = float(value) if want is float else value
-    return out
+        return apply_assignments(base if base is not None else cls(), d)
 
 
 # The named starting points of a run, for the CLI's --preset and for Python users alike.

@@ -352,6 +352,15 @@ class CalibrateConfig:
             if not ok or (isinstance(value, float) and not math.isfinite(value)):
                 raise ValueError(f"calibrate: invalid {name} = {value}")
 
+    def check_manifest(self, m, where: str = "") -> None:
+        """ValueError naming the field when a value cannot hold for the scene `m` (a Manifest):
+        checked at the door, before any scene runs."""
+        if self.reference_camera and self.reference_camera not in m.ring:
+            raise ValueError(
+                f"{where}reference_camera: '{self.reference_camera}' is not a camera of the "
+                f"ring of {m.file.name} ({', '.join(m.ring)})"
+            )
+
     def to_dict(self) -> dict:
         return {
             **asdict(self),

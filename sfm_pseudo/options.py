@@ -127,15 +127,22 @@ def assignments(items: tuple[str, ...] | list[str], option: str = "--set") -> di
 
 def apply_assignments(cfg: Any, values: Mapping[str, Any], where: str = "") -> Any:
     """A copy of the (frozen, nested) dataclass with the fields of `values` (nested, as
-    `assignments` gives them) set, each checked against its current value's type: ints pass for
-    floats, lists for tuples, None or a number where the default is None. ValueError naming the
-    field that is unknown or of the wrong type; the dataclasses' own range checks follow."""
+    `assignments` or a JSON config file gives them) set, each checked against its field's
+    annotation (`typed`). ValueError naming the field that is unknown or of the wrong type; the
+    dataclasses' own range checks follow. The one parser of every `--set`, `--config` and
+    config.json, for the pipeline and for training alike."""
+    if not isinstance(values, Mapping):
+        raise ValueError(
+            f"{where.rstrip('.') or 'config'}: expected a JSON object of {type(cfg).__name__} "
+            f"fields, got {type(values).__name__}"
+        )
+    fields = getattr(cfg, "__dataclass_fields__", {})
     out: dict[str, Any] = {}
     for key, value in values.items():
-        if key not in getattr(cfg, "__dataclass_fields__", {}):
-            known = ", ".join(getattr(cfg, "__dataclass_fields__", {}))
+        if key not in fields:
             raise ValueError(
-                f"{where}{key}: not a field of {type(cfg).__name__} (its fields: {known})"
+                f"{where}{key}: not a field of {type(cfg).__name__} (its fields: "
+                f"{', '.join(fields)})"
             )
         current = getattr(cfg, key)
         if dataclasses.is_dataclass(current):
@@ -146,36 +153,46 @@ def apply_assignments(cfg: Any, values: Mapping[str, Any], where: str = "") -> A
                 )
             out[key] = apply_assignments(current, value, f"{where}{key}.")
             continue
-        # tuple[float, ...] takes any length; tuple[int, int] keeps its own
-        free = "..." in str(cfg.__dataclass_fields__[key].type)
-        out[key] = _typed(value, current, f"{where}{key}", free_length=free)
+        out[key] = typed(value, fields[key].type, current, f"{where}{key}")
     return dataclasses.replace(cfg, **out) if out else cfg
 
 
-def _typed(value: Any, current: Any, name: str, *, free_length: bool = False) -> Any:
+def typed(value: Any, annotation: Any, current: Any, name: str) -> Any:
+    """`value` (JSON: numbers, strings, lists, null) as a field annotated `annotation` holds it
+    (`float | None`, `tuple[int, ...]`, `tuple[int, int]`): ints pass for floats, lists for
+    tuples (of the annotation's length unless it has `...`), null only where it says None.
+    ValueError naming the field otherwise. A field without a readable annotation takes its
+    current value's type."""
+    text = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", "")
+    parts = [p.strip() for p in text.split("|")]
+    optional = "None" in parts
+    base = next((p for p in parts if p != "None"), "") or type(current).__name__
+    if value is None:
+        if optional:
+            return None
+        raise ValueError(f"{name}: expected {base}, got None")
+    if base.startswith("tuple"):
+        inner = [t.strip() for t in base[base.find("[") + 1 : base.rfind("]")].split(",")]
+        free = "..." in inner or inner == [""]
+        ok = isinstance(value, (list, tuple)) and (free or len(value) == len(inner))
+        if not ok:
+            want = "a list" if free else f"a list of {len(inner)} values"
+            raise ValueError(f"{name}: expected {want}, got {value!r}")
+        return tuple(_scalar(v, inner[0] or "float", name) for v in value)
+    return _scalar(value, base, name)
+
+
+def _scalar(value: Any, kind: str, name: str) -> Any:
     number = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if current is None:
-        ok = value is None or number
-    elif isinstance(current, bool):
-        ok = isinstance(value, bool)
-    elif isinstance(current, float):
-        ok = number
-        value = float(value) if ok else value
-    elif isinstance(current, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif isinstance(current, tuple):
-        ok = isinstance(value, (list, tuple)) and (free_length or len(value) == len(current))
-        value = tuple(value) if ok else value
-    else:
-        ok = isinstance(value, type(current))
-    if not ok:
-        fixed = isinstance(current, tuple) and not free_length
-        raise ValueError(
-            f"{name}: expected "
-            f"{type(current).__name__ if current is not None else 'a number or null'}"
-            f"{f' of {len(current)} values' if fixed else ''}, got {value!r}"
-        )
-    return value
+    checks = {
+        "float": number,
+        "int": isinstance(value, int) and not isinstance(value, bool),
+        "bool": isinstance(value, bool),
+        "str": isinstance(value, str),
+    }
+    if kind in checks and not checks[kind]:
+        raise ValueError(f"{name}: expected {kind}, got {value!r}")
+    return float(value) if kind == "float" else value
 
 
 def set_option(fn, *, example: str):

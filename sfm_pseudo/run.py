@@ -79,6 +79,18 @@ class Stage:
     preload: tuple[str, ...] = ()  # modules its scenes' processes import (beyond parallel.PRELOAD)
 
 
+def check_configs(m: Manifest, cfg: Any, extra: dict) -> None:
+    """What the configs can check against a scene (e.g. a camera name) before it runs: each
+    config's check_manifest; InputError naming the manifest and the field."""
+    for where, c in [("", cfg), *((f"{k}.", v) for k, v in extra.items())]:
+        if hasattr(c, "check_manifest"):
+            try:
+                c.check_manifest(m, where)
+            except ValueError as exc:
+                field, _, why = str(exc).partition(": ")
+                raise InputError(m.file, field, why) from None
+
+
 def load_manifests(
     paths: list[Path], *, strict_paths: bool = False, check_images: bool = True
 ) -> list[Manifest]:
@@ -173,6 +185,7 @@ def run_stage(
     for m in loaded:
         if stage.check is not None:
             stage.check(m)
+        check_configs(m, cfg, extra)
     if chunk_frames and stage.merge is None:
         raise InputError("--chunk-frames", str(chunk_frames), f"{name} does not split scenes")
     check_backend(opts.backend, opts.scheduler)

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
 import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -171,3 +173,17 @@ def shared_folder(name: str) -> Path:
             f"{name} not found at {root} (set SFM_PSEUDO_REALDATA to the folder holding it)"
         )
     return root
+
+
+@contextlib.contextmanager
+def small_tmpfs(path: Path, options: str):
+    """A tmpfs mounted at `path` (created) with mount options such as "size=96k" or
+    "ro,size=64k", unmounted after; skips the test where mounting needs a root it lacks."""
+    path.mkdir(parents=True, exist_ok=True)
+    mount = ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)]
+    if subprocess.run(mount, capture_output=True).returncode:
+        pytest.skip(f"cannot mount a tmpfs ({options}) here (needs root)")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", str(path)])

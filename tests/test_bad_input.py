@@ -399,7 +399,7 @@ def test_bad_checkpoints_and_train_configs_are_named(surround_scene, tmp_path):
     for doc, field in (
         ({"epochs": "many"}, "epochs: expected int"),
         ({"model": {"height": "x"}}, "model.height"),
-        ({"speed": 3}, "speed: not a TrainConfig field"),
+        ({"speed": 3}, "speed: not a field of TrainConfig"),
     ):
         config.write_text(json.dumps(doc))
         res = _run(

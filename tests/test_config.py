@@ -52,3 +52,20 @@ def test_presets_are_importable_and_the_defaults_are_presets():
     assert paper.region.rule == "paper" and not paper.match.mutual and not paper.temporal
     tri = pipeline_config.TRIANGULATE_PRESETS["paper"]
     assert not tri.calibrate and not tri.tracks and tri.gamma == 1.0
+
+
+@pytest.mark.parametrize(
+    "verb, item", [("triangulate", "calibration.reference_camera=NOPE"),
+                   ("calibrate", "reference_camera=NOPE")],
+)  # fmt: skip
+def test_a_camera_name_in_a_config_is_checked_before_any_scene_runs(
+    pair_scene, tmp_path, verb, item
+):
+    """reference_camera=NOPE was checked 11 calls down, inside the scene process, after
+    matches.h5 was read: each scene failed with exit 1 (issue 51)."""
+    from test_hostile import _refused
+
+    field = item.split("=")[0]
+    err = _refused(tmp_path, verb, pair_scene, "--out", tmp_path / "out", "--set", item,
+                   needle=f"{field}: 'NOPE'")  # fmt: skip
+    assert "manifest.json" in err

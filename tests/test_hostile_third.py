@@ -623,21 +623,11 @@ def test_a_bad_option_is_blamed_on_itself_alone(surround_scene, tmp_path):
 
 def test_a_full_disk_in_predict_says_so_naming_the_file(surround_scene, checkpoint, tmp_path):
     """A full disk in predict said "[Errno None] None"."""
-    import subprocess
+    from conftest import small_tmpfs, write_variant
 
-    from conftest import write_variant
-
-    small = tmp_path / "small"
-    small.mkdir()
-    if subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(small)], capture_output=True
-    ).returncode:
-        pytest.skip("cannot mount a small tmpfs here (needs root)")
-    try:
+    with small_tmpfs(tmp_path / "small", "size=96k") as small:
         one = write_variant(surround_scene, tmp_path, lambda d: d.update(frames=d["frames"][:1]))
         res = _invoke("predict", one, "--checkpoint", checkpoint, "--out", small / "p")
         assert res.exit_code == 1 and "No space left on device" in res.output, res.output
         assert ".npy" in res.output and "None" not in res.output
         assert not [p for p in small.rglob("*") if p.name.endswith(".tmp")]
-    finally:
-        subprocess.run(["umount", str(small)])

@@ -14,7 +14,7 @@ import pytest
 from click.testing import CliRunner
 
 import cli
-from conftest import REPO
+from conftest import REPO, small_tmpfs
 from depth_train.config import TrainConfig
 from sfm_pseudo import __version__
 from sfm_pseudo.cache import MATCHES_FORMAT, matches_path, open_cache
@@ -290,13 +290,7 @@ def test_caches_of_another_release_or_algorithm_are_redone_and_refused(pair_scen
 def test_a_full_disk_in_a_real_scene_process(pair_scene, tmp_path):
     """A real (tmpfs) file system that fills up while the scene's own process writes the cache:
     the scene fails saying so, no temporary file stays, and the old cache is kept."""
-    small = tmp_path / "small"
-    small.mkdir()
-    if subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=48k", "tmpfs", str(small)], capture_output=True
-    ).returncode:
-        pytest.skip("cannot mount a small tmpfs here (needs root)")
-    try:
+    with small_tmpfs(tmp_path / "small", "size=48k") as small:
         out = small / "out"
         scene = load_manifest(pair_scene).scene
         (out / scene).mkdir(parents=True)
@@ -323,8 +317,6 @@ def test_a_full_disk_in_a_real_scene_process(pair_scene, tmp_path):
         assert len(proc.stderr.splitlines()) < 5, proc.stderr  # no wall of h5py tracebacks
         assert (out / scene / "matches.h5").read_bytes() == old
         assert not list(out.rglob("*.tmp"))
-    finally:
-        subprocess.run(["umount", str(small)])
 
 
 def test_a_timed_out_scene_leaves_no_temporary_file(pair_scene, tmp_path):
@@ -338,19 +330,11 @@ def test_a_timed_out_scene_leaves_no_temporary_file(pair_scene, tmp_path):
 
 def test_a_read_only_output_folder_is_refused_before_any_work(pair_scene, tmp_path):
     """As root every permission check passes; a read-only file system does not."""
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    if subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)], capture_output=True
-    ).returncode:
-        pytest.skip("cannot mount a read-only tmpfs here (needs root)")
-    try:
+    with small_tmpfs(tmp_path / "ro", "ro,size=64k") as ro:
         res = CliRunner().invoke(cli.main, ["extract-matches", str(pair_scene), "--out", str(ro)])
         assert (
             res.exit_code == 2 and "--out" in res.output and "Read-only file system" in res.output
         ), res.output
-    finally:
-        subprocess.run(["umount", str(ro)])
 
 
 def test_docs_name_every_field_that_set_reaches():
