@@ -243,8 +243,9 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         )
     else:
         warnings.append(f"only {len(split.fit)} consistent matches: calibration not corrected")
+    notes: list[str] = []
     rotvec, decision, applied, spread = _decide(
-        g, m, cfg, band, split, check, fitted, directions, warnings
+        g, m, cfg, band, split, check, fitted, directions, warnings, notes
     )
     warnings += _fit_warnings(m, cfg, fit_info, check)
     pairs = _pair_health(g, m, rotvec if applied else 0 * rotvec, band, cfg, warnings)
@@ -260,6 +261,7 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         spread=spread,
         report={"pairs": pairs, "decision": decision, "evidence": evidence, "fit": fit_info},
         warnings=warnings,
+        notes=notes,
     )
 
 
@@ -304,6 +306,7 @@ def _decide(
     fitted: np.ndarray,
     directions: tuple | None,
     warnings: list[str],
+    notes: list[str],
 ) -> tuple[np.ndarray, dict, bool, list]:
     """The correction (C, 3) (the fitted one, or its depth-neutral part when no check sees
     depth; `directions` None: too few matches to fit), the decision's tests, whether it is
@@ -349,11 +352,14 @@ def _decide(
         and np.any(rotvec != 0)
     )
     if enough and not applied:
-        warnings.append(
-            "correction refused: "
-            f"{_why(bound, gained, significant, before, after, decision, cfg)}; "
-            "the given calibration is kept"
-        )
+        why = _why(bound, gained, significant, before, after, decision, cfg)
+        # where the scene checks itself and finds nothing worth changing, keeping the given
+        # calibration is the normal outcome: a note, not a warning
+        nothing_to_gain = decision["sees_depth"] and not bound and not (gained and significant)
+        if nothing_to_gain and decision.get("depth_unchanged", True):
+            notes.append(f"the given calibration is kept: {why}")
+        else:
+            warnings.append(f"correction refused: {why}; the given calibration is kept")
     return rotvec, decision, applied, [_num(before), _num(after)]
 
 
@@ -398,6 +404,7 @@ def _document(
     spread: list,
     report: dict,
     warnings: list[str],
+    notes: list[str],
 ) -> dict:
     """The calibration.json body (docs/formats.md): the correction (C, 3) and the fitted one,
     what they explain (the models compared on the matches they were `fitted_from` (F, 2),
@@ -437,6 +444,7 @@ def _document(
         "held_out_spread_px": [before, after],
         "max_correction_deg": float(max((c["degrees"] for c in cameras.values()), default=0.0)),
         "warnings": len(warnings),
+        "notes": len(notes),
     }
     return {
         "applied": applied,
@@ -453,6 +461,7 @@ def _document(
         "explained": explained,
         "fit": report["fit"],
         "warnings": warnings,
+        "notes": notes,
         "summary": summary,
     }
 

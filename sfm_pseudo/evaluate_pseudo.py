@@ -193,6 +193,7 @@ def _health(doc: dict) -> dict:
         },
         "held_out": doc.get("held_out"),
         "warnings": doc.get("warnings", []),
+        "notes": doc.get("notes", []),
     }
 
 
@@ -323,5 +324,6 @@ def format_table(out_dir: Path, manifest_path: Path) -> str:
                 f"{'-' if before is None else f'{before:.2f}'} -> "
                 f"{'-' if after is None else f'{after:.2f}'} px"
             )
+        lines += [f"  note: {w}" for w in cal.get("notes", [])]
         lines += [f"  warning: {w}" for w in cal["warnings"]]
     return "\n".join(lines)

@@ -237,7 +237,9 @@ def test_a_correction_that_does_not_generalise_is_refused():
     g, m, truth = rig_scene(None, frames=4, seed=6)  # the calibration is right: nothing to gain
     doc = solve(g, m, CalibrateConfig())
     assert not doc["applied"]
-    assert any("refused" in w for w in doc["warnings"])
+    # the normal outcome on a right rig: information, not a warning (issue 51)
+    assert any(n.startswith("the given calibration is kept") for n in doc["notes"])
+    assert not any("refused" in w for w in doc["warnings"]) and doc["summary"]["notes"] == 1
     for name in m.ring:  # refused: the refined rig is the given one
         np.testing.assert_array_equal(
             doc["cameras"][name]["T_rig_from_cam"], m.cameras[name].rig_from_cam
