@@ -313,7 +313,7 @@ def true_matches_in_ours(manifest: Path, truth: Path, out: Path) -> dict:
     import h5py
 
     from sfm_pseudo.cache import calibration_path, matches_path, pseudo_depth_path
-    from sfm_pseudo.calibrate import load_calibration
+    from sfm_pseudo.calibration.file import load_calibration
     from sfm_pseudo.tracks import (
         CROSS,
         SPATIAL,

@@ -356,7 +356,7 @@ def ring_neighbours(m: Manifest) -> tuple[np.ndarray, np.ndarray]:
 
 def _scene_rotations(m: Manifest, cal_dir: str | Path | None) -> np.ndarray:
     """The applied calibration's rotations (N, 3, 3) in ring order, identity without one."""
-    from sfm_pseudo.calibrate import load_rotations
+    from sfm_pseudo.calibration.file import load_rotations
 
     if cal_dir is not None and calibration_path(cal_dir, m.scene).is_file():
         return load_rotations(calibration_path(cal_dir, m.scene), m)

@@ -21,11 +21,11 @@ from .cache import (
     pseudo_depth_path,
     read_pseudo_depth,
 )
+from .calibration.diagnosis import diagnose, json_part, save_residual_picture
 from .config import EvalConfig
 from .errors import CacheError
 from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
-from .residual_diagnosis import diagnose, json_part, save_residual_picture
 from .tracks import rig_seen_tracks
 
 
@@ -164,8 +164,8 @@ def one_camera_tracks(track: np.ndarray, camera: np.ndarray) -> np.ndarray:
 def calibration_health(out_dir: Path, m) -> dict | None:
     """The calibration beside the caches, condensed: applied, degrees per camera, per pair the
     residual median before/after and the matches, warnings. None when there is none; {"error":
-    why} when it does not pass calibrate.load_rotations (another scene's, damaged, ...)."""
-    from .calibrate import load_rotations
+    why} when it does not pass calibration.file.load_rotations (another scene's, damaged, ...)."""
+    from .calibration.file import load_rotations
 
     path = calibration_path(out_dir, m.scene)
     if not path.is_file():

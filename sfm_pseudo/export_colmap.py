@@ -29,7 +29,7 @@ from .cache import (
     pseudo_depth_path,
     read_pseudo_depth,
 )
-from .calibrate import load_rotations
+from .calibration.file import load_rotations
 from .camera_models import NOT_IN_COLMAP, Lens, opencv_coefficients
 from .errors import InputError
 from .geometry import relative_pose

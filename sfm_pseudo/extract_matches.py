@@ -32,7 +32,7 @@ from .cache import (
     temporal_key,
     write_cache,
 )
-from .calibration_evidence import SAME_PLACE
+from .calibration.evidence import SAME_PLACE
 from .camera_models import Lens
 from .config import ExtractConfig, RegionConfig
 from .errors import CacheError
@@ -310,7 +310,7 @@ def _match_temporal(
     id and cam_next_from_cam). Needs world poses.
 
     motion: with motion stereo, the distance (m) a camera must have moved for it (below, its
-    matches say nothing of depth: calibration_evidence.SAME_PLACE); None without.
+    matches say nothing of depth: calibration.evidence.SAME_PLACE); None without.
 
     The keypoints that found a spatial partner (within TEMPORAL_QUERY_PX of its epipolar line)
     are the points whose depths the temporal stereo must check: `tracked` flags their matches,

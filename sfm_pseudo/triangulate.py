@@ -56,7 +56,7 @@ from .cache import (
     write_cache,
 )
 from .calibrate import calibrate as run_calibration
-from .calibrate import load_calibration
+from .calibration.file import load_calibration
 from .config import CalibrateConfig, TriangulateConfig
 from .errors import CacheError
 from .manifest import Manifest, load_manifest

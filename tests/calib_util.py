@@ -201,9 +201,9 @@ def depth_errors(
     """Median abs rel against the true depths of the true matches of `kind` (SPATIAL: the ring's
     pairs, which a turn of the whole rig barely moves; TEMPORAL: a camera's frame-to-frame
     pairs, whose world poses carry such a turn), triangulated
-    (calibration_evidence.edge_depths) under the given calibration, under the correction the
+    (calibration.evidence.edge_depths) under the given calibration, under the correction the
     document applies and under the full fitted correction."""
-    from sfm_pseudo.calibration_evidence import edge_depths
+    from sfm_pseudo.calibration.evidence import edge_depths
     from sfm_pseudo.geometry import rotation_matrices
     from sfm_pseudo.tracks import rotate_cameras
 

@@ -350,7 +350,7 @@ def test_a_model_error_does_not_walk_a_weakly_measured_direction(monkeypatch):
     direction the scene barely measures (a common turn of the rig). The held-out tracks do not
     prefer that move, so it stays at the Sampson fit; forced (a check that always prefers it),
     the common turn is four times larger."""
-    from sfm_pseudo import calibrate
+    from sfm_pseudo.calibration.verify import HeldOut
 
     trigger = np.array([0.0, 0.2, -0.1, 0.15, 0.05, -0.2])
     g, m, truth = rig_scene(None, frames=4, seed=0, trigger=trigger)
@@ -360,7 +360,7 @@ def test_a_model_error_does_not_walk_a_weakly_measured_direction(monkeypatch):
     assert tracks["weak_sigma_deg"][0] > CalibrateConfig().observable_deg
     assert abs(tracks["weak_preferred_z"]) < 3.09 and abs(tracks["weak_move_deg"][0]) > 0.5
     held = _common_deg(doc, m)
-    monkeypatch.setattr(calibrate._HeldOut, "preference", lambda self, a, b: 1e9)
+    monkeypatch.setattr(HeldOut, "preference", lambda self, a, b: 1e9)
     forced = solve(g, m, CalibrateConfig())
     assert forced["fit"]["tracks"]["weak_part"] == "adjusted"
     assert held < 0.2 and _common_deg(forced, m) > 3 * held
@@ -371,14 +371,14 @@ def test_the_held_out_preference_is_a_sign_test_of_the_tracks_errors():
     it (z near sqrt(n), n the tracks seen from three positions); a correction against itself is
     no preference; without multi-view tracks the held-out matches' Sampson errors are tested
     the same way, and nearly every one of them prefers the true correction too."""
-    from sfm_pseudo.calibrate import _HeldOut
-    from sfm_pseudo.calibration_evidence import positions
+    from sfm_pseudo.calibration.evidence import positions
+    from sfm_pseudo.calibration.verify import HeldOut
 
     errors = _errors(0.3, 3)
     g, m, truth = rig_scene(errors, frames=4, seed=3, outliers=0.0)
     track = connected_tracks(g, np.ones(len(g.edges), bool))
     pos = positions(g, tolerance=0.05)
-    check = _HeldOut(g, track, g.edges[:0], 50, pos)
+    check = HeldOut(g, track, g.edges[:0], 50, pos)
     true = -np.radians(errors)  # the correction undoes the rotation error (small angles)
     wrong = true + np.radians(_errors(0.3, 9))
     z = check.preference(true, wrong)
@@ -387,12 +387,12 @@ def test_the_held_out_preference_is_a_sign_test_of_the_tracks_errors():
     assert check.preference(wrong, true) == pytest.approx(-z)
     assert check.preference(true, true) == 0.0
     one = rig_scene(errors, frames=1, seed=3)[0]
-    lonely = _HeldOut(
+    lonely = HeldOut(
         one, connected_tracks(one, np.ones(len(one.edges), bool)), one.edges, 10**9, pos
     )
     assert not lonely.sees_depth
     inliers = rig_scene(errors, frames=1, seed=3, outliers=0.0)[0]
-    clean = _HeldOut(inliers, np.full(len(inliers.uv), -1), inliers.edges, 10**9, pos)
+    clean = HeldOut(inliers, np.full(len(inliers.uv), -1), inliers.edges, 10**9, pos)
     assert clean.preference(true, wrong) > 0.8 * np.sqrt(len(inliers.edges))
     assert clean.preference(wrong, true) == pytest.approx(-clean.preference(true, wrong))
     assert lonely.preference(true, wrong) > 0  # 10% of its matches are wrong partners
@@ -403,17 +403,18 @@ def test_a_camera_no_multi_view_track_sees_keeps_the_given_calibration():
     camera 5's observations taken out of every track) is seen by no held-out track either, so
     no check sees its depth: it keeps the given calibration, whatever the Sampson fit said, and
     the others are refined all the same. So does one whose tracks all contradict its fit."""
-    from sfm_pseudo.calibrate import _fit, _HeldOut, _refine_tracks
-    from sfm_pseudo.calibration_evidence import distinct_positions, positions
+    from sfm_pseudo.calibration.evidence import distinct_positions, positions
+    from sfm_pseudo.calibration.fit import fit_rotations, refine_tracks
+    from sfm_pseudo.calibration.verify import HeldOut
 
     g, m, truth = rig_scene(_errors(0.5, 5), frames=4, seed=5, outliers=0.0)
     cfg = CalibrateConfig()
     track = connected_tracks(g, np.ones(len(g.edges), bool))
     pos = positions(g, tolerance=0.05)
-    x, _, directions = _fit(g, g.edges, cfg)
-    check = _HeldOut(g, track, g.edges[:0], cfg.min_edges, pos)
+    x, _, directions = fit_rotations(g, g.edges, cfg)
+    check = HeldOut(g, track, g.edges[:0], cfg.min_edges, pos)
     unseen = np.where(g.camera[g.image] == 5, -1, track)
-    out, info = _refine_tracks(g, unseen, x, cfg, np.random.default_rng(0), pos, directions, check)
+    out, info = refine_tracks(g, unseen, x, cfg, np.random.default_rng(0), pos, directions, check)
     assert info["unseen_cameras"] == [5]
     assert info["unseen_fit_deg"][0] == pytest.approx(np.degrees(np.linalg.norm(x[5])))
     assert info["unseen_fit_deg"][0] > 0.3  # the fit did correct it
@@ -424,7 +425,7 @@ def test_a_camera_no_multi_view_track_sees_keeps_the_given_calibration():
     # fit: it is unseen all the same, and the report counts them (DDAD's CAMERA_06: 335).
     wrong = x.copy()
     wrong[5] += np.radians([0.0, 1.5, 0.0])
-    out, info = _refine_tracks(
+    out, info = refine_tracks(
         g, track, wrong, cfg, np.random.default_rng(0), pos, directions, check
     )
     assert info["unseen_cameras"] == [5]

@@ -11,14 +11,16 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_util import depth_errors, rig_scene, stereo
-from sfm_pseudo.calibrate import _depth_change, _poses, solve
-from sfm_pseudo.calibration_evidence import (
+from sfm_pseudo.calibrate import solve
+from sfm_pseudo.calibration.evidence import (
     common_rotation,
+    corrected_poses,
     distinct_positions,
     edge_depths,
     positions,
     temporal_baselines,
 )
+from sfm_pseudo.calibration.verify import depth_change
 from sfm_pseudo.config import CalibrateConfig
 from sfm_pseudo.synthetic import SURROUND
 from sfm_pseudo.tracks import SPATIAL, TEMPORAL, _fundamental, connected_tracks
@@ -106,14 +108,17 @@ def test_a_turn_that_moves_one_pair_of_depths_is_not_depth_neutral():
     g, m, _ = rig_scene(None, frames=1, seed=3)
     edges = g.edges[g.kind == SPATIAL]
     x = np.zeros((len(m.ring), 3))
-    assert _depth_change(g, edges, x, CalibrateConfig())[0] == 0.0
+    assert depth_change(g, edges, x, CalibrateConfig())[0] == 0.0
     x[3, 1] = np.radians(0.2)  # about camera 3's y axis (down): a yaw
-    moved, group = _depth_change(g, edges, x, CalibrateConfig())
+    moved, group = depth_change(g, edges, x, CalibrateConfig())
     assert group in (f"pair {k} ({m.pairs()[k][0]}-{m.pairs()[k][1]})" for k in (2, 3))
     assert moved > 3 * CalibrateConfig().neutral_tolerance
     with np.errstate(invalid="ignore", divide="ignore"):
         d = np.abs(
-            np.log(edge_depths(g, edges, _poses(g, x)) / edge_depths(g, edges, g.world_from_cam))
+            np.log(
+                edge_depths(g, edges, corrected_poses(g, x))
+                / edge_depths(g, edges, g.world_from_cam)
+            )
         )
     camera = g.camera[g.image[edges]]
     touched = np.any(camera == 3, axis=1)
@@ -184,19 +189,19 @@ def test_common_rotation_splits_a_rig_turn_from_per_camera_turns():
 
 
 def test_a_pair_that_fits_worse_under_the_correction_is_flagged():
-    from sfm_pseudo.calibrate import _pair_health
+    from sfm_pseudo.calibration.report import pair_health
 
     g, m, truth = rig_scene(None, frames=1, seed=2)
     bogus = np.zeros((6, 3))
     bogus[3] = np.radians([0.4, 0.0, 0.0])  # camera 3 turned by a correction it did not need
     warnings: list[str] = []
-    pairs = _pair_health(g, m, bogus, None, CalibrateConfig(), warnings)
+    pairs = pair_health(g, m, bogus, None, CalibrateConfig(), warnings)
     # camera 3's two pairs
     assert [k for k, p in pairs.items() if k != "temporal" and p["worse"]] == ["2", "3"]
     assert sum("fits worse" in w and "not triangulated" in w for w in warnings) == 2
     assert not any(
         p["worse"]
-        for k, p in _pair_health(g, m, np.zeros((6, 3)), None, CalibrateConfig(), []).items()
+        for k, p in pair_health(g, m, np.zeros((6, 3)), None, CalibrateConfig(), []).items()
         if k != "temporal"
     )
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from calib_util import rig_scene, stereo
-from sfm_pseudo.residual_diagnosis import residual_model, signed_residuals
+from sfm_pseudo.calibration.diagnosis import residual_model, signed_residuals
 from sfm_pseudo.tracks import SPATIAL
 
 

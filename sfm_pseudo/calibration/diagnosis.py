@@ -17,11 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .cache import MATCHES_FORMAT, calibration_path, matches_path, open_cache
-from .calibration_evidence import edge_depths
-from .errors import CacheError
-from .manifest import Manifest
-from .tracks import (
+from ..cache import MATCHES_FORMAT, calibration_path, matches_path, open_cache
+from ..errors import CacheError
+from ..manifest import Manifest
+from ..tracks import (
     SPATIAL,
     SceneGraph,
     _fundamental,
@@ -30,6 +29,7 @@ from .tracks import (
     robust_spread,
     rotate_cameras,
 )
+from .evidence import edge_depths
 
 MAX_POINTS = 4000  # per pair in the picture
 
@@ -73,7 +73,7 @@ def residual_model(r: np.ndarray, row: np.ndarray, inv_depth: np.ndarray) -> dic
 def diagnose(out_dir: Path, m: Manifest) -> dict | None:
     """Per ring pair: the residual model under the given and under the applied calibration, and
     the samples for the picture ('_samples', not for JSON). None without matches.h5."""
-    from .calibrate import load_calibration
+    from .file import load_calibration
 
     src = matches_path(out_dir, m.scene)
     if not src.is_file():
@@ -119,7 +119,7 @@ def save_residual_picture(folder: Path, diagnosis: dict) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .plots import _save
+    from ..plots import _save
 
     pairs = list(diagnosis)
     fig, axes = plt.subplots(len(pairs), 3, figsize=(13, 2.4 * len(pairs) + 0.6), squeeze=False)

@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import rotation_matrices
-from .tracks import SPATIAL, TEMPORAL, SceneGraph, _fundamental, rotate_cameras
+from ..geometry import rotation_matrices
+from ..tracks import SPATIAL, TEMPORAL, SceneGraph, _fundamental, rotate_cameras
 
 # centres closer than this fraction of the ring's median baseline are one position
 SAME_PLACE = 0.05
@@ -185,3 +185,11 @@ def common_rotation(rotvec: np.ndarray, rig_from_cam: np.ndarray) -> dict:
         "per_camera_deg": np.degrees(rest).tolist(),
         "share": max(0.0, share),
     }
+
+
+def num(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def corrected_poses(g: SceneGraph, rotvec: np.ndarray) -> np.ndarray:
+    return rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(rotvec))

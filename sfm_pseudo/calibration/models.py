@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .calibration_evidence import SAME_PLACE, ring_baseline
-from .geometry import rotation_matrices
-from .tracks import SampsonResiduals, SceneGraph, rotate_cameras
+from ..geometry import rotation_matrices
+from ..tracks import SampsonResiduals, SceneGraph, rotate_cameras
+from .evidence import SAME_PLACE, ring_baseline
 
 TIE = 1.05  # held-out spreads within 5% of the best count as explaining the scene as well
 MAX_EDGES = 4000  # matches each model is fitted to
@@ -78,7 +78,7 @@ def compare_models(
     frame_period_s: float | None,
 ) -> dict:
     """Fit the rig rotation and the trigger offsets to the `fit` edges and score every model,
-    with the given calibration, on `check` (calibrate._HeldOut: spread_of(poses))."""
+    with the given calibration, on `check` (verify.HeldOut: spread_of(poses))."""
     from scipy.optimize import least_squares
 
     C = rig_from_cam.shape[0]
@@ -157,7 +157,7 @@ def compare_models(
 
 
 def _spread(r: np.ndarray) -> float:
-    from .tracks import robust_spread
+    from ..tracks import robust_spread
 
     return robust_spread(np.abs(r))
 
