@@ -296,8 +296,11 @@ def demo(out, frames, size, train_too):
     from sfm_pseudo.demo import StageFailed, run_demo
     from sfm_pseudo.run import prepare_out
 
+    train = None
+    if train_too:  # the pipeline's demo takes training as a hook: it never imports depth_train
+        from depth_train.demo import pretrain as train
     try:
-        report = run_demo(prepare_out(out), frames=frames, size=size, train=train_too)
+        report = run_demo(prepare_out(out), frames=frames, size=size, train=train)
     except StageFailed as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Callable
 
 from .atomic import write_json
 from .config import EXTRACT_PRESETS as EXTRACT_PRESETS
@@ -24,11 +25,12 @@ def run_demo(
     *,
     frames: int = 3,
     size: tuple[int, int] = (640, 384),
-    train: bool = False,
-    train_steps: int = 100,
+    train: Callable[[Path, Path], dict] | None = None,
 ) -> dict:
     """make-synthetic -> extract-matches -> triangulate -> evaluate-pseudo under `out`, each
-    stage run as the CLI runs it (sfm_pseudo.run: validation, lock, report).
+    stage run as the CLI runs it (sfm_pseudo.run: validation, lock, report); then, when given,
+    `train(manifest, out)` (the CLI passes depth_train.demo.pretrain: the pipeline does not
+    import the training package) and its report under stages["train"].
 
     Returns the report (also written to out/demo_report.json); report["table"] is the text
     table of evaluate-pseudo.
@@ -52,8 +54,8 @@ def run_demo(
         timings[name] = outcome.seconds
         stages[name] = {"status": result.status, "output": result.output}
     metrics = result.stats  # evaluate-pseudo, the last stage, returns the scene metrics
-    if train:
-        stages["train"] = _train(manifest, out, train_steps)
+    if train is not None:
+        stages["train"] = train(manifest, out)
     report = {
         "manifest": str(manifest),
         "stages": stages,
@@ -73,36 +75,3 @@ def run_demo(
     }
     record([write_json(out / "demo_report.json", report)], out)
     return report
-
-
-def _train(manifest: Path, out: Path, steps: int) -> dict:
-    """A short SfM pretraining run at 96x64 (a few minutes on a laptop CPU): enough to show the
-    network taking the metric scale from the pseudo depths."""
-    from depth_train.evaluate import evaluate
-    from depth_train.networks import ModelConfig
-    from depth_train.train import TrainConfig, Trainer, model_from_checkpoint
-
-    # The recipe's losses and start; ResNet-18 and lr 2e-4 (x0.1 after 70% of the steps) to be
-    # quick.
-    cfg = TrainConfig(
-        stage="pretrain",
-        epochs=steps,
-        lr=2e-4,
-        lr_step=max(1, int(0.7 * steps)),
-        save_every=steps,
-        model=ModelConfig(
-            height=64, width=96, cvt_depth=1, max_depth=100, encoder_depth=18, pose_encoder_depth=18
-        ),
-    )
-    run = out / "run"
-    history = Trainer(cfg, [manifest], pseudo_dir=out / "pipeline", run=run).train()
-    report = evaluate(
-        model_from_checkpoint(run / "checkpoints" / "last.pt"), [manifest], max_depth=80
-    )
-    return {
-        "run": str(run),
-        "first_pseudo_loss_m": round(history[0]["pseudo"], 3) if history else None,
-        "last_pseudo_loss_m": round(history[-1]["pseudo"], 3) if history else None,
-        "scale_ratio_median": round(report["scale_ratio_median"], 3),
-        "abs_rel": round(report["mean"]["abs_rel"], 3),
-    }

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import geometry as geo
 from .errors import InputError
-from .manifest import Camera, Frame
+
+if TYPE_CHECKING:  # types only: manifest imports gt, which imports this module
+    from .manifest import Camera, Frame
 
 
 @functools.lru_cache(maxsize=4)
