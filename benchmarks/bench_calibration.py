@@ -26,147 +26,23 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from scenes import TOLERANT, label, make_scene, only_matches, rotation_errors, scenes
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "benchmarks"))
-
-from common import machine, replace_block, write_markdown  # noqa: E402
-from sfm_pseudo.cache import calibration_path  # noqa: E402
-from sfm_pseudo.calibrate import calibrate  # noqa: E402
+from common import machine, replace_block, write_markdown
+from sfm_pseudo.calibrate import calibrate
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
 from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE
 from sfm_pseudo.config import CalibrateConfig, EvalConfig
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
-from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
-from sfm_pseudo.geometry import rotation_matrices
-from sfm_pseudo.manifest import load_manifest  # noqa: E402
-from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic, read_truth, stereo_rig
-from sfm_pseudo.triangulate import triangulate  # noqa: E402
-
-RIGS = {
-    "ring": (SURROUND, True),
-    "partial ring": (SURROUND[:5], False),
-    "stereo 0.3 m": (stereo_rig(0.3), False),
-    "stereo 0.5 m": (stereo_rig(0.5), False),
-}
-NOISY = dict(noise=2.0, gain=0.2)
-# the opt-in of the stereo pitch rows: its depth-neutral part moves the depths 3-4 noise sigma
-TOLERANT = 5.0
-# rig, frames, error (degrees, axis or None = random), miscalibration seed base, paper gamma
-SCENES = [
-    ("ring", 4, None, 1, 1.0),
-    ("ring", 4, (0.3, None), 1, 1.0),
-    ("ring", 1, None, 1, 1.0),
-    ("ring", 1, (0.3, None), 1, 1.0),
-    ("ring", 1, (1.5, None), 2, 10.0),
-    ("partial ring", 1, None, 1, 1.0),
-    ("partial ring", 1, (0.3, None), 3, 1.0),
-    ("stereo 0.3 m", 1, None, 1, 1.0),
-    ("stereo 0.3 m", 1, (0.2, (1.0, 0.0, 0.0)), 4, 1.0),
-    ("stereo 0.5 m", 1, None, 1, 1.0),
-    ("stereo 0.5 m", 1, (0.2, (1.0, 0.0, 0.0)), 4, 1.0),
-]
-
-
-def name_of(rig: str, frames: int, error) -> str:
-    what = "clean" if error is None else f"{error[0]:g} deg{' pitch' if error[1] else ''}"
-    return f"{rig}, {frames} frame{'s' if frames > 1 else ''}, {what}"
-
-
-def scenes(streets: list[int], seeds: list[int]) -> list[dict]:
-    out = []
-    for street in streets:
-        for rig, frames, error, base, gamma in SCENES:
-            for seed in seeds if error else seeds[:1]:
-                mc = (
-                    None
-                    if error is None
-                    else Miscalibration(
-                        rotation_deg=error[0], axis=error[1], seed=base + seed - 1, **NOISY
-                    )
-                )
-                out.append(
-                    {
-                        "street": street,
-                        "rig": rig,
-                        "frames": frames,
-                        "error": error,
-                        "seed": seed,
-                        "miscalib": mc,
-                        "paper_gamma": gamma,
-                        "scene": name_of(rig, frames, error),
-                    }
-                )
-    return out
-
-
-def rotation_errors(manifest: Path, out: Path) -> dict[str, list]:
-    """Rotation errors per camera, degrees, against the truth: `abs_err_deg` and `free_err_deg`
-    (gauge-free: after the best common rotation of the rig) of calibration.json's
-    T_rig_from_cam; `common_err_deg`, that common rotation as a rotation vector in the rig
-    frame (roll about x forward, pitch about y left, yaw about z up); `abs_err_but_roll_deg`,
-    the absolute error once the common roll is taken out (the direction a straight drive
-    does not measure and no depth depends on: colmap_rig.md); and
-    `candidate_free_err_deg`, the gauge-free error of its correction `rotvec` applied to the
-    given calibration whether or not the no-harm rule applied it."""
-    m = load_manifest(manifest, check_images=False)
-    doc = json.loads(calibration_path(out, m.scene).read_text())
-    true = true_rotations(manifest)
-    applied = [np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] for n in m.ring]
-    R = rotation_matrices(np.array([doc["cameras"][n]["rotvec"] for n in m.ring]))
-    candidate = [m.cameras[n].rig_from_cam[:3, :3] @ R[c] for c, n in enumerate(m.ring)]
-    absolute, free, common = rotation_error_parts(true, applied)
-    roll = Rotation.from_rotvec([np.radians(common[0]), 0.0, 0.0]).as_matrix()
-    but_roll = rotation_error_parts(true, [roll.T @ e for e in applied])[0]
-    return {
-        "abs_err_deg": absolute.tolist(),
-        "abs_err_but_roll_deg": but_roll.tolist(),
-        "free_err_deg": free.tolist(),
-        "common_err_deg": common.tolist(),
-        "candidate_free_err_deg": rotation_error_parts(true, candidate)[1].tolist(),
-    }
-
-
-def true_rotations(manifest: Path) -> list[np.ndarray]:
-    """The rendered rig's true T_rig_from_cam rotations (3, 3) in ring order."""
-    truth = read_truth(manifest)["T_rig_from_cam"]
-    return [np.array(truth[n])[:3, :3] for n in load_manifest(manifest, check_images=False).ring]
-
-
-def rotation_error_parts(true: list, est: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(absolute (C,), gauge-free (C,), the common error's rotation vector (3,)), degrees."""
-    absolute = np.array(
-        [np.degrees(Rotation.from_matrix(t.T @ e).magnitude()) for t, e in zip(true, est)]
-    )
-    G = Rotation.from_matrix([t @ e.T for t, e in zip(true, est)]).mean().as_matrix()
-    free = np.array(
-        [np.degrees(Rotation.from_matrix(t.T @ G @ e).magnitude()) for t, e in zip(true, est)]
-    )
-    return absolute, free, np.degrees(Rotation.from_matrix(G).inv().as_rotvec())
-
-
-def make_scene(root: Path, s: dict, size) -> Path:
-    """Render one of scenes()'s rows into root: its manifest."""
-    rig, closed = RIGS[s["rig"]]
-    return make_synthetic(
-        root,
-        frames=s["frames"],
-        size=size,
-        seed=s["street"],
-        miscalib=s["miscalib"],
-        rig=rig,
-        ring_closed=closed,
-    )
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.triangulate import triangulate
 
 
 def run_scene(tmp: Path, s: dict, size) -> dict:
@@ -227,15 +103,6 @@ def run_scene(tmp: Path, s: dict, size) -> dict:
     )
     row["paper"] = evaluate_pseudo(manifest, root / "paper", EvalConfig(pictures=False))[2]
     return row
-
-
-def only_matches(folder: str, names: list[str]) -> list[str]:
-    """shutil.copytree's ignore: every file of a scene's folder but matches.h5."""
-    return [n for n in names if n != "matches.h5" and not os.path.isdir(os.path.join(folder, n))]
-
-
-def label(r: dict) -> str:
-    return f"{r['scene']}, street {r['street']}" + (f", seed {r['seed']}" if r["error"] else "")
 
 
 def tables(rows: list[dict]) -> str:

@@ -5,7 +5,7 @@
         [--markdown benchmarks/results/calibration_ba.md] 2>/dev/null
     (pycolmap logs to stderr)
 
-Scene: the six-camera surround rig (tests/calib_util.py), 6000 street points, 0.3 px of
+Scene: the six-camera surround rig (sfm_pseudo/testing.py), 6000 street points, 0.3 px of
 matching noise, 10% wrong matches; every camera but the first rotated by the given angle about
 a random axis. Both start from the stated calibration and the same tracks (the connected
 components of the matches; pycolmap's points triangulated from all views first). pycolmap:
@@ -19,23 +19,17 @@ scene cannot fix), how far the solver moved the camera centres (the metric basel
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
-sys.path.insert(0, str(REPO / "benchmarks"))
-
-from calib_util import aligned_errors_deg, rig_scene  # noqa: E402
-from common import machine, write_markdown  # noqa: E402
+from common import machine, write_markdown
 from sfm_pseudo.calibrate import solve
 from sfm_pseudo.config import CalibrateConfig
-from sfm_pseudo.tracks import connected_tracks, triangulate_tracks  # noqa: E402
+from sfm_pseudo.testing import aligned_errors_deg, rig_scene
+from sfm_pseudo.tracks import connected_tracks, triangulate_tracks
 
 
 def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, float]:

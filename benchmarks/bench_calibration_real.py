@@ -22,62 +22,25 @@ import argparse
 import dataclasses
 import json
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "benchmarks"))
+from scenes import TOLERANT, manifests, only_matches
 
-from bench_calibration import TOLERANT, only_matches  # noqa: E402
-
-from common import add_realdata_argument, machine, replace_block, write_markdown  # noqa: E402
-from sfm_pseudo.cache import calibration_path  # noqa: E402
-from sfm_pseudo.calibrate import calibrate  # noqa: E402
+from common import add_realdata_argument, machine, replace_block, write_markdown
+from sfm_pseudo.cache import calibration_path
+from sfm_pseudo.calibrate import calibrate
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
 from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE
 from sfm_pseudo.config import CalibrateConfig, EvalConfig
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
-from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
-from sfm_pseudo.manifest import load_manifest  # noqa: E402
-from sfm_pseudo.triangulate import triangulate  # noqa: E402
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.triangulate import triangulate
 
 # bench_calibration's opt-in for a stereo pitch, here wherever no check sees depth
 TOLERANT_RECIPE = f"--set calibration.neutral_tolerance={TOLERANT:g}"
-
-
-def manifests(realdata: Path, tmp: Path, scenes: list[str]) -> dict[str, tuple[Path, float]]:
-    """name -> (manifest, the paper recipe's gamma)."""
-    out = {}
-    if "ddad" in scenes:
-        out["DDAD scene_02 (3 frames, moving)"] = (
-            REPO / "data_manifests" / "ddad_sample" / "scene_02.json",
-            1.0,
-        )
-    if "ddad-frames" in scenes:
-        out.update(_single_frames(REPO / "data_manifests" / "ddad_sample" / "scene_02.json", tmp))
-    if "pandaset" in scenes:
-        from sfm_pseudo.adapters.pandaset import convert_pandaset
-
-        (path,) = convert_pandaset(realdata / "pandaset_002_head", tmp / "manifests")
-        out["PandaSet 002 frames 00-09 (standing)"] = (path, 10.0)
-    return out
-
-
-def _single_frames(manifest: Path, tmp: Path) -> dict[str, tuple[Path, float]]:
-    """One manifest per frame of a scene, in tmp (its image_root made absolute)."""
-    doc = json.loads(manifest.read_text())
-    root = load_manifest(manifest, check_images=False).image_root
-    out = {}
-    for k, frame in enumerate(doc["frames"]):
-        path = tmp / "manifests" / f"{doc['scene']}_frame{k}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        one = dict(doc, scene=f"{doc['scene']}_frame{k}", image_root=str(root), frames=[frame])
-        path.write_text(json.dumps(one))
-        out[f"DDAD {doc['scene']} frame {k} alone (1 frame)"] = (path, 1.0)
-    return out
 
 
 def run_scene(name: str, manifest: Path, paper_gamma: float, tmp: Path) -> dict:

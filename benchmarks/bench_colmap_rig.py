@@ -27,36 +27,26 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+from scenes import miscalibrated_ring, rotation_error_parts, rotation_errors, true_rotations
 
-import numpy as np  # noqa: E402
-from bench_calibration import rotation_error_parts, rotation_errors, true_rotations  # noqa: E402
-
-from common import MARKDOWN_HELP, replace_block, tee_markdown  # noqa: E402
-from sfm_pseudo.config import ExtractConfig, SiftConfig, TriangulateConfig  # noqa: E402
-from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
-from sfm_pseudo.manifest import load_manifest  # noqa: E402
-from sfm_pseudo.synthetic import SURROUND, Miscalibration, make_synthetic  # noqa: E402
-from sfm_pseudo.triangulate import triangulate  # noqa: E402
+from common import MARKDOWN_HELP, replace_block, tee_markdown
+from sfm_pseudo.config import ExtractConfig, SiftConfig, TriangulateConfig
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.synthetic import SURROUND, make_synthetic
+from sfm_pseudo.triangulate import triangulate
 
 
 def _rigid(pycolmap, T: np.ndarray):
     return pycolmap.Rigid3d(
         pycolmap.Rotation3d(np.ascontiguousarray(T[:3, :3])), np.ascontiguousarray(T[:3, 3])
     )
-
-
-def miscalibrated_ring(folder: Path, *, seed: int, street: int) -> Path:
-    """The benchmark's scene: the surround ring over 4 frames of street `street`, each camera
-    turned by 0.3 deg (draw `seed`); its manifest."""
-    mc = Miscalibration(rotation_deg=0.3, seed=seed, noise=2.0, gain=0.2)
-    return make_synthetic(folder, frames=4, seed=street, rig=SURROUND, miscalib=mc)
 
 
 def colmap_rig_ba(manifest: Path, work: Path) -> dict:

@@ -16,20 +16,16 @@ import argparse
 import json
 import os
 import platform
-import sys
 import tempfile
 import time
 from functools import partial
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
+from common import MARKDOWN_HELP, REPO, tee_markdown
 from sfm_pseudo.config import ExtractConfig, MatchConfig, SiftConfig
 from sfm_pseudo.extract_matches import extract_matches
-from sfm_pseudo.manifest import expand_root  # noqa: E402
-from sfm_pseudo.parallel import run_scenes  # noqa: E402
+from sfm_pseudo.manifest import expand_root
+from sfm_pseudo.parallel import run_scenes
 
 
 def copies(manifest: Path, n: int, folder: Path) -> list[Path]:

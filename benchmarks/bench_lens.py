@@ -30,24 +30,21 @@ import argparse
 import json
 import os
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from common import MARKDOWN_HELP, REPO, add_realdata_argument, machine, replace_block, tee_markdown  # noqa: E402
-from sfm_pseudo.camera_models import Lens  # noqa: E402
-from sfm_pseudo.config import EvalConfig, TriangulateConfig  # noqa: E402
-from sfm_pseudo.evaluate_pseudo import ACROSS, MOTION, MULTI_VIEW, evaluate_pseudo  # noqa: E402
-from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
-from sfm_pseudo.manifest import load_manifest  # noqa: E402
-from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
-from sfm_pseudo.triangulate import triangulate  # noqa: E402
-from sfm_pseudo.undistort import remap_scene, undistort  # noqa: E402
+from common import MARKDOWN_HELP, REPO, add_realdata_argument, machine, replace_block, tee_markdown
+from sfm_pseudo.camera_models import Lens
+from sfm_pseudo.config import EvalConfig, TriangulateConfig
+from sfm_pseudo.evaluate_pseudo import ACROSS, MOTION, MULTI_VIEW, evaluate_pseudo
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.synthetic import make_synthetic
+from sfm_pseudo.triangulate import triangulate
+from sfm_pseudo.undistort import remap_scene, undistort
 
 DDAD = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
 DDAD_LENSES = {

@@ -19,15 +19,13 @@ import argparse
 import os
 import platform
 import resource
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
-from depth_train.networks import ModelConfig, SurroundDepthModel  # noqa: E402
+from common import MARKDOWN_HELP, tee_markdown
+from depth_train.networks import ModelConfig, SurroundDepthModel
 
 VARIANTS = (
     ("baseline (no CVT)", {"cvt": False}),

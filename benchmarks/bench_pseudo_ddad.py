@@ -18,21 +18,17 @@ import argparse
 import dataclasses
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
+from common import MARKDOWN_HELP, REPO, tee_markdown
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
 from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE
 from sfm_pseudo.config import EvalConfig
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
-from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
-from sfm_pseudo.triangulate import triangulate  # noqa: E402
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.triangulate import triangulate
 
 ROWS = [
     ("paper recipe, gamma 1 px", "paper", TRIANGULATE["paper"]),

@@ -14,7 +14,7 @@ import platform
 import time
 from pathlib import Path
 
-from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
+from common import MARKDOWN_HELP, tee_markdown
 from sfm_pseudo.synthetic import (
     SURROUND,
     intrinsics,

@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
+from common import MARKDOWN_HELP, tee_markdown
 from sfm_pseudo.config import ExtractConfig, TriangulateConfig
 from sfm_pseudo.run import RunOptions, run_stage
 from sfm_pseudo.synthetic import make_synthetic

@@ -18,21 +18,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from scenes import label, make_scene, manifests, scenes
 
-from bench_calibration import label, make_scene, scenes  # noqa: E402
-from bench_calibration_real import manifests  # noqa: E402
-
-from common import MARKDOWN_HELP, add_realdata_argument, machine, tee_markdown  # noqa: E402
-from sfm_pseudo.config import EXTRACT_PRESETS, EvalConfig  # noqa: E402
-from sfm_pseudo.evaluate_pseudo import evaluate_pseudo  # noqa: E402
-from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
-from sfm_pseudo.triangulate import triangulate  # noqa: E402
+from common import MARKDOWN_HELP, add_realdata_argument, machine, tee_markdown
+from sfm_pseudo.config import EXTRACT_PRESETS, EvalConfig
+from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.triangulate import triangulate
 
 
 def rendered(tmp: Path, seeds: list[int], size=(640, 384)) -> dict[str, Path]:

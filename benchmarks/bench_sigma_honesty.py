@@ -19,22 +19,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "benchmarks"))
+from scenes import manifests, miscalibrated_ring
 
-from bench_calibration_real import manifests  # noqa: E402
-from bench_colmap_rig import miscalibrated_ring  # noqa: E402
-
-from common import MARKDOWN_HELP, add_realdata_argument, write_markdown  # noqa: E402
-from sfm_pseudo.config import EvalConfig, TriangulateConfig  # noqa: E402
-from sfm_pseudo.evaluate_pseudo import MOTION, RIG, evaluate_pseudo  # noqa: E402
-from sfm_pseudo.extract_matches import extract_matches  # noqa: E402
-from sfm_pseudo.triangulate import triangulate  # noqa: E402
+from common import MARKDOWN_HELP, add_realdata_argument, write_markdown
+from sfm_pseudo.config import EvalConfig, TriangulateConfig
+from sfm_pseudo.evaluate_pseudo import MOTION, RIG, evaluate_pseudo
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.triangulate import triangulate
 
 BOUND = TriangulateConfig().motion_max_rel_sigma
 

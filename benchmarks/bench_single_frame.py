@@ -27,24 +27,21 @@ import argparse
 import json
 import os
 import platform
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
-from sfm_pseudo.cache import MATCHES_FORMAT, matches_path, open_cache  # noqa: E402
+from common import MARKDOWN_HELP, tee_markdown
+from sfm_pseudo.cache import MATCHES_FORMAT, matches_path, open_cache
 from sfm_pseudo.calibrate import calibrate
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
 from sfm_pseudo.config import CalibrateConfig, EvalConfig
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches
-from sfm_pseudo.manifest import load_manifest  # noqa: E402
-from sfm_pseudo.synthetic import Miscalibration, make_synthetic, read_truth  # noqa: E402
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.synthetic import Miscalibration, make_synthetic, read_truth
 from sfm_pseudo.tracks import (
     SPATIAL,
     SampsonResiduals,
@@ -54,7 +51,7 @@ from sfm_pseudo.tracks import (
     robust_spread,
     rotate_cameras,
 )
-from sfm_pseudo.triangulate import triangulate  # noqa: E402
+from sfm_pseudo.triangulate import triangulate
 
 
 class WhatIf:

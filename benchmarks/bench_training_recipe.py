@@ -37,58 +37,23 @@ import argparse
 import json
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
+from scenes import training_scenes
 
-import torch  # noqa: E402
-
-from common import write_markdown  # noqa: E402
-from depth_train.config import ModelConfig, TrainConfig  # noqa: E402
-from depth_train.train import Trainer  # noqa: E402
-from recipe import degrade, report, rows  # noqa: E402
-from sfm_pseudo.cache import pseudo_depth_path  # noqa: E402
-from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
-from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE
-from sfm_pseudo.errors import InputError  # noqa: E402
-from sfm_pseudo.manifest import load_manifest  # noqa: E402
-from sfm_pseudo.options import apply_assignments, assignments  # noqa: E402
-from sfm_pseudo.run import RunOptions, run_stage  # noqa: E402
-from sfm_pseudo.synthetic import make_synthetic  # noqa: E402
+from common import write_markdown
+from depth_train.config import ModelConfig, TrainConfig
+from depth_train.train import Trainer
+from recipe import degrade, report, rows
+from sfm_pseudo.errors import InputError
+from sfm_pseudo.options import apply_assignments, assignments
 
 # Four streets: at the same number of steps, two streets of 8 frames generalise to a third at
 # held-out scale 1.10-1.25 (pretraining, track loss, seed 0), four of 5 frames at 1.04-1.12.
 TRAIN_STREETS, HELD_OUT_STREETS = (11, 12, 14, 15), (13, 16)
-
-
-def scenes(
-    work: Path, frames: int, train_streets: list[int], held_out: list[int]
-) -> tuple[list[Path], Path, list[Path]]:
-    """Training manifests with their pseudo depths, and the held-out manifests (each made once
-    per --work folder)."""
-
-    def street(folder: Path, frames: int, seed: int) -> Path:
-        done = folder / "manifest.json"
-        return (
-            done if done.is_file() else make_synthetic(folder, cameras=6, frames=frames, seed=seed)
-        )
-
-    train = [street(work / f"train{s}_f{frames}", frames, s) for s in train_streets]
-    held = [street(work / f"held{s}", 4, s) for s in held_out]
-    # skipped when made, so that seeds started side by side on one --work do not meet at the
-    # stages' folder lock
-    pseudo = work / "pseudo"
-    if not all(pseudo_depth_path(pseudo, load_manifest(t).scene).is_file() for t in train):
-        for stage, cfg in (
-            ("extract-matches", EXTRACT["overlap"]),
-            ("triangulate", TRIANGULATE["default"]),
-        ):
-            outcome = run_stage(stage, train, pseudo, cfg, RunOptions(progress=False))
-            assert not outcome.failed, [r.error for r in outcome.failed]
-    return train, pseudo, held
 
 
 def degradation_tag(args) -> str | None:
@@ -197,7 +162,7 @@ def train_rows(args, work: Path) -> list[dict]:
     """Train and score the chosen rows for every seed; rows go to --out as they finish."""
     from recipe.score import score  # torch models: only when training
 
-    train, pseudo, held = scenes(work, args.frames, args.train_streets, args.held_out)
+    train, pseudo, held = training_scenes(work, args.frames, args.train_streets, args.held_out)
     tag, error, runs = degradation_tag(args), None, work / "runs"
     if tag:
         pseudo, error = degrade.degraded_pseudo(

@@ -21,24 +21,20 @@ import argparse
 import json
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import numpy as np
+import torch
+from scenes import training_scenes
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from bench_training_recipe import scenes  # noqa: E402
-
-from common import MARKDOWN_HELP, tee_markdown  # noqa: E402
-from depth_train.config import ModelConfig, TrainConfig  # noqa: E402
-from depth_train.evaluate import evaluate  # noqa: E402
-from depth_train.train import Trainer, model_from_checkpoint  # noqa: E402
-from recipe.report import DEPTH_BINS, by_depth_range  # noqa: E402
-from recipe.score import pixel_ratios  # noqa: E402
+from common import MARKDOWN_HELP, tee_markdown
+from depth_train.config import ModelConfig, TrainConfig
+from depth_train.evaluate import evaluate
+from depth_train.train import Trainer, model_from_checkpoint
+from recipe.report import DEPTH_BINS, by_depth_range
+from recipe.score import pixel_ratios
 
 
 def parse_set(text: str) -> tuple[list[int], int]:
@@ -116,7 +112,7 @@ def main() -> None:
         for streets, frames in args.sets:
             with tempfile.TemporaryDirectory() as tmp:
                 tmp = Path(tmp)
-                train, pseudo, held = scenes(tmp, frames, streets, args.held_out)
+                train, pseudo, held = training_scenes(tmp, frames, streets, args.held_out)
                 cfg = TrainConfig(
                     model=model,
                     stage="pretrain",

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib_util import aligned_errors_deg, depth_errors, rig_scene
 from sfm_pseudo.calibrate import solve
 from sfm_pseudo.config import CalibrateConfig
+from sfm_pseudo.testing import aligned_errors_deg, depth_errors, rig_scene
 from sfm_pseudo.tracks import (
     SPATIAL,
     SceneGraph,

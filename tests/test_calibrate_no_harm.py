@@ -1,5 +1,5 @@
 """The no-harm rule of calibrate (issue 30): a correction is applied only when a check that sees
-depth confirms it. Rigs built from geometry (tests/calib_util.py), scored against their true
+depth confirms it. Rigs built from geometry (sfm_pseudo/testing.py), scored against their true
 depths."""
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calib_util import depth_errors, rig_scene, stereo
 from sfm_pseudo.calibrate import solve
 from sfm_pseudo.calibration.evidence import (
     common_rotation,
@@ -23,6 +22,7 @@ from sfm_pseudo.calibration.evidence import (
 from sfm_pseudo.calibration.verify import depth_change
 from sfm_pseudo.config import CalibrateConfig
 from sfm_pseudo.synthetic import SURROUND
+from sfm_pseudo.testing import depth_errors, rig_scene, stereo
 from sfm_pseudo.tracks import SPATIAL, TEMPORAL, _fundamental, connected_tracks
 
 SHAPES = {

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from calib_util import rig_scene, stereo
 from sfm_pseudo.calibration.diagnosis import residual_model, signed_residuals
+from sfm_pseudo.testing import rig_scene, stereo
 from sfm_pseudo.tracks import SPATIAL
 
 

@@ -1,5 +1,7 @@
-"""A rig and scene built from geometry alone (no rendering, no SIFT): exact correspondences,
-known calibration errors, for the calibration and track tests."""
+"""Rigs with known errors, for tests and benchmarks alike: a rig and scene built from geometry
+alone (no rendering, no SIFT), with exact correspondences and known calibration errors
+(`rig_scene`), and the measures of a calibration against that truth. Public, so that the
+benchmarks (bench_calibration_ba) and the tests share one definition."""
 
 from __future__ import annotations
 
@@ -8,8 +10,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sfm_pseudo.manifest import Camera, Frame, Manifest
-from sfm_pseudo.synthetic import (
+from .manifest import Camera, Frame, Manifest
+from .synthetic import (
     SURROUND,
     CameraSpec,
     intrinsics,
@@ -17,7 +19,7 @@ from sfm_pseudo.synthetic import (
     stereo_rig,
     world_from_rig,
 )
-from sfm_pseudo.tracks import SPATIAL, TEMPORAL, SceneGraph
+from .tracks import SPATIAL, TEMPORAL, SceneGraph
 
 SIZE = (640, 384)
 
@@ -203,9 +205,10 @@ def depth_errors(
     pairs, whose world poses carry such a turn), triangulated
     (calibration.evidence.edge_depths) under the given calibration, under the correction the
     document applies and under the full fitted correction."""
-    from sfm_pseudo.calibration.evidence import edge_depths
     from sfm_pseudo.geometry import rotation_matrices
     from sfm_pseudo.tracks import rotate_cameras
+
+    from .calibration.evidence import edge_depths
 
     e = g.edges[g.kind == kind]
     pn = truth["point_of_node"]
