@@ -32,9 +32,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scenes import TOLERANT, label, make_scene, only_matches, rotation_errors, scenes
 
 from common import machine, replace_block, write_markdown
+from scenes import TOLERANT, label, make_scene, only_matches, rotation_errors, scenes
 from sfm_pseudo.calibrate import calibrate
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT
 from sfm_pseudo.config import TRIANGULATE_PRESETS as TRIANGULATE

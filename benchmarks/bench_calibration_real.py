@@ -26,9 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from scenes import TOLERANT, manifests, only_matches
-
 from common import add_realdata_argument, machine, replace_block, write_markdown
+from scenes import TOLERANT, manifests, only_matches
 from sfm_pseudo.cache import calibration_path
 from sfm_pseudo.calibrate import calibrate
 from sfm_pseudo.config import EXTRACT_PRESETS as EXTRACT

@@ -33,9 +33,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from scenes import miscalibrated_ring, rotation_error_parts, rotation_errors, true_rotations
 
 from common import MARKDOWN_HELP, replace_block, tee_markdown
+from scenes import miscalibrated_ring, rotation_error_parts, rotation_errors, true_rotations
 from sfm_pseudo.config import ExtractConfig, SiftConfig, TriangulateConfig
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import load_manifest

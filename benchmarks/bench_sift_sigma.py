@@ -22,9 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from scenes import label, make_scene, manifests, scenes
-
 from common import MARKDOWN_HELP, add_realdata_argument, machine, tee_markdown
+from scenes import label, make_scene, manifests, scenes
 from sfm_pseudo.config import EXTRACT_PRESETS, EvalConfig
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches

@@ -22,9 +22,8 @@ import json
 import tempfile
 from pathlib import Path
 
-from scenes import manifests, miscalibrated_ring
-
 from common import MARKDOWN_HELP, add_realdata_argument, write_markdown
+from scenes import manifests, miscalibrated_ring
 from sfm_pseudo.config import EvalConfig, TriangulateConfig
 from sfm_pseudo.evaluate_pseudo import MOTION, RIG, evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches

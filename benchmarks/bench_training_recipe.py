@@ -42,12 +42,12 @@ import time
 from pathlib import Path
 
 import torch
-from scenes import training_scenes
 
 from common import write_markdown
 from depth_train.config import ModelConfig, TrainConfig
 from depth_train.train import Trainer
 from recipe import degrade, report, rows
+from scenes import training_scenes
 from sfm_pseudo.errors import InputError
 from sfm_pseudo.options import apply_assignments, assignments
 

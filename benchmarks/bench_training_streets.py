@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scenes import training_scenes
 
 from common import MARKDOWN_HELP, tee_markdown
 from depth_train.config import ModelConfig, TrainConfig
@@ -35,6 +34,7 @@ from depth_train.evaluate import evaluate
 from depth_train.train import Trainer, model_from_checkpoint
 from recipe.report import DEPTH_BINS, by_depth_range
 from recipe.score import pixel_ratios
+from scenes import training_scenes
 
 
 def parse_set(text: str) -> tuple[list[int], int]:
