@@ -29,9 +29,10 @@ import numpy as np
 import torch
 
 from common import MARKDOWN_HELP, tee_markdown
+from depth_train.checkpoints import model_from_checkpoint
 from depth_train.config import ModelConfig, TrainConfig
 from depth_train.evaluate import evaluate
-from depth_train.train import Trainer, model_from_checkpoint
+from depth_train.train import Trainer
 from recipe.report import DEPTH_BINS, by_depth_range
 from recipe.score import pixel_ratios
 from scenes import training_scenes

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .checkpoints import model_from_checkpoint
+from .config import TrainConfig
 from .evaluate import evaluate
 from .networks import ModelConfig
-from .train import TrainConfig, Trainer, model_from_checkpoint
+from .train import Trainer
 
 
 def pretrain(manifest: Path, out: Path, steps: int = 100) -> dict:

@@ -218,7 +218,8 @@ def evaluate_checkpoint(
     from sfm_pseudo.owned import check_apart, check_replaceable, record
     from sfm_pseudo.run import check_writable
 
-    from .train import check_views, model_from_checkpoint
+    from .checkpoints import model_from_checkpoint
+    from .checks import check_views
 
     loaded = [load_manifest(m) for m in manifests]
     for m in loaded:

@@ -199,8 +199,9 @@ def predict_checkpoint(
     depth of every frame of the manifests under OUT's lock, and OUT/predict_report.json."""
     from sfm_pseudo.run import check_writable, load_manifests
 
+    from .checkpoints import model_from_checkpoint
+    from .checks import check_views
     from .distributed import check_device
-    from .train import check_views, model_from_checkpoint
 
     loaded = load_manifests([Path(p) for p in manifests])
     check_writable(out, "--out")

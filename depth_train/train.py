@@ -27,10 +27,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import pickle
 import random
-import re
 import time
 from pathlib import Path
 
@@ -42,34 +40,34 @@ from tqdm import tqdm
 
 from sfm_pseudo import owned
 from sfm_pseudo.atomic import (
-    TEMP_JOURNAL,
     atomic_copy,
-    atomic_path,
-    is_temporary,
     remove_temporaries,
     write_json,
 )
 from sfm_pseudo.errors import InputError
-from sfm_pseudo.lock import LOCK_NAME, output_lock
+from sfm_pseudo.lock import output_lock
 
-from .config import ModelConfig, TrainConfig
+from .checkpoints import (
+    CHECKPOINT_NAME,
+    defining,
+    load_checkpoint,
+    load_weights,
+    save_state,
+    with_defaults,
+)
+from .checks import (
+    check_start,
+    fit_to_data,
+    read_history,
+    tensorboard_writer,
+)
+from .config import TrainConfig
 from .curves import save_history_plot
 from .data import DataConfig, SurroundDataset
-from .distributed import check_device, init_distributed
-from .losses import (
-    scale_ratio,
-    shape_depth_loss,
-    smoothness_loss,
-    sparse_depth_loss,
-    spatial_loss,
-    temporal_loss,
-    track_loss,
-    translation_ratio,
-    velocity_loss,
-    warp,
-)
+from .distributed import init_distributed
 from .networks import SurroundDepthModel
 from .networks.model import FOCAL_REFERENCE_WIDTH
+from .objective import Objective
 
 
 def seed_everything(seed: int) -> None:
@@ -94,21 +92,7 @@ class Trainer:
         run: Path,
         init: Path | None = None,
     ):
-        if cfg.stage == "pretrain" and pseudo_dir is None:
-            raise InputError(
-                "--pseudo", "", "pretraining needs the pseudo-depth caches (--pseudo DIR)"
-            )
-        if cfg.stage == "finetune" and cfg.finetune_pseudo_weight > 0 and pseudo_dir is None:
-            raise InputError(
-                "finetune_pseudo_weight",
-                str(cfg.finetune_pseudo_weight),
-                "needs the pseudo-depth caches (--pseudo DIR)",
-            )
-        check_run_folder(run)
-        check_run_outputs(run, tensorboard=cfg.tensorboard)
-        check_device(cfg.device)
-        if cfg.tensorboard:
-            check_tensorboard()
+        check_start(cfg, pseudo_dir=pseudo_dir, run=run)
         self.dist = init_distributed(cfg.device)
         if cfg.batch_size % self.dist.world_size:
             raise InputError(
@@ -136,48 +120,15 @@ class Trainer:
                 "no training samples: a target frame needs a previous and a next "
                 "frame, so every scene needs at least 3 frames",
             )
-        views = ring_size(self.data.scenes, "--manifests")
-        if views != mc.num_views:  # a new network takes the rig's cameras; a trained one cannot
-            if init is not None or (self.run / "checkpoints" / "last.pt").is_file():
-                raise InputError(
-                    "--manifests",
-                    "",
-                    f"rings of {views} cameras; the network of the run or of --init "
-                    f"takes {mc.num_views} views",
-                )
-            if mc.num_views != ModelConfig.num_views:  # set by the user: never replaced
-                raise InputError(
-                    "model.num_views",
-                    str(mc.num_views),
-                    f"the scenes' rings have {views} cameras: set it to {views} or leave it",
-                )
-            mc = dataclasses.replace(mc, num_views=views)
-            self.cfg = cfg = dataclasses.replace(cfg, model=mc)
-        if cfg.track_weight > 0 and not self.data.has_track_partners():
-            raise InputError(
-                "track_weight",
-                str(cfg.track_weight),
-                "needs pseudo depths with temporal tracks "
-                "(--pseudo DIR of a triangulate run with tracks, on scenes of 3+ frames)",
-            )
-        if cfg.velocity_weight > 0 and not any(
-            fr.world_from_camera(m.cameras[m.ring[0]]) is not None
-            for m in self.data.scenes
-            for fr in m.frames
-        ):
-            raise InputError(
-                "velocity_weight",
-                str(cfg.velocity_weight),
-                "no scene has world poses to take the "
-                "camera travel from (T_world_from_rig or T_world_from_cam)",
-            )
-        # --init has its weights
+        self.cfg = cfg = fit_to_data(cfg, self.data, run=self.run, init=init)
+        mc = cfg.model
         if cfg.init_depth_from_pseudo and mc.init_depth is None and init is None:
             start = self.data.median_pseudo_depth(mc.focal_scale, FOCAL_REFERENCE_WIDTH)
             if start is None:
                 raise InputError("init_depth_from_pseudo", "", "needs pseudo depths (--pseudo DIR)")
             # Only the untrained head: a resumed checkpoint loads its weights over it.
             mc = dataclasses.replace(mc, init_depth=start)
+        self.objective = Objective(cfg)
         self.model = SurroundDepthModel(mc).to(self.device)
         if cfg.sync_bn:
             if self.device.type != "cuda":
@@ -207,7 +158,7 @@ class Trainer:
         """A new run's weights: --init's checkpoint, else the encoders' ImageNet weights
         (encoder_weights), else random. Returns which, for the CLI to say."""
         if init is not None:
-            _load_weights(self.model, load_checkpoint(init), init)
+            load_weights(self.model, load_checkpoint(init), init)
             return f"checkpoint {init}"
         if self.cfg.encoder_weights is None:
             return "random"
@@ -247,154 +198,13 @@ class Trainer:
         return {"batch": batch, "disp": disp, "depth": depth, "poses": poses}
 
     def compute_losses(self, out: dict) -> dict[str, torch.Tensor]:
-        """The recipe's loss, scale by scale and averaged over the scales: temporal photometric +
-        smoothness, plus pseudo_weight x the pseudo-depth L1 (pretrain) or spatial_weight x the
-        spatial photometric loss (finetune). Departures: finetune_pseudo_weight keeps the
-        pseudo-depth term in finetuning, track_weight and velocity_weight supervise the motion."""
-        b, cfg = out["batch"], self.cfg
-        flat = lambda x: x.flatten(0, 1)  # noqa: E731  (B, N, ...) -> (B*N, ...)
-        target, K, masks = flat(b["images"]), flat(b["K"]), flat(b["masks"])
-        pretrain = cfg.stage == "pretrain"
-        pseudo_weight = cfg.pseudo_weight if pretrain else cfg.finetune_pseudo_weight
-        # pretraining logs its pseudo term even at weight 0
-        with_pseudo = pretrain or pseudo_weight > 0
-        losses = {"temporal": 0.0, "smooth": 0.0}
-        if with_pseudo:
-            losses["pseudo"] = 0.0
-        if not pretrain:
-            losses["spatial"] = 0.0
-        for s, depth in out["depth"].items():
-            d = flat(depth)
-            warped = [
-                warp(flat(b[k]), d, K, K, flat(out["poses"][k]), padding="border")[0]
-                for k in ("prev", "next")
-            ]
-            losses["temporal"] = losses["temporal"] + temporal_loss(
-                target, warped, [flat(b["prev"]), flat(b["next"])], mask=masks
-            )
-            disp = flat(out["disp"][s])
-            img = F.interpolate(target, disp.shape[-2:], mode="area")
-            losses["smooth"] = losses["smooth"] + smoothness_loss(disp, img, s)
-            if with_pseudo:
-                weight = flat(b["pseudo_weight"])
-                if cfg.sigma_weighting:
-                    weight = weight / flat(b["pseudo_sigma"]).clamp_min(1e-3)
-                term = (
-                    shape_depth_loss
-                    if cfg.finetune_pseudo_shape and not pretrain
-                    else sparse_depth_loss
-                )
-                losses["pseudo"] = losses["pseudo"] + term(
-                    d, flat(b["pseudo_uv"]), flat(b["pseudo_depth"]), weight
-                )
-            if not pretrain:
-                losses["spatial"] = losses["spatial"] + self._spatial(out, s)
-        n_scales = len(out["depth"])
-        losses = {k: v / n_scales for k, v in losses.items()}
-        total = cfg.temporal_weight * losses["temporal"] + losses["smooth"]
-        if with_pseudo:
-            total = total + pseudo_weight * losses["pseudo"]
-        if not pretrain:
-            total = total + cfg.spatial_weight * losses["spatial"]
-        if cfg.track_weight > 0:
-            losses["track"] = self._track(out)
-            total = total + cfg.track_weight * losses["track"]
-        if cfg.velocity_weight > 0:
-            losses["velocity"] = velocity_loss(
-                torch.stack([out["poses"]["prev"], out["poses"]["next"]], 1), b["travel"]
-            )  # (B, 2, N, 4, 4) against (B, 2, N)
-            total = total + cfg.velocity_weight * losses["velocity"]
-        losses["total"] = total
-        return losses
+        """The step's losses (depth_train.objective.Objective.losses: the recipe's, and the
+        departures the config turns on)."""
+        return self.objective.losses(out)
 
-    @torch.no_grad()
     def diagnostics(self, out: dict, losses: dict) -> dict[str, float]:
-        """What makes the scale visible while training (NaN where the data cannot say):
-        scale_pseudo = median predicted / pseudo depth, translation_ratio = median predicted /
-        true camera travel (world poses), spatial = the spatial photometric loss (also while
-        pretraining, where it is no loss term)."""
-        b = out["batch"]
-        flat = lambda x: x.flatten(0, 1)  # noqa: E731
-        diag = {
-            "translation_ratio": float(
-                translation_ratio(
-                    torch.stack([out["poses"]["prev"], out["poses"]["next"]], 1), b["travel"]
-                )
-            )
-        }
-        diag["scale_pseudo"] = (
-            float(
-                scale_ratio(
-                    flat(out["depth"][0]),
-                    flat(b["pseudo_uv"]),
-                    flat(b["pseudo_depth"]),
-                    flat(b["pseudo_weight"]),
-                )
-            )
-            if "pseudo_uv" in b
-            else float("nan")
-        )
-        diag["spatial"] = (
-            float(losses["spatial"]) if "spatial" in losses else float(self._spatial(out, 0))
-        )
-        return diag
-
-    def _track(self, out: dict) -> torch.Tensor:
-        """The track loss of both temporal sides (the pseudo points' temporal correspondences
-        under the predicted motion), averaged."""
-        b = out["batch"]
-        flat = lambda x: x.flatten(0, 1)  # noqa: E731
-        uv, depth, K = flat(b["pseudo_uv"]), flat(b["pseudo_depth"]), flat(b["K"])
-        return (
-            sum(
-                track_loss(
-                    uv,
-                    depth,
-                    K,
-                    flat(out["poses"][key]),
-                    flat(b["track_uv"][:, :, side]),
-                    flat(b["track_weight"][:, :, side] * b["pseudo_weight"]),
-                    width=b["images"].shape[-1],
-                )
-                for side, key in enumerate(("prev", "next"))
-            )
-            / 2
-        )
-
-    def _spatial(self, out: dict, scale: int) -> torch.Tensor:
-        """Each view against its two ring neighbours at the same time, with the extrinsics: the
-        neighbour's mask is warped along, and an open chain's missing side adds 0."""
-        b = out["batch"]
-        depth = out["depth"][scale]
-        # the neighbours' images, intrinsics and masks (B, N, 2, ...), once per batch
-        if "nbr" not in out:
-            rows = torch.arange(b["images"].shape[0], device=depth.device)[:, None, None]
-            out["nbr"] = {key: b[key][rows, b["neighbours"]] for key in ("images", "K", "masks")}
-        nbr = out["nbr"]
-        terms = []
-        for side in range(2):
-            src, K_src, src_mask = (
-                nbr[key][:, :, side].flatten(0, 1) for key in ("images", "K", "masks")
-            )
-            warped, valid = warp(
-                src,
-                depth.flatten(0, 1),
-                b["K"].flatten(0, 1),
-                K_src,
-                b["nbr_from_cam"][:, :, side].flatten(0, 1),
-                source_mask=src_mask,
-            )
-            valid = valid & b["nbr_valid"][:, :, side].flatten(0, 1).view(-1, 1, 1, 1)
-            terms.append(
-                spatial_loss(
-                    b["images"].flatten(0, 1),
-                    warped,
-                    valid,
-                    b["masks"].flatten(0, 1),
-                    norm=self.cfg.spatial_norm,
-                )
-            )
-        return sum(terms) / len(terms)
+        """What makes the scale visible while training (Objective.diagnostics)."""
+        return self.objective.diagnostics(out, losses)
 
     def train_epoch(self, progress: bool | None = None) -> dict[str, float]:
         self.model.train()
@@ -558,8 +368,8 @@ class Trainer:
             return False
         state = load_checkpoint(last)
         # A field newer than the checkpoint (here or in its model) had its default there.
-        mine = _defining(self.cfg.to_dict())
-        theirs = _defining(_with_defaults(state["config"], TrainConfig().to_dict()))
+        mine = defining(self.cfg.to_dict())
+        theirs = defining(with_defaults(state["config"], TrainConfig().to_dict()))
         if mine != theirs:
             changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             raise InputError(
@@ -567,7 +377,7 @@ class Trainer:
                 "config",
                 f"made with another config ({', '.join(changed)} differ); use a new --run folder",
             )
-        _load_weights(self.model, state, last)
+        load_weights(self.model, state, last)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.epoch = state["epoch"]
@@ -575,176 +385,6 @@ class Trainer:
 
 
 PLOT_EVERY_S = 60.0  # history.png is drawn at the end and at most this often (~0.3 s a picture)
-# may change when a run resumes
-RUNTIME_FIELDS = (
-    "epochs",
-    "device",
-    "num_workers",
-    "save_every",
-    "keep_checkpoints",
-    "tensorboard",
-    "log_every",
-)
-# read by finetuning only: a preset sets them for both stages, and they do not define a pretraining
-FINETUNE_ONLY_FIELDS = ("finetune_pseudo_weight", "finetune_pseudo_shape")
-
-
-CHECKPOINT_NAME = re.compile(r"epoch_\d{3,}\.pt")  # what Trainer.save names an epoch's checkpoint
-
-
-def ring_size(scenes, option: str) -> int:
-    """The number of ring cameras, the same in every scene (the networks take a fixed number of
-    views); InputError naming `option` otherwise."""
-    sizes = sorted({len(m.ring) for m in scenes})
-    if len(sizes) != 1:
-        raise InputError(
-            option,
-            "",
-            f"scenes with rings of {', '.join(map(str, sizes))} cameras: one network takes "
-            "one number of views (run the rigs apart)",
-        )
-    return sizes[0]
-
-
-def check_views(model, scenes, checkpoint: Path, option: str) -> None:
-    """InputError unless the scenes' rings have as many cameras as the network takes views."""
-    views = ring_size(scenes, option)
-    if views != model.cfg.num_views:
-        raise InputError(
-            checkpoint,
-            "model.num_views",
-            f"the network takes {model.cfg.num_views} views; the "
-            f"scenes' rings have {views} cameras",
-        )
-
-
-def check_run_folder(run: Path) -> None:
-    """InputError (nothing written) unless `run` can be a run folder: new or empty, or one that
-    train wrote (its config.json a TrainConfig's fields), and writable."""
-    from sfm_pseudo.run import check_writable
-
-    run = Path(run)
-    check_writable(run, "--run")
-    if not run.exists() or all(
-        p.name in (LOCK_NAME, TEMP_JOURNAL) or is_temporary(p) for p in run.iterdir()
-    ):
-        return  # new, or empty but for a run's lock or its temporaries
-    try:
-        doc = json.loads((run / "config.json").read_text())
-        ours = isinstance(doc, dict) and {"stage", "model"} <= set(doc) <= set(
-            TrainConfig.__dataclass_fields__
-        )
-    except (OSError, ValueError):
-        ours = False
-    if not ours:
-        raise InputError(
-            "--run",
-            str(run),
-            "a folder that is not a training run (no config.json written by "
-            "sfm-pseudo train): give a new or empty folder",
-        )
-    read_history(run / "history.json")
-
-
-def check_run_outputs(run: Path, *, tensorboard: bool) -> None:
-    """InputError naming the path, before any step, when something the run writes at its end
-    or on the way is in the way: checkpoints/ or tensorboard/ a file (or unwritable),
-    history.png or config.json a folder."""
-    from sfm_pseudo.run import check_writable
-
-    run = Path(run)
-    folders = [run / "checkpoints"] + ([run / "tensorboard"] if tensorboard else [])
-    for folder in folders:
-        if folder.exists() and not folder.is_dir():
-            raise InputError(folder, "", "is a file where the run writes a folder")
-        if folder.is_dir():
-            check_writable(folder, str(folder))
-    for file in (run / "history.png", run / "history.json", run / "config.json"):
-        if file.exists() and not file.is_file():
-            raise InputError(file, "", "is in the way of a file the run writes (not a file)")
-
-
-def check_tensorboard() -> None:
-    try:
-        import tensorboard  # noqa: F401
-    except ImportError:
-        raise InputError(
-            "--tensorboard",
-            "",
-            "needs the tensorboard package: pip install 'sfm-pseudo[tensorboard]'",
-        ) from None
-
-
-def tensorboard_writer(run: Path):
-    from torch.utils.tensorboard import SummaryWriter
-
-    return SummaryWriter(str(Path(run) / "tensorboard"))
-
-
-def read_history(path: Path) -> list[dict]:
-    """A run's history.json (the epochs' loss means), [] when there is none; InputError naming
-    the file when it is not a list of objects with an integer epoch."""
-    if not Path(path).is_file():
-        return []
-    try:
-        doc = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise InputError(path, "", f"not a readable history ({exc})") from None
-    if not isinstance(doc, list) or not all(
-        isinstance(r, dict) and isinstance(r.get("epoch"), int) for r in doc
-    ):
-        raise InputError(path, "", "not a history written by sfm-pseudo train (a list of epochs)")
-    return doc
-
-
-def save_state(state: dict, path: Path) -> None:
-    """torch.save, atomically, with a full disk reported as OSError "No space left on device"
-    (torch itself says only "enforce fail ... unexpected pos")."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        sink = _Sink(f)
-        try:
-            torch.save(state, sink)
-        except RuntimeError:
-            if sink.error is not None:
-                raise OSError(sink.error.errno, sink.error.strerror, str(path)) from None
-            raise
-
-
-class _Sink:
-    """A file object for torch.save that remembers the OSError its writes met."""
-
-    def __init__(self, f):
-        self.f, self.error = f, None
-
-    def write(self, data) -> int:
-        try:
-            return self.f.write(data)
-        except OSError as exc:
-            self.error = self.error or exc
-            raise
-
-    def flush(self) -> None:
-        self.f.flush()
-
-
-def _with_defaults(config: dict, defaults: dict) -> dict:
-    """config with the fields it lacks taken from defaults, nested dicts (the model) too."""
-    out = {k: v for k, v in defaults.items() if k not in config}
-    for k, v in config.items():
-        out[k] = (
-            _with_defaults(v, defaults[k])
-            if isinstance(v, dict) and isinstance(defaults.get(k), dict)
-            else v
-        )
-    return out
-
-
-def _defining(config: dict) -> dict:
-    """The fields of a TrainConfig that define a run (what a resume must keep): all but the
-    runtime settings, so a run can be extended (more epochs) or moved to another device, and
-    for a pretraining all but the fields only finetuning reads."""
-    skip = RUNTIME_FIELDS + (FINETUNE_ONLY_FIELDS if config.get("stage") == "pretrain" else ())
-    return {k: v for k, v in json.loads(json.dumps(config)).items() if k not in skip}
 
 
 class _Forward(nn.Module):
@@ -757,66 +397,3 @@ class _Forward(nn.Module):
 
     def forward(self, images, prev, next_, rig_from_cam):
         return self.model(images), self.model.temporal_poses(images, prev, next_, rig_from_cam)
-
-
-def load_checkpoint(path: Path) -> dict:
-    """A checkpoint written by Trainer.save; InputError naming the file when it is missing,
-    unreadable (truncated, corrupt) or not one of ours."""
-    # weights_only: torch's unpickler builds tensors and plain containers only, so a crafted
-    # .pt cannot run code (what save() writes needs nothing more: state dicts, a config dict)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise InputError(path, "", "checkpoint not found") from None
-    # torch raises RuntimeError, pickle errors, EOFError, ... for bad files
-    except Exception as exc:
-        raise InputError(
-            path, "", f"not a readable checkpoint ({type(exc).__name__}: {exc})"
-        ) from None
-    missing = [
-        k for k in ("model", "config", "epoch") if not isinstance(state, dict) or k not in state
-    ]
-    if missing:
-        raise InputError(path, missing[0], "missing: not a checkpoint written by sfm-pseudo train")
-    if not isinstance(state["model"], dict):
-        raise InputError(
-            path, "model", "not a state dict: not a checkpoint written by sfm-pseudo train"
-        )
-    bad = [
-        k
-        for k, v in state["model"].items()
-        if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())
-    ]
-    if bad:
-        raise InputError(
-            path,
-            f"model.{bad[0]}",
-            f"NaN or infinite weights in {len(bad)} tensors (a diverged run?)",
-        )
-    state["config"] = json.loads(json.dumps(state["config"]))  # tuples -> lists, as in config.json
-    return state
-
-
-def checkpoint_config(path: Path, state: dict | None = None) -> TrainConfig:
-    """The TrainConfig a checkpoint was trained with (InputError naming the file)."""
-    state = state if state is not None else load_checkpoint(path)
-    try:
-        return TrainConfig.from_dict(state["config"])
-    except ValueError as exc:
-        raise InputError(path, "config", str(exc)) from None
-
-
-def model_from_checkpoint(path: Path) -> SurroundDepthModel:
-    state = load_checkpoint(path)
-    model = SurroundDepthModel(checkpoint_config(path, state).model)
-    _load_weights(model, state, path)
-    return model.eval()
-
-
-def _load_weights(model: nn.Module, state: dict, path: Path) -> None:
-    try:
-        model.load_state_dict(state["model"])
-    except (RuntimeError, TypeError, AttributeError) as exc:
-        raise InputError(
-            path, "model", f"weights do not fit this network ({str(exc).splitlines()[0]})"
-        ) from None

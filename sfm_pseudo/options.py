@@ -10,9 +10,11 @@ and a Python caller meet the same rules.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import re
+import sys
 from typing import Any, Mapping
 
 import click
@@ -67,6 +69,9 @@ class ImageSize(click.ParamType):
 
 # nan and inf parse, to be refused as not finite (a clearer message than "not a number")
 NUMBER = re.compile(r"[+-]?((\d+\.?\d*|\.\d+)(e[+-]?\d+)?|nan|inf|infinity)", re.IGNORECASE)
+
+
+MIN_SCENE_SIDE = 32  # px: a synthetic image smaller than this has nothing for SIFT to find
 
 
 class LensModel(click.ParamType):
@@ -195,6 +200,18 @@ def _scalar(value: Any, kind: str, name: str) -> Any:
     return float(value) if kind == "float" else value
 
 
+def stacked(*decorators):
+    """One decorator applying `decorators` as if written one above the other (the first listed is
+    the outermost, and --help lists their options in that order)."""
+
+    def apply(fn):
+        for d in reversed(decorators):
+            fn = d(fn)
+        return fn
+
+    return apply
+
+
 def set_option(fn, *, example: str):
     """The repeatable `--set FIELD=VALUE` of a pipeline verb (applied after --preset and the
     options; docs/pipeline.md lists the fields)."""
@@ -287,6 +304,18 @@ def config_option(
     )
 
 
+def config_options(presets: Mapping[str, Any] | Any, table: Mapping[str, tuple]):
+    """The config options of a command, declared as a table: {"--flag [param]": (field, type or
+    None, help[, {more click.option keywords}])}, listed in --help in the table's order."""
+    options = []
+    for decls, (field, kind, text, *more) in table.items():
+        extra = {**(more[0] if more else {}), **({"type": kind} if kind is not None else {})}
+        options.append(
+            config_option(*decls.split(), field=field, presets=presets, help=text, **extra)
+        )
+    return stacked(*options)
+
+
 def _blame(base: Any, flags: dict[str, dict[str, Any]], exc: ValueError) -> str:
     """The error of options that the dataclass refuses together, naming the one that it refuses
     alone (--size, not --epochs, --lr, --size), or all of them when none fails alone."""
@@ -367,3 +396,29 @@ def _text(value: Any, none: str) -> str:
     if isinstance(value, float):
         return f"{value:g}"
     return str(value)
+
+
+def handles_errors(fn):
+    """InputError: one line on stderr, exit 2 (nothing was written). OSError while writing
+    results (a full disk): one line, exit 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except InputError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+        except OSError as exc:
+            where = f"{exc.filename}: " if exc.filename else ""
+            click.echo(f"error: {where}{exc.strerror or exc}", err=True)
+            sys.exit(1)
+        # Ctrl-C, or SIGTERM (_terminate): the locks are released on the way out
+        except KeyboardInterrupt:
+            click.echo(
+                "error: interrupted; what was finished is kept, and a rerun goes on from it",
+                err=True,
+            )
+            sys.exit(130)
+
+    return wrapper

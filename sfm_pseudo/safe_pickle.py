@@ -2,9 +2,9 @@
 
 A pickle names the callables that rebuild its objects (`find_class`); the standard unpickler
 imports and calls whatever it names, `os.system` included. The readers here admit a fixed set
-of (module, name) pairs and refuse anything else before it is called. Checkpoints are read by
-torch's own weights-only unpickler (`depth_train.train.load_checkpoint`); this module serves the
-pickles datasets ship: DDAD's mask-set index (plain containers) and PandaSet's LiDAR
+of (module, name) pairs and refuse anything else before it is called. Checkpoints are read
+by torch's own weights-only unpickler (`depth_train.checkpoints.load_checkpoint`); this module
+serves the pickles datasets ship: DDAD's mask-set index (plain containers) and PandaSet's LiDAR
 DataFrames (the classes pandas itself pickles a frame of float columns with).
 """
 

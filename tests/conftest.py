@@ -31,7 +31,8 @@ def pretrain(scene: Path, pseudo: Path, run: Path, **fields) -> list:
     """Pretrain small_model() on a scene's pseudo depths with the track loss (weight 10), lr 4e-4
     decayed x0.1 after 50 steps, and `fields` of TrainConfig: the loss history (checkpoints in
     run)."""
-    from depth_train.train import TrainConfig, Trainer
+    from depth_train.config import TrainConfig
+    from depth_train.train import Trainer
 
     cfg = TrainConfig(
         stage="pretrain", lr=4e-4, lr_step=50, model=small_model(), track_weight=10.0, **fields

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from depth_train.train import TrainConfig, Trainer
+from depth_train.config import TrainConfig
+from depth_train.train import Trainer
 from sfm_pseudo.errors import InputError
 from sfm_pseudo.synthetic import make_synthetic
 

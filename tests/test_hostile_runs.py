@@ -166,7 +166,7 @@ def test_a_full_disk_during_a_checkpoint_write_says_so(tmp_path, monkeypatch):
     """torch said `RuntimeError: [enforce fail at inline_container.cc:672] unexpected pos`."""
     import builtins
 
-    from depth_train import train
+    from depth_train import checkpoints as train
 
     real_open = builtins.open
     monkeypatch.setattr(

@@ -33,7 +33,7 @@ class _Payload:
 
 def test_a_crafted_checkpoint_does_not_run_its_code(tmp_path):
     """predict, evaluate and train --init load checkpoints through load_checkpoint."""
-    from depth_train.train import load_checkpoint
+    from depth_train.checkpoints import load_checkpoint
 
     pwned = tmp_path / "pwned"
     ckpt = tmp_path / "evil.pt"

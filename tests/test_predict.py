@@ -15,8 +15,8 @@ from test_hostile import _refused
 
 from cli import main
 from conftest import small_model
+from depth_train.checkpoints import model_from_checkpoint
 from depth_train.evaluate import predict
-from depth_train.train import model_from_checkpoint
 from sfm_pseudo.manifest import load_manifest
 
 

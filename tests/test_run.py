@@ -15,6 +15,7 @@ from click.testing import CliRunner
 
 import cli
 from conftest import REPO, small_tmpfs
+from depth_train import commands
 from depth_train.config import TrainConfig
 from sfm_pseudo import __version__
 from sfm_pseudo.cache import MATCHES_FORMAT, matches_path, open_cache
@@ -153,7 +154,7 @@ def test_every_field_is_reachable_with_set(command, bases, prefix, tmp_path):
     [
         (cli.extract_matches_cmd, cli.EXTRACT),
         (cli.triangulate_cmd, cli.TRIANGULATE),
-        (cli.train_cmd, cli.TRAIN),
+        (commands.train_cmd, commands.TRAIN),
     ],
 )
 def test_help_shows_the_dataclass_defaults_of_every_preset(command, presets):

@@ -13,8 +13,10 @@ from click.testing import CliRunner
 
 from cli import main
 from conftest import pretrain, small_model
+from depth_train.checkpoints import load_checkpoint, model_from_checkpoint
+from depth_train.config import TrainConfig
 from depth_train.evaluate import depth_metrics
-from depth_train.train import TrainConfig, Trainer, load_checkpoint, model_from_checkpoint
+from depth_train.train import Trainer
 from sfm_pseudo.errors import InputError
 
 SMALL = small_model()

@@ -11,8 +11,10 @@ import pytest
 import torch
 
 from conftest import pretrain, small_model
+from depth_train.checkpoints import model_from_checkpoint
+from depth_train.config import TrainConfig
 from depth_train.evaluate import evaluate
-from depth_train.train import TrainConfig, Trainer, model_from_checkpoint
+from depth_train.train import Trainer
 
 pytestmark = pytest.mark.slow
 

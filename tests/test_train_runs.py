@@ -12,7 +12,9 @@ from click.testing import CliRunner
 
 from cli import main
 from conftest import small_model
-from depth_train.train import TrainConfig, Trainer, load_checkpoint
+from depth_train.checkpoints import load_checkpoint
+from depth_train.config import TrainConfig
+from depth_train.train import Trainer
 from sfm_pseudo.atomic import new_temporary
 from sfm_pseudo.errors import InputError
 
@@ -287,11 +289,12 @@ def test_a_run_config_is_the_preset_then_the_file_then_set_then_the_options(tmp_
     import click
 
     import cli
+    from depth_train import commands
     from depth_train.config import PRESETS, TrainConfig
 
-    assert cli.TRAIN is PRESETS and PRESETS["recipe"] == TrainConfig()
+    assert commands.TRAIN is PRESETS and PRESETS["recipe"] == TrainConfig()
     (tmp_path / "cfg.json").write_text(json.dumps({"lr": 2e-4, "model": {"cvt_depth": 2}}))
-    cfg = cli.compose_train_config(
+    cfg = commands.compose_train_config(
         preset="metric",
         config_file=tmp_path / "cfg.json",
         sets=("model.encoder_depth=18", "model.pose_encoder_depth=18", "lr=3e-4", "device=cuda:1"),
@@ -311,7 +314,7 @@ def test_a_run_config_is_the_preset_then_the_file_then_set_then_the_options(tmp_
 
     # the train options on a command that only configures
     @cli.main.command("probe-config", hidden=True)
-    @cli._train_options
+    @commands._train_options
     @click.pass_context
     def probe(ctx, **_):
         seen["cfg"] = cli.configure(ctx, {"cfg": cfg})["cfg"]

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from depth_train.checkpoints import model_from_checkpoint
 from depth_train.data import DataConfig, SurroundDataset
 from depth_train.evaluate import evaluate, predict
 from depth_train.losses import translation_ratio
-from depth_train.train import model_from_checkpoint
 from sfm_pseudo.config import RegionConfig
 from sfm_pseudo.extract_matches import scene_regions
 from sfm_pseudo.gt import gt_depth_image
