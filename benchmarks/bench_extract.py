@@ -24,7 +24,7 @@ from pathlib import Path
 from common import MARKDOWN_HELP, REPO, tee_markdown
 from sfm_pseudo.config import ExtractConfig, MatchConfig, SiftConfig
 from sfm_pseudo.extract_matches import extract_matches
-from sfm_pseudo.manifest import expand_root
+from sfm_pseudo.manifest_doc import expand_root
 from sfm_pseudo.parallel import run_scenes
 
 

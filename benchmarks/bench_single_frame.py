@@ -41,6 +41,7 @@ from sfm_pseudo.config import CalibrateConfig, EvalConfig
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.robust import robust_spread
 from sfm_pseudo.synthetic import Miscalibration, make_synthetic, read_truth
 from sfm_pseudo.tracks import (
     SPATIAL,
@@ -48,7 +49,6 @@ from sfm_pseudo.tracks import (
     epipolar_residuals,
     load_graph,
     matches_config,
-    robust_spread,
     rotate_cameras,
 )
 from sfm_pseudo.triangulate import triangulate

@@ -289,7 +289,7 @@ class TrainConfig:
     def from_file(cls, path: Path, base: "TrainConfig | None" = None) -> "TrainConfig":
         """From a JSON file of TrainConfig fields (`--config`), over `base` (default: the
         defaults); InputError naming the file and the field."""
-        from sfm_pseudo.manifest import DuplicateKey, unique_keys
+        from sfm_pseudo.manifest_doc import DuplicateKey, unique_keys
 
         try:
             doc = json.loads(Path(path).read_text(), object_pairs_hook=unique_keys)

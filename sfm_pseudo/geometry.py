@@ -301,3 +301,14 @@ def depth_sigma(
             var_i += ((ends[0][0] - ends[1][0]) / (2 * step)) ** 2
             var_j += ((ends[0][1] - ends[1][1]) / (2 * step)) ** 2
     return pixel_sigma * np.sqrt(var_i), pixel_sigma * np.sqrt(var_j)
+
+
+def regularised(A: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) normal matrices nudged by 1e-12 of their trace: parallel rays (rank 2) give a
+    finite, far point that the angle test removes, instead of a singular solve."""
+    return A + (1e-12 * np.trace(A, axis1=1, axis2=2) + 1e-30)[:, None, None] * np.eye(3)
+
+
+def solve_normal(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched solve of (T, 3, 3) x = (T, 3)."""
+    return np.linalg.solve(regularised(A), b[:, :, None])[:, :, 0]

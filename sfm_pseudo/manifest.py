@@ -15,8 +15,6 @@ import functools
 import hashlib
 import json
 import math
-import os
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,13 +22,21 @@ from typing import Any
 import numpy as np
 
 from . import geometry as geo
-from .cache import temporal_gap
 from .camera_models import MODELS, Lens, check_lens
 from .errors import InputError, ManifestError
 from .gt import check_depth_file
 from .images import image_size, mask_problem
+from .manifest_doc import (
+    FORMAT,
+    DuplicateKey,
+    as_tuple,
+    expand_root,
+    name_problem,
+    scene_name_problem,
+    type_name,
+    unique_keys,
+)
 
-FORMAT = "sfm-pseudo/manifest@1"
 LIDAR_FORMATS = ("dgp-npz", "nuscenes-bin", "npy")
 # COLMAP's model names (camera_models.MODELS); PINHOLE is a null distortion
 DISTORTION_MODELS = tuple(name for name in MODELS if name != "PINHOLE")
@@ -162,20 +168,6 @@ def load_manifest(
     return manifest
 
 
-class DuplicateKey(ValueError):
-    """A key twice in one JSON object (json keeps only the last: a field would silently go)."""
-
-
-def unique_keys(pairs: list[tuple[str, Any]]) -> dict:
-    """json's object_pairs_hook that refuses a key met twice in one object (DuplicateKey)."""
-    out = {}
-    for key, value in pairs:
-        if key in out:
-            raise DuplicateKey(key)
-        out[key] = value
-    return out
-
-
 def check_camera(file: str | Path, name: str, doc: dict) -> None:
     """ManifestError naming `file` and the field unless `doc` is a camera the loader takes (a
     writer's check before it writes a manifest: its files need not exist yet)."""
@@ -215,10 +207,10 @@ class _Reader:
             if nullable or not required:
                 return None
             self.fail(here, "must not be null")
-        if isinstance(value, bool) and bool not in _as_tuple(types):
-            self.fail(here, f"expected {_type_name(types)}, got a boolean")
+        if isinstance(value, bool) and bool not in as_tuple(types):
+            self.fail(here, f"expected {type_name(types)}, got a boolean")
         if not isinstance(value, types):
-            self.fail(here, f"expected {_type_name(types)}, got {type(value).__name__}")
+            self.fail(here, f"expected {type_name(types)}, got {type(value).__name__}")
         if isinstance(value, float) and not math.isfinite(value):
             self.fail(here, "not a finite number")
         return value
@@ -495,142 +487,4 @@ class _Reader:
             )
 
 
-def manifest_warnings(m: Manifest) -> list[str]:
-    """What makes a valid manifest give nothing, for the run's report and summary: no frames,
-    or ring neighbours at one position (a pair without a baseline triangulates nothing)."""
-    warnings = [] if m.frames else ["no frames: nothing to match or triangulate"]
-    for a, b in m.pairs():
-        baseline = np.linalg.norm(
-            m.cameras[a].rig_from_cam[:3, 3] - m.cameras[b].rig_from_cam[:3, 3]
-        )
-        if baseline < MIN_BASELINE_M:
-            warnings.append(
-                f"cameras {a} and {b} are {baseline:.2g} m apart: their pair has no baseline to "
-                "triangulate from"
-            )
-    return warnings
-
-
-MIN_BASELINE_M = 1e-3
-
-
-_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
-
-
-SCENE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]{0,199}")
-# Camera names and frame ids name HDF5 groups (OUT/<scene>/*.h5: "<frame>/<camera>",
-# "<frame>/pairs/<k>", "<frame>/temporal/<camera>", "<frame>/temporal2/<camera>"): one plain name
-# each, and no camera named as the groups beside it.
-PLAIN_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:+-]{0,199}")
-RESERVED_CAMERAS = ("pairs", "temporal", "cross")
 MIN_FOV_DEG, MAX_FOV_DEG = 0.01, 179.0  # a focal length outside this field of view is no camera
-
-
-def name_problem(name: str, what: str) -> str | None:
-    """Why `name` cannot be a camera name or frame id (`what`), or None."""
-    if not PLAIN_NAME.fullmatch(name):
-        return (
-            f"{what} '{name}' is not a plain name (letters, digits, '_', '.', ':', '+', '-'; not "
-            "starting "
-            "with '.', ':' or '-'; 1-200 characters): it names a group in the caches"
-        )
-    if what == "camera name" and (name in RESERVED_CAMERAS or temporal_gap(name)):
-        return (
-            f"camera name '{name}' is reserved (the caches hold a group of that name beside the "
-            "cameras)"
-        )
-    return None
-
-
-def scene_name_problem(name: str) -> str | None:
-    """Why `name` cannot be a scene name, or None. The scene names its output folder
-    (OUT/<scene>/), so it must be one plain folder name: letters, digits, '_', '.', '+', '-',
-    not starting with '.' or '-', at most 200 characters (no '/', '..', '' or absolute paths)."""
-    if not SCENE_NAME.fullmatch(name):
-        return (
-            f"'{name}' is not a plain folder name (letters, digits, '_', '.', '+', '-'; not "
-            "starting "
-            "with '.' or '-'; 1-200 characters): it names the scene's output folder"
-        )
-    if name.endswith("_report.json"):
-        return f"'{name}' is the name of a stage's report in the output folder"
-    return None
-
-
-def expand_root(root: str, fail=None) -> str:
-    """Expand ${NAME} and ${NAME:-default} in image_root from the environment.
-
-    This lets a shipped manifest point at a dataset wherever a user keeps it, e.g.
-    "${SFM_PSEUDO_REALDATA:-../../../shared/realdata}/ddad_dgp_testscene/scene_02"; a relative
-    result is relative to the manifest file, like any image_root.
-    """
-
-    def sub(match):
-        value = os.environ.get(match.group(1))
-        if value is None:
-            if match.group(2) is None:
-                if fail is not None:
-                    fail("image_root", f"environment variable {match.group(1)} is not set")
-                raise KeyError(match.group(1))
-            value = match.group(2)
-        return value
-
-    return _VAR.sub(sub, root)
-
-
-def _as_tuple(types) -> tuple:
-    return types if isinstance(types, tuple) else (types,)
-
-
-def _type_name(types) -> str:
-    names = {
-        dict: "an object",
-        list: "a list",
-        str: "a string",
-        int: "an integer",
-        float: "a number",
-        bool: "a boolean",
-    }
-    return " or ".join(names.get(t, t.__name__) for t in _as_tuple(types))
-
-
-# --------------------------------------------------------------------------------------
-# Writing
-# --------------------------------------------------------------------------------------
-
-
-def manifest_dict(
-    *,
-    dataset: str,
-    scene: str,
-    cameras: dict[str, dict],
-    ring: list[str],
-    frames: list[dict],
-    image_root: str = ".",
-    ring_closed: bool | None = None,
-) -> dict:
-    """Assemble a manifest document (numpy arrays become nested lists)."""
-    doc = {
-        "format": FORMAT,
-        "dataset": dataset,
-        "scene": scene,
-        "image_root": image_root,
-        "cameras": cameras,
-        "ring": list(ring),
-        "frames": frames,
-    }
-    if ring_closed is not None:
-        doc["ring_closed"] = ring_closed
-    return _jsonable(doc)
-
-
-def _jsonable(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    return x

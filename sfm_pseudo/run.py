@@ -20,7 +20,8 @@ from typing import Any, Callable
 from .atomic import remove_temporaries
 from .errors import InputError, ManifestError
 from .lock import output_lock
-from .manifest import Manifest, load_manifest, manifest_warnings
+from .manifest import Manifest, load_manifest
+from .manifest_doc import manifest_warnings
 from .parallel import (
     SceneResult,
     Unit,

@@ -35,7 +35,8 @@ from .camera_models import FISHEYE, Lens
 from .errors import InputError
 from .geometry import rotation_matrices
 from .lock import output_lock
-from .manifest import check_camera, manifest_dict
+from .manifest import check_camera
+from .manifest_doc import manifest_dict
 from .owned import check_replaceable, record
 
 # ---------------------------------------------------------------------------------------

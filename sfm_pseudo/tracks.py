@@ -12,17 +12,16 @@ Everything is vectorised over nodes, edges and tracks; world poses are (I, 4, 4)
 
 from __future__ import annotations
 
-import functools
 import itertools
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import h5py
 import numpy as np
 
 from .cache import cross_key, pair_key, temporal_gap, temporal_key
 from .errors import CacheError
-from .geometry import relative_pose, skew
+from .geometry import regularised, relative_pose, skew, solve_normal
 from .manifest import Manifest
 
 SPATIAL, TEMPORAL, CROSS = 0, 1, 2
@@ -107,14 +106,24 @@ def load_graph(
         ) from None
 
 
-def _load_graph(
-    mf: h5py.File, m: Manifest, *, use_world_poses: bool = True, motion: bool = True
-) -> SceneGraph:
-    ring_index = {name: i for i, name in enumerate(m.ring)}
-    frame_ids = [fr.id for fr in m.frames]
-    frames, cams, Ks, poses, offsets, counts, uvs, local = [], [], [], [], {}, {}, [], {}
-    raws = []
-    n = 0
+@dataclass
+class _Images:
+    """The keypoints of every image of a matches.h5: per image its frame, camera, K, pose, uv;
+    per (frame, camera) its first node, keypoint count and each keypoint's node (local)."""
+
+    frames: list = field(default_factory=list)
+    cams: list = field(default_factory=list)
+    Ks: list = field(default_factory=list)
+    poses: list = field(default_factory=list)
+    uvs: list = field(default_factory=list)
+    raws: list = field(default_factory=list)
+    offsets: dict = field(default_factory=dict)
+    counts: dict = field(default_factory=dict)
+    local: dict = field(default_factory=dict)
+
+
+def _read_images(mf: h5py.File, m: Manifest, use_world_poses: bool) -> _Images:
+    im, n = _Images(), 0  # n: the nodes so far
     for t, fr in enumerate(m.frames):
         for name in m.ring:
             key = f"{fr.id}/{name}/keypoints"
@@ -125,64 +134,69 @@ def _load_graph(
                 pose = fr.world_from_camera(cam)
             else:  # the static rig, placed by the frame's rig pose when there is one
                 pose = None if fr.world_from_rig is None else fr.world_from_rig @ cam.rig_from_cam
-            pose = cam.rig_from_cam if pose is None else pose
             uv = mf[key][()].astype(np.float64)
             # A keypoint location is one node: SIFT gives a blob two orientations at the same
             # spot, and two nodes there would split its track or make it a contradiction.
-            uv, local[(t, name)] = np.unique(uv, axis=0, return_inverse=True)
-            raws.append(uv)
-            uv = cam.lens.to_ideal(uv)
-            counts[(t, name)] = len(local[(t, name)])
-            offsets[(t, name)] = n
+            uv, im.local[(t, name)] = np.unique(uv, axis=0, return_inverse=True)
+            im.raws.append(uv)
+            im.counts[(t, name)] = len(im.local[(t, name)])
+            im.offsets[(t, name)] = n
             n += len(uv)
-            frames.append(t)
-            cams.append(ring_index[name])
-            Ks.append(cam.K)
-            poses.append(pose)
-            uvs.append(uv)
-    image = (
-        np.concatenate([np.full(len(u), i) for i, u in enumerate(uvs)])
-        if uvs
-        else np.zeros(0, np.int64)
-    )
+            im.frames.append(t)
+            im.cams.append(m.ring.index(name))
+            im.Ks.append(cam.K)
+            im.poses.append(cam.rig_from_cam if pose is None else pose)
+            im.uvs.append(cam.lens.to_ideal(uv))
+    return im
+
+
+def _read_edges(mf: h5py.File, m: Manifest, im: _Images, motion: bool) -> tuple[list, list, list]:
+    """The match groups of every frame as (edges, kinds, groups) parts: the ring pairs, each
+    camera over time, and (motion) the pairs across time."""
+    frame_ids = [fr.id for fr in m.frames]
     edges, kind, group = [], [], []
 
-    def add(idx: np.ndarray, a: tuple, b: tuple, edge_kind: int, edge_group: int) -> None:
-        """Matches idx (M, 2) between images a and b ((frame, camera) keys) as edges."""
-        edges.append(
-            np.stack([local[a][idx[:, 0]] + offsets[a], local[b][idx[:, 1]] + offsets[b]], 1)
-        )
+    def add(key: str, a: tuple, b: tuple, edge_kind: int, edge_group: int, keep=None) -> None:
+        """The matches of group `key` between images a and b ((frame, camera) keys) as edges."""
+        if a not in im.offsets or b not in im.offsets:
+            return
+        idx = _indices(mf, key, im.counts[a], im.counts[b])
+        idx = idx if keep is None else idx[keep]
+        ends = [im.local[a][idx[:, 0]] + im.offsets[a], im.local[b][idx[:, 1]] + im.offsets[b]]
+        edges.append(np.stack(ends, 1))
         kind.append(np.full(len(idx), edge_kind))
         group.append(np.full(len(idx), edge_group))
 
     for t, fid in enumerate(frame_ids):
         for k, (src, dst) in enumerate(m.pairs()):
-            key = pair_key(fid, k)
-            if key in mf and (t, src) in offsets and (t, dst) in offsets:
-                idx = _indices(mf, key, counts[(t, src)], counts[(t, dst)])
-                add(idx, (t, src), (t, dst), SPATIAL, k)
+            if (key := pair_key(fid, k)) in mf:
+                add(key, (t, src), (t, dst), SPATIAL, k)
         gaps = sorted(g for g in map(temporal_gap, mf[fid]) if g) if fid in mf else []
         for gap, name in itertools.product(gaps, m.ring):
-            key = temporal_key(fid, name, gap)
-            if key not in mf:
+            if (key := temporal_key(fid, name, gap)) not in mf:
                 continue
             t1 = frame_ids.index(str(mf[key].attrs["next"]))
-            if (t, name) not in offsets or (t1, name) not in offsets:
-                continue
-            idx = _indices(mf, key, counts[(t, name)], counts[(t1, name)])
-            if not motion and "tracked" in mf[key]:
-                idx = idx[mf[key]["tracked"][()].astype(bool)]
-            add(idx, (t, name), (t1, name), TEMPORAL, ring_index[name])
-        for k in range(len(m.pairs()) if motion else 0):
-            for flip in (False, True):
-                key = cross_key(fid, k, flip)
-                if key not in mf:
-                    continue
+            tracked = not motion and "tracked" in mf[key]
+            keep = mf[key]["tracked"][()].astype(bool) if tracked else None
+            add(key, (t, name), (t1, name), TEMPORAL, m.ring.index(name), keep)
+        for k, flip in itertools.product(range(len(m.pairs()) if motion else 0), (False, True)):
+            if (key := cross_key(fid, k, flip)) in mf:
                 x, y = str(mf[key].attrs["src"]), str(mf[key].attrs["dst"])
                 t1 = frame_ids.index(str(mf[key].attrs["next"]))
-                if (t, x) in offsets and (t1, y) in offsets:
-                    idx = _indices(mf, key, counts[(t, x)], counts[(t1, y)])
-                    add(idx, (t, x), (t1, y), CROSS, 2 * k + flip)
+                add(key, (t, x), (t1, y), CROSS, 2 * k + flip)
+    return edges, kind, group
+
+
+def _load_graph(
+    mf: h5py.File, m: Manifest, *, use_world_poses: bool = True, motion: bool = True
+) -> SceneGraph:
+    im = _read_images(mf, m, use_world_poses)
+    image = (
+        np.concatenate([np.full(len(u), i) for i, u in enumerate(im.uvs)])
+        if im.uvs
+        else np.zeros(0, np.int64)
+    )
+    edges, kind, group = _read_edges(mf, m, im, motion)
     cat = lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt)
     edges, kind, group = (
         cat(edges, (0, 2), np.int64),
@@ -194,20 +208,20 @@ def _load_graph(
     first = np.sort(first)
     edges, kind, group = edges[first], kind[first], group[first]
     return SceneGraph(
-        frame=np.asarray(frames, np.int64),
-        camera=np.asarray(cams, np.int64),
-        K=np.asarray(Ks, np.float64).reshape(-1, 3, 3),
-        world_from_cam=np.asarray(poses, np.float64).reshape(-1, 4, 4),
+        frame=np.asarray(im.frames, np.int64),
+        camera=np.asarray(im.cams, np.int64),
+        K=np.asarray(im.Ks, np.float64).reshape(-1, 3, 3),
+        world_from_cam=np.asarray(im.poses, np.float64).reshape(-1, 4, 4),
         image=image.astype(np.int64),
-        uv=cat(uvs, (0, 2), np.float64),
+        uv=cat(im.uvs, (0, 2), np.float64),
         edges=edges,
         kind=kind,
         group=group,
-        frame_ids=tuple(frame_ids),
+        frame_ids=tuple(fr.id for fr in m.frames),
         ring=tuple(m.ring),
         uv_raw=None
         if all(m.cameras[n].lens.is_pinhole for n in m.ring)
-        else cat(raws, (0, 2), np.float64),
+        else cat(im.raws, (0, 2), np.float64),
     )
 
 
@@ -455,7 +469,7 @@ def triangulate_tracks(
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = np.einsum("oij,oj->oi", g.K[img], Xc / Xc[:, 2:3])[:, :2]
     residual = proj - g.uv[node]
-    cov = np.linalg.inv(_regularised(A))
+    cov = np.linalg.inv(regularised(A))
     axis = R[:, :, 2]
     sigma = pixel_sigma * np.sqrt(np.maximum(np.einsum("oi,oij,oj->o", axis, cov[track], axis), 0))
     u = X[track] - c
@@ -484,46 +498,3 @@ def cameras_per_track(track: np.ndarray, camera: np.ndarray, T: int) -> np.ndarr
     tracks."""
     pairs = np.unique(np.stack([track, camera], 1), axis=0)
     return np.bincount(pairs[:, 0], minlength=T)
-
-
-def robust_spread(d: np.ndarray, *, sigmas: float = 3.0, iterations: int = 8) -> float:
-    """Scale of the inliers among non-negative residuals d (px): the sigma of a half-normal
-    fitted to the values below `sigmas` times the current estimate, iterated from the median.
-
-    Outliers spread over the whole band inflate a plain median; trimming converges to the
-    inliers' spread when they are the majority near zero. NaN when d is empty."""
-    d = np.asarray(d, np.float64)
-    d = d[np.isfinite(d)]
-    if len(d) == 0:
-        return float("nan")
-    s = np.median(d) / 0.6745
-    for _ in range(iterations):
-        inside = d[d <= sigmas * s]
-        if len(inside) < 5:
-            break
-        # The median of a half-normal truncated at k sigma, over sigma (0.6745 untruncated).
-        s_new = np.median(inside) / _truncated_median_factor(sigmas)
-        if abs(s_new - s) < 1e-6 * max(s, 1e-12):
-            break
-        s = s_new
-    return float(max(s, 1e-9))
-
-
-@functools.lru_cache(maxsize=None)
-def _truncated_median_factor(k: float) -> float:
-    from scipy.special import ndtr, ndtri  # scipy.stats' norm costs 20 ms a call
-
-    # |x| with x ~ N(0, 1) truncated to |x| <= k: its median m solves 2 Phi(m) - 1 = (2 Phi(k) - 1)
-    # / 2.
-    return float(ndtri(0.5 + (2 * ndtr(k) - 1) / 4))
-
-
-def _regularised(A: np.ndarray) -> np.ndarray:
-    """(T, 3, 3) normal matrices nudged by 1e-12 of their trace: parallel rays (rank 2) give a
-    finite, far point that the angle test removes, instead of a singular solve."""
-    return A + (1e-12 * np.trace(A, axis1=1, axis2=2) + 1e-30)[:, None, None] * np.eye(3)
-
-
-def solve_normal(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched solve of (T, 3, 3) x = (T, 3)."""
-    return np.linalg.solve(_regularised(A), b[:, :, None])[:, :, 0]

@@ -60,6 +60,7 @@ from .calibration.file import load_calibration
 from .config import CalibrateConfig, TriangulateConfig
 from .errors import CacheError
 from .manifest import Manifest, load_manifest
+from .robust import robust_spread
 from .tracks import (
     CROSS,
     SPATIAL,
@@ -71,7 +72,6 @@ from .tracks import (
     load_graph,
     matches_config,
     rig_seen_tracks,
-    robust_spread,
     rotate_cameras,
     triangulate_tracks,
 )

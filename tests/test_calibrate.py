@@ -7,12 +7,12 @@ import pytest
 
 from sfm_pseudo.calibrate import solve
 from sfm_pseudo.config import CalibrateConfig
+from sfm_pseudo.robust import robust_spread
 from sfm_pseudo.testing import aligned_errors_deg, depth_errors, rig_scene
 from sfm_pseudo.tracks import (
     SPATIAL,
     SceneGraph,
     connected_tracks,
-    robust_spread,
     triangulate_tracks,
 )
 

@@ -155,7 +155,7 @@ def test_convert_replaces_only_its_own_unedited_manifests(tmp_path):
     adapter writes through)."""
     from sfm_pseudo.adapters.common import write_manifests
     from sfm_pseudo.errors import InputError
-    from sfm_pseudo.manifest import manifest_dict
+    from sfm_pseudo.manifest_doc import manifest_dict
 
     out = tmp_path / "manifests"
     cam = {

@@ -297,7 +297,7 @@ def test_the_schema_names_the_lens_models_the_loader_takes():
 def test_camera_names_of_the_cache_groups_are_reserved():
     """A camera named as a frame-level group of matches.h5 (temporal<g> for each gap of
     temporal_window) would share its path: refused, and only those."""
-    from sfm_pseudo.manifest import name_problem
+    from sfm_pseudo.manifest_doc import name_problem
 
     for name in ("pairs", "temporal", "cross", "temporal2", "temporal12"):
         assert "reserved" in name_problem(name, "camera name"), name

@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from ..atomic import json_text, write_json
 from ..errors import InputError, ManifestError
-from ..manifest import load_manifest, scene_name_problem
+from ..manifest import load_manifest
+from ..manifest_doc import scene_name_problem
 from ..owned import check_replaceable, record
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from .. import safe_pickle
 from ..errors import InputError
 from ..images import mask_problem
-from ..manifest import manifest_dict
+from ..manifest_doc import manifest_dict
 from .common import (
     at,
     guarded,

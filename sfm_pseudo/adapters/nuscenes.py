@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..manifest import manifest_dict
+from ..manifest_doc import manifest_dict
 from .common import guarded, image_root_for, pose_matrix, positive_int, write_manifests
 
 RING = [

@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 from .. import safe_pickle
 from ..atomic import atomic_path
 from ..errors import InputError
-from ..manifest import manifest_dict
+from ..manifest_doc import manifest_dict
 from ..owned import check_replaceable, record
 from .common import at, guarded, image_root_for, pose_matrix, write_manifests
 

@@ -20,13 +20,13 @@ import numpy as np
 from ..cache import MATCHES_FORMAT, calibration_path, matches_path, open_cache
 from ..errors import CacheError
 from ..manifest import Manifest
+from ..robust import robust_spread
 from ..tracks import (
     SPATIAL,
     SceneGraph,
     _fundamental,
     load_graph,
     matches_config,
-    robust_spread,
     rotate_cameras,
 )
 from .evidence import edge_depths

@@ -14,13 +14,12 @@ import numpy as np
 
 from ..config import CalibrateConfig
 from ..errors import InputError
-from ..geometry import rotation_matrices
+from ..geometry import rotation_matrices, solve_normal
 from ..manifest import Manifest
+from ..robust import robust_spread
 from ..tracks import (
     SampsonResiduals,
     SceneGraph,
-    robust_spread,
-    solve_normal,
     triangulate_tracks,
 )
 from .evidence import (

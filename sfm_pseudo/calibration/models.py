@@ -157,7 +157,7 @@ def compare_models(
 
 
 def _spread(r: np.ndarray) -> float:
-    from ..tracks import robust_spread
+    from ..robust import robust_spread
 
     return robust_spread(np.abs(r))
 

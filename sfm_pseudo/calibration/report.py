@@ -11,12 +11,12 @@ import numpy as np
 from ..config import CalibrateConfig
 from ..geometry import rotation_matrices
 from ..manifest import Manifest
+from ..robust import robust_spread
 from ..tracks import (
     SPATIAL,
     TEMPORAL,
     SceneGraph,
     epipolar_residuals,
-    robust_spread,
     rotate_cameras,
 )
 from .evidence import (

@@ -18,12 +18,12 @@ import numpy as np
 
 from ..config import CalibrateConfig
 from ..manifest import Manifest
+from ..robust import robust_spread
 from ..tracks import (
     SPATIAL,
     SampsonResiduals,
     SceneGraph,
     connected_tracks,
-    robust_spread,
     triangulate_tracks,
 )
 from .evidence import (
