@@ -15,14 +15,8 @@ import time
 from pathlib import Path
 
 from common import MARKDOWN_HELP, tee_markdown
-from sfm_pseudo.synthetic import (
-    SURROUND,
-    intrinsics,
-    make_world,
-    render,
-    rig_from_cam,
-    world_from_rig,
-)
+from sfm_pseudo.street import make_world, render
+from sfm_pseudo.synthetic import SURROUND, intrinsics, rig_from_cam, world_from_rig
 
 
 def time_sample(width: int, height: int, repeat: int) -> tuple[float, float]:

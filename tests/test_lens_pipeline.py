@@ -166,7 +166,8 @@ def views(scored, tmp_path_factory):
 def test_undistorted_views_are_the_pinholes_a_renderer_draws_there(views):
     """Each view's ground truth (remapped from the lens) is what a pinhole render at the view's
     K and the camera's pose draws: the same rays, the same z."""
-    from sfm_pseudo.synthetic import SURROUND, make_world, render, rig_from_cam, world_from_rig
+    from sfm_pseudo.street import make_world, render
+    from sfm_pseudo.synthetic import SURROUND, rig_from_cam, world_from_rig
 
     lens_m, view_m, _ = views
     spec = SURROUND[1]

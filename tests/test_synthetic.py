@@ -9,14 +9,8 @@ from sfm_pseudo import geometry as geo
 from sfm_pseudo.gt import true_correspondences
 from sfm_pseudo.images import read_image
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.synthetic import (
-    SURROUND,
-    intrinsics,
-    make_world,
-    render,
-    rig_from_cam,
-    world_from_rig,
-)
+from sfm_pseudo.street import make_world, render
+from sfm_pseudo.synthetic import SURROUND, intrinsics, rig_from_cam, world_from_rig
 
 
 def test_render_is_deterministic_and_seeded():
@@ -103,7 +97,8 @@ def _through_lens(model: str, coeffs, hfov: float = 82.0, size=(320, 192), zoom:
     """One camera of the surround rig rendered through a lens and as a pinhole of the same hfov,
     at the same pose (zoom x the size): (lens, rgb, depth, pinhole K, rgb, depth)."""
     from sfm_pseudo.camera_models import FISHEYE, Lens
-    from sfm_pseudo.synthetic import CameraSpec, intrinsics, render, rig_from_cam, world_from_rig
+    from sfm_pseudo.street import render
+    from sfm_pseudo.synthetic import CameraSpec, intrinsics, rig_from_cam, world_from_rig
 
     world = make_world(3)
     spec = CameraSpec("CAM", 60.0, hfov, (0.9, 0.7, 1.55))
