@@ -89,6 +89,35 @@ def rig_scene(
     names = [s.name for s in specs]
     Ks = {s.name: intrinsics(s, *SIZE) for s in specs}
     true = {s.name: rig_from_cam(s) for s in specs}
+    stated = _stated(true, names, errors_deg, shift_m)
+    X = street_points(n_points, rng)
+    images = _observe(X, names, Ks, true, stated, frames, speed, trigger, noise_px, rng)
+    seen = images["seen"]
+    pairs = [(names[i], names[(i + 1) % C]) for i in range(C if closed else C - 1)]
+    edges, kind, group = _links(seen, frames, C, len(pairs), outliers, rng)
+    g = SceneGraph(
+        frame=np.array(images["frame"]),
+        camera=np.array(images["camera"]),
+        K=np.array(images["K"]),
+        world_from_cam=np.array(images["pose"]),
+        image=np.repeat(np.arange(len(seen)), [len(s) for s in seen]),
+        uv=np.concatenate(images["uv"]),
+        edges=edges,
+        kind=kind,
+        group=group,
+        frame_ids=tuple(f"{t:06d}" for t in range(frames)),
+        ring=tuple(names),
+    )
+    m = _manifest(names, Ks, stated, frames, speed, closed)
+    if not all(p == q for p, q in zip(m.pairs(), pairs)):
+        raise ValueError("the manifest's ring pairs are not the graph's")
+    return g, m, {"T_rig_from_cam": true, "X": X, "point_of_node": np.concatenate(seen)}
+
+
+def _stated(true: dict, names: list, errors_deg, shift_m) -> dict[str, np.ndarray]:
+    """The calibration the manifest states: each camera turned by its error (degrees, camera
+    frame) and its centre moved by its shift (m, rig frame)."""
+    C = len(names)
     errors = np.zeros((C, 3)) if errors_deg is None else np.radians(np.asarray(errors_deg, float))
     shifts = np.zeros((C, 3)) if shift_m is None else np.asarray(shift_m, float)
     stated = {}
@@ -97,8 +126,13 @@ def rig_scene(
         T[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(errors[c]).as_matrix()
         T[:3, 3] += shifts[c]
         stated[name] = T
-    X = street_points(n_points, rng)
-    img_frame, img_cam, img_K, img_pose, uvs, seen = [], [], [], [], [], []
+    return stated
+
+
+def _observe(X, names, Ks, true, stated, frames, speed, trigger, noise_px, rng) -> dict:
+    """Each image's frame, camera, K, stated pose, noisy uv of the points it sees and their
+    ids: the true rig (fired at its trigger offset) projects, the stated one is recorded."""
+    out = {"frame": [], "camera": [], "K": [], "pose": [], "uv": [], "seen": []}
     for t in range(frames):
         W = _rig_pose(t, speed)
         for c, name in enumerate(names):
@@ -106,20 +140,21 @@ def rig_scene(
             cam_from_world = np.linalg.inv(fired @ true[name])
             Xc = X @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
             uv = (Xc / Xc[:, 2:3]) @ Ks[name].T
-            vis = (
-                (Xc[:, 2] > 1.0)
-                & (uv[:, 0] >= 0)
-                & (uv[:, 0] < SIZE[0])
-                & (uv[:, 1] >= 0)
-                & (uv[:, 1] < SIZE[1])
-            )
-            ids = np.flatnonzero(vis)
-            img_frame.append(t)
-            img_cam.append(c)
-            img_K.append(Ks[name])
-            img_pose.append(W @ stated[name])
-            uvs.append(uv[ids, :2] + rng.normal(0, noise_px, (len(ids), 2)))
-            seen.append(ids)
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < SIZE[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < SIZE[1])
+            ids = np.flatnonzero((Xc[:, 2] > 1.0) & inside)
+            out["frame"].append(t)
+            out["camera"].append(c)
+            out["K"].append(Ks[name])
+            out["pose"].append(W @ stated[name])
+            out["uv"].append(uv[ids, :2] + rng.normal(0, noise_px, (len(ids), 2)))
+            out["seen"].append(ids)
+    return out
+
+
+def _links(seen: list, frames: int, C: int, n_pairs: int, outliers: float, rng):
+    """The edges (each ring pair at each frame, each camera to the next frame) between the
+    images that see a point, `outliers` of each pair's given wrong partners; (edges, kind,
+    group)."""
     offsets = np.cumsum([0] + [len(s) for s in seen])
     lookup = [dict(zip(s.tolist(), range(o, o + len(s)))) for s, o in zip(seen, offsets)]
     edges, kind, group = [], [], []
@@ -135,27 +170,16 @@ def rig_scene(
             kind.append(np.full(len(e), k))
             group.append(np.full(len(e), g))
 
-    pairs = [(names[i], names[(i + 1) % C]) for i in range(C if closed else C - 1)]
     for t in range(frames):
-        for k in range(len(pairs)):
+        for k in range(n_pairs):
             link(t * C + k, t * C + (k + 1) % C, SPATIAL, k)
         if t + 1 < frames:
             for c in range(C):
                 link(t * C + c, (t + 1) * C + c, TEMPORAL, c)
-    e = np.concatenate(edges)
-    g = SceneGraph(
-        frame=np.array(img_frame),
-        camera=np.array(img_cam),
-        K=np.array(img_K),
-        world_from_cam=np.array(img_pose),
-        image=np.repeat(np.arange(len(seen)), [len(s) for s in seen]),
-        uv=np.concatenate(uvs),
-        edges=e,
-        kind=np.concatenate(kind),
-        group=np.concatenate(group),
-        frame_ids=tuple(f"{t:06d}" for t in range(frames)),
-        ring=tuple(names),
-    )
+    return np.concatenate(edges), np.concatenate(kind), np.concatenate(group)
+
+
+def _manifest(names, Ks, stated, frames: int, speed: float, closed: bool) -> Manifest:
     cameras = {n: Camera(n, SIZE[0], SIZE[1], Ks[n], stated[n]) for n in names}
     fr = tuple(
         Frame(
@@ -165,7 +189,7 @@ def rig_scene(
         )
         for t in range(frames)
     )
-    m = Manifest(
+    return Manifest(
         file=Path("geometry.json"),
         dataset="synthetic",
         scene="geometry",
@@ -176,8 +200,6 @@ def rig_scene(
         sha256="0" * 64,
         ring_closed=closed,
     )
-    assert all(p == q for p, q in zip(m.pairs(), pairs))
-    return g, m, {"T_rig_from_cam": true, "X": X, "point_of_node": np.concatenate(seen)}
 
 
 def aligned_errors_deg(refined: dict[str, np.ndarray], true: dict[str, np.ndarray]) -> np.ndarray:

@@ -79,31 +79,13 @@ def compare_models(
 ) -> dict:
     """Fit the rig rotation and the trigger offsets to the `fit` edges and score every model,
     with the given calibration, on `check` (verify.HeldOut: spread_of(poses))."""
-    from scipy.optimize import least_squares
-
     C = rig_from_cam.shape[0]
     # a few thousand matches pin down 3 or C parameters; the check is the held-out set
     if len(fit) > MAX_EDGES:
         fit = fit[np.sort(np.random.default_rng(0).choice(len(fit), MAX_EDGES, replace=False))]
     sampson = SampsonResiduals(g, fit)
-
-    def robust(fun, x0, lim):
-        sol = least_squares(
-            fun,
-            x0,
-            loss="cauchy",
-            f_scale=loss_scale,
-            bounds=(-lim, lim),
-            x_scale=1e-3,
-            diff_step=1e-4,
-            max_nfev=40,
-            ftol=1e-6,
-            xtol=1e-6,
-        )
-        return sol.x
-
-    q = robust(
-        lambda q: sampson(rig_rotation_poses(g, rig_from_cam, q)), np.zeros(3), np.radians(5.0)
+    q = _robust_fit(
+        lambda q: sampson(rig_rotation_poses(g, rig_from_cam, q)), 3, np.radians(5.0), loss_scale
     )
     models = {
         "given calibration": (0, g.world_from_cam, {}),
@@ -121,7 +103,7 @@ def compare_models(
     motion = camera_motion(g)
     moved = float(np.median(np.linalg.norm(motion[1], axis=1)))
     if moved > SAME_PLACE * ring_baseline(g):  # a car that stands moves its cameras along nothing
-        dt = robust(lambda d: sampson(trigger_poses(g, motion, d)), np.zeros(C), 0.5)
+        dt = _robust_fit(lambda d: sampson(trigger_poses(g, motion, d)), C, 0.5, loss_scale)
         extra = {"dt_frames": dt.tolist()}
         if frame_period_s:
             extra["dt_ms"] = (1000.0 * frame_period_s * dt).tolist()
@@ -154,6 +136,25 @@ def compare_models(
             else {"trigger offsets": "not fitted: the rig does not move"}
         ),
     }
+
+
+def _robust_fit(fun, n: int, lim: float, loss_scale: float) -> np.ndarray:
+    """The n parameters, within +-lim, that minimise fun's residuals under a Cauchy loss."""
+    from scipy.optimize import least_squares
+
+    sol = least_squares(
+        fun,
+        np.zeros(n),
+        loss="cauchy",
+        f_scale=loss_scale,
+        bounds=(-lim, lim),
+        x_scale=1e-3,
+        diff_step=1e-4,
+        max_nfev=40,
+        ftol=1e-6,
+        xtol=1e-6,
+    )
+    return sol.x
 
 
 def _spread(r: np.ndarray) -> float:

@@ -301,20 +301,7 @@ def depth_neutral(
     B = basis[:, measured]
     if B.shape[1] == 0:
         return zero, out
-    xn = np.zeros(3 * C)
-    log_z0 = np.log(edge_depths(g, inl, g.world_from_cam))
-    for loss in np.repeat(cfg.loss_scales, 5):  # Gauss-Newton, Cauchy weights, coarse to fine
-        poses = corrected_poses(g, xn.reshape(C, 3))
-        r, J = res(poses), res.jacobian(poses, C)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            d = np.log(edge_depths(g, inl, poses)) - log_z0  # the depth moved so far, exactly
-        # D stays the one at the given calibration (recomputing it let the fit drift)
-        use = np.isfinite(d)
-        w = 1.0 / (1.0 + (r / loss) ** 2)
-        A = (J * w[:, None]).T @ J + mu * D[use].T @ D[use] + prior * np.eye(3 * C)
-        b = (J * w[:, None]).T @ (J @ xn - r) + mu * D[use].T @ (D[use] @ xn - d[use])
-        xn = B @ np.linalg.solve(B.T @ A @ B, B.T @ b)
-    xn = xn.reshape(C, 3)
+    xn = _penalised_fit(g, inl, res, D, B, mu=mu, prior=prior, loss_scales=cfg.loss_scales)
     judged = test if len(test) >= cfg.min_edges else inl
     moved, group = depth_change(g, judged, xn, cfg)
     # A part of the correction is no larger than the correction: a turn that grows beyond the
@@ -341,6 +328,27 @@ def depth_neutral(
         within_fit=bool(part <= 1.5 * whole + 0.05),
     )
     return xn, out
+
+
+def _penalised_fit(g, inl, res, D, B, *, mu: float, prior: float, loss_scales) -> np.ndarray:
+    """(C, 3): the Sampson fit of the `inl` matches within the columns of B, from the given
+    calibration, with mu x the squared log depth it moves (D, at the given calibration) and
+    a prior: Gauss-Newton under Cauchy weights, coarse to fine."""
+    C = B.shape[0] // 3
+    xn = np.zeros(3 * C)
+    log_z0 = np.log(edge_depths(g, inl, g.world_from_cam))
+    for loss in np.repeat(loss_scales, 5):
+        poses = corrected_poses(g, xn.reshape(C, 3))
+        r, J = res(poses), res.jacobian(poses, C)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = np.log(edge_depths(g, inl, poses)) - log_z0  # the depth moved so far, exactly
+        # D stays the one at the given calibration (recomputing it let the fit drift)
+        use = np.isfinite(d)
+        w = 1.0 / (1.0 + (r / loss) ** 2)
+        A = (J * w[:, None]).T @ J + mu * D[use].T @ D[use] + prior * np.eye(3 * C)
+        b = (J * w[:, None]).T @ (J @ xn - r) + mu * D[use].T @ (D[use] @ xn - d[use])
+        xn = B @ np.linalg.solve(B.T @ A @ B, B.T @ b)
+    return xn.reshape(C, 3)
 
 
 def depth_change(
