@@ -331,9 +331,8 @@ def summary(rows: list[dict], args) -> str:
     seeds = sorted({r["seed"] for r in rows})
     lines = [
         f"`.venv/bin/python benchmarks/bench_calibration.py --seeds {' '.join(map(str, seeds))} "
-        f"--readme README.md` (rendered {args.size} rigs, dense ground truth; points at median abs "
-        "rel, "
-        "the median over the draws):",
+        f"--readme docs/pipeline.md` (rendered {args.size} rigs, dense ground truth; points at "
+        "median abs rel, the median over the draws):",
         "",
         "| synthetic scene | draws | default | --no-calibrate | paper recipe | applied | "
         f"`--set calibration.neutral_tolerance={TOLERANT:g}` |",

@@ -186,9 +186,8 @@ def main() -> None:
 
 def summary(results: list[dict], args) -> str:
     lines = [
-        "`.venv/bin/python benchmarks/bench_calibration_real.py --readme README.md` (LiDAR ground "
-        "truth; "
-        "points at median abs rel):",
+        "`.venv/bin/python benchmarks/bench_calibration_real.py --readme docs/pipeline.md` "
+        "(LiDAR ground truth; points at median abs rel):",
         "",
         "| real scene | default | --no-calibrate | paper recipe | calibration | one rig rotation "
         "in the fit | "

@@ -19,7 +19,7 @@ scene with its whole rig turned by 0.3 degrees about each of its axes (--no-cali
 default that calibrates it).
 
     .venv/bin/python benchmarks/bench_colmap_rig.py [--seeds 1 2 3] [--markdown FILE]
-        [--readme README.md]
+        [--readme docs/pipeline.md]
 """
 
 from __future__ import annotations
@@ -601,11 +601,11 @@ def main() -> None:
 
 
 def summary(headline: list[tuple[int, dict, dict]]) -> str:
-    """The README's table: ours (default) against COLMAP's rig BA per draw, and the target of
+    """docs/pipeline.md's table: ours (default) against COLMAP's rig BA per draw, and the target of
     issue 30 (at least COLMAP's points at no higher median error), counted in 3D points and in
     observations (COLMAP's tracks are longer: it sees each point in more images)."""
     lines = [
-        "`.venv/bin/python benchmarks/bench_colmap_rig.py --readme README.md` (the rendered "
+        "`.venv/bin/python benchmarks/bench_colmap_rig.py --readme docs/pipeline.md` (the rendered "
         "4-frame ring, 0.3 deg miscalibration, dense ground truth; COLMAP: pycolmap's "
         "`triangulate_points` with the known frame poses and `ba_refine_sensor_from_rig`):",
         "",

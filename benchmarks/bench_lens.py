@@ -17,7 +17,7 @@ Rows:
   what differs most between a pinhole's edges and a fisheye's.
 
     .venv/bin/python benchmarks/bench_lens.py [--realdata ../shared/realdata]
-        [--markdown benchmarks/results/lens.md] [--readme README.md]
+        [--markdown benchmarks/results/lens.md] [--readme docs/pipeline.md]
 
 The targets: against the control, at least 95% of the points at a median abs rel within 1.1x;
 the fisheye ring's error within 1.5x of the pinhole ring's where the two resolve the same angle
@@ -356,7 +356,7 @@ def main() -> None:
         text = table(ddad, fish)
         print("\n" + text)
         if args.readme:
-            command = "`.venv/bin/python benchmarks/bench_lens.py --readme README.md`"
+            command = "`.venv/bin/python benchmarks/bench_lens.py --readme docs/pipeline.md`"
             replace_block(args.readme, "benchmarks/bench_lens.py", f"{command}:\n\n{text}")
 
 

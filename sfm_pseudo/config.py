@@ -384,6 +384,12 @@ class EvalConfig:
     max_depth: float = 200.0
     pictures: bool = True
 
+    def __post_init__(self):
+        if isinstance(self.window_radius, bool) or not 0 <= self.window_radius <= 64:
+            raise ValueError(f"window_radius must be an integer in 0..64, got {self.window_radius}")
+        if not (_finite(self.max_depth) and self.max_depth > 0):
+            raise ValueError(f"max_depth must be a finite number > 0, got {self.max_depth}")
+
     def to_dict(self) -> dict:
         return asdict(self)
 

@@ -631,3 +631,14 @@ def test_a_full_disk_in_predict_says_so_naming_the_file(surround_scene, checkpoi
         assert res.exit_code == 1 and "No space left on device" in res.output, res.output
         assert ".npy" in res.output and "None" not in res.output
         assert not [p for p in small.rglob("*") if p.name.endswith(".tmp")]
+
+
+def test_every_config_checks_its_own_fields():
+    """EvalConfig had no __post_init__, though config.py says each config checks its own
+    fields (issue 51): --set window_radius=-1 reached the scorer."""
+    from sfm_pseudo.config import EvalConfig
+
+    for bad in ({"window_radius": -1}, {"max_depth": float("nan")}, {"max_depth": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            EvalConfig(**bad)
+    assert EvalConfig(window_radius=0, max_depth=80.0).window_radius == 0
