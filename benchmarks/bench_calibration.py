@@ -156,44 +156,57 @@ def tables(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _ratio(r: dict, a: str, b: str, key: str = "median_abs_rel") -> float:
+    return r[a].get(key, np.nan) / max(r[b].get(key, np.nan), 1e-12)
+
+
+def _line(out: list, what: str, sel: list[dict], ok, worst) -> None:
+    """A target's line: how many of the draws `sel` meet it (ok), and the worst value."""
+    if sel:
+        out.append(
+            f"- {what}: {sum(map(ok, sel))} of {len(sel)} draws; worst {max(map(worst, sel)):.3f}"
+        )
+
+
 def targets(rows: list[dict]) -> str:
     """Issue 30's targets, draw by draw: how many draws meet each, and the worst ratio."""
-    clean = {(r["street"], r["rig"], r["frames"]): r for r in rows if r["error"] is None}
-
-    def ratio(r, a, b, key="median_abs_rel"):
-        return r[a].get(key, np.nan) / max(r[b].get(key, np.nan), 1e-12)
-
     out = ["Targets (issue 30):"]
+    _one_frame_targets(rows, out)
+    _stereo_targets([r for r in rows if r["error"] and r["error"][1] is not None], out)
+    _four_frame_targets(rows, out)
+    return "\n".join(out)
 
-    def line(what: str, sel: list[dict], ok, worst) -> None:
-        if sel:
-            out.append(
-                f"- {what}: {sum(map(ok, sel))} of {len(sel)} draws; worst "
-                f"{max(map(worst, sel)):.3f}"
-            )
 
+def _one_frame_targets(rows: list[dict], out: list) -> None:
     one_clean = [r for r in rows if r["frames"] == 1 and r["error"] is None]
-    line(
+    _line(
+        out,
         "one frame, true calibration: error <= 1.02x and points >= 0.98x of --no-calibrate",
         one_clean,
-        lambda r: ratio(r, "ours", "given") <= 1.02 and ratio(r, "ours", "given", "points") >= 0.98,
-        lambda r: ratio(r, "ours", "given"),
+        lambda r: (
+            _ratio(r, "ours", "given") <= 1.02 and _ratio(r, "ours", "given", "points") >= 0.98
+        ),
+        lambda r: _ratio(r, "ours", "given"),
     )
     mis1 = [r for r in rows if r["frames"] == 1 and r["error"] and r["error"][1] is None]
-    line(
+    _line(
+        out,
         "one frame, miscalibrated: error never above --no-calibrate",
         mis1,
-        lambda r: ratio(r, "ours", "given") <= 1.0,
-        lambda r: ratio(r, "ours", "given"),
+        lambda r: _ratio(r, "ours", "given") <= 1.0,
+        lambda r: _ratio(r, "ours", "given"),
     )
     if mis1:
         out.append(
             "- one frame, miscalibrated: mean error ratio "
-            f"{np.mean([ratio(r, 'ours', 'given') for r in mis1]):.3f}"
+            f"{np.mean([_ratio(r, 'ours', 'given') for r in mis1]):.3f}"
             " (target <= 0.7)"
         )
-    pitch = [r for r in rows if r["error"] and r["error"][1] is not None]
-    line(
+
+
+def _stereo_targets(pitch: list[dict], out: list) -> None:
+    _line(
+        out,
         "stereo, 0.2 deg pitch: recovered to 0.03 deg (gauge-free, max)",
         pitch,
         lambda r: max(r["free_err_deg"]) <= 0.03,
@@ -203,39 +216,44 @@ def targets(rows: list[dict]) -> str:
         out.append(
             "- stereo, 0.2 deg pitch, with --set "
             f"calibration.neutral_tolerance={TOLERANT:g}: error "
-            + ", ".join(f"{ratio(r, 'tolerant', 'given'):.2f}x" for r in pitch)
+            + ", ".join(f"{_ratio(r, 'tolerant', 'given'):.2f}x" for r in pitch)
             + " of --no-calibrate's, points "
-            + ", ".join(f"{ratio(r, 'tolerant', 'given', 'points'):.2f}x" for r in pitch)
+            + ", ".join(f"{_ratio(r, 'tolerant', 'given', 'points'):.2f}x" for r in pitch)
         )
     if all("candidate_free_err_deg" in r for r in pitch):
-        line(
+        _line(
+            out,
             "stereo, 0.2 deg pitch: the fit's candidate (calibration.json's rotvec, applied or "
             "refused) recovers it to 0.03 deg (gauge-free, max)",
             pitch,
             lambda r: max(r["candidate_free_err_deg"]) <= 0.03,
             lambda r: max(r["candidate_free_err_deg"]),
         )
+
+
+def _four_frame_targets(rows: list[dict], out: list) -> None:
+    clean = {(r["street"], r["rig"], r["frames"]): r for r in rows if r["error"] is None}
     mis4 = [r for r in rows if r["frames"] == 4 and r["error"]]
-    line(
+    base = lambda r: clean[(r["street"], r["rig"], 4)]["ours"]  # noqa: E731
+    _line(
+        out,
         "four frames, 0.3 deg: >= 90% of the clean scene's points at <= 1.5x its error",
         mis4,
         lambda r: (
-            r["ours"]["points"] >= 0.9 * clean[(r["street"], r["rig"], 4)]["ours"]["points"]
-            and r["ours"]["median_abs_rel"]
-            <= 1.5 * clean[(r["street"], r["rig"], 4)]["ours"]["median_abs_rel"]
+            r["ours"]["points"] >= 0.9 * base(r)["points"]
+            and r["ours"]["median_abs_rel"] <= 1.5 * base(r)["median_abs_rel"]
         ),
-        lambda r: (
-            r["ours"]["median_abs_rel"]
-            / clean[(r["street"], r["rig"], 4)]["ours"]["median_abs_rel"]
-        ),
+        lambda r: r["ours"]["median_abs_rel"] / base(r)["median_abs_rel"],
     )
-    line(
+    _line(
+        out,
         "four frames, 0.3 deg: absolute rotation error <= 0.03 deg per camera",
         mis4,
         lambda r: max(r["abs_err_deg"]) <= 0.03,
         lambda r: max(r["abs_err_deg"]),
     )
-    line(
+    _line(
+        out,
         "four frames, 0.3 deg: the same, the common roll about the direction of travel taken out",
         [r for r in mis4 if "abs_err_but_roll_deg" in r],
         lambda r: max(r["abs_err_but_roll_deg"]) <= 0.03,
@@ -252,8 +270,12 @@ def targets(rows: list[dict]) -> str:
             f"{roll.max():.3f}), about the other two axes {rest.mean():.3f} (worst "
             f"{rest.max():.3f})"
         )
-    held = [r for r in mis4 if "reference_errors" in r]
-    line(
+    _reference_targets([r for r in mis4 if "reference_errors" in r], out)
+
+
+def _reference_targets(held: list[dict], out: list) -> None:
+    _line(
+        out,
         "four frames, 0.3 deg, with --set calibration.reference_camera=<the first camera> "
         "(held at its calibration, as COLMAP holds its reference sensor; the miscalibration "
         "leaves it right): absolute rotation error <= 0.03 deg per camera",
@@ -264,11 +286,10 @@ def targets(rows: list[dict]) -> str:
     if held:
         out.append(
             "- four frames, 0.3 deg, with the reference camera: error "
-            + ", ".join(f"{ratio(r, 'reference', 'ours'):.3f}x" for r in held)
+            + ", ".join(f"{_ratio(r, 'reference', 'ours'):.3f}x" for r in held)
             + " the default's, points "
-            + ", ".join(f"{ratio(r, 'reference', 'ours', 'points'):.3f}x" for r in held)
+            + ", ".join(f"{_ratio(r, 'reference', 'ours', 'points'):.3f}x" for r in held)
         )
-    return "\n".join(out)
 
 
 def main() -> None:

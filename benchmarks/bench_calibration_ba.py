@@ -43,15 +43,31 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
     sensor_from_rig, t = -R c: held, a turn of R moves the camera centre c."""
     import pycolmap
 
-    ring = list(m.ring)
-    ref = ring[0]
-    stated = {n: m.cameras[n].rig_from_cam for n in ring}
-    track = connected_tracks(g, np.ones(len(g.edges), bool))
-    pts = triangulate_tracks(g, track, g.world_from_cam)
-    rigid = lambda T: pycolmap.Rigid3d(
+    ring, stated = list(m.ring), {n: m.cameras[n].rig_from_cam for n in m.ring}
+    sensor = lambda c: pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=c + 1)  # noqa: E731
+    rec = _reconstruction(pycolmap, g, m, sensor, stated)
+    seconds = _bundle_adjust(pycolmap, rec, hold_translation)
+    out = {ring[0]: stated[ring[0]]}
+    for c, n in enumerate(ring[1:], start=1):
+        p = rec.rigs[1].non_ref_sensors[sensor(c)].params
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(p[:4] / np.linalg.norm(p[:4])).as_matrix()
+        T[:3, 3] = p[4:]
+        out[n] = stated[ring[0]] @ np.linalg.inv(T)
+    return out, seconds
+
+
+def _rigid(pycolmap, T: np.ndarray):
+    return pycolmap.Rigid3d(
         pycolmap.Rotation3d(np.ascontiguousarray(T[:3, :3])), np.ascontiguousarray(T[:3, 3])
     )
-    sensor = lambda c: pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=c + 1)  # noqa: E731
+
+
+def _reconstruction(pycolmap, g, m, sensor, stated: dict):
+    """The scene as a pycolmap Reconstruction: a PINHOLE camera per ring camera, the stated rig
+    (the first camera its reference), a frame per time with its images and their keypoints, and
+    the tracks our triangulation keeps as 3D points."""
+    ring = list(m.ring)
     rec = pycolmap.Reconstruction()
     for c, n in enumerate(ring):
         K = m.cameras[n].K
@@ -67,14 +83,12 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
     rig = pycolmap.Rig(rig_id=1)
     rig.add_ref_sensor(sensor(0))
     for c, n in enumerate(ring[1:], start=1):
-        rig.add_sensor(sensor(c), rigid(np.linalg.inv(stated[n]) @ stated[ref]))
+        rig.add_sensor(sensor(c), _rigid(pycolmap, np.linalg.inv(stated[n]) @ stated[ring[0]]))
     rec.add_rig(rig)
     nodes_of_image = [np.flatnonzero(g.image == i) for i in range(g.n_images)]
     for t in range(len(g.frame_ids)):
-        ref_img = g.image_index(t, 0)
-        fr = pycolmap.Frame(
-            frame_id=t + 1, rig_id=1, rig_from_world=rigid(np.linalg.inv(g.world_from_cam[ref_img]))
-        )
+        world = np.linalg.inv(g.world_from_cam[g.image_index(t, 0)])
+        fr = pycolmap.Frame(frame_id=t + 1, rig_id=1, rig_from_world=_rigid(pycolmap, world))
         images = [i for i in range(g.n_images) if g.frame[i] == t]
         for i in images:
             fr.add_data_id(pycolmap.data_t(sensor_id=sensor(int(g.camera[i])), id=i + 1))
@@ -91,6 +105,13 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
             )
             im.frame_id = t + 1
             rec.add_image(im)
+    _add_points(pycolmap, rec, g, nodes_of_image)
+    return rec
+
+
+def _add_points(pycolmap, rec, g, nodes_of_image: list) -> None:
+    track = connected_tracks(g, np.ones(len(g.edges), bool))
+    pts = triangulate_tracks(g, track, g.world_from_cam)
     local = np.zeros(len(g.uv), np.int64)
     for nodes in nodes_of_image:
         local[nodes] = np.arange(len(nodes))
@@ -104,6 +125,11 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
         rec.add_observation(
             pid[tr], pycolmap.TrackElement(int(g.image[pts.node[k]]) + 1, int(local[pts.node[k]]))
         )
+
+
+def _bundle_adjust(pycolmap, rec, hold_translation: bool) -> float:
+    """sensor_from_rig refined by pycolmap's bundle adjustment (Cauchy, scale 1 px), the
+    translations held through pyceres when asked; its seconds."""
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_rig_from_world = False
     opts.refine_sensor_from_rig = True
@@ -114,28 +140,20 @@ def pycolmap_calibrate(g, m, *, hold_translation: bool = False) -> tuple[dict, f
     t0 = time.perf_counter()
     if not hold_translation:
         pycolmap.bundle_adjustment(rec, opts)
-    else:
-        import pyceres
+        return time.perf_counter() - t0
+    import pyceres
 
-        config = pycolmap.BundleAdjustmentConfig()
-        for image_id in rec.reg_image_ids():
-            config.add_image(image_id)
-        adjuster = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
-        # held, with the manifolds: the problem does not own them (a segfault)
-        problem = adjuster.problem
-        manifolds = [pyceres.SubsetManifold(7, [4, 5, 6]) for _ in rec.rigs[1].non_ref_sensors]
-        for block, manifold in zip(rec.rigs[1].non_ref_sensors.values(), manifolds):
-            problem.set_manifold(block.params, manifold)
-        adjuster.solve()
-    seconds = time.perf_counter() - t0
-    out = {ref: stated[ref]}
-    for c, n in enumerate(ring[1:], start=1):
-        p = rec.rigs[1].non_ref_sensors[sensor(c)].params
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_quat(p[:4] / np.linalg.norm(p[:4])).as_matrix()
-        T[:3, 3] = p[4:]
-        out[n] = stated[ref] @ np.linalg.inv(T)
-    return out, seconds
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
+    # held, with the manifolds: the problem does not own them (a segfault)
+    problem = adjuster.problem
+    manifolds = [pyceres.SubsetManifold(7, [4, 5, 6]) for _ in rec.rigs[1].non_ref_sensors]
+    for block, manifold in zip(rec.rigs[1].non_ref_sensors.values(), manifolds):
+        problem.set_manifold(block.params, manifold)
+    adjuster.solve()
+    return time.perf_counter() - t0
 
 
 def main() -> None:

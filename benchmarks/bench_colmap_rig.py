@@ -432,7 +432,46 @@ def kinds_row(label: str, r: dict) -> str:
     return f"| {label} | " + " | ".join(f"{n:,} @ {e:.4f}" for n, e in r["kinds"].values()) + " |"
 
 
-def main() -> None:
+HEADERS = {
+    "lines": [
+        "| draw | ours: 3D points, observations @ median abs rel | COLMAP rig BA: 3D "
+        "points, observations @ median abs rel | observations ours / COLMAP | error ours / "
+        "COLMAP | ours / clean: observations, error |",
+        "|---|---|---|---|---|---|",
+    ],
+    "sweep": [
+        "| seed | --features | motion_max_rel_sigma | ours: 3D points, observations @ median "
+        "abs rel | observations ours / COLMAP | error ours / COLMAP |",
+        "|---|---|---|---|---|---|",
+    ],
+    "funnel": [
+        "| seed | COLMAP's same-time neighbour pairs | ours: a keypoint at both | our match "
+        "| among our pseudo points |",
+        "|---|---|---|---|---|",
+    ],
+    "truths": [
+        "| seed, matches | true | pass the epipolar gate | in a track | among our pseudo points |",
+        "|---|---|---|---|---|",
+    ],
+    "rotations": [
+        "| draw, method | absolute error, max, mean deg | gauge-free, max, mean | the "
+        "common error: roll, pitch, yaw deg |",
+        "|---|---|---|---|",
+    ],
+    "kinds": [
+        "| draw, method | " + " | ".join(f"{k}: observations @ error" for k in KINDS) + " |",
+        "|---|---|---|---|",
+    ],
+    "common": [
+        "| the clean rig turned by 0.3 deg about | --no-calibrate: observations @ median abs "
+        "rel | error / clean | default | error / clean | the default's absolute rotation "
+        "error, max deg |",
+        "|---|---|---|---|---|---|",
+    ],
+}
+
+
+def _args():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--street", type=int, default=5, help="world seed (bench_calibration's 5)")
@@ -447,157 +486,130 @@ def main() -> None:
     ap.add_argument(
         "--readme", type=Path, default=None, help="fill this document's generated summary block"
     )
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def main() -> None:
+    args = _args()
     title = "Scene calibration against COLMAP's rig BA"
     headline = []  # (seed, ours default, COLMAP)
+    tables = {k: list(v) for k, v in HEADERS.items()}
     with tee_markdown(args.markdown, title), tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         clean = make_synthetic(tmp / "clean", frames=4, seed=args.street, rig=SURROUND)
         refs = {motion: ours(clean, tmp / f"clean_{motion}", motion=motion) for motion in (1, 0)}
         for motion, ref in refs.items():
             print(f"clean rig, ours{'' if motion else ' (rig only)'}: {_cell(ref)}", flush=True)
-        lines = [
-            "| draw | ours: 3D points, observations @ median abs rel | COLMAP rig BA: 3D "
-            "points, observations @ median abs rel | observations ours / COLMAP | error ours / "
-            "COLMAP | ours / clean: observations, error |",
-            "|---|---|---|---|---|---|",
-        ]
-        sweep = [
-            "| seed | --features | motion_max_rel_sigma | ours: 3D points, observations @ median "
-            "abs rel | observations ours / COLMAP | error ours / COLMAP |",
-            "|---|---|---|---|---|---|",
-        ]
-        funnel = [
-            "| seed | COLMAP's same-time neighbour pairs | ours: a keypoint at both | our match "
-            "| among our pseudo points |",
-            "|---|---|---|---|---|",
-        ]
-        truths = [
-            "| seed, matches | true | pass the epipolar gate | in a track | among our pseudo "
-            "points |",
-            "|---|---|---|---|---|",
-        ]
-        rotations = [
-            "| draw, method | absolute error, max, mean deg | gauge-free, max, mean | the "
-            "common error: roll, pitch, yaw deg |",
-            "|---|---|---|---|",
-        ]
-        kinds = [
-            "| draw, method | " + " | ".join(f"{k}: observations @ error" for k in KINDS) + " |",
-            "|---|---|---|---|",
-        ]
         for seed in args.seeds:
-            scene = miscalibrated_ring(tmp / f"m{seed}", seed=seed, street=args.street)
-            b = colmap_rig_ba(scene, tmp / f"m{seed}_colmap")
-            print(f"  seed {seed}: COLMAP {_cell(b)} ({b['seconds']:.0f} s)", flush=True)
-            for motion, features, name in VARIANTS:
-                a = ours(
-                    scene,
-                    tmp / f"m{seed}_out{motion}{features}",
-                    motion=bool(motion),
-                    features=features,
-                )
-                print(f"  seed {seed}: ours, {name} {_cell(a)} ({a['seconds']:.0f} s)", flush=True)
-                lines.append(row(f"0.3 deg, seed {seed}, ours {name}", a, b, refs[motion]))
-                if name == "default":
-                    headline.append((seed, a, b))
-                kinds.append(kinds_row(f"seed {seed}, ours {name}", a))
-            kinds.append(kinds_row(f"seed {seed}, COLMAP", b))
-            true = true_rotations(scene)
-            e = rotation_errors(scene, tmp / f"m{seed}_out1opencv")
-            rotations.append(
-                rotation_row(
-                    f"seed {seed}, ours default",
-                    e["abs_err_deg"],
-                    e["free_err_deg"],
-                    e["common_err_deg"],
-                )
-            )
-            colmap = colmap_rotations(tmp / f"m{seed}_colmap" / "sparse", scene)
-            rotations.append(
-                rotation_row(f"seed {seed}, COLMAP", *rotation_error_parts(true, colmap))
-            )
-            for kind, (n_true, *after) in true_matches_in_ours(
-                scene, clean, tmp / f"m{seed}_out1opencv"
-            ).items():
-                truths.append(
-                    f"| {seed}, {kind} | {n_true:,} | "
-                    + " | ".join(f"{v:,} ({v / max(n_true, 1):.2f})" for v in after)
-                    + " |"
-                )
-            n = colmap_pairs_in_ours(
-                tmp / f"m{seed}_colmap" / "sparse", scene, tmp / f"m{seed}_out1opencv"
-            )
-            funnel.append(
-                f"| {seed} | {n['pairs']:,} | "
-                + " | ".join(
-                    f"{n[k]:,} ({n[k] / n['pairs']:.2f})" for k in ("keypoints", "matched", "kept")
-                )
-                + " |"
-            )
-            for features in ("opencv", "colmap"):
-                for cap in args.caps:
-                    a = ours(scene, tmp / f"m{seed}_out1{features}", cap=cap, features=features)
-                    sweep.append(
-                        f"| {seed} | {features} | {cap:g} | {_cell(a)} | "
-                        f"{a['observations'] / b['observations']:.2f} | "
-                        f"{a['median_abs_rel'] / b['median_abs_rel']:.2f} |"
-                    )
-        common = [
-            "| the clean rig turned by 0.3 deg about | --no-calibrate: observations @ median abs "
-            "rel | error / clean | default | error / clean | the default's absolute rotation "
-            "error, max deg |",
-            "|---|---|---|---|---|---|",
-        ]
-        ref = refs[1]
-        for axis, name in enumerate(AXES):
-            manifest = turned(clean, axis, 0.3)
-            given = ours(manifest, tmp / f"turned_{name}_given", calibrate=False)
-            shutil.copytree(  # the same matches
-                tmp / f"turned_{name}_given",
-                tmp / f"turned_{name}",
-                ignore=shutil.ignore_patterns("pseudo_depth.h5"),
-            )
-            fixed = ours(manifest, tmp / f"turned_{name}")
-            e = rotation_errors(manifest, tmp / f"turned_{name}")
-            common.append(
-                f"| {name} | {given['observations']:,} @ {given['median_abs_rel']:.5f} | "
-                f"{given['median_abs_rel'] / ref['median_abs_rel']:.2f} | "
-                f"{fixed['observations']:,} @ {fixed['median_abs_rel']:.5f} | "
-                f"{fixed['median_abs_rel'] / ref['median_abs_rel']:.2f} | "
-                f"{max(e['abs_err_deg']):.4f} |"
-            )
-            print(  # progress, not a table row (the table follows)
-                f"  the clean rig turned 0.3 deg ({name}): --no-calibrate {_cell(given)}, "
-                f"default {_cell(fixed)}",
-                flush=True,
-            )
-        print("\n" + "\n".join(lines))
-        print("\nThe rotations against the truth (gauge-free: after the best common rotation of")
-        print("the rig; COLMAP's reference camera, the first, is held at its stated, here exact,")
-        print("calibration):\n")
-        print("\n".join(rotations))
-        print(
-            "\nWhat a common error costs the depth (the clean rig: "
-            f"{ref['observations']:,} @ {ref['median_abs_rel']:.5f}):\n"
-        )
-        print("\n".join(common))
-        print("\nBy what sees a point (rig: two cameras at one time; cross-time: two cameras at")
-        print("different times only; one camera: over frames, motion stereo):\n")
-        print("\n".join(kinds))
-        print("\nCOLMAP's rig pairs through our stages (keypoints: detection; match: the ratio")
-        print("test, mutual, in the guided band; pseudo points: the gates and track rules):\n")
-        print("\n".join(funnel))
-        print("\nOur own true matches (the rendered depth through the true rig, < 1.5 px) through")
-        print("triangulate (temporal, across time: bounded by motion_max_rel_sigma where no two")
-        print("cameras see the point at one frame):\n")
-        print("\n".join(truths))
-        if args.caps:
-            print("\nThe motion stereo bound (default 0.02) against COLMAP, on the same matches:\n")
-            print("\n".join(sweep))
+            headline.append(_seed_rows(tmp, seed, args, clean, refs, tables))
+        _common_rows(tmp, clean, refs[1], tables["common"])
+        _print_tables(tables, refs[1], caps=bool(args.caps))
         print("\n" + summary(headline))
     if args.readme:
         replace_block(args.readme, "benchmarks/bench_colmap_rig.py", summary(headline))
+
+
+def _seed_rows(tmp: Path, seed: int, args, clean: Path, refs: dict, tables: dict) -> tuple:
+    """Every table's rows of one miscalibrated draw; (seed, ours default, COLMAP)."""
+    scene = miscalibrated_ring(tmp / f"m{seed}", seed=seed, street=args.street)
+    b = colmap_rig_ba(scene, tmp / f"m{seed}_colmap")
+    print(f"  seed {seed}: COLMAP {_cell(b)} ({b['seconds']:.0f} s)", flush=True)
+    for motion, features, name in VARIANTS:
+        a = ours(
+            scene, tmp / f"m{seed}_out{motion}{features}", motion=bool(motion), features=features
+        )
+        print(f"  seed {seed}: ours, {name} {_cell(a)} ({a['seconds']:.0f} s)", flush=True)
+        tables["lines"].append(row(f"0.3 deg, seed {seed}, ours {name}", a, b, refs[motion]))
+        if name == "default":
+            headline = (seed, a, b)
+        tables["kinds"].append(kinds_row(f"seed {seed}, ours {name}", a))
+    tables["kinds"].append(kinds_row(f"seed {seed}, COLMAP", b))
+    default = tmp / f"m{seed}_out1opencv"
+    e = rotation_errors(scene, default)
+    tables["rotations"].append(
+        rotation_row(
+            f"seed {seed}, ours default", e["abs_err_deg"], e["free_err_deg"], e["common_err_deg"]
+        )
+    )
+    colmap = colmap_rotations(tmp / f"m{seed}_colmap" / "sparse", scene)
+    tables["rotations"].append(
+        rotation_row(f"seed {seed}, COLMAP", *rotation_error_parts(true_rotations(scene), colmap))
+    )
+    for kind, (n_true, *after) in true_matches_in_ours(scene, clean, default).items():
+        tables["truths"].append(
+            f"| {seed}, {kind} | {n_true:,} | "
+            + " | ".join(f"{v:,} ({v / max(n_true, 1):.2f})" for v in after)
+            + " |"
+        )
+    n = colmap_pairs_in_ours(tmp / f"m{seed}_colmap" / "sparse", scene, default)
+    tables["funnel"].append(
+        f"| {seed} | {n['pairs']:,} | "
+        + " | ".join(
+            f"{n[k]:,} ({n[k] / n['pairs']:.2f})" for k in ("keypoints", "matched", "kept")
+        )
+        + " |"
+    )
+    for features in ("opencv", "colmap"):
+        for cap in args.caps:
+            a = ours(scene, tmp / f"m{seed}_out1{features}", cap=cap, features=features)
+            tables["sweep"].append(
+                f"| {seed} | {features} | {cap:g} | {_cell(a)} | "
+                f"{a['observations'] / b['observations']:.2f} | "
+                f"{a['median_abs_rel'] / b['median_abs_rel']:.2f} |"
+            )
+    return headline
+
+
+def _common_rows(tmp: Path, clean: Path, ref: dict, common: list) -> None:
+    """What a common error of the whole rig costs, the clean rig turned about each axis."""
+    for axis, name in enumerate(AXES):
+        manifest = turned(clean, axis, 0.3)
+        given = ours(manifest, tmp / f"turned_{name}_given", calibrate=False)
+        shutil.copytree(  # the same matches
+            tmp / f"turned_{name}_given",
+            tmp / f"turned_{name}",
+            ignore=shutil.ignore_patterns("pseudo_depth.h5"),
+        )
+        fixed = ours(manifest, tmp / f"turned_{name}")
+        e = rotation_errors(manifest, tmp / f"turned_{name}")
+        common.append(
+            f"| {name} | {given['observations']:,} @ {given['median_abs_rel']:.5f} | "
+            f"{given['median_abs_rel'] / ref['median_abs_rel']:.2f} | "
+            f"{fixed['observations']:,} @ {fixed['median_abs_rel']:.5f} | "
+            f"{fixed['median_abs_rel'] / ref['median_abs_rel']:.2f} | "
+            f"{max(e['abs_err_deg']):.4f} |"
+        )
+        print(  # progress, not a table row (the table follows)
+            f"  the clean rig turned 0.3 deg ({name}): --no-calibrate {_cell(given)}, "
+            f"default {_cell(fixed)}",
+            flush=True,
+        )
+
+
+def _print_tables(tables: dict, ref: dict, *, caps: bool) -> None:
+    print("\n" + "\n".join(tables["lines"]))
+    print("\nThe rotations against the truth (gauge-free: after the best common rotation of")
+    print("the rig; COLMAP's reference camera, the first, is held at its stated, here exact,")
+    print("calibration):\n")
+    print("\n".join(tables["rotations"]))
+    print(
+        "\nWhat a common error costs the depth (the clean rig: "
+        f"{ref['observations']:,} @ {ref['median_abs_rel']:.5f}):\n"
+    )
+    print("\n".join(tables["common"]))
+    print("\nBy what sees a point (rig: two cameras at one time; cross-time: two cameras at")
+    print("different times only; one camera: over frames, motion stereo):\n")
+    print("\n".join(tables["kinds"]))
+    print("\nCOLMAP's rig pairs through our stages (keypoints: detection; match: the ratio")
+    print("test, mutual, in the guided band; pseudo points: the gates and track rules):\n")
+    print("\n".join(tables["funnel"]))
+    print("\nOur own true matches (the rendered depth through the true rig, < 1.5 px) through")
+    print("triangulate (temporal, across time: bounded by motion_max_rel_sigma where no two")
+    print("cameras see the point at one frame):\n")
+    print("\n".join(tables["truths"]))
+    if caps:
+        print("\nThe motion stereo bound (default 0.02) against COLMAP, on the same matches:\n")
+        print("\n".join(tables["sweep"]))
 
 
 def summary(headline: list[tuple[int, dict, dict]]) -> str:
