@@ -125,7 +125,7 @@ def table(rows: list[tuple[str, float, str]], machine: str) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def _args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--size", default="640x384")
@@ -134,7 +134,11 @@ def main() -> None:
     ap.add_argument(
         "--colmap-only", nargs=2, type=Path, metavar=("MANIFEST", "WORK"), help=argparse.SUPPRESS
     )
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def main() -> None:
+    args = _args()
     if args.colmap_only:  # the COLMAP row's own process (timed from outside, import included)
         print(json.dumps(colmap_known_poses(*args.colmap_only)))
         return

@@ -54,12 +54,16 @@ def pipeline(scenes: list[Path], out: Path, **kw) -> tuple[float, float, int]:
     return wall, sum(r.seconds for r in res + res2), sum(r.stats["images"] for r in res)
 
 
-def main() -> None:
+def _args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full-res-scenes", type=int, default=2)
     ap.add_argument("--skip-full-res", action="store_true")
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def main() -> None:
+    args = _args()
     with tee_markdown(args.markdown, "Pipeline throughput by backend"):
         print(
             f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
@@ -109,41 +113,50 @@ def main() -> None:
                         f"{base / wall:5.2f}x | "
                         f"{core_s:12.2f}"
                     )
-            print(
-                "\nfixed overhead per run: one 2-camera 160x96 frame (wall minus the scene's own "
-                "time)"
-            )
-            print(f"{'backend':<28} | {'wall s':>7} | {'scene s':>7} | {'overhead s':>10}")
-            for name, kw in configs:
-                wall, own, _ = pipeline(
-                    copies(tiny, 1, tmp, f"o{name.split()[0]}{kw['jobs']}"),
-                    tmp / f"over_{name.split()[0]}{kw['jobs']}",
-                    **kw,
-                )
-                print(f"{name:<28} | {wall:7.2f} | {own:7.2f} | {wall - own:10.2f}")
-            print("\nscaling with the number of scenes (640x384, loky -j 2)")
-            print(f"{'scenes':>6} | {'wall s':>7} | {'s/scene':>7} | {'vs 1 scene':>10}")
-            first = None
-            for n in (1, 4, 16):
-                wall, _, _ = pipeline(copies(small, n, tmp, f"s{n}"), tmp / f"scale{n}", jobs=2)
-                first = first or wall
-                print(f"{n:6d} | {wall:7.1f} | {wall / n:7.2f} | {wall / n / first:9.2f}x")
-            full = per_image.get("1936x1216")
-            if full:
-                print(
-                    "\nestimate for a full training set, from the 1936x1216 core-seconds per image "
-                    f"({full:.2f}, this CPU, best backend)"
-                )
-                print(
-                    f"{'dataset':<40} | {'images':>7} | {'core-hours':>10} | {'64 cores':>8} | "
-                    f"{'256 cores':>9}"
-                )
-                for name, (images, pixels) in DATASETS.items():
-                    hours = images * full * pixels / 3600
-                    print(
-                        f"{name:<40} | {images:7d} | {hours:10.0f} | {hours / 64:7.1f}h | "
-                        f"{hours / 256:8.1f}h"
-                    )
+            overheads(tiny, tmp, configs)
+            scaling(small, tmp)
+            estimate(per_image.get("1936x1216"))
+
+
+def overheads(tiny: Path, tmp: Path, configs: list) -> None:
+    """The fixed cost of a run by backend: one tiny frame, wall minus the scene's own time."""
+    print("\nfixed overhead per run: one 2-camera 160x96 frame (wall minus the scene's own time)")
+    print(f"{'backend':<28} | {'wall s':>7} | {'scene s':>7} | {'overhead s':>10}")
+    for name, kw in configs:
+        wall, own, _ = pipeline(
+            copies(tiny, 1, tmp, f"o{name.split()[0]}{kw['jobs']}"),
+            tmp / f"over_{name.split()[0]}{kw['jobs']}",
+            **kw,
+        )
+        print(f"{name:<28} | {wall:7.2f} | {own:7.2f} | {wall - own:10.2f}")
+
+
+def scaling(small: Path, tmp: Path) -> None:
+    print("\nscaling with the number of scenes (640x384, loky -j 2)")
+    print(f"{'scenes':>6} | {'wall s':>7} | {'s/scene':>7} | {'vs 1 scene':>10}")
+    first = None
+    for n in (1, 4, 16):
+        wall, _, _ = pipeline(copies(small, n, tmp, f"s{n}"), tmp / f"scale{n}", jobs=2)
+        first = first or wall
+        print(f"{n:6d} | {wall:7.1f} | {wall / n:7.2f} | {wall / n / first:9.2f}x")
+
+
+def estimate(full: float | None) -> None:
+    """Core-hours of the training sets of DATASETS at `full` core-seconds per 1936x1216 image."""
+    if not full:
+        return
+    print(
+        "\nestimate for a full training set, from the 1936x1216 core-seconds per image "
+        f"({full:.2f}, this CPU, best backend)"
+    )
+    print(
+        f"{'dataset':<40} | {'images':>7} | {'core-hours':>10} | {'64 cores':>8} | {'256 cores':>9}"
+    )
+    for name, (images, pixels) in DATASETS.items():
+        hours = images * full * pixels / 3600
+        print(
+            f"{name:<40} | {images:7d} | {hours:10.0f} | {hours / 64:7.1f}h | {hours / 256:8.1f}h"
+        )
 
 
 if __name__ == "__main__":

@@ -79,14 +79,18 @@ class WhatIf:
         return stats
 
 
-def main() -> None:
+def _args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--street", type=int, default=5)
     ap.add_argument("--seed", type=int, default=1, help="miscalibration seed")
     ap.add_argument("--deg", type=float, default=0.3)
     ap.add_argument("--size", default="640x384")
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def main() -> None:
+    args = _args()
     with tee_markdown(args.markdown, "What one frame observes of a rig"):
         size = tuple(int(v) for v in args.size.split("x"))
         print(
@@ -124,24 +128,7 @@ def main() -> None:
                 if what.doc["applied"]
                 else 0 * x_true
             )
-            with open_cache(matches_path(out, m.scene), MATCHES_FORMAT) as mf:
-                g = load_graph(
-                    mf, m, use_world_poses=matches_config(mf).get("use_world_poses", True)
-                )
-                band = matches_config(mf)["match"].get("guided_band") or np.inf
-            poses = rotate_cameras(
-                g.world_from_cam, g.camera, Rotation.from_rotvec(x_true).as_matrix()
-            )
-            spatial = g.edges[
-                (g.kind == SPATIAL)
-                & (epipolar_residuals(g, poses).max(1) <= 3.0)
-                & np.all(epipolar_residuals(g, g.world_from_cam) <= band, 1)
-            ]
-            sampson = SampsonResiduals(g, spatial)
-            J = sampson.jacobian(poses, C)
-            spread = robust_spread(np.abs(sampson(poses)))
-            info, basis = np.linalg.eigh(J.T @ J)
-            sigma = spread / np.sqrt(np.maximum(info, 1e-30))  # radians
+            spatial, spread, info, basis, sigma = directions(m, out, x_true)
             rows = [
                 ("true calibration", x_true),
                 ("given calibration", 0 * x_true),
@@ -166,22 +153,49 @@ def main() -> None:
                     f"{name:<40} | {s['points']:6d} | {s['median_abs_rel']:14.4f} | "
                     f"{s['p95_abs_rel']:7.4f}"
                 )
-            print(
-                f"\n{'direction':>9} | {'1-sigma deg':>11} | {'truth deg':>9} | {'ours deg':>8} | "
-                f"{'ours - truth':>12} | "
-                f"{'median abs rel, truth + 1 sigma':>31}"
-            )
-            for k in range(3 * C):
-                s = what.depth(x_true + (basis[:, k] * sigma[k]).reshape(C, 3))
-                t, o = (
-                    np.degrees(basis[:, k] @ x_true.ravel()),
-                    np.degrees(basis[:, k] @ np.ravel(x_ours)),
-                )
-                print(
-                    f"{k:9d} | {np.degrees(sigma[k]):11.4f} | {t:9.4f} | {o:8.4f} | {o - t:12.4f} "
-                    "| "
-                    f"{s['median_abs_rel']:31.4f}"
-                )
+            print_directions(what, x_true, x_ours, basis, sigma)
+
+
+def directions(m, out: Path, x_true: np.ndarray):
+    """The principal directions of the correction that the scene's spatial matches measure at
+    the truth: (matches, their Sampson spread, the information, its eigenvectors, the
+    Cramer-Rao 1-sigma of each, radians)."""
+    C = len(m.ring)
+    with open_cache(matches_path(out, m.scene), MATCHES_FORMAT) as mf:
+        g = load_graph(mf, m, use_world_poses=matches_config(mf).get("use_world_poses", True))
+        band = matches_config(mf)["match"].get("guided_band") or np.inf
+    poses = rotate_cameras(g.world_from_cam, g.camera, Rotation.from_rotvec(x_true).as_matrix())
+    spatial = g.edges[
+        (g.kind == SPATIAL)
+        & (epipolar_residuals(g, poses).max(1) <= 3.0)
+        & np.all(epipolar_residuals(g, g.world_from_cam) <= band, 1)
+    ]
+    sampson = SampsonResiduals(g, spatial)
+    J = sampson.jacobian(poses, C)
+    spread = robust_spread(np.abs(sampson(poses)))
+    info, basis = np.linalg.eigh(J.T @ J)
+    sigma = spread / np.sqrt(np.maximum(info, 1e-30))  # radians
+    return spatial, spread, info, basis, sigma
+
+
+def print_directions(what, x_true, x_ours, basis, sigma) -> None:
+    C = x_true.shape[0]
+    print(
+        f"\n{'direction':>9} | {'1-sigma deg':>11} | {'truth deg':>9} | {'ours deg':>8} | "
+        f"{'ours - truth':>12} | "
+        f"{'median abs rel, truth + 1 sigma':>31}"
+    )
+    for k in range(3 * C):
+        s = what.depth(x_true + (basis[:, k] * sigma[k]).reshape(C, 3))
+        t, o = (
+            np.degrees(basis[:, k] @ x_true.ravel()),
+            np.degrees(basis[:, k] @ np.ravel(x_ours)),
+        )
+        print(
+            f"{k:9d} | {np.degrees(sigma[k]):11.4f} | {t:9.4f} | {o:8.4f} | {o - t:12.4f} "
+            "| "
+            f"{s['median_abs_rel']:31.4f}"
+        )
 
 
 if __name__ == "__main__":

@@ -61,7 +61,7 @@ def scale_row(model, manifest: Path) -> dict:
     }
 
 
-def main() -> None:
+def _args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
         "--sets",
@@ -92,13 +92,17 @@ def main() -> None:
     )
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     args = ap.parse_args()
+    for streets, _ in args.sets:
+        if set(streets) & set(args.held_out):
+            ap.error(
+                f"--sets {streets}: {sorted(set(streets) & set(args.held_out))} is also held out"
+            )
+    return args
+
+
+def main() -> None:
+    args = _args()
     with tee_markdown(args.markdown, "Training streets and the learned scale"):
-        for streets, _ in args.sets:
-            if set(streets) & set(args.held_out):
-                ap.error(
-                    f"--sets {streets}: {sorted(set(streets) & set(args.held_out))} is also held "
-                    "out"
-                )
         print(
             f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}; "
             "160x96, ResNet-34 "
