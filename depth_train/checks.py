@@ -47,7 +47,7 @@ def check_run_folder(run: Path) -> None:
     from sfm_pseudo.run import check_writable
 
     run = Path(run)
-    check_writable(run, "--run")
+    check_writable(run, "run")
     if not run.exists() or all(
         p.name in (LOCK_NAME, TEMP_JOURNAL) or is_temporary(p) for p in run.iterdir()
     ):
@@ -61,7 +61,7 @@ def check_run_folder(run: Path) -> None:
         ours = False
     if not ours:
         raise InputError(
-            "--run",
+            "run",
             str(run),
             "a folder that is not a training run (no config.json written by "
             "sfm-pseudo train): give a new or empty folder",
@@ -92,7 +92,7 @@ def check_tensorboard() -> None:
         import tensorboard  # noqa: F401
     except ImportError:
         raise InputError(
-            "--tensorboard",
+            "tensorboard",
             "",
             "needs the tensorboard package: pip install 'sfm-pseudo[tensorboard]'",
         ) from None
@@ -124,7 +124,9 @@ def check_start(cfg: TrainConfig, *, pseudo_dir: Path | None, run: Path) -> None
     """What a run needs before it loads any data: the pseudo depths its losses read, a run
     folder it may write (and what it writes there), the device, TensorBoard."""
     if cfg.stage == "pretrain" and pseudo_dir is None:
-        raise InputError("--pseudo", "", "pretraining needs the pseudo-depth caches (--pseudo DIR)")
+        raise InputError(
+            "pseudo_dir", "", "pretraining needs the pseudo-depth caches (--pseudo DIR)"
+        )
     if cfg.stage == "finetune" and cfg.finetune_pseudo_weight > 0 and pseudo_dir is None:
         raise InputError(
             "finetune_pseudo_weight",
@@ -143,11 +145,11 @@ def fit_to_data(cfg: TrainConfig, data, *, run: Path, init: Path | None) -> Trai
     number of cameras (one the user set, a trained one's, is refused when it differs), and the
     motion terms need what they read (tracks, world poses); InputError naming the field."""
     mc = cfg.model
-    views = ring_size(data.scenes, "--manifests")
+    views = ring_size(data.scenes, "manifests")
     if views != mc.num_views:  # a new network takes the rig's cameras; a trained one cannot
         if init is not None or (Path(run) / "checkpoints" / "last.pt").is_file():
             raise InputError(
-                "--manifests",
+                "manifests",
                 "",
                 f"rings of {views} cameras; the network of the run or of --init "
                 f"takes {mc.num_views} views",

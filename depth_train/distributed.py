@@ -84,20 +84,20 @@ def check_device(name: str) -> torch.device:
         device = torch.device(name)
     except (RuntimeError, TypeError) as exc:
         raise InputError(
-            "--device", name, f"not a torch device ({str(exc).splitlines()[0][:120]})"
+            "device", name, f"not a torch device ({str(exc).splitlines()[0][:120]})"
         ) from None
     if device.type == "cuda":
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if count == 0:
             raise InputError(
-                "--device",
+                "device",
                 name,
                 "CUDA is not available on this machine (this torch build or driver)",
             )
         if device.index is not None and device.index >= count:
-            raise InputError("--device", name, f"this machine has {count} CUDA device(s)")
+            raise InputError("device", name, f"this machine has {count} CUDA device(s)")
     elif device.type == "mps" and not torch.backends.mps.is_available():
-        raise InputError("--device", name, "MPS is not available on this machine")
+        raise InputError("device", name, "MPS is not available on this machine")
     elif device.type not in ("cpu", "cuda", "mps"):
-        raise InputError("--device", name, "unsupported device type (cpu, cuda or mps)")
+        raise InputError("device", name, "unsupported device type (cpu, cuda or mps)")
     return device

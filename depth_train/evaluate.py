@@ -226,11 +226,11 @@ def evaluate_checkpoint(
         require_ground_truth(m)
     out = Path(out) if out else Path(checkpoint).with_name(Path(checkpoint).stem + "_eval.json")
     strip_path = out.with_name(out.stem + "_depth.png")
-    check_writable(out.parent, "--out")
-    check_apart([out, strip_path], [*manifests, checkpoint], option="--out")
+    check_writable(out.parent, "out")
+    check_apart([out, strip_path], [*manifests, checkpoint], option="out")
     check_replaceable([out, strip_path], out.parent)
     model = model_from_checkpoint(checkpoint)
-    check_views(model, loaded, checkpoint, "--manifests")
+    check_views(model, loaded, checkpoint, "manifests")
     report = evaluate(model, manifests, median_scaling=median_scaling, max_depth=max_depth)
     with output_lock(out.parent, "evaluate"):
         check_replaceable([out, strip_path], out.parent)  # again: the folder is ours only now

@@ -204,8 +204,8 @@ def predict_checkpoint(
     from .distributed import check_device
 
     loaded = load_manifests([Path(p) for p in manifests])
-    check_writable(out, "--out")
-    check_apart([out], [*manifests, checkpoint], option="--out")
+    check_writable(out, "out")
+    check_apart([out], [*manifests, checkpoint], option="out")
     check_device(device)
     model = model_from_checkpoint(checkpoint).to(device)
     check_views(model, loaded, checkpoint, "MANIFESTS")

@@ -96,7 +96,7 @@ class Trainer:
         self.dist = init_distributed(cfg.device)
         if cfg.batch_size % self.dist.world_size:
             raise InputError(
-                "--batch-size",
+                "batch_size",
                 str(cfg.batch_size),
                 f"the global batch does not split over {self.dist.world_size} processes",
             )
@@ -115,7 +115,7 @@ class Trainer:
         )
         if len(self.data) == 0:
             raise InputError(
-                "--manifests",
+                "manifests",
                 "",
                 "no training samples: a target frame needs a previous and a next "
                 "frame, so every scene needs at least 3 frames",
@@ -166,7 +166,7 @@ class Trainer:
             self.model.load_encoder_weights(self.cfg.encoder_weights)
         except (OSError, RuntimeError, ValueError, KeyError, pickle.UnpicklingError) as exc:
             raise InputError(
-                "--encoder-weights",
+                "encoder_weights",
                 self.cfg.encoder_weights,
                 f"not a torchvision ResNet-{self.cfg.model.encoder_depth} state dict "
                 f"({str(exc).splitlines()[0][:160]})",

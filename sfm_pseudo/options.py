@@ -398,6 +398,33 @@ def _text(value: Any, none: str) -> str:
     return str(value)
 
 
+# the library's keyword for what the CLI names otherwise
+ALIASES = {"pseudo_dir": "pseudo", "out_dir": "out", "views_dir": "out"}
+
+
+def as_flags(exc: InputError) -> InputError:
+    """`exc` as the command line says it: an error that names a config field (batch_size,
+    model.num_views) or a library keyword (pseudo_dir, run) names the option that sets it in
+    the running command (--batch-size, --pseudo, --run); anything else is left as it is."""
+    ctx = click.get_current_context(silent=True)
+    if ctx is None:
+        return exc
+    flags = {}
+    for p in ctx.command.params:
+        if isinstance(p, click.Argument):
+            flags[p.name] = p.human_readable_name
+            continue
+        flag = next((o for o in p.opts if o.startswith("--")), p.opts[0])
+        flags[p.name] = flag
+        if isinstance(p, ConfigOption):
+            for f in p.field if isinstance(p.field, tuple) else (p.field,):
+                flags.setdefault(f, flag)
+    flag = lambda name: flags.get(ALIASES.get(name, name), name)  # noqa: E731
+    if flag(exc.file) == exc.file and flag(exc.field) == exc.field:
+        return exc
+    return type(exc)(flag(exc.file), flag(exc.field), exc.reason)
+
+
 def handles_errors(fn):
     """InputError: one line on stderr, exit 2 (nothing was written). OSError while writing
     results (a full disk): one line, exit 1."""
@@ -407,7 +434,7 @@ def handles_errors(fn):
         try:
             return fn(*args, **kwargs)
         except InputError as exc:
-            click.echo(f"error: {exc}", err=True)
+            click.echo(f"error: {as_flags(exc)}", err=True)
             sys.exit(2)
         except OSError as exc:
             where = f"{exc.filename}: " if exc.filename else ""

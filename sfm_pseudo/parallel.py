@@ -226,7 +226,7 @@ def check_backend(backend: str, scheduler: str | None, *, timeout: float = 10.0)
             from dask.distributed import Client
         except ImportError:
             raise InputError(
-                "--backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'"
+                "backend", "dask", "needs dask.distributed: pip install 'sfm-pseudo[dask]'"
             ) from None
         if scheduler:
             _refuses_connections(scheduler)
@@ -235,14 +235,12 @@ def check_backend(backend: str, scheduler: str | None, *, timeout: float = 10.0)
         try:
             import ray  # noqa: F401
         except ImportError:
-            raise InputError(
-                "--backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'"
-            ) from None
+            raise InputError("backend", "ray", "needs ray: pip install 'sfm-pseudo[ray]'") from None
     elif backend != "loky":
-        raise InputError("--backend", backend, "unknown backend (loky, dask or ray)")
+        raise InputError("backend", backend, "unknown backend (loky, dask or ray)")
     elif scheduler:
         raise InputError(
-            "--scheduler",
+            "scheduler",
             scheduler,
             "the loky backend runs on this machine: give --backend dask or ray with a scheduler",
         )
@@ -258,7 +256,7 @@ def _refuses_connections(scheduler: str) -> None:
         socket.create_connection((url.hostname, url.port), timeout=1.0).close()
     except ConnectionRefusedError:
         raise InputError(
-            "--scheduler", scheduler, "connection refused: no dask scheduler listens there"
+            "scheduler", scheduler, "connection refused: no dask scheduler listens there"
         ) from None
     except OSError:
         pass  # unreachable or slow: dask's Client waits its timeout and says so
@@ -281,11 +279,9 @@ def _probe_scheduler(client_type, scheduler: str, timeout: float) -> None:
     worker.start()
     worker.join(timeout + 2.0)
     if not outcome:
-        raise InputError(
-            "--scheduler", scheduler, f"no dask scheduler answers within {timeout:g} s"
-        )
+        raise InputError("scheduler", scheduler, f"no dask scheduler answers within {timeout:g} s")
     if isinstance(outcome[0], (OSError, TimeoutError, ValueError)):
-        raise InputError("--scheduler", scheduler, f"no dask scheduler answers ({outcome[0]})")
+        raise InputError("scheduler", scheduler, f"no dask scheduler answers ({outcome[0]})")
     if outcome[0] is not None:
         raise outcome[0]
 

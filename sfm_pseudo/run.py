@@ -188,7 +188,7 @@ def run_stage(
             stage.check(m)
         check_configs(m, cfg, extra)
     if chunk_frames and stage.merge is None:
-        raise InputError("--chunk-frames", str(chunk_frames), f"{name} does not split scenes")
+        raise InputError("chunk_frames", str(chunk_frames), f"{name} does not split scenes")
     check_backend(opts.backend, opts.scheduler)
     check_scene_folders(out, loaded)
     report_path = Path(out) / f"{name.replace('-', '_')}_report.json"

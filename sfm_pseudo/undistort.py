@@ -99,7 +99,7 @@ def undistort(
         if not src.is_file():
             raise InputError(src, "", "no pseudo depths to map: run triangulate first")
         inputs.append(src.parent)
-    check_apart([root], inputs, option="--out")
+    check_apart([root], inputs, option="views_dir")
     lenses = {
         name: cam.lens if cam.lens.is_pinhole else view_lens(cam, hfov_deg)
         for name, cam in m.cameras.items()

@@ -140,7 +140,7 @@ def test_chunks_of_a_stage_that_does_not_split(scene, tmp_path):
     from sfm_pseudo.errors import InputError
     from sfm_pseudo.run import run_stage
 
-    with pytest.raises(InputError, match="--chunk-frames"):
+    with pytest.raises(InputError, match="chunk_frames"):
         run_stage("triangulate", [scene], tmp_path / "out", TriangulateConfig(), chunk_frames=2)
     assert not (tmp_path / "out").exists()
 

@@ -642,3 +642,25 @@ def test_every_config_checks_its_own_fields():
         with pytest.raises(ValueError, match=next(iter(bad))):
             EvalConfig(**bad)
     assert EvalConfig(window_radius=0, max_depth=80.0).window_radius == 0
+
+
+def test_the_library_names_fields_and_the_command_line_its_flags(surround_scene, tmp_path):
+    """30 CLI flag strings lived in 9 library modules (issue 51): the library now names the
+    config field or keyword, and the CLI says the option that sets it."""
+    from test_hostile import _refused
+
+    from depth_train.distributed import check_device
+    from sfm_pseudo.run import run_stage
+
+    with pytest.raises(InputError) as info:
+        check_device("bogus")
+    assert info.value.file == "device"
+    with pytest.raises(InputError) as info:
+        run_stage("triangulate", [surround_scene], tmp_path / "o", None, chunk_frames=2)
+    assert info.value.file == "chunk_frames"
+    err = _refused(tmp_path, "train", "--stage", "finetune", "--manifests", surround_scene,
+                   "--run", tmp_path / "run", "--device", "bogus")  # fmt: skip
+    assert err.startswith("error: --device: bogus")
+    err = _refused(tmp_path, "extract-matches", surround_scene, "--out", tmp_path / "o",
+                   "--backend", "dask", "--scheduler", "tcp://127.0.0.1:1")  # fmt: skip
+    assert err.startswith("error: --scheduler: tcp://127.0.0.1:1")

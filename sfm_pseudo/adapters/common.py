@@ -171,7 +171,7 @@ def image_root_for(
     if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", root_var):
         raise InputError(
             root_var,
-            "--root-var",
+            "root_var",
             "not an environment variable name (letters, digits, '_'; not starting with a digit)",
         )
     default = Path(os.path.relpath(dataset_root, Path(out_dir).resolve())).as_posix()

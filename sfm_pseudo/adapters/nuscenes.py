@@ -59,7 +59,7 @@ def convert_nuscenes(
     if split is not None:
         raise InputError(
             src,
-            "--split",
+            "split",
             "nuScenes splits live in the devkit's code, not in the tables: name the scenes instead",
         )
     src, out = Path(src), Path(out)
