@@ -3,6 +3,12 @@ overhead of each backend, and how the time grows with the number of scenes; then
 for the full DDAD and nuScenes training sets.
 
     .venv/bin/python benchmarks/bench_scale_out.py [--full-res-scenes 2] [--skip-full-res]
+        [--realdata DIR] [--markdown benchmarks/results/scale_out.md]
+        [--readme docs/experiments.md]
+
+With the shared real data, the DDAD sample too (18 real images: SIFT finds about 5x the
+keypoints of a rendered street, so its cost per image is the one a dataset estimate needs).
+--readme fills the document's generated block with the dataset estimate.
 
 Synthetic six-camera scenes (3 frames at 640x384, 2 frames at 1936x1216), each rendered once
 and listed under several scene names, so that every scene is the same work. Targets (issue 7):
@@ -19,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import MARKDOWN_HELP, tee_markdown
+from common import MARKDOWN_HELP, REPO, add_realdata_argument, replace_block, tee_markdown
 from sfm_pseudo.config import ExtractConfig, TriangulateConfig
 from sfm_pseudo.run import RunOptions, run_stage
 from sfm_pseudo.synthetic import make_synthetic
@@ -59,6 +65,8 @@ def _args() -> argparse.Namespace:
     ap.add_argument("--full-res-scenes", type=int, default=2)
     ap.add_argument("--skip-full-res", action="store_true")
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
+    ap.add_argument("--readme", type=Path, default=None, help="fill this document's block")
+    add_realdata_argument(ap)
     return ap.parse_args()
 
 
@@ -115,7 +123,11 @@ def main() -> None:
                     )
             overheads(tiny, tmp, configs)
             scaling(small, tmp)
-            estimate(per_image.get("1936x1216"))
+            ddad = ddad_cost(tmp, args.realdata)
+            text = estimate({**per_image, **({"DDAD sample": ddad} if ddad else {})})
+            print("\n" + text)
+    if args.readme:
+        replace_block(args.readme, "benchmarks/bench_scale_out.py", text)
 
 
 def overheads(tiny: Path, tmp: Path, configs: list) -> None:
@@ -141,22 +153,43 @@ def scaling(small: Path, tmp: Path) -> None:
         print(f"{n:6d} | {wall:7.1f} | {wall / n:7.2f} | {wall / n / first:9.2f}x")
 
 
-def estimate(full: float | None) -> None:
-    """Core-hours of the training sets of DATASETS at `full` core-seconds per 1936x1216 image."""
-    if not full:
-        return
-    print(
-        "\nestimate for a full training set, from the 1936x1216 core-seconds per image "
-        f"({full:.2f}, this CPU, best backend)"
-    )
-    print(
-        f"{'dataset':<40} | {'images':>7} | {'core-hours':>10} | {'64 cores':>8} | {'256 cores':>9}"
-    )
-    for name, (images, pixels) in DATASETS.items():
-        hours = images * full * pixels / 3600
-        print(
-            f"{name:<40} | {images:7d} | {hours:10.0f} | {hours / 64:7.1f}h | {hours / 256:8.1f}h"
-        )
+def ddad_cost(tmp: Path, realdata: Path) -> float | None:
+    """Core-seconds per image of extract-matches + triangulate on the DDAD sample (loky -j 2,
+    every core in use), or None without the shared data."""
+    if not (realdata / "ddad_dgp_testscene").is_dir():
+        print(f"\n(no DDAD sample under {realdata}: the estimate is from rendered images only)")
+        return None
+    os.environ["SFM_PSEUDO_REALDATA"] = str(realdata.resolve())
+    manifest = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
+    wall, _, images = pipeline([manifest], tmp / "ddad", jobs=2)
+    core_s = wall * (os.cpu_count() or 1) / images
+    print(f"\nDDAD sample, extract-matches + triangulate (defaults, loky -j 2): {wall:.1f} s")
+    print(f"{images} images, {core_s:.2f} core-s/image")
+    return core_s
+
+
+def estimate(per_image: dict[str, float]) -> str:
+    """Core-hours of the training sets of DATASETS at each measured cost per image (core-s,
+    scaled by pixels from 1936x1216), as the generated block's text."""
+    lines = [
+        "`.venv/bin/python benchmarks/bench_scale_out.py --readme docs/experiments.md` "
+        f"(extract-matches + triangulate with the defaults, {os.cpu_count()} cores of "
+        f"{platform.processor() or platform.machine()}; core-hours = images x core-s per image):",
+        "",
+        "| measured on | core-s / image | dataset | images | core-hours | on 64 cores |",
+        "|---|---|---|---|---|---|",
+    ]
+    for source, cost in per_image.items():
+        if source == "640x384":
+            continue  # a training set is full resolution
+        for name, (images, pixels) in DATASETS.items():
+            hours = images * cost * pixels / 3600
+            shown = {"1936x1216": "a rendered street, 1936x1216"}.get(source, source)
+            lines.append(
+                f"| {shown} | {cost:.2f} | {name} | {images:,} | {hours:,.0f} | "
+                f"{hours / 64:.1f} h |"
+            )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
