@@ -26,6 +26,7 @@ from .config import EvalConfig
 from .errors import CacheError
 from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
+from .outliers import outlier_table, summary_line, views_per_point
 from .tracks import rig_seen_tracks
 
 
@@ -127,6 +128,7 @@ def evaluate_pseudo(
                 rows.append((keys, name, pts["depth"], gt, pts["sigma"], track))
                 if len(samples) < len(m.ring):
                     samples.append((frame, name, pts, gt))
+    views = None
     if seen and all(t is not None for t, _, _ in seen):  # tracks=True: which rest on the poses
         track, camera, frame = (np.concatenate(x) for x in zip(*seen))
         motion = one_camera_tracks(track, camera)
@@ -134,7 +136,9 @@ def evaluate_pseudo(
         for r in rows:
             r[0][~np.isin(r[5], rig)] = ACROSS
             r[0][np.isin(r[5], motion)] = MOTION
+        views = [views_per_point(r[5], track) for r in rows]
     report = _report(m, rows, images, source, cfg)
+    report["outliers"] = _outliers(rows, views)
     report["calibration"] = calibration_health(out_dir, m)
     diagnosis = diagnose(out_dir, m)
     report["residual_model"] = json_part(diagnosis)
@@ -242,6 +246,22 @@ def _report(m, rows, images, source, cfg) -> dict:
     }
 
 
+def _outliers(rows, views) -> dict | None:
+    """The outlier table (sfm_pseudo.outliers) of every scored point, a point's kind being the
+    row key's family: a ring pair, multi-view, motion stereo or across time."""
+    if not rows:
+        return None
+    keys = np.concatenate([r[0] for r in rows])
+    family = np.where(np.isin(keys, [MULTI_VIEW, MOTION, ACROSS]), keys, "rig pair")
+    return outlier_table(
+        np.concatenate([r[2] for r in rows]).astype(np.float64),
+        np.concatenate([r[3] for r in rows]),
+        np.concatenate([r[4] for r in rows]).astype(np.float64),
+        family,
+        None if views is None else np.concatenate(views),
+    )
+
+
 def sigma_quartiles(depth: np.ndarray, gt: np.ndarray, sigma: np.ndarray) -> list[dict]:
     """Median abs rel of the scored points in each quartile of relative sigma (sigma / depth)."""
     ok = np.isfinite(gt) & (gt > 0)
@@ -309,6 +329,8 @@ def format_table(out_dir: Path, manifest_path: Path) -> str:
             fmt.format(row[key]) if row.get(key) is not None else "-" for key, _, fmt in COLUMNS
         ]
         lines.append(f"{name:<34}" + "".join(f"{c:>12}" for c in cells))
+    if report.get("outliers"):
+        lines.append(summary_line(report["outliers"]))
     cal = report.get("calibration")
     if cal and "error" in cal:
         lines.append(f"calibration not shown: {cal['error']}")

@@ -13,6 +13,7 @@ import numpy as np  # noqa: E402
 
 from .atomic import atomic_path  # noqa: E402
 from .images import read_image  # noqa: E402
+from .outliers import GROSS  # noqa: E402
 
 
 def save_pictures(folder: Path, samples) -> list[str]:
@@ -23,6 +24,7 @@ def save_pictures(folder: Path, samples) -> list[str]:
         _overlay(folder / "pseudo_depth_points.png", samples, "depth"),
         _overlay(folder / "pseudo_depth_error.png", samples, "error"),
         _error_vs_depth(folder / "pseudo_depth_error_vs_depth.png", samples),
+        _overlay(folder / "outliers.png", samples, "outliers"),
     ]
     return [str(p) for p in paths]
 
@@ -51,6 +53,17 @@ def _overlay(path: Path, samples, what: str) -> Path:
                 vmax=max(float(np.percentile(pts["depth"], 95)) if len(uv) else 1.0, 1.0),
             )
             label = "depth (m)"
+        elif what == "outliers":  # the points a network must not learn from, where they are
+            ok = np.isfinite(gt)
+            rel = np.full(len(uv), np.nan)
+            rel[ok] = np.abs(pts["depth"][ok] - gt[ok]) / gt[ok]
+            bad = rel > GROSS
+            ax.scatter(uv[~bad, 0], uv[~bad, 1], c="white", s=1.5, alpha=0.4)
+            sc = ax.scatter(
+                uv[bad, 0], uv[bad, 1], c=np.minimum(rel[bad], 1.0), s=9, cmap="autumn_r",
+                vmin=GROSS, vmax=1.0,
+            )  # fmt: skip
+            label = f"abs rel of the {int(bad.sum())} points off by > 10% (white: the others)"
         else:
             ok = np.isfinite(gt)
             rel = np.abs(pts["depth"][ok] - gt[ok]) / gt[ok]

@@ -1,0 +1,96 @@
+"""Where the gross errors of pseudo depth are: the share of scored points off by more than 10%
+(abs rel > 0.1), by ground-truth depth, by what sees a point, by its number of views and by
+quartile of its relative sigma, and how well sigma ranks them (issue 50: find out where they
+come from before choosing a filter). evaluate-pseudo writes it as pseudo_eval.json's
+`outliers` and draws them (plots.py, outliers.png).
+
+Shapes: N scored points; every input (N,).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+GROSS = 0.1  # abs rel beyond which a point counts as an outlier
+DEPTH_BINS = (0.0, 10.0, 20.0, 40.0, 80.0, np.inf)  # m, by ground truth
+VIEW_BINS = ((2, 2), (3, 5), (6, 10**9))  # views of a point's track
+
+
+def _row(rel: np.ndarray, sel: np.ndarray) -> dict:
+    n = int(sel.sum())
+    out = int((rel[sel] > GROSS).sum()) if n else 0
+    return {"points": n, "outliers": out, "share": out / n if n else None}
+
+
+def _bin_name(lo: float, hi: float, unit: str = "") -> str:
+    return f"{lo:g}+{unit}" if not np.isfinite(hi) or hi >= 10**9 else f"{lo:g}-{hi:g}{unit}"
+
+
+def outlier_table(
+    depth: np.ndarray,
+    gt: np.ndarray,
+    sigma: np.ndarray,
+    kind: np.ndarray,
+    views: np.ndarray | None = None,
+) -> dict:
+    """The share of points off by more than GROSS among the scored ones (gt finite and > 0):
+    overall, by_depth (DEPTH_BINS of gt), by_kind (the labels of `kind`), by_views (VIEW_BINS;
+    with `views`, each point's number of views, 0 where unknown), by_sigma_quartile (of
+    sigma / depth), and ranking: the highest sigma quartile's share over the lowest's (how
+    much more often a point sigma calls uncertain is wrong; 1 = no ranking at all)."""
+    ok = np.isfinite(gt) & (gt > 0)
+    depth, gt, sigma, kind = depth[ok], gt[ok], sigma[ok], np.asarray(kind, dtype=object)[ok]
+    rel = np.abs(depth - gt) / gt
+    table = {"threshold_abs_rel": GROSS, "overall": _row(rel, np.ones(len(rel), bool))}
+    table["by_depth"] = {
+        _bin_name(lo, hi, " m"): _row(rel, (gt >= lo) & (gt < hi))
+        for lo, hi in zip(DEPTH_BINS[:-1], DEPTH_BINS[1:])
+    }
+    table["by_kind"] = {str(k): _row(rel, kind == k) for k in sorted(set(kind.tolist()))}
+    if views is not None:
+        views = np.asarray(views)[ok]
+        table["by_views"] = {
+            _bin_name(lo, hi): _row(rel, (views >= lo) & (views <= hi)) for lo, hi in VIEW_BINS
+        }
+    table["by_sigma_quartile"], table["ranking"] = _by_sigma(rel, sigma / depth)
+    return table
+
+
+def _by_sigma(rel: np.ndarray, rel_sigma: np.ndarray) -> tuple[list[dict], float | None]:
+    if len(rel) < 8:
+        return [], None
+    edges = np.quantile(rel_sigma, [0, 0.25, 0.5, 0.75, 1.0])
+    rows = []
+    for q in range(4):
+        upper = rel_sigma <= edges[q + 1] if q == 3 else rel_sigma < edges[q + 1]
+        row = _row(rel, (rel_sigma >= edges[q]) & upper)
+        rows.append({"quartile": q + 1, "rel_sigma_range": [float(edges[q]), float(edges[q + 1])]})
+        rows[-1].update(row)
+    low, high = rows[0]["share"], rows[3]["share"]
+    ranking = high / low if low else (None if not high else float("inf"))
+    return rows, ranking
+
+
+def views_per_point(track: np.ndarray, all_tracks: np.ndarray) -> np.ndarray:
+    """(N,) the number of images that observe each point's track (`all_tracks`: the track of
+    every written observation of the scene); 0 for a point without a track (-1)."""
+    valid = all_tracks[all_tracks >= 0]
+    counts = np.bincount(
+        valid, minlength=int(max(valid.max(initial=-1), track.max(initial=-1)) + 1)
+    )
+    return np.where(track >= 0, counts[np.maximum(track, 0)], 0)
+
+
+def summary_line(table: dict) -> str:
+    """One line for the text table: the overall share, the worst depth bin, the ranking."""
+    overall = table["overall"]
+    if not overall["points"]:
+        return "outliers (abs rel > 0.1): no scored points"
+    bins = [(k, v) for k, v in table["by_depth"].items() if v["points"] >= 20]
+    worst = max(bins, key=lambda kv: kv[1]["share"]) if bins else None
+    rank = table.get("ranking")
+    return (
+        f"outliers (abs rel > 0.1): {100 * overall['share']:.1f}% of {overall['points']} scored"
+        + (f"; worst depth bin {worst[0]}: {100 * worst[1]['share']:.1f}%" if worst else "")
+        + ("" if rank is None else f"; highest sigma quartile {rank:.1f}x the lowest's rate")
+    )
