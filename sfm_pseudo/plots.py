@@ -63,7 +63,7 @@ def _overlay(path: Path, samples, what: str) -> Path:
                 uv[bad, 0], uv[bad, 1], c=np.minimum(rel[bad], 1.0), s=9, cmap="autumn_r",
                 vmin=GROSS, vmax=1.0,
             )  # fmt: skip
-            label = f"abs rel of the {int(bad.sum())} points off by > 10% (white: the others)"
+            label = f"abs rel of the {int(bad.sum())} off by > 10%"
         else:
             ok = np.isfinite(gt)
             rel = np.abs(pts["depth"][ok] - gt[ok]) / gt[ok]
