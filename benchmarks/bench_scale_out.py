@@ -6,8 +6,8 @@ for the full DDAD and nuScenes training sets.
         [--realdata DIR] [--markdown benchmarks/results/scale_out.md]
         [--readme docs/experiments.md]
 
-With the shared real data, the DDAD sample too (18 real images: SIFT finds about 5x the
-keypoints of a rendered street, so its cost per image is the one a dataset estimate needs).
+With the shared real data, the DDAD sample too (18 real images: real texture gives SIFT more
+keypoints than a rendered street, so its cost per image is the one a dataset estimate needs).
 --readme fills the document's generated block with the dataset estimate.
 
 Synthetic six-camera scenes (3 frames at 640x384, 2 frames at 1936x1216), each rendered once
