@@ -25,11 +25,14 @@ import stat
 from pathlib import Path
 from typing import Iterable
 
-from .atomic import write_json
+from .atomic import atomic_path
 from .errors import InputError
 
-LEDGER = ".sfm-pseudo-files"  # JSON, named without .json: OUT/*.json are the manifests
-LEDGER_FORMAT = "sfm-pseudo/ledger@1"
+LEDGER = ".sfm-pseudo-files"  # named without .json: OUT/*.json are the manifests
+# one JSON line a file written (its path and SHA-256) or removed (null), after a header line:
+# recording a file appends one line, whatever the ledger holds (@1, one JSON object, is read)
+LEDGER_FORMAT = "sfm-pseudo/ledger@2"
+OLD_FORMAT = "sfm-pseudo/ledger@1"
 
 
 def _digest(path: Path) -> str | None:
@@ -39,29 +42,49 @@ def _digest(path: Path) -> str | None:
         return None
 
 
-def read_ledger(root: str | Path) -> dict[str, str]:
-    """{path relative to root: SHA-256} of the files the tool wrote under `root` ({} when it has
-    no ledger); InputError naming the ledger when it is not a regular file (a folder, a FIFO:
-    never opened) or not one this tool wrote."""
-    path = Path(root) / LEDGER
+def _ledger_text(path: Path) -> str | None:
+    """The ledger's text (None when there is none); InputError naming it when it is not a
+    regular file (a folder, a FIFO: never opened) or cannot be read."""
     try:
         mode = os.stat(path).st_mode
     except FileNotFoundError:
-        return {}
+        return None
     except OSError as exc:
         raise InputError(path, "", f"cannot be read ({exc.strerror})") from None
     if not stat.S_ISREG(mode):
         raise InputError(path, "", "is not a regular file: the tool's ledger of its files here")
     try:
-        doc = json.loads(path.read_text())
+        return path.read_text()
     except (OSError, ValueError) as exc:
         raise InputError(path, "", f"not a readable ledger ({exc}): move it away") from None
-    if not isinstance(doc, dict) or doc.get("format") != LEDGER_FORMAT:
+
+
+def read_ledger(root: str | Path) -> dict[str, str]:
+    """{path relative to root: SHA-256} of the files the tool wrote under `root` and has not
+    removed ({} when it has no ledger); InputError naming the ledger when it is not a regular
+    file or not one this tool wrote."""
+    path = Path(root) / LEDGER
+    text = _ledger_text(path)
+    if text is None:
+        return {}
+    try:
+        lines = [json.loads(ln) for ln in text.splitlines() if ln.strip()]
+    except ValueError as exc:
+        raise InputError(path, "", f"not a readable ledger ({exc}): move it away") from None
+    head = lines[0] if lines and isinstance(lines[0], dict) else {}
+    if head.get("format") == OLD_FORMAT and isinstance(head.get("files"), dict) and len(lines) == 1:
+        return {k: v for k, v in head["files"].items() if isinstance(v, str)}
+    if head.get("format") != LEDGER_FORMAT or not all(
+        isinstance(e, dict) and isinstance(e.get("path"), str) for e in lines[1:]
+    ):
         raise InputError(path, "format", f"not {LEDGER_FORMAT}: not a ledger this tool wrote")
-    files = doc.get("files")
-    if not isinstance(files, dict):
-        raise InputError(path, "files", "not an object of paths: not a ledger this tool wrote")
-    return {k: v for k, v in files.items() if isinstance(v, str)}
+    files: dict[str, str] = {}
+    for e in lines[1:]:
+        if isinstance(e.get("sha256"), str):
+            files[e["path"]] = e["sha256"]
+        else:
+            files.pop(e["path"], None)
+    return files
 
 
 def _key(path: Path, root: Path) -> str:
@@ -119,12 +142,10 @@ def _check_folders(folder: Path, root: Path, seen: set[Path]) -> None:
 
 def record(paths: Iterable[str | Path], root: str | Path) -> None:
     """Add `paths` (files under `root`, as they are now on disk: call it after each write's
-    rename) to the ledger of `root`."""
+    rename) to the ledger of `root`: one appended line each."""
     root = Path(root)
     digests = {_key(p, root): _digest(p) for p in map(Path, paths)}
-    new = {k: d for k, d in digests.items() if d is not None}
-    if new:
-        _write_ledger(root, {**read_ledger(root), **new})
+    _append(root, {k: d for k, d in digests.items() if d is not None})
 
 
 def owned(paths: Iterable[str | Path], root: str | Path) -> list[Path]:
@@ -135,14 +156,13 @@ def owned(paths: Iterable[str | Path], root: str | Path) -> list[Path]:
 
 def remove(paths: Iterable[str | Path], root: str | Path) -> list[Path]:
     """Unlink those of `paths` that the ledger of `root` has unchanged (never a folder, never a
-    file it does not know) and drop their entries; returns the removed paths."""
+    file it does not know) and note their removal; returns the removed paths."""
     root = Path(root)
-    gone = owned(paths, root)
+    present = [p for p in map(Path, paths) if p.exists()]
+    gone = owned(present, root) if present else []  # nothing there: the ledger is not read
     for p in gone:
         p.unlink(missing_ok=True)
-    if gone:
-        keys = {_key(p, root) for p in gone}
-        _write_ledger(root, {k: v for k, v in read_ledger(root).items() if k not in keys})
+    _append(root, {_key(p, root): None for p in gone})
     return gone
 
 
@@ -162,5 +182,22 @@ def check_apart(
                 )
 
 
-def _write_ledger(root: Path, files: dict[str, str]) -> None:
-    write_json(root / LEDGER, {"format": LEDGER_FORMAT, "files": dict(sorted(files.items()))})
+def _append(root: Path, entries: dict[str, str | None]) -> None:
+    """Append `entries` (path: SHA-256, or None for a removal) to the ledger of `root`; a
+    ledger of the old format (one JSON object) is rewritten in this one first."""
+    if not entries:
+        return
+    path = root / LEDGER
+    text = _ledger_text(path)
+    if text is None or not text.startswith(json.dumps({"format": LEDGER_FORMAT})):
+        files = read_ledger(root)  # {} when absent; InputError when it is not ours
+        head = json.dumps({"format": LEDGER_FORMAT})
+        body = "".join(_line(k, v) for k, v in sorted(files.items()))
+        with atomic_path(path) as tmp:
+            tmp.write_text(head + "\n" + body)
+    with open(path, "a") as f:  # appended: what a line records stays, whatever follows
+        f.write("".join(_line(k, v) for k, v in entries.items()))
+
+
+def _line(key: str, digest: str | None) -> str:
+    return json.dumps({"path": key, "sha256": digest}) + "\n"

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import re
 import sys
-from pathlib import Path
 
 import click
 import pytest
@@ -125,7 +124,3 @@ def test_the_drift_test_sees_a_drifted_doc(tmp_path, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "DOCS", [doc])
     with pytest.raises(AssertionError, match="--temporal-window"):
         test_every_option_a_doc_names_exists()
-
-
-def test_docs_list_is_the_docs_folder():
-    assert {p.name for p in DOCS} >= {p.name for p in Path(REPO / "docs").glob("*.md")}

@@ -664,3 +664,29 @@ def test_the_library_names_fields_and_the_command_line_its_flags(surround_scene,
     err = _refused(tmp_path, "extract-matches", surround_scene, "--out", tmp_path / "o",
                    "--backend", "dask", "--scheduler", "tcp://127.0.0.1:1")  # fmt: skip
     assert err.startswith("error: --scheduler: tcp://127.0.0.1:1")
+
+
+def test_the_ledger_appends_a_line_a_file_and_reads_its_old_format(tmp_path):
+    """make-synthetic and predict record each file as it is written: the ledger grows by one
+    line a file (it was rewritten whole each time, O(files^2) over a long run); an @1 ledger of
+    an earlier release is still read and kept."""
+    import json
+
+    from sfm_pseudo.owned import LEDGER, owned, read_ledger, record, remove
+
+    (tmp_path / "old.json").write_text("mine once")
+    old = {"old.json": __import__("hashlib").sha256(b"mine once").hexdigest()}
+    (tmp_path / LEDGER).write_text(json.dumps({"format": "sfm-pseudo/ledger@1", "files": old}))
+    assert read_ledger(tmp_path) == old
+    for k in range(3):
+        (tmp_path / f"{k}.npy").write_bytes(bytes([k]))
+        before = (tmp_path / LEDGER).read_text()
+        record([tmp_path / f"{k}.npy"], tmp_path)
+        after = (tmp_path / LEDGER).read_text()
+        assert k == 0 or (after.startswith(before) and after.count("\n") == before.count("\n") + 1)
+    assert set(read_ledger(tmp_path)) == {"old.json", "0.npy", "1.npy", "2.npy"}
+    (tmp_path / "1.npy").write_bytes(b"edited")  # no longer the tool's: neither owned nor removed
+    mine = set(owned(list(tmp_path.glob("*.npy")), tmp_path))
+    assert mine == {tmp_path / "0.npy", tmp_path / "2.npy"}
+    assert remove([tmp_path / "0.npy", tmp_path / "1.npy"], tmp_path) == [tmp_path / "0.npy"]
+    assert (tmp_path / "1.npy").read_bytes() == b"edited" and "0.npy" not in read_ledger(tmp_path)
