@@ -238,6 +238,7 @@ _extract_options = config_options(
             None,
             "With motion: each pair also across frames (i at t, i+1 at t+1).",
         ),
+        "--device": ("device", str, "Torch device of the matching: cpu, cuda, cuda:N."),
     },
 )
 

@@ -1,13 +1,20 @@
-"""extract-matches on the real DDAD sample: time per six-camera sample by stage, -j scaling,
-peak memory per worker.
+"""extract-matches on the real DDAD sample: core-seconds per image by stage and by kind of
+pair, the descriptor comparisons, the keypoint-budget curve, peak memory, -j scaling.
 
-    .venv/bin/python benchmarks/bench_extract.py [--copies 4] [--realdata ../shared/realdata]
+    .venv/bin/python benchmarks/bench_extract.py [--realdata ../shared/realdata] [--no-scaling]
 
-The sample (scene_02: 3 frames x 6 cameras at 1936x1216) is matched at full resolution and at
-640x384 (working scale 1/3.025). For the -j comparison the scene is listed `--copies` times under
-different scene names, so that the scheduler has several scenes to spread.
-Targets (issue 3): everything but SIFT under 25% of the total; -j 2 at least 1.7x faster than
--j 1 on 4 or more scenes; peak memory per worker under 1.5 GB at full resolution.
+The sample (scene_02: 3 frames x 6 cameras at 1936x1216). Each row runs in its own process on
+one thread (OpenCV, torch, BLAS), so its seconds are core-seconds; the peak RSS is that
+process's. Every row is triangulated (the paper preset with the paper's triangulation, the
+others with the defaults) and scored against the LiDAR, so that speed is read beside points and
+error. Rows: the default (the guided search of sfm_pseudo.guided along each keypoint's band),
+match.guided_near=2 (each line's depth segment first, then the band for the survivors), the
+paper preset, and keypoint budgets (OpenCV's strongest N per image, as COLMAP caps at 8,192).
+Then the search alone on the six temporal pairs of frames 0-1: the kernel before this one
+(benchmarks/reference_search.py) against sfm_pseudo.guided, the same neighbours, their time.
+Targets (issue 49): matching at most the SIFT time; default at most 0.5x the paper preset;
+peak RSS at most 2.5 GB; the same points (>= 0.97x) and error (<= 1.03x).
+For the -j comparison the scene is listed `--copies` times under different scene names.
 """
 
 from __future__ import annotations
@@ -21,11 +28,22 @@ import time
 from functools import partial
 from pathlib import Path
 
+import numpy as np
+
 from common import MARKDOWN_HELP, REPO, tee_markdown
-from sfm_pseudo.config import ExtractConfig, MatchConfig, SiftConfig
+from sfm_pseudo.config import (
+    EXTRACT_PRESETS,
+    TRIANGULATE_PRESETS,
+    EvalConfig,
+    ExtractConfig,
+    MatchConfig,
+    SiftConfig,
+)
+from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.manifest_doc import expand_root
 from sfm_pseudo.parallel import run_scenes
+from sfm_pseudo.triangulate import triangulate
 
 
 def copies(manifest: Path, n: int, folder: Path) -> list[Path]:
@@ -44,18 +62,22 @@ def _args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--copies", type=int, default=4)
     ap.add_argument("--realdata", type=Path, default=None)
-    ap.add_argument("--no-scaling", action="store_true", help="only the per-sample table")
+    ap.add_argument("--no-scaling", action="store_true", help="only the per-image tables")
     ap.add_argument("--markdown", type=Path, default=None, metavar="FILE", help=MARKDOWN_HELP)
     return ap.parse_args()
 
 
-ROWS = (  # resolution, SIFT scale, keypoint cap, temporal, guided band
-    ("1936x1216", 1.0, 0, True, 16.0),
-    ("1936x1216", 1.0, 0, False, 16.0),
-    ("1936x1216", 1.0, 0, True, 0.0),
-    ("1936x1216", 1.0, 8000, True, 16.0),
-    ("640x384", 640 / 1936, 0, True, 16.0),
-    ("640x384", 640 / 1936, 0, True, 0.0),
+def _cap(n: int) -> ExtractConfig:
+    return ExtractConfig(sift=SiftConfig(max_features=n))
+
+
+ROWS = (  # label, extract config, triangulate preset
+    ("default", ExtractConfig(), "default"),
+    ("segment first (guided_near 2)", ExtractConfig(match=MatchConfig(guided_near=2.0)), "default"),
+    ("paper preset", EXTRACT_PRESETS["paper"], "paper"),
+    ("budget 16384 keypoints", _cap(16384), "default"),
+    ("budget 8192 keypoints", _cap(8192), "default"),
+    ("budget 4096 keypoints", _cap(4096), "default"),
 )
 
 
@@ -67,52 +89,140 @@ def main() -> None:
         manifest = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
         print(
             f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
-            f"{platform.python_version()}"
+            f"{platform.python_version()}; one thread per row (core-seconds)"
         )
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
             scenes = copies(manifest, args.copies, tmp)
-            per_sample(scenes, tmp)
+            per_image(scenes[0], tmp)
+            kernels(manifest)
             if not args.no_scaling:
                 scaling(scenes, tmp, args.copies)
 
 
-def per_sample(scenes: list[Path], tmp: Path) -> None:
-    """Seconds per six-camera sample by step, one scene at -j 1, for each row of ROWS."""
-    print("\nper six-camera sample (3 samples, -j 1, one scene)")
-    print(
-        f"{'resolution':>38} | {'total s':>7} | {'SIFT':>6} | {'matching':>8} | "
-        f"{'filtering':>9} | {'I/O':>6} | "
-        f"{'non-SIFT %':>10} | {'matches':>7} | {'peak MB':>7}"
+def _one(task, manifest: Path) -> dict:
+    """One scene in its own process on one thread: (stats, wall seconds)."""
+    t0 = time.perf_counter()
+    [res] = run_scenes(task, [manifest], jobs=1, threads=1, progress=False)
+    assert res.status == "done", res.error
+    return {**res.stats, "wall": time.perf_counter() - t0}
+
+
+def _row(label: str, cfg: ExtractConfig, tri: str, manifest: Path, out: Path) -> dict:
+    ex = _one(partial(extract_matches, out_dir=out, cfg=cfg, overwrite=True), manifest)
+    tr = _one(
+        partial(triangulate, out_dir=out, cfg=TRIANGULATE_PRESETS[tri], overwrite=True), manifest
     )
-    for label, scale, cap, temporal, band in ROWS:
-        cfg = ExtractConfig(
-            sift=SiftConfig(scale=scale, max_features=cap),
-            temporal=temporal,
-            match=MatchConfig(guided_band=band),
-        )
-        label = (
-            f"{label}{' cap ' + str(cap) if cap else ''}{' +temporal' if temporal else ''}"
-            f"{' unguided' if not band else ''}"
-        )
-        [res] = run_scenes(
-            partial(extract_matches, out_dir=tmp / "one", cfg=cfg, overwrite=True),
-            scenes[:1],
-            jobs=1,
-            progress=False,
-        )
-        st = res.stats
+    _, _, rep = evaluate_pseudo(manifest, out, EvalConfig(pictures=False))
+    m = rep["scene_metrics"]
+    return {
+        "label": label,
+        "extract": ex,
+        "tri_s": tr["seconds"]["total"],
+        "rss": max(ex["worker_peak_rss_mb"], tr["worker_peak_rss_mb"]),
+        **{k: m[k] for k in ("points", "median_abs_rel", "frac_abs_rel_gt_0_1")},
+    }
+
+
+def per_image(manifest: Path, tmp: Path) -> None:
+    """Core-seconds per image by stage for each row of ROWS, then the default by kind of pair."""
+    rows = [
+        _row(label, cfg, tri, manifest, tmp / f"row{k}") for k, (label, cfg, tri) in enumerate(ROWS)
+    ]
+    _stages_table(rows)
+    _kinds_table(rows[0])
+    (tmp / "rows.json").write_text(json.dumps(rows, default=str))
+
+
+def _stages_table(rows: list[dict]) -> None:
+    print("\nper image, one core (18 images); triangulate with the row's preset, scored on LiDAR")
+    print(
+        f"{'row':>28} | {'kp/img':>6} | {'SIFT':>5} | {'match':>5} | {'match/SIFT':>10} | "
+        f"{'extract':>7} | {'+ tri':>5} | {'x paper':>7} | {'peak MB':>7} | {'points':>6} | "
+        f"{'med absrel':>10} | {'>10%':>6}"
+    )
+    paper = next(r for r in rows if r["label"] == "paper preset")
+    total = lambda r: r["extract"]["seconds"]["total"] + r["tri_s"]  # noqa: E731
+    for r in rows:
+        st, n = r["extract"], r["extract"]["images"]
         sec = st["seconds"]
-        per = {k: sec[k] / st["frames"] for k in ("total", "sift", "matching", "filtering", "io")}
-        non_sift = 100 * (1 - per["sift"] / per["total"])
+        match = sec["matching"] + sec["filtering"]
         print(
-            f"{label:>38} | {per['total']:7.2f} | {per['sift']:6.2f} | "
-            f"{per['matching']:8.2f} "
-            "| "
-            f"{per['filtering']:9.3f} | {per['io']:6.2f} | {non_sift:10.1f} | "
-            f"{st['matches']:7d} | "
-            f"{st['worker_peak_rss_mb']:7.0f}"
+            f"{r['label']:>28} | {st['keypoints'] / n:6.0f} | {sec['sift'] / n:5.2f} | "
+            f"{match / n:5.2f} | {match / sec['sift']:9.2f}x | {sec['total'] / n:7.2f} | "
+            f"{total(r) / n:5.2f} | {total(r) / total(paper):6.2f}x | {r['rss']:7.0f} | "
+            f"{r['points']:6d} | {r['median_abs_rel']:10.4f} | {r['frac_abs_rel_gt_0_1']:6.3f}"
         )
+
+
+def _kinds_table(row: dict) -> None:
+    """The default row's matching by kind of pair: its products, its grouping, the rest."""
+    kinds = row["extract"].get("by_kind", {})
+    print(f"\n{row['label']}: matching by kind of pair (seconds over the scene, one core)")
+    print(
+        f"{'kind':>16} | {'pairs':>5} | {'matches':>7} | {'M comparisons/pair':>18} | "
+        f"{'seconds':>7} | {'products':>8} | {'grouping':>8} | {'rest':>5} | {'ns/comparison':>13}"
+    )
+    for kind, k in sorted(kinds.items()):
+        rest = k["seconds"] - k["products_s"] - k["grouping_s"]
+        print(
+            f"{kind:>16} | {k['pairs']:5d} | {k['matches']:7d} | "
+            f"{k['comparisons'] / max(k['pairs'], 1) / 1e6:18.1f} | {k['seconds']:7.2f} | "
+            f"{k['products_s']:8.2f} | {k['grouping_s']:8.2f} | {rest:5.2f} | "
+            f"{k['seconds'] / max(k['comparisons'], 1) * 1e9:13.1f}"
+        )
+    print(
+        "products: the batched descriptor and geometry products and their top-2 (torch); "
+        "grouping: windows and spans (numpy); rest: subsets, ratio and mutual tests, the epipolar "
+        "distances"
+    )
+
+
+def kernels(manifest: Path) -> None:
+    """The earlier search against sfm_pseudo.guided on frames 0-1 of each camera, one thread."""
+    import torch
+    from reference_search import guided_two_nearest as earlier
+
+    from sfm_pseudo.features import detect
+    from sfm_pseudo.geometry import relative_pose
+    from sfm_pseudo.guided import Guide, guided_two_nearest
+    from sfm_pseudo.images import read_image
+    from sfm_pseudo.manifest import load_manifest
+
+    torch.set_num_threads(1)
+    m = load_manifest(manifest, check_images=False)
+    sift = ExtractConfig().sift
+    print("\nthe search alone, one core: each camera's frames 0 and 1 (both directions)")
+    print(
+        f"{'camera':>10} | {'keypoints':>9} | {'earlier s':>9} | {'now s':>6} | {'ratio':>6} | same"
+    )
+    totals = [0.0, 0.0]
+    for name in m.ring:
+        cam = m.cameras[name]
+        a, b = (
+            detect(read_image(fr.images[name], grayscale=True), None, sift) for fr in m.frames[:2]
+        )
+        T = relative_pose(m.frames[0].world_from_camera(cam), m.frames[1].world_from_camera(cam))
+        guide = Guide.from_pose(cam.K, cam.K, T, band=16.0)
+        t0 = time.process_time()
+        old = earlier(a.descriptors, a.uv, b.descriptors, b.uv, guide.F, 16.0)
+        t1 = time.process_time()
+        new = guided_two_nearest(a.descriptors, a.uv, b.descriptors, b.uv, guide)
+        t2 = time.process_time()
+        same = all(
+            np.array_equal(o[0][:, 0], n[0]) and np.allclose(o[1], n[1], atol=1e-5)
+            for o, n in zip(old, new)
+        )
+        totals[0] += t1 - t0
+        totals[1] += t2 - t1
+        print(
+            f"{name:>10} | {len(a):9d} | {t1 - t0:9.2f} | {t2 - t1:6.2f} | "
+            f"{(t1 - t0) / (t2 - t1):5.2f}x | {'yes' if same else 'NO'}"
+        )
+    print(
+        f"{'all':>10} | {'':>9} | {totals[0]:9.2f} | {totals[1]:6.2f} | "
+        f"{totals[0] / totals[1]:5.2f}x |"
+    )
 
 
 def scaling(scenes: list[Path], tmp: Path, n: int) -> None:

@@ -103,6 +103,12 @@ class MatchConfig:
             either image is dropped (the paper's gamma).
         guided_band: px, >= gamma or 0: compare only keypoints this close to each other's
             epipolar line (0 = every keypoint of the region).
+        guided_near: m, >= 0: with guided_band, keep only the matches where a keypoint's ray
+            between this depth and infinity appears, searched there first and then along the
+            whole band for the survivors (the same matches as the whole band, filtered), as
+            the poses are metric; 0 = the whole line. It pays only where the segments are short
+            beside the lines (benchmarks/results/extract.md; 2 m on the DDAD sample: 0.7x the
+            comparisons, about the same time).
     """
 
     ratio: float = 0.75
@@ -111,8 +117,11 @@ class MatchConfig:
     flann_above: int = 400_000_000
     gamma: float = 1.0
     guided_band: float = 16.0
+    guided_near: float = 0.0
 
     def __post_init__(self):
+        if not (_finite(self.guided_near) and self.guided_near >= 0):
+            raise ValueError(f"guided_near must be a finite number >= 0, got {self.guided_near}")
         if self.matcher not in ("auto", "brute", "flann"):
             raise ValueError(f"unknown matcher '{self.matcher}' (auto, brute or flann)")
         if not 0 < self.ratio <= 1:
@@ -164,6 +173,25 @@ class RegionConfig:
         return asdict(self)
 
 
+def _check_device(device) -> None:
+    """A torch device this machine has: cpu, cuda or cuda:N (torch is imported only for cuda)."""
+    kind, _, index = str(device).partition(":")
+    if (
+        not isinstance(device, str)
+        or kind not in ("cpu", "cuda")
+        or (index and not (kind == "cuda" and index.isdigit()))
+    ):
+        raise ValueError(f"device must be cpu, cuda or cuda:N, got {device!r}")
+    if kind == "cuda":
+        import torch
+
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if int(index or 0) >= count:
+            raise ValueError(
+                f"device {device}: torch {torch.__version__} sees {count} CUDA device(s) here"
+            )
+
+
 @dataclass(frozen=True)
 class ExtractConfig:
     """Stage extract-matches.
@@ -185,6 +213,9 @@ class ExtractConfig:
         cross_time: with motion, each ring pair also matched across time (camera i at t with
             its neighbour at t+1, and the other way round): the points two cameras see at
             different times only, and longer tracks.
+        device: where guided matching runs: "cpu", "cuda" or "cuda:N" (torch's devices). The
+            matches are the same on every device (up to float rounding at the band's edge), so
+            the device is not part of the cache key.
     """
 
     sift: SiftConfig = field(default_factory=SiftConfig)
@@ -195,8 +226,10 @@ class ExtractConfig:
     temporal_window: int = 2
     motion: bool = True
     cross_time: bool = True
+    device: str = "cpu"
 
     def __post_init__(self):
+        _check_device(self.device)
         if isinstance(self.temporal_window, bool) or not (
             isinstance(self.temporal_window, int) and self.temporal_window >= 1
         ):
@@ -205,7 +238,9 @@ class ExtractConfig:
     def to_dict(self) -> dict:
         """The cache key: every field (asdict, so a new one cannot be left out) and the
         algorithm's version."""
-        return {**asdict(self), "algorithm": EXTRACT_ALGORITHM}
+        key = {**asdict(self), "algorithm": EXTRACT_ALGORITHM}
+        del key["device"]  # where it ran, not what it computed
+        return key
 
 
 @dataclass(frozen=True)

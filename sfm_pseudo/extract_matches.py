@@ -14,8 +14,6 @@ every keypoint is matched over time: the motion stereo points of triangulate.
 from __future__ import annotations
 
 import dataclasses
-import json
-import shutil
 import time
 from pathlib import Path
 
@@ -35,9 +33,9 @@ from .cache import (
 from .calibration.evidence import SAME_PLACE
 from .camera_models import Lens
 from .config import ExtractConfig, RegionConfig
-from .errors import CacheError
 from .features import Features, decode_reduction, detect
-from .geometry import fundamental_matrix, nearest_pixel, relative_pose
+from .geometry import nearest_pixel, relative_pose
+from .guided import Guide
 from .images import read_image, read_mask
 from .manifest import Manifest, load_manifest
 from .matching import calibrated_epipolar_distances, match_descriptors, match_queries
@@ -57,7 +55,7 @@ def extract_matches(
     """Match one scene. Returns (status 'done' | 'skipped', path of matches.h5, stats).
 
     chunk = (k, n): only frames [k n, (k + 1) n), into OUT/<scene>/matches.chunks/<k>.h5, for
-    merge_chunks to join (the temporal matches of the chunk's last frames look up to
+    chunks.merge_chunks to join (the temporal matches of the chunk's last frames look up to
     temporal_window frames into the next chunk).
     """
     m = load_manifest(manifest_path, check_images=False)
@@ -133,51 +131,6 @@ def _fill(f, m: Manifest, cfg: ExtractConfig, start: int, stop: int, stats: dict
         if window:
             recent = [*recent, (i, (frame, feats))][-window:]
     return stats
-
-
-def merge_chunks(
-    manifest_path: Path, out_dir: Path, cfg: ExtractConfig, chunk_frames: int
-) -> tuple[str, Path, dict]:
-    """Join a scene's chunk files into OUT/<scene>/matches.h5 (atomically; the same cache as an
-    unchunked run) and remove them. Returns (status, path, summed stats)."""
-    m = load_manifest(manifest_path, check_images=False)
-    path = matches_path(out_dir, m.scene)
-    parts = [chunk_path(out_dir, m.scene, k) for k in range(-(-len(m.frames) // chunk_frames))]
-    stats: dict = {}
-    for k, part in enumerate(parts):
-        config = {**cfg.to_dict(), "frames": [k * chunk_frames, (k + 1) * chunk_frames]}
-        if not is_current(part, fmt=MATCHES_FORMAT, config=config, manifest_sha256=m.sha256):
-            raise CacheError(
-                part, "config", "chunk missing or made with another config; rerun extract-matches"
-            )
-        with h5py.File(part, "r") as src:
-            stats = _add(stats, json.loads(src.attrs["stats"]))
-
-    def fill(f):
-        for part in parts:
-            with h5py.File(part, "r") as src:
-                for name in src:
-                    src.copy(src[name], f, name=name)
-        return stats
-
-    write_cache(
-        path,
-        fmt=MATCHES_FORMAT,
-        config=cfg.to_dict(),
-        manifest_sha256=m.sha256,
-        scene=m.scene,
-        fill=fill,
-    )
-    shutil.rmtree(parts[0].parent)
-    return "done", path, stats
-
-
-def _add(a: dict, b: dict) -> dict:
-    """Sum of two stats dicts (numbers added, nested dicts recursively)."""
-    return {
-        k: _add(a.get(k, {}), b[k]) if isinstance(b.get(k), dict) else a.get(k, 0) + b.get(k, 0)
-        for k in set(a) | set(b)
-    }
 
 
 def scene_regions(
@@ -333,18 +286,19 @@ def _match_temporal(
             continue
         (a, qa, _), (b, qb, _) = feats0[name], feats1[name]
         t = time.perf_counter()
-        F = fundamental_matrix(cam.K, cam.K, T)
+        kind = _tally(stats, "temporal" if gap == 1 else f"temporal gap {gap}")
+        guide = _guidance(cam.K, cam.K, T, cfg, kind)
         # A camera that did not move has no baseline to triangulate from: all its matches
         # would give is tracks chained through the whole standing sequence.
         if motion is not None and np.linalg.norm(T[:3, 3]) > motion:
             matches, ratio = _match_subsets(
-                a, b, np.flatnonzero(_matchable(a)), np.flatnonzero(_matchable(b)), F, cfg
+                a, b, np.flatnonzero(_matchable(a)), np.flatnonzero(_matchable(b)), guide, cfg
             )
             tracked = np.isin(matches[:, 0], qa) | np.isin(matches[:, 1], qb)
         else:
-            matches, ratio = _match_both_ways(a, b, qa, qb, F, cfg)
+            matches, ratio = _match_both_ways(a, b, qa, qb, guide, cfg)
             tracked = np.ones(len(matches), bool)
-        sec["matching"] += time.perf_counter() - t
+        _count(kind, sec, t, matches)
         F, epi = calibrated_epipolar_distances(
             cam.K, cam.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]]
         )
@@ -385,8 +339,10 @@ def _match_cross(f, m: Manifest, prev, cur, cfg: ExtractConfig, stats: dict, mot
             )
             ia = np.flatnonzero(_inside(mask_x, raw_a) & _matchable(a))
             ib = np.flatnonzero(_inside(mask_y, raw_b) & _matchable(b))
-            matches, ratio = _match_subsets(a, b, ia, ib, fundamental_matrix(cx.K, cy.K, T), cfg)
-            sec["matching"] += time.perf_counter() - t
+            kind = _tally(stats, "across time")
+            guide = _guidance(cx.K, cy.K, T, cfg, kind)
+            matches, ratio = _match_subsets(a, b, ia, ib, guide, cfg)
+            _count(kind, sec, t, matches)
             F, epi = calibrated_epipolar_distances(
                 cx.K, cy.K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]]
             )
@@ -396,24 +352,25 @@ def _match_cross(f, m: Manifest, prev, cur, cfg: ExtractConfig, stats: dict, mot
             stats["cross_matches"] += len(matches)
 
 
-def _match_subsets(a: Features, b: Features, ia, ib, F: np.ndarray, cfg: ExtractConfig) -> tuple:
+def _match_subsets(a: Features, b: Features, ia, ib, guide: dict, cfg: ExtractConfig) -> tuple:
     """Mutual matches (M, 2) into a and b among the keypoints ia of a and ib of b, and their
-    ratios (M,)."""
+    ratios (M,). guide: _guidance's."""
     local, ratio = match_descriptors(
-        a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib], **_guidance(F, cfg)
+        a.descriptors[ia], b.descriptors[ib], cfg.match, a.uv[ia], b.uv[ib], **guide
     )
     if not len(local):
         return np.zeros((0, 2), np.int64), ratio
     return np.stack([ia[local[:, 0]], ib[local[:, 1]]], 1), ratio
 
 
-def _match_both_ways(a: Features, b: Features, qa, qb, F: np.ndarray, cfg: ExtractConfig):
+def _match_both_ways(a: Features, b: Features, qa, qb, guide: dict, cfg: ExtractConfig):
     """The matches of the queries qa of a into b and qb of b into a, joined: (M, 2), (M,)."""
     fwd, r_fwd = match_queries(
-        a.descriptors, b.descriptors, qa, cfg.match, uv_a=a.uv, uv_b=b.uv, **_guidance(F, cfg)
+        a.descriptors, b.descriptors, qa, cfg.match, uv_a=a.uv, uv_b=b.uv, **guide
     )
+    back = {**guide, "guide": guide["guide"].reversed()} if guide else {}
     bwd, r_bwd = match_queries(
-        b.descriptors, a.descriptors, qb, cfg.match, uv_a=b.uv, uv_b=a.uv, **_guidance(F.T, cfg)
+        b.descriptors, a.descriptors, qb, cfg.match, uv_a=b.uv, uv_b=a.uv, **back
     )
     both = np.concatenate([fwd, bwd[:, ::-1]])
     matches, first = np.unique(both, axis=0, return_index=True)
@@ -427,12 +384,13 @@ def _match_pair(
     a, b = feats[src], feats[dst]
     t = time.perf_counter()
     T = m.cam_from_cam(frame, src=src, dst=dst, use_world_poses=cfg.use_world_poses)
-    F = fundamental_matrix(m.cameras[src].K, m.cameras[dst].K, T)
     # in the pair's regions (raw pixels), with an ideal-pinhole pixel (past 80 degrees: none)
     ia = np.flatnonzero(_inside(masks[0], raw_uv[src]) & _matchable(a))
     ib = np.flatnonzero(_inside(masks[1], raw_uv[dst]) & _matchable(b))
-    matches, ratio = _match_subsets(a, b, ia, ib, F, cfg)
-    sec["matching"] += time.perf_counter() - t
+    kind = _tally(stats, "rig pair")
+    guide = _guidance(m.cameras[src].K, m.cameras[dst].K, T, cfg, kind)
+    matches, ratio = _match_subsets(a, b, ia, ib, guide, cfg)
+    _count(kind, sec, t, matches)
     t = time.perf_counter()
     F, epi = calibrated_epipolar_distances(
         m.cameras[src].K, m.cameras[dst].K, T, a.uv[matches[:, 0]], b.uv[matches[:, 1]]
@@ -457,11 +415,29 @@ def _store(g, matches: np.ndarray, ratio: np.ndarray, epi: np.ndarray, cfg: Extr
     return inlier
 
 
-def _guidance(F: np.ndarray, cfg: ExtractConfig) -> dict:
-    """Guided-matching arguments in original pixels (none when cfg.match.guided_band is 0)."""
+def _guidance(K_q, K_t, cam_t_from_cam_q, cfg: ExtractConfig, tally: dict) -> dict:
+    """Guided-matching arguments in ideal-pinhole pixels (none when cfg.match.guided_band is
+    0); the search adds its comparisons and times to `tally`."""
     if cfg.match.guided_band <= 0:
         return {}
-    return {"F": F, "band": cfg.match.guided_band}
+    guide = Guide.from_pose(
+        K_q, K_t, cam_t_from_cam_q, band=cfg.match.guided_band, near=cfg.match.guided_near
+    )
+    return {"guide": guide, "device": cfg.device, "tally": tally}
+
+
+def _tally(stats: dict, kind: str) -> dict:
+    """The running figures of one kind of pair: stats["by_kind"][kind] (docs/formats.md)."""
+    zero = {"pairs": 0, "matches": 0, "seconds": 0.0, "comparisons": 0, "products_s": 0.0}
+    return stats.setdefault("by_kind", {}).setdefault(kind, {**zero, "grouping_s": 0.0})
+
+
+def _count(kind: dict, sec: dict, start: float, matches: np.ndarray) -> None:
+    elapsed = time.perf_counter() - start
+    sec["matching"] += elapsed
+    kind["seconds"] += elapsed
+    kind["pairs"] += 1
+    kind["matches"] += len(matches)
 
 
 def _matchable(feats: Features) -> np.ndarray:

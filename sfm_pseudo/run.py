@@ -249,8 +249,9 @@ def _remove_stale_temporaries(out: Path) -> None:
 def stages() -> dict[str, Stage]:
     """The per-scene stages by verb (imported here, lazily: the stages pull in OpenCV and torch)."""
     from .calibrate import calibrate
+    from .chunks import merge_chunks
     from .evaluate_pseudo import evaluate_pseudo
-    from .extract_matches import extract_matches, merge_chunks
+    from .extract_matches import extract_matches
     from .gt import require_ground_truth
     from .triangulate import triangulate
 

@@ -37,6 +37,7 @@ OPTIONS = {
         "temporal",
         "motion",
         "cross_time",
+        "device",
     },
     (TriangulateConfig, "cfg"): {"calibrate", "tracks", "gamma", "min_depth", "max_depth"},
     (CalibrateConfig, "calibration"): set(),
