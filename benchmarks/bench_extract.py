@@ -114,11 +114,11 @@ def _row(label: str, cfg: ExtractConfig, tri: str, manifest: Path, out: Path) ->
         partial(triangulate, out_dir=out, cfg=TRIANGULATE_PRESETS[tri], overwrite=True), manifest
     )
     _, _, rep = evaluate_pseudo(manifest, out, EvalConfig(pictures=False))
-    m = rep["scene_metrics"]
+    m = rep  # the scene metrics
     return {
         "label": label,
         "extract": ex,
-        "tri_s": tr["seconds"]["total"],
+        "tri_s": tr["wall"],
         "rss": max(ex["worker_peak_rss_mb"], tr["worker_peak_rss_mb"]),
         **{k: m[k] for k in ("points", "median_abs_rel", "frac_abs_rel_gt_0_1")},
     }
@@ -194,7 +194,8 @@ def kernels(manifest: Path) -> None:
     sift = ExtractConfig().sift
     print("\nthe search alone, one core: each camera's frames 0 and 1 (both directions)")
     print(
-        f"{'camera':>10} | {'keypoints':>9} | {'earlier s':>9} | {'now s':>6} | {'ratio':>6} | same"
+        f"{'camera':>10} | {'keypoints':>9} | {'earlier s':>9} | {'now s':>6} | {'ratio':>6} | "
+        "nearest differ"
     )
     totals = [0.0, 0.0]
     for name in m.ring:
@@ -209,15 +210,12 @@ def kernels(manifest: Path) -> None:
         t1 = time.process_time()
         new = guided_two_nearest(a.descriptors, a.uv, b.descriptors, b.uv, guide)
         t2 = time.process_time()
-        same = all(
-            np.array_equal(o[0][:, 0], n[0]) and np.allclose(o[1], n[1], atol=1e-5)
-            for o, n in zip(old, new)
-        )
+        differ = sum(int(np.sum(o[0][:, 0] != n[0])) for o, n in zip(old, new))
         totals[0] += t1 - t0
         totals[1] += t2 - t1
         print(
             f"{name:>10} | {len(a):9d} | {t1 - t0:9.2f} | {t2 - t1:6.2f} | "
-            f"{(t1 - t0) / (t2 - t1):5.2f}x | {'yes' if same else 'NO'}"
+            f"{(t1 - t0) / (t2 - t1):5.2f}x | {differ} of {len(a) + len(b)}"
         )
     print(
         f"{'all':>10} | {'':>9} | {totals[0]:9.2f} | {totals[1]:6.2f} | "

@@ -27,6 +27,7 @@ from pathlib import Path
 
 from common import MARKDOWN_HELP, REPO, add_realdata_argument, replace_block, tee_markdown
 from sfm_pseudo.config import ExtractConfig, TriangulateConfig
+from sfm_pseudo.manifest_doc import expand_root
 from sfm_pseudo.run import RunOptions, run_stage
 from sfm_pseudo.synthetic import make_synthetic
 
@@ -37,8 +38,9 @@ DATASETS = {  # training images, and pixels per image relative to 1936x1216
 
 
 def copies(manifest: Path, n: int, folder: Path, tag: str) -> list[Path]:
+    """n copies of the scene under other names (the same work each), image paths resolved."""
     doc = json.loads(manifest.read_text())
-    doc["image_root"] = str(manifest.parent.resolve())
+    doc["image_root"] = str((manifest.parent / expand_root(doc.get("image_root", "."))).resolve())
     out = []
     for k in range(n):
         doc["scene"] = f"{tag}_{k:02d}"
@@ -154,16 +156,22 @@ def scaling(small: Path, tmp: Path) -> None:
 
 
 def ddad_cost(tmp: Path, realdata: Path) -> float | None:
-    """Core-seconds per image of extract-matches + triangulate on the DDAD sample (loky -j 2,
-    every core in use), or None without the shared data."""
+    """Core-seconds per image of extract-matches + triangulate on the DDAD sample, listed once
+    per core under other names (loky -j cores, one thread each: every core in use), or None
+    without the shared data."""
     if not (realdata / "ddad_dgp_testscene").is_dir():
         print(f"\n(no DDAD sample under {realdata}: the estimate is from rendered images only)")
         return None
     os.environ["SFM_PSEUDO_REALDATA"] = str(realdata.resolve())
     manifest = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
-    wall, _, images = pipeline([manifest], tmp / "ddad", jobs=2)
-    core_s = wall * (os.cpu_count() or 1) / images
-    print(f"\nDDAD sample, extract-matches + triangulate (defaults, loky -j 2): {wall:.1f} s")
+    cores = os.cpu_count() or 1
+    scenes = copies(manifest, cores, tmp, "ddad")
+    wall, _, images = pipeline(scenes, tmp / "ddad", jobs=cores)
+    core_s = wall * cores / images
+    print(
+        f"\nDDAD sample x {cores}, extract-matches + triangulate (defaults, loky -j {cores}): "
+        f"{wall:.1f} s"
+    )
     print(f"{images} images, {core_s:.2f} core-s/image")
     return core_s
 

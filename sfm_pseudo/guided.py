@@ -369,10 +369,18 @@ def guided_two_nearest(
             for rows, cols in windows(angle_q[oq], half[oq], angle_t[ot], block * _FAN)
             for group in along_lines(rows, cols, search.seg, uv_t, guide.band, block, short)
         )
-        if budget is None:
-            budget = _BATCH_CPU if torch.device(device).type == "cpu" else _BATCH_GPU
-        for batch in batches(groups, budget):
-            search.compare(batch, reverse=reverse)
+        on_cpu = torch.device(device).type == "cpu"
+        budget = budget or (_BATCH_CPU if on_cpu else _BATCH_GPU)
+        # One thread on a CPU: the blocks are too small to share, and BLAS rounds a product
+        # differently with another thread count, so the matches would depend on -j.
+        threads = torch.get_num_threads()
+        if on_cpu:
+            torch.set_num_threads(1)
+        try:
+            for batch in batches(groups, budget):
+                search.compare(batch, reverse=reverse)
+        finally:
+            torch.set_num_threads(threads)
     fwd, rev = search.result(reverse)
     if tally is not None:
         tally["comparisons"] = tally.get("comparisons", 0) + search.comparisons

@@ -75,9 +75,8 @@ def views_per_point(track: np.ndarray, all_tracks: np.ndarray) -> np.ndarray:
     """(N,) the number of images that observe each point's track (`all_tracks`: the track of
     every written observation of the scene); 0 for a point without a track (-1)."""
     valid = all_tracks[all_tracks >= 0]
-    counts = np.bincount(
-        valid, minlength=int(max(valid.max(initial=-1), track.max(initial=-1)) + 1)
-    )
+    # at least one bin: a scene without tracks (each pair on its own) has none to count
+    counts = np.bincount(valid, minlength=int(max(valid.max(initial=0), track.max(initial=0)) + 1))
     return np.where(track >= 0, counts[np.maximum(track, 0)], 0)
 
 

@@ -63,3 +63,12 @@ def test_evaluate_pseudo_reports_and_draws_the_outliers(surround_scene, surround
     pytest.importorskip("matplotlib")
     png = path.parent / "outliers.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and str(png) in report["pictures"]
+
+
+def test_views_of_points_without_tracks_are_zero():
+    """Each pair triangulated on its own (the paper preset): no point has a track."""
+    none = np.full(5, -1)
+    np.testing.assert_array_equal(views_per_point(none, none), np.zeros(5))
+    np.testing.assert_array_equal(
+        views_per_point(np.array([0, -1, 2]), np.array([0, 0, 2, -1])), [2, 0, 1]
+    )
