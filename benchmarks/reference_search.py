@@ -1,7 +1,8 @@
 """The guided search as it was before sfm_pseudo.guided (commit 7fa6ef4, sfm_pseudo/matching.py),
 kept only so that bench_extract.py can time the two side by side in one run and check that
 they find the same neighbours: blocks of 128 queries consecutive in angle against their whole
-angular window, the geometry as boolean masks, torch.topk.
+angular window, the geometry as boolean masks, torch.topk. (The pencil angles are the same
+function as today's, imported.)
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from sfm_pseudo import geometry as geo
+from sfm_pseudo.guided import pencil_angles  # unchanged since then
 
 
 def guided_two_nearest(
@@ -46,7 +48,7 @@ def guided_two_nearest(
     norm_t = np.hypot(lines[:, 0], lines[:, 1])
     back = ht @ F  # (T, 3): each train keypoint's line in the query image
     norm_q = np.hypot(back[:, 0], back[:, 1])
-    angle_q, half, angle_t = _pencil_angles(F, hq[:, :2], back, band)
+    angle_q, half, angle_t = pencil_angles(F, hq[:, :2], back, band)
     # Unit lines: |l . x_t| is the distance in the train image, that times norm_t / norm_q the
     # one in the query image; float32 is exact to ~1e-4 px on images of a few thousand px.
     # F = 0 (no baseline): no line, nothing matches
@@ -70,20 +72,6 @@ def guided_two_nearest(
         if best_t is not None:
             best_t.update(cols, rows, sim.T.contiguous())
     return best_q.result(), (best_t.result() if best_t is not None else None)
-
-
-def _pencil_angles(F: np.ndarray, uv_q: np.ndarray, lines_q: np.ndarray, band: float):
-    """Angles (mod pi) at the query image's epipole of the queries (Q,) and of the train
-    keypoints' lines (T,), and each query's half window asin(band / r) (Q,), radians."""
-    e = np.linalg.svd(F)[2][-1]  # F e = 0
-    scale = np.hypot(e[0], e[1])
-    # An epipole at infinity (baseline parallel to the image): a point far along its direction.
-    e_xy = e[:2] / e[2] if abs(e[2]) > 1e-9 * scale else e[:2] / scale * 1e9
-    d = uv_q - e_xy
-    angle_q = np.mod(np.arctan2(d[:, 1], d[:, 0]), np.pi)
-    half = np.arcsin(np.minimum(1.0, band / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12))) + 1e-6
-    angle_t = np.mod(np.arctan2(-lines_q[:, 0], lines_q[:, 1]), np.pi)  # direction (l2, -l1)
-    return angle_q, half, angle_t
 
 
 def _windows(angle_q: np.ndarray, half: np.ndarray, angle_t: np.ndarray, block: int):

@@ -1,24 +1,22 @@
 """Guided two-nearest-neighbour search: each keypoint meets only the keypoints of the other image
-that can be its match under the known relative pose.
+that can be its match under the known relative pose (sfm_pseudo.guide.Guide).
 
 A (query, train) pair is a candidate when each keypoint lies within `band` px of the other's
-epipolar line and, when the pose is metric (`Guide.from_pose` with `near` > 0), the train
-keypoint lies within `band` px of the image of the query's ray between depth `near` and
-infinity: a segment of the line, not all of it. On the DDAD sample's temporal pairs the band
-holds 740-1,150 keypoints per query and the segment (near 2 m) 160-450
-(benchmarks/bench_extract.py).
+epipolar line and, for a guide with a depth segment (`near` > 0), the train keypoint lies
+within `band` px of the segment of the query's line where its ray between `near` and infinity
+appears.
 
 The cost grows with the candidates, not with the product of the keypoint counts. Every
 epipolar line of the query image passes through its epipole, so a line is one angle there
 (mod pi): with both sets sorted by angle, a block of queries consecutive in angle meets one
-contiguous window of train keypoints. Within that window the queries are grouped by where
-their segments lie along the lines, and each group meets only the train keypoints of its span.
-Each group is one matrix product with the geometry applied as a penalty.
+contiguous window of train keypoints. Within that window the queries are grouped by their
+lines' strips (or segments), and each group meets only the train keypoints of its span. Each
+group is one matrix product with the geometry applied as a penalty.
 
 The kernel is torch on any device (`device`: "cpu" or "cuda"), written with float arithmetic,
-max-reductions and matrix products only: comparisons, masked fills and argmax run 5-20x slower
-than float arithmetic in torch's CPU kernels. The same code gives the same neighbours on every
-device, up to float rounding at the band's edge and near-ties.
+max-reductions and matrix products only: on this project's CPU, comparisons, masked fills,
+topk and argmax ran 5-20x slower than float arithmetic on blocks of this size. The same code
+gives the same neighbours on every device, up to float rounding at the band's edge.
 """
 
 from __future__ import annotations
@@ -34,16 +32,14 @@ from .guide import Guide, segment_share, segments
 __all__ = ["Guide", "guided_two_nearest", "segment_share", "segments"]
 
 NONE = 4.0  # a similarity below any pair of unit vectors (>= -1): "no candidate"
-TIE = 1e-6  # similarities this close to the best count as a tie (distance ratio ~1: rejected)
 _PENALTY = 8.0  # subtracted from the similarity of a pair outside the geometry
 _SHARP = 1e6  # penalty slope: fully applied 2.5e-7 band widths outside the band
 _FAN = 4  # angular blocks hold this many row groups
 _PARALLEL = np.cos(0.05)  # lines within 0.05 rad of each other: grouped along them
 _CELL_PX = 64.0  # else by the 2-D cells of their segments' midpoints
 _PAD = 1e6  # the padding items' geometry: far outside every band
-_BATCH_CPU = (
-    1 << 16
-)  # entries of one batch's product on a CPU: one block, padding costs more than it saves
+# entries of one batch's padded product: on a CPU one block (padding costs more than it saves)
+_BATCH_CPU = 1 << 16
 _BATCH_GPU = 1 << 25
 
 
@@ -208,7 +204,9 @@ def guided_two_nearest(
     # rows: 2x faster than gathering across the whole image (cache).
     oq, ot = np.argsort(angle_q, kind="stable"), np.argsort(angle_t, kind="stable")
     uv_t = uv_t[ot]
-    search = _Search((desc_q, oq), uv_q[oq], (desc_t, ot), uv_t, guide, torch.device(device))
+    search = _Search(
+        (desc_q, oq), uv_q[oq], (desc_t, ot), uv_t, back[ot], guide, torch.device(device)
+    )
     short = guide.bounded and guide.part == "segment"
     if not search.empty:
         groups = (
@@ -255,15 +253,15 @@ class _Search:
     the same matrix product as the gates, so that no mask is needed.
     """
 
-    def __init__(self, desc_q: tuple, uv_q, desc_t: tuple, uv_t, guide: Guide, dev):
-        """desc_q, desc_t: (descriptors, the order to store them in)."""
+    def __init__(self, desc_q: tuple, uv_q, desc_t: tuple, uv_t, back, guide: Guide, dev):
+        """desc_q, desc_t: (descriptors, the order to store them in); back (T, 3): each train
+        keypoint's line in the query image."""
         import torch
 
         self.torch, self.dev = torch, dev
         self.F = np.asarray(guide.F, np.float64)
         self.nq, self.nt = len(uv_q), len(uv_t)
         hq, ht = geo.homogeneous(uv_q), geo.homogeneous(uv_t)
-        back = ht @ self.F
         self.empty = not (len(hq) and len(ht) and np.any(self.F))  # F = 0: no line, no match
         self.seg = segments(guide, uv_q, uv_t)
         lines = hq @ self.F.T  # (Q, 3): each query's line in the train image
@@ -272,7 +270,8 @@ class _Search:
             norm_q = np.hypot(back[:, 0], back[:, 1])
             ht_q = np.where(norm_q[:, None] > 0, ht / norm_q[:, None], 1e9)
         # Gates, each <= 1 inside: the distance to the line in the train image, in the query
-        # image (|l . y| / |line of y|), the position along the segment. (Q, 3, 6) @ (T, 6).
+        # image (|l . y| / |line of y|), the position along the segment: (3, Q, 7) @ (T, 7), the
+        # seventh component for the padding.
         left = np.zeros((self.nq + 1, 3, 7))
         left[:-1, 0, :3] = unit / guide.band
         left[:-1, 1, 3:6] = lines / guide.band

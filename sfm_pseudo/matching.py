@@ -108,16 +108,12 @@ def match_queries(
     fraction of the cost. Guided (sfm_pseudo.guided) when a guide of the pair (a, b) is given.
     Returns matches (M, 2) into a and b, and the ratio (M,)."""
     guided = _is_guided(guide, uv_a, uv_b)
+    # a depth segment: the whole band's matches on it, as match_descriptors gives
+    line = guide.whole_line() if guided and guide.bounded else guide
+    run = dict(block=block, reverse=False, device=device, tally=tally)
     if guided:
         (nn_ab, d_ab), _ = guided_two_nearest(
-            desc_a[queries],
-            uv_a[queries],
-            desc_b,
-            uv_b,
-            guide,
-            block=block,
-            reverse=False,
-            device=device,
+            desc_a[queries], uv_a[queries], desc_b, uv_b, line, **run
         )
     else:
         nn_ab, d_ab = _best(exact_two_nearest(desc_a[queries], desc_b))
@@ -128,14 +124,7 @@ def match_queries(
         back = nn_ab[cand]
         if guided:
             (nn_ba, d_ba), _ = guided_two_nearest(
-                desc_b[back],
-                uv_b[back],
-                desc_a,
-                uv_a,
-                guide.reversed(),
-                block=block,
-                reverse=False,
-                device=device,
+                desc_b[back], uv_b[back], desc_a, uv_a, line.reversed(), **run
             )
         else:
             nn_ba, d_ba = _best(exact_two_nearest(desc_b[back], desc_a))
@@ -144,7 +133,11 @@ def match_queries(
         keep[cand[~ok]] = False
         ratio[cand] = np.maximum(ratio[cand], ratio_ba)
     sel = np.flatnonzero(keep)
-    return np.stack([queries[sel], nn_ab[sel]], 1), ratio[sel].astype(np.float32)
+    matches, ratio = np.stack([queries[sel], nn_ab[sel]], 1), ratio[sel].astype(np.float32)
+    if line is not guide:
+        on = _on_segment(guide, uv_a, uv_b, matches)
+        matches, ratio = matches[on], ratio[on]
+    return matches, ratio
 
 
 def _best(two: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -209,7 +202,7 @@ def _mutual_ratio(nn_ab, d_ab, nn_ba, d_ba, cfg: MatchConfig, *, lonely: bool = 
     if cfg.mutual and nn_ba is not None and len(nn_ab) and len(nn_ba):
         ratio_ba = _ratio(d_ba, no_second)
         fwd = np.maximum(nn_ab, 0)
-        keep &= (nn_ab >= 0) & (nn_ba[fwd] == np.arange(len(nn_ab)))
+        keep &= nn_ba[fwd] == np.arange(len(nn_ab))
         keep &= ratio_ba[fwd] < cfg.ratio
         ratio = np.maximum(ratio, ratio_ba[fwd])
     ia = np.flatnonzero(keep)
@@ -217,8 +210,9 @@ def _mutual_ratio(nn_ab, d_ab, nn_ba, d_ba, cfg: MatchConfig, *, lonely: bool = 
 
 
 SEGMENT_PAYS = 0.5  # search the segment first when it covers at most this share of the band
-SPARSE_COST = 2.0  # a comparison of a sparse set of queries (the survivors) costs this many of a
-# dense one (smaller blocks; benchmarks/results/extract.md has the ns per comparison by kind)
+# A comparison of a sparse set of queries (the survivors) costs about this many of a dense one
+# (smaller blocks): an estimate from per-pair timings, not a benchmark row.
+SPARSE_COST = 2.0
 
 
 def match_on_segment(
@@ -284,10 +278,16 @@ def _line_then_segment(desc_a, desc_b, cfg, uv_a, uv_b, guide: Guide, run: dict)
         desc_a, uv_a, desc_b, uv_b, guide.whole_line(), **run
     )
     matches, ratio = _mutual_ratio(nn_ab, d_ab, nn_ba, d_ba, cfg)
+    on = _on_segment(guide, uv_a, uv_b, matches)
+    return matches[on], ratio[on]
+
+
+def _on_segment(guide: Guide, uv_a, uv_b, matches: np.ndarray) -> np.ndarray:
+    """(M,) bool: each match's keypoint in b lies on its a keypoint's depth segment (band
+    included)."""
     seg = segments(guide, uv_a[matches[:, 0]], uv_b)
     y = uv_b[matches[:, 1]]
-    on = np.abs(np.sum(seg[:, :2] * y, 1) + seg[:, 2]) <= seg[:, 3]
-    return matches[on], ratio[on]
+    return np.abs(np.sum(seg[:, :2] * y, 1) + seg[:, 2]) <= seg[:, 3]
 
 
 def _collapse_duplicates(matches, ratio, uv_a, uv_b, tol: float = 0.01):

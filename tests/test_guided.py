@@ -305,6 +305,28 @@ def test_guided_matching_keeps_every_unguided_match_inside_the_band():
     assert np.all((d_a <= band + 1e-6) & (d_b <= band + 1e-6)) and np.all(ratio < 0.75)
 
 
+def test_query_matching_on_a_segment_equals_full_matching_on_the_subset():
+    """match_queries with a depth segment gives match_descriptors' answer for its queries (the
+    whole band's matches on the segment), as the temporal pairs without motion stereo use it."""
+    uv_a, desc_a, uv_b, desc_b, T = _seen(
+        np.random.default_rng(6), 800, 1500, "side pair", noise=0.1
+    )
+    # the first 100 seen at 0.8 m instead: nearer than the segment
+    X = (np.linalg.inv(K) @ geo.homogeneous(uv_a[:100]).T).T * 0.8 @ T[:3, :3].T + T[:3, 3]
+    uv_b[:100] = X[:, :2] / X[:, 2:] * K[0, 0] + K[:2, 2]
+    guide = Guide.from_pose(K, K, T, band=10.0, near=1.5)
+    full, _ = match_descriptors(desc_a, desc_b, MatchConfig(), uv_a, uv_b, guide=guide)
+    queries = np.arange(0, len(desc_a), 2)
+    sub, _ = match_queries(
+        desc_a, desc_b, queries, MatchConfig(), uv_a=uv_a, uv_b=uv_b, guide=guide
+    )
+    np.testing.assert_array_equal(sub, full[np.isin(full[:, 0], queries)])
+    line, _ = match_queries(
+        desc_a, desc_b, queries, MatchConfig(), uv_a=uv_a, uv_b=uv_b, guide=guide.whole_line()
+    )
+    assert len(sub) > 50 and len(line) > len(sub)  # the segment does remove some
+
+
 def test_query_matching_equals_full_matching_on_the_subset():
     uv_a, desc_a, uv_b, desc_b, T = _problem(seed=9)
     desc_b[:500] = _unit(
