@@ -4,7 +4,7 @@ for the full DDAD and nuScenes training sets.
 
     .venv/bin/python benchmarks/bench_scale_out.py [--full-res-scenes 2] [--skip-full-res]
         [--realdata DIR] [--markdown benchmarks/results/scale_out.md]
-        [--readme docs/experiments.md]
+        [--readme docs/cluster.md]
 
 With the shared real data, the DDAD sample too (18 real images: real texture gives SIFT more
 keypoints than a rendered street, so its cost per image is the one a dataset estimate needs).
@@ -126,7 +126,7 @@ def main() -> None:
             overheads(tiny, tmp, configs)
             scaling(small, tmp)
             ddad = ddad_cost(tmp, args.realdata)
-            text = estimate({**per_image, **({"DDAD sample": ddad} if ddad else {})})
+            text = estimate({**per_image, **({"DDAD sample": ddad} if ddad else {})}, command(args))
             print("\n" + text)
     if args.readme:
         replace_block(args.readme, "benchmarks/bench_scale_out.py", text)
@@ -176,11 +176,17 @@ def ddad_cost(tmp: Path, realdata: Path) -> float | None:
     return core_s
 
 
-def estimate(per_image: dict[str, float]) -> str:
+def command(args) -> str:
+    """The options that change the block: where the DDAD sample was read, which file."""
+    given = f"--realdata {args.realdata} " if args.realdata else ""
+    return given + (f"--readme {args.readme}" if args.readme else "")
+
+
+def estimate(per_image: dict[str, float], given: str = "") -> str:
     """Core-hours of the training sets of DATASETS at each measured cost per image (core-s,
     scaled by pixels from 1936x1216), as the generated block's text."""
     lines = [
-        "`.venv/bin/python benchmarks/bench_scale_out.py --readme docs/experiments.md` "
+        f"`.venv/bin/python benchmarks/bench_scale_out.py {given}` "
         f"(extract-matches + triangulate with the defaults, {os.cpu_count()} cores of "
         f"{platform.processor() or platform.machine()}; core-hours = images x core-s per image):",
         "",
