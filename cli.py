@@ -274,6 +274,12 @@ def extract_matches_cmd(ctx, **params):
 @main.command("calibrate")
 @_scene_options
 @functools.partial(set_option, example="max_rotation_deg=2")
+@click.option(
+    "--rig",
+    metavar="NAME",
+    default=None,
+    help="Pool the scenes (one rig) into OUT/NAME.calibration.json.",
+)
 @click.pass_context
 @handles_errors
 def calibrate_cmd(ctx, **params):
@@ -281,9 +287,20 @@ def calibrate_cmd(ctx, **params):
 
     A robust bundle adjustment over all spatial and temporal tracks of the scene: world poses
     and camera centres fixed (they carry the metric scale), 3D points free. triangulate runs
-    this itself when the file is missing or stale; run it alone to inspect the rig.
+    this itself when the file is missing or stale; run it alone to inspect the rig. With
+    --rig, one fit over every scene of one rig, for triangulate --calibration.
     """
-    _run("calibrate", params, configure(ctx, {"calibration": CalibrateConfig()})["calibration"])
+    cfg = configure(ctx, {"calibration": CalibrateConfig()})["calibration"]
+    if params["rig"] is None:
+        return _run("calibrate", params, cfg)
+    from sfm_pseudo.calibration.rig import rig_summary
+    from sfm_pseudo.run import RunOptions, run_rig_calibration
+
+    opts = RunOptions(overwrite=params["overwrite"], strict_paths=params["strict_paths"])
+    status, path, summary = run_rig_calibration(
+        params["manifests"], params["out"], cfg, params["rig"], opts
+    )
+    click.echo(rig_summary(status, path, summary))
 
 
 _triangulate_options = config_options(
@@ -307,6 +324,12 @@ _triangulate_options = config_options(
             "Depth range kept, metres.",
             {"nargs": 2, "metavar": "MIN MAX"},
         ),
+        "--calibration": (
+            "rig_calibration",
+            click.Path(exists=True, dir_okay=False),
+            "A rig's calibration (calibrate --rig) where the scene confirms none.",
+            {"metavar": "FILE", "none": "none"},
+        ),
     },
 )
 
@@ -321,7 +344,16 @@ _triangulate_options = config_options(
 def triangulate_cmd(ctx, **params):
     """Metric sparse pseudo depths from OUT/<scene>/matches.h5 -> OUT/<scene>/pseudo_depth.h5."""
     cfgs = configure(ctx, {"cfg": TRIANGULATE[params["preset"]], "calibration": CalibrateConfig()})
-    _run("triangulate", params, cfgs["cfg"], calibration=cfgs["calibration"])
+
+    def which_calibration(outcome):  # with a rig's calibration: which one each scene used
+        for r in outcome.results:
+            used = r.stats.get("calibration", {}).get("used")
+            if used:
+                click.echo(f"{r.manifest}: calibration: {used['source']} ({used['why']})")
+
+    _run(
+        "triangulate", params, cfgs["cfg"], calibration=cfgs["calibration"], after=which_calibration
+    )
 
 
 @main.command("evaluate-pseudo")

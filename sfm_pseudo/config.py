@@ -267,6 +267,9 @@ class TriangulateConfig:
         motion_max_rel_sigma: ...in each image where their sigma / depth is at most this, in
             (0, 1]: their angles are often smaller than the rig's
             (benchmarks/bench_colmap_rig.py sweeps it).
+        rig_calibration: a rig's NAME.calibration.json (`calibrate --rig NAME`): its rotations
+            where the scene's own calibration is not confirmed by a check that sees depth
+            (one frame, a car standing still); empty: the scene's own only.
     """
 
     method: str = "midpoint"
@@ -283,8 +286,11 @@ class TriangulateConfig:
     max_rel_sigma: float | None = None
     motion_points: bool = True
     motion_max_rel_sigma: float = 0.02
+    rig_calibration: str = ""
 
     def __post_init__(self):
+        if not isinstance(self.rig_calibration, str):
+            raise ValueError(f"rig_calibration must be a path, got {self.rig_calibration!r}")
         if self.method not in TRIANGULATION_METHODS:
             raise ValueError(f"unknown triangulation method '{self.method}' (midpoint or dlt)")
         for name in ("gamma", "max_reproj", "max_rel_sigma"):

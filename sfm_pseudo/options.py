@@ -389,7 +389,7 @@ def _show(cfg: Any, field: str | tuple[str, ...], none: str, sep: str) -> str:
 
 
 def _text(value: Any, none: str) -> str:
-    if value is None:
+    if value is None or value == "":
         return none
     if isinstance(value, bool):
         return "on" if value else "off"

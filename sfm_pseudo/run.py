@@ -21,7 +21,7 @@ from .atomic import remove_temporaries
 from .errors import InputError, ManifestError
 from .lock import output_lock
 from .manifest import Manifest, load_manifest
-from .manifest_doc import manifest_warnings
+from .manifest_doc import manifest_warnings, name_problem
 from .parallel import (
     SceneResult,
     Unit,
@@ -77,6 +77,8 @@ class Stage:
     cached: bool = True
     merge: Callable[..., tuple[str, Path, dict]] | None = None
     check: Callable[[Manifest], None] | None = None
+    # refuses a config the scene cannot use (InputError), beyond the configs' own check_manifest
+    check_config: Callable[[Manifest, Any], None] | None = None
     preload: tuple[str, ...] = ()  # modules its scenes' processes import (beyond parallel.PRELOAD)
 
 
@@ -187,6 +189,8 @@ def run_stage(
         if stage.check is not None:
             stage.check(m)
         check_configs(m, cfg, extra)
+        if stage.check_config is not None:
+            stage.check_config(m, cfg)
     if chunk_frames and stage.merge is None:
         raise InputError("chunk_frames", str(chunk_frames), f"{name} does not split scenes")
     check_backend(opts.backend, opts.scheduler)
@@ -232,6 +236,26 @@ def run_stage(
     return RunOutcome(name, results, seconds, report, warnings)
 
 
+def run_rig_calibration(
+    manifests: list[Path], out: Path, cfg: Any, name: str, opts: RunOptions = RunOptions()
+) -> tuple[str, Path, dict]:
+    """`calibrate --rig NAME`: one fit over the scenes of one rig -> OUT/NAME.calibration.json,
+    under the output lock. InputError before anything is written when a manifest is bad, the
+    scenes are not one rig or NAME is not a plain name."""
+    from .calibration.rig import calibrate_rig, check_one_rig
+
+    problem = name_problem(name, "rig name")
+    if problem:
+        raise InputError("--rig", name, problem)
+    loaded = load_manifests([Path(p) for p in manifests], strict_paths=opts.strict_paths)
+    for m in loaded:
+        check_configs(m, cfg, {})
+    check_one_rig(loaded)
+    out = prepare_out(out)
+    with output_lock(out, "calibrate"):
+        return calibrate_rig(manifests, out, cfg, name=name, overwrite=opts.overwrite)
+
+
 def _is_report(path: Path, stage: str) -> bool:
     try:
         doc = json.loads(path.read_text())
@@ -253,14 +277,19 @@ def stages() -> dict[str, Stage]:
     from .evaluate_pseudo import evaluate_pseudo
     from .extract_matches import extract_matches
     from .gt import require_ground_truth
-    from .triangulate import triangulate
+    from .triangulate import check_rig_calibration, triangulate
 
     return {
         "extract-matches": Stage(
             "extract-matches", extract_matches, merge=merge_chunks, preload=("torch",)
         ),
         "calibrate": Stage("calibrate", calibrate, preload=("scipy.optimize",)),
-        "triangulate": Stage("triangulate", triangulate, preload=("scipy.optimize",)),
+        "triangulate": Stage(
+            "triangulate",
+            triangulate,
+            preload=("scipy.optimize",),
+            check_config=check_rig_calibration,
+        ),
         # a scene without GT would give an empty table and exit 0
         "evaluate-pseudo": Stage(
             "evaluate-pseudo", evaluate_pseudo, cached=False, check=require_ground_truth

@@ -39,7 +39,7 @@ class SceneGraph:
     uv_raw (M, 2) the raw image pixels (None: uv). Edges: nodes (E, 2), kind (E,)
     SPATIAL | TEMPORAL | CROSS, group (E,) ring pair index k for spatial edges, ring index of
     the camera for temporal ones (any frame gap), 2 k (+1 the other way round) for a pair
-    across time.
+    across time. scene (I,): each image's scene where a rig's scenes are pooled, else None.
     """
 
     frame: np.ndarray
@@ -54,6 +54,7 @@ class SceneGraph:
     frame_ids: tuple[str, ...]
     ring: tuple[str, ...]
     uv_raw: np.ndarray | None = None
+    scene: np.ndarray | None = None
 
     @property
     def raw_uv(self) -> np.ndarray:

@@ -56,9 +56,9 @@ from .cache import (
     write_cache,
 )
 from .calibrate import calibrate as run_calibration
-from .calibration.file import load_calibration
+from .calibration.file import load_calibration, load_rig_calibration
 from .config import CalibrateConfig, TriangulateConfig
-from .errors import CacheError
+from .errors import CacheError, InputError
 from .manifest import Manifest, load_manifest
 from .robust import robust_spread
 from .tracks import (
@@ -94,11 +94,10 @@ def triangulate(
     stats: dict = {}
     rotations = np.repeat(np.eye(3)[None], len(m.ring), 0)
     config = {"triangulate": cfg.to_dict(), "matches_config": match_cfg}
-    if cfg.calibrate:
-        _, cal_path, stats["calibration"] = run_calibration(
-            manifest_path, out_dir, calibration, overwrite=overwrite
+    if cfg.calibrate or cfg.rig_calibration:
+        rotations, worse, stats["calibration"] = _calibration(
+            manifest_path, m, out_dir, cfg, calibration, overwrite
         )
-        rotations, worse = load_calibration(cal_path, m)
         config["calibration"] = np.round(rotations, 12).tolist()
         if worse:
             config["dropped_pairs"] = worse
@@ -139,6 +138,57 @@ def triangulate(
         fill=lambda f: _fill(f, g, m, points, stats),
     )
     return "done", path, stats
+
+
+def check_rig_calibration(m: Manifest, cfg: TriangulateConfig) -> None:
+    """InputError naming the manifest and `rig_calibration` when the rig calibration is not one
+    of m's rig (checked at the door, before any scene runs)."""
+    if cfg.rig_calibration:
+        try:
+            load_rig_calibration(Path(cfg.rig_calibration), m)
+        except CacheError as exc:
+            raise InputError(m.file, "rig_calibration", str(exc)) from None
+
+
+def _calibration(
+    manifest_path: Path,
+    m: Manifest,
+    out_dir: Path,
+    cfg: TriangulateConfig,
+    calibration: CalibrateConfig,
+    overwrite: bool,
+) -> tuple[np.ndarray, list[int], dict]:
+    """The rotations to triangulate with, the pairs to drop and the calibration's summary, with
+    `used` where a rig calibration is given: which one and why. The scene's own is used where a
+    check that sees depth confirmed it (its held-out tracks); otherwise the rig's, which the
+    held-out tracks of the rig's scenes confirmed, if they did."""
+    rotations, worse, summary = np.repeat(np.eye(3)[None], len(m.ring), 0), [], {}
+    if cfg.calibrate:
+        _, cal_path, summary = run_calibration(
+            manifest_path, out_dir, calibration, overwrite=overwrite
+        )
+        rotations, worse = load_calibration(cal_path, m)
+    if not cfg.rig_calibration:
+        return rotations, worse, summary
+    rig_rotations, rig_worse, info = load_rig_calibration(Path(cfg.rig_calibration), m)
+    angles = np.arccos(np.clip((np.trace(rig_rotations, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    used = {
+        "rig": info["rig"],
+        "file": str(cfg.rig_calibration),
+        "rig_applied": info["applied"],
+        "rig_max_correction_deg": float(np.degrees(angles.max())),
+    }
+    own = summary.get("applied") and summary.get("part") == "all"
+    if own or not info["applied"]:
+        source = "scene" if summary.get("applied") else "given"
+        why = (
+            "the scene's held-out tracks confirm its own correction"
+            if own
+            else "the rig's held-out tracks did not confirm its correction"
+        )
+        return rotations, worse, {**summary, "used": {**used, "source": source, "why": why}}
+    why = "the scene cannot confirm a correction itself; the rig's held-out tracks confirmed it"
+    return rig_rotations, rig_worse, {**summary, "used": {**used, "source": "rig", "why": why}}
 
 
 def gate_matches(

@@ -39,7 +39,14 @@ OPTIONS = {
         "cross_time",
         "device",
     },
-    (TriangulateConfig, "cfg"): {"calibrate", "tracks", "gamma", "min_depth", "max_depth"},
+    (TriangulateConfig, "cfg"): {
+        "calibrate",
+        "tracks",
+        "gamma",
+        "min_depth",
+        "max_depth",
+        "rig_calibration",
+    },
     (CalibrateConfig, "calibration"): set(),
 }
 NOT_OPTIONS = {

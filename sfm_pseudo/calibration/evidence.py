@@ -48,12 +48,15 @@ def temporal_baselines(g: SceneGraph) -> np.ndarray:
 
 def positions(g: SceneGraph, *, tolerance: float) -> np.ndarray:
     """(I,) a position id per image: images whose centres lie within `tolerance` (m) of an
-    earlier image's share its id (greedy; a scene has at most a few hundred images)."""
+    earlier image's share its id (greedy; a scene has at most a few hundred images). Images of
+    pooled scenes (g.scene) share no position: each scene has its own world."""
     c = g.world_from_cam[:, :3, 3]
+    scene = np.zeros(len(c), int) if g.scene is None else g.scene
     pos = np.full(len(c), -1)
     for i in range(len(c)):
         if pos[i] < 0:
-            pos[(pos < 0) & (np.linalg.norm(c - c[i], axis=1) <= tolerance)] = i
+            near = np.linalg.norm(c - c[i], axis=1) <= tolerance
+            pos[(pos < 0) & near & (scene == scene[i])] = i
     return np.unique(pos, return_inverse=True)[1]
 
 

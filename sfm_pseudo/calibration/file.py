@@ -1,5 +1,6 @@
-"""calibration.json: its format and its one reader, which every consumer imports
-(triangulate, export-colmap, evaluate-pseudo, the diagnosis, depth_train's data).
+"""calibration.json and a rig's NAME.calibration.json: their formats and their one reader,
+which every consumer imports (triangulate, export-colmap, evaluate-pseudo, the diagnosis,
+depth_train's data).
 
 The file (`sfm-pseudo/calibration@1`, docs/formats.md): per camera the rotation (rotvec,
 radians, camera frame: T_rig_from_cam' = T_rig_from_cam [R | 0]) and its angle in degrees, the
@@ -28,6 +29,69 @@ from ..geometry import rotation_matrices
 from ..manifest import Manifest
 
 CALIBRATION_FORMAT = "sfm-pseudo/calibration@1"
+RIG_CALIBRATION_FORMAT = "sfm-pseudo/rig-calibration@1"
+
+# given rotations of one camera in two scenes closer than this (degrees) are one rig's
+RIG_ROTATION_TOL_DEG = 0.05
+
+
+def describe(m: Manifest) -> dict:
+    """The rig of a manifest, as JSON: the ring and, per camera, size, K, lens and the given
+    rotation R_rig_from_cam (the centre is kept apart: not part of the rig's identity)."""
+    cameras = {}
+    for name in m.ring:
+        c = m.cameras[name]
+        lens = None if c.distortion is None else [c.distortion.model, list(c.distortion.coeffs)]
+        cameras[name] = {
+            "size": [c.width, c.height],
+            "K": np.asarray(c.K, float).tolist(),
+            "distortion": lens,
+            "R_rig_from_cam": np.asarray(c.rig_from_cam[:3, :3], float).tolist(),
+            "centre_m": np.asarray(c.rig_from_cam[:3, 3], float).tolist(),
+        }
+    return {"ring": list(m.ring), "cameras": cameras}
+
+
+def difference(rig: dict, other: dict) -> tuple[str, str] | None:
+    """(field, why) of the first way `other` is not the rig `rig` (both from `describe`), or
+    None when they are one rig."""
+    if other["ring"] != rig["ring"]:
+        return "ring", f"cameras {', '.join(other['ring'])}, not {', '.join(rig['ring'])}"
+    for name in rig["ring"]:
+        a, b = rig["cameras"][name], other["cameras"][name]
+        where = f"cameras.{name}"
+        if a["size"] != b["size"]:
+            return (
+                f"{where}.width",
+                f"{b['size'][0]}x{b['size'][1]}, not {a['size'][0]}x{a['size'][1]}",
+            )
+        if not np.allclose(a["K"], b["K"], rtol=1e-9, atol=1e-9):
+            return (
+                f"{where}.K",
+                f"{np.round(b['K'], 3).tolist()}, not {np.round(a['K'], 3).tolist()}",
+            )
+        if (a["distortion"] is None) != (b["distortion"] is None) or (
+            a["distortion"] is not None
+            and (
+                a["distortion"][0] != b["distortion"][0]
+                or not np.allclose(a["distortion"][1], b["distortion"][1], rtol=1e-9, atol=1e-12)
+            )
+        ):
+            return f"{where}.distortion", f"{b['distortion']}, not {a['distortion']}"
+        angle = rotation_angle_deg(np.array(a["R_rig_from_cam"]), np.array(b["R_rig_from_cam"]))
+        if angle > RIG_ROTATION_TOL_DEG:
+            return (
+                f"{where}.T_rig_from_cam",
+                f"its rotation is {angle:.3f} deg from the rig's (one rig within "
+                f"{RIG_ROTATION_TOL_DEG:g} deg)",
+            )
+    return None
+
+
+def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """The angle (degrees) of the rotation between two (3, 3) rotations."""
+    cos = (np.trace(Ra.T @ Rb) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def write_calibration(path: Path, m: Manifest, config: dict, doc: dict) -> Path:
@@ -69,6 +133,15 @@ def load_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int]]:
                 "rerun calibrate",
             )
         check_made_for(path, doc, m)
+    except (OSError, ValueError) as exc:
+        raise CacheError(path, "", f"not a readable calibration ({exc})") from None
+    return _corrections(path, doc, m)
+
+
+def _corrections(path: Path, doc: dict, m: Manifest) -> tuple[np.ndarray, list[int]]:
+    """The applied corrections and the pairs that fit worse of a calibration document, checked
+    (finite, within their fit's bound, pairs of m's ring)."""
+    try:
         bound = json.loads(doc["config"])["calibrate"]["max_rotation_deg"]
         rotvec = np.array(
             [
@@ -82,7 +155,7 @@ def load_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int]]:
             for k, p in doc["pairs"].items()
             if k.isdigit() and isinstance(p, dict) and p.get("worse") is True
         )
-    except (OSError, ValueError) as exc:
+    except ValueError as exc:
         raise CacheError(path, "", f"not a readable calibration ({exc})") from None
     except (KeyError, TypeError) as exc:
         raise CacheError(path, f"{exc}", "missing or malformed") from None
@@ -107,3 +180,48 @@ def load_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int]]:
             path, "pairs", f"names pair {max(worse)}; the manifest has {len(m.pairs())} ring pairs"
         )
     return rotation_matrices(rotvec), (worse if doc["applied"] else [])
+
+
+def rig_calibration_path(out_dir: Path, name: str) -> Path:
+    return Path(out_dir) / f"{name}.calibration.json"
+
+
+def write_rig_calibration(path: Path, *, config: dict, key: str, doc: dict) -> Path:
+    """Write a rig's calibration (atomically, over a file of this tool's only): the header that
+    keys it (format, release, the scenes' manifests as `key`, config), then the solver's doc
+    with its `rig` (name, scenes, cameras)."""
+    check_ours(path)
+    header = {
+        "format": RIG_CALIBRATION_FORMAT,
+        "version": __version__,
+        "manifest_sha256": key,
+        "config": canonical(config),
+    }
+    return write_json(path, {**header, **doc})
+
+
+def load_rig_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int], dict]:
+    """(the rig's applied corrections (C, 3, 3) in m's ring order, the ring pairs that fit worse
+    under them, what the file says: rig name, scenes, applied): CacheError naming the file and
+    the field unless it is a rig calibration of this release whose rig is m's."""
+    try:
+        doc = json.loads(Path(path).read_text())
+        if not isinstance(doc, dict) or doc.get("format") != RIG_CALIBRATION_FORMAT:
+            found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+            raise CacheError(
+                path, "format", f"expected '{RIG_CALIBRATION_FORMAT}', found '{found}'"
+            )
+        if not same_release(doc.get("version")):
+            raise CacheError(
+                path, "version", f"written by sfm-pseudo {doc.get('version')}: rerun calibrate"
+            )
+        found = difference(doc["rig"]["cameras"], describe(m))
+        info = {"rig": doc["rig"]["name"], "scenes": doc["rig"]["scenes"]}
+    except (OSError, ValueError) as exc:
+        raise CacheError(path, "", f"not a readable rig calibration ({exc})") from None
+    except (KeyError, TypeError) as exc:
+        raise CacheError(path, f"{exc}", "missing or malformed") from None
+    if found is not None:
+        raise CacheError(path, f"rig.{found[0]}", f"{m.file}: {found[1]}: another rig")
+    rotations, worse = _corrections(path, doc, m)
+    return rotations, worse, {**info, "applied": bool(doc["applied"])}
