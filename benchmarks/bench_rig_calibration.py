@@ -151,7 +151,7 @@ def main() -> None:
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     if args.markdown:
-        body = f"Defaults otherwise; 2-thread scene processes.\n\n{text}\n"
+        body = f"Defaults otherwise; the stages run in this process, on every core.\n\n{text}\n"
         write_markdown(args.markdown, "One rig, one calibration: real rigs against LiDAR", body)
     if args.readme:
         given = " ".join(f"--scenes {' '.join(args.scenes)}".split()) + f" --readme {args.readme}"

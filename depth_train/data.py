@@ -40,7 +40,6 @@ import torch
 
 from sfm_pseudo.cache import (
     PSEUDO_DEPTH_FORMAT,
-    calibration_path,
     check_pseudo_depth,
     open_cache,
     pseudo_depth_path,
@@ -355,11 +354,12 @@ def ring_neighbours(m: Manifest) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _scene_rotations(m: Manifest, cal_dir: str | Path | None) -> np.ndarray:
-    """The applied calibration's rotations (N, 3, 3) in ring order, identity without one."""
-    from sfm_pseudo.calibration.file import load_rotations
+    """The rotations (N, 3, 3) in ring order that the pseudo depths of cal_dir were made with
+    (calibration.file.used_rotations), identity without a folder."""
+    from sfm_pseudo.calibration.file import used_rotations
 
-    if cal_dir is not None and calibration_path(cal_dir, m.scene).is_file():
-        return load_rotations(calibration_path(cal_dir, m.scene), m)
+    if cal_dir is not None:
+        return used_rotations(Path(cal_dir), m)
     return np.repeat(np.eye(3)[None], len(m.ring), 0)
 
 

@@ -23,13 +23,12 @@ import numpy as np
 from .atomic import TMP_TAG, write_json
 from .cache import (
     PSEUDO_DEPTH_FORMAT,
-    calibration_path,
     check_pseudo_depth,
     open_cache,
     pseudo_depth_path,
     read_pseudo_depth,
 )
-from .calibration.file import load_rotations
+from .calibration.file import used_rotations
 from .camera_models import NOT_IN_COLMAP, Lens, opencv_coefficients
 from .errors import InputError
 from .geometry import relative_pose
@@ -56,9 +55,7 @@ def check_export(manifest_path: Path, out_dir: Path) -> Manifest:
             raise InputError(m.file, field, why) from None
     with open_cache(pseudo_depth_path(out_dir, m.scene), PSEUDO_DEPTH_FORMAT, manifest=m) as f:
         check_pseudo_depth(f, m)
-    cal = calibration_path(out_dir, m.scene)
-    if cal.is_file():
-        load_rotations(cal, m)
+    used_rotations(out_dir, m)
     _check_target(colmap_path(out_dir, m.scene))
     return m
 
@@ -91,10 +88,7 @@ def export_colmap(manifest_path: Path, out_dir: Path) -> tuple[str, Path, dict]:
 
     m = load_manifest(manifest_path, check_images=False)
     _check_target(colmap_path(out_dir, m.scene))  # the cache's points are checked as they are read
-    cal = calibration_path(out_dir, m.scene)
-    rotations = (
-        load_rotations(cal, m) if cal.is_file() else np.repeat(np.eye(3)[None], len(m.ring), 0)
-    )
+    rotations = used_rotations(out_dir, m)
     rig_from_cam = {}
     for c, name in enumerate(m.ring):
         T = m.cameras[name].rig_from_cam.copy()

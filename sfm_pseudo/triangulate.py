@@ -143,7 +143,7 @@ def triangulate(
 def check_rig_calibration(m: Manifest, cfg: TriangulateConfig) -> None:
     """InputError naming the manifest and `rig_calibration` when the rig calibration is not one
     of m's rig (checked at the door, before any scene runs)."""
-    if cfg.rig_calibration:
+    if getattr(cfg, "rig_calibration", ""):  # a bad cfg is refused by the stage itself
         try:
             load_rig_calibration(Path(cfg.rig_calibration), m)
         except CacheError as exc:

@@ -161,6 +161,14 @@ def test_calibrate_rig_then_triangulate_with_it_from_the_cli(miscalibrated):
     used = report["scenes"][0]["stats"]["calibration"]["used"]
     assert used["source"] == "rig" and used["rig"] == "ring", used
     assert _median(one, out) < 0.5 * given
+    # training and the COLMAP export see the cameras the depths were made with: the rig's
+    from sfm_pseudo.calibration.file import load_rig_calibration, load_rotations, used_rotations
+    from sfm_pseudo.manifest import load_manifest
+
+    m = load_manifest(one, check_images=False)
+    rig_rotations = load_rig_calibration(rig_file, m)[0]
+    np.testing.assert_allclose(used_rotations(out, m), rig_rotations, atol=1e-9)
+    assert not np.allclose(load_rotations(out / m.scene / "calibration.json", m), rig_rotations)
     # the moving scene confirms its own correction: it keeps it, and says so
     res = CliRunner().invoke(
         main,

@@ -1,6 +1,8 @@
 """The scene calibration: what the scene's matches say of its rig's rotations.
 
-- `file`: calibration.json, its format and its reader (every consumer imports this);
+- `file`: calibration.json and a rig's calibration, their formats and readers (every consumer
+  imports this);
+- `rig`: the scenes of one rig pooled into one fit (`calibrate --rig`);
 - `fit`: the fit of each camera's re-orientation;
 - `verify`: the no-harm decision on held-out tracks;
 - `report`: what calibration.json says;

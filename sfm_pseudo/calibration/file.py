@@ -18,9 +18,13 @@ import numpy as np
 from .. import __version__
 from ..atomic import write_json
 from ..cache import (
+    PSEUDO_DEPTH_FORMAT,
+    calibration_path,
     canonical,
     check_made_for,
     check_ours,
+    open_cache,
+    pseudo_depth_path,
     same_release,
 )
 from ..config import MAX_ROTATION_DEG
@@ -112,6 +116,33 @@ def load_rotations(path: Path, m: Manifest) -> np.ndarray:
     """The applied corrections of a calibration.json as (C, 3, 3) in ring order (identity where
     the correction was refused), for training and the COLMAP export (see load_calibration)."""
     return load_calibration(path, m)[0]
+
+
+def used_rotations(out_dir: Path, m: Manifest) -> np.ndarray:
+    """(C, 3, 3) the rotations that OUT/<scene>/pseudo_depth.h5 was triangulated with (its
+    config's `calibration`: the scene's own or a rig's, whichever triangulate used; identity
+    when it ran without calibration), else the applied ones of OUT/<scene>/calibration.json,
+    else identity: what reads the pseudo depths together with the cameras (training, the
+    COLMAP export) sees the cameras the depths were made with. A calibration.json there is
+    checked either way (load_calibration's CacheError)."""
+    identity = np.repeat(np.eye(3)[None], len(m.ring), 0)
+    cal = calibration_path(out_dir, m.scene)
+    # a calibration.json beside the depths is checked either way: another scene's, or one
+    # over its bound, says the folder is not what it claims
+    own = load_rotations(cal, m) if cal.is_file() else identity
+    path = pseudo_depth_path(out_dir, m.scene)
+    if not path.is_file():
+        return own
+    with open_cache(path, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
+        try:
+            config = json.loads(f.attrs["config"])
+            R = np.asarray(config.get("calibration", identity), np.float64)
+        except (KeyError, ValueError, TypeError, AttributeError) as exc:
+            raise CacheError(path, "config.calibration", f"not readable ({exc})") from None
+    orthonormal = R.shape == identity.shape and np.all(np.isfinite(R))
+    if not orthonormal or not np.allclose(np.einsum("cji,cjk->cik", R, R), identity, atol=1e-6):
+        raise CacheError(path, "config.calibration", "not a rotation per camera of the ring")
+    return R
 
 
 def load_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int]]:
