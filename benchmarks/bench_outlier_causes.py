@@ -1,0 +1,227 @@
+"""Where the gross errors of pseudo depth come from (issue 50, step 1), on real rigs against
+LiDAR: each point off by more than 10% is classed by what its track's other views say of the
+LiDAR's 3D point (sfm_pseudo/outlier_causes.py).
+
+    .venv/bin/python benchmarks/bench_outlier_causes.py [--realdata ../shared/realdata]
+                     [--scenes ddad pandaset] [--markdown benchmarks/results/outlier_causes.md]
+
+Scenes: the DDAD sample's scene_02 (3 frames, moving), PandaSet 002 frames 30-38 (moving), and
+its frames 00-09 (standing) triangulated with the moving frames' rig calibration. The tolerance
+that tells a right match from a wrong one is measured, not set: the 95th percentile of the same
+reprojection over the points within 10% of their ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from common import REPO, add_realdata_argument, write_markdown
+from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, open_cache, pseudo_depth_path, read_pseudo_depth
+from sfm_pseudo.calibration.file import used_rotations
+from sfm_pseudo.calibration.rig import calibrate_rig
+from sfm_pseudo.config import TriangulateConfig
+from sfm_pseudo.evaluate_pseudo import gt_at, one_camera_tracks
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.gt import gt_depth_image
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.outlier_causes import CLASSES, classify, gt_reprojection, lift, window_near
+from sfm_pseudo.outliers import DEPTH_BINS, GROSS
+from sfm_pseudo.tracks import rig_seen_tracks
+from sfm_pseudo.triangulate import triangulate
+
+RADIUS = 2  # evaluate-pseudo's LiDAR window (EvalConfig.window_radius)
+
+
+def observations(manifest: Path, out: Path) -> dict[str, np.ndarray]:
+    """Every written point of the scene: image index, camera, frame, uv, depth, angle, partner,
+    track; and per image K and the world pose triangulate used."""
+    m = load_manifest(manifest, check_images=False)
+    R = used_rotations(out, m)
+    cols: dict[str, list] = {
+        k: [] for k in ("image", "camera", "frame", "uv", "depth", "angle", "partner", "track")
+    }
+    K, poses, gts = [], [], []
+    with open_cache(pseudo_depth_path(out, m.scene), PSEUDO_DEPTH_FORMAT, manifest=m) as f:
+        for t, frame in enumerate(m.frames):
+            for c, name in enumerate(m.ring):
+                cam = m.cameras[name]
+                pts = read_pseudo_depth(f, frame.id, name, size=(cam.width, cam.height))
+                i = len(K)
+                W = frame.world_from_camera(cam)
+                W = (cam.rig_from_cam if W is None else W).copy()
+                W[:3, :3] = W[:3, :3] @ R[c]
+                K.append(cam.K)
+                poses.append(W)
+                gts.append(gt_depth_image(frame, cam)[0])
+                n = len(pts["depth"])
+                for key, value in (("image", i), ("camera", c), ("frame", t)):
+                    cols[key].append(np.full(n, value))
+                for key in ("uv", "depth", "angle", "partner", "track"):
+                    cols[key].append(
+                        np.asarray(
+                            pts[key], np.float64 if key in ("uv", "depth", "angle") else np.int64
+                        )
+                    )
+    obs = {k: np.concatenate(v) for k, v in cols.items()}
+    obs.update(K=np.array(K), pose=np.array(poses), gt_images=gts)
+    return obs
+
+
+def run(manifest: Path, out: Path, cfg: TriangulateConfig = TriangulateConfig()) -> dict:
+    extract_matches(manifest, out)
+    triangulate(manifest, out, cfg, overwrite=True)
+    obs = observations(manifest, out)
+    n = len(obs["depth"])
+    gt, near = np.full(n, np.nan), np.zeros(n, bool)
+    reproj = np.full(n, np.nan)
+    for i, img in enumerate(obs["gt_images"]):
+        sel = np.flatnonzero(obs["image"] == i)
+        if img is None or not len(sel):
+            continue
+        gt[sel] = gt_at(img, obs["uv"][sel], RADIUS)
+        near[sel] = window_near(img, obs["uv"][sel], obs["depth"][sel], RADIUS)
+        ok = sel[np.isfinite(gt[sel])]
+        X = lift(obs["uv"][ok], gt[ok], obs["K"][i], obs["pose"][i])
+        reproj[ok] = gt_reprojection(
+            obs["track"][ok],
+            obs["image"][ok],
+            X,
+            obs["track"],
+            obs["image"],
+            obs["uv"],
+            obs["K"],
+            obs["pose"],
+        )
+    rel = np.abs(obs["depth"] - gt) / gt
+    good = np.isfinite(rel) & (rel <= GROSS) & np.isfinite(reproj)
+    tolerance = float(np.percentile(reproj[good], 95))
+    cls = classify(obs["depth"], gt, near, reproj, tolerance_px=tolerance)
+    motion = one_camera_tracks(obs["track"], obs["camera"])
+    rig = rig_seen_tracks(obs["track"], obs["frame"], obs["camera"])
+    kind = np.where(obs["partner"] >= 0, "rig pair", "multi-view").astype(object)
+    kind[~np.isin(obs["track"], rig)] = "across time"
+    kind[np.isin(obs["track"], motion)] = "motion stereo"
+    scored = np.isfinite(rel)
+    return {
+        "points": n,
+        "scored": int(scored.sum()),
+        "outliers": int((cls != None).sum()),  # noqa: E711 (an object array)
+        "tolerance_px": tolerance,
+        "classes": cls[scored].tolist(),
+        "kinds": kind[scored].tolist(),
+        "gt": gt[scored].tolist(),
+        "angle": obs["angle"][scored].tolist(),
+        "depth": obs["depth"][scored].tolist(),
+        "reprojection": reproj[scored].tolist(),
+    }
+
+
+def table(name: str, r: dict) -> list[str]:
+    cls, kind = np.array(r["classes"], object), np.array(r["kinds"], object)
+    gt, angle, depth = np.array(r["gt"]), np.array(r["angle"]), np.array(r["depth"])
+    reproj = np.array(r["reprojection"])
+    bad = cls != None  # noqa: E711
+    lines = [
+        f"**{name}**: {r['points']} points, {r['scored']} scored, {r['outliers']} off by more than "
+        f"{GROSS:.0%} ({r['outliers'] / r['scored']:.1%}); right and wrong matches told apart at "
+        f"{r['tolerance_px']:.2f} px (the 95th percentile over the points within {GROSS:.0%}).",
+        "",
+    ]
+    kinds = sorted(set(kind[bad].tolist()))
+    bins = list(zip(DEPTH_BINS[:-1], DEPTH_BINS[1:]))
+    head = [
+        "class",
+        "outliers",
+        "share",
+        "median angle deg",
+        "median GT reprojection px",
+        "nearer than GT",
+        *kinds,
+        *(f"{lo:g}-{hi:g} m" for lo, hi in bins),
+    ]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in CLASSES:
+        sel = cls == c
+        if not sel.any():
+            continue
+        row = [
+            c,
+            str(int(sel.sum())),
+            f"{sel.sum() / bad.sum():.0%}",
+            f"{np.median(angle[sel]):.2f}",
+            f"{np.nanmedian(reproj[sel]):.1f}" if np.isfinite(reproj[sel]).any() else "-",
+            f"{(depth[sel] < gt[sel]).mean():.0%}",
+        ]
+        row += [
+            f"{(sel & (kind == k)).sum() / max((bad & (kind == k)).sum(), 1):.0%}" for k in kinds
+        ]
+        in_bin = [(gt >= lo) & (gt < hi) for lo, hi in bins]
+        row += [f"{(sel & b).sum() / max((bad & b).sum(), 1):.0%}" for b in in_bin]
+        lines.append("| " + " | ".join(row) + " |")
+    totals = ["all outliers", str(int(bad.sum())), "100%", f"{np.median(angle[bad]):.2f}"]
+    totals += [f"{np.nanmedian(reproj[bad]):.1f}", f"{(depth[bad] < gt[bad]).mean():.0%}"]
+    totals += [f"{int((bad & (kind == k)).sum())}" for k in kinds]
+    totals += [f"{int((bad & (gt >= lo) & (gt < hi)).sum())}" for lo, hi in bins]
+    lines.append("| " + " | ".join(totals) + " |")
+    return lines + [""]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_realdata_argument(ap)
+    ap.add_argument(
+        "--scenes", nargs="+", default=["ddad", "pandaset"], choices=["ddad", "pandaset"]
+    )
+    ap.add_argument("--markdown", type=Path, default=None, help="write the tables here")
+    args = ap.parse_args()
+    os.environ["SFM_PSEUDO_REALDATA"] = str(args.realdata.resolve())
+    results = {}
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        if "ddad" in args.scenes:
+            scene = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
+            results["DDAD scene_02 (3 frames, moving), default"] = run(scene, tmp / "ddad")
+        if "pandaset" in args.scenes:
+            from sfm_pseudo.adapters.pandaset import convert_pandaset
+
+            (head,) = convert_pandaset(args.realdata / "pandaset_002_head", tmp / "manifests")
+            (moving,) = convert_pandaset(args.realdata / "pandaset_002_moving", tmp / "manifests")
+            out = tmp / "pandaset"
+            results["PandaSet 002 frames 30-38 (moving), default"] = run(moving, out)
+            _, rig, _ = calibrate_rig([moving], out, name="pandaset_002")
+            with_rig = TriangulateConfig(rig_calibration=str(rig))
+            results["PandaSet 002 frames 00-09 (standing), the moving frames' rig calibration"] = (
+                run(head, out, with_rig)
+            )
+    lines = []
+    for name, r in results.items():
+        lines += table(name, r)
+    text = "\n".join(lines)
+    print(text)
+    if args.markdown:
+        write_markdown(
+            args.markdown,
+            "Where the gross errors come from: real rigs against LiDAR",
+            CAVEAT + "\n\n" + text,
+        )
+
+
+CAVEAT = (
+    "Classes (sfm_pseudo/outlier_causes.py): *ground truth at an edge*, a LiDAR return in the "
+    "point's 5x5 window lies within 10% of the pseudo depth (the window's median mixes depths); "
+    "*right match, geometry*, the LiDAR point reprojects onto the track's keypoints in every other "
+    "view, so the match is right and the poses, the calibration or a small angle put the depth "
+    "elsewhere; *wrong match*, some view matched another point (a look-alike on its epipolar line, "
+    "or, over time, an object that moved); *no other view*, nothing to check. Columns by kind give "
+    "each class's share of that kind's outliers, the depth columns its share by LiDAR depth; the "
+    "last row counts the outliers."
+)
+
+
+if __name__ == "__main__":
+    main()
