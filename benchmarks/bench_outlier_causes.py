@@ -217,7 +217,10 @@ CAVEAT = (
     "*right match, geometry*, the LiDAR point reprojects onto the track's keypoints in every other "
     "view, so the match is right and the poses, the calibration or a small angle put the depth "
     "elsewhere; *wrong match*, some view matched another point (a look-alike on its epipolar line, "
-    "or, over time, an object that moved); *no other view*, nothing to check. Columns by kind give "
+    "or, over time, an object that moved; where most of a class lies nearer than its LiDAR depth, "
+    "it also holds thin structures in front of the background that the sparse LiDAR misses in the "
+    "window, whose ground truth is the background); *no other view*, nothing to check. Columns by "
+    "kind give "
     "each class's share of that kind's outliers, the depth columns its share by LiDAR depth; the "
     "last row counts the outliers."
 )

@@ -145,7 +145,7 @@ def test_calibrate_rig_then_triangulate_with_it_from_the_cli(miscalibrated):
     moving, one, out = miscalibrated
     res = CliRunner().invoke(main, ["calibrate", str(moving), "--out", str(out), "--rig", "ring"])
     assert res.exit_code == 0, res.output
-    assert "calibrate --rig ring: done, 1 scenes, applied" in res.output
+    assert "calibrate --rig ring: done, 1 scene, applied" in res.output
     rig_file = out / "ring.calibration.json"
     doc = json.loads(rig_file.read_text())
     assert doc["format"] == "sfm-pseudo/rig-calibration@1" and doc["rig"]["scenes"] == [

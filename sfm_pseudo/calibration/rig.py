@@ -169,8 +169,9 @@ def rig_summary(status: str, path: Path, summary: dict) -> str:
         if summary.get("applied")
         else "not applied: the given calibration stands (the file says why)"
     )
-    n = summary.get("warnings", 0)
+    n, scenes = summary.get("warnings", 0), summary.get("scenes", 0)
     return (
-        f"calibrate --rig {summary.get('rig')}: {status}, {summary.get('scenes')} scenes, {what}; "
+        f"calibrate --rig {summary.get('rig')}: {status}, {scenes} scene{'s' * (scenes != 1)}, "
+        f"{what}; "
         f"{path}" + (f"; {n} warning{'s' * (n > 1)} (in the file)" if n else "")
     )
