@@ -35,6 +35,14 @@ from sfm_pseudo.tracks import rig_seen_tracks
 from sfm_pseudo.triangulate import triangulate
 
 RADIUS = 2  # evaluate-pseudo's LiDAR window (EvalConfig.window_radius)
+FLOATS = ("depth", "sigma", "angle", "reproj")
+# what a point carries that could predict its failure, oriented so that larger is worse
+PREDICTORS = {
+    "sigma / depth": lambda o: o["sigma"] / o["depth"],
+    "1 / angle": lambda o: 1.0 / np.maximum(o["angle"], 1e-6),
+    "reprojection px": lambda o: o["reproj"],
+    "1 / views": lambda o: 1.0 / np.maximum(o["views"], 1),
+}
 
 
 def observations(manifest: Path, out: Path) -> dict[str, np.ndarray]:
@@ -43,7 +51,7 @@ def observations(manifest: Path, out: Path) -> dict[str, np.ndarray]:
     m = load_manifest(manifest, check_images=False)
     R = used_rotations(out, m)
     cols: dict[str, list] = {
-        k: [] for k in ("image", "camera", "frame", "uv", "depth", "angle", "partner", "track")
+        k: [] for k in ("image", "camera", "frame", "uv", "partner", "track", *FLOATS, "views")
     }
     K, poses, gts = [], [], []
     with open_cache(pseudo_depth_path(out, m.scene), PSEUDO_DEPTH_FORMAT, manifest=m) as f:
@@ -61,12 +69,9 @@ def observations(manifest: Path, out: Path) -> dict[str, np.ndarray]:
                 n = len(pts["depth"])
                 for key, value in (("image", i), ("camera", c), ("frame", t)):
                     cols[key].append(np.full(n, value))
-                for key in ("uv", "depth", "angle", "partner", "track"):
-                    cols[key].append(
-                        np.asarray(
-                            pts[key], np.float64 if key in ("uv", "depth", "angle") else np.int64
-                        )
-                    )
+                for key in ("uv", "partner", "track", *FLOATS, "views"):
+                    kind = np.float64 if key in ("uv", *FLOATS) else np.int64
+                    cols[key].append(np.asarray(pts[key], kind))
     obs = {k: np.concatenate(v) for k, v in cols.items()}
     obs.update(K=np.array(K), pose=np.array(poses), gt_images=gts)
     return obs
@@ -117,8 +122,36 @@ def run(manifest: Path, out: Path, cfg: TriangulateConfig = TriangulateConfig())
         "gt": gt[scored].tolist(),
         "angle": obs["angle"][scored].tolist(),
         "depth": obs["depth"][scored].tolist(),
+        "ranking": {
+            name: ranking(f(obs)[scored], rel[scored] > GROSS) for name, f in PREDICTORS.items()
+        },
         "reprojection": reproj[scored].tolist(),
     }
+
+
+def ranking(score: np.ndarray, bad: np.ndarray) -> dict:
+    """The outlier share in each quartile of `score` (ties split by rank), and the highest
+    quartile's over the lowest's."""
+    q = np.minimum(4 * np.argsort(np.argsort(score, kind="stable")) // len(score), 3)
+    shares = [float(bad[q == k].mean()) for k in range(4)]
+    return {"quartiles": shares, "ratio": shares[3] / shares[0] if shares[0] > 0 else None}
+
+
+def ranking_table(results: dict) -> list[str]:
+    lines = [
+        "How well what each point carries ranks the outliers: the share off by more than 10% in "
+        "each quartile of the predictor (lowest to highest), and the highest over the lowest "
+        "(the issue's target for a sigma or inlier probability: 4x).",
+        "",
+        "| scene | predictor | quartile shares | highest / lowest |",
+        "|---|---|---|---|",
+    ]
+    for name, r in results.items():
+        for pred, v in r["ranking"].items():
+            shares = ", ".join(f"{s:.1%}" for s in v["quartiles"])
+            ratio = "-" if v["ratio"] is None else f"{v['ratio']:.1f}x"
+            lines.append(f"| {name} | {pred} | {shares} | {ratio} |")
+    return lines + [""]
 
 
 def table(name: str, r: dict) -> list[str]:
@@ -201,6 +234,7 @@ def main() -> None:
     lines = []
     for name, r in results.items():
         lines += table(name, r)
+    lines += ranking_table(results)
     text = "\n".join(lines)
     print(text)
     if args.markdown:
