@@ -102,6 +102,13 @@ def _check_synthetic_lens(distortion, rig, size) -> None:
     "rig pose per frame).",
 )
 @click.option(
+    "--readout-ms",
+    type=FiniteRange(0, 100),
+    default=0.0,
+    show_default=True,
+    help="A rolling shutter: each camera reads its rows out over this many ms (pinholes).",
+)
+@click.option(
     "--miscalib-seed",
     type=click.IntRange(0),
     default=0,
@@ -140,6 +147,7 @@ def make_synthetic_cmd(
     pixel_noise,
     gain,
     trigger_ms,
+    readout_ms,
     miscalib_seed,
     distortion,
     hfov,
@@ -158,12 +166,15 @@ def make_synthetic_cmd(
         _check_synthetic_lens(distortion, rig, size)
 
     errors = None
-    if miscalib or pixel_noise or gain or trigger_ms:
+    if miscalib or pixel_noise or gain or trigger_ms or readout_ms:
+        if readout_ms and distortion is not None:
+            raise click.UsageError("--readout-ms: a rolling shutter is rendered for pinholes only")
         errors = Miscalibration(
             rotation_deg=miscalib,
             noise=pixel_noise,
             gain=gain,
             trigger_ms=trigger_ms,
+            readout_ms=readout_ms,
             seed=miscalib_seed,
         )
     check_writable(out, "OUT")  # make_synthetic checks the scene before it makes the folder

@@ -159,6 +159,8 @@ class Miscalibration:
     gain: per-camera exposure gains drawn uniformly from [1 - gain, 1 + gain].
     trigger_ms: each camera fires at a uniform random offset in [-trigger_ms, trigger_ms] ms
     from the frame's timestamp (the rig keeps moving); the manifest has one rig pose per frame.
+    readout_ms: a rolling shutter: every camera reads its rows out over this many ms, top to
+        bottom, the middle row at the camera's firing time (pinholes only).
     axis: the rotation's axis in each camera's frame (x right: a pitch; y down: a yaw), instead
     of a random one.
     """
@@ -168,10 +170,11 @@ class Miscalibration:
     gain: float = 0.0
     trigger_ms: float = 0.0
     seed: int = 0
+    readout_ms: float = 0.0
     axis: tuple[float, float, float] | None = None
 
     def __post_init__(self):
-        for name in ("rotation_deg", "noise", "gain", "trigger_ms"):
+        for name in ("rotation_deg", "noise", "gain", "trigger_ms", "readout_ms"):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"miscalibration {name} must be a finite value >= 0, got {value}")
@@ -247,6 +250,8 @@ def make_synthetic(
     specs = tuple(rig) if rig is not None else ring_rig(cameras)
     cameras = len(specs)
     model, coeffs = distortion or ("PINHOLE", ())
+    if miscalib is not None and miscalib.readout_ms > 0 and model != "PINHOLE":
+        raise ValueError("a rolling shutter (readout_ms) is rendered for pinholes only")
     Ks = _checked_intrinsics(out, specs, size, model, coeffs)
     lenses = {
         n: Lens(K=K, width=width, height=height, model=model, coeffs=np.asarray(coeffs, float))
@@ -364,13 +369,12 @@ def _render_frames(out, specs, Ks, lenses, rigs, errors, *, frames, seed, miscal
         fid = f"{t:06d}"
         images, depths = {}, {}
         for s in specs:
-            # the rig when this camera fired
-            wr_c = world_from_rig(t + errors[s.name]["trigger_s"] / FRAME_DT)
-            lens = lenses[s.name]
-            img, depth, ego = render(
-                world, Ks[s.name], wr_c @ rigs[s.name], lens.width, lens.height,
-                world_from_rig=wr_c, lens=lens,
-            )  # fmt: skip
+            # the rig when this camera fired (row by row with a rolling shutter)
+            fired = t + errors[s.name]["trigger_s"] / FRAME_DT
+            readout = (miscalib.readout_ms if miscalib else 0.0) / 1000.0 / FRAME_DT
+            img, depth, ego = _render_camera(
+                world, Ks[s.name], rigs[s.name], lenses[s.name], fired, readout
+            )
             img = _degrade(img, errors[s.name]["gain"], miscalib.noise if miscalib else 0.0, rng)
             images[s.name] = _write_png(out / "rgb" / s.name / f"{fid}.png", img[..., ::-1])
             depths[s.name] = _write_npy(out / "depth" / s.name / f"{fid}.npy", depth)
@@ -386,6 +390,26 @@ def _render_frames(out, specs, Ks, lenses, rigs, errors, *, frames, seed, miscal
             }
         )
     return frames_doc, ego_masks
+
+
+SHUTTER_ROWS = 4  # a rolling shutter is rendered in bands of this many rows, each at its time
+
+
+def _render_camera(world, K, rig, lens, fired: float, readout: float):
+    """One camera's image, depth and ego mask, fired at time `fired` (frame periods); with a
+    rolling shutter (readout > 0, frame periods over the whole image) each band of rows is cast
+    from where the rig was when that band was read, the middle row at `fired`."""
+    if readout == 0:
+        wr = world_from_rig(fired)
+        return render(world, K, wr @ rig, lens.width, lens.height, world_from_rig=wr, lens=lens)
+    parts = []
+    for r0 in range(0, lens.height, SHUTTER_ROWS):
+        r1 = min(r0 + SHUTTER_ROWS, lens.height)
+        wr = world_from_rig(fired + readout * ((r0 + r1) / 2 / lens.height - 0.5))
+        K_band = K.copy()
+        K_band[1, 2] -= r0
+        parts.append(render(world, K_band, wr @ rig, lens.width, r1 - r0, world_from_rig=wr))
+    return tuple(np.concatenate(p, axis=0) for p in zip(*parts))
 
 
 def _scene_files(out: Path, names: list[str], frames: int, masks: bool) -> list[Path]:

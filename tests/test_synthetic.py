@@ -203,3 +203,62 @@ def test_make_synthetic_writes_the_lens_into_the_manifest(tmp_path):
     )
     assert bad.exit_code == 2 and "not monotonic over the image" in bad.output
     assert not (tmp_path / "t" / "manifest.json").exists()
+
+
+def test_a_rolling_shutter_reads_each_row_where_the_rig_was_then(tmp_path):
+    """The rig drives 1 m a frame period (10 m/s). With a readout of 30 ms (0.3 periods) each
+    band of rows is read from where the rig was then: lifted with that pose, the top rows'
+    depths are points of the world that a global-shutter image of the middle row's time sees
+    (its depth where they reproject); lifted with the middle row's pose they are not (they are
+    15 cm off along the drive)."""
+    import json
+
+    from sfm_pseudo.synthetic import FRAME_DT, SHUTTER_ROWS, Miscalibration, make_synthetic
+
+    size, readout_ms = (160, 96), 30.0
+    still = make_synthetic(tmp_path / "g", cameras=6, frames=1, size=size, seed=1)
+    rolling = make_synthetic(
+        tmp_path / "r",
+        cameras=6,
+        frames=1,
+        size=size,
+        seed=1,
+        miscalib=Miscalibration(readout_ms=readout_ms),
+    )
+    doc = json.loads(still.read_text())
+    front = doc["ring"][0]
+    K = np.array(doc["cameras"][front]["K"])
+    rig = np.array(doc["cameras"][front]["T_rig_from_cam"])
+    z_g = np.load(still.parent / "depth" / front / "000000.npy")
+    z_r = np.load(rolling.parent / "depth" / front / "000000.npy")
+    W, H = size
+    still_pose = world_from_rig(0) @ rig
+
+    def disagreement(rows: slice, pose: np.ndarray) -> float:
+        """|Median relative depth gap| of the rows' points, lifted at `pose`, in the still image."""
+        v, u = np.mgrid[rows, 0:W]
+        z = z_r[rows].ravel()
+        ok = (z > 0) & (z < 60)
+        uv1 = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1)[ok]
+        X = geo.transform_points(pose, (uv1 @ np.linalg.inv(K).T) * z[ok, None])
+        uv, zc = geo.project(K, geo.transform_points(np.linalg.inv(still_pose), X))
+        ui, vi = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+        seen = z_g[vi[inside], ui[inside]]
+        has = seen > 0
+        # signed: the lookup's rounding scatters both ways, a wrong pose moves every point one way
+        return abs(float(np.median((seen[has] - zc[inside][has]) / zc[inside][has])))
+
+    # the top rows see the facades ahead (the road below is the same from anywhere along it)
+    rows = slice(0, SHUTTER_ROWS)
+    read_at = readout_ms / 1000 / FRAME_DT * ((rows.start + rows.stop) / 2 / H - 0.5)
+    right = disagreement(rows, world_from_rig(read_at) @ rig)
+    assert right < 0.002 and disagreement(rows, still_pose) > 5 * right
+    with pytest.raises(ValueError, match="pinholes only"):
+        make_synthetic(
+            tmp_path / "lens",
+            frames=1,
+            size=size,
+            miscalib=Miscalibration(readout_ms=5.0),
+            distortion=("OPENCV", (-0.1, 0.0, 0.0, 0.0)),
+        )

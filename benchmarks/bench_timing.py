@@ -1,0 +1,124 @@
+"""A rig whose only error is timing (issue 52): rendered cameras that fire off the frame's time
+and read their rows out with a rolling shutter, at 10 m/s, with true rotations. What does the
+scene calibration do with it?
+
+    .venv/bin/python benchmarks/bench_timing.py [--seeds 1 2 3] [--trigger-ms 20]
+                     [--readout-ms 25] [--markdown benchmarks/results/timing.md]
+
+Per draw: whether a correction was applied, its largest rotation (every true rotation is zero:
+the issue's target is at most 0.05 deg), which model the scene's held-out check prefers, and
+the depth error (median abs rel against the rendered depth) of the default and of the given
+calibration on the points both keep (the target: at most 1.02x the given calibration's).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from common import write_markdown
+from scenes import only_matches
+from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path
+from sfm_pseudo.config import TriangulateConfig
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.manifest import load_manifest
+from sfm_pseudo.synthetic import Miscalibration, make_synthetic
+from sfm_pseudo.triangulate import triangulate
+
+STREET = 5  # bench_calibration's street
+
+
+def points(manifest: Path, out: Path) -> dict[tuple, float]:
+    """(frame, camera, u, v) -> abs rel against the rendered depth, of every written point."""
+    m = load_manifest(manifest, check_images=False)
+    found = {}
+    with open_cache(pseudo_depth_path(out, m.scene), PSEUDO_DEPTH_FORMAT, manifest=m) as f:
+        for frame in m.frames:
+            for name in m.ring:
+                uv, z = f[f"{frame.id}/{name}/uv"][()], f[f"{frame.id}/{name}/depth"][()]
+                gt = np.load(frame.depth[name])
+                g = gt[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)]
+                for (u, v), zi, gi in zip(uv.tolist(), z.tolist(), g.tolist()):
+                    if gi > 0:
+                        found[(frame.id, name, u, v)] = abs(zi - gi) / gi
+    return found
+
+
+def run(seed: int, trigger_ms: float, readout_ms: float, tmp: Path) -> dict:
+    mc = Miscalibration(
+        trigger_ms=trigger_ms, readout_ms=readout_ms, seed=seed, noise=2.0, gain=0.2
+    )
+    manifest = make_synthetic(tmp / f"scene{seed}", frames=4, seed=STREET, miscalib=mc)
+    ours, given = tmp / f"ours{seed}", tmp / f"given{seed}"
+    extract_matches(manifest, ours)
+    shutil.copytree(ours, given, ignore=only_matches)
+    triangulate(manifest, ours)
+    triangulate(manifest, given, dataclasses.replace(TriangulateConfig(), calibrate=False))
+    scene = load_manifest(manifest, check_images=False).scene
+    doc = json.loads(calibration_path(ours, scene).read_text())
+    a, b = points(manifest, ours), points(manifest, given)
+    common = sorted(set(a) & set(b))
+    applied = [c["degrees"] for c in doc["cameras"].values()] if doc["applied"] else [0.0]
+    truth = json.loads((manifest.parent / "truth.json").read_text())["miscalibration"]
+    return {
+        "seed": seed,
+        "trigger_ms": [1000 * c["trigger_s"] for c in truth["cameras"].values()],
+        "applied": doc["applied"],
+        "part": doc["summary"]["part"],
+        "max_applied_deg": max(applied),
+        "fitted_max_deg": max(
+            float(np.degrees(np.linalg.norm(c["fitted_rotvec"]))) for c in doc["cameras"].values()
+        ),
+        "verdict": doc["explained"].get("verdict"),
+        "points": (len(a), len(b)),
+        "common": len(common),
+        "median_default": float(np.median([a[k] for k in common])),
+        "median_given": float(np.median([b[k] for k in common])),
+    }
+
+
+def table(rows: list[dict]) -> str:
+    lines = [
+        "| draw | trigger offsets ms | applied | largest applied deg | largest fitted deg | "
+        "model the check prefers | points default / given | common | median abs rel default | "
+        "given | default / given |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        offsets = ", ".join(f"{t:+.0f}" for t in r["trigger_ms"])
+        lines.append(
+            f"| {r['seed']} | {offsets} | {r['applied']} ({r['part'] or '-'}) | "
+            f"{r['max_applied_deg']:.3f} | {r['fitted_max_deg']:.3f} | {r['verdict']} | "
+            f"{r['points'][0]} / {r['points'][1]} | {r['common']} | {r['median_default']:.4f} | "
+            f"{r['median_given']:.4f} | {r['median_default'] / r['median_given']:.3f} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--trigger-ms", type=float, default=20.0, help="cameras fire within +-MS")
+    ap.add_argument("--readout-ms", type=float, default=25.0, help="rolling shutter readout")
+    ap.add_argument("--markdown", type=Path, default=None, help="write the table here")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        rows = [run(s, args.trigger_ms, args.readout_ms, Path(d)) for s in args.seeds]
+    text = (
+        f"The rendered 4-frame ring (street {STREET}, 640x384, noise 2, gains 0.2), cameras "
+        f"firing within +-{args.trigger_ms:g} ms of the frame's time and reading out over "
+        f"{args.readout_ms:g} ms, at 10 m/s; every stated rotation is true.\n\n" + table(rows)
+    )
+    print(text)
+    if args.markdown:
+        write_markdown(args.markdown, "A rig whose only error is timing", text)
+
+
+if __name__ == "__main__":
+    main()
