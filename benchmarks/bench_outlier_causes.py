@@ -13,14 +13,12 @@ reprojection over the points within 10% of their ground truth.
 
 from __future__ import annotations
 
-import argparse
-import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from common import REPO, add_realdata_argument, write_markdown
+from common import REPO, real_rig_parser, use_realdata, write_markdown
 from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, open_cache, pseudo_depth_path, read_pseudo_depth
 from sfm_pseudo.calibration.file import used_rotations
 from sfm_pseudo.calibration.rig import calibrate_rig
@@ -205,14 +203,9 @@ def table(name: str, r: dict) -> list[str]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_realdata_argument(ap)
-    ap.add_argument(
-        "--scenes", nargs="+", default=["ddad", "pandaset"], choices=["ddad", "pandaset"]
-    )
-    ap.add_argument("--markdown", type=Path, default=None, help="write the tables here")
+    ap = real_rig_parser(__doc__)
     args = ap.parse_args()
-    os.environ["SFM_PSEUDO_REALDATA"] = str(args.realdata.resolve())
+    use_realdata(args)
     results = {}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)

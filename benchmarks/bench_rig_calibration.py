@@ -17,14 +17,12 @@ Per row: points, the median abs rel against LiDAR and the share of scored points
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import os
 import tempfile
 from pathlib import Path
 
-from common import REPO, add_realdata_argument, replace_block, write_markdown
+from common import REPO, real_rig_parser, replace_block, use_realdata, write_markdown
 from scenes import single_frames
 from sfm_pseudo.calibration.rig import calibrate_rig
 from sfm_pseudo.config import EvalConfig, TriangulateConfig
@@ -129,16 +127,11 @@ def table(results: list[dict]) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_realdata_argument(ap)
-    ap.add_argument(
-        "--scenes", nargs="+", default=["ddad", "pandaset"], choices=["ddad", "pandaset"]
-    )
-    ap.add_argument("--markdown", type=Path, default=None, help="write the tables here")
+    ap = real_rig_parser(__doc__)
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
     ap.add_argument("--readme", type=Path, default=None, help="fill this document's block")
     args = ap.parse_args()
-    os.environ["SFM_PSEUDO_REALDATA"] = str(args.realdata.resolve())
+    use_realdata(args)
     results = []
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)

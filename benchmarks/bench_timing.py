@@ -8,7 +8,10 @@ scene calibration do with it?
 Per draw: whether a correction was applied, its largest rotation (every true rotation is zero:
 the issue's target is at most 0.05 deg), which model the scene's held-out check prefers, and
 the depth error (median abs rel against the rendered depth) of the default and of the given
-calibration on the points both keep (the target: at most 1.02x the given calibration's).
+calibration on the points both keep (the target: at most 1.02x the given calibration's), and
+a candidate guard: whether the fitted correction makes the rig's and the car's motion's depths
+of the same keypoints agree better (calibration.evidence.kinds_agreement, a paired sign test's
+z; a guard would refuse a correction that makes them agree worse).
 """
 
 from __future__ import annotations
@@ -24,11 +27,21 @@ import numpy as np
 
 from common import write_markdown
 from scenes import only_matches
-from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, calibration_path, open_cache, pseudo_depth_path
+from sfm_pseudo.cache import (
+    MATCHES_FORMAT,
+    PSEUDO_DEPTH_FORMAT,
+    calibration_path,
+    matches_path,
+    open_cache,
+    pseudo_depth_path,
+)
+from sfm_pseudo.calibration.evidence import kinds_agreement
 from sfm_pseudo.config import TriangulateConfig
 from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.geometry import rotation_matrices
 from sfm_pseudo.manifest import load_manifest
 from sfm_pseudo.synthetic import Miscalibration, make_synthetic
+from sfm_pseudo.tracks import load_graph, rotate_cameras
 from sfm_pseudo.triangulate import triangulate
 
 STREET = 5  # bench_calibration's street
@@ -66,6 +79,12 @@ def run(seed: int, trigger_ms: float, readout_ms: float, tmp: Path) -> dict:
     common = sorted(set(a) & set(b))
     applied = [c["degrees"] for c in doc["cameras"].values()] if doc["applied"] else [0.0]
     truth = json.loads((manifest.parent / "truth.json").read_text())["miscalibration"]
+    m = load_manifest(manifest, check_images=False)
+    with open_cache(matches_path(ours, scene), MATCHES_FORMAT, manifest=m) as mf:
+        g = load_graph(mf, m, motion=False)
+    fitted = np.array([doc["cameras"][n]["fitted_rotvec"] for n in m.ring])
+    poses = rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(fitted))
+    agree_z, _ = kinds_agreement(g, g.edges, poses, g.world_from_cam)
     return {
         "seed": seed,
         "trigger_ms": [1000 * c["trigger_s"] for c in truth["cameras"].values()],
@@ -76,6 +95,7 @@ def run(seed: int, trigger_ms: float, readout_ms: float, tmp: Path) -> dict:
             float(np.degrees(np.linalg.norm(c["fitted_rotvec"]))) for c in doc["cameras"].values()
         ),
         "verdict": doc["explained"].get("verdict"),
+        "agree_z": agree_z,
         "points": (len(a), len(b)),
         "common": len(common),
         "median_default": float(np.median([a[k] for k in common])),
@@ -86,15 +106,16 @@ def run(seed: int, trigger_ms: float, readout_ms: float, tmp: Path) -> dict:
 def table(rows: list[dict]) -> str:
     lines = [
         "| draw | trigger offsets ms | applied | largest applied deg | largest fitted deg | "
-        "model the check prefers | points default / given | common | median abs rel default | "
-        "given | default / given |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "model the check prefers | rig / motion agreement z | points default / given | common | "
+        "median abs rel default | given | default / given |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         offsets = ", ".join(f"{t:+.0f}" for t in r["trigger_ms"])
         lines.append(
             f"| {r['seed']} | {offsets} | {r['applied']} ({r['part'] or '-'}) | "
             f"{r['max_applied_deg']:.3f} | {r['fitted_max_deg']:.3f} | {r['verdict']} | "
+            f"{r['agree_z']:+.1f} | "
             f"{r['points'][0]} / {r['points'][1]} | {r['common']} | {r['median_default']:.4f} | "
             f"{r['median_given']:.4f} | {r['median_default'] / r['median_given']:.3f} |"
         )

@@ -3,6 +3,7 @@ says which command, commit and date produced them."""
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import datetime as _dt
 import io
@@ -101,6 +102,23 @@ def tee_markdown(path: Path | None, title: str):
         yield
     write_markdown(path, title, "```\n" + buffer.getvalue().strip("\n") + "\n```\n")
     print(f"wrote {path}")
+
+
+def real_rig_parser(doc: str) -> argparse.ArgumentParser:
+    """The parser of a benchmark on the shared real rigs: --realdata, --scenes (ddad,
+    pandaset), --markdown."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    add_realdata_argument(ap)
+    ap.add_argument(
+        "--scenes", nargs="+", default=["ddad", "pandaset"], choices=["ddad", "pandaset"]
+    )
+    ap.add_argument("--markdown", type=Path, default=None, help="write the tables here")
+    return ap
+
+
+def use_realdata(args) -> None:
+    """Point the manifests' $SFM_PSEUDO_REALDATA at --realdata (the DDAD sample's image_root)."""
+    os.environ["SFM_PSEUDO_REALDATA"] = str(args.realdata.resolve())
 
 
 def add_realdata_argument(ap) -> None:

@@ -36,10 +36,9 @@ class SceneGraph:
     static rig calibration with the rig as the world of that frame).
     Nodes: image (M,), uv (M, 2) float64 pixels of an ideal pinhole with the image's K (the
     geometry's unit: the raw pixels themselves for a pinhole; camera_models.Lens.to_ideal),
-    uv_raw (M, 2) the raw image pixels (None: uv). Edges: nodes (E, 2), kind (E,)
-    SPATIAL | TEMPORAL | CROSS, group (E,) ring pair index k for spatial edges, ring index of
-    the camera for temporal ones (any frame gap), 2 k (+1 the other way round) for a pair
-    across time. scene (I,): each image's scene where a rig's scenes are pooled, else None.
+    uv_raw (M, 2) the raw image pixels (None: uv). Edges: nodes (E, 2), kind (E,) SPATIAL |
+    TEMPORAL | CROSS, group (E,) ring pair k (spatial), camera (temporal, any frame gap), 2 k
+    (+1 reversed; across time). scene (I,): each image's scene where a rig's are pooled.
     """
 
     frame: np.ndarray

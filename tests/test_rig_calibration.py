@@ -209,3 +209,22 @@ def test_a_rig_calibration_of_another_rig_is_refused_at_the_door(
     )
     assert res.exit_code == 2 and "not one rig" in res.output, res.output
     assert not (out / "two.calibration.json").exists()
+
+
+def test_the_rig_and_the_motion_agree_on_depth_once_a_true_turn_is_corrected():
+    """kinds_agreement: on a rig off by half a degree a camera, its true correction brings each
+    keypoint's rig depth and motion depth together (a large positive z); the same correction
+    with its sign flipped drives them apart (negative), and no change has nothing to compare."""
+    from sfm_pseudo.calibration.evidence import kinds_agreement
+    from sfm_pseudo.tracks import rotate_cameras
+
+    errors = _errors(0.5, 11)
+    g, m, truth = rig_scene(errors, frames=3, seed=4)
+    # the stated rotation is the true one turned by errors: undoing it is the turn by -errors
+    fix = rotation_matrices(np.radians(-errors))
+    corrected = rotate_cameras(g.world_from_cam, g.camera, fix)
+    z, n = kinds_agreement(g, g.edges, corrected, g.world_from_cam)
+    assert n > 1000 and z > 20
+    worse = rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(np.radians(errors)))
+    assert kinds_agreement(g, g.edges, worse, g.world_from_cam)[0] < -20
+    assert np.isnan(kinds_agreement(g, g.edges, g.world_from_cam, g.world_from_cam)[0])

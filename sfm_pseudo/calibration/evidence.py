@@ -196,3 +196,45 @@ def num(x: float) -> float | None:
 
 def corrected_poses(g: SceneGraph, rotvec: np.ndarray) -> np.ndarray:
     return rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(rotvec))
+
+
+def kinds_agreement(
+    g: SceneGraph, edges: np.ndarray, world_from_cam: np.ndarray, given: np.ndarray
+) -> tuple[float, int]:
+    """How much better the rig and the car's motion agree on depth under the poses
+    world_from_cam than under `given` (both (I, 4, 4)): a paired sign test, as a z-score, over
+    the keypoints that are an end of both a spatial and a temporal match among `edges` (E, 2):
+    per keypoint |log(z_rig / z_motion)|, each the two-view depth (raw rays) of one match of
+    that kind. Motion stereo's depth rests on the world poses, the rig's on the calibration, so
+    a correction that fits residuals by the wrong model (timing taken for a turn) moves them
+    apart. (z, keypoints); z is NaN without such keypoints."""
+    kind = g.kind[_edge_rows(g, edges)]
+    per_kind = []
+    for k in (SPATIAL, TEMPORAL):
+        e = edges[kind == k]
+        e = np.vstack([e, e[:, ::-1]])  # each end as the image the depth is in
+        node, first = np.unique(e[:, 0], return_index=True)
+        per_kind.append((node, e[first]))
+    common, i_s, i_t = np.intersect1d(per_kind[0][0], per_kind[1][0], return_indices=True)
+    if not len(common):
+        return float("nan"), 0
+    gaps = []
+    for poses in (world_from_cam, given):
+        z_rig = edge_depths(g, per_kind[0][1][i_s], poses, on_lines=False)
+        z_motion = edge_depths(g, per_kind[1][1][i_t], poses, on_lines=False)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            gaps.append(np.abs(np.log(z_rig / z_motion)))
+    ok = np.isfinite(gaps[0]) & np.isfinite(gaps[1]) & (gaps[0] != gaps[1])
+    n = int(ok.sum())
+    if n == 0:
+        return float("nan"), 0
+    better = int((gaps[0][ok] < gaps[1][ok]).sum())
+    return (2 * better - n) / np.sqrt(n), n
+
+
+def _edge_rows(g: SceneGraph, edges: np.ndarray) -> np.ndarray:
+    """The row of each of `edges` (E, 2) in g.edges."""
+    key = g.edges[:, 0].astype(np.int64) * (len(g.uv) + 1) + g.edges[:, 1]
+    order = np.argsort(key)
+    want = edges[:, 0].astype(np.int64) * (len(g.uv) + 1) + edges[:, 1]
+    return order[np.searchsorted(key[order], want)]
