@@ -326,7 +326,7 @@ _triangulate_options = config_options(
         ),
         "--calibration": (
             "rig_calibration",
-            click.Path(exists=True, dir_okay=False),
+            click.Path(exists=True, dir_okay=False, resolve_path=True),  # for every worker
             "A rig's calibration (calibrate --rig) where the scene confirms none.",
             {"metavar": "FILE", "none": "none"},
         ),
