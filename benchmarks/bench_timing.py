@@ -3,7 +3,7 @@ and read their rows out with a rolling shutter, at 10 m/s, with true rotations. 
 scene calibration do with it?
 
     .venv/bin/python benchmarks/bench_timing.py [--seeds 1 2 3] [--trigger-ms 20]
-                     [--readout-ms 25] [--markdown benchmarks/results/timing.md]
+                     [--readout-ms 0 25] [--markdown benchmarks/results/timing.md]
 
 Per draw: whether a correction was applied, its largest rotation (every true rotation is zero:
 the issue's target is at most 0.05 deg), which model the scene's held-out check prefers, and
@@ -105,15 +105,17 @@ def run(seed: int, trigger_ms: float, readout_ms: float, tmp: Path) -> dict:
 
 def table(rows: list[dict]) -> str:
     lines = [
-        "| draw | trigger offsets ms | applied | largest applied deg | largest fitted deg | "
+        "| readout ms | draw | trigger offsets ms | applied | largest applied deg | "
+        "largest fitted deg | "
         "model the check prefers | rig / motion agreement z | points default / given | common | "
         "median abs rel default | given | default / given |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         offsets = ", ".join(f"{t:+.0f}" for t in r["trigger_ms"])
         lines.append(
-            f"| {r['seed']} | {offsets} | {r['applied']} ({r['part'] or '-'}) | "
+            f"| {r['readout_ms']:g} | {r['seed']} | {offsets} | "
+            f"{r['applied']} ({r['part'] or '-'}) | "
             f"{r['max_applied_deg']:.3f} | {r['fitted_max_deg']:.3f} | {r['verdict']} | "
             f"{r['agree_z']:+.1f} | "
             f"{r['points'][0]} / {r['points'][1]} | {r['common']} | {r['median_default']:.4f} | "
@@ -126,15 +128,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--trigger-ms", type=float, default=20.0, help="cameras fire within +-MS")
-    ap.add_argument("--readout-ms", type=float, default=25.0, help="rolling shutter readout")
+    ap.add_argument(
+        "--readout-ms", type=float, nargs="+", default=[0.0, 25.0], help="rolling shutter readouts"
+    )
     ap.add_argument("--markdown", type=Path, default=None, help="write the table here")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
-        rows = [run(s, args.trigger_ms, args.readout_ms, Path(d)) for s in args.seeds]
+        rows = [
+            {**run(s, args.trigger_ms, r, Path(d) / f"r{r:g}"), "readout_ms": r}
+            for r in args.readout_ms
+            for s in args.seeds
+        ]
     text = (
         f"The rendered 4-frame ring (street {STREET}, 640x384, noise 2, gains 0.2), cameras "
-        f"firing within +-{args.trigger_ms:g} ms of the frame's time and reading out over "
-        f"{args.readout_ms:g} ms, at 10 m/s; every stated rotation is true.\n\n" + table(rows)
+        f"firing within +-{args.trigger_ms:g} ms of the frame's time, global shutters (readout "
+        "0) or rolling ones, at 10 m/s; every stated rotation is true.\n\n" + table(rows)
     )
     print(text)
     if args.markdown:

@@ -51,7 +51,7 @@ from .cache import MATCHES_FORMAT, calibration_path, is_current, matches_path, o
 from .calibration.evidence import positions
 from .calibration.file import CALIBRATION_FORMAT, write_calibration
 from .calibration.fit import fit_rotations, reference_cameras, refine_tracks
-from .calibration.report import document, fit_warnings, pair_health, scene_evidence
+from .calibration.report import document, explain, fit_warnings, pair_health, scene_evidence
 from .calibration.verify import HeldOut, decide, split_tracks
 from .config import CalibrateConfig
 from .manifest import Manifest, load_manifest
@@ -128,9 +128,11 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     else:
         warnings.append(f"only {len(split.fit)} consistent matches: calibration not corrected")
     notes: list[str] = []
+    explained = explain(g, m, cfg, fitted, g.edges[split.fit] if enough else None, check)
     rotvec, decision, applied, spread = decide(
-        g, m, cfg, band, split, check, fitted, directions, warnings, notes
-    )
+        g, m, cfg, band, split, check, fitted, directions, warnings, notes,
+        verdict=explained.get("verdict"),
+    )  # fmt: skip
     warnings += fit_warnings(m, cfg, fit_info, check)
     pairs = pair_health(g, m, rotvec if applied else 0 * rotvec, band, cfg, warnings)
     return document(
@@ -140,7 +142,7 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         split=split,
         check=check,
         corrections=(rotvec, fitted),
-        fitted_from=g.edges[split.fit] if enough else None,
+        explained=explained,
         applied=applied,
         spread=spread,
         report={"pairs": pairs, "decision": decision, "evidence": evidence, "fit": fit_info},

@@ -334,11 +334,15 @@ def test_a_fit_to_pure_mismatches_is_refused_by_the_held_out_matches(seed):
 
 
 def _common_deg(doc: dict, m) -> float:
-    """The applied corrections' common turn of the rig (degrees): the truth here is none."""
+    """The fitted corrections' common turn of the rig (degrees): the truth here is none."""
     from scipy.spatial.transform import Rotation
 
+    from sfm_pseudo.geometry import rotation_matrices
+
     R = [
-        np.array(doc["cameras"][n]["T_rig_from_cam"])[:3, :3] @ m.cameras[n].rig_from_cam[:3, :3].T
+        (rig := m.cameras[n].rig_from_cam[:3, :3])
+        @ rotation_matrices(np.array([doc["cameras"][n]["fitted_rotvec"]]))[0]
+        @ rig.T
         for n in m.ring
     ]
     return float(np.degrees(Rotation.from_matrix(R).mean().magnitude()))
@@ -360,6 +364,7 @@ def test_a_model_error_does_not_walk_a_weakly_measured_direction(monkeypatch):
     assert tracks["weak_sigma_deg"][0] > CalibrateConfig().observable_deg
     assert abs(tracks["weak_preferred_z"]) < 3.09 and abs(tracks["weak_move_deg"][0]) > 0.5
     held = _common_deg(doc, m)
+    assert not doc["applied"]  # trigger offsets explain the scene: a turn would mimic them
     monkeypatch.setattr(HeldOut, "preference", lambda self, a, b: 1e9)
     forced = solve(g, m, CalibrateConfig())
     assert forced["fit"]["tracks"]["weak_part"] == "adjusted"

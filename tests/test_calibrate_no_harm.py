@@ -309,3 +309,20 @@ def test_a_rendered_stereo_pitch_is_found_and_applied_only_when_the_user_allows_
         assert doc["applied"] == (name == "tolerant")
     assert "moved the held-out depths" in " ".join(docs["default"]["warnings"])
     assert scores["tolerant"]["median_abs_rel"] < 0.5 * scores["default"]["median_abs_rel"]
+
+
+def test_a_rig_whose_error_is_timing_keeps_its_rotations():
+    """Exact rotations, cameras firing 0.06-0.17 frame periods off their stated times. A turn of
+    each camera fits much of it: the held-out tracks prefer the turn (their sign test passes),
+    and a reprojection-only rule would apply it. But per-camera trigger offsets explain the
+    held-out tracks better with fewer parameters, so the turns would mimic a timing error: the
+    given rotations are kept, and the warning says why."""
+    rng = np.random.default_rng(2)
+    trigger = rng.uniform(0.05, 0.2, 6) * rng.choice([-1, 1], 6)
+    g, m, truth = rig_scene(None, frames=4, seed=2, trigger=trigger)
+    doc = solve(g, m, CalibrateConfig())
+    assert doc["explained"]["verdict"] == "trigger offsets"
+    assert doc["decision"]["held_out_z"] > doc["decision"]["held_out_z_threshold"]
+    assert not doc["applied"] and doc["decision"]["model"] == "trigger offsets"
+    assert any("trigger offsets" in w for w in doc["warnings"])
+    assert max(c["degrees"] for c in doc["cameras"].values()) > 0.5  # what was refused

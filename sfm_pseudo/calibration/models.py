@@ -22,6 +22,7 @@ from ..geometry import rotation_matrices
 from ..tracks import SampsonResiduals, SceneGraph, rotate_cameras
 from .evidence import SAME_PLACE, ring_baseline
 
+TIMING = "trigger offsets"  # the model of a timing error
 TIE = 1.05  # held-out spreads within 5% of the best count as explaining the scene as well
 MAX_EDGES = 4000  # matches each model is fitted to
 
@@ -107,7 +108,7 @@ def compare_models(
         extra = {"dt_frames": dt.tolist()}
         if frame_period_s:
             extra["dt_ms"] = (1000.0 * frame_period_s * dt).tolist()
-        models["trigger offsets"] = (C, trigger_poses(g, motion, dt), extra)
+        models[TIMING] = (C, trigger_poses(g, motion, dt), extra)
     out = {}
     for name, (k, poses, extra) in models.items():
         out[name] = {
@@ -130,11 +131,7 @@ def compare_models(
         "verdict": verdict,
         "measured_on": check.kind,
         "camera_moved_m_per_frame": moved,
-        **(
-            {}
-            if "trigger offsets" in models
-            else {"trigger offsets": "not fitted: the rig does not move"}
-        ),
+        **({} if TIMING in models else {TIMING: "not fitted: the rig does not move"}),
     }
 
 

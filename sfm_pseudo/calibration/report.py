@@ -60,37 +60,17 @@ def fit_warnings(m: Manifest, cfg: CalibrateConfig, fit_info: dict, check: HeldO
     return out
 
 
-def document(
+def explain(
     g: SceneGraph,
     m: Manifest,
     cfg: CalibrateConfig,
-    *,
-    split: Split,
-    check: HeldOut,
-    corrections: tuple[np.ndarray, np.ndarray],
+    fitted: np.ndarray,
     fitted_from: np.ndarray | None,
-    applied: bool,
-    spread: list,
-    report: dict,
-    warnings: list[str],
-    notes: list[str],
+    check: HeldOut,
 ) -> dict:
-    """The calibration.json body (docs/formats.md): the correction (C, 3) and the fitted one,
-    what they explain (the models compared on the matches they were `fitted_from` (F, 2),
-    None: too few to fit), and the `report`'s pairs, decision, evidence and fit."""
-    rotvec, fitted = corrections
-    before, after = spread
-    R = rotation_matrices(rotvec)
-    cameras = {}
-    for c, name in enumerate(m.ring):
-        refined = m.cameras[name].rig_from_cam.copy()
-        refined[:3, :3] = refined[:3, :3] @ R[c]
-        cameras[name] = {
-            "rotvec": rotvec[c].tolist(),
-            "degrees": float(np.degrees(np.linalg.norm(rotvec[c]))),
-            "fitted_rotvec": fitted[c].tolist(),
-            "T_rig_from_cam": (refined if applied else m.cameras[name].rig_from_cam).tolist(),
-        }
+    """What the fitted correction (C, 3) is (its common rotation of the rig) and which model of
+    the rig's error explains the scene best (models.compare_models, on the matches it was
+    `fitted_from` (F, 2); None: too few to fit)."""
     rigs = np.stack([m.cameras[n].rig_from_cam for n in m.ring])
     explained = common_rotation(fitted, rigs)
     if fitted_from is not None:
@@ -105,6 +85,39 @@ def document(
                 frame_period_s=_frame_period(m),
             )
         )
+    return explained
+
+
+def document(
+    g: SceneGraph,
+    m: Manifest,
+    cfg: CalibrateConfig,
+    *,
+    split: Split,
+    check: HeldOut,
+    corrections: tuple[np.ndarray, np.ndarray],
+    explained: dict,
+    applied: bool,
+    spread: list,
+    report: dict,
+    warnings: list[str],
+    notes: list[str],
+) -> dict:
+    """The calibration.json body (docs/formats.md): the correction (C, 3) and the fitted one,
+    what they explain (`explain`), and the `report`'s pairs, decision, evidence and fit."""
+    rotvec, fitted = corrections
+    before, after = spread
+    R = rotation_matrices(rotvec)
+    cameras = {}
+    for c, name in enumerate(m.ring):
+        refined = m.cameras[name].rig_from_cam.copy()
+        refined[:3, :3] = refined[:3, :3] @ R[c]
+        cameras[name] = {
+            "rotvec": rotvec[c].tolist(),
+            "degrees": float(np.degrees(np.linalg.norm(rotvec[c]))),
+            "fitted_rotvec": fitted[c].tolist(),
+            "T_rig_from_cam": (refined if applied else m.cameras[name].rig_from_cam).tolist(),
+        }
     summary = {
         "applied": applied,
         "part": report["decision"]["part"] if applied else None,

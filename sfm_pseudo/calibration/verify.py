@@ -12,7 +12,6 @@ Shapes: I images, E edges, C ring cameras, N nodes (keypoints).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,10 +33,8 @@ from .evidence import (
     edge_depths,
     num,
 )
+from .models import TIMING
 from .report import pair_health
-
-if TYPE_CHECKING:
-    pass
 
 
 @dataclass(frozen=True)
@@ -82,15 +79,18 @@ def decide(
     directions: tuple | None,
     warnings: list[str],
     notes: list[str],
+    *,
+    verdict: str | None = None,
 ) -> tuple[np.ndarray, dict, bool, list]:
     """The correction (C, 3) (the fitted one, or its depth-neutral part when no check sees
     depth; `directions` None: too few matches to fit), the decision's tests, whether it is
-    applied, and the held-out spread (px) under the given calibration and under it."""
+    applied, and the held-out spread (px) under the given calibration and under it. verdict:
+    the model that explains the scene (models.compare_models); trigger offsets refuse it."""
     from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
 
     identity = np.zeros_like(fitted)
     enough = directions is not None
-    rotvec, decision = fitted, {"sees_depth": check.sees_depth, "part": "all"}
+    rotvec, decision = fitted, {"sees_depth": check.sees_depth, "part": "all", "model": verdict}
     if enough and not check.sees_depth:
         rotvec, decision = depth_neutral(
             g, g.edges[split.fit], g.edges[split.test], fitted, directions, cfg
@@ -118,6 +118,7 @@ def decide(
     significant = _significant(fitted, directions, cfg, decision)
     applied = bool(
         enough
+        and verdict != TIMING  # the turn would mimic a timing error, not correct it
         and gained
         and significant
         and not bound
@@ -156,6 +157,8 @@ def _significant(x: np.ndarray, directions, cfg: CalibrateConfig, decision: dict
 
 
 def _why(bound, gained, significant, before, after, decision, cfg) -> str:
+    if decision.get("model") == TIMING:
+        return "the held-out check prefers per-camera trigger offsets to rotations (timing)"
     if bound:
         return f"it reached the bound of {cfg.max_rotation_deg} degrees"
     if not decision["sees_depth"] and not decision.get("directions"):
@@ -172,8 +175,7 @@ def _why(bound, gained, significant, before, after, decision, cfg) -> str:
     if not decision.get("within_fit", True):
         return (
             "no check in this scene sees depth, and its depth-neutral part outgrew the fitted "
-            "correction "
-            "(a turn that neither depths nor residuals pin down)"
+            "correction (a turn that neither depths nor residuals pin down)"
         )
     if not decision.get("depth_unchanged", True):
         return (
