@@ -26,6 +26,7 @@ from .config import EvalConfig
 from .errors import CacheError
 from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
+from .outlier_causes import cause_table, gt_reprojection, lift, window_near
 from .outliers import outlier_table, summary_line, views_per_point
 from .tracks import rig_seen_tracks
 
@@ -91,8 +92,9 @@ def evaluate_pseudo(
     src = pseudo_depth_path(out_dir, m.scene)
     pairs = m.pairs()
     pair_of = {frozenset(p): f"{p[0]}-{p[1]}" for p in pairs}
-    rows = []  # (pair key, camera, depth, gt, sigma, track) of the images with ground truth
+    rows = []  # (pair key, camera, depth, gt, sigma, track, image, near) of the images with GT
     seen = []  # (track, ring index) of every image
+    views_of = _Views(out_dir, m)  # every image's points and pose, for the outliers' causes
     source = None
     with open_cache(src, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
         images = 0
@@ -104,6 +106,7 @@ def evaluate_pseudo(
                 cam = m.cameras[name]
                 pts = read_pseudo_depth(f, frame.id, name, size=(cam.width, cam.height))
                 track = pts.get("track")
+                image = views_of.add(frame, name, pts)
                 seen.append(
                     (
                         track,
@@ -125,7 +128,9 @@ def evaluate_pseudo(
                     ],
                     dtype=object,
                 )
-                rows.append((keys, name, pts["depth"], gt, pts["sigma"], track))
+                radius = cfg.window_radius if kind == "lidar" else 0
+                near = window_near(gt_img, pts["uv"], pts["depth"], radius)
+                rows.append((keys, name, pts["depth"], gt, pts["sigma"], track, image, near))
                 if len(samples) < len(m.ring):
                     samples.append((frame, name, pts, gt))
     views = None
@@ -139,6 +144,8 @@ def evaluate_pseudo(
         views = [views_per_point(r[5], track) for r in rows]
     report = _report(m, rows, images, source, cfg)
     report["outliers"] = _outliers(rows, views)
+    if report["outliers"] is not None:
+        report["outliers"]["by_cause"] = views_of.causes(rows)
     report["calibration"] = calibration_health(out_dir, m)
     diagnosis = diagnose(out_dir, m)
     report["residual_model"] = json_part(diagnosis)
@@ -244,6 +251,48 @@ def _report(m, rows, images, source, cfg) -> dict:
         "kinds": kinds,
         "sigma_quartiles": sigma_quartiles(depth, gt, sigma),
     }
+
+
+class _Views:
+    """Every image's written points (track, uv) and the pose triangulate used, for
+    outlier_causes (pinhole cameras, tracks: the only case it classes)."""
+
+    def __init__(self, out_dir: Path, m):
+        from .calibration.file import used_rotations
+
+        self.m, self.R = m, used_rotations(out_dir, m)
+        self.ok = all(c.lens.is_pinhole for c in m.cameras.values())
+        self.K, self.pose, self.uv, self.obs = [], [], [], []
+
+    def add(self, frame, name: str, pts: dict) -> int:
+        cam = self.m.cameras[name]
+        W = frame.world_from_camera(cam)
+        W = (cam.rig_from_cam if W is None else W).copy()
+        W[:3, :3] = W[:3, :3] @ self.R[self.m.ring.index(name)]
+        self.K.append(cam.K)
+        self.pose.append(W)
+        self.uv.append(np.asarray(pts["uv"], np.float64))
+        self.ok &= pts.get("track") is not None
+        if self.ok:
+            self.obs.append((pts["track"], np.full(len(pts["uv"]), len(self.K) - 1), pts["uv"]))
+        return len(self.K) - 1
+
+    def causes(self, rows) -> dict | None:
+        """outlier_causes.cause_table of the scored points; None where it cannot class them."""
+        if not self.ok or not rows:
+            return None
+        K, pose = np.array(self.K), np.array(self.pose)
+        track, image, uv = (np.concatenate(x) for x in zip(*self.obs))
+        parts = []
+        for keys, name, depth, gt, sigma, t, i, near in rows:
+            got = np.flatnonzero(np.isfinite(gt))
+            reproj = np.full(len(gt), np.nan)
+            X = lift(self.uv[i][got], gt[got], K[i], pose[i])
+            reproj[got] = gt_reprojection(
+                t[got], np.full(len(got), i), X, track, image, uv, K, pose
+            )
+            parts.append((depth.astype(np.float64), gt, near, reproj))
+        return cause_table(*(np.concatenate(x) for x in zip(*parts)))
 
 
 def _outliers(rows, views) -> dict | None:

@@ -128,3 +128,29 @@ def window_near(gt_img: np.ndarray, uv: np.ndarray, depth: np.ndarray, radius: i
     vals = gt_img[v, u].astype(np.float64)
     near = (vals > 0) & (np.abs(vals - depth[:, None]) <= GROSS * vals)
     return near.any(axis=1)
+
+
+def cause_table(
+    depth: np.ndarray,
+    gt: np.ndarray,
+    near: np.ndarray,
+    reprojection: np.ndarray,
+) -> dict:
+    """pseudo_eval.json's `outliers.by_cause`: the tolerance (px) that tells a right match from
+    a wrong one, measured as the 95th percentile of `reprojection` over the points within GROSS,
+    and per class the outliers and their share of all outliers. Inputs (N,) as classify's."""
+    rel = np.abs(depth - gt) / gt
+    good = np.isfinite(rel) & (rel <= GROSS) & np.isfinite(reprojection)
+    if good.sum() < 20:
+        return {"tolerance_px": None, "classes": {}}
+    tolerance = float(np.percentile(reprojection[good], 95))
+    cls = classify(depth, gt, near, reprojection, tolerance_px=tolerance)
+    bad = int((cls != None).sum())  # noqa: E711 (an object array)
+    return {
+        "tolerance_px": tolerance,
+        "classes": {
+            c: {"outliers": int((cls == c).sum()), "share": float((cls == c).sum()) / bad}
+            for c in CLASSES
+            if bad
+        },
+    }

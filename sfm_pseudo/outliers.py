@@ -88,8 +88,10 @@ def summary_line(table: dict) -> str:
     bins = [(k, v) for k, v in table["by_depth"].items() if v["points"] >= 20]
     worst = max(bins, key=lambda kv: kv[1]["share"]) if bins else None
     rank = table.get("ranking")
+    causes = (table.get("by_cause") or {}).get("classes") or {}
     return (
         f"outliers (abs rel > 0.1): {100 * overall['share']:.1f}% of {overall['points']} scored"
         + (f"; worst depth bin {worst[0]}: {100 * worst[1]['share']:.1f}%" if worst else "")
         + ("" if rank is None else f"; highest sigma quartile {rank:.1f}x the lowest's rate")
+        + "".join(f"; {c} {100 * v['share']:.0f}%" for c, v in causes.items() if v["outliers"])
     )

@@ -60,6 +60,10 @@ def test_evaluate_pseudo_reports_and_draws_the_outliers(surround_scene, surround
     assert sum(r["points"] for r in table["by_depth"].values()) == metrics["scored"]
     assert sum(r["outliers"] for r in table["by_kind"].values()) == table["overall"]["outliers"]
     assert sum(r["points"] for r in table["by_views"].values()) <= metrics["scored"]
+    # every outlier has one cause (outlier_causes), the tolerance measured on the inliers
+    causes = table["by_cause"]
+    assert causes["tolerance_px"] > 0
+    assert sum(c["outliers"] for c in causes["classes"].values()) == table["overall"]["outliers"]
     pytest.importorskip("matplotlib")
     png = path.parent / "outliers.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and str(png) in report["pictures"]
