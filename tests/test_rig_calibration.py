@@ -169,6 +169,17 @@ def test_calibrate_rig_then_triangulate_with_it_from_the_cli(miscalibrated):
     rig_rotations = load_rig_calibration(rig_file, m)[0]
     np.testing.assert_allclose(used_rotations(out, m), rig_rotations, atol=1e-9)
     assert not np.allclose(load_rotations(out / m.scene / "calibration.json", m), rig_rotations)
+    import pycolmap
+
+    from sfm_pseudo.export_colmap import export_colmap
+
+    model = pycolmap.Reconstruction(str(export_colmap(one, out)[1]))
+    assert model.compute_mean_reprojection_error() < 1.0  # the points fit the rig's cameras
+    image = next(im for im in model.images.values() if im.camera_id == 3)
+    c = m.ring[2]
+    W = m.frames[0].world_from_camera(m.cameras[c]).copy()
+    W[:3, :3] = W[:3, :3] @ rig_rotations[2]
+    np.testing.assert_allclose(image.cam_from_world().matrix(), np.linalg.inv(W)[:3], atol=1e-6)
     # the moving scene confirms its own correction: it keeps it, and says so
     res = CliRunner().invoke(
         main,
