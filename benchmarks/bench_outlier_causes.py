@@ -22,17 +22,23 @@ from common import REPO, real_rig_parser, use_realdata, write_markdown
 from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, open_cache, pseudo_depth_path, read_pseudo_depth
 from sfm_pseudo.calibration.file import used_rotations
 from sfm_pseudo.calibration.rig import calibrate_rig
-from sfm_pseudo.config import TriangulateConfig
+from sfm_pseudo.config import EvalConfig, TriangulateConfig
 from sfm_pseudo.evaluate_pseudo import gt_at, one_camera_tracks
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.gt import gt_depth_image
 from sfm_pseudo.manifest import load_manifest
-from sfm_pseudo.outlier_causes import CLASSES, classify, gt_reprojection, lift, window_near
+from sfm_pseudo.outlier_causes import (
+    CLASSES,
+    TrackViews,
+    classify,
+    measured_tolerance,
+    window_near,
+)
 from sfm_pseudo.outliers import DEPTH_BINS, GROSS
 from sfm_pseudo.tracks import rig_seen_tracks
 from sfm_pseudo.triangulate import triangulate
 
-RADIUS = 2  # evaluate-pseudo's LiDAR window (EvalConfig.window_radius)
+RADIUS = EvalConfig().window_radius  # evaluate-pseudo's LiDAR window
 FLOATS = ("depth", "sigma", "angle", "reproj")
 # what a point carries that could predict its failure, oriented so that larger is worse
 PREDICTORS = {
@@ -43,35 +49,41 @@ PREDICTORS = {
 }
 
 
-def observations(manifest: Path, out: Path) -> dict[str, np.ndarray]:
-    """Every written point of the scene: image index, camera, frame, uv, depth, angle, partner,
-    track; and per image K and the world pose triangulate used."""
+def observations(manifest: Path, out: Path) -> dict:
+    """Every written point of the scene: image index, camera, frame, uv, partner, track, depth,
+    sigma, angle, reproj, views; its ground truth, whether its window holds a return at its
+    depth, and how far its ground truth's point reprojects from its track's other keypoints."""
     m = load_manifest(manifest, check_images=False)
-    R = used_rotations(out, m)
+    views = TrackViews(m, used_rotations(out, m))
     cols: dict[str, list] = {
         k: [] for k in ("image", "camera", "frame", "uv", "partner", "track", *FLOATS, "views")
     }
-    K, poses, gts = [], [], []
+    gts, nears = [], []
     with open_cache(pseudo_depth_path(out, m.scene), PSEUDO_DEPTH_FORMAT, manifest=m) as f:
         for t, frame in enumerate(m.frames):
             for c, name in enumerate(m.ring):
                 cam = m.cameras[name]
                 pts = read_pseudo_depth(f, frame.id, name, size=(cam.width, cam.height))
-                i = len(K)
-                W = frame.world_from_camera(cam)
-                W = (cam.rig_from_cam if W is None else W).copy()
-                W[:3, :3] = W[:3, :3] @ R[c]
-                K.append(cam.K)
-                poses.append(W)
-                gts.append(gt_depth_image(frame, cam)[0])
+                i = views.add(frame, name, pts)
+                img = gt_depth_image(frame, cam)[0]
                 n = len(pts["depth"])
+                gt = np.full(n, np.nan) if img is None else gt_at(img, pts["uv"], RADIUS)
+                gts.append(gt)
+                nears.append(
+                    np.zeros(n, bool)
+                    if img is None
+                    else window_near(img, pts["uv"], pts["depth"], RADIUS)
+                )
                 for key, value in (("image", i), ("camera", c), ("frame", t)):
                     cols[key].append(np.full(n, value))
                 for key in ("uv", "partner", "track", *FLOATS, "views"):
                     kind = np.float64 if key in ("uv", *FLOATS) else np.int64
                     cols[key].append(np.asarray(pts[key], kind))
+        reprojs = [views.reprojection(i, gt) for i, gt in enumerate(gts)]
     obs = {k: np.concatenate(v) for k, v in cols.items()}
-    obs.update(K=np.array(K), pose=np.array(poses), gt_images=gts)
+    obs.update(
+        gt=np.concatenate(gts), near=np.concatenate(nears), gt_reproj=np.concatenate(reprojs)
+    )
     return obs
 
 
@@ -79,31 +91,10 @@ def run(manifest: Path, out: Path, cfg: TriangulateConfig = TriangulateConfig())
     extract_matches(manifest, out)
     triangulate(manifest, out, cfg, overwrite=True)
     obs = observations(manifest, out)
-    n = len(obs["depth"])
-    gt, near = np.full(n, np.nan), np.zeros(n, bool)
-    reproj = np.full(n, np.nan)
-    for i, img in enumerate(obs["gt_images"]):
-        sel = np.flatnonzero(obs["image"] == i)
-        if img is None or not len(sel):
-            continue
-        gt[sel] = gt_at(img, obs["uv"][sel], RADIUS)
-        near[sel] = window_near(img, obs["uv"][sel], obs["depth"][sel], RADIUS)
-        ok = sel[np.isfinite(gt[sel])]
-        X = lift(obs["uv"][ok], gt[ok], obs["K"][i], obs["pose"][i])
-        reproj[ok] = gt_reprojection(
-            obs["track"][ok],
-            obs["image"][ok],
-            X,
-            obs["track"],
-            obs["image"],
-            obs["uv"],
-            obs["K"],
-            obs["pose"],
-        )
+    n, gt, reproj = len(obs["depth"]), obs["gt"], obs["gt_reproj"]
     rel = np.abs(obs["depth"] - gt) / gt
-    good = np.isfinite(rel) & (rel <= GROSS) & np.isfinite(reproj)
-    tolerance = float(np.percentile(reproj[good], 95))
-    cls = classify(obs["depth"], gt, near, reproj, tolerance_px=tolerance)
+    tolerance = measured_tolerance(obs["depth"], gt, reproj)
+    cls = classify(obs["depth"], gt, obs["near"], reproj, tolerance_px=tolerance)
     motion = one_camera_tracks(obs["track"], obs["camera"])
     rig = rig_seen_tracks(obs["track"], obs["frame"], obs["camera"])
     kind = np.where(obs["partner"] >= 0, "rig pair", "multi-view").astype(object)

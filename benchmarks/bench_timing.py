@@ -84,7 +84,7 @@ def run(seed: int, trigger_ms: float, readout_ms: float, tmp: Path) -> dict:
         g = load_graph(mf, m, motion=False)
     fitted = np.array([doc["cameras"][n]["fitted_rotvec"] for n in m.ring])
     poses = rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(fitted))
-    agree_z, _ = kinds_agreement(g, g.edges, poses, g.world_from_cam)
+    agree_z, _ = kinds_agreement(g, poses, g.world_from_cam)
     return {
         "seed": seed,
         "trigger_ms": [1000 * c["trigger_s"] for c in truth["cameras"].values()],

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from sfm_pseudo import geometry as geo
-from sfm_pseudo.guided import pencil_angles  # unchanged since then
+from sfm_pseudo.guided import pencil_angles, window_columns  # unchanged since then
 
 
 def guided_two_nearest(
@@ -80,7 +80,6 @@ def _windows(angle_q: np.ndarray, half: np.ndarray, angle_t: np.ndarray, block: 
     sorted_t = angle_t[order_t]
     # unrolled for wrap-around
     tripled = np.concatenate([sorted_t - np.pi, sorted_t, sorted_t + np.pi])
-    everything = np.arange(len(angle_t))
     # Queries close to the epipole have wide windows: kept apart so as not to widen the others'.
     wide = half > 0.05
     for group in (np.flatnonzero(~wide), np.flatnonzero(wide)):
@@ -88,11 +87,7 @@ def _windows(angle_q: np.ndarray, half: np.ndarray, angle_t: np.ndarray, block: 
         for s in range(0, len(group), block):
             rows = group[s : s + block]
             lo, hi = np.min(angle_q[rows] - half[rows]), np.max(angle_q[rows] + half[rows])
-            if hi - lo >= np.pi:
-                cols = everything
-            else:
-                i0, i1 = np.searchsorted(tripled, lo, "left"), np.searchsorted(tripled, hi, "right")
-                cols = order_t[np.arange(i0, i1) % len(order_t)] if i1 > i0 else everything[:0]
+            cols = window_columns(lo, hi, tripled, order_t)
             if len(cols):
                 yield rows, cols
 

@@ -22,11 +22,12 @@ from .cache import (
     read_pseudo_depth,
 )
 from .calibration.diagnosis import diagnose, json_part, save_residual_picture
+from .calibration.file import load_rotations, used_rotations
 from .config import EvalConfig
 from .errors import CacheError
 from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
-from .outlier_causes import cause_table, gt_reprojection, lift, window_near
+from .outlier_causes import TrackViews, cause_table, window_near
 from .outliers import outlier_table, summary_line, views_per_point
 from .tracks import rig_seen_tracks
 
@@ -94,7 +95,7 @@ def evaluate_pseudo(
     pair_of = {frozenset(p): f"{p[0]}-{p[1]}" for p in pairs}
     rows = []  # (pair key, camera, depth, gt, sigma, track, image, near) of the images with GT
     seen = []  # (track, ring index) of every image
-    views_of = _Views(out_dir, m)  # every image's points and pose, for the outliers' causes
+    views_of = TrackViews(m, used_rotations(out_dir, m))  # for the outliers' causes
     source = None
     with open_cache(src, PSEUDO_DEPTH_FORMAT, manifest=m) as f:
         images = 0
@@ -145,7 +146,7 @@ def evaluate_pseudo(
     report = _report(m, rows, images, source, cfg)
     report["outliers"] = _outliers(rows, views)
     if report["outliers"] is not None:
-        report["outliers"]["by_cause"] = views_of.causes(rows)
+        report["outliers"]["by_cause"] = _causes(views_of, rows)
     report["calibration"] = calibration_health(out_dir, m)
     diagnosis = diagnose(out_dir, m)
     report["residual_model"] = json_part(diagnosis)
@@ -176,8 +177,6 @@ def calibration_health(out_dir: Path, m) -> dict | None:
     """The calibration beside the caches, condensed: applied, degrees per camera, per pair the
     residual median before/after and the matches, warnings. None when there is none; {"error":
     why} when it does not pass calibration.file.load_rotations (another scene's, damaged, ...)."""
-    from .calibration.file import load_rotations
-
     path = calibration_path(out_dir, m.scene)
     if not path.is_file():
         return None
@@ -253,46 +252,15 @@ def _report(m, rows, images, source, cfg) -> dict:
     }
 
 
-class _Views:
-    """Every image's written points (track, uv) and the pose triangulate used, for
-    outlier_causes (pinhole cameras, tracks: the only case it classes)."""
-
-    def __init__(self, out_dir: Path, m):
-        from .calibration.file import used_rotations
-
-        self.m, self.R = m, used_rotations(out_dir, m)
-        self.ok = all(c.lens.is_pinhole for c in m.cameras.values())
-        self.K, self.pose, self.uv, self.obs = [], [], [], []
-
-    def add(self, frame, name: str, pts: dict) -> int:
-        cam = self.m.cameras[name]
-        W = frame.world_from_camera(cam)
-        W = (cam.rig_from_cam if W is None else W).copy()
-        W[:3, :3] = W[:3, :3] @ self.R[self.m.ring.index(name)]
-        self.K.append(cam.K)
-        self.pose.append(W)
-        self.uv.append(np.asarray(pts["uv"], np.float64))
-        self.ok &= pts.get("track") is not None
-        if self.ok:
-            self.obs.append((pts["track"], np.full(len(pts["uv"]), len(self.K) - 1), pts["uv"]))
-        return len(self.K) - 1
-
-    def causes(self, rows) -> dict | None:
-        """outlier_causes.cause_table of the scored points; None where it cannot class them."""
-        if not self.ok or not rows:
-            return None
-        K, pose = np.array(self.K), np.array(self.pose)
-        track, image, uv = (np.concatenate(x) for x in zip(*self.obs))
-        parts = []
-        for keys, name, depth, gt, sigma, t, i, near in rows:
-            got = np.flatnonzero(np.isfinite(gt))
-            reproj = np.full(len(gt), np.nan)
-            X = lift(self.uv[i][got], gt[got], K[i], pose[i])
-            reproj[got] = gt_reprojection(
-                t[got], np.full(len(got), i), X, track, image, uv, K, pose
-            )
-            parts.append((depth.astype(np.float64), gt, near, reproj))
-        return cause_table(*(np.concatenate(x) for x in zip(*parts)))
+def _causes(views: TrackViews, rows) -> dict | None:
+    """outlier_causes.cause_table of the scored points; None where it cannot class them."""
+    if not views.ok or not rows:
+        return None
+    parts = [
+        (d.astype(np.float64), g, near, views.reprojection(i, g))
+        for _, _, d, g, _, _, i, near in rows
+    ]
+    return cause_table(*(np.concatenate(x) for x in zip(*parts)))
 
 
 def _outliers(rows, views) -> dict | None:

@@ -65,7 +65,6 @@ def windows(
     sorted_t = angle_t[order_t]
     # unrolled for wrap-around
     tripled = np.concatenate([sorted_t - np.pi, sorted_t, sorted_t + np.pi])
-    everything = np.arange(len(angle_t))
     # Queries close to the epipole have wide windows: kept apart so as not to widen the others'.
     wide = half > 0.05
     # a block spans at most two typical windows, so that a sparse set of queries (a subset
@@ -77,13 +76,19 @@ def windows(
             group = group[np.argsort(angle_q[group], kind="stable")]
         for rows in chunks(group, angle_q[group], span, block):
             lo, hi = np.min(angle_q[rows] - half[rows]), np.max(angle_q[rows] + half[rows])
-            if hi - lo >= np.pi:
-                cols = everything
-            else:
-                i0, i1 = np.searchsorted(tripled, lo, "left"), np.searchsorted(tripled, hi, "right")
-                cols = order_t[np.arange(i0, i1) % len(order_t)] if i1 > i0 else everything[:0]
+            cols = window_columns(lo, hi, tripled, order_t)
             if len(cols):
                 yield rows, cols
+
+
+def window_columns(lo: float, hi: float, tripled: np.ndarray, order_t: np.ndarray) -> np.ndarray:
+    """The train keypoints (indices) whose pencil angle lies in [lo, hi], every one for a window
+    of pi or more: order_t (T,) sorts their angles, tripled (3T,) holds the sorted angles
+    shifted by -pi, 0 and +pi (a window may wrap around)."""
+    if hi - lo >= np.pi:
+        return np.arange(len(order_t))
+    i0, i1 = np.searchsorted(tripled, lo, "left"), np.searchsorted(tripled, hi, "right")
+    return order_t[np.arange(i0, i1) % len(order_t)] if i1 > i0 else order_t[:0]
 
 
 def chunks(items: np.ndarray, key: np.ndarray, span: float, size: int) -> list[np.ndarray]:

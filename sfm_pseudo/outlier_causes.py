@@ -130,20 +130,25 @@ def window_near(gt_img: np.ndarray, uv: np.ndarray, depth: np.ndarray, radius: i
     return near.any(axis=1)
 
 
+def measured_tolerance(depth: np.ndarray, gt: np.ndarray, reprojection: np.ndarray) -> float | None:
+    """The distance (px) that tells a right match from a wrong one, measured: the 95th
+    percentile of `reprojection` over the points within GROSS (None with fewer than 20)."""
+    rel = np.abs(depth - gt) / gt
+    good = np.isfinite(rel) & (rel <= GROSS) & np.isfinite(reprojection)
+    return float(np.percentile(reprojection[good], 95)) if good.sum() >= 20 else None
+
+
 def cause_table(
     depth: np.ndarray,
     gt: np.ndarray,
     near: np.ndarray,
     reprojection: np.ndarray,
 ) -> dict:
-    """pseudo_eval.json's `outliers.by_cause`: the tolerance (px) that tells a right match from
-    a wrong one, measured as the 95th percentile of `reprojection` over the points within GROSS,
-    and per class the outliers and their share of all outliers. Inputs (N,) as classify's."""
-    rel = np.abs(depth - gt) / gt
-    good = np.isfinite(rel) & (rel <= GROSS) & np.isfinite(reprojection)
-    if good.sum() < 20:
+    """pseudo_eval.json's `outliers.by_cause`: the measured tolerance (px) and per class the
+    outliers and their share of all outliers. Inputs (N,) as classify's."""
+    tolerance = measured_tolerance(depth, gt, reprojection)
+    if tolerance is None:
         return {"tolerance_px": None, "classes": {}}
-    tolerance = float(np.percentile(reprojection[good], 95))
     cls = classify(depth, gt, near, reprojection, tolerance_px=tolerance)
     bad = int((cls != None).sum())  # noqa: E711 (an object array)
     return {
@@ -154,3 +159,50 @@ def cause_table(
             if bad
         },
     }
+
+
+class TrackViews:
+    """Every image of a scene with its written points (track, uv) and the pose triangulate
+    used (the manifest's world pose, else the rig's, turned by `rotations` (C, 3, 3)), added
+    image by image (`add`); then each image's points' gt_reprojection (`reprojection`).
+    Classes pinhole scenes with tracks only (`ok`)."""
+
+    def __init__(self, m, rotations: np.ndarray):
+        self.m, self.R = m, rotations
+        self.ok = all(c.lens.is_pinhole for c in m.cameras.values())
+        self.K, self.pose, self.uv, self.track = [], [], [], []
+        self._all = None
+
+    def add(self, frame, name: str, pts: dict) -> int:
+        """Add one image's points (read_pseudo_depth's dict); its index."""
+        cam = self.m.cameras[name]
+        W = frame.world_from_camera(cam)
+        W = (cam.rig_from_cam if W is None else W).copy()
+        W[:3, :3] = W[:3, :3] @ self.R[self.m.ring.index(name)]
+        self.K.append(cam.K)
+        self.pose.append(W)
+        self.uv.append(np.asarray(pts["uv"], np.float64))
+        self.ok &= pts.get("track") is not None
+        self.track.append(pts.get("track"))
+        self._all = None
+        return len(self.K) - 1
+
+    def reprojection(self, image: int, gt: np.ndarray) -> np.ndarray:
+        """(N,) gt_reprojection of image `image`'s points at their ground truth gt (N,; NaN
+        where there is none)."""
+        if self._all is None:
+            n = [len(u) for u in self.uv]
+            self._all = (
+                np.concatenate(self.track),
+                np.repeat(np.arange(len(n)), n),
+                np.concatenate(self.uv),
+                np.array(self.K),
+                np.array(self.pose),
+            )
+        track, img, uv, K, pose = self._all
+        got = np.flatnonzero(np.isfinite(gt))
+        out = np.full(len(gt), np.nan)
+        X = lift(self.uv[image][got], gt[got], K[image], pose[image])
+        own = self.track[image][got]
+        out[got] = gt_reprojection(own, np.full(len(got), image), X, track, img, uv, K, pose)
+        return out

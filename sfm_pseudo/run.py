@@ -183,6 +183,8 @@ def run_stage(
     outcome (the CLI exits 1 on them).
     """
     stage = stages()[name]
+    if chunk_frames and stage.merge is None:
+        raise InputError("chunk_frames", str(chunk_frames), f"{name} does not split scenes")
     manifests = [Path(p) for p in manifests]
     loaded = load_manifests(manifests, strict_paths=opts.strict_paths)
     for m in loaded:
@@ -191,8 +193,6 @@ def run_stage(
         check_configs(m, cfg, extra)
         if stage.check_config is not None:
             stage.check_config(m, cfg)
-    if chunk_frames and stage.merge is None:
-        raise InputError("chunk_frames", str(chunk_frames), f"{name} does not split scenes")
     check_backend(opts.backend, opts.scheduler)
     check_scene_folders(out, loaded)
     report_path = Path(out) / f"{name.replace('-', '_')}_report.json"

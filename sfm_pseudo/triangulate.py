@@ -143,7 +143,7 @@ def triangulate(
 def check_rig_calibration(m: Manifest, cfg: TriangulateConfig) -> None:
     """InputError naming the manifest and `rig_calibration` when the rig calibration is not one
     of m's rig (checked at the door, before any scene runs)."""
-    if getattr(cfg, "rig_calibration", ""):  # a bad cfg is refused by the stage itself
+    if cfg.rig_calibration:
         try:
             load_rig_calibration(Path(cfg.rig_calibration), m)
         except CacheError as exc:
@@ -171,12 +171,11 @@ def _calibration(
     if not cfg.rig_calibration:
         return rotations, worse, summary
     rig_rotations, rig_worse, info = load_rig_calibration(Path(cfg.rig_calibration), m)
-    angles = np.arccos(np.clip((np.trace(rig_rotations, axis1=1, axis2=2) - 1) / 2, -1, 1))
     used = {
         "rig": info["rig"],
         "file": str(cfg.rig_calibration),
         "rig_applied": info["applied"],
-        "rig_max_correction_deg": float(np.degrees(angles.max())),
+        "rig_max_correction_deg": info["max_correction_deg"],
     }
     own = summary.get("applied") and summary.get("part") == "all"
     if own or not info["applied"]:

@@ -234,8 +234,8 @@ def test_the_rig_and_the_motion_agree_on_depth_once_a_true_turn_is_corrected():
     # the stated rotation is the true one turned by errors: undoing it is the turn by -errors
     fix = rotation_matrices(np.radians(-errors))
     corrected = rotate_cameras(g.world_from_cam, g.camera, fix)
-    z, n = kinds_agreement(g, g.edges, corrected, g.world_from_cam)
+    z, n = kinds_agreement(g, corrected, g.world_from_cam)
     assert n > 1000 and z > 20
     worse = rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(np.radians(errors)))
-    assert kinds_agreement(g, g.edges, worse, g.world_from_cam)[0] < -20
-    assert np.isnan(kinds_agreement(g, g.edges, g.world_from_cam, g.world_from_cam)[0])
+    assert kinds_agreement(g, worse, g.world_from_cam)[0] < -20
+    assert np.isnan(kinds_agreement(g, g.world_from_cam, g.world_from_cam)[0])

@@ -199,7 +199,7 @@ def corrected_poses(g: SceneGraph, rotvec: np.ndarray) -> np.ndarray:
 
 
 def kinds_agreement(
-    g: SceneGraph, edges: np.ndarray, world_from_cam: np.ndarray, given: np.ndarray
+    g: SceneGraph, world_from_cam: np.ndarray, given: np.ndarray
 ) -> tuple[float, int]:
     """How much better the rig and the car's motion agree on depth under the poses
     world_from_cam than under `given` (both (I, 4, 4)): a paired sign test, as a z-score, over
@@ -208,10 +208,9 @@ def kinds_agreement(
     that kind. Motion stereo's depth rests on the world poses, the rig's on the calibration, so
     a correction that fits residuals by the wrong model (timing taken for a turn) moves them
     apart. (z, keypoints); z is NaN without such keypoints."""
-    kind = g.kind[_edge_rows(g, edges)]
     per_kind = []
     for k in (SPATIAL, TEMPORAL):
-        e = edges[kind == k]
+        e = g.edges[g.kind == k]
         e = np.vstack([e, e[:, ::-1]])  # each end as the image the depth is in
         node, first = np.unique(e[:, 0], return_index=True)
         per_kind.append((node, e[first]))
@@ -230,11 +229,3 @@ def kinds_agreement(
         return float("nan"), 0
     better = int((gaps[0][ok] < gaps[1][ok]).sum())
     return (2 * better - n) / np.sqrt(n), n
-
-
-def _edge_rows(g: SceneGraph, edges: np.ndarray) -> np.ndarray:
-    """The row of each of `edges` (E, 2) in g.edges."""
-    key = g.edges[:, 0].astype(np.int64) * (len(g.uv) + 1) + g.edges[:, 1]
-    order = np.argsort(key)
-    want = edges[:, 0].astype(np.int64) * (len(g.uv) + 1) + edges[:, 1]
-    return order[np.searchsorted(key[order], want)]

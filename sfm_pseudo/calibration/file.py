@@ -74,13 +74,7 @@ def difference(rig: dict, other: dict) -> tuple[str, str] | None:
                 f"{where}.K",
                 f"{np.round(b['K'], 3).tolist()}, not {np.round(a['K'], 3).tolist()}",
             )
-        if (a["distortion"] is None) != (b["distortion"] is None) or (
-            a["distortion"] is not None
-            and (
-                a["distortion"][0] != b["distortion"][0]
-                or not np.allclose(a["distortion"][1], b["distortion"][1], rtol=1e-9, atol=1e-12)
-            )
-        ):
+        if not _same_lens(a["distortion"], b["distortion"]):
             return f"{where}.distortion", f"{b['distortion']}, not {a['distortion']}"
         angle = rotation_angle_deg(np.array(a["R_rig_from_cam"]), np.array(b["R_rig_from_cam"]))
         if angle > RIG_ROTATION_TOL_DEG:
@@ -90,6 +84,13 @@ def difference(rig: dict, other: dict) -> tuple[str, str] | None:
                 f"{RIG_ROTATION_TOL_DEG:g} deg)",
             )
     return None
+
+
+def _same_lens(a: list | None, b: list | None) -> bool:
+    """Two lenses of `describe` ([model, coefficients] or None, a pinhole) are the same."""
+    if a is None or b is None:
+        return a is b
+    return a[0] == b[0] and np.allclose(a[1], b[1], rtol=1e-9, atol=1e-12)
 
 
 def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -151,22 +152,28 @@ def load_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int]]:
     file and the field unless it is of this format and release, made for this scene and
     manifest version, and every correction finite and within the bound it was fitted under (at
     most MAX_ROTATION_DEG)."""
+    doc = _read(path, CALIBRATION_FORMAT)
+    check_made_for(path, doc, m)
+    return _corrections(path, doc, m)
+
+
+def _read(path: Path, fmt: str) -> dict:
+    """A calibration file's document: CacheError naming the file and the field unless it is
+    JSON of format `fmt` and of this release."""
     try:
         doc = json.loads(Path(path).read_text())
-        if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
-            found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
-            raise CacheError(path, "format", f"expected '{CALIBRATION_FORMAT}', found '{found}'")
-        if not same_release(doc.get("version")):
-            raise CacheError(
-                path,
-                "version",
-                f"written by sfm-pseudo {doc.get('version')}, this is {__version__}: "
-                "rerun calibrate",
-            )
-        check_made_for(path, doc, m)
     except (OSError, ValueError) as exc:
         raise CacheError(path, "", f"not a readable calibration ({exc})") from None
-    return _corrections(path, doc, m)
+    if not isinstance(doc, dict) or doc.get("format") != fmt:
+        found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise CacheError(path, "format", f"expected '{fmt}', found '{found}'")
+    if not same_release(doc.get("version")):
+        raise CacheError(
+            path,
+            "version",
+            f"written by sfm-pseudo {doc.get('version')}, this is {__version__}: rerun calibrate",
+        )
+    return doc
 
 
 def _corrections(path: Path, doc: dict, m: Manifest) -> tuple[np.ndarray, list[int]]:
@@ -233,26 +240,20 @@ def write_rig_calibration(path: Path, *, config: dict, key: str, doc: dict) -> P
 
 def load_rig_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int], dict]:
     """(the rig's applied corrections (C, 3, 3) in m's ring order, the ring pairs that fit worse
-    under them, what the file says: rig name, scenes, applied): CacheError naming the file and
+    under them, what the file says: rig name, scenes, applied, its largest correction in
+    degrees): CacheError naming the file and
     the field unless it is a rig calibration of this release whose rig is m's."""
+    doc = _read(path, RIG_CALIBRATION_FORMAT)
     try:
-        doc = json.loads(Path(path).read_text())
-        if not isinstance(doc, dict) or doc.get("format") != RIG_CALIBRATION_FORMAT:
-            found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
-            raise CacheError(
-                path, "format", f"expected '{RIG_CALIBRATION_FORMAT}', found '{found}'"
-            )
-        if not same_release(doc.get("version")):
-            raise CacheError(
-                path, "version", f"written by sfm-pseudo {doc.get('version')}: rerun calibrate"
-            )
         found = difference(doc["rig"]["cameras"], describe(m))
-        info = {"rig": doc["rig"]["name"], "scenes": doc["rig"]["scenes"]}
-    except (OSError, ValueError) as exc:
-        raise CacheError(path, "", f"not a readable rig calibration ({exc})") from None
-    except (KeyError, TypeError) as exc:
+        info = {
+            "rig": doc["rig"]["name"],
+            "scenes": doc["rig"]["scenes"],
+            "applied": bool(doc["applied"]),
+            "max_correction_deg": float(doc["summary"]["max_correction_deg"]),
+        }
+    except (KeyError, TypeError, ValueError) as exc:
         raise CacheError(path, f"{exc}", "missing or malformed") from None
     if found is not None:
         raise CacheError(path, f"rig.{found[0]}", f"{m.file}: {found[1]}: another rig")
-    rotations, worse = _corrections(path, doc, m)
-    return rotations, worse, {**info, "applied": bool(doc["applied"])}
+    return (*_corrections(path, doc, m), info)

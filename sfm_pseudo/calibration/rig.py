@@ -75,41 +75,30 @@ def merge_graphs(graphs: list[SceneGraph]) -> SceneGraph:
     scene in `scene`, frames numbered on with one empty frame between scenes (so that no image
     has a frame t + 1 in another scene: the trigger model looks there). Frame ids are
     '<scene index>:<frame id>', the gaps ''."""
-    parts: dict[str, list] = {k: [] for k in ("frame", "camera", "K", "pose", "image", "uv")}
-    parts.update(edges=[], kind=[], group=[], scene=[], uv_raw=[])
-    frame_ids: list[str] = []
-    n_images = n_nodes = 0
-    for s, g in enumerate(graphs):
-        if g.ring != graphs[0].ring:
-            raise ValueError(f"scene {s} has the ring {g.ring}, not {graphs[0].ring}")
-        parts["frame"].append(g.frame + len(frame_ids))
-        frame_ids += [f"{s}:{f}" for f in g.frame_ids] + [""]
-        parts["camera"].append(g.camera)
-        parts["K"].append(g.K)
-        parts["pose"].append(g.world_from_cam)
-        parts["image"].append(g.image + n_images)
-        parts["uv"].append(g.uv)
-        parts["uv_raw"].append(g.raw_uv)
-        parts["edges"].append(g.edges + n_nodes)
-        parts["kind"].append(g.kind)
-        parts["group"].append(g.group)
-        parts["scene"].append(np.full(g.n_images, s))
-        n_images, n_nodes = n_images + g.n_images, n_nodes + len(g.uv)
-    raw = any(g.uv_raw is not None for g in graphs)
+    if any(g.ring != graphs[0].ring for g in graphs):
+        raise ValueError("the scenes' rings differ")
+    first_frame = np.cumsum([0] + [len(g.frame_ids) + 1 for g in graphs])
+    first_image = np.cumsum([0] + [g.n_images for g in graphs])
+    first_node = np.cumsum([0] + [len(g.uv) for g in graphs])
+
+    def joined(part) -> np.ndarray:
+        return np.concatenate([part(s, g) for s, g in enumerate(graphs)])
+
+    frame_ids = [i for s, g in enumerate(graphs) for i in (*(f"{s}:{f}" for f in g.frame_ids), "")]
     return SceneGraph(
-        frame=np.concatenate(parts["frame"]),
-        camera=np.concatenate(parts["camera"]),
-        K=np.concatenate(parts["K"]),
-        world_from_cam=np.concatenate(parts["pose"]),
-        image=np.concatenate(parts["image"]),
-        uv=np.concatenate(parts["uv"]),
-        edges=np.concatenate(parts["edges"]).reshape(-1, 2),
-        kind=np.concatenate(parts["kind"]),
-        group=np.concatenate(parts["group"]),
+        frame=joined(lambda s, g: g.frame + first_frame[s]),
+        camera=joined(lambda s, g: g.camera),
+        K=joined(lambda s, g: g.K),
+        world_from_cam=joined(lambda s, g: g.world_from_cam),
+        image=joined(lambda s, g: g.image + first_image[s]),
+        uv=joined(lambda s, g: g.uv),
+        edges=joined(lambda s, g: g.edges.reshape(-1, 2) + first_node[s]),
+        kind=joined(lambda s, g: g.kind),
+        group=joined(lambda s, g: g.group),
         frame_ids=tuple(frame_ids[:-1]),
         ring=graphs[0].ring,
-        uv_raw=np.concatenate(parts["uv_raw"]) if raw else None,
-        scene=np.concatenate(parts["scene"]),
+        uv_raw=joined(lambda s, g: g.raw_uv) if any(g.uv_raw is not None for g in graphs) else None,
+        scene=joined(lambda s, g: np.full(g.n_images, s)),
     )
 
 
