@@ -7,6 +7,8 @@ scene calibration do with it?
 
 Per draw: whether a correction was applied, its largest rotation (every true rotation is zero:
 the issue's target is at most 0.05 deg), which model the scene's held-out check prefers, and
+the time model's fit (its held-out spread beside the rotations', its readout, and its
+largest trigger offset error about the cameras' mean, which the scene cannot see), and
 the depth error (median abs rel against the rendered depth) of the default and of the given
 calibration on the points both keep (the target: at most 1.02x the given calibration's), and
 a candidate guard: whether the fitted correction makes the rig's and the car's motion's depths
@@ -85,6 +87,12 @@ def run(seed: int, trigger_ms: float, readout_ms: float, tmp: Path) -> dict:
     fitted = np.array([doc["cameras"][n]["fitted_rotvec"] for n in m.ring])
     poses = rotate_cameras(g.world_from_cam, g.camera, rotation_matrices(fitted))
     agree_z, _ = kinds_agreement(g, poses, g.world_from_cam)
+    timing = doc["explained"]["models"].get("trigger offsets", {})
+    held = {k: v["held_out_spread_px"] for k, v in doc["explained"]["models"].items()}
+    true_dt = np.array([1000 * c["trigger_s"] for c in truth["cameras"].values()])
+    fit_dt = np.array(timing.get("dt_ms", np.full(len(true_dt), np.nan)))
+    # a common offset of every camera moves nothing the scene can see: compare about the mean
+    dt_error = np.abs((fit_dt - fit_dt.mean()) - (true_dt - true_dt.mean())).max()
     return {
         "seed": seed,
         "trigger_ms": [1000 * c["trigger_s"] for c in truth["cameras"].values()],
@@ -96,6 +104,9 @@ def run(seed: int, trigger_ms: float, readout_ms: float, tmp: Path) -> dict:
         ),
         "verdict": doc["explained"].get("verdict"),
         "agree_z": agree_z,
+        "held_out": (held.get("per-camera rotations"), held.get("trigger offsets")),
+        "readout_fit_ms": timing.get("readout_ms", float("nan")),
+        "dt_error_ms": float(dt_error),
         "points": (len(a), len(b)),
         "common": len(common),
         "median_default": float(np.median([a[k] for k in common])),
@@ -107,9 +118,10 @@ def table(rows: list[dict]) -> str:
     lines = [
         "| readout ms | draw | trigger offsets ms | applied | largest applied deg | "
         "largest fitted deg | "
-        "model the check prefers | rig / motion agreement z | points default / given | common | "
-        "median abs rel default | given | default / given |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "model the check prefers | held-out px rotations / time model | fitted readout ms | "
+        "offsets' largest error ms | rig / motion agreement z | points default / given | "
+        "common | median abs rel default | given | default / given |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         offsets = ", ".join(f"{t:+.0f}" for t in r["trigger_ms"])
@@ -117,7 +129,8 @@ def table(rows: list[dict]) -> str:
             f"| {r['readout_ms']:g} | {r['seed']} | {offsets} | "
             f"{r['applied']} ({r['part'] or '-'}) | "
             f"{r['max_applied_deg']:.3f} | {r['fitted_max_deg']:.3f} | {r['verdict']} | "
-            f"{r['agree_z']:+.1f} | "
+            f"{r['held_out'][0]:.3f} / {r['held_out'][1]:.3f} | {r['readout_fit_ms']:.1f} | "
+            f"{r['dt_error_ms']:.1f} | {r['agree_z']:+.1f} | "
             f"{r['points'][0]} / {r['points'][1]} | {r['common']} | {r['median_default']:.4f} | "
             f"{r['median_given']:.4f} | {r['median_default'] / r['median_given']:.3f} |"
         )

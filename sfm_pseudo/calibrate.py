@@ -51,8 +51,9 @@ from .cache import MATCHES_FORMAT, calibration_path, is_current, matches_path, o
 from .calibration.evidence import positions
 from .calibration.file import CALIBRATION_FORMAT, write_calibration
 from .calibration.fit import fit_rotations, reference_cameras, refine_tracks
+from .calibration.held_out import HeldOut
 from .calibration.report import document, explain, fit_warnings, pair_health, scene_evidence
-from .calibration.verify import HeldOut, decide, split_tracks
+from .calibration.verify import decide, split_tracks
 from .config import CalibrateConfig
 from .manifest import Manifest, load_manifest
 from .tracks import TEMPORAL, SceneGraph, epipolar_residuals, load_graph, matches_config
@@ -128,7 +129,8 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
     else:
         warnings.append(f"only {len(split.fit)} consistent matches: calibration not corrected")
     notes: list[str] = []
-    explained = explain(g, m, cfg, fitted, g.edges[split.fit] if enough else None, check)
+    fitted_from = g.edges[split.fit] if enough else None
+    explained = explain(g, m, cfg, fitted, fitted_from, check, tracks=(split.fit_track, pos))
     rotvec, decision, applied, spread = decide(
         g, m, cfg, band, split, check, fitted, directions, warnings, notes,
         verdict=explained.get("verdict"),

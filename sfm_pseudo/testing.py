@@ -60,6 +60,9 @@ def _rig_pose(t: int, speed: float) -> np.ndarray:
     return W
 
 
+SHUTTER_ROWS = 4  # a rolling shutter reads its rows in bands of this many, each at its time
+
+
 def rig_scene(
     errors_deg: np.ndarray | None,
     *,
@@ -73,6 +76,7 @@ def rig_scene(
     shift_m: np.ndarray | None = None,
     speed: float = 1.0,
     trigger: np.ndarray | None = None,
+    readout: float = 0.0,
 ) -> tuple[SceneGraph, Manifest, dict]:
     """A rig (`specs`, default the six-camera surround rig; a ring, closed unless `closed` is
     False or it has two cameras) over `frames` frames moving at `speed` (1: the synthetic
@@ -80,9 +84,10 @@ def rig_scene(
     errors_deg ((C, 3) rotation vectors in degrees, camera frame; None = exact) and its camera
     centres moved by shift_m ((C, 3) metres, rig frame; None = exact); with `trigger` ((C,) frame
     periods) camera c fires that much after the frame's time (its keypoints seen from there, its
-    pose stated at the frame's time). Returns the graph (the stated calibration), the
-    manifest that states it, and the truth: T_rig_from_cam per camera, the world points X and
-    the point of each node."""
+    pose stated at the frame's time); with `readout` (frame periods) a rolling shutter reads
+    each camera's rows top to bottom over that long, its middle row at the trigger. Returns the
+    graph (the stated calibration), the manifest that states it, and the truth: T_rig_from_cam
+    per camera, the world points X and the point of each node."""
     rng = np.random.default_rng(seed)
     C = len(specs)
     closed = C > 2 if closed is None else closed and C > 2
@@ -91,7 +96,8 @@ def rig_scene(
     true = {s.name: rig_from_cam(s) for s in specs}
     stated = _stated(true, names, errors_deg, shift_m)
     X = street_points(n_points, rng)
-    images = _observe(X, names, Ks, true, stated, frames, speed, trigger, noise_px, rng)
+    timing = (np.zeros(C) if trigger is None else np.asarray(trigger, float), readout)
+    images = _observe(X, names, Ks, true, stated, frames, speed, timing, noise_px, rng)
     seen = images["seen"]
     pairs = [(names[i], names[(i + 1) % C]) for i in range(C if closed else C - 1)]
     edges, kind, group = _links(seen, frames, C, len(pairs), outliers, rng)
@@ -129,24 +135,33 @@ def _stated(true: dict, names: list, errors_deg, shift_m) -> dict[str, np.ndarra
     return stated
 
 
-def _observe(X, names, Ks, true, stated, frames, speed, trigger, noise_px, rng) -> dict:
+def _observe(X, names, Ks, true, stated, frames, speed, timing, noise_px, rng) -> dict:
     """Each image's frame, camera, K, stated pose, noisy uv of the points it sees and their
-    ids: the true rig (fired at its trigger offset) projects, the stated one is recorded."""
+    ids: the true rig (fired at its trigger offset, each band of rows read at its time under a
+    rolling shutter; timing: (trigger (C,), readout)) projects, the stated one is recorded."""
+    trigger, readout = timing
+    bands = np.arange(0, SIZE[1], SHUTTER_ROWS) if readout else np.array([0])
     out = {"frame": [], "camera": [], "K": [], "pose": [], "uv": [], "seen": []}
     for t in range(frames):
-        W = _rig_pose(t, speed)
         for c, name in enumerate(names):
-            fired = W if trigger is None else _rig_pose(t + float(trigger[c]), speed)
-            cam_from_world = np.linalg.inv(fired @ true[name])
-            Xc = X @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-            uv = (Xc / Xc[:, 2:3]) @ Ks[name].T
-            inside = (uv[:, 0] >= 0) & (uv[:, 0] < SIZE[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < SIZE[1])
-            ids = np.flatnonzero((Xc[:, 2] > 1.0) & inside)
+            uv, ids = [], []
+            for r0 in bands:  # the points that land in rows r0.. when those rows are read
+                r1 = r0 + SHUTTER_ROWS if readout else SIZE[1]
+                when = t + trigger[c] + readout * ((r0 + r1) / 2 / SIZE[1] - 0.5)
+                cam_from_world = np.linalg.inv(_rig_pose(when, speed) @ true[name])
+                Xc = X @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+                p = (Xc / Xc[:, 2:3]) @ Ks[name].T
+                inside = (p[:, 0] >= 0) & (p[:, 0] < SIZE[0]) & (p[:, 1] >= r0) & (p[:, 1] < r1)
+                hit = np.flatnonzero((Xc[:, 2] > 1.0) & inside)
+                uv.append(p[hit, :2])
+                ids.append(hit)
+            order = np.argsort(np.concatenate(ids), kind="stable")
+            ids, uv = np.concatenate(ids)[order], np.concatenate(uv)[order]
             out["frame"].append(t)
             out["camera"].append(c)
             out["K"].append(Ks[name])
-            out["pose"].append(W @ stated[name])
-            out["uv"].append(uv[ids, :2] + rng.normal(0, noise_px, (len(ids), 2)))
+            out["pose"].append(_rig_pose(t, speed) @ stated[name])
+            out["uv"].append(uv + rng.normal(0, noise_px, (len(ids), 2)))
             out["seen"].append(ids)
     return out
 

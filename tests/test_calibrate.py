@@ -354,7 +354,7 @@ def test_a_model_error_does_not_walk_a_weakly_measured_direction(monkeypatch):
     direction the scene barely measures (a common turn of the rig). The held-out tracks do not
     prefer that move, so it stays at the Sampson fit; forced (a check that always prefers it),
     the common turn is four times larger."""
-    from sfm_pseudo.calibration.verify import HeldOut
+    from sfm_pseudo.calibration.held_out import HeldOut
 
     trigger = np.array([0.0, 0.2, -0.1, 0.15, 0.05, -0.2])
     g, m, truth = rig_scene(None, frames=4, seed=0, trigger=trigger)
@@ -377,7 +377,7 @@ def test_the_held_out_preference_is_a_sign_test_of_the_tracks_errors():
     no preference; without multi-view tracks the held-out matches' Sampson errors are tested
     the same way, and nearly every one of them prefers the true correction too."""
     from sfm_pseudo.calibration.evidence import positions
-    from sfm_pseudo.calibration.verify import HeldOut
+    from sfm_pseudo.calibration.held_out import HeldOut
 
     errors = _errors(0.3, 3)
     g, m, truth = rig_scene(errors, frames=4, seed=3, outliers=0.0)
@@ -410,7 +410,7 @@ def test_a_camera_no_multi_view_track_sees_keeps_the_given_calibration():
     the others are refined all the same. So does one whose tracks all contradict its fit."""
     from sfm_pseudo.calibration.evidence import distinct_positions, positions
     from sfm_pseudo.calibration.fit import fit_rotations, refine_tracks
-    from sfm_pseudo.calibration.verify import HeldOut
+    from sfm_pseudo.calibration.held_out import HeldOut
 
     g, m, truth = rig_scene(_errors(0.5, 5), frames=4, seed=5, outliers=0.0)
     cfg = CalibrateConfig()

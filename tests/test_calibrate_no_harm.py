@@ -326,3 +326,36 @@ def test_a_rig_whose_error_is_timing_keeps_its_rotations():
     assert not doc["applied"] and doc["decision"]["model"] == "trigger offsets"
     assert any("trigger offsets" in w for w in doc["warnings"])
     assert max(c["degrees"] for c in doc["cameras"].values()) > 0.5  # what was refused
+
+
+def test_a_rolling_shutter_is_part_of_the_time_model():
+    """Exact rotations, cameras firing off their times and reading their rows over a quarter of
+    a frame period. Trigger offsets alone leave each image's rows at different times; the time
+    model adjusts its offsets and one readout on the fit tracks' reprojection errors, recovers
+    the readout, explains the held-out tracks better than per-camera turns, and the given
+    rotations stay."""
+    trigger = np.array([0.0, 0.08, -0.12, 0.1, -0.05, 0.15])
+    g, m, truth = rig_scene(None, frames=4, seed=3, trigger=trigger, readout=0.25)
+    doc = solve(g, m, CalibrateConfig())
+    ex = doc["explained"]
+    timing = ex["models"]["trigger offsets"]
+    assert ex["verdict"] == "trigger offsets" and timing["parameters"] == 7
+    assert timing["readout_frames"] == pytest.approx(0.25, abs=0.02)
+    dt = np.array(timing["dt_frames"])  # a common offset moves nothing: compare differences
+    np.testing.assert_allclose(dt - dt[0], trigger - trigger[0], atol=0.01)
+    held = {k: v["held_out_spread_px"] for k, v in ex["models"].items()}
+    assert held["trigger offsets"] < 0.8 * held["per-camera rotations"]
+    assert not doc["applied"]
+
+
+def test_a_rotated_rig_is_not_explained_by_time():
+    """The other way round: turned cameras on a global shutter. The time model, fitted with its
+    readout, explains less than the turns, and the turns are applied."""
+    from test_calibrate import _errors
+
+    g, m, truth = rig_scene(_errors(0.3, 2), frames=4, seed=4)
+    doc = solve(g, m, CalibrateConfig())
+    ex = doc["explained"]
+    assert ex["verdict"] == "per-camera rotations" and doc["applied"]
+    held = {k: v["held_out_spread_px"] for k, v in ex["models"].items()}
+    assert held["per-camera rotations"] < 0.8 * held["trigger offsets"]

@@ -14,20 +14,12 @@ import numpy as np
 
 from ..config import CalibrateConfig
 from ..errors import InputError
-from ..geometry import rotation_matrices, solve_normal
 from ..manifest import Manifest
 from ..robust import robust_spread
-from ..tracks import (
-    SampsonResiduals,
-    SceneGraph,
-    triangulate_tracks,
-)
-from .evidence import (
-    corrected_poses,
-    distinct_positions,
-    num,
-)
-from .verify import HeldOut
+from ..tracks import SampsonResiduals, SceneGraph
+from .evidence import corrected_poses, num
+from .held_out import HeldOut
+from .track_problem import TrackProblem, information, multi_view, renumber
 
 
 def _objective(
@@ -171,71 +163,6 @@ def reference_cameras(m: Manifest, cfg: CalibrateConfig) -> np.ndarray:
     return held
 
 
-class _TrackProblem:
-    """Reprojection residuals of multi-view tracks as a function of the corrections.
-
-    Rays are fixed in each camera's frame; a correction rotates them, the points are
-    re-triangulated (weighted midpoint, weights from the starting calibration), and the
-    residual is the projection error in every view: the bundle adjustment with the points
-    eliminated in closed form. Only tracks of 3+ views with a wide angle enter, so that no
-    point flips through infinity while the cameras turn."""
-
-    def __init__(self, g: SceneGraph, track: np.ndarray, rotvec: np.ndarray):
-        node = np.flatnonzero(track >= 0)
-        node = node[np.argsort(track[node], kind="stable")]
-        self.track = track[node]
-        self.starts = np.searchsorted(self.track, np.arange(int(self.track.max()) + 1))
-        img = g.image[node]
-        self.cam = g.camera[img]
-        self.R0 = g.world_from_cam[img, :3, :3]
-        self.c = g.world_from_cam[img, :3, 3]
-        K = g.K[img]
-        self.f = K[:, [0, 1], [0, 1]]
-        self.pp = K[:, [0, 1], [2, 2]]
-        self.uv = g.uv[node]
-        self.rays = np.concatenate([(self.uv - self.pp) / self.f, np.ones((len(node), 1))], 1)
-        self.w = np.ones(len(node))
-        X, _ = self.points(rotvec)
-        self.w = (
-            self.f[:, 0] / np.maximum(np.linalg.norm(X[self.track] - self.c, axis=1), 1e-3)
-        ) ** 2
-
-    def points(self, rotvec: np.ndarray):
-        Rw = self.R0 @ rotation_matrices(rotvec)[self.cam]
-        d = np.einsum("oij,oj->oi", Rw, self.rays)
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        P = (np.eye(3) - d[:, :, None] * d[:, None, :]) * self.w[:, None, None]
-        A = np.add.reduceat(P, self.starts, axis=0)
-        b = np.add.reduceat(np.einsum("oij,oj->oi", P, self.c), self.starts, axis=0)
-        return solve_normal(A, b), Rw
-
-    def information(self, rotvec: np.ndarray, scale: float) -> np.ndarray:
-        """(3C, 3C) Gauss-Newton information of the corrections, rad^-2: J^T W J over the
-        residuals' robust spread squared, W the Cauchy weights at `scale` px (forward
-        differences, as the adjustment's own Jacobian)."""
-        x = rotvec.ravel()
-        r = self.residuals(rotvec)
-        step = 1e-5
-        J = np.stack(
-            [
-                (self.residuals((x + step * e).reshape(rotvec.shape)) - r) / step
-                for e in np.eye(len(x))
-            ],
-            1,
-        )
-        ok = np.isfinite(r) & np.isfinite(J).all(1)
-        w = 1.0 / (1.0 + (r[ok] / scale) ** 2)
-        return (J[ok] * w[:, None]).T @ J[ok] / robust_spread(np.abs(r[ok])) ** 2
-
-    def residuals(self, rotvec: np.ndarray) -> np.ndarray:
-        X, Rw = self.points(rotvec)
-        Xc = np.einsum("oji,oj->oi", Rw, X[self.track] - self.c)
-        z = Xc[:, 2:3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            res = self.f * Xc[:, :2] / np.maximum(z, 1e-3) + self.pp - self.uv
-        return res.ravel()
-
-
 def refine_tracks(
     g: SceneGraph,
     track: np.ndarray,
@@ -260,18 +187,16 @@ def refine_tracks(
     from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
 
     C = rotvec.shape[0]
-    pts = triangulate_tracks(g, track, corrected_poses(g, rotvec))
-    good = (distinct_positions(g, track, pos) >= 3) & (pts.angle >= 1.0) & (pts.cameras >= 2)
-    misfit = np.zeros(len(pts.X), bool)
-    np.logical_or.at(misfit, pts.track, pts.error > 4 * cfg.loss_scales[-1])
+    pts, good, misfit = multi_view(
+        g, track, corrected_poses(g, rotvec), pos, 4 * cfg.loss_scales[-1]
+    )
     ids = np.flatnonzero(good & ~misfit)
     if len(ids) < cfg.min_edges // 2:
         return rotvec, {"tracks": int(len(ids))}
     if len(ids) > cfg.max_tracks:
         ids = np.sort(rng.choice(ids, cfg.max_tracks, replace=False))
-    lut = np.full(len(pts.X) + 1, -1)
-    lut[ids] = np.arange(len(ids))
-    problem = _TrackProblem(g, np.where(track >= 0, lut[track], -1), rotvec)
+    problem = TrackProblem(g, renumber(track, ids, len(pts.X)))
+    problem.weigh(*problem.rotated(rotvec))
     # The adjustment moves the cameras its tracks see. One they do not see is seen by no
     # held-out track either: no check sees its depth, so it keeps the given calibration.
     seen = np.bincount(problem.cam, minlength=C) > 0
@@ -292,7 +217,11 @@ def refine_tracks(
     rotvec = np.where(seen[:, None], rotvec, 0.0)
     full, info["evaluations"] = _adjust(problem, rotvec, own, cfg)
     basis, std, _ = directions
-    joint = (basis / std**2) @ basis.T + problem.information(rotvec, cfg.loss_scales[-1])
+    joint = (basis / std**2) @ basis.T + information(
+        lambda x: problem.residuals(*problem.rotated(x.reshape(C, 3))),
+        rotvec.ravel(),
+        cfg.loss_scales[-1],
+    )
     value, axes = np.linalg.eigh(joint[np.ix_(free, free)])
     sigma = 1.0 / np.sqrt(np.maximum(value, 1e-30))  # rad, along each principal direction
     weak = np.degrees(sigma) > cfg.observable_deg
@@ -313,7 +242,7 @@ def refine_tracks(
 
 
 def _adjust(
-    problem: _TrackProblem, x0: np.ndarray, basis: np.ndarray, cfg: CalibrateConfig
+    problem: TrackProblem, x0: np.ndarray, basis: np.ndarray, cfg: CalibrateConfig
 ) -> tuple[np.ndarray, int]:
     """The robust reprojection adjustment from x0 (C, 3) within the span of basis (3C, k)."""
     # here, not above: a 0.45 s import every command (--help too) paid
@@ -326,7 +255,8 @@ def _adjust(
 
     def fun(y):
         p = x0.ravel() + basis @ y
-        return np.concatenate([problem.residuals(p.reshape(C, 3)), scale * prior * p])
+        r = problem.residuals(*problem.rotated(p.reshape(C, 3)))
+        return np.concatenate([r, scale * prior * p])
 
     sol = least_squares(
         fun,

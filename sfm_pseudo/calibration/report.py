@@ -29,7 +29,8 @@ from .evidence import (
 from .models import compare_models
 
 if TYPE_CHECKING:
-    from .verify import HeldOut, Split
+    from .held_out import HeldOut
+    from .verify import Split
 
 
 def fit_warnings(m: Manifest, cfg: CalibrateConfig, fit_info: dict, check: HeldOut) -> list:
@@ -67,10 +68,13 @@ def explain(
     fitted: np.ndarray,
     fitted_from: np.ndarray | None,
     check: HeldOut,
+    *,
+    tracks: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict:
     """What the fitted correction (C, 3) is (its common rotation of the rig) and which model of
     the rig's error explains the scene best (models.compare_models, on the matches it was
-    `fitted_from` (F, 2); None: too few to fit)."""
+    `fitted_from` (F, 2); None: too few to fit; and the fit's `tracks`: (track (M,),
+    positions (I,)))."""
     rigs = np.stack([m.cameras[n].rig_from_cam for n in m.ring])
     explained = common_rotation(fitted, rigs)
     if fitted_from is not None:
@@ -83,6 +87,8 @@ def explain(
                 fitted,
                 loss_scale=cfg.loss_scales[-1],
                 frame_period_s=_frame_period(m),
+                tracks=tracks,
+                heights=np.array([m.cameras[n].height for n in m.ring], float),
             )
         )
     return explained

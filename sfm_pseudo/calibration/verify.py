@@ -1,6 +1,6 @@
 """The no-harm decision: whether a fitted correction may be applied (docs/pipeline.md).
 
-The correction is checked on tracks held out of the fit (`split_tracks`, `HeldOut`): it is
+The correction is checked on tracks held out of the fit (`split_tracks`, `held_out.HeldOut`): it is
 applied only when they prefer it to the given calibration by a paired sign test, when it is
 significant against the matching noise and inside its bound, and, where no check in the scene
 sees depth, only its depth-neutral part, when re-triangulating the held-out matches leaves each
@@ -23,16 +23,15 @@ from ..tracks import (
     SampsonResiduals,
     SceneGraph,
     connected_tracks,
-    triangulate_tracks,
 )
 from .evidence import (
     corrected_poses,
     depth_jacobian,
     depth_sensitivity,
-    distinct_positions,
     edge_depths,
     num,
 )
+from .held_out import HeldOut
 from .models import TIMING
 from .report import pair_health
 
@@ -200,61 +199,6 @@ def _why(bound, gained, significant, before, after, decision, cfg) -> str:
         f"(sign test z = {decision['held_out_z'] or 0.0:.1f}, needs "
         f"{decision['held_out_z_threshold']:.2f}; residual spread {before:.3f} -> {after:.3f} px)"
     )
-
-
-class HeldOut:
-    """The residual spread (px) of what was held out of the fit, under a correction: the
-    reprojection errors of the held-out tracks seen from 3+ positions (they see depth) when
-    there are min_tracks of them, else the Sampson errors of the held-out spatial matches."""
-
-    def __init__(
-        self,
-        g: SceneGraph,
-        track: np.ndarray,
-        spatial: np.ndarray,
-        min_tracks: int,
-        pos: np.ndarray,
-    ):
-        self.g, self.spatial = g, spatial
-        pts = triangulate_tracks(g, track, g.world_from_cam)
-        multi = np.flatnonzero((distinct_positions(g, track, pos) >= 3) & (pts.cameras >= 2))
-        self.track = None
-        if len(multi) >= min_tracks:
-            lut = np.full(len(pts.X) + 1, -1)
-            lut[multi] = np.arange(len(multi))
-            self.track = np.where(track >= 0, lut[np.where(track >= 0, track, len(pts.X))], -1)
-        self.sees_depth = self.track is not None
-        self.kind = "multi-view tracks" if self.sees_depth else "spatial matches"
-
-    def spread(self, rotvec: np.ndarray) -> float:
-        return self.spread_of(corrected_poses(self.g, rotvec))
-
-    def preference(self, a: np.ndarray, b: np.ndarray) -> float:
-        """Sign test, as a z-score, that correction a fits what was held out better than b:
-        each held-out track's RMS reprojection error or, without such tracks, each held-out
-        spatial match's Sampson error (ties left out). NaN with nothing held out."""
-        ea, eb = (self._errors(corrected_poses(self.g, x)) for x in (a, b))
-        both = np.isfinite(ea) & np.isfinite(eb)
-        d = ea[both] - eb[both]
-        d = d[d != 0]
-        if not len(d):
-            return 0.0 if both.any() else float("nan")
-        return float(((d < 0).sum() - len(d) / 2) / np.sqrt(len(d) / 4))
-
-    def _errors(self, poses: np.ndarray) -> np.ndarray:
-        if self.track is None:
-            return np.abs(SampsonResiduals(self.g, self.spatial)(poses))
-        pts = triangulate_tracks(self.g, self.track, poses)
-        e2 = np.where(pts.depth > 0, pts.error**2, np.inf)
-        return np.sqrt(np.bincount(pts.track, e2, len(pts.X)) / np.maximum(pts.views, 1))
-
-    def spread_of(self, poses: np.ndarray) -> float:
-        if self.track is not None:
-            pts = triangulate_tracks(self.g, self.track, poses)
-            return robust_spread(np.where(pts.depth > 0, pts.error, np.inf))
-        if not len(self.spatial):
-            return float("nan")
-        return robust_spread(np.abs(SampsonResiduals(self.g, self.spatial)(poses)))
 
 
 def depth_neutral(
