@@ -350,6 +350,11 @@ def triangulate_cmd(ctx, **params):
             used = r.stats.get("calibration", {}).get("used")
             if used:
                 click.echo(f"{r.manifest}: calibration: {used['source']} ({used['why']})")
+            if r.stats.get("timing", {}).get("applied"):
+                click.echo(
+                    f"{r.manifest}: timing: the time model's trigger offsets applied, the "
+                    "rotations kept (its calibration.json says why)"
+                )
 
     _run(
         "triangulate", params, cfgs["cfg"], calibration=cfgs["calibration"], after=which_calibration

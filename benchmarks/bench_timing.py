@@ -5,15 +5,15 @@ scene calibration do with it?
     .venv/bin/python benchmarks/bench_timing.py [--seeds 1 2 3] [--trigger-ms 20]
                      [--readout-ms 0 25] [--markdown benchmarks/results/timing.md]
 
-Per draw: whether a correction was applied, its largest rotation (every true rotation is zero:
-the issue's target is at most 0.05 deg), which model the scene's held-out check prefers, and
-the time model's fit (its held-out spread beside the rotations', its readout, and its
-largest trigger offset error about the cameras' mean, which the scene cannot see), and
-the depth error (median abs rel against the rendered depth) of the default and of the given
-calibration on the points both keep (the target: at most 1.02x the given calibration's), and
-a candidate guard: whether the fitted correction makes the rig's and the car's motion's depths
-of the same keypoints agree better (calibration.evidence.kinds_agreement, a paired sign test's
-z; a guard would refuse a correction that makes them agree worse).
+Per draw: whether a rotation correction was applied and its largest rotation (every true
+rotation is zero: the issue's target is at most 0.05 deg), which model the scene's held-out
+check prefers, whether its trigger offsets were applied (calibration.json's `timing`), the
+time model's fit (its held-out spread beside the rotations', its readout, and its largest
+trigger offset error about the cameras' mean, which the scene cannot see), the depth error
+(median abs rel against the rendered depth) of the default and of the given calibration on the
+points both keep (the target: at most 1.02x the given calibration's), and a candidate guard:
+whether the fitted rotations make the rig's and the car's motion's depths of the same
+keypoints agree better (calibration.evidence.kinds_agreement, a paired sign test's z).
 """
 
 from __future__ import annotations
@@ -97,6 +97,7 @@ def run(seed: int, trigger_ms: float, readout_ms: float, tmp: Path) -> dict:
         "seed": seed,
         "trigger_ms": [1000 * c["trigger_s"] for c in truth["cameras"].values()],
         "applied": doc["applied"],
+        "timing_applied": doc.get("timing", {}).get("applied", False),
         "part": doc["summary"]["part"],
         "max_applied_deg": max(applied),
         "fitted_max_deg": max(
@@ -116,12 +117,13 @@ def run(seed: int, trigger_ms: float, readout_ms: float, tmp: Path) -> dict:
 
 def table(rows: list[dict]) -> str:
     lines = [
-        "| readout ms | draw | trigger offsets ms | applied | largest applied deg | "
+        "| readout ms | draw | trigger offsets ms | rotations applied | largest applied deg | "
         "largest fitted deg | "
-        "model the check prefers | held-out px rotations / time model | fitted readout ms | "
+        "model the check prefers | offsets applied | held-out px rotations / time model | "
+        "fitted readout ms | "
         "offsets' largest error ms | rig / motion agreement z | points default / given | "
         "common | median abs rel default | given | default / given |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         offsets = ", ".join(f"{t:+.0f}" for t in r["trigger_ms"])
@@ -129,6 +131,7 @@ def table(rows: list[dict]) -> str:
             f"| {r['readout_ms']:g} | {r['seed']} | {offsets} | "
             f"{r['applied']} ({r['part'] or '-'}) | "
             f"{r['max_applied_deg']:.3f} | {r['fitted_max_deg']:.3f} | {r['verdict']} | "
+            f"{r['timing_applied']} | "
             f"{r['held_out'][0]:.3f} / {r['held_out'][1]:.3f} | {r['readout_fit_ms']:.1f} | "
             f"{r['dt_error_ms']:.1f} | {r['agree_z']:+.1f} | "
             f"{r['points'][0]} / {r['points'][1]} | {r['common']} | {r['median_default']:.4f} | "

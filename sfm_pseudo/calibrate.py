@@ -52,8 +52,9 @@ from .calibration.evidence import positions
 from .calibration.file import CALIBRATION_FORMAT, write_calibration
 from .calibration.fit import fit_rotations, reference_cameras, refine_tracks
 from .calibration.held_out import HeldOut
+from .calibration.models import TIMING
 from .calibration.report import document, explain, fit_warnings, pair_health, scene_evidence
-from .calibration.verify import decide, split_tracks
+from .calibration.verify import decide, decide_timing, split_tracks
 from .config import CalibrateConfig
 from .manifest import Manifest, load_manifest
 from .tracks import TEMPORAL, SceneGraph, epipolar_residuals, load_graph, matches_config
@@ -135,9 +136,12 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         g, m, cfg, band, split, check, fitted, directions, warnings, notes,
         verdict=explained.get("verdict"),
     )  # fmt: skip
+    timing = None
+    if explained.get("verdict") == TIMING:
+        timing = decide_timing(g, check, explained["models"][TIMING], cfg, notes)
     warnings += fit_warnings(m, cfg, fit_info, check)
     pairs = pair_health(g, m, rotvec if applied else 0 * rotvec, band, cfg, warnings)
-    return document(
+    doc = document(
         g,
         m,
         cfg,
@@ -151,3 +155,6 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         warnings=warnings,
         notes=notes,
     )
+    doc["timing"] = timing or {"applied": False}
+    doc["summary"]["timing_applied"] = doc["timing"]["applied"]
+    return doc

@@ -48,6 +48,7 @@ from . import geometry as geo
 from .cache import (
     MATCHES_FORMAT,
     PSEUDO_DEPTH_FORMAT,
+    calibration_path,
     image_key,
     is_current,
     matches_path,
@@ -56,7 +57,8 @@ from .cache import (
     write_cache,
 )
 from .calibrate import calibrate as run_calibration
-from .calibration.file import load_calibration, load_rig_calibration
+from .calibration.file import load_calibration, load_rig_calibration, load_timing
+from .calibration.models import camera_motion, trigger_poses
 from .config import CalibrateConfig, TriangulateConfig
 from .errors import CacheError, InputError
 from .manifest import Manifest, load_manifest
@@ -101,6 +103,10 @@ def triangulate(
         config["calibration"] = np.round(rotations, 12).tolist()
         if worse:
             config["dropped_pairs"] = worse
+        timing = _timing(out_dir, m, stats["calibration"])
+        if timing is not None:
+            config["timing"] = np.round(timing, 12).tolist()
+            stats["timing"] = {"applied": True, "dt_frames": config["timing"]}
     if not overwrite and is_current(
         path, fmt=PSEUDO_DEPTH_FORMAT, config=config, manifest_sha256=m.sha256
     ):
@@ -117,6 +123,8 @@ def triangulate(
     with open_cache(src_path, MATCHES_FORMAT) as mf:
         g = load_graph(mf, m, use_world_poses=match_cfg.get("use_world_poses", True))
     poses = rotate_cameras(g.world_from_cam, g.camera, rotations)
+    if config.get("timing"):  # each image where its camera was when it fired
+        poses = trigger_poses(g, camera_motion(g), np.asarray(config["timing"]))
     keep, stats["gates"] = gate_matches(g, m, poses, cfg, band or np.inf)
     # pairs that fit worse under the correction (calibration.json says which)
     if config.get("dropped_pairs"):
@@ -188,6 +196,15 @@ def _calibration(
         return rotations, worse, {**summary, "used": {**used, "source": source, "why": why}}
     why = "the scene cannot confirm a correction itself; the rig's held-out tracks confirmed it"
     return rig_rotations, rig_worse, {**summary, "used": {**used, "source": "rig", "why": why}}
+
+
+def _timing(out_dir: Path, m: Manifest, summary: dict) -> np.ndarray | None:
+    """The trigger offsets (C,) the scene's own calibration applied (calibration.file.
+    load_timing), None where it applied none or a rig calibration's rotations are used (that
+    rig's scenes judged its rotations, not this scene's timing)."""
+    if not summary.get("timing_applied") or summary.get("used", {}).get("source") == "rig":
+        return None
+    return load_timing(calibration_path(out_dir, m.scene), m)
 
 
 def gate_matches(

@@ -346,6 +346,8 @@ def test_a_rolling_shutter_is_part_of_the_time_model():
     held = {k: v["held_out_spread_px"] for k, v in ex["models"].items()}
     assert held["trigger offsets"] < 0.8 * held["per-camera rotations"]
     assert not doc["applied"]
+    # the offsets are applied (the held-out tracks prefer them), the readout is reported only
+    assert doc["timing"]["applied"] and not doc["timing"]["readout_applied"]
 
 
 def test_a_rotated_rig_is_not_explained_by_time():
@@ -359,3 +361,4 @@ def test_a_rotated_rig_is_not_explained_by_time():
     assert ex["verdict"] == "per-camera rotations" and doc["applied"]
     held = {k: v["held_out_spread_px"] for k, v in ex["models"].items()}
     assert held["per-camera rotations"] < 0.8 * held["trigger offsets"]
+    assert doc["timing"] == {"applied": False} and not doc["summary"]["timing_applied"]

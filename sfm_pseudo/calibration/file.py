@@ -157,6 +157,27 @@ def load_calibration(path: Path, m: Manifest) -> tuple[np.ndarray, list[int]]:
     return _corrections(path, doc, m)
 
 
+def load_timing(path: Path, m: Manifest) -> np.ndarray | None:
+    """(C,) the applied trigger offsets of a calibration.json in frame periods, ring order
+    (`timing`, verify.decide_timing), or None where it applied none (a file of an earlier
+    release has no `timing`). CacheError naming the file and the field unless they are finite
+    and within half a frame period."""
+    doc = _read(path, CALIBRATION_FORMAT)
+    check_made_for(path, doc, m)
+    timing = doc.get("timing") or {}
+    if timing.get("applied") is not True:
+        return None
+    try:
+        dt = np.asarray(timing["dt_frames"], np.float64)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CacheError(path, "timing.dt_frames", f"missing or malformed ({exc})") from None
+    if dt.shape != (len(m.ring),) or not np.all(np.isfinite(dt)) or np.abs(dt).max() > 0.5:
+        raise CacheError(
+            path, "timing.dt_frames", "not a finite offset within half a frame per camera"
+        )
+    return dt
+
+
 def _read(path: Path, fmt: str) -> dict:
     """A calibration file's document: CacheError naming the file and the field unless it is
     JSON of format `fmt` and of this release."""

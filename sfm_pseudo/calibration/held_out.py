@@ -55,7 +55,11 @@ class HeldOut:
         """Sign test, as a z-score, that correction a fits what was held out better than b:
         each held-out track's RMS reprojection error or, without such tracks, each held-out
         spatial match's Sampson error (ties left out). NaN with nothing held out."""
-        ea, eb = (self._errors(corrected_poses(self.g, x)) for x in (a, b))
+        return self.prefers(corrected_poses(self.g, a), corrected_poses(self.g, b))
+
+    def prefers(self, a: np.ndarray, b: np.ndarray) -> float:
+        """The sign test of `preference` between two sets of poses (I, 4, 4)."""
+        ea, eb = self._errors(a), self._errors(b)
         both = np.isfinite(ea) & np.isfinite(eb)
         d = ea[both] - eb[both]
         d = d[d != 0]
