@@ -29,8 +29,11 @@ from sfm_pseudo.gt import gt_depth_image
 from sfm_pseudo.manifest import load_manifest
 from sfm_pseudo.outlier_causes import (
     CLASSES,
+    EDGE,
+    EDGE_CHANCE_SCALE,
     TrackViews,
     classify,
+    edge_chance,
     measured_tolerance,
     window_near,
 )
@@ -39,6 +42,7 @@ from sfm_pseudo.tracks import rig_seen_tracks
 from sfm_pseudo.triangulate import triangulate
 
 RADIUS = EvalConfig().window_radius  # evaluate-pseudo's LiDAR window
+EDGE_RADIUS = EvalConfig().edge_radius  # the edge class's
 FLOATS = ("depth", "sigma", "angle", "reproj")
 # what a point carries that could predict its failure, oriented so that larger is worse
 PREDICTORS = {
@@ -58,7 +62,7 @@ def observations(manifest: Path, out: Path) -> dict:
     cols: dict[str, list] = {
         k: [] for k in ("image", "camera", "frame", "uv", "partner", "track", *FLOATS, "views")
     }
-    gts, nears = [], []
+    gts, nears, windows, chances = [], [], [], []
     with open_cache(pseudo_depth_path(out, m.scene), PSEUDO_DEPTH_FORMAT, manifest=m) as f:
         for t, frame in enumerate(m.frames):
             for c, name in enumerate(m.ring):
@@ -69,10 +73,15 @@ def observations(manifest: Path, out: Path) -> dict:
                 n = len(pts["depth"])
                 gt = np.full(n, np.nan) if img is None else gt_at(img, pts["uv"], RADIUS)
                 gts.append(gt)
-                nears.append(
-                    np.zeros(n, bool)
+                none = np.zeros(n, bool)
+                for found, radius in ((nears, EDGE_RADIUS), (windows, RADIUS)):
+                    found.append(
+                        none if img is None else window_near(img, pts["uv"], pts["depth"], radius)
+                    )
+                chances.append(
+                    none
                     if img is None
-                    else window_near(img, pts["uv"], pts["depth"], RADIUS)
+                    else edge_chance(img, pts["uv"], pts["depth"], gt, EDGE_RADIUS)
                 )
                 for key, value in (("image", i), ("camera", c), ("frame", t)):
                     cols[key].append(np.full(n, value))
@@ -82,7 +91,11 @@ def observations(manifest: Path, out: Path) -> dict:
         reprojs = [views.reprojection(i, gt) for i, gt in enumerate(gts)]
     obs = {k: np.concatenate(v) for k, v in cols.items()}
     obs.update(
-        gt=np.concatenate(gts), near=np.concatenate(nears), gt_reproj=np.concatenate(reprojs)
+        gt=np.concatenate(gts),
+        near=np.concatenate(nears),
+        in_window=np.concatenate(windows),
+        chance=np.concatenate(chances),
+        gt_reproj=np.concatenate(reprojs),
     )
     return obs
 
@@ -101,7 +114,12 @@ def run(manifest: Path, out: Path, cfg: TriangulateConfig = TriangulateConfig())
     kind[~np.isin(obs["track"], rig)] = "across time"
     kind[np.isin(obs["track"], motion)] = "motion stereo"
     scored = np.isfinite(rel)
+    bad = cls != None  # noqa: E711 (an object array)
     return {
+        "edge": {
+            "in_window": int((bad & obs["in_window"]).sum()),
+            "chance": int((bad & obs["chance"]).sum()),
+        },
         "points": n,
         "scored": int(scored.sum()),
         "outliers": int((cls != None).sum()),  # noqa: E711 (an object array)
@@ -152,6 +170,15 @@ def table(name: str, r: dict) -> list[str]:
         f"**{name}**: {r['points']} points, {r['scored']} scored, {r['outliers']} off by more than "
         f"{GROSS:.0%} ({r['outliers'] / r['scored']:.1%}); right and wrong matches told apart at "
         f"{r['tolerance_px']:.2f} px (the 95th percentile over the points within {GROSS:.0%}).",
+        "",
+        f"Ground truth at an edge: {(cls == EDGE).sum()} outliers "
+        f"({(cls == EDGE).sum() / bad.sum():.0%}) "
+        f"agree with a LiDAR return within {EDGE_RADIUS} px, {r['edge']['in_window']} "
+        f"({r['edge']['in_window'] / bad.sum():.0%}) within the scorer's {RADIUS} px; by chance "
+        f"(the depth moved as far again from the ground truth, x{EDGE_CHANCE_SCALE:g}) "
+        f"{r['edge']['chance'] / bad.sum():.0%} would. Without the edge class "
+        f"{(bad & (cls != EDGE)).sum() / r['scored']:.1%} of the scored points are off by more "
+        f"than {GROSS:.0%}.",
         "",
     ]
     kinds = sorted(set(kind[bad].tolist()))
@@ -230,8 +257,10 @@ def main() -> None:
 
 
 CAVEAT = (
-    "Classes (sfm_pseudo/outlier_causes.py): *ground truth at an edge*, a LiDAR return in the "
-    "point's 5x5 window lies within 10% of the pseudo depth (the window's median mixes depths); "
+    "Classes (sfm_pseudo/outlier_causes.py): *ground truth at an edge*, a LiDAR return within "
+    f"{EDGE_RADIUS} px of the point lies within 10% of the pseudo depth (at an occluding edge the "
+    "LiDAR, mounted apart from the camera, sees background the camera does not, and the scorer's "
+    "window median mixes depths); "
     "*right match, geometry*, the LiDAR point reprojects onto the track's keypoints in every other "
     "view, so the match is right and the poses, the calibration or a small angle put the depth "
     "elsewhere; *wrong match*, some view matched another point (a look-alike on its epipolar line, "

@@ -419,17 +419,23 @@ class EvalConfig:
             of each point (0: the pixel itself; dense ground truth always uses the pixel).
         max_depth: ground truth beyond this many m is not scored.
         pictures: also write the PNGs (error maps, calibration residuals).
+        edge_radius: LiDAR ground truth: an outlier with a valid depth within this many px
+            that agrees with it (within 10%) is classed `ground truth at an edge`
+            (outliers.by_cause; the LiDAR sees past occluding edges the camera does not).
     """
 
     window_radius: int = 2
     max_depth: float = 200.0
     pictures: bool = True
+    edge_radius: int = 7
 
     def __post_init__(self):
         if isinstance(self.window_radius, bool) or not 0 <= self.window_radius <= 64:
             raise ValueError(f"window_radius must be an integer in 0..64, got {self.window_radius}")
         if not (_finite(self.max_depth) and self.max_depth > 0):
             raise ValueError(f"max_depth must be a finite number > 0, got {self.max_depth}")
+        if isinstance(self.edge_radius, bool) or not 0 <= self.edge_radius <= 64:
+            raise ValueError(f"edge_radius must be an integer in 0..64, got {self.edge_radius}")
 
     def to_dict(self) -> dict:
         return asdict(self)

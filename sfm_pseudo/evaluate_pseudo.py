@@ -27,7 +27,7 @@ from .config import EvalConfig
 from .errors import CacheError
 from .gt import gt_depth_image, require_ground_truth
 from .manifest import load_manifest
-from .outlier_causes import TrackViews, cause_table, window_near
+from .outlier_causes import TrackViews, cause_table, edge_chance, window_near
 from .outliers import outlier_table, summary_line, views_per_point
 from .tracks import rig_seen_tracks
 
@@ -129,8 +129,15 @@ def evaluate_pseudo(
                     ],
                     dtype=object,
                 )
-                radius = cfg.window_radius if kind == "lidar" else 0
-                near = window_near(gt_img, pts["uv"], pts["depth"], radius)
+                # (N, 2): a ground-truth value near the point agrees with it; by chance
+                radius = cfg.edge_radius if kind == "lidar" else 0
+                near = np.stack(
+                    [
+                        window_near(gt_img, pts["uv"], pts["depth"], radius),
+                        edge_chance(gt_img, pts["uv"], pts["depth"], gt, radius),
+                    ],
+                    1,
+                )
                 rows.append((keys, name, pts["depth"], gt, pts["sigma"], track, image, near))
                 if len(samples) < len(m.ring):
                     samples.append((frame, name, pts, gt))
@@ -146,7 +153,7 @@ def evaluate_pseudo(
     report = _report(m, rows, images, source, cfg)
     report["outliers"] = _outliers(rows, views)
     if report["outliers"] is not None:
-        report["outliers"]["by_cause"] = _causes(views_of, rows)
+        report["outliers"]["by_cause"] = _causes(views_of, rows, cfg)
     report["calibration"] = calibration_health(out_dir, m)
     diagnosis = diagnose(out_dir, m)
     report["residual_model"] = json_part(diagnosis)
@@ -252,15 +259,16 @@ def _report(m, rows, images, source, cfg) -> dict:
     }
 
 
-def _causes(views: TrackViews, rows) -> dict | None:
+def _causes(views: TrackViews, rows, cfg: EvalConfig) -> dict | None:
     """outlier_causes.cause_table of the scored points; None where it cannot class them."""
     if not views.ok or not rows:
         return None
     parts = [
-        (d.astype(np.float64), g, near, views.reprojection(i, g))
+        (d.astype(np.float64), g, near[:, 0], views.reprojection(i, g), near[:, 1])
         for _, _, d, g, _, _, i, near in rows
     ]
-    return cause_table(*(np.concatenate(x) for x in zip(*parts)))
+    depth, gt, near, reprojection, chance = (np.concatenate(x) for x in zip(*parts))
+    return cause_table(depth, gt, near, reprojection, chance=chance, edge_radius=cfg.edge_radius)
 
 
 def _outliers(rows, views) -> dict | None:

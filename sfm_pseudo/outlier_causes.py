@@ -11,9 +11,12 @@ look-alike on the epipolar line (the matches passed the epipolar gate, so they l
 lines), or, for the views over time, an object that moved (nothing here tells the two apart).
 
 Classes:
-- `ground truth at an edge`: some ground-truth value in the point's window lies within GROSS of
-  the pseudo depth (the window's median mixes a foreground and a background: the lookup, not
-  the point, may be wrong);
+- `ground truth at an edge`: some ground-truth value within `edge_radius` px of the point lies
+  within GROSS of the pseudo depth, where the scorer's window took another: at an occluding
+  edge the LiDAR, mounted apart from the camera, sees background the camera does not, and the
+  window's median mixes the two (the lookup, not the point, may be wrong). How specific this is
+  the table says beside it: the share of outliers that would find such a value by chance
+  (`edge_chance`, the depth moved as far again from the ground truth by EDGE_CHANCE_SCALE);
 - `right match, geometry`: X reprojects within `tolerance_px` of the track's keypoint in every
   other view;
 - `wrong match` (split by the point's kind in the table): some view is farther;
@@ -36,6 +39,8 @@ EDGE, GEOMETRY, WRONG, ALONE = (
     "no other view",
 )
 CLASSES = (EDGE, GEOMETRY, WRONG, ALONE)
+# the chance control of the edge class: a depth this much farther from the ground truth
+EDGE_CHANCE_SCALE = 0.75
 
 
 def lift(
@@ -138,27 +143,50 @@ def measured_tolerance(depth: np.ndarray, gt: np.ndarray, reprojection: np.ndarr
     return float(np.percentile(reprojection[good], 95)) if good.sum() >= 20 else None
 
 
+def edge_chance(gt_img: np.ndarray, uv: np.ndarray, depth: np.ndarray, gt: np.ndarray, radius: int):
+    """(N,) window_near for a depth as far again from the ground truth gt (N,): depth times
+    EDGE_CHANCE_SCALE where it is nearer than gt, divided by it where farther. The share of
+    outliers it flags is how often the edge class would find an agreeing value by chance."""
+    with np.errstate(invalid="ignore"):
+        scale = np.where(depth < gt, EDGE_CHANCE_SCALE, 1.0 / EDGE_CHANCE_SCALE)
+    return window_near(gt_img, uv, depth * scale, radius)
+
+
 def cause_table(
     depth: np.ndarray,
     gt: np.ndarray,
     near: np.ndarray,
     reprojection: np.ndarray,
+    *,
+    chance: np.ndarray | None = None,
+    edge_radius: int | None = None,
 ) -> dict:
-    """pseudo_eval.json's `outliers.by_cause`: the measured tolerance (px) and per class the
-    outliers and their share of all outliers. Inputs (N,) as classify's."""
+    """pseudo_eval.json's `outliers.by_cause`: the measured tolerance (px), per class the
+    outliers and their share of all outliers, the share of the scored points off by more than
+    GROSS once the edge class is left out, and with `chance` (N,) (edge_chance) the edge class's
+    chance level. Inputs (N,) as classify's; edge_radius the window `near` was looked up in."""
     tolerance = measured_tolerance(depth, gt, reprojection)
     if tolerance is None:
         return {"tolerance_px": None, "classes": {}}
     cls = classify(depth, gt, near, reprojection, tolerance_px=tolerance)
-    bad = int((cls != None).sum())  # noqa: E711 (an object array)
-    return {
+    outlier = cls != None  # noqa: E711 (an object array)
+    bad = int(outlier.sum())
+    scored = int(np.isfinite(np.abs(depth - gt) / gt).sum())
+    out = {
         "tolerance_px": tolerance,
+        "edge_radius_px": edge_radius,
         "classes": {
             c: {"outliers": int((cls == c).sum()), "share": float((cls == c).sum()) / bad}
             for c in CLASSES
             if bad
         },
+        "share_of_scored_without_edge": float((outlier & (cls != EDGE)).sum()) / scored
+        if scored
+        else None,
     }
+    if chance is not None and bad:
+        out["edge_chance_share"] = float((chance & outlier).sum()) / bad
+    return out
 
 
 class TrackViews:

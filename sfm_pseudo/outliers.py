@@ -94,4 +94,9 @@ def summary_line(table: dict) -> str:
         + (f"; worst depth bin {worst[0]}: {100 * worst[1]['share']:.1f}%" if worst else "")
         + ("" if rank is None else f"; highest sigma quartile {rank:.1f}x the lowest's rate")
         + "".join(f"; {c} {100 * v['share']:.0f}%" for c, v in causes.items() if v["outliers"])
+        + (
+            f"; the edge class by chance {100 * by_cause['edge_chance_share']:.0f}%"
+            if "edge_chance_share" in (by_cause := table.get("by_cause") or {})
+            else ""
+        )
     )

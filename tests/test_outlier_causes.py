@@ -10,7 +10,9 @@ from sfm_pseudo.outlier_causes import (
     EDGE,
     GEOMETRY,
     WRONG,
+    cause_table,
     classify,
+    edge_chance,
     gt_reprojection,
     lift,
     project,
@@ -101,3 +103,37 @@ def test_window_near_sees_a_return_at_the_pseudo_depth():
     uv = np.array([[5.0, 5.0], [5.0, 5.0], [1.0, 1.0]])
     near = window_near(img, uv, np.array([29.0, 20.0, 10.0]), radius=2)
     assert near.tolist() == [True, False, False]
+
+
+def test_the_edge_class_s_chance_level_moves_the_depth_away_from_the_truth():
+    """An outlier on a foreground return (the pixel's ground truth the background behind it)
+    finds the return; moved as far again from the truth (x0.75, nearer) it finds none, and a
+    depth between two returns finds one only when moving it lands on the other."""
+    img = np.zeros((20, 20), np.float32)
+    img[10, 10], img[10, 14] = 10.0, 30.0
+    uv = np.array([[10.0, 10.0], [10.0, 10.0]])
+    depth, gt = np.array([10.0, 22.5]), np.array([30.0, 30.0])
+    assert window_near(img, uv, depth, radius=4).tolist() == [True, False]
+    # 10 -> 7.5 finds nothing; 22.5 -> 16.9 neither
+    assert edge_chance(img, uv, depth, gt, radius=4).tolist() == [False, False]
+    # farther than the truth: divided, 7.5 -> 10 lands on the foreground return
+    assert edge_chance(img, uv, np.array([7.5, 7.5]), np.array([5.0, 5.0]), radius=4).tolist() == [
+        True,
+        True,
+    ]
+
+
+def test_cause_table_counts_what_is_left_without_the_edge_class():
+    """Thirty scored points: 27 within 10%, one edge outlier, two wrong matches (reprojecting
+    20 px off; the right ones within 1 px), one unscored: 2 of 30 are left off without the
+    edge class, and one of the three outliers would meet a return by chance."""
+    n = 27
+    depth = np.array([10.0] * n + [5.0, 5.0, 5.0, 8.0])
+    gt = np.array([10.0] * (n + 3) + [np.nan])
+    near = np.array([False] * n + [True, False, False, False])
+    reproj = np.array([0.5] * n + [20.0, 20.0, 20.0, np.nan])
+    chance = np.array([False] * n + [False, True, False, False])
+    t = cause_table(depth, gt, near, reproj, chance=chance, edge_radius=7)
+    assert t["classes"][EDGE]["outliers"] == 1 and t["classes"][WRONG]["outliers"] == 2
+    assert t["share_of_scored_without_edge"] == 2 / 30
+    assert t["edge_chance_share"] == 1 / 3 and t["edge_radius_px"] == 7
