@@ -52,9 +52,9 @@ from .calibration.evidence import positions
 from .calibration.file import CALIBRATION_FORMAT, write_calibration
 from .calibration.fit import fit_rotations, reference_cameras, refine_tracks
 from .calibration.held_out import HeldOut
-from .calibration.models import TIMING
 from .calibration.report import document, explain, fit_warnings, pair_health, scene_evidence
-from .calibration.verify import decide, decide_timing, split_tracks
+from .calibration.timing import TIMING, decide_timing
+from .calibration.verify import decide, split_tracks
 from .config import CalibrateConfig
 from .manifest import Manifest, load_manifest
 from .tracks import TEMPORAL, SceneGraph, epipolar_residuals, load_graph, matches_config

@@ -58,7 +58,7 @@ from .cache import (
 )
 from .calibrate import calibrate as run_calibration
 from .calibration.file import load_calibration, load_rig_calibration, load_timing
-from .calibration.models import camera_motion, trigger_poses
+from .calibration.timing import camera_motion, trigger_poses
 from .config import CalibrateConfig, TriangulateConfig
 from .errors import CacheError, InputError
 from .manifest import Manifest, load_manifest

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sfm_pseudo.calibration.models import camera_motion, timed_views, trigger_poses
+from sfm_pseudo.calibration.timing import camera_motion, timed_views, trigger_poses
 from sfm_pseudo.calibration.track_problem import TrackProblem, information, renumber
 from sfm_pseudo.testing import rig_scene
 from sfm_pseudo.tracks import connected_tracks

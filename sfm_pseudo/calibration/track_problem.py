@@ -105,3 +105,23 @@ def renumber(track: np.ndarray, ids: np.ndarray, n_tracks: int) -> np.ndarray:
     lut = np.full(n_tracks + 1, -1)
     lut[ids] = np.arange(len(ids))
     return np.where(track >= 0, lut[track], -1)
+
+
+def robust_fit(fun, n: int, lim, loss_scale: float, x0=None) -> np.ndarray:
+    """The n parameters, within +-lim, that minimise fun's residuals under a Cauchy loss, from
+    x0 (zeros)."""
+    from scipy.optimize import least_squares
+
+    sol = least_squares(
+        fun,
+        np.zeros(n) if x0 is None else x0,
+        loss="cauchy",
+        f_scale=loss_scale,
+        bounds=(-lim, lim),
+        x_scale=1e-3,
+        diff_step=1e-4,
+        max_nfev=40,
+        ftol=1e-6,
+        xtol=1e-6,
+    )
+    return sol.x

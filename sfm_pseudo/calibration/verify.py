@@ -32,8 +32,8 @@ from .evidence import (
     num,
 )
 from .held_out import HeldOut
-from .models import TIMING, camera_motion, trigger_poses
 from .report import pair_health
+from .timing import TIMING
 
 
 @dataclass(frozen=True)
@@ -136,54 +136,6 @@ def decide(
         else:
             warnings.append(f"correction refused: {why}; the given calibration is kept")
     return rotvec, decision, applied, [num(before), num(after)]
-
-
-def decide_timing(
-    g: SceneGraph, check: HeldOut, timing: dict, cfg: CalibrateConfig, notes: list[str]
-) -> dict:
-    """Whether the time model's trigger offsets are applied (`timing` its explained.models
-    entry): under the rotations' rule, when the held-out tracks that see depth prefer each
-    image moved along its camera's trajectory by its offset to the stated poses (the paired
-    sign test at `chi2_quantile`), and no offset sits at its bound of half a frame period. The
-    rolling shutter's readout is reported, not applied: triangulate places whole images."""
-    from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
-
-    dt = np.asarray(timing["dt_frames"], np.float64)
-    threshold = float(ndtri(cfg.chi2_quantile))
-    z = (
-        check.prefers(trigger_poses(g, camera_motion(g), dt), g.world_from_cam)
-        if check.sees_depth
-        else float("nan")
-    )
-    bound = bool(np.abs(dt).max(initial=0) >= 0.49)
-    applied = bool(np.isfinite(z) and z > threshold and not bound)
-    out = {
-        "applied": applied,
-        "dt_frames": dt.tolist(),
-        "held_out_z": num(z),
-        "held_out_z_threshold": threshold,
-        "readout_frames": timing.get("readout_frames", 0.0),
-        "readout_applied": False,
-    }
-    if "dt_ms" in timing:
-        out["dt_ms"] = timing["dt_ms"]
-    if applied:
-        notes.append(
-            "the time model's trigger offsets are applied (each image moved along its camera's "
-            f"trajectory; held-out sign test z = {z:.1f}), its rolling-shutter readout is not"
-        )
-    else:
-        why = (
-            "an offset reached half a frame period"
-            if bound
-            else (
-                f"the held-out tracks do not prefer them (z = {z:.1f}, needs {threshold:.2f})"
-                if np.isfinite(z)
-                else "no held-out track sees depth"
-            )
-        )
-        notes.append(f"the time model's trigger offsets are not applied: {why}")
-    return out
 
 
 def _significant(x: np.ndarray, directions, cfg: CalibrateConfig, decision: dict) -> bool:
