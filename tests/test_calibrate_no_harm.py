@@ -362,3 +362,39 @@ def test_a_rotated_rig_is_not_explained_by_time():
     held = {k: v["held_out_spread_px"] for k, v in ex["models"].items()}
     assert held["per-camera rotations"] < 0.8 * held["trigger offsets"]
     assert doc["timing"] == {"applied": False} and not doc["summary"]["timing_applied"]
+
+
+def test_a_turn_that_moves_the_rig_s_depths_from_the_motion_s_is_refused(monkeypatch):
+    """The guard that sees depth directly: on an exact rig that drives, a fit that came out as
+    a 0.3-degree turn of each camera (forced here) moves the rig pairs' depths away from motion
+    stereo's on the keypoints both see, which rest on the world poses alone: refused, and the
+    warning says so before anything else."""
+    from test_calibrate import _errors
+
+    import sfm_pseudo.calibrate as stage
+
+    g, m, truth = rig_scene(None, frames=4, seed=1)
+    turn = np.radians(_errors(0.3, 3))
+    real = stage.fit_rotations
+
+    def forced(g, edges, cfg, reference=None):
+        _, info, directions = real(g, edges, cfg, reference=reference)
+        return turn, info, directions
+
+    monkeypatch.setattr(stage, "fit_rotations", forced)
+    monkeypatch.setattr(stage, "refine_tracks", lambda g, t, rotvec, *a, **k: (rotvec, {}))
+    doc = solve(g, m, CalibrateConfig())
+    assert doc["decision"]["rig_motion_apart"] and doc["decision"]["rig_motion_z"] < -3
+    assert not doc["applied"]
+    assert any("away from the car's motion" in w for w in doc["warnings"])
+
+
+def test_the_true_turn_brings_the_rig_s_depths_to_the_motion_s():
+    """The other way round: a rig turned 0.3 degrees; its fitted correction brings the two
+    kinds together (z well above the threshold) and is applied."""
+    from test_calibrate import _errors
+
+    g, m, truth = rig_scene(_errors(0.3, 3), frames=4, seed=1)
+    doc = solve(g, m, CalibrateConfig())
+    assert doc["applied"] and not doc["decision"]["rig_motion_apart"]
+    assert doc["decision"]["rig_motion_z"] > doc["decision"]["held_out_z_threshold"]

@@ -29,6 +29,7 @@ from .evidence import (
     depth_jacobian,
     depth_sensitivity,
     edge_depths,
+    kinds_agreement,
     num,
 )
 from .held_out import HeldOut
@@ -115,12 +116,24 @@ def decide(
     decision["held_out_z_threshold"] = float(ndtri(cfg.chi2_quantile))
     gained = bool(np.isfinite(preferred) and preferred > decision["held_out_z_threshold"])
     significant = _significant(fitted, directions, cfg, decision)
+    # Motion stereo's depth rests on the world poses, the rig's on its rotations: a turn that
+    # moves the rig's depths away from the motion's on the keypoints both see fits the residuals
+    # by the wrong model, whatever the reprojection says. Only where the car moves (the check
+    # sees depth): a standing car's temporal matches have no baseline and no depth.
+    agree = float("nan")
+    if enough and check.sees_depth and np.any(rotvec != 0):
+        agree, _ = kinds_agreement(g, corrected_poses(g, rotvec), g.world_from_cam)
+    decision["rig_motion_z"] = num(agree)
+    decision["rig_motion_apart"] = bool(
+        np.isfinite(agree) and agree < -decision["held_out_z_threshold"]
+    )
     applied = bool(
         enough
         and verdict != TIMING  # the turn would mimic a timing error, not correct it
         and gained
         and significant
         and not bound
+        and not decision["rig_motion_apart"]
         and decision.get("depth_unchanged", True)
         and decision.get("within_fit", True)
         and not decision.get("pairs_worse")
@@ -130,7 +143,12 @@ def decide(
         why = _why(bound, gained, significant, before, after, decision, cfg)
         # where the scene checks itself and finds nothing worth changing, keeping the given
         # calibration is the normal outcome: a note, not a warning
-        nothing_to_gain = decision["sees_depth"] and not bound and not (gained and significant)
+        nothing_to_gain = (
+            decision["sees_depth"]
+            and not bound
+            and not decision["rig_motion_apart"]
+            and not (gained and significant)
+        )
         if nothing_to_gain and decision.get("depth_unchanged", True):
             notes.append(f"the given calibration is kept: {why}")
         else:
@@ -160,6 +178,12 @@ def _why(bound, gained, significant, before, after, decision, cfg) -> str:
         return "the held-out check prefers per-camera trigger offsets to rotations (timing)"
     if bound:
         return f"it reached the bound of {cfg.max_rotation_deg} degrees"
+    if decision.get("rig_motion_apart"):
+        return (
+            "it moves the rig's depths away from the car's motion's on the keypoints both see "
+            f"(sign test z = {decision['rig_motion_z']:.1f}): it would fit the residuals by the "
+            "wrong model"
+        )
     if not decision["sees_depth"] and not decision.get("directions"):
         return (
             "no check in this scene sees depth (one frame, two cameras or a rig standing still: no "
