@@ -1,0 +1,134 @@
+"""Checks against the gross errors of pseudo depth (issue 50, step 2), measured on real rigs
+against LiDAR: for each thing a point carries that could predict its failure, drop the worst
+share of the points by it, and report what is kept, the median error and the share off by more
+than 10%, with and without the ground truth's edge class (sfm_pseudo/outlier_causes.py:
+outliers whose depth agrees with a LiDAR return a few pixels away, at an occluding edge).
+
+    .venv/bin/python benchmarks/bench_outlier_checks.py [--realdata ../shared/realdata]
+                     [--scenes ddad pandaset] [--drop 0.1 0.25]
+                     [--markdown benchmarks/results/outlier_checks.md]
+
+A check is adopted only where it pays: a lower outlier share at no more than a tenth of the
+points (the issue's floor of 0.9x). The predictors are ranked by quantile, so each row drops the
+same share of points and the rows compare at equal cost.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from bench_outlier_causes import PREDICTORS, observations
+
+from common import REPO, real_rig_parser, use_realdata, write_markdown
+from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.outlier_causes import EDGE, classify, measured_tolerance
+from sfm_pseudo.outliers import GROSS
+from sfm_pseudo.triangulate import triangulate
+
+NEIGHBOURS = 8  # the image's nearest points a point's depth is compared with
+
+
+def neighbour_disagreement(obs: dict) -> np.ndarray:
+    """(N,) |log depth - the median log depth of the NEIGHBOURS nearest points of its image|:
+    a local robust check against the neighbouring depths (0 in an image of fewer points)."""
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(len(obs["depth"]))
+    for i in np.unique(obs["image"]):
+        sel = np.flatnonzero(obs["image"] == i)
+        if len(sel) <= NEIGHBOURS:
+            continue
+        _, near = cKDTree(obs["uv"][sel]).query(obs["uv"][sel], k=NEIGHBOURS + 1)
+        log_z = np.log(obs["depth"][sel])
+        out[sel] = np.abs(log_z - np.median(log_z[near[:, 1:]], axis=1))
+    return out
+
+
+CHECKS = {
+    **PREDICTORS,
+    "neighbour |log depth - median|": neighbour_disagreement,
+}
+
+
+def scene_rows(manifest: Path, out: Path, drops: list[float]) -> list[dict]:
+    extract_matches(manifest, out)
+    triangulate(manifest, out, overwrite=True)
+    obs = observations(manifest, out)
+    gt, depth = obs["gt"], obs["depth"]
+    with np.errstate(invalid="ignore"):
+        rel = np.abs(depth - gt) / gt
+    tolerance = measured_tolerance(depth, gt, obs["gt_reproj"])
+    cls = classify(depth, gt, obs["near"], obs["gt_reproj"], tolerance_px=tolerance)
+    scored, bad = np.isfinite(rel), np.isfinite(rel) & (rel > GROSS)
+    not_edge = bad & (cls != EDGE)
+
+    def row(name: str, keep: np.ndarray) -> dict:
+        s = scored & keep
+        return {
+            "check": name,
+            "points": float(keep.mean()),
+            "median": float(np.median(rel[s])),
+            "gross": float(bad[s].mean()),
+            "gross_not_edge": float(not_edge[s].mean()),
+        }
+
+    rows = [row("none (the default)", np.ones(len(depth), bool))]
+    for name, f in CHECKS.items():
+        score = f(obs)
+        for drop in drops:
+            keep = score <= np.quantile(score, 1 - drop)
+            rows.append(row(f"{name}: worst {drop:.0%} dropped", keep))
+    return rows
+
+
+def table(name: str, rows: list[dict]) -> list[str]:
+    base = rows[0]
+    lines = [
+        f"**{name}**",
+        "",
+        "| check | points kept | median abs rel | off by >10% | the same, edge class left out | "
+        "outlier share / the default's |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['check']} | {r['points']:.0%} | {r['median']:.4f} | {r['gross']:.1%} | "
+            f"{r['gross_not_edge']:.1%} | {r['gross'] / base['gross']:.2f}x |"
+        )
+    return lines + [""]
+
+
+def main() -> None:
+    ap = real_rig_parser(__doc__)
+    ap.add_argument("--drop", type=float, nargs="+", default=[0.1, 0.25])
+    args = ap.parse_args()
+    use_realdata(args)
+    results = {}
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        if "ddad" in args.scenes:
+            scene = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
+            results["DDAD scene_02 (3 frames, moving), default"] = scene_rows(
+                scene, tmp / "ddad", args.drop
+            )
+        if "pandaset" in args.scenes:
+            from sfm_pseudo.adapters.pandaset import convert_pandaset
+
+            (moving,) = convert_pandaset(args.realdata / "pandaset_002_moving", tmp / "manifests")
+            results["PandaSet 002 frames 30-38 (moving), default"] = scene_rows(
+                moving, tmp / "pandaset", args.drop
+            )
+    lines = []
+    for name, rows in results.items():
+        lines += table(name, rows)
+    text = "\n".join(lines)
+    print(text)
+    if args.markdown:
+        title = "Checks against the gross errors: real rigs against LiDAR"
+        write_markdown(args.markdown, title, text)
+
+
+if __name__ == "__main__":
+    main()
