@@ -1,8 +1,9 @@
 """Checks against the gross errors of pseudo depth (issue 50, step 2), measured on real rigs
 against LiDAR: for each thing a point carries that could predict its failure, drop the worst
-share of the points by it, and report what is kept, the median error and the share off by more
-than 10%, with and without the ground truth's edge class (sfm_pseudo/outlier_causes.py:
-outliers whose depth agrees with a LiDAR return a few pixels away, at an occluding edge).
+share of the points by it (and, apart, the points of fewer than three views); report what is
+kept, the median error and the share off by more than 10%, with and without the ground
+truth's edge class (sfm_pseudo/outlier_causes.py: outliers whose depth agrees with a LiDAR
+return a few pixels away, at an occluding edge).
 
     .venv/bin/python benchmarks/bench_outlier_checks.py [--realdata ../shared/realdata]
                      [--scenes ddad pandaset] [--drop 0.1 0.25]
@@ -46,9 +47,10 @@ def neighbour_disagreement(obs: dict) -> np.ndarray:
     return out
 
 
+# 1 / views is integer and mostly tied: its check is the explicit one below
 CHECKS = {
-    **PREDICTORS,
-    "neighbour |log depth - median|": neighbour_disagreement,
+    **{k: v for k, v in PREDICTORS.items() if k != "1 / views"},
+    "log-depth gap to the image neighbours' median": neighbour_disagreement,
 }
 
 
@@ -74,7 +76,10 @@ def scene_rows(manifest: Path, out: Path, drops: list[float]) -> list[dict]:
             "gross_not_edge": float(not_edge[s].mean()),
         }
 
-    rows = [row("none (the default)", np.ones(len(depth), bool))]
+    rows = [
+        row("none (the default)", np.ones(len(depth), bool)),
+        row("three views or more", obs["views"] >= 3),
+    ]
     for name, f in CHECKS.items():
         score = f(obs)
         for drop in drops:
