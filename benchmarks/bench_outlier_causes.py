@@ -132,6 +132,11 @@ def run(manifest: Path, out: Path, cfg: TriangulateConfig = TriangulateConfig())
         "ranking": {
             name: ranking(f(obs)[scored], rel[scored] > GROSS) for name, f in PREDICTORS.items()
         },
+        # the same against the outliers the edge class does not explain
+        "ranking_not_edge": {
+            name: ranking(f(obs)[scored], (rel > GROSS)[scored] & (cls[scored] != EDGE))
+            for name, f in PREDICTORS.items()
+        },
         "reprojection": reproj[scored].tolist(),
     }
 
@@ -148,16 +153,20 @@ def ranking_table(results: dict) -> list[str]:
     lines = [
         "How well what each point carries ranks the outliers: the share off by more than 10% in "
         "each quartile of the predictor (lowest to highest), and the highest over the lowest "
-        "(the issue's target for a sigma or inlier probability: 4x).",
+        "(the issue's target for a sigma or inlier probability: 4x); then the same against the "
+        "outliers that the ground truth's edge class leaves.",
         "",
-        "| scene | predictor | quartile shares | highest / lowest |",
-        "|---|---|---|---|",
+        "| scene | predictor | quartile shares | highest / lowest | quartile shares, edge class "
+        "left out | highest / lowest |",
+        "|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
         for pred, v in r["ranking"].items():
-            shares = ", ".join(f"{s:.1%}" for s in v["quartiles"])
-            ratio = "-" if v["ratio"] is None else f"{v['ratio']:.1f}x"
-            lines.append(f"| {name} | {pred} | {shares} | {ratio} |")
+            cells = []
+            for w in (v, r["ranking_not_edge"][pred]):
+                cells.append(", ".join(f"{s:.1%}" for s in w["quartiles"]))
+                cells.append("-" if w["ratio"] is None else f"{w['ratio']:.1f}x")
+            lines.append(f"| {name} | {pred} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 
