@@ -209,6 +209,7 @@ def _health(doc: dict) -> dict:
             if key != "temporal"
         },
         "held_out": doc.get("held_out"),
+        "timing_applied": (doc.get("timing") or {}).get("applied", False),
         "warnings": doc.get("warnings", []),
         "notes": doc.get("notes", []),
     }

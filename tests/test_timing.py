@@ -97,3 +97,16 @@ def test_load_timing_refuses_an_offset_beyond_half_a_frame(timed, tmp_path):
     del doc["timing"]  # a file of an earlier release applied no timing
     bad.write_text(json.dumps(doc))
     assert load_timing(bad, m) is None
+
+
+def test_evaluate_pseudo_says_the_offsets_were_applied(timed):
+    from sfm_pseudo.config import EvalConfig
+    from sfm_pseudo.evaluate_pseudo import evaluate_pseudo
+
+    manifest, ours, given = timed
+    scratch = ours.parent / "eval"  # evaluate-pseudo writes beside the caches: a copy
+    shutil.copytree(ours, scratch)
+    status, path, _ = evaluate_pseudo(manifest, scratch, EvalConfig(pictures=False))
+    report = json.loads(path.read_text())
+    assert report["calibration"]["timing_applied"] is True
+    assert not report["calibration"]["applied"]
