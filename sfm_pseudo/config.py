@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 # that a cache written by the older code is recomputed, not reused.
 EXTRACT_ALGORITHM = 1
 TRIANGULATE_ALGORITHM = 4
-CALIBRATE_ALGORITHM = 10
+CALIBRATE_ALGORITHM = 11  # 11: the time model fitted on tracks and applied, the rig/motion guard
 
 TRIANGULATION_METHODS = ("midpoint", "dlt")  # geometry.TRIANGULATORS holds their functions
 # the largest bound a fit may have (a file could hold any: load_calibration checks it)
