@@ -1,9 +1,11 @@
 """Checks against the gross errors of pseudo depth (issue 50, step 2), measured on real rigs
 against LiDAR: for each thing a point carries that could predict its failure, drop the worst
-share of the points by it (and, apart, the points of fewer than three views); report what is
-kept, the median error and the share off by more than 10%, with and without the ground
-truth's edge class (sfm_pseudo/outlier_causes.py: outliers whose depth agrees with a LiDAR
-return a few pixels away, at an occluding edge).
+share of the points by it (and, apart, the points of fewer than three views); one check looks
+at a third view, the point's SIFT descriptor against the one where its 3D point projects into
+an image that does not hold its track. Reported: what is kept, the median error and the share
+off by more than 10%, with and without the ground truth's edge class
+(sfm_pseudo/outlier_causes.py: outliers whose depth agrees with a LiDAR return a few pixels
+away, at an occluding edge).
 
     .venv/bin/python benchmarks/bench_outlier_checks.py [--realdata ../shared/realdata]
                      [--scenes ddad pandaset] [--drop 0.1 0.25]
@@ -47,6 +49,76 @@ def neighbour_disagreement(obs: dict) -> np.ndarray:
     return out
 
 
+PATCH = 16.0  # px, the SIFT support a third view's descriptor is computed over (at the source)
+MARGIN = 20  # px from the border, where a projection is looked at
+
+
+def _descriptors(sift, image, uv: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """(K, 128) unit SIFT descriptors at uv (K, 2) (upright, of diameter size (K,)); NaN rows
+    where OpenCV drops a keypoint."""
+    import cv2
+
+    kps = [cv2.KeyPoint(float(u), float(v), float(d), 0) for (u, v), d in zip(uv, size)]
+    got, desc = sift.compute(image, kps)
+    out = np.full((len(uv), 128), np.nan, np.float32)
+    where = {(round(k.pt[0], 2), round(k.pt[1], 2)): i for i, k in enumerate(got)}
+    for a, (u, v) in enumerate(uv):
+        i = where.get((round(float(u), 2), round(float(v), 2)))
+        if i is not None:
+            out[a] = desc[i] / max(float(np.linalg.norm(desc[i])), 1e-6)
+    return out
+
+
+def third_view_distance(manifest: Path, out: Path, obs: dict) -> np.ndarray:
+    """(N,) a third view for each point: its 3D point projected into every image that does not
+    hold its track (in front, inside), the SIFT descriptor there (scaled by the depth ratio)
+    against the one at the point's own keypoint; the smallest distance over those images, NaN
+    where there is none. A right depth lands on the same surface in some other view."""
+    import cv2
+
+    from sfm_pseudo.calibration.file import used_rotations
+    from sfm_pseudo.manifest import load_manifest
+    from sfm_pseudo.outlier_causes import lift
+
+    m = load_manifest(manifest, check_images=False)
+    R = used_rotations(out, m)
+    K, poses, images = [], [], []
+    for frame in m.frames:  # the order of observations' image index
+        for c, name in enumerate(m.ring):
+            cam = m.cameras[name]
+            W = frame.world_from_camera(cam)
+            W = (cam.rig_from_cam if W is None else W).copy()
+            W[:3, :3] = W[:3, :3] @ R[c]
+            K.append(cam.K)
+            poses.append(W)
+            images.append(cv2.imread(str(m.image_root / frame.images[name]), cv2.IMREAD_GRAYSCALE))
+    sift, n = cv2.SIFT_create(), len(obs["depth"])
+    X, source = np.zeros((n, 3)), np.full((n, 128), np.nan, np.float32)
+    for i in range(len(images)):
+        sel = np.flatnonzero(obs["image"] == i)
+        X[sel] = lift(obs["uv"][sel], obs["depth"][sel], K[i], poses[i])
+        source[sel] = _descriptors(sift, images[i], obs["uv"][sel], np.full(len(sel), PATCH))
+    holds = set(zip(obs["track"].tolist(), obs["image"].tolist()))
+    best = np.full(n, np.inf)
+    for j, image in enumerate(images):
+        H, W = image.shape
+        cam_from_world = np.linalg.inv(poses[j])
+        Xc = X @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+        z = Xc[:, 2]
+        uv = (Xc[:, :2] / np.maximum(z, 1e-6)[:, None]) @ K[j][:2, :2].T + K[j][:2, 2]
+        inside = (uv[:, 0] > MARGIN) & (uv[:, 0] < W - MARGIN)
+        inside &= (uv[:, 1] > MARGIN) & (uv[:, 1] < H - MARGIN)
+        ok = (z > 0.5) & inside & (obs["image"] != j) & np.isfinite(source[:, 0])
+        sel = np.array([p for p in np.flatnonzero(ok) if (obs["track"][p], j) not in holds], int)
+        if not len(sel):
+            continue
+        size = np.clip(PATCH * obs["depth"][sel] / z[sel], 4.0, 64.0)
+        there = _descriptors(sift, image, uv[sel], size)
+        dist = np.linalg.norm(there - source[sel], axis=1)
+        best[sel] = np.fmin(best[sel], np.where(np.isfinite(dist), dist, np.inf))
+    return np.where(np.isfinite(best), best, np.nan)
+
+
 # 1 / views is integer and mostly tied: its check is the explicit one below
 CHECKS = {
     **{k: v for k, v in PREDICTORS.items() if k != "1 / views"},
@@ -80,10 +152,14 @@ def scene_rows(manifest: Path, out: Path, drops: list[float]) -> list[dict]:
         row("none (the default)", np.ones(len(depth), bool)),
         row("three views or more", obs["views"] >= 3),
     ]
-    for name, f in CHECKS.items():
-        score = f(obs)
+    scores = {name: f(obs) for name, f in CHECKS.items()}
+    # a point without a third view is never dropped by that check (NaN: kept)
+    scores["third-view descriptor distance"] = third_view_distance(manifest, out, obs)
+    for name, score in scores.items():
+        tested = np.isfinite(score)
         for drop in drops:
-            keep = score <= np.quantile(score, 1 - drop)
+            cut = np.quantile(score[tested], max(0.0, 1 - drop / tested.mean()))
+            keep = ~tested | (score <= cut)
             rows.append(row(f"{name}: worst {drop:.0%} dropped", keep))
     return rows
 
