@@ -89,8 +89,17 @@ def calibrate(
     return "done", path, doc["summary"]
 
 
-def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | None = None) -> dict:
+def solve(
+    g: SceneGraph,
+    m: Manifest,
+    cfg: CalibrateConfig,
+    *,
+    band: float | None = None,
+    timing: bool = True,
+) -> dict:
     """Fit, verify on held-out tracks, and describe the correction (the calibration.json body).
+    `timing` False: the time model is judged but its offsets are never applied (a rig's pooled
+    file carries rotations only).
 
     The no-harm rule: a correction is applied only when a check that sees depth confirms it.
     With held-out tracks seen from three positions or more (a moving rig over several frames),
@@ -136,9 +145,9 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         g, m, cfg, band, split, check, fitted, directions, warnings, notes,
         verdict=explained.get("verdict"),
     )  # fmt: skip
-    timing = None
-    if explained.get("verdict") == TIMING:
-        timing = decide_timing(g, check, explained["models"][TIMING], cfg, notes)
+    applied_timing = None
+    if timing and explained.get("verdict") == TIMING:
+        applied_timing = decide_timing(g, check, explained["models"][TIMING], cfg, notes)
     warnings += fit_warnings(m, cfg, fit_info, check)
     pairs = pair_health(g, m, rotvec if applied else 0 * rotvec, band, cfg, warnings)
     doc = document(
@@ -155,6 +164,6 @@ def solve(g: SceneGraph, m: Manifest, cfg: CalibrateConfig, *, band: float | Non
         warnings=warnings,
         notes=notes,
     )
-    doc["timing"] = timing or {"applied": False}
+    doc["timing"] = applied_timing or {"applied": False}
     doc["summary"]["timing_applied"] = doc["timing"]["applied"]
     return doc

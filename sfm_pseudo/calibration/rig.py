@@ -136,7 +136,8 @@ def calibrate_rig(
         return "skipped", path, json.loads(path.read_text())["summary"]
     t0 = time.perf_counter()
     # the widest band of the scenes: a match outside it is not in any cache
-    doc = solve(merge_graphs(graphs), ms[0], cfg, band=max(bands) or None)
+    # a rig's file carries rotations: each scene's trigger offsets act on its own motion
+    doc = solve(merge_graphs(graphs), ms[0], cfg, band=max(bands) or None, timing=False)
     doc["seconds"] = time.perf_counter() - t0
     doc["rig"] = {
         "name": name,
