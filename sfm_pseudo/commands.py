@@ -130,6 +130,15 @@ def _check_synthetic_lens(distortion, rig, size) -> None:
     help="Every camera's horizontal field of view (default: the rig's own).",
 )
 @click.option(
+    "--passing-speed",
+    type=FiniteRange(-10, 10),
+    default=0.0,
+    show_default=True,
+    metavar="M",
+    help="A car in the next lane, beside the rig at the first frame, drives M m a frame (the "
+    "rig drives 1): an object that moves.",
+)
+@click.option(
     "--overwrite",
     is_flag=True,
     help="Replace files in OUT that an earlier make-synthetic did not write, or that were edited "
@@ -151,6 +160,7 @@ def make_synthetic_cmd(
     miscalib_seed,
     distortion,
     hfov,
+    passing_speed,
     overwrite,
 ):
     """Render a synthetic street scene with exact GT depth into OUT (writes OUT/manifest.json)."""
@@ -189,6 +199,7 @@ def make_synthetic_cmd(
         overwrite=overwrite,
         rig=rig,
         distortion=distortion,
+        passing_speed=passing_speed,
     )
     click.echo(
         f"wrote {path} ({cameras} cameras x {frames} frames at {size[0]}x{size[1]})"

@@ -23,6 +23,7 @@ class World:
     color: np.ndarray  # (B, 3) RGB in [0, 1]
     tex_offset: np.ndarray  # (B, 2) metres, decorrelates the texture of different boxes
     tile: np.ndarray  # (T + 4, T + 4) float32 noise tile, wrap-padded by 2
+    lane: np.ndarray | None = None  # (B,) bool: the boxes that drive (world_at moves them)
 
 
 # texel size of each texture octave, metres
@@ -68,6 +69,36 @@ def make_world(seed: int) -> World:
     return World(
         lo, hi, color, rng.uniform(0, 1000, (len(boxes), 2)), np.pad(noise, 2, mode="wrap")
     )
+
+
+PASSING_CAR = ((-2.3, -4.9, 0.25), (2.3, -3.1, 1.6))  # beside the rig at t = 0, the next lane
+
+
+def with_passing_car(world: World) -> World:
+    """The world and one more car, in the lane beside the rig's where the rig is at t = 0, the
+    only box that `world_at` moves (its colour and texture fixed: no draw of make_world's
+    changes, so the rest of the street is the same)."""
+    lane = np.append(np.zeros(len(world.lo), bool) if world.lane is None else world.lane, True)
+    return World(
+        np.vstack([world.lo, PASSING_CAR[0]]),
+        np.vstack([world.hi, PASSING_CAR[1]]),
+        np.vstack([world.color, (0.85, 0.35, 0.25)]),
+        np.vstack([world.tex_offset, (517.0, 233.0)]),
+        world.tile,
+        lane,
+    )
+
+
+def world_at(world: World, t: float, speed: float) -> World:
+    """The world at time t (frame periods) with its `lane` boxes driving `speed` m a frame
+    period along +x (the street) from where they are at t = 0; their texture moves with them
+    (its coordinates on the faces that run along x shift back by the same distance)."""
+    if not speed or world.lane is None or not world.lane.any():
+        return world
+    d = np.where(world.lane, speed * t, 0.0)
+    shift = np.stack([d, np.zeros_like(d), np.zeros_like(d)], 1)
+    offset = world.tex_offset - np.stack([d, np.zeros_like(d)], 1)
+    return World(world.lo + shift, world.hi + shift, world.color, offset, world.tile, world.lane)
 
 
 def _side_box(x0, x1, y0, y1, h, side, color, z0=0.0):

@@ -38,7 +38,7 @@ from .lock import output_lock
 from .manifest import check_camera
 from .manifest_doc import manifest_dict
 from .owned import check_replaceable, record
-from .street import make_world, render
+from .street import make_world, render, with_passing_car, world_at
 
 # ---------------------------------------------------------------------------------------
 # Rigs
@@ -233,8 +233,13 @@ def make_synthetic(
     rig: tuple[CameraSpec, ...] | None = None,
     ring_closed: bool | None = None,
     distortion: tuple[str, tuple[float, ...]] | None = None,
+    passing_speed: float = 0.0,
 ) -> Path:
     """Render a scene into `out` and return the path of its manifest (and OUT/truth.json).
+
+    passing_speed: a car in the next lane, beside the rig at the first frame, drives this many m
+    a frame period along the street (the rig drives 1; 0: no such car): an object that moves,
+    which no static-world geometry explains.
 
     rig: the cameras (default ring_rig(cameras)); ring_closed: whether the last camera's pair
     with the first is a ring pair (default: with more than two cameras). distortion: (model,
@@ -275,6 +280,7 @@ def make_synthetic(
             ring_closed=ring_closed,
             model=model,
             coeffs=coeffs,
+            passing_speed=passing_speed,
         )
 
 
@@ -310,6 +316,7 @@ def _render_scene(
     ring_closed,
     model,
     coeffs,
+    passing_speed=0.0,
 ) -> Path:
     """make_synthetic's render and writes, under its lock; the manifest's path."""
     width, height = next(iter(lenses.values())).width, next(iter(lenses.values())).height
@@ -317,8 +324,9 @@ def _render_scene(
     rigs = {s.name: rig_from_cam(s) for s in specs}
     errors = (miscalib or Miscalibration()).draw([s.name for s in specs])
     frames_doc, ego_masks = _render_frames(
-        out, specs, Ks, lenses, rigs, errors, frames=frames, seed=seed, miscalib=miscalib
-    )
+        out, specs, Ks, lenses, rigs, errors, frames=frames, seed=seed, miscalib=miscalib,
+        passing_speed=passing_speed,
+    )  # fmt: skip
     cams_doc = {}
     for s in specs:
         stated = rigs[s.name].copy()  # what the manifest claims: rotated about the camera centre
@@ -342,6 +350,8 @@ def _render_scene(
         ring_closed=cameras > 2 if ring_closed is None else ring_closed and cameras > 2,
     )
     doc["synthetic"] = {"seed": seed, "cameras": cameras, "frames": frames, "size": [width, height]}
+    if passing_speed:
+        doc["synthetic"]["passing_speed"] = passing_speed
     truth = {
         "T_rig_from_cam": {s.name: rigs[s.name].tolist() for s in specs},
         "miscalibration": None
@@ -359,10 +369,11 @@ def _render_scene(
     return path
 
 
-def _render_frames(out, specs, Ks, lenses, rigs, errors, *, frames, seed, miscalib):
+def _render_frames(out, specs, Ks, lenses, rigs, errors, *, frames, seed, miscalib, passing_speed):
     """Each frame's images and depths (written, and entered in the ledger one by one): the
-    manifest's frames and each camera's ego mask."""
-    world = make_world(seed)
+    manifest's frames and each camera's ego mask. The passing car is where it is when each
+    camera fires (at its trigger time; a rolling shutter's rows see it there too)."""
+    street = make_world(seed) if not passing_speed else with_passing_car(make_world(seed))
     rng = np.random.default_rng(20_000 + (miscalib.seed if miscalib else 0))
     frames_doc, ego_masks = [], {}
     for t in range(frames):
@@ -372,6 +383,7 @@ def _render_frames(out, specs, Ks, lenses, rigs, errors, *, frames, seed, miscal
             # the rig when this camera fired (row by row with a rolling shutter)
             fired = t + errors[s.name]["trigger_s"] / FRAME_DT
             readout = (miscalib.readout_ms if miscalib else 0.0) / 1000.0 / FRAME_DT
+            world = world_at(street, fired, passing_speed)
             img, depth, ego = _render_camera(
                 world, Ks[s.name], rigs[s.name], lenses[s.name], fired, readout
             )
