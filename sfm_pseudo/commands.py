@@ -139,6 +139,14 @@ def _check_synthetic_lens(distortion, rig, size) -> None:
     "rig drives 1): an object that moves.",
 )
 @click.option(
+    "--repeated-m",
+    type=FiniteRange(0, 100),
+    default=0.0,
+    show_default=True,
+    metavar="M",
+    help="The left facades wear one pattern repeating every M m along the street (look-alikes).",
+)
+@click.option(
     "--overwrite",
     is_flag=True,
     help="Replace files in OUT that an earlier make-synthetic did not write, or that were edited "
@@ -161,6 +169,7 @@ def make_synthetic_cmd(
     distortion,
     hfov,
     passing_speed,
+    repeated_m,
     overwrite,
 ):
     """Render a synthetic street scene with exact GT depth into OUT (writes OUT/manifest.json)."""
@@ -200,6 +209,7 @@ def make_synthetic_cmd(
         rig=rig,
         distortion=distortion,
         passing_speed=passing_speed,
+        repeated_m=repeated_m,
     )
     click.echo(
         f"wrote {path} ({cameras} cameras x {frames} frames at {size[0]}x{size[1]})"

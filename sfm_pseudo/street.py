@@ -6,6 +6,7 @@ footprint fade out (a cheap mip-map). make_synthetic (synthetic.py) renders scen
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -24,6 +25,7 @@ class World:
     tex_offset: np.ndarray  # (B, 2) metres, decorrelates the texture of different boxes
     tile: np.ndarray  # (T + 4, T + 4) float32 noise tile, wrap-padded by 2
     lane: np.ndarray | None = None  # (B,) bool: the boxes that drive (world_at moves them)
+    period: np.ndarray | None = None  # (B,) m: a texture that repeats along its first axis; 0 none
 
 
 # texel size of each texture octave, metres
@@ -79,6 +81,7 @@ def with_passing_car(world: World) -> World:
     only box that `world_at` moves (its colour and texture fixed: no draw of make_world's
     changes, so the rest of the street is the same)."""
     lane = np.append(np.zeros(len(world.lo), bool) if world.lane is None else world.lane, True)
+    period = None if world.period is None else np.append(world.period, 0.0)
     return World(
         np.vstack([world.lo, PASSING_CAR[0]]),
         np.vstack([world.hi, PASSING_CAR[1]]),
@@ -86,7 +89,16 @@ def with_passing_car(world: World) -> World:
         np.vstack([world.tex_offset, (517.0, 233.0)]),
         world.tile,
         lane,
+        period,
     )
+
+
+def with_repeated_facades(world: World, period: float) -> World:
+    """The world with the facades on the left of the street (y > 0) textured by one pattern
+    that repeats every `period` m along the street: look-alikes along the epipolar lines of
+    the side cameras and of the car's motion."""
+    facade = (world.lo[:, 1] >= 6.5) & (world.hi[:, 2] >= 5.0) & (world.hi[:, 1] < 40.0)
+    return dataclasses.replace(world, period=np.where(facade, period, 0.0))
 
 
 def world_at(world: World, t: float, speed: float) -> World:
@@ -98,7 +110,7 @@ def world_at(world: World, t: float, speed: float) -> World:
     d = np.where(world.lane, speed * t, 0.0)
     shift = np.stack([d, np.zeros_like(d), np.zeros_like(d)], 1)
     offset = world.tex_offset - np.stack([d, np.zeros_like(d)], 1)
-    return World(world.lo + shift, world.hi + shift, world.color, offset, world.tile, world.lane)
+    return dataclasses.replace(world, lo=world.lo + shift, hi=world.hi + shift, tex_offset=offset)
 
 
 def _side_box(x0, x1, y0, y1, h, side, color, z0=0.0):
@@ -215,6 +227,9 @@ def _texture(
     """Procedural intensity (P,) of surface points: octaves sampled from the noise tile."""
     other = _OTHER_AXES[axis]
     st = np.take_along_axis(points, other, axis=1) + world.tex_offset[box]
+    if world.period is not None:  # a planted repeated texture: the same pattern every period
+        p = world.period[box]
+        st[:, 0] = np.where(p > 0, np.mod(st[:, 0], np.where(p > 0, p, 1.0)), st[:, 0])
     value = np.zeros(len(points), dtype=np.float32)
     for k, (texel, gain) in enumerate(zip(TEXEL_M, OCTAVE_GAIN)):
         c, s = np.cos(0.7 * k), np.sin(0.7 * k)

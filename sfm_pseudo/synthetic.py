@@ -38,7 +38,7 @@ from .lock import output_lock
 from .manifest import check_camera
 from .manifest_doc import manifest_dict
 from .owned import check_replaceable, record
-from .street import make_world, render, with_passing_car, world_at
+from .street import make_world, render, with_passing_car, with_repeated_facades, world_at
 
 # ---------------------------------------------------------------------------------------
 # Rigs
@@ -234,12 +234,15 @@ def make_synthetic(
     ring_closed: bool | None = None,
     distortion: tuple[str, tuple[float, ...]] | None = None,
     passing_speed: float = 0.0,
+    repeated_m: float = 0.0,
 ) -> Path:
     """Render a scene into `out` and return the path of its manifest (and OUT/truth.json).
 
     passing_speed: a car in the next lane, beside the rig at the first frame, drives this many m
     a frame period along the street (the rig drives 1; 0: no such car): an object that moves,
-    which no static-world geometry explains.
+    which no static-world geometry explains. repeated_m: the facades on the left of the street
+    wear one pattern that repeats every this many m along it (0: none), look-alikes along the
+    epipolar lines.
 
     rig: the cameras (default ring_rig(cameras)); ring_closed: whether the last camera's pair
     with the first is a ring pair (default: with more than two cameras). distortion: (model,
@@ -281,6 +284,7 @@ def make_synthetic(
             model=model,
             coeffs=coeffs,
             passing_speed=passing_speed,
+            repeated_m=repeated_m,
         )
 
 
@@ -317,6 +321,7 @@ def _render_scene(
     model,
     coeffs,
     passing_speed=0.0,
+    repeated_m=0.0,
 ) -> Path:
     """make_synthetic's render and writes, under its lock; the manifest's path."""
     width, height = next(iter(lenses.values())).width, next(iter(lenses.values())).height
@@ -325,7 +330,7 @@ def _render_scene(
     errors = (miscalib or Miscalibration()).draw([s.name for s in specs])
     frames_doc, ego_masks = _render_frames(
         out, specs, Ks, lenses, rigs, errors, frames=frames, seed=seed, miscalib=miscalib,
-        passing_speed=passing_speed,
+        passing_speed=passing_speed, repeated_m=repeated_m,
     )  # fmt: skip
     cams_doc = {}
     for s in specs:
@@ -350,8 +355,9 @@ def _render_scene(
         ring_closed=cameras > 2 if ring_closed is None else ring_closed and cameras > 2,
     )
     doc["synthetic"] = {"seed": seed, "cameras": cameras, "frames": frames, "size": [width, height]}
-    if passing_speed:
-        doc["synthetic"]["passing_speed"] = passing_speed
+    for key, value in (("passing_speed", passing_speed), ("repeated_m", repeated_m)):
+        if value:
+            doc["synthetic"][key] = value
     truth = {
         "T_rig_from_cam": {s.name: rigs[s.name].tolist() for s in specs},
         "miscalibration": None
@@ -369,11 +375,15 @@ def _render_scene(
     return path
 
 
-def _render_frames(out, specs, Ks, lenses, rigs, errors, *, frames, seed, miscalib, passing_speed):
+def _render_frames(
+    out, specs, Ks, lenses, rigs, errors, *, frames, seed, miscalib, passing_speed, repeated_m
+):
     """Each frame's images and depths (written, and entered in the ledger one by one): the
     manifest's frames and each camera's ego mask. The passing car is where it is when each
     camera fires (at its trigger time; a rolling shutter's rows see it there too)."""
-    street = make_world(seed) if not passing_speed else with_passing_car(make_world(seed))
+    street = make_world(seed)
+    street = with_repeated_facades(street, repeated_m) if repeated_m else street
+    street = with_passing_car(street) if passing_speed else street
     rng = np.random.default_rng(20_000 + (miscalib.seed if miscalib else 0))
     frames_doc, ego_masks = [], {}
     for t in range(frames):
