@@ -56,7 +56,8 @@ PREDICTORS = {
 def observations(manifest: Path, out: Path) -> dict:
     """Every written point of the scene: image index, camera, frame, uv, partner, track, depth,
     sigma, angle, reproj, views; its ground truth, whether its window holds a return at its
-    depth, and how far its ground truth's point reprojects from its track's other keypoints."""
+    depth, and how far its ground truth's point reprojects from its track's other keypoints;
+    and per image (frames x ring) its K and the pose triangulate used (image_K, image_pose)."""
     m = load_manifest(manifest, check_images=False)
     views = TrackViews(m, used_rotations(out, m))
     cols: dict[str, list] = {
@@ -96,6 +97,9 @@ def observations(manifest: Path, out: Path) -> dict:
         in_window=np.concatenate(windows),
         chance=np.concatenate(chances),
         gt_reproj=np.concatenate(reprojs),
+        # per image (frames x ring), the camera triangulate used
+        image_K=np.array(views.K),
+        image_pose=np.array(views.pose),
     )
     return obs
 
@@ -229,23 +233,36 @@ def table(name: str, r: dict) -> list[str]:
     return lines + [""]
 
 
+DDAD = "DDAD scene_02 (3 frames, moving), default"
+PANDASET = "PandaSet 002 frames 30-38 (moving), default"
+
+
+def moving_scenes(args, tmp: Path) -> dict[str, tuple[Path, Path]]:
+    """name -> (manifest, output folder) of the moving real scenes that --scenes names."""
+    found = {}
+    if "ddad" in args.scenes:
+        found[DDAD] = (REPO / "data_manifests" / "ddad_sample" / "scene_02.json", tmp / "ddad")
+    if "pandaset" in args.scenes:
+        from sfm_pseudo.adapters.pandaset import convert_pandaset
+
+        (moving,) = convert_pandaset(args.realdata / "pandaset_002_moving", tmp / "manifests")
+        found[PANDASET] = (moving, tmp / "pandaset")
+    return found
+
+
 def main() -> None:
     ap = real_rig_parser(__doc__)
     args = ap.parse_args()
     use_realdata(args)
-    results = {}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        if "ddad" in args.scenes:
-            scene = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
-            results["DDAD scene_02 (3 frames, moving), default"] = run(scene, tmp / "ddad")
-        if "pandaset" in args.scenes:
+        scenes = moving_scenes(args, tmp)
+        results = {name: run(manifest, out) for name, (manifest, out) in scenes.items()}
+        if PANDASET in scenes:  # the standing frames, with the moving frames' rig calibration
             from sfm_pseudo.adapters.pandaset import convert_pandaset
 
+            moving, out = scenes[PANDASET]
             (head,) = convert_pandaset(args.realdata / "pandaset_002_head", tmp / "manifests")
-            (moving,) = convert_pandaset(args.realdata / "pandaset_002_moving", tmp / "manifests")
-            out = tmp / "pandaset"
-            results["PandaSet 002 frames 30-38 (moving), default"] = run(moving, out)
             _, rig, _ = calibrate_rig([moving], out, name="pandaset_002")
             with_rig = TriangulateConfig(rig_calibration=str(rig))
             results["PandaSet 002 frames 00-09 (standing), the moving frames' rig calibration"] = (

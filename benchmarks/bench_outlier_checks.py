@@ -22,9 +22,9 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from bench_outlier_causes import PREDICTORS, observations
+from bench_outlier_causes import PREDICTORS, moving_scenes, observations
 
-from common import REPO, real_rig_parser, use_realdata, write_markdown
+from common import real_rig_parser, use_realdata, write_markdown
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.outlier_causes import EDGE, classify, measured_tolerance
 from sfm_pseudo.outliers import GROSS
@@ -69,29 +69,23 @@ def _descriptors(sift, image, uv: np.ndarray, size: np.ndarray) -> np.ndarray:
     return out
 
 
-def third_view_distance(manifest: Path, out: Path, obs: dict) -> np.ndarray:
+def third_view_distance(manifest: Path, obs: dict) -> np.ndarray:
     """(N,) a third view for each point: its 3D point projected into every image that does not
     hold its track (in front, inside), the SIFT descriptor there (scaled by the depth ratio)
     against the one at the point's own keypoint; the smallest distance over those images, NaN
     where there is none. A right depth lands on the same surface in some other view."""
     import cv2
 
-    from sfm_pseudo.calibration.file import used_rotations
     from sfm_pseudo.manifest import load_manifest
     from sfm_pseudo.outlier_causes import lift
 
     m = load_manifest(manifest, check_images=False)
-    R = used_rotations(out, m)
-    K, poses, images = [], [], []
-    for frame in m.frames:  # the order of observations' image index
-        for c, name in enumerate(m.ring):
-            cam = m.cameras[name]
-            W = frame.world_from_camera(cam)
-            W = (cam.rig_from_cam if W is None else W).copy()
-            W[:3, :3] = W[:3, :3] @ R[c]
-            K.append(cam.K)
-            poses.append(W)
-            images.append(cv2.imread(str(m.image_root / frame.images[name]), cv2.IMREAD_GRAYSCALE))
+    K, poses = obs["image_K"], obs["image_pose"]  # the order of observations' image index
+    images = [
+        cv2.imread(str(m.image_root / frame.images[name]), cv2.IMREAD_GRAYSCALE)
+        for frame in m.frames
+        for name in m.ring
+    ]
     sift, n = cv2.SIFT_create(), len(obs["depth"])
     X, source = np.zeros((n, 3)), np.full((n, 128), np.nan, np.float32)
     for i in range(len(images)):
@@ -154,7 +148,7 @@ def scene_rows(manifest: Path, out: Path, drops: list[float]) -> list[dict]:
     ]
     scores = {name: f(obs) for name, f in CHECKS.items()}
     # a point without a third view is never dropped by that check (NaN: kept)
-    scores["third-view descriptor distance"] = third_view_distance(manifest, out, obs)
+    scores["third-view descriptor distance"] = third_view_distance(manifest, obs)
     for name, score in scores.items():
         tested = np.isfinite(score)
         for drop in drops:
@@ -186,21 +180,11 @@ def main() -> None:
     ap.add_argument("--drop", type=float, nargs="+", default=[0.1, 0.25])
     args = ap.parse_args()
     use_realdata(args)
-    results = {}
     with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
-        if "ddad" in args.scenes:
-            scene = REPO / "data_manifests" / "ddad_sample" / "scene_02.json"
-            results["DDAD scene_02 (3 frames, moving), default"] = scene_rows(
-                scene, tmp / "ddad", args.drop
-            )
-        if "pandaset" in args.scenes:
-            from sfm_pseudo.adapters.pandaset import convert_pandaset
-
-            (moving,) = convert_pandaset(args.realdata / "pandaset_002_moving", tmp / "manifests")
-            results["PandaSet 002 frames 30-38 (moving), default"] = scene_rows(
-                moving, tmp / "pandaset", args.drop
-            )
+        results = {
+            name: scene_rows(manifest, out, args.drop)
+            for name, (manifest, out) in moving_scenes(args, Path(d)).items()
+        }
     lines = []
     for name, rows in results.items():
         lines += table(name, rows)

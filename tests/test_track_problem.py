@@ -3,6 +3,8 @@ observations, and properties."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -57,20 +59,22 @@ def test_no_time_offset_is_the_given_poses(exact):
     np.testing.assert_allclose(Rw, W[:, :3, :3], atol=1e-9)
 
 
-def test_information_is_symmetric_and_positive(exact):
+def test_information_scales_with_the_noise_it_measures(exact):
+    """The information is J^T W J over the residuals' measured spread squared: twice the pixel
+    noise, a quarter of the information (the Jacobian is the same), so the 1-sigma of every
+    direction doubles."""
     g, track = exact
-    p = TrackProblem(g, track)
-    p.weigh(p.R0, p.c)
     rng = np.random.default_rng(0)
-    noisy = TrackProblem(g, track)
-    noisy.uv = p.uv + rng.normal(0, 0.3, p.uv.shape)
-    noisy.weigh(p.R0, p.c)
-    info = information(
-        lambda x: noisy.residuals(*noisy.rotated(x.reshape(-1, 3))), np.zeros(18), 1.0
-    )
-    assert info.shape == (18, 18)
-    np.testing.assert_allclose(info, info.T, rtol=1e-9, atol=1e-9 * np.abs(info).max())
-    assert np.linalg.eigvalsh(info).min() > -1e-9 * np.abs(info).max()
+    noise = rng.normal(0, 1.0, g.uv.shape)
+    infos = []
+    for sigma in (0.3, 0.6):
+        p = TrackProblem(dataclasses.replace(g, uv=g.uv + sigma * noise), track)
+        p.weigh(p.R0, p.c)
+        fun = lambda x, p=p: p.residuals(*p.rotated(x.reshape(-1, 3)))  # noqa: E731
+        infos.append(information(fun, np.zeros(3 * len(g.ring)), 3.0))
+    assert infos[0].shape == (18, 18)
+    ratio = np.trace(infos[0]) / np.trace(infos[1])
+    assert ratio == pytest.approx(4.0, rel=0.1)
 
 
 def test_renumber_keeps_the_chosen_tracks_in_order():

@@ -19,7 +19,7 @@ from ..robust import robust_spread
 from ..tracks import SampsonResiduals, SceneGraph
 from .evidence import corrected_poses, num
 from .held_out import HeldOut
-from .track_problem import TrackProblem, information, multi_view, renumber
+from .track_problem import TrackProblem, fit_problem, information
 
 
 def _objective(
@@ -187,16 +187,18 @@ def refine_tracks(
     from scipy.special import ndtri  # the normal quantile, without scipy.stats' 0.5 s import
 
     C = rotvec.shape[0]
-    pts, good, misfit = multi_view(
-        g, track, corrected_poses(g, rotvec), pos, 4 * cfg.loss_scales[-1]
+    problem, (pts, good, misfit) = fit_problem(
+        g,
+        track,
+        corrected_poses(g, rotvec),
+        pos,
+        max_error=4 * cfg.loss_scales[-1],
+        max_tracks=cfg.max_tracks,
+        min_tracks=cfg.min_edges // 2,
+        rng=rng,
     )
-    ids = np.flatnonzero(good & ~misfit)
-    if len(ids) < cfg.min_edges // 2:
-        return rotvec, {"tracks": int(len(ids))}
-    if len(ids) > cfg.max_tracks:
-        ids = np.sort(rng.choice(ids, cfg.max_tracks, replace=False))
-    problem = TrackProblem(g, renumber(track, ids, len(pts.X)))
-    problem.weigh(*problem.rotated(rotvec))
+    if problem is None:
+        return rotvec, {"tracks": int((good & ~misfit).sum())}
     # The adjustment moves the cameras its tracks see. One they do not see is seen by no
     # held-out track either: no check sees its depth, so it keeps the given calibration.
     seen = np.bincount(problem.cam, minlength=C) > 0
@@ -209,7 +211,7 @@ def refine_tracks(
     misfits = np.bincount(reach[:, 1], minlength=C)  # (C,) rejected tracks that reach each
     unseen = np.flatnonzero(~seen)
     info = {
-        "tracks": int(len(ids)),
+        "tracks": int(problem.track.max()) + 1,
         "unseen_cameras": unseen.tolist(),
         "unseen_fit_deg": np.degrees(np.linalg.norm(rotvec[unseen], axis=1)).tolist(),
         "unseen_misfit_tracks": misfits[unseen].tolist(),

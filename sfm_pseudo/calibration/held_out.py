@@ -12,7 +12,7 @@ import numpy as np
 from ..robust import robust_spread
 from ..tracks import SampsonResiduals, SceneGraph, triangulate_tracks
 from .evidence import corrected_poses, distinct_positions
-from .track_problem import TrackProblem
+from .track_problem import TrackProblem, renumber
 
 
 class HeldOut:
@@ -33,9 +33,7 @@ class HeldOut:
         multi = np.flatnonzero((distinct_positions(g, track, pos) >= 3) & (pts.cameras >= 2))
         self.track = None
         if len(multi) >= min_tracks:
-            lut = np.full(len(pts.X) + 1, -1)
-            lut[multi] = np.arange(len(multi))
-            self.track = np.where(track >= 0, lut[np.where(track >= 0, track, len(pts.X))], -1)
+            self.track = renumber(track, multi, len(pts.X))
         self.sees_depth = self.track is not None
         self.kind = "multi-view tracks" if self.sees_depth else "spatial matches"
         self._problem = None

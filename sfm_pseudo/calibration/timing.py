@@ -15,7 +15,7 @@ import numpy as np
 from ..geometry import rotation_matrices
 from ..tracks import SceneGraph
 from .evidence import num
-from .track_problem import TrackProblem, multi_view, renumber, robust_fit
+from .track_problem import TrackProblem, fit_problem, robust_fit
 
 TIMING = "trigger offsets"  # the model of a timing error
 MAX_TRACKS = 5000  # multi-view tracks the time model's adjustment is fitted to
@@ -89,7 +89,12 @@ def fit_time_model(g, motion, dt, tracks, heights, *, loss_scale, frame_period_s
     C = len(dt)
     readout, n_tracks = 0.0, 0
     start = trigger_poses(g, motion, dt)
-    problem = None if tracks is None else _fit_problem(g, tracks, start, 4 * loss_scale)
+    problem = None
+    if tracks is not None:  # a handful of tracks would let the readout follow their noise
+        problem, _ = fit_problem(
+            g, tracks[0], start, tracks[1], max_error=4 * loss_scale, max_tracks=MAX_TRACKS,
+            min_tracks=MIN_TRACKS, rng=np.random.default_rng(0),
+        )  # fmt: skip
     if problem is not None:
         n_tracks = int(problem.track.max()) + 1
         lim = np.append(np.full(C, 0.5), 1.0)  # trigger offsets +-half a period, a readout of 1
@@ -106,20 +111,6 @@ def fit_time_model(g, motion, dt, tracks, heights, *, loss_scale, frame_period_s
         extra["readout_ms"] = 1000.0 * frame_period_s * readout
     k = C + (problem is not None)
     return k, TimedPoses(g, motion, dt, readout, heights), extra
-
-
-def _fit_problem(g, tracks, poses, max_error: float) -> TrackProblem | None:
-    """The fit tracks that see depth and fit `poses` within max_error px, as a TrackProblem;
-    None with fewer than MIN_TRACKS (a handful would let the readout follow their noise)."""
-    track, pos = tracks
-    pts, good, misfit = multi_view(g, track, poses, pos, max_error)
-    ids = np.flatnonzero(good & ~misfit)
-    if len(ids) < MIN_TRACKS:
-        return None
-    if len(ids) > MAX_TRACKS:
-        ids = np.sort(np.random.default_rng(0).choice(ids, MAX_TRACKS, replace=False))
-    problem = TrackProblem(g, renumber(track, ids, len(pts.X)))
-    return problem.weigh(poses[problem.img, :3, :3], poses[problem.img, :3, 3])
 
 
 def decide_timing(g: SceneGraph, check, timing: dict, cfg, notes: list[str]) -> dict:

@@ -100,6 +100,30 @@ def multi_view(
     return pts, good, misfit
 
 
+def fit_problem(
+    g: SceneGraph,
+    track: np.ndarray,
+    poses: np.ndarray,
+    pos: np.ndarray,
+    *,
+    max_error: float,
+    max_tracks: int,
+    min_tracks: int,
+    rng: np.random.Generator,
+) -> tuple[TrackProblem | None, tuple[TrackPoints, np.ndarray, np.ndarray]]:
+    """The tracks of `track` that see depth and fit `poses` (I, 4, 4) within max_error px
+    (`multi_view`; max_tracks of them at most, drawn by rng) as a TrackProblem weighted at those
+    poses, None with fewer than min_tracks; and multi_view's (points, good, misfit)."""
+    pts, good, misfit = multi_view(g, track, poses, pos, max_error)
+    ids = np.flatnonzero(good & ~misfit)
+    if len(ids) < min_tracks:
+        return None, (pts, good, misfit)
+    if len(ids) > max_tracks:
+        ids = np.sort(rng.choice(ids, max_tracks, replace=False))
+    problem = TrackProblem(g, renumber(track, ids, len(pts.X)))
+    return problem.weigh(poses[problem.img, :3, :3], poses[problem.img, :3, 3]), (pts, good, misfit)
+
+
 def renumber(track: np.ndarray, ids: np.ndarray, n_tracks: int) -> np.ndarray:
     """(M,) the nodes of the tracks ids (K,) numbered 0..K-1 in that order, every other -1."""
     lut = np.full(n_tracks + 1, -1)
