@@ -26,6 +26,7 @@ from sfm_pseudo.config import EvalConfig, TriangulateConfig
 from sfm_pseudo.evaluate_pseudo import gt_at, one_camera_tracks
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.gt import gt_depth_image
+from sfm_pseudo.inlier import NEIGHBOURS, inlier_prob
 from sfm_pseudo.manifest import load_manifest
 from sfm_pseudo.outlier_causes import (
     CLASSES,
@@ -43,13 +44,14 @@ from sfm_pseudo.triangulate import triangulate
 
 RADIUS = EvalConfig().window_radius  # evaluate-pseudo's LiDAR window
 EDGE_RADIUS = EvalConfig().edge_radius  # the edge class's
-FLOATS = ("depth", "sigma", "angle", "reproj")
+FLOATS = ("depth", "sigma", "angle", "reproj", "inlier_prob")
 # what a point carries that could predict its failure, oriented so that larger is worse
 PREDICTORS = {
     "sigma / depth": lambda o: o["sigma"] / o["depth"],
     "1 / angle": lambda o: 1.0 / np.maximum(o["angle"], 1e-6),
     "reprojection px": lambda o: o["reproj"],
     "1 / views": lambda o: 1.0 / np.maximum(o["views"], 1),
+    "1 - inlier_prob": lambda o: 1.0 - o["inlier_prob"],
 }
 
 
@@ -142,7 +144,39 @@ def run(manifest: Path, out: Path, cfg: TriangulateConfig = TriangulateConfig())
             for name, f in PREDICTORS.items()
         },
         "reprojection": reproj[scored].tolist(),
+        "neighbours": neighbour_sweep(obs, rel, cls),
     }
+
+
+SWEEP = (4, 8, 16, 32)  # the image neighbours inlier_prob's gap is measured against
+
+
+def neighbour_sweep(obs: dict, rel: np.ndarray, cls: np.ndarray) -> dict:
+    """k -> (ranking of 1 - inlier_prob with a gap to k neighbours against all the outliers,
+    the same against those the edge class leaves)."""
+    scored = np.isfinite(rel)
+    bad = (rel > GROSS)[scored]
+    out = {}
+    for k in SWEEP:
+        doubt = 1.0 - inlier_prob(obs["image"], obs["uv"], obs["depth"], obs["sigma"], k=k)
+        out[k] = [ranking(doubt[scored], b) for b in (bad, bad & (cls[scored] != EDGE))]
+    return out
+
+
+def sweep_table(results: dict) -> list[str]:
+    lines = [
+        f"inlier_prob's neighbours (sfm_pseudo/inlier.py, NEIGHBOURS = {NEIGHBOURS}): the "
+        "highest quartile of 1 - inlier_prob over the lowest, against all the outliers / "
+        "against those the edge class leaves, with the gap measured to k image neighbours.",
+        "",
+        "| scene | " + " | ".join(f"k = {k}" for k in SWEEP) + " |",
+        "|---|" + "---|" * len(SWEEP),
+    ]
+    ratio = lambda w: "-" if w["ratio"] is None else f"{w['ratio']:.1f}x"  # noqa: E731
+    for name, r in results.items():
+        cells = [" / ".join(ratio(w) for w in r["neighbours"][k]) for k in SWEEP]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def ranking(score: np.ndarray, bad: np.ndarray) -> dict:
@@ -272,6 +306,7 @@ def main() -> None:
     for name, r in results.items():
         lines += table(name, r)
     lines += ranking_table(results)
+    lines += sweep_table(results)
     text = "\n".join(lines)
     print(text)
     if args.markdown:

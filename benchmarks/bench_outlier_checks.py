@@ -26,26 +26,19 @@ from bench_outlier_causes import PREDICTORS, moving_scenes, observations
 
 from common import real_rig_parser, use_realdata, write_markdown
 from sfm_pseudo.extract_matches import extract_matches
+from sfm_pseudo.inlier import neighbour_gap
 from sfm_pseudo.outlier_causes import EDGE, classify, measured_tolerance
 from sfm_pseudo.outliers import GROSS
 from sfm_pseudo.triangulate import triangulate
 
-NEIGHBOURS = 8  # the image's nearest points a point's depth is compared with
-
 
 def neighbour_disagreement(obs: dict) -> np.ndarray:
-    """(N,) |log depth - the median log depth of the NEIGHBOURS nearest points of its image|:
-    a local robust check against the neighbouring depths (0 in an image of fewer points)."""
-    from scipy.spatial import cKDTree
-
+    """(N,) |log depth - the median log depth of the image's nearest points|: a local robust
+    check against the neighbouring depths (sfm_pseudo.inlier.neighbour_gap, per image)."""
     out = np.zeros(len(obs["depth"]))
     for i in np.unique(obs["image"]):
         sel = np.flatnonzero(obs["image"] == i)
-        if len(sel) <= NEIGHBOURS:
-            continue
-        _, near = cKDTree(obs["uv"][sel]).query(obs["uv"][sel], k=NEIGHBOURS + 1)
-        log_z = np.log(obs["depth"][sel])
-        out[sel] = np.abs(log_z - np.median(log_z[near[:, 1:]], axis=1))
+        out[sel] = neighbour_gap(obs["uv"][sel], obs["depth"][sel])
     return out
 
 

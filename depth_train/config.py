@@ -187,6 +187,8 @@ class TrainConfig:
         finetune_pseudo_shape: the kept term compares only the shape (log depth up to each
             image's scale, losses.shape_depth_loss), so the photometric losses set the scale.
         sigma_weighting: weight each pseudo point by 1 / its triangulation sigma (a departure).
+        inlier_weighting: weight each pseudo point by its inlier_prob (sfm_pseudo.inlier: its
+            chance of being right, from its sigma and its neighbours' depths; a departure).
         spatial_weight: the spatial (neighbour camera) photometric loss in finetuning.
         spatial_norm: "all" (the recipe's mean over all pixels) or "valid" (over the overlap; a
             departure).
@@ -228,6 +230,7 @@ class TrainConfig:
     finetune_pseudo_weight: float = 0.0
     finetune_pseudo_shape: bool = False
     sigma_weighting: bool = False
+    inlier_weighting: bool = False
     spatial_weight: float = 0.075
     spatial_norm: str = "all"
     temporal_weight: float = 1.0

@@ -270,6 +270,7 @@ class SurroundDataset(torch.utils.data.Dataset):
         uv = np.zeros((len(cams), P, 2), np.float32)
         depth = np.zeros((len(cams), P), np.float32)
         sigma = np.ones((len(cams), P), np.float32)
+        inlier = np.ones((len(cams), P), np.float32)  # a cache without inlier_prob: no doubt
         weight = np.zeros((len(cams), P), np.float32)
         track = np.full((len(cams), P), -1, np.int64)
         for k, cam in enumerate(cams):
@@ -286,12 +287,15 @@ class SurroundDataset(torch.utils.data.Dataset):
             depth[k, : len(idx)] = g["depth"][idx]
             sigma[k, : len(idx)] = g["sigma"][idx]
             weight[k, : len(idx)] = 1.0
+            if "inlier_prob" in g:
+                inlier[k, : len(idx)] = g["inlier_prob"][idx]
             if "track" in g:
                 track[k, : len(idx)] = g["track"][idx]
         return {
             "pseudo_uv": torch.from_numpy(uv),
             "pseudo_depth": torch.from_numpy(depth),
             "pseudo_sigma": torch.from_numpy(sigma),
+            "pseudo_inlier": torch.from_numpy(inlier),
             "pseudo_weight": torch.from_numpy(weight),
             "pseudo_track": torch.from_numpy(track),
         }
@@ -330,7 +334,7 @@ def _image_points(
     f: h5py.File,
     frame_id: str,
     camera: str,
-    fields: tuple[str, ...] = ("uv", "depth", "sigma", "angle", "reproj", "track"),
+    fields: tuple[str, ...] = ("uv", "depth", "sigma", "angle", "reproj", "track", "inlier_prob"),
 ) -> dict:
     """One image's point fields, read in a training step: the whole cache was checked once when
     the dataset opened it (cache.check_pseudo_depth), so not again here."""

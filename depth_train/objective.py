@@ -61,6 +61,8 @@ class Objective:
                 weight = flat(b["pseudo_weight"])
                 if cfg.sigma_weighting:
                     weight = weight / flat(b["pseudo_sigma"]).clamp_min(1e-3)
+                if cfg.inlier_weighting:
+                    weight = weight * flat(b["pseudo_inlier"])
                 term = (
                     shape_depth_loss
                     if cfg.finetune_pseudo_shape and not pretrain

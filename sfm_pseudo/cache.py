@@ -34,6 +34,7 @@ MATCHES_FORMAT = "sfm-pseudo/matches@1"
 PSEUDO_DEPTH_FORMAT = "sfm-pseudo/pseudo-depth@1"
 PSEUDO_DEPTH_FIELDS = ("uv", "depth", "sigma", "angle", "reproj", "partner")  # required per image
 TRACK_FIELDS = ("track", "views")  # optional: points of multi-view tracks
+OPTIONAL_FIELDS = ("inlier_prob",)  # optional: written since sfm_pseudo.inlier
 
 
 def matches_path(out_dir: Path, scene: str) -> Path:
@@ -260,7 +261,8 @@ def read_pseudo_depth(
     """One image's points from an open pseudo_depth.h5: the required fields, and the track
     fields when present, each checked (CacheError naming the file and the dataset): numeric, of
     one length N, uv (N, 2) inside the image of `size` (width, height), depth finite and
-    positive, sigma, angle and reproj finite and >= 0, partner and track integers."""
+    positive, sigma, angle and reproj finite and >= 0, partner and track integers, inlier_prob
+    (where present) in [0, 1]."""
     key = image_key(frame_id, camera)
     out = _pseudo_fields(f, key)
     _check_points(f, key, out, size)
@@ -270,7 +272,7 @@ def read_pseudo_depth(
 def _pseudo_fields(f: h5py.File, key: str) -> dict[str, np.ndarray]:
     """The point fields of one image group, each a real numeric dataset of N rows."""
     grp, out = f[key], {}
-    for field in PSEUDO_DEPTH_FIELDS + TRACK_FIELDS:
+    for field in PSEUDO_DEPTH_FIELDS + TRACK_FIELDS + OPTIONAL_FIELDS:
         if field in grp:
             out[field] = _dataset(f, grp, key, field)
         elif field in PSEUDO_DEPTH_FIELDS:
@@ -314,6 +316,9 @@ def _check_points(
             np.isfinite(out[field]) & (out[field] >= 0),
             "values that are not finite and >= 0",
         )
+    if "inlier_prob" in out:
+        p = out["inlier_prob"]
+        _all(f, f"{key}/inlier_prob", (p >= 0) & (p <= 1), "values outside [0, 1]")
 
 
 def check_pseudo_depth(f: h5py.File, manifest) -> None:

@@ -93,7 +93,9 @@ def evaluate_pseudo(
     src = pseudo_depth_path(out_dir, m.scene)
     pairs = m.pairs()
     pair_of = {frozenset(p): f"{p[0]}-{p[1]}" for p in pairs}
-    rows = []  # (pair key, camera, depth, gt, sigma, track, image, near) of the images with GT
+    # (pair key, camera, depth, gt, sigma, track, image, near, inlier_prob or None) of the images
+    # with GT
+    rows = []
     seen = []  # (track, ring index) of every image
     views_of = TrackViews(m, used_rotations(out_dir, m))  # for the outliers' causes
     source = None
@@ -138,7 +140,10 @@ def evaluate_pseudo(
                     ],
                     1,
                 )
-                rows.append((keys, name, pts["depth"], gt, pts["sigma"], track, image, near))
+                rows.append(
+                    (keys, name, pts["depth"], gt, pts["sigma"], track, image, near)
+                    + (pts.get("inlier_prob"),)
+                )
                 if len(samples) < len(m.ring):
                     samples.append((frame, name, pts, gt))
     views = None
@@ -266,7 +271,7 @@ def _causes(views: TrackViews, rows, cfg: EvalConfig) -> dict | None:
         return None
     parts = [
         (d.astype(np.float64), g, near[:, 0], views.reprojection(i, g), near[:, 1])
-        for _, _, d, g, _, _, i, near in rows
+        for _, _, d, g, _, _, i, near, _ in rows
     ]
     depth, gt, near, reprojection, chance = (np.concatenate(x) for x in zip(*parts))
     return cause_table(depth, gt, near, reprojection, chance=chance, edge_radius=cfg.edge_radius)
@@ -278,6 +283,8 @@ def _outliers(rows, views) -> dict | None:
     if not rows:
         return None
     keys = np.concatenate([r[0] for r in rows])
+    # a cache written before sfm_pseudo.inlier has no inlier_prob: no doubt ranking
+    prob = None if any(r[8] is None for r in rows) else np.concatenate([r[8] for r in rows])
     family = np.where(np.isin(keys, [MULTI_VIEW, MOTION, ACROSS]), keys, "rig pair")
     return outlier_table(
         np.concatenate([r[2] for r in rows]).astype(np.float64),
@@ -285,6 +292,7 @@ def _outliers(rows, views) -> dict | None:
         np.concatenate([r[4] for r in rows]).astype(np.float64),
         family,
         None if views is None else np.concatenate(views),
+        prob,
     )
 
 

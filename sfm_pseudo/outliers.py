@@ -32,12 +32,14 @@ def outlier_table(
     sigma: np.ndarray,
     kind: np.ndarray,
     views: np.ndarray | None = None,
+    inlier_prob: np.ndarray | None = None,
 ) -> dict:
     """The share of points off by more than GROSS among the scored ones (gt finite and > 0):
     overall, by_depth (DEPTH_BINS of gt), by_kind (the labels of `kind`), by_views (VIEW_BINS;
     with `views`, each point's number of views, 0 where unknown), by_sigma_quartile (of
     sigma / depth), and ranking: the highest sigma quartile's share over the lowest's (how
-    much more often a point sigma calls uncertain is wrong; 1 = no ranking at all)."""
+    much more often a point sigma calls uncertain is wrong; 1 = no ranking at all); with
+    `inlier_prob`, the same of 1 - inlier_prob as by_doubt_quartile and doubt_ranking."""
     ok = np.isfinite(gt) & (gt > 0)
     depth, gt, sigma, kind = depth[ok], gt[ok], sigma[ok], np.asarray(kind, dtype=object)[ok]
     rel = np.abs(depth - gt) / gt
@@ -52,20 +54,30 @@ def outlier_table(
         table["by_views"] = {
             _bin_name(lo, hi): _row(rel, (views >= lo) & (views <= hi)) for lo, hi in VIEW_BINS
         }
-    table["by_sigma_quartile"], table["ranking"] = _by_sigma(rel, sigma / depth)
+    table["by_sigma_quartile"], table["ranking"] = _by_quartile(rel, sigma / depth)
+    if inlier_prob is not None:
+        doubt = 1.0 - np.asarray(inlier_prob, np.float64)[ok]
+        table["by_doubt_quartile"], table["doubt_ranking"] = _by_quartile(rel, doubt, "doubt")
     return table
 
 
-def _by_sigma(rel: np.ndarray, rel_sigma: np.ndarray) -> tuple[list[dict], float | None]:
+def _by_quartile(
+    rel: np.ndarray, score: np.ndarray, name: str = "rel_sigma"
+) -> tuple[list[dict], float | None]:
+    """The outlier rows of each quartile of score (its range as `<name>_range`), and the
+    highest quartile's share over the lowest's. Ties are split by rank, so that a score that
+    is mostly one value (1 - inlier_prob near 0) still gives four equal quartiles."""
     if len(rel) < 8:
         return [], None
-    edges = np.quantile(rel_sigma, [0, 0.25, 0.5, 0.75, 1.0])
+    rank = np.argsort(np.argsort(score, kind="stable"), kind="stable")
+    quartile = np.minimum(4 * rank // len(score), 3)
     rows = []
     for q in range(4):
-        upper = rel_sigma <= edges[q + 1] if q == 3 else rel_sigma < edges[q + 1]
-        row = _row(rel, (rel_sigma >= edges[q]) & upper)
-        rows.append({"quartile": q + 1, "rel_sigma_range": [float(edges[q]), float(edges[q + 1])]})
-        rows[-1].update(row)
+        sel = quartile == q
+        rows.append(
+            {"quartile": q + 1, f"{name}_range": [float(score[sel].min()), float(score[sel].max())]}
+        )
+        rows[-1].update(_row(rel, sel))
     low, high = rows[0]["share"], rows[3]["share"]
     ranking = high / low if low else (None if not high else float("inf"))
     return rows, ranking
@@ -93,6 +105,11 @@ def summary_line(table: dict) -> str:
         f"outliers (abs rel > 0.1): {100 * overall['share']:.1f}% of {overall['points']} scored"
         + (f"; worst depth bin {worst[0]}: {100 * worst[1]['share']:.1f}%" if worst else "")
         + ("" if rank is None else f"; highest sigma quartile {rank:.1f}x the lowest's rate")
+        + (
+            f"; highest doubt (1 - inlier_prob) quartile {doubt:.1f}x"
+            if (doubt := table.get("doubt_ranking")) is not None
+            else ""
+        )
         + "".join(f"; {c} {100 * v['share']:.0f}%" for c, v in causes.items() if v["outliers"])
         + (
             f"; the edge class by chance {100 * by_cause['edge_chance_share']:.0f}%"

@@ -32,6 +32,7 @@ Output `OUT/<scene>/pseudo_depth.h5`, format `sfm-pseudo/pseudo-depth@1` (docs/f
         uv (N, 2) float32, depth, sigma, angle, reproj (N,) float32, partner (N,) int16
         track (N,) int32   scene-wide track id (tracks=True); the same id in every image of it
         views (N,) uint8   number of views the point was triangulated from
+        inlier_prob (N,) float32  its chance of being right (sfm_pseudo.inlier)
 
 `partner` is the ring index of the other camera for a two-view point (its own for a motion
 stereo point), -1 for more views.
@@ -61,6 +62,7 @@ from .calibration.file import load_calibration, load_rig_calibration, load_timin
 from .calibration.timing import camera_motion, trigger_poses
 from .config import CalibrateConfig, TriangulateConfig
 from .errors import CacheError, InputError
+from .inlier import inlier_prob
 from .manifest import Manifest, load_manifest
 from .robust import robust_spread
 from .tracks import (
@@ -422,7 +424,12 @@ def _fill(f: h5py.File, g: SceneGraph, m: Manifest, points: dict, stats: dict) -
         "partner": np.int16,
         "track": np.int32,
         "views": np.uint8,
+        "inlier_prob": np.float32,
     }
+    # each point's chance of being right, from its sigma and its image neighbours' depths
+    points["inlier_prob"] = inlier_prob(
+        g.image[points["node"]], g.raw_uv[points["node"]], points["depth"], points["sigma"]
+    )
     stats.update(points=0, images=0)
     for i in range(g.n_images):
         name = m.ring[g.camera[i]]

@@ -52,3 +52,13 @@ def test_the_errors_a_repeated_texture_adds_are_wrong_matches(outliers):
     assert added >= 10  # the planted look-alikes do fool the matching
     wrong = [o["by_cause"]["classes"]["wrong match"]["outliers"] for o in (plain, planted)]
     assert wrong[1] - wrong[0] >= 0.9 * added
+
+
+def test_inlier_prob_doubts_the_wrong_matches(outliers):
+    """The planted look-alikes' gross errors sit in the highest quartile of 1 - inlier_prob
+    (sfm_pseudo.inlier): evaluate-pseudo's by_doubt_quartile, against rendered depth."""
+    planted = outliers[1.0]
+    quartiles = planted["by_doubt_quartile"]
+    assert [q["quartile"] for q in quartiles] == [1, 2, 3, 4]
+    assert quartiles[3]["outliers"] >= 0.9 * planted["overall"]["outliers"]
+    assert quartiles[0]["share"] <= 0.25 * quartiles[3]["share"]

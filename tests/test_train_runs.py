@@ -435,6 +435,37 @@ def test_sigma_weighting_weights_each_pseudo_point_by_its_confidence(
     assert abs(alone - everyone) > 1e-3 * everyone
 
 
+def test_inlier_weighting_weights_each_pseudo_point_by_its_inlier_prob(
+    surround_scene, surround_pseudo, pseudo_batch, tmp_path
+):
+    """inlier_weighting: the cache's inlier_prob reaches the batch, and the pseudo-depth term
+    weights each point by it. With every point but one per image doubted (inlier_prob 0), the
+    term is that point's error alone."""
+    keep = pseudo_batch["pseudo_weight"] > 0
+    read = pseudo_batch["pseudo_inlier"][keep]
+    assert torch.all((read > 0) & (read <= 1)) and torch.any(read < 1)  # read from the cache
+    first = keep & (keep.cumsum(-1) == 1)
+    doubted = pseudo_batch | {"pseudo_inlier": first.float()}
+    only = pseudo_batch | {"pseudo_weight": first.float()}
+    (weighted,) = _pseudo_terms(
+        surround_scene,
+        surround_pseudo,
+        tmp_path / "a",
+        [doubted],
+        finetune_pseudo_weight=0.1,
+        inlier_weighting=True,
+    )
+    alone, everyone = _pseudo_terms(
+        surround_scene,
+        surround_pseudo,
+        tmp_path / "b",
+        [only, pseudo_batch],
+        finetune_pseudo_weight=0.1,
+    )
+    assert weighted == pytest.approx(alone, rel=1e-4)
+    assert abs(alone - everyone) > 1e-3 * everyone
+
+
 def test_finetuning_can_keep_only_the_shape_of_the_pseudo_depths(
     surround_scene, surround_pseudo, pseudo_batch, tmp_path
 ):

@@ -11,8 +11,8 @@ from click.testing import CliRunner
 
 from cli import main
 from conftest import write_variant
+from sfm_pseudo.cache import OPTIONAL_FIELDS, PSEUDO_DEPTH_FORMAT, TRACK_FIELDS
 from sfm_pseudo.cache import PSEUDO_DEPTH_FIELDS as FIELDS
-from sfm_pseudo.cache import PSEUDO_DEPTH_FORMAT, TRACK_FIELDS
 from sfm_pseudo.config import EvalConfig, TriangulateConfig
 from sfm_pseudo.evaluate_pseudo import evaluate_pseudo, gt_at, metrics
 from sfm_pseudo.extract_matches import extract_matches
@@ -73,7 +73,7 @@ def test_pseudo_depth_layout_is_the_design_contract(pair_scene, pair_pseudo):
         for key in ("version", "manifest_sha256", "config", "scene", "created"):
             assert key in f.attrs
         g = f[f"{m.frames[0].id}/{m.ring[0]}"]
-        assert set(g) == set(FIELDS) | set(TRACK_FIELDS)
+        assert set(g) == set(FIELDS) | set(TRACK_FIELDS) | set(OPTIONAL_FIELDS)
         assert g["track"].dtype == np.int32 and g["views"].dtype == np.uint8
         assert (g.attrs["width"], g.attrs["height"]) == (640, 384)
         assert g["uv"].dtype == np.float32 and g["uv"].shape[1] == 2
