@@ -73,6 +73,7 @@ NOT_OPTIONS = {
         "finetune_pseudo_weight",
         "finetune_pseudo_shape",
         "sigma_weighting",
+        "inlier_weighting",
         "spatial_weight",
         "spatial_norm",
         "jitter",
