@@ -11,8 +11,9 @@ kept pseudo-depth term), and each departure's copy of them all ("track: + finetu
 trains the row it starts from first. --set FIELD=VALUE changes the base TrainConfig of every row
 (e.g. model.cvt_depth=8).
 
---pseudo-noise SIGMA, --pseudo-bias DEG and --pseudo-keep SHARE train every row on a copy of the
-pseudo depths with a real rig's errors (recipe/degrade.py; rows tagged "[noiseSIGMA_biasDEG]"):
+--pseudo-noise SIGMA, --pseudo-bias DEG, --pseudo-keep SHARE and --pseudo-gross SHARE (gross
+errors, as of look-alikes) train every row on a copy of the pseudo depths with a real rig's errors
+(recipe/degrade.py; rows tagged "[noiseSIGMA_biasDEG]"):
 the synthetic ones are nearly exact (median abs rel 0.0007), DDAD's are not.
 
 Seeds can run apart (each with its own --out) and be merged: --table A.json B.json prints the
@@ -58,11 +59,14 @@ TRAIN_STREETS, HELD_OUT_STREETS = (11, 12, 14, 15), (13, 16)
 
 def degradation_tag(args) -> str | None:
     """The tag of the pseudo-depth copy the rows train on (None: the clean pseudo depths)."""
-    if not (args.pseudo_noise > 0 or args.pseudo_bias > 0 or args.pseudo_keep < 1):
+    if not (
+        args.pseudo_noise > 0 or args.pseudo_bias > 0 or args.pseudo_keep < 1 or args.pseudo_gross
+    ):
         return None
     tag = f"noise{args.pseudo_noise:g}_bias{args.pseudo_bias:g}"
     tag += "_rig" if args.pseudo_bias_per == "rig" and args.pseudo_bias > 0 else ""
-    return tag + (f"_keep{args.pseudo_keep:g}" if args.pseudo_keep < 1 else "")
+    tag += f"_keep{args.pseudo_keep:g}" if args.pseudo_keep < 1 else ""
+    return tag + (f"_gross{args.pseudo_gross:g}" if args.pseudo_gross > 0 else "")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -116,6 +120,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--pseudo-bias-per", choices=("street", "rig"), default="street")
     ap.add_argument(
         "--pseudo-keep", type=float, default=1.0, metavar="SHARE", help="share of the tracks kept"
+    )
+    ap.add_argument(
+        "--pseudo-gross",
+        type=float,
+        default=0.0,
+        metavar="SHARE",
+        help="share of the points with a gross error (x1.25-2 or its inverse)",
     )
     ap.add_argument("--work", type=Path, default=None, help="folder kept between runs")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the rows")
@@ -173,6 +184,7 @@ def train_rows(args, work: Path) -> list[dict]:
             bias_deg=args.pseudo_bias,
             bias_per=args.pseudo_bias_per,
             keep=args.pseudo_keep,
+            gross=args.pseudo_gross,
         )
         runs = work / f"runs_{tag}"  # the same row names, other training data
         print(

@@ -254,6 +254,35 @@ def test_rig_bias_is_one_inverse_depth_offset_per_camera(surround_scene, surroun
     assert np.sqrt(np.mean(np.rad2deg(delta) ** 2)) == pytest.approx(0.5, rel=1e-3)
 
 
+def test_gross_copy_plants_its_share_and_inlier_prob_doubts_it(
+    surround_scene, surround_pseudo, tmp_path
+):
+    """pseudo_gross: that share of the points moves by a factor in [GROSS_MIN, GROSS_MAX] (or
+    its inverse), the rest stay; the copy's inlier_prob is recomputed for its depths, and
+    doubts the planted points far more than the others."""
+    out, _ = degrade.degraded_pseudo(
+        surround_pseudo, [surround_scene], tmp_path / "gross", noise=0.0, bias_deg=0.0, gross=0.05
+    )
+    m = load_manifest(surround_scene)
+    ratio, prob = [], []
+    with (
+        h5py.File(pseudo_depth_path(surround_pseudo, m.scene), "r") as a,
+        h5py.File(pseudo_depth_path(out, m.scene), "r") as b,
+    ):
+        for key, _ in degrade.image_keys(m):
+            ratio.append(b[key]["depth"][()] / a[key]["depth"][()])
+            prob.append(b[key]["inlier_prob"][()])
+            clean_prob = a[key]["inlier_prob"][()]
+    ratio, prob = np.concatenate(ratio), np.concatenate(prob)
+    factor = np.maximum(ratio, 1 / ratio)
+    planted = factor > 1.01
+    assert planted.mean() == pytest.approx(0.05, abs=0.01)
+    assert np.all(factor[planted] >= degrade.GROSS_MIN * 0.999)
+    assert np.all(factor[planted] <= degrade.GROSS_MAX * 1.001)
+    np.testing.assert_allclose(factor[~planted], 1.0, atol=1e-6)
+    assert len(clean_prob) and np.median(prob[planted]) < 0.5 < np.median(prob[~planted])
+
+
 def test_kept_points_without_tracks(tmp_path):
     with h5py.File(tmp_path / "p.h5", "w") as f:
         f["a/depth"], f["a/track"] = np.ones(4000, np.float32), np.full(4000, -1)

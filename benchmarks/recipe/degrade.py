@@ -27,6 +27,7 @@ def degraded_pseudo(
     bias_deg: float,
     bias_per: str = "street",
     keep: float = 1.0,
+    gross: float = 0.0,
     seed: int = 0,
 ) -> tuple[Path, dict[str, float]]:
     """A copy of the pseudo depths of the `train` manifests in `out`, with its median / p95 abs
@@ -43,7 +44,11 @@ def degraded_pseudo(
     out); "rig" draws them once for all streets, scaled to an RMS of bias_deg, as of one
     miscalibrated car. The noise draws are the same either way, so the two copies differ in the
     bias only. keep < 1 then keeps that share of the points (`kept_points`): a subset of the
-    copy with keep = 1. Made once: an `out` that holds every street is reused.
+    copy with keep = 1. gross > 0 gives that share of each image's points a gross error, as of a
+    look-alike matched on its epipolar line: its depth times a factor log-uniform in
+    [1/GROSS_MAX, 1/GROSS_MIN] or [GROSS_MIN, GROSS_MAX]. Every copy carries the inlier_prob
+    that triangulate would write for its depths (sfm_pseudo.inlier). Made once: an `out` that
+    holds every street is reused.
     """
     streets = [load_manifest(t) for t in train]
     if not all(pseudo_depth_path(out, m.scene).is_file() for m in streets):
@@ -55,6 +60,7 @@ def degraded_pseudo(
             bias_deg=bias_deg,
             bias_per=bias_per,
             keep=keep,
+            gross=gross,
             seed=seed,
         )
     rel, n_clean = [], 0
@@ -85,6 +91,7 @@ def _write_copy(
     bias_deg: float,
     bias_per: str,
     keep: float,
+    gross: float,
     seed: int,
 ) -> None:
     """Write the degraded copy into out.part, then rename it to out (a stopped run leaves no
@@ -107,10 +114,46 @@ def _write_copy(
                 z = d[()].astype(np.float64)
                 z = z * np.exp(rng.normal(0, noise, z.shape)) if noise > 0 else z
                 # past infinity: 1 km
-                d[...] = (1 / np.maximum(1 / z + offset[k], 1e-3)).astype(np.float32)
+                z = 1 / np.maximum(1 / z + offset[k], 1e-3)
+                if gross > 0:  # drawn apart, so that the other errors stay the same draws
+                    z = z * gross_factors(np.random.default_rng([seed, i, k, 7]), len(z), gross)
+                d[...] = z.astype(np.float32)
                 if keep < 1:
                     subset(f[key], kept_points(f[key], keep=keep, seed=seed, street=i, image=key))
+            rewrite_inlier_prob(f, m)
     part.rename(out)
+
+
+GROSS_MIN, GROSS_MAX = 1.25, 2.0  # the factor of a planted gross error (or its inverse)
+
+
+def gross_factors(rng: np.random.Generator, n: int, share: float) -> np.ndarray:
+    """(n,) 1, except a `share` of the points: log-uniform in [GROSS_MIN, GROSS_MAX], inverted
+    for half of them."""
+    out = np.ones(n)
+    bad = rng.random(n) < share
+    factor = np.exp(rng.uniform(np.log(GROSS_MIN), np.log(GROSS_MAX), n))
+    out[bad] = np.where(rng.random(n) < 0.5, factor, 1 / factor)[bad]
+    return out
+
+
+def rewrite_inlier_prob(f: h5py.File, m) -> None:
+    """The inlier_prob of the degraded depths (sfm_pseudo.inlier, over the street's points, as
+    triangulate computes it), written over the copied one."""
+    from sfm_pseudo.inlier import inlier_prob
+
+    keys = [key for key, _ in image_keys(m)]
+    parts = [(f[key]["uv"][()], f[key]["depth"][()], f[key]["sigma"][()]) for key in keys]
+    image = np.concatenate([np.full(len(p[1]), j) for j, p in enumerate(parts)])
+    uv, depth, sigma = (np.concatenate(x) for x in zip(*parts))
+    prob = inlier_prob(image, uv.reshape(-1, 2), depth.astype(np.float64), sigma)
+    bounds = np.cumsum([0] + [len(p[1]) for p in parts])
+    for j, key in enumerate(keys):
+        if "inlier_prob" in f[key]:
+            del f[key]["inlier_prob"]
+        f[key].create_dataset(
+            "inlier_prob", data=prob[bounds[j] : bounds[j + 1]].astype(np.float32)
+        )
 
 
 def nearest_neighbour_gap(m) -> np.ndarray:
