@@ -42,6 +42,7 @@ def _overlay(path: Path, samples, what: str) -> Path:
     for ax, (frame, cam, pts, gt) in zip(axes.ravel(), samples):
         ax.imshow(read_image(frame.images[cam]))
         uv = pts["uv"]
+        title = f"{cam} frame {frame.id}: {len(uv)} points"
         if what == "depth":
             sc = ax.scatter(
                 uv[:, 0],
@@ -64,13 +65,20 @@ def _overlay(path: Path, samples, what: str) -> Path:
                 vmin=GROSS, vmax=1.0,
             )  # fmt: skip
             label = f"abs rel of the {int(bad.sum())} off by > 10%"
+            if "inlier_prob" in pts:  # what the pipeline itself doubts: rings, to compare
+                doubt = pts["inlier_prob"] < 0.5
+                ax.scatter(
+                    uv[doubt, 0], uv[doubt, 1], s=36, facecolors="none", edgecolors="cyan",
+                    linewidths=0.7,
+                )  # fmt: skip
+                title += f", {int(doubt.sum())} doubted (cyan)"
         else:
             ok = np.isfinite(gt)
             rel = np.abs(pts["depth"][ok] - gt[ok]) / gt[ok]
             ax.scatter(uv[~ok, 0], uv[~ok, 1], c="white", s=2, alpha=0.5)
             sc = ax.scatter(uv[ok, 0], uv[ok, 1], c=rel, s=4, cmap="RdYlGn_r", vmin=0, vmax=0.2)
             label = "abs rel error (white: no GT)"
-        ax.set_title(f"{cam} frame {frame.id}: {len(uv)} points", fontsize=9)
+        ax.set_title(title, fontsize=9)
         fig.colorbar(sc, ax=ax, fraction=0.03, label=label)
     # A fixed layout (tight_layout measures every text's extent: 1-2 s of a 6-camera figure),
     # with 0.7 inch on the right for the last colour bar's ticks and label.
