@@ -74,6 +74,8 @@ DEPARTURES: dict[str, dict[str, Any]] = {
     "velocity": {"velocity_weight": 0.1},
     # the predicted motion supervised by the pseudo points' temporal tracks
     "track": {"track_weight": 10.0},
+    # each pseudo point weighted by its inlier_prob (sfm_pseudo.inlier)
+    "inlier": {"inlier_weighting": True},
     # depth_train.config.PRESETS["metric"]: the fields in which it departs from the recipe
     "metric": {
         "track_weight": 10.0,
@@ -85,7 +87,7 @@ DEPARTURES: dict[str, dict[str, Any]] = {
 }
 
 DEFAULT_ROWS = ("pretrain", "pretrain + finetune", "continued pretraining")
-_MAIN_ONLY = {"metric"}
+_MAIN_ONLY = {"metric", "inlier"}
 
 
 def _short(name: str) -> str:
