@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sfm_pseudo.inlier import CUT, MIN_POINTS, NEIGHBOURS, inlier_prob, neighbour_gap
+from sfm_pseudo.inlier import CUT, MIN_POINTS, NEIGHBOURS, SUPPORT, inlier_prob, neighbour_gap
 
 
 def _grid(n: int = 20, step: float = 10.0) -> np.ndarray:
@@ -45,6 +45,25 @@ def test_gap_reference_values():
     assert gap[odd] == pytest.approx(np.log(2.0))
     np.testing.assert_allclose(np.delete(gap, odd), 0.0, atol=1e-12)
     assert NEIGHBOURS >= 3  # a median of three or more ignores one odd value
+
+
+def test_a_small_object_is_a_surface_and_a_lone_point_is_not():
+    """A few points at 3 m in front of a 30 m wall (a pole, a passing car): the median of their
+    neighbours is the wall's, but SUPPORT of them agree with each one, so none is doubted. One
+    point at 3 m alone on the wall is."""
+    uv = _grid()
+    depth = 30.0 * np.exp(0.01 * np.random.default_rng(6).standard_normal(len(uv)))
+    sigma = 0.01 * depth
+    # a 2x2 blob of the grid: each of its points has the other three among its nearest
+    obj = np.flatnonzero(np.isin(uv[:, 0], [100.0, 110.0]) & np.isin(uv[:, 1], [50.0, 60.0]))
+    lone = np.flatnonzero((uv[:, 0] == 150.0) & (uv[:, 1] == 150.0))
+    depth[obj], depth[lone] = 3.0, 3.0
+    sigma[obj], sigma[lone] = 0.03, 0.03
+    assert len(obj) == 4 and SUPPORT <= 3
+    gap = neighbour_gap(uv, depth)
+    assert np.all(gap[obj] < 0.05) and gap[lone] > 2.0  # log(30 / 3) = 2.3
+    p = inlier_prob(np.zeros(len(depth), int), uv, depth, sigma)
+    assert np.all(p[obj] > 0.5) and p[lone] < 0.5
 
 
 def test_the_scale_of_the_rig_cancels():

@@ -70,3 +70,19 @@ def test_a_passing_car_adds_no_gross_errors(passing):
     assert (rel[on_car] > 0.1).sum() <= 1  # and its points are right
     # nothing joined its views over time into a wrong depth
     assert (rel > 0.1).mean() <= (still_rel > 0.1).mean() + 0.002
+
+
+def test_the_passing_cars_right_points_are_not_doubted(passing):
+    """First, do no harm: the car is a few points in front of a far background, but they agree
+    with each other, so inlier_prob (sfm_pseudo.inlier) does not doubt them."""
+    import h5py
+
+    manifest, out = passing[2.0]
+    _, on_car = _points(manifest, out, still=passing[0.0][0])
+    m = load_manifest(manifest, check_images=False)
+    with h5py.File(pseudo_depth_path(out, m.scene), "r") as f:
+        prob = np.concatenate(
+            [f[f"{frame.id}/{name}/inlier_prob"][()] for frame in m.frames for name in m.ring]
+        )
+    assert on_car.sum() >= 5
+    assert np.mean(prob[on_car] > 0.5) >= 0.8
