@@ -26,7 +26,7 @@ from sfm_pseudo.config import EvalConfig, TriangulateConfig
 from sfm_pseudo.evaluate_pseudo import gt_at, one_camera_tracks
 from sfm_pseudo.extract_matches import extract_matches
 from sfm_pseudo.gt import gt_depth_image
-from sfm_pseudo.inlier import NEIGHBOURS, inlier_prob
+from sfm_pseudo.inlier import NEIGHBOURS, SUPPORT, inlier_prob
 from sfm_pseudo.manifest import load_manifest
 from sfm_pseudo.outlier_causes import (
     CLASSES,
@@ -148,28 +148,38 @@ def run(manifest: Path, out: Path, cfg: TriangulateConfig = TriangulateConfig())
     }
 
 
-SWEEP = (4, 8, 16, 32)  # the image neighbours inlier_prob's gap is measured against
+# inlier_prob's gap, measured to k image neighbours with s of them agreeing (s = k: no support
+# term, the gap to the neighbours' median alone)
+SWEEP = {
+    **{f"k = {k}": (k, SUPPORT) for k in (4, 8, 16, 32)},
+    **{f"support {s}": (NEIGHBOURS, s) for s in (1, 2, 4)},
+    "no support": (NEIGHBOURS, NEIGHBOURS),
+}
 
 
 def neighbour_sweep(obs: dict, rel: np.ndarray, cls: np.ndarray) -> dict:
-    """k -> (ranking of 1 - inlier_prob with a gap to k neighbours against all the outliers,
-    the same against those the edge class leaves)."""
+    """name -> (ranking of 1 - inlier_prob with SWEEP's gap against all the outliers, the same
+    against those the edge class leaves)."""
     scored = np.isfinite(rel)
     bad = (rel > GROSS)[scored]
     out = {}
-    for k in SWEEP:
-        doubt = 1.0 - inlier_prob(obs["image"], obs["uv"], obs["depth"], obs["sigma"], k=k)
-        out[k] = [ranking(doubt[scored], b) for b in (bad, bad & (cls[scored] != EDGE))]
+    for name, (k, s) in SWEEP.items():
+        prob = inlier_prob(obs["image"], obs["uv"], obs["depth"], obs["sigma"], k=k, support=s)
+        doubt = 1.0 - prob
+        out[name] = [ranking(doubt[scored], b) for b in (bad, bad & (cls[scored] != EDGE))]
     return out
 
 
 def sweep_table(results: dict) -> list[str]:
     lines = [
-        f"inlier_prob's neighbours (sfm_pseudo/inlier.py, NEIGHBOURS = {NEIGHBOURS}): the "
-        "highest quartile of 1 - inlier_prob over the lowest, against all the outliers / "
-        "against those the edge class leaves, with the gap measured to k image neighbours.",
+        f"inlier_prob's gap (sfm_pseudo/inlier.py, NEIGHBOURS = {NEIGHBOURS}, SUPPORT = "
+        f"{SUPPORT}): the highest quartile of 1 - inlier_prob over the lowest, against all the "
+        "outliers / against those the edge class leaves, with the gap measured to k image "
+        "neighbours, or with another number of them that must agree with a depth to make it a "
+        "surface (no support: the gap to the neighbours' median alone, which doubts the right "
+        "points of small objects; tests/test_moving_object.py).",
         "",
-        "| scene | " + " | ".join(f"k = {k}" for k in SWEEP) + " |",
+        "| scene | " + " | ".join(SWEEP) + " |",
         "|---|" + "---|" * len(SWEEP),
     ]
     ratio = lambda w: "-" if w["ratio"] is None else f"{w['ratio']:.1f}x"  # noqa: E731

@@ -73,13 +73,15 @@ def gross_evidence(
     sigma: np.ndarray,
     *,
     k: int = NEIGHBOURS,
+    support: int = SUPPORT,
 ) -> np.ndarray:
-    """(N,) e = log(sigma / depth) + log(gap + GAP_FLOOR), each point's gap to the k nearest
-    points of its own image (`image` (N,): any label of the image a point lies in)."""
+    """(N,) e = log(sigma / depth) + log(gap + GAP_FLOOR), each point's gap (neighbour_gap) to
+    the k nearest points of its own image (`image` (N,): any label of the image a point lies
+    in)."""
     gap = np.zeros(len(depth))
     for i in np.unique(image):
         sel = np.flatnonzero(image == i)
-        gap[sel] = neighbour_gap(uv[sel], depth[sel], k=k)
+        gap[sel] = neighbour_gap(uv[sel], depth[sel], k=k, support=support)
     rel_sigma = np.maximum(sigma / depth, np.finfo(np.float64).tiny)
     return np.log(rel_sigma) + np.log(gap + GAP_FLOOR)
 
@@ -91,10 +93,11 @@ def inlier_prob(
     sigma: np.ndarray,
     *,
     k: int = NEIGHBOURS,
+    support: int = SUPPORT,
 ) -> np.ndarray:
     """(N,) float in (0, 1]: 1 / (1 + exp(t - CUT)), t the point's evidence in robust sigmas
-    of the scene's (module docstring; k: the neighbours of the gap); all 1 for a scene of fewer
-    than MIN_POINTS points."""
+    of the scene's (module docstring; k and support: those of the gap); all 1 for a scene of
+    fewer than MIN_POINTS points."""
     depth = np.asarray(depth, np.float64)
     if len(depth) < MIN_POINTS:
         return np.ones(len(depth))
