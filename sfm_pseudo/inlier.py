@@ -101,7 +101,14 @@ def inlier_prob(
     depth = np.asarray(depth, np.float64)
     if len(depth) < MIN_POINTS:
         return np.ones(len(depth))
-    e = gross_evidence(np.asarray(image), np.asarray(uv, np.float64), depth, np.asarray(sigma), k=k)
+    e = gross_evidence(
+        np.asarray(image),
+        np.asarray(uv, np.float64),
+        depth,
+        np.asarray(sigma),
+        k=k,
+        support=support,
+    )
     centre = np.median(e)
     spread = _MAD_TO_SIGMA * np.median(np.abs(e - centre))
     if not spread > 0:

@@ -64,6 +64,9 @@ def test_a_small_object_is_a_surface_and_a_lone_point_is_not():
     assert np.all(gap[obj] < 0.05) and gap[lone] > 2.0  # log(30 / 3) = 2.3
     p = inlier_prob(np.zeros(len(depth), int), uv, depth, sigma)
     assert np.all(p[obj] > 0.5) and p[lone] < 0.5
+    # without the support term (every neighbour must agree) the median alone doubts the object
+    alone = inlier_prob(np.zeros(len(depth), int), uv, depth, sigma, support=NEIGHBOURS)
+    assert np.all(alone[obj] < 0.5)
 
 
 def test_the_scale_of_the_rig_cancels():
