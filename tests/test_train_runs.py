@@ -404,35 +404,41 @@ def pseudo_batch(surround_scene, surround_pseudo, tmp_path) -> dict:
     return {k: v[None] for k, v in trainer.data[0].items()}
 
 
+def _first_point_per_image(batch: dict) -> torch.Tensor:
+    """(1, N, P) bool: each image's first real pseudo point."""
+    keep = batch["pseudo_weight"] > 0
+    first = keep & (keep.cumsum(-1) == 1)
+    assert first.any(-1).sum() >= 2
+    return first
+
+
+def _weighted_is_one_point(scene, pseudo, batch, weighted_batch, run, **weighting) -> None:
+    """The pseudo-depth term of `weighted_batch` under the weighting fields equals the plain
+    term of `batch` with only each image's first point kept, and differs from the mean of all
+    its points (so the check can fail)."""
+    first = _first_point_per_image(batch)
+    (weighted,) = _pseudo_terms(
+        scene, pseudo, run / "a", [weighted_batch], finetune_pseudo_weight=0.1, **weighting
+    )
+    only = batch | {"pseudo_weight": first.float()}
+    alone, everyone = _pseudo_terms(
+        scene, pseudo, run / "b", [only, batch], finetune_pseudo_weight=0.1
+    )
+    assert weighted == pytest.approx(alone, rel=1e-4)
+    assert abs(alone - everyone) > 1e-3 * everyone
+
+
 def test_sigma_weighting_weights_each_pseudo_point_by_its_confidence(
     surround_scene, surround_pseudo, pseudo_batch, tmp_path
 ):
     """sigma_weighting: the pseudo-depth term is each image's 1/sigma-weighted mean. With every
     sigma but one point's per image made huge, the term is that point's error alone: what the
     unweighted term gives when only that point is kept."""
-    keep = pseudo_batch["pseudo_weight"] > 0  # (1, N, P)
-    first = keep & (keep.cumsum(-1) == 1)  # each image's first real point
-    assert first.any(-1).sum() >= 2
+    first = _first_point_per_image(pseudo_batch)
     sharp = pseudo_batch | {"pseudo_sigma": torch.where(first, 0.05, 1e9)}
-    only = pseudo_batch | {"pseudo_weight": first.float()}
-    (weighted,) = _pseudo_terms(
-        surround_scene,
-        surround_pseudo,
-        tmp_path / "a",
-        [sharp],
-        finetune_pseudo_weight=0.1,
-        sigma_weighting=True,
+    _weighted_is_one_point(
+        surround_scene, surround_pseudo, pseudo_batch, sharp, tmp_path, sigma_weighting=True
     )
-    alone, everyone = _pseudo_terms(
-        surround_scene,
-        surround_pseudo,
-        tmp_path / "b",
-        [only, pseudo_batch],
-        finetune_pseudo_weight=0.1,
-    )
-    assert weighted == pytest.approx(alone, rel=1e-4)
-    # one point is not the mean of all: the check can fail
-    assert abs(alone - everyone) > 1e-3 * everyone
 
 
 def test_inlier_weighting_weights_each_pseudo_point_by_its_inlier_prob(
@@ -441,29 +447,12 @@ def test_inlier_weighting_weights_each_pseudo_point_by_its_inlier_prob(
     """inlier_weighting: the cache's inlier_prob reaches the batch, and the pseudo-depth term
     weights each point by it. With every point but one per image doubted (inlier_prob 0), the
     term is that point's error alone."""
-    keep = pseudo_batch["pseudo_weight"] > 0
-    read = pseudo_batch["pseudo_inlier"][keep]
+    read = pseudo_batch["pseudo_inlier"][pseudo_batch["pseudo_weight"] > 0]
     assert torch.all((read > 0) & (read <= 1)) and torch.any(read < 1)  # read from the cache
-    first = keep & (keep.cumsum(-1) == 1)
-    doubted = pseudo_batch | {"pseudo_inlier": first.float()}
-    only = pseudo_batch | {"pseudo_weight": first.float()}
-    (weighted,) = _pseudo_terms(
-        surround_scene,
-        surround_pseudo,
-        tmp_path / "a",
-        [doubted],
-        finetune_pseudo_weight=0.1,
-        inlier_weighting=True,
+    doubted = pseudo_batch | {"pseudo_inlier": _first_point_per_image(pseudo_batch).float()}
+    _weighted_is_one_point(
+        surround_scene, surround_pseudo, pseudo_batch, doubted, tmp_path, inlier_weighting=True
     )
-    alone, everyone = _pseudo_terms(
-        surround_scene,
-        surround_pseudo,
-        tmp_path / "b",
-        [only, pseudo_batch],
-        finetune_pseudo_weight=0.1,
-    )
-    assert weighted == pytest.approx(alone, rel=1e-4)
-    assert abs(alone - everyone) > 1e-3 * everyone
 
 
 def test_finetuning_can_keep_only_the_shape_of_the_pseudo_depths(
