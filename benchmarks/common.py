@@ -9,6 +9,7 @@ import datetime as _dt
 import io
 import os
 import platform
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -48,7 +49,8 @@ def write_markdown(path: Path, title: str, body: str) -> Path:
         cwd=REPO,
     ).stdout.strip()
     script = Path(sys.argv[0]).resolve()
-    command = " ".join(
+    # quoted as a shell needs it ("inlier: pretrain"), so that the line can be pasted
+    command = shlex.join(
         [
             f"benchmarks/{script.name}" if script.parent == REPO / "benchmarks" else sys.argv[0],
             *sys.argv[1:],
