@@ -109,7 +109,7 @@ def third_view_distance(manifest: Path, obs: dict) -> np.ndarray:
 # 1 / views is integer and mostly tied: its check is the explicit one below
 CHECKS = {
     **{k: v for k, v in PREDICTORS.items() if k != "1 / views"},
-    "log-depth gap to the image neighbours' median": neighbour_disagreement,
+    "log-depth gap to the image neighbours (inlier.neighbour_gap)": neighbour_disagreement,
 }
 
 
