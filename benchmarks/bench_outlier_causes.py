@@ -38,7 +38,7 @@ from sfm_pseudo.outlier_causes import (
     measured_tolerance,
     window_near,
 )
-from sfm_pseudo.outliers import DEPTH_BINS, GROSS
+from sfm_pseudo.outliers import DEPTH_BINS, GROSS, quartile_of
 from sfm_pseudo.tracks import rig_seen_tracks
 from sfm_pseudo.triangulate import triangulate
 
@@ -190,9 +190,9 @@ def sweep_table(results: dict) -> list[str]:
 
 
 def ranking(score: np.ndarray, bad: np.ndarray) -> dict:
-    """The outlier share in each quartile of `score` (ties split by rank), and the highest
-    quartile's over the lowest's."""
-    q = np.minimum(4 * np.argsort(np.argsort(score, kind="stable")) // len(score), 3)
+    """The outlier share in each quartile of `score` (outliers.quartile_of: ties split by
+    rank), and the highest quartile's over the lowest's."""
+    q = quartile_of(score)
     shares = [float(bad[q == k].mean()) for k in range(4)]
     return {"quartiles": shares, "ratio": shares[3] / shares[0] if shares[0] > 0 else None}
 

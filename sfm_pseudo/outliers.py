@@ -61,16 +61,21 @@ def outlier_table(
     return table
 
 
+def quartile_of(score: np.ndarray) -> np.ndarray:
+    """(N,) 0-3: each item's quartile of score (N,), ties split by rank (stable), so that a
+    score that is mostly one value (1 - inlier_prob near 0) still gives four equal quartiles."""
+    rank = np.argsort(np.argsort(score, kind="stable"), kind="stable")
+    return np.minimum(4 * rank // max(len(score), 1), 3)
+
+
 def _by_quartile(
     rel: np.ndarray, score: np.ndarray, name: str = "rel_sigma"
 ) -> tuple[list[dict], float | None]:
-    """The outlier rows of each quartile of score (its range as `<name>_range`), and the
-    highest quartile's share over the lowest's. Ties are split by rank, so that a score that
-    is mostly one value (1 - inlier_prob near 0) still gives four equal quartiles."""
+    """The outlier rows of each quartile_of score (its range as `<name>_range`), and the
+    highest quartile's share over the lowest's."""
     if len(rel) < 8:
         return [], None
-    rank = np.argsort(np.argsort(score, kind="stable"), kind="stable")
-    quartile = np.minimum(4 * rank // len(score), 3)
+    quartile = quartile_of(score)
     rows = []
     for q in range(4):
         sel = quartile == q

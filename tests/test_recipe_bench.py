@@ -264,7 +264,7 @@ def test_gross_copy_plants_its_share_and_inlier_prob_doubts_it(
         surround_pseudo, [surround_scene], tmp_path / "gross", noise=0.0, bias_deg=0.0, gross=0.05
     )
     m = load_manifest(surround_scene)
-    ratio, prob = [], []
+    ratio, prob, clean_prob = [], [], []
     with (
         h5py.File(pseudo_depth_path(surround_pseudo, m.scene), "r") as a,
         h5py.File(pseudo_depth_path(out, m.scene), "r") as b,
@@ -272,15 +272,17 @@ def test_gross_copy_plants_its_share_and_inlier_prob_doubts_it(
         for key, _ in degrade.image_keys(m):
             ratio.append(b[key]["depth"][()] / a[key]["depth"][()])
             prob.append(b[key]["inlier_prob"][()])
-            clean_prob = a[key]["inlier_prob"][()]
-    ratio, prob = np.concatenate(ratio), np.concatenate(prob)
+            clean_prob.append(a[key]["inlier_prob"][()])
+    ratio, prob, clean_prob = (np.concatenate(x) for x in (ratio, prob, clean_prob))
     factor = np.maximum(ratio, 1 / ratio)
     planted = factor > 1.01
     assert planted.mean() == pytest.approx(0.05, abs=0.01)
     assert np.all(factor[planted] >= degrade.GROSS_MIN * 0.999)
     assert np.all(factor[planted] <= degrade.GROSS_MAX * 1.001)
     np.testing.assert_allclose(factor[~planted], 1.0, atol=1e-6)
-    assert len(clean_prob) and np.median(prob[planted]) < 0.5 < np.median(prob[~planted])
+    # recomputed for the copy's depths, not copied: the planted points lose what they had
+    assert np.median(prob[planted]) < 0.5 < np.median(prob[~planted])
+    assert np.median(prob[planted]) < np.median(clean_prob[planted]) - 0.2
 
 
 def test_kept_points_without_tracks(tmp_path):
